@@ -1,0 +1,1 @@
+"""Factor-graph backend (GTSAM), multi-session maps, evaluation, plots, pipeline and CLI."""

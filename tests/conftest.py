@@ -1,0 +1,30 @@
+"""Shared fixtures: the real data folder (FABSLAM_DATA, default ../shared/data)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def data_root() -> Path:
+    return Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data")).resolve()
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """The shared real-data folder; tests using it skip when it is absent."""
+    root = data_root()
+    if not root.is_dir():
+        pytest.skip(f"real data not found at {root} (set FABSLAM_DATA to its location)")
+    return root
+
+
+def need(path: Path) -> Path:
+    """Skip the calling test unless `path` exists."""
+    if not path.exists():
+        pytest.skip(f"needs {path} (part of the shared data; set FABSLAM_DATA)")
+    return path
