@@ -1,0 +1,241 @@
+"""Feature detection, tracking, stereo matching and description (OpenCV).
+
+Tracking and stereo correspondence use pyramidal Lucas-Kanade: it gives sub-pixel positions
+(what the VO's accuracy rests on) at a fraction of the cost of describing and matching every
+frame. ORB descriptors are computed only at keyframes, for geometric verification of loops.
+All pixel arrays are float32 (N, 2) in (u, v) order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from fabslam.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Parameters of detection and Lucas-Kanade tracking.
+
+    Attributes:
+        fast_threshold: FAST intensity threshold (0-255); 15-25 is usual for outdoor 8-bit.
+        cell_px: side of the bucketing grid cell (px); one feature per cell spreads features
+            over the image, which conditions PnP far better than clustered corners.
+        lk_window: Lucas-Kanade window side (px, odd).
+        lk_levels: pyramid levels above the base image.
+        fb_max_px: max forward-backward tracking error (px) to accept a track.
+        stereo_refine_window: window (px, odd) of a second, single-level LK pass that refines
+            stereo matches; large windows straddle depth edges and bias disparity low
+            (measured on KITTI: -0.05 px at 21 px, -0.03 px at 7 px against 1-D NCC).
+        stereo_max_dy_px: max vertical offset of a stereo match in rectified images (px).
+        min_disparity_px: smallest accepted disparity (px); below it depth is meaningless.
+        max_disparity_px: largest accepted disparity (px), limits near-field mismatches.
+        border_px: features closer than this to the border are dropped (LK window support).
+    """
+
+    fast_threshold: int = 20
+    cell_px: int = 24
+    lk_window: int = 11
+    lk_levels: int = 3
+    fb_max_px: float = 0.7
+    stereo_refine_window: int = 7
+    stereo_max_dy_px: float = 1.0
+    min_disparity_px: float = 0.5
+    max_disparity_px: float = 250.0
+    border_px: int = 10
+
+    def __post_init__(self) -> None:
+        if self.lk_window < 5 or self.lk_window % 2 == 0:
+            raise ConfigError(f"TrackerConfig.lk_window must be odd and >= 5, found {self.lk_window}")
+        if self.cell_px < 4:
+            raise ConfigError(f"TrackerConfig.cell_px must be >= 4, found {self.cell_px}")
+        if not 0 < self.min_disparity_px < self.max_disparity_px:
+            raise ConfigError("TrackerConfig: need 0 < min_disparity_px < max_disparity_px")
+
+
+_LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+
+
+def detect_bucketed(
+    img: np.ndarray, occupied_uv: np.ndarray, max_new: int, cfg: TrackerConfig
+) -> np.ndarray:
+    """FAST corners, the strongest one per grid cell, in cells not already occupied.
+
+    Args:
+        img: (H, W) uint8 image.
+        occupied_uv: (K, 2) pixels of features already tracked (their cells are skipped).
+        max_new: at most this many new features.
+        cfg: tracker configuration.
+
+    Returns:
+        (M, 2) float32 new feature positions (px), strongest first.
+    """
+    h, w = img.shape
+    kps = cv2.FastFeatureDetector_create(cfg.fast_threshold, True).detect(img)
+    if not kps or max_new <= 0:
+        return np.empty((0, 2), np.float32)
+    uv = np.array([k.pt for k in kps], dtype=np.float32)
+    resp = np.array([k.response for k in kps], dtype=np.float32)
+    b = cfg.border_px
+    keep = (uv[:, 0] >= b) & (uv[:, 0] < w - b) & (uv[:, 1] >= b) & (uv[:, 1] < h - b)
+    uv, resp = uv[keep], resp[keep]
+    ncol = w // cfg.cell_px + 1
+    cell = (uv[:, 1] // cfg.cell_px).astype(np.int64) * ncol + (uv[:, 0] // cfg.cell_px)
+    if len(occupied_uv):
+        occ = occupied_uv.astype(np.int64) // cfg.cell_px
+        occ_cells = occ[:, 1] * ncol + occ[:, 0]
+        free = ~np.isin(cell, occ_cells)
+        uv, resp, cell = uv[free], resp[free], cell[free]
+    order = np.argsort(-resp, kind="stable")
+    _, first = np.unique(cell[order], return_index=True)
+    best = order[first]
+    best = best[np.argsort(-resp[best], kind="stable")][:max_new]
+    return uv[best]
+
+
+def track(
+    img_a: np.ndarray,
+    img_b: np.ndarray,
+    uv_a: np.ndarray,
+    cfg: TrackerConfig,
+    uv_b_guess: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Track points from image a to image b with a forward-backward consistency check.
+
+    Args:
+        img_a, img_b: (H, W) uint8 images.
+        uv_a: (N, 2) float32 points in a (px).
+        cfg: tracker configuration.
+        uv_b_guess: optional (N, 2) initial positions in b (e.g. predicted by motion).
+
+    Returns:
+        uv_b: (N, 2) float32 tracked positions in b (undefined where not ok).
+        ok: (N,) bool, tracked, consistent and inside the image.
+    """
+    n = len(uv_a)
+    if n == 0:
+        return np.empty((0, 2), np.float32), np.zeros(0, bool)
+    win = (cfg.lk_window, cfg.lk_window)
+    flags = 0
+    guess = None
+    if uv_b_guess is not None:
+        guess = np.ascontiguousarray(uv_b_guess, dtype=np.float32).reshape(-1, 1, 2)
+        flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+    p_a = np.ascontiguousarray(uv_a, dtype=np.float32).reshape(-1, 1, 2)
+    p_b, st, _ = cv2.calcOpticalFlowPyrLK(
+        img_a, img_b, p_a, guess, winSize=win, maxLevel=cfg.lk_levels,
+        criteria=_LK_CRITERIA, flags=flags,
+    )
+    p_back, st_back, _ = cv2.calcOpticalFlowPyrLK(
+        img_b, img_a, p_b, p_a.copy(), winSize=win, maxLevel=cfg.lk_levels,
+        criteria=_LK_CRITERIA, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+    )
+    uv_b = p_b.reshape(-1, 2)
+    fb = np.linalg.norm(p_back.reshape(-1, 2) - uv_a, axis=1)
+    h, w = img_b.shape[:2]
+    b = cfg.border_px
+    inside = (uv_b[:, 0] >= b) & (uv_b[:, 0] < w - b) & (uv_b[:, 1] >= b) & (uv_b[:, 1] < h - b)
+    ok = (st.ravel() == 1) & (st_back.ravel() == 1) & (fb < cfg.fb_max_px) & inside
+    return uv_b, ok
+
+
+def stereo_match(
+    left: np.ndarray,
+    right: np.ndarray,
+    uv_left: np.ndarray,
+    cfg: TrackerConfig,
+    disparity_guess: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Find left features in the rectified right image (same row, smaller u).
+
+    Args:
+        left, right: (H, W) uint8 rectified images.
+        uv_left: (N, 2) float32 left pixels.
+        cfg: tracker configuration.
+        disparity_guess: optional (N,) expected disparities (px), e.g. from known depth.
+
+    Returns:
+        u_right: (N,) float32 right-image u coordinates.
+        ok: (N,) bool, match found on the same row with a plausible disparity.
+    """
+    if len(uv_left) == 0:
+        return np.empty(0, np.float32), np.zeros(0, bool)
+    guess = None
+    if disparity_guess is not None:
+        guess = uv_left.copy()
+        guess[:, 0] -= np.nan_to_num(disparity_guess, nan=0.0).astype(np.float32)
+    uv_right, ok = track(left, right, uv_left, cfg, uv_b_guess=guess)
+    if cfg.stereo_refine_window and ok.any():
+        win = (cfg.stereo_refine_window, cfg.stereo_refine_window)
+        p_l = np.ascontiguousarray(uv_left[ok], dtype=np.float32).reshape(-1, 1, 2)
+        p_r = np.ascontiguousarray(uv_right[ok], dtype=np.float32).reshape(-1, 1, 2)
+        p_r, st, _ = cv2.calcOpticalFlowPyrLK(
+            left, right, p_l, p_r, winSize=win, maxLevel=0, criteria=_LK_CRITERIA,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        )
+        refined = p_r.reshape(-1, 2)
+        moved = np.linalg.norm(refined - uv_right[ok], axis=1)
+        good = (st.ravel() == 1) & (moved < 1.0)
+        idx = np.flatnonzero(ok)
+        uv_right[idx[good]] = refined[good]
+        ok[idx[~good]] = False
+    disp = uv_left[:, 0] - uv_right[:, 0]
+    ok &= np.abs(uv_right[:, 1] - uv_left[:, 1]) <= cfg.stereo_max_dy_px
+    ok &= (disp >= cfg.min_disparity_px) & (disp <= cfg.max_disparity_px)
+    return uv_right[:, 0], ok
+
+
+def orb_descriptors(
+    img: np.ndarray, uv: np.ndarray, size_px: float = 31.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """ORB descriptors at given positions.
+
+    Args:
+        img: (H, W) uint8 image.
+        uv: (N, 2) float32 positions (px).
+        size_px: keypoint diameter used for orientation and the sampling pattern.
+
+    Returns:
+        descriptors: (M, 32) uint8 for the points ORB could describe.
+        kept: (M,) int64 indices into uv of those points.
+    """
+    if len(uv) == 0:
+        return np.empty((0, 32), np.uint8), np.empty(0, np.int64)
+    kps = [cv2.KeyPoint(float(u), float(v), size_px, -1, 0, 0, i) for i, (u, v) in enumerate(uv)]
+    orb = cv2.ORB_create(edgeThreshold=int(size_px), patchSize=int(size_px))
+    kps, des = orb.compute(img, kps)
+    if des is None or not kps:
+        return np.empty((0, 32), np.uint8), np.empty(0, np.int64)
+    return des, np.array([k.class_id for k in kps], dtype=np.int64)
+
+
+def match_binary(
+    des_a: np.ndarray, des_b: np.ndarray, ratio: float = 0.8, max_hamming: int = 64
+) -> np.ndarray:
+    """Match binary descriptors: mutual nearest neighbours passing Lowe's ratio test.
+
+    Args:
+        des_a: (Na, 32) uint8.
+        des_b: (Nb, 32) uint8.
+        ratio: best/second-best distance ratio bound.
+        max_hamming: largest accepted Hamming distance (of 256 bits).
+
+    Returns:
+        (M, 2) int64 index pairs (i into a, j into b).
+    """
+    if len(des_a) < 2 or len(des_b) < 2:
+        return np.empty((0, 2), np.int64)
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+    knn = bf.knnMatch(des_a, des_b, k=2)
+    back = {m.queryIdx: m.trainIdx for m in bf.match(des_b, des_a)}
+    pairs = [
+        (m.queryIdx, m.trainIdx)
+        for m, n in (p for p in knn if len(p) == 2)
+        if m.distance < ratio * n.distance
+        and m.distance <= max_hamming
+        and back.get(m.trainIdx) == m.queryIdx
+    ]
+    return np.array(pairs, dtype=np.int64).reshape(-1, 2)

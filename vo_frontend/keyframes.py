@@ -1,0 +1,144 @@
+"""Keyframe records, odometry edges, and the keyframe selection rule.
+
+These are the plain records that cross from the frontend to the backend (no gtsam types).
+Information matrices are 6x6 in GTSAM's tangent order: rotation (rad) first, then
+translation (m), for a right perturbation T_i_j * Exp(xi).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fabslam.errors import ConfigError, FabslamError
+from fabslam.geometry import is_rotation, rotation_angle
+
+
+def _check_pose(T: np.ndarray, what: str) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not is_rotation(T[:3, :3]):
+        raise FabslamError(f"{what}: expected a finite 4x4 rigid transform")
+    return T
+
+
+def check_information(info: np.ndarray, what: str) -> np.ndarray:
+    """Validate a 6x6 symmetric positive-definite information matrix."""
+    info = np.asarray(info, dtype=np.float64)
+    if info.shape != (6, 6) or not np.all(np.isfinite(info)):
+        raise FabslamError(f"{what}: expected a finite 6x6 information matrix, found {info.shape}")
+    if not np.allclose(info, info.T, rtol=1e-6, atol=1e-9 * max(1.0, np.abs(info).max())):
+        raise FabslamError(f"{what}: information matrix is not symmetric")
+    if np.linalg.eigvalsh(info).min() <= 0:
+        raise FabslamError(f"{what}: information matrix is not positive definite")
+    return info
+
+
+@dataclass(frozen=True)
+class Keyframe:
+    """A keyframe of the VO.
+
+    Attributes:
+        id: keyframe number within the session (0-based, increasing).
+        frame_index: index of the input frame it was taken at.
+        t: timestamp (s).
+        T_w_c: (4, 4) pose of cam0 in the session's VO frame w (cam0 at frame 0).
+        segment: tracking segment (a new one starts after each tracking failure).
+        keypoints: (N, 2) float32 left-image pixels (u, v) of described features.
+        descriptors: (N, 32) uint8 ORB descriptors at those pixels.
+        points_c: (N, 3) float64 stereo-triangulated points in cam0 (m), NaN rows where the
+            feature has no stereo depth; None for monocular input.
+    """
+
+    id: int
+    frame_index: int
+    t: float
+    T_w_c: np.ndarray
+    segment: int
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    points_c: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "T_w_c", _check_pose(self.T_w_c, f"Keyframe {self.id}"))
+        n = len(self.keypoints)
+        if self.keypoints.shape != (n, 2) or self.descriptors.shape[0] != n:
+            raise FabslamError(
+                f"Keyframe {self.id}: {n} keypoints but descriptors {self.descriptors.shape}"
+            )
+        if self.points_c is not None and self.points_c.shape != (n, 3):
+            raise FabslamError(f"Keyframe {self.id}: points_c {self.points_c.shape}, expected ({n}, 3)")
+
+    def with_pose(self, T_w_c: np.ndarray) -> Keyframe:
+        """A copy with another pose."""
+        return Keyframe(
+            self.id, self.frame_index, self.t, T_w_c, self.segment,
+            self.keypoints, self.descriptors, self.points_c,
+        )
+
+
+@dataclass(frozen=True)
+class OdometryEdge:
+    """Relative motion between two keyframes of the same segment.
+
+    Attributes:
+        i, j: keyframe ids (j follows i).
+        T_i_j: (4, 4) pose of keyframe j in keyframe i.
+        information: (6, 6) inverse covariance, rotation first (GTSAM order).
+    """
+
+    i: int
+    j: int
+    T_i_j: np.ndarray
+    information: np.ndarray
+
+    def __post_init__(self) -> None:
+        what = f"OdometryEdge {self.i}->{self.j}"
+        object.__setattr__(self, "T_i_j", _check_pose(self.T_i_j, what))
+        object.__setattr__(self, "information", check_information(self.information, what))
+
+
+@dataclass(frozen=True)
+class KeyframePolicy:
+    """When the tracker makes the current frame a keyframe.
+
+    Attributes:
+        min_tracked_ratio: new keyframe when the tracked landmarks of the last keyframe fall
+            below this fraction (ORB-SLAM uses 0.9 with many more features; LK tracks lose
+            points smoothly, so a lower ratio keeps keyframes ~1-3 m apart on KITTI).
+        min_tracked: new keyframe below this many tracked landmarks whatever the ratio.
+        max_translation_m: new keyframe after this much translation since the last.
+        max_rotation_deg: new keyframe after this much rotation since the last.
+        max_frames: new keyframe at least every this many frames.
+    """
+
+    min_tracked_ratio: float = 0.7
+    min_tracked: int = 150
+    max_translation_m: float = 3.0
+    max_rotation_deg: float = 5.0
+    max_frames: int = 5
+
+    def __post_init__(self) -> None:
+        if not 0 < self.min_tracked_ratio <= 1:
+            raise ConfigError("KeyframePolicy.min_tracked_ratio must be in (0, 1]")
+        if self.max_frames < 1 or self.max_translation_m <= 0 or self.max_rotation_deg <= 0:
+            raise ConfigError("KeyframePolicy: limits must be positive")
+
+    def is_keyframe(
+        self, n_tracked: int, n_at_keyframe: int, T_kf_c: np.ndarray, frames_since: int
+    ) -> bool:
+        """Decide for the current frame.
+
+        Args:
+            n_tracked: landmarks of the last keyframe still tracked now.
+            n_at_keyframe: landmarks the last keyframe had.
+            T_kf_c: (4, 4) current pose relative to the last keyframe.
+            frames_since: frames since the last keyframe.
+        """
+        return bool(
+            n_tracked < self.min_tracked
+            or n_tracked < self.min_tracked_ratio * n_at_keyframe
+            or np.linalg.norm(T_kf_c[:3, 3]) > self.max_translation_m
+            or np.degrees(rotation_angle(T_kf_c[:3, :3])) > self.max_rotation_deg
+            or frames_since >= self.max_frames
+        )

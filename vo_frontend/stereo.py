@@ -1,0 +1,395 @@
+"""Stereo visual odometry on rectified pairs.
+
+Per frame: Lucas-Kanade tracking of landmarks from the previous frame (initialised by a
+constant-velocity prediction), PnP RANSAC on the 2D-3D tracks, Gauss-Newton refinement on
+the inliers. At keyframes: stereo matching of tracked and new (bucketed FAST) features,
+triangulation, ORB descriptors for loop verification, and a windowed stereo bundle adjustment
+over the last keyframes to hold drift down. Each odometry edge carries the information of the
+relative pose with the shared landmarks marginalised (`bundle.pose_information`).
+
+A tracking failure (too few PnP inliers) does not invent motion: the frame starts a new
+segment, which the pose graph leaves unconnected to the previous one until a loop closure (or
+GPS) links them.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from fabslam.errors import ConfigError, DatasetError
+from fabslam.geometry import inverse, make_pose
+from fabslam.progress import Progress, no_progress
+from vo_frontend.bundle import (
+    BAConfig,
+    Observations,
+    StereoIntrinsics,
+    bundle_adjust,
+    pose_information,
+    reprojection_errors,
+)
+from vo_frontend.camera import StereoCamera
+from vo_frontend.datasets.base import Frame
+from vo_frontend.features import (
+    TrackerConfig,
+    detect_bucketed,
+    orb_descriptors,
+    stereo_match,
+    track,
+)
+from vo_frontend.keyframes import Keyframe, KeyframePolicy, OdometryEdge
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class StereoVOConfig:
+    """Settings of the stereo VO.
+
+    Attributes:
+        max_features: landmarks tracked at most (new ones fill free grid cells at keyframes).
+        min_inliers: fewer PnP inliers than this is a tracking failure.
+        ransac_px: PnP RANSAC inlier threshold (px).
+        ransac_iterations: PnP RANSAC iterations.
+        max_depth_baselines: landmarks deeper than this many baselines are not created
+            (stereo depth error grows with z^2; 150 baselines is ~80 m on KITTI, 1 px of
+            disparity error there is ~20 % of depth).
+        window: keyframes in the bundle-adjustment window.
+        tracker, keyframes, ba: component settings.
+    """
+
+    max_features: int = 700
+    min_inliers: int = 25
+    ransac_px: float = 2.0
+    ransac_iterations: int = 100
+    max_depth_baselines: float = 50.0
+    window: int = 6
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    keyframes: KeyframePolicy = field(default_factory=KeyframePolicy)
+    ba: BAConfig = field(default_factory=BAConfig)
+
+    def __post_init__(self) -> None:
+        if self.max_features < 20 or self.min_inliers < 6:
+            raise ConfigError("StereoVOConfig: max_features >= 20 and min_inliers >= 6 needed")
+        if self.window < 2:
+            raise ConfigError(f"StereoVOConfig.window must be >= 2, found {self.window}")
+        if self.ransac_px <= 0 or self.max_depth_baselines <= 0:
+            raise ConfigError("StereoVOConfig: ransac_px and max_depth_baselines must be > 0")
+
+
+@dataclass(frozen=True)
+class VOResult:
+    """What the VO produces for one sequence.
+
+    Attributes:
+        keyframes: keyframes in order (ids 0..K-1).
+        edges: odometry edges between consecutive keyframes of the same segment.
+        frame_keyframe: (N,) id of each frame's reference keyframe.
+        T_kf_frame: (N, 4, 4) pose of each frame relative to its reference keyframe.
+        frame_segment: (N,) segment of each frame.
+        lost_frames: frames at which tracking failed and a new segment started.
+        timings_s: seconds spent per stage.
+    """
+
+    keyframes: tuple[Keyframe, ...]
+    edges: tuple[OdometryEdge, ...]
+    frame_keyframe: np.ndarray
+    T_kf_frame: np.ndarray
+    frame_segment: np.ndarray
+    lost_frames: tuple[int, ...]
+    timings_s: dict[str, float]
+
+    def __post_init__(self) -> None:
+        n = len(self.frame_keyframe)
+        if self.T_kf_frame.shape != (n, 4, 4) or self.frame_segment.shape != (n,):
+            raise ValueError("VOResult: per-frame arrays disagree in length")
+
+    @property
+    def n_segments(self) -> int:
+        return int(self.frame_segment.max()) + 1 if len(self.frame_segment) else 0
+
+    def keyframe_poses(self) -> np.ndarray:
+        """(K, 4, 4) keyframe poses T_w_c as estimated by the VO."""
+        return np.stack([kf.T_w_c for kf in self.keyframes])
+
+    def frame_poses(self, T_w_kf: np.ndarray | None = None) -> np.ndarray:
+        """Per-frame poses T_w_c from (possibly optimised) keyframe poses.
+
+        Args:
+            T_w_kf: (K, 4, 4) keyframe poses; the VO's own if omitted.
+
+        Returns:
+            (N, 4, 4) poses of every input frame.
+        """
+        T_w_kf = self.keyframe_poses() if T_w_kf is None else T_w_kf
+        return T_w_kf[self.frame_keyframe] @ self.T_kf_frame
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.s: dict[str, float] = {}
+
+    def add(self, key: str, t0: float) -> float:
+        t1 = time.perf_counter()
+        self.s[key] = self.s.get(key, 0.0) + t1 - t0
+        return t1
+
+
+class StereoVO:
+    """Incremental stereo VO: feed frames with `process`, collect the result with `result`."""
+
+    def __init__(self, camera: StereoCamera, config: StereoVOConfig | None = None) -> None:
+        if not isinstance(camera, StereoCamera):
+            raise ConfigError("StereoVO needs a StereoCamera (rectified stereo calibration)")
+        self.camera = camera
+        self.cfg = config or StereoVOConfig()
+        c = camera.left
+        self._K = c.K
+        self._intr = StereoIntrinsics(c.fx, c.fy, c.cx, c.cy, camera.baseline_m)
+        self._timer = _Timer()
+        # landmarks
+        self._lm_p_w = np.empty((0, 3))
+        # current tracks: pixel in the previous frame and landmark id
+        self._uv = np.empty((0, 2), np.float32)
+        self._lm = np.empty(0, np.int64)
+        # keyframes and their observations
+        self._kf_T_w_c: list[np.ndarray] = []
+        self._kf_meta: list[tuple[int, float, int]] = []  # frame index, t, segment
+        self._kf_obs: list[tuple[np.ndarray, np.ndarray]] = []  # lm ids, (n, 3) u v uR
+        self._kf_desc: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._kf_info: list[np.ndarray | None] = []
+        self._kf_n_lm: int = 0
+        # per-frame bookkeeping
+        self._frame_kf: list[int] = []
+        self._frame_T_kf_c: list[np.ndarray] = []
+        self._frame_seg: list[int] = []
+        self._lost: list[int] = []
+        self._segment = -1
+        self._prev_img: np.ndarray | None = None
+        self._T_w_prev = np.eye(4)
+        self._velocity = np.eye(4)  # T_prev_cur of the last step
+        self._frames_since_kf = 0
+
+    # ---- public -----------------------------------------------------------------------
+    def process(self, frame: Frame) -> None:
+        """Track one frame (stereo pair required)."""
+        if frame.right is None:
+            raise DatasetError(f"frame {frame.index}: stereo VO needs a right image")
+        img_l = frame.left
+        if self._prev_img is None:
+            self._start_segment(frame, img_l, np.eye(4))
+            return
+        T_w_c = self._track(frame, img_l)
+        if T_w_c is None:
+            self._lost.append(frame.index)
+            logger.warning(
+                "frame %d: tracking lost (too few PnP inliers); starting segment %d. "
+                "The motion across the gap is unknown.", frame.index, self._segment + 1,
+            )
+            # The new segment is placed at the last known pose; it is not connected to the
+            # previous one by any odometry edge, so no motion is claimed across the gap.
+            self._start_segment(frame, img_l, self._T_w_prev)
+            return
+        T_kf_c = inverse(self._kf_T_w_c[-1]) @ T_w_c
+        self._frames_since_kf += 1
+        if self.cfg.keyframes.is_keyframe(
+            len(self._lm), self._kf_n_lm, T_kf_c, self._frames_since_kf
+        ):
+            self._add_keyframe(frame, img_l, T_w_c)
+            T_w_c = self._kf_T_w_c[-1]
+        else:
+            self._record_frame(len(self._kf_T_w_c) - 1, T_kf_c)
+        self._velocity = inverse(self._T_w_prev) @ T_w_c
+        self._T_w_prev = T_w_c
+        self._prev_img = img_l
+
+    def result(self) -> VOResult:
+        """The keyframes, edges and per-frame poses so far."""
+        kfs = []
+        for k, (T_w_c, (fi, t, seg), (uv, des, p_c)) in enumerate(
+            zip(self._kf_T_w_c, self._kf_meta, self._kf_desc, strict=True)
+        ):
+            kfs.append(Keyframe(k, fi, t, T_w_c, seg, uv, des, p_c))
+        edges = []
+        for k in range(1, len(kfs)):
+            info = self._kf_info[k]
+            if info is None or kfs[k].segment != kfs[k - 1].segment:
+                continue
+            edges.append(OdometryEdge(k - 1, k, inverse(kfs[k - 1].T_w_c) @ kfs[k].T_w_c, info))
+        return VOResult(
+            tuple(kfs),
+            tuple(edges),
+            np.array(self._frame_kf, dtype=np.int64),
+            np.array(self._frame_T_kf_c).reshape(-1, 4, 4),
+            np.array(self._frame_seg, dtype=np.int64),
+            tuple(self._lost),
+            dict(self._timer.s),
+        )
+
+    # ---- internals --------------------------------------------------------------------
+    def _record_frame(self, kf: int, T_kf_c: np.ndarray) -> None:
+        self._frame_kf.append(kf)
+        self._frame_T_kf_c.append(T_kf_c)
+        self._frame_seg.append(self._segment)
+
+    def _start_segment(self, frame: Frame, img_l: np.ndarray, T_w_c: np.ndarray) -> None:
+        self._segment += 1
+        self._uv = np.empty((0, 2), np.float32)
+        self._lm = np.empty(0, np.int64)
+        self._velocity = np.eye(4)
+        self._add_keyframe(frame, img_l, T_w_c)
+        self._T_w_prev = self._kf_T_w_c[-1]
+        self._prev_img = img_l
+
+    def _track(self, frame: Frame, img_l: np.ndarray) -> np.ndarray | None:
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        T_w_pred = self._T_w_prev @ self._velocity
+        T_c_w_pred = inverse(T_w_pred)
+        p_w = self._lm_p_w[self._lm]
+        p_c = p_w @ T_c_w_pred[:3, :3].T + T_c_w_pred[:3, 3]
+        guess = self._uv.copy()
+        front = p_c[:, 2] > 0.5
+        guess[front] = self.camera.left.project(p_c[front]).astype(np.float32)
+        uv, ok = track(self._prev_img, img_l, self._uv, cfg.tracker, uv_b_guess=guess)
+        t0 = self._timer.add("track", t0)
+        if ok.sum() < cfg.min_inliers:
+            return None
+        obj = np.ascontiguousarray(p_w[ok])
+        img = np.ascontiguousarray(uv[ok], dtype=np.float64)
+        rvec, _ = cv2.Rodrigues(T_c_w_pred[:3, :3])
+        tvec = T_c_w_pred[:3, 3].copy()
+        found, rvec, tvec, inl = cv2.solvePnPRansac(
+            obj, img, self._K, None, rvec, tvec.reshape(3, 1), useExtrinsicGuess=True,
+            iterationsCount=cfg.ransac_iterations, reprojectionError=cfg.ransac_px,
+            confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE,
+        )
+        if not found or inl is None or len(inl) < cfg.min_inliers:
+            return None
+        inl = inl.ravel()
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self._K, None, rvec, tvec)
+        R, _ = cv2.Rodrigues(rvec)
+        T_c_w = make_pose(R, tvec.ravel())
+        proj = self.camera.left.project(obj @ R.T + tvec.ravel())
+        good = np.linalg.norm(proj - img, axis=1) < cfg.ransac_px
+        if good.sum() < cfg.min_inliers:
+            return None
+        idx = np.flatnonzero(ok)[good]
+        self._uv = uv[idx]
+        self._lm = self._lm[idx]
+        self._timer.add("pnp", t0)
+        return inverse(T_c_w)
+
+    def _add_keyframe(self, frame: Frame, img_l: np.ndarray, T_w_c: np.ndarray) -> None:
+        cfg = self.cfg
+        tc = cfg.tracker
+        t0 = time.perf_counter()
+        img_r = frame.right
+        T_c_w = inverse(T_w_c)
+        p_c_tracked = self._lm_p_w[self._lm] @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+        disp_guess = self.camera.fb / np.maximum(p_c_tracked[:, 2], 1e-3)
+        uR_tr, ok_tr = stereo_match(img_l, img_r, self._uv, tc, disp_guess)
+        new_uv = detect_bucketed(frame.left, self._uv, cfg.max_features - len(self._uv), tc)
+        uR_new, ok_new = stereo_match(img_l, img_r, new_uv, tc)
+        min_disp = self.camera.left.fx / cfg.max_depth_baselines
+        ok_new &= (new_uv[:, 0] - uR_new) >= min_disp
+        new_uv, uR_new = new_uv[ok_new], uR_new[ok_new]
+        t0 = self._timer.add("stereo", t0)
+        z_new = self.camera.depth_from_disparity(new_uv[:, 0] - uR_new)
+        p_c_new = self.camera.left.backproject(new_uv, z_new)
+        new_ids = np.arange(len(self._lm_p_w), len(self._lm_p_w) + len(new_uv))
+        self._lm_p_w = np.concatenate([self._lm_p_w, p_c_new @ T_w_c[:3, :3].T + T_w_c[:3, 3]])
+        uv_all = np.concatenate([self._uv, new_uv]).astype(np.float32)
+        uR_all = np.concatenate([np.where(ok_tr, uR_tr, np.nan), uR_new]).astype(np.float64)
+        lm_all = np.concatenate([self._lm, new_ids])
+        self._uv, self._lm = uv_all, lm_all
+        uvr = np.column_stack([uv_all.astype(np.float64), uR_all])
+        self._kf_T_w_c.append(T_w_c.copy())
+        self._kf_meta.append((frame.index, frame.t, self._segment))
+        self._kf_obs.append((lm_all, uvr))
+        self._kf_info.append(None)
+        k = len(self._kf_T_w_c) - 1
+        if k > 0 and self._kf_meta[k - 1][2] == self._segment:
+            self._local_ba()
+        self._describe(frame, uv_all, uR_all)
+        self._timer.add("describe", t0)
+        self._record_frame(k, np.eye(4))
+        self._kf_n_lm = len(self._lm)
+        self._frames_since_kf = 0
+
+    def _describe(self, frame: Frame, uv: np.ndarray, uR: np.ndarray) -> None:
+        des, kept = orb_descriptors(frame.left, uv)
+        disp = uv[kept, 0].astype(np.float64) - uR[kept]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            z = np.where(disp > 0, self.camera.fb / disp, np.nan)
+        p_c = self.camera.left.backproject(uv[kept], z)
+        self._kf_desc.append((uv[kept].astype(np.float32), des, p_c))
+
+    def _local_ba(self) -> None:
+        t0 = time.perf_counter()
+        k_new = len(self._kf_T_w_c) - 1
+        seg = self._segment
+        ks = [k for k in range(max(0, k_new - self.cfg.window + 1), k_new + 1)
+              if self._kf_meta[k][2] == seg]
+        lm_ids = np.concatenate([self._kf_obs[k][0] for k in ks])
+        uvr = np.concatenate([self._kf_obs[k][1] for k in ks])
+        pose_idx = np.concatenate([np.full(len(self._kf_obs[k][0]), i) for i, k in enumerate(ks)])
+        # Only landmarks with a stereo observation inside the window are well constrained.
+        stereo_lm = np.unique(lm_ids[np.isfinite(uvr[:, 2])])
+        use = np.isin(lm_ids, stereo_lm)
+        uniq, local = np.unique(lm_ids[use], return_inverse=True)
+        obs = Observations(pose_idx[use], local, uvr[use])
+        T_c_w = inverse(np.stack([self._kf_T_w_c[k] for k in ks]))
+        fixed = np.zeros(len(ks), bool)
+        fixed[0] = True
+        T_c_w, p_w, _, _ = bundle_adjust(T_c_w, self._lm_p_w[uniq], obs, self._intr, fixed,
+                                         self.cfg.ba)
+        self._lm_p_w[uniq] = p_w
+        T_w_c = inverse(T_c_w)
+        for i, k in enumerate(ks):
+            self._kf_T_w_c[k] = T_w_c[i]
+        # Drop current tracks whose landmark the adjustment cannot explain.
+        err = reprojection_errors(T_c_w, p_w, obs, self._intr)
+        bad_lm = uniq[obs.lm_idx[(obs.pose_idx == len(ks) - 1) & (err > 2 * self.cfg.ransac_px)]]
+        keep = ~np.isin(self._lm, bad_lm)
+        self._uv, self._lm = self._uv[keep], self._lm[keep]
+        # Information of the new edge: the last two keyframes, the older one fixed.
+        two = obs.pose_idx >= len(ks) - 2
+        obs2 = Observations(obs.pose_idx[two] - (len(ks) - 2), obs.lm_idx[two], obs.uvr[two])
+        u2, l2 = np.unique(obs2.lm_idx, return_inverse=True)
+        obs2 = Observations(obs2.pose_idx, l2, obs2.uvr)
+        info = pose_information(T_c_w[-2:], p_w[u2], obs2, self._intr,
+                                np.array([True, False]), self.cfg.ba)
+        self._kf_info[k_new] = info + 1e-9 * np.eye(6)
+        self._timer.add("ba", t0)
+
+
+def run_stereo_vo(
+    frames: Iterable[Frame],
+    camera: StereoCamera,
+    config: StereoVOConfig | None = None,
+    total: int = 0,
+    progress: Progress = no_progress,
+) -> VOResult:
+    """Run the stereo VO over frames.
+
+    Args:
+        frames: frames in time order (stereo).
+        camera: rectified stereo camera.
+        config: VO settings.
+        total: number of frames, for progress reporting.
+        progress: callback(done, total, message).
+
+    Returns:
+        The VO result.
+    """
+    vo = StereoVO(camera, config)
+    for n, frame in enumerate(frames, start=1):
+        vo.process(frame)
+        progress(n, total, "")
+    return vo.result()
