@@ -5,6 +5,7 @@ Readers validate and raise `TrajectoryError` naming the file and line; writers a
 
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,12 +15,14 @@ import numpy as np
 from fabslam.atomic import write_text_atomic
 from fabslam.errors import TrajectoryError, at
 from fabslam.geometry import (
-    R_from_quat_wxyz,
     ROTATION_TOL,
+    R_from_quat_wxyz,
     is_rotation,
     make_pose,
     quat_wxyz_from_R,
 )
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -120,8 +123,14 @@ def write_kitti_poses(path: str | os.PathLike[str], T_w_c: np.ndarray) -> None:
     write_text_atomic(path, "\n".join(lines) + "\n")
 
 
-def read_tum(path: str | os.PathLike[str]) -> Trajectory:
+def read_tum(path: str | os.PathLike[str], drop_duplicate_times: bool = False) -> Trajectory:
     """Read a TUM trajectory: ``t x y z qx qy qz qw`` per line (comments with #).
+
+    Args:
+        path: file path.
+        drop_duplicate_times: skip (with a warning) a line whose timestamp equals the previous
+            one, keeping the first; real TUM ground truth has such lines (fr2/desk, line 10863),
+            and evo's nearest-stamp matching uses the first of them too.
 
     Raises:
         TrajectoryError: wrong column count, non-numeric values, zero quaternion, unsorted times.
@@ -130,7 +139,8 @@ def read_tum(path: str | os.PathLike[str]) -> Trajectory:
     rows = _rows(path)
     t = np.empty(len(rows))
     T = np.empty((len(rows), 4, 4))
-    for k, (lineno, fields) in enumerate(rows):
+    k = 0
+    for lineno, fields in rows:
         if len(fields) != 8:
             raise TrajectoryError(
                 f"{at(path, lineno)}expected 8 numbers (t x y z qx qy qz qw), found {len(fields)}"
@@ -139,13 +149,17 @@ def read_tum(path: str | os.PathLike[str]) -> Trajectory:
         q_wxyz = np.array([v[7], v[4], v[5], v[6]])
         if np.linalg.norm(q_wxyz) < 1e-6:
             raise TrajectoryError(f"{at(path, lineno)}zero quaternion")
+        if k > 0 and drop_duplicate_times and v[0] == t[k - 1]:
+            logger.warning("%sduplicate timestamp %r skipped", at(path, lineno), float(v[0]))
+            continue
+        if k > 0 and v[0] <= t[k - 1]:
+            raise TrajectoryError(
+                f"{at(path, lineno)}timestamp {v[0]} not after previous {t[k - 1]}"
+            )
         t[k] = v[0]
         T[k] = make_pose(R_from_quat_wxyz(q_wxyz), v[1:4])
-        if k > 0 and t[k] <= t[k - 1]:
-            raise TrajectoryError(
-                f"{at(path, lineno)}timestamp {t[k]} not after previous {t[k - 1]}"
-            )
-    return Trajectory(t, T)
+        k += 1
+    return Trajectory(t[:k], T[:k])
 
 
 def write_tum(path: str | os.PathLike[str], traj: Trajectory) -> None:
@@ -179,24 +193,35 @@ def read_times(path: str | os.PathLike[str], expected_rows: int | None = None) -
     return t
 
 
+def guess_format(path: str | os.PathLike[str]) -> str:
+    """"kitti" or "tum", from the field count of the first pose line (12 or 8)."""
+    path = Path(path)
+    first = _rows(path)[0][1]
+    fmt = {12: "kitti", 8: "tum"}.get(len(first))
+    if fmt is None:
+        raise TrajectoryError(
+            f"{path}: cannot tell the format: first pose line has {len(first)} fields "
+            "(KITTI has 12, TUM has 8)"
+        )
+    return fmt
+
+
 def read_trajectory(
-    path: str | os.PathLike[str], fmt: str | None = None, hz: float = 10.0
+    path: str | os.PathLike[str],
+    fmt: str | None = None,
+    hz: float = 10.0,
+    drop_duplicate_times: bool = False,
 ) -> Trajectory:
     """Read a KITTI or TUM file; the format is guessed from the column count when not given.
 
     KITTI files have no times: frame k gets time k / hz (KITTI odometry is recorded at 10 Hz).
+    `drop_duplicate_times` is passed to `read_tum`.
     """
     path = Path(path)
     if fmt is None:
-        first = _rows(path)[0][1]
-        fmt = {12: "kitti", 8: "tum"}.get(len(first))
-        if fmt is None:
-            raise TrajectoryError(
-                f"{path}: cannot tell the format: first pose line has {len(first)} fields "
-                "(KITTI has 12, TUM has 8)"
-            )
+        fmt = guess_format(path)
     if fmt == "tum":
-        return read_tum(path)
+        return read_tum(path, drop_duplicate_times=drop_duplicate_times)
     if fmt == "kitti":
         T = read_kitti_poses(path)
         return Trajectory(np.arange(len(T)) / hz, T)

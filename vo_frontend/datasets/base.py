@@ -6,6 +6,8 @@ before any work), and loads each image only when its frame is asked for.
 
 from __future__ import annotations
 
+import re
+import dataclasses
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,6 +16,7 @@ import cv2
 import numpy as np
 
 from fabslam.errors import DatasetError
+from fabslam.geometry import interpolate_poses
 from vo_frontend.camera import PinholeCamera, StereoCamera
 
 
@@ -50,6 +53,92 @@ def load_gray(path: Path) -> np.ndarray:
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)
     return img
+
+
+# Suffixes cv2.imread decodes that image datasets use; compared lower-case.
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff")
+
+
+def _natural_key(path: Path) -> list[int | str]:
+    return [int(s) if s.isdigit() else s.lower() for s in re.split(r"(\d+)", path.name)]
+
+
+def list_images(folder: Path) -> tuple[Path, ...]:
+    """Image files directly inside `folder`, in natural name order (img2 before img10)."""
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+    return tuple(sorted(files, key=_natural_key))
+
+
+@dataclass(frozen=True, eq=False)
+class Remap:
+    """A precomputed pixel remapping (undistortion / stereo rectification) as an image transform.
+
+    Attributes:
+        map1, map2: maps from cv2.initUndistortRectifyMap (output size = map size).
+        input_size: (width, height) the raw images must have (px).
+    """
+
+    map1: np.ndarray
+    map2: np.ndarray
+    input_size: tuple[int, int]
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        w, h = self.input_size
+        if img.shape[:2] != (h, w):
+            raise DatasetError(
+                f"raw image is {img.shape[1]}x{img.shape[0]}, calibration says {w}x{h}"
+            )
+        return cv2.remap(img, self.map1, self.map2, cv2.INTER_LINEAR)
+
+
+@dataclass(frozen=True)
+class FrameGroundTruth:
+    """Ground truth resampled at frame times, for the frames it covers.
+
+    Attributes:
+        first, stop: the covered frames are ``first:stop`` (a contiguous run).
+        T_w_c: (stop - first, 4, 4) poses at those frames, in the ground truth's world frame.
+        far_inside: frames inside the run whose nearest ground-truth sample is further than
+            the association limit (interpolated across a gap in the ground truth).
+    """
+
+    first: int
+    stop: int
+    T_w_c: np.ndarray
+    far_inside: int
+
+
+def ground_truth_for_frames(
+    t_frames: np.ndarray, t_gt: np.ndarray, T_w_gt: np.ndarray, max_dt: float
+) -> FrameGroundTruth | None:
+    """Resample timestamped ground truth at frame times (slerp / linear interpolation).
+
+    A frame is covered when it lies within ``max_dt`` of the ground truth's time span (as in
+    TUM's associate.py, which pairs stamps at most 0.02 s apart); just outside the span the
+    nearest end pose is used. Uncovered frames can only be leading or trailing ones.
+
+    Args:
+        t_frames: (N,) strictly increasing frame times (s).
+        t_gt: (K,) strictly increasing ground-truth times (s).
+        T_w_gt: (K, 4, 4) ground-truth poses.
+        max_dt: association limit (s).
+
+    Returns:
+        The covered run, or None when no frame is covered.
+    """
+    t_frames = np.asarray(t_frames, dtype=np.float64)
+    t_gt = np.asarray(t_gt, dtype=np.float64)
+    inside = (t_frames >= t_gt[0] - max_dt) & (t_frames <= t_gt[-1] + max_dt)
+    if not inside.any():
+        return None
+    idx = np.flatnonzero(inside)
+    first, stop = int(idx[0]), int(idx[-1]) + 1
+    t_run = t_frames[first:stop]
+    hi = np.clip(np.searchsorted(t_gt, t_run), 0, len(t_gt) - 1)
+    lo = np.maximum(hi - 1, 0)
+    nearest = np.minimum(np.abs(t_gt[lo] - t_run), np.abs(t_gt[hi] - t_run))
+    T = interpolate_poses(t_gt, T_w_gt, t_run)
+    return FrameGroundTruth(first, stop, T, int(np.count_nonzero(nearest > max_dt)))
 
 
 ImageTransform = Callable[[np.ndarray], np.ndarray]
@@ -116,10 +205,24 @@ class Sequence:
     def __len__(self) -> int:
         return len(self.left_paths)
 
+    def head(self, n: int) -> Sequence:
+        """The first `n` frames as a new sequence (all of it when n >= len)."""
+        n = min(n, len(self))
+        return dataclasses.replace(
+            self,
+            timestamps=self.timestamps[:n],
+            left_paths=self.left_paths[:n],
+            right_paths=None if self.right_paths is None else self.right_paths[:n],
+            ground_truth=None if self.ground_truth is None else self.ground_truth[:n],
+        )
+
     def _load(self, path: Path, transform: ImageTransform | None) -> np.ndarray:
         img = load_gray(path)
         if transform is not None:
-            img = transform(img)
+            try:
+                img = transform(img)
+            except DatasetError as exc:
+                raise DatasetError(f"{path}: {exc}") from exc
         cam = self.intrinsics
         if img.shape != (cam.height, cam.width):
             raise DatasetError(
