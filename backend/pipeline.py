@@ -118,7 +118,9 @@ def vo_pose_graph(vo: VOResult, session: int = 0) -> PoseGraph:
         Edge("odometry", (session, e.i), (session, e.j), e.T_i_j, e.information, n)
         for n, e in enumerate(vo.edges)
     ]
-    first_of_segment = [kf for k, kf in enumerate(kfs) if k == 0 or kfs[k - 1].segment != kf.segment]
+    first_of_segment = [
+        kf for k, kf in enumerate(kfs) if k == 0 or kfs[k - 1].segment != kf.segment
+    ]
     edges += [
         Edge("prior", (session, kf.id), (session, kf.id), kf.T_w_c, _GAUGE_INFORMATION,
              len(edges) + n)

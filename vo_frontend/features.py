@@ -49,7 +49,9 @@ class TrackerConfig:
 
     def __post_init__(self) -> None:
         if self.lk_window < 5 or self.lk_window % 2 == 0:
-            raise ConfigError(f"TrackerConfig.lk_window must be odd and >= 5, found {self.lk_window}")
+            raise ConfigError(
+                f"TrackerConfig.lk_window must be odd and >= 5, found {self.lk_window}"
+            )
         if self.cell_px < 4:
             raise ConfigError(f"TrackerConfig.cell_px must be >= 4, found {self.cell_px}")
         if not 0 < self.min_disparity_px < self.max_disparity_px:

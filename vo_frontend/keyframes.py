@@ -67,7 +67,9 @@ class Keyframe:
                 f"Keyframe {self.id}: {n} keypoints but descriptors {self.descriptors.shape}"
             )
         if self.points_c is not None and self.points_c.shape != (n, 3):
-            raise FabslamError(f"Keyframe {self.id}: points_c {self.points_c.shape}, expected ({n}, 3)")
+            raise FabslamError(
+                f"Keyframe {self.id}: points_c {self.points_c.shape}, expected ({n}, 3)"
+            )
 
     def with_pose(self, T_w_c: np.ndarray) -> Keyframe:
         """A copy with another pose."""

@@ -171,6 +171,7 @@ class StereoVO:
         self._lost: list[int] = []
         self._segment = -1
         self._prev_img: np.ndarray | None = None
+        self._tracking = False
         self._T_w_prev = np.eye(4)
         self._velocity = np.eye(4)  # T_prev_cur of the last step
         self._frames_since_kf = 0
@@ -181,19 +182,18 @@ class StereoVO:
         if frame.right is None:
             raise DatasetError(f"frame {frame.index}: stereo VO needs a right image")
         img_l = frame.left
-        if self._prev_img is None:
-            self._start_segment(frame, img_l, np.eye(4))
+        if not self._tracking:
+            self._start_segment(frame, img_l)
             return
         T_w_c = self._track(frame, img_l)
         if T_w_c is None:
             self._lost.append(frame.index)
+            self._tracking = False
             logger.warning(
-                "frame %d: tracking lost (too few PnP inliers); starting segment %d. "
-                "The motion across the gap is unknown.", frame.index, self._segment + 1,
+                "frame %d: tracking lost (too few PnP inliers); a new segment starts. "
+                "The motion across the gap is unknown.", frame.index,
             )
-            # The new segment is placed at the last known pose; it is not connected to the
-            # previous one by any odometry edge, so no motion is claimed across the gap.
-            self._start_segment(frame, img_l, self._T_w_prev)
+            self._start_segment(frame, img_l)
             return
         T_kf_c = inverse(self._kf_T_w_c[-1]) @ T_w_c
         self._frames_since_kf += 1
@@ -237,14 +237,28 @@ class StereoVO:
         self._frame_T_kf_c.append(T_kf_c)
         self._frame_seg.append(self._segment)
 
-    def _start_segment(self, frame: Frame, img_l: np.ndarray, T_w_c: np.ndarray) -> None:
-        self._segment += 1
+    def _start_segment(self, frame: Frame, img_l: np.ndarray) -> None:
+        """Start a segment at this frame if it has enough stereo landmarks.
+
+        The new segment is placed at the last known pose; no odometry edge links it to the
+        previous one, so no motion is claimed across the gap. A frame too poor to start from
+        (e.g. blank) stays attached to the last pose and the next frame tries again.
+        """
         self._uv = np.empty((0, 2), np.float32)
         self._lm = np.empty(0, np.int64)
         self._velocity = np.eye(4)
-        self._add_keyframe(frame, img_l, T_w_c)
-        self._T_w_prev = self._kf_T_w_c[-1]
         self._prev_img = img_l
+        candidate = self._stereo_features(frame, self._T_w_prev)
+        if len(candidate[0]) < self.cfg.min_inliers and self._kf_T_w_c:
+            if not self._lost or self._lost[-1] != frame.index:
+                self._lost.append(frame.index)
+            self._record_frame(len(self._kf_T_w_c) - 1,
+                               inverse(self._kf_T_w_c[-1]) @ self._T_w_prev)
+            return
+        self._segment += 1
+        self._add_keyframe(frame, img_l, self._T_w_prev, candidate)
+        self._T_w_prev = self._kf_T_w_c[-1]
+        self._tracking = True
 
     def _track(self, frame: Frame, img_l: np.ndarray) -> np.ndarray | None:
         cfg = self.cfg
@@ -285,21 +299,37 @@ class StereoVO:
         self._timer.add("pnp", t0)
         return inverse(T_c_w)
 
-    def _add_keyframe(self, frame: Frame, img_l: np.ndarray, T_w_c: np.ndarray) -> None:
+    def _stereo_features(
+        self, frame: Frame, T_w_c: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Stereo-match tracked features and new bucketed corners at a keyframe.
+
+        Returns:
+            new_uv (M, 2) and uR_new (M,) of new features with usable depth, and uR_tr (K,),
+            ok_tr (K,) for the current tracks.
+        """
         cfg = self.cfg
         tc = cfg.tracker
         t0 = time.perf_counter()
-        img_r = frame.right
         T_c_w = inverse(T_w_c)
         p_c_tracked = self._lm_p_w[self._lm] @ T_c_w[:3, :3].T + T_c_w[:3, 3]
         disp_guess = self.camera.fb / np.maximum(p_c_tracked[:, 2], 1e-3)
-        uR_tr, ok_tr = stereo_match(img_l, img_r, self._uv, tc, disp_guess)
+        uR_tr, ok_tr = stereo_match(frame.left, frame.right, self._uv, tc, disp_guess)
         new_uv = detect_bucketed(frame.left, self._uv, cfg.max_features - len(self._uv), tc)
-        uR_new, ok_new = stereo_match(img_l, img_r, new_uv, tc)
+        uR_new, ok_new = stereo_match(frame.left, frame.right, new_uv, tc)
         min_disp = self.camera.left.fx / cfg.max_depth_baselines
         ok_new &= (new_uv[:, 0] - uR_new) >= min_disp
-        new_uv, uR_new = new_uv[ok_new], uR_new[ok_new]
-        t0 = self._timer.add("stereo", t0)
+        self._timer.add("stereo", t0)
+        return new_uv[ok_new], uR_new[ok_new], uR_tr, ok_tr
+
+    def _add_keyframe(
+        self,
+        frame: Frame,
+        img_l: np.ndarray,
+        T_w_c: np.ndarray,
+        stereo: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> None:
+        new_uv, uR_new, uR_tr, ok_tr = stereo or self._stereo_features(frame, T_w_c)
         z_new = self.camera.depth_from_disparity(new_uv[:, 0] - uR_new)
         p_c_new = self.camera.left.backproject(new_uv, z_new)
         new_ids = np.arange(len(self._lm_p_w), len(self._lm_p_w) + len(new_uv))
@@ -316,6 +346,7 @@ class StereoVO:
         k = len(self._kf_T_w_c) - 1
         if k > 0 and self._kf_meta[k - 1][2] == self._segment:
             self._local_ba()
+        t0 = time.perf_counter()
         self._describe(frame, uv_all, uR_all)
         self._timer.add("describe", t0)
         self._record_frame(k, np.eye(4))

@@ -6,8 +6,8 @@ before any work), and loads each image only when its frame is asked for.
 
 from __future__ import annotations
 
-import re
 import dataclasses
+import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
