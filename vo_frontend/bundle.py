@@ -71,7 +71,7 @@ def _residuals_jacobians(
     T_c_w: np.ndarray, p_w: np.ndarray, obs: Observations, cam: StereoIntrinsics
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     R = T_c_w[obs.pose_idx, :3, :3]
-    p_c = np.einsum("nij,nj->ni", R, p_w[obs.lm_idx]) + T_c_w[obs.pose_idx, :3, 3]
+    p_c = (R @ p_w[obs.lm_idx][:, :, None])[:, :, 0] + T_c_w[obs.pose_idx, :3, 3]
     x, y, z = p_c[:, 0], p_c[:, 1], np.maximum(p_c[:, 2], 1e-6)
     iz = 1.0 / z
     pred = np.stack(
@@ -95,8 +95,8 @@ def _residuals_jacobians(
     skew[:, 0, 1], skew[:, 0, 2] = -p_c[:, 2], p_c[:, 1]
     skew[:, 1, 0], skew[:, 1, 2] = p_c[:, 2], -p_c[:, 0]
     skew[:, 2, 0], skew[:, 2, 1] = -p_c[:, 1], p_c[:, 0]
-    J_pose = np.concatenate([np.einsum("nij,njk->nik", J_pc, -skew), J_pc], axis=2)
-    J_lm = np.einsum("nij,njk->nik", J_pc, R)
+    J_pose = np.concatenate([J_pc @ -skew, J_pc], axis=2)
+    J_lm = J_pc @ R
     return r, J_pose, J_lm, valid
 
 
@@ -138,23 +138,30 @@ def _normal_equations(
     w = _weights(r, cfg)
     slot = free[obs.pose_idx]
     has = slot >= 0
-    JpW = J_pose * w[:, None, None]
-    JlW = J_lm * w[:, None, None]
-    H_ll = np.zeros((m, 3, 3))
-    np.add.at(H_ll, obs.lm_idx, np.einsum("nji,njk->nik", JlW, J_lm))
-    b_l = np.zeros((m, 3))
-    np.add.at(b_l, obs.lm_idx, -np.einsum("nji,nj->ni", JlW, r))
-    H_pp_blocks = np.zeros((max(n_free, 1), 6, 6))
-    np.add.at(H_pp_blocks, slot[has], np.einsum("nji,njk->nik", JpW[has], J_pose[has]))
-    b_p = np.zeros((max(n_free, 1), 6))
-    np.add.at(b_p, slot[has], -np.einsum("nji,nj->ni", JpW[has], r[has]))
+    JlT_W = np.swapaxes(J_lm, 1, 2) * w[:, None, None]
+    H_ll = _segment_sum(obs.lm_idx, JlT_W @ J_lm, m)
+    b_l = _segment_sum(obs.lm_idx, -(JlT_W @ r[:, :, None])[:, :, 0], m)
+    JpT_W = np.swapaxes(J_pose[has], 1, 2) * w[has, None, None]
+    H_pp_blocks = _segment_sum(slot[has], JpT_W @ J_pose[has], n_free)
+    b_p = _segment_sum(slot[has], -(JpT_W @ r[has][:, :, None])[:, :, 0], n_free)
     H_pp = np.zeros((6 * n_free, 6 * n_free))
     for k in range(n_free):
         H_pp[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] = H_pp_blocks[k]
+    # A landmark is observed at most once per pose, so each (pose, landmark) block of E is
+    # one observation's: plain assignment, no accumulation.
     E = np.zeros((n_free, m, 6, 3))
-    np.add.at(E, (slot[has], obs.lm_idx[has]), np.einsum("nji,njk->nik", JpW[has], J_lm[has]))
+    E[slot[has], obs.lm_idx[has]] = JpT_W @ J_lm[has]
     E = E.transpose(0, 2, 1, 3).reshape(6 * n_free, m, 3)
-    return H_pp, b_p[:n_free].reshape(-1), H_ll, b_l, E, _cost(r, cfg)
+    return H_pp, b_p.reshape(-1), H_ll, b_l, E, _cost(r, cfg)
+
+
+def _segment_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Sum rows of `values` (k, ...) into n bins by `index` (k,): a fast np.add.at."""
+    flat = values.reshape(len(values), -1)
+    out = np.empty((n, flat.shape[1]))
+    for c in range(flat.shape[1]):
+        out[:, c] = np.bincount(index, weights=flat[:, c], minlength=n)
+    return out.reshape((n,) + values.shape[1:])
 
 
 def _schur_solve(
@@ -164,15 +171,18 @@ def _schur_solve(
     H_ll_d = H_ll + lam * np.einsum("mii->mi", H_ll)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3)
     H_ll_inv = np.linalg.inv(H_ll_d)
     if len(H_pp):
-        H_pp_d = H_pp + lam * np.diag(np.diag(H_pp)) + 1e-9 * np.eye(len(H_pp))
-        EHinv = np.einsum("pmi,mij->pmj", E, H_ll_inv)
-        S = H_pp_d - EHinv.reshape(len(H_pp), 3 * m) @ E.reshape(len(H_pp), 3 * m).T
-        rhs = b_p - EHinv.reshape(len(H_pp), 3 * m) @ b_l.reshape(-1)
+        n = len(H_pp)
+        H_pp_d = H_pp + lam * np.diag(np.diag(H_pp)) + 1e-9 * np.eye(n)
+        EHinv = (E.transpose(1, 0, 2) @ H_ll_inv).transpose(1, 0, 2).reshape(n, 3 * m)
+        E_flat = E.reshape(n, 3 * m)
+        S = H_pp_d - EHinv @ E_flat.T
+        rhs = b_p - EHinv @ b_l.reshape(-1)
         dx_p = np.linalg.solve(S, rhs)
-        dx_l = np.einsum("mij,mj->mi", H_ll_inv, b_l - np.einsum("pmi,p->mi", E, dx_p))
+        rhs_l = b_l - (E_flat.T @ dx_p).reshape(m, 3)
+        dx_l = (H_ll_inv @ rhs_l[:, :, None])[:, :, 0]
     else:
         dx_p = np.zeros(0)
-        dx_l = np.einsum("mij,mj->mi", H_ll_inv, b_l)
+        dx_l = (H_ll_inv @ b_l[:, :, None])[:, :, 0]
     return dx_p, dx_l
 
 
@@ -247,7 +257,7 @@ def pose_information(
     H_pp, _, H_ll, _, E, _ = _normal_equations(T_c_w, p_w, obs, cam, cfg, free)
     H_ll_inv = np.linalg.inv(H_ll + 1e-9 * np.eye(3))
     m = len(p_w)
-    EHinv = np.einsum("pmi,mij->pmj", E, H_ll_inv).reshape(6, 3 * m)
+    EHinv = (E.transpose(1, 0, 2) @ H_ll_inv).transpose(1, 0, 2).reshape(6, 3 * m)
     S = H_pp - EHinv @ E.reshape(6, 3 * m).T
     return 0.5 * (S + S.T)
 
