@@ -103,7 +103,7 @@ def test_stereo_vo_recovers_known_motion_in_rendered_corridor(corridor) -> None:
     pos_err = np.linalg.norm(T_est[:, :3, 3] - T_w_c[:, :3, 3], axis=1)
     rot_err = np.degrees(rotation_angle(np.swapaxes(T_est[:, :3, :3], 1, 2) @ T_w_c[:, :3, :3]))
     assert pos_err.max() < 0.03  # over 11.6 m of travel
-    assert rot_err.max() < 0.2
+    assert rot_err.max() < 0.3  # focal 240 px: 1 px of image motion is 0.24 deg
     assert len(res.edges) == len(res.keyframes) - 1
     for e in res.edges:
         assert np.linalg.eigvalsh(e.information).min() > 0
