@@ -1,0 +1,115 @@
+"""`fabslam run`: outputs on a rendered KITTI-layout sequence, bad input, the real KITTI clip."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import need
+from scene import CAMERA, stereo_frames, trajectory
+
+from backend.cli import main
+from fabslam.poses_io import read_kitti_poses, read_tum, write_kitti_poses
+
+
+def _kitti_layout(root: Path, n: int = 12) -> Path:
+    """Write the rendered corridor as KITTI odometry: sequences/00 + poses/00.txt."""
+    seq = root / "sequences" / "00"
+    (seq / "image_0").mkdir(parents=True)
+    (seq / "image_1").mkdir()
+    T_w_c = trajectory(n)
+    for i, (left, right) in enumerate(stereo_frames(T_w_c)):
+        cv2.imwrite(str(seq / "image_0" / f"{i:06d}.png"), left)
+        cv2.imwrite(str(seq / "image_1" / f"{i:06d}.png"), right)
+    K = CAMERA.left.K
+    P0 = np.hstack([K, np.zeros((3, 1))])
+    P1 = P0.copy()
+    P1[0, 3] = -CAMERA.fb
+    (seq / "calib.txt").write_text(
+        "".join(f"{n}: " + " ".join(f"{v:.12e}" for v in P.ravel()) + "\n"
+                for n, P in (("P0", P0), ("P1", P1)))
+    )
+    (root / "poses").mkdir()
+    write_kitti_poses(root / "poses" / "00.txt", T_w_c)
+    return seq
+
+
+@pytest.fixture(scope="module")
+def corridor_seq(tmp_path_factory) -> Path:
+    return _kitti_layout(tmp_path_factory.mktemp("corridor"))
+
+
+def test_run_writes_every_documented_output(corridor_seq: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    assert main(["-q", "run", str(corridor_seq), "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    for name in ("trajectory.kitti.txt", "trajectory.tum", "graph.g2o", "loops.csv",
+                 "report.json", "plots/trajectory.png", "plots/errors.png"):
+        assert (out / name).is_file(), name
+    T = read_kitti_poses(out / "trajectory.kitti.txt")
+    assert T.shape == (12, 4, 4)
+    np.testing.assert_allclose(T[0], np.eye(4), atol=1e-9)
+    assert len(read_tum(out / "trajectory.tum")) == 12
+    report = json.loads((out / "report.json").read_text())
+    assert report["counts"]["frames"] == 12
+    assert report["metrics"]["ate_rmse_m"] < 0.02
+    assert summary["ate_rmse_m"] == pytest.approx(report["metrics"]["ate_rmse_m"])
+    assert "times.txt absent: assumed 10 Hz" in report["notes"]
+    assert not list(tmp_path.glob(".run.*"))
+
+
+def test_run_replaces_a_previous_output_only_when_complete(corridor_seq: Path, tmp_path: Path,
+                                                           capsys) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "old.txt").write_text("previous result")
+    broken = tmp_path / "broken"
+    _kitti_layout(broken, n=6)
+    (broken / "sequences" / "00" / "image_1" / "000004.png").write_bytes(b"not a png")
+    assert main(["-q", "run", str(broken / "sequences" / "00"), "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "000004.png" in err[0] and "cannot decode" in err[0]
+    assert (out / "old.txt").read_text() == "previous result"
+    assert not list(tmp_path.glob(".run.*"))
+    assert main(["-q", "run", str(corridor_seq), "--out", str(out), "--frames", "5"]) == 0
+    assert not (out / "old.txt").exists()
+    assert len(read_kitti_poses(out / "trajectory.kitti.txt")) == 5
+
+
+def test_run_on_a_path_that_is_not_a_sequence_exits_1(tmp_path: Path, capsys) -> None:
+    assert main(["-q", "run", str(tmp_path), "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert str(tmp_path) in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_run_usage_errors_exit_2(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["run", str(tmp_path)])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["run", str(tmp_path), "--out", "o", "--frames", "-3"])
+    assert exc.value.code == 2
+
+
+def test_run_calib_without_p1_names_the_file(tmp_path: Path, capsys) -> None:
+    seq = _kitti_layout(tmp_path, n=3)
+    calib = seq / "calib.txt"
+    calib.write_text(calib.read_text().splitlines()[0] + "\n")
+    assert main(["-q", "run", str(seq), "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "calib.txt" in err and "P1" in err
+
+
+def test_run_on_real_kitti_clip(shared_data: Path, tmp_path: Path, capsys) -> None:
+    seq = need(shared_data / "kitti" / "sequences" / "06")
+    assert main(["-q", "run", str(seq), "--out", str(tmp_path / "r")]) == 0
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    m = report["metrics"]
+    # Regression bounds with margin over what this VO measures (0.054 m, 0.23 % aligned).
+    assert m["ate_rmse_m"] < 0.10
+    assert m["end_drift_pct"] < 0.6
+    assert report["counts"]["segments"] == 1 and report["counts"]["lost_frames"] == []
