@@ -190,6 +190,23 @@ def stereo_match(
     return uv_right[:, 0], ok
 
 
+def orb_features(img: np.ndarray, n_features: int) -> tuple[np.ndarray, np.ndarray]:
+    """Multi-scale ORB keypoints and descriptors (8 levels, factor 1.2, as ORB-SLAM).
+
+    Args:
+        img: (H, W) uint8 image.
+        n_features: at most this many features.
+
+    Returns:
+        uv: (N, 2) float32 keypoint positions at full resolution (px).
+        descriptors: (N, 32) uint8.
+    """
+    kps, des = cv2.ORB_create(n_features, scaleFactor=1.2, nlevels=8).detectAndCompute(img, None)
+    if des is None or not kps:
+        return np.empty((0, 2), np.float32), np.empty((0, 32), np.uint8)
+    return np.array([k.pt for k in kps], dtype=np.float32), des
+
+
 def orb_descriptors(
     img: np.ndarray, uv: np.ndarray, size_px: float = 31.0
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -38,7 +38,7 @@ from vo_frontend.datasets.base import Frame
 from vo_frontend.features import (
     TrackerConfig,
     detect_bucketed,
-    orb_descriptors,
+    orb_features,
     stereo_match,
     track,
 )
@@ -53,6 +53,7 @@ class StereoVOConfig:
 
     Attributes:
         max_features: landmarks tracked at most (new ones fill free grid cells at keyframes).
+        place_features: multi-scale ORB features described per keyframe (for verification).
         min_inliers: fewer PnP inliers than this is a tracking failure.
         ransac_px: PnP RANSAC inlier threshold (px).
         ransac_iterations: PnP RANSAC iterations.
@@ -64,6 +65,7 @@ class StereoVOConfig:
     """
 
     max_features: int = 700
+    place_features: int = 1000
     min_inliers: int = 25
     ransac_px: float = 2.0
     ransac_iterations: int = 100
@@ -347,19 +349,21 @@ class StereoVO:
         if k > 0 and self._kf_meta[k - 1][2] == self._segment:
             self._local_ba()
         t0 = time.perf_counter()
-        self._describe(frame, uv_all, uR_all)
+        self._describe(frame)
         self._timer.add("describe", t0)
         self._record_frame(k, np.eye(4))
         self._kf_n_lm = len(self._lm)
         self._frames_since_kf = 0
 
-    def _describe(self, frame: Frame, uv: np.ndarray, uR: np.ndarray) -> None:
-        des, kept = orb_descriptors(frame.left, uv)
-        disp = uv[kept, 0].astype(np.float64) - uR[kept]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            z = np.where(disp > 0, self.camera.fb / disp, np.nan)
-        p_c = self.camera.left.backproject(uv[kept], z)
-        self._kf_desc.append((uv[kept].astype(np.float32), des, p_c))
+    def _describe(self, frame: Frame) -> None:
+        """Multi-scale ORB features with stereo depth, kept with the keyframe for loop
+        verification: scale invariance matters when a place is revisited from farther away,
+        which the single-scale tracking corners cannot match."""
+        uv, des = orb_features(frame.left, self.cfg.place_features)
+        uR, ok = stereo_match(frame.left, frame.right, uv, self.cfg.tracker)
+        disp = uv[:, 0].astype(np.float64) - uR
+        z = np.where(ok & (disp > 0), self.camera.fb / np.where(disp > 0, disp, 1.0), np.nan)
+        self._kf_desc.append((uv, des, self.camera.left.backproject(uv, z)))
 
     def _local_ba(self) -> None:
         t0 = time.perf_counter()
