@@ -353,6 +353,268 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+@subcommand
+def _add_optimize(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "optimize",
+        help="optimise a g2o pose graph (LM, robust to wrong loop closures)",
+        description="Read a g2o pose graph (SE2 or SE3:QUAT), optimise it with gtsam and write "
+        "the result atomically. Prints one JSON object: costs (chi2 and gtsam error = 0.5 "
+        "chi2), iterations, time, counts and the ids (0-based file order) of rejected edges. "
+        "A diverging optimisation exits 1 and writes nothing.",
+    )
+    p.add_argument("graph", type=Path, help="input .g2o file")
+    p.add_argument("--out", type=Path, required=True, help="output .g2o file")
+    p.add_argument(
+        "--robust", choices=("none", "huber", "cauchy", "gnc", "pcm"), default="none",
+        help="handling of wrong loop closures (default none)",
+    )
+    p.add_argument(
+        "--init", choices=("file", "odometry", "chordal"), default="file",
+        help="initial guess: the file's vertices, odometry chaining or chordal relaxation",
+    )
+    p.add_argument("--max-iters", type=_positive_int, default=100, help="LM iteration limit")
+    p.set_defaults(handler=_cmd_optimize)
+
+
+def _cmd_optimize(args: argparse.Namespace) -> int:
+    import time
+
+    from backend.g2o import load_g2o, write_g2o
+    from backend.optimize import OptimizeConfig, optimize
+
+    t0 = time.perf_counter()
+    g2o = load_g2o(args.graph)
+    graph = g2o.graph
+    config = OptimizeConfig(robust=args.robust, init=args.init, max_iters=args.max_iters)
+    result = optimize(graph, config)
+    write_g2o(args.out, result.graph, g2o.edge_records)
+    print_json(
+        {
+            "graph": str(args.graph),
+            "out": str(args.out),
+            "robust": args.robust,
+            "init": args.init,
+            "initial_chi2": result.initial_chi2,
+            "final_chi2": result.final_chi2,
+            "initial_gtsam_error": result.initial_error,
+            "final_gtsam_error": result.final_error,
+            "iterations": result.iterations,
+            "converged": result.converged,
+            "time_s": time.perf_counter() - t0,
+            "optimize_time_s": result.time_s,
+            "n_vertices": graph.n_vertices,
+            "n_edges": graph.n_edges,
+            "n_loops": int(graph.kind_mask("loop").sum()),
+            "rejected_edges": list(result.rejected_edge_ids),
+        }
+    )
+    return 0
+
+
+@subcommand
+def _add_vocab(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "vocab",
+        help="visual vocabularies for place recognition",
+        description="Visual vocabularies (k-means words, coarse-to-fine index, Chow-Liu tree).",
+    )
+    vsub = p.add_subparsers(dest="vocab_command", metavar="ACTION", required=True)
+    t = vsub.add_parser(
+        "train",
+        help="learn a vocabulary from images",
+        description="Learn visual words from the SIFT/RootSIFT descriptors of IMAGES_OR_DIRS "
+        "(folders: their images in name order), the Chow-Liu tree over the training images' "
+        "word occurrences, and store both with the training word lists (FAB-MAP's new-place "
+        "samples) in one versioned .npz.",
+    )
+    t.add_argument("inputs", nargs="+", type=Path, metavar="IMAGES_OR_DIRS")
+    t.add_argument("--out", type=Path, required=True, help="vocabulary file (.npz)")
+    t.add_argument("--words", type=_positive_int, default=5000, help="vocabulary size")
+    t.add_argument("--seed", type=_nonneg_int, default=0, help="random seed")
+    t.add_argument("--features", type=_positive_int, default=1000, help="features per image")
+    t.add_argument("--descriptor", choices=("rootsift", "sift"), default="rootsift")
+    t.set_defaults(handler=_cmd_vocab_train)
+
+    q = sub.add_parser(
+        "places",
+        help="FAB-MAP place recognition over image folders",
+        description="Run FAB-MAP over the images of DIR... in order (name order within a "
+        "folder, folders one after another). Writes one CSV row per image: "
+        "index,path,match_index,match_path,probability (match_index -1: a new place). "
+        "With --truth (CSV of index pairs i,j or a square 0/1 .npy matrix) prints "
+        "precision-recall; --plot draws the curve.",
+    )
+    q.add_argument("dirs", nargs="+", type=Path, metavar="DIR")
+    q.add_argument("--vocab", type=Path, default=None, help="vocabulary (.npz); default: "
+                   "train one on the given images (biased: say so in reports)")
+    q.add_argument("--out", type=Path, required=True, help="matches CSV")
+    q.add_argument("--truth", type=Path, default=None, help="ground truth (.csv pairs or .npy)")
+    q.add_argument("--plot", type=Path, default=None, help="precision-recall figure (.png)")
+    q.add_argument("--threshold", type=_positive_float, default=None,
+                   help="posterior a match needs (default 0.9)")
+    q.add_argument("--words", type=_positive_int, default=5000,
+                   help="vocabulary size when training without --vocab")
+    q.add_argument("--seed", type=_nonneg_int, default=0, help="random seed")
+    q.add_argument("--features", type=_positive_int, default=1000, help="features per image")
+    q.add_argument("--inference", choices=("inverted", "dense"), default="inverted")
+    q.add_argument("--ignore-recent", type=_nonneg_int, default=0,
+                   help="places of the last N images are not candidates")
+    q.add_argument("--hybrid", action="store_true",
+                   help="multiply in the GIST + BoW likelihood of Yang & Wang")
+    q.set_defaults(handler=_cmd_places)
+
+
+def _image_paths(inputs: Sequence[Path], dirs_only: bool) -> list[Path]:
+    from fabslam.errors import DatasetError
+    from vo_frontend.datasets.base import IMAGE_SUFFIXES, list_images
+
+    paths: list[Path] = []
+    for item in inputs:
+        if item.is_dir():
+            found = list_images(item)
+            if not found:
+                others = sum(1 for p in item.iterdir() if p.is_file())
+                raise DatasetError(
+                    f"{item}: no images found (expected files ending in "
+                    f"{', '.join(IMAGE_SUFFIXES)}; found {others} other files)"
+                )
+            paths.extend(found)
+        elif dirs_only:
+            raise DatasetError(f"{item}: expected a folder of images")
+        elif item.is_file():
+            if item.suffix.lower() not in IMAGE_SUFFIXES:
+                raise DatasetError(
+                    f"{item}: not an image file (expected a suffix among "
+                    f"{', '.join(IMAGE_SUFFIXES)})"
+                )
+            paths.append(item)
+        else:
+            raise DatasetError(f"{item}: no such file or folder")
+    return paths
+
+
+def _describe_images(
+    paths: Sequence[Path], kind: str, n_features: int, with_gist: bool, quiet: bool
+) -> tuple[list, list | None]:
+    from appearance.features import FeatureConfig, extract_descriptors
+    from appearance.gist import gist_descriptor
+    from vo_frontend.datasets.base import load_gray
+
+    cfg = FeatureConfig(kind=kind, max_features=n_features)
+    descs, gists = [], []
+    bar = ProgressBar("features", enabled=not quiet)
+    try:
+        for k, path in enumerate(paths):
+            img = load_gray(path)
+            descs.append(extract_descriptors(img, cfg))
+            if with_gist:
+                gists.append(gist_descriptor(img))
+            bar(k + 1, len(paths), path.name)
+    finally:
+        bar.close()
+    return descs, (gists if with_gist else None)
+
+
+def _train_vocab(descs: list, gists: list | None, words: int, kind: str, seed: int, quiet: bool):
+    import numpy as np
+
+    from appearance.vocabulary import VocabularyConfig, train_vocabulary
+
+    bar = ProgressBar("vocabulary", enabled=not quiet)
+    try:
+        return train_vocabulary(
+            descs, VocabularyConfig(n_words=words), kind, np.random.default_rng(seed),
+            None if gists is None else np.asarray(gists), progress=bar,
+        )
+    finally:
+        bar.close()
+
+
+def _cmd_vocab_train(args: argparse.Namespace) -> int:
+    from appearance.vocabulary import save_vocabulary
+
+    paths = _image_paths(args.inputs, dirs_only=False)
+    descs, gists = _describe_images(paths, args.descriptor, args.features, True, args.quiet)
+    vocab = _train_vocab(descs, gists, args.words, args.descriptor, args.seed, args.quiet)
+    save_vocabulary(vocab, args.out)
+    print_json({"out": str(args.out), "images": len(paths), **vocab.stats})
+    return 0
+
+
+def _cmd_places(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from appearance.evaluation import load_truth, precision_recall
+    from appearance.fabmap import FabMapConfig, fabmap_from_vocabulary, run_places
+    from appearance.vocabulary import load_vocabulary
+    from fabslam.atomic import write_text_atomic
+    from fabslam.errors import ConfigError
+
+    if args.plot is not None and args.truth is None:
+        raise ConfigError("--plot draws the precision-recall curve and needs --truth")
+    if args.plot is not None:
+        from backend.plots import image_format
+
+        image_format(args.plot)
+    paths = _image_paths(args.dirs, dirs_only=True)
+    vocab = load_vocabulary(args.vocab) if args.vocab is not None else None
+    kind = vocab.descriptor if vocab is not None else "rootsift"
+    descs, gists = _describe_images(paths, kind, args.features, args.hybrid, args.quiet)
+    if vocab is None:
+        n_desc = sum(d.shape[0] for d in descs)
+        words = min(args.words, max(2, n_desc // 4))
+        logger.warning(
+            "no --vocab: training a %d-word vocabulary on the %d images being evaluated; "
+            "results are optimistically biased (use a vocabulary trained on other images)",
+            words, len(paths),
+        )
+        vocab = _train_vocab(descs, gists, words, kind, args.seed, args.quiet)
+    truth = load_truth(args.truth, len(paths)) if args.truth is not None else None
+    cfg = FabMapConfig(
+        inference=args.inference, ignore_recent=args.ignore_recent, hybrid=args.hybrid,
+        **({} if args.threshold is None else {"match_threshold": args.threshold}),
+    )
+    fm = fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(args.seed))
+    words_per_image = [vocab.observed_words(d) for d in descs]
+    bar = ProgressBar("FAB-MAP", enabled=not args.quiet)
+    try:
+        matches = run_places(fm, words_per_image, gists, progress=bar)
+    finally:
+        bar.close()
+    first_image: dict[int, int] = {}
+    lines = ["index,path,match_index,match_path,probability"]
+    predictions = []
+    for k, m in enumerate(matches):
+        first_image.setdefault(m.place, k)
+        j = first_image[m.match] if m.match >= 0 else -1
+        lines.append(
+            f"{k},{paths[k]},{j},{paths[j] if j >= 0 else ''},{m.probability:.6f}"
+        )
+        cand = first_image[m.candidate] if m.candidate >= 0 else -1
+        predictions.append((k, cand, m.candidate_probability))
+    write_text_atomic(args.out, "\n".join(lines) + "\n")
+    summary: dict[str, object] = {
+        "out": str(args.out),
+        "images": len(paths),
+        "places": fm.n_places,
+        "matches": sum(m.match >= 0 for m in matches),
+        "vocabulary": str(args.vocab) if args.vocab is not None else "trained on the inputs",
+        "threshold": cfg.match_threshold,
+    }
+    if truth is not None:
+        pr = precision_recall(predictions, truth)
+        summary["precision_recall"] = pr.summary()
+        if args.plot is not None:
+            from backend.plots import plot_precision_recall
+
+            plot_precision_recall(args.plot, [("FAB-MAP", pr.precision, pr.recall)],
+                                  title="FAB-MAP place recognition")
+            summary["plot"] = str(args.plot)
+    print_json(summary)
+    return 0
+
+
 # SUBCOMMANDS-END
 
 

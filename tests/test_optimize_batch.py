@@ -1,0 +1,243 @@
+"""Batch LM, initialisations, robust options, PCM, iSAM2, divergence and the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+
+from backend import cli
+from backend.g2o import read_g2o, write_g2o
+from backend.graph import PoseGraph, planar_poses
+from backend.optimize import (
+    IncrementalOptimizer,
+    OptimizationDivergedError,
+    OptimizeConfig,
+    _check_divergence,
+    initial_values,
+    odometry_poses,
+    optimize,
+)
+from backend.pcm import PcmConfig, adjoint, pcm_filter
+from fabslam.errors import ConfigError
+from fabslam.geometry import inverse, make_pose, so3_exp
+from tests.conftest import need
+from tests.test_graph_synthetic import laps_2d, sphere_3d
+
+
+def _rmse(T1: np.ndarray, T2: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((T1[:, :3, 3] - T2[:, :3, 3]) ** 2, axis=1))))
+
+
+def test_lm_square_with_exact_measurements_reaches_truth() -> None:
+    """Four poses on a unit square, exact odometry and closure: the optimum is the square."""
+    xyt = np.array([[0, 0, 0], [1, 0, np.pi / 2], [1, 1, np.pi], [0, 1, -np.pi / 2]], float)
+    T = planar_poses(xyt)
+    pairs = [(0, 1), (1, 2), (2, 3), (3, 0)]
+    Z = np.stack([inverse(T[i]) @ T[j] for i, j in pairs])
+    start = T @ planar_poses(
+        np.array([[0, 0, 0], [0.2, -0.1, 0.1], [-0.1, 0.3, -0.2], [0.1, 0.1, 0.2]])
+    )
+    g = PoseGraph(
+        2,
+        np.zeros(4),
+        np.arange(4),
+        start,
+        np.array(["odometry"] * 3 + ["loop"]),
+        np.array([0, 1, 2, 3]),
+        np.array([1, 2, 3, 0]),
+        Z,
+        np.tile(np.eye(3) * 100, (4, 1, 1)),
+        np.arange(4),
+    )
+    r = optimize(g, OptimizeConfig())
+    assert r.initial_error > 1.0
+    assert r.final_error < 1e-12
+    assert np.allclose(r.graph.T_w_x, T, atol=1e-6)
+    assert r.converged and r.rejected_edge_ids == ()
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_chordal_initialisation_beats_odometry_on_noisy_loops(dim: int) -> None:
+    rng = np.random.default_rng(7)
+    if dim == 2:
+        g, T_true, _ = laps_2d(rng, laps=3, noise=0.05)
+    else:
+        g, T_true = sphere_3d(rng, n=80, noise=0.05)
+    odo = optimize(g, OptimizeConfig(init="odometry", max_iters=1))
+    chordal = optimize(g, OptimizeConfig(init="chordal", max_iters=1))
+    assert chordal.initial_error < 0.1 * odo.initial_error
+    full_c = optimize(g, OptimizeConfig(init="chordal"))
+    full_o = optimize(g, OptimizeConfig(init="odometry"))
+    assert full_c.final_error == pytest.approx(full_o.final_error, rel=1e-4)
+
+
+def test_odometry_poses_planar_matches_sequential_chain() -> None:
+    g, _, _ = laps_2d(np.random.default_rng(8))
+    T = odometry_poses(g)
+    seq = [g.T_w_x[0]]
+    for k in range(g.n_vertices - 1):
+        seq.append(seq[-1] @ g.T_a_b[k])
+    assert np.allclose(T, np.stack(seq), atol=1e-9)
+    # The same on a graph stored with reversed odometry edges.
+    rev = g._replace(
+        edge_a=np.where(g.kind_mask("odometry"), g.edge_b, g.edge_a),
+        edge_b=np.where(g.kind_mask("odometry"), g.edge_a, g.edge_b),
+        T_a_b=np.where(g.kind_mask("odometry")[:, None, None], inverse(g.T_a_b), g.T_a_b),
+    )
+    assert np.allclose(odometry_poses(rev), T, atol=1e-9)
+
+
+def test_gnc_and_kernels_with_few_wrong_loops() -> None:
+    rng = np.random.default_rng(9)
+    g, T_true, wrong = laps_2d(rng, laps=3, n_wrong=4)
+    clean = optimize(g.without_edges(wrong.tolist()))
+    gnc = optimize(g, OptimizeConfig(robust="gnc", init="odometry"))
+    assert set(wrong.tolist()) <= set(gnc.rejected_edge_ids)
+    assert len(gnc.rejected_edge_ids) <= len(wrong) + 4  # GNC also drops a few true loops
+    assert _rmse(gnc.graph.T_w_x, clean.graph.T_w_x) < 0.05
+    plain = optimize(g, OptimizeConfig(init="odometry"))
+    huber = optimize(g, OptimizeConfig(robust="huber", init="odometry"))
+    cauchy = optimize(g, OptimizeConfig(robust="cauchy", init="odometry"))
+    e_plain = _rmse(plain.graph.T_w_x, clean.graph.T_w_x)
+    assert _rmse(huber.graph.T_w_x, clean.graph.T_w_x) < e_plain
+    assert _rmse(cauchy.graph.T_w_x, clean.graph.T_w_x) < e_plain
+
+
+@pytest.mark.parametrize("n_wrong", [40, 200])
+def test_pcm_rejects_injected_wrong_loops_and_keeps_right_ones(n_wrong: int) -> None:
+    rng = np.random.default_rng(10)
+    g, _, wrong = laps_2d(rng, laps=3, n_wrong=n_wrong)
+    true_loops = g.edge_id[g.kind_mask("loop") & ~np.isin(g.edge_id, wrong)]
+    r = optimize(g, OptimizeConfig(robust="pcm", init="chordal"))
+    assert set(wrong.tolist()) <= set(r.rejected_edge_ids)
+    # Stated covariances are the true ones here, so chi2 tests at 0.999 lose a few true loops.
+    assert np.isin(true_loops, r.graph.edge_id).mean() >= 0.95
+    clean = optimize(g.without_edges(wrong.tolist()))
+    assert _rmse(r.graph.T_w_x, clean.graph.T_w_x) < 0.02
+    stage = pcm_filter(g, PcmConfig())
+    assert not stage.accepted[wrong].any()  # none of the wrong ones passes the pairwise stage
+    assert stage.checked_pairs > stage.consistent_pairs > 0
+
+
+def test_pcm_on_3d_graph_keeps_all_true_loops() -> None:
+    g, _ = sphere_3d(np.random.default_rng(11), n=80)
+    r = optimize(g, OptimizeConfig(robust="pcm"))
+    assert len(r.rejected_edge_ids) <= 1  # of 20 true loops; the chi2 tests run at 0.999
+
+
+def test_adjoint_matches_gtsam() -> None:
+    rng = np.random.default_rng(12)
+    T = make_pose(so3_exp(rng.normal(size=3)), rng.normal(size=3))
+    assert np.allclose(adjoint(T[None], 3)[0], gtsam.Pose3(T).AdjointMap(), atol=1e-12)
+    T2 = planar_poses(np.array([1.0, -2.0, 0.7]))
+    assert np.allclose(
+        adjoint(T2[None], 2)[0], gtsam.Pose2(1.0, -2.0, 0.7).AdjointMap(), atol=1e-12
+    )
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_isam2_matches_batch(dim: int) -> None:
+    rng = np.random.default_rng(13)
+    g = laps_2d(rng, laps=2)[0] if dim == 2 else sphere_3d(rng, n=50)[0]
+    batch = optimize(g, OptimizeConfig(relative_error_tol=1e-10, absolute_error_tol=1e-12))
+    inc = IncrementalOptimizer(dim=dim, relinearize_threshold=1e-4)
+    edges = list(g.edges())
+    for k in range(g.n_vertices):
+        guess = g.T_w_x[k]
+        new_edges = [e for e in edges if max(e.a[1], e.b[1]) == k]
+        inc.update([(0, k)], guess[None], new_edges)
+    inc.update([], np.zeros((0, 4, 4)), [], extra_iterations=10)
+    assert inc.keys[:3] == ((0, 0), (0, 1), (0, 2))
+    assert np.allclose(inc.estimate(), batch.graph.T_w_x, atol=1e-4)
+
+
+def test_divergence_is_reported() -> None:
+    with pytest.raises(OptimizationDivergedError, match="diverged: final cost"):
+        _check_divergence(1.0, 2.0, "LM")
+    with pytest.raises(OptimizationDivergedError, match="nan"):
+        _check_divergence(1.0, float("nan"), "LM")
+    _check_divergence(1.0, 1.0, "LM")
+
+
+def test_cli_optimize_prints_json_and_writes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    g, _, wrong = laps_2d(np.random.default_rng(14), laps=3, n_wrong=30)
+    src = tmp_path / "in.g2o"
+    write_g2o(src, g)
+    out = tmp_path / "out.g2o"
+    code = cli.main(
+        ["-q", "optimize", str(src), "--out", str(out), "--robust", "pcm", "--init", "chordal"]
+    )
+    assert code == 0
+    rep = json.loads(capsys.readouterr().out)
+    for key in (
+        "initial_chi2",
+        "final_chi2",
+        "initial_gtsam_error",
+        "final_gtsam_error",
+        "iterations",
+        "time_s",
+        "n_vertices",
+        "n_edges",
+        "rejected_edges",
+        "converged",
+    ):
+        assert key in rep
+    assert rep["final_chi2"] == pytest.approx(2 * rep["final_gtsam_error"])
+    assert set(wrong.tolist()) <= set(rep["rejected_edges"])
+    back = read_g2o(out)
+    assert back.n_edges == g.n_edges - len(rep["rejected_edges"])
+    assert back.n_vertices == g.n_vertices
+
+
+def test_cli_divergence_exits_1_and_writes_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    g, _, _ = laps_2d(np.random.default_rng(15))
+    src = tmp_path / "in.g2o"
+    write_g2o(src, g)
+
+    class Worse:
+        """An optimiser whose result is worse than its start."""
+
+        def __init__(self, fg, values, params) -> None:  # noqa: ANN001
+            self._values = gtsam.Values(values)
+            self._values.update(gtsam.symbol("a", 5), gtsam.Pose2(100.0, 0.0, 1.0))
+
+        def optimize(self) -> gtsam.Values:
+            return self._values
+
+        def iterations(self) -> int:
+            return 1
+
+    monkeypatch.setattr(gtsam, "LevenbergMarquardtOptimizer", Worse)
+    out = tmp_path / "out.g2o"
+    assert cli.main(["-q", "optimize", str(src), "--out", str(out)]) == 1
+    assert "diverged" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ConfigError, match="robust"):
+        OptimizeConfig(robust="tukey")
+    with pytest.raises(ConfigError, match="init"):
+        OptimizeConfig(init="random")
+    with pytest.raises(ConfigError, match="window"):
+        PcmConfig(window=0)
+
+
+def test_initial_values_file_roundtrip() -> None:
+    g, _ = sphere_3d(np.random.default_rng(16), n=20)
+    v = initial_values(g, "file")
+    assert np.allclose(v.atPose3(gtsam.symbol("a", 7)).matrix(), g.T_w_x[7])
+
+
+def test_manhattan_reaches_known_optimum(shared_data: Path) -> None:
+    g = read_g2o(need(shared_data / "posegraphs" / "manhattanOlson3500.g2o"))
+    r = optimize(g, OptimizeConfig(init="chordal"))
+    assert r.final_chi2 == pytest.approx(146.1, abs=0.05)
