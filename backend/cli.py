@@ -319,20 +319,32 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--format", choices=FORMATS, default=None, help="force the sequence format")
     p.add_argument("--frames", type=_positive_int, default=None, help="only the first N frames")
+    p.add_argument("--vocab", type=Path, default=None,
+                   help="FAB-MAP vocabulary (from `fabslam vocab train`) for loop closing; "
+                   "without it loops are not closed")
+    p.add_argument("--no-loops", action="store_true", help="VO and odometry graph only")
     p.set_defaults(handler=_cmd_run)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from backend.pipeline import process_sequence, write_run
+    from appearance.vocabulary import load_vocabulary
+    from backend.pipeline import LoopConfig, RunConfig, process_sequence, write_run
     from vo_frontend.datasets import open_sequence
 
     seq = open_sequence(args.sequence, args.format)
     if args.frames is not None:
         seq = seq.head(args.frames)
+    vocab = None
+    if args.vocab is not None and not args.no_loops:
+        vocab = load_vocabulary(args.vocab)
+    elif not args.no_loops:
+        logger.warning("no --vocab given: loops are not closed (train one with `fabslam vocab "
+                       "train` on images of your environment)")
+    config = RunConfig(loops=LoopConfig(enabled=not args.no_loops))
     logger.info("%s: %d frames (%s)", seq.name, len(seq), seq.fmt)
     bar = ProgressBar("VO", enabled=not args.quiet)
     try:
-        result = process_sequence(seq, progress=bar)
+        result = process_sequence(seq, config, vocab, progress=bar)
     finally:
         bar.close()
     write_run(args.out, seq, result)
@@ -582,18 +594,22 @@ def _cmd_places(args: argparse.Namespace) -> int:
         matches = run_places(fm, words_per_image, gists, progress=bar)
     finally:
         bar.close()
+    import csv
+    import io
+
+    # A place is named by the first image that founded it.
     first_image: dict[int, int] = {}
-    lines = ["index,path,match_index,match_path,probability"]
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(["index", "path", "match_index", "match_path", "probability"])
     predictions = []
     for k, m in enumerate(matches):
         first_image.setdefault(m.place, k)
         j = first_image[m.match] if m.match >= 0 else -1
-        lines.append(
-            f"{k},{paths[k]},{j},{paths[j] if j >= 0 else ''},{m.probability:.6f}"
-        )
+        writer.writerow([k, paths[k], j, paths[j] if j >= 0 else "", f"{m.probability:.6f}"])
         cand = first_image[m.candidate] if m.candidate >= 0 else -1
         predictions.append((k, cand, m.candidate_probability))
-    write_text_atomic(args.out, "\n".join(lines) + "\n")
+    write_text_atomic(args.out, buf.getvalue())
     summary: dict[str, object] = {
         "out": str(args.out),
         "images": len(paths),
@@ -612,6 +628,64 @@ def _cmd_places(args: argparse.Namespace) -> int:
                                   title="FAB-MAP place recognition")
             summary["plot"] = str(args.plot)
     print_json(summary)
+    return 0
+
+
+@subcommand
+def _add_synth(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "synth",
+        help="generate the synthetic town (stereo sessions, depth, GPS, place truth)",
+        description="Render a procedurally generated town, driven in several sessions, into "
+        "--out: KITTI layout (sequences/NN, poses/NN.txt), world_poses/, depth/, gps/ and "
+        "places/ (see synth.json there). The same options give byte-identical files; the "
+        "folder appears only when complete.",
+    )
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--sessions", type=_positive_int, default=2, help="drives (default 2)")
+    p.add_argument("--frames", type=_positive_int, default=600,
+                   help="frames per session at 10 Hz (default 600)")
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="master seed (default 0)")
+    p.add_argument("--width", type=_positive_int, default=960, help="image width (px)")
+    p.add_argument("--height", type=_positive_int, default=288, help="image height (px)")
+    p.add_argument("--movers", type=_nonneg_int, default=6,
+                   help="moving vehicles per session (default 6)")
+    p.add_argument("--no-depth", action="store_true", help="do not write depth images")
+    p.add_argument("--reuse", action="store_true",
+                   help="keep --out as is if its synth.json holds the same settings")
+    p.add_argument("--workers", type=_positive_int, default=2, help="render threads")
+    p.set_defaults(handler=_cmd_synth)
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    import json
+    import time
+
+    from vo_frontend.datasets.synthetic import TownConfig, ensure_town, generate_town
+
+    config = TownConfig(
+        seed=args.seed, n_sessions=args.sessions, n_frames=args.frames, width=args.width,
+        height=args.height, movers_per_session=args.movers, write_depth=not args.no_depth,
+    )
+    bar = ProgressBar("synth", enabled=not args.quiet)
+    start = time.perf_counter()
+    make = ensure_town if args.reuse else generate_town
+    try:
+        out = make(args.out, config, progress=bar, workers=args.workers)
+    finally:
+        bar.close()
+    seconds = time.perf_counter() - start
+    meta = json.loads((out / "synth.json").read_text())
+    print_json({
+        "out": str(out),
+        "sessions": [s["name"] for s in meta["sessions"]],
+        "frames_per_session": args.frames,
+        "size": [args.width, args.height],
+        "seconds": round(seconds, 2),
+        "path_length_m": [round(s["path_length_m"], 1) for s in meta["sessions"]],
+        "place_pairs": meta["places"]["pairs"],
+        "cross_session_revisit_pairs": meta["places"]["cross_session_pairs"],
+    })
     return 0
 
 

@@ -1,14 +1,19 @@
-"""Wiring of the three packages for one sequence: VO -> pose graph -> outputs and report.
+"""Wiring of the three packages for one sequence: VO -> place recognition -> verified loops ->
+robust pose graph -> outputs and report.
 
 `process_sequence` is the computation (the sequence's lazy image loading is its only input
 I/O); `write_run` lays the results out on disk atomically in the documented run folder:
 
     trajectory.kitti.txt   one 3x4 row per input frame (cam0, frame of cam0 at frame 0)
     trajectory.tum         t x y z qx qy qz qw per input frame
-    graph.g2o              the pose graph (VERTEX_SE3:QUAT / EDGE_SE3:QUAT)
-    loops.csv              loop candidates and what became of them
+    graph.g2o              the optimised pose graph (VERTEX_SE3:QUAT / EDGE_SE3:QUAT)
+    loops.csv              every FAB-MAP candidate, its verification and the optimiser's verdict
     report.json            settings, timings, counts, metrics against ground truth if found
-    plots/trajectory.png   top view, ground truth dashed when found
+    plots/trajectory.png   top view, ground truth dashed when found, accepted loops drawn
+    plots/errors.png       ATE along the path (when ground truth is found)
+
+The per-frame trajectory is exact, not interpolated: every frame keeps its pose relative to
+its reference keyframe, so optimised keyframe poses carry the frames with them.
 """
 
 from __future__ import annotations
@@ -18,16 +23,20 @@ import dataclasses
 import io
 import logging
 import time
-from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from appearance.fabmap import FabMap, FabMapConfig, fabmap_from_vocabulary
+from appearance.features import FeatureConfig, extract_descriptors
+from appearance.vocabulary import Vocabulary
 from backend.evaluation import compare
 from backend.g2o import write_g2o
 from backend.graph import Edge, PoseGraph
+from backend.optimize import OptimizeConfig, optimize
 from backend.plots import plot_errors_over_distance, plot_trajectories_top
 from fabslam.atomic import atomic_directory, write_text_atomic
 from fabslam.errors import ConfigError
@@ -36,14 +45,37 @@ from fabslam.poses_io import Trajectory, write_kitti_poses, write_tum
 from fabslam.progress import Progress, no_progress
 from vo_frontend.camera import StereoCamera
 from vo_frontend.datasets import sequence_summary
-from vo_frontend.datasets.base import Frame, Sequence
-from vo_frontend.stereo import StereoVOConfig, VOResult, run_stereo_vo
+from vo_frontend.datasets.base import Frame
+from vo_frontend.datasets.base import Sequence as ImageSequence
+from vo_frontend.keyframes import Keyframe
+from vo_frontend.stereo import StereoVO, StereoVOConfig, VOResult
+from vo_frontend.verify import VerifyConfig, verify
 
 logger = logging.getLogger(__name__)
 
 # A gauge prior on the first keyframe of every tracking segment: tight, because it only fixes
 # the segment's frame, it does not claim knowledge (1 mm, 1e-3 rad).
-_GAUGE_INFORMATION = np.diag([1e6] * 3 + [1e6] * 3)
+GAUGE_INFORMATION = np.diag([1e6] * 6)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Appearance-based loop closing inside `fabslam run`.
+
+    Attributes:
+        enabled: run FAB-MAP and close loops (needs a vocabulary).
+        features: appearance descriptors per keyframe. Images are downscaled to 640 px: SIFT
+            at KITTI's full 1226 px costs ~110 ms a frame, at 640 px ~38 ms, with the same
+            words once the vocabulary was learned at that scale too.
+        fabmap: FAB-MAP settings. `ignore_recent` keeps the last keyframes out of the
+            candidates (consecutive keyframes share most words; a "loop" to them is no loop).
+        verify: geometric verification settings.
+    """
+
+    enabled: bool = True
+    features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_side=640))
+    fabmap: FabMapConfig = field(default_factory=lambda: FabMapConfig(ignore_recent=20))
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
 
 
 @dataclass(frozen=True)
@@ -52,16 +84,66 @@ class RunConfig:
 
     Attributes:
         vo: stereo VO settings.
+        loops: loop-closing settings.
+        backend: pose-graph optimisation; PCM first, because the wrong closures that survive
+            verification must not be able to bend the map.
         prefetch: frames decoded ahead of the VO in a background thread (image decoding
             releases the GIL, so it overlaps with tracking on a second core).
+        seed: seed of every random choice (FAB-MAP samples, RANSAC).
     """
 
     vo: StereoVOConfig = field(default_factory=StereoVOConfig)
+    loops: LoopConfig = field(default_factory=LoopConfig)
+    backend: OptimizeConfig = field(default_factory=lambda: OptimizeConfig(robust="pcm"))
     prefetch: int = 3
+    seed: int = 0
 
     def __post_init__(self) -> None:
         if self.prefetch < 0:
             raise ConfigError(f"RunConfig.prefetch must be >= 0, found {self.prefetch}")
+
+
+@dataclass(frozen=True)
+class LoopCandidate:
+    """One FAB-MAP match and what became of it.
+
+    Attributes:
+        query, match: keyframe keys (session, keyframe id): the new view and the place it
+            was recognised as.
+        query_frame, match_frame: their input frame indices.
+        probability: FAB-MAP posterior of the match.
+        inliers: verification inliers.
+        verified: geometric verification passed.
+        accepted: the optimiser kept the closure (False when not verified).
+        reason: verification verdict ("ok" or why not), or "rejected by PCM".
+        edge_id: id of its loop edge in the graph (-1 when not verified).
+    """
+
+    query: tuple[int, int]
+    match: tuple[int, int]
+    query_frame: int
+    match_frame: int
+    probability: float
+    inliers: int
+    verified: bool
+    accepted: bool
+    reason: str
+    edge_id: int = -1
+
+
+@dataclass(frozen=True)
+class Frontend:
+    """What one pass over a sequence produces before the backend.
+
+    Attributes:
+        vo: keyframes, odometry edges and per-frame poses relative to keyframes.
+        descriptors: per keyframe, (N_k, 128) float32 appearance descriptors.
+        seconds_after_first_frame: VO wall time from the first frame to the last (s).
+    """
+
+    vo: VOResult
+    descriptors: tuple[np.ndarray, ...]
+    seconds_after_first_frame: float
 
 
 @dataclass(frozen=True)
@@ -70,20 +152,22 @@ class RunResult:
 
     Attributes:
         vo: the frontend's keyframes and edges.
-        graph: the pose graph over keyframes (session 0).
+        graph: the optimised pose graph over keyframes (session 0), rejected loops removed.
         T_w_frame: (N, 4, 4) per-frame cam0 poses (frame of cam0 at frame 0).
+        loops: every loop candidate.
         report: JSON-able report (settings, timings, counts, metrics).
-        evaluation: per-pose errors against ground truth (distance (N,), errors (N,)) or None.
+        evaluation: per-pose (distance (N,), ATE (N,)) against ground truth, or None.
     """
 
     vo: VOResult
     graph: PoseGraph
     T_w_frame: np.ndarray
+    loops: tuple[LoopCandidate, ...]
     report: dict
     evaluation: tuple[np.ndarray, np.ndarray] | None = None
 
 
-def prefetched(seq: Sequence, depth: int) -> Iterator[Frame]:
+def prefetched(seq: ImageSequence, depth: int) -> Iterator[Frame]:
     """Iterate over a sequence's frames, decoding up to `depth` frames ahead in a thread."""
     if depth == 0:
         yield from seq
@@ -96,6 +180,46 @@ def prefetched(seq: Sequence, depth: int) -> Iterator[Frame]:
             if nxt < len(seq):
                 pending.append(pool.submit(seq.__getitem__, nxt))
             yield frame
+
+
+def run_frontend(
+    seq: ImageSequence,
+    config: RunConfig,
+    describe: bool,
+    progress: Progress = no_progress,
+) -> Frontend:
+    """Stereo VO over a sequence; appearance descriptors of each new keyframe are extracted
+    in a worker thread while tracking goes on (SIFT releases the GIL).
+
+    Args:
+        seq: a stereo sequence.
+        config: run settings.
+        describe: extract appearance descriptors of keyframes.
+        progress: callback over frames.
+
+    Raises:
+        ConfigError: for monocular sequences.
+    """
+    if not isinstance(seq.camera, StereoCamera):
+        raise ConfigError(
+            f"{seq.root}: monocular sequence; `fabslam run` needs rectified stereo for now "
+            "(monocular VO is not implemented yet)"
+        )
+    vo = StereoVO(seq.camera, config.vo)
+    jobs: list[Future] = []
+    t_first = None
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="fabslam-appearance") as pool:
+        for n, frame in enumerate(prefetched(seq, config.prefetch), start=1):
+            if t_first is None:
+                t_first = time.perf_counter()
+            before = vo.n_keyframes
+            vo.process(frame)
+            if describe and vo.n_keyframes > before:
+                jobs.append(pool.submit(extract_descriptors, frame.left, config.loops.features))
+            progress(n, len(seq), f"{vo.n_keyframes} keyframes")
+        descriptors = tuple(j.result() for j in jobs)
+    steady = time.perf_counter() - t_first if t_first is not None else 0.0
+    return Frontend(vo.result(), descriptors, steady)
 
 
 def vo_pose_graph(vo: VOResult, session: int = 0) -> PoseGraph:
@@ -122,51 +246,131 @@ def vo_pose_graph(vo: VOResult, session: int = 0) -> PoseGraph:
         kf for k, kf in enumerate(kfs) if k == 0 or kfs[k - 1].segment != kf.segment
     ]
     edges += [
-        Edge("prior", (session, kf.id), (session, kf.id), kf.T_w_c, _GAUGE_INFORMATION,
+        Edge("prior", (session, kf.id), (session, kf.id), kf.T_w_c, GAUGE_INFORMATION,
              len(edges) + n)
         for n, kf in enumerate(first_of_segment)
     ]
     return graph.add_edges(edges)
 
 
-def process_sequence(
-    seq: Sequence, config: RunConfig | None = None, progress: Progress = no_progress
-) -> RunResult:
-    """Run VO (and the backend) over a sequence and evaluate against its ground truth.
+def detect_loops(
+    fabmap: FabMap,
+    place_keys: list[tuple[int, int]],
+    keyframes: dict[tuple[int, int], Keyframe],
+    queries: Sequence[tuple[tuple[int, int], np.ndarray]],
+    camera: StereoCamera,
+    config: LoopConfig,
+    first_edge_id: int,
+    rng: np.random.Generator,
+) -> tuple[list[LoopCandidate], list[Edge]]:
+    """Observe keyframes with FAB-MAP in order and verify every match geometrically.
 
     Args:
-        seq: an opened sequence (see `vo_frontend.datasets.open_sequence`).
+        fabmap: the place map (grows: a keyframe that matches nothing founds a new place).
+        place_keys: keyframe key of each FAB-MAP place, in place order (appended to here).
+        keyframes: keyframes by key, for verification (queries and all mapped places).
+        queries: (key, word ids) of the keyframes to observe, in time order.
+        camera: stereo camera of the query session.
+        config: loop-closing settings.
+        first_edge_id: id given to the first loop edge created.
+        rng: RANSAC seed source.
+
+    Returns:
+        All candidates (verified or not) and the loop edges of the verified ones
+        (a = matched keyframe, b = query keyframe, T_a_b = query in match).
+    """
+    candidates: list[LoopCandidate] = []
+    edges: list[Edge] = []
+    for key, words in queries:
+        decision = fabmap.observe(words)
+        if decision.match < 0:
+            place_keys.append(key)
+            continue
+        mkey = place_keys[decision.match]
+        q, m = keyframes[key], keyframes[mkey]
+        v = verify(q, m, camera, config.verify, rng)
+        edge_id = -1
+        if v.accepted:
+            edge_id = first_edge_id + len(edges)
+            edges.append(Edge("loop", mkey, key, v.T_a_b, v.information, edge_id))
+        candidates.append(
+            LoopCandidate(key, mkey, q.frame_index, m.frame_index, decision.probability,
+                          v.inliers, v.accepted, False, v.reason, edge_id)
+        )
+    return candidates, edges
+
+
+def judge_loops(
+    candidates: list[LoopCandidate], rejected_edge_ids: Sequence[int]
+) -> tuple[LoopCandidate, ...]:
+    """Mark the verified candidates the optimiser kept."""
+    rejected = set(int(i) for i in rejected_edge_ids)
+    out = []
+    for c in candidates:
+        if c.verified and c.edge_id in rejected:
+            out.append(dataclasses.replace(c, accepted=False, reason="rejected by PCM"))
+        else:
+            out.append(dataclasses.replace(c, accepted=c.verified))
+    return tuple(out)
+
+
+def keyframe_words(vocab: Vocabulary, descriptors: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Observed word ids of each keyframe."""
+    return [vocab.observed_words(d) for d in descriptors]
+
+
+def process_sequence(
+    seq: ImageSequence,
+    config: RunConfig | None = None,
+    vocabulary: Vocabulary | None = None,
+    progress: Progress = no_progress,
+) -> RunResult:
+    """VO, loop closing (when a vocabulary is given) and robust optimisation of a sequence,
+    evaluated against its ground truth when there is one.
+
+    Args:
+        seq: an opened stereo sequence (see `vo_frontend.datasets.open_sequence`).
         config: run settings.
+        vocabulary: the visual vocabulary for FAB-MAP; loop closing is skipped without one.
         progress: callback(done, total, message) over frames.
 
     Returns:
         The run's result.
-
-    Raises:
-        ConfigError: for monocular sequences (the monocular frontend is not available yet).
     """
     config = config or RunConfig()
-    if not isinstance(seq.camera, StereoCamera):
-        raise ConfigError(
-            f"{seq.root}: monocular sequence; `fabslam run` needs rectified stereo for now "
-            "(monocular VO is not implemented yet)"
-        )
+    close_loops = config.loops.enabled and vocabulary is not None
     t_start = time.perf_counter()
-    first_frame_at: list[float] = []
-
-    def on_frame(done: int, total: int, message: str = "") -> None:
-        if done == 1:
-            first_frame_at.append(time.perf_counter())
-        progress(done, total, message)
-
-    vo = run_stereo_vo(prefetched(seq, config.prefetch), seq.camera, config.vo, len(seq), on_frame)
+    front = run_frontend(seq, config, close_loops, progress)
+    vo = front.vo
     t_vo = time.perf_counter()
     graph = vo_pose_graph(vo)
-    T_w_frame = vo.frame_poses()
+    candidates: list[LoopCandidate] = []
+    notes = list(seq.notes)
+    if close_loops:
+        rng = np.random.default_rng(config.seed)
+        fabmap = fabmap_from_vocabulary(vocabulary, config.loops.fabmap, rng)
+        words = keyframe_words(vocabulary, front.descriptors)
+        kf_by_key = {(0, kf.id): kf for kf in vo.keyframes}
+        candidates, loop_edges = detect_loops(
+            fabmap, [], kf_by_key, [((0, kf.id), w) for kf, w in zip(vo.keyframes, words,
+                                                                    strict=True)],
+            seq.camera, config.loops, graph.next_edge_id(), rng,
+        )
+        graph = graph.add_edges(loop_edges)
+    else:
+        notes.append("loop closing skipped: " + ("disabled" if not config.loops.enabled
+                                                 else "no vocabulary"))
+    t_loops = time.perf_counter()
+    rejected: tuple[int, ...] = ()
+    if graph.kind_mask("loop").any():
+        opt = optimize(graph, config.backend)
+        graph, rejected = opt.graph, opt.rejected_edge_ids
+    loops = judge_loops(candidates, rejected)
     t_end = time.perf_counter()
+    T_w_frame = vo.frame_poses(graph.T_w_x)
     n = len(seq)
-    steady = t_vo - first_frame_at[0] if first_frame_at else 0.0
     duration = float(seq.timestamps[-1] - seq.timestamps[0]) if n > 1 else 0.0
+    steady = front.seconds_after_first_frame
     report: dict = {
         "sequence": sequence_summary(seq),
         "settings": dataclasses.asdict(config),
@@ -176,24 +380,26 @@ def process_sequence(
             "odometry_edges": len(vo.edges),
             "segments": vo.n_segments,
             "lost_frames": list(vo.lost_frames),
-            "landmarks_per_keyframe_mean": float(
-                np.mean([len(kf.keypoints) for kf in vo.keyframes])
-            ),
+            "loop_candidates": len(loops),
+            "loops_verified": sum(c.verified for c in loops),
+            "loops_accepted": sum(c.accepted for c in loops),
+            "loops_rejected_by_optimiser": len(rejected),
         },
         "timings_s": {
             "total": t_end - t_start,
-            "vo": t_vo - t_start,
+            "frontend": t_vo - t_start,
             "vo_stages": vo.timings_s,
-            "backend": t_end - t_vo,
+            "place_recognition_and_verification": t_loops - t_vo,
+            "optimisation": t_end - t_loops,
         },
         "throughput": {
             "frames_per_s_after_first": (n - 1) / steady if steady > 0 else None,
-            "realtime_factor": (duration * (n - 1) / max(n - 1, 1)) / steady
-            if steady > 0 and duration > 0 else None,
+            "realtime_factor": duration / steady if steady > 0 and duration > 0 else None,
         },
-        "notes": list(seq.notes),
+        "notes": notes,
     }
     evaluation = None
+    report["metrics"] = None
     if seq.ground_truth is not None:
         ev = compare(
             Trajectory(seq.timestamps, T_w_frame), Trajectory(seq.timestamps, seq.ground_truth),
@@ -201,21 +407,36 @@ def process_sequence(
         )
         report["metrics"] = ev.metrics
         evaluation = (ev.distance_m, ev.ate_errors_m)
-    else:
-        report["metrics"] = None
-    return RunResult(vo, graph, T_w_frame, report, evaluation)
+    return RunResult(vo, graph, T_w_frame, loops, report, evaluation)
 
 
-def _loops_csv(rows: list[dict]) -> str:
+LOOP_FIELDS = ("query_session", "query", "match_session", "match", "query_frame", "match_frame",
+               "probability", "inliers", "verified", "accepted", "reason")
+
+
+def loops_csv(loops: Sequence[LoopCandidate]) -> str:
+    """loops.csv text: one row per candidate (keyframe ids and frame indices of both ends)."""
     buf = io.StringIO()
-    fields = ["query", "match", "probability", "inliers", "accepted", "reason"]
-    writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(LOOP_FIELDS)
+    for c in loops:
+        writer.writerow([c.query[0], c.query[1], c.match[0], c.match[1], c.query_frame,
+                         c.match_frame, f"{c.probability:.6f}", c.inliers, int(c.verified),
+                         int(c.accepted), c.reason])
     return buf.getvalue()
 
 
-def write_run(out_dir: str | Path, seq: Sequence, result: RunResult) -> Path:
+def loop_segments(
+    loops: Sequence[LoopCandidate], graph: PoseGraph
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Positions of both ends of every accepted loop, from the graph's poses."""
+    return [
+        (graph.T_w_x[graph.row(c.match), :3, 3], graph.T_w_x[graph.row(c.query), :3, 3])
+        for c in loops if c.accepted
+    ]
+
+
+def write_run(out_dir: str | Path, seq: ImageSequence, result: RunResult) -> Path:
     """Write a run's files into `out_dir` atomically (built aside, renamed when complete).
 
     Returns:
@@ -226,7 +447,7 @@ def write_run(out_dir: str | Path, seq: Sequence, result: RunResult) -> Path:
         write_kitti_poses(tmp / "trajectory.kitti.txt", result.T_w_frame)
         write_tum(tmp / "trajectory.tum", Trajectory(seq.timestamps, result.T_w_frame))
         write_g2o(tmp / "graph.g2o", result.graph)
-        write_text_atomic(tmp / "loops.csv", _loops_csv([]))
+        write_text_atomic(tmp / "loops.csv", loops_csv(result.loops))
         plots = tmp / "plots"
         plots.mkdir()
         reference = None
@@ -234,6 +455,7 @@ def write_run(out_dir: str | Path, seq: Sequence, result: RunResult) -> Path:
             reference = ("ground truth", seq.ground_truth[:, :3, 3])
         plot_trajectories_top(
             plots / "trajectory.png", [("fabslam", result.T_w_frame[:, :3, 3])],
+            loops=loop_segments(result.loops, result.graph),
             title=f"{seq.name}: top view", plane="xz", reference=reference,
         )
         if result.evaluation is not None:
@@ -247,4 +469,3 @@ def write_run(out_dir: str | Path, seq: Sequence, result: RunResult) -> Path:
         ) + ["report.json"]
         write_text_atomic(tmp / "report.json", dumps(report))
     return out_dir
-

@@ -70,7 +70,7 @@ def test_run_replaces_a_previous_output_only_when_complete(corridor_seq: Path, t
     _kitti_layout(broken, n=6)
     (broken / "sequences" / "00" / "image_1" / "000004.png").write_bytes(b"not a png")
     assert main(["-q", "run", str(broken / "sequences" / "00"), "--out", str(out)]) == 1
-    err = capsys.readouterr().err.strip().splitlines()
+    err = [line for line in capsys.readouterr().err.splitlines() if "error" in line]
     assert len(err) == 1 and "000004.png" in err[0] and "cannot decode" in err[0]
     assert (out / "old.txt").read_text() == "previous result"
     assert not list(tmp_path.glob(".run.*"))
@@ -83,6 +83,7 @@ def test_run_on_a_path_that_is_not_a_sequence_exits_1(tmp_path: Path, capsys) ->
     assert main(["-q", "run", str(tmp_path), "--out", str(tmp_path / "o")]) == 1
     err = capsys.readouterr().err
     assert str(tmp_path) in err and len(err.strip().splitlines()) == 1
+    assert err.startswith("fabslam: error: ")
     assert not (tmp_path / "o").exists()
 
 

@@ -210,6 +210,11 @@ class StereoVO:
         self._T_w_prev = T_w_c
         self._prev_img = img_l
 
+    @property
+    def n_keyframes(self) -> int:
+        """Keyframes made so far."""
+        return len(self._kf_T_w_c)
+
     def result(self) -> VOResult:
         """The keyframes, edges and per-frame poses so far."""
         kfs = []
