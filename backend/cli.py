@@ -316,7 +316,11 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         "and plots/ into --out (atomically: built aside, renamed when complete).",
     )
     p.add_argument("sequence", type=Path, help="sequence folder (KITTI, EuRoC, TUM, image folder)")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (required unless --map is given)")
+    p.add_argument("--map", type=Path, default=None,
+                   help="multi-session map folder: created, or the sequence is added to it as "
+                   "a new session")
     p.add_argument("--format", choices=FORMATS, default=None, help="force the sequence format")
     p.add_argument("--frames", type=_positive_int, default=None, help="only the first N frames")
     p.add_argument("--vocab", type=Path, default=None,
@@ -331,17 +335,21 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from backend.pipeline import LoopConfig, RunConfig, process_sequence, write_run
     from vo_frontend.datasets import open_sequence
 
+    if args.out is None and args.map is None:
+        raise _usage_error(args, "run: give --out DIR, --map MAPDIR, or both")
     seq = open_sequence(args.sequence, args.format)
     if args.frames is not None:
         seq = seq.head(args.frames)
+    logger.info("%s: %d frames (%s)", seq.name, len(seq), seq.fmt)
+    config = RunConfig(loops=LoopConfig(enabled=not args.no_loops))
+    if args.map is not None:
+        return _run_into_map(args, seq, config)
     vocab = None
     if args.vocab is not None and not args.no_loops:
         vocab = load_vocabulary(args.vocab)
     elif not args.no_loops:
         logger.warning("no --vocab given: loops are not closed (train one with `fabslam vocab "
                        "train` on images of your environment)")
-    config = RunConfig(loops=LoopConfig(enabled=not args.no_loops))
-    logger.info("%s: %d frames (%s)", seq.name, len(seq), seq.fmt)
     bar = ProgressBar("VO", enabled=not args.quiet)
     try:
         result = process_sequence(seq, config, vocab, progress=bar)
@@ -354,6 +362,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         "frames": counts["frames"],
         "keyframes": counts["keyframes"],
         "segments": counts["segments"],
+        "loops_accepted": counts["loops_accepted"],
         "frames_per_s": result.report["throughput"]["frames_per_s_after_first"],
     }
     metrics = result.report.get("metrics")
@@ -362,6 +371,100 @@ def _cmd_run(args: argparse.Namespace) -> int:
             {k: metrics[k] for k in ("ate_rmse_m", "end_drift_pct", "kitti_t_err_pct")}
         )
     print_json(summary)
+    return 0
+
+
+def _usage_error(args: argparse.Namespace, message: str) -> SystemExit:
+    print(f"fabslam: error: {message}", file=sys.stderr)
+    return SystemExit(2)
+
+
+def _run_into_map(args: argparse.Namespace, seq, config) -> int:
+    from appearance.vocabulary import load_vocabulary
+    from backend.multisession import add_session
+    from backend.sessions import is_map, load_map, save_map
+    from fabslam.errors import MapError
+
+    smap = None
+    if args.map.exists():
+        if is_map(args.map):
+            smap = load_map(args.map)
+        elif args.map.is_dir() and not any(args.map.iterdir()):
+            pass
+        else:
+            raise MapError(f"{args.map}: exists and is not a fabslam map (no map.json)")
+    if smap is not None:
+        vocab = smap.vocabulary
+        if args.vocab is not None:
+            logger.warning("--vocab ignored: the map keeps the vocabulary it was built with")
+    elif args.vocab is not None:
+        vocab = load_vocabulary(args.vocab)
+    else:
+        raise MapError("a new map needs a vocabulary: give --vocab FILE "
+                       "(train one with `fabslam vocab train`)")
+    bar = ProgressBar(f"VO {seq.name}", enabled=not args.quiet)
+    try:
+        new_map, report = add_session(smap, seq, vocab, config, progress=bar)
+    finally:
+        bar.close()
+    save_map(args.map, new_map)
+    report["map"] = str(args.map)
+    if args.out is not None:
+        from backend.export import export_map
+
+        export_map(new_map, args.out)
+        report["export"] = str(args.out)
+    print_json(report)
+    return 0
+
+
+@subcommand
+def _add_merge(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "merge",
+        help="merge two maps built independently into one",
+        description="Re-quantise MAP_B with MAP_A's vocabulary if they differ, find and verify "
+        "the closures between them, optimise the union (robust to wrong closures) and write "
+        "MAP_C atomically. The inputs are not changed.",
+    )
+    p.add_argument("map_a", type=Path)
+    p.add_argument("map_b", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="the merged map folder")
+    p.set_defaults(handler=_cmd_merge)
+
+
+def _cmd_merge(args: argparse.Namespace) -> int:
+    from backend.multisession import merge_maps
+    from backend.sessions import load_map, save_map
+
+    merged, report = merge_maps(load_map(args.map_a), load_map(args.map_b))
+    save_map(args.out, merged)
+    report["map"] = str(args.out)
+    print_json(report)
+    return 0
+
+
+@subcommand
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "export",
+        help="write a map's trajectories, graph, loops, report and plots",
+        description="Per-session trajectories in the common frame (KITTI and TUM), graph.g2o, "
+        "loops.csv, report.json (sessions, components, closures, metrics when ground truth "
+        "is found) and plots/ (all sessions in one top view, closures drawn).",
+    )
+    p.add_argument("map", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.set_defaults(handler=_cmd_export)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from backend.export import export_map
+    from backend.sessions import load_map
+
+    report = export_map(load_map(args.map), args.out)
+    print_json({"out": str(args.out), "components": report["components"],
+                "metrics": report["metrics"]})
     return 0
 
 
@@ -399,7 +502,7 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
     g2o = load_g2o(args.graph)
     graph = g2o.graph
     config = OptimizeConfig(robust=args.robust, init=args.init, max_iters=args.max_iters)
-    result = optimize(graph, config)
+    result = optimize(graph, config, g2o_path=g2o.path)
     write_g2o(args.out, result.graph, g2o.edge_records)
     print_json(
         {

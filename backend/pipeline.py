@@ -53,9 +53,12 @@ from vo_frontend.verify import VerifyConfig, verify
 
 logger = logging.getLogger(__name__)
 
-# A gauge prior on the first keyframe of every tracking segment: tight, because it only fixes
-# the segment's frame, it does not claim knowledge (1 mm, 1e-3 rad).
+# Gauge priors. The first keyframe of a map (session 0, first segment) is held tight (1 mm,
+# 1e-3 rad): it only fixes the frame, it claims no knowledge. Every other tracking segment and
+# session starts with a weak prior (100 m, 100 rad): enough to keep a part that no closure
+# joins determinate in its own frame, too weak to bend anything a closure connects.
 GAUGE_INFORMATION = np.diag([1e6] * 6)
+WEAK_GAUGE_INFORMATION = np.diag([1e-4] * 6)
 
 
 @dataclass(frozen=True)
@@ -230,7 +233,8 @@ def vo_pose_graph(vo: VOResult, session: int = 0) -> PoseGraph:
         session: session number (gtsam symbol character 'a' + session).
 
     Returns:
-        A 3-D PoseGraph with vertex times; keys (session, keyframe id).
+        A 3-D PoseGraph with vertex times; keys (session, keyframe id); a prior on the first
+        keyframe of every tracking segment, tight only for session 0's first (see `regauge`).
     """
     kfs = vo.keyframes
     graph = PoseGraph.empty(3).add_vertices(
@@ -246,11 +250,27 @@ def vo_pose_graph(vo: VOResult, session: int = 0) -> PoseGraph:
         kf for k, kf in enumerate(kfs) if k == 0 or kfs[k - 1].segment != kf.segment
     ]
     edges += [
-        Edge("prior", (session, kf.id), (session, kf.id), kf.T_w_c, GAUGE_INFORMATION,
+        Edge("prior", (session, kf.id), (session, kf.id), kf.T_w_c, WEAK_GAUGE_INFORMATION,
              len(edges) + n)
         for n, kf in enumerate(first_of_segment)
     ]
-    return graph.add_edges(edges)
+    return regauge(graph.add_edges(edges))
+
+
+def regauge(graph: PoseGraph) -> PoseGraph:
+    """Make the prior on the map's first vertex (lowest session, then index) the one tight
+    gauge, and every other prior weak; priors hold the vertex's current pose."""
+    priors = np.flatnonzero(graph.kind_mask("prior"))
+    if len(priors) == 0:
+        return graph
+    rows = graph.edge_a[priors]
+    first = priors[np.lexsort((graph.indices[rows], graph.sessions[rows]))[0]]
+    info = graph.information.copy()
+    info[priors] = WEAK_GAUGE_INFORMATION
+    info[first] = GAUGE_INFORMATION
+    T = graph.T_a_b.copy()
+    T[priors] = graph.T_w_x[rows]
+    return dataclasses.replace(graph, information=info, T_a_b=T)
 
 
 def detect_loops(
@@ -411,7 +431,7 @@ def process_sequence(
 
 
 LOOP_FIELDS = ("query_session", "query", "match_session", "match", "query_frame", "match_frame",
-               "probability", "inliers", "verified", "accepted", "reason")
+               "probability", "inliers", "verified", "accepted", "reason", "edge_id")
 
 
 def loops_csv(loops: Sequence[LoopCandidate]) -> str:
@@ -422,7 +442,7 @@ def loops_csv(loops: Sequence[LoopCandidate]) -> str:
     for c in loops:
         writer.writerow([c.query[0], c.query[1], c.match[0], c.match[1], c.query_frame,
                          c.match_frame, f"{c.probability:.6f}", c.inliers, int(c.verified),
-                         int(c.accepted), c.reason])
+                         int(c.accepted), c.reason, c.edge_id])
     return buf.getvalue()
 
 

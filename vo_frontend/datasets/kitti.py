@@ -167,3 +167,20 @@ def _check_pairs(root: Path, left: tuple[Path, ...], right: tuple[Path, ...]) ->
         f"{root / 'image_0' / only_right[0]}: image missing ({len(only_right)} image_1 file(s) "
         f"without an image_0 partner; image_0 has {len(left)}, image_1 has {len(right)})"
     )
+
+
+def world_ground_truth(seq: Sequence) -> np.ndarray | None:
+    """Per-frame cam0 poses in a frame shared by several sequences, when the dataset has one.
+
+    The synthetic town writes ``world_poses/NN.txt`` beside ``poses/``: T_town_cam0 for every
+    session in one town frame, so maps merged from several sessions can be judged in it.
+
+    Returns:
+        (N, 4, 4) poses, or None when the sequence is not KITTI-layout or has no such file.
+    """
+    if seq.fmt not in ("kitti", "synthetic"):
+        return None
+    path = seq.root.parent.parent / "world_poses" / f"{seq.root.name}.txt"
+    if not path.is_file():
+        return None
+    return read_kitti_poses(path, expected_rows=len(seq))
