@@ -1,0 +1,657 @@
+"""Visual vocabulary: k-means words, a coarse-to-fine index for fast quantisation, file format.
+
+Words are learned by two-level hierarchical k-means: k-means++ / Lloyd with C ~ sqrt(V) coarse
+cells over all training descriptors, then each cell's descriptors are clustered into a share of
+the V words proportional to the cell's size. Words are stored cell by cell, so cell c owns the
+contiguous word ids cell_offsets[c]:cell_offsets[c+1].
+
+Quantisation assigns a descriptor to its nearest word (Euclidean). The exact search costs
+V dot products per descriptor; the index instead ranks the C coarse centres, then searches
+only the words of the `n_probe` nearest cells (a few percent of V), grouping the descriptors by
+probed cell so each cell is one small matrix product. `Vocabulary.agreement` measures how often
+the index returns the exact nearest word.
+
+File format (.npz, no pickles): `format_version`, `kind`, `descriptor`, the words and index,
+the Chow-Liu tree, the training images' word lists (FAB-MAP samples its new-place models from
+them), optional training GIST descriptors, and training statistics as JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+import zipfile
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from appearance.chow_liu import ChowLiuTree, learn_chow_liu
+from appearance.features import DESCRIPTOR_DIM, DESCRIPTOR_KINDS
+from fabslam.atomic import atomic_file
+from fabslam.errors import ConfigError, VocabularyError
+from fabslam.progress import Progress, no_progress
+
+logger = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+FILE_KIND = "fabslam-vocabulary"
+
+# Distances are computed for this many descriptors at a time in exact search and Lloyd steps
+# (chunk x k float32 temporaries: 4096 x 10k = 160 MB at most).
+_CHUNK = 4096
+
+
+@dataclass(frozen=True)
+class VocabularyConfig:
+    """Settings of vocabulary training.
+
+    Attributes:
+        n_words: vocabulary size V.
+        n_cells: coarse cells C of the index; None chooses round(sqrt(V)) (balances the
+            coarse ranking, C products, against the fine search, n_probe * V / C products).
+        n_probe: cells searched per descriptor at quantisation time.
+        kmeans_iters: Lloyd iterations per k-means run (at most).
+        max_descriptors: training descriptors used at most (a random subset beyond that).
+        smoothing: Chow-Liu pseudo-count per joint-table cell.
+    """
+
+    n_words: int = 2000
+    n_cells: int | None = None
+    n_probe: int = 4
+    kmeans_iters: int = 20
+    max_descriptors: int = 200_000
+    smoothing: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.n_words < 2:
+            raise ConfigError(f"n_words: expected >= 2, found {self.n_words}")
+        if self.n_cells is not None and not 1 <= self.n_cells <= self.n_words:
+            raise ConfigError(f"n_cells: expected 1..n_words, found {self.n_cells}")
+        if self.n_probe < 1:
+            raise ConfigError(f"n_probe: expected >= 1, found {self.n_probe}")
+        if self.kmeans_iters < 1:
+            raise ConfigError(f"kmeans_iters: expected >= 1, found {self.kmeans_iters}")
+        if self.max_descriptors < self.n_words:
+            raise ConfigError(
+                f"max_descriptors: expected >= n_words ({self.n_words}), "
+                f"found {self.max_descriptors}"
+            )
+        if not self.smoothing > 0:
+            raise ConfigError(f"smoothing: expected > 0, found {self.smoothing}")
+
+    @property
+    def cells(self) -> int:
+        return self.n_cells if self.n_cells is not None else max(1, round(self.n_words**0.5))
+
+
+# ---------------------------------------------------------------------------------------------
+# k-means
+
+
+def _sq_dists(x: np.ndarray, x_sq: np.ndarray, c: np.ndarray, c_sq: np.ndarray) -> np.ndarray:
+    """(n, k) squared Euclidean distances from rows of x to rows of c (float32)."""
+    d = x @ c.T
+    d *= -2.0
+    d += x_sq[:, None]
+    d += c_sq[None, :]
+    return d
+
+
+def _assign(x: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest centre and its squared distance for every row of x, in chunks."""
+    x_sq = np.einsum("ij,ij->i", x, x)
+    c_sq = np.einsum("ij,ij->i", c, c)
+    labels = np.empty(x.shape[0], dtype=np.int64)
+    d2 = np.empty(x.shape[0], dtype=np.float32)
+    for s in range(0, x.shape[0], _CHUNK):
+        d = _sq_dists(x[s : s + _CHUNK], x_sq[s : s + _CHUNK], c, c_sq)
+        lab = np.argmin(d, axis=1)
+        labels[s : s + _CHUNK] = lab
+        d2[s : s + _CHUNK] = np.maximum(d[np.arange(d.shape[0]), lab], 0.0)
+    return labels, d2
+
+
+def _kmeans_pp(x: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """k-means++ seeding (Arthur & Vassilvitskii 2007) on the rows of x."""
+    n = x.shape[0]
+    centres = np.empty((k, x.shape[1]), dtype=np.float32)
+    centres[0] = x[rng.integers(n)]
+    d2 = np.einsum("ij,ij->i", x - centres[0], x - centres[0]).astype(np.float64)
+    for i in range(1, k):
+        total = d2.sum()
+        j = rng.choice(n, p=d2 / total) if total > 0 else rng.integers(n)
+        centres[i] = x[j]
+        diff = x - centres[i]
+        np.minimum(d2, np.einsum("ij,ij->i", diff, diff), out=d2)
+    return centres
+
+
+def kmeans(
+    x: np.ndarray, k: int, rng: np.random.Generator, max_iter: int = 20, tol: float = 1e-4
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """k-means++ seeding followed by Lloyd iterations.
+
+    Args:
+        x: (n, D) points, n >= k.
+        k: number of clusters.
+        rng: seeded generator (seeding, and re-seeding of empty clusters).
+        max_iter: Lloyd iterations at most.
+        tol: stop when the mean squared distance improves by less than this fraction.
+
+    Returns:
+        centres (k, D) float32, labels (n,) int64, mean squared distance to the centre.
+
+    Raises:
+        VocabularyError: fewer points than clusters.
+    """
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    n = x.shape[0]
+    if n < k:
+        raise VocabularyError(f"k-means: need at least {k} points, found {n}")
+    # Seeding on a subset: k-means++ is k passes over the data, and 64 points per centre
+    # already place the seeds well; Lloyd then runs on all points.
+    seed_pts = x if n <= 64 * k else x[rng.choice(n, 64 * k, replace=False)]
+    centres = _kmeans_pp(seed_pts, k, rng)
+    prev = np.inf
+    labels, d2 = _assign(x, centres)
+    for _ in range(max_iter):
+        counts = np.bincount(labels, minlength=k)
+        onehot = sp.csr_matrix(
+            (np.ones(n, dtype=np.float32), (labels, np.arange(n))), shape=(k, n)
+        )
+        sums = np.asarray(onehot @ x)
+        nonempty = counts > 0
+        centres[nonempty] = sums[nonempty] / counts[nonempty, None]
+        empty = np.flatnonzero(~nonempty)
+        if empty.size:
+            # Re-seed empty clusters at the points worst served by their centre.
+            far = np.argsort(d2)[::-1][: empty.size]
+            centres[empty] = x[far]
+        labels, d2 = _assign(x, centres)
+        cost = float(d2.mean())
+        if empty.size == 0 and prev - cost <= tol * max(prev, 1e-30):
+            break
+        prev = cost
+    return centres, labels, float(d2.mean())
+
+
+def _allocate(sizes: np.ndarray, total: int) -> np.ndarray:
+    """Split `total` words over cells proportionally to their sizes (largest remainder),
+    at least 1 and at most `size` per cell."""
+    sizes = np.asarray(sizes, dtype=np.int64)
+    quota = sizes / sizes.sum() * total
+    alloc = np.clip(np.floor(quota).astype(np.int64), 1, sizes)
+    while alloc.sum() != total:
+        if alloc.sum() < total:
+            room = alloc < sizes
+            score = np.where(room, quota - alloc, -np.inf)
+            alloc[int(np.argmax(score))] += 1
+        else:
+            room = alloc > 1
+            score = np.where(room, alloc - quota, -np.inf)
+            alloc[int(np.argmax(score))] -= 1
+    return alloc
+
+
+# ---------------------------------------------------------------------------------------------
+# The vocabulary
+
+
+@dataclass(frozen=True, eq=False)
+class Vocabulary:
+    """Visual words with a coarse-to-fine index, a Chow-Liu tree and training word lists.
+
+    Attributes:
+        words: (V, D) float32 word centres, stored cell by cell.
+        cell_centres: (C, D) float32 coarse centres.
+        cell_offsets: (C + 1,) int64; cell c owns word ids cell_offsets[c]:cell_offsets[c+1].
+        descriptor: descriptor kind the words were learned from ("sift" or "rootsift").
+        n_probe: cells searched per descriptor by the approximate quantiser.
+        chow_liu: the tree over word occurrence (None only while training).
+        training_indptr, training_indices: CSR rows of the training images' observed words
+            (image i saw words training_indices[training_indptr[i]:training_indptr[i+1]]).
+        training_gist: (n_train, G) float32 global descriptors of the training images, or
+            (0, 0) when none were computed.
+        stats: training statistics (JSON-serialisable).
+    """
+
+    words: np.ndarray
+    cell_centres: np.ndarray
+    cell_offsets: np.ndarray
+    descriptor: str
+    n_probe: int
+    chow_liu: ChowLiuTree | None
+    training_indptr: np.ndarray = field(default_factory=lambda: np.zeros(1, dtype=np.int64))
+    training_indices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
+    training_gist: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
+    stats: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _check_arrays(self, "vocabulary")
+
+    @property
+    def n_words(self) -> int:
+        return int(self.words.shape[0])
+
+    @property
+    def n_cells(self) -> int:
+        return int(self.cell_centres.shape[0])
+
+    @property
+    def n_training_images(self) -> int:
+        return int(self.training_indptr.shape[0] - 1)
+
+    def training_words(self, i: int) -> np.ndarray:
+        """Sorted word ids observed in training image i."""
+        return self.training_indices[self.training_indptr[i] : self.training_indptr[i + 1]]
+
+    def training_occurrence(self) -> sp.csr_matrix:
+        """(n_train, V) binary occurrence matrix of the training images."""
+        n = self.n_training_images
+        data = np.ones(self.training_indices.shape[0], dtype=np.float64)
+        return sp.csr_matrix(
+            (data, self.training_indices, self.training_indptr), shape=(n, self.n_words)
+        )
+
+    @cached_property
+    def _word_sq(self) -> np.ndarray:
+        return np.einsum("ij,ij->i", self.words, self.words)
+
+    @cached_property
+    def _cell_sq(self) -> np.ndarray:
+        return np.einsum("ij,ij->i", self.cell_centres, self.cell_centres)
+
+    def _check_descriptors(self, descriptors: np.ndarray) -> np.ndarray:
+        d = np.ascontiguousarray(descriptors, dtype=np.float32)
+        if d.ndim != 2 or d.shape[1] != self.words.shape[1]:
+            raise VocabularyError(
+                f"expected (N, {self.words.shape[1]}) descriptors, found {np.shape(descriptors)}"
+            )
+        return d
+
+    def quantise(
+        self, descriptors: np.ndarray, exact: bool = False, n_probe: int | None = None
+    ) -> np.ndarray:
+        """Nearest word of every descriptor.
+
+        Args:
+            descriptors: (N, D) float32 descriptors of this vocabulary's kind.
+            exact: search all V words instead of the coarse-to-fine index.
+            n_probe: cells searched (default: self.n_probe); ignored when exact.
+
+        Returns:
+            (N,) int32 word ids.
+        """
+        x = self._check_descriptors(descriptors)
+        n = x.shape[0]
+        if n == 0:
+            return np.zeros(0, dtype=np.int32)
+        if exact:
+            return _assign(x, self.words)[0].astype(np.int32)
+        p = min(self.n_cells, n_probe or self.n_probe)
+        x_sq = np.einsum("ij,ij->i", x, x)
+        dc = _sq_dists(x, x_sq, self.cell_centres, self._cell_sq)
+        probes = np.argpartition(dc, p - 1, axis=1)[:, :p]
+        flat = probes.ravel()
+        query = np.repeat(np.arange(n), p)
+        order = np.argsort(flat, kind="stable")
+        cells = flat[order]
+        query = query[order]
+        starts = np.flatnonzero(np.r_[True, cells[1:] != cells[:-1]])
+        ends = np.r_[starts[1:], cells.size]
+        best_d = np.full(n, np.inf, dtype=np.float32)
+        best_w = np.zeros(n, dtype=np.int32)
+        off = self.cell_offsets
+        for s, e in zip(starts, ends, strict=True):
+            c = cells[s]
+            w0, w1 = off[c], off[c + 1]
+            q = query[s:e]
+            d = x[q] @ self.words[w0:w1].T
+            d *= -2.0
+            d += self._word_sq[w0:w1][None, :]
+            j = np.argmin(d, axis=1)
+            dmin = d[np.arange(q.size), j]
+            better = dmin < best_d[q]
+            best_d[q[better]] = dmin[better]
+            best_w[q[better]] = w0 + j[better]
+        return best_w
+
+    def observed_words(self, descriptors: np.ndarray) -> np.ndarray:
+        """Sorted unique word ids observed among the descriptors of one image ((K,) int32)."""
+        return np.unique(self.quantise(descriptors)).astype(np.int32)
+
+    def occurrence(self, descriptors: np.ndarray) -> np.ndarray:
+        """Binary word-occurrence vector of one image ((V,) bool)."""
+        z = np.zeros(self.n_words, dtype=bool)
+        z[self.quantise(descriptors)] = True
+        return z
+
+    def agreement(self, descriptors: np.ndarray, n_probe: int | None = None) -> float:
+        """Fraction of descriptors the index quantises to their exact nearest word."""
+        x = self._check_descriptors(descriptors)
+        if x.shape[0] == 0:
+            return 1.0
+        return float(np.mean(self.quantise(x, n_probe=n_probe) == self.quantise(x, exact=True)))
+
+    def with_training(
+        self,
+        chow_liu: ChowLiuTree,
+        training_words: list[np.ndarray],
+        training_gist: np.ndarray | None,
+        stats: dict,
+    ) -> Vocabulary:
+        """A copy with the Chow-Liu tree, training word lists, GIST and statistics set."""
+        indptr = np.zeros(len(training_words) + 1, dtype=np.int64)
+        np.cumsum([len(w) for w in training_words], out=indptr[1:])
+        indices = (
+            np.concatenate(training_words).astype(np.int32)
+            if training_words
+            else np.zeros(0, dtype=np.int32)
+        )
+        gist = (
+            np.zeros((0, 0), np.float32)
+            if training_gist is None
+            else np.asarray(training_gist, np.float32)
+        )
+        return Vocabulary(
+            self.words, self.cell_centres, self.cell_offsets, self.descriptor, self.n_probe,
+            chow_liu, indptr, indices, gist, {**self.stats, **stats},
+        )
+
+
+def _check_arrays(v: Vocabulary, where: str) -> None:
+    """Shape and consistency checks shared by the constructor and the loader."""
+    if v.descriptor not in DESCRIPTOR_KINDS:
+        raise VocabularyError(
+            f"{where}: descriptor kind must be one of {DESCRIPTOR_KINDS}, found {v.descriptor!r}"
+        )
+    w, c, off = v.words, v.cell_centres, v.cell_offsets
+    if w.ndim != 2 or w.shape[0] < 2 or w.dtype != np.float32 or not np.all(np.isfinite(w)):
+        raise VocabularyError(f"{where}: words must be finite (V >= 2, D) float32, found "
+                              f"{w.shape} {w.dtype}")
+    if c.ndim != 2 or c.shape[1] != w.shape[1] or c.dtype != np.float32 or c.shape[0] < 1:
+        raise VocabularyError(f"{where}: cell centres must be (C, {w.shape[1]}) float32, found "
+                              f"{c.shape} {c.dtype}")
+    if (
+        off.shape != (c.shape[0] + 1,)
+        or off[0] != 0
+        or off[-1] != w.shape[0]
+        or np.any(np.diff(off) < 1)
+    ):
+        raise VocabularyError(
+            f"{where}: cell offsets must rise strictly from 0 to {w.shape[0]} over "
+            f"{c.shape[0] + 1} entries"
+        )
+    if v.n_probe < 1:
+        raise VocabularyError(f"{where}: n_probe must be >= 1, found {v.n_probe}")
+    if v.chow_liu is not None and v.chow_liu.n_words != w.shape[0]:
+        raise VocabularyError(
+            f"{where}: Chow-Liu tree has {v.chow_liu.n_words} words, vocabulary {w.shape[0]}"
+        )
+    ip, ix = v.training_indptr, v.training_indices
+    if (
+        ip.ndim != 1
+        or ip.shape[0] < 1
+        or ip[0] != 0
+        or ip[-1] != ix.shape[0]
+        or np.any(np.diff(ip) < 0)
+        or (ix.size and (ix.min() < 0 or ix.max() >= w.shape[0]))
+    ):
+        raise VocabularyError(f"{where}: training word lists are inconsistent")
+    g = v.training_gist
+    if g.ndim != 2 or (g.size and g.shape[0] != ip.shape[0] - 1):
+        raise VocabularyError(
+            f"{where}: training GIST must be (n_train, G) with n_train = {ip.shape[0] - 1}, "
+            f"found {g.shape}"
+        )
+
+
+def train_words(
+    descriptors: np.ndarray,
+    config: VocabularyConfig,
+    descriptor: str,
+    rng: np.random.Generator,
+    progress: Progress = no_progress,
+) -> Vocabulary:
+    """Learn the words and the coarse index by two-level hierarchical k-means.
+
+    Args:
+        descriptors: (N, D) float32 training descriptors, N >= config.n_words.
+        config: vocabulary settings.
+        descriptor: the descriptors' kind ("sift" or "rootsift").
+        rng: seeded generator.
+        progress: progress callback over cells.
+
+    Returns:
+        A vocabulary without Chow-Liu tree or training word lists.
+
+    Raises:
+        VocabularyError: fewer descriptors than words.
+    """
+    x = np.ascontiguousarray(descriptors, dtype=np.float32)
+    if x.ndim != 2 or x.shape[1] != DESCRIPTOR_DIM:
+        raise VocabularyError(f"expected (N, {DESCRIPTOR_DIM}) descriptors, found {x.shape}")
+    v = config.n_words
+    if x.shape[0] < v:
+        raise VocabularyError(
+            f"cannot learn {v} words from {x.shape[0]} descriptors: use fewer words "
+            f"(--words) or more training images"
+        )
+    if x.shape[0] > config.max_descriptors:
+        x = x[np.sort(rng.choice(x.shape[0], config.max_descriptors, replace=False))]
+    t0 = time.perf_counter()
+    n_cells = min(config.cells, v)
+    centres, labels, coarse_cost = kmeans(x, n_cells, rng, config.kmeans_iters)
+    sizes = np.bincount(labels, minlength=n_cells)
+    keep = sizes > 0
+    centres, sizes = centres[keep], sizes[keep]
+    remap = np.cumsum(keep) - 1
+    labels = remap[labels]
+    alloc = _allocate(sizes, v)
+    order = np.argsort(labels, kind="stable")
+    bounds = np.r_[0, np.cumsum(sizes)]
+    words = []
+    sq_err = 0.0
+    for c in range(centres.shape[0]):
+        pts = x[order[bounds[c] : bounds[c + 1]]]
+        wc, _, cost = kmeans(pts, int(alloc[c]), rng, config.kmeans_iters)
+        words.append(wc)
+        sq_err += cost * pts.shape[0]
+        progress(c + 1, centres.shape[0], "k-means")
+    offsets = np.r_[0, np.cumsum(alloc)].astype(np.int64)
+    vocab = Vocabulary(
+        np.concatenate(words).astype(np.float32),
+        centres.astype(np.float32),
+        offsets,
+        descriptor,
+        min(config.n_probe, centres.shape[0]),
+        None,
+        stats={
+            "n_words": v,
+            "n_cells": int(centres.shape[0]),
+            "n_descriptors": int(x.shape[0]),
+            "coarse_mse": coarse_cost,
+            "word_mse": sq_err / x.shape[0],
+            "kmeans_seconds": time.perf_counter() - t0,
+        },
+    )
+    sample = x[rng.choice(x.shape[0], min(2000, x.shape[0]), replace=False)]
+    agreement = vocab.agreement(sample)
+    return Vocabulary(
+        vocab.words, vocab.cell_centres, vocab.cell_offsets, descriptor, vocab.n_probe, None,
+        stats={**vocab.stats, "index_agreement": agreement},
+    )
+
+
+def train_vocabulary(
+    descriptor_sets: list[np.ndarray],
+    config: VocabularyConfig,
+    descriptor: str,
+    rng: np.random.Generator,
+    training_gist: np.ndarray | None = None,
+    progress: Progress = no_progress,
+) -> Vocabulary:
+    """Learn words, quantise the training images, and learn the Chow-Liu tree over them.
+
+    Args:
+        descriptor_sets: one (N_i, D) float32 array per training image.
+        config: vocabulary settings.
+        descriptor: kind of the descriptors.
+        rng: seeded generator.
+        training_gist: optional (n_images, G) global descriptors, stored for the hybrid
+            new-place term.
+        progress: progress callback.
+
+    Returns:
+        The complete vocabulary.
+
+    Raises:
+        VocabularyError: fewer than two images, or fewer descriptors than words.
+    """
+    if len(descriptor_sets) < 2:
+        raise VocabularyError(
+            f"vocabulary training needs at least 2 images, found {len(descriptor_sets)}"
+        )
+    if training_gist is not None and np.shape(training_gist)[0] != len(descriptor_sets):
+        raise VocabularyError(
+            f"training GIST has {np.shape(training_gist)[0]} rows for "
+            f"{len(descriptor_sets)} images"
+        )
+    t0 = time.perf_counter()
+    allx = np.concatenate([np.asarray(d, np.float32).reshape(-1, DESCRIPTOR_DIM)
+                           for d in descriptor_sets])
+    vocab = train_words(allx, config, descriptor, rng, progress)
+    observed = [vocab.observed_words(d) for d in descriptor_sets]
+    occ = sp.csr_matrix(
+        (
+            np.ones(sum(len(o) for o in observed)),
+            np.concatenate(observed),
+            np.r_[0, np.cumsum([len(o) for o in observed])],
+        ),
+        shape=(len(observed), vocab.n_words),
+    )
+    tree = learn_chow_liu(occ, config.smoothing, progress)
+    stats = {
+        "n_images": len(descriptor_sets),
+        "mean_words_per_image": float(np.mean([len(o) for o in observed])),
+        "smoothing": config.smoothing,
+        "train_seconds": time.perf_counter() - t0,
+    }
+    logger.info(
+        "vocabulary: %d words in %d cells from %d images (%d descriptors), index agreement %.3f",
+        vocab.n_words, vocab.n_cells, len(descriptor_sets), allx.shape[0],
+        vocab.stats["index_agreement"],
+    )
+    return vocab.with_training(tree, observed, training_gist, stats)
+
+
+# ---------------------------------------------------------------------------------------------
+# File format
+
+
+def save_vocabulary(vocab: Vocabulary, path: str | os.PathLike[str]) -> Path:
+    """Write the vocabulary as a versioned .npz, atomically.
+
+    Raises:
+        VocabularyError: the vocabulary has no Chow-Liu tree.
+    """
+    if vocab.chow_liu is None:
+        raise VocabularyError(f"{path}: refusing to save a vocabulary without Chow-Liu tree")
+    t = vocab.chow_liu
+    arrays = {
+        "format_version": np.array(FORMAT_VERSION, dtype=np.int64),
+        "kind": np.array(FILE_KIND),
+        "descriptor": np.array(vocab.descriptor),
+        "n_probe": np.array(vocab.n_probe, dtype=np.int64),
+        "words": vocab.words,
+        "cell_centres": vocab.cell_centres,
+        "cell_offsets": vocab.cell_offsets,
+        "cl_parent": t.parent,
+        "cl_p_word": t.p_word,
+        "cl_p_given_parent": t.p_given_parent,
+        "cl_smoothing": np.array(t.smoothing),
+        "cl_n_images": np.array(t.n_images, dtype=np.int64),
+        "training_indptr": vocab.training_indptr,
+        "training_indices": vocab.training_indices,
+        "training_gist": vocab.training_gist,
+        "stats_json": np.array(json.dumps(vocab.stats, sort_keys=True)),
+    }
+    path = Path(path)
+    with atomic_file(path, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+    return path
+
+
+_REQUIRED = (
+    "format_version", "kind", "descriptor", "n_probe", "words", "cell_centres", "cell_offsets",
+    "cl_parent", "cl_p_word", "cl_p_given_parent", "cl_smoothing", "cl_n_images",
+    "training_indptr", "training_indices", "training_gist", "stats_json",
+)
+
+
+def load_vocabulary(path: str | os.PathLike[str]) -> Vocabulary:
+    """Read a vocabulary written by `save_vocabulary`, checking version and shapes.
+
+    Raises:
+        VocabularyError: naming the file, when it is missing, not an .npz, corrupt, of another
+            kind or format version, or internally inconsistent.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise VocabularyError(f"{path}: vocabulary file not found")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in _REQUIRED if k not in z.files]
+            if "format_version" in z.files and "kind" in z.files:
+                kind = str(z["kind"])
+                if kind != FILE_KIND:
+                    raise VocabularyError(
+                        f"{path}: not a fabslam vocabulary (kind {kind!r}, expected {FILE_KIND!r})"
+                    )
+                version = int(z["format_version"])
+                if version != FORMAT_VERSION:
+                    raise VocabularyError(
+                        f"{path}: vocabulary format version {version}, this fabslam reads "
+                        f"version {FORMAT_VERSION}: retrain it with `fabslam vocab train`"
+                    )
+            if missing:
+                raise VocabularyError(
+                    f"{path}: not a fabslam vocabulary (missing {', '.join(missing)})"
+                )
+            a = {k: z[k] for k in _REQUIRED}
+    except VocabularyError:
+        raise
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        raise VocabularyError(f"{path}: cannot read vocabulary ({exc})") from exc
+    where = str(path)
+    try:
+        tree = ChowLiuTree(
+            a["cl_parent"].astype(np.int32),
+            a["cl_p_word"].astype(np.float64),
+            a["cl_p_given_parent"].astype(np.float64),
+            float(a["cl_smoothing"]),
+            int(a["cl_n_images"]),
+        )
+    except VocabularyError as exc:
+        raise VocabularyError(f"{where}: {exc}") from exc
+    if not (a["cell_offsets"].dtype.kind in "iu" and a["training_indptr"].dtype.kind in "iu"):
+        raise VocabularyError(f"{where}: index arrays must be integers")
+    try:
+        stats = json.loads(str(a["stats_json"]))
+    except json.JSONDecodeError as exc:
+        raise VocabularyError(f"{where}: training statistics are not JSON ({exc})") from exc
+    try:
+        vocab = Vocabulary(
+            a["words"], a["cell_centres"], a["cell_offsets"].astype(np.int64),
+            str(a["descriptor"]), int(a["n_probe"]), tree,
+            a["training_indptr"].astype(np.int64), a["training_indices"].astype(np.int32),
+            a["training_gist"], stats,
+        )
+    except VocabularyError as exc:
+        raise VocabularyError(f"{where}: {str(exc).removeprefix('vocabulary: ')}") from exc
+    return vocab

@@ -1,0 +1,243 @@
+"""FAB-MAP benchmark: quantisation and inference speed, dense/inverted agreement, real images.
+
+Prints ONE JSON object. Speeds are medians over repeated calls, reported with a baseline
+measured in the same run (exact quantisation; the dense FAB-MAP 1.0 form at 1k places), since
+the machine is shared and absolute times drift.
+
+    .venv/bin/python benchmarks/fabmap.py [--data DIR] [--town DIR] [--quick]
+
+--town DIR: a synthetic town written by `fabslam synth` (DIR/sequences/NN/image_0/*.png, one
+session per NN, with ground truth DIR/places/truth.npy (square; values 2 = revisit) or
+DIR/places/pairs.csv): recall at 100 % precision within and across sessions. Reported as not
+measured when the folder or its ground truth is missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+
+# One BLAS thread: on this shared 2-core machine a multi-threaded OpenBLAS GEMM waits for a
+# second core that other processes hold, which turns the index's many small products into
+# scheduler-timeslice waits (measured: 5 ms -> 600 ms per 1000 descriptors). Set before numpy.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from appearance.evaluation import load_truth, precision_recall  # noqa: E402
+from appearance.fabmap import FabMap, FabMapConfig, fabmap_from_vocabulary  # noqa: E402
+from appearance.features import FeatureConfig, extract_descriptors  # noqa: E402
+from appearance.vocabulary import VocabularyConfig, train_vocabulary  # noqa: E402
+from vo_frontend.datasets.base import list_images, load_gray  # noqa: E402
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _median_ms(fn, repeats: int) -> float:
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts) * 1e3)
+
+
+def _kitti_images(data: Path, quick: bool) -> list[Path]:
+    seq = data / "kitti" / "sequences" / "06"
+    paths = list(list_images(seq / "image_0"))
+    if not quick:
+        paths += list(list_images(seq / "image_1"))
+    return paths
+
+
+def bench_quantise(descs: list[np.ndarray], rng: np.random.Generator, quick: bool) -> tuple:
+    cfg = VocabularyConfig(n_words=10000)
+    t0 = time.perf_counter()
+    vocab = train_vocabulary(descs, cfg, "rootsift", rng)
+    train_s = time.perf_counter() - t0
+    allx = np.concatenate(descs)
+    q = allx[rng.choice(allx.shape[0], 1000, replace=False)]
+    reps = 10 if quick else 40
+    approx = _median_ms(lambda: vocab.quantise(q), reps)
+    exact = _median_ms(lambda: vocab.quantise(q, exact=True), max(3, reps // 4))
+    return vocab, {
+        "vocabulary_words": vocab.n_words,
+        "vocabulary_cells": vocab.n_cells,
+        "n_probe": vocab.n_probe,
+        "training_images": vocab.n_training_images,
+        "training_descriptors": int(allx.shape[0]),
+        "train_seconds_incl_chow_liu": round(train_s, 2),
+        "quantise_1000_ms_median": round(approx, 2),
+        "quantise_1000_exact_ms_median": round(exact, 2),
+        "speedup_vs_exact": round(exact / approx, 2),
+        "index_agreement_with_exact": vocab.agreement(q),
+        "target_quantise_ms": 10.0,
+        "met": approx <= 10.0,
+    }
+
+
+def bench_inference(vocab, rng: np.random.Generator, quick: bool) -> dict:
+    v, w = vocab.n_words, 300
+    samples = [vocab.training_words(i) for i in range(vocab.n_training_images)]
+    cfg = FabMapConfig(n_samples=100)
+    out: dict[str, object] = {"words_per_image": w, "vocabulary_words": v}
+    gc.collect()
+    rss0 = _rss_mb()
+    fm = FabMap(vocab.chow_liu, samples, cfg, np.random.default_rng(0))
+    sizes = (1000, 10000) if quick else (1000, 10000, 100000)
+    reps = 15 if quick else 31
+    for n in sizes:
+        t0 = time.perf_counter()
+        while fm.n_places < n:
+            k = min(10000, n - fm.n_places)
+            fm.add_places([np.sort(rng.choice(v, w, replace=False)).astype(np.int32)
+                           for _ in range(k)])
+        build = time.perf_counter() - t0
+        queries = [rng.choice(v, w, replace=False) for _ in range(reps)]
+        it = iter(queries)
+        ms = _median_ms(lambda it=it: fm.observe(next(it)), reps)
+        out[f"places_{n}"] = {
+            "query_and_update_ms_median": round(ms, 2),
+            "build_seconds": round(build, 1),
+            "map_rss_mb": round(_rss_mb() - rss0, 0),
+        }
+    # Baseline in the same run: the dense FAB-MAP 1.0 form at 1k places.
+    dense = FabMap(vocab.chow_liu, samples, FabMapConfig(n_samples=100, inference="dense"),
+                   np.random.default_rng(0))
+    dense.add_places([rng.choice(v, w, replace=False) for _ in range(1000)])
+    qs = iter([rng.choice(v, w, replace=False) for _ in range(5)])
+    out["dense_places_1000_ms_median"] = round(_median_ms(lambda: dense.observe(next(qs)), 5), 1)
+    out["peak_rss_mb_process"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    top = out.get("places_100000")
+    out["target_ms_at_100k"] = 25.0
+    out["met"] = None if top is None else bool(top["query_and_update_ms_median"] <= 25.0)
+    return out
+
+
+def bench_agreement(vocab, rng: np.random.Generator) -> dict:
+    v = vocab.n_words
+    samples = [vocab.training_words(i) for i in range(vocab.n_training_images)]
+    protos = [samples[int(i)] for i in rng.choice(len(samples), 15)]
+    maps = [FabMap(vocab.chow_liu, samples, FabMapConfig(n_samples=40, inference=inf),
+                   np.random.default_rng(3)) for inf in ("dense", "inverted")]
+    max_diff, same = 0.0, True
+    for k in range(60):
+        p = protos[k % 15]
+        words = np.unique(np.r_[p[rng.random(p.size) < 0.7], rng.choice(v, 20)])
+        a, b = (m.posterior(words) for m in maps)
+        max_diff = max(max_diff, float(np.abs(a.places - b.places).max(initial=0.0)),
+                       abs(a.new - b.new))
+        ma, mb = (m.observe(words) for m in maps)
+        same &= (ma.match, ma.place) == (mb.match, mb.place)
+    return {"observations": 60, "max_abs_posterior_difference": max_diff,
+            "same_decisions": bool(same), "places": maps[0].n_places}
+
+
+def bench_tum(data: Path, vocab_small, fcfg: FeatureConfig) -> dict:
+    folder = data / "places" / "tum_fr2_desk"
+    if not folder.is_dir():
+        return {"measured": False, "reason": f"{folder} not found"}
+    paths = [folder / f"{k}.png" for k in range(1, 11)]
+    words = [vocab_small.observed_words(extract_descriptors(load_gray(p), fcfg)) for p in paths]
+    fm = fabmap_from_vocabulary(vocab_small, FabMapConfig(), np.random.default_rng(0))
+    first: dict[int, int] = {}
+    rows = []
+    for k, wk in enumerate(words):
+        m = fm.observe(wk)
+        first.setdefault(m.place, k)
+        match = first[m.match] + 1 if m.match >= 0 else -1
+        cand = first[m.candidate] + 1 if m.candidate >= 0 else -1
+        rows.append({"frame": k + 1, "match": match, "probability": round(m.probability, 4),
+                     "best_earlier": cand, "best_probability": round(m.candidate_probability, 4)})
+    ok_10 = rows[9]["best_earlier"] == 1 and rows[9]["best_probability"] >= 0.9
+    ok_6 = rows[5]["best_earlier"] == 5 and rows[5]["best_probability"] >= 0.9
+    others = [r for r in rows if r["frame"] not in (6, 10)]
+    ok_rest = all(r["best_probability"] <= 0.5 for r in others)
+    return {
+        "measured": True,
+        "vocabulary": f"{vocab_small.n_words} words trained on KITTI 06 (not the test images)",
+        "frames": rows,
+        "10_matches_1_p>=0.9": ok_10,
+        "6_matches_5_p>=0.9": ok_6,
+        "no_other_match_p>0.5": ok_rest,
+        "met": bool(ok_10 and ok_6 and ok_rest),
+    }
+
+
+def bench_town(town: Path | None, vocab_small, fcfg: FeatureConfig) -> dict:
+    if town is None:
+        return {"measured": False, "reason": "no --town given"}
+    sessions = sorted(p for p in (town / "sequences").glob("*/image_0") if p.is_dir())
+    truth_npy, truth_csv = town / "places" / "truth.npy", town / "places" / "pairs.csv"
+    if not sessions or not (truth_npy.is_file() or truth_csv.is_file()):
+        return {"measured": False,
+                "reason": f"{town}: sequences/NN/image_0 or places truth missing"}
+    paths, session = [], []
+    for s, folder in enumerate(sessions):
+        imgs = list(list_images(folder))
+        paths += imgs
+        session += [s] * len(imgs)
+    session = np.array(session)
+    n = len(paths)
+    if truth_npy.is_file():
+        m = np.load(truth_npy)
+        truth = (m >= 2) if m.max() >= 2 else m.astype(bool)
+    else:
+        truth = load_truth(truth_csv, n)
+    words = [vocab_small.observed_words(extract_descriptors(load_gray(p), fcfg)) for p in paths]
+    fm = fabmap_from_vocabulary(vocab_small, FabMapConfig(ignore_recent=10),
+                                np.random.default_rng(0))
+    first: dict[int, int] = {}
+    preds = []
+    for k, wk in enumerate(words):
+        mt = fm.observe(wk)
+        first.setdefault(mt.place, k)
+        preds.append((k, first[mt.candidate] if mt.candidate >= 0 else -1,
+                      mt.candidate_probability))
+    same = session[:, None] == session[None, :]
+    within = precision_recall(preds, truth & same)
+    across = precision_recall(preds, truth & ~same)
+    return {"measured": True, "images": n, "sessions": len(sessions),
+            "within_sessions": within.summary(), "across_sessions": across.summary(),
+            "met": within.recall_at_100 >= 0.6 and across.recall_at_100 >= 0.6}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=Path,
+                    default=Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data")))
+    ap.add_argument("--town", type=Path, default=None)
+    ap.add_argument("--quick", action="store_true", help="fewer images and sizes")
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    fcfg = FeatureConfig(max_features=1000)
+    t0 = time.perf_counter()
+    kitti = _kitti_images(args.data, args.quick)
+    descs = [extract_descriptors(load_gray(p), fcfg) for p in kitti]
+    result: dict[str, object] = {"blas_threads": os.environ["OPENBLAS_NUM_THREADS"],
+                                 "feature_extraction_s_per_image":
+                                 round((time.perf_counter() - t0) / max(1, len(kitti)), 3)}
+    vocab, result["quantisation"] = bench_quantise(descs, rng, args.quick)
+    result["inverted_vs_dense"] = bench_agreement(vocab, rng)
+    result["inference"] = bench_inference(vocab, rng, args.quick)
+    result["tum_fr2_desk"] = bench_tum(args.data, vocab, fcfg)
+    result["synthetic_town"] = bench_town(args.town, vocab, fcfg)
+    result["exactness"] = ("FAB-MAP 1.0 and 2.0 posteriors equal a brute-force enumeration of "
+                           "the hidden e-vectors to 1e-9: tests/test_appearance_fabmap.py")
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

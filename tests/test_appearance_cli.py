@@ -1,0 +1,131 @@
+"""`fabslam vocab train` and `fabslam places`: outputs and bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from backend.cli import main
+
+
+def _texture(seed: int, shape: tuple[int, int] = (160, 200)) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.random(shape), (0, 0), 2.5)
+    img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    for _ in range(12):
+        x, y = (int(v) for v in rng.integers(0, shape[1], 1)), int(rng.integers(0, shape[0]))
+        cv2.circle(img, (next(iter(x)), y), int(rng.integers(4, 14)), int(rng.integers(0, 255)), -1)
+    return img
+
+
+@pytest.fixture(scope="module")
+def images(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("imgs")
+    train, test = root / "train", root / "test"
+    train.mkdir()
+    test.mkdir()
+    for k in range(8):
+        cv2.imwrite(str(train / f"t{k}.png"), _texture(100 + k))
+    # Test stream: four places, then the first two again (slightly shifted).
+    for k in range(4):
+        cv2.imwrite(str(test / f"{k:02d}.png"), _texture(k))
+    for k in range(2):
+        cv2.imwrite(str(test / f"{k + 4:02d}.png"), np.roll(_texture(k), 3, axis=1))
+    return {"root": root, "train": train, "test": test}
+
+
+@pytest.fixture(scope="module")
+def vocab(images: dict[str, Path]) -> Path:
+    out = images["root"] / "v.npz"
+    assert main(["-q", "vocab", "train", str(images["train"]), "--out", str(out),
+                 "--words", "400", "--features", "150"]) == 0
+    return out
+
+
+def test_vocab_train_writes_a_loadable_vocabulary(vocab: Path, capsys) -> None:
+    from appearance.vocabulary import load_vocabulary
+
+    v = load_vocabulary(vocab)
+    assert v.n_words == 400 and v.n_training_images == 8 and v.training_gist.shape == (8, 512)
+
+
+def test_places_writes_matches_and_precision_recall(
+    images: dict[str, Path], vocab: Path, tmp_path: Path, capsys
+) -> None:
+    truth = tmp_path / "truth.csv"
+    truth.write_text("4,0\n5,1\n")
+    out, plot = tmp_path / "m.csv", tmp_path / "pr.png"
+    capsys.readouterr()
+    rc = main(["-q", "places", str(images["test"]), "--vocab", str(vocab), "--out", str(out),
+               "--truth", str(truth), "--plot", str(plot), "--features", "150"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    rows = list(csv.DictReader(out.open()))
+    assert [r["index"] for r in rows] == [str(k) for k in range(6)]
+    assert rows[0]["match_index"] == "-1" and rows[0]["match_path"] == ""
+    assert rows[4]["match_index"] == "0" and rows[5]["match_index"] == "1"
+    assert all(r["match_index"] == "-1" for r in rows[1:4])
+    assert float(rows[4]["probability"]) >= 0.9
+    assert summary["images"] == 6 and summary["places"] == 4
+    assert summary["precision_recall"]["recall_at_100_precision"] == 1.0
+    assert plot.stat().st_size > 1000
+
+
+def test_places_without_vocab_trains_and_says_so(
+    images: dict[str, Path], tmp_path: Path, capsys, caplog
+) -> None:
+    out = tmp_path / "m.csv"
+    rc = main(["places", str(images["train"]), "--out", str(out), "--words", "40",
+               "--features", "100"])
+    assert rc == 0
+    assert "no --vocab" in capsys.readouterr().err + caplog.text
+    assert len(out.read_text().splitlines()) == 9
+
+
+def _fails(argv: list[str], capsys, *needles: str) -> None:
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    for n in needles:
+        assert n in err, err
+
+
+def test_bad_input(images: dict[str, Path], vocab: Path, tmp_path: Path, capsys) -> None:
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("x")
+    out = str(tmp_path / "m.csv")
+    _fails(["-q", "places", str(empty), "--vocab", str(vocab), "--out", out], capsys,
+           str(empty), "no images found", "1 other files")
+    bad_img = tmp_path / "badimg"
+    bad_img.mkdir()
+    (bad_img / "a.png").write_bytes(b"not a png")
+    _fails(["-q", "places", str(bad_img), "--vocab", str(vocab), "--out", out], capsys,
+           str(bad_img / "a.png"), "cannot decode")
+    _fails(["-q", "vocab", "train", str(tmp_path / "notes.txt"), "--out", out], capsys,
+           "no such file")
+    (tmp_path / "doc.txt").write_text("x")
+    _fails(["-q", "vocab", "train", str(tmp_path / "doc.txt"), "--out", out], capsys,
+           "doc.txt: not an image file")
+    corrupt = tmp_path / "corrupt.npz"
+    corrupt.write_bytes(vocab.read_bytes()[:500])
+    _fails(["-q", "places", str(images["test"]), "--vocab", str(corrupt), "--out", out],
+           capsys, str(corrupt))
+    other = tmp_path / "other.npz"
+    with np.load(vocab) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["format_version"] = np.array(99)
+    np.savez(other, **arrays)
+    _fails(["-q", "places", str(images["test"]), "--vocab", str(other), "--out", out],
+           capsys, str(other), "format version 99")
+    wrong = tmp_path / "wrong.npy"
+    np.save(wrong, np.zeros((5, 5)))
+    _fails(["-q", "places", str(images["test"]), "--vocab", str(vocab), "--out", out,
+            "--truth", str(wrong)], capsys, str(wrong), "(6, 6)")
+    _fails(["-q", "places", str(images["test"]), "--vocab", str(vocab), "--out", out,
+            "--plot", str(tmp_path / "p.png")], capsys, "needs --truth")
+    assert not Path(out).exists()

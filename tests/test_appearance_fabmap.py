@@ -1,0 +1,259 @@
+"""FAB-MAP: exactness against brute force, dense == inverted index, decisions, config."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from appearance.chow_liu import ChowLiuTree, learn_chow_liu
+from appearance.fabmap import FabMap, FabMapConfig, FabMapModel
+from fabslam.errors import ConfigError, VocabularyError
+
+
+def _tiny_tree(rng: np.random.Generator, v: int = 5) -> ChowLiuTree:
+    parent = np.array([-1] + [int(rng.integers(0, q)) for q in range(1, v)], dtype=np.int32)
+    p_word = rng.uniform(0.1, 0.5, v)
+    pgp = rng.uniform(0.05, 0.9, (v, 2))
+    pgp[0] = p_word[0]
+    return ChowLiuTree(parent, p_word, pgp, 0.1, 10)
+
+
+class BruteForce:
+    """FAB-MAP written out literally: joint over all hidden e-vectors, summed explicitly."""
+
+    def __init__(self, tree: ChowLiuTree, samples: list[np.ndarray], cfg: FabMapConfig) -> None:
+        self.t, self.cfg = tree, cfg
+        pz = tree.p_word
+        self.prior_e = np.clip((pz - cfg.p_false) / (cfg.p_detect - cfg.p_false), 1e-4, 1 - 1e-4)
+        self.samples = [self._update(self.prior_e.copy(), self._z(s)) for s in samples]
+        self.places: list[np.ndarray] = []
+        self.created: list[int] = []
+        self.prev: np.ndarray | None = None
+        self.k = 0
+
+    def _z(self, words: np.ndarray) -> np.ndarray:
+        z = np.zeros(self.t.n_words, dtype=int)
+        z[np.asarray(words, dtype=int)] = 1
+        return z
+
+    def _update(self, p: np.ndarray, z: np.ndarray) -> np.ndarray:
+        c = self.cfg
+        out = p.copy()
+        for q in range(len(p)):
+            l1 = c.p_detect if z[q] else 1 - c.p_detect
+            l0 = c.p_false if z[q] else 1 - c.p_false
+            out[q] = l1 * p[q] / (l1 * p[q] + l0 * (1 - p[q]))
+        return out
+
+    def _p_z(self, q: int, z: int, e: int, zp: int) -> float:
+        c, t = self.cfg, self.t
+        pd = c.p_detect if e else c.p_false
+        pze = {1: pd, 0: 1 - pd}
+        if t.parent[q] < 0:
+            return pze[z]
+        pc = t.p_given_parent[q, zp]
+        pzp = {1: pc, 0: 1 - pc}
+        pm = {1: t.p_word[q], 0: 1 - t.p_word[q]}
+        num = {s: pze[s] * pzp[s] / pm[s] for s in (0, 1)}
+        return num[z] / (num[0] + num[1])
+
+    def likelihood(self, z: np.ndarray, p: np.ndarray) -> float:
+        v = len(z)
+        total = 0.0
+        for e in itertools.product((0, 1), repeat=v):
+            joint = 1.0
+            for q in range(v):
+                joint *= p[q] if e[q] else 1 - p[q]
+                zp = z[self.t.parent[q]] if self.t.parent[q] >= 0 else 0
+                joint *= self._p_z(q, int(z[q]), e[q], int(zp))
+            total += joint
+        return total
+
+    def prior(self) -> tuple[np.ndarray, float]:
+        c, n = self.cfg, len(self.places)
+        if n == 0:
+            return np.zeros(0), 1.0
+        mix = np.full(n, 1.0 / n)
+        if self.prev is not None:
+            spread = np.zeros(n)
+            for i in range(n):
+                nb = [j for j in range(i - c.motion_spread, i + c.motion_spread + 1) if 0 <= j < n]
+                for j in nb:
+                    spread[j] += self.prev[i] / len(nb)
+            mix = c.motion_weight * spread + (1 - c.motion_weight) * mix
+        for i in range(n):
+            if self.created[i] >= self.k - c.ignore_recent:
+                mix[i] = 0.0
+        if mix.sum() == 0:
+            return np.zeros(n), 1.0
+        return (1 - c.p_new_place) * mix / mix.sum(), c.p_new_place
+
+    def posterior(self, words: np.ndarray) -> tuple[np.ndarray, float]:
+        z = self._z(words)
+        lik = np.array([self.likelihood(z, p) for p in self.places])
+        lik_new = np.mean([self.likelihood(z, p) for p in self.samples])
+        pr, pn = self.prior()
+        joint = np.r_[pr * lik, pn * lik_new]
+        joint /= joint.sum()
+        return joint[:-1], float(joint[-1])
+
+    def observe(self, words: np.ndarray) -> int:
+        post, new = self.posterior(words)
+        z = self._z(words)
+        if post.size and post.max() >= self.cfg.match_threshold:
+            j = int(np.argmax(post))
+            self.places[j] = self._update(self.places[j], z)
+            self.prev = post / post.sum()
+        else:
+            j = -1
+            self.places.append(self._update(self.prior_e.copy(), z))
+            self.created.append(self.k)
+            self.prev = np.r_[post, new]
+        self.k += 1
+        return j
+
+
+def _stream(rng: np.random.Generator, v: int, n: int, protos: int, size: int) -> list[np.ndarray]:
+    base = [rng.choice(v, size, replace=False) for _ in range(protos)]
+    out = []
+    for _ in range(n):
+        b = base[int(rng.integers(protos))]
+        keep = b[rng.random(b.size) < 0.8]
+        out.append(np.unique(np.r_[keep, rng.choice(v, 1)]))
+    return out
+
+
+@pytest.mark.parametrize("inference", ["dense", "inverted"])
+def test_posterior_equals_brute_force(inference: str) -> None:
+    rng = np.random.default_rng(3)
+    tree = _tiny_tree(rng, 5)
+    samples = [rng.choice(5, int(rng.integers(0, 4)), replace=False) for _ in range(6)]
+    cfg = FabMapConfig(
+        p_detect=0.6, p_false=0.05, p_new_place=0.3, motion_weight=0.6, n_samples=6,
+        match_threshold=0.5, ignore_recent=1, inference=inference,
+    )
+    fm = FabMap(tree, samples, cfg, np.random.default_rng(0))
+    bf = BruteForce(tree, samples, cfg)
+    decisions = []
+    for words in _stream(rng, 5, 14, 3, 3):
+        post = fm.posterior(words)
+        ref_places, ref_new = bf.posterior(words)
+        np.testing.assert_allclose(post.places, ref_places, rtol=0, atol=1e-9)
+        assert abs(post.new - ref_new) < 1e-9
+        m = fm.observe(words)
+        assert m.match == bf.observe(words)
+        decisions.append(m.match)
+    assert any(d >= 0 for d in decisions) and any(d < 0 for d in decisions)
+
+
+def test_model_tables_are_conditional_distributions() -> None:
+    rng = np.random.default_rng(0)
+    tree = _tiny_tree(rng, 6)
+    m = FabMapModel.build(tree, 0.39, 0.005)
+    # p(z=0 | e, zp) + p(z=1 | e, zp) = 1 for every word, e and parent state.
+    for coef in (m.coef_e1, m.coef_e0):
+        np.testing.assert_allclose(coef[:, [0, 1]] + coef[:, [2, 3]], 1.0, atol=1e-12)
+    assert m.coef_e1[tree.root, 2] == pytest.approx(0.39)
+
+
+def _occurrences(rng: np.random.Generator, n: int, v: int) -> np.ndarray:
+    """Images whose odd words tend to co-occur with the even word before them."""
+    occ = rng.random((n, v)) < 0.06
+    occ[:, 1::2] |= occ[:, 0::2] & (rng.random((n, v // 2)) < 0.7)
+    return occ
+
+
+def _learned_tree(rng: np.random.Generator, v: int) -> tuple[ChowLiuTree, list[np.ndarray]]:
+    occ = _occurrences(rng, 60, v)
+    return learn_chow_liu(occ), [np.flatnonzero(r) for r in occ]
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},
+        {"ignore_recent": 2, "motion_weight": 0.9, "motion_spread": 2},
+        {"update_on_match": False, "p_new_place": 0.5},
+    ],
+)
+def test_dense_and_inverted_agree(kw: dict) -> None:
+    rng = np.random.default_rng(11)
+    v = 120
+    tree, samples = _learned_tree(rng, v)
+    stream = _stream(rng, v, 50, 12, 15)
+    maps = [
+        FabMap(tree, samples, FabMapConfig(n_samples=30, inference=inf, **kw),
+               np.random.default_rng(5))
+        for inf in ("dense", "inverted")
+    ]
+    matched = 0
+    for words in stream:
+        a, b = (m.posterior(words) for m in maps)
+        np.testing.assert_allclose(a.places, b.places, atol=1e-9)
+        np.testing.assert_allclose(a.log_likelihood, b.log_likelihood, rtol=1e-9, atol=1e-8)
+        assert abs(a.new - b.new) < 1e-9
+        ma, mb = (m.observe(words) for m in maps)
+        assert (ma.match, ma.place) == (mb.match, mb.place)
+        matched += ma.match >= 0
+    assert matched > 10
+    assert maps[0].n_places == maps[1].n_places < 50
+
+
+def test_hybrid_term_dense_and_inverted_agree() -> None:
+    rng = np.random.default_rng(2)
+    v = 80
+    tree, samples = _learned_tree(rng, v)
+    sample_gist = rng.random((len(samples), 16))
+    stream = _stream(rng, v, 25, 6, 12)
+    gists = rng.random((len(stream), 16))
+    maps = [
+        FabMap(tree, samples, FabMapConfig(n_samples=20, inference=inf, hybrid=True),
+               np.random.default_rng(1), sample_gist)
+        for inf in ("dense", "inverted")
+    ]
+    plain = FabMap(tree, samples, FabMapConfig(n_samples=20), np.random.default_rng(1))
+    differs = False
+    for words, g in zip(stream, gists, strict=True):
+        a, b = (m.posterior(words, g) for m in maps)
+        np.testing.assert_allclose(a.places, b.places, atol=1e-9)
+        c = plain.posterior(words)
+        if c.places.size == a.places.size and c.places.size:
+            differs |= bool(np.abs(c.places - a.places).max() > 1e-6)
+        for m in maps:
+            m.observe(words, g)
+        plain.observe(words)
+    assert differs
+    with pytest.raises(ConfigError, match="GIST"):
+        maps[0].posterior(stream[0])
+
+
+def test_revisits_are_matched_and_new_places_are_new() -> None:
+    rng = np.random.default_rng(4)
+    v = 400
+    tree, samples = _learned_tree(rng, v)
+    # Places drawn from the same distribution as the training images (as FAB-MAP assumes).
+    protos = [np.flatnonzero(r) for r in _occurrences(rng, 10, v)]
+    fm = FabMap(tree, samples, FabMapConfig(n_samples=50), np.random.default_rng(0))
+    first = [fm.observe(p[rng.random(p.size) < 0.8]) for p in protos]
+    assert all(m.match == -1 for m in first)
+    again = [fm.observe(p[rng.random(p.size) < 0.8]) for p in protos]
+    assert [m.match for m in again] == list(range(10))
+    assert min(m.probability for m in again) > 0.9
+
+
+def test_bad_words_and_config() -> None:
+    rng = np.random.default_rng(0)
+    tree = _tiny_tree(rng, 5)
+    fm = FabMap(tree, [np.array([0])], FabMapConfig(), rng)
+    with pytest.raises(VocabularyError, match=r"\[0, 5\)"):
+        fm.observe(np.array([7]))
+    with pytest.raises(ConfigError, match="p_false < p_detect"):
+        FabMapConfig(p_detect=0.1, p_false=0.2)
+    with pytest.raises(ConfigError, match="inference"):
+        FabMapConfig(inference="fast")
+    with pytest.raises(ConfigError, match="p_new_place"):
+        FabMapConfig(p_new_place=1.0)
+    with pytest.raises(ConfigError, match="training sample"):
+        FabMap(tree, [], FabMapConfig(), rng)
