@@ -408,6 +408,7 @@ def _run_into_map(args: argparse.Namespace, seq, config) -> int:
     finally:
         bar.close()
     save_map(args.map, new_map)
+    report.pop("place_trace")
     report["map"] = str(args.map)
     if args.out is not None:
         from backend.export import export_map
@@ -439,6 +440,7 @@ def _cmd_merge(args: argparse.Namespace) -> int:
 
     merged, report = merge_maps(load_map(args.map_a), load_map(args.map_b))
     save_map(args.out, merged)
+    report.pop("place_trace")
     report["map"] = str(args.out)
     print_json(report)
     return 0
@@ -502,7 +504,7 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
     g2o = load_g2o(args.graph)
     graph = g2o.graph
     config = OptimizeConfig(robust=args.robust, init=args.init, max_iters=args.max_iters)
-    result = optimize(graph, config, g2o_path=g2o.path)
+    result = optimize(graph, config, g2o_path=g2o.gtsam_path)
     write_g2o(args.out, result.graph, g2o.edge_records)
     print_json(
         {
@@ -751,6 +753,8 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=_nonneg_int, default=0, help="master seed (default 0)")
     p.add_argument("--width", type=_positive_int, default=960, help="image width (px)")
     p.add_argument("--height", type=_positive_int, default=288, help="image height (px)")
+    p.add_argument("--blocks", type=_positive_int, default=5,
+                   help="blocks per side of the square town, outer ring included (default 5)")
     p.add_argument("--movers", type=_nonneg_int, default=6,
                    help="moving vehicles per session (default 6)")
     p.add_argument("--no-depth", action="store_true", help="do not write depth images")
@@ -768,7 +772,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
     config = TownConfig(
         seed=args.seed, n_sessions=args.sessions, n_frames=args.frames, width=args.width,
-        height=args.height, movers_per_session=args.movers, write_depth=not args.no_depth,
+        height=args.height, blocks=args.blocks, movers_per_session=args.movers,
+        write_depth=not args.no_depth,
     )
     bar = ProgressBar("synth", enabled=not args.quiet)
     start = time.perf_counter()
@@ -789,6 +794,52 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         "place_pairs": meta["places"]["pairs"],
         "cross_session_revisit_pairs": meta["places"]["cross_session_pairs"],
     })
+    return 0
+
+
+@subcommand
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="run the whole system on the built-in synthetic town",
+        description="Generate (or reuse) the synthetic town under --data, learn a vocabulary "
+        "on a separate training town, run every session (VO, FAB-MAP, verification, robust "
+        "optimisation), merge all sessions into one map, evaluate against ground truth, and "
+        "write runs, map, export, plots and report.json into --out. Prints a summary table.",
+    )
+    p.add_argument("--data", type=Path, default=Path("sequences") / "demo",
+                   help="where the demo town lives (default sequences/demo)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="results folder (default DATA/results)")
+    p.add_argument("--sessions", type=_positive_int, default=2, help="drives (default 2)")
+    p.add_argument("--frames", type=_positive_int, default=600,
+                   help="frames per session (default 600)")
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="town seed (default 0)")
+    p.set_defaults(handler=_cmd_demo)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from backend.demo import run_demo, summary_table
+    from backend.pipeline import RunConfig
+    from vo_frontend.datasets.synthetic import TownConfig
+
+    out = args.out or args.data / "results"
+    bars: list[ProgressBar] = []
+
+    def progress(name: str) -> ProgressBar:
+        for b in bars:
+            b.close()
+        bars.append(ProgressBar(name, enabled=not args.quiet))
+        return bars[-1]
+
+    town = TownConfig(seed=args.seed, n_sessions=args.sessions, n_frames=args.frames)
+    try:
+        report = run_demo(args.data, out, town, RunConfig(seed=args.seed), progress)
+    finally:
+        for b in bars:
+            b.close()
+    print(summary_table(report))
+    print(f"results: {out} (report.json, sessions/, map/, export/plots/map.png)")
     return 0
 
 

@@ -37,15 +37,24 @@ from pathlib import Path
 
 import numpy as np
 
-from backend.graph import PD_RTOL, PoseGraph, planar_poses, planar_xyt
+from backend.graph import (
+    MAX_SESSIONS,
+    PoseGraph,
+    not_positive_definite,
+    planar_poses,
+    planar_xyt,
+)
 from backend.gtsam_convert import reorder_information
 from fabslam.atomic import atomic_file
 from fabslam.errors import GraphError, at
-from fabslam.geometry import R_from_quat_wxyz, make_pose, quat_wxyz_from_R
+from fabslam.geometry import R_from_quat_wxyz, inverse, make_pose, quat_wxyz_from_R
 
 logger = logging.getLogger(__name__)
 
 SESSION_ID_STRIDE = 1_000_000_000
+# Quaternions whose norm is this close to 1 are unit to the precision the files print (about
+# 6 digits): gtsam's parse, which does not normalise them, then poses the same problem.
+G2O_UNIT_QUATERNION_TOL = 1e-6
 # Numbers of fields after the tag.
 _FIELDS = {"VERTEX_SE2": 4, "EDGE_SE2": 11, "VERTEX_SE3:QUAT": 8, "EDGE_SE3:QUAT": 30}
 _DIM = {"VERTEX_SE2": 2, "EDGE_SE2": 2, "VERTEX_SE3:QUAT": 3, "EDGE_SE3:QUAT": 3}
@@ -59,10 +68,24 @@ class G2oFile:
         graph: the pose graph.
         edge_records: the edge lines as they stand in the file, indexed by edge id; writing
             them back verbatim is exact and costs nothing (see `write_g2o`).
+        path: the file read, or None.
+        quaternion_norm_error: largest deviation of a quaternion's norm from 1 in the file
+            (0 for SE2 files); the reader normalises them, gtsam.readG2o does not.
     """
 
     graph: PoseGraph
     edge_records: tuple[str, ...]
+    path: Path | None = None
+    quaternion_norm_error: float = 0.0
+
+    @property
+    def gtsam_path(self) -> Path | None:
+        """The file, when gtsam's own parse of it can be the same problem as `graph` (its
+        quaternions are unit to the file's printed precision), else None; for the
+        `g2o_path` of `backend.optimize.optimize`, which checks the rest."""
+        if self.path is None or not self.quaternion_norm_error <= G2O_UNIT_QUATERNION_TOL:
+            return None
+        return self.path
 
 
 def read_g2o(path: str | os.PathLike[str]) -> PoseGraph:
@@ -105,20 +128,24 @@ _Groups = dict[str, tuple[list[int], list[str], list[str]]]
 
 
 def _group_fast(lines: list[str]) -> _Groups | None:
-    """Records by tag with one C-level prefix scan per tag, or None when the file has anything
-    but canonical records (tabs, leading blanks, unknown tags): then `_group_slow` decides.
-    Line numbers are placeholders (record order); they are only needed for error messages."""
-    groups: _Groups = {}
-    n = 0
-    for tag in (*_FIELDS, "FIX"):
-        prefix = tag + " "
-        full = [line for line in lines if line.startswith(prefix)]
-        if full:
-            cut = len(prefix)
-            groups[tag] = (list(range(len(full))), [line[cut:] for line in full], full)
-            n += len(full)
-    n_blank = sum(1 for line in lines if not line or line.isspace() or line.startswith("#"))
-    return groups if n + n_blank == len(lines) else None
+    """Records by tag in one pass, or None when the file has anything but canonical records
+    (tabs, leading blanks, unknown tags): then `_group_slow` decides. Line numbers are
+    placeholders (record order); they are only needed for error messages."""
+    groups: dict[str, tuple[list[str], list[str]]] = {}
+    for line in lines:
+        tag, _, rest = line.partition(" ")
+        entry = groups.get(tag)
+        if entry is None:
+            entry = groups[tag] = ([], [])
+        entry[0].append(rest)
+        entry[1].append(line)
+    out: _Groups = {}
+    for tag, (rests, full) in groups.items():
+        if tag in _FIELDS or tag == "FIX":
+            out[tag] = (list(range(len(rests))), rests, full)
+        elif not (tag.startswith("#") or (tag == "" and all(not r or r.isspace() for r in rests))):
+            return None
+    return out
 
 
 def _group_slow(path: Path, lines: list[str]) -> _Groups:
@@ -156,11 +183,12 @@ def _parse(path: Path, groups: _Groups) -> G2oFile:
     self_loop = np.flatnonzero(ids_a == ids_b)
     if len(self_loop):
         raise GraphError(f"{at(path, e_lines[self_loop[0]])}edge from a vertex to itself")
+    q_err = 0.0
     if dim == 2:
         T_a_b = planar_poses(e[:, 2:5])
         info = _symmetric(e[:, 5:11], 3)
     else:
-        T_a_b = _se3(path, e[:, 2:9], e_lines)
+        T_a_b, q_err = _se3(path, e[:, 2:9], e_lines)
         info = reorder_information(_symmetric(e[:, 9:30], 6))
     _check_pd(path, info, e_lines)
 
@@ -173,13 +201,17 @@ def _parse(path: Path, groups: _Groups) -> G2oFile:
         if len(dup):
             k = order[dup[0] + 1]
             raise GraphError(f"{at(path, v_lines[k])}duplicate vertex id {vid[k]}")
-        T_w_x = planar_poses(v[:, 1:4]) if dim == 2 else _se3(path, v[:, 1:8], v_lines)
+        if dim == 2:
+            T_w_x = planar_poses(v[:, 1:4])
+        else:
+            T_w_x, q_err_v = _se3(path, v[:, 1:8], v_lines)
+            q_err = max(q_err, q_err_v)
         row_a = _rows_of(path, vid, order, ids_a, e_lines)
         row_b = _rows_of(path, vid, order, ids_b, e_lines)
     else:
         vid, inverse_ab = np.unique(np.concatenate([ids_a, ids_b]), return_inverse=True)
         row_a, row_b = inverse_ab[: len(ids_a)], inverse_ab[len(ids_a) :]
-        T_w_x = _compose_edges(len(vid), row_a, row_b, T_a_b)
+        T_w_x = _compose_edges(len(vid), row_a, row_b, T_a_b, dim == 2)
         order = np.arange(len(vid))
 
     fixed = np.zeros(0, dtype=np.int64)
@@ -198,27 +230,33 @@ def _parse(path: Path, groups: _Groups) -> G2oFile:
         fixed = np.concatenate(fixed_rows)
 
     sessions, indices = np.divmod(vid, SESSION_ID_STRIDE)
+    if len(vid) and sessions.max() >= MAX_SESSIONS:
+        raise GraphError(
+            f"{at(path)}vertex id {vid.max()} is in session {sessions.max()} (id // "
+            f"{SESSION_ID_STRIDE}); at most {MAX_SESSIONS} sessions"
+        )
     consecutive = (sessions[row_a] == sessions[row_b]) & (
         np.abs(indices[row_a] - indices[row_b]) == 1
     )
-    kind = np.where(consecutive, "odometry", "loop")
-    try:
-        graph = PoseGraph(
-            dim,
-            sessions,
-            indices,
-            T_w_x,
-            kind,
-            row_a,
-            row_b,
-            T_a_b,
-            info,
-            np.arange(len(e)),
-            fixed=fixed,
-        )
-    except GraphError as exc:
-        raise GraphError(f"{at(path)}{exc}") from exc
-    return G2oFile(graph, tuple(e_full))
+    # Everything PoseGraph checks has been checked above with the file's line numbers
+    # (rotations are built from normalised quaternions or angles, information matrices are
+    # symmetric by construction): build it without repeating the checks.
+    graph = PoseGraph._trusted(
+        dim=dim,
+        sessions=sessions.astype(np.int64),
+        indices=indices.astype(np.int64),
+        T_w_x=T_w_x,
+        edge_kind=np.where(consecutive, "odometry", "loop").astype("<U8"),
+        edge_a=np.asarray(row_a, dtype=np.int64),
+        edge_b=np.asarray(row_b, dtype=np.int64),
+        T_a_b=T_a_b,
+        information=info,
+        edge_id=np.arange(len(e), dtype=np.int64),
+        fixed=np.unique(fixed).astype(np.int64),
+        t=None,
+        gps=None,
+    )
+    return G2oFile(graph, tuple(e_full), path, q_err)
 
 
 def _table(path: Path, tag: str, linenos: list[int], rests: list[str]) -> np.ndarray:
@@ -293,41 +331,70 @@ def _symmetric(upper: np.ndarray, d: int) -> np.ndarray:
 
 
 def _check_pd(path: Path, info: np.ndarray, linenos: list[int]) -> None:
-    scale = np.abs(info).max(axis=(1, 2), initial=0.0)
-    eig_min = np.linalg.eigvalsh(info)[:, 0] if len(info) else np.zeros(0)
-    bad = np.flatnonzero(~(eig_min > PD_RTOL * scale))
+    bad, eig_min = not_positive_definite(info)
     if len(bad):
-        k = bad[0]
         raise GraphError(
-            f"{at(path, linenos[k])}information matrix is singular or not positive definite "
-            f"(smallest eigenvalue {eig_min[k]:.3g})"
+            f"{at(path, linenos[bad[0]])}information matrix is singular or not positive definite "
+            f"(smallest eigenvalue {eig_min[0]:.3g})"
         )
 
 
-def _se3(path: Path, xyzq: np.ndarray, linenos: list[int]) -> np.ndarray:
-    """(n, 7) x y z qx qy qz qw -> (n, 4, 4) poses (quaternions normalised)."""
+def _se3(path: Path, xyzq: np.ndarray, linenos: list[int]) -> tuple[np.ndarray, float]:
+    """(n, 7) x y z qx qy qz qw -> (n, 4, 4) poses (quaternions normalised) and the largest
+    deviation of a quaternion norm from 1."""
     q = xyzq[:, [6, 3, 4, 5]]
     norm = np.linalg.norm(q, axis=1)
     bad = np.flatnonzero(~(norm > 1e-9))
     if len(bad):
         raise GraphError(f"{at(path, linenos[bad[0]])}quaternion of zero length")
-    return make_pose(R_from_quat_wxyz(q / norm[:, None]), xyzq[:, :3])
+    err = float(np.abs(norm - 1.0).max(initial=0.0))
+    return make_pose(R_from_quat_wxyz(q / norm[:, None]), xyzq[:, :3]), err
 
 
-def _compose_edges(n: int, row_a: np.ndarray, row_b: np.ndarray, T_a_b: np.ndarray) -> np.ndarray:
-    """Initial poses for a file without vertices: walk the edges in file order, placing the
-    first vertex of a new component at the origin and each unplaced end by composition."""
-    T_w_x = np.tile(np.eye(4), (n, 1, 1))
-    placed = np.zeros(n, dtype=bool)
-    for a, b, T in zip(row_a.tolist(), row_b.tolist(), T_a_b, strict=True):
-        if not placed[a] and not placed[b]:
-            placed[a] = True
-        if placed[a] and not placed[b]:
-            T_w_x[b] = T_w_x[a] @ T
-            placed[b] = True
-        elif placed[b] and not placed[a]:
-            T_w_x[a] = T_w_x[b] @ np.linalg.inv(T)
-            placed[a] = True
+def _compose_edges(
+    n: int, row_a: np.ndarray, row_b: np.ndarray, T_a_b: np.ndarray, planar: bool
+) -> np.ndarray:
+    """Initial poses for a file without vertices, as a walk over the edges in file order would
+    place them: the first vertex of a new component at the origin, each unplaced end by
+    composition with the other end.
+
+    In that walk every vertex is placed by the first edge it appears in, from the other end of
+    that edge (or at the origin when both ends appear first there, for the frame end). So each
+    vertex has a parent and a relative pose, and the poses follow by pointer jumping over the
+    parent forest: log2(depth) batched compositions instead of a Python loop per edge.
+    """
+    m = len(row_a)
+    first = np.full(n, m, dtype=np.int64)
+    np.minimum.at(first, row_a, np.arange(m))
+    np.minimum.at(first, row_b, np.arange(m))
+    parent = np.arange(n)
+    rel = np.tile(np.eye(4), (n, 1, 1))
+    # b first appears at edge e: placed from a (a placed before, or the root of a new tree).
+    e_b = first[row_b] == np.arange(m)
+    parent[row_b[e_b]] = row_a[e_b]
+    rel[row_b[e_b]] = T_a_b[e_b]
+    # a first appears at e while b was placed earlier: placed from b by the inverse edge.
+    e_a = (first[row_a] == np.arange(m)) & (first[row_b] < np.arange(m))
+    parent[row_a[e_a]] = row_b[e_a]
+    rel[row_a[e_a]] = inverse(T_a_b[e_a])
+    if planar:
+        # Rotations about z commute: headings add, translations rotate by the parent heading.
+        xyt = planar_xyt(rel)
+        while np.any(parent[parent] != parent):
+            c, s = np.cos(xyt[parent, 2]), np.sin(xyt[parent, 2])
+            xyt = np.column_stack(
+                [
+                    xyt[parent, 0] + c * xyt[:, 0] - s * xyt[:, 1],
+                    xyt[parent, 1] + s * xyt[:, 0] + c * xyt[:, 1],
+                    xyt[parent, 2] + xyt[:, 2],
+                ]
+            )
+            parent = parent[parent]
+        return planar_poses(xyt)
+    T_w_x = rel
+    while np.any(parent[parent] != parent):
+        T_w_x = T_w_x[parent] @ T_w_x
+        parent = parent[parent]
     return T_w_x
 
 

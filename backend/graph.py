@@ -72,6 +72,33 @@ def planar_xyt(T: np.ndarray) -> np.ndarray:
     return np.stack([T[..., 0, 3], T[..., 1, 3], np.arctan2(T[..., 1, 0], T[..., 0, 0])], -1)
 
 
+def not_positive_definite(info: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Which of (M, d, d) symmetric finite matrices are not positive definite.
+
+    A matrix fails when its smallest eigenvalue is not above ``PD_RTOL`` times its largest
+    absolute entry. One batched Cholesky factorisation of ``info - PD_RTOL * scale * I``
+    decides the common case where all pass (several times faster than eigenvalues, which
+    matters for benchmark files with thousands of edges); eigenvalues are computed only when
+    it fails, to name the offenders.
+
+    Returns:
+        rows: (K,) indices of the failing matrices, increasing.
+        eig_min: (K,) their smallest eigenvalues.
+    """
+    info = np.asarray(info, dtype=np.float64)
+    if not len(info):
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    scale = np.abs(info).max(axis=(1, 2))
+    shifted = info - (PD_RTOL * scale)[:, None, None] * np.eye(info.shape[-1])
+    try:
+        np.linalg.cholesky(shifted)
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    except np.linalg.LinAlgError:
+        eig_min = np.linalg.eigvalsh(info)[:, 0]
+        bad = np.flatnonzero(~(eig_min > PD_RTOL * scale))
+        return bad, eig_min[bad]
+
+
 def check_information(info: np.ndarray, what: str = "information") -> np.ndarray:
     """Validate (M, d, d) information matrices: finite, symmetric, positive definite.
 
@@ -93,15 +120,13 @@ def check_information(info: np.ndarray, what: str = "information") -> np.ndarray
     if len(bad):
         raise GraphError(f"{what} {bad[0]}: not symmetric")
     info = 0.5 * (info + np.swapaxes(info, 1, 2))
-    if len(info):
-        eig_min = np.linalg.eigvalsh(info)[:, 0]
-        bad = np.flatnonzero(~(eig_min > PD_RTOL * scale))
-        if len(bad):
-            k = bad[0]
-            raise GraphError(
-                f"{what} {k}: not positive definite (smallest eigenvalue {eig_min[k]:.3g}, "
-                f"largest entry {scale[k]:.3g})"
-            )
+    bad, eig_min = not_positive_definite(info)
+    if len(bad):
+        k = bad[0]
+        raise GraphError(
+            f"{what} {k}: not positive definite (smallest eigenvalue {eig_min[0]:.3g}, "
+            f"largest entry {scale[k]:.3g})"
+        )
     return info
 
 
@@ -387,6 +412,16 @@ class PoseGraph:
     def with_gps(self, t: np.ndarray, gps: GpsFactors | None) -> PoseGraph:
         """New graph with vertex times `t` (N,) and GPS fixes to fuse (or None)."""
         return self._replace(t=t, gps=gps)
+
+    @classmethod
+    def _trusted(cls, **fields: object) -> PoseGraph:
+        """A graph from fields that the caller has built and checked exactly as `__post_init__`
+        would (dtypes included): the g2o reader, whose own checks name the file and line."""
+        out = object.__new__(cls)
+        for name, f in cls.__dataclass_fields__.items():
+            value = fields[name] if name in fields else f.default_factory()  # type: ignore[misc]
+            object.__setattr__(out, name, value)
+        return out
 
     def _derive(self, **changes: object) -> PoseGraph:
         """Copy with fields replaced that the caller has already validated (skips the

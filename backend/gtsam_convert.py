@@ -13,6 +13,7 @@ Keys: vertex (session s, index i) is ``gtsam.symbol(chr(ord('a') + s), i)``.
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 
 import gtsam
@@ -98,11 +99,17 @@ class FactorIndex:
             (gauge priors, GPS factors).
         gauge: factor indices of the gauge priors.
         gps: factor indices of the GPS factors.
+        keys: (N,) uint64 gtsam key of each vertex row (`vertex_keys`, or the file's vertex ids
+            when gtsam parsed a g2o file itself: `g2o_factor_graph`).
+        plain: every factor is a Gaussian BetweenFactor/PriorFactor (no robust kernel, no GPS):
+            the graph can go to the chordal initialisers as it is.
     """
 
     edge_rows: np.ndarray
     gauge: tuple[int, ...]
     gps: tuple[int, ...]
+    keys: np.ndarray
+    plain: bool
 
 
 def kernel(name: str, k: float | None = None) -> gtsam.noiseModel.mEstimator.Base | None:
@@ -140,6 +147,9 @@ def build_factor_graph(
     robust: gtsam.noiseModel.mEstimator.Base | None = None,
     robust_mask: np.ndarray | None = None,
     add_gauge: bool = True,
+    with_gps: bool = True,
+    diagonal: bool = False,
+    keys: np.ndarray | None = None,
 ) -> tuple[gtsam.NonlinearFactorGraph, FactorIndex]:
     """Build the gtsam factor graph of a PoseGraph.
 
@@ -149,48 +159,138 @@ def build_factor_graph(
         robust: kernel wrapped around the noise model of edges in `robust_mask`.
         robust_mask: (M,) edges that get the kernel; loops only if None.
         add_gauge: add a tight prior on the fixed vertices, or on the first vertex when none
-            is fixed and the graph has no prior edge and no GPS (otherwise the problem has a
-            gauge freedom).
+            is fixed and the graph has no prior edge and no GPS factors (otherwise the problem
+            has a gauge freedom).
+        with_gps: add the graph's GPS factors (if it has fixes).
+        diagonal: replace each information matrix by the diagonal one with the same marginal
+            standard deviations (gtsam's 2-D chordal initialiser, lago, accepts no other).
+        keys: (N,) gtsam key of each vertex row; `vertex_keys` if None.
 
     Returns:
         The factor graph and the origin of each factor.
     """
-    keys = vertex_keys(graph.sessions, graph.indices).tolist()
+    key_array = (
+        vertex_keys(graph.sessions, graph.indices)
+        if keys is None
+        else np.asarray(keys, dtype=np.uint64)
+    )
+    keys = key_array.tolist()
     rows = np.flatnonzero(np.ones(graph.n_edges, bool) if edge_mask is None else edge_mask)
     if robust_mask is None:
         robust_mask = graph.kind_mask("loop")
+    info = graph.information
+    if diagonal:
+        d = info.shape[-1]
+        sigma = np.sqrt(np.diagonal(np.linalg.inv(info[rows]), axis1=1, axis2=2))
+        info = np.zeros((graph.n_edges, d, d))
+        info[rows] = np.eye(d) / sigma[:, :, None] ** 2
     plain, robustified = _NoiseCache(None), _NoiseCache(robust)
     fg = gtsam.NonlinearFactorGraph()
     planar = graph.dim == 2
     xyt = planar_xyt(graph.T_a_b[rows]) if planar else None
     between = gtsam.BetweenFactorPose2 if planar else gtsam.BetweenFactorPose3
     prior = gtsam.PriorFactorPose2 if planar else gtsam.PriorFactorPose3
+    add = fg.add
+    ea, eb, use_robust = graph.edge_a.tolist(), graph.edge_b.tolist(), robust_mask.tolist()
     for n, r in enumerate(rows.tolist()):
-        noise = (robustified if robust is not None and robust_mask[r] else plain)(
-            graph.information[r]
-        )
+        noise = (robustified if robust is not None and use_robust[r] else plain)(info[r])
         meas = gtsam.Pose2(*xyt[n]) if planar else gtsam.Pose3(graph.T_a_b[r])
-        a, b = keys[graph.edge_a[r]], keys[graph.edge_b[r]]
-        fg.add(prior(a, meas, noise) if a == b else between(a, b, meas, noise))
+        a, b = keys[ea[r]], keys[eb[r]]
+        add(prior(a, meas, noise) if a == b else between(a, b, meas, noise))
     edge_rows = list(rows)
     gauge: list[int] = []
+    gps_present = with_gps and graph.gps is not None
     if add_gauge:
-        fixed = graph.fixed.tolist()
-        has_anchor = bool(np.any(graph.edge_kind[rows] == "prior")) or graph.gps is not None
-        if not fixed and not has_anchor and graph.n_vertices:
-            fixed = [0]
-        d = 3 if planar else 6
-        gauge_noise = gtsam.noiseModel.Isotropic.Sigma(d, GAUGE_SIGMA)
-        for v in fixed:
-            meas = pose2(graph.T_w_x[v]) if planar else pose3(graph.T_w_x[v])
-            gauge.append(fg.size())
-            fg.add(prior(keys[v], meas, gauge_noise))
-            edge_rows.append(-1)
+        has_anchor = bool(np.any(graph.edge_kind[rows] == "prior")) or gps_present
+        gauge = _add_gauge(fg, graph, keys, has_anchor)
+        edge_rows.extend([-1] * len(gauge))
     gps: list[int] = []
-    if graph.gps is not None:
+    if gps_present:
         gps = add_gps_factors(fg, graph, keys)
         edge_rows.extend([-1] * len(gps))
-    return fg, FactorIndex(np.asarray(edge_rows, dtype=np.int64), tuple(gauge), tuple(gps))
+    robust_used = robust is not None and bool(np.any(robust_mask[rows]))
+    return fg, FactorIndex(
+        np.asarray(edge_rows, dtype=np.int64),
+        tuple(gauge),
+        tuple(gps),
+        key_array,
+        plain=not robust_used and not gps_present,
+    )
+
+
+def _add_gauge(
+    fg: gtsam.NonlinearFactorGraph, graph: PoseGraph, keys: list[int], has_anchor: bool
+) -> list[int]:
+    """Tight priors on the fixed vertices (or the first vertex, when nothing else anchors the
+    graph) at their poses in `graph`; returns their factor indices."""
+    fixed = graph.fixed.tolist()
+    if not fixed and not has_anchor and graph.n_vertices:
+        fixed = [0]
+    planar = graph.dim == 2
+    prior = gtsam.PriorFactorPose2 if planar else gtsam.PriorFactorPose3
+    gauge_noise = gtsam.noiseModel.Isotropic.Sigma(3 if planar else 6, GAUGE_SIGMA)
+    gauge = []
+    for v in fixed:
+        meas = pose2(graph.T_w_x[v]) if planar else pose3(graph.T_w_x[v])
+        gauge.append(fg.size())
+        fg.add(prior(keys[v], meas, gauge_noise))
+    return gauge
+
+
+# Largest difference (m, or rotation-matrix entry) between gtsam's parse of a g2o file and the
+# validated graph for the two to count as the same problem: the files print about 6 digits.
+G2O_SAME_TOL = 1e-6
+
+
+def g2o_factor_graph(
+    path: str | os.PathLike[str], graph: PoseGraph
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, FactorIndex] | None:
+    """gtsam's own parse of the g2o file that `graph` was read from (`backend.g2o.load_g2o`),
+    with the same gauge priors as `build_factor_graph`.
+
+    gtsam.readG2o builds the factors and values in C++, several times faster than building them
+    from Python, but it stops at the first comment or FIX line, ignores what it cannot parse
+    and keys the vertices by their file ids. The result is used only when it is the problem of
+    `graph`: one factor per edge, the same vertex ids, the same vertex poses (within
+    `G2O_SAME_TOL`) and unit edge quaternions; otherwise None (build with
+    `build_factor_graph`). Plain Gaussian edges only: no robust kernels, no priors, no GPS.
+
+    Returns:
+        (factor graph, file values, index) or None.
+    """
+    from backend.g2o import SESSION_ID_STRIDE
+
+    if graph.gps is not None or np.any(graph.kind_mask("prior")):
+        return None
+    is3d = graph.dim == 3
+    try:
+        fg, values = gtsam.readG2o(str(path), is3d)
+    except RuntimeError:
+        return None
+    vid = graph.sessions * SESSION_ID_STRIDE + graph.indices
+    if fg.size() != graph.n_edges or values.size() != graph.n_vertices:
+        return None
+    order = np.argsort(vid, kind="stable")
+    if not np.array_equal(np.asarray(values.keys(), dtype=np.int64), vid[order]):
+        return None
+    if is3d:
+        flat = gtsam.utilities.extractPose3(values)
+        T_sorted = graph.T_w_x[order]
+        diff = max(
+            np.abs(flat[:, :9].reshape(-1, 3, 3) - T_sorted[:, :3, :3]).max(initial=0.0),
+            np.abs(flat[:, 9:] - T_sorted[:, :3, 3]).max(initial=0.0),
+        )
+    else:
+        flat = gtsam.utilities.extractPose2(values)
+        xyt = planar_xyt(graph.T_w_x[order])
+        dth = np.angle(np.exp(1j * (flat[:, 2] - xyt[:, 2])))
+        diff = max(np.abs(flat[:, :2] - xyt[:, :2]).max(initial=0.0), np.abs(dth).max(initial=0.0))
+    if not diff <= G2O_SAME_TOL:
+        return None
+    keys = vid.astype(np.uint64)
+    gauge = _add_gauge(fg, graph, keys.tolist(), has_anchor=False)
+    edge_rows = np.r_[np.arange(graph.n_edges), np.full(len(gauge), -1)].astype(np.int64)
+    return fg, values, FactorIndex(edge_rows, tuple(gauge), (), keys, plain=True)
 
 
 def build_values(graph: PoseGraph, T_w_x: np.ndarray | None = None) -> gtsam.Values:
@@ -207,27 +307,39 @@ def build_values(graph: PoseGraph, T_w_x: np.ndarray | None = None) -> gtsam.Val
     return values
 
 
-def extract_poses(graph: PoseGraph, values: gtsam.Values) -> np.ndarray:
-    """The (N, 4, 4) vertex poses of `graph` held in `values` (in the graph's vertex order)."""
-    keys = vertex_keys(graph.sessions, graph.indices)
-    # extractPose2/3 return every pose in Values in increasing key order.
-    order = np.argsort(keys, kind="stable")
+def extract_poses(
+    graph: PoseGraph, values: gtsam.Values, keys: np.ndarray | None = None
+) -> np.ndarray:
+    """The (N, 4, 4) vertex poses of `graph` held in `values` (in the graph's vertex order).
+
+    Args:
+        graph: the pose graph.
+        values: an estimate holding every vertex (and possibly other poses, e.g. T_enu_w).
+        keys: (N,) gtsam key of each vertex row (`FactorIndex.keys`); `vertex_keys` if None.
+    """
+    keys = vertex_keys(graph.sessions, graph.indices) if keys is None else keys
+    keys = np.asarray(keys, dtype=np.uint64)
+    # extractPose2/3 return every pose in Values in increasing key order (Values.keys order).
+    all_keys = np.asarray(values.keys(), dtype=np.uint64)
+    flat = (
+        gtsam.utilities.extractPose2(values)
+        if graph.dim == 2
+        else gtsam.utilities.extractPose3(values)
+    )
+    pos = np.minimum(np.searchsorted(all_keys, keys), max(len(all_keys) - 1, 0))
+    if len(flat) != len(all_keys) or not np.array_equal(all_keys[pos], keys):
+        raise GraphError(
+            f"estimate holds {len(flat)} poses of {len(all_keys)} values; the graph needs "
+            f"{len(keys)} vertices"
+        )
+    flat = flat[pos]
     if graph.dim == 2:
-        flat = gtsam.utilities.extractPose2(values)
-        if len(flat) != len(keys):
-            raise GraphError(f"estimate holds {len(flat)} poses, the graph {len(keys)}")
-        T_sorted = planar_poses(flat)
-    else:
-        flat = gtsam.utilities.extractPose3(values)
-        if len(flat) != len(keys):
-            raise GraphError(f"estimate holds {len(flat)} poses, the graph {len(keys)}")
-        T_sorted = np.zeros((len(flat), 4, 4))
-        T_sorted[:, :3, :3] = flat[:, :9].reshape(-1, 3, 3)
-        T_sorted[:, :3, 3] = flat[:, 9:]
-        T_sorted[:, 3, 3] = 1.0
-    out = np.empty_like(T_sorted)
-    out[order] = T_sorted
-    return out
+        return planar_poses(flat)
+    T = np.zeros((len(flat), 4, 4))
+    T[:, :3, :3] = flat[:, :9].reshape(-1, 3, 3)
+    T[:, :3, 3] = flat[:, 9:]
+    T[:, 3, 3] = 1.0
+    return T
 
 
 # The GPS frame's pose variable: gtsam.symbol('G', 0), outside the session characters a-z.

@@ -46,6 +46,7 @@ from fabslam.progress import Progress, no_progress
 from vo_frontend.camera import StereoCamera
 from vo_frontend.datasets.base import Sequence as ImageSequence
 from vo_frontend.datasets.kitti import world_ground_truth
+from vo_frontend.stereo import VOResult
 
 logger = logging.getLogger(__name__)
 
@@ -144,9 +145,46 @@ def session_from_sequence(
 ) -> Session:
     """VO and appearance words of a sequence, as a map session (not yet in any graph)."""
     front = run_frontend(seq, config, True, progress)
-    words = keyframe_words(vocabulary, front.descriptors)
-    return Session(seq.name, str(seq.root), front.vo, front.descriptors, tuple(words),
+    return session_from_frontend(seq, front.vo, front.descriptors, vocabulary)
+
+
+def session_from_frontend(
+    seq: ImageSequence, vo: VOResult, descriptors: Sequence[np.ndarray], vocabulary: Vocabulary
+) -> Session:
+    """A map session from a sequence's VO result and keyframe descriptors."""
+    words = keyframe_words(vocabulary, descriptors)
+    return Session(seq.name, str(seq.root), vo, tuple(descriptors), tuple(words),
                    seq.timestamps, seq.ground_truth, world_ground_truth(seq))
+
+
+def join_sessions(
+    smap: SessionMap | None,
+    sessions: Sequence[Session],
+    camera: StereoCamera,
+    vocabulary: Vocabulary,
+    config: RunConfig | None = None,
+) -> tuple[SessionMap, dict]:
+    """Add already-processed sessions to a map (or start one), one after another.
+
+    Returns:
+        The map and the report of the last addition (with per-addition timings in
+        "additions").
+    """
+    config = config or RunConfig()
+    reports = []
+    for s in sessions:
+        if smap is not None and not same_calibration(smap.camera, camera):
+            raise MapError(f"session {s.name}: calibration differs from the map's")
+        t0 = time.perf_counter()
+        smap, rep = _join(smap, [s], camera, vocabulary, config, t0, t0)
+        reports.append(rep)
+    report = dict(reports[-1])
+    report["place_trace"] = [t for r in reports for t in r["place_trace"]]
+    report["additions"] = [
+        {"added": r["added"], "keyframes_in_map": r["keyframes_in_map"],
+         "timings_s": r["timings_s"]} for r in reports
+    ]
+    return smap, report
 
 
 def add_session(
@@ -214,9 +252,10 @@ def _join(
     fabmap.add_places([w for s in old_sessions for w in s.words])
     queries = [((n_old + i, kf.id), w) for i, s in enumerate(new_sessions)
                for kf, w in zip(s.vo.keyframes, s.words, strict=True)]
+    trace: list = []
     candidates, edges = detect_loops(fabmap, place_keys, keyframes, queries, camera,
                                      config.loops, graph.next_edge_id() if graph.n_edges else 0,
-                                     rng)
+                                     rng, trace)
     if new_loops:
         # The new part's own loops are already in its graph; only closures to the old map
         # (or, for a fresh session, to itself) are new.
@@ -249,6 +288,7 @@ def _join(
         "inter_session_accepted": sum(c.accepted for c in inter),
         "loops_accepted_total": sum(c.accepted for c in loops),
         "components": comps,
+        "place_trace": trace,
         "timings_s": {"frontend": t_front - t0, "place_recognition": t_loops - t_front,
                       "optimisation": t_opt, "total": time.perf_counter() - t0},
     }

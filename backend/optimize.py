@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -27,10 +28,14 @@ from scipy.stats import chi2
 
 from backend.graph import Edge, Key, PoseGraph, planar_poses, planar_xyt, tangent_dim
 from backend.gtsam_convert import (
+    T_ENU_W_KEY,
+    FactorIndex,
     build_factor_graph,
     build_values,
     edge_factor,
     extract_poses,
+    g2o_factor_graph,
+    initial_T_enu_w,
     kernel,
     matrix,
     pose2,
@@ -133,12 +138,21 @@ class OptimizeResult:
         return 2.0 * self.final_error
 
 
-def optimize(graph: PoseGraph, config: OptimizeConfig | None = None) -> OptimizeResult:
+def optimize(
+    graph: PoseGraph,
+    config: OptimizeConfig | None = None,
+    *,
+    g2o_path: str | os.PathLike[str] | None = None,
+) -> OptimizeResult:
     """Optimise a pose graph in batch.
 
     Args:
         graph: the pose graph (its `T_w_x` is the "file" initial guess).
         config: settings; defaults to LM from the file poses, no robust handling.
+        g2o_path: the g2o file `graph` was read from (`backend.g2o.load_g2o`), if any. For a
+            plain problem (robust "none", no GPS) gtsam then parses the file itself, which is
+            faster than building the factors from Python; its parse is checked against `graph`
+            and not used when it differs (`backend.gtsam_convert.g2o_factor_graph`).
 
     Returns:
         The optimised graph and the costs.
@@ -157,32 +171,38 @@ def optimize(graph: PoseGraph, config: OptimizeConfig | None = None) -> Optimize
     if config.robust == "cauchy" and k is None:
         k = 2.3849
     robust = kernel(config.robust, k) if config.robust in ("huber", "cauchy") else None
-    fg, index = build_factor_graph(work, robust=robust)
-    values = initial_values(work, config.init, fg)
+    problem = None
+    if g2o_path is not None and config.robust == "none":
+        problem = g2o_factor_graph(g2o_path, work)
+    if problem is not None:
+        fg, file_values, index = problem
+    else:
+        fg, index = build_factor_graph(work, robust=robust)
+        file_values = None
+    values = _initial(work, config.init, fg, index, file_values)
     gnc = config.robust == "gnc" or (config.robust == "pcm" and config.gnc_after_pcm)
     if gnc:
         fg, values, gnc_rejected = _gnc(work, fg, index, values, config)
         keep_work = ~np.isin(work.edge_id, gnc_rejected)
         work = work.select_edges(keep_work)
         fg, index = build_factor_graph(work)
-    e0 = _problem_error(fg, index, values)
     params = _lm_params(config)
     try:
         opt = gtsam.LevenbergMarquardtOptimizer(fg, values, params)
+        # The optimiser has evaluated the graph error at the start and at the end already.
+        e0 = _problem_error(fg, index, values, opt.error())
         result = opt.optimize()
+        e1 = _problem_error(fg, index, result, opt.error())
     except RuntimeError as exc:
         raise GraphError(f"Levenberg-Marquardt failed: {exc}") from exc
-    e1 = _problem_error(fg, index, result)
     iterations = int(opt.iterations())
     _check_divergence(e0, e1, "Levenberg-Marquardt")
     T_enu_w = None
     if work.gps is not None:
-        from backend.gtsam_convert import T_ENU_W_KEY
-
         T_enu_w = matrix(result.atPose3(T_ENU_W_KEY))
     rejected = graph.edge_id[~np.isin(graph.edge_id, work.edge_id)]
     out = graph.select_edges(np.isin(graph.edge_id, work.edge_id))
-    out = out.with_poses(extract_poses(graph, result))
+    out = out.with_poses(extract_poses(graph, result, index.keys))
     return OptimizeResult(
         graph=out,
         initial_error=e0,
@@ -262,8 +282,8 @@ def _global_check(graph: PoseGraph, keep: np.ndarray, config: OptimizeConfig) ->
         work = graph.select_edges(keep)
         # Cauchy on the loops: a wrong loop that slipped through the pairwise stage must not
         # bend the estimate into agreeing with it before its residual is judged.
-        fg, _ = build_factor_graph(work, robust=kernel("cauchy", 2.3849))
-        values = initial_values(work, config.init, fg)
+        fg, index = build_factor_graph(work, robust=kernel("cauchy", 2.3849))
+        values = _initial(work, config.init, fg, index, None)
         try:
             result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
         except RuntimeError as exc:
@@ -309,9 +329,14 @@ def _lm_params(config: OptimizeConfig) -> gtsam.LevenbergMarquardtParams:
     return params
 
 
-def _problem_error(fg: gtsam.NonlinearFactorGraph, index: object, values: gtsam.Values) -> float:
-    """Graph error without the gauge priors."""
-    err = fg.error(values)
+def _problem_error(
+    fg: gtsam.NonlinearFactorGraph,
+    index: FactorIndex,
+    values: gtsam.Values,
+    total: float | None = None,
+) -> float:
+    """Graph error without the gauge priors (`total`: fg.error(values), if known)."""
+    err = fg.error(values) if total is None else total
     for i in index.gauge:
         err -= fg.at(i).error(values)
     return float(max(err, 0.0)) if math.isfinite(err) else float("nan")
@@ -350,69 +375,71 @@ def _gnc(
     return fg, estimate, work.edge_id[np.asarray(off, dtype=np.int64)]
 
 
-def initial_values(
-    graph: PoseGraph, mode: str, fg: gtsam.NonlinearFactorGraph | None = None
-) -> gtsam.Values:
+def initial_values(graph: PoseGraph, mode: str) -> gtsam.Values:
     """Initial estimate as gtsam.Values.
 
     Args:
         graph: the pose graph.
         mode: "file" (graph.T_w_x), "odometry" (compose the odometry edges along each chain from
-            the chain's first pose) or "chordal" (gtsam lago / InitializePose3 on `fg`).
-        fg: the factor graph (built here if None); chordal uses its between factors and priors.
+            the chain's first pose) or "chordal" (gtsam lago / InitializePose3 on the pose
+            factors: the graph's edges and gauge).
 
     Returns:
-        Values for every vertex (and T_enu_w when the graph has GPS factors).
+        Values for every vertex (and T_enu_w when the graph has GPS factors), keyed by
+        `vertex_keys`.
     """
+    if mode not in INIT_CHOICES:
+        raise ConfigError(f"init must be one of {INIT_CHOICES}, found {mode!r}")
+    index = FactorIndex(
+        np.zeros(0, dtype=np.int64), (), (), vertex_keys(graph.sessions, graph.indices), False
+    )
+    return _initial(graph, mode, None, index, None)
+
+
+def _initial(
+    graph: PoseGraph,
+    mode: str,
+    fg: gtsam.NonlinearFactorGraph | None,
+    index: FactorIndex,
+    file_values: gtsam.Values | None,
+) -> gtsam.Values:
+    """`initial_values` for the factor graph `fg` (with `index`) built from `graph`;
+    `file_values` holds graph.T_w_x already (keyed by index.keys) when gtsam read the file."""
     if mode == "file":
-        values = build_values(graph)
+        values = file_values if file_values is not None else build_values(graph)
     elif mode == "odometry":
         values = build_values(graph, odometry_poses(graph))
     elif mode == "chordal":
-        if fg is None:
-            fg, _ = build_factor_graph(graph)
-        values = _chordal(graph, fg)
+        values = _chordal(graph, fg, index)
     else:
         raise ConfigError(f"init must be one of {INIT_CHOICES}, found {mode!r}")
     if graph.gps is not None:
-        from backend.gtsam_convert import T_ENU_W_KEY, initial_T_enu_w
-
-        values.insert(T_ENU_W_KEY, pose3(initial_T_enu_w(graph, extract_poses(graph, values))))
+        T_w_x = extract_poses(graph, values, index.keys)
+        values.insert(T_ENU_W_KEY, pose3(initial_T_enu_w(graph, T_w_x)))
     return values
 
 
-def _chordal(graph: PoseGraph, fg: gtsam.NonlinearFactorGraph) -> gtsam.Values:
-    """Chordal relaxation on the pose factors of `fg` (GPS factors are left out)."""
-    pose_fg = gtsam.NonlinearFactorGraph()
+def _chordal(
+    graph: PoseGraph, fg: gtsam.NonlinearFactorGraph | None, index: FactorIndex
+) -> gtsam.Values:
+    """Chordal relaxation (gtsam lago for 2-D, InitializePose3 for 3-D) on the pose factors.
+
+    `fg` goes to the initialiser as it is when it holds only Gaussian pose factors (and, for
+    lago, only diagonal noise models, as gtsam's "smart" noise models are for a diagonal
+    information matrix); otherwise the pose factors are rebuilt from the graph's arrays
+    without kernels and GPS factors, 2-D ones with the diagonal of their covariance.
+    """
     planar = graph.dim == 2
-    for i in range(fg.size()):
-        f = fg.at(i)
-        if not isinstance(
-            f,
-            gtsam.BetweenFactorPose2
-            | gtsam.PriorFactorPose2
-            | gtsam.BetweenFactorPose3
-            | gtsam.PriorFactorPose3,
-        ):
-            continue
-        noise = f.noiseModel()
-        if isinstance(noise, gtsam.noiseModel.Robust):
-            noise = noise.noise()
-        if planar:
-            # lago accepts only diagonal noise: keep the marginal standard deviations.
-            noise = gtsam.noiseModel.Diagonal.Sigmas(
-                np.sqrt(np.diag(np.linalg.inv(noise.information())))
-            )
-        if isinstance(f, gtsam.BetweenFactorPose2 | gtsam.BetweenFactorPose3):
-            between = gtsam.BetweenFactorPose2 if planar else gtsam.BetweenFactorPose3
-            pose_fg.add(between(f.keys()[0], f.keys()[1], f.measured(), noise))
-        else:
-            prior = gtsam.PriorFactorPose2 if planar else gtsam.PriorFactorPose3
-            pose_fg.add(prior(f.keys()[0], f.prior(), noise))
+    info = graph.information
+    diagonal = bool(np.all(info == np.einsum("mii->mi", info)[:, :, None] * np.eye(info.shape[-1])))
+    if fg is None or not index.plain or (planar and not diagonal):
+        fg, _ = build_factor_graph(
+            graph, with_gps=False, diagonal=planar and not diagonal, keys=index.keys
+        )
     try:
         if planar:
-            return gtsam.lago.initialize(pose_fg)
-        return gtsam.InitializePose3.initialize(pose_fg)
+            return gtsam.lago.initialize(fg)
+        return gtsam.InitializePose3.initialize(fg)
     except RuntimeError as exc:
         raise GraphError(f"chordal initialisation failed: {exc}") from exc
 

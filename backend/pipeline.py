@@ -160,6 +160,7 @@ class RunResult:
         loops: every loop candidate.
         report: JSON-able report (settings, timings, counts, metrics).
         evaluation: per-pose (distance (N,), ATE (N,)) against ground truth, or None.
+        descriptors: per keyframe appearance descriptors (empty when loops were not closed).
     """
 
     vo: VOResult
@@ -168,6 +169,7 @@ class RunResult:
     loops: tuple[LoopCandidate, ...]
     report: dict
     evaluation: tuple[np.ndarray, np.ndarray] | None = None
+    descriptors: tuple[np.ndarray, ...] = ()
 
 
 def prefetched(seq: ImageSequence, depth: int) -> Iterator[Frame]:
@@ -282,6 +284,7 @@ def detect_loops(
     config: LoopConfig,
     first_edge_id: int,
     rng: np.random.Generator,
+    trace: list[tuple[tuple[int, int], tuple[int, int] | None, float]] | None = None,
 ) -> tuple[list[LoopCandidate], list[Edge]]:
     """Observe keyframes with FAB-MAP in order and verify every match geometrically.
 
@@ -294,6 +297,8 @@ def detect_loops(
         config: loop-closing settings.
         first_edge_id: id given to the first loop edge created.
         rng: RANSAC seed source.
+        trace: if given, gets (query key, best candidate key or None, its posterior) for
+            every query, matched or not: the input of precision-recall curves.
 
     Returns:
         All candidates (verified or not) and the loop edges of the verified ones
@@ -303,6 +308,9 @@ def detect_loops(
     edges: list[Edge] = []
     for key, words in queries:
         decision = fabmap.observe(words)
+        if trace is not None:
+            best = place_keys[decision.candidate] if decision.candidate >= 0 else None
+            trace.append((key, best, decision.candidate_probability))
         if decision.match < 0:
             place_keys.append(key)
             continue
@@ -427,7 +435,7 @@ def process_sequence(
         )
         report["metrics"] = ev.metrics
         evaluation = (ev.distance_m, ev.ate_errors_m)
-    return RunResult(vo, graph, T_w_frame, loops, report, evaluation)
+    return RunResult(vo, graph, T_w_frame, loops, report, evaluation, front.descriptors)
 
 
 LOOP_FIELDS = ("query_session", "query", "match_session", "match", "query_frame", "match_frame",
