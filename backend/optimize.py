@@ -306,9 +306,10 @@ def _global_check(graph: PoseGraph, keep: np.ndarray, config: OptimizeConfig) ->
         worst = kept[np.argsort(-c2[kept])][:MAX_LEAVE_OUT_TESTS]
         if len(worst):
             c2_loo = _innovation_chi2(graph, plain_fg, result, T_w_x, worst, leave_out=True)
+            thr_loo = _leave_out_threshold(graph, keep, c2, len(kept), config)
             # Sticky: the innovation test would re-admit such a loop in the next round, once
             # the estimate no longer bends towards it, and the rounds would oscillate.
-            banned[worst[c2_loo > thr]] = True
+            banned[worst[c2_loo > thr_loo]] = True
         new_keep &= ~banned
         logger.info(
             "PCM residual check: %d of %d loops pass",
@@ -319,6 +320,44 @@ def _global_check(graph: PoseGraph, keep: np.ndarray, config: OptimizeConfig) ->
             break
         keep = new_keep
     return keep
+
+
+def variance_factor(graph: PoseGraph, edge_mask: np.ndarray, c2: np.ndarray) -> float:
+    """A-posteriori variance factor of the stated edge covariances (Pope's estimate).
+
+    Args:
+        graph: the pose graph.
+        edge_mask: (M,) edges in the estimate.
+        c2: (M,) chi2 of every edge at the estimate (`loop_chi2`).
+
+    Returns:
+        Total chi2 of the masked edges over the redundancy d (M_used - N + 1) (d the tangent
+        dimension, one pose fixed by the gauge); about 1 when the stated covariances are
+        right, below 1 when they are conservative (manhattanOlson3500's loops state 0.15 m
+        and 0.15 rad; their residuals are near 0.015), nan without redundancy.
+    """
+    d = tangent_dim(graph.dim)
+    redundancy = d * (int(edge_mask.sum()) - graph.n_vertices + 1)
+    if redundancy <= 0:
+        return float("nan")
+    return float(np.sum(c2[edge_mask]) / redundancy)
+
+
+def _leave_out_threshold(
+    graph: PoseGraph, keep: np.ndarray, c2: np.ndarray, n_tested: int, config: OptimizeConfig
+) -> float:
+    """chi2 threshold of the deleted-residual test of the kept loops.
+
+    The chi2 quantile is Bonferroni-corrected for the `n_tested` loops (family-wise level
+    1 - residual_confidence) and scaled by the variance factor when that is below 1: with
+    conservative covariances a wrong loop that fits within the stated sigmas would pass an
+    unscaled test although it is many real sigmas off. Never loosened above the stated model.
+    """
+    d = tangent_dim(graph.dim)
+    alpha = (1.0 - config.pcm.residual_confidence) / max(n_tested, 1)
+    s0 = variance_factor(graph, keep, c2)
+    scale = min(1.0, s0) if math.isfinite(s0) and s0 > 0 else 1.0
+    return float(chi2.isf(alpha, d) * scale)
 
 
 def _lm_params(config: OptimizeConfig) -> gtsam.LevenbergMarquardtParams:

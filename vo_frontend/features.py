@@ -22,7 +22,9 @@ class TrackerConfig:
 
     Attributes:
         fast_threshold: FAST intensity threshold (0-255); 15-25 is usual for outdoor 8-bit.
-        cell_px: side of the bucketing grid cell (px); one feature per cell spreads features
+        cell_px: side of the bucketing grid cell (px), or None to size it from the image
+            (`StereoVO` picks cells so the grid has as many cells as it wants features);
+            one feature per cell spreads features
             over the image, which conditions PnP far better than clustered corners.
         lk_window: Lucas-Kanade window side (px, odd).
         lk_levels: pyramid levels above the base image.
@@ -37,7 +39,7 @@ class TrackerConfig:
     """
 
     fast_threshold: int = 20
-    cell_px: int = 24
+    cell_px: int | None = None
     lk_window: int = 11
     lk_levels: int = 3
     fb_max_px: float = 0.7
@@ -52,7 +54,7 @@ class TrackerConfig:
             raise ConfigError(
                 f"TrackerConfig.lk_window must be odd and >= 5, found {self.lk_window}"
             )
-        if self.cell_px < 4:
+        if self.cell_px is not None and self.cell_px < 4:
             raise ConfigError(f"TrackerConfig.cell_px must be >= 4, found {self.cell_px}")
         if not 0 < self.min_disparity_px < self.max_disparity_px:
             raise ConfigError("TrackerConfig: need 0 < min_disparity_px < max_disparity_px")
@@ -76,6 +78,8 @@ def detect_bucketed(
         (M, 2) float32 new feature positions (px), strongest first.
     """
     h, w = img.shape
+    if cfg.cell_px is None:
+        raise ConfigError("detect_bucketed needs a TrackerConfig with cell_px set")
     kps = cv2.FastFeatureDetector_create(cfg.fast_threshold, True).detect(img)
     if not kps or max_new <= 0:
         return np.empty((0, 2), np.float32)

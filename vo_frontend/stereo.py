@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -149,7 +149,12 @@ class StereoVO:
         if not isinstance(camera, StereoCamera):
             raise ConfigError("StereoVO needs a StereoCamera (rectified stereo calibration)")
         self.camera = camera
-        self.cfg = config or StereoVOConfig()
+        cfg = config or StereoVOConfig()
+        if cfg.tracker.cell_px is None:
+            c = camera.left
+            cell = int(np.clip(np.sqrt(c.width * c.height / cfg.max_features), 6, 32))
+            cfg = replace(cfg, tracker=replace(cfg.tracker, cell_px=cell))
+        self.cfg = cfg
         c = camera.left
         self._K = c.K
         self._intr = StereoIntrinsics(c.fx, c.fy, c.cx, c.cy, camera.baseline_m)

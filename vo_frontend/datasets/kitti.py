@@ -183,4 +183,6 @@ def world_ground_truth(seq: Sequence) -> np.ndarray | None:
     path = seq.root.parent.parent / "world_poses" / f"{seq.root.name}.txt"
     if not path.is_file():
         return None
-    return read_kitti_poses(path, expected_rows=len(seq))
+    # The file covers every frame on disk; `seq` may be only its first frames (Sequence.head).
+    on_disk = len(list_images(seq.root / "image_0"))
+    return read_kitti_poses(path, expected_rows=on_disk)[: len(seq)]

@@ -1,0 +1,156 @@
+"""Multi-session maps on a tiny synthetic town: add, order, merge, save/load, bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from appearance.features import FeatureConfig, extract_descriptors
+from appearance.vocabulary import VocabularyConfig, save_vocabulary, train_vocabulary
+from backend.cli import main
+from backend.multisession import evaluate_map, join_sessions, merge_maps, session_from_sequence
+from backend.pipeline import LoopConfig, RunConfig
+from backend.sessions import MAP_VERSION, load_map, save_map
+from fabslam.errors import MapError
+from fabslam.geometry import inverse
+from vo_frontend.datasets import open_sequence
+from vo_frontend.datasets.synthetic import TownConfig, ensure_town
+
+FEATURES = FeatureConfig(max_features=300, max_side=640)
+CONFIG = RunConfig(loops=LoopConfig(features=FEATURES))
+SMALL = {"n_sessions": 1, "width": 480, "height": 144, "write_depth": False}
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("towns")
+    town = ensure_town(root / "town", TownConfig(seed=3, n_frames=60, **SMALL))
+    other = ensure_town(root / "other", TownConfig(seed=4, n_frames=30, **SMALL))
+    images = sorted((other / "sequences" / "00" / "image_0").glob("*.png"))
+    sets = [extract_descriptors(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), FEATURES)
+            for f in images]
+    vocab = train_vocabulary(sets, VocabularyConfig(n_words=150), FEATURES.kind,
+                             np.random.default_rng(0))
+    save_vocabulary(vocab, root / "vocab.npz")
+    seq = open_sequence(town / "sequences" / "00")
+    # Two drives over the same street: frames 0-39 and the whole 0-59.
+    a = session_from_sequence(seq.head(40), vocab, CONFIG, lambda *_: None)
+    b = session_from_sequence(seq, vocab, CONFIG, lambda *_: None)
+    far = session_from_sequence(open_sequence(other / "sequences" / "00"), vocab, CONFIG,
+                                lambda *_: None)
+    return {"root": root, "town": town, "other": other, "vocab": vocab, "camera": seq.camera,
+            "a": a, "b": b, "far": far}
+
+
+def _start_offset(smap, s0: int, s1: int) -> float:
+    """Distance between the first frames of two sessions that start at the same spot (m)."""
+    T = inverse(smap.frame_poses(s0)[0]) @ smap.frame_poses(s1)[0]
+    return float(np.linalg.norm(T[:3, 3]))
+
+
+def test_second_session_joins_the_first_through_verified_closures(world) -> None:
+    smap, report = join_sessions(None, [world["a"], world["b"]], world["camera"],
+                                 world["vocab"], CONFIG)
+    assert smap.components() == [[0, 1]]
+    assert report["inter_session_accepted"] >= 5
+    assert _start_offset(smap, 0, 1) < 0.1
+    metrics = evaluate_map(smap)
+    joint = metrics["components"][0]["ate_joint_per_session_m"]
+    alone = {s["name"]: s["ate_alone_m"] for s in metrics["sessions"]}
+    for name in joint:
+        assert joint[name] <= 1.5 * alone[name] + 0.02
+
+
+def test_order_of_sessions_and_merge_give_the_same_structure(world) -> None:
+    ab, _ = join_sessions(None, [world["a"], world["b"]], world["camera"], world["vocab"], CONFIG)
+    ba, _ = join_sessions(None, [world["b"], world["a"]], world["camera"], world["vocab"], CONFIG)
+    map_a, _ = join_sessions(None, [world["a"]], world["camera"], world["vocab"], CONFIG)
+    map_b, _ = join_sessions(None, [world["b"]], world["camera"], world["vocab"], CONFIG)
+    merged, report = merge_maps(map_a, map_b, CONFIG)
+    assert report["requantised"] is False
+    for smap in (ab, ba, merged):
+        assert smap.components() == [[0, 1]]
+        assert _start_offset(smap, 0, 1) < 0.1
+    ate = [evaluate_map(m)["components"][0]["ate_joint_m"] for m in (ab, merged)]
+    assert abs(ate[0] - ate[1]) <= 0.1 * ate[0] + 0.01
+
+
+def test_a_session_with_no_overlap_stays_its_own_component(world, caplog) -> None:
+    smap, report = join_sessions(None, [world["a"], world["far"]], world["camera"],
+                                 world["vocab"], CONFIG)
+    assert smap.components() == [[0], [1]]
+    assert report["inter_session_accepted"] == 0
+    assert "not joined to any other session" in caplog.text
+
+
+def test_map_save_load_round_trip(world, tmp_path: Path) -> None:
+    smap, _ = join_sessions(None, [world["a"], world["b"]], world["camera"], world["vocab"],
+                            CONFIG)
+    save_map(tmp_path / "m", smap)
+    back = load_map(tmp_path / "m")
+    np.testing.assert_array_equal(back.graph.T_w_x, smap.graph.T_w_x)
+    np.testing.assert_array_equal(back.graph.edge_id, smap.graph.edge_id)
+    assert back.loops == smap.loops
+    assert back.components() == smap.components()
+    for s_back, s in zip(back.sessions, smap.sessions, strict=True):
+        assert len(s_back.vo.keyframes) == len(s.vo.keyframes)
+        for w_back, w in zip(s_back.words, s.words, strict=True):
+            np.testing.assert_array_equal(w_back, w)
+        np.testing.assert_array_equal(s_back.vo.T_kf_frame, s.vo.T_kf_frame)
+        np.testing.assert_allclose(s_back.descriptors[0], s.descriptors[0], atol=1e-3)
+    np.testing.assert_array_equal(back.frame_poses(1), smap.frame_poses(1))
+
+
+def test_cli_run_into_map_export_and_bad_input(world, tmp_path: Path, capsys) -> None:
+    seq = str(world["town"] / "sequences" / "00")
+    vocab = str(world["root"] / "vocab.npz")
+    mapdir = tmp_path / "map"
+    assert main(["-q", "run", seq, "--frames", "40", "--map", str(mapdir), "--vocab", vocab]) == 0
+    assert main(["-q", "run", seq, "--map", str(mapdir)]) == 0
+    smap = load_map(mapdir)
+    assert len(smap.sessions) == 2 and smap.components() == [[0, 1]]
+    assert main(["-q", "export", str(mapdir), "--out", str(tmp_path / "exp")]) == 0
+    exp = tmp_path / "exp"
+    for name in ("graph.g2o", "loops.csv", "report.json", "plots/map.png",
+                 "sessions/00_kitti-00.kitti.txt", "sessions/01_kitti-00.tum"):
+        assert (exp / name).is_file(), name
+    assert json.loads((exp / "report.json").read_text())["components"] == [[0, 1]]
+    capsys.readouterr()
+
+    # A sequence with another calibration is refused and the map on disk stays as it was.
+    before = {p: p.read_bytes() for p in mapdir.rglob("*") if p.is_file()}
+    other = tmp_path / "seq_other_calib" / "sequences" / "00"
+    shutil.copytree(world["town"] / "sequences" / "00", other)
+    calib = other / "calib.txt"
+    lines = calib.read_text().splitlines()
+    calib.write_text("\n".join(line.replace("2.400000000000e+02", "2.500000000000e+02")
+                               for line in lines) + "\n")
+    assert main(["-q", "run", str(other), "--frames", "10", "--map", str(mapdir)]) == 1
+    assert "calibration differs" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in mapdir.rglob("*") if p.is_file()} == before
+
+    # Not a map; a map of another version.
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "x.txt").write_text("x")
+    assert main(["-q", "run", seq, "--frames", "10", "--map", str(tmp_path / "junk")]) == 1
+    assert "not a fabslam map" in capsys.readouterr().err
+    meta = json.loads((mapdir / "map.json").read_text())
+    meta["version"] = MAP_VERSION + 1
+    (mapdir / "map.json").write_text(json.dumps(meta))
+    with pytest.raises(MapError, match=f"version {MAP_VERSION + 1}"):
+        load_map(mapdir)
+    assert main(["-q", "export", str(mapdir), "--out", str(tmp_path / "exp2")]) == 1
+    assert not (tmp_path / "exp2").exists()
+
+
+def test_corrupt_session_file_is_named(world, tmp_path: Path) -> None:
+    smap, _ = join_sessions(None, [world["a"]], world["camera"], world["vocab"], CONFIG)
+    save_map(tmp_path / "m", smap)
+    (tmp_path / "m" / "sessions" / "00.npz").write_bytes(b"garbage")
+    with pytest.raises(MapError, match="00.npz"):
+        load_map(tmp_path / "m")
