@@ -695,9 +695,17 @@ class FabMap:
     def n_observations(self) -> int:
         return self._n_obs
 
-    def add_places(self, word_lists: Sequence[np.ndarray]) -> None:
+    def add_places(self, word_lists: Sequence[np.ndarray], past: bool = False) -> None:
         """Add places of one observation each without inference (e.g. to build a large map
-        fast, or to seed a map). Each counts as one observation; the motion state is reset."""
+        fast, or to seed a map). Each counts as one observation; the motion state is reset.
+
+        Args:
+            word_lists: observed word ids of each place.
+            past: the places come from earlier sessions, so `ignore_recent` never excludes
+                them (recency is about the current drive). Only before any observation.
+        """
+        if past and self._n_obs > len(self._created) - int(np.sum(self._created < 0)):
+            raise ConfigError("add_places(past=True) must come before any observation")
         if self.config.hybrid:
             raise ConfigError("add_places without GIST is not possible with the hybrid term")
         ws = [self.model.check_words(w) for w in word_lists]
@@ -706,8 +714,13 @@ class FabMap:
         else:
             for w in ws:
                 self._places.add(w)
-        self._created = np.r_[self._created, np.arange(self._n_obs, self._n_obs + len(ws))]
-        self._n_obs += len(ws)
+        if past:
+            # Created "long before" observation 0: outside every recency window.
+            first = -(2**40) + len(self._created)
+            self._created = np.r_[self._created, np.arange(first, first + len(ws))]
+        else:
+            self._created = np.r_[self._created, np.arange(self._n_obs, self._n_obs + len(ws))]
+            self._n_obs += len(ws)
         self._prev = None
 
     # -- the location prior ---------------------------------------------------------------------

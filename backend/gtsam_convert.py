@@ -159,8 +159,9 @@ def build_factor_graph(
         robust: kernel wrapped around the noise model of edges in `robust_mask`.
         robust_mask: (M,) edges that get the kernel; loops only if None.
         add_gauge: add a tight prior on the fixed vertices, or on the first vertex when none
-            is fixed and the graph has no prior edge and no GPS factors (otherwise the problem
-            has a gauge freedom).
+            is fixed and the graph has no prior edge (otherwise the problem has a gauge
+            freedom). GPS factors do not anchor the map frame: T_enu_w is a variable, and
+            moving it and all poses by one rigid transform leaves every factor unchanged.
         with_gps: add the graph's GPS factors (if it has fixes).
         diagonal: replace each information matrix by the diagonal one with the same marginal
             standard deviations (gtsam's 2-D chordal initialiser, lago, accepts no other).
@@ -201,7 +202,7 @@ def build_factor_graph(
     gauge: list[int] = []
     gps_present = with_gps and graph.gps is not None
     if add_gauge:
-        has_anchor = bool(np.any(graph.edge_kind[rows] == "prior")) or gps_present
+        has_anchor = bool(np.any(graph.edge_kind[rows] == "prior"))
         gauge = _add_gauge(fg, graph, keys, has_anchor)
         edge_rows.extend([-1] * len(gauge))
     gps: list[int] = []

@@ -249,7 +249,7 @@ def _join(
     rng = np.random.default_rng(config.seed)
     fabmap = fabmap_from_vocabulary(vocabulary, config.loops.fabmap, rng)
     place_keys = [(si, kf.id) for si, s in enumerate(old_sessions) for kf in s.vo.keyframes]
-    fabmap.add_places([w for s in old_sessions for w in s.words])
+    fabmap.add_places([w for s in old_sessions for w in s.words], past=True)
     queries = [((n_old + i, kf.id), w) for i, s in enumerate(new_sessions)
                for kf, w in zip(s.vo.keyframes, s.words, strict=True)]
     trace: list = []

@@ -62,6 +62,8 @@ INNOVATION_SCREEN = 10.0
 MAX_INNOVATION_TESTS = 200
 # Kept loops with the largest residuals that get the deleted-residual test per round.
 MAX_LEAVE_OUT_TESTS = 300
+# Loops the final variance-scaled check may drop (one per pass of the residual rounds).
+MAX_FINAL_ROUNDS = 20
 
 
 class OptimizationDivergedError(GraphError):
@@ -269,15 +271,35 @@ def _innovation_chi2(
 
 
 def _global_check(graph: PoseGraph, keep: np.ndarray, config: OptimizeConfig) -> np.ndarray:
-    """Residual check of every loop against the estimate from the kept ones, in rounds.
+    """Residual check of every loop against the estimate from the kept ones, in rounds, then
+    the final variance-scaled test (`_final_check`).
 
     Pairwise PCM cannot judge loops that no other loop is near; once the verified loops have
     removed the drift, a loop belongs when its residual passes chi2(dof, residual_confidence)
     with its own information (the estimate's uncertainty is neglected: stricter, not looser).
+    When the final test drops a loop, the rounds run again without it and with the bans of
+    the earlier rounds lifted: a true loop that the dropped one had pushed out (a wrong loop
+    and a true one can pass PCM together, and then the true one fails its deleted-residual
+    test) is judged again.
     """
+    dropped = np.zeros(graph.n_edges, dtype=bool)
+    for _ in range(MAX_FINAL_ROUNDS):
+        keep = _residual_rounds(graph, keep, dropped.copy(), config)
+        drop = _final_check(graph, keep, config)
+        if drop is None:
+            break
+        dropped[drop] = True
+        keep = keep & ~dropped
+    return keep
+
+
+def _residual_rounds(
+    graph: PoseGraph, keep: np.ndarray, banned: np.ndarray, config: OptimizeConfig
+) -> np.ndarray:
+    """The rounds of `_global_check`; adds to `banned` (in place) the loops that fail the
+    deleted-residual test, and returns the converged set of kept edges."""
     loops = graph.kind_mask("loop")
     thr = chi2.ppf(config.pcm.residual_confidence, tangent_dim(graph.dim))
-    banned = np.zeros(graph.n_edges, dtype=bool)
     for _ in range(config.pcm.rounds):
         work = graph.select_edges(keep)
         # Cauchy on the loops: a wrong loop that slipped through the pairwise stage must not
@@ -306,10 +328,9 @@ def _global_check(graph: PoseGraph, keep: np.ndarray, config: OptimizeConfig) ->
         worst = kept[np.argsort(-c2[kept])][:MAX_LEAVE_OUT_TESTS]
         if len(worst):
             c2_loo = _innovation_chi2(graph, plain_fg, result, T_w_x, worst, leave_out=True)
-            thr_loo = _leave_out_threshold(graph, keep, c2, len(kept), config)
             # Sticky: the innovation test would re-admit such a loop in the next round, once
             # the estimate no longer bends towards it, and the rounds would oscillate.
-            banned[worst[c2_loo > thr_loo]] = True
+            banned[worst[c2_loo > thr]] = True
         new_keep &= ~banned
         logger.info(
             "PCM residual check: %d of %d loops pass",
@@ -320,6 +341,41 @@ def _global_check(graph: PoseGraph, keep: np.ndarray, config: OptimizeConfig) ->
             break
         keep = new_keep
     return keep
+
+
+def _final_check(graph: PoseGraph, keep: np.ndarray, config: OptimizeConfig) -> int | None:
+    """Deleted-residual test of the kept loops at the converged estimate, against the
+    covariances scaled by the a-posteriori variance factor (`_leave_out_threshold`).
+
+    The last line against a wrong loop that fits within conservative stated covariances: it
+    is many real sigmas off, which only the variance factor of the whole graph reveals. Run
+    on a converged set only (while the estimate is still moving a scaled test would ban true
+    loops), and only the worst offender is dropped at a time, so that a true loop it
+    distorted is judged again without it.
+
+    Returns:
+        The edge row to drop, or None when every kept loop passes.
+    """
+    work = graph.select_edges(keep)
+    fg, index = build_factor_graph(work)
+    values = _initial(work, config.init, fg, index, None)
+    try:
+        result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
+    except RuntimeError as exc:
+        raise GraphError(f"Levenberg-Marquardt failed in the final loop check: {exc}") from exc
+    T_w_x = extract_poses(graph, result)
+    c2 = loop_chi2(graph, T_w_x)
+    kept = np.flatnonzero(graph.kind_mask("loop") & keep)
+    worst = kept[np.argsort(-c2[kept])][:MAX_LEAVE_OUT_TESTS]
+    if not len(worst):
+        return None
+    c2_loo = _innovation_chi2(graph, fg, result, T_w_x, worst, leave_out=True)
+    excess = c2_loo / _leave_out_threshold(graph, keep, c2, len(kept), config)
+    if not excess.max() > 1.0:
+        return None
+    drop = int(worst[np.argmax(excess)])
+    logger.info("final loop check: edge %d rejected", int(graph.edge_id[drop]))
+    return drop
 
 
 def variance_factor(graph: PoseGraph, edge_mask: np.ndarray, c2: np.ndarray) -> float:

@@ -73,12 +73,22 @@ class LoopConfig:
         fabmap: FAB-MAP settings. `ignore_recent` keeps the last keyframes out of the
             candidates (consecutive keyframes share most words; a "loop" to them is no loop).
         verify: geometric verification settings.
+        loop_sigma_floor: standard deviations (rad x3, m x3) added in quadrature to every
+            verified closure's covariance. The verification's pixel-noise model ignores what
+            it cannot see (calibration error, correlated feature errors, changed scenes); a
+            closure claiming millimetres would make the consistency checks reject true
+            closures for the VO's own small inconsistencies.
     """
 
     enabled: bool = True
     features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_side=640))
     fabmap: FabMapConfig = field(default_factory=lambda: FabMapConfig(ignore_recent=20))
     verify: VerifyConfig = field(default_factory=VerifyConfig)
+    loop_sigma_floor: tuple[float, ...] = (0.004, 0.004, 0.004, 0.03, 0.03, 0.03)
+
+    def __post_init__(self) -> None:
+        if len(self.loop_sigma_floor) != 6 or min(self.loop_sigma_floor) < 0:
+            raise ConfigError("LoopConfig.loop_sigma_floor: expected 6 non-negative sigmas")
 
 
 @dataclass(frozen=True)
@@ -320,12 +330,25 @@ def detect_loops(
         edge_id = -1
         if v.accepted:
             edge_id = first_edge_id + len(edges)
-            edges.append(Edge("loop", mkey, key, v.T_a_b, v.information, edge_id))
+            info = with_covariance_floor(v.information, config.loop_sigma_floor)
+            edges.append(Edge("loop", mkey, key, v.T_a_b, info, edge_id))
         candidates.append(
             LoopCandidate(key, mkey, q.frame_index, m.frame_index, decision.probability,
                           v.inliers, v.accepted, False, v.reason, edge_id)
         )
     return candidates, edges
+
+
+def with_covariance_floor(information: np.ndarray, sigma_floor: np.ndarray) -> np.ndarray:
+    """Information of the covariance inv(information) + diag(sigma_floor^2).
+
+    Args:
+        information: (6, 6) information, rotation first.
+        sigma_floor: (6,) standard deviations added in quadrature (rad, rad, rad, m, m, m).
+    """
+    cov = np.linalg.inv(information) + np.diag(np.asarray(sigma_floor, dtype=np.float64) ** 2)
+    out = np.linalg.inv(cov)
+    return 0.5 * (out + out.T)
 
 
 def judge_loops(
@@ -449,7 +472,7 @@ def loops_csv(loops: Sequence[LoopCandidate]) -> str:
     writer.writerow(LOOP_FIELDS)
     for c in loops:
         writer.writerow([c.query[0], c.query[1], c.match[0], c.match[1], c.query_frame,
-                         c.match_frame, f"{c.probability:.6f}", c.inliers, int(c.verified),
+                         c.match_frame, repr(float(c.probability)), c.inliers, int(c.verified),
                          int(c.accepted), c.reason, c.edge_id])
     return buf.getvalue()
 

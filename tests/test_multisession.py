@@ -34,7 +34,7 @@ def world(tmp_path_factory):
     images = sorted((other / "sequences" / "00" / "image_0").glob("*.png"))
     sets = [extract_descriptors(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), FEATURES)
             for f in images]
-    vocab = train_vocabulary(sets, VocabularyConfig(n_words=150), FEATURES.kind,
+    vocab = train_vocabulary(sets, VocabularyConfig(n_words=1000), FEATURES.kind,
                              np.random.default_rng(0))
     save_vocabulary(vocab, root / "vocab.npz")
     seq = open_sequence(town / "sequences" / "00")
