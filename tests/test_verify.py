@@ -11,8 +11,8 @@ from fabslam.errors import ConfigError, FabslamError
 from fabslam.geometry import inverse, make_pose, rotation_angle, so3_exp, so3_log
 from vo_frontend.camera import PinholeCamera, StereoCamera
 from vo_frontend.datasets import open_sequence
-from vo_frontend.features import TrackerConfig, detect_bucketed, orb_descriptors, stereo_match
 from vo_frontend.keyframes import Keyframe
+from vo_frontend.stereo import StereoVO
 from vo_frontend.verify import (
     Verification,
     VerifyConfig,
@@ -378,16 +378,10 @@ def test_real_tum_planar_revisit_rejected_as_degenerate(shared_data) -> None:
 
 
 def _kitti_keyframe(seq, i: int) -> Keyframe:
-    """A keyframe made as the stereo VO makes one: bucketed FAST, LK stereo, ORB at the points."""
-    frame = seq[i]
-    cam, tc = seq.camera, TrackerConfig()
-    uv = detect_bucketed(frame.left, np.empty((0, 2), np.float32), 1500, tc)
-    u_right, ok = stereo_match(frame.left, frame.right, uv, tc)
-    des, kept = orb_descriptors(frame.left, uv)
-    disp = uv[kept, 0] - np.where(ok[kept], u_right[kept], np.nan)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        z = np.where(disp > 0, cam.fb / disp, np.nan)
-    return Keyframe(i, i, frame.t, np.eye(4), 0, uv[kept], des, cam.left.backproject(uv[kept], z))
+    """The keyframe the stereo VO makes of frame i (the first keyframe of a fresh VO)."""
+    vo = StereoVO(seq.camera)
+    vo.process(seq[i])
+    return vo.result().keyframes[0]
 
 
 def test_real_kitti_stereo_against_ground_truth(shared_data) -> None:
@@ -399,7 +393,10 @@ def test_real_kitti_stereo_against_ground_truth(shared_data) -> None:
     dt, dr = _pose_error(v.T_a_b, T_true)
     # KITTI's relative ground truth and the project's own VO differ by ~0.15 deg per 1.2 m
     # in yaw on this clip; the verification agrees with the VO to ~0.05 deg.
-    assert dt < 0.05 and dr < 0.5, (dt, dr)
-    assert v.T_a_b[2, 3] == pytest.approx(2.38, abs=0.05)  # drove 2.4 m forward
+    # The keyframes carry multi-scale ORB features besides the tracked corners (scale
+    # invariance for revisits from farther away); their coarser positions cost accuracy:
+    # 6.8 cm here against 3.1 cm with the tracked corners alone.
+    assert dt < 0.08 and dr < 0.5, (dt, dr)
+    assert v.T_a_b[2, 3] == pytest.approx(2.38, abs=0.08)  # drove 2.4 m forward
     far = verify_stereo(kf[50], kf[0], seq.camera)  # 60 m on, no overlap
     assert not far.accepted and "too few" in far.reason

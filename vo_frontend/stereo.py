@@ -38,6 +38,7 @@ from vo_frontend.datasets.base import Frame
 from vo_frontend.features import (
     TrackerConfig,
     detect_bucketed,
+    orb_descriptors,
     orb_features,
     stereo_match,
     track,
@@ -359,21 +360,30 @@ class StereoVO:
         if k > 0 and self._kf_meta[k - 1][2] == self._segment:
             self._local_ba()
         t0 = time.perf_counter()
-        self._describe(frame)
+        self._describe(frame, uv_all, uR_all)
         self._timer.add("describe", t0)
         self._record_frame(k, np.eye(4))
         self._kf_n_lm = len(self._lm)
         self._frames_since_kf = 0
 
-    def _describe(self, frame: Frame) -> None:
-        """Multi-scale ORB features with stereo depth, kept with the keyframe for loop
-        verification: scale invariance matters when a place is revisited from farther away,
-        which the single-scale tracking corners cannot match."""
-        uv, des = orb_features(frame.left, self.cfg.place_features)
-        uR, ok = stereo_match(frame.left, frame.right, uv, self.cfg.tracker)
+    def _describe(self, frame: Frame, uv_tracked: np.ndarray, uR_tracked: np.ndarray) -> None:
+        """Keyframe features for loop verification: the tracked corners (sub-pixel LK
+        positions, described by single-scale ORB) plus multi-scale ORB features (scale
+        invariance matters when a place is revisited from farther away), all with stereo
+        depth where the right image has a match and the point is within the landmark depth
+        limit."""
+        des_t, kept = orb_descriptors(frame.left, uv_tracked)
+        uv_o, des_o = orb_features(frame.left, self.cfg.place_features)
+        uR_o, ok_o = stereo_match(frame.left, frame.right, uv_o, self.cfg.tracker)
+        uv = np.concatenate([uv_tracked[kept], uv_o]).astype(np.float32)
+        uR = np.concatenate([uR_tracked[kept], np.where(ok_o, uR_o, np.nan)])
         disp = uv[:, 0].astype(np.float64) - uR
-        z = np.where(ok & (disp > 0), self.camera.fb / np.where(disp > 0, disp, 1.0), np.nan)
-        self._kf_desc.append((uv, des, self.camera.left.backproject(uv, z)))
+        # The landmarks' depth limit applies here too: far points' depths are too noisy for
+        # the PnP of a loop verification.
+        valid = np.isfinite(disp) & (disp >= self.camera.left.fx / self.cfg.max_depth_baselines)
+        z = np.where(valid, self.camera.fb / np.where(valid, disp, 1.0), np.nan)
+        self._kf_desc.append((uv, np.concatenate([des_t, des_o]),
+                              self.camera.left.backproject(uv, z)))
 
     def _local_ba(self) -> None:
         t0 = time.perf_counter()
