@@ -327,6 +327,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                    help="FAB-MAP vocabulary (from `fabslam vocab train`) for loop closing; "
                    "without it loops are not closed")
     p.add_argument("--no-loops", action="store_true", help="VO and odometry graph only")
+    p.add_argument("--gps", type=Path, default=None,
+                   help="GPS log to fuse (ENU CSV, NMEA GGA, KITTI OXTS folder, lat/lon CSV); "
+                   "its frame and clock offset are estimated")
     p.set_defaults(handler=_cmd_run)
 
 
@@ -350,9 +353,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     elif not args.no_loops:
         logger.warning("no --vocab given: loops are not closed (train one with `fabslam vocab "
                        "train` on images of your environment)")
+    gps = None
+    if args.gps is not None:
+        from backend.gps import read_gps
+
+        gps = read_gps(args.gps)
     bar = ProgressBar("VO", enabled=not args.quiet)
     try:
-        result = process_sequence(seq, config, vocab, progress=bar)
+        result = process_sequence(seq, config, vocab, progress=bar, gps=gps)
     finally:
         bar.close()
     write_run(args.out, seq, result)
@@ -365,6 +373,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         "loops_accepted": counts["loops_accepted"],
         "frames_per_s": result.report["throughput"]["frames_per_s_after_first"],
     }
+    if result.report["gps"] is not None:
+        summary["gps"] = {k: result.report["gps"][k]
+                          for k in ("fixes_used", "gps_rmse_m", "offset_s")}
     metrics = result.report.get("metrics")
     if metrics:
         summary.update(
@@ -579,6 +590,9 @@ def _add_vocab(sub: argparse._SubParsersAction) -> None:
                    help="places of the last N images are not candidates")
     q.add_argument("--hybrid", action="store_true",
                    help="multiply in the GIST + BoW likelihood of Yang & Wang")
+    q.add_argument("--likelihood-exponent", type=_positive_float, default=None, metavar="K",
+                   help="tempering of the FAB-MAP likelihood, in (0, 1] (default 0.05, tuned "
+                        "for 10k-word vocabularies; 1 = untempered)")
     q.set_defaults(handler=_cmd_places)
 
 
@@ -691,6 +705,8 @@ def _cmd_places(args: argparse.Namespace) -> int:
     cfg = FabMapConfig(
         inference=args.inference, ignore_recent=args.ignore_recent, hybrid=args.hybrid,
         **({} if args.threshold is None else {"match_threshold": args.threshold}),
+        **({} if args.likelihood_exponent is None
+           else {"likelihood_exponent": args.likelihood_exponent}),
     )
     fm = fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(args.seed))
     words_per_image = [vocab.observed_words(d) for d in descs]

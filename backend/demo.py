@@ -7,8 +7,9 @@ Steps (each reuses what an earlier demo left in the data folder when its setting
 2. a FAB-MAP vocabulary from every third training frame;
 3. every session through `fabslam run` (VO, FAB-MAP, verification, PCM-robust optimisation);
 4. all sessions into one multi-session map, exported in the common frame;
-5. evaluation against the town's ground truth: ATE per session (VO alone, with loops, and in
-   the joint map frame with one alignment for all sessions), place recognition
+5. evaluation against the town's ground truth and GPS: ATE per session (VO alone, with loops,
+   in the joint map frame with one alignment for all sessions, and with the session's GPS
+   fused), the trajectory against GPS (clock offset and frame estimated), place recognition
    precision-recall against the town's place truth, and closure correctness against the
    ground-truth relative poses.
 
@@ -44,7 +45,9 @@ from appearance.vocabulary import (
 )
 from backend.evaluation import compare
 from backend.export import export_map
+from backend.gps import align_gps, read_gps
 from backend.multisession import join_sessions, session_from_frontend
+from backend.optimize import fuse_gps
 from backend.pipeline import RunConfig, process_sequence, write_run
 from backend.plots import plot_precision_recall
 from backend.sessions import SessionMap, save_map
@@ -191,6 +194,30 @@ def vo_only_ate(seq, result) -> float | None:
     return float(ev.metrics["ate_rmse_m"])
 
 
+def _gps_figures(seq, result, town_dir: Path, name: str) -> dict:
+    """The session's trajectory against its simulated GPS (offset and frame estimated), and
+    the ATE after fusing that GPS into the session's optimised graph."""
+    path = town_dir / "gps" / f"{name}_enu.csv"
+    if not path.is_file():
+        return {"gps": None}
+    fixes = read_gps(path)
+    T = result.T_w_frame
+    vs_gps = align_gps(seq.timestamps, T[:, :3, 3], fixes, mode="3d")
+    out = {"gps": {"vs_gps_rmse_m": vs_gps.rmse_m, "vs_gps_offset_s": vs_gps.offset_s,
+                   "fixes": vs_gps.n_fixes, "outliers": vs_gps.n_outliers}}
+    try:
+        fused = fuse_gps(result.graph, fixes)
+    except FabslamError as exc:
+        out["gps"]["fusion_error"] = str(exc)
+        return out
+    T_fused = result.vo.frame_poses(fused.graph.T_w_x)
+    ev = compare(Trajectory(seq.timestamps, T_fused),
+                 Trajectory(seq.timestamps, seq.ground_truth), "se3", by_index=True)
+    out["gps"].update({"fused_ate_m": ev.metrics["ate_rmse_m"],
+                       "fused_offset_s": fused.offset_s, "fused_fixes": fused.n_fixes})
+    return out
+
+
 def run_demo(
     data_dir: Path,
     out_dir: Path,
@@ -231,6 +258,7 @@ def run_demo(
                 "kitti_t_err_pct": m.get("kitti_t_err_pct"),
                 "realtime_factor": result.report["throughput"]["realtime_factor"],
             })
+            report["sessions"][-1].update(_gps_figures(seq, result, town_dir, seq_dir.name))
             sessions.append(session_from_frontend(seq, result.vo, result.descriptors, vocab))
         t_runs = time.perf_counter()
         smap, add_report = join_sessions(None, sessions, camera, vocab, config)
@@ -250,7 +278,6 @@ def run_demo(
             report["map"]["inter_session_recall"] = closure_recall(smap, truth)
         else:
             report["skipped"].append("place recognition PR: no places/truth.npy in the town")
-        report["skipped"].append("GPS fusion: not wired into the demo yet")
         report["timings_s"] = {"data": t_data - t0, "vocabulary": t_vocab - t_data,
                                "runs": t_runs - t_vocab, "map": t_map - t_runs,
                                "total": time.perf_counter() - t0}
@@ -260,16 +287,19 @@ def run_demo(
 
 def summary_table(report: dict) -> str:
     """The terminal summary of a demo report."""
-    lines = ["session  frames  kfs  seg  loops  ATE VO (m)  ATE loops (m)  ATE map (m)  x RT"]
+    lines = ["session  frames  kfs  seg  loops  ATE VO (m)  ATE loops (m)  ATE map (m)  "
+             "vs GPS (m)  ATE +GPS (m)  x RT"]
     comps = report["map"]["metrics"]["components"]
     joint = {}
     for comp in comps:
         joint.update(comp.get("ate_joint_per_session_m", {}))
     for s in report["sessions"]:
+        gps = s.get("gps") or {}
         lines.append(
             f"{s['session']:>7}  {s['frames']:>6}  {s['keyframes']:>3}  {s['segments']:>3}  "
             f"{s['loops_accepted']:>5}  {_f(s['ate_vo_only_m']):>10}  "
             f"{_f(s['ate_with_loops_m']):>13}  {_f(joint.get(s['name'])):>11}  "
+            f"{_f(gps.get('vs_gps_rmse_m')):>10}  {_f(gps.get('fused_ate_m')):>12}  "
             f"{_f(s['realtime_factor'], 1):>4}"
         )
     m = report["map"]

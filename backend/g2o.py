@@ -410,7 +410,7 @@ def format_g2o(graph: PoseGraph, edges: bool = True) -> str:
     ids = graph.sessions * SESSION_ID_STRIDE + graph.indices
     keep = ~graph.kind_mask("prior")
     if not keep.all():
-        logger.warning("g2o has no prior record: %d prior edges not written", int((~keep).sum()))
+        logger.info("g2o has no prior record: %d prior edges not written", int((~keep).sum()))
     ea, eb = ids[graph.edge_a[keep]], ids[graph.edge_b[keep]]
     if graph.dim == 2:
         iu, ju = np.triu_indices(3)

@@ -33,6 +33,10 @@ logger = logging.getLogger(__name__)
 Key = tuple[int, int]
 EDGE_KINDS = ("odometry", "loop", "prior")
 MAX_SESSIONS = 26
+# Huber threshold of a GPS fix, in sigmas of its 3-D residual norm: the 95 % quantile of that
+# norm for Gaussian noise (sqrt of chi2(3) at 0.95), so ordinary fixes keep their full weight
+# and only jumps (multipath, outliers) are down-weighted.
+GPS_HUBER_K = 2.8
 # Relative tolerance on the smallest eigenvalue of an information matrix: below it the matrix
 # is singular for all practical purposes (float64 Cholesky loses every digit).
 PD_RTOL = 1e-12
@@ -182,14 +186,15 @@ class GpsFactors:
         p_enu: (N, 3) positions in the local ENU frame (m).
         sigma_m: (N,) position standard deviations (m), isotropic.
         clock_offset_s: keyframe time minus receiver time (s).
-        huber_k: Huber threshold in sigmas against multipath outliers.
+        huber_k: Huber threshold in sigmas of the 3-D residual norm, against multipath
+            outliers (`GPS_HUBER_K`).
     """
 
     t: np.ndarray
     p_enu: np.ndarray
     sigma_m: np.ndarray
     clock_offset_s: float = 0.0
-    huber_k: float = 1.345
+    huber_k: float = GPS_HUBER_K
 
     def __post_init__(self) -> None:
         t = np.asarray(self.t, dtype=np.float64)

@@ -35,8 +35,9 @@ from appearance.features import FeatureConfig, extract_descriptors
 from appearance.vocabulary import Vocabulary
 from backend.evaluation import compare
 from backend.g2o import write_g2o
+from backend.gps import GpsFixes
 from backend.graph import Edge, PoseGraph
-from backend.optimize import OptimizeConfig, optimize
+from backend.optimize import GpsFusionConfig, OptimizeConfig, fuse_gps, optimize
 from backend.plots import plot_errors_over_distance, plot_trajectories_top
 from fabslam.atomic import atomic_directory, write_text_atomic
 from fabslam.errors import ConfigError
@@ -55,10 +56,10 @@ logger = logging.getLogger(__name__)
 
 # Gauge priors. The first keyframe of a map (session 0, first segment) is held tight (1 mm,
 # 1e-3 rad): it only fixes the frame, it claims no knowledge. Every other tracking segment and
-# session starts with a weak prior (100 m, 100 rad): enough to keep a part that no closure
+# session starts with a weak prior (10 m, 10 rad): enough to keep a part that no closure
 # joins determinate in its own frame, too weak to bend anything a closure connects.
 GAUGE_INFORMATION = np.diag([1e6] * 6)
-WEAK_GAUGE_INFORMATION = np.diag([1e-4] * 6)
+WEAK_GAUGE_INFORMATION = np.diag([1e-2] * 6)
 
 
 @dataclass(frozen=True)
@@ -375,6 +376,7 @@ def process_sequence(
     config: RunConfig | None = None,
     vocabulary: Vocabulary | None = None,
     progress: Progress = no_progress,
+    gps: GpsFixes | None = None,
 ) -> RunResult:
     """VO, loop closing (when a vocabulary is given) and robust optimisation of a sequence,
     evaluated against its ground truth when there is one.
@@ -384,6 +386,7 @@ def process_sequence(
         config: run settings.
         vocabulary: the visual vocabulary for FAB-MAP; loop closing is skipped without one.
         progress: callback(done, total, message) over frames.
+        gps: GPS fixes to fuse (their frame and clock offset are estimated), or None.
 
     Returns:
         The run's result.
@@ -413,7 +416,17 @@ def process_sequence(
                                                  else "no vocabulary"))
     t_loops = time.perf_counter()
     rejected: tuple[int, ...] = ()
-    if graph.kind_mask("loop").any():
+    gps_report = None
+    if gps is not None:
+        fused = fuse_gps(graph, gps, GpsFusionConfig(robust=config.backend.robust))
+        graph, rejected = fused.graph, fused.rejected_edge_ids
+        gps_report = {
+            "source": gps.source, "fixes_used": fused.n_fixes,
+            "fixes_downweighted": fused.n_downweighted, "gps_rmse_m": fused.gps_rmse_m,
+            "clock_shift_s": fused.clock_shift_s, "offset_s": fused.offset_s,
+            "T_enu_w": fused.T_enu_w,
+        }
+    elif graph.kind_mask("loop").any():
         opt = optimize(graph, config.backend)
         graph, rejected = opt.graph, opt.rejected_edge_ids
     loops = judge_loops(candidates, rejected)
@@ -448,6 +461,7 @@ def process_sequence(
             "realtime_factor": duration / steady if steady > 0 and duration > 0 else None,
         },
         "notes": notes,
+        "gps": gps_report,
     }
     evaluation = None
     report["metrics"] = None

@@ -212,3 +212,112 @@ def test_real_benchmark_file_matches_gtsam_reader(shared_data: Path) -> None:
     ref_fg, ref_values = gtsam.readG2o(str(path), False)
     assert g.n_vertices == ref_values.size() and g.n_edges == ref_fg.size()
     assert fg.error(build_values(g)) == pytest.approx(ref_fg.error(ref_values), rel=1e-9)
+
+
+def _perturbed(graph, rng: np.random.Generator) -> np.ndarray:  # noqa: ANN001
+    """(N, 4, 4) poses a little off the graph's (a problem where every factor has an error)."""
+    from fabslam.geometry import make_pose, so3_exp
+
+    d = rng.normal(0, 0.05, (graph.n_vertices, 6))
+    if graph.dim == 2:
+        d[:, [0, 1, 5]] = 0.0  # planar: rotation about z, translation in x, y
+    dT = np.stack([make_pose(so3_exp(r), t) for r, t in zip(d[:, :3], d[:, 3:], strict=True)])
+    return graph.T_w_x @ dT
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_gtsam_parse_of_a_canonical_file_is_the_same_problem(tmp_path: Path, dim: int) -> None:
+    """`g2o_factor_graph` (gtsam's own reader) and `build_factor_graph` (from the validated
+    arrays) give the same error at any poses, and the same optimum through `optimize`."""
+    from backend.gtsam_convert import g2o_factor_graph
+    from backend.optimize import OptimizeConfig, optimize
+
+    rng = np.random.default_rng(30 + dim)
+    g = laps_2d(rng)[0] if dim == 2 else sphere_3d(rng)[0]
+    path = tmp_path / "g.g2o"
+    write_g2o(path, g)
+    f = load_g2o(path)
+    assert f.gtsam_path == path
+    parsed = g2o_factor_graph(path, f.graph)
+    assert parsed is not None
+    fg_gt, values_gt, index = parsed
+    assert np.array_equal(index.keys, f.graph.indices.astype(np.uint64)) and index.plain
+    fg_ours, index_ours = build_factor_graph(f.graph)
+    T = _perturbed(f.graph, rng)
+    ours = build_values(f.graph, T)
+    theirs = gtsam.Values()
+    for k, v in zip(index.keys.tolist(), index_ours.keys.tolist(), strict=True):
+        theirs.insert(k, ours.atPose2(v) if dim == 2 else ours.atPose3(v))
+    assert fg_gt.error(theirs) == pytest.approx(fg_ours.error(ours), rel=1e-9)
+    assert fg_gt.size() == fg_ours.size() == f.graph.n_edges + 1  # edges and the gauge
+    for init in ("file", "chordal"):
+        fast = optimize(f.graph, OptimizeConfig(init=init), g2o_path=path)
+        slow = optimize(f.graph, OptimizeConfig(init=init))
+        assert fast.final_error == pytest.approx(slow.final_error, rel=1e-6)
+        assert np.allclose(fast.graph.T_w_x, slow.graph.T_w_x, atol=1e-5)
+
+
+def test_gtsam_parse_is_refused_where_gtsam_reads_differently(tmp_path: Path) -> None:
+    """gtsam stops at a comment line and does not normalise quaternions: such files are built
+    from the validated arrays instead."""
+    from backend.gtsam_convert import g2o_factor_graph
+
+    g = laps_2d(np.random.default_rng(33))[0]
+    path = tmp_path / "c.g2o"
+    write_g2o(path, g)
+    lines = path.read_text().splitlines()
+    lines.insert(g.n_vertices + 5, "# a comment between the edges")
+    path.write_text("\n".join(lines) + "\n")
+    f = load_g2o(path)
+    assert f.graph.n_edges == g.n_edges
+    assert g2o_factor_graph(path, f.graph) is None
+    q = tmp_path / "q.g2o"
+    q.write_text(
+        "VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nVERTEX_SE3:QUAT 1 1 0 0 0 0 0 2\n"
+        "EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 "
+        + " ".join(["1 0 0 0 0 0", "1 0 0 0 0", "1 0 0 0"])
+        + " 1 0 0 1 0 1\n"
+    )
+    fq = load_g2o(q)
+    assert fq.quaternion_norm_error == pytest.approx(1.0)
+    assert fq.gtsam_path is None
+    assert np.allclose(fq.graph.T_w_x[1][:3, :3], np.eye(3))  # normalised here
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_vertexless_file_poses_follow_the_edge_walk(tmp_path: Path, dim: int) -> None:
+    """Without vertex records the poses are those of walking the edges in file order (each
+    unplaced end composed from the other), here against a plain sequential walk."""
+    rng = np.random.default_rng(34 + dim)
+    g = laps_2d(rng)[0] if dim == 2 else sphere_3d(rng)[0]
+    path = tmp_path / "e.g2o"
+    write_g2o(path, g)
+    edges = [line for line in path.read_text().splitlines() if line.startswith("EDGE")]
+    order = rng.permutation(len(edges))
+    path.write_text("\n".join(edges[k] for k in order) + "\n")
+    back = read_g2o(path)
+    T = {}
+    for k in order.tolist():
+        a, b = int(g.edge_a[k]), int(g.edge_b[k])
+        if a not in T and b not in T:
+            T[a] = np.eye(4)
+        if a in T and b not in T:
+            T[b] = T[a] @ g.T_a_b[k]
+        elif b in T and a not in T:
+            T[a] = T[b] @ np.linalg.inv(g.T_a_b[k])
+    expected = np.stack([T[int(i)] for i in back.indices])
+    assert np.allclose(back.T_w_x, expected, atol=1e-9)
+
+
+def test_not_positive_definite_names_the_bad_matrices() -> None:
+    from backend.graph import not_positive_definite
+
+    good = np.tile(np.diag([1.0, 2.0, 3.0]), (5, 1, 1))
+    rows, eig = not_positive_definite(good)
+    assert len(rows) == 0 and len(eig) == 0
+    bad = good.copy()
+    bad[1] = np.diag([1.0, 1e-14, 1.0])  # below PD_RTOL of its scale
+    bad[3] = np.diag([1.0, -1.0, 1.0])
+    rows, eig = not_positive_definite(bad)
+    assert rows.tolist() == [1, 3]
+    assert eig[0] == pytest.approx(1e-14) and eig[1] == pytest.approx(-1.0)

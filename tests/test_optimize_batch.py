@@ -206,11 +206,17 @@ def test_cli_divergence_exits_1_and_writes_nothing(
         """An optimiser whose result is worse than its start."""
 
         def __init__(self, fg, values, params) -> None:  # noqa: ANN001
+            self._fg = fg
+            self._current = values
             self._values = gtsam.Values(values)
-            self._values.update(gtsam.symbol("a", 5), gtsam.Pose2(100.0, 0.0, 1.0))
+            self._values.update(sorted(values.keys())[5], gtsam.Pose2(100.0, 0.0, 1.0))
 
         def optimize(self) -> gtsam.Values:
+            self._current = self._values
             return self._values
+
+        def error(self) -> float:
+            return self._fg.error(self._current)
 
         def iterations(self) -> int:
             return 1
@@ -241,3 +247,37 @@ def test_manhattan_reaches_known_optimum(shared_data: Path) -> None:
     g = read_g2o(need(shared_data / "posegraphs" / "manhattanOlson3500.g2o"))
     r = optimize(g, OptimizeConfig(init="chordal"))
     assert r.final_chi2 == pytest.approx(146.1, abs=0.05)
+
+
+def test_variance_factor_is_one_with_the_true_covariances() -> None:
+    from backend.optimize import loop_chi2, variance_factor
+
+    g, _, _ = laps_2d(np.random.default_rng(40), laps=4)
+    r = optimize(g, OptimizeConfig(init="chordal"))
+    c2 = loop_chi2(g, r.graph.T_w_x)
+    s0 = variance_factor(g, np.ones(g.n_edges, bool), c2)
+    assert 0.7 < s0 < 1.3
+    assert np.sum(c2) == pytest.approx(r.final_chi2, rel=1e-3)
+    # Covariances stated ten times too large in sigma: the factor says so.
+    loose = g._replace(information=g.information / 100.0)
+    assert variance_factor(loose, np.ones(g.n_edges, bool), c2 / 100.0) == pytest.approx(s0 / 100)
+
+
+def test_final_check_rejects_a_wrong_loop_hidden_by_conservative_covariances() -> None:
+    """Sigmas stated ten times the real ones: a wrong loop 2 stated sigmas (20 real ones) off
+    passes every unscaled chi2 test; the variance-scaled final check removes it and no true
+    loop."""
+    rng = np.random.default_rng(41)
+    g, _, _ = laps_2d(rng, laps=3, noise=0.002)
+    g = g._replace(information=g.information / 100.0)
+    k = int(np.flatnonzero(g.kind_mask("loop"))[10])
+    a, b = int(g.edge_a[k]), int(g.edge_b[k])
+    off = planar_poses(np.array([0.04, -0.04, 0.0016]))  # 2 stated sigmas per component
+    wrong = g.add_edges(
+        [type(g.edge(k))("loop", g.key(a), g.key(b), g.T_a_b[k] @ off, g.information[k], 10_000)]
+    )
+    plain = optimize(wrong.without_edges([int(g.edge_id[k])]))
+    assert plain.final_chi2 < 30  # consistent by the stated covariances
+    r = optimize(wrong, OptimizeConfig(robust="pcm", init="chordal"))
+    assert 10_000 in r.rejected_edge_ids
+    assert len(r.rejected_edge_ids) <= 2  # the wrong one, at most one true loop besides
