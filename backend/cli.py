@@ -75,6 +75,11 @@ def _positive_float(s: str) -> float:
 
 Handler = Callable[[argparse.Namespace], int]
 
+# vo_frontend.datasets.FORMATS, spelled out so that building the parser imports no readers
+# (OpenCV): `fabslam optimize` and `fabslam eval` start in a fraction of the time. A test
+# keeps the two equal.
+SEQUENCE_FORMATS = ("kitti", "euroc", "tum", "folder", "synthetic")
+
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser (no side effects)."""
@@ -306,8 +311,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 @subcommand
 def _add_run(sub: argparse._SubParsersAction) -> None:
-    from vo_frontend.datasets import FORMATS
-
     p = sub.add_parser(
         "run",
         help="reconstruct the trajectory of one sequence",
@@ -321,7 +324,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--map", type=Path, default=None,
                    help="multi-session map folder: created, or the sequence is added to it as "
                    "a new session")
-    p.add_argument("--format", choices=FORMATS, default=None, help="force the sequence format")
+    p.add_argument("--format", choices=SEQUENCE_FORMATS, default=None,
+                   help="force the sequence format")
     p.add_argument("--frames", type=_positive_int, default=None, help="only the first N frames")
     p.add_argument("--vocab", type=Path, default=None,
                    help="FAB-MAP vocabulary (from `fabslam vocab train`) for loop closing; "

@@ -114,3 +114,10 @@ def test_run_on_real_kitti_clip(shared_data: Path, tmp_path: Path, capsys) -> No
     assert m["ate_rmse_m"] < 0.10
     assert m["end_drift_pct"] < 0.6
     assert report["counts"]["segments"] == 1 and report["counts"]["lost_frames"] == []
+
+
+def test_cli_sequence_formats_match_the_readers() -> None:
+    from backend.cli import SEQUENCE_FORMATS
+    from vo_frontend.datasets import FORMATS
+
+    assert SEQUENCE_FORMATS == FORMATS
