@@ -73,6 +73,10 @@ class LoopConfig:
             words once the vocabulary was learned at that scale too.
         fabmap: FAB-MAP settings. `ignore_recent` keeps the last keyframes out of the
             candidates (consecutive keyframes share most words; a "loop" to them is no loop).
+        min_probability: FAB-MAP's best place for a keyframe becomes a loop candidate from
+            this posterior on, whether or not FAB-MAP itself calls it the same place
+            (`fabmap.match_threshold` decides whether the keyframe founds a new place).
+            Geometric verification follows, so this trades verification time for recall.
         verify: geometric verification settings.
         loop_sigma_floor: standard deviations (rad x3, m x3) added in quadrature to every
             verified closure's covariance. The verification's pixel-noise model ignores what
@@ -86,8 +90,13 @@ class LoopConfig:
     fabmap: FabMapConfig = field(default_factory=lambda: FabMapConfig(ignore_recent=20))
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     loop_sigma_floor: tuple[float, ...] = (0.004, 0.004, 0.004, 0.03, 0.03, 0.03)
+    min_probability: float = 0.1
 
     def __post_init__(self) -> None:
+        if not 0 < self.min_probability <= 1:
+            raise ConfigError(
+                f"LoopConfig.min_probability must be in (0, 1], found {self.min_probability}"
+            )
         if len(self.loop_sigma_floor) != 6 or min(self.loop_sigma_floor) < 0:
             raise ConfigError("LoopConfig.loop_sigma_floor: expected 6 non-negative sigmas")
 
@@ -324,8 +333,9 @@ def detect_loops(
             trace.append((key, best, decision.candidate_probability))
         if decision.match < 0:
             place_keys.append(key)
+        if decision.candidate < 0 or decision.candidate_probability < config.min_probability:
             continue
-        mkey = place_keys[decision.match]
+        mkey = place_keys[decision.candidate]
         q, m = keyframes[key], keyframes[mkey]
         v = verify(q, m, camera, config.verify, rng)
         edge_id = -1
@@ -334,7 +344,7 @@ def detect_loops(
             info = with_covariance_floor(v.information, config.loop_sigma_floor)
             edges.append(Edge("loop", mkey, key, v.T_a_b, info, edge_id))
         candidates.append(
-            LoopCandidate(key, mkey, q.frame_index, m.frame_index, decision.probability,
+            LoopCandidate(key, mkey, q.frame_index, m.frame_index, decision.candidate_probability,
                           v.inliers, v.accepted, False, v.reason, edge_id)
         )
     return candidates, edges
