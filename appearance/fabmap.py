@@ -32,6 +32,20 @@ place's likelihood is the mean likelihood of place models built from sampled tra
 match when its posterior reaches `match_threshold`, and then (optionally) absorbs the
 observation; otherwise the observation founds a new place.
 
+Calibration. The Chow-Liu model counts every observed word as separate evidence, but one scene
+element (a window, a texture patch) yields many correlated words that the tree does not link,
+so log-likelihood differences between places reach hundreds of nats with a 10k-word vocabulary
+and the posterior saturates at 0 or 1: every aliased place becomes a "certain" match, and true
+and false matches tie at p = 1, which leaves no threshold with full precision (the over-
+confidence Cummins & Newman mention). The posterior therefore uses the tempered likelihood
+p(Z | L)^kappa (`likelihood_exponent`), i.e. the evidence of about kappa times the observed
+words counted as independent; the sampled new-place term is tempered alike (it is the mean of
+the tempered sample likelihoods), so kappa = 1 is the model as published. kappa only rescales
+log-likelihoods: the ranking of places for one query is unchanged, the probabilities become
+graded. The default was chosen on the synthetic town and TUM benchmarks (benchmarks/fabmap.py)
+with 10k-word vocabularies; smaller vocabularies give less evidence per image and want a
+larger kappa (about 0.1 at 2k words).
+
 Two inference paths compute the same numbers:
 
 - "dense" (FAB-MAP 1.0): a (places x V) matrix of p(e_q | L), every term evaluated.
@@ -85,13 +99,18 @@ class FabMapConfig:
         ignore_recent: the places created by the last k observations are not candidates (their
             prior is zero), so consecutive frames of one view do not "close loops".
         update_on_match: a matched place absorbs the observation (Bayes update); otherwise
-            only new places change the map.
+            only new places change the map. Off by default: along a revisited street each
+            absorbed view makes the place more like the next view, so one place swallows the
+            whole street and later matches point metres behind the camera (measured on the
+            synthetic town: recall at full precision 0.77 without, 0.08 with updates).
         inference: "inverted" (FAB-MAP 2.0 form, scales) or "dense" (FAB-MAP 1.0 form).
         hybrid: multiply the likelihood by the local+global term of Yang & Wang,
             exp(-w_g |g - g_L| / d_g^2) exp(-w_bow |b - b_L| / d_bow^2), with g the L2-normalised
             GIST and b the L2-normalised binary word vector.
         gist_weight, gist_scale: w_g and d_g of the hybrid term.
         bow_weight, bow_scale: w_bow and d_bow of the hybrid term.
+        likelihood_exponent: kappa in (0, 1], the tempering of the Chow-Liu likelihood (see
+            the module notes); 1 is the untempered model.
     """
 
     p_detect: float = 0.39
@@ -102,13 +121,14 @@ class FabMapConfig:
     n_samples: int = 200
     match_threshold: float = 0.9
     ignore_recent: int = 0
-    update_on_match: bool = True
+    update_on_match: bool = False
     inference: str = "inverted"
     hybrid: bool = False
     gist_weight: float = 0.5
     gist_scale: float = 0.3
     bow_weight: float = 0.5
     bow_scale: float = 0.3
+    likelihood_exponent: float = 0.05
 
     def __post_init__(self) -> None:
         if not 0 < self.p_false < self.p_detect < 1:
@@ -137,6 +157,10 @@ class FabMapConfig:
         for name in ("gist_weight", "bow_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: expected >= 0, found {getattr(self, name)}")
+        if not 0 < self.likelihood_exponent <= 1:
+            raise ConfigError(
+                f"likelihood_exponent: expected in (0, 1], found {self.likelihood_exponent}"
+            )
         for name in ("gist_scale", "bow_scale"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name}: expected > 0, found {getattr(self, name)}")
@@ -583,8 +607,10 @@ class Posterior:
     Attributes:
         places: (n_places,) float64 posterior of each mapped place.
         new: posterior of an unseen place (places.sum() + new == 1).
-        log_likelihood: (n_places,) log p(Z | L) (hybrid term included when enabled).
-        log_likelihood_new: log p(Z | new place), the sampled mean.
+        log_likelihood: (n_places,) tempered log-likelihood kappa log p(Z | L), plus the
+            hybrid term when enabled.
+        log_likelihood_new: the same for a new place: log of the mean tempered likelihood of
+            the sampled places.
     """
 
     places: np.ndarray
@@ -781,8 +807,9 @@ class FabMap:
         """
         w = self.model.check_words(words)
         states = self.model.states(w)
-        ll = self._places.log_likelihood(w, states)
-        ll_s = self._samples.log_likelihood(w, states)
+        kappa = self.config.likelihood_exponent
+        ll = kappa * self._places.log_likelihood(w, states)
+        ll_s = kappa * self._samples.log_likelihood(w, states)
         if self.config.hybrid:
             if gist is None:
                 raise ConfigError("hybrid likelihood: a GIST descriptor is needed per image")

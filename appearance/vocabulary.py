@@ -18,13 +18,16 @@ them), optional training GIST descriptors, and training statistics as JSON.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import os
 import time
 import zipfile
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +90,50 @@ class VocabularyConfig:
     @property
     def cells(self) -> int:
         return self.n_cells if self.n_cells is not None else max(1, round(self.n_words**0.5))
+
+
+# ---------------------------------------------------------------------------------------------
+# BLAS threads
+
+
+@lru_cache(maxsize=1)
+def _blas_thread_setters() -> tuple[Callable[[int], int], ...]:
+    """`openblas_set_num_threads_local` of every OpenBLAS loaded in this process (numpy's and
+    scipy's bundle their own); empty where there is none (another BLAS, not Linux, OpenBLAS
+    older than 0.3.27)."""
+    setters = []
+    try:
+        with open("/proc/self/maps") as fh:
+            libs = {line.split()[-1] for line in fh if "openblas" in line.lower()}
+    except OSError:
+        return ()
+    for lib in sorted(libs):
+        try:
+            fn = ctypes.CDLL(lib).openblas_set_num_threads_local
+        except (OSError, AttributeError):
+            continue
+        fn.argtypes, fn.restype = [ctypes.c_int], ctypes.c_int
+        setters.append(fn)
+    return tuple(setters)
+
+
+@contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """Run the enclosed matrix products on one BLAS thread (this thread only, then restored).
+
+    Quantisation is many small products (a descriptor batch against one cell's words). A
+    multi-threaded OpenBLAS hands each to a second thread and waits for it; on a shared,
+    loaded machine that thread often is not scheduled for a whole timeslice, which turned
+    5 ms per 1000 descriptors into a 200-600 ms tail. One thread does the same work at full
+    speed with no waiting.
+    """
+    setters = _blas_thread_setters()
+    previous = [fn(1) for fn in setters]
+    try:
+        yield
+    finally:
+        for fn, k in zip(setters, previous, strict=True):
+            fn(k)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -288,11 +335,16 @@ class Vocabulary:
             (N,) int32 word ids.
         """
         x = self._check_descriptors(descriptors)
-        n = x.shape[0]
-        if n == 0:
+        if x.shape[0] == 0:
             return np.zeros(0, dtype=np.int32)
-        if exact:
-            return _assign(x, self.words)[0].astype(np.int32)
+        with single_threaded_blas():
+            if exact:
+                return _assign(x, self.words)[0].astype(np.int32)
+            return self._quantise_index(x, n_probe)
+
+    def _quantise_index(self, x: np.ndarray, n_probe: int | None) -> np.ndarray:
+        """Coarse-to-fine search: rank the cells, search the words of the nearest n_probe."""
+        n = x.shape[0]
         p = min(self.n_cells, n_probe or self.n_probe)
         x_sq = np.einsum("ij,ij->i", x, x)
         dc = _sq_dists(x, x_sq, self.cell_centres, self._cell_sq)

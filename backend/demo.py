@@ -67,7 +67,7 @@ logger = logging.getLogger(__name__)
 TRAIN_SEED_OFFSET = 1000
 TRAIN_FRAMES = 300
 TRAIN_STRIDE = 3
-VOCABULARY_WORDS = 2000
+VOCABULARY_WORDS = 5000
 # A verified closure is correct when its relative pose agrees with the ground truth to
 # within these bounds (verification is good to centimetres; this leaves room for VO drift
 # inside the keyframe's own frame).

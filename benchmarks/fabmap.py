@@ -1,15 +1,34 @@
-"""FAB-MAP benchmark: quantisation and inference speed, dense/inverted agreement, real images.
+"""FAB-MAP benchmark: quantisation and inference speed, dense/inverted agreement, real images,
+synthetic-town precision-recall.
 
 Prints ONE JSON object. Speeds are medians over repeated calls, reported with a baseline
-measured in the same run (exact quantisation; the dense FAB-MAP 1.0 form at 1k places), since
-the machine is shared and absolute times drift.
+measured in the same run (exact quantisation; the dense FAB-MAP 1.0 form at 1k places;
+quantisation without the library's single-thread BLAS guard), since the machine is shared and
+absolute times drift.
 
-    .venv/bin/python benchmarks/fabmap.py [--data DIR] [--town DIR] [--quick]
+    .venv/bin/python benchmarks/fabmap.py [--data DIR] [--town DIR --train-town DIR2]
+        [--town-step K] [--quick]
 
---town DIR: a synthetic town written by `fabslam synth` (DIR/sequences/NN/image_0/*.png, one
-session per NN, with ground truth DIR/places/truth.npy (square; values 2 = revisit) or
-DIR/places/pairs.csv): recall at 100 % precision within and across sessions. Reported as not
-measured when the folder or its ground truth is missing.
+--town DIR --train-town DIR2: two synthetic towns written by `fabslam synth` (layout in
+vo_frontend/datasets/synthetic.py) with different seeds. The vocabulary (and FAB-MAP's
+new-place samples) are learned on every 3rd frame of DIR2 with the features `fabslam run`
+uses (FeatureConfig(max_side=640)); FAB-MAP then observes every K-th frame of DIR's sessions
+in order (session 0, then 1, ...; keyframes of `fabslam run` are about every 2.5 frames), with
+`ignore_recent` covering the same ~50 frames the run's 20 keyframes do. Ground truth is
+DIR/places/truth.npy restricted to the observed frames. The convention (decided here):
+
+- a query is a positive when an earlier observed frame is a revisit of it (truth == 2: the
+  same place, seen again after >= 30 m of driving or in another session);
+- a query's prediction is its best place (regardless of the threshold), represented by the
+  frame that founded the place, with that place's posterior; it is correct iff truth == 2
+  (same-pass neighbours, truth == 1, are wrong: `ignore_recent` keeps them out anyway);
+- recall at 100 % precision and AP are computed over all queries ("overall"), over the
+  queries of the first session ("within_session": its map holds only that session), and over
+  the queries of the later sessions ("across_sessions": their revisits are of the earlier
+  session; a correct match to a revisited place of the same later session also counts).
+
+Without --train-town the town is not measured: a vocabulary learned on the test images would
+flatter the result.
 """
 
 from __future__ import annotations
@@ -23,17 +42,12 @@ import sys
 import time
 from pathlib import Path
 
-# One BLAS thread: on this shared 2-core machine a multi-threaded OpenBLAS GEMM waits for a
-# second core that other processes hold, which turns the index's many small products into
-# scheduler-timeslice waits (measured: 5 ms -> 600 ms per 1000 descriptors). Set before numpy.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from appearance.evaluation import load_truth, precision_recall  # noqa: E402
+from appearance.evaluation import precision_recall  # noqa: E402
 from appearance.fabmap import FabMap, FabMapConfig, fabmap_from_vocabulary  # noqa: E402
 from appearance.features import FeatureConfig, extract_descriptors  # noqa: E402
 from appearance.vocabulary import VocabularyConfig, train_vocabulary  # noqa: E402
@@ -54,6 +68,15 @@ def _median_ms(fn, repeats: int) -> float:
     return float(np.median(ts) * 1e3)
 
 
+def _percentile_ms(fn, repeats: int, pct: float) -> float:
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.percentile(ts, pct) * 1e3)
+
+
 def _kitti_images(data: Path, quick: bool) -> list[Path]:
     seq = data / "kitti" / "sequences" / "06"
     paths = list(list_images(seq / "image_0"))
@@ -71,6 +94,10 @@ def bench_quantise(descs: list[np.ndarray], rng: np.random.Generator, quick: boo
     q = allx[rng.choice(allx.shape[0], 1000, replace=False)]
     reps = 10 if quick else 40
     approx = _median_ms(lambda: vocab.quantise(q), reps)
+    approx_p90 = _percentile_ms(lambda: vocab.quantise(q), reps, 90)
+    # The same search without the single-thread BLAS guard (the library before the fix).
+    unguarded = _median_ms(lambda: vocab._quantise_index(q, None), reps)
+    unguarded_p90 = _percentile_ms(lambda: vocab._quantise_index(q, None), reps, 90)
     exact = _median_ms(lambda: vocab.quantise(q, exact=True), max(3, reps // 4))
     return vocab, {
         "vocabulary_words": vocab.n_words,
@@ -80,6 +107,9 @@ def bench_quantise(descs: list[np.ndarray], rng: np.random.Generator, quick: boo
         "training_descriptors": int(allx.shape[0]),
         "train_seconds_incl_chow_liu": round(train_s, 2),
         "quantise_1000_ms_median": round(approx, 2),
+        "quantise_1000_ms_p90": round(approx_p90, 2),
+        "quantise_1000_ms_median_without_blas_guard": round(unguarded, 2),
+        "quantise_1000_ms_p90_without_blas_guard": round(unguarded_p90, 2),
         "quantise_1000_exact_ms_median": round(exact, 2),
         "speedup_vs_exact": round(exact / approx, 2),
         "index_agreement_with_exact": vocab.agreement(q),
@@ -176,49 +206,106 @@ def bench_tum(data: Path, vocab_small, fcfg: FeatureConfig) -> dict:
     }
 
 
-def bench_town(town: Path | None, vocab_small, fcfg: FeatureConfig) -> dict:
-    if town is None:
-        return {"measured": False, "reason": "no --town given"}
+def _town_frames(town: Path) -> tuple[list[Path], np.ndarray]:
+    """cam0 images of every session of a town in global (session-major) order, and the
+    session of each."""
     sessions = sorted(p for p in (town / "sequences").glob("*/image_0") if p.is_dir())
-    truth_npy, truth_csv = town / "places" / "truth.npy", town / "places" / "pairs.csv"
-    if not sessions or not (truth_npy.is_file() or truth_csv.is_file()):
-        return {"measured": False,
-                "reason": f"{town}: sequences/NN/image_0 or places truth missing"}
-    paths, session = [], []
+    paths: list[Path] = []
+    session: list[int] = []
     for s, folder in enumerate(sessions):
         imgs = list(list_images(folder))
         paths += imgs
         session += [s] * len(imgs)
-    session = np.array(session)
-    n = len(paths)
-    if truth_npy.is_file():
-        m = np.load(truth_npy)
-        truth = (m >= 2) if m.max() >= 2 else m.astype(bool)
-    else:
-        truth = load_truth(truth_csv, n)
-    words = [vocab_small.observed_words(extract_descriptors(load_gray(p), fcfg)) for p in paths]
-    fm = fabmap_from_vocabulary(vocab_small, FabMapConfig(ignore_recent=10),
-                                np.random.default_rng(0))
-    first: dict[int, int] = {}
-    preds = []
-    for k, wk in enumerate(words):
-        mt = fm.observe(wk)
-        first.setdefault(mt.place, k)
-        preds.append((k, first[mt.candidate] if mt.candidate >= 0 else -1,
-                      mt.candidate_probability))
-    same = session[:, None] == session[None, :]
-    within = precision_recall(preds, truth & same)
-    across = precision_recall(preds, truth & ~same)
-    return {"measured": True, "images": n, "sessions": len(sessions),
-            "within_sessions": within.summary(), "across_sessions": across.summary(),
-            "met": within.recall_at_100 >= 0.6 and across.recall_at_100 >= 0.6}
+    return paths, np.array(session, dtype=np.int64)
+
+
+def _town_pr(preds: np.ndarray, revisit: np.ndarray, queries: np.ndarray) -> dict:
+    """Precision-recall of the predictions of some queries (truth restricted to them)."""
+    truth = revisit.copy()
+    truth[~queries] = False
+    keep = queries[preds[:, 0].astype(np.int64)]
+    return precision_recall(preds[keep], truth).summary()
+
+
+def bench_town(town: Path | None, train_town: Path | None, step: int, quick: bool) -> dict:
+    if town is None or train_town is None:
+        return {"measured": False, "reason": "needs --town and --train-town (another seed)"}
+    paths, session = _town_frames(town)
+    train_paths, _ = _town_frames(train_town)
+    truth_npy = town / "places" / "truth.npy"
+    if not paths or not train_paths or not truth_npy.is_file():
+        return {"measured": False,
+                "reason": f"{town} or {train_town}: sequences/NN/image_0 or places/truth.npy "
+                          "missing"}
+    truth = np.load(truth_npy)
+    if truth.shape != (len(paths), len(paths)):
+        return {"measured": False,
+                "reason": f"{truth_npy}: shape {truth.shape}, {len(paths)} images"}
+    fcfg = FeatureConfig(max_side=640)  # as LoopConfig.features in `fabslam run`
+    t0 = time.perf_counter()
+    train = [extract_descriptors(load_gray(p), fcfg) for p in train_paths[::3]]
+    idx = np.arange(0, len(paths), step)
+    descs = [extract_descriptors(load_gray(paths[i]), fcfg) for i in idx]
+    feature_s = time.perf_counter() - t0
+    revisit = truth[np.ix_(idx, idx)] == 2
+    sess = session[idx]
+    # `fabslam run`: ignore_recent = 20 keyframes of ~2.5 frames each.
+    cfg = FabMapConfig(ignore_recent=round(50 / step))
+    out: dict[str, object] = {
+        "measured": True, "test_town": str(town), "train_town": str(train_town),
+        "frames": len(paths), "sessions": int(session.max()) + 1, "frame_step": step,
+        "observed": len(idx), "training_images": len(train),
+        "fabmap": {"likelihood_exponent": cfg.likelihood_exponent,
+                   "ignore_recent": cfg.ignore_recent, "update_on_match": cfg.update_on_match,
+                   "p_new_place": cfg.p_new_place, "match_threshold": cfg.match_threshold},
+        "feature_seconds": round(feature_s, 1),
+    }
+    sizes = (10000,) if quick else (2000, 5000, 10000)
+    for n_words in sizes:
+        vocab = train_vocabulary(train, VocabularyConfig(n_words=n_words), fcfg.kind,
+                                 np.random.default_rng(0))
+        words = [vocab.observed_words(d) for d in descs]
+        fm = fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(0))
+        first: dict[int, int] = {}
+        preds = []
+        t1 = time.perf_counter()
+        for k, wk in enumerate(words):
+            mt = fm.observe(wk)
+            first.setdefault(mt.place, k)
+            preds.append((k, first[mt.candidate] if mt.candidate >= 0 else -1,
+                          mt.candidate_probability))
+        run_s = time.perf_counter() - t1
+        p = np.array(preds)
+        qi, qj = p[:, 0].astype(np.int64), p[:, 1].astype(np.int64)
+        has = qj >= 0
+        correct = np.zeros(len(p), dtype=bool)
+        correct[has] = revisit[qi[has], qj[has]]
+        above = has & (p[:, 2] >= cfg.match_threshold)
+        within = _town_pr(p, revisit, sess == 0)
+        across = _town_pr(p, revisit, sess > 0)
+        overall = _town_pr(p, revisit, np.ones(len(idx), dtype=bool))
+        out[f"words_{n_words}"] = {
+            "mean_words_per_image": round(float(np.mean([len(w) for w in words])), 1),
+            "overall": overall, "within_session": within, "across_sessions": across,
+            f"matches_p>={cfg.match_threshold}": {"correct": int((above & correct).sum()),
+                                                  "wrong": int((above & ~correct).sum())},
+            "places": fm.n_places, "fabmap_ms_per_image": round(run_s / len(idx) * 1e3, 2),
+            "met": bool(min(within["recall_at_100_precision"],
+                            across["recall_at_100_precision"],
+                            overall["recall_at_100_precision"]) >= 0.6),
+        }
+    out["target_recall_at_100_precision"] = 0.6
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path,
                     default=Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data")))
-    ap.add_argument("--town", type=Path, default=None)
+    ap.add_argument("--town", type=Path, default=None, help="synthetic test town")
+    ap.add_argument("--train-town", type=Path, default=None,
+                    help="synthetic town of another seed, for the vocabulary")
+    ap.add_argument("--town-step", type=int, default=2, help="observe every k-th frame")
     ap.add_argument("--quick", action="store_true", help="fewer images and sizes")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
@@ -226,16 +313,21 @@ def main() -> None:
     t0 = time.perf_counter()
     kitti = _kitti_images(args.data, args.quick)
     descs = [extract_descriptors(load_gray(p), fcfg) for p in kitti]
-    result: dict[str, object] = {"blas_threads": os.environ["OPENBLAS_NUM_THREADS"],
-                                 "feature_extraction_s_per_image":
-                                 round((time.perf_counter() - t0) / max(1, len(kitti)), 3)}
+    result: dict[str, object] = {
+        "blas_threads_env": os.environ.get("OPENBLAS_NUM_THREADS", "unset"),
+        "load_average_1min": round(os.getloadavg()[0], 2),
+        "feature_extraction_s_per_image": round((time.perf_counter() - t0) / max(1, len(kitti)),
+                                                3),
+    }
     vocab, result["quantisation"] = bench_quantise(descs, rng, args.quick)
     result["inverted_vs_dense"] = bench_agreement(vocab, rng)
     result["inference"] = bench_inference(vocab, rng, args.quick)
     result["tum_fr2_desk"] = bench_tum(args.data, vocab, fcfg)
-    result["synthetic_town"] = bench_town(args.town, vocab, fcfg)
-    result["exactness"] = ("FAB-MAP 1.0 and 2.0 posteriors equal a brute-force enumeration of "
-                           "the hidden e-vectors to 1e-9: tests/test_appearance_fabmap.py")
+    result["synthetic_town"] = bench_town(args.town, args.train_town, args.town_step,
+                                          args.quick)
+    result["exactness"] = ("FAB-MAP 1.0 and 2.0 posteriors (tempered or not) equal a "
+                           "brute-force enumeration of the hidden e-vectors to 1e-9: "
+                           "tests/test_appearance_fabmap.py")
     print(json.dumps(result, indent=2))
 
 

@@ -62,7 +62,8 @@ def test_places_writes_matches_and_precision_recall(
     out, plot = tmp_path / "m.csv", tmp_path / "pr.png"
     capsys.readouterr()
     rc = main(["-q", "places", str(images["test"]), "--vocab", str(vocab), "--out", str(out),
-               "--truth", str(truth), "--plot", str(plot), "--features", "150"])
+               "--truth", str(truth), "--plot", str(plot), "--features", "150",
+               "--likelihood-exponent", "1"])  # a 400-word vocabulary: little evidence
     assert rc == 0
     summary = json.loads(capsys.readouterr().out)
     rows = list(csv.DictReader(out.open()))

@@ -92,8 +92,9 @@ class BruteForce:
 
     def posterior(self, words: np.ndarray) -> tuple[np.ndarray, float]:
         z = self._z(words)
-        lik = np.array([self.likelihood(z, p) for p in self.places])
-        lik_new = np.mean([self.likelihood(z, p) for p in self.samples])
+        kappa = self.cfg.likelihood_exponent
+        lik = np.array([self.likelihood(z, p) ** kappa for p in self.places])
+        lik_new = np.mean([self.likelihood(z, p) ** kappa for p in self.samples])
         pr, pn = self.prior()
         joint = np.r_[pr * lik, pn * lik_new]
         joint /= joint.sum()
@@ -104,7 +105,8 @@ class BruteForce:
         z = self._z(words)
         if post.size and post.max() >= self.cfg.match_threshold:
             j = int(np.argmax(post))
-            self.places[j] = self._update(self.places[j], z)
+            if self.cfg.update_on_match:
+                self.places[j] = self._update(self.places[j], z)
             self.prev = post / post.sum()
         else:
             j = -1
@@ -125,14 +127,19 @@ def _stream(rng: np.random.Generator, v: int, n: int, protos: int, size: int) ->
     return out
 
 
-@pytest.mark.parametrize("inference", ["dense", "inverted"])
-def test_posterior_equals_brute_force(inference: str) -> None:
+@pytest.mark.parametrize(
+    ("inference", "kappa", "update"),
+    [("dense", 1.0, True), ("inverted", 1.0, True), ("dense", 0.4, False),
+     ("inverted", 0.4, False)],
+)
+def test_posterior_equals_brute_force(inference: str, kappa: float, update: bool) -> None:
     rng = np.random.default_rng(3)
     tree = _tiny_tree(rng, 5)
     samples = [rng.choice(5, int(rng.integers(0, 4)), replace=False) for _ in range(6)]
     cfg = FabMapConfig(
         p_detect=0.6, p_false=0.05, p_new_place=0.3, motion_weight=0.6, n_samples=6,
         match_threshold=0.5, ignore_recent=1, inference=inference,
+        likelihood_exponent=kappa, update_on_match=update,
     )
     fm = FabMap(tree, samples, cfg, np.random.default_rng(0))
     bf = BruteForce(tree, samples, cfg)
@@ -173,9 +180,10 @@ def _learned_tree(rng: np.random.Generator, v: int) -> tuple[ChowLiuTree, list[n
 @pytest.mark.parametrize(
     "kw",
     [
-        {},
-        {"ignore_recent": 2, "motion_weight": 0.9, "motion_spread": 2},
-        {"update_on_match": False, "p_new_place": 0.5},
+        {"update_on_match": True},
+        {"ignore_recent": 2, "motion_weight": 0.9, "motion_spread": 2, "update_on_match": True},
+        {"p_new_place": 0.5},
+        {"likelihood_exponent": 0.5, "update_on_match": True},
     ],
 )
 def test_dense_and_inverted_agree(kw: dict) -> None:
@@ -184,7 +192,8 @@ def test_dense_and_inverted_agree(kw: dict) -> None:
     tree, samples = _learned_tree(rng, v)
     stream = _stream(rng, v, 50, 12, 15)
     maps = [
-        FabMap(tree, samples, FabMapConfig(n_samples=30, inference=inf, **kw),
+        FabMap(tree, samples,
+               FabMapConfig(n_samples=30, inference=inf, **{"likelihood_exponent": 1.0, **kw}),
                np.random.default_rng(5))
         for inf in ("dense", "inverted")
     ]
@@ -235,12 +244,38 @@ def test_revisits_are_matched_and_new_places_are_new() -> None:
     tree, samples = _learned_tree(rng, v)
     # Places drawn from the same distribution as the training images (as FAB-MAP assumes).
     protos = [np.flatnonzero(r) for r in _occurrences(rng, 10, v)]
-    fm = FabMap(tree, samples, FabMapConfig(n_samples=50), np.random.default_rng(0))
+    fm = FabMap(tree, samples, FabMapConfig(n_samples=50, likelihood_exponent=1.0),
+                np.random.default_rng(0))
     first = [fm.observe(p[rng.random(p.size) < 0.8]) for p in protos]
     assert all(m.match == -1 for m in first)
     again = [fm.observe(p[rng.random(p.size) < 0.8]) for p in protos]
     assert [m.match for m in again] == list(range(10))
     assert min(m.probability for m in again) > 0.9
+
+
+def test_tempering_rescales_log_likelihoods_only() -> None:
+    rng = np.random.default_rng(8)
+    v = 200
+    tree, samples = _learned_tree(rng, v)
+    protos = [np.flatnonzero(r) for r in _occurrences(rng, 12, v)]
+    maps = {
+        k: FabMap(tree, samples, FabMapConfig(n_samples=40, likelihood_exponent=k,
+                                              motion_weight=0.0), np.random.default_rng(0))
+        for k in (1.0, 0.2)
+    }
+    for m in maps.values():
+        m.add_places(protos)
+    query = protos[3][rng.random(protos[3].size) < 0.8]
+    plain, tempered = maps[1.0].posterior(query), maps[0.2].posterior(query)
+    np.testing.assert_allclose(tempered.log_likelihood, 0.2 * plain.log_likelihood, rtol=1e-12)
+    assert np.argmax(tempered.places) == np.argmax(plain.places) == 3
+    # Same uniform prior, tempered evidence: p(L) / p(L') = (lik / lik')^0.2.
+    log_ratio = np.log(tempered.places[3]) - np.log(tempered.places[0])
+    assert log_ratio == pytest.approx(
+        0.2 * (plain.log_likelihood[3] - plain.log_likelihood[0]), rel=1e-9
+    )
+    # Graded rather than saturated: the untempered posterior is (numerically) certain.
+    assert plain.places[3] > 1 - 1e-6 and 0.1 < tempered.places[3] < 0.9
 
 
 def test_bad_words_and_config() -> None:
@@ -255,5 +290,7 @@ def test_bad_words_and_config() -> None:
         FabMapConfig(inference="fast")
     with pytest.raises(ConfigError, match="p_new_place"):
         FabMapConfig(p_new_place=1.0)
+    with pytest.raises(ConfigError, match="likelihood_exponent"):
+        FabMapConfig(likelihood_exponent=0.0)
     with pytest.raises(ConfigError, match="training sample"):
         FabMap(tree, [], FabMapConfig(), rng)

@@ -1,10 +1,13 @@
 """Real images: TUM fr2/desk frames 1..10 with a vocabulary trained on KITTI (other images).
 
 Target (issue 4): frame 10 matches frame 1 and frame 6 matches frame 5 with posterior >= 0.9,
-and no other frame matches any earlier frame with posterior > 0.5. Not reached yet: with
-KITTI street images as the only training set, the sampled new-place likelihood is far below
-that of any indoor place, so overlapping desk views also match each other (see the report of
-benchmarks/fabmap.py). Kept as a strict xfail so that reaching the target shows up.
+and no other frame matches any earlier frame with posterior > 0.5. Not reached: with street
+images (KITTI, or the synthetic town) as the only training set, words that are common in desk
+scenes but rare in streets make every desk view resemble every other, and the sampled
+new-place term cannot know that. With the tempered default likelihood the best earlier frame
+is right for 10 and 6 (posteriors 0.55 and 0.79), but 2 -> 1 gets 0.92 and 3 -> 1 0.89; the
+untempered model gives p = 1.0 to 2 -> 1, 3 -> 1, 5 -> 4, 7 -> 6, 9 -> 8 as well. Kept as a
+strict xfail so that reaching the target shows up.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from vo_frontend.datasets.base import list_images, load_gray
 
 @pytest.mark.xfail(
     strict=True,
-    reason="KITTI-trained new-place term too low: adjacent desk views match (2->1, 4->3, 8->7)",
+    reason="street-trained new-place term too low for desk scenes: 2->1 at p=0.92 (see docstring)",
 )
 def test_tum_desk_revisits(shared_data: Path) -> None:
     tum = need(shared_data / "places" / "tum_fr2_desk")

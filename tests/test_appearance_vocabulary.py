@@ -13,9 +13,11 @@ from appearance.vocabulary import (
     Vocabulary,
     VocabularyConfig,
     _allocate,
+    _blas_thread_setters,
     kmeans,
     load_vocabulary,
     save_vocabulary,
+    single_threaded_blas,
     train_vocabulary,
     train_words,
 )
@@ -174,3 +176,17 @@ def test_features_sift_and_rootsift() -> None:
     assert extract_descriptors(np.zeros((64, 64), np.uint8)).shape == (0, 128)
     with pytest.raises(ConfigError, match="descriptor kind"):
         FeatureConfig(kind="orb")
+
+
+def test_single_threaded_blas_sets_one_thread_and_restores() -> None:
+    setters = _blas_thread_setters()
+    if not setters:
+        pytest.skip("no OpenBLAS with openblas_set_num_threads_local in this process")
+    original = [fn(2) for fn in setters]
+    try:
+        with single_threaded_blas():
+            assert [fn(1) for fn in setters] == [1] * len(setters)
+        assert [fn(2) for fn in setters] == [2] * len(setters)
+    finally:
+        for fn, k in zip(setters, original, strict=True):
+            fn(k)
