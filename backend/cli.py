@@ -107,7 +107,6 @@ def subcommand(fn: Callable[[argparse._SubParsersAction], None]) -> Callable:
     return fn
 
 
-# SUBCOMMANDS-BEGIN (each area adds its parser + handler pair below, in its own block)
 @subcommand
 def _add_eval(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -862,8 +861,6 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     print(f"results: {out} (report.json, sessions/, map/, export/plots/map.png)")
     return 0
 
-
-# SUBCOMMANDS-END
 
 
 def run(args: argparse.Namespace) -> int:

@@ -47,7 +47,7 @@ from backend.evaluation import compare
 from backend.export import export_map
 from backend.gps import align_gps, read_gps
 from backend.multisession import join_sessions, session_from_frontend
-from backend.optimize import fuse_gps
+from backend.optimize import GpsFusionConfig, fuse_gps
 from backend.pipeline import RunConfig, process_sequence, write_run
 from backend.plots import plot_precision_recall
 from backend.sessions import SessionMap, save_map
@@ -206,7 +206,7 @@ def _gps_figures(seq, result, town_dir: Path, name: str) -> dict:
     out = {"gps": {"vs_gps_rmse_m": vs_gps.rmse_m, "vs_gps_offset_s": vs_gps.offset_s,
                    "fixes": vs_gps.n_fixes, "outliers": vs_gps.n_outliers}}
     try:
-        fused = fuse_gps(result.graph, fixes)
+        fused = fuse_gps(result.graph, fixes, GpsFusionConfig(init="file"))
     except FabslamError as exc:
         out["gps"]["fusion_error"] = str(exc)
         return out

@@ -428,7 +428,7 @@ def process_sequence(
     rejected: tuple[int, ...] = ()
     gps_report = None
     if gps is not None:
-        fused = fuse_gps(graph, gps, GpsFusionConfig(robust=config.backend.robust))
+        fused = fuse_gps(graph, gps, GpsFusionConfig(robust=config.backend.robust, init="file"))
         graph, rejected = fused.graph, fused.rejected_edge_ids
         gps_report = {
             "source": gps.source, "fixes_used": fused.n_fixes,
