@@ -1,6 +1,8 @@
 """Stereo VO accuracy and throughput on the shared KITTI clip; prints one JSON object.
 
-    .venv/bin/python benchmarks/vo_kitti.py [SEQUENCE]   (default: $FABSLAM_DATA/kitti/sequences/06)
+    .venv/bin/python benchmarks/vo_kitti.py [SEQUENCE] [--vocab FILE]
+        (default sequence: $FABSLAM_DATA/kitti/sequences/06; with --vocab, FAB-MAP and loop
+        verification run too, so the throughput is that of the whole loop-closing run)
 
 Accuracy: ATE RMSE after SE3 alignment and end drift (from the start pose, and after the
 alignment), from the whole `fabslam run` (CLI in-process, reading to writing). Throughput:
@@ -10,6 +12,7 @@ measured in the same run. Also the evo-agreement check of `fabslam eval` on KITT
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import io
 import json
@@ -36,16 +39,23 @@ def _cli_json(argv: list[str]) -> dict:
 
 def main_benchmark() -> dict:
     data = Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data"))
-    seq = Path(sys.argv[1]) if len(sys.argv) > 1 else data / "kitti" / "sequences" / "06"
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("sequence", nargs="?", type=Path,
+                    default=data / "kitti" / "sequences" / "06")
+    ap.add_argument("--vocab", type=Path, default=None)
+    args = ap.parse_args()
+    seq = args.sequence
+    extra = ["--vocab", str(args.vocab)] if args.vocab else ["--no-loops"]
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        _cli_json(["-q", "run", str(seq), "--out", f"{tmp}/run"])
+        _cli_json(["-q", "run", str(seq), "--out", f"{tmp}/run", *extra])
         wall = time.perf_counter() - t0
         report = json.loads(Path(f"{tmp}/run/report.json").read_text())
     m = report["metrics"] or {}
     thr = report["throughput"]
     result = {
         "sequence": str(seq),
+        "loop_closing": args.vocab is not None,
         "frames": report["counts"]["frames"],
         "keyframes": report["counts"]["keyframes"],
         "segments": report["counts"]["segments"],
