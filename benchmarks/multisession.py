@@ -5,7 +5,10 @@
 Measures, on the two default demo sessions (town and vocabulary reused from `fabslam demo`
 when present, generated otherwise):
 - components, and the ATE of every session in the common frame (one SE3 alignment for all
-  sessions together) against its ATE evaluated alone (target ratio <= 1.5);
+  sessions together) against its ATE evaluated alone (target ratio <= 1.5), read two ways:
+  the session processed on its own (its own map, its own loops), and the joint map's poses
+  of that session with an alignment of their own (this isolates what the joint alignment
+  costs);
 - accepted inter-session closures checked against the ground-truth relative pose (target
   100 % precision) and their recall over keyframes that revisit another session (>= 50 %);
 - the same result in the other order and through `merge` of two single-session maps;
@@ -47,7 +50,10 @@ def _quiet(*_: object) -> None:
     return None
 
 
-def summarise(smap, truth: np.ndarray) -> dict:
+def summarise(smap, truth: np.ndarray, processed_alone: dict[str, float]) -> dict:
+    """Components, joint ATE per session against the session's ATE alone (two readings:
+    the same map poses with their own alignment, and the session processed on its own),
+    and the closures' correctness and recall."""
     metrics = evaluate_map(smap)
     alone = {s["name"]: s["ate_alone_m"] for s in metrics["sessions"]}
     comps = []
@@ -56,8 +62,13 @@ def summarise(smap, truth: np.ndarray) -> dict:
         comps.append({
             "sessions": c["sessions"],
             "ate_joint_m": c.get("ate_joint_m"),
-            "per_session": {n: {"joint_m": v, "alone_m": alone[n], "ratio": v / alone[n]}
-                            for n, v in per.items()},
+            "per_session": {
+                n: {"joint_m": v, "alone_same_poses_m": alone[n],
+                    "ratio_same_poses": v / alone[n],
+                    "processed_alone_m": processed_alone[n],
+                    "ratio_processed_alone": v / processed_alone[n]}
+                for n, v in per.items()
+            },
         })
     inter = [c for c in smap.loops if c.accepted and c.query[0] != c.match[0]]
     correct = closure_correctness(smap)
@@ -88,6 +99,10 @@ def main() -> dict:
     m0, _ = join_sessions(None, sessions[:1], cam, vocab, config)
     m1, _ = join_sessions(None, sessions[1:2], cam, vocab, config)
     merged, _ = merge_maps(m0, m1, config)
+    processed_alone = {}
+    for single in (m0, m1):
+        rec = evaluate_map(single)["sessions"][0]
+        processed_alone[rec["name"]] = rec["ate_alone_m"]
     # Growth: add session 1 again to the two-session map (a repeated drive).
     _, rep_abb = join_sessions(ab, sessions[1:2], cam, vocab, config)
     small, large = rep_ab["additions"][-1], rep_abb["additions"][-1]
@@ -100,9 +115,9 @@ def main() -> dict:
         "sessions": [s.name for s in sessions],
         "keyframes": [len(s.vo.keyframes) for s in sessions],
         "frontend_s_both_sessions": t_front,
-        "order_0_then_1": summarise(ab, truth),
-        "order_1_then_0": summarise(ba, truth),
-        "merge_of_single_session_maps": summarise(merged, truth),
+        "order_0_then_1": summarise(ab, truth, processed_alone),
+        "order_1_then_0": summarise(ba, truth, processed_alone),
+        "merge_of_single_session_maps": summarise(merged, truth, processed_alone),
         "add_session_cost": {
             "map_keyframes": [small["keyframes_in_map"] - len(sessions[1].vo.keyframes),
                               large["keyframes_in_map"] - len(sessions[1].vo.keyframes)],
