@@ -21,6 +21,7 @@ from fabslam.geometry import (
     make_pose,
     quat_wxyz_from_R,
 )
+from fabslam.textio import data_lines
 
 logger = logging.getLogger(__name__)
 
@@ -61,15 +62,8 @@ class Trajectory:
 def _rows(path: Path) -> list[tuple[int, list[str]]]:
     if not path.is_file():
         raise TrajectoryError(f"{path}: no such file")
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise TrajectoryError(f"{path}: cannot read: {exc}") from exc
     rows = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
+    for lineno, s in data_lines(path, TrajectoryError):
         rows.append((lineno, s.replace(",", " ").split()))
     if not rows:
         raise TrajectoryError(f"{path}: no poses in file")

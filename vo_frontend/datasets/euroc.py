@@ -25,6 +25,7 @@ from fabslam.geometry import (
     make_pose,
     relative,
 )
+from fabslam.textio import data_lines
 from vo_frontend.camera import PinholeCamera, StereoCamera
 from vo_frontend.datasets.base import Remap, Sequence, ground_truth_for_frames, load_gray
 
@@ -145,16 +146,9 @@ def read_image_csv(path: Path) -> tuple[np.ndarray, tuple[Path, ...]]:
     Raises:
         DatasetError: malformed lines, unsorted stamps, or a listed image that does not exist.
     """
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: cannot read: {exc}") from exc
     stamps: list[int] = []
     images: list[Path] = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
+    for lineno, s in data_lines(path, DatasetError):
         fields = [f.strip() for f in s.split(",")]
         if len(fields) != 2:
             raise DatasetError(
@@ -187,16 +181,9 @@ def read_groundtruth_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
     Raises:
         TrajectoryError: fewer than 8 columns, non-numeric values, unsorted stamps.
     """
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise TrajectoryError(f"{path}: cannot read: {exc}") from exc
     stamps: list[int] = []
     rows: list[list[float]] = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
+    for lineno, s in data_lines(path, TrajectoryError):
         fields = s.split(",")
         if len(fields) < 8:
             raise TrajectoryError(

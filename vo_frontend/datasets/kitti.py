@@ -15,6 +15,7 @@ import numpy as np
 from fabslam.errors import CalibrationError, DatasetError, TrajectoryError, at
 from fabslam.geometry import relative
 from fabslam.poses_io import read_kitti_poses, read_times
+from fabslam.textio import data_lines
 from vo_frontend.camera import PinholeCamera, StereoCamera
 from vo_frontend.datasets.base import Sequence, list_images, load_gray
 
@@ -39,15 +40,8 @@ def read_calib(path: Path) -> dict[str, np.ndarray]:
     Raises:
         CalibrationError: unreadable file, a line without ``KEY:``, or non-numeric values.
     """
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"{path}: cannot read: {exc}") from exc
     mats: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
+    for lineno, s in data_lines(path, CalibrationError):
         key, sep, rest = s.partition(":")
         if not sep:
             raise CalibrationError(f"{at(path, lineno)}expected 'KEY: 12 numbers', found {s!r}")

@@ -18,6 +18,7 @@ import numpy as np
 from fabslam.errors import CalibrationError, DatasetError, at
 from fabslam.geometry import relative
 from fabslam.poses_io import read_tum
+from fabslam.textio import data_lines
 from vo_frontend.camera import PinholeCamera
 from vo_frontend.datasets.base import Remap, Sequence, ground_truth_for_frames, load_gray
 from vo_frontend.datasets.folder import find_calib, read_calib_yaml, undistorter
@@ -51,16 +52,9 @@ def read_image_list(path: Path) -> tuple[np.ndarray, tuple[Path, ...]]:
     Raises:
         DatasetError: a malformed line, unsorted times, or a listed image that does not exist.
     """
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: cannot read: {exc}") from exc
     times: list[float] = []
     paths: list[Path] = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
+    for lineno, s in data_lines(path, DatasetError):
         fields = s.split()
         if len(fields) != 2:
             raise DatasetError(
