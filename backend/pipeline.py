@@ -213,8 +213,9 @@ def run_frontend(
     describe: bool,
     progress: Progress = no_progress,
 ) -> Frontend:
-    """Stereo VO over a sequence; appearance descriptors of each new keyframe are extracted
-    in a worker thread while tracking goes on (SIFT releases the GIL).
+    """Stereo VO over a sequence; each new keyframe's place features and appearance
+    descriptors are computed in a worker thread while tracking goes on (OpenCV releases the
+    GIL).
 
     Args:
         seq: a stereo sequence.
@@ -230,10 +231,10 @@ def run_frontend(
             f"{seq.root}: monocular sequence; `fabslam run` needs rectified stereo for now "
             "(monocular VO is not implemented yet)"
         )
-    vo = StereoVO(seq.camera, config.vo)
     jobs: list[Future] = []
     t_first = None
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="fabslam-appearance") as pool:
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="fabslam-keyframes") as pool:
+        vo = StereoVO(seq.camera, config.vo, executor=pool)
         for n, frame in enumerate(prefetched(seq, config.prefetch), start=1):
             if t_first is None:
                 t_first = time.perf_counter()
@@ -243,8 +244,9 @@ def run_frontend(
                 jobs.append(pool.submit(extract_descriptors, frame.left, config.loops.features))
             progress(n, len(seq), f"{vo.n_keyframes} keyframes")
         descriptors = tuple(j.result() for j in jobs)
+        result = vo.result()
     steady = time.perf_counter() - t_first if t_first is not None else 0.0
-    return Frontend(vo.result(), descriptors, steady)
+    return Frontend(result, descriptors, steady)
 
 
 def vo_pose_graph(vo: VOResult, session: int = 0) -> PoseGraph:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Iterable
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -146,7 +147,20 @@ class _Timer:
 class StereoVO:
     """Incremental stereo VO: feed frames with `process`, collect the result with `result`."""
 
-    def __init__(self, camera: StereoCamera, config: StereoVOConfig | None = None) -> None:
+    def __init__(
+        self,
+        camera: StereoCamera,
+        config: StereoVOConfig | None = None,
+        executor: Executor | None = None,
+    ) -> None:
+        """Args:
+            camera: rectified stereo camera.
+            config: VO settings.
+            executor: where the keyframes' place features are computed; they do not feed
+                back into tracking, so a worker thread takes them off the tracking path
+                (OpenCV releases the GIL). None computes them inline.
+        """
+        self._executor = executor
         if not isinstance(camera, StereoCamera):
             raise ConfigError("StereoVO needs a StereoCamera (rectified stereo calibration)")
         self.camera = camera
@@ -169,7 +183,7 @@ class StereoVO:
         self._kf_T_w_c: list[np.ndarray] = []
         self._kf_meta: list[tuple[int, float, int]] = []  # frame index, t, segment
         self._kf_obs: list[tuple[np.ndarray, np.ndarray]] = []  # lm ids, (n, 3) u v uR
-        self._kf_desc: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._kf_desc: list[Future | tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self._kf_info: list[np.ndarray | None] = []
         self._kf_n_lm: int = 0
         # per-frame bookkeeping
@@ -224,8 +238,9 @@ class StereoVO:
     def result(self) -> VOResult:
         """The keyframes, edges and per-frame poses so far."""
         kfs = []
+        described = [d.result() if isinstance(d, Future) else d for d in self._kf_desc]
         for k, (T_w_c, (fi, t, seg), (uv, des, p_c)) in enumerate(
-            zip(self._kf_T_w_c, self._kf_meta, self._kf_desc, strict=True)
+            zip(self._kf_T_w_c, self._kf_meta, described, strict=True)
         ):
             kfs.append(Keyframe(k, fi, t, T_w_c, seg, uv, des, p_c))
         edges = []
@@ -359,14 +374,19 @@ class StereoVO:
         k = len(self._kf_T_w_c) - 1
         if k > 0 and self._kf_meta[k - 1][2] == self._segment:
             self._local_ba()
-        t0 = time.perf_counter()
-        self._describe(frame, uv_all, uR_all)
-        self._timer.add("describe", t0)
+        if self._executor is None:
+            t0 = time.perf_counter()
+            self._kf_desc.append(self._describe(frame, uv_all, uR_all))
+            self._timer.add("describe", t0)
+        else:
+            self._kf_desc.append(self._executor.submit(self._describe, frame, uv_all, uR_all))
         self._record_frame(k, np.eye(4))
         self._kf_n_lm = len(self._lm)
         self._frames_since_kf = 0
 
-    def _describe(self, frame: Frame, uv_tracked: np.ndarray, uR_tracked: np.ndarray) -> None:
+    def _describe(
+        self, frame: Frame, uv_tracked: np.ndarray, uR_tracked: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Keyframe features for loop verification: the tracked corners (sub-pixel LK
         positions, described by single-scale ORB) plus multi-scale ORB features (scale
         invariance matters when a place is revisited from farther away), all with stereo
@@ -382,8 +402,7 @@ class StereoVO:
         # the PnP of a loop verification.
         valid = np.isfinite(disp) & (disp >= self.camera.left.fx / self.cfg.max_depth_baselines)
         z = np.where(valid, self.camera.fb / np.where(valid, disp, 1.0), np.nan)
-        self._kf_desc.append((uv, np.concatenate([des_t, des_o]),
-                              self.camera.left.backproject(uv, z)))
+        return uv, np.concatenate([des_t, des_o]), self.camera.left.backproject(uv, z)
 
     def _local_ba(self) -> None:
         t0 = time.perf_counter()
