@@ -28,6 +28,7 @@ from appearance.vocabulary import Vocabulary
 from backend.evaluation import compare
 from backend.graph import PoseGraph
 from backend.optimize import optimize
+from backend.pcm import pcm_filter
 from backend.pipeline import (
     LoopCandidate,
     RunConfig,
@@ -39,7 +40,7 @@ from backend.pipeline import (
     vo_pose_graph,
 )
 from backend.sessions import Session, SessionMap, same_calibration, session_components
-from fabslam.errors import MapError
+from fabslam.errors import GraphError, MapError
 from fabslam.geometry import inverse, rotation_angle
 from fabslam.poses_io import Trajectory
 from fabslam.progress import Progress, no_progress
@@ -126,7 +127,14 @@ def _optimise_and_judge(
     t0 = time.perf_counter()
     if not graph.kind_mask("loop").any():
         return graph, judge_loops(candidates, ()), 0.0
-    opt = optimize(regauge(graph), config.backend)
+    try:
+        opt = optimize(regauge(graph), config.backend)
+    except GraphError as exc:
+        # A part joined only by closures that the checks then reject is left held by a weak
+        # prior, which gtsam cannot always factor: gauge the parts the pairwise check keeps.
+        logger.info("optimisation failed (%s); re-gauging by the PCM-consistent closures", exc)
+        keep = pcm_filter(graph, config.backend.pcm).accepted
+        opt = optimize(regauge(graph, links=keep), config.backend)
     optimised = graph.with_poses(opt.graph.T_w_x)
     return regauge(optimised), judge_loops(candidates, opt.rejected_edge_ids), (
         time.perf_counter() - t0

@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from appearance.fabmap import FabMap, FabMapConfig, fabmap_from_vocabulary
 from appearance.features import FeatureConfig, extract_descriptors
@@ -56,10 +58,12 @@ logger = logging.getLogger(__name__)
 
 # Gauge priors. The first keyframe of a map (session 0, first segment) is held tight (1 mm,
 # 1e-3 rad): it only fixes the frame, it claims no knowledge. Every other tracking segment and
-# session starts with a weak prior (10 m, 10 rad): enough to keep a part that no closure
-# joins determinate in its own frame, too weak to bend anything a closure connects.
+# session starts with a weak prior (1 m, 1 rad) at its current (pre-aligned) pose: enough to
+# keep a part that no closure joins determinate in its own frame -- and its marginal
+# covariances computable, which weaker priors (1e-2 and below) broke in gtsam -- and too weak
+# against tens of closures at a few centimetres each to bend what they connect.
 GAUGE_INFORMATION = np.diag([1e6] * 6)
-WEAK_GAUGE_INFORMATION = np.diag([1e-2] * 6)
+WEAK_GAUGE_INFORMATION = np.diag([1.0] * 6)
 
 
 @dataclass(frozen=True)
@@ -281,17 +285,39 @@ def vo_pose_graph(vo: VOResult, session: int = 0) -> PoseGraph:
     return regauge(graph.add_edges(edges))
 
 
-def regauge(graph: PoseGraph) -> PoseGraph:
-    """Make the prior on the map's first vertex (lowest session, then index) the one tight
-    gauge, and every other prior weak; priors hold the vertex's current pose."""
+def regauge(graph: PoseGraph, links: np.ndarray | None = None) -> PoseGraph:
+    """One tight gauge per connected part of the graph, every other prior weak.
+
+    Vertices are connected by odometry and loop edges (only the loops where `links` is True,
+    when given). In each connected part, the prior on its first vertex (lowest session, then
+    index) becomes the tight gauge; all other priors become weak. Priors hold their vertex's
+    current pose. A part no closure joins to the rest is thus held in its own frame, which
+    keeps the whole problem well conditioned (gtsam's marginals fail on a long chain held only
+    by a weak prior).
+
+    Args:
+        graph: the pose graph.
+        links: (M,) bool over edges; loops that count as connections (default: all).
+
+    Returns:
+        The graph with re-weighted priors.
+    """
     priors = np.flatnonzero(graph.kind_mask("prior"))
     if len(priors) == 0:
         return graph
+    joins = graph.kind_mask("odometry") | graph.kind_mask("loop")
+    if links is not None:
+        joins &= links | ~graph.kind_mask("loop")
+    n = graph.n_vertices
+    adjacency = coo_matrix((np.ones(int(joins.sum())), (graph.edge_a[joins], graph.edge_b[joins])),
+                           shape=(n, n))
+    _, part = connected_components(adjacency, directed=False)
     rows = graph.edge_a[priors]
-    first = priors[np.lexsort((graph.indices[rows], graph.sessions[rows]))[0]]
+    order = np.lexsort((graph.indices[rows], graph.sessions[rows]))
     info = graph.information.copy()
     info[priors] = WEAK_GAUGE_INFORMATION
-    info[first] = GAUGE_INFORMATION
+    _, first = np.unique(part[rows[order]], return_index=True)
+    info[priors[order[first]]] = GAUGE_INFORMATION
     T = graph.T_a_b.copy()
     T[priors] = graph.T_w_x[rows]
     return dataclasses.replace(graph, information=info, T_a_b=T)
