@@ -154,3 +154,15 @@ def test_corrupt_session_file_is_named(world, tmp_path: Path) -> None:
     (tmp_path / "m" / "sessions" / "00.npz").write_bytes(b"garbage")
     with pytest.raises(MapError, match="00.npz"):
         load_map(tmp_path / "m")
+
+
+def test_regression_loopless_session_beside_closed_ones_is_gauged_not_fatal(world) -> None:
+    """A map whose sessions 0 and 1 share closures while session 2 has none used to reach
+    gtsam with session 2 held only by a weak prior, where the marginals of the residual check
+    failed (IndeterminateSystemException). Each connected part now has its own tight gauge."""
+    smap, _ = join_sessions(None, [world["a"], world["far"], world["b"]], world["camera"],
+                            world["vocab"], CONFIG)
+    assert smap.components() == [[0, 2], [1]]
+    far_poses = smap.session_poses(1)
+    np.testing.assert_allclose(far_poses, np.stack([kf.T_w_c for kf in world["far"].vo.keyframes]),
+                               atol=1e-6)
