@@ -12,8 +12,8 @@ when present, generated otherwise):
 - accepted inter-session closures checked against the ground-truth relative pose (target
   100 % precision) and their recall over keyframes that revisit another session (>= 50 %);
 - the same result in the other order and through `merge` of two single-session maps;
-- the cost of adding a session (place recognition + optimisation, VO excluded) at two map
-  sizes, against the growth of the map.
+- the cost of adding a session (place recognition + optimisation, VO excluded) to two maps
+  of different size that hold the same overlap with it, against the growth of the map.
 """
 
 from __future__ import annotations
@@ -103,9 +103,15 @@ def main() -> dict:
     for single in (m0, m1):
         rec = evaluate_map(single)["sessions"][0]
         processed_alone[rec["name"]] = rec["ate_alone_m"]
-    # Growth: add session 1 again to the two-session map (a repeated drive).
-    _, rep_abb = join_sessions(ab, sessions[1:2], cam, vocab, config)
-    small, large = rep_ab["additions"][-1], rep_abb["additions"][-1]
+    # Growth: add session 1 to a map of session 0 alone, and to a map of session 0 plus a
+    # drive of the training town (same camera, no overlap with session 1): the same closures
+    # to find, in a larger map.
+    other = session_from_sequence(open_sequence(train_dir / "sequences" / "00"), vocab,
+                                  config, _quiet)
+    m0_other, _ = join_sessions(None, [sessions[0], other], cam, vocab, config)
+    _, rep_small = join_sessions(m0, sessions[1:2], cam, vocab, config)
+    _, rep_large = join_sessions(m0_other, sessions[1:2], cam, vocab, config)
+    small, large = rep_small["additions"][-1], rep_large["additions"][-1]
 
     def cost(a: dict) -> float:
         return a["timings_s"]["place_recognition"] + a["timings_s"]["optimisation"]
@@ -119,6 +125,7 @@ def main() -> dict:
         "order_1_then_0": summarise(ba, truth, processed_alone),
         "merge_of_single_session_maps": summarise(merged, truth, processed_alone),
         "add_session_cost": {
+            "closures_found": [rep_small["new_verified"], rep_large["new_verified"]],
             "map_keyframes": [small["keyframes_in_map"] - len(sessions[1].vo.keyframes),
                               large["keyframes_in_map"] - len(sessions[1].vo.keyframes)],
             "seconds_excluding_vo": [cost(small), cost(large)],
