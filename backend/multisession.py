@@ -61,7 +61,7 @@ def _union(a: PoseGraph, b: PoseGraph) -> PoseGraph:
     """Vertices and edges of both graphs (b's edge ids shifted past a's)."""
     if not a.n_vertices:
         return b
-    shift = a.next_edge_id() if a.n_edges else 0
+    shift = a.next_edge_id()
     keys = list(zip(b.sessions.tolist(), b.indices.tolist(), strict=True))
     return a.add_vertices(keys, b.T_w_x, t=b.t).add_edges(
         [replace(e, id=e.id + shift) for e in b.edges()]
@@ -262,8 +262,7 @@ def _join(
                for kf, w in zip(s.vo.keyframes, s.words, strict=True)]
     trace: list = []
     candidates, edges = detect_loops(fabmap, place_keys, keyframes, queries, camera,
-                                     config.loops, graph.next_edge_id() if graph.n_edges else 0,
-                                     rng, trace)
+                                     config.loops, graph.next_edge_id(), rng, trace)
     if new_loops:
         # The new part's own loops are already in its graph; only closures to the old map
         # (or, for a fresh session, to itself) are new.
@@ -273,8 +272,8 @@ def _join(
         edges = [e for e in edges if e.id in edge_ids]
     graph = graph.add_edges(edges)
     t_loops = time.perf_counter()
-    all_candidates = _reverified(list(smap.loops) if smap else []) + _reverified(new_loops) + [
-        c for c in candidates]
+    all_candidates = (_reverified(smap.loops if smap else ()) + _reverified(new_loops)
+                      + candidates)
     new_ids = list(range(n_old, len(sessions)))
     groups = session_components(len(sessions), new_loops)
     groups = [g for g in groups if g[0] >= n_old]
@@ -338,7 +337,7 @@ def merge_maps(
         map_b = requantised(map_b, map_a.vocabulary)
     n_a = len(map_a.sessions)
     graph_b = _shift_sessions(map_b.graph, n_a)
-    shift = map_a.graph.next_edge_id() if map_a.graph.n_edges else 0
+    shift = map_a.graph.next_edge_id()
     loops_b = [replace(c, query=(c.query[0] + n_a, c.query[1]),
                        match=(c.match[0] + n_a, c.match[1]),
                        edge_id=c.edge_id + shift if c.edge_id >= 0 else -1)
