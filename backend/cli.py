@@ -343,6 +343,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     if args.out is None and args.map is None:
         raise _usage_error(args, "run: give --out DIR, --map MAPDIR, or both")
+    if args.map is not None and args.gps is not None:
+        raise _usage_error(args, "run: --gps fuses one session; it cannot be combined with --map")
     seq = open_sequence(args.sequence, args.format)
     if args.frames is not None:
         seq = seq.head(args.frames)
