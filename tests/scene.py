@@ -69,12 +69,14 @@ def trajectory(n: int, step_m: float = 0.4, yaw_rate_deg: float = 0.6) -> np.nda
     return T
 
 
-def stereo_frames(T_w_c: np.ndarray, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Rendered (left, right) pairs at the given cam0 poses."""
+def stereo_frames(
+    T_w_c: np.ndarray, seed: int = 0, camera: StereoCamera = CAMERA, **scene: float
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Rendered (left, right) pairs at the given cam0 poses (scene: `render` keywords)."""
     tex = texture(np.random.default_rng(seed))
     out = []
     for T in T_w_c:
-        left = render(T, tex, CAMERA.left)
-        right = render(T @ CAMERA.T_cam0_cam1, tex, CAMERA.left)
+        left = render(T, tex, camera.left, **scene)
+        right = render(T @ camera.T_cam0_cam1, tex, camera.left, **scene)
         out.append((left, right))
     return out

@@ -150,3 +150,18 @@ def test_vo_rejects_monocular_frames_and_bad_config() -> None:
         StereoVOConfig(window=1)
     with pytest.raises(ConfigError, match="min_tracked_ratio"):
         KeyframePolicy(min_tracked_ratio=0.0)
+
+
+def test_regression_short_baseline_in_wide_scene_keeps_tracking() -> None:
+    """With an 11 cm baseline (EuRoC's) in a 12 m wide corridor, no point lay within the
+    50-baseline depth limit, keyframes got no landmarks and tracking was lost at once. The
+    nearest points are now taken when too few are near enough."""
+    from vo_frontend.camera import StereoCamera
+
+    cam = StereoCamera(CAMERA.left, 0.11)
+    T_w_c = trajectory(15, step_m=0.3)
+    pairs = stereo_frames(T_w_c, camera=cam, half_width=6.0, half_height=4.0)
+    res = run_stereo_vo([Frame(i, 0.05 * i, a, b) for i, (a, b) in enumerate(pairs)], cam)
+    assert res.lost_frames == () and res.n_segments == 1
+    err = np.linalg.norm(res.frame_poses()[:, :3, 3] - T_w_c[:, :3, 3], axis=1)
+    assert err.max() < 0.1

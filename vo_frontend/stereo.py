@@ -62,6 +62,8 @@ class StereoVOConfig:
         max_depth_baselines: landmarks deeper than this many baselines are not created
             (stereo depth error grows with z^2; 150 baselines is ~80 m on KITTI, 1 px of
             disparity error there is ~20 % of depth).
+        min_landmarks: stereo landmarks a keyframe should have; when fewer than this lie
+            within `max_depth_baselines`, the nearest farther ones are taken too.
         window: keyframes in the bundle-adjustment window.
         tracker, keyframes, ba: component settings.
     """
@@ -72,6 +74,7 @@ class StereoVOConfig:
     ransac_px: float = 2.0
     ransac_iterations: int = 100
     max_depth_baselines: float = 50.0
+    min_landmarks: int = 150
     window: int = 6
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     keyframes: KeyframePolicy = field(default_factory=KeyframePolicy)
@@ -80,6 +83,10 @@ class StereoVOConfig:
     def __post_init__(self) -> None:
         if self.max_features < 20 or self.min_inliers < 6:
             raise ConfigError("StereoVOConfig: max_features >= 20 and min_inliers >= 6 needed")
+        if self.min_landmarks < 0:
+            raise ConfigError(
+                f"StereoVOConfig.min_landmarks must be >= 0, found {self.min_landmarks}"
+            )
         if self.window < 2:
             raise ConfigError(f"StereoVOConfig.window must be >= 2, found {self.window}")
         if self.ransac_px <= 0 or self.max_depth_baselines <= 0:
@@ -345,8 +352,17 @@ class StereoVO:
         uR_tr, ok_tr = stereo_match(frame.left, frame.right, self._uv, tc, disp_guess)
         new_uv = detect_bucketed(frame.left, self._uv, cfg.max_features - len(self._uv), tc)
         uR_new, ok_new = stereo_match(frame.left, frame.right, new_uv, tc)
+        disp = np.where(ok_new, new_uv[:, 0] - uR_new, -np.inf)
         min_disp = self.camera.left.fx / cfg.max_depth_baselines
-        ok_new &= (new_uv[:, 0] - uR_new) >= min_disp
+        # With a short baseline (EuRoC's 11 cm) or an open scene, few points are near enough:
+        # then the nearest `min_landmarks` points are taken, however far, rather than losing
+        # track for want of landmarks.
+        need = cfg.min_landmarks - int(np.sum(ok_tr))
+        if need > 0 and np.sum(disp >= min_disp) < need:
+            nearest = np.sort(disp[np.isfinite(disp)])[::-1]
+            if len(nearest):
+                min_disp = min(min_disp, float(nearest[min(need, len(nearest)) - 1]))
+        ok_new &= disp >= min_disp
         self._timer.add("stereo", t0)
         return new_uv[ok_new], uR_new[ok_new], uR_tr, ok_tr
 
