@@ -18,7 +18,7 @@ import numpy as np
 
 from backend.g2o import write_g2o
 from backend.multisession import evaluate_map
-from backend.pipeline import loops_csv
+from backend.pipeline import loop_segments, loops_csv
 from backend.plots import plot_trajectories_top
 from backend.sessions import SessionMap, camera_record
 from fabslam.atomic import atomic_directory, write_text_atomic
@@ -67,9 +67,7 @@ def export_map(smap: SessionMap, out_dir: str | Path) -> dict:
         write_g2o(tmp / "graph.g2o", smap.graph.select_edges(_kept_edges(smap)))
         write_text_atomic(tmp / "loops.csv", loops_csv(smap.loops))
         (tmp / "plots").mkdir()
-        g = smap.graph
-        segments = [(g.T_w_x[g.row(c.match), :3, 3], g.T_w_x[g.row(c.query), :3, 3])
-                    for c in smap.loops if c.accepted]
+        segments = loop_segments(smap.loops, smap.graph)
         n_comp = len(report["components"])
         plot_trajectories_top(
             tmp / "plots" / "map.png", trajectories, loops=segments,
