@@ -148,10 +148,13 @@ def closure_correctness(smap: SessionMap) -> dict:
         if not c.accepted:
             continue
         sa, sb = smap.sessions[c.match[0]], smap.sessions[c.query[0]]
-        gt_a = sa.world_ground_truth if sa.world_ground_truth is not None else sa.ground_truth
-        gt_b = sb.world_ground_truth if sb.world_ground_truth is not None else sb.ground_truth
-        if gt_a is None or gt_b is None or (c.match[0] != c.query[0]
-                                            and sa.world_ground_truth is None):
+        if sa is sb:
+            gt_a = gt_b = (sa.world_ground_truth if sa.world_ground_truth is not None
+                           else sa.ground_truth)
+        else:
+            # Across sessions only a frame common to both can judge the closure.
+            gt_a, gt_b = sa.world_ground_truth, sb.world_ground_truth
+        if gt_a is None or gt_b is None:
             continue
         T_true = inverse(gt_a[c.match_frame]) @ gt_b[c.query_frame]
         e = smap.graph.T_a_b[np.flatnonzero(smap.graph.edge_id == c.edge_id)[0]]
