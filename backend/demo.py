@@ -157,7 +157,7 @@ def closure_correctness(smap: SessionMap) -> dict:
         if gt_a is None or gt_b is None:
             continue
         T_true = inverse(gt_a[c.match_frame]) @ gt_b[c.query_frame]
-        e = smap.graph.T_a_b[np.flatnonzero(smap.graph.edge_id == c.edge_id)[0]]
+        e = smap.graph.T_a_b[smap.graph.edge_row(c.edge_id)]
         d = inverse(T_true) @ e
         ok = (np.linalg.norm(d[:3, 3]) < CLOSURE_TOL_M
               and np.degrees(rotation_angle(d[:3, :3])) < CLOSURE_TOL_DEG)

@@ -466,6 +466,17 @@ class PoseGraph:
         """(session, index) key of a vertex row."""
         return int(self.sessions[row]), int(self.indices[row])
 
+    def edge_row(self, edge_id: int) -> int:
+        """Row of the edge with the given id.
+
+        Raises:
+            GraphError: no edge has that id.
+        """
+        rows = np.flatnonzero(self.edge_id == edge_id)
+        if len(rows) == 0:
+            raise GraphError(f"no edge with id {edge_id}")
+        return int(rows[0])
+
     def edge(self, k: int) -> Edge:
         """The k-th edge (row, not id) as a record."""
         return Edge(

@@ -107,7 +107,7 @@ def prealign(
         for c in candidates:
             if c.verified and c.query[0] in sessions and c.match[0] in anchored:
                 T_w_a = graph.T_w_x[graph.row(c.match)]
-                T_a_b = graph.T_a_b[np.flatnonzero(graph.edge_id == c.edge_id)[0]]
+                T_a_b = graph.T_a_b[graph.edge_row(c.edge_id)]
                 T_s_b = graph.T_w_x[graph.row(c.query)]
                 hyps.append((T_w_a @ T_a_b @ inverse(T_s_b), c.inliers))
         T_w_s = _consensus_alignment(hyps)
