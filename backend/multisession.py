@@ -141,13 +141,6 @@ def _optimise_and_judge(
     )
 
 
-def _reverified(candidates: Sequence[LoopCandidate]) -> list[LoopCandidate]:
-    """Candidates with the optimiser's previous verdict cleared (it is made again)."""
-    return [replace(c, accepted=False,
-                    reason="ok" if c.reason == "rejected by PCM" else c.reason)
-            for c in candidates]
-
-
 def session_from_sequence(
     seq: ImageSequence, vocabulary: Vocabulary, config: RunConfig, progress: Progress
 ) -> Session:
@@ -272,8 +265,7 @@ def _join(
         edges = [e for e in edges if e.id in edge_ids]
     graph = graph.add_edges(edges)
     t_loops = time.perf_counter()
-    all_candidates = (_reverified(smap.loops if smap else ()) + _reverified(new_loops)
-                      + candidates)
+    all_candidates = list(smap.loops if smap else ()) + list(new_loops) + candidates
     new_ids = list(range(n_old, len(sessions)))
     groups = session_components(len(sessions), new_loops)
     groups = [g for g in groups if g[0] >= n_old]

@@ -393,14 +393,18 @@ def with_covariance_floor(information: np.ndarray, sigma_floor: np.ndarray) -> n
 def judge_loops(
     candidates: list[LoopCandidate], rejected_edge_ids: Sequence[int]
 ) -> tuple[LoopCandidate, ...]:
-    """Mark the verified candidates the optimiser kept."""
+    """The optimiser's verdict on every verified candidate (an earlier verdict is replaced:
+    maps judge all their closures again at every addition); unverified ones keep the
+    verification's reason."""
     rejected = set(int(i) for i in rejected_edge_ids)
     out = []
     for c in candidates:
-        if c.verified and c.edge_id in rejected:
+        if not c.verified:
+            out.append(dataclasses.replace(c, accepted=False))
+        elif c.edge_id in rejected:
             out.append(dataclasses.replace(c, accepted=False, reason="rejected by PCM"))
         else:
-            out.append(dataclasses.replace(c, accepted=c.verified))
+            out.append(dataclasses.replace(c, accepted=True, reason="ok"))
     return tuple(out)
 
 
