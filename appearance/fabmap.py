@@ -27,10 +27,12 @@ logit p(e_q | L) = logit p(e_q) + m log(p_detect / p_false) + (n - m) log((1 - p
 The location prior comes from a topological motion model: the previous posterior is spread
 evenly over each place's neighbours (places created within `motion_spread` steps of it),
 blended with a uniform share, and `p_new_place` is held out for an unseen place. The new
-place's likelihood is the mean likelihood of place models built from sampled training images
-(the "sampling" normaliser). The posterior is over all places plus "new"; the best place is a
-match when its posterior reaches `match_threshold`, and then (optionally) absorbs the
-observation; otherwise the observation founds a new place.
+place's likelihood is, by default, the mean likelihood of place models built from sampled
+training images (the "sampling" normaliser); the alternative Cummins & Newman also give is the
+"mean field" one, the likelihood of a single average place whose p(e_q) is the prior of a
+fresh place (so it predicts each word at its training frequency). The posterior is over all
+places plus "new"; the best place is a match when its posterior reaches `match_threshold`,
+and then (optionally) absorbs the observation; otherwise the observation founds a new place.
 
 Calibration. The Chow-Liu model counts every observed word as separate evidence, but one scene
 element (a window, a texture patch) yields many correlated words that the tree does not link,
@@ -75,6 +77,7 @@ from fabslam.progress import Progress, no_progress
 logger = logging.getLogger(__name__)
 
 INFERENCE_KINDS = ("dense", "inverted")
+NEW_PLACE_METHODS = ("sampled", "mean_field")
 
 # p(e_q = 1) is kept inside [_P_E_MIN, 1 - _P_E_MIN]: a word rarer in training than the
 # false-positive rate would otherwise get a zero (or negative) existence prior.
@@ -95,6 +98,10 @@ class FabMapConfig:
         motion_weight: share of the place prior mass given by the motion model; the rest is
             spread uniformly over all places (so loops to far-away places stay possible).
         n_samples: training images used as sampled places for the new-place likelihood.
+        new_place: the new-place likelihood: "sampled" (mean over the sampled training
+            places) or "mean_field" (one average place at the training word frequencies;
+            cheaper, and smoother when queries resemble no training image, but blind to the
+            co-occurrence of a whole scene's words).
         match_threshold: posterior a place needs to count as a match.
         ignore_recent: the places created by the last k observations are not candidates (their
             prior is zero), so consecutive frames of one view do not "close loops".
@@ -119,6 +126,7 @@ class FabMapConfig:
     motion_spread: int = 1
     motion_weight: float = 0.5
     n_samples: int = 200
+    new_place: str = "sampled"
     match_threshold: float = 0.9
     ignore_recent: int = 0
     update_on_match: bool = False
@@ -150,6 +158,14 @@ class FabMapConfig:
             )
         if self.ignore_recent < 0:
             raise ConfigError(f"ignore_recent: expected >= 0, found {self.ignore_recent}")
+        if self.new_place not in NEW_PLACE_METHODS:
+            raise ConfigError(
+                f"new_place: expected one of {NEW_PLACE_METHODS}, found {self.new_place!r}"
+            )
+        if self.hybrid and self.new_place != "sampled":
+            raise ConfigError(
+                "hybrid likelihood: the new-place GIST term needs new_place='sampled'"
+            )
         if self.inference not in INFERENCE_KINDS:
             raise ConfigError(
                 f"inference: expected one of {INFERENCE_KINDS}, found {self.inference!r}"
@@ -610,7 +626,7 @@ class Posterior:
         log_likelihood: (n_places,) tempered log-likelihood kappa log p(Z | L), plus the
             hybrid term when enabled.
         log_likelihood_new: the same for a new place: log of the mean tempered likelihood of
-            the sampled places.
+            the sampled places, or the tempered likelihood of the mean-field place.
     """
 
     places: np.ndarray
@@ -708,6 +724,8 @@ class FabMap:
             self._sample_gist = _unit(np.asarray(sample_gist)[idx])
             self._sample_support = np.array([w.size for w in sample_words], dtype=np.int64)
         self._gist_sum: list[np.ndarray] = []
+        self._all_words = np.arange(self.model.n_words)
+        self._p_e_prior = expit(self.model.logit_prior)
         # Observation index that created each place (increasing: places are appended).
         self._created = np.zeros(0, dtype=np.int64)
         self._n_obs = 0
@@ -809,6 +827,11 @@ class FabMap:
         states = self.model.states(w)
         kappa = self.config.likelihood_exponent
         ll = kappa * self._places.log_likelihood(w, states)
+        if self.config.new_place == "mean_field":
+            ll_new = kappa * float(
+                self.model.log_terms(self._all_words, states, self._p_e_prior).sum()
+            )
+            return self._normalise(ll, ll_new)
         ll_s = kappa * self._samples.log_likelihood(w, states)
         if self.config.hybrid:
             if gist is None:
@@ -822,7 +845,10 @@ class FabMap:
             ll_s = ll_s + self._hybrid_log(
                 self._samples, w, g, self._sample_gist, self._sample_support
             )
-        ll_new = float(_logsumexp(ll_s) - np.log(ll_s.shape[0]))
+        return self._normalise(ll, float(_logsumexp(ll_s) - np.log(ll_s.shape[0])))
+
+    def _normalise(self, ll: np.ndarray, ll_new: float) -> Posterior:
+        """The posterior from the (tempered) log-likelihoods of the places and of "new"."""
         log_pl, log_pn = self._log_prior()
         joint = np.r_[ll + log_pl, ll_new + log_pn]
         post = np.exp(joint - _logsumexp(joint))

@@ -595,6 +595,9 @@ def _add_vocab(sub: argparse._SubParsersAction) -> None:
                    help="places of the last N images are not candidates")
     q.add_argument("--hybrid", action="store_true",
                    help="multiply in the GIST + BoW likelihood of Yang & Wang")
+    q.add_argument("--new-place", choices=("sampled", "mean-field"), default="sampled",
+                   help="new-place likelihood: mean over sampled training places (default) or "
+                        "the mean-field average place")
     q.add_argument("--likelihood-exponent", type=_positive_float, default=None, metavar="K",
                    help="tempering of the FAB-MAP likelihood, in (0, 1] (default 0.05, tuned "
                         "for 10k-word vocabularies; 1 = untempered)")
@@ -709,6 +712,7 @@ def _cmd_places(args: argparse.Namespace) -> int:
     truth = load_truth(args.truth, len(paths)) if args.truth is not None else None
     cfg = FabMapConfig(
         inference=args.inference, ignore_recent=args.ignore_recent, hybrid=args.hybrid,
+        new_place=args.new_place.replace("-", "_"),
         **({} if args.threshold is None else {"match_threshold": args.threshold}),
         **({} if args.likelihood_exponent is None
            else {"likelihood_exponent": args.likelihood_exponent}),

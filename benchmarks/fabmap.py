@@ -7,7 +7,15 @@ quantisation without the library's single-thread BLAS guard), since the machine 
 absolute times drift.
 
     .venv/bin/python benchmarks/fabmap.py [--data DIR] [--town DIR --train-town DIR2]
-        [--town-step K] [--quick]
+        [--town-step K] [--tum-train DIR...] [--quick]
+
+TUM fr2/desk (DIR/places/tum_fr2_desk, frames 1..10): the issue's target is 10 -> 1 and
+6 -> 5 at posterior >= 0.9 and no other frame's best earlier place above 0.5. Reported for the
+default model (sampled new-place term, tempered) and for both published normalisers
+untempered, with a vocabulary of 10k words trained on KITTI 06 or, with --tum-train, on the
+images of the given folders. "separation" compares the two true pairs with the closest false
+pair under four cues (shared words, SIFT ratio-test matches, fundamental-matrix inliers,
+GIST distance): how much any appearance model has to work with on this scene.
 
 --town DIR --train-town DIR2: two synthetic towns written by `fabslam synth` (layout in
 vo_frontend/datasets/synthetic.py) with different seeds. The vocabulary (and FAB-MAP's
@@ -40,8 +48,10 @@ import os
 import resource
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -50,6 +60,7 @@ sys.path.insert(0, str(REPO))
 from appearance.evaluation import precision_recall  # noqa: E402
 from appearance.fabmap import FabMap, FabMapConfig, fabmap_from_vocabulary  # noqa: E402
 from appearance.features import FeatureConfig, extract_descriptors  # noqa: E402
+from appearance.gist import gist_descriptor  # noqa: E402
 from appearance.vocabulary import VocabularyConfig, train_vocabulary  # noqa: E402
 from vo_frontend.datasets.base import list_images, load_gray  # noqa: E402
 
@@ -175,13 +186,98 @@ def bench_agreement(vocab, rng: np.random.Generator) -> dict:
             "same_decisions": bool(same), "places": maps[0].n_places}
 
 
-def bench_tum(data: Path, vocab_small, fcfg: FeatureConfig) -> dict:
+# Frame pairs (0-based, later first) that show the same place (data README: verified).
+_TUM_TRUE = {(9, 0), (5, 4)}
+
+
+def _tum_pair_table(values: np.ndarray, larger_is_closer: bool) -> dict:
+    """How far one pairwise measure separates the true TUM pairs from the closest false pair.
+
+    Args:
+        values: (10, 10) symmetric measure between frames 1..10 (index = frame - 1).
+        larger_is_closer: True for counts (shared words, matches), False for distances.
+
+    Returns:
+        The two true pairs' values and the closest false pair (later frame, earlier frame).
+    """
+    sign = 1.0 if larger_is_closer else -1.0
+    false = [(sign * values[i, j], i + 1, j + 1) for i in range(10) for j in range(i)
+             if (i, j) not in _TUM_TRUE]
+    _, fi, fj = max(false)
+    r = 3 if values.dtype.kind == "f" else None
+    return {
+        "10-1": round(values[9, 0].item(), r), "6-5": round(values[5, 4].item(), r),
+        "closest_false_pair": f"{fi}-{fj}",
+        "closest_false": round(values[fi - 1, fj - 1].item(), r),
+    }
+
+
+def _tum_separation(paths: list[Path], words: list[np.ndarray]) -> dict:
+    """Pairwise evidence between the ten frames from four independent cues, each compared
+    with the closest false pair: the ceiling any appearance model faces on this scene."""
+    imgs = [load_gray(p) for p in paths]
+    shared = np.array([[np.intersect1d(a, b).size for b in words] for a in words])
+    sift = cv2.SIFT_create(1000)
+    feats = [sift.detectAndCompute(im, None) for im in imgs]
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    cv2.setRNGSeed(0)
+    ratio = np.zeros((10, 10), dtype=np.int64)
+    inliers = np.zeros((10, 10), dtype=np.int64)
+    for i in range(10):
+        for j in range(i):
+            (ka, da), (kb, db) = feats[i], feats[j]
+            # Lowe's ratio test at 0.8; fundamental matrix by MAGSAC at 1 px (no calibration).
+            good = [m for m, n in matcher.knnMatch(da, db, k=2) if m.distance < 0.8 * n.distance]
+            ratio[i, j] = ratio[j, i] = len(good)
+            if len(good) >= 8:
+                pa = np.float32([ka[m.queryIdx].pt for m in good])
+                pb = np.float32([kb[m.trainIdx].pt for m in good])
+                _, mask = cv2.findFundamentalMat(pa, pb, cv2.USAC_MAGSAC, 1.0, 0.999, 2000)
+                inliers[i, j] = inliers[j, i] = 0 if mask is None else int(mask.sum())
+    g = np.array([gist_descriptor(im) for im in imgs])
+    g /= np.linalg.norm(g, axis=1, keepdims=True)
+    gist = np.linalg.norm(g[:, None] - g[None], axis=2)
+    return {
+        "shared_words": _tum_pair_table(shared, True),
+        "sift_ratio_matches": _tum_pair_table(ratio, True),
+        "fundamental_inliers": _tum_pair_table(inliers, True),
+        "gist_distance": _tum_pair_table(gist, False),
+    }
+
+
+def bench_tum(data: Path, vocab, fcfg: FeatureConfig, train_dirs: list[Path]) -> dict:
     folder = data / "places" / "tum_fr2_desk"
     if not folder.is_dir():
         return {"measured": False, "reason": f"{folder} not found"}
+    source = f"{vocab.n_words} words trained on KITTI 06 (not the test images)"
+    if train_dirs:
+        train = [p for d in train_dirs for p in list_images(d)]
+        if len(train) < 2:
+            return {"measured": False, "reason": f"--tum-train {train_dirs}: < 2 images"}
+        tcfg = FeatureConfig(max_features=fcfg.max_features, max_side=640)
+        vocab = train_vocabulary([extract_descriptors(load_gray(p), tcfg) for p in train],
+                                 VocabularyConfig(n_words=vocab.n_words), "rootsift",
+                                 np.random.default_rng(0))
+        source = (f"{vocab.n_words} words trained on {len(train)} images of "
+                  f"{', '.join(str(d) for d in train_dirs)}")
     paths = [folder / f"{k}.png" for k in range(1, 11)]
-    words = [vocab_small.observed_words(extract_descriptors(load_gray(p), fcfg)) for p in paths]
-    fm = fabmap_from_vocabulary(vocab_small, FabMapConfig(), np.random.default_rng(0))
+    words = [vocab.observed_words(extract_descriptors(load_gray(p), fcfg)) for p in paths]
+    # The default (sampled, tempered) and both normalisers as published (untempered).
+    runs = {f"{method}_kappa_{kappa:g}": _tum_run(
+                vocab, words, FabMapConfig(new_place=method, likelihood_exponent=kappa))
+            for method, kappa in (("sampled", 0.05), ("sampled", 1.0), ("mean_field", 1.0))}
+    return {
+        "measured": True,
+        "vocabulary": source,
+        **runs,
+        "separation": _tum_separation(paths, words),
+        "met": any(run["met"] for run in runs.values()),
+    }
+
+
+def _tum_run(vocab, words: list[np.ndarray], cfg: FabMapConfig) -> dict:
+    """FAB-MAP over the ten frames in order, checked against the issue's TUM target."""
+    fm = fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(0))
     first: dict[int, int] = {}
     rows = []
     for k, wk in enumerate(words):
@@ -196,8 +292,6 @@ def bench_tum(data: Path, vocab_small, fcfg: FeatureConfig) -> dict:
     others = [r for r in rows if r["frame"] not in (6, 10)]
     ok_rest = all(r["best_probability"] <= 0.5 for r in others)
     return {
-        "measured": True,
-        "vocabulary": f"{vocab_small.n_words} words trained on KITTI 06 (not the test images)",
         "frames": rows,
         "10_matches_1_p>=0.9": ok_10,
         "6_matches_5_p>=0.9": ok_6,
@@ -225,6 +319,38 @@ def _town_pr(preds: np.ndarray, revisit: np.ndarray, queries: np.ndarray) -> dic
     truth[~queries] = False
     keep = queries[preds[:, 0].astype(np.int64)]
     return precision_recall(preds[keep], truth).summary()
+
+
+def _town_eval(vocab, words: list[np.ndarray], cfg: FabMapConfig, revisit: np.ndarray,
+               sess: np.ndarray) -> dict:
+    """FAB-MAP over the observed town frames in order; precision-recall of its best places."""
+    fm = fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(0))
+    first: dict[int, int] = {}
+    preds = []
+    t1 = time.perf_counter()
+    for k, wk in enumerate(words):
+        mt = fm.observe(wk)
+        first.setdefault(mt.place, k)
+        preds.append((k, first[mt.candidate] if mt.candidate >= 0 else -1,
+                      mt.candidate_probability))
+    run_s = time.perf_counter() - t1
+    p = np.array(preds)
+    qi, qj = p[:, 0].astype(np.int64), p[:, 1].astype(np.int64)
+    has = qj >= 0
+    correct = np.zeros(len(p), dtype=bool)
+    correct[has] = revisit[qi[has], qj[has]]
+    above = has & (p[:, 2] >= cfg.match_threshold)
+    within = _town_pr(p, revisit, sess == 0)
+    across = _town_pr(p, revisit, sess > 0)
+    overall = _town_pr(p, revisit, np.ones(len(words), dtype=bool))
+    return {
+        "overall": overall, "within_session": within, "across_sessions": across,
+        f"matches_p>={cfg.match_threshold}": {"correct": int((above & correct).sum()),
+                                              "wrong": int((above & ~correct).sum())},
+        "places": fm.n_places, "fabmap_ms_per_image": round(run_s / len(words) * 1e3, 2),
+        "met": bool(min(within["recall_at_100_precision"], across["recall_at_100_precision"],
+                        overall["recall_at_100_precision"]) >= 0.6),
+    }
 
 
 def bench_town(town: Path | None, train_town: Path | None, step: int, quick: bool) -> dict:
@@ -265,34 +391,13 @@ def bench_town(town: Path | None, train_town: Path | None, step: int, quick: boo
         vocab = train_vocabulary(train, VocabularyConfig(n_words=n_words), fcfg.kind,
                                  np.random.default_rng(0))
         words = [vocab.observed_words(d) for d in descs]
-        fm = fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(0))
-        first: dict[int, int] = {}
-        preds = []
-        t1 = time.perf_counter()
-        for k, wk in enumerate(words):
-            mt = fm.observe(wk)
-            first.setdefault(mt.place, k)
-            preds.append((k, first[mt.candidate] if mt.candidate >= 0 else -1,
-                          mt.candidate_probability))
-        run_s = time.perf_counter() - t1
-        p = np.array(preds)
-        qi, qj = p[:, 0].astype(np.int64), p[:, 1].astype(np.int64)
-        has = qj >= 0
-        correct = np.zeros(len(p), dtype=bool)
-        correct[has] = revisit[qi[has], qj[has]]
-        above = has & (p[:, 2] >= cfg.match_threshold)
-        within = _town_pr(p, revisit, sess == 0)
-        across = _town_pr(p, revisit, sess > 0)
-        overall = _town_pr(p, revisit, np.ones(len(idx), dtype=bool))
         out[f"words_{n_words}"] = {
             "mean_words_per_image": round(float(np.mean([len(w) for w in words])), 1),
-            "overall": overall, "within_session": within, "across_sessions": across,
-            f"matches_p>={cfg.match_threshold}": {"correct": int((above & correct).sum()),
-                                                  "wrong": int((above & ~correct).sum())},
-            "places": fm.n_places, "fabmap_ms_per_image": round(run_s / len(idx) * 1e3, 2),
-            "met": bool(min(within["recall_at_100_precision"],
-                            across["recall_at_100_precision"],
-                            overall["recall_at_100_precision"]) >= 0.6),
+            **_town_eval(vocab, words, cfg, revisit, sess),
+            # The published mean-field normaliser, untempered, for comparison.
+            "mean_field_kappa_1": _town_eval(
+                vocab, words, replace(cfg, new_place="mean_field", likelihood_exponent=1.0),
+                revisit, sess),
         }
     out["target_recall_at_100_precision"] = 0.6
     return out
@@ -306,6 +411,9 @@ def main() -> None:
     ap.add_argument("--train-town", type=Path, default=None,
                     help="synthetic town of another seed, for the vocabulary")
     ap.add_argument("--town-step", type=int, default=2, help="observe every k-th frame")
+    ap.add_argument("--tum-train", type=Path, nargs="+", default=[],
+                    help="image folders to train the TUM vocabulary and new-place samples on "
+                         "(default: KITTI 06)")
     ap.add_argument("--quick", action="store_true", help="fewer images and sizes")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
@@ -322,7 +430,7 @@ def main() -> None:
     vocab, result["quantisation"] = bench_quantise(descs, rng, args.quick)
     result["inverted_vs_dense"] = bench_agreement(vocab, rng)
     result["inference"] = bench_inference(vocab, rng, args.quick)
-    result["tum_fr2_desk"] = bench_tum(args.data, vocab, fcfg)
+    result["tum_fr2_desk"] = bench_tum(args.data, vocab, fcfg, args.tum_train)
     result["synthetic_town"] = bench_town(args.town, args.train_town, args.town_step,
                                           args.quick)
     result["exactness"] = ("FAB-MAP 1.0 and 2.0 posteriors (tempered or not) equal a "

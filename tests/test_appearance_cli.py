@@ -77,6 +77,18 @@ def test_places_writes_matches_and_precision_recall(
     assert plot.stat().st_size > 1000
 
 
+def test_places_mean_field_normaliser_finds_the_same_revisits(
+    images: dict[str, Path], vocab: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "m.csv"
+    rc = main(["-q", "places", str(images["test"]), "--vocab", str(vocab), "--out", str(out),
+               "--features", "150", "--likelihood-exponent", "1", "--new-place", "mean-field"])
+    assert rc == 0
+    rows = list(csv.DictReader(out.open()))
+    assert [r["match_index"] for r in rows] == ["-1", "-1", "-1", "-1", "0", "1"]
+    assert min(float(rows[k]["probability"]) for k in (4, 5)) >= 0.9
+
+
 def test_places_without_vocab_trains_and_says_so(
     images: dict[str, Path], tmp_path: Path, capsys, caplog
 ) -> None:

@@ -94,7 +94,10 @@ class BruteForce:
         z = self._z(words)
         kappa = self.cfg.likelihood_exponent
         lik = np.array([self.likelihood(z, p) ** kappa for p in self.places])
-        lik_new = np.mean([self.likelihood(z, p) ** kappa for p in self.samples])
+        if self.cfg.new_place == "mean_field":
+            lik_new = self.likelihood(z, self.prior_e) ** kappa
+        else:
+            lik_new = np.mean([self.likelihood(z, p) ** kappa for p in self.samples])
         pr, pn = self.prior()
         joint = np.r_[pr * lik, pn * lik_new]
         joint /= joint.sum()
@@ -128,18 +131,21 @@ def _stream(rng: np.random.Generator, v: int, n: int, protos: int, size: int) ->
 
 
 @pytest.mark.parametrize(
-    ("inference", "kappa", "update"),
-    [("dense", 1.0, True), ("inverted", 1.0, True), ("dense", 0.4, False),
-     ("inverted", 0.4, False)],
+    ("inference", "kappa", "update", "new_place"),
+    [("dense", 1.0, True, "sampled"), ("inverted", 1.0, True, "sampled"),
+     ("dense", 0.4, False, "sampled"), ("inverted", 0.4, False, "sampled"),
+     ("dense", 1.0, True, "mean_field"), ("inverted", 0.4, False, "mean_field")],
 )
-def test_posterior_equals_brute_force(inference: str, kappa: float, update: bool) -> None:
+def test_posterior_equals_brute_force(
+    inference: str, kappa: float, update: bool, new_place: str
+) -> None:
     rng = np.random.default_rng(3)
     tree = _tiny_tree(rng, 5)
     samples = [rng.choice(5, int(rng.integers(0, 4)), replace=False) for _ in range(6)]
     cfg = FabMapConfig(
         p_detect=0.6, p_false=0.05, p_new_place=0.3, motion_weight=0.6, n_samples=6,
         match_threshold=0.5, ignore_recent=1, inference=inference,
-        likelihood_exponent=kappa, update_on_match=update,
+        likelihood_exponent=kappa, update_on_match=update, new_place=new_place,
     )
     fm = FabMap(tree, samples, cfg, np.random.default_rng(0))
     bf = BruteForce(tree, samples, cfg)
@@ -292,5 +298,9 @@ def test_bad_words_and_config() -> None:
         FabMapConfig(p_new_place=1.0)
     with pytest.raises(ConfigError, match="likelihood_exponent"):
         FabMapConfig(likelihood_exponent=0.0)
+    with pytest.raises(ConfigError, match="new_place: expected one of"):
+        FabMapConfig(new_place="mean-field")
+    with pytest.raises(ConfigError, match="needs new_place='sampled'"):
+        FabMapConfig(hybrid=True, new_place="mean_field")
     with pytest.raises(ConfigError, match="training sample"):
         FabMap(tree, [], FabMapConfig(), rng)

@@ -1,13 +1,17 @@
 """Real images: TUM fr2/desk frames 1..10 with a vocabulary trained on KITTI (other images).
 
 Target (issue 4): frame 10 matches frame 1 and frame 6 matches frame 5 with posterior >= 0.9,
-and no other frame matches any earlier frame with posterior > 0.5. Not reached: with street
-images (KITTI, or the synthetic town) as the only training set, words that are common in desk
-scenes but rare in streets make every desk view resemble every other, and the sampled
-new-place term cannot know that. With the tempered default likelihood the best earlier frame
-is right for 10 and 6 (posteriors 0.55 and 0.79), but 2 -> 1 gets 0.92 and 3 -> 1 0.89; the
-untempered model gives p = 1.0 to 2 -> 1, 3 -> 1, 5 -> 4, 7 -> 6, 9 -> 8 as well. Kept as a
-strict xfail so that reaching the target shows up.
+and no other frame matches any earlier frame with posterior > 0.5. Not reached, and held as a
+strict xfail so that reaching it shows up. Every frame looks at the same desk, so neighbouring
+views share most objects, and the true pairs stand out from the closest false pair by little
+(benchmarks/fabmap.py, "separation"): 187 shared words for 6-5 against 169 for 4-3 (10k
+words), 143 SIFT ratio-test matches against 111 for 3-2, 92 fundamental-matrix inliers
+against 59. Whether "a new place" explains such overlap is the new-place term's call, and
+its samples come from street images here: with the default (sampled, tempered) model 2 -> 1
+gets p = 0.92; untempered every frame matches frame 1 at p ~ 1; the untempered mean-field
+normaliser gets 10 -> 1 right at p = 1.0 but sends 6 to a new place (5 ranks first, p ~ 0).
+Indoor training images (ViSP's lab sequences, Debian package visp-images-data) did not
+help: every frame then matches frame 1 at p = 1.0.
 """
 
 from __future__ import annotations
