@@ -316,7 +316,7 @@ class DenseStore:
     def add(self, words: np.ndarray) -> None:
         """A new place from one observation (sorted word ids)."""
         self._grow()
-        self._p[self._n] = expit(self._model.logit_prior)
+        self._p[self._n] = self._model.default_model(0)
         self._n += 1
         self.update(self._n - 1, words)
 
@@ -706,12 +706,13 @@ class FabMap:
             raise ConfigError("FAB-MAP needs at least one training sample for the new-place term")
         self.config = config
         self.model = FabMapModel.build(tree, config.p_detect, config.p_false)
-        idx = np.arange(len(samples))
-        if len(samples) > config.n_samples:
-            idx = np.sort(rng.choice(len(samples), config.n_samples, replace=False))
         store = DenseStore if config.inference == "dense" else InvertedStore
         self._places = store(self.model)
+        # The mean-field term needs no sampled places: the store stays empty.
         self._samples = store(self.model)
+        idx = np.arange(len(samples) if config.new_place == "sampled" else 0)
+        if len(idx) > config.n_samples:
+            idx = np.sort(rng.choice(len(samples), config.n_samples, replace=False))
         sample_words = [self.model.check_words(samples[i]) for i in idx]
         for w in sample_words:
             self._samples.add(w)
@@ -725,7 +726,7 @@ class FabMap:
             self._sample_support = np.array([w.size for w in sample_words], dtype=np.int64)
         self._gist_sum: list[np.ndarray] = []
         self._all_words = np.arange(self.model.n_words)
-        self._p_e_prior = expit(self.model.logit_prior)
+        self._p_e_fresh = self.model.default_model(0)
         # Observation index that created each place (increasing: places are appended).
         self._created = np.zeros(0, dtype=np.int64)
         self._n_obs = 0
@@ -829,7 +830,7 @@ class FabMap:
         ll = kappa * self._places.log_likelihood(w, states)
         if self.config.new_place == "mean_field":
             ll_new = kappa * float(
-                self.model.log_terms(self._all_words, states, self._p_e_prior).sum()
+                self.model.log_terms(self._all_words, states, self._p_e_fresh).sum()
             )
             return self._normalise(ll, ll_new)
         ll_s = kappa * self._samples.log_likelihood(w, states)
