@@ -19,6 +19,7 @@ import numpy as np
 
 from fabslam.errors import ConfigError
 from fabslam.geometry import make_pose, so3_exp
+from vo_frontend.camera import StereoCamera
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,12 @@ class StereoIntrinsics:
     cx: float
     cy: float
     b: float
+
+    @classmethod
+    def from_camera(cls, camera: StereoCamera) -> StereoIntrinsics:
+        """The intrinsics of a rectified stereo camera (its left camera and baseline)."""
+        c = camera.left
+        return cls(c.fx, c.fy, c.cx, c.cy, camera.baseline_m)
 
 
 @dataclass(frozen=True)
@@ -67,20 +74,29 @@ class Observations:
     uvr: np.ndarray
 
 
-def _residuals_jacobians(
+def _project(
     T_c_w: np.ndarray, p_w: np.ndarray, obs: Observations, cam: StereoIntrinsics
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rotations R (n, 3, 3) and points p_c (n, 3) of the observations, 1/depth iz (n,), and
+    residuals r (n, 3) (px, 0 where the observation has no value) with their mask valid."""
     R = T_c_w[obs.pose_idx, :3, :3]
     p_c = (R @ p_w[obs.lm_idx][:, :, None])[:, :, 0] + T_c_w[obs.pose_idx, :3, 3]
-    x, y, z = p_c[:, 0], p_c[:, 1], np.maximum(p_c[:, 2], 1e-6)
-    iz = 1.0 / z
+    x, y = p_c[:, 0], p_c[:, 1]
+    iz = 1.0 / np.maximum(p_c[:, 2], 1e-6)
     pred = np.stack(
         [cam.fx * x * iz + cam.cx, cam.fy * y * iz + cam.cy, cam.fx * (x - cam.b) * iz + cam.cx],
         axis=1,
     )
     r = pred - obs.uvr
     valid = np.isfinite(r)
-    r = np.where(valid, r, 0.0)
+    return R, p_c, iz, np.where(valid, r, 0.0), valid
+
+
+def _residuals_jacobians(
+    T_c_w: np.ndarray, p_w: np.ndarray, obs: Observations, cam: StereoIntrinsics
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    R, p_c, iz, r, valid = _project(T_c_w, p_w, obs, cam)
+    x, y = p_c[:, 0], p_c[:, 1]
     # d(pred)/d(p_c), (n, 3, 3)
     J_pc = np.zeros((len(x), 3, 3))
     J_pc[:, 0, 0] = cam.fx * iz
@@ -219,8 +235,7 @@ def bundle_adjust(
         if len(dx_p):
             T_new[~fixed] = _retract(T[~fixed], dx_p.reshape(-1, 6))
         P_new = P + dx_l
-        r, _, _, _ = _residuals_jacobians(T_new, P_new, obs, cam)
-        new_cost = _cost(r, cfg)
+        new_cost = _cost(_project(T_new, P_new, obs, cam)[3], cfg)
         if new_cost < cost:
             T, P = T_new, P_new
             lam = max(lam / 10.0, 1e-7)
@@ -266,6 +281,5 @@ def reprojection_errors(
     T_c_w: np.ndarray, p_w: np.ndarray, obs: Observations, cam: StereoIntrinsics
 ) -> np.ndarray:
     """(n,) norm of each observation's residual (px), mono observations on (u, v) only."""
-    r, _, _, _ = _residuals_jacobians(T_c_w, p_w, obs, cam)
-    return np.linalg.norm(r, axis=1)
+    return np.linalg.norm(_project(T_c_w, p_w, obs, cam)[3], axis=1)
 

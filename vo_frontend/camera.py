@@ -61,17 +61,6 @@ class PinholeCamera:
         y = (uv[:, 1] - self.cy) / self.fy * z
         return np.stack([x, y, z], axis=-1)
 
-    def scaled(self, s: float) -> PinholeCamera:
-        """The same camera for images resized by factor s (pixel-centre convention kept)."""
-        return PinholeCamera(
-            self.fx * s,
-            self.fy * s,
-            (self.cx + 0.5) * s - 0.5,
-            (self.cy + 0.5) * s - 0.5,
-            int(round(self.width * s)),
-            int(round(self.height * s)),
-        )
-
 
 @dataclass(frozen=True)
 class StereoCamera:

@@ -71,13 +71,6 @@ class Keyframe:
                 f"Keyframe {self.id}: points_c {self.points_c.shape}, expected ({n}, 3)"
             )
 
-    def with_pose(self, T_w_c: np.ndarray) -> Keyframe:
-        """A copy with another pose."""
-        return Keyframe(
-            self.id, self.frame_index, self.t, T_w_c, self.segment,
-            self.keypoints, self.descriptors, self.points_c,
-        )
-
 
 @dataclass(frozen=True)
 class OdometryEdge:

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from fabslam.errors import ConfigError, DatasetError
-from fabslam.geometry import inverse, make_pose
+from fabslam.geometry import inverse, make_pose, relative, transform_points
 from fabslam.progress import Progress, no_progress
 from vo_frontend.bundle import (
     BAConfig,
@@ -177,9 +177,10 @@ class StereoVO:
             cell = int(np.clip(np.sqrt(c.width * c.height / cfg.max_features), 6, 32))
             cfg = replace(cfg, tracker=replace(cfg.tracker, cell_px=cell))
         self.cfg = cfg
-        c = camera.left
-        self._K = c.K
-        self._intr = StereoIntrinsics(c.fx, c.fy, c.cx, c.cy, camera.baseline_m)
+        self._K = camera.left.K
+        self._intr = StereoIntrinsics.from_camera(camera)
+        # The landmark depth limit, max_depth_baselines * b, as a disparity: f / that many.
+        self._min_disp_px = camera.left.fx / cfg.max_depth_baselines
         self._timer = _Timer()
         # landmarks
         self._lm_p_w = np.empty((0, 3))
@@ -224,7 +225,7 @@ class StereoVO:
             )
             self._start_segment(frame, img_l)
             return
-        T_kf_c = inverse(self._kf_T_w_c[-1]) @ T_w_c
+        T_kf_c = relative(self._kf_T_w_c[-1], T_w_c)
         self._frames_since_kf += 1
         if self.cfg.keyframes.is_keyframe(
             len(self._lm), self._kf_n_lm, T_kf_c, self._frames_since_kf
@@ -233,7 +234,7 @@ class StereoVO:
             T_w_c = self._kf_T_w_c[-1]
         else:
             self._record_frame(len(self._kf_T_w_c) - 1, T_kf_c)
-        self._velocity = inverse(self._T_w_prev) @ T_w_c
+        self._velocity = relative(self._T_w_prev, T_w_c)
         self._T_w_prev = T_w_c
         self._prev_img = img_l
 
@@ -255,7 +256,7 @@ class StereoVO:
             info = self._kf_info[k]
             if info is None or kfs[k].segment != kfs[k - 1].segment:
                 continue
-            edges.append(OdometryEdge(k - 1, k, inverse(kfs[k - 1].T_w_c) @ kfs[k].T_w_c, info))
+            edges.append(OdometryEdge(k - 1, k, relative(kfs[k - 1].T_w_c, kfs[k].T_w_c), info))
         return VOResult(
             tuple(kfs),
             tuple(edges),
@@ -288,7 +289,7 @@ class StereoVO:
             if not self._lost or self._lost[-1] != frame.index:
                 self._lost.append(frame.index)
             self._record_frame(len(self._kf_T_w_c) - 1,
-                               inverse(self._kf_T_w_c[-1]) @ self._T_w_prev)
+                               relative(self._kf_T_w_c[-1], self._T_w_prev))
             return
         self._segment += 1
         self._add_keyframe(frame, img_l, self._T_w_prev, candidate)
@@ -301,7 +302,7 @@ class StereoVO:
         T_w_pred = self._T_w_prev @ self._velocity
         T_c_w_pred = inverse(T_w_pred)
         p_w = self._lm_p_w[self._lm]
-        p_c = p_w @ T_c_w_pred[:3, :3].T + T_c_w_pred[:3, 3]
+        p_c = transform_points(T_c_w_pred, p_w)
         guess = self._uv.copy()
         front = p_c[:, 2] > 0.5
         guess[front] = self.camera.left.project(p_c[front]).astype(np.float32)
@@ -324,7 +325,7 @@ class StereoVO:
         rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self._K, None, rvec, tvec)
         R, _ = cv2.Rodrigues(rvec)
         T_c_w = make_pose(R, tvec.ravel())
-        proj = self.camera.left.project(obj @ R.T + tvec.ravel())
+        proj = self.camera.left.project(transform_points(T_c_w, obj))
         good = np.linalg.norm(proj - img, axis=1) < cfg.ransac_px
         if good.sum() < cfg.min_inliers:
             return None
@@ -347,13 +348,13 @@ class StereoVO:
         tc = cfg.tracker
         t0 = time.perf_counter()
         T_c_w = inverse(T_w_c)
-        p_c_tracked = self._lm_p_w[self._lm] @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+        p_c_tracked = transform_points(T_c_w, self._lm_p_w[self._lm])
         disp_guess = self.camera.fb / np.maximum(p_c_tracked[:, 2], 1e-3)
         uR_tr, ok_tr = stereo_match(frame.left, frame.right, self._uv, tc, disp_guess)
         new_uv = detect_bucketed(frame.left, self._uv, cfg.max_features - len(self._uv), tc)
         uR_new, ok_new = stereo_match(frame.left, frame.right, new_uv, tc)
         disp = np.where(ok_new, new_uv[:, 0] - uR_new, -np.inf)
-        min_disp = self.camera.left.fx / cfg.max_depth_baselines
+        min_disp = self._min_disp_px
         # With a short baseline (EuRoC's 11 cm) or an open scene, few points are near enough:
         # then the nearest `min_landmarks` points are taken, however far, rather than losing
         # track for want of landmarks.
@@ -416,8 +417,8 @@ class StereoVO:
         disp = uv[:, 0].astype(np.float64) - uR
         # The landmarks' depth limit applies here too: far points' depths are too noisy for
         # the PnP of a loop verification.
-        valid = np.isfinite(disp) & (disp >= self.camera.left.fx / self.cfg.max_depth_baselines)
-        z = np.where(valid, self.camera.fb / np.where(valid, disp, 1.0), np.nan)
+        valid = np.isfinite(disp) & (disp >= self._min_disp_px)
+        z = np.where(valid, self.camera.depth_from_disparity(np.where(valid, disp, 1.0)), np.nan)
         return uv, np.concatenate([des_t, des_o]), self.camera.left.backproject(uv, z)
 
     def _local_ba(self) -> None:

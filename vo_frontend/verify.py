@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from fabslam.errors import ConfigError, FabslamError
-from fabslam.geometry import inverse, make_pose, rotation_angle, so3_exp
+from fabslam.geometry import inverse, make_pose, relative, rotation_angle, so3_exp
 from vo_frontend.bundle import (
     BAConfig,
     Observations,
@@ -353,7 +353,7 @@ def verify_stereo(
     if rev is None or k_rev < cfg.min_inliers:
         return reject(f"too few reverse PnP inliers ({k_rev} < {cfg.min_inliers}, of {n_rev} "
                       f"matches with depth in the query)", k_fwd)
-    dT = inverse(T_a_b_fwd) @ rev[0]
+    dT = relative(T_a_b_fwd, rev[0])
     d_m = float(np.linalg.norm(dT[:3, 3]))
     d_deg = float(np.degrees(rotation_angle(dT[:3, :3])))
     if d_m > cfg.max_disagreement_m or d_deg > cfg.max_disagreement_deg:
@@ -365,8 +365,7 @@ def verify_stereo(
     inl = np.zeros(n, bool)
     inl[np.flatnonzero(has_a)[fwd[1]]] = True
     inl[np.flatnonzero(has_b)[rev[1]]] = True
-    intr = StereoIntrinsics(camera.left.fx, camera.left.fy, camera.left.cx, camera.left.cy,
-                            camera.baseline_m)
+    intr = StereoIntrinsics.from_camera(camera)
     ba_cfg = BAConfig(sigma_px=cfg.sigma_px, huber_px=_BA_HUBER_SIGMAS, iterations=_BA_ITERATIONS)
     T_c_w = np.stack([np.eye(4), inverse(T_a_b_fwd)])
     fixed = np.array([True, False])
@@ -390,8 +389,6 @@ def verify_stereo(
     # RMS per pixel coordinate: stereo observations have 3 (u, v, u_right), mono ones 2.
     n_coords = 2 * len(err) + int(np.isfinite(obs.uvr[:, 2]).sum())
     rmse = float(np.sqrt(np.sum(err**2) / n_coords)) if len(err) else float("nan")
-    if k < cfg.min_inliers:
-        return reject(f"too few inliers after refinement ({k} < {cfg.min_inliers})", k, rmse)
     spread = min(_spread(uv_a[idx], camera.left), _spread(uv_b[idx], camera.left))
     if spread < cfg.min_spread:
         return reject(f"inliers spread over {100 * spread:.0f}% of the image (< "
