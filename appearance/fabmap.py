@@ -824,7 +824,10 @@ class FabMap:
         Returns:
             The posterior.
         """
-        w = self.model.check_words(words)
+        return self._posterior(self.model.check_words(words), gist)
+
+    def _posterior(self, w: np.ndarray, gist: np.ndarray | None) -> Posterior:
+        """`posterior` for word ids already checked by `FabMapModel.check_words`."""
         states = self.model.states(w)
         kappa = self.config.likelihood_exponent
         ll = kappa * self._places.log_likelihood(w, states)
@@ -866,7 +869,7 @@ class FabMap:
             The decision.
         """
         w = self.model.check_words(words)
-        post = self.posterior(w, gist)
+        post = self._posterior(w, gist)
         cfg = self.config
         k = self._n_obs
         if post.places.size and post.places.max() > 0:
@@ -920,3 +923,25 @@ def run_places(
         out.append(fabmap.observe(w, None if gists is None else gists[k]))
         progress(k + 1, len(word_lists), "FAB-MAP")
     return out
+
+
+def founding_observations(matches: Sequence[PlaceMatch]) -> tuple[np.ndarray, np.ndarray]:
+    """Name places by the observation that founded them, for decisions made from an empty map.
+
+    Args:
+        matches: the decisions of every observation, in order (as `run_places` returns).
+
+    Returns:
+        (N,) int64 founding observation of each decision's matched place and (N,) of its
+        candidate place; -1 where there is none.
+    """
+    founder: dict[int, int] = {}
+    match = np.full(len(matches), -1, dtype=np.int64)
+    cand = np.full(len(matches), -1, dtype=np.int64)
+    for k, m in enumerate(matches):
+        founder.setdefault(m.place, m.query)
+        if m.match >= 0:
+            match[k] = founder[m.match]
+        if m.candidate >= 0:
+            cand[k] = founder[m.candidate]
+    return match, cand

@@ -685,7 +685,12 @@ def _cmd_places(args: argparse.Namespace) -> int:
     import numpy as np
 
     from appearance.evaluation import load_truth, precision_recall
-    from appearance.fabmap import FabMapConfig, fabmap_from_vocabulary, run_places
+    from appearance.fabmap import (
+        FabMapConfig,
+        fabmap_from_vocabulary,
+        founding_observations,
+        run_places,
+    )
     from appearance.vocabulary import load_vocabulary
     from fabslam.atomic import write_text_atomic
     from fabslam.errors import ConfigError
@@ -728,17 +733,15 @@ def _cmd_places(args: argparse.Namespace) -> int:
     import io
 
     # A place is named by the first image that founded it.
-    first_image: dict[int, int] = {}
+    match_image, cand_image = founding_observations(matches)
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(["index", "path", "match_index", "match_path", "probability"])
     predictions = []
     for k, m in enumerate(matches):
-        first_image.setdefault(m.place, k)
-        j = first_image[m.match] if m.match >= 0 else -1
+        j = int(match_image[k])
         writer.writerow([k, paths[k], j, paths[j] if j >= 0 else "", f"{m.probability:.6f}"])
-        cand = first_image[m.candidate] if m.candidate >= 0 else -1
-        predictions.append((k, cand, m.candidate_probability))
+        predictions.append((k, int(cand_image[k]), m.candidate_probability))
     write_text_atomic(args.out, buf.getvalue())
     summary: dict[str, object] = {
         "out": str(args.out),

@@ -58,7 +58,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from appearance.evaluation import precision_recall  # noqa: E402
-from appearance.fabmap import FabMap, FabMapConfig, fabmap_from_vocabulary  # noqa: E402
+from appearance.fabmap import (  # noqa: E402
+    FabMap,
+    FabMapConfig,
+    fabmap_from_vocabulary,
+    founding_observations,
+    run_places,
+)
 from appearance.features import FeatureConfig, extract_descriptors  # noqa: E402
 from appearance.gist import gist_descriptor  # noqa: E402
 from appearance.vocabulary import VocabularyConfig, train_vocabulary  # noqa: E402
@@ -70,22 +76,18 @@ def _rss_mb() -> float:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+def _times_ms(fn, repeats: int) -> np.ndarray:
+    """(repeats,) wall time of each call of fn (ms)."""
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return np.array(ts) * 1e3
+
+
 def _median_ms(fn, repeats: int) -> float:
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts) * 1e3)
-
-
-def _percentile_ms(fn, repeats: int, pct: float) -> float:
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.percentile(ts, pct) * 1e3)
+    return float(np.median(_times_ms(fn, repeats)))
 
 
 def _kitti_images(data: Path, quick: bool) -> list[Path]:
@@ -104,11 +106,12 @@ def bench_quantise(descs: list[np.ndarray], rng: np.random.Generator, quick: boo
     allx = np.concatenate(descs)
     q = allx[rng.choice(allx.shape[0], 1000, replace=False)]
     reps = 10 if quick else 40
-    approx = _median_ms(lambda: vocab.quantise(q), reps)
-    approx_p90 = _percentile_ms(lambda: vocab.quantise(q), reps, 90)
+    approx_ts = _times_ms(lambda: vocab.quantise(q), reps)
+    approx, approx_p90 = float(np.median(approx_ts)), float(np.percentile(approx_ts, 90))
     # The same search without the single-thread BLAS guard (the library before the fix).
-    unguarded = _median_ms(lambda: vocab._quantise_index(q, None), reps)
-    unguarded_p90 = _percentile_ms(lambda: vocab._quantise_index(q, None), reps, 90)
+    unguarded_ts = _times_ms(lambda: vocab._quantise_index(q, None), reps)
+    unguarded, unguarded_p90 = (float(np.median(unguarded_ts)),
+                                float(np.percentile(unguarded_ts, 90)))
     exact = _median_ms(lambda: vocab.quantise(q, exact=True), max(3, reps // 4))
     return vocab, {
         "vocabulary_words": vocab.n_words,
@@ -277,16 +280,12 @@ def bench_tum(data: Path, vocab, fcfg: FeatureConfig, train_dirs: list[Path]) ->
 
 def _tum_run(vocab, words: list[np.ndarray], cfg: FabMapConfig) -> dict:
     """FAB-MAP over the ten frames in order, checked against the issue's TUM target."""
-    fm = fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(0))
-    first: dict[int, int] = {}
-    rows = []
-    for k, wk in enumerate(words):
-        m = fm.observe(wk)
-        first.setdefault(m.place, k)
-        match = first[m.match] + 1 if m.match >= 0 else -1
-        cand = first[m.candidate] + 1 if m.candidate >= 0 else -1
-        rows.append({"frame": k + 1, "match": match, "probability": round(m.probability, 4),
-                     "best_earlier": cand, "best_probability": round(m.candidate_probability, 4)})
+    matches = run_places(fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(0)), words)
+    # Frames are numbered from 1, -1 stays "none".
+    match, cand = (np.where(f >= 0, f + 1, -1) for f in founding_observations(matches))
+    rows = [{"frame": k + 1, "match": int(match[k]), "probability": round(m.probability, 4),
+             "best_earlier": int(cand[k]), "best_probability": round(m.candidate_probability, 4)}
+            for k, m in enumerate(matches)]
     ok_10 = rows[9]["best_earlier"] == 1 and rows[9]["best_probability"] >= 0.9
     ok_6 = rows[5]["best_earlier"] == 5 and rows[5]["best_probability"] >= 0.9
     others = [r for r in rows if r["frame"] not in (6, 10)]
@@ -325,16 +324,11 @@ def _town_eval(vocab, words: list[np.ndarray], cfg: FabMapConfig, revisit: np.nd
                sess: np.ndarray) -> dict:
     """FAB-MAP over the observed town frames in order; precision-recall of its best places."""
     fm = fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(0))
-    first: dict[int, int] = {}
-    preds = []
     t1 = time.perf_counter()
-    for k, wk in enumerate(words):
-        mt = fm.observe(wk)
-        first.setdefault(mt.place, k)
-        preds.append((k, first[mt.candidate] if mt.candidate >= 0 else -1,
-                      mt.candidate_probability))
+    matches = run_places(fm, words)
     run_s = time.perf_counter() - t1
-    p = np.array(preds)
+    p = np.column_stack([np.arange(len(matches)), founding_observations(matches)[1],
+                         [m.candidate_probability for m in matches]])
     qi, qj = p[:, 0].astype(np.int64), p[:, 1].astype(np.int64)
     has = qj >= 0
     correct = np.zeros(len(p), dtype=bool)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from appearance.chow_liu import ChowLiuTree, learn_chow_liu
-from appearance.fabmap import FabMap, FabMapConfig, FabMapModel
+from appearance.fabmap import FabMap, FabMapConfig, FabMapModel, PlaceMatch, founding_observations
 from fabslam.errors import ConfigError, VocabularyError
 
 
@@ -304,3 +304,17 @@ def test_bad_words_and_config() -> None:
         FabMapConfig(hybrid=True, new_place="mean_field")
     with pytest.raises(ConfigError, match="training sample"):
         FabMap(tree, [], FabMapConfig(), rng)
+
+
+def test_founding_observations_name_places_by_their_first_image() -> None:
+    # 0 and 1 found places 0 and 1; 2 matches place 1; 3 founds place 2 with place 0 as the
+    # best candidate.
+    matches = [
+        PlaceMatch(0, -1, 1.0, 0, -1, 0.0, 1.0),
+        PlaceMatch(1, -1, 0.8, 1, 0, 0.2, 0.8),
+        PlaceMatch(2, 1, 0.95, 1, 1, 0.95, 0.05),
+        PlaceMatch(3, -1, 0.6, 2, 0, 0.3, 0.6),
+    ]
+    match, cand = founding_observations(matches)
+    np.testing.assert_array_equal(match, [-1, -1, 1, -1])
+    np.testing.assert_array_equal(cand, [-1, 0, 1, 0])

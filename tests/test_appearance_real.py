@@ -21,7 +21,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from appearance.fabmap import FabMapConfig, fabmap_from_vocabulary, run_places
+from appearance.fabmap import (
+    FabMapConfig,
+    fabmap_from_vocabulary,
+    founding_observations,
+    run_places,
+)
 from appearance.features import FeatureConfig, extract_descriptors
 from appearance.vocabulary import VocabularyConfig, train_vocabulary
 from tests.conftest import need
@@ -43,12 +48,9 @@ def test_tum_desk_revisits(shared_data: Path) -> None:
              for k in range(1, 11)]
     fm = fabmap_from_vocabulary(vocab, FabMapConfig(), np.random.default_rng(0))
     matches = run_places(fm, words)
-    first: dict[int, int] = {}
-    best = []
-    for k, m in enumerate(matches):
-        first.setdefault(m.place, k)
-        best.append((first[m.candidate] + 1 if m.candidate >= 0 else -1,
-                     m.candidate_probability))
+    _, cand = founding_observations(matches)
+    best = [(int(c) + 1 if c >= 0 else -1, m.candidate_probability)
+            for c, m in zip(cand, matches, strict=True)]
     assert best[9][0] == 1 and best[9][1] >= 0.9
     assert best[5][0] == 5 and best[5][1] >= 0.9
     assert all(p <= 0.5 for k, (_, p) in enumerate(best) if k not in (5, 9))
