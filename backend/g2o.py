@@ -45,7 +45,7 @@ from backend.graph import (
     planar_xyt,
 )
 from backend.gtsam_convert import reorder_information
-from fabslam.atomic import atomic_file
+from fabslam.atomic import write_text_atomic
 from fabslam.errors import GraphError, at
 from fabslam.geometry import R_from_quat_wxyz, inverse, make_pose, quat_wxyz_from_R
 
@@ -452,8 +452,7 @@ def write_g2o(
             + "\n".join([edge_records[i] for i in graph.edge_id.tolist()] + [""])
             + _fix_text(graph)
         )
-    with atomic_file(path, "w") as fh:
-        fh.write(text)
+    write_text_atomic(path, text)
 
 
 def _xyzq(T: np.ndarray) -> np.ndarray:

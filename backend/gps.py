@@ -55,6 +55,7 @@ from backend.evaluation import umeyama, umeyama_2d
 from backend.geodesy import GeodeticOrigin, lla_to_enu
 from fabslam.errors import FabslamError, GpsError, at
 from fabslam.geometry import make_pose, transform_points
+from fabslam.textio import data_lines
 
 logger = logging.getLogger(__name__)
 
@@ -244,10 +245,9 @@ def _split_row(line: str, delimiter: str | None) -> list[str]:
 
 def _csv_table(path: Path) -> tuple[list[str], str, list[tuple[int, list[str]]]]:
     """Header (normalised), the raw header line, and numbered data rows of a delimited file."""
-    lines = _read_text(path)
-    numbered = [
-        (k, s) for k, s in enumerate((ln.strip() for ln in lines), 1) if s and not s.startswith("#")
-    ]
+    if not path.is_file():
+        raise GpsError(f"{path}: no such file")
+    numbered = data_lines(path, GpsError)
     if not numbered:
         raise GpsError(f"{path}: empty file: expected a header line and GPS fixes")
     header_line = numbered[0][1]

@@ -26,7 +26,7 @@ from functools import cached_property
 import numpy as np
 
 from fabslam.errors import GraphError
-from fabslam.geometry import is_rotation
+from fabslam.geometry import inverse, is_rotation
 
 logger = logging.getLogger(__name__)
 
@@ -524,3 +524,90 @@ class PoseGraph:
         position = np.empty(self.n_vertices, dtype=np.int64)
         position[order] = pos_sorted
         return chain, position
+
+
+def odometry_steps(
+    graph: PoseGraph, chain: np.ndarray, position: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The odometry edges that link neighbours along a chain (`PoseGraph.odometry_chains`).
+
+    Args:
+        graph: the graph.
+        chain, position: (N,) its `odometry_chains()`.
+
+    Returns:
+        odo: (S,) rows of those edges; child: (S,) the later of each edge's two vertices along
+        the chain; forward: (S,) bool, the edge points along the chain (edge_b is the child).
+    """
+    odo = np.flatnonzero(graph.kind_mask("odometry"))
+    a, b = graph.edge_a[odo], graph.edge_b[odo]
+    along = (chain[a] == chain[b]) & (np.abs(position[a] - position[b]) == 1)
+    odo, a, b = odo[along], a[along], b[along]
+    forward = position[b] == position[a] + 1
+    return odo, np.where(forward, b, a), forward
+
+
+def odometry_poses(
+    graph: PoseGraph, chains: tuple[np.ndarray, np.ndarray] | None = None
+) -> np.ndarray:
+    """Poses from composing the odometry edges along each chain.
+
+    Each chain starts at its first vertex's pose in `graph.T_w_x`; vertices without odometry
+    keep their own pose.
+
+    Args:
+        graph: the graph.
+        chains: its `odometry_chains()`, when the caller has them already.
+
+    Returns:
+        (N, 4, 4) poses T_w_x.
+    """
+    chain, position = graph.odometry_chains() if chains is None else chains
+    odo, child, forward = odometry_steps(graph, chain, position)
+    parent = np.where(forward, graph.edge_a[odo], graph.edge_b[odo])
+    step = np.where(forward[:, None, None], graph.T_a_b[odo], inverse(graph.T_a_b[odo]))
+    T = graph.T_w_x.copy()
+    if not len(odo):
+        return T
+    # One step per child (the first wins), then composed in (chain, position) order.
+    _, first = np.unique(child, return_index=True)
+    child, parent, step = child[first], parent[first], step[first]
+    order = np.lexsort((position[child], chain[child]))
+    child, parent, step = child[order], parent[order], step[order]
+    if graph.dim == 2:
+        return _compose_planar(T, chain, position, child, step)
+    for c, p, S in zip(child.tolist(), parent.tolist(), step, strict=True):
+        T[c] = T[p] @ S
+    return T
+
+
+def _compose_planar(
+    T: np.ndarray, chain: np.ndarray, position: np.ndarray, child: np.ndarray, step: np.ndarray
+) -> np.ndarray:
+    """Planar chaining without a Python loop: along a chain the heading is the cumulative sum of
+    the step angles and the position the cumulative sum of the rotated step translations.
+
+    `child` (S,) lists the non-root vertices sorted by (chain, position), `step` (S, 4, 4) the
+    motion from each one's predecessor."""
+    xyt = planar_xyt(T)
+    s = planar_xyt(step)
+    root_of_chain = np.zeros(chain.max() + 1, dtype=np.int64)
+    roots = np.flatnonzero(position == 0)
+    root_of_chain[chain[roots]] = roots
+    ch = chain[child]
+    seg_start = np.flatnonzero(np.r_[True, ch[1:] != ch[:-1]])
+    seg = np.cumsum(np.r_[True, ch[1:] != ch[:-1]]) - 1
+    root = root_of_chain[ch]
+
+    def seg_cumsum(v: np.ndarray) -> np.ndarray:
+        c = np.cumsum(v)
+        return c - np.r_[0.0, c][seg_start][seg]
+
+    theta = xyt[root, 2] + seg_cumsum(s[:, 2])
+    theta_parent = theta - s[:, 2]
+    c, sn = np.cos(theta_parent), np.sin(theta_parent)
+    out = xyt.copy()
+    out[child, 0] = xyt[root, 0] + seg_cumsum(c * s[:, 0] - sn * s[:, 1])
+    out[child, 1] = xyt[root, 1] + seg_cumsum(sn * s[:, 0] + c * s[:, 1])
+    out[child, 2] = theta
+    return planar_poses(out)

@@ -21,6 +21,7 @@ import numpy as np
 
 from backend.graph import Edge, PoseGraph, planar_poses, planar_xyt, session_char
 from fabslam.errors import GraphError
+from fabslam.geometry import make_pose
 
 logger = logging.getLogger(__name__)
 
@@ -336,11 +337,7 @@ def extract_poses(
     flat = flat[pos]
     if graph.dim == 2:
         return planar_poses(flat)
-    T = np.zeros((len(flat), 4, 4))
-    T[:, :3, :3] = flat[:, :9].reshape(-1, 3, 3)
-    T[:, :3, 3] = flat[:, 9:]
-    T[:, 3, 3] = 1.0
-    return T
+    return make_pose(flat[:, :9].reshape(-1, 3, 3), flat[:, 9:])
 
 
 # The GPS frame's pose variable: gtsam.symbol('G', 0), outside the session characters a-z.

@@ -33,11 +33,12 @@ from backend.graph import (
     GpsFactors,
     Key,
     PoseGraph,
+    odometry_poses,
     planar_poses,
-    planar_xyt,
     tangent_dim,
 )
 from backend.gtsam_convert import (
+    GAUGE_SIGMA,
     T_ENU_W_KEY,
     FactorIndex,
     build_factor_graph,
@@ -64,6 +65,8 @@ logger = logging.getLogger(__name__)
 
 ROBUST_CHOICES = ("none", "huber", "cauchy", "gnc", "pcm")
 INIT_CHOICES = ("file", "odometry", "chordal")
+# Cauchy kernel width (sigmas) with 95 % efficiency on Gaussian residuals.
+CAUCHY_K = 2.3849
 # Weight below which GNC has turned a loop off (TLS weights end at 0 or 1).
 GNC_OUTLIER_WEIGHT = 0.5
 # Relative slack on "final cost above initial cost": LM never accepts a step that raises the
@@ -182,10 +185,10 @@ def optimize(
     keep = np.ones(graph.n_edges, dtype=bool)
     if config.robust == "pcm":
         keep = _global_check(graph, pcm_filter(graph, config.pcm).accepted, config)
-    work = graph.select_edges(keep) if not keep.all() else graph
+    work = graph.select_edges(keep)
     k = config.kernel_k
     if config.robust == "cauchy" and k is None:
-        k = 2.3849
+        k = CAUCHY_K
     robust = kernel(config.robust, k) if config.robust in ("huber", "cauchy") else None
     problem = None
     if g2o_path is not None and config.robust == "none":
@@ -198,7 +201,7 @@ def optimize(
     values = _initial(work, config.init, fg, index, file_values)
     gnc = config.robust == "gnc" or (config.robust == "pcm" and config.gnc_after_pcm)
     if gnc:
-        fg, values, gnc_rejected = _gnc(work, fg, index, values, config)
+        values, gnc_rejected = _gnc(work, fg, index, values, config)
         keep_work = ~np.isin(work.edge_id, gnc_rejected)
         work = work.select_edges(keep_work)
         fg, index = build_factor_graph(work)
@@ -234,8 +237,7 @@ def optimize(
 def loop_chi2(graph: PoseGraph, T_w_x: np.ndarray) -> np.ndarray:
     """(M,) chi2 of every edge's residual Log(Z^-1 T_a^-1 T_b) at the poses (N, 4, 4)."""
     Z_inv = inverse(graph.T_a_b)
-    T_a = T_w_x[graph.edge_a]
-    T_b = np.where(graph.kind_mask("prior")[:, None, None], np.eye(4), T_w_x[graph.edge_b])
+    T_a, T_b = T_w_x[graph.edge_a], T_w_x[graph.edge_b]
     E = Z_inv @ np.where(graph.kind_mask("prior")[:, None, None], T_a, inverse(T_a) @ T_b)
     r = se_log(E, graph.dim)
     return np.einsum("mi,mij,mj->m", r, graph.information, r)
@@ -318,7 +320,7 @@ def _residual_rounds(
         work = graph.select_edges(keep)
         # Cauchy on the loops: a wrong loop that slipped through the pairwise stage must not
         # bend the estimate into agreeing with it before its residual is judged.
-        fg, index = build_factor_graph(work, robust=kernel("cauchy", 2.3849))
+        fg, index = build_factor_graph(work, robust=kernel("cauchy", CAUCHY_K))
         values = _initial(work, config.init, fg, index, None)
         try:
             result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
@@ -465,8 +467,8 @@ def _gnc(
     index: object,
     values: gtsam.Values,
     config: OptimizeConfig,
-) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, np.ndarray]:
-    """GNC with TLS; returns the graph, GNC's estimate and the ids of the loops it turned off."""
+) -> tuple[gtsam.Values, np.ndarray]:
+    """GNC with TLS; returns GNC's estimate and the ids of the loops it turned off."""
     params = gtsam.GncLMParams(_lm_params(config))
     params.setLossType(gtsam.GncLossType.TLS)
     loop_factors = [
@@ -481,7 +483,7 @@ def _gnc(
         raise GraphError(f"GNC failed: {exc}") from exc
     weights = np.asarray(gnc.getWeights())
     off = [index.edge_rows[i] for i in loop_factors if weights[i] < GNC_OUTLIER_WEIGHT]
-    return fg, estimate, work.edge_id[np.asarray(off, dtype=np.int64)]
+    return estimate, work.edge_id[np.asarray(off, dtype=np.int64)]
 
 
 def initial_values(graph: PoseGraph, mode: str) -> gtsam.Values:
@@ -551,78 +553,6 @@ def _chordal(
         return gtsam.InitializePose3.initialize(fg)
     except RuntimeError as exc:
         raise GraphError(f"chordal initialisation failed: {exc}") from exc
-
-
-def odometry_poses(graph: PoseGraph) -> np.ndarray:
-    """Poses from composing the odometry edges along each chain.
-
-    Each chain starts at its first vertex's pose in `graph.T_w_x`; vertices without odometry
-    keep their own pose.
-
-    Returns:
-        (N, 4, 4) poses T_w_x.
-    """
-    chain, position = graph.odometry_chains()
-    odo = np.flatnonzero(graph.kind_mask("odometry"))
-    a, b = graph.edge_a[odo], graph.edge_b[odo]
-    # Only edges that link neighbours along a chain take part (odometry_chains' definition).
-    along = (chain[a] == chain[b]) & (np.abs(position[a] - position[b]) == 1)
-    odo, a, b = odo[along], a[along], b[along]
-    forward = position[b] == position[a] + 1
-    step = np.where(forward[:, None, None], graph.T_a_b[odo], _inv(graph.T_a_b[odo]))
-    child = np.where(forward, b, a)
-    parent = np.where(forward, a, b)
-    T = graph.T_w_x.copy()
-    if not len(odo):
-        return T
-    # Order the steps by (chain, position) and compose; one step per child (the first wins).
-    order = np.lexsort((position[child], chain[child]))
-    child, parent, step = child[order], parent[order], step[order]
-    _, first = np.unique(child, return_index=True)
-    child, parent, step = child[first], parent[first], step[first]
-    order = np.lexsort((position[child], chain[child]))
-    child, parent, step = child[order], parent[order], step[order]
-    if graph.dim == 2:
-        return _compose_planar(T, chain, position, child, step)
-    for c, p, S in zip(child.tolist(), parent.tolist(), step, strict=True):
-        T[c] = T[p] @ S
-    return T
-
-
-def _compose_planar(
-    T: np.ndarray, chain: np.ndarray, position: np.ndarray, child: np.ndarray, step: np.ndarray
-) -> np.ndarray:
-    """Planar chaining without a Python loop: along a chain the heading is the cumulative sum of
-    the step angles and the position the cumulative sum of the rotated step translations.
-
-    `child` (S,) lists the non-root vertices sorted by (chain, position), `step` (S, 4, 4) the
-    motion from each one's predecessor."""
-    xyt = planar_xyt(T)
-    s = planar_xyt(step)
-    root_of_chain = np.zeros(chain.max() + 1, dtype=np.int64)
-    roots = np.flatnonzero(position == 0)
-    root_of_chain[chain[roots]] = roots
-    ch = chain[child]
-    seg_start = np.flatnonzero(np.r_[True, ch[1:] != ch[:-1]])
-    seg = np.cumsum(np.r_[True, ch[1:] != ch[:-1]]) - 1
-    root = root_of_chain[ch]
-
-    def seg_cumsum(v: np.ndarray) -> np.ndarray:
-        c = np.cumsum(v)
-        return c - np.r_[0.0, c][seg_start][seg]
-
-    theta = xyt[root, 2] + seg_cumsum(s[:, 2])
-    theta_parent = theta - s[:, 2]
-    c, sn = np.cos(theta_parent), np.sin(theta_parent)
-    out = xyt.copy()
-    out[child, 0] = xyt[root, 0] + seg_cumsum(c * s[:, 0] - sn * s[:, 1])
-    out[child, 1] = xyt[root, 1] + seg_cumsum(sn * s[:, 0] + c * s[:, 1])
-    out[child, 2] = theta
-    return planar_poses(out)
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    return inverse(T)
 
 
 # ------------------------------------------------------------------------------- GPS fusion
@@ -760,12 +690,14 @@ def fuse_gps(
     sigma = fixes.sigma_m if fixes.sigma_m is not None else np.full(len(fixes), config.sigma_m)
     params = OptimizeConfig(init="file", max_iters=config.max_iters)
     tried: dict[float, OptimizeResult] = {}
+    t_in, p_in, sigma_in = fixes.t[inside], fixes.p_gps[inside], sigma[inside]
+
+    def gps_at(shift: float) -> GpsFactors:
+        return GpsFactors(t_in, p_in, sigma_in, shift, config.huber_k)
 
     def fused(shift: float) -> OptimizeResult:
         if shift not in tried:
-            gps = GpsFactors(
-                fixes.t[inside], fixes.p_gps[inside], sigma[inside], shift, config.huber_k
-            )
+            gps = gps_at(shift)
             # Warm start from the nearest shift tried: LM then needs two or three iterations.
             start = closed
             if tried:
@@ -780,12 +712,9 @@ def fuse_gps(
     _parabolic_refine(lambda s: fused(s).final_error, tried)
     shift = min(tried, key=lambda s: tried[s].final_error)
     result = tried[shift]
-    fused_graph = closed.with_gps(
-        closed.t, GpsFactors(fixes.t[inside], fixes.p_gps[inside], sigma[inside], shift)
-    )
-    fix, p_w = gps_positions_w(fused_graph, result.graph.T_w_x)
-    res = np.linalg.norm(transform_points(result.T_enu_w, p_w) - fixes.p_gps[inside][fix], axis=1)
-    inlier = res <= config.huber_k * sigma[inside][fix]
+    fix, p_w = gps_positions_w(closed.with_gps(closed.t, gps_at(shift)), result.graph.T_w_x)
+    res = np.linalg.norm(transform_points(result.T_enu_w, p_w) - p_in[fix], axis=1)
+    inlier = res <= config.huber_k * sigma_in[fix]
     rmse = float(np.sqrt(np.mean(res[inlier] ** 2))) if inlier.any() else float("nan")
     searched = np.array(sorted((s, r.final_error) for s, r in tried.items()))
     logger.info(
@@ -891,12 +820,12 @@ class IncrementalOptimizer:
             if key in self._known:
                 raise GraphError(f"update: vertex {key} was already added")
             gk = int(vertex_keys(np.array([key[0]]), np.array([key[1]]))[0])
-            values.insert(gk, pose2(Tk) if self._dim == 2 else pose3(Tk))
+            pose = pose2(Tk) if self._dim == 2 else pose3(Tk)
+            values.insert(gk, pose)
             if not self._keys:
-                d = 3 if self._dim == 2 else 6
-                noise = gtsam.noiseModel.Isotropic.Sigma(d, 1e-6)
+                noise = gtsam.noiseModel.Isotropic.Sigma(tangent_dim(self._dim), GAUGE_SIGMA)
                 prior = gtsam.PriorFactorPose2 if self._dim == 2 else gtsam.PriorFactorPose3
-                fg.add(prior(gk, pose2(Tk) if self._dim == 2 else pose3(Tk), noise))
+                fg.add(prior(gk, pose, noise))
             self._keys.append(key)
             self._known.add(key)
         for e in edges:

@@ -41,7 +41,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
-from backend.graph import PoseGraph, planar_xyt, tangent_dim
+from backend.graph import PoseGraph, odometry_poses, odometry_steps, planar_xyt, tangent_dim
 from fabslam.errors import ConfigError
 from fabslam.geometry import inverse, so3_log
 
@@ -211,23 +211,16 @@ def _chain_frames(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Odometry-chained poses P (N, 4, 4) per chain (first vertex at the identity) and the
     prefix sums Cum (N, d, d) of the step covariances in the chain's base frame."""
-    from backend.optimize import odometry_poses
-
     dim = graph.dim
     d = tangent_dim(dim)
     base = graph.with_poses(np.tile(np.eye(4), (graph.n_vertices, 1, 1)))
-    P = odometry_poses(base)
-    odo = np.flatnonzero(graph.kind_mask("odometry"))
-    ea, eb = graph.edge_a[odo], graph.edge_b[odo]
-    along = (chain[ea] == chain[eb]) & (np.abs(position[ea] - position[eb]) == 1)
-    odo, ea, eb = odo[along], ea[along], eb[along]
-    child = np.where(position[eb] > position[ea], eb, ea)
+    P = odometry_poses(base, (chain, position))
+    odo, child, forward = odometry_steps(graph, chain, position)
     step_cov = np.linalg.inv(graph.information[odo])
     # A step stored against the chain direction has the covariance of its inverse, which to
     # first order is Ad(Z) S Ad(Z)^T; in the world frame both are Ad(P_child) S' Ad(P_child)^T.
-    reverse = child == ea
     step_cov = np.where(
-        reverse[:, None, None], _congruence(adjoint(graph.T_a_b[odo], dim), step_cov), step_cov
+        ~forward[:, None, None], _congruence(adjoint(graph.T_a_b[odo], dim), step_cov), step_cov
     )
     W = np.zeros((graph.n_vertices, d, d))
     _, first = np.unique(child, return_index=True)

@@ -50,8 +50,10 @@ def image_format(path: str | os.PathLike[str]) -> str:
 
 
 def _save(fig: Figure, path: str | os.PathLike[str]) -> Path:
+    """Lay the figure out and write it atomically in the format its suffix names."""
     fmt = image_format(path)
     FigureCanvasAgg(fig)
+    fig.tight_layout()
     with atomic_file(path, "wb") as fh:
         fig.savefig(fh, format=fmt, dpi=DPI)
     logger.debug("wrote %s", path)
@@ -148,7 +150,6 @@ def plot_trajectories_top(
     _draw_top(ax, trajectories, reference, loops, plane)
     if title:
         ax.set_title(title)
-    fig.tight_layout()
     return _save(fig, path)
 
 
@@ -176,7 +177,6 @@ def plot_errors_over_distance(
     _draw_errors(ax, distance_m, errors_m, ylabel)
     if title:
         ax.set_title(title)
-    fig.tight_layout()
     return _save(fig, path)
 
 
@@ -213,7 +213,6 @@ def plot_evaluation(
     ax_err.set_title("ATE along the path")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
     return _save(fig, path)
 
 
@@ -252,5 +251,4 @@ def plot_precision_recall(
         ax.legend(loc="lower left", fontsize="small")
     if title:
         ax.set_title(title)
-    fig.tight_layout()
     return _save(fig, path)
