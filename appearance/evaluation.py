@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from fabslam.errors import DatasetError, EvaluationError, at
+from fabslam.textio import data_lines
 
 
 @dataclass(frozen=True, eq=False)
@@ -105,14 +106,7 @@ def load_truth(path: str | os.PathLike[str], n: int) -> np.ndarray:
         m = m.astype(bool)
         return m | m.T
     pairs = []
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: cannot read truth file ({exc})") from exc
-    for k, line in enumerate(text.splitlines(), start=1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
+    for k, s in data_lines(path, DatasetError):
         fields = s.replace(",", " ").split()
         try:
             i, j = (int(f) for f in fields)

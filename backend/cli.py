@@ -21,7 +21,8 @@ logger = logging.getLogger("fabslam")
 
 
 class ProgressBar:
-    """A `fabslam.progress.Progress` callback drawing a tqdm bar on a terminal (stderr)."""
+    """A `fabslam.progress.Progress` callback drawing a tqdm bar on a terminal (stderr); as a
+    context manager it closes the bar on exit."""
 
     def __init__(self, desc: str, enabled: bool) -> None:
         self._desc = desc
@@ -45,6 +46,20 @@ class ProgressBar:
         if self._bar is not None:
             self._bar.close()
             self._bar = None
+
+    def __enter__(self) -> ProgressBar:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _check_plot(path: Path | None) -> None:
+    """Refuse an unsupported figure suffix before any work is done."""
+    if path is not None:
+        from backend.plots import image_format
+
+        image_format(path)
 
 
 def print_json(obj: object) -> None:
@@ -218,10 +233,7 @@ def _cmd_eval_gps(args: argparse.Namespace) -> int:
         raise ConfigError(f"--gps-offsets: expected MIN < MAX and STEP > 0, found {lo} {hi} {step}")
     # Round to the step's decimals so that grid values print as typed (-0.59, not -0.5899...).
     offsets = np.round(lo + np.arange(int(np.ceil((hi - lo) / step - 1e-9))) * step, 9)
-    if args.plot is not None:
-        from backend.plots import image_format
-
-        image_format(args.plot)
+    _check_plot(args.plot)
     ev = evaluate_against_gps(
         args.estimate,
         args.reference,
@@ -257,10 +269,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from backend.evaluation import compare
     from fabslam.poses_io import guess_format, read_trajectory
 
-    if args.plot is not None:
-        from backend.plots import image_format
-
-        image_format(args.plot)
+    _check_plot(args.plot)
     fmt_est = args.fmt or guess_format(args.estimate)
     fmt_ref = args.fmt or guess_format(args.reference)
     est = read_trajectory(args.estimate, fmt_est, drop_duplicate_times=True)
@@ -363,11 +372,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         from backend.gps import read_gps
 
         gps = read_gps(args.gps)
-    bar = ProgressBar("VO", enabled=not args.quiet)
-    try:
+    with ProgressBar("VO", enabled=not args.quiet) as bar:
         result = process_sequence(seq, config, vocab, progress=bar, gps=gps)
-    finally:
-        bar.close()
     write_run(args.out, seq, result)
     counts = result.report["counts"]
     summary = {
@@ -418,11 +424,8 @@ def _run_into_map(args: argparse.Namespace, seq, config) -> int:
     else:
         raise MapError("a new map needs a vocabulary: give --vocab FILE "
                        "(train one with `fabslam vocab train`)")
-    bar = ProgressBar(f"VO {seq.name}", enabled=not args.quiet)
-    try:
+    with ProgressBar(f"VO {seq.name}", enabled=not args.quiet) as bar:
         new_map, report = add_session(smap, seq, vocab, config, progress=bar)
-    finally:
-        bar.close()
     save_map(args.map, new_map)
     report.pop("place_trace")
     report["map"] = str(args.map)
@@ -642,16 +645,13 @@ def _describe_images(
 
     cfg = FeatureConfig(kind=kind, max_features=n_features)
     descs, gists = [], []
-    bar = ProgressBar("features", enabled=not quiet)
-    try:
+    with ProgressBar("features", enabled=not quiet) as bar:
         for k, path in enumerate(paths):
             img = load_gray(path)
             descs.append(extract_descriptors(img, cfg))
             if with_gist:
                 gists.append(gist_descriptor(img))
             bar(k + 1, len(paths), path.name)
-    finally:
-        bar.close()
     return descs, (gists if with_gist else None)
 
 
@@ -660,14 +660,11 @@ def _train_vocab(descs: list, gists: list | None, words: int, kind: str, seed: i
 
     from appearance.vocabulary import VocabularyConfig, train_vocabulary
 
-    bar = ProgressBar("vocabulary", enabled=not quiet)
-    try:
+    with ProgressBar("vocabulary", enabled=not quiet) as bar:
         return train_vocabulary(
             descs, VocabularyConfig(n_words=words), kind, np.random.default_rng(seed),
             None if gists is None else np.asarray(gists), progress=bar,
         )
-    finally:
-        bar.close()
 
 
 def _cmd_vocab_train(args: argparse.Namespace) -> int:
@@ -697,10 +694,7 @@ def _cmd_places(args: argparse.Namespace) -> int:
 
     if args.plot is not None and args.truth is None:
         raise ConfigError("--plot draws the precision-recall curve and needs --truth")
-    if args.plot is not None:
-        from backend.plots import image_format
-
-        image_format(args.plot)
+    _check_plot(args.plot)
     paths = _image_paths(args.dirs, dirs_only=True)
     vocab = load_vocabulary(args.vocab) if args.vocab is not None else None
     kind = vocab.descriptor if vocab is not None else "rootsift"
@@ -714,6 +708,9 @@ def _cmd_places(args: argparse.Namespace) -> int:
             words, len(paths),
         )
         vocab = _train_vocab(descs, gists, words, kind, args.seed, args.quiet)
+        words_per_image = [vocab.training_words(i) for i in range(len(descs))]
+    else:
+        words_per_image = [vocab.observed_words(d) for d in descs]
     truth = load_truth(args.truth, len(paths)) if args.truth is not None else None
     cfg = FabMapConfig(
         inference=args.inference, ignore_recent=args.ignore_recent, hybrid=args.hybrid,
@@ -723,12 +720,8 @@ def _cmd_places(args: argparse.Namespace) -> int:
            else {"likelihood_exponent": args.likelihood_exponent}),
     )
     fm = fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(args.seed))
-    words_per_image = [vocab.observed_words(d) for d in descs]
-    bar = ProgressBar("FAB-MAP", enabled=not args.quiet)
-    try:
+    with ProgressBar("FAB-MAP", enabled=not args.quiet) as bar:
         matches = run_places(fm, words_per_image, gists, progress=bar)
-    finally:
-        bar.close()
     import csv
     import io
 
@@ -803,13 +796,10 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         height=args.height, blocks=args.blocks, movers_per_session=args.movers,
         write_depth=not args.no_depth,
     )
-    bar = ProgressBar("synth", enabled=not args.quiet)
     start = time.perf_counter()
     make = ensure_town if args.reuse else generate_town
-    try:
+    with ProgressBar("synth", enabled=not args.quiet) as bar:
         out = make(args.out, config, progress=bar, workers=args.workers)
-    finally:
-        bar.close()
     seconds = time.perf_counter() - start
     meta = json.loads((out / "synth.json").read_text())
     print_json({

@@ -262,7 +262,8 @@ def run_demo(
                 "realtime_factor": result.report["throughput"]["realtime_factor"],
             })
             report["sessions"][-1].update(_gps_figures(seq, result, town_dir, seq_dir.name))
-            sessions.append(session_from_frontend(seq, result.vo, result.descriptors, vocab))
+            sessions.append(session_from_frontend(seq, result.vo, result.descriptors,
+                                                  result.words))
         t_runs = time.perf_counter()
         smap, add_report = join_sessions(None, sessions, camera, vocab, config)
         save_map(tmp / "map", smap)

@@ -14,8 +14,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from backend.g2o import write_g2o
 from backend.multisession import evaluate_map
 from backend.pipeline import loop_segments, loops_csv
@@ -64,7 +62,9 @@ def export_map(smap: SessionMap, out_dir: str | Path) -> dict:
             write_kitti_poses(tmp / "sessions" / f"{stem}.kitti.txt", T)
             write_tum(tmp / "sessions" / f"{stem}.tum", Trajectory(s.timestamps, T))
             trajectories.append((f"{i}: {s.name}", T[:, :3, 3]))
-        write_g2o(tmp / "graph.g2o", smap.graph.select_edges(_kept_edges(smap)))
+        # The graph minus the loops the optimiser rejected.
+        rejected = [c.edge_id for c in smap.loops if c.verified and not c.accepted]
+        write_g2o(tmp / "graph.g2o", smap.graph.without_edges(rejected))
         write_text_atomic(tmp / "loops.csv", loops_csv(smap.loops))
         (tmp / "plots").mkdir()
         segments = loop_segments(smap.loops, smap.graph)
@@ -77,8 +77,3 @@ def export_map(smap: SessionMap, out_dir: str | Path) -> dict:
         write_text_atomic(tmp / "report.json", dumps(report))
     return report
 
-
-def _kept_edges(smap: SessionMap) -> np.ndarray:
-    """Edges of the graph minus the loops the optimiser rejected."""
-    rejected = {c.edge_id for c in smap.loops if c.verified and not c.accepted}
-    return ~np.isin(smap.graph.edge_id, list(rejected))

@@ -146,14 +146,15 @@ def session_from_sequence(
 ) -> Session:
     """VO and appearance words of a sequence, as a map session (not yet in any graph)."""
     front = run_frontend(seq, config, True, progress)
-    return session_from_frontend(seq, front.vo, front.descriptors, vocabulary)
+    words = keyframe_words(vocabulary, front.descriptors)
+    return session_from_frontend(seq, front.vo, front.descriptors, words)
 
 
 def session_from_frontend(
-    seq: ImageSequence, vo: VOResult, descriptors: Sequence[np.ndarray], vocabulary: Vocabulary
+    seq: ImageSequence, vo: VOResult, descriptors: Sequence[np.ndarray],
+    words: Sequence[np.ndarray],
 ) -> Session:
-    """A map session from a sequence's VO result and keyframe descriptors."""
-    words = keyframe_words(vocabulary, descriptors)
+    """A map session from a sequence's VO result, keyframe descriptors and their words."""
     return Session(seq.name, str(seq.root), vo, tuple(descriptors), tuple(words),
                    seq.timestamps, seq.ground_truth, world_ground_truth(seq))
 

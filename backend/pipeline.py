@@ -185,6 +185,7 @@ class RunResult:
         report: JSON-able report (settings, timings, counts, metrics).
         evaluation: per-pose (distance (N,), ATE (N,)) against ground truth, or None.
         descriptors: per keyframe appearance descriptors (empty when loops were not closed).
+        words: per keyframe observed word ids of those descriptors (empty likewise).
     """
 
     vo: VOResult
@@ -194,6 +195,7 @@ class RunResult:
     report: dict
     evaluation: tuple[np.ndarray, np.ndarray] | None = None
     descriptors: tuple[np.ndarray, ...] = ()
+    words: tuple[np.ndarray, ...] = ()
 
 
 def prefetched(seq: ImageSequence, depth: int) -> Iterator[Frame]:
@@ -442,6 +444,7 @@ def process_sequence(
     graph = vo_pose_graph(vo)
     candidates: list[LoopCandidate] = []
     notes = list(seq.notes)
+    words: list[np.ndarray] = []
     if close_loops:
         rng = np.random.default_rng(config.seed)
         fabmap = fabmap_from_vocabulary(vocabulary, config.loops.fabmap, rng)
@@ -514,7 +517,8 @@ def process_sequence(
         )
         report["metrics"] = ev.metrics
         evaluation = (ev.distance_m, ev.ate_errors_m)
-    return RunResult(vo, graph, T_w_frame, loops, report, evaluation, front.descriptors)
+    return RunResult(vo, graph, T_w_frame, loops, report, evaluation, front.descriptors,
+                     tuple(words))
 
 
 LOOP_FIELDS = ("query_session", "query", "match_session", "match", "query_frame", "match_frame",
