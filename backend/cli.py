@@ -427,7 +427,6 @@ def _run_into_map(args: argparse.Namespace, seq, config) -> int:
     with ProgressBar(f"VO {seq.name}", enabled=not args.quiet) as bar:
         new_map, report = add_session(smap, seq, vocab, config, progress=bar)
     save_map(args.map, new_map)
-    report.pop("place_trace")
     report["map"] = str(args.map)
     if args.out is not None:
         from backend.export import export_map
@@ -459,7 +458,6 @@ def _cmd_merge(args: argparse.Namespace) -> int:
 
     merged, report = merge_maps(load_map(args.map_a), load_map(args.map_b))
     save_map(args.out, merged)
-    report.pop("place_trace")
     report["map"] = str(args.out)
     print_json(report)
     return 0

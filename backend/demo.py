@@ -265,7 +265,8 @@ def run_demo(
             sessions.append(session_from_frontend(seq, result.vo, result.descriptors,
                                                   result.words))
         t_runs = time.perf_counter()
-        smap, add_report = join_sessions(None, sessions, camera, vocab, config)
+        place_trace: list = []
+        smap, _ = join_sessions(None, sessions, camera, vocab, config, place_trace)
         save_map(tmp / "map", smap)
         exported = export_map(smap, tmp / "export")
         t_map = time.perf_counter()
@@ -274,7 +275,7 @@ def run_demo(
                          "metrics": exported["metrics"],
                          "closure_correctness": closure_correctness(smap)}
         if truth is not None:
-            pr = place_recognition_pr(smap, add_report["place_trace"], truth)
+            pr = place_recognition_pr(smap, place_trace, truth)
             (tmp / "plots").mkdir()
             plot_precision_recall(tmp / "plots" / "precision_recall.png", pr.pop("curves"),
                                   title="FAB-MAP on keyframes vs town place truth")

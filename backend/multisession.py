@@ -165,8 +165,18 @@ def join_sessions(
     camera: StereoCamera,
     vocabulary: Vocabulary,
     config: RunConfig | None = None,
+    trace: list | None = None,
 ) -> tuple[SessionMap, dict]:
     """Add already-processed sessions to a map (or start one), one after another.
+
+    Args:
+        smap: the map, or None to start one.
+        sessions: the sessions, in the order they are added.
+        camera: their calibration.
+        vocabulary: the map's vocabulary.
+        config: run settings.
+        trace: if given, gets (query key, best candidate key or None, its posterior) for every
+            keyframe FAB-MAP judged, over all additions.
 
     Returns:
         The map and the report of the last addition (with per-addition timings in
@@ -178,10 +188,9 @@ def join_sessions(
         if smap is not None and not same_calibration(smap.camera, camera):
             raise MapError(f"session {s.name}: calibration differs from the map's")
         t0 = time.perf_counter()
-        smap, rep = _join(smap, [s], camera, vocabulary, config, t0, t0)
+        smap, rep = _join(smap, [s], camera, vocabulary, config, t0, t0, trace=trace)
         reports.append(rep)
     report = dict(reports[-1])
-    report["place_trace"] = [t for r in reports for t in r["place_trace"]]
     report["additions"] = [
         {"added": r["added"], "keyframes_in_map": r["keyframes_in_map"],
          "timings_s": r["timings_s"]} for r in reports
@@ -237,8 +246,11 @@ def _join(
     t_front: float,
     new_graph: PoseGraph | None = None,
     new_loops: Sequence[LoopCandidate] = (),
+    trace: list | None = None,
 ) -> tuple[SessionMap, dict]:
-    """Join new sessions (with their own graph and loops, or fresh VO graphs) to a map."""
+    """Join new sessions (with their own graph and loops, or fresh VO graphs) to a map;
+    FAB-MAP's best candidate of every query is appended to `trace` if given
+    (`pipeline.detect_loops`)."""
     old_sessions = list(smap.sessions) if smap else []
     n_old = len(old_sessions)
     if new_graph is None:
@@ -254,7 +266,6 @@ def _join(
     fabmap.add_places([w for s in old_sessions for w in s.words], past=True)
     queries = [((n_old + i, kf.id), w) for i, s in enumerate(new_sessions)
                for kf, w in zip(s.vo.keyframes, s.words, strict=True)]
-    trace: list = []
     candidates, edges = detect_loops(fabmap, place_keys, keyframes, queries, camera,
                                      config.loops, graph.next_edge_id(), rng, trace)
     if new_loops:
@@ -288,7 +299,6 @@ def _join(
         "inter_session_accepted": sum(c.accepted for c in inter),
         "loops_accepted_total": sum(c.accepted for c in loops),
         "components": comps,
-        "place_trace": trace,
         "timings_s": {"frontend": t_front - t0, "place_recognition": t_loops - t_front,
                       "optimisation": t_opt, "total": time.perf_counter() - t0},
     }
