@@ -42,12 +42,9 @@ from backend.multisession import (  # noqa: E402
 )
 from backend.pipeline import RunConfig  # noqa: E402
 from fabslam.jsonutil import dumps  # noqa: E402
+from fabslam.progress import no_progress  # noqa: E402
 from vo_frontend.datasets import open_sequence  # noqa: E402
 from vo_frontend.datasets.synthetic import TownConfig, ensure_town  # noqa: E402
-
-
-def _quiet(*_: object) -> None:
-    return None
 
 
 def summarise(smap, truth: np.ndarray, processed_alone: dict[str, float]) -> dict:
@@ -86,11 +83,11 @@ def main() -> dict:
     town_dir = ensure_town(args.data / "town", town)
     train_dir = ensure_town(args.data / "train", training_town(town))
     vocab = demo_vocabulary(args.data / "vocab.npz", train_dir, config.loops.features,
-                            config.seed, _quiet)
+                            config.seed, no_progress)
     truth = np.load(town_dir / "places" / "truth.npy")
     seqs = [open_sequence(p) for p in sorted((town_dir / "sequences").iterdir())]
     t0 = time.perf_counter()
-    sessions = [session_from_sequence(s, vocab, config, _quiet) for s in seqs]
+    sessions = [session_from_sequence(s, vocab, config, no_progress) for s in seqs]
     t_front = time.perf_counter() - t0
     cam = seqs[0].camera
 
@@ -107,7 +104,7 @@ def main() -> dict:
     # drive of the training town (same camera, no overlap with session 1): the same closures
     # to find, in a larger map.
     other = session_from_sequence(open_sequence(train_dir / "sequences" / "00"), vocab,
-                                  config, _quiet)
+                                  config, no_progress)
     m0_other, _ = join_sessions(None, [sessions[0], other], cam, vocab, config)
     _, rep_small = join_sessions(m0, sessions[1:2], cam, vocab, config)
     _, rep_large = join_sessions(m0_other, sessions[1:2], cam, vocab, config)

@@ -240,7 +240,7 @@ def kitti_gps_problem(rng: np.random.Generator, step: int = KITTI_STEP) -> dict 
     +-5 m (x, z), +-0.5 m (y) and a yaw in +-pi, with the true loops' information.
     """
     from backend.gps import load_gps
-    from fabslam.geometry import inverse, make_pose, so3_exp
+    from fabslam.geometry import chain, consecutive_relative, inverse, make_pose, so3_exp
     from fabslam.poses_io import read_kitti_poses, read_times
 
     root = DATA / "kitti"
@@ -254,7 +254,7 @@ def kitti_gps_problem(rng: np.random.Generator, step: int = KITTI_STEP) -> dict 
     T_gt = T_gt_all[::step]
     t = t_all[::step]
     n = len(T_gt)
-    rel = inverse(T_gt[:-1]) @ T_gt[1:]
+    rel = consecutive_relative(T_gt)
     dist = np.linalg.norm(rel[:, :3, 3], axis=1)
     sig_t = np.maximum(0.005 * dist, 0.01)
     sig_r = 1e-3
@@ -267,10 +267,7 @@ def kitti_gps_problem(rng: np.random.Generator, step: int = KITTI_STEP) -> dict 
         dt = rng.normal(0.0, sig_t[k], 3)
         noisy.append(make_pose(rel[k, :3, :3] @ R_bias @ dR, 1.005 * rel[k, :3, 3] + dt))
         info_odo.append(np.diag(np.r_[np.full(3, sig_r**-2), np.full(3, sig_t[k] ** -2)]))
-    T_odo = [np.eye(4)]
-    for Z in noisy:
-        T_odo.append(T_odo[-1] @ Z)
-    T_odo = T_gt[0] @ np.stack(T_odo)
+    T_odo = T_gt[0] @ chain(np.stack(noisy))
     p = T_gt[:, :3, 3]
     loops_ij = []
     for j in range(30, n):

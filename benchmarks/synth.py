@@ -32,7 +32,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from fabslam.geometry import relative  # noqa: E402
+from fabslam.geometry import relative, transform_points  # noqa: E402
 from vo_frontend.datasets.synthetic import (  # noqa: E402
     Conditions,
     TownConfig,
@@ -116,7 +116,7 @@ def _flow_check(camera, plan, k: int, a, b) -> np.ndarray:
     uv, z = uv[z > 0], z[z > 0]
     p = camera.left.backproject(uv, z)
     T_b_a = relative(plan.T_town_cam0[k + 1], plan.T_town_cam0[k])
-    q = p @ T_b_a[:3, :3].T + T_b_a[:3, 3]
+    q = transform_points(T_b_a, p)
     pred = camera.left.project(q).astype(np.float32)
     found, ok, _ = cv2.calcOpticalFlowPyrLK(left_a, left_b, uv.astype(np.float32), pred.copy(),
                                             winSize=(11, 11), maxLevel=1,

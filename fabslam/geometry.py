@@ -143,14 +143,6 @@ def check_poses(T: np.ndarray, what: str = "poses") -> np.ndarray:
     return T
 
 
-def orthonormalize(R: np.ndarray) -> np.ndarray:
-    """Nearest rotation matrix (SVD projection), batched."""
-    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
-    D = np.ones(U.shape[:-1])
-    D[..., -1] = np.sign(np.linalg.det(U @ Vt))
-    return (U * D[..., None, :]) @ Vt
-
-
 def quat_wxyz_from_R(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4), w first, w >= 0."""
     q_xyzw = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()

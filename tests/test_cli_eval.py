@@ -15,7 +15,7 @@ import pytest
 
 from backend.cli import main
 from fabslam.errors import TrajectoryError
-from fabslam.geometry import make_pose, so3_exp
+from fabslam.geometry import chain, make_pose, so3_exp
 from fabslam.poses_io import Trajectory, guess_format, read_tum, write_kitti_poses, write_tum
 from tests.conftest import REPO, need
 
@@ -49,11 +49,9 @@ def _restore_logging() -> Iterator[None]:
 
 def _path(n: int, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
-    T = [np.eye(4)]
-    for _ in range(n - 1):
-        step = make_pose(so3_exp(rng.normal(0, 0.03, 3)), np.array([0.0, 0.0, 1.0]))
-        T.append(T[-1] @ step)
-    return np.array(T)
+    steps = [make_pose(so3_exp(rng.normal(0, 0.03, 3)), np.array([0.0, 0.0, 1.0]))
+             for _ in range(n - 1)]
+    return chain(np.stack(steps))
 
 
 def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, dict | None, str]:

@@ -23,7 +23,7 @@ from backend.evaluation import (
     umeyama_2d,
 )
 from fabslam.errors import EvaluationError
-from fabslam.geometry import make_pose, so3_exp
+from fabslam.geometry import chain, make_pose, so3_exp
 from fabslam.poses_io import Trajectory, read_trajectory
 from tests.conftest import need
 
@@ -39,10 +39,7 @@ def _wiggly(rng: np.random.Generator, n: int = 60) -> np.ndarray:
         make_pose(so3_exp(rng.normal(0, 0.05, 3)), forward + rng.normal(0, 0.1, 3))
         for _ in range(n - 1)
     ]
-    T = [np.eye(4)]
-    for S in steps:
-        T.append(T[-1] @ S)
-    return np.array(T)
+    return chain(np.stack(steps))
 
 
 def _straight(n: int, spacing: float) -> np.ndarray:

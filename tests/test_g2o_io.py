@@ -97,6 +97,8 @@ def test_file_without_vertices_is_composed_from_edges(tmp_path: Path) -> None:
 
 
 _GOOD_V = "VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\n"
+# The upper triangle of a 6x6 identity information matrix, row by row (g2o EDGE_SE3:QUAT).
+_UNIT_INFO_SE3 = "1 0 0 0 0 0 1 0 0 0 0 1 0 0 0 1 0 0 1 0 1"
 _BAD = {
     "wrong field count": (
         _GOOD_V + "EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1 7\n",
@@ -151,31 +153,7 @@ _BAD = {
     "zero quaternion": (
         "VERTEX_SE3:QUAT 0 0 0 0 0 0 0 0\nVERTEX_SE3:QUAT 1 0 0 0 0 0 0 1\n"
         "EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 "
-        + " ".join(
-            [
-                "1",
-                "0",
-                "0",
-                "0",
-                "0",
-                "0",
-                "1",
-                "0",
-                "0",
-                "0",
-                "0",
-                "1",
-                "0",
-                "0",
-                "0",
-                "1",
-                "0",
-                "0",
-                "1",
-                "0",
-                "1",
-            ]
-        )
+        + _UNIT_INFO_SE3
         + "\n",
         r"bad\.g2o:1: quaternion of zero length",
     ),
@@ -275,8 +253,8 @@ def test_gtsam_parse_is_refused_where_gtsam_reads_differently(tmp_path: Path) ->
     q.write_text(
         "VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nVERTEX_SE3:QUAT 1 1 0 0 0 0 0 2\n"
         "EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 "
-        + " ".join(["1 0 0 0 0 0", "1 0 0 0 0", "1 0 0 0"])
-        + " 1 0 0 1 0 1\n"
+        + _UNIT_INFO_SE3
+        + "\n"
     )
     fq = load_g2o(q)
     assert fq.quaternion_norm_error == pytest.approx(1.0)

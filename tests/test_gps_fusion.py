@@ -13,7 +13,14 @@ from backend.gps import GpsFixes
 from backend.graph import GpsFactors, PoseGraph
 from backend.optimize import GpsFusionConfig, GpsFusionResult, OptimizeConfig, fuse_gps, optimize
 from fabslam.errors import ConfigError, GpsError, GraphError
-from fabslam.geometry import inverse, make_pose, rotation_angle, so3_exp, transform_points
+from fabslam.geometry import (
+    chain,
+    inverse,
+    make_pose,
+    rotation_angle,
+    so3_exp,
+    transform_points,
+)
 from tests.conftest import REPO, need
 
 SHIFT_TRUE = -5000.37  # keyframe time minus receiver time (s)
@@ -67,16 +74,14 @@ def _circuit(
         a.append(int(i))
         b.append(int(j))
         info.append(info_loop)
-    T_odo = [T_true[0]]
-    for k in range(n - 1):
-        T_odo.append(T_odo[-1] @ Z[k])
+    T_odo = chain(np.stack(Z[: n - 1]), T_true[0])
     m = len(Z)
     kinds = ["odometry"] * (n - 1) + ["loop"] * (m - n + 1)
     graph = PoseGraph(
         3,
         np.zeros(n),
         np.arange(n),
-        np.stack(T_odo),
+        T_odo,
         np.array(kinds),
         np.array(a),
         np.array(b),

@@ -7,7 +7,7 @@ import pytest
 
 from backend.graph import Edge, PoseGraph, planar_poses, planar_xyt
 from fabslam.errors import GraphError
-from fabslam.geometry import inverse, make_pose, so3_exp
+from fabslam.geometry import chain, inverse, make_pose, so3_exp
 
 
 def laps_2d(
@@ -52,14 +52,12 @@ def laps_2d(
         )
         add("loop", int(i), int(j), rel, np.diag([100.0, 100.0, 400.0]), np.zeros(3))
     Z = np.stack(Z)
-    odo_T = [np.eye(4)]
-    for k in range(n - 1):
-        odo_T.append(odo_T[-1] @ Z[k])
+    odo_T = chain(Z[: n - 1])
     graph = PoseGraph(
         2,
         np.zeros(n),
         np.arange(n),
-        np.stack(odo_T),
+        odo_T,
         np.array(kinds),
         np.array(a),
         np.array(b),
@@ -91,14 +89,12 @@ def sphere_3d(
         b.append(j)
         Z.append(inverse(T_true[i]) @ T_true[j] @ make_pose(so3_exp(xi[:3]), xi[3:]))
     Z = np.stack(Z)
-    odo = [T_true[0]]
-    for k in range(n - 1):
-        odo.append(odo[-1] @ Z[k])
+    odo = chain(Z[: n - 1], T_true[0])
     graph = PoseGraph(
         3,
         np.zeros(n),
         t,
-        np.stack(odo),
+        odo,
         np.array(kinds),
         np.array(a),
         np.array(b),

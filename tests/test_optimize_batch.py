@@ -23,7 +23,7 @@ from backend.optimize import (
 )
 from backend.pcm import PcmConfig, adjoint, pcm_filter
 from fabslam.errors import ConfigError
-from fabslam.geometry import inverse, make_pose, so3_exp
+from fabslam.geometry import chain, inverse, make_pose, so3_exp
 from tests.conftest import need
 from tests.test_graph_synthetic import laps_2d, sphere_3d
 
@@ -78,10 +78,8 @@ def test_chordal_initialisation_beats_odometry_on_noisy_loops(dim: int) -> None:
 def test_odometry_poses_planar_matches_sequential_chain() -> None:
     g, _, _ = laps_2d(np.random.default_rng(8))
     T = odometry_poses(g)
-    seq = [g.T_w_x[0]]
-    for k in range(g.n_vertices - 1):
-        seq.append(seq[-1] @ g.T_a_b[k])
-    assert np.allclose(T, np.stack(seq), atol=1e-9)
+    seq = chain(g.T_a_b[: g.n_vertices - 1], g.T_w_x[0])
+    assert np.allclose(T, seq, atol=1e-9)
     # The same on a graph stored with reversed odometry edges.
     rev = g._replace(
         edge_a=np.where(g.kind_mask("odometry"), g.edge_b, g.edge_a),

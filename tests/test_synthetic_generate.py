@@ -12,7 +12,7 @@ import pyproj
 import pytest
 
 from backend.cli import main
-from fabslam.geometry import relative
+from fabslam.geometry import relative, transform_points
 from fabslam.poses_io import read_kitti_poses, read_times
 from vo_frontend.datasets import open_sequence
 from vo_frontend.datasets.synthetic import (
@@ -149,7 +149,7 @@ def test_next_frame_is_predicted_by_depth_calib_and_poses(root: Path) -> None:
         vv, uu = np.nonzero(depth > 2.0)
         p = cam.backproject(np.stack([uu, vv], 1).astype(float), depth[vv, uu])
         T_b_a = relative(seq.ground_truth[k + 1], seq.ground_truth[k])
-        q = p @ T_b_a[:3, :3].T + T_b_a[:3, 3]
+        q = transform_points(T_b_a, p)
         front = q[:, 2] > 1.0
         uv = cam.project(q[front])
         inside = (uv[:, 0] > 1) & (uv[:, 0] < cam.width - 2) & (uv[:, 1] > 1) & (
@@ -206,7 +206,7 @@ def test_gps_csv_and_nmea_parse_back_to_the_truth(root: Path) -> None:
         world = read_kitti_poses(root / "world_poses" / f"{s}.txt")
         times = read_times(root / "sequences" / s / "times.txt")
         p = np.stack([np.interp(t_seq, times, world[:, i, 3]) for i in range(3)], 1)
-        p_enu = p @ T_enu_town[:3, :3].T + T_enu_town[:3, 3]
+        p_enu = transform_points(T_enu_town, p)
         res = np.linalg.norm((csv[:, 1:] - p_enu)[:, :2], axis=1)
         outlier = np.isin(csv[:, 0], sess["outlier_receiver_times"])
         assert res[~outlier].max() < 6 * sigma + 2.0

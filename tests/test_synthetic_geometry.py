@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from fabslam.errors import ConfigError
+from fabslam.geometry import transform_points
 from vo_frontend.camera import PinholeCamera, StereoCamera
 from vo_frontend.datasets.synthetic import (
     Conditions,
@@ -89,7 +90,7 @@ def test_hits_lie_on_their_planes_and_within_them(town, plans) -> None:
     vv, uu = np.mgrid[0 : cam.height, 0 : cam.width]
     ok = geo.depth > 0
     p_cam = cam.backproject(np.stack([uu[ok], vv[ok]], 1).astype(float), geo.depth[ok])
-    p_town = p_cam @ T[:3, :3].T + T[:3, 3]
+    p_town = transform_points(T, p_cam)
     pid = geo.plane[ok]
     ground = pid == GROUND_ID
     assert np.abs(p_town[ground, 2]).max() < 1e-4

@@ -25,6 +25,7 @@ import numpy as np
 import pyproj
 
 from fabslam.atomic import write_text_atomic
+from fabslam.geometry import transform_points
 
 OUTLIER_RANGE_M = (15.0, 50.0)
 DROPOUT_FIXES = (3, 10)
@@ -98,7 +99,7 @@ def simulate_gps(
     n = max(1, int(np.floor((offset + duration_s - first) * rate_hz + 1e-9)) + 1)
     receiver_t = first + np.arange(n) * dt
     p_town = np.asarray(position_town(receiver_t - offset))
-    true_enu = p_town @ T_enu_town[:3, :3].T + T_enu_town[:3, 3]
+    true_enu = transform_points(T_enu_town, p_town)
     scale = np.array([1.0, 1.0, 2.0])
     white = rng.standard_normal((n, 3)) * sigma_m * scale
     steps = rng.standard_normal((n, 3)) * bias_walk_m * np.sqrt(dt) * scale
