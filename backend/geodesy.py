@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from fabslam.errors import GpsError
+from fabslam.gnss import enu_pipeline
 
 if TYPE_CHECKING:
     from pyproj import Transformer
@@ -55,14 +56,7 @@ class GeodeticOrigin:
 def _transformer(lat_deg: float, lon_deg: float, h_m: float) -> Transformer:
     from pyproj import Transformer
 
-    # Input order (lon, lat, h) in degrees and metres on WGS84; output ENU metres.
-    pipeline = (
-        "+proj=pipeline "
-        "+step +proj=unitconvert +xy_in=deg +xy_out=rad "
-        "+step +proj=cart +ellps=WGS84 "
-        f"+step +proj=topocentric +ellps=WGS84 +lat_0={lat_deg!r} +lon_0={lon_deg!r} +h_0={h_m!r}"
-    )
-    return Transformer.from_pipeline(pipeline)
+    return Transformer.from_pipeline(enu_pipeline(lat_deg, lon_deg, h_m))
 
 
 def lla_to_enu(lla: np.ndarray, origin: GeodeticOrigin) -> np.ndarray:

@@ -55,6 +55,7 @@ from backend.evaluation import umeyama, umeyama_2d
 from backend.geodesy import GeodeticOrigin, lla_to_enu
 from fabslam.errors import FabslamError, GpsError, at
 from fabslam.geometry import make_pose, transform_points
+from fabslam.gnss import nmea_checksum
 from fabslam.textio import data_lines
 
 logger = logging.getLogger(__name__)
@@ -315,14 +316,6 @@ def _parse_table(path: Path, fmt: str) -> _Rows:
             k = int(np.argmax(np.abs(lat) > 90.0))
             raise GpsError(f"{out.where[k]}: latitude {lat[k]} outside [-90, 90] degrees")
     return out
-
-
-def nmea_checksum(body: str) -> int:
-    """XOR of the characters between '$' and '*' of an NMEA sentence."""
-    cs = 0
-    for ch in body:
-        cs ^= ord(ch)
-    return cs
 
 
 def _nmea_angle(value: str, hemi: str, deg_digits: int, where: str) -> float:

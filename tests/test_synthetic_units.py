@@ -8,9 +8,9 @@ import pytest
 
 from fabslam.errors import ConfigError
 from fabslam.geometry import is_rotation
+from fabslam.gnss import enu_pipeline
 from vo_frontend.datasets.synthetic import TownConfig, depth_to_png
 from vo_frontend.datasets.synthetic_gps import (
-    enu_pipeline,
     enu_to_geodetic,
     gga_sentence,
     nmea_checksum,
@@ -106,7 +106,7 @@ def test_enu_geodetic_conversion_round_trips() -> None:
     enu = np.array([[0.0, 0.0, 0.0], [120.0, -340.0, 4.0], [-800.0, 900.0, -2.0]])
     lat, lon, h = enu_to_geodetic(enu, origin)
     assert (lat[0], lon[0], h[0]) == pytest.approx(origin)
-    tr = pyproj.Transformer.from_pipeline(enu_pipeline(origin))
+    tr = pyproj.Transformer.from_pipeline(enu_pipeline(*origin))
     back = np.stack(tr.transform(lon, lat, h), 1)
     np.testing.assert_allclose(back, enu, atol=1e-6)
     geod = pyproj.Geod(ellps="WGS84")

@@ -45,12 +45,12 @@ import numpy as np
 from fabslam.atomic import atomic_directory, write_text_atomic
 from fabslam.errors import DatasetError
 from fabslam.geometry import relative
+from fabslam.gnss import enu_pipeline
 from fabslam.poses_io import write_kitti_poses
 from fabslam.progress import Progress, no_progress
 from vo_frontend.camera import PinholeCamera, StereoCamera
 from vo_frontend.datasets.synthetic_config import FORMAT_VERSION, TownConfig
 from vo_frontend.datasets.synthetic_gps import (
-    enu_pipeline,
     random_T_enu_town,
     simulate_gps,
     write_enu_csv,
@@ -353,7 +353,7 @@ def _write_gps(root: Path, plans: list[SessionPlan], config: TownConfig) -> dict
     lat, lon, h = config.gps_origin
     truth = {
         "origin": {"lat_deg": lat, "lon_deg": lon, "h_m": h},
-        "enu_pipeline": enu_pipeline(config.gps_origin),
+        "enu_pipeline": enu_pipeline(*config.gps_origin),
         "T_enu_town": T_enu_town.tolist(),
         "measured_point": "cam0 optical centre",
         "time": "receiver time = sequence time (times.txt) + time_offset_s",

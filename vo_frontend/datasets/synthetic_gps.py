@@ -24,8 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 import pyproj
 
+from fabslam import gnss
 from fabslam.atomic import write_text_atomic
 from fabslam.geometry import transform_points
+from fabslam.gnss import enu_pipeline
 
 OUTLIER_RANGE_M = (15.0, 50.0)
 DROPOUT_FIXES = (3, 10)
@@ -52,21 +54,11 @@ class GpsTrack:
     time_offset_s: float
 
 
-def enu_pipeline(origin: tuple[float, float, float]) -> str:
-    """The PROJ pipeline from (lon deg, lat deg, ellipsoidal h m) to ENU (m) at `origin`."""
-    lat0, lon0, h0 = origin
-    return (
-        "+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad "
-        "+step +proj=cart +ellps=WGS84 "
-        f"+step +proj=topocentric +ellps=WGS84 +lat_0={lat0!r} +lon_0={lon0!r} +h_0={h0!r}"
-    )
-
-
 def enu_to_geodetic(
     enu: np.ndarray, origin: tuple[float, float, float]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """ENU (N, 3) m at `origin` (lat deg, lon deg, h m) -> (lat deg, lon deg, h m) arrays."""
-    tr = pyproj.Transformer.from_pipeline(enu_pipeline(origin))
+    tr = pyproj.Transformer.from_pipeline(enu_pipeline(*origin))
     lon, lat, h = tr.transform(enu[:, 0], enu[:, 1], enu[:, 2], direction="INVERSE")
     return np.asarray(lat), np.asarray(lon), np.asarray(h)
 
@@ -136,10 +128,7 @@ def write_enu_csv(path: str | os.PathLike[str], track: GpsTrack) -> None:
 
 def nmea_checksum(body: str) -> str:
     """XOR of the characters between '$' and '*', as two upper-case hex digits."""
-    c = 0
-    for ch in body:
-        c ^= ord(ch)
-    return f"{c:02X}"
+    return f"{gnss.nmea_checksum(body):02X}"
 
 
 def gga_sentence(
