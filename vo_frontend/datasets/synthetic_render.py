@@ -252,18 +252,20 @@ def _flat_index(cols: _Columns, H: int, cy: float, fy: float) -> np.ndarray:
 
 
 def _camera_columns(
-    T_town_cam0: np.ndarray, stereo: StereoCamera
-) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, float]:
-    """Camera centres (ground plane), forward, right, per-column xn, and camera height."""
-    cam = stereo.left
-    T = np.asarray(T_town_cam0, dtype=np.float64)
+    T_town_cam: np.ndarray, cam: PinholeCamera
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """A level camera's centre on the ground plane (2,), forward and right unit vectors (2,),
+    per-column xn = (u - cx) / fx (W,), and height (m).
+
+    Raises:
+        ConfigError: the pose is not level or not above the ground.
+    """
+    T = np.asarray(T_town_cam, dtype=np.float64)
     _check_level(T)
     f = T[:2, 2] / np.linalg.norm(T[:2, 2])
     r = T[:2, 0] / np.linalg.norm(T[:2, 0])
-    o0 = T[:2, 3].copy()
-    o1 = o0 + stereo.baseline_m * r
     xn = (np.arange(cam.width) - cam.cx) / cam.fx
-    return [o0, o1], f, r, xn, float(T[2, 3])
+    return T[:2, 3].copy(), f, r, xn, float(T[2, 3])
 
 
 def _plane_shading(planes: PlaneSet, cond: Conditions) -> np.ndarray:
@@ -289,7 +291,8 @@ def _cast_both(
     planes: PlaneSet, T_town_cam0: np.ndarray, stereo: StereoCamera
 ) -> tuple[_Columns, np.ndarray, np.ndarray, float]:
     """Records of cam0's columns then cam1's, with each column's origin and ray direction."""
-    origins, f, r, xn, cam_h = _camera_columns(T_town_cam0, stereo)
+    o0, f, r, xn, cam_h = _camera_columns(T_town_cam0, stereo.left)
+    origins = [o0, o0 + stereo.baseline_m * r]
     parts = [_cast(planes, o, f, r, xn, cam_h) for o in origins]
     cols = _stack(parts)
     W = len(xn)
@@ -316,14 +319,9 @@ def cast_geometry(
     """
     cond = conditions or Conditions()
     planes = scene_planes(town, cond, t)
-    T = np.asarray(T_town_cam, dtype=np.float64)
-    _check_level(T)
-    f = T[:2, 2] / np.linalg.norm(T[:2, 2])
-    r = T[:2, 0] / np.linalg.norm(T[:2, 0])
-    xn = (np.arange(camera.width) - camera.cx) / camera.fx
+    origin, f, r, xn, cam_h = _camera_columns(T_town_cam, camera)
     yn = ((np.arange(camera.height) - camera.cy) / camera.fy).astype(np.float32)
-    cam_h = float(T[2, 3])
-    cols = _cast(planes, T[:2, 3], f, r, xn, cam_h)
+    cols = _cast(planes, origin, f, r, xn, cam_h)
     flat = _flat_index(cols, camera.height, camera.cy, camera.fy)
     tp = np.take(cols.t, flat)
     zg = _ground_depth(yn, cam_h)
@@ -414,7 +412,7 @@ def render_stereo(
     depth = np.where(facade, tp, np.float32(0.0))
     v0 = int(np.floor(cam.cy)) + 1
     if v0 < H:
-        ground_alb, _ = _ground(town, origin_c, wdir, yn[v0:], cam_h, cam.fx, cam.fy)
+        ground_alb = _ground(town, origin_c, wdir, zg[v0:], cam_h, cam.fx, cam.fy)
         gsl = slice(v0, H)
         gmask = ~facade[gsl]
         albedo[gsl] = np.where(gmask, ground_alb, albedo[gsl])
@@ -448,16 +446,16 @@ def _ground_depth(yn: np.ndarray, cam_h: float) -> np.ndarray:
 
 
 def _ground(
-    town: Town, origin_c: np.ndarray, wdir: np.ndarray, yn: np.ndarray, cam_h: float, fx: float,
+    town: Town, origin_c: np.ndarray, wdir: np.ndarray, zg: np.ndarray, cam_h: float, fx: float,
     fy: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Ground albedo (rows below the horizon x all columns) and the ground depth per row.
+) -> np.ndarray:
+    """Ground albedo of the rows below the horizon (x all columns), given their ground depth
+    zg (`_ground_depth`).
 
     The ground point of pixel (row, column) is origin_c + zg(row) * wdir(column), so each
     texture coordinate is an outer product plus a per-column offset.
     """
-    zg = _ground_depth(yn, cam_h)
-    n_rows, C = len(yn), len(origin_c)
+    n_rows, C = len(zg), len(origin_c)
     out = np.empty((n_rows, C), np.float32)
     lateral = zg / fx
     forward = zg.astype(np.float64) ** 2 / (fy * cam_h)
@@ -493,4 +491,4 @@ def _ground(
             out[a:b] = alb * (det * np.float32(amp / 255.0) + np.float32(1.0 / 255.0))
         else:
             out[a:b] = alb * np.float32(1.0 / 255.0)
-    return out, zg
+    return out

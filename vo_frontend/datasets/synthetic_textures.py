@@ -569,6 +569,16 @@ class Atlas:
     h: np.ndarray
 
 
+def mip_levels(image: np.ndarray, n: int) -> list[np.ndarray]:
+    """The image and n - 1 successive halvings (area averaging; sides floored, at least 1 px)."""
+    levels = [image]
+    while len(levels) < n:
+        prev = levels[-1]
+        size = (max(1, prev.shape[1] // 2), max(1, prev.shape[0] // 2))
+        levels.append(cv2.resize(prev, size, interpolation=cv2.INTER_AREA))
+    return levels
+
+
 def pack_atlas(textures: list[np.ndarray], width: int = ATLAS_WIDTH) -> Atlas:
     """Pack float textures (values in [0, 1]) and their mip levels into one atlas.
 
@@ -579,14 +589,7 @@ def pack_atlas(textures: list[np.ndarray], width: int = ATLAS_WIDTH) -> Atlas:
         ValueError: the atlas would exceed the 16-bit coordinate range of cv2.remap.
     """
     n = len(textures)
-    levels: list[list[np.ndarray]] = []
-    for tex in textures:
-        lv = [tex]
-        for _ in range(1, ATLAS_LEVELS):
-            prev = lv[-1]
-            size = (max(1, prev.shape[1] // 2), max(1, prev.shape[0] // 2))
-            lv.append(cv2.resize(prev, size, interpolation=cv2.INTER_AREA))
-        levels.append(lv)
+    levels = [mip_levels(tex, ATLAS_LEVELS) for tex in textures]
     items = [(t, l) for t in range(n) for l in range(ATLAS_LEVELS)]
     items.sort(key=lambda it: (-levels[it[0]][it[1]].shape[0], it[0], it[1]))
     x0 = np.zeros((n, ATLAS_LEVELS))

@@ -34,6 +34,7 @@ from vo_frontend.datasets.synthetic_textures import (
     fractal_noise,
     ground_detail,
     make_motifs,
+    mip_levels,
     pack_atlas,
     pole_texture,
     random_style,
@@ -309,12 +310,7 @@ def build_town(config: TownConfig) -> Town:
     except ValueError as exc:
         raise ConfigError(f"synthetic town: {exc}") from exc
     ground, origin = _ground(rng_ground, lines, B, S, P, nb, extent)
-    detail_img = ground_detail(rng_ground, DETAIL_TILE_PX)
-    detail = [detail_img]
-    while len(detail) < 4:
-        prev = detail[-1]
-        detail.append(cv2.resize(prev, (prev.shape[1] // 2, prev.shape[0] // 2),
-                                 interpolation=cv2.INTER_AREA))
+    detail = mip_levels(ground_detail(rng_ground, DETAIL_TILE_PX), 4)
     logger.debug("town: %d planes, %d textures, atlas %s", len(static), len(texs.images),
                  atlas.image.shape)
     return Town(
@@ -535,12 +531,7 @@ def _ground(
                             p, q = (cx - d1, cy + t), (cx - d0, cy + t + 0.5)
                         cv2.rectangle(img, (px(p[0]), px(p[1])), (px(q[0]), px(q[1])), 0.82, -1)
     img = np.clip(img, 0.0, 1.0)
-    levels = [np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)]
-    while len(levels) < 5:
-        prev = levels[-1]
-        levels.append(cv2.resize(prev, (prev.shape[1] // 2, prev.shape[0] // 2),
-                                 interpolation=cv2.INTER_AREA))
-    return levels, origin
+    return mip_levels(np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8), 5), origin
 
 
 def mover_planes(movers: tuple[Mover, ...], t: float) -> PlaneSet:
