@@ -115,15 +115,22 @@ def _as_csc(occurrence: np.ndarray | sp.spmatrix) -> sp.csc_matrix:
     return z
 
 
+def _smoothed_marginal(n1: np.ndarray, n: int, alpha: float) -> np.ndarray:
+    """p(z = 1) of words seen in n1 of n images, with the joint tables' pseudo-counts."""
+    return (n1 + 2.0 * alpha) / (n + 4.0 * alpha)
+
+
 def _smoothed_joint(
-    n11: np.ndarray, n1_row: np.ndarray, n1_col: np.ndarray, n: int, alpha: float
+    n11: np.ndarray, n1_a: np.ndarray, n1_b: np.ndarray, n: int, alpha: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Smoothed 2x2 joint tables p(z_a, z_b) for blocks of word pairs (float64)."""
+    """Smoothed 2x2 joint tables (p00, p01, p10, p11) of word pairs (a, b), p_xy =
+    p(z_a = x, z_b = y), float64; n11 co-occurrence counts and the single counts n1_a, n1_b
+    broadcast against each other."""
     denom = n + 4.0 * alpha
     p11 = (n11 + alpha) / denom
-    p10 = (n1_row[:, None] - n11 + alpha) / denom
-    p01 = (n1_col[None, :] - n11 + alpha) / denom
-    p00 = (n - n1_row[:, None] - n1_col[None, :] + n11 + alpha) / denom
+    p10 = (n1_a - n11 + alpha) / denom
+    p01 = (n1_b - n11 + alpha) / denom
+    p00 = (n - n1_a - n1_b + n11 + alpha) / denom
     return p00, p01, p10, p11
 
 
@@ -145,14 +152,14 @@ def mutual_information(
     n1 = np.asarray(z.sum(axis=0)).ravel()
     zt = z.T.tocsr()
     mi = np.empty((v, v), dtype=np.float32)
-    p1 = (n1 + 2.0 * smoothing) / (n + 4.0 * smoothing)
+    p1 = _smoothed_marginal(n1, n, smoothing)
     p0 = 1.0 - p1
     n_blocks = (v + _BLOCK_ROWS - 1) // _BLOCK_ROWS
     for b in range(n_blocks):
         r0, r1 = b * _BLOCK_ROWS, min(v, (b + 1) * _BLOCK_ROWS)
         # Co-occurrence counts of this block of words with all words: one sparse product.
         n11 = (zt[r0:r1] @ z).toarray()
-        p00, p01, p10, p11 = _smoothed_joint(n11, n1[r0:r1], n1, n, smoothing)
+        p00, p01, p10, p11 = _smoothed_joint(n11, n1[r0:r1, None], n1[None, :], n, smoothing)
         a1, a0 = p1[r0:r1, None], p0[r0:r1, None]
         m = p11 * np.log(p11 / (a1 * p1[None, :]))
         m += p10 * np.log(p10 / (a1 * p0[None, :]))
@@ -224,17 +231,13 @@ def learn_chow_liu(
         mi = mutual_information(z, smoothing, progress)
         parent = maximum_spanning_tree(mi, root)
         del mi
-    p_word = (n1 + 2.0 * smoothing) / (n + 4.0 * smoothing)
-    # Smoothed 2x2 joint of each word (child c) with its parent p, as in mutual_information.
+    p_word = _smoothed_marginal(n1, n, smoothing)
+    # Smoothed 2x2 joint of each word (child, a) with its parent (b), as in mutual_information.
     child = np.flatnonzero(parent >= 0)
     par = parent[child]
     zr = z.tocsr()
     n11 = np.asarray(zr[:, child].multiply(zr[:, par]).sum(axis=0)).ravel()
-    denom = n + 4.0 * smoothing
-    p11 = (n11 + smoothing) / denom
-    p10 = (n1[child] - n11 + smoothing) / denom  # child present, parent absent
-    p01 = (n1[par] - n11 + smoothing) / denom  # child absent, parent present
-    p00 = (n - n1[child] - n1[par] + n11 + smoothing) / denom
+    p00, p01, p10, p11 = _smoothed_joint(n11, n1[child], n1[par], n, smoothing)
     p_given_parent = np.repeat(p_word[:, None], 2, axis=1)
     p_given_parent[child, 0] = p10 / (p10 + p00)
     p_given_parent[child, 1] = p11 / (p11 + p01)

@@ -26,7 +26,7 @@ import time
 import zipfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property, lru_cache
 from pathlib import Path
 
@@ -392,7 +392,7 @@ class Vocabulary:
 
     def with_training(
         self,
-        chow_liu: ChowLiuTree,
+        chow_liu: ChowLiuTree | None,
         training_words: list[np.ndarray],
         training_gist: np.ndarray | None,
         stats: dict,
@@ -534,10 +534,7 @@ def train_words(
     )
     sample = x[rng.choice(x.shape[0], min(2000, x.shape[0]), replace=False)]
     agreement = vocab.agreement(sample)
-    return Vocabulary(
-        vocab.words, vocab.cell_centres, vocab.cell_offsets, descriptor, vocab.n_probe, None,
-        stats={**vocab.stats, "index_agreement": agreement},
-    )
+    return replace(vocab, stats={**vocab.stats, "index_agreement": agreement})
 
 
 def train_vocabulary(
@@ -579,15 +576,8 @@ def train_vocabulary(
                            for d in descriptor_sets])
     vocab = train_words(allx, config, descriptor, rng, progress)
     observed = [vocab.observed_words(d) for d in descriptor_sets]
-    occ = sp.csr_matrix(
-        (
-            np.ones(sum(len(o) for o in observed)),
-            np.concatenate(observed),
-            np.r_[0, np.cumsum([len(o) for o in observed])],
-        ),
-        shape=(len(observed), vocab.n_words),
-    )
-    tree = learn_chow_liu(occ, config.smoothing, progress)
+    trained = vocab.with_training(None, observed, training_gist, {})
+    tree = learn_chow_liu(trained.training_occurrence(), config.smoothing, progress)
     stats = {
         "n_images": len(descriptor_sets),
         "mean_words_per_image": float(np.mean([len(o) for o in observed])),
@@ -599,7 +589,7 @@ def train_vocabulary(
         vocab.n_words, vocab.n_cells, len(descriptor_sets), allx.shape[0],
         vocab.stats["index_agreement"],
     )
-    return vocab.with_training(tree, observed, training_gist, stats)
+    return replace(trained, chow_liu=tree, stats={**trained.stats, **stats})
 
 
 # ---------------------------------------------------------------------------------------------
