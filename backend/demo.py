@@ -31,7 +31,6 @@ from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from appearance.evaluation import precision_recall
@@ -58,6 +57,7 @@ from fabslam.jsonutil import dumps
 from fabslam.poses_io import Trajectory
 from fabslam.progress import Progress
 from vo_frontend.datasets import open_sequence
+from vo_frontend.datasets.base import list_images, load_gray
 from vo_frontend.datasets.synthetic import TownConfig, ensure_town
 
 logger = logging.getLogger(__name__)
@@ -96,10 +96,10 @@ def demo_vocabulary(
                 return load_vocabulary(path)
         except (OSError, ValueError, FabslamError):
             logger.info("%s: stale or unreadable; training again", path)
-    files = sorted((train_dir / "sequences" / "00" / "image_0").glob("*.png"))[::TRAIN_STRIDE]
+    files = list_images(train_dir / "sequences" / "00" / "image_0")[::TRAIN_STRIDE]
     sets = []
     for k, f in enumerate(files):
-        sets.append(extract_descriptors(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), features))
+        sets.append(extract_descriptors(load_gray(f), features))
         progress(k + 1, len(files), "descriptors")
     vocab = train_vocabulary(sets, VocabularyConfig(n_words=VOCABULARY_WORDS), features.kind,
                              np.random.default_rng(seed))

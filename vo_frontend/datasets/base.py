@@ -14,8 +14,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import yaml
 
-from fabslam.errors import DatasetError
+from fabslam.errors import CalibrationError, DatasetError, at
 from fabslam.geometry import interpolate_poses
 from vo_frontend.camera import PinholeCamera, StereoCamera
 
@@ -35,6 +36,30 @@ class Frame:
     t: float
     left: np.ndarray
     right: np.ndarray | None = None
+
+
+def read_yaml(path: Path, strip_directives: bool = False) -> object:
+    """Parse a calibration YAML file.
+
+    Args:
+        path: the file.
+        strip_directives: blank out "%YAML" directive lines first (OpenCV writes
+            "%YAML:1.0", which PyYAML rejects).
+
+    Raises:
+        CalibrationError: unreadable file, or invalid YAML (with its line).
+    """
+    try:
+        text = path.read_text()
+        if strip_directives:
+            text = "\n".join("" if ln.startswith("%YAML") else ln for ln in text.splitlines())
+        return yaml.safe_load(text)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CalibrationError(f"{path}: cannot read: {exc}") from exc
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = mark.line + 1 if mark is not None else None
+        raise CalibrationError(f"{at(path, line)}invalid YAML ({exc})") from exc
 
 
 def load_gray(path: Path) -> np.ndarray:
@@ -139,6 +164,46 @@ def ground_truth_for_frames(
     nearest = np.minimum(np.abs(t_gt[lo] - t_run), np.abs(t_gt[hi] - t_run))
     T = interpolate_poses(t_gt, T_w_gt, t_run)
     return FrameGroundTruth(first, stop, T, int(np.count_nonzero(nearest > max_dt)))
+
+
+def covered_frames(
+    run: FrameGroundTruth | None, n: int, trim: bool, source: str, max_dt: float,
+    notes: list[str],
+) -> slice | None:
+    """The frames a sequence keeps with ground truth, given `ground_truth_for_frames`' run.
+
+    Args:
+        run: the covered run, or None (no overlap).
+        n: number of frames.
+        trim: drop leading/trailing frames the ground truth does not cover; otherwise such a
+            sequence gets no ground truth.
+        source: the ground truth's name in the notes.
+        max_dt: the association limit used (s), for the notes.
+        notes: appended with what was decided.
+
+    Returns:
+        The frames to keep (all of them when covered), or None: no ground truth.
+    """
+    if run is None:
+        notes.append(f"{source} does not overlap the images in time: no ground truth")
+        return None
+    if (run.first, run.stop) != (0, n) and not trim:
+        notes.append(
+            f"{source} covers frames {run.first}..{run.stop - 1} of {n} only: no ground truth "
+            "(trimming disabled)"
+        )
+        return None
+    if (run.first, run.stop) != (0, n):
+        notes.append(
+            f"frames outside {source}'s time span dropped: {run.first} at the start, "
+            f"{n - run.stop} at the end"
+        )
+    if run.far_inside:
+        notes.append(
+            f"{run.far_inside} frame(s) lie in gaps of {source} longer than {max_dt:g} s: "
+            "their ground truth is interpolated across the gap"
+        )
+    return slice(run.first, run.stop)
 
 
 ImageTransform = Callable[[np.ndarray], np.ndarray]

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
 
 from fabslam.errors import CalibrationError, DatasetError, TrajectoryError, at
 from fabslam.geometry import (
@@ -27,7 +26,14 @@ from fabslam.geometry import (
 )
 from fabslam.textio import data_lines
 from vo_frontend.camera import PinholeCamera, StereoCamera
-from vo_frontend.datasets.base import Remap, Sequence, ground_truth_for_frames, load_gray
+from vo_frontend.datasets.base import (
+    Remap,
+    Sequence,
+    covered_frames,
+    ground_truth_for_frames,
+    load_gray,
+    read_yaml,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -77,19 +83,8 @@ def read_sensor_yaml(path: Path) -> EurocCamera:
     """
     if not path.is_file():
         raise CalibrationError(f"{path}: camera calibration file missing")
-    try:
-        # Some copies start with OpenCV's "%YAML:1.0" directive, which PyYAML rejects.
-        text = "\n".join(
-            "" if ln.startswith("%YAML") else ln for ln in path.read_text().splitlines()
-        )
-        data = yaml.safe_load(text)
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"{path}: cannot read: {exc}") from exc
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        raise CalibrationError(
-            f"{at(path, mark.line + 1 if mark is not None else None)}invalid YAML ({exc})"
-        ) from exc
+    # Some copies start with OpenCV's "%YAML:1.0" directive.
+    data = read_yaml(path, strip_directives=True)
     if not isinstance(data, dict):
         raise CalibrationError(f"{path}: expected a mapping of keys, found {type(data).__name__}")
     model = data.get("camera_model", "pinhole")
@@ -316,28 +311,11 @@ def read_euroc(
     if gt_path.is_file():
         t_gt, T_R_B = read_groundtruth_csv(gt_path)
         run = ground_truth_for_frames(timestamps, t_gt, T_R_B, max_dt)
-        n = len(left)
-        if run is None:
-            notes.append(f"{gt_path} does not overlap the images in time: no ground truth")
-        elif (run.first, run.stop) != (0, n) and not trim_to_ground_truth:
-            notes.append(
-                f"ground truth covers frames {run.first}..{run.stop - 1} of {n} only: no ground "
-                "truth (trimming disabled)"
-            )
-        else:
-            if (run.first, run.stop) != (0, n):
-                notes.append(
-                    f"frames outside the ground truth's time span dropped: {run.first} at the "
-                    f"start, {n - run.stop} at the end"
-                )
-                timestamps = timestamps[run.first : run.stop]
-                left = left[run.first : run.stop]
-                right = right[run.first : run.stop] if right is not None else None
-            if run.far_inside:
-                notes.append(
-                    f"{run.far_inside} frame(s) lie in ground-truth gaps longer than {max_dt:g} s: "
-                    "interpolated across the gap"
-                )
+        keep = covered_frames(run, len(left), trim_to_ground_truth,
+                              "state_groundtruth_estimate0/data.csv", max_dt, notes)
+        if keep is not None:
+            timestamps, left = timestamps[keep], left[keep]
+            right = right[keep] if right is not None else None
             T_R_c = run.T_w_c @ cam0.T_B_S @ T_cam0_rect
             ground_truth = relative(T_R_c[0], T_R_c)
     else:

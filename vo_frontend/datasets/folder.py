@@ -26,13 +26,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
 
-from fabslam.errors import CalibrationError, DatasetError, TrajectoryError, at
+from fabslam.errors import CalibrationError, DatasetError, TrajectoryError
 from fabslam.geometry import relative
 from fabslam.poses_io import read_kitti_poses, read_times
 from vo_frontend.camera import PinholeCamera, StereoCamera
-from vo_frontend.datasets.base import Remap, Sequence, list_images, load_gray
+from vo_frontend.datasets.base import Remap, Sequence, list_images, load_gray, read_yaml
 
 logger = logging.getLogger(__name__)
 
@@ -101,14 +100,7 @@ def read_calib_yaml(path: Path, allowed: tuple[str, ...] = _OPTIONAL) -> CalibFi
     Raises:
         CalibrationError: unreadable or invalid YAML, a missing, unknown or invalid key.
     """
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"{path}: cannot read: {exc}") from exc
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        line = mark.line + 1 if mark is not None else None
-        raise CalibrationError(f"{at(path, line)}invalid YAML ({exc})") from exc
+    data = read_yaml(path)
     if not isinstance(data, dict):
         raise CalibrationError(
             f"{path}: expected a mapping of keys (fx, fy, cx, cy, ...), found {type(data).__name__}"

@@ -20,7 +20,13 @@ from fabslam.geometry import relative
 from fabslam.poses_io import read_tum
 from fabslam.textio import data_lines
 from vo_frontend.camera import PinholeCamera
-from vo_frontend.datasets.base import Remap, Sequence, ground_truth_for_frames, load_gray
+from vo_frontend.datasets.base import (
+    Remap,
+    Sequence,
+    covered_frames,
+    ground_truth_for_frames,
+    load_gray,
+)
 from vo_frontend.datasets.folder import find_calib, read_calib_yaml, undistorter
 
 logger = logging.getLogger(__name__)
@@ -115,26 +121,10 @@ def read_tum_rgbd(
         # Real TUM ground truth repeats a stamp now and then (fr2/desk): keep the first.
         gt = read_tum(gt_path, drop_duplicate_times=True)
         run = ground_truth_for_frames(timestamps, gt.t, gt.T_w_c, max_dt)
-        if run is None:
-            notes.append(f"{gt_path.name} does not overlap the images in time: no ground truth")
-        elif (run.first, run.stop) != (0, len(images)) and not trim_to_ground_truth:
-            notes.append(
-                f"{gt_path.name} covers frames {run.first}..{run.stop - 1} of {len(images)} "
-                "only: no ground truth (trimming disabled)"
-            )
-        else:
-            if (run.first, run.stop) != (0, len(images)):
-                notes.append(
-                    f"frames outside {gt_path.name}'s time span dropped: {run.first} at the "
-                    f"start, {len(images) - run.stop} at the end"
-                )
-                timestamps = timestamps[run.first : run.stop]
-                images = images[run.first : run.stop]
-            if run.far_inside:
-                notes.append(
-                    f"{run.far_inside} frame(s) lie in gaps of {gt_path.name} longer than "
-                    f"{max_dt:g} s: their ground truth is interpolated across the gap"
-                )
+        keep = covered_frames(run, len(images), trim_to_ground_truth, gt_path.name, max_dt,
+                              notes)
+        if keep is not None:
+            timestamps, images = timestamps[keep], images[keep]
             ground_truth = relative(run.T_w_c[0], run.T_w_c)
     else:
         notes.append("groundtruth.txt absent: no ground truth")
