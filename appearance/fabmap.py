@@ -736,10 +736,6 @@ class FabMap:
     def n_places(self) -> int:
         return len(self._places)
 
-    @property
-    def n_observations(self) -> int:
-        return self._n_obs
-
     def add_places(self, word_lists: Sequence[np.ndarray], past: bool = False) -> None:
         """Add places of one observation each without inference (e.g. to build a large map
         fast, or to seed a map). Each counts as one observation; the motion state is reset.

@@ -423,9 +423,8 @@ class PoseGraph:
         """A graph from fields that the caller has built and checked exactly as `__post_init__`
         would (dtypes included): the g2o reader, whose own checks name the file and line."""
         out = object.__new__(cls)
-        for name, f in cls.__dataclass_fields__.items():
-            value = fields[name] if name in fields else f.default_factory()  # type: ignore[misc]
-            object.__setattr__(out, name, value)
+        for name in cls.__dataclass_fields__:
+            object.__setattr__(out, name, fields[name])
         return out
 
     def _derive(self, **changes: object) -> PoseGraph:
