@@ -63,6 +63,14 @@ class TrackerConfig:
 _LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
 
 
+def _inside(uv: np.ndarray, shape: tuple[int, ...], border: int) -> np.ndarray:
+    """(N,) pixels (N, 2) at least `border` px inside an image of shape (H, W)."""
+    h, w = shape[:2]
+    return (uv[:, 0] >= border) & (uv[:, 0] < w - border) & (uv[:, 1] >= border) & (
+        uv[:, 1] < h - border
+    )
+
+
 def detect_bucketed(
     img: np.ndarray, occupied_uv: np.ndarray, max_new: int, cfg: TrackerConfig
 ) -> np.ndarray:
@@ -85,8 +93,7 @@ def detect_bucketed(
         return np.empty((0, 2), np.float32)
     uv = np.array([k.pt for k in kps], dtype=np.float32)
     resp = np.array([k.response for k in kps], dtype=np.float32)
-    b = cfg.border_px
-    keep = (uv[:, 0] >= b) & (uv[:, 0] < w - b) & (uv[:, 1] >= b) & (uv[:, 1] < h - b)
+    keep = _inside(uv, (h, w), cfg.border_px)
     uv, resp = uv[keep], resp[keep]
     ncol = w // cfg.cell_px + 1
     cell = (uv[:, 1] // cfg.cell_px).astype(np.int64) * ncol + (uv[:, 0] // cfg.cell_px)
@@ -141,9 +148,7 @@ def track(
     )
     uv_b = p_b.reshape(-1, 2)
     fb = np.linalg.norm(p_back.reshape(-1, 2) - uv_a, axis=1)
-    h, w = img_b.shape[:2]
-    b = cfg.border_px
-    inside = (uv_b[:, 0] >= b) & (uv_b[:, 0] < w - b) & (uv_b[:, 1] >= b) & (uv_b[:, 1] < h - b)
+    inside = _inside(uv_b, img_b.shape[:2], cfg.border_px)
     ok = (st.ravel() == 1) & (st_back.ravel() == 1) & (fb < cfg.fb_max_px) & inside
     return uv_b, ok
 

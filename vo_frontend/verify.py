@@ -389,10 +389,9 @@ def verify_stereo(
     # RMS per pixel coordinate: stereo observations have 3 (u, v, u_right), mono ones 2.
     n_coords = 2 * len(err) + int(np.isfinite(obs.uvr[:, 2]).sum())
     rmse = float(np.sqrt(np.sum(err**2) / n_coords)) if len(err) else float("nan")
-    spread = min(_spread(uv_a[idx], camera.left), _spread(uv_b[idx], camera.left))
-    if spread < cfg.min_spread:
-        return reject(f"inliers spread over {100 * spread:.0f}% of the image (< "
-                      f"{100 * cfg.min_spread:.0f}%)", k, rmse)
+    narrow = _spread_reason(uv_a[idx], uv_b[idx], camera.left, cfg)
+    if narrow:
+        return reject(narrow, k, rmse)
     T_a_b = inverse(T_c_w[1])
     limit = _sanity(T_a_b, cfg, metric=True)
     if limit:
@@ -549,10 +548,9 @@ def verify_mono(
     rmse = float(np.sqrt(np.mean(r[final] ** 2))) if k else float("nan")
     if k < cfg.min_inliers:
         return reject(f"too few inliers after refinement ({k} < {cfg.min_inliers})", k, rmse)
-    spread = min(_spread(uv_a[final], cam), _spread(uv_b[final], cam))
-    if spread < cfg.min_spread:
-        return reject(f"inliers spread over {100 * spread:.0f}% of the image (< "
-                      f"{100 * cfg.min_spread:.0f}%)", k, rmse)
+    narrow = _spread_reason(uv_a[final], uv_b[final], cam, cfg)
+    if narrow:
+        return reject(narrow, k, rmse)
     limit = _sanity(T_a_b, cfg, metric=False)
     if limit:
         return reject(limit, k, rmse)
@@ -674,6 +672,17 @@ def _spread(uv: np.ndarray, camera: PinholeCamera) -> float:
         return 0.0
     lo, hi = np.percentile(uv, [5.0, 95.0], axis=0)
     return float((hi[0] - lo[0]) * (hi[1] - lo[1]) / (camera.width * camera.height))
+
+
+def _spread_reason(
+    uv_a: np.ndarray, uv_b: np.ndarray, camera: PinholeCamera, cfg: VerifyConfig
+) -> str:
+    """Empty string, or the reason the inliers (N, 2) of either image cover too little of it."""
+    spread = min(_spread(uv_a, camera), _spread(uv_b, camera))
+    if spread < cfg.min_spread:
+        return (f"inliers spread over {100 * spread:.0f}% of the image (< "
+                f"{100 * cfg.min_spread:.0f}%)")
+    return ""
 
 
 def _sanity(T_a_b: np.ndarray, cfg: VerifyConfig, metric: bool) -> str:

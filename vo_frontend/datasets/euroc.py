@@ -20,7 +20,6 @@ from fabslam.errors import CalibrationError, DatasetError, TrajectoryError, at
 from fabslam.geometry import (
     R_from_quat_wxyz,
     check_poses,
-    inverse,
     make_pose,
     relative,
 )
@@ -222,7 +221,7 @@ def stereo_rectify(
             f"{cam1.path}: resolution {cam1.size} differs from cam0's {cam0.size}"
         )
     # stereoRectify wants the motion from cam0 coordinates to cam1 coordinates: T_cam1_cam0.
-    T_cam1_cam0 = inverse(relative(cam0.T_B_S, cam1.T_B_S))
+    T_cam1_cam0 = relative(cam1.T_B_S, cam0.T_B_S)
     R1, R2, P1, P2, _, _, _ = cv2.stereoRectify(
         cam0.K,
         cam0.D,
