@@ -15,7 +15,6 @@ from pathlib import Path
 
 from fabslam import __version__
 from fabslam.errors import FabslamError
-from fabslam.jsonutil import dumps
 
 logger = logging.getLogger("fabslam")
 
@@ -64,6 +63,9 @@ def _check_plot(path: Path | None) -> None:
 
 def print_json(obj: object) -> None:
     """Print one JSON object on stdout."""
+    # Imported here: jsonutil pulls in numpy, which `--help` and usage errors never need.
+    from fabslam.jsonutil import dumps
+
     print(dumps(obj))
 
 

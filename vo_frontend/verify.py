@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from fabslam.errors import ConfigError, FabslamError
-from fabslam.geometry import inverse, make_pose, relative, rotation_angle, so3_exp
+from fabslam.geometry import inverse, make_pose, rotation_angle, so3_exp
 from vo_frontend.bundle import (
     BAConfig,
     Observations,
@@ -344,7 +344,8 @@ def verify_stereo(
     if k_fwd < cfg.min_inlier_ratio * n_fwd:
         return reject(f"PnP inlier ratio {k_fwd / n_fwd:.2f} < {cfg.min_inlier_ratio:.2f} "
                       f"({k_fwd} of {n_fwd})", k_fwd)
-    T_a_b_fwd = inverse(fwd[0])
+    # PnP of the match keyframe's points in the query image: T_b_a.
+    T_b_a_fwd = fwd[0]
 
     # Reverse: match pixels against the query's 3-D points gives T_a_b directly.
     n_rev = int(has_b.sum())
@@ -353,7 +354,7 @@ def verify_stereo(
     if rev is None or k_rev < cfg.min_inliers:
         return reject(f"too few reverse PnP inliers ({k_rev} < {cfg.min_inliers}, of {n_rev} "
                       f"matches with depth in the query)", k_fwd)
-    dT = relative(T_a_b_fwd, rev[0])
+    dT = T_b_a_fwd @ rev[0]
     d_m = float(np.linalg.norm(dT[:3, 3]))
     d_deg = float(np.degrees(rotation_angle(dT[:3, :3])))
     if d_m > cfg.max_disagreement_m or d_deg > cfg.max_disagreement_deg:
@@ -367,7 +368,7 @@ def verify_stereo(
     inl[np.flatnonzero(has_b)[rev[1]]] = True
     intr = StereoIntrinsics.from_camera(camera)
     ba_cfg = BAConfig(sigma_px=cfg.sigma_px, huber_px=_BA_HUBER_SIGMAS, iterations=_BA_ITERATIONS)
-    T_c_w = np.stack([np.eye(4), inverse(T_a_b_fwd)])
+    T_c_w = np.stack([np.eye(4), T_b_a_fwd])
     fixed = np.array([True, False])
     idx = np.flatnonzero(inl)
     for _ in range(3):
