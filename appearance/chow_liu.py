@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from fabslam.errors import VocabularyError
-from fabslam.progress import Progress, no_progress
+from fabslam.core.errors import VocabularyError
+from fabslam.core.progress import Progress, no_progress
 
 logger = logging.getLogger(__name__)
 

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fabslam.errors import DatasetError, EvaluationError, at
-from fabslam.textio import data_lines
+from fabslam.core.errors import DatasetError, EvaluationError, at
+from fabslam.core.textio import data_lines
 
 
 @dataclass(frozen=True, eq=False)

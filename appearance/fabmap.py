@@ -71,8 +71,8 @@ from scipy.special import expit, logit
 
 from appearance.chow_liu import ChowLiuTree
 from appearance.vocabulary import Vocabulary
-from fabslam.errors import ConfigError, VocabularyError
-from fabslam.progress import Progress, no_progress
+from fabslam.core.errors import ConfigError, VocabularyError
+from fabslam.core.progress import Progress, no_progress
 
 logger = logging.getLogger(__name__)
 

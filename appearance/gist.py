@@ -16,7 +16,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from fabslam.errors import ConfigError
+from fabslam.core.errors import ConfigError
 
 
 @dataclass(frozen=True)

@@ -35,9 +35,9 @@ import scipy.sparse as sp
 
 from appearance.chow_liu import ChowLiuTree, learn_chow_liu
 from appearance.features import DESCRIPTOR_DIM, DESCRIPTOR_KINDS
-from fabslam.atomic import atomic_file
-from fabslam.errors import ConfigError, VocabularyError
-from fabslam.progress import Progress, no_progress
+from fabslam.core.atomic import atomic_file
+from fabslam.core.errors import ConfigError, VocabularyError
+from fabslam.core.progress import Progress, no_progress
 
 logger = logging.getLogger(__name__)
 

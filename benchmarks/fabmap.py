@@ -68,7 +68,7 @@ from appearance.fabmap import (  # noqa: E402
 from appearance.features import FeatureConfig, extract_descriptors  # noqa: E402
 from appearance.gist import gist_descriptor  # noqa: E402
 from appearance.vocabulary import VocabularyConfig, train_vocabulary  # noqa: E402
-from vo_frontend.datasets.base import list_images, load_gray  # noqa: E402
+from sequences.base import list_images, load_gray  # noqa: E402
 
 
 def _rss_mb() -> float:

@@ -1,6 +1,6 @@
 """Multi-session maps on the default synthetic town; prints one JSON object.
 
-    .venv/bin/python benchmarks/multisession.py [--data sequences/demo]
+    .venv/bin/python benchmarks/multisession.py [--data runs/demo]
 
 Measures, on the two default demo sessions (town and vocabulary reused from `fabslam demo`
 when present, generated otherwise):
@@ -28,23 +28,23 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from backend.demo import (  # noqa: E402
+from fabslam.app.demo import (  # noqa: E402
     closure_correctness,
     closure_recall,
     demo_vocabulary,
     training_town,
 )
-from backend.multisession import (  # noqa: E402
+from fabslam.app.multisession import (  # noqa: E402
     evaluate_map,
     join_sessions,
     merge_maps,
     session_from_sequence,
 )
-from backend.pipeline import RunConfig  # noqa: E402
-from fabslam.jsonutil import dumps  # noqa: E402
-from fabslam.progress import no_progress  # noqa: E402
-from vo_frontend.datasets import open_sequence  # noqa: E402
-from vo_frontend.datasets.synthetic import TownConfig, ensure_town  # noqa: E402
+from fabslam.app.pipeline import RunConfig  # noqa: E402
+from fabslam.core.jsonutil import dumps  # noqa: E402
+from fabslam.core.progress import no_progress  # noqa: E402
+from sequences import open_sequence  # noqa: E402
+from sequences.synthetic.generate import TownConfig, ensure_town  # noqa: E402
 
 
 def summarise(smap, truth: np.ndarray, processed_alone: dict[str, float]) -> dict:
@@ -76,7 +76,7 @@ def summarise(smap, truth: np.ndarray, processed_alone: dict[str, float]) -> dic
 
 def main() -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--data", type=Path, default=REPO / "sequences" / "demo")
+    ap.add_argument("--data", type=Path, default=REPO / "runs" / "demo")
     args = ap.parse_args()
     config = RunConfig()
     town = TownConfig()

@@ -13,7 +13,7 @@ GPS fusion on KITTI 00. Prints ONE JSON object.
    the outlier-free optimum.
 3. gps: KITTI 00 keyframes (every 10th frame) with drifting odometry from the ground truth
    (about 1 % segment error), loops from ground-truth proximity plus 30 % wrong ones, the real
-   GPS log with its unknown clock offset and frame, fused by `backend.optimize.fuse_gps`; ATE
+   GPS log with its unknown clock offset and frame, fused by `backend.gps.fusion.fuse_gps`; ATE
    of the result against the ground truth.
 
 Usage: .venv/bin/python benchmarks/posegraph.py [--repeats N]
@@ -38,10 +38,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from backend import cli  # noqa: E402
-from backend.g2o import read_g2o  # noqa: E402
-from backend.graph import PoseGraph, planar_poses  # noqa: E402
-from backend.optimize import OptimizeConfig, optimize  # noqa: E402
+from backend.graph.g2o import read_g2o  # noqa: E402
+from backend.graph.optimize import OptimizeConfig, optimize  # noqa: E402
+from backend.graph.posegraph import PoseGraph, planar_poses  # noqa: E402
+from fabslam.cli import main as cli  # noqa: E402
 
 DATA = Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data"))
 FILES = {
@@ -239,9 +239,9 @@ def kitti_gps_problem(rng: np.random.Generator, step: int = KITTI_STEP) -> dict 
     noise (0.1 m, 0.01 rad). Wrong loops: random keyframe pairs, relative pose uniform in
     +-5 m (x, z), +-0.5 m (y) and a yaw in +-pi, with the true loops' information.
     """
-    from backend.gps import load_gps
-    from fabslam.geometry import chain, consecutive_relative, inverse, make_pose, so3_exp
-    from fabslam.poses_io import read_kitti_poses, read_times
+    from backend.gps.readers import load_gps
+    from fabslam.core.geometry import chain, consecutive_relative, inverse, make_pose, so3_exp
+    from fabslam.core.poses_io import read_kitti_poses, read_times
 
     root = DATA / "kitti"
     paths = [root / "poses_full" / "00.txt", root / "poses_full" / "00_times.txt"]
@@ -323,9 +323,9 @@ def kitti_gps_problem(rng: np.random.Generator, step: int = KITTI_STEP) -> dict 
 
 def gps() -> dict:
     """KITTI 00: odometry with drift, 30 % wrong loops, the real GPS: ATE after fusion."""
-    from backend.evaluation import ate, kitti_segment_errors
-    from backend.gps import align_gps
-    from backend.optimize import GpsFusionConfig, fuse_gps
+    from backend.evaluation.metrics import ate, kitti_segment_errors
+    from backend.gps.align import align_gps
+    from backend.gps.fusion import GpsFusionConfig, fuse_gps
 
     prob = kitti_gps_problem(np.random.default_rng(0))
     if prob is None:

@@ -32,8 +32,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from fabslam.geometry import relative, transform_points  # noqa: E402
-from vo_frontend.datasets.synthetic import (  # noqa: E402
+from fabslam.core.geometry import relative, transform_points  # noqa: E402
+from sequences.synthetic.generate import (  # noqa: E402
     Conditions,
     TownConfig,
     build_town,
@@ -42,9 +42,9 @@ from vo_frontend.datasets.synthetic import (  # noqa: E402
     plan_sessions,
     render_stereo,
 )
-from vo_frontend.datasets.synthetic_route import level_poses  # noqa: E402
-from vo_frontend.datasets.synthetic_textures import pack_atlas  # noqa: E402
-from vo_frontend.datasets.synthetic_town import SKY_ROWS, PlaneSet  # noqa: E402
+from sequences.synthetic.route import level_poses  # noqa: E402
+from sequences.synthetic.textures import pack_atlas  # noqa: E402
+from sequences.synthetic.town import SKY_ROWS, PlaneSet  # noqa: E402
 
 
 def _render_all(town, jobs, camera, workers: int) -> tuple[float, list]:

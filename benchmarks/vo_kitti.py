@@ -25,7 +25,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from backend.cli import main  # noqa: E402
+from fabslam.cli.main import main  # noqa: E402
 
 
 def _cli_json(argv: list[str]) -> dict:

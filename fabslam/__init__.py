@@ -1,12 +1,14 @@
-"""Shared core of fabslam: errors, SE(3) algebra, pose-file formats and atomic output.
+"""fabslam: visual SLAM from camera sequences to trajectories and maps.
 
-The three packages (`vo_frontend`, `appearance`, `backend`) all import from here and from
-nothing else of each other except as ARCHITECTURE.md allows (backend may import the other two).
-Keeping the exception root and the pose algebra in one small dependency-free package is what
-lets `vo_frontend` and `appearance` stay independent of each other.
+Layers, bottom up: `fabslam.core` (errors, SE(3), cameras, pose files), `sequences`,
+`vo_frontend` and `appearance`, `backend` (graph, gps, maps, evaluation), `fabslam.app`
+(what the commands do, callable from Python) and `fabslam.cli` (the commands).
+
+This module only names the exception classes and the version; it imports nothing heavy.
 """
 
-from fabslam.errors import (
+from fabslam.core import __version__
+from fabslam.core.errors import (
     CalibrationError,
     ConfigError,
     DatasetError,
@@ -18,8 +20,6 @@ from fabslam.errors import (
     TrajectoryError,
     VocabularyError,
 )
-
-__version__ = "0.1.0"
 
 __all__ = [
     "CalibrationError",

@@ -12,7 +12,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from vo_frontend.camera import PinholeCamera, StereoCamera
+from fabslam.core.camera import PinholeCamera, StereoCamera
 
 WIDTH, HEIGHT = 480, 160
 CAMERA = StereoCamera(PinholeCamera(240.0, 240.0, 239.5, 79.5, WIDTH, HEIGHT), 0.5)
@@ -59,7 +59,7 @@ def render(T_w_c: np.ndarray, tex: np.ndarray, cam: PinholeCamera,
 
 def trajectory(n: int, step_m: float = 0.4, yaw_rate_deg: float = 0.6) -> np.ndarray:
     """(n, 4, 4) poses T_w_c driving forward along z with a slow yaw and a slight sway."""
-    from fabslam.geometry import make_pose, so3_exp
+    from fabslam.core.geometry import make_pose, so3_exp
 
     T = np.empty((n, 4, 4))
     for k in range(n):

@@ -12,7 +12,7 @@ from appearance.chow_liu import (
     maximum_spanning_tree,
     mutual_information,
 )
-from fabslam.errors import VocabularyError
+from fabslam.core.errors import VocabularyError
 
 
 def _mi_reference(occ: np.ndarray, a: float) -> np.ndarray:

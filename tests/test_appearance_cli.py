@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from backend.cli import main
+from fabslam.cli.main import main
 
 
 def _texture(seed: int, shape: tuple[int, int] = (160, 200)) -> np.ndarray:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from appearance.evaluation import load_truth, precision_recall, truth_from_pairs
-from fabslam.errors import DatasetError, EvaluationError
+from fabslam.core.errors import DatasetError, EvaluationError
 
 
 def test_precision_recall_by_hand() -> None:

@@ -9,7 +9,7 @@ import pytest
 
 from appearance.chow_liu import ChowLiuTree, learn_chow_liu
 from appearance.fabmap import FabMap, FabMapConfig, FabMapModel, PlaceMatch, founding_observations
-from fabslam.errors import ConfigError, VocabularyError
+from fabslam.core.errors import ConfigError, VocabularyError
 
 
 def _tiny_tree(rng: np.random.Generator, v: int = 5) -> ChowLiuTree:

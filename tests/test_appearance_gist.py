@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from appearance.gist import GistConfig, gabor_bank, gist_descriptor
-from fabslam.errors import ConfigError
+from fabslam.core.errors import ConfigError
 
 
 def _stripes(vertical: bool, period: float = 8.0, size: int = 256) -> np.ndarray:

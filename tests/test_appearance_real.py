@@ -29,8 +29,8 @@ from appearance.fabmap import (
 )
 from appearance.features import FeatureConfig, extract_descriptors
 from appearance.vocabulary import VocabularyConfig, train_vocabulary
+from sequences.base import list_images, load_gray
 from tests.conftest import need
-from vo_frontend.datasets.base import list_images, load_gray
 
 
 @pytest.mark.xfail(

@@ -21,7 +21,7 @@ from appearance.vocabulary import (
     train_vocabulary,
     train_words,
 )
-from fabslam.errors import ConfigError, VocabularyError
+from fabslam.core.errors import ConfigError, VocabularyError
 
 
 def _blobs(rng: np.random.Generator, k: int, n: int, d: int = 128, noise: float = 0.02):

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend.cli import main
-from fabslam.errors import TrajectoryError
-from fabslam.geometry import chain, make_pose, so3_exp
-from fabslam.poses_io import Trajectory, guess_format, read_tum, write_kitti_poses, write_tum
+from fabslam.cli.main import main
+from fabslam.core.errors import TrajectoryError
+from fabslam.core.geometry import chain, make_pose, so3_exp
+from fabslam.core.poses_io import Trajectory, guess_format, read_tum, write_kitti_poses, write_tum
 from tests.conftest import REPO, need
 
 KEYS = (
@@ -175,7 +175,7 @@ def test_bad_align_is_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixtur
         main(["eval", "a.txt", "b.txt", "--max-diff", "-1"])
     assert exc.value.code == 2
     proc = subprocess.run(
-        [sys.executable, "-m", "backend.cli", "eval", "a", "b", "--align", "x"],
+        [sys.executable, "-m", "fabslam.cli.main", "eval", "a", "b", "--align", "x"],
         cwd=REPO,
         capture_output=True,
         text=True,

@@ -11,8 +11,8 @@ import pytest
 from conftest import need
 from scene import CAMERA, stereo_frames, trajectory
 
-from backend.cli import main
-from fabslam.poses_io import read_kitti_poses, read_tum, write_kitti_poses
+from fabslam.cli.main import main
+from fabslam.core.poses_io import read_kitti_poses, read_tum, write_kitti_poses
 
 
 def _kitti_layout(root: Path, n: int = 12) -> Path:
@@ -117,7 +117,7 @@ def test_run_on_real_kitti_clip(shared_data: Path, tmp_path: Path, capsys) -> No
 
 
 def test_cli_sequence_formats_match_the_readers() -> None:
-    from backend.cli import SEQUENCE_FORMATS
-    from vo_frontend.datasets import FORMATS
+    from fabslam.cli.common import SEQUENCE_FORMATS
+    from sequences import FORMATS
 
     assert SEQUENCE_FORMATS == FORMATS

@@ -8,11 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
-from fabslam.errors import CalibrationError, DatasetError, TrajectoryError
-from fabslam.geometry import inverse, make_pose, quat_wxyz_from_R, so3_exp, transform_points
-from vo_frontend.camera import PinholeCamera, StereoCamera
-from vo_frontend.datasets import open_sequence
-from vo_frontend.datasets.euroc import read_euroc, read_sensor_yaml, stereo_rectify
+from fabslam.core.camera import PinholeCamera, StereoCamera
+from fabslam.core.errors import CalibrationError, DatasetError, TrajectoryError
+from fabslam.core.geometry import inverse, make_pose, quat_wxyz_from_R, so3_exp, transform_points
+from sequences import open_sequence
+from sequences.euroc import read_euroc, read_sensor_yaml, stereo_rectify
 
 # EuRoC MH_01_easy mav0/cam{0,1}/sensor.yaml (the same calibration ships with every sequence).
 SENSOR_YAML = """\

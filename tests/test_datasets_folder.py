@@ -8,12 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
-from fabslam.errors import CalibrationError, DatasetError, TrajectoryError
-from fabslam.geometry import inverse, make_pose, so3_exp
-from fabslam.poses_io import write_kitti_poses
-from vo_frontend.camera import PinholeCamera, StereoCamera
-from vo_frontend.datasets import open_sequence
-from vo_frontend.datasets.folder import read_folder
+from fabslam.core.camera import PinholeCamera, StereoCamera
+from fabslam.core.errors import CalibrationError, DatasetError, TrajectoryError
+from fabslam.core.geometry import inverse, make_pose, so3_exp
+from fabslam.core.poses_io import write_kitti_poses
+from sequences import open_sequence
+from sequences.folder import read_folder
 
 W, H = 32, 24
 CALIB = "fx: 40.0\nfy: 41.0\ncx: 15.5\ncy: 11.5\n"

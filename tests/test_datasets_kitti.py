@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from conftest import need
 
-from fabslam.errors import CalibrationError, DatasetError, TrajectoryError
-from fabslam.geometry import inverse, make_pose, so3_exp
-from fabslam.poses_io import write_kitti_poses
-from vo_frontend.camera import PinholeCamera, StereoCamera
-from vo_frontend.datasets import open_sequence
-from vo_frontend.datasets.kitti import read_kitti
+from fabslam.core.camera import PinholeCamera, StereoCamera
+from fabslam.core.errors import CalibrationError, DatasetError, TrajectoryError
+from fabslam.core.geometry import inverse, make_pose, so3_exp
+from fabslam.core.poses_io import write_kitti_poses
+from sequences import open_sequence
+from sequences.kitti import read_kitti
 
 W, H, N = 40, 30, 5
 FX, CX, CY, BASELINE = 100.0, 19.5, 14.5, 0.5

@@ -12,10 +12,10 @@ from test_datasets_folder import make_mono, make_stereo
 from test_datasets_kitti import make_kitti
 from test_datasets_tum import make_tum
 
-from fabslam.errors import DatasetError
-from fabslam.geometry import make_pose, so3_exp
-from vo_frontend.datasets import FORMATS, detect_format, open_sequence, sequence_summary
-from vo_frontend.datasets.base import Remap, ground_truth_for_frames
+from fabslam.core.errors import DatasetError
+from fabslam.core.geometry import make_pose, so3_exp
+from sequences import FORMATS, detect_format, open_sequence, sequence_summary
+from sequences.base import Remap, ground_truth_for_frames
 
 
 def test_detects_every_format(tmp_path: Path) -> None:

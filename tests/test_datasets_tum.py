@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from conftest import need
 
-from fabslam.errors import CalibrationError, DatasetError, TrajectoryError
-from fabslam.geometry import inverse, make_pose, so3_exp
-from fabslam.poses_io import Trajectory, write_tum
-from vo_frontend.camera import PinholeCamera
-from vo_frontend.datasets import open_sequence
-from vo_frontend.datasets.tum import read_tum_rgbd
+from fabslam.core.camera import PinholeCamera
+from fabslam.core.errors import CalibrationError, DatasetError, TrajectoryError
+from fabslam.core.geometry import inverse, make_pose, so3_exp
+from fabslam.core.poses_io import Trajectory, write_tum
+from sequences import open_sequence
+from sequences.tum import read_tum_rgbd
 
 W, H = 64, 48
 T0 = 1305031102.175304

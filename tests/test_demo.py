@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from backend.cli import main
+from fabslam.cli.main import main
 
 
 def test_demo_runs_everything_and_reports(tmp_path: Path, capsys) -> None:

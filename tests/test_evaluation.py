@@ -1,11 +1,11 @@
-"""backend.evaluation: hand-computed cases, algebraic identities, bad input, and evo agreement."""
+"""backend.evaluation.metrics: hand-computed cases, identities, bad input, evo agreement."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from backend.evaluation import (
+from backend.evaluation.metrics import (
     KITTI_LENGTHS_M,
     ErrorStats,
     align,
@@ -22,9 +22,9 @@ from backend.evaluation import (
     umeyama,
     umeyama_2d,
 )
-from fabslam.errors import EvaluationError
-from fabslam.geometry import chain, make_pose, so3_exp
-from fabslam.poses_io import Trajectory, read_trajectory
+from fabslam.core.errors import EvaluationError
+from fabslam.core.geometry import chain, make_pose, so3_exp
+from fabslam.core.poses_io import Trajectory, read_trajectory
 from tests.conftest import need
 
 

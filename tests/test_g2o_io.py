@@ -8,9 +8,9 @@ import gtsam
 import numpy as np
 import pytest
 
-from backend.g2o import load_g2o, read_g2o, write_g2o
-from backend.gtsam_convert import build_factor_graph, build_values, reorder_information
-from fabslam.errors import GraphError
+from backend.graph.g2o import load_g2o, read_g2o, write_g2o
+from backend.graph.gtsam_convert import build_factor_graph, build_values, reorder_information
+from fabslam.core.errors import GraphError
 from tests.conftest import need
 from tests.test_graph_synthetic import laps_2d, sphere_3d
 
@@ -194,7 +194,7 @@ def test_real_benchmark_file_matches_gtsam_reader(shared_data: Path) -> None:
 
 def _perturbed(graph, rng: np.random.Generator) -> np.ndarray:  # noqa: ANN001
     """(N, 4, 4) poses a little off the graph's (a problem where every factor has an error)."""
-    from fabslam.geometry import make_pose, so3_exp
+    from fabslam.core.geometry import make_pose, so3_exp
 
     d = rng.normal(0, 0.05, (graph.n_vertices, 6))
     if graph.dim == 2:
@@ -207,8 +207,8 @@ def _perturbed(graph, rng: np.random.Generator) -> np.ndarray:  # noqa: ANN001
 def test_gtsam_parse_of_a_canonical_file_is_the_same_problem(tmp_path: Path, dim: int) -> None:
     """`g2o_factor_graph` (gtsam's own reader) and `build_factor_graph` (from the validated
     arrays) give the same error at any poses, and the same optimum through `optimize`."""
-    from backend.gtsam_convert import g2o_factor_graph
-    from backend.optimize import OptimizeConfig, optimize
+    from backend.graph.gtsam_convert import g2o_factor_graph
+    from backend.graph.optimize import OptimizeConfig, optimize
 
     rng = np.random.default_rng(30 + dim)
     g = laps_2d(rng)[0] if dim == 2 else sphere_3d(rng)[0]
@@ -238,7 +238,7 @@ def test_gtsam_parse_of_a_canonical_file_is_the_same_problem(tmp_path: Path, dim
 def test_gtsam_parse_is_refused_where_gtsam_reads_differently(tmp_path: Path) -> None:
     """gtsam stops at a comment line and does not normalise quaternions: such files are built
     from the validated arrays instead."""
-    from backend.gtsam_convert import g2o_factor_graph
+    from backend.graph.gtsam_convert import g2o_factor_graph
 
     g = laps_2d(np.random.default_rng(33))[0]
     path = tmp_path / "c.g2o"
@@ -288,7 +288,7 @@ def test_vertexless_file_poses_follow_the_edge_walk(tmp_path: Path, dim: int) ->
 
 
 def test_not_positive_definite_names_the_bad_matrices() -> None:
-    from backend.graph import not_positive_definite
+    from backend.graph.posegraph import not_positive_definite
 
     good = np.tile(np.diag([1.0, 2.0, 3.0]), (5, 1, 1))
     rows, eig = not_positive_definite(good)

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from backend.gps import GpsFixes, align_gps
-from fabslam.errors import GpsError
-from fabslam.geometry import inverse, make_pose, rotation_angle, so3_exp, transform_points
+from backend.gps.align import align_gps
+from backend.gps.readers import GpsFixes
+from fabslam.core.errors import GpsError
+from fabslam.core.geometry import inverse, make_pose, rotation_angle, so3_exp, transform_points
 
 T_END = 120.0
 T_GPS0 = 5000.0  # receiver clock zero differs from the trajectory's

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend.cli import main
-from backend.geodesy import GeodeticOrigin, enu_to_lla
-from backend.gps import nmea_checksum
-from fabslam.geometry import make_pose, so3_exp
-from fabslam.poses_io import Trajectory, write_kitti_poses, write_tum
+from backend.gps.geodesy import GeodeticOrigin, enu_to_lla
+from backend.gps.readers import nmea_checksum
+from fabslam.cli.main import main
+from fabslam.core.geometry import make_pose, so3_exp
+from fabslam.core.poses_io import Trajectory, write_kitti_poses, write_tum
 from tests.conftest import need
 
 

@@ -1,4 +1,4 @@
-"""GPS fusion (`backend.optimize.fuse_gps`): frame, clock offset, dropouts, outliers, KITTI 00."""
+"""GPS fusion (`backend.gps.fusion.fuse_gps`): frame, clock offset, dropouts, outliers, KITTI 00."""
 
 from __future__ import annotations
 
@@ -8,12 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend.evaluation import ate
-from backend.gps import GpsFixes
-from backend.graph import GpsFactors, PoseGraph
-from backend.optimize import GpsFusionConfig, GpsFusionResult, OptimizeConfig, fuse_gps, optimize
-from fabslam.errors import ConfigError, GpsError, GraphError
-from fabslam.geometry import (
+from backend.evaluation.metrics import ate
+from backend.gps.fusion import GpsFusionConfig, GpsFusionResult, fuse_gps
+from backend.gps.readers import GpsFixes
+from backend.graph.optimize import OptimizeConfig, optimize
+from backend.graph.posegraph import GpsFactors, PoseGraph
+from fabslam.core.errors import ConfigError, GpsError, GraphError
+from fabslam.core.geometry import (
     chain,
     inverse,
     make_pose,

@@ -8,15 +8,9 @@ import numpy as np
 import pytest
 from pyproj import Geod
 
-from backend.geodesy import GeodeticOrigin, enu_to_lla, lla_to_enu
-from backend.gps import (
-    GpsFixes,
-    detect_gps_format,
-    load_gps,
-    nmea_checksum,
-    read_gps,
-)
-from fabslam.errors import GpsError
+from backend.gps.geodesy import GeodeticOrigin, enu_to_lla, lla_to_enu
+from backend.gps.readers import GpsFixes, detect_gps_format, load_gps, nmea_checksum, read_gps
+from fabslam.core.errors import GpsError
 
 # Karlsruhe, where KITTI was recorded.
 LAT0, LON0, H0 = 49.011212, 8.422885, 112.0

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from backend.graph import Edge, PoseGraph, planar_poses, planar_xyt
-from fabslam.errors import GraphError
-from fabslam.geometry import chain, inverse, make_pose, so3_exp
+from backend.graph.posegraph import Edge, PoseGraph, planar_poses, planar_xyt
+from fabslam.core.errors import GraphError
+from fabslam.core.geometry import chain, inverse, make_pose, so3_exp
 
 
 def laps_2d(

@@ -12,14 +12,14 @@ import pytest
 
 from appearance.features import FeatureConfig, extract_descriptors
 from appearance.vocabulary import VocabularyConfig, save_vocabulary, train_vocabulary
-from backend.cli import main
-from backend.multisession import evaluate_map, join_sessions, merge_maps, session_from_sequence
-from backend.pipeline import LoopConfig, RunConfig
-from backend.sessions import MAP_VERSION, load_map, save_map
-from fabslam.errors import MapError
-from fabslam.geometry import inverse
-from vo_frontend.datasets import open_sequence
-from vo_frontend.datasets.synthetic import TownConfig, ensure_town
+from backend.maps.sessions import MAP_VERSION, load_map, save_map
+from fabslam.app.multisession import evaluate_map, join_sessions, merge_maps, session_from_sequence
+from fabslam.app.pipeline import LoopConfig, RunConfig
+from fabslam.cli.main import main
+from fabslam.core.errors import MapError
+from fabslam.core.geometry import inverse
+from sequences import open_sequence
+from sequences.synthetic.generate import TownConfig, ensure_town
 
 FEATURES = FeatureConfig(max_features=300, max_side=640)
 CONFIG = RunConfig(loops=LoopConfig(features=FEATURES))

@@ -9,10 +9,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from backend import cli
-from backend.g2o import read_g2o, write_g2o
-from backend.graph import PoseGraph, planar_poses
-from backend.optimize import (
+from backend.graph.g2o import read_g2o, write_g2o
+from backend.graph.optimize import (
     IncrementalOptimizer,
     OptimizationDivergedError,
     OptimizeConfig,
@@ -21,9 +19,11 @@ from backend.optimize import (
     odometry_poses,
     optimize,
 )
-from backend.pcm import PcmConfig, adjoint, pcm_filter
-from fabslam.errors import ConfigError
-from fabslam.geometry import chain, inverse, make_pose, so3_exp
+from backend.graph.pcm import PcmConfig, adjoint, pcm_filter
+from backend.graph.posegraph import PoseGraph, planar_poses
+from fabslam.cli import main as cli
+from fabslam.core.errors import ConfigError
+from fabslam.core.geometry import chain, inverse, make_pose, so3_exp
 from tests.conftest import need
 from tests.test_graph_synthetic import laps_2d, sphere_3d
 
@@ -248,7 +248,7 @@ def test_manhattan_reaches_known_optimum(shared_data: Path) -> None:
 
 
 def test_variance_factor_is_one_with_the_true_covariances() -> None:
-    from backend.optimize import loop_chi2, variance_factor
+    from backend.graph.optimize import loop_chi2, variance_factor
 
     g, _, _ = laps_2d(np.random.default_rng(40), laps=4)
     r = optimize(g, OptimizeConfig(init="chordal"))

@@ -1,4 +1,4 @@
-"""backend.plots: valid images written atomically, no pyplot state, clear errors."""
+"""backend.evaluation.plots: valid images written atomically, no pyplot state, clear errors."""
 
 from __future__ import annotations
 
@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from backend.plots import (
+from backend.evaluation.plots import (
     plot_errors_over_distance,
     plot_evaluation,
     plot_precision_recall,
     plot_trajectories_top,
 )
-from fabslam.errors import ConfigError, EvaluationError, TrajectoryError
+from fabslam.core.errors import ConfigError, EvaluationError, TrajectoryError
 from tests.conftest import REPO
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -88,7 +88,7 @@ def test_bad_input_leaves_no_file(tmp_path: Path) -> None:
 def test_plots_do_not_use_pyplot(tmp_path: Path) -> None:
     code = (
         "import sys, numpy as np\n"
-        "from backend.plots import plot_errors_over_distance\n"
+        "from backend.evaluation.plots import plot_errors_over_distance\n"
         f"plot_errors_over_distance({str(tmp_path / 'e.png')!r}, np.arange(3.0), np.ones(3))\n"
         "assert 'matplotlib.pyplot' not in sys.modules, 'pyplot was imported'\n"
     )

@@ -11,11 +11,11 @@ import numpy as np
 import pyproj
 import pytest
 
-from backend.cli import main
-from fabslam.geometry import relative, transform_points
-from fabslam.poses_io import read_kitti_poses, read_times
-from vo_frontend.datasets import open_sequence
-from vo_frontend.datasets.synthetic import (
+from fabslam.cli.main import main
+from fabslam.core.geometry import relative, transform_points
+from fabslam.core.poses_io import read_kitti_poses, read_times
+from sequences import open_sequence
+from sequences.synthetic.generate import (
     DEPTH_SCALE,
     TownConfig,
     build_town,
@@ -23,8 +23,8 @@ from vo_frontend.datasets.synthetic import (
     generate_town,
     plan_sessions,
 )
-from vo_frontend.datasets.synthetic_gps import nmea_checksum
-from vo_frontend.datasets.synthetic_render import scene_planes
+from sequences.synthetic.gps import nmea_checksum
+from sequences.synthetic.render import scene_planes
 
 CONFIG = TownConfig(blocks=3, texture_px_per_m=5.0, n_frames=300, width=160, height=48,
                     movers_per_session=2, changed_facades=2)

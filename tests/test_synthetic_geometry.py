@@ -8,10 +8,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from fabslam.errors import ConfigError
-from fabslam.geometry import transform_points
-from vo_frontend.camera import PinholeCamera, StereoCamera
-from vo_frontend.datasets.synthetic import (
+from fabslam.core.camera import PinholeCamera, StereoCamera
+from fabslam.core.errors import ConfigError
+from fabslam.core.geometry import transform_points
+from sequences.synthetic.generate import (
     Conditions,
     TownConfig,
     build_town,
@@ -20,10 +20,10 @@ from vo_frontend.datasets.synthetic import (
     plan_sessions,
     render_stereo,
 )
-from vo_frontend.datasets.synthetic_render import GROUND_ID, SKY_ID, scene_planes
-from vo_frontend.datasets.synthetic_route import level_poses
-from vo_frontend.datasets.synthetic_textures import pack_atlas
-from vo_frontend.datasets.synthetic_town import KIND_MOVER, SKY_ROWS, PlaneSet
+from sequences.synthetic.render import GROUND_ID, SKY_ID, scene_planes
+from sequences.synthetic.route import level_poses
+from sequences.synthetic.textures import pack_atlas
+from sequences.synthetic.town import KIND_MOVER, SKY_ROWS, PlaneSet
 
 CONFIG = TownConfig(blocks=3, texture_px_per_m=4.0, n_frames=120, width=160, height=48,
                     changed_facades=2, movers_per_session=4)
@@ -113,7 +113,7 @@ def test_movers_are_rendered_and_move(town, plans) -> None:
     cam = PinholeCamera(100.0, 100.0, 79.5, 23.5, 160, 48)
     m = plan.conditions.movers[0]
     # look at the first mover from 15 m behind it, along its street
-    from vo_frontend.datasets.synthetic_town import mover_state
+    from sequences.synthetic.town import mover_state
 
     x, y, psi = mover_state(m, np.array([3.0]))[:, 0]
     back = np.array([x - 15.0 * np.cos(psi), y - 15.0 * np.sin(psi)])

@@ -6,25 +6,25 @@ import numpy as np
 import pyproj
 import pytest
 
-from fabslam.errors import ConfigError
-from fabslam.geometry import is_rotation
-from fabslam.gnss import enu_pipeline
-from vo_frontend.datasets.synthetic import TownConfig, depth_to_png
-from vo_frontend.datasets.synthetic_gps import (
+from fabslam.core.errors import ConfigError
+from fabslam.core.geometry import is_rotation
+from fabslam.core.gnss import enu_pipeline
+from sequences.synthetic.generate import TownConfig, depth_to_png
+from sequences.synthetic.gps import (
     enu_to_geodetic,
     gga_sentence,
     nmea_checksum,
     random_T_enu_town,
     simulate_gps,
 )
-from vo_frontend.datasets.synthetic_places import (
+from sequences.synthetic.places import (
     REVISIT,
     SAME_PASS,
     place_matrix,
     place_pairs,
 )
-from vo_frontend.datasets.synthetic_route import A_DEC, level_poses, plan_route
-from vo_frontend.datasets.synthetic_town import SIDEWALK_M, lane_offset, street_lines
+from sequences.synthetic.route import A_DEC, level_poses, plan_route
+from sequences.synthetic.town import SIDEWALK_M, lane_offset, street_lines
 
 
 @pytest.mark.parametrize(

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from conftest import need
 
-from fabslam.errors import ConfigError, FabslamError
-from fabslam.geometry import inverse, make_pose, rotation_angle, so3_exp, so3_log
-from vo_frontend.camera import PinholeCamera, StereoCamera
-from vo_frontend.datasets import open_sequence
+from fabslam.core.camera import PinholeCamera, StereoCamera
+from fabslam.core.errors import ConfigError, FabslamError
+from fabslam.core.geometry import inverse, make_pose, rotation_angle, so3_exp, so3_log
+from sequences import open_sequence
 from vo_frontend.keyframes import Keyframe
 from vo_frontend.stereo import StereoVO
 from vo_frontend.verify import (

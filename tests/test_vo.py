@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from scene import CAMERA, stereo_frames, trajectory
 
-from fabslam.errors import ConfigError, DatasetError
-from fabslam.geometry import inverse, make_pose, rotation_angle, so3_exp
+from fabslam.core.errors import ConfigError, DatasetError
+from fabslam.core.geometry import inverse, make_pose, rotation_angle, so3_exp
+from sequences.base import Frame
 from vo_frontend.bundle import (
     BAConfig,
     Observations,
@@ -15,7 +16,6 @@ from vo_frontend.bundle import (
     bundle_adjust,
     pose_information,
 )
-from vo_frontend.datasets.base import Frame
 from vo_frontend.keyframes import KeyframePolicy
 from vo_frontend.stereo import StereoVO, StereoVOConfig, run_stereo_vo
 
@@ -156,7 +156,7 @@ def test_regression_short_baseline_in_wide_scene_keeps_tracking() -> None:
     """With an 11 cm baseline (EuRoC's) in a 12 m wide corridor, no point lay within the
     50-baseline depth limit, keyframes got no landmarks and tracking was lost at once. The
     nearest points are now taken when too few are near enough."""
-    from vo_frontend.camera import StereoCamera
+    from fabslam.core.camera import StereoCamera
 
     cam = StereoCamera(CAMERA.left, 0.11)
     T_w_c = trajectory(15, step_m=0.3)

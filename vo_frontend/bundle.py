@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fabslam.errors import ConfigError
-from fabslam.geometry import make_pose, so3_exp
-from vo_frontend.camera import StereoCamera
+from fabslam.core.camera import StereoCamera
+from fabslam.core.errors import ConfigError
+from fabslam.core.geometry import make_pose, so3_exp
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from fabslam.errors import ConfigError
+from fabslam.core.errors import ConfigError
 
 
 @dataclass(frozen=True)

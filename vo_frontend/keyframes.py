@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fabslam.errors import ConfigError, FabslamError
-from fabslam.geometry import is_rotation, rotation_angle
+from fabslam.core.errors import ConfigError, FabslamError
+from fabslam.core.geometry import is_rotation, rotation_angle
 
 
 def _check_pose(T: np.ndarray, what: str) -> np.ndarray:

@@ -23,9 +23,11 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from fabslam.errors import ConfigError, DatasetError
-from fabslam.geometry import inverse, make_pose, relative, transform_points
-from fabslam.progress import Progress, no_progress
+from fabslam.core.camera import StereoCamera
+from fabslam.core.errors import ConfigError, DatasetError
+from fabslam.core.geometry import inverse, make_pose, relative, transform_points
+from fabslam.core.progress import Progress, no_progress
+from sequences.base import Frame
 from vo_frontend.bundle import (
     BAConfig,
     Observations,
@@ -34,8 +36,6 @@ from vo_frontend.bundle import (
     pose_information,
     reprojection_errors,
 )
-from vo_frontend.camera import StereoCamera
-from vo_frontend.datasets.base import Frame
 from vo_frontend.features import (
     TrackerConfig,
     detect_bucketed,

@@ -35,8 +35,9 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from fabslam.errors import ConfigError, FabslamError
-from fabslam.geometry import inverse, make_pose, rotation_angle, so3_exp
+from fabslam.core.camera import PinholeCamera, StereoCamera
+from fabslam.core.errors import ConfigError, FabslamError
+from fabslam.core.geometry import inverse, make_pose, rotation_angle, so3_exp
 from vo_frontend.bundle import (
     BAConfig,
     Observations,
@@ -45,7 +46,6 @@ from vo_frontend.bundle import (
     pose_information,
     reprojection_errors,
 )
-from vo_frontend.camera import PinholeCamera, StereoCamera
 from vo_frontend.features import match_binary
 from vo_frontend.keyframes import Keyframe, check_information
 

@@ -1,0 +1,1 @@
+"""Trajectory evaluation (alignment, ATE, RPE, KITTI segment errors) and figures."""

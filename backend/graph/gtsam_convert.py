@@ -1,0 +1,446 @@
+"""The one place where numpy poses and information matrices meet gtsam types.
+
+* 4x4 ``T_a_b`` <-> ``gtsam.Pose3`` / ``gtsam.Pose2`` (planar 4x4 poses for 2-D graphs).
+* Information-matrix orders: g2o stores SE(3) information translation first
+  ``(tx, ty, tz, rx, ry, rz)``; GTSAM's Pose3 tangent is rotation first. `G2O_SE3_TO_GTSAM`
+  is the permutation between them (it is its own inverse). SE(2) needs none: g2o and Pose2
+  both order ``(x, y, theta)``.
+* `PoseGraph` -> ``gtsam.NonlinearFactorGraph`` + ``gtsam.Values`` and estimates back.
+
+Keys: vertex (session s, index i) is ``gtsam.symbol(chr(ord('a') + s), i)``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from backend.graph.posegraph import (
+    SESSION_ID_STRIDE,
+    Edge,
+    PoseGraph,
+    planar_poses,
+    planar_xyt,
+    session_char,
+)
+from fabslam.core.errors import GraphError
+from fabslam.core.geometry import make_pose
+
+logger = logging.getLogger(__name__)
+
+# g2o (t, r) <-> GTSAM (r, t) for 6x6 SE(3) information: index k of the result is index
+# G2O_SE3_TO_GTSAM[k] of the source. A swap of the two halves, so applying it twice is identity.
+G2O_SE3_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])
+# Standard deviation of the gauge prior put on a fixed vertex (m and rad): tight enough that the
+# vertex does not move measurably, loose enough for a well-conditioned Cholesky factor.
+GAUGE_SIGMA = 1e-6
+# gtsam.Symbol packs the character into the top 8 bits of a 64-bit key.
+_CHR_SHIFT = 56
+
+
+def reorder_information(info: np.ndarray) -> np.ndarray:
+    """Swap the translation and rotation blocks of (..., 6, 6) information matrices.
+
+    Converts g2o order (translation first) to GTSAM order (rotation first) and back.
+    """
+    info = np.asarray(info, dtype=np.float64)
+    p = G2O_SE3_TO_GTSAM
+    return info[..., p, :][..., :, p]
+
+
+def vertex_keys(sessions: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """gtsam symbol keys (uint64) of vertices, vectorised (equal to `gtsam.symbol`)."""
+    sessions = np.asarray(sessions, dtype=np.int64)
+    if len(sessions) and not (sessions.min() >= 0 and sessions.max() < 26):
+        session_char(int(sessions.max()))  # raises with the message for an invalid session
+    chars = (sessions + ord("a")).astype(np.uint64)
+    return (chars << np.uint64(_CHR_SHIFT)) | np.asarray(indices, dtype=np.uint64)
+
+
+def pose3(T: np.ndarray) -> gtsam.Pose3:
+    """A 4x4 pose as a gtsam.Pose3."""
+    return gtsam.Pose3(np.asarray(T, dtype=np.float64))
+
+
+def pose2(T: np.ndarray) -> gtsam.Pose2:
+    """A planar 4x4 pose as a gtsam.Pose2."""
+    x, y, th = planar_xyt(T)
+    return gtsam.Pose2(float(x), float(y), float(th))
+
+
+def matrix(p: gtsam.Pose2 | gtsam.Pose3) -> np.ndarray:
+    """A gtsam Pose2/Pose3 as a 4x4 float64 pose."""
+    if isinstance(p, gtsam.Pose2):
+        return planar_poses(np.array([p.x(), p.y(), p.theta()]))
+    return np.asarray(p.matrix(), dtype=np.float64)
+
+
+class _NoiseCache:
+    """Gaussian noise models shared between edges with identical information (benchmark files
+    repeat one matrix thousands of times), optionally wrapped in a robust kernel."""
+
+    def __init__(self, kernel: gtsam.noiseModel.mEstimator.Base | None) -> None:
+        self._kernel = kernel
+        self._models: dict[bytes, gtsam.noiseModel.Base] = {}
+
+    def __call__(self, info: np.ndarray) -> gtsam.noiseModel.Base:
+        key = info.tobytes()
+        model = self._models.get(key)
+        if model is None:
+            model = gtsam.noiseModel.Gaussian.Information(info)
+            if self._kernel is not None:
+                model = gtsam.noiseModel.Robust.Create(self._kernel, model)
+            self._models[key] = model
+        return model
+
+
+@dataclass(frozen=True)
+class FactorIndex:
+    """Where the factors of a built gtsam graph came from.
+
+    Attributes:
+        edge_rows: (F,) PoseGraph edge row of each factor, -1 for factors that are not edges
+            (gauge priors, GPS factors).
+        gauge: factor indices of the gauge priors.
+        gps: factor indices of the GPS factors.
+        keys: (N,) uint64 gtsam key of each vertex row (`vertex_keys`, or the file's vertex ids
+            when gtsam parsed a g2o file itself: `g2o_factor_graph`).
+        plain: every factor is a Gaussian BetweenFactor/PriorFactor (no robust kernel, no GPS):
+            the graph can go to the chordal initialisers as it is.
+    """
+
+    edge_rows: np.ndarray
+    gauge: tuple[int, ...]
+    gps: tuple[int, ...]
+    keys: np.ndarray
+    plain: bool
+
+
+def kernel(name: str, k: float | None = None) -> gtsam.noiseModel.mEstimator.Base | None:
+    """A gtsam robust kernel by name: "none", "huber" (k=1.345) or "cauchy" (k=0.1)."""
+    if name == "none":
+        return None
+    if name == "huber":
+        return gtsam.noiseModel.mEstimator.Huber.Create(1.345 if k is None else k)
+    if name == "cauchy":
+        return gtsam.noiseModel.mEstimator.Cauchy.Create(0.1 if k is None else k)
+    raise GraphError(f"unknown robust kernel {name!r} (expected none, huber or cauchy)")
+
+
+def edge_factor(
+    dim: int, edge: Edge, robust: gtsam.noiseModel.mEstimator.Base | None = None
+) -> gtsam.NonlinearFactor:
+    """The gtsam factor of one edge record (BetweenFactor, or PriorFactor when a == b)."""
+    keys = vertex_keys(np.array([edge.a[0], edge.b[0]]), np.array([edge.a[1], edge.b[1]]))
+    noise = _NoiseCache(robust)(edge.information)
+    a, b = int(keys[0]), int(keys[1])
+    if dim == 2:
+        meas = pose2(edge.T_a_b)
+        if a == b:
+            return gtsam.PriorFactorPose2(a, meas, noise)
+        return gtsam.BetweenFactorPose2(a, b, meas, noise)
+    meas = pose3(edge.T_a_b)
+    if a == b:
+        return gtsam.PriorFactorPose3(a, meas, noise)
+    return gtsam.BetweenFactorPose3(a, b, meas, noise)
+
+
+def build_factor_graph(
+    graph: PoseGraph,
+    edge_mask: np.ndarray | None = None,
+    robust: gtsam.noiseModel.mEstimator.Base | None = None,
+    robust_mask: np.ndarray | None = None,
+    add_gauge: bool = True,
+    with_gps: bool = True,
+    diagonal: bool = False,
+    keys: np.ndarray | None = None,
+) -> tuple[gtsam.NonlinearFactorGraph, FactorIndex]:
+    """Build the gtsam factor graph of a PoseGraph.
+
+    Args:
+        graph: the pose graph.
+        edge_mask: (M,) edges to include; all if None.
+        robust: kernel wrapped around the noise model of edges in `robust_mask`.
+        robust_mask: (M,) edges that get the kernel; loops only if None.
+        add_gauge: add a tight prior on the fixed vertices, or on the first vertex when none
+            is fixed and the graph has no prior edge (otherwise the problem has a gauge
+            freedom). GPS factors do not anchor the map frame: T_enu_w is a variable, and
+            moving it and all poses by one rigid transform leaves every factor unchanged.
+        with_gps: add the graph's GPS factors (if it has fixes).
+        diagonal: replace each information matrix by the diagonal one with the same marginal
+            standard deviations (gtsam's 2-D chordal initialiser, lago, accepts no other).
+        keys: (N,) gtsam key of each vertex row; `vertex_keys` if None.
+
+    Returns:
+        The factor graph and the origin of each factor.
+    """
+    key_array = (
+        vertex_keys(graph.sessions, graph.indices)
+        if keys is None
+        else np.asarray(keys, dtype=np.uint64)
+    )
+    keys = key_array.tolist()
+    rows = np.flatnonzero(np.ones(graph.n_edges, bool) if edge_mask is None else edge_mask)
+    if robust_mask is None:
+        robust_mask = graph.kind_mask("loop")
+    info = graph.information
+    if diagonal:
+        d = info.shape[-1]
+        sigma = np.sqrt(np.diagonal(np.linalg.inv(info[rows]), axis1=1, axis2=2))
+        info = np.zeros((graph.n_edges, d, d))
+        info[rows] = np.eye(d) / sigma[:, :, None] ** 2
+    plain, robustified = _NoiseCache(None), _NoiseCache(robust)
+    fg = gtsam.NonlinearFactorGraph()
+    planar = graph.dim == 2
+    xyt = planar_xyt(graph.T_a_b[rows]) if planar else None
+    between = gtsam.BetweenFactorPose2 if planar else gtsam.BetweenFactorPose3
+    prior = gtsam.PriorFactorPose2 if planar else gtsam.PriorFactorPose3
+    add = fg.add
+    ea, eb, use_robust = graph.edge_a.tolist(), graph.edge_b.tolist(), robust_mask.tolist()
+    for n, r in enumerate(rows.tolist()):
+        noise = (robustified if robust is not None and use_robust[r] else plain)(info[r])
+        meas = gtsam.Pose2(*xyt[n]) if planar else gtsam.Pose3(graph.T_a_b[r])
+        a, b = keys[ea[r]], keys[eb[r]]
+        add(prior(a, meas, noise) if a == b else between(a, b, meas, noise))
+    edge_rows = list(rows)
+    gauge: list[int] = []
+    gps_present = with_gps and graph.gps is not None
+    if add_gauge:
+        has_anchor = bool(np.any(graph.edge_kind[rows] == "prior"))
+        gauge = _add_gauge(fg, graph, keys, has_anchor)
+        edge_rows.extend([-1] * len(gauge))
+    gps: list[int] = []
+    if gps_present:
+        gps = add_gps_factors(fg, graph, keys)
+        edge_rows.extend([-1] * len(gps))
+    robust_used = robust is not None and bool(np.any(robust_mask[rows]))
+    return fg, FactorIndex(
+        np.asarray(edge_rows, dtype=np.int64),
+        tuple(gauge),
+        tuple(gps),
+        key_array,
+        plain=not robust_used and not gps_present,
+    )
+
+
+def _add_gauge(
+    fg: gtsam.NonlinearFactorGraph, graph: PoseGraph, keys: list[int], has_anchor: bool
+) -> list[int]:
+    """Tight priors on the fixed vertices (or the first vertex, when nothing else anchors the
+    graph) at their poses in `graph`; returns their factor indices."""
+    fixed = graph.fixed.tolist()
+    if not fixed and not has_anchor and graph.n_vertices:
+        fixed = [0]
+    planar = graph.dim == 2
+    prior = gtsam.PriorFactorPose2 if planar else gtsam.PriorFactorPose3
+    gauge_noise = gtsam.noiseModel.Isotropic.Sigma(3 if planar else 6, GAUGE_SIGMA)
+    gauge = []
+    for v in fixed:
+        meas = pose2(graph.T_w_x[v]) if planar else pose3(graph.T_w_x[v])
+        gauge.append(fg.size())
+        fg.add(prior(keys[v], meas, gauge_noise))
+    return gauge
+
+
+# Largest difference (m, or rotation-matrix entry) between gtsam's parse of a g2o file and the
+# validated graph for the two to count as the same problem: the files print about 6 digits.
+G2O_SAME_TOL = 1e-6
+
+
+def g2o_factor_graph(
+    path: str | os.PathLike[str], graph: PoseGraph
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, FactorIndex] | None:
+    """gtsam's own parse of the g2o file that `graph` was read from (`backend.graph.g2o.load_g2o`),
+    with the same gauge priors as `build_factor_graph`.
+
+    gtsam.readG2o builds the factors and values in C++, several times faster than building them
+    from Python, but it stops at the first comment or FIX line, ignores what it cannot parse
+    and keys the vertices by their file ids. The result is used only when it is the problem of
+    `graph`: one factor per edge, the same vertex ids, the same vertex poses (within
+    `G2O_SAME_TOL`) and unit edge quaternions; otherwise None (build with
+    `build_factor_graph`). Plain Gaussian edges only: no robust kernels, no priors, no GPS.
+
+    Returns:
+        (factor graph, file values, index) or None.
+    """
+    if graph.gps is not None or np.any(graph.kind_mask("prior")):
+        return None
+    is3d = graph.dim == 3
+    try:
+        fg, values = gtsam.readG2o(str(path), is3d)
+    except RuntimeError:
+        return None
+    vid = graph.sessions * SESSION_ID_STRIDE + graph.indices
+    if fg.size() != graph.n_edges or values.size() != graph.n_vertices:
+        return None
+    order = np.argsort(vid, kind="stable")
+    if not np.array_equal(np.asarray(values.keys(), dtype=np.int64), vid[order]):
+        return None
+    if is3d:
+        flat = gtsam.utilities.extractPose3(values)
+        T_sorted = graph.T_w_x[order]
+        diff = max(
+            np.abs(flat[:, :9].reshape(-1, 3, 3) - T_sorted[:, :3, :3]).max(initial=0.0),
+            np.abs(flat[:, 9:] - T_sorted[:, :3, 3]).max(initial=0.0),
+        )
+    else:
+        flat = gtsam.utilities.extractPose2(values)
+        xyt = planar_xyt(graph.T_w_x[order])
+        dth = np.angle(np.exp(1j * (flat[:, 2] - xyt[:, 2])))
+        diff = max(np.abs(flat[:, :2] - xyt[:, :2]).max(initial=0.0), np.abs(dth).max(initial=0.0))
+    if not diff <= G2O_SAME_TOL:
+        return None
+    keys = vid.astype(np.uint64)
+    gauge = _add_gauge(fg, graph, keys.tolist(), has_anchor=False)
+    edge_rows = np.r_[np.arange(graph.n_edges), np.full(len(gauge), -1)].astype(np.int64)
+    return fg, values, FactorIndex(edge_rows, tuple(gauge), (), keys, plain=True)
+
+
+def build_values(graph: PoseGraph, T_w_x: np.ndarray | None = None) -> gtsam.Values:
+    """gtsam.Values holding the vertex poses (the graph's own, or (N, 4, 4) `T_w_x`)."""
+    T = graph.T_w_x if T_w_x is None else np.asarray(T_w_x, dtype=np.float64)
+    keys = vertex_keys(graph.sessions, graph.indices).tolist()
+    values = gtsam.Values()
+    if graph.dim == 2:
+        for k, (x, y, th) in zip(keys, planar_xyt(T).tolist(), strict=True):
+            values.insert(k, gtsam.Pose2(x, y, th))
+    else:
+        for k, Tk in zip(keys, T, strict=True):
+            values.insert(k, gtsam.Pose3(Tk))
+    return values
+
+
+def extract_poses(
+    graph: PoseGraph, values: gtsam.Values, keys: np.ndarray | None = None
+) -> np.ndarray:
+    """The (N, 4, 4) vertex poses of `graph` held in `values` (in the graph's vertex order).
+
+    Args:
+        graph: the pose graph.
+        values: an estimate holding every vertex (and possibly other poses, e.g. T_enu_w).
+        keys: (N,) gtsam key of each vertex row (`FactorIndex.keys`); `vertex_keys` if None.
+    """
+    keys = vertex_keys(graph.sessions, graph.indices) if keys is None else keys
+    keys = np.asarray(keys, dtype=np.uint64)
+    # extractPose2/3 return every pose in Values in increasing key order (Values.keys order).
+    all_keys = np.asarray(values.keys(), dtype=np.uint64)
+    flat = (
+        gtsam.utilities.extractPose2(values)
+        if graph.dim == 2
+        else gtsam.utilities.extractPose3(values)
+    )
+    pos = np.minimum(np.searchsorted(all_keys, keys), max(len(all_keys) - 1, 0))
+    if len(flat) != len(all_keys) or not np.array_equal(all_keys[pos], keys):
+        raise GraphError(
+            f"estimate holds {len(flat)} poses of {len(all_keys)} values; the graph needs "
+            f"{len(keys)} vertices"
+        )
+    flat = flat[pos]
+    if graph.dim == 2:
+        return planar_poses(flat)
+    return make_pose(flat[:, :9].reshape(-1, 3, 3), flat[:, 9:])
+
+
+# The GPS frame's pose variable: gtsam.symbol('G', 0), outside the session characters a-z.
+T_ENU_W_KEY = int(gtsam.symbol("G", 0))
+
+
+def gps_brackets(graph: PoseGraph) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Keyframes around each GPS fix.
+
+    Returns:
+        fix: (K,) indices of the fixes inside the keyframes' time span (keyframe clock).
+        row_i, row_j: (K,) vertex rows of the keyframes before and after each fix.
+        alpha: (K,) interpolation weight of row_j, in [0, 1].
+    """
+    gps = graph.gps
+    if gps is None or graph.t is None:
+        raise GraphError("graph has no GPS fixes or no vertex times")
+    order = np.argsort(graph.t, kind="stable")
+    t_kf = graph.t[order]
+    tq = gps.t + gps.clock_offset_s
+    fix = np.flatnonzero((tq >= t_kf[0]) & (tq <= t_kf[-1]))
+    hi = np.clip(np.searchsorted(t_kf, tq[fix], side="right"), 1, len(t_kf) - 1)
+    lo = hi - 1
+    span = t_kf[hi] - t_kf[lo]
+    alpha = np.where(span > 0, (tq[fix] - t_kf[lo]) / np.where(span > 0, span, 1.0), 0.0)
+    return fix, order[lo], order[hi], np.clip(alpha, 0.0, 1.0)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _gps_error(alpha: float, z_enu: np.ndarray):  # noqa: ANN202 - gtsam callback
+    """Residual T_enu_w * p_w(alpha) - z of a fix between two keyframes, with Jacobians in
+    gtsam's Pose3 retraction (rotation first: d(R p + t)/d(w, v) = [-R [p]x, R])."""
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
+        k_ew, k_i, k_j = this.keys()
+        T_ew = values.atPose3(k_ew)
+        X_i, X_j = values.atPose3(k_i), values.atPose3(k_j)
+        p_w = (1.0 - alpha) * X_i.translation() + alpha * X_j.translation()
+        R_ew = T_ew.rotation().matrix()
+        r = R_ew @ p_w + T_ew.translation() - z_enu
+        if H is not None:
+            H[0] = np.hstack([-R_ew @ _skew(p_w), R_ew])
+            H[1] = (1.0 - alpha) * np.hstack([np.zeros((3, 3)), R_ew @ X_i.rotation().matrix()])
+            H[2] = alpha * np.hstack([np.zeros((3, 3)), R_ew @ X_j.rotation().matrix()])
+        return r
+
+    return error
+
+
+def add_gps_factors(fg: gtsam.NonlinearFactorGraph, graph: PoseGraph, keys: list[int]) -> list[int]:
+    """Add one Huber-robust position factor per GPS fix inside the keyframes' time span.
+
+    Each factor ties the T_enu_w variable (`T_ENU_W_KEY`) and the two keyframes around the fix
+    (position linearly interpolated at the fix time). 3-D graphs only.
+
+    Returns:
+        Indices of the added factors in `fg`.
+    """
+    if graph.dim != 3:
+        raise GraphError("GPS factors need a 3-D pose graph")
+    gps = graph.gps
+    fix, row_i, row_j, alpha = gps_brackets(graph)
+    added = []
+    for f, i, j, al in zip(
+        fix.tolist(), row_i.tolist(), row_j.tolist(), alpha.tolist(), strict=True
+    ):
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(gps.huber_k),
+            gtsam.noiseModel.Isotropic.Sigma(3, float(gps.sigma_m[f])),
+        )
+        added.append(fg.size())
+        fg.add(
+            gtsam.CustomFactor(noise, [T_ENU_W_KEY, keys[i], keys[j]], _gps_error(al, gps.p_enu[f]))
+        )
+    return added
+
+
+def gps_positions_w(graph: PoseGraph, T_w_x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions in w interpolated at the GPS fixes inside the keyframes' span.
+
+    Returns:
+        fix: (K,) fix indices; p_w: (K, 3) interpolated positions (m).
+    """
+    fix, row_i, row_j, alpha = gps_brackets(graph)
+    p = (1.0 - alpha[:, None]) * T_w_x[row_i, :3, 3] + alpha[:, None] * T_w_x[row_j, :3, 3]
+    return fix, p
+
+
+def initial_T_enu_w(graph: PoseGraph, T_w_x: np.ndarray) -> np.ndarray:
+    """Rigid least-squares fit of the interpolated positions to the fixes: the initial T_enu_w."""
+    from backend.evaluation.metrics import umeyama
+    from fabslam.core.geometry import make_pose
+
+    fix, p_w = gps_positions_w(graph, T_w_x)
+    if len(fix) < 3:
+        raise GraphError(f"only {len(fix)} GPS fixes fall inside the keyframes' time span")
+    R, t, _ = umeyama(p_w, graph.gps.p_enu[fix], with_scale=False)
+    return make_pose(R, t)

@@ -1,0 +1,1 @@
+"""Maps on disk: sessions, loop candidates and the versioned map folder format."""

@@ -1,0 +1,359 @@
+"""Multi-session maps: the records, the on-disk format, and component bookkeeping.
+
+A map holds several sessions (drives of the same area) in one pose graph. Session s owns the
+graph vertices (s, k), k its keyframe ids (gtsam symbol 'a' + s). Sessions joined by accepted
+loop closures form a component and share one frame; a session with no closure to the others
+is its own component, kept in its own frame (reported, never forced into a wrong one).
+
+On disk (format "fabslam-map", version MAP_VERSION), one folder:
+
+    map.json              format, version, camera, sessions (name, source, counts), creator
+    vocabulary.npz        the vocabulary every session's words were quantised with
+    graph.npz             the pose graph of all sessions (arrays of `PoseGraph`, lossless)
+    loops.csv             every loop candidate, within and across sessions
+    sessions/NN.npz       per session: keyframes (poses, times, features, stereo points),
+                          appearance descriptors (float16) and word lists, per-frame references
+                          and timestamps, ground truth when it was found
+
+The whole folder is written under a temporary sibling name and renamed when complete, so an
+interrupted write leaves the previous map intact.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from appearance.vocabulary import Vocabulary, load_vocabulary, save_vocabulary
+from backend.graph.posegraph import PoseGraph
+from backend.maps.loops import LOOP_FIELDS, LoopCandidate, loops_csv
+from fabslam.core import __version__
+from fabslam.core.atomic import atomic_directory, write_text_atomic
+from fabslam.core.camera import PinholeCamera, StereoCamera
+from fabslam.core.errors import MapError
+from fabslam.core.jsonutil import dumps
+from vo_frontend.keyframes import Keyframe, OdometryEdge
+from vo_frontend.stereo import VOResult
+
+logger = logging.getLogger(__name__)
+
+MAP_FORMAT = "fabslam-map"
+MAP_VERSION = 1
+
+_GRAPH_FIELDS = ("sessions", "indices", "T_w_x", "edge_kind", "edge_a", "edge_b", "T_a_b",
+                 "information", "edge_id", "fixed")
+
+
+@dataclass(frozen=True)
+class Session:
+    """One drive in a map.
+
+    Attributes:
+        name: short name (e.g. the sequence name).
+        source: the sequence folder it was built from.
+        vo: keyframes (poses in the session's own VO frame), odometry edges and per-frame
+            references.
+        descriptors: per keyframe, (N_k, 128) appearance descriptors (kept so that a merge
+            with a map of another vocabulary can re-quantise).
+        words: per keyframe, sorted observed word ids.
+        timestamps: (N,) frame times (s).
+        ground_truth: (N, 4, 4) per-frame cam0 poses in the session's own frame, or None.
+        world_ground_truth: (N, 4, 4) per-frame poses in a frame common to all sessions
+            (e.g. the synthetic town's), or None.
+    """
+
+    name: str
+    source: str
+    vo: VOResult
+    descriptors: tuple[np.ndarray, ...]
+    words: tuple[np.ndarray, ...]
+    timestamps: np.ndarray
+    ground_truth: np.ndarray | None = None
+    world_ground_truth: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        k = len(self.vo.keyframes)
+        if len(self.descriptors) != k or len(self.words) != k:
+            raise MapError(
+                f"session {self.name}: {k} keyframes but {len(self.descriptors)} descriptor "
+                f"sets and {len(self.words)} word lists"
+            )
+        n = len(self.vo.frame_keyframe)
+        if np.shape(self.timestamps) != (n,):
+            raise MapError(f"session {self.name}: {n} frames but {np.shape(self.timestamps)} times")
+        for name in ("ground_truth", "world_ground_truth"):
+            gt = getattr(self, name)
+            if gt is not None and np.shape(gt) != (n, 4, 4):
+                raise MapError(f"session {self.name}: {name} has shape {np.shape(gt)}, "
+                               f"expected ({n}, 4, 4)")
+
+
+@dataclass(frozen=True)
+class SessionMap:
+    """Sessions, their joint pose graph, loop closures and the vocabulary.
+
+    Attributes:
+        camera: the stereo calibration every session shares.
+        vocabulary: the vocabulary of every session's words.
+        sessions: the sessions; session s owns graph vertices (s, k).
+        graph: the pose graph of all sessions (optimised poses).
+        loops: every loop candidate with its verdict.
+    """
+
+    camera: StereoCamera
+    vocabulary: Vocabulary
+    sessions: tuple[Session, ...]
+    graph: PoseGraph
+    loops: tuple[LoopCandidate, ...]
+
+    def __post_init__(self) -> None:
+        expected = sum(len(s.vo.keyframes) for s in self.sessions)
+        if self.graph.n_vertices != expected:
+            raise MapError(f"map graph has {self.graph.n_vertices} vertices, sessions have "
+                           f"{expected} keyframes")
+
+    def components(self) -> list[list[int]]:
+        """Sessions grouped by the accepted closures that join them (sorted, first = lowest)."""
+        return session_components(len(self.sessions), self.loops)
+
+    def session_poses(self, s: int) -> np.ndarray:
+        """(K, 4, 4) keyframe poses of session s in its component's frame."""
+        rows = np.flatnonzero(self.graph.sessions == s)
+        order = rows[np.argsort(self.graph.indices[rows])]
+        return self.graph.T_w_x[order]
+
+    def frame_poses(self, s: int) -> np.ndarray:
+        """(N, 4, 4) per-frame poses of session s in its component's frame."""
+        return self.sessions[s].vo.frame_poses(self.session_poses(s))
+
+
+def session_components(n_sessions: int, loops: tuple[LoopCandidate, ...] | list) -> list[list[int]]:
+    """Connected components of sessions under accepted inter-session closures."""
+    parent = list(range(n_sessions))
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for c in loops:
+        if c.accepted and c.query[0] != c.match[0]:
+            ra, rb = find(c.query[0]), find(c.match[0])
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    groups: dict[int, list[int]] = {}
+    for s in range(n_sessions):
+        groups.setdefault(find(s), []).append(s)
+    return sorted(groups.values())
+
+
+# ---------------------------------------------------------------------------------------------
+# File format
+
+
+def camera_record(camera: StereoCamera) -> dict:
+    """JSON record of a rectified stereo camera."""
+    c = camera.left
+    return {"fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy, "width": c.width,
+            "height": c.height, "baseline_m": camera.baseline_m}
+
+
+def camera_from_record(rec: dict, where: Path) -> StereoCamera:
+    try:
+        left = PinholeCamera(float(rec["fx"]), float(rec["fy"]), float(rec["cx"]),
+                             float(rec["cy"]), int(rec["width"]), int(rec["height"]))
+        return StereoCamera(left, float(rec["baseline_m"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise MapError(f"{where}: bad camera record ({exc})") from exc
+
+
+def same_calibration(a: StereoCamera, b: StereoCamera, rtol: float = 1e-6) -> bool:
+    """True when two stereo cameras have the same intrinsics, size and baseline."""
+    ra, rb = camera_record(a), camera_record(b)
+    return all(np.isclose(ra[k], rb[k], rtol=rtol, atol=1e-9) for k in ra)
+
+
+def _ragged(arrays: list[np.ndarray], dtype: np.dtype, width: int) -> tuple[np.ndarray, np.ndarray]:
+    offsets = np.r_[0, np.cumsum([len(a) for a in arrays])].astype(np.int64)
+    flat = (np.concatenate(arrays).astype(dtype) if arrays and offsets[-1]
+            else np.zeros((0, width) if width else 0, dtype))
+    return flat.reshape((-1, width) if width else -1), offsets
+
+
+def _unragged(flat: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, ...]:
+    return tuple(flat[offsets[i]:offsets[i + 1]] for i in range(len(offsets) - 1))
+
+
+def _session_arrays(s: Session) -> dict[str, np.ndarray]:
+    kfs = s.vo.keyframes
+    kp, kp_off = _ragged([kf.keypoints for kf in kfs], np.float32, 2)
+    des, _ = _ragged([kf.descriptors for kf in kfs], np.uint8, 32)
+    pts, _ = _ragged([kf.points_c for kf in kfs], np.float64, 3)
+    app, app_off = _ragged(list(s.descriptors), np.float16, 128)
+    words, words_off = _ragged(list(s.words), np.int32, 0)
+    edges = s.vo.edges
+    arrays = {
+        "kf_id": np.array([kf.id for kf in kfs], np.int64),
+        "kf_frame": np.array([kf.frame_index for kf in kfs], np.int64),
+        "kf_t": np.array([kf.t for kf in kfs]),
+        "kf_T_w_c": np.stack([kf.T_w_c for kf in kfs]),
+        "kf_segment": np.array([kf.segment for kf in kfs], np.int64),
+        "kp": kp, "kp_off": kp_off, "orb": des, "points_c": pts,
+        "app": app, "app_off": app_off, "words": words, "words_off": words_off,
+        "edge_ij": np.array([[e.i, e.j] for e in edges], np.int64).reshape(-1, 2),
+        "edge_T": np.array([e.T_i_j for e in edges]).reshape(-1, 4, 4),
+        "edge_info": np.array([e.information for e in edges]).reshape(-1, 6, 6),
+        "frame_keyframe": s.vo.frame_keyframe, "T_kf_frame": s.vo.T_kf_frame,
+        "frame_segment": s.vo.frame_segment,
+        "lost_frames": np.array(s.vo.lost_frames, np.int64),
+        "timestamps": s.timestamps,
+    }
+    if s.ground_truth is not None:
+        arrays["ground_truth"] = s.ground_truth
+    if s.world_ground_truth is not None:
+        arrays["world_ground_truth"] = s.world_ground_truth
+    return arrays
+
+
+def _session_from_arrays(a: dict, name: str, source: str, where: Path) -> Session:
+    try:
+        kp = _unragged(a["kp"], a["kp_off"])
+        orb = _unragged(a["orb"], a["kp_off"])
+        pts = _unragged(a["points_c"], a["kp_off"])
+        kfs = tuple(
+            Keyframe(int(a["kf_id"][k]), int(a["kf_frame"][k]), float(a["kf_t"][k]),
+                     a["kf_T_w_c"][k], int(a["kf_segment"][k]), kp[k], orb[k], pts[k])
+            for k in range(len(a["kf_id"]))
+        )
+        edges = tuple(OdometryEdge(int(i), int(j), T, info) for (i, j), T, info
+                      in zip(a["edge_ij"], a["edge_T"], a["edge_info"], strict=True))
+        vo = VOResult(kfs, edges, a["frame_keyframe"], a["T_kf_frame"], a["frame_segment"],
+                      tuple(int(x) for x in a["lost_frames"]), {})
+        app = tuple(x.astype(np.float32) for x in _unragged(a["app"], a["app_off"]))
+        words = _unragged(a["words"], a["words_off"])
+        return Session(name, source, vo, app, words, a["timestamps"], a.get("ground_truth"),
+                       a.get("world_ground_truth"))
+    except (KeyError, ValueError, IndexError) as exc:
+        raise MapError(f"{where}: corrupt session record ({type(exc).__name__}: {exc})") from exc
+
+
+def save_map(path: str | os.PathLike[str], smap: SessionMap) -> Path:
+    """Write a map folder atomically (a previous map at `path` survives until complete)."""
+    path = Path(path)
+    with atomic_directory(path) as tmp:
+        save_vocabulary(smap.vocabulary, tmp / "vocabulary.npz")
+        g = smap.graph
+        np.savez_compressed(tmp / "graph.npz", **{f: getattr(g, f) for f in _GRAPH_FIELDS},
+                            t=g.t if g.t is not None else np.zeros(0), has_t=g.t is not None)
+        (tmp / "sessions").mkdir()
+        for s, sess in enumerate(smap.sessions):
+            np.savez_compressed(tmp / "sessions" / f"{s:02d}.npz", **_session_arrays(sess))
+        write_text_atomic(tmp / "loops.csv", loops_csv(smap.loops))
+        meta = {
+            "format": MAP_FORMAT,
+            "version": MAP_VERSION,
+            "created_by": f"fabslam {__version__}",
+            "camera": camera_record(smap.camera),
+            "sessions": [
+                {"name": s.name, "source": s.source, "keyframes": len(s.vo.keyframes),
+                 "frames": len(s.timestamps), "file": f"sessions/{i:02d}.npz"}
+                for i, s in enumerate(smap.sessions)
+            ],
+            "components": smap.components(),
+        }
+        write_text_atomic(tmp / "map.json", dumps(meta))
+    return path
+
+
+def is_map(path: str | os.PathLike[str]) -> bool:
+    """True when `path` is a folder with a map.json."""
+    return (Path(path) / "map.json").is_file()
+
+
+def read_map_meta(path: str | os.PathLike[str]) -> dict:
+    """The map.json of a map folder, checked for format and version.
+
+    Raises:
+        MapError: not a map folder, unreadable, or a format/version this fabslam cannot read.
+    """
+    path = Path(path)
+    meta_path = path / "map.json"
+    if not meta_path.is_file():
+        raise MapError(f"{path}: not a fabslam map (no map.json)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise MapError(f"{meta_path}: unreadable ({exc})") from exc
+    if not isinstance(meta, dict) or meta.get("format") != MAP_FORMAT:
+        raise MapError(f"{meta_path}: not a fabslam map (format {meta.get('format')!r}, "
+                       f"expected {MAP_FORMAT!r})" if isinstance(meta, dict)
+                       else f"{meta_path}: not a fabslam map")
+    version = meta.get("version")
+    if version != MAP_VERSION:
+        raise MapError(
+            f"{meta_path}: map format version {version}, this fabslam {__version__} reads "
+            f"version {MAP_VERSION} (no migration from {version} exists; rebuild the map "
+            "from its sequences)"
+        )
+    return meta
+
+
+def _read_loops(path: Path) -> tuple[LoopCandidate, ...]:
+    out = []
+    with path.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        if tuple(reader.fieldnames or ()) != LOOP_FIELDS:
+            raise MapError(f"{path}: header {reader.fieldnames}, expected {list(LOOP_FIELDS)}")
+        for lineno, row in enumerate(reader, start=2):
+            try:
+                out.append(LoopCandidate(
+                    (int(row["query_session"]), int(row["query"])),
+                    (int(row["match_session"]), int(row["match"])),
+                    int(row["query_frame"]), int(row["match_frame"]),
+                    float(row["probability"]), int(row["inliers"]),
+                    bool(int(row["verified"])), bool(int(row["accepted"])), row["reason"],
+                    int(row["edge_id"]),
+                ))
+            except (TypeError, ValueError) as exc:
+                raise MapError(f"{path}:{lineno}: bad loop row ({exc})") from exc
+    return tuple(out)
+
+
+def load_map(path: str | os.PathLike[str]) -> SessionMap:
+    """Read a map folder.
+
+    Raises:
+        MapError: not a map, another format version, or a corrupt or missing part (the
+            message names the file).
+    """
+    path = Path(path)
+    meta = read_map_meta(path)
+    camera = camera_from_record(meta.get("camera", {}), path / "map.json")
+    vocab = load_vocabulary(path / "vocabulary.npz")
+    graph_path = path / "graph.npz"
+    try:
+        with np.load(graph_path, allow_pickle=False) as z:
+            g = {k: z[k] for k in z.files}
+        graph = PoseGraph(3, *(g[f] for f in _GRAPH_FIELDS),
+                          t=g["t"] if bool(g["has_t"]) else None)
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        raise MapError(f"{graph_path}: corrupt or missing ({exc})") from exc
+    sessions = []
+    for rec in meta.get("sessions", []):
+        f = path / rec["file"]
+        try:
+            with np.load(f, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (OSError, ValueError, zipfile.BadZipFile) as exc:
+            raise MapError(f"{f}: corrupt or missing ({exc})") from exc
+        sessions.append(_session_from_arrays(arrays, rec["name"], rec["source"], f))
+    loops = _read_loops(path / "loops.csv")
+    return SessionMap(camera, vocab, tuple(sessions), graph, loops)

@@ -1,0 +1,386 @@
+"""Building multi-session maps: add a sequence as a session, merge two maps, evaluate.
+
+Adding a session: VO over the sequence; FAB-MAP over every keyframe already in the map (each
+keyframe one place) queried by the new keyframes in order (new keyframes become places too,
+so the session's own loops are found as well); geometric verification of every match; the new
+session pre-aligned into the map frame by the closures that agree (a consensus of the
+per-closure alignments); then PCM-robust optimisation of the whole graph. All verified loop
+edges stay in the stored graph and every optimisation judges all of them again, so a closure
+wrongly kept early can still be cut out later, and the order sessions arrive in matters as
+little as possible. Sessions joined by accepted closures form a component in one frame; a
+session with none is its own component and says so.
+
+Merging two maps: the second map's sessions are renumbered after the first's, re-quantised if
+the vocabularies differ, queried against the first map's places, and the union optimised.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from appearance.fabmap import fabmap_from_vocabulary
+from appearance.vocabulary import Vocabulary
+from backend.evaluation.metrics import compare
+from backend.graph.optimize import optimize
+from backend.graph.pcm import pcm_filter
+from backend.graph.posegraph import PoseGraph
+from backend.maps.loops import LoopCandidate
+from backend.maps.sessions import Session, SessionMap, same_calibration, session_components
+from fabslam.app.pipeline import (
+    RunConfig,
+    detect_loops,
+    judge_loops,
+    keyframe_words,
+    regauge,
+    run_frontend,
+    vo_pose_graph,
+)
+from fabslam.core.camera import StereoCamera
+from fabslam.core.errors import GraphError, MapError
+from fabslam.core.geometry import inverse, rotation_angle
+from fabslam.core.poses_io import Trajectory
+from fabslam.core.progress import Progress, no_progress
+from sequences.base import Sequence as ImageSequence
+from sequences.kitti import world_ground_truth
+from vo_frontend.stereo import VOResult
+
+logger = logging.getLogger(__name__)
+
+# Two closure-implied alignments of a session agree within these bounds (verified closures
+# are good to centimetres; a few metres of VO drift along the session is the tolerance).
+_AGREE_M = 3.0
+_AGREE_DEG = 5.0
+
+
+def _union(a: PoseGraph, b: PoseGraph) -> PoseGraph:
+    """Vertices and edges of both graphs (b's edge ids shifted past a's)."""
+    if not a.n_vertices:
+        return b
+    shift = a.next_edge_id()
+    keys = list(zip(b.sessions.tolist(), b.indices.tolist(), strict=True))
+    return a.add_vertices(keys, b.T_w_x, t=b.t).add_edges(
+        [replace(e, id=e.id + shift) for e in b.edges()]
+    )
+
+
+def _shift_sessions(graph: PoseGraph, offset: int) -> PoseGraph:
+    return replace(graph, sessions=graph.sessions + offset)
+
+
+def _consensus_alignment(hyps: list[tuple[np.ndarray, int]]) -> np.ndarray | None:
+    """The alignment most closure-implied alignments agree with (ties: most inliers)."""
+    if not hyps:
+        return None
+    T = np.stack([h[0] for h in hyps])
+    inl = np.array([h[1] for h in hyps])
+    d = np.linalg.norm(T[:, None, :3, 3] - T[None, :, :3, 3], axis=2)
+    ang = np.degrees(rotation_angle(np.swapaxes(T[:, None, :3, :3], -1, -2) @ T[None, :, :3, :3]))
+    support = ((d < _AGREE_M) & (ang < _AGREE_DEG)).sum(axis=1)
+    best = np.lexsort((inl, support))[-1]
+    return T[best]
+
+
+def prealign(
+    graph: PoseGraph, groups: Sequence[Sequence[int]], candidates: Sequence[LoopCandidate],
+    anchored: set[int],
+) -> tuple[PoseGraph, list[int]]:
+    """Move each group of sessions into the anchored sessions' frame by its verified closures.
+
+    Args:
+        graph: the union graph (new sessions still in their own frames).
+        groups: session groups that move together (one frame each).
+        candidates: verified closures (a = match in an anchored session, b = query).
+        anchored: sessions already in the map frame.
+
+    Returns:
+        The graph with moved poses, and the groups (indices) that were aligned.
+    """
+    T = graph.T_w_x.copy()
+    aligned = []
+    for g, sessions in enumerate(groups):
+        hyps = []
+        for c in candidates:
+            if c.verified and c.query[0] in sessions and c.match[0] in anchored:
+                T_w_a = graph.T_w_x[graph.row(c.match)]
+                T_a_b = graph.T_a_b[graph.edge_row(c.edge_id)]
+                T_s_b = graph.T_w_x[graph.row(c.query)]
+                hyps.append((T_w_a @ T_a_b @ inverse(T_s_b), c.inliers))
+        T_w_s = _consensus_alignment(hyps)
+        if T_w_s is None:
+            continue
+        rows = np.flatnonzero(np.isin(graph.sessions, list(sessions)))
+        T[rows] = T_w_s @ graph.T_w_x[rows]
+        aligned.append(g)
+    return graph.with_poses(T), aligned
+
+
+def _optimise_and_judge(
+    graph: PoseGraph, candidates: list[LoopCandidate], config: RunConfig
+) -> tuple[PoseGraph, tuple[LoopCandidate, ...], float]:
+    """PCM-robust optimisation of the full graph; all loop edges are kept in the stored graph,
+    with the verdict in the candidates."""
+    t0 = time.perf_counter()
+    if not graph.kind_mask("loop").any():
+        return graph, judge_loops(candidates, ()), 0.0
+    try:
+        opt = optimize(regauge(graph), config.backend)
+    except GraphError as exc:
+        # A part joined only by closures that the checks then reject is left held by a weak
+        # prior, which gtsam cannot always factor: gauge the parts the pairwise check keeps.
+        logger.info("optimisation failed (%s); re-gauging by the PCM-consistent closures", exc)
+        keep = pcm_filter(graph, config.backend.pcm).accepted
+        opt = optimize(regauge(graph, links=keep), config.backend)
+    optimised = graph.with_poses(opt.graph.T_w_x)
+    return regauge(optimised), judge_loops(candidates, opt.rejected_edge_ids), (
+        time.perf_counter() - t0
+    )
+
+
+def session_from_sequence(
+    seq: ImageSequence, vocabulary: Vocabulary, config: RunConfig, progress: Progress
+) -> Session:
+    """VO and appearance words of a sequence, as a map session (not yet in any graph)."""
+    front = run_frontend(seq, config, True, progress)
+    words = keyframe_words(vocabulary, front.descriptors)
+    return session_from_frontend(seq, front.vo, front.descriptors, words)
+
+
+def session_from_frontend(
+    seq: ImageSequence, vo: VOResult, descriptors: Sequence[np.ndarray],
+    words: Sequence[np.ndarray],
+) -> Session:
+    """A map session from a sequence's VO result, keyframe descriptors and their words."""
+    return Session(seq.name, str(seq.root), vo, tuple(descriptors), tuple(words),
+                   seq.timestamps, seq.ground_truth, world_ground_truth(seq))
+
+
+def join_sessions(
+    smap: SessionMap | None,
+    sessions: Sequence[Session],
+    camera: StereoCamera,
+    vocabulary: Vocabulary,
+    config: RunConfig | None = None,
+    trace: list | None = None,
+) -> tuple[SessionMap, dict]:
+    """Add already-processed sessions to a map (or start one), one after another.
+
+    Args:
+        smap: the map, or None to start one.
+        sessions: the sessions, in the order they are added.
+        camera: their calibration.
+        vocabulary: the map's vocabulary.
+        config: run settings.
+        trace: if given, gets (query key, best candidate key or None, its posterior) for every
+            keyframe FAB-MAP judged, over all additions.
+
+    Returns:
+        The map and the report of the last addition (with per-addition timings in
+        "additions").
+    """
+    config = config or RunConfig()
+    reports = []
+    for s in sessions:
+        if smap is not None and not same_calibration(smap.camera, camera):
+            raise MapError(f"session {s.name}: calibration differs from the map's")
+        t0 = time.perf_counter()
+        smap, rep = _join(smap, [s], camera, vocabulary, config, t0, t0, trace=trace)
+        reports.append(rep)
+    report = dict(reports[-1])
+    report["additions"] = [
+        {"added": r["added"], "keyframes_in_map": r["keyframes_in_map"],
+         "timings_s": r["timings_s"]} for r in reports
+    ]
+    return smap, report
+
+
+def add_session(
+    smap: SessionMap | None,
+    seq: ImageSequence,
+    vocabulary: Vocabulary,
+    config: RunConfig | None = None,
+    progress: Progress = no_progress,
+) -> tuple[SessionMap, dict]:
+    """Create a map from a sequence, or add the sequence to a map as a new session.
+
+    Args:
+        smap: the map, or None to start one.
+        seq: the stereo sequence to add.
+        vocabulary: the map's vocabulary (for a new map: the one it will keep).
+        config: run settings.
+        progress: callback over frames.
+
+    Returns:
+        The new map and a report of what happened (closures, components, timings).
+
+    Raises:
+        MapError: the sequence's calibration differs from the map's.
+    """
+    config = config or RunConfig()
+    if not isinstance(seq.camera, StereoCamera):
+        raise MapError(f"{seq.root}: a map needs rectified stereo sequences")
+    if smap is not None and not same_calibration(smap.camera, seq.camera):
+        raise MapError(
+            f"{seq.root}: calibration differs from the map's (fx {seq.camera.left.fx:.3f} vs "
+            f"{smap.camera.left.fx:.3f}, baseline {seq.camera.baseline_m:.4f} vs "
+            f"{smap.camera.baseline_m:.4f} m, size {seq.camera.left.width}x"
+            f"{seq.camera.left.height} vs {smap.camera.left.width}x{smap.camera.left.height})"
+        )
+    t0 = time.perf_counter()
+    session = session_from_sequence(seq, vocabulary, config, progress)
+    t_front = time.perf_counter()
+    return _join(smap, [session], seq.camera, vocabulary, config, t0, t_front)
+
+
+def _join(
+    smap: SessionMap | None,
+    new_sessions: list[Session],
+    camera: StereoCamera,
+    vocabulary: Vocabulary,
+    config: RunConfig,
+    t0: float,
+    t_front: float,
+    new_graph: PoseGraph | None = None,
+    new_loops: Sequence[LoopCandidate] = (),
+    trace: list | None = None,
+) -> tuple[SessionMap, dict]:
+    """Join new sessions (with their own graph and loops, or fresh VO graphs) to a map;
+    FAB-MAP's best candidate of every query is appended to `trace` if given
+    (`pipeline.detect_loops`)."""
+    old_sessions = list(smap.sessions) if smap else []
+    n_old = len(old_sessions)
+    if new_graph is None:
+        new_graph = PoseGraph.empty(3)
+        for i, s in enumerate(new_sessions):
+            new_graph = _union(new_graph, vo_pose_graph(s.vo, n_old + i))
+    graph = _union(smap.graph, new_graph) if smap else new_graph
+    sessions = old_sessions + new_sessions
+    keyframes = {(si, kf.id): kf for si, s in enumerate(sessions) for kf in s.vo.keyframes}
+    rng = np.random.default_rng(config.seed)
+    fabmap = fabmap_from_vocabulary(vocabulary, config.loops.fabmap, rng)
+    place_keys = [(si, kf.id) for si, s in enumerate(old_sessions) for kf in s.vo.keyframes]
+    fabmap.add_places([w for s in old_sessions for w in s.words], past=True)
+    queries = [((n_old + i, kf.id), w) for i, s in enumerate(new_sessions)
+               for kf, w in zip(s.vo.keyframes, s.words, strict=True)]
+    candidates, edges = detect_loops(fabmap, place_keys, keyframes, queries, camera,
+                                     config.loops, graph.next_edge_id(), rng, trace)
+    if new_loops:
+        # The new part's own loops are already in its graph; only closures to the old map
+        # (or, for a fresh session, to itself) are new.
+        keep = [c.match[0] < n_old for c in candidates]
+        edge_ids = {c.edge_id for c, k in zip(candidates, keep, strict=True) if k}
+        candidates = [c for c, k in zip(candidates, keep, strict=True) if k]
+        edges = [e for e in edges if e.id in edge_ids]
+    graph = graph.add_edges(edges)
+    t_loops = time.perf_counter()
+    all_candidates = list(smap.loops if smap else ()) + list(new_loops) + candidates
+    new_ids = list(range(n_old, len(sessions)))
+    groups = session_components(len(sessions), new_loops)
+    groups = [g for g in groups if g[0] >= n_old]
+    if n_old:
+        graph, aligned = prealign(graph, groups, candidates, set(range(n_old)))
+        logger.info("pre-aligned %d of %d new session groups by their closures",
+                    len(aligned), len(groups))
+    graph, loops, t_opt = _optimise_and_judge(graph, all_candidates, config)
+    new_map = SessionMap(camera, vocabulary, tuple(sessions), graph, loops)
+    comps = new_map.components()
+    inter = [c for c in loops if c.query[0] != c.match[0]]
+    report = {
+        "sessions": len(sessions),
+        "added": [sessions[i].name for i in new_ids],
+        "keyframes_in_map": graph.n_vertices,
+        "new_candidates": len(candidates),
+        "new_verified": sum(c.verified for c in candidates),
+        "inter_session_candidates": len(inter),
+        "inter_session_accepted": sum(c.accepted for c in inter),
+        "loops_accepted_total": sum(c.accepted for c in loops),
+        "components": comps,
+        "timings_s": {"frontend": t_front - t0, "place_recognition": t_loops - t_front,
+                      "optimisation": t_opt, "total": time.perf_counter() - t0},
+    }
+    for i in new_ids if len(sessions) > 1 else ():
+        if not any(i in c and len(c) > 1 for c in comps):
+            logger.warning("session %d (%s) is not joined to any other session yet: it stays "
+                           "its own component in its own frame", i, sessions[i].name)
+    return new_map, report
+
+
+def requantised(smap: SessionMap, vocabulary: Vocabulary) -> SessionMap:
+    """The map with every keyframe's words re-quantised with another vocabulary."""
+    sessions = tuple(
+        replace(s, words=tuple(keyframe_words(vocabulary, s.descriptors)))
+        for s in smap.sessions
+    )
+    return SessionMap(smap.camera, vocabulary, sessions, smap.graph, smap.loops)
+
+
+def same_vocabulary(a: Vocabulary, b: Vocabulary) -> bool:
+    return a.words.shape == b.words.shape and bool(np.array_equal(a.words, b.words))
+
+
+def merge_maps(
+    map_a: SessionMap, map_b: SessionMap, config: RunConfig | None = None
+) -> tuple[SessionMap, dict]:
+    """Merge two independently built maps into one (map_a's vocabulary and frame).
+
+    Raises:
+        MapError: the maps' calibrations differ.
+    """
+    config = config or RunConfig()
+    if not same_calibration(map_a.camera, map_b.camera):
+        raise MapError("the two maps were built with different calibrations")
+    t0 = time.perf_counter()
+    requant = not same_vocabulary(map_a.vocabulary, map_b.vocabulary)
+    if requant:
+        logger.info("vocabularies differ: re-quantising the second map's keyframes")
+        map_b = requantised(map_b, map_a.vocabulary)
+    n_a = len(map_a.sessions)
+    graph_b = _shift_sessions(map_b.graph, n_a)
+    shift = map_a.graph.next_edge_id()
+    loops_b = [replace(c, query=(c.query[0] + n_a, c.query[1]),
+                       match=(c.match[0] + n_a, c.match[1]),
+                       edge_id=c.edge_id + shift if c.edge_id >= 0 else -1)
+               for c in map_b.loops]
+    new_map, report = _join(map_a, list(map_b.sessions), map_a.camera, map_a.vocabulary,
+                            config, t0, t0, new_graph=graph_b, new_loops=loops_b)
+    report["requantised"] = requant
+    return new_map, report
+
+
+def evaluate_map(smap: SessionMap) -> dict:
+    """Accuracy of every session alone and of each component in one common frame.
+
+    Per session: ATE against its own ground truth with its own SE3 alignment. Per component
+    (when every session in it has world ground truth): one SE3 alignment for all its sessions
+    together, and each session's ATE within it.
+    """
+    out: dict = {"sessions": [], "components": []}
+    for s, sess in enumerate(smap.sessions):
+        rec: dict = {"session": s, "name": sess.name, "frames": len(sess.timestamps)}
+        if sess.ground_truth is not None:
+            ev = compare(Trajectory(sess.timestamps, smap.frame_poses(s)),
+                         Trajectory(sess.timestamps, sess.ground_truth), "se3", by_index=True)
+            rec["ate_alone_m"] = ev.metrics["ate_rmse_m"]
+        out["sessions"].append(rec)
+    for comp in smap.components():
+        entry: dict = {"sessions": comp}
+        if all(smap.sessions[s].world_ground_truth is not None for s in comp):
+            est = np.concatenate([smap.frame_poses(s) for s in comp])
+            ref = np.concatenate([smap.sessions[s].world_ground_truth for s in comp])
+            t = np.arange(len(est), dtype=np.float64)
+            ev = compare(Trajectory(t, est), Trajectory(t, ref), "se3", by_index=True)
+            entry["ate_joint_m"] = ev.metrics["ate_rmse_m"]
+            start = 0
+            per = {}
+            for s in comp:
+                n = len(smap.sessions[s].timestamps)
+                e = ev.ate_errors_m[start:start + n]
+                per[smap.sessions[s].name] = float(np.sqrt(np.mean(e**2)))
+                start += n
+            entry["ate_joint_per_session_m"] = per
+        out["components"].append(entry)
+    return out

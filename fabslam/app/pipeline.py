@@ -1,0 +1,538 @@
+"""Wiring of the three packages for one sequence: VO -> place recognition -> verified loops ->
+robust pose graph -> outputs and report.
+
+`process_sequence` is the computation (the sequence's lazy image loading is its only input
+I/O); `write_run` lays the results out on disk atomically in the documented run folder:
+
+    trajectory.kitti.txt   one 3x4 row per input frame (cam0, frame of cam0 at frame 0)
+    trajectory.tum         t x y z qx qy qz qw per input frame
+    graph.g2o              the optimised pose graph (VERTEX_SE3:QUAT / EDGE_SE3:QUAT)
+    loops.csv              every FAB-MAP candidate, its verification and the optimiser's verdict
+    report.json            settings, timings, counts, metrics against ground truth if found
+    plots/trajectory.png   top view, ground truth dashed when found, accepted loops drawn
+    plots/errors.png       ATE along the path (when ground truth is found)
+
+The per-frame trajectory is exact, not interpolated: every frame keeps its pose relative to
+its reference keyframe, so optimised keyframe poses carry the frames with them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from appearance.fabmap import FabMap, FabMapConfig, fabmap_from_vocabulary
+from appearance.features import FeatureConfig, extract_descriptors
+from appearance.vocabulary import Vocabulary
+from backend.evaluation.metrics import compare
+from backend.evaluation.plots import plot_errors_over_distance, plot_trajectories_top
+from backend.gps.fusion import GpsFusionConfig, fuse_gps
+from backend.gps.readers import GpsFixes
+from backend.graph.g2o import write_g2o
+from backend.graph.optimize import OptimizeConfig, optimize
+from backend.graph.posegraph import Edge, PoseGraph
+from backend.maps.loops import LoopCandidate, loops_csv
+from fabslam.core.atomic import atomic_directory, write_text_atomic
+from fabslam.core.camera import StereoCamera
+from fabslam.core.errors import ConfigError
+from fabslam.core.jsonutil import dumps
+from fabslam.core.poses_io import Trajectory, write_kitti_poses, write_tum
+from fabslam.core.progress import Progress, no_progress
+from sequences import sequence_summary
+from sequences.base import Frame
+from sequences.base import Sequence as ImageSequence
+from vo_frontend.keyframes import Keyframe
+from vo_frontend.stereo import StereoVO, StereoVOConfig, VOResult
+from vo_frontend.verify import VerifyConfig, verify
+
+logger = logging.getLogger(__name__)
+
+# Gauge priors. The first keyframe of a map (session 0, first segment) is held tight (1 mm,
+# 1e-3 rad): it only fixes the frame, it claims no knowledge. Every other tracking segment and
+# session starts with a weak prior (1 m, 1 rad) at its current (pre-aligned) pose: enough to
+# keep a part that no closure joins determinate in its own frame -- and its marginal
+# covariances computable, which weaker priors (1e-2 and below) broke in gtsam -- and too weak
+# against tens of closures at a few centimetres each to bend what they connect.
+GAUGE_INFORMATION = np.diag([1e6] * 6)
+WEAK_GAUGE_INFORMATION = np.diag([1.0] * 6)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Appearance-based loop closing inside `fabslam run`.
+
+    Attributes:
+        enabled: run FAB-MAP and close loops (needs a vocabulary).
+        features: appearance descriptors per keyframe. Images are downscaled to 640 px: SIFT
+            at KITTI's full 1226 px costs ~110 ms a frame, at 640 px ~38 ms, with the same
+            words once the vocabulary was learned at that scale too.
+        fabmap: FAB-MAP settings. `ignore_recent` keeps the last keyframes out of the
+            candidates (consecutive keyframes share most words; a "loop" to them is no loop).
+        min_probability: FAB-MAP's best place for a keyframe becomes a loop candidate from
+            this posterior on, whether or not FAB-MAP itself calls it the same place
+            (`fabmap.match_threshold` decides whether the keyframe founds a new place).
+            Geometric verification follows, so this trades verification time for recall.
+        verify: geometric verification settings.
+        loop_sigma_floor: standard deviations (rad x3, m x3) added in quadrature to every
+            verified closure's covariance. The verification's pixel-noise model ignores what
+            it cannot see (calibration error, correlated feature errors, changed scenes); a
+            closure claiming millimetres would make the consistency checks reject true
+            closures for the VO's own small inconsistencies.
+    """
+
+    enabled: bool = True
+    features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_side=640))
+    fabmap: FabMapConfig = field(default_factory=lambda: FabMapConfig(ignore_recent=20))
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    loop_sigma_floor: tuple[float, ...] = (0.004, 0.004, 0.004, 0.03, 0.03, 0.03)
+    min_probability: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not 0 < self.min_probability <= 1:
+            raise ConfigError(
+                f"LoopConfig.min_probability must be in (0, 1], found {self.min_probability}"
+            )
+        if len(self.loop_sigma_floor) != 6 or min(self.loop_sigma_floor) < 0:
+            raise ConfigError("LoopConfig.loop_sigma_floor: expected 6 non-negative sigmas")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Settings of `fabslam run`.
+
+    Attributes:
+        vo: stereo VO settings.
+        loops: loop-closing settings.
+        backend: pose-graph optimisation; PCM first, because the wrong closures that survive
+            verification must not be able to bend the map.
+        prefetch: frames decoded ahead of the VO in a background thread (image decoding
+            releases the GIL, so it overlaps with tracking on a second core).
+        seed: seed of every random choice (FAB-MAP samples, RANSAC).
+    """
+
+    vo: StereoVOConfig = field(default_factory=StereoVOConfig)
+    loops: LoopConfig = field(default_factory=LoopConfig)
+    backend: OptimizeConfig = field(default_factory=lambda: OptimizeConfig(robust="pcm"))
+    prefetch: int = 3
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.prefetch < 0:
+            raise ConfigError(f"RunConfig.prefetch must be >= 0, found {self.prefetch}")
+
+
+@dataclass(frozen=True)
+class Frontend:
+    """What one pass over a sequence produces before the backend.
+
+    Attributes:
+        vo: keyframes, odometry edges and per-frame poses relative to keyframes.
+        descriptors: per keyframe, (N_k, 128) float32 appearance descriptors.
+        seconds_after_first_frame: VO wall time from the first frame to the last (s).
+    """
+
+    vo: VOResult
+    descriptors: tuple[np.ndarray, ...]
+    seconds_after_first_frame: float
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """Everything a run produced, in memory.
+
+    Attributes:
+        vo: the frontend's keyframes and edges.
+        graph: the optimised pose graph over keyframes (session 0), rejected loops removed.
+        T_w_frame: (N, 4, 4) per-frame cam0 poses (frame of cam0 at frame 0).
+        loops: every loop candidate.
+        report: JSON-able report (settings, timings, counts, metrics).
+        evaluation: per-pose (distance (N,), ATE (N,)) against ground truth, or None.
+        descriptors: per keyframe appearance descriptors (empty when loops were not closed).
+        words: per keyframe observed word ids of those descriptors (empty likewise).
+    """
+
+    vo: VOResult
+    graph: PoseGraph
+    T_w_frame: np.ndarray
+    loops: tuple[LoopCandidate, ...]
+    report: dict
+    evaluation: tuple[np.ndarray, np.ndarray] | None = None
+    descriptors: tuple[np.ndarray, ...] = ()
+    words: tuple[np.ndarray, ...] = ()
+
+
+def prefetched(seq: ImageSequence, depth: int) -> Iterator[Frame]:
+    """Iterate over a sequence's frames, decoding up to `depth` frames ahead in a thread."""
+    if depth == 0:
+        yield from seq
+        return
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="fabslam-load") as pool:
+        pending = [pool.submit(seq.__getitem__, i) for i in range(min(depth, len(seq)))]
+        for i in range(len(seq)):
+            frame = pending.pop(0).result()
+            nxt = i + depth
+            if nxt < len(seq):
+                pending.append(pool.submit(seq.__getitem__, nxt))
+            yield frame
+
+
+def run_frontend(
+    seq: ImageSequence,
+    config: RunConfig,
+    describe: bool,
+    progress: Progress = no_progress,
+) -> Frontend:
+    """Stereo VO over a sequence; each new keyframe's place features and appearance
+    descriptors are computed in a worker thread while tracking goes on (OpenCV releases the
+    GIL).
+
+    Args:
+        seq: a stereo sequence.
+        config: run settings.
+        describe: extract appearance descriptors of keyframes.
+        progress: callback over frames.
+
+    Raises:
+        ConfigError: for monocular sequences.
+    """
+    if not isinstance(seq.camera, StereoCamera):
+        raise ConfigError(
+            f"{seq.root}: monocular sequence; `fabslam run` needs rectified stereo for now "
+            "(monocular VO is not implemented yet)"
+        )
+    jobs: list[Future] = []
+    t_first = None
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="fabslam-keyframes") as pool:
+        vo = StereoVO(seq.camera, config.vo, executor=pool)
+        for n, frame in enumerate(prefetched(seq, config.prefetch), start=1):
+            if t_first is None:
+                t_first = time.perf_counter()
+            before = vo.n_keyframes
+            vo.process(frame)
+            if describe and vo.n_keyframes > before:
+                jobs.append(pool.submit(extract_descriptors, frame.left, config.loops.features))
+            progress(n, len(seq), f"{vo.n_keyframes} keyframes")
+        descriptors = tuple(j.result() for j in jobs)
+        result = vo.result()
+    steady = time.perf_counter() - t_first if t_first is not None else 0.0
+    return Frontend(result, descriptors, steady)
+
+
+def vo_pose_graph(vo: VOResult, session: int = 0) -> PoseGraph:
+    """The pose graph of one session's VO: keyframe vertices, odometry edges, segment gauges.
+
+    Args:
+        vo: the VO result.
+        session: session number (gtsam symbol character 'a' + session).
+
+    Returns:
+        A 3-D PoseGraph with vertex times; keys (session, keyframe id); a prior on the first
+        keyframe of every tracking segment, tight only for session 0's first (see `regauge`).
+    """
+    kfs = vo.keyframes
+    graph = PoseGraph.empty(3).add_vertices(
+        [(session, kf.id) for kf in kfs],
+        np.stack([kf.T_w_c for kf in kfs]),
+        t=np.array([kf.t for kf in kfs]),
+    )
+    edges = [
+        Edge("odometry", (session, e.i), (session, e.j), e.T_i_j, e.information, n)
+        for n, e in enumerate(vo.edges)
+    ]
+    first_of_segment = [
+        kf for k, kf in enumerate(kfs) if k == 0 or kfs[k - 1].segment != kf.segment
+    ]
+    edges += [
+        Edge("prior", (session, kf.id), (session, kf.id), kf.T_w_c, WEAK_GAUGE_INFORMATION,
+             len(edges) + n)
+        for n, kf in enumerate(first_of_segment)
+    ]
+    return regauge(graph.add_edges(edges))
+
+
+def regauge(graph: PoseGraph, links: np.ndarray | None = None) -> PoseGraph:
+    """One tight gauge per connected part of the graph, every other prior weak.
+
+    Vertices are connected by odometry and loop edges (only the loops where `links` is True,
+    when given). In each connected part, the prior on its first vertex (lowest session, then
+    index) becomes the tight gauge; all other priors become weak. Priors hold their vertex's
+    current pose. A part no closure joins to the rest is thus held in its own frame, which
+    keeps the whole problem well conditioned (gtsam's marginals fail on a long chain held only
+    by a weak prior).
+
+    Args:
+        graph: the pose graph.
+        links: (M,) bool over edges; loops that count as connections (default: all).
+
+    Returns:
+        The graph with re-weighted priors.
+    """
+    priors = np.flatnonzero(graph.kind_mask("prior"))
+    if len(priors) == 0:
+        return graph
+    joins = graph.kind_mask("odometry") | graph.kind_mask("loop")
+    if links is not None:
+        joins &= links | ~graph.kind_mask("loop")
+    n = graph.n_vertices
+    adjacency = coo_matrix((np.ones(int(joins.sum())), (graph.edge_a[joins], graph.edge_b[joins])),
+                           shape=(n, n))
+    _, part = connected_components(adjacency, directed=False)
+    rows = graph.edge_a[priors]
+    order = np.lexsort((graph.indices[rows], graph.sessions[rows]))
+    info = graph.information.copy()
+    info[priors] = WEAK_GAUGE_INFORMATION
+    _, first = np.unique(part[rows[order]], return_index=True)
+    info[priors[order[first]]] = GAUGE_INFORMATION
+    T = graph.T_a_b.copy()
+    T[priors] = graph.T_w_x[rows]
+    return dataclasses.replace(graph, information=info, T_a_b=T)
+
+
+def detect_loops(
+    fabmap: FabMap,
+    place_keys: list[tuple[int, int]],
+    keyframes: dict[tuple[int, int], Keyframe],
+    queries: Sequence[tuple[tuple[int, int], np.ndarray]],
+    camera: StereoCamera,
+    config: LoopConfig,
+    first_edge_id: int,
+    rng: np.random.Generator,
+    trace: list[tuple[tuple[int, int], tuple[int, int] | None, float]] | None = None,
+) -> tuple[list[LoopCandidate], list[Edge]]:
+    """Observe keyframes with FAB-MAP in order and verify every match geometrically.
+
+    Args:
+        fabmap: the place map (grows: a keyframe that matches nothing founds a new place).
+        place_keys: keyframe key of each FAB-MAP place, in place order (appended to here).
+        keyframes: keyframes by key, for verification (queries and all mapped places).
+        queries: (key, word ids) of the keyframes to observe, in time order.
+        camera: stereo camera of the query session.
+        config: loop-closing settings.
+        first_edge_id: id given to the first loop edge created.
+        rng: RANSAC seed source.
+        trace: if given, gets (query key, best candidate key or None, its posterior) for
+            every query, matched or not: the input of precision-recall curves.
+
+    Returns:
+        All candidates (verified or not) and the loop edges of the verified ones
+        (a = matched keyframe, b = query keyframe, T_a_b = query in match).
+    """
+    candidates: list[LoopCandidate] = []
+    edges: list[Edge] = []
+    for key, words in queries:
+        decision = fabmap.observe(words)
+        if trace is not None:
+            best = place_keys[decision.candidate] if decision.candidate >= 0 else None
+            trace.append((key, best, decision.candidate_probability))
+        if decision.match < 0:
+            place_keys.append(key)
+        if decision.candidate < 0 or decision.candidate_probability < config.min_probability:
+            continue
+        mkey = place_keys[decision.candidate]
+        q, m = keyframes[key], keyframes[mkey]
+        v = verify(q, m, camera, config.verify, rng)
+        edge_id = -1
+        if v.accepted:
+            edge_id = first_edge_id + len(edges)
+            info = with_covariance_floor(v.information, config.loop_sigma_floor)
+            edges.append(Edge("loop", mkey, key, v.T_a_b, info, edge_id))
+        candidates.append(
+            LoopCandidate(key, mkey, q.frame_index, m.frame_index, decision.candidate_probability,
+                          v.inliers, v.accepted, False, v.reason, edge_id)
+        )
+    return candidates, edges
+
+
+def with_covariance_floor(information: np.ndarray, sigma_floor: np.ndarray) -> np.ndarray:
+    """Information of the covariance inv(information) + diag(sigma_floor^2).
+
+    Args:
+        information: (6, 6) information, rotation first.
+        sigma_floor: (6,) standard deviations added in quadrature (rad, rad, rad, m, m, m).
+    """
+    cov = np.linalg.inv(information) + np.diag(np.asarray(sigma_floor, dtype=np.float64) ** 2)
+    out = np.linalg.inv(cov)
+    return 0.5 * (out + out.T)
+
+
+def judge_loops(
+    candidates: list[LoopCandidate], rejected_edge_ids: Sequence[int]
+) -> tuple[LoopCandidate, ...]:
+    """The optimiser's verdict on every verified candidate (an earlier verdict is replaced:
+    maps judge all their closures again at every addition); unverified ones keep the
+    verification's reason."""
+    rejected = set(int(i) for i in rejected_edge_ids)
+    out = []
+    for c in candidates:
+        if not c.verified:
+            out.append(dataclasses.replace(c, accepted=False))
+        elif c.edge_id in rejected:
+            out.append(dataclasses.replace(c, accepted=False, reason="rejected by PCM"))
+        else:
+            out.append(dataclasses.replace(c, accepted=True, reason="ok"))
+    return tuple(out)
+
+
+def keyframe_words(vocab: Vocabulary, descriptors: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Observed word ids of each keyframe."""
+    return [vocab.observed_words(d) for d in descriptors]
+
+
+def process_sequence(
+    seq: ImageSequence,
+    config: RunConfig | None = None,
+    vocabulary: Vocabulary | None = None,
+    progress: Progress = no_progress,
+    gps: GpsFixes | None = None,
+) -> RunResult:
+    """VO, loop closing (when a vocabulary is given) and robust optimisation of a sequence,
+    evaluated against its ground truth when there is one.
+
+    Args:
+        seq: an opened stereo sequence (see `sequences.open_sequence`).
+        config: run settings.
+        vocabulary: the visual vocabulary for FAB-MAP; loop closing is skipped without one.
+        progress: callback(done, total, message) over frames.
+        gps: GPS fixes to fuse (their frame and clock offset are estimated), or None.
+
+    Returns:
+        The run's result.
+    """
+    config = config or RunConfig()
+    close_loops = config.loops.enabled and vocabulary is not None
+    t_start = time.perf_counter()
+    front = run_frontend(seq, config, close_loops, progress)
+    vo = front.vo
+    t_vo = time.perf_counter()
+    graph = vo_pose_graph(vo)
+    candidates: list[LoopCandidate] = []
+    notes = list(seq.notes)
+    words: list[np.ndarray] = []
+    if close_loops:
+        rng = np.random.default_rng(config.seed)
+        fabmap = fabmap_from_vocabulary(vocabulary, config.loops.fabmap, rng)
+        words = keyframe_words(vocabulary, front.descriptors)
+        kf_by_key = {(0, kf.id): kf for kf in vo.keyframes}
+        candidates, loop_edges = detect_loops(
+            fabmap, [], kf_by_key, [((0, kf.id), w) for kf, w in zip(vo.keyframes, words,
+                                                                    strict=True)],
+            seq.camera, config.loops, graph.next_edge_id(), rng,
+        )
+        graph = graph.add_edges(loop_edges)
+    else:
+        notes.append("loop closing skipped: " + ("disabled" if not config.loops.enabled
+                                                 else "no vocabulary"))
+    t_loops = time.perf_counter()
+    rejected: tuple[int, ...] = ()
+    gps_report = None
+    if gps is not None:
+        fused = fuse_gps(graph, gps, GpsFusionConfig(robust=config.backend.robust, init="file"))
+        graph, rejected = fused.graph, fused.rejected_edge_ids
+        gps_report = {
+            "source": gps.source, "fixes_used": fused.n_fixes,
+            "fixes_downweighted": fused.n_downweighted, "gps_rmse_m": fused.gps_rmse_m,
+            "clock_shift_s": fused.clock_shift_s, "offset_s": fused.offset_s,
+            "T_enu_w": fused.T_enu_w,
+        }
+    elif graph.kind_mask("loop").any():
+        opt = optimize(graph, config.backend)
+        graph, rejected = opt.graph, opt.rejected_edge_ids
+    loops = judge_loops(candidates, rejected)
+    t_end = time.perf_counter()
+    T_w_frame = vo.frame_poses(graph.T_w_x)
+    n = len(seq)
+    duration = float(seq.timestamps[-1] - seq.timestamps[0]) if n > 1 else 0.0
+    steady = front.seconds_after_first_frame
+    report: dict = {
+        "sequence": sequence_summary(seq),
+        "settings": dataclasses.asdict(config),
+        "counts": {
+            "frames": n,
+            "keyframes": len(vo.keyframes),
+            "odometry_edges": len(vo.edges),
+            "segments": vo.n_segments,
+            "lost_frames": list(vo.lost_frames),
+            "loop_candidates": len(loops),
+            "loops_verified": sum(c.verified for c in loops),
+            "loops_accepted": sum(c.accepted for c in loops),
+            "loops_rejected_by_optimiser": len(rejected),
+        },
+        "timings_s": {
+            "total": t_end - t_start,
+            "frontend": t_vo - t_start,
+            "vo_stages": vo.timings_s,
+            "place_recognition_and_verification": t_loops - t_vo,
+            "optimisation": t_end - t_loops,
+        },
+        "throughput": {
+            "frames_per_s_after_first": (n - 1) / steady if steady > 0 else None,
+            "realtime_factor": duration / steady if steady > 0 and duration > 0 else None,
+        },
+        "notes": notes,
+        "gps": gps_report,
+    }
+    evaluation = None
+    report["metrics"] = None
+    if seq.ground_truth is not None:
+        ev = compare(
+            Trajectory(seq.timestamps, T_w_frame), Trajectory(seq.timestamps, seq.ground_truth),
+            "se3", by_index=True, est_name="estimate", ref_name="ground truth",
+        )
+        report["metrics"] = ev.metrics
+        evaluation = (ev.distance_m, ev.ate_errors_m)
+    return RunResult(vo, graph, T_w_frame, loops, report, evaluation, front.descriptors,
+                     tuple(words))
+
+
+def loop_segments(
+    loops: Sequence[LoopCandidate], graph: PoseGraph
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Positions of both ends of every accepted loop, from the graph's poses."""
+    return [
+        (graph.T_w_x[graph.row(c.match), :3, 3], graph.T_w_x[graph.row(c.query), :3, 3])
+        for c in loops if c.accepted
+    ]
+
+
+def write_run(out_dir: str | Path, seq: ImageSequence, result: RunResult) -> Path:
+    """Write a run's files into `out_dir` atomically (built aside, renamed when complete).
+
+    Returns:
+        The output folder.
+    """
+    out_dir = Path(out_dir)
+    with atomic_directory(out_dir) as tmp:
+        write_kitti_poses(tmp / "trajectory.kitti.txt", result.T_w_frame)
+        write_tum(tmp / "trajectory.tum", Trajectory(seq.timestamps, result.T_w_frame))
+        write_g2o(tmp / "graph.g2o", result.graph)
+        write_text_atomic(tmp / "loops.csv", loops_csv(result.loops))
+        plots = tmp / "plots"
+        plots.mkdir()
+        reference = None
+        if seq.ground_truth is not None:
+            reference = ("ground truth", seq.ground_truth[:, :3, 3])
+        plot_trajectories_top(
+            plots / "trajectory.png", [("fabslam", result.T_w_frame[:, :3, 3])],
+            loops=loop_segments(result.loops, result.graph),
+            title=f"{seq.name}: top view", plane="xz", reference=reference,
+        )
+        if result.evaluation is not None:
+            dist, err = result.evaluation
+            plot_errors_over_distance(
+                plots / "errors.png", dist, err, title=f"{seq.name}: ATE (SE3-aligned)"
+            )
+        report = dict(result.report)
+        report["outputs"] = sorted(
+            str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()
+        ) + ["report.json"]
+        write_text_atomic(tmp / "report.json", dumps(report))
+    return out_dir

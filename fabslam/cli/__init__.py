@@ -1,0 +1,1 @@
+"""The `fabslam` command line: argument parsing and one thin handler per command."""

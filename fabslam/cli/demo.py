@@ -1,0 +1,56 @@
+"""`fabslam demo`: the whole system on the synthetic town."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from fabslam.cli.common import ProgressBar, nonneg_int, positive_int
+
+logger = logging.getLogger("fabslam")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="run the whole system on the built-in synthetic town",
+        description="Generate (or reuse) the synthetic town under --data, learn a vocabulary "
+        "on a separate training town, run every session (VO, FAB-MAP, verification, robust "
+        "optimisation), merge all sessions into one map, evaluate against ground truth, and "
+        "write runs, map, export, plots and report.json into --out. Prints a summary table.",
+    )
+    p.add_argument("--data", type=Path, default=Path("runs") / "demo",
+                   help="where the demo town lives (default runs/demo)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="results folder (default DATA/results)")
+    p.add_argument("--sessions", type=positive_int, default=2, help="drives (default 2)")
+    p.add_argument("--frames", type=positive_int, default=600,
+                   help="frames per session (default 600)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="town seed (default 0)")
+    p.set_defaults(handler=_cmd_demo)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from fabslam.app.demo import run_demo, summary_table
+    from fabslam.app.pipeline import RunConfig
+    from sequences.synthetic.generate import TownConfig
+
+    out = args.out or args.data / "results"
+    bars: list[ProgressBar] = []
+
+    def progress(name: str) -> ProgressBar:
+        for b in bars:
+            b.close()
+        bars.append(ProgressBar(name, enabled=not args.quiet))
+        return bars[-1]
+
+    town = TownConfig(seed=args.seed, n_sessions=args.sessions, n_frames=args.frames)
+    try:
+        report = run_demo(args.data, out, town, RunConfig(seed=args.seed), progress)
+    finally:
+        for b in bars:
+            b.close()
+    print(summary_table(report))
+    print(f"results: {out} (report.json, sessions/, map/, export/plots/map.png)")
+    return 0
