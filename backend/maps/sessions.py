@@ -177,8 +177,16 @@ def camera_from_record(rec: dict, where: Path) -> StereoCamera:
 
 def same_calibration(a: StereoCamera, b: StereoCamera, rtol: float = 1e-6) -> bool:
     """True when two stereo cameras have the same intrinsics, size and baseline."""
+    return not calibration_differences(a, b, rtol)
+
+
+def calibration_differences(a: StereoCamera, b: StereoCamera, rtol: float = 1e-6) -> list[str]:
+    """The calibration values in which two stereo cameras differ, as "name a vs b" texts
+    (e.g. "fx 240.000 vs 250.000"); empty when they agree (see `same_calibration`)."""
     ra, rb = camera_record(a), camera_record(b)
-    return all(np.isclose(ra[k], rb[k], rtol=rtol, atol=1e-9) for k in ra)
+    digits = {"width": 0, "height": 0, "baseline_m": 4}  # pixels whole, metres to 0.1 mm
+    return [f"{k} {ra[k]:.{digits.get(k, 3)}f} vs {rb[k]:.{digits.get(k, 3)}f}"
+            for k in ra if not np.isclose(ra[k], rb[k], rtol=rtol, atol=1e-9)]
 
 
 def _ragged(arrays: list[np.ndarray], dtype: np.dtype, width: int) -> tuple[np.ndarray, np.ndarray]:

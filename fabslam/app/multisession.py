@@ -19,7 +19,9 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -30,7 +32,15 @@ from backend.graph.optimize import optimize
 from backend.graph.pcm import pcm_filter
 from backend.graph.posegraph import PoseGraph
 from backend.maps.loops import LoopCandidate
-from backend.maps.sessions import Session, SessionMap, same_calibration, session_components
+from backend.maps.sessions import (
+    Session,
+    SessionMap,
+    calibration_differences,
+    load_map,
+    same_calibration,
+    save_map,
+    session_components,
+)
 from fabslam.app.pipeline import (
     RunConfig,
     detect_loops,
@@ -41,6 +51,7 @@ from fabslam.app.pipeline import (
     vo_pose_graph,
 )
 from fabslam.core.camera import StereoCamera
+from fabslam.core.config import to_dict
 from fabslam.core.errors import GraphError, MapError
 from fabslam.core.geometry import inverse, rotation_angle
 from fabslam.core.poses_io import Trajectory
@@ -55,6 +66,47 @@ logger = logging.getLogger(__name__)
 # are good to centimetres; a few metres of VO drift along the session is the tolerance).
 _AGREE_M = 3.0
 _AGREE_DEG = 5.0
+
+
+@dataclass(frozen=True)
+class MapUpdate:
+    """What one addition of sessions to a map did.
+
+    Attributes:
+        sessions: sessions in the map afterwards.
+        added: names of the sessions added.
+        keyframes_in_map: graph vertices afterwards.
+        new_candidates: FAB-MAP loop candidates of the added keyframes.
+        new_verified: those that passed geometric verification.
+        inter_session_candidates: candidates between different sessions, whole map.
+        inter_session_accepted: those the optimiser kept.
+        loops_accepted_total: closures the optimiser kept, whole map.
+        components: sessions joined by accepted closures (one frame each).
+        timings_s: frontend, place_recognition, optimisation and total wall times (s).
+    """
+
+    sessions: int
+    added: tuple[str, ...]
+    keyframes_in_map: int
+    new_candidates: int
+    new_verified: int
+    inter_session_candidates: int
+    inter_session_accepted: int
+    loops_accepted_total: int
+    components: list[list[int]]
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        """The JSON record (keys in declaration order)."""
+        return {
+            "sessions": self.sessions, "added": list(self.added),
+            "keyframes_in_map": self.keyframes_in_map, "new_candidates": self.new_candidates,
+            "new_verified": self.new_verified,
+            "inter_session_candidates": self.inter_session_candidates,
+            "inter_session_accepted": self.inter_session_accepted,
+            "loops_accepted_total": self.loops_accepted_total,
+            "components": self.components, "timings_s": dict(self.timings_s),
+        }
 
 
 def _union(a: PoseGraph, b: PoseGraph) -> PoseGraph:
@@ -183,17 +235,17 @@ def join_sessions(
         "additions").
     """
     config = config or RunConfig()
-    reports = []
+    reports: list[MapUpdate] = []
     for s in sessions:
         if smap is not None and not same_calibration(smap.camera, camera):
             raise MapError(f"session {s.name}: calibration differs from the map's")
         t0 = time.perf_counter()
         smap, rep = _join(smap, [s], camera, vocabulary, config, t0, t0, trace=trace)
         reports.append(rep)
-    report = dict(reports[-1])
+    report = reports[-1].as_dict()
     report["additions"] = [
-        {"added": r["added"], "keyframes_in_map": r["keyframes_in_map"],
-         "timings_s": r["timings_s"]} for r in reports
+        {"added": list(r.added), "keyframes_in_map": r.keyframes_in_map,
+         "timings_s": r.timings_s} for r in reports
     ]
     return smap, report
 
@@ -204,7 +256,7 @@ def add_session(
     vocabulary: Vocabulary,
     config: RunConfig | None = None,
     progress: Progress = no_progress,
-) -> tuple[SessionMap, dict]:
+) -> tuple[SessionMap, MapUpdate]:
     """Create a map from a sequence, or add the sequence to a map as a new session.
 
     Args:
@@ -247,7 +299,7 @@ def _join(
     new_graph: PoseGraph | None = None,
     new_loops: Sequence[LoopCandidate] = (),
     trace: list | None = None,
-) -> tuple[SessionMap, dict]:
+) -> tuple[SessionMap, MapUpdate]:
     """Join new sessions (with their own graph and loops, or fresh VO graphs) to a map;
     FAB-MAP's best candidate of every query is appended to `trace` if given
     (`pipeline.detect_loops`)."""
@@ -289,19 +341,19 @@ def _join(
     new_map = SessionMap(camera, vocabulary, tuple(sessions), graph, loops)
     comps = new_map.components()
     inter = [c for c in loops if c.query[0] != c.match[0]]
-    report = {
-        "sessions": len(sessions),
-        "added": [sessions[i].name for i in new_ids],
-        "keyframes_in_map": graph.n_vertices,
-        "new_candidates": len(candidates),
-        "new_verified": sum(c.verified for c in candidates),
-        "inter_session_candidates": len(inter),
-        "inter_session_accepted": sum(c.accepted for c in inter),
-        "loops_accepted_total": sum(c.accepted for c in loops),
-        "components": comps,
-        "timings_s": {"frontend": t_front - t0, "place_recognition": t_loops - t_front,
-                      "optimisation": t_opt, "total": time.perf_counter() - t0},
-    }
+    report = MapUpdate(
+        sessions=len(sessions),
+        added=tuple(sessions[i].name for i in new_ids),
+        keyframes_in_map=graph.n_vertices,
+        new_candidates=len(candidates),
+        new_verified=sum(c.verified for c in candidates),
+        inter_session_candidates=len(inter),
+        inter_session_accepted=sum(c.accepted for c in inter),
+        loops_accepted_total=sum(c.accepted for c in loops),
+        components=comps,
+        timings_s={"frontend": t_front - t0, "place_recognition": t_loops - t_front,
+                   "optimisation": t_opt, "total": time.perf_counter() - t0},
+    )
     for i in new_ids if len(sessions) > 1 else ():
         if not any(i in c and len(c) > 1 for c in comps):
             logger.warning("session %d (%s) is not joined to any other session yet: it stays "
@@ -323,16 +375,29 @@ def same_vocabulary(a: Vocabulary, b: Vocabulary) -> bool:
 
 
 def merge_maps(
-    map_a: SessionMap, map_b: SessionMap, config: RunConfig | None = None
+    map_a: SessionMap, map_b: SessionMap, config: RunConfig | None = None,
+    names: tuple[str, str] = ("the first map", "the second map"),
 ) -> tuple[SessionMap, dict]:
     """Merge two independently built maps into one (map_a's vocabulary and frame).
 
+    Args:
+        map_a: the map whose vocabulary and frame the result keeps.
+        map_b: the map joined to it.
+        config: run settings (closure detection, verification, optimisation).
+        names: how error messages name the two maps (their folders, say).
+
+    Returns:
+        The merged map and the report (`MapUpdate.as_dict()` and "requantised": whether
+        map_b's words were re-quantised with map_a's vocabulary).
+
     Raises:
-        MapError: the maps' calibrations differ.
+        MapError: the maps' calibrations differ (both named, the differing values given).
     """
     config = config or RunConfig()
-    if not same_calibration(map_a.camera, map_b.camera):
-        raise MapError("the two maps were built with different calibrations")
+    differences = calibration_differences(map_a.camera, map_b.camera)
+    if differences:
+        raise MapError(f"{names[0]} and {names[1]} were built with different calibrations: "
+                       + ", ".join(differences))
     t0 = time.perf_counter()
     requant = not same_vocabulary(map_a.vocabulary, map_b.vocabulary)
     if requant:
@@ -345,10 +410,9 @@ def merge_maps(
                        match=(c.match[0] + n_a, c.match[1]),
                        edge_id=c.edge_id + shift if c.edge_id >= 0 else -1)
                for c in map_b.loops]
-    new_map, report = _join(map_a, list(map_b.sessions), map_a.camera, map_a.vocabulary,
+    new_map, update = _join(map_a, list(map_b.sessions), map_a.camera, map_a.vocabulary,
                             config, t0, t0, new_graph=graph_b, new_loops=loops_b)
-    report["requantised"] = requant
-    return new_map, report
+    return new_map, {**update.as_dict(), "requantised": requant}
 
 
 def evaluate_map(smap: SessionMap) -> dict:
@@ -384,3 +448,22 @@ def evaluate_map(smap: SessionMap) -> dict:
             entry["ate_joint_per_session_m"] = per
         out["components"].append(entry)
     return out
+
+
+def merge_map_folders(
+    map_a: str | Path, map_b: str | Path, out: str | Path, config: RunConfig | None = None
+) -> dict[str, Any]:
+    """What `fabslam merge` does: two map folders merged into a third (inputs unchanged).
+
+    Returns:
+        The `merge_maps` report with "map" (the output folder) and "config" (the resolved
+        run configuration).
+
+    Raises:
+        MapError: a folder is not a map, or the calibrations differ (both maps named).
+    """
+    config = config or RunConfig()
+    merged, report = merge_maps(load_map(map_a), load_map(map_b), config,
+                                names=(str(map_a), str(map_b)))
+    save_map(out, merged)
+    return {**report, "map": str(out), "config": {"run": to_dict(config)}}

@@ -43,6 +43,7 @@ from backend.graph.posegraph import Edge, PoseGraph
 from backend.maps.loops import LoopCandidate, loops_csv
 from fabslam.core.atomic import atomic_directory, write_text_atomic
 from fabslam.core.camera import StereoCamera
+from fabslam.core.config import to_dict
 from fabslam.core.errors import ConfigError
 from fabslam.core.jsonutil import dumps
 from fabslam.core.poses_io import Trajectory, write_kitti_poses, write_tum
@@ -154,7 +155,7 @@ class RunResult:
         graph: the optimised pose graph over keyframes (session 0), rejected loops removed.
         T_w_frame: (N, 4, 4) per-frame cam0 poses (frame of cam0 at frame 0).
         loops: every loop candidate.
-        report: JSON-able report (settings, timings, counts, metrics).
+        report: JSON-able report (settings, config, timings, counts, metrics).
         evaluation: per-pose (distance (N,), ATE (N,)) against ground truth, or None.
         descriptors: per keyframe appearance descriptors (empty when loops were not closed).
         words: per keyframe observed word ids of those descriptors (empty likewise).
@@ -185,6 +186,19 @@ def prefetched(seq: ImageSequence, depth: int) -> Iterator[Frame]:
             yield frame
 
 
+def require_stereo(seq: ImageSequence) -> None:
+    """Refuse a monocular sequence.
+
+    Raises:
+        ConfigError: naming the sequence.
+    """
+    if not isinstance(seq.camera, StereoCamera):
+        raise ConfigError(
+            f"{seq.root}: monocular sequence; `fabslam run` needs rectified stereo for now "
+            "(monocular VO is not implemented yet)"
+        )
+
+
 def run_frontend(
     seq: ImageSequence,
     config: RunConfig,
@@ -204,11 +218,7 @@ def run_frontend(
     Raises:
         ConfigError: for monocular sequences.
     """
-    if not isinstance(seq.camera, StereoCamera):
-        raise ConfigError(
-            f"{seq.root}: monocular sequence; `fabslam run` needs rectified stereo for now "
-            "(monocular VO is not implemented yet)"
-        )
+    require_stereo(seq)
     jobs: list[Future] = []
     t_first = None
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="fabslam-keyframes") as pool:
@@ -455,6 +465,9 @@ def process_sequence(
     report: dict = {
         "sequence": sequence_summary(seq),
         "settings": dataclasses.asdict(config),
+        # The same settings as a configuration file's section: `fabslam run --config` with
+        # this block (JSON is YAML) repeats the run.
+        "config": {"run": to_dict(config)},
         "counts": {
             "frames": n,
             "keyframes": len(vo.keyframes),

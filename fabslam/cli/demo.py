@@ -3,12 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
-from fabslam.cli.common import ProgressBar, nonneg_int, positive_int
-
-logger = logging.getLogger("fabslam")
+from fabslam.cli.common import HelpFormatter, ProgressBars, nonneg_int, positive_int
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -19,15 +16,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "on a separate training town, run every session (VO, FAB-MAP, verification, robust "
         "optimisation), merge all sessions into one map, evaluate against ground truth, and "
         "write runs, map, export, plots and report.json into --out. Prints a summary table.",
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--data", type=Path, default=Path("runs") / "demo",
-                   help="where the demo town lives (default runs/demo)")
+                   help="where the demo town lives")
     p.add_argument("--out", type=Path, default=None,
-                   help="results folder (default DATA/results)")
-    p.add_argument("--sessions", type=positive_int, default=2, help="drives (default 2)")
+                   help="results folder (default: DATA/results)")
+    p.add_argument("--sessions", type=positive_int, default=2, help="drives")
     p.add_argument("--frames", type=positive_int, default=600,
-                   help="frames per session (default 600)")
-    p.add_argument("--seed", type=nonneg_int, default=0, help="town seed (default 0)")
+                   help="frames per session")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="town seed")
     p.set_defaults(handler=_cmd_demo)
 
 
@@ -37,20 +35,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from sequences.synthetic.generate import TownConfig
 
     out = args.out or args.data / "results"
-    bars: list[ProgressBar] = []
-
-    def progress(name: str) -> ProgressBar:
-        for b in bars:
-            b.close()
-        bars.append(ProgressBar(name, enabled=not args.quiet))
-        return bars[-1]
-
     town = TownConfig(seed=args.seed, n_sessions=args.sessions, n_frames=args.frames)
-    try:
-        report = run_demo(args.data, out, town, RunConfig(seed=args.seed), progress)
-    finally:
-        for b in bars:
-            b.close()
+    with ProgressBars(enabled=not args.quiet) as bars:
+        report = run_demo(args.data, out, town, RunConfig(seed=args.seed), bars)
     print(summary_table(report))
     print(f"results: {out} (report.json, sessions/, map/, export/plots/map.png)")
     return 0

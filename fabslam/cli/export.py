@@ -3,12 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
-from fabslam.cli.common import print_json
-
-logger = logging.getLogger("fabslam")
+from fabslam.cli.common import HelpFormatter, print_json
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -18,8 +15,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Per-session trajectories in the common frame (KITTI and TUM), graph.g2o, "
         "loops.csv, report.json (sessions, components, closures, metrics when ground truth "
         "is found) and plots/ (all sessions in one top view, closures drawn).",
+        formatter_class=HelpFormatter,
     )
-    p.add_argument("map", type=Path)
+    p.add_argument("map", type=Path, help="map folder")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.set_defaults(handler=_cmd_export)
 

@@ -13,16 +13,16 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from fabslam.cli import demo, export, merge, optimize, places, run, synth, vocab
+from fabslam.cli import config, demo, export, merge, optimize, places, run, synth, vocab
 from fabslam.cli import eval as eval_cmd
-from fabslam.cli.common import Handler
+from fabslam.cli.common import Handler, HelpFormatter
 from fabslam.core import __version__
 from fabslam.core.errors import FabslamError
 
 logger = logging.getLogger("fabslam")
 
 # One module per command, each with `add_parser(sub)`; the order is the order of `--help`.
-COMMANDS = (eval_cmd, run, merge, export, optimize, vocab, places, synth, demo)
+COMMANDS = (eval_cmd, run, merge, export, optimize, vocab, places, synth, demo, config)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,11 +30,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fabslam",
         description="Visual SLAM backend: VO, FAB-MAP place recognition, GTSAM pose graphs.",
+        formatter_class=HelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"fabslam {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="log what happens (INFO); -vv: debug logging")
     parser.add_argument(
-        "-q", "--quiet", action="store_true", help="no progress bars, warnings only"
+        "-q", "--quiet", action="store_true", help="no progress bars (warnings still shown)"
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for command in COMMANDS:
@@ -48,8 +50,9 @@ def run_command(args: argparse.Namespace) -> int:
     return handler(args)
 
 
-def _setup_logging(verbose: bool, quiet: bool) -> None:
-    level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
+def _setup_logging(verbose: int) -> None:
+    # Warnings by default (the progress bars show that work goes on); -v tells what happens.
+    level = logging.DEBUG if verbose >= 2 else logging.INFO if verbose else logging.WARNING
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger()
@@ -61,7 +64,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    _setup_logging(args.verbose, args.quiet)
+    _setup_logging(args.verbose)
     try:
         return run_command(args)
     except FabslamError as exc:

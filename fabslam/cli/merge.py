@@ -1,14 +1,11 @@
-"""`fabslam merge`: join two maps into one."""
+"""`fabslam merge`: join two maps into one (`fabslam.app.multisession.merge_map_folders`)."""
 
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
-from fabslam.cli.common import print_json
-
-logger = logging.getLogger("fabslam")
+from fabslam.cli.common import HelpFormatter, add_config_option, print_json, resolve_config
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -17,20 +14,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="merge two maps built independently into one",
         description="Re-quantise MAP_B with MAP_A's vocabulary if they differ, find and verify "
         "the closures between them, optimise the union (robust to wrong closures) and write "
-        "MAP_C atomically. The inputs are not changed.",
+        "the merged map into --out atomically. The inputs are not changed.",
+        formatter_class=HelpFormatter,
     )
-    p.add_argument("map_a", type=Path)
-    p.add_argument("map_b", type=Path)
+    p.add_argument("map_a", type=Path, metavar="MAP_A", help="map whose vocabulary and frame "
+                   "the merged map keeps")
+    p.add_argument("map_b", type=Path, metavar="MAP_B", help="map joined to it")
     p.add_argument("--out", type=Path, required=True, help="the merged map folder")
+    add_config_option(p, "run")
     p.set_defaults(handler=_cmd_merge)
 
 
 def _cmd_merge(args: argparse.Namespace) -> int:
-    from backend.maps.sessions import load_map, save_map
-    from fabslam.app.multisession import merge_maps
+    from fabslam.app.multisession import merge_map_folders
 
-    merged, report = merge_maps(load_map(args.map_a), load_map(args.map_b))
-    save_map(args.out, merged)
-    report["map"] = str(args.out)
-    print_json(report)
+    config = resolve_config(args, "run", {})
+    print_json(merge_map_folders(args.map_a, args.map_b, args.out, config))
     return 0

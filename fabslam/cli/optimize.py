@@ -1,14 +1,18 @@
-"""`fabslam optimize`: optimise a g2o pose graph."""
+"""`fabslam optimize`: optimise a g2o pose graph (`fabslam.app.optimize.optimize_file`)."""
 
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
-from fabslam.cli.common import positive_int, print_json
-
-logger = logging.getLogger("fabslam")
+from fabslam.cli.common import (
+    ConfigDefault,
+    HelpFormatter,
+    add_config_option,
+    positive_int,
+    print_json,
+    resolve_config,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -17,53 +21,33 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="optimise a g2o pose graph (LM, robust to wrong loop closures)",
         description="Read a g2o pose graph (SE2 or SE3:QUAT), optimise it with gtsam and write "
         "the result atomically. Prints one JSON object: costs (chi2 and gtsam error = 0.5 "
-        "chi2), iterations, time, counts and the ids (0-based file order) of rejected edges. "
-        "A diverging optimisation exits 1 and writes nothing.",
+        "chi2), iterations, time, counts, the ids (0-based file order) of rejected edges and "
+        "the resolved configuration. A diverging optimisation exits 1 and writes nothing.",
+        formatter_class=HelpFormatter,
     )
     p.add_argument("graph", type=Path, help="input .g2o file")
     p.add_argument("--out", type=Path, required=True, help="output .g2o file")
     p.add_argument(
-        "--robust", choices=("none", "huber", "cauchy", "gnc", "pcm"), default="none",
-        help="handling of wrong loop closures (default none)",
+        "--robust", choices=("none", "huber", "cauchy", "gnc", "pcm"),
+        default=ConfigDefault("optimize", "robust"),
+        help="handling of wrong loop closures",
     )
     p.add_argument(
-        "--init", choices=("file", "odometry", "chordal"), default="file",
+        "--init", choices=("file", "odometry", "chordal"),
+        default=ConfigDefault("optimize", "init"),
         help="initial guess: the file's vertices, odometry chaining or chordal relaxation",
     )
-    p.add_argument("--max-iters", type=positive_int, default=100, help="LM iteration limit")
+    p.add_argument("--max-iters", type=positive_int, default=ConfigDefault("optimize",
+                   "max_iters"), help="LM iteration limit")
+    add_config_option(p, "optimize")
     p.set_defaults(handler=_cmd_optimize)
 
 
 def _cmd_optimize(args: argparse.Namespace) -> int:
-    import time
+    from fabslam.app.optimize import optimize_file
 
-    from backend.graph.g2o import load_g2o, write_g2o
-    from backend.graph.optimize import OptimizeConfig, optimize
-
-    t0 = time.perf_counter()
-    g2o = load_g2o(args.graph)
-    graph = g2o.graph
-    config = OptimizeConfig(robust=args.robust, init=args.init, max_iters=args.max_iters)
-    result = optimize(graph, config, g2o_path=g2o.gtsam_path)
-    write_g2o(args.out, result.graph, g2o.edge_records)
-    print_json(
-        {
-            "graph": str(args.graph),
-            "out": str(args.out),
-            "robust": args.robust,
-            "init": args.init,
-            "initial_chi2": result.initial_chi2,
-            "final_chi2": result.final_chi2,
-            "initial_gtsam_error": result.initial_error,
-            "final_gtsam_error": result.final_error,
-            "iterations": result.iterations,
-            "converged": result.converged,
-            "time_s": time.perf_counter() - t0,
-            "optimize_time_s": result.time_s,
-            "n_vertices": graph.n_vertices,
-            "n_edges": graph.n_edges,
-            "n_loops": int(graph.kind_mask("loop").sum()),
-            "rejected_edges": list(result.rejected_edge_ids),
-        }
-    )
+    config = resolve_config(args, "optimize", {
+        "robust": args.robust, "init": args.init, "max_iters": args.max_iters,
+    })
+    print_json(optimize_file(args.graph, args.out, config))
     return 0

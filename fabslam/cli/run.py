@@ -1,14 +1,21 @@
-"""`fabslam run`: one sequence end to end, into a run folder or a map."""
+"""`fabslam run`: one sequence end to end, into a run folder or a map
+(`fabslam.app.run.run_sequence` / `run_into_map`)."""
 
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
-from fabslam.cli.common import SEQUENCE_FORMATS, ProgressBar, positive_int, print_json, usage_error
-
-logger = logging.getLogger("fabslam")
+from fabslam.cli.common import (
+    SEQUENCE_FORMATS,
+    HelpFormatter,
+    ProgressBar,
+    add_config_option,
+    positive_int,
+    print_json,
+    resolve_config,
+    usage_error,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -17,7 +24,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="reconstruct the trajectory of one sequence",
         description="Stereo VO over SEQUENCE, pose graph, evaluation against ground truth when "
         "found. Writes trajectory.kitti.txt, trajectory.tum, graph.g2o, loops.csv, report.json "
-        "and plots/ into --out (atomically: built aside, renamed when complete).",
+        "and plots/ into --out (atomically: built aside, renamed when complete). Prints the "
+        "summary, with the accuracy when ground truth is found (also with --map: the new "
+        "session's and the map's).",
+        formatter_class=HelpFormatter,
     )
     p.add_argument("sequence", type=Path, help="sequence folder (KITTI, EuRoC, TUM, image folder)")
     p.add_argument("--out", type=Path, default=None,
@@ -26,100 +36,37 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="multi-session map folder: created, or the sequence is added to it as "
                    "a new session")
     p.add_argument("--format", choices=SEQUENCE_FORMATS, default=None,
-                   help="force the sequence format")
-    p.add_argument("--frames", type=positive_int, default=None, help="only the first N frames")
+                   help="force the sequence format (default: detected)")
+    p.add_argument("--frames", type=positive_int, default=None,
+                   help="only the first N frames (default: all)")
     p.add_argument("--vocab", type=Path, default=None,
                    help="FAB-MAP vocabulary (from `fabslam vocab train`) for loop closing; "
                    "without it loops are not closed")
-    p.add_argument("--no-loops", action="store_true", help="VO and odometry graph only")
+    p.add_argument("--no-loops", action="store_true", default=None,
+                   help="VO and odometry graph only (sets loops.enabled: false)")
     p.add_argument("--gps", type=Path, default=None,
                    help="GPS log to fuse (ENU CSV, NMEA GGA, KITTI OXTS folder, lat/lon CSV); "
                    "its frame and clock offset are estimated")
+    add_config_option(p, "run")
     p.set_defaults(handler=_cmd_run)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from appearance.vocabulary import load_vocabulary
-    from fabslam.app.pipeline import LoopConfig, RunConfig, process_sequence, write_run
-    from sequences import open_sequence
+    from fabslam.app.run import run_into_map, run_sequence
 
     if args.out is None and args.map is None:
         raise usage_error(args, "run: give --out DIR, --map MAPDIR, or both")
     if args.map is not None and args.gps is not None:
         raise usage_error(args, "run: --gps fuses one session; it cannot be combined with --map")
-    seq = open_sequence(args.sequence, args.format)
-    if args.frames is not None:
-        seq = seq.head(args.frames)
-    logger.info("%s: %d frames (%s)", seq.name, len(seq), seq.fmt)
-    config = RunConfig(loops=LoopConfig(enabled=not args.no_loops))
-    if args.map is not None:
-        return _run_into_map(args, seq, config)
-    vocab = None
-    if args.vocab is not None and not args.no_loops:
-        vocab = load_vocabulary(args.vocab)
-    elif not args.no_loops:
-        logger.warning("no --vocab given: loops are not closed (train one with `fabslam vocab "
-                       "train` on images of your environment)")
-    gps = None
-    if args.gps is not None:
-        from backend.gps.readers import read_gps
-
-        gps = read_gps(args.gps)
+    config = resolve_config(args, "run", {"loops.enabled": False if args.no_loops else None})
     with ProgressBar("VO", enabled=not args.quiet) as bar:
-        result = process_sequence(seq, config, vocab, progress=bar, gps=gps)
-    write_run(args.out, seq, result)
-    counts = result.report["counts"]
-    summary = {
-        "out": str(args.out),
-        "frames": counts["frames"],
-        "keyframes": counts["keyframes"],
-        "segments": counts["segments"],
-        "loops_accepted": counts["loops_accepted"],
-        "frames_per_s": result.report["throughput"]["frames_per_s_after_first"],
-    }
-    if result.report["gps"] is not None:
-        summary["gps"] = {k: result.report["gps"][k]
-                          for k in ("fixes_used", "gps_rmse_m", "offset_s")}
-    metrics = result.report.get("metrics")
-    if metrics:
-        summary.update(
-            {k: metrics[k] for k in ("ate_rmse_m", "end_drift_pct", "kitti_t_err_pct")}
-        )
-    print_json(summary)
-    return 0
-
-
-def _run_into_map(args: argparse.Namespace, seq, config) -> int:
-    from appearance.vocabulary import load_vocabulary
-    from backend.maps.sessions import is_map, load_map, save_map
-    from fabslam.app.multisession import add_session
-    from fabslam.core.errors import MapError
-
-    smap = None
-    if args.map.exists():
-        if is_map(args.map):
-            smap = load_map(args.map)
-        elif args.map.is_dir() and not any(args.map.iterdir()):
-            pass
+        if args.map is not None:
+            report = run_into_map(args.sequence, args.map, config, fmt=args.format,
+                                  frames=args.frames, vocabulary=args.vocab, export=args.out,
+                                  progress=bar)
         else:
-            raise MapError(f"{args.map}: exists and is not a fabslam map (no map.json)")
-    if smap is not None:
-        vocab = smap.vocabulary
-        if args.vocab is not None:
-            logger.warning("--vocab ignored: the map keeps the vocabulary it was built with")
-    elif args.vocab is not None:
-        vocab = load_vocabulary(args.vocab)
-    else:
-        raise MapError("a new map needs a vocabulary: give --vocab FILE "
-                       "(train one with `fabslam vocab train`)")
-    with ProgressBar(f"VO {seq.name}", enabled=not args.quiet) as bar:
-        new_map, report = add_session(smap, seq, vocab, config, progress=bar)
-    save_map(args.map, new_map)
-    report["map"] = str(args.map)
-    if args.out is not None:
-        from fabslam.app.export import export_map
-
-        export_map(new_map, args.out)
-        report["export"] = str(args.out)
-    print_json(report)
+            report = run_sequence(args.sequence, args.out, config, fmt=args.format,
+                                  frames=args.frames, vocabulary=args.vocab, gps=args.gps,
+                                  progress=bar)
+    print_json(report.as_dict())
     return 0

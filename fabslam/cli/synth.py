@@ -3,12 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
-from fabslam.cli.common import ProgressBar, nonneg_int, positive_int, print_json
-
-logger = logging.getLogger("fabslam")
+from fabslam.cli.common import HelpFormatter, ProgressBar, nonneg_int, positive_int, print_json
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -19,18 +16,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--out: KITTI layout (sequences/NN, poses/NN.txt), world_poses/, depth/, gps/ and "
         "places/ (see synth.json there). The same options give byte-identical files; the "
         "folder appears only when complete.",
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--sessions", type=positive_int, default=2, help="drives (default 2)")
+    p.add_argument("--sessions", type=positive_int, default=2, help="drives")
     p.add_argument("--frames", type=positive_int, default=600,
-                   help="frames per session at 10 Hz (default 600)")
-    p.add_argument("--seed", type=nonneg_int, default=0, help="master seed (default 0)")
+                   help="frames per session at 10 Hz")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="master seed")
     p.add_argument("--width", type=positive_int, default=960, help="image width (px)")
     p.add_argument("--height", type=positive_int, default=288, help="image height (px)")
     p.add_argument("--blocks", type=positive_int, default=5,
-                   help="blocks per side of the square town, outer ring included (default 5)")
+                   help="blocks per side of the square town, outer ring included")
     p.add_argument("--movers", type=nonneg_int, default=6,
-                   help="moving vehicles per session (default 6)")
+                   help="moving vehicles per session")
     p.add_argument("--no-depth", action="store_true", help="do not write depth images")
     p.add_argument("--reuse", action="store_true",
                    help="keep --out as is if its synth.json holds the same settings")

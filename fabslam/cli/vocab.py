@@ -1,15 +1,12 @@
-"""`fabslam vocab train`: learn a visual vocabulary from images."""
+"""`fabslam vocab train`: learn a visual vocabulary from images
+(`fabslam.app.vocab.train_vocabulary_from_images`)."""
 
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
-from fabslam.cli.common import nonneg_int, positive_int, print_json
-from fabslam.cli.images import describe_images, image_paths, train_vocab
-
-logger = logging.getLogger("fabslam")
+from fabslam.cli.common import HelpFormatter, ProgressBars, nonneg_int, positive_int, print_json
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -17,6 +14,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "vocab",
         help="visual vocabularies for place recognition",
         description="Visual vocabularies (k-means words, coarse-to-fine index, Chow-Liu tree).",
+        formatter_class=HelpFormatter,
     )
     vsub = p.add_subparsers(dest="vocab_command", metavar="ACTION", required=True)
     t = vsub.add_parser(
@@ -26,23 +24,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "(folders: their images in name order), the Chow-Liu tree over the training images' "
         "word occurrences, and store both with the training word lists (FAB-MAP's new-place "
         "samples) in one versioned .npz.",
+        formatter_class=HelpFormatter,
     )
     t.add_argument("inputs", nargs="+", type=Path, metavar="IMAGES_OR_DIRS")
     t.add_argument("--out", type=Path, required=True, help="vocabulary file (.npz)")
     t.add_argument("--words", type=positive_int, default=5000, help="vocabulary size")
     t.add_argument("--seed", type=nonneg_int, default=0, help="random seed")
     t.add_argument("--features", type=positive_int, default=1000, help="features per image")
-    t.add_argument("--descriptor", choices=("rootsift", "sift"), default="rootsift")
+    t.add_argument("--descriptor", choices=("rootsift", "sift"), default="rootsift",
+                   help="local descriptor")
     t.set_defaults(handler=_cmd_vocab_train)
 
 
-
 def _cmd_vocab_train(args: argparse.Namespace) -> int:
-    from appearance.vocabulary import save_vocabulary
+    from fabslam.app.vocab import train_vocabulary_from_images
 
-    paths = image_paths(args.inputs, dirs_only=False)
-    descs, gists = describe_images(paths, args.descriptor, args.features, True, args.quiet)
-    vocab = train_vocab(descs, gists, args.words, args.descriptor, args.seed, args.quiet)
-    save_vocabulary(vocab, args.out)
-    print_json({"out": str(args.out), "images": len(paths), **vocab.stats})
+    with ProgressBars(enabled=not args.quiet) as bars:
+        summary = train_vocabulary_from_images(
+            args.inputs, args.out, words=args.words, seed=args.seed, features=args.features,
+            descriptor=args.descriptor, progress=bars,
+        )
+    print_json(summary.as_dict())
     return 0

@@ -6,6 +6,7 @@ Long-running library functions take an optional ``progress`` callback, called as
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol
 
 
@@ -15,3 +16,13 @@ class Progress(Protocol):
 
 def no_progress(done: int, total: int, message: str = "") -> None:
     """A progress callback that does nothing."""
+
+
+# A function that gives the progress callback of one named stage of a longer job (each stage
+# its own bar in the CLI): `progress("features")(done, total, message)`.
+ProgressFactory = Callable[[str], Progress]
+
+
+def no_progress_factory(stage: str) -> Progress:
+    """A progress factory whose callbacks do nothing."""
+    return no_progress

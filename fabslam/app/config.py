@@ -1,0 +1,60 @@
+"""The configuration file of the commands: one section per command, each the command's
+frozen config dataclass (`fabslam.core.config` does the conversion and the checks).
+
+    run:       RunConfig       (`fabslam run`, `fabslam merge`)
+    places:    PlacesConfig    (`fabslam places`)
+    optimize:  OptimizeConfig  (`fabslam optimize`)
+
+`fabslam config --dump` prints `dump_defaults()`; every report stores its command's resolved
+section under "config", which `--config` reads back.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from os import PathLike
+from typing import Any
+
+from backend.graph.optimize import OptimizeConfig
+from fabslam.app.pipeline import RunConfig
+from fabslam.app.places import PlacesConfig
+from fabslam.core.config import dump_yaml, load_config, read_sections
+
+# Section name -> the defaults of the command(s) reading it.
+DEFAULTS: dict[str, Callable[[], Any]] = {
+    "run": RunConfig,
+    "places": PlacesConfig,
+    "optimize": OptimizeConfig,
+}
+SECTIONS = tuple(DEFAULTS)
+
+
+def command_config(section: str, path: str | PathLike[str] | None = None) -> Any:
+    """The defaults of `section` with a configuration file's section applied, if a file is
+    given.
+
+    Raises:
+        ConfigError: naming the file and the key path.
+    """
+    return load_config(path, section, DEFAULTS[section](), SECTIONS)
+
+
+def dump_defaults(sections: Sequence[str] = SECTIONS) -> str:
+    """YAML of the default configuration of `sections`, which loads back to the defaults."""
+    return dump_yaml({name: DEFAULTS[name]() for name in sections})
+
+
+def check_file(path: str | PathLike[str], section: str | None = None) -> dict[str, Any]:
+    """Validate a configuration file (every section, or only `section`).
+
+    Returns:
+        {"config": file, "sections": names of the sections it sets}.
+
+    Raises:
+        ConfigError: naming the file and the key path.
+    """
+    present = read_sections(path, SECTIONS)
+    names = [s for s in SECTIONS if s in present and section in (None, s)]
+    for name in names:
+        command_config(name, path)
+    return {"config": str(path), "sections": names}

@@ -1,0 +1,264 @@
+"""`fabslam run` as library calls: one sequence into a run folder, or into a map.
+
+    run_sequence(path, out_dir, config)     what `fabslam run SEQ --out DIR` does
+    run_into_map(path, map_dir, config)     what `fabslam run SEQ --map MAPDIR` does
+
+Both take paths (the sequence folder, the vocabulary and GPS files) and return a typed
+summary whose `as_dict()` is the JSON the command prints. For sequences and vocabularies
+already in memory, use `pipeline.process_sequence` and `multisession.add_session`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from appearance.vocabulary import load_vocabulary
+from backend.evaluation.metrics import compare
+from backend.gps.readers import read_gps
+from backend.maps.sessions import SessionMap, is_map, load_map, save_map
+from fabslam.app.export import export_map
+from fabslam.app.multisession import MapUpdate, add_session, evaluate_map
+from fabslam.app.pipeline import RunConfig, RunResult, process_sequence, require_stereo, write_run
+from fabslam.core.config import to_dict
+from fabslam.core.errors import MapError
+from fabslam.core.poses_io import Trajectory
+from fabslam.core.progress import Progress, no_progress
+from sequences import open_sequence
+from sequences.base import Sequence as ImageSequence
+
+logger = logging.getLogger(__name__)
+
+# The accuracy figures a run's summary shows (all of `compare(...).metrics` is in report.json).
+SUMMARY_METRICS = ("ate_rmse_m", "end_drift_pct", "kitti_t_err_pct")
+
+
+def open_input(path: str | Path, fmt: str | None = None, frames: int | None = None
+               ) -> ImageSequence:
+    """Open a sequence (format detected unless `fmt` is given), only its first `frames`."""
+    seq = open_sequence(path, fmt)
+    if frames is not None:
+        seq = seq.head(frames)
+    logger.info("%s: %d frames (%s)", seq.name, len(seq), seq.fmt)
+    return seq
+
+
+@dataclass(frozen=True)
+class GpsSummary:
+    """GPS fusion figures of a run: fixes used, RMSE of the fused trajectory against them (m),
+    the estimated receiver clock offset (s)."""
+
+    fixes_used: int
+    gps_rmse_m: float
+    offset_s: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"fixes_used": self.fixes_used, "gps_rmse_m": self.gps_rmse_m,
+                "offset_s": self.offset_s}
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What `run_sequence` did: the summary `fabslam run --out` prints.
+
+    Attributes:
+        out: the run folder (its report.json holds everything, `config` included).
+        frames, keyframes, segments: counts (segments: tracking segments, >1 after a loss).
+        loops_accepted: loop closures the optimiser kept.
+        frames_per_s: VO throughput after the first frame (None for one frame).
+        gps: fusion figures when a GPS log was fused.
+        metrics: SUMMARY_METRICS against ground truth when the sequence has one.
+        config: the resolved run configuration.
+    """
+
+    out: Path
+    frames: int
+    keyframes: int
+    segments: int
+    loops_accepted: int
+    frames_per_s: float | None
+    gps: GpsSummary | None
+    metrics: dict[str, float | None] | None
+    config: RunConfig
+
+    @classmethod
+    def of(cls, out: Path, result: RunResult, config: RunConfig) -> RunSummary:
+        report = result.report
+        counts = report["counts"]
+        gps = report["gps"]
+        metrics = report.get("metrics")
+        return cls(
+            out=out, frames=counts["frames"], keyframes=counts["keyframes"],
+            segments=counts["segments"], loops_accepted=counts["loops_accepted"],
+            frames_per_s=report["throughput"]["frames_per_s_after_first"],
+            gps=None if gps is None else GpsSummary(gps["fixes_used"], gps["gps_rmse_m"],
+                                                    gps["offset_s"]),
+            metrics={k: metrics[k] for k in SUMMARY_METRICS} if metrics else None,
+            config=config,
+        )
+
+    def as_dict(self) -> dict[str, Any]:
+        """The printed JSON: out, counts, frames_per_s, gps (if fused), metrics flattened in
+        (if ground truth); the configuration is in report.json, not here."""
+        out: dict[str, Any] = {
+            "out": str(self.out), "frames": self.frames, "keyframes": self.keyframes,
+            "segments": self.segments, "loops_accepted": self.loops_accepted,
+            "frames_per_s": self.frames_per_s,
+        }
+        if self.gps is not None:
+            out["gps"] = self.gps.as_dict()
+        if self.metrics:
+            out.update(self.metrics)
+        return out
+
+
+def run_sequence(
+    sequence: str | Path,
+    out_dir: str | Path,
+    config: RunConfig | None = None,
+    *,
+    fmt: str | None = None,
+    frames: int | None = None,
+    vocabulary: str | Path | None = None,
+    gps: str | Path | None = None,
+    progress: Progress = no_progress,
+) -> RunSummary:
+    """Stereo VO, loop closing and the robust pose graph of one sequence, written into a run
+    folder (see `pipeline.write_run`: trajectories, graph, loops, report.json, plots).
+
+    Args:
+        sequence: the sequence folder (KITTI, EuRoC, TUM, image folder, synthetic).
+        out_dir: the run folder, replaced atomically when complete.
+        config: run settings (default `RunConfig()`); stored in report.json under "config".
+        fmt: force the sequence format.
+        frames: only the first N frames.
+        vocabulary: a FAB-MAP vocabulary file for loop closing; without one (or with
+            `config.loops.enabled` False) loops are not closed.
+        gps: a GPS log to fuse (its frame and clock offset are estimated).
+        progress: callback over frames.
+
+    Raises:
+        DatasetError, ConfigError, FabslamError: bad input, named; nothing is written.
+    """
+    config = config or RunConfig()
+    seq = open_input(sequence, fmt, frames)
+    # The inputs are checked before any warning, so that a warning never precedes the real
+    # error (a monocular sequence used to get "no --vocab" first).
+    require_stereo(seq)
+    fixes = read_gps(gps) if gps is not None else None
+    vocab = None
+    if config.loops.enabled and vocabulary is not None:
+        vocab = load_vocabulary(vocabulary)
+    elif config.loops.enabled:
+        logger.warning("no --vocab given: loops are not closed (train one with `fabslam vocab "
+                       "train` on images of your environment)")
+    result = process_sequence(seq, config, vocab, progress=progress, gps=fixes)
+    write_run(out_dir, seq, result)
+    return RunSummary.of(Path(out_dir), result, config)
+
+
+@dataclass(frozen=True)
+class MapRunReport:
+    """What `run_into_map` did: the JSON `fabslam run --map` prints.
+
+    Attributes:
+        update: the addition (closures, components, timings).
+        map: the map folder.
+        export: the export folder, if one was written.
+        metrics: when ground truth exists, "session" (SUMMARY_METRICS of the new session
+            alone, null without its ground truth) and "map" (`evaluate_map`: every session
+            alone, every component in one frame).
+        config: the resolved run configuration.
+    """
+
+    update: MapUpdate
+    map: Path
+    export: Path | None
+    metrics: dict[str, Any] | None
+    config: RunConfig
+
+    def as_dict(self) -> dict[str, Any]:
+        out = self.update.as_dict()
+        out["map"] = str(self.map)
+        if self.export is not None:
+            out["export"] = str(self.export)
+        if self.metrics is not None:
+            out["metrics"] = self.metrics
+        out["config"] = {"run": to_dict(self.config)}
+        return out
+
+
+def map_metrics(smap: SessionMap, session: int) -> dict[str, Any] | None:
+    """Accuracy of one session alone and of the whole map, when any ground truth exists.
+
+    Returns:
+        None without any ground truth; else {"session": SUMMARY_METRICS of `session` (SE3
+        alignment, null without its ground truth), "map": `evaluate_map(smap)`}.
+    """
+    if all(s.ground_truth is None for s in smap.sessions):
+        return None
+    s = smap.sessions[session]
+    alone = None
+    if s.ground_truth is not None:
+        ev = compare(Trajectory(s.timestamps, smap.frame_poses(session)),
+                     Trajectory(s.timestamps, s.ground_truth), "se3", by_index=True,
+                     est_name="estimate", ref_name="ground truth")
+        alone = {k: ev.metrics[k] for k in SUMMARY_METRICS}
+    return {"session": alone, "map": evaluate_map(smap)}
+
+
+def run_into_map(
+    sequence: str | Path,
+    map_dir: str | Path,
+    config: RunConfig | None = None,
+    *,
+    fmt: str | None = None,
+    frames: int | None = None,
+    vocabulary: str | Path | None = None,
+    export: str | Path | None = None,
+    progress: Progress = no_progress,
+) -> MapRunReport:
+    """Create a map from a sequence, or add the sequence to a map as a new session.
+
+    Args:
+        sequence: the sequence folder.
+        map_dir: the map folder: created (absent or empty), or a map the session joins;
+            written atomically.
+        config: run settings (default `RunConfig()`).
+        fmt: force the sequence format.
+        frames: only the first N frames.
+        vocabulary: the vocabulary a new map keeps (required then; ignored, with a
+            warning, for an existing map, which keeps its own).
+        export: also write the map's export folder here (`export.export_map`).
+        progress: callback over frames.
+
+    Raises:
+        MapError: `map_dir` is something else than a map, a new map without a vocabulary,
+            a calibration that differs from the map's. The map on disk is then unchanged.
+    """
+    config = config or RunConfig()
+    map_dir = Path(map_dir)
+    seq = open_input(sequence, fmt, frames)
+    smap = None
+    if map_dir.exists():
+        if is_map(map_dir):
+            smap = load_map(map_dir)
+        elif not (map_dir.is_dir() and not any(map_dir.iterdir())):
+            raise MapError(f"{map_dir}: exists and is not a fabslam map (no map.json)")
+    if smap is not None:
+        vocab = smap.vocabulary
+        if vocabulary is not None:
+            logger.warning("--vocab ignored: the map keeps the vocabulary it was built with")
+    elif vocabulary is not None:
+        vocab = load_vocabulary(vocabulary)
+    else:
+        raise MapError("a new map needs a vocabulary: give --vocab FILE "
+                       "(train one with `fabslam vocab train`)")
+    new_map, update = add_session(smap, seq, vocab, config, progress=progress)
+    save_map(map_dir, new_map)
+    if export is not None:
+        export_map(new_map, export)
+    return MapRunReport(update, map_dir, None if export is None else Path(export),
+                        map_metrics(new_map, len(new_map.sessions) - 1), config)

@@ -1,0 +1,64 @@
+"""`fabslam vocab train` as a library call: a vocabulary learned from images, saved."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from appearance.features import FeatureConfig
+from appearance.vocabulary import VocabularyConfig, save_vocabulary
+from fabslam.app.images import describe_images, image_paths, learn_vocabulary
+from fabslam.core.progress import ProgressFactory, no_progress_factory
+
+
+@dataclass(frozen=True)
+class VocabularySummary:
+    """What `train_vocabulary_from_images` wrote.
+
+    Attributes:
+        out: the vocabulary file.
+        images: images trained on.
+        stats: the vocabulary's training statistics (`Vocabulary.stats`).
+    """
+
+    out: Path
+    images: int
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"out": str(self.out), "images": self.images, **self.stats}
+
+
+def train_vocabulary_from_images(
+    inputs: Sequence[str | Path],
+    out: str | Path,
+    *,
+    words: int = 5000,
+    seed: int = 0,
+    features: int = 1000,
+    descriptor: str = "rootsift",
+    progress: ProgressFactory = no_progress_factory,
+) -> VocabularySummary:
+    """Learn visual words, the Chow-Liu tree and GIST statistics from images; save them.
+
+    Args:
+        inputs: image files and folders (a folder's images in name order).
+        out: the vocabulary file (.npz), written atomically.
+        words: vocabulary size.
+        seed: k-means seed.
+        features: features per image.
+        descriptor: "rootsift" or "sift".
+        progress: progress of the stages "features" and "vocabulary".
+
+    Raises:
+        DatasetError: an input is missing, empty or not an image.
+    """
+    paths = image_paths([Path(p) for p in inputs], dirs_only=False)
+    descs, gists = describe_images(paths, FeatureConfig(kind=descriptor, max_features=features),
+                                   True, progress("features"))
+    vocab = learn_vocabulary(descs, gists, VocabularyConfig(n_words=words), descriptor, seed,
+                             progress("vocabulary"))
+    save_vocabulary(vocab, out)
+    return VocabularySummary(Path(out), len(paths), dict(vocab.stats))
