@@ -121,3 +121,45 @@ def test_cli_sequence_formats_match_the_readers() -> None:
     from sequences import FORMATS
 
     assert SEQUENCE_FORMATS == FORMATS
+
+
+def test_report_config_block_repeats_the_run_exactly(corridor_seq: Path, tmp_path: Path,
+                                                     capsys) -> None:
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("run:\n  seed: 3\n  vo:\n    max_features: 400\n    keyframes:\n"
+                   "      max_frames: 2\n")
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert main(["-q", "run", str(corridor_seq), "--out", str(first), "--config", str(cfg),
+                 "--no-loops"]) == 0
+    report = json.loads((first / "report.json").read_text())
+    run = report["config"]["run"]
+    assert (run["seed"], run["vo"]["max_features"], run["loops"]["enabled"]) == (3, 400, False)
+    assert run["vo"]["keyframes"]["max_frames"] == 2 and run["backend"]["robust"] == "pcm"
+    # At most 2 frames between keyframes: 12 frames give at least 6 keyframes.
+    assert report["counts"]["keyframes"] >= 6
+    again = tmp_path / "again.json"
+    again.write_text(json.dumps(report["config"]))
+    assert main(["-q", "run", str(corridor_seq), "--out", str(second), "--config",
+                 str(again)]) == 0
+    capsys.readouterr()
+    report2 = json.loads((second / "report.json").read_text())
+    assert report2["config"] == report["config"] and report2["settings"] == report["settings"]
+    assert report2["counts"] == report["counts"]
+    for name in ("trajectory.kitti.txt", "trajectory.tum", "graph.g2o"):
+        assert (second / name).read_bytes() == (first / name).read_bytes(), name
+
+
+def test_regression_monocular_error_comes_without_the_no_vocab_warning(tmp_path: Path,
+                                                                       capsys) -> None:
+    """A monocular sequence used to get the "no --vocab" warning before its real error."""
+    folder = tmp_path / "mono"
+    folder.mkdir()
+    for i, (left, _) in enumerate(stereo_frames(trajectory(3))):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), left)
+    K = CAMERA.left.K
+    (folder / "calib.yaml").write_text(f"fx: {K[0, 0]}\nfy: {K[1, 1]}\ncx: {K[0, 2]}\n"
+                                       f"cy: {K[1, 2]}\n")
+    assert main(["run", str(folder), "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "monocular" in err and "no --vocab" not in err
+    assert len(err.strip().splitlines()) == 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -166,3 +167,48 @@ def test_regression_loopless_session_beside_closed_ones_is_gauged_not_fatal(worl
     far_poses = smap.session_poses(1)
     np.testing.assert_allclose(far_poses, np.stack([kf.T_w_c for kf in world["far"].vo.keyframes]),
                                atol=1e-6)
+
+
+def test_cli_run_into_map_prints_session_and_map_metrics_and_merge_reports(
+    world, tmp_path: Path, capsys
+) -> None:
+    seq = str(world["town"] / "sequences" / "00")
+    vocab = str(world["root"] / "vocab.npz")
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert main(["-q", "run", seq, "--frames", "40", "--map", str(first), "--vocab",
+                 vocab]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["map"] == str(first) and rep["added"] == ["kitti-00"]
+    session = rep["metrics"]["session"]
+    assert set(session) == {"ate_rmse_m", "end_drift_pct", "kitti_t_err_pct"}
+    alone = rep["metrics"]["map"]["sessions"][0]["ate_alone_m"]
+    assert session["ate_rmse_m"] == pytest.approx(alone) and alone < 0.5
+    assert rep["config"]["run"]["backend"]["robust"] == "pcm"
+    assert main(["-q", "run", seq, "--map", str(second), "--vocab", vocab]) == 0
+    capsys.readouterr()
+
+    assert main(["-q", "merge", str(first), str(second), "--out", str(tmp_path / "m")]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["map"] == str(tmp_path / "m") and rep["components"] == [[0, 1]]
+    assert rep["requantised"] is False and "run" in rep["config"]
+
+
+def test_merge_error_names_both_maps_and_the_differing_values(world, tmp_path: Path,
+                                                               capsys) -> None:
+    smap, _ = join_sessions(None, [world["a"]], world["camera"], world["vocab"], CONFIG)
+    cam = world["camera"]
+    other_cam = replace(cam, left=replace(cam.left, fx=cam.left.fx + 10), baseline_m=0.6)
+    other = replace(smap, camera=other_cam)
+    with pytest.raises(MapError) as exc:
+        merge_maps(smap, other, CONFIG, names=("day1", "day2"))
+    msg = str(exc.value)
+    assert "day1 and day2" in msg
+    assert f"fx {cam.left.fx:.3f} vs {cam.left.fx + 10:.3f}" in msg
+    assert f"baseline_m {cam.baseline_m:.4f} vs 0.6000" in msg and "cx" not in msg
+    save_map(tmp_path / "a", smap)
+    save_map(tmp_path / "b", other)
+    assert main(["-q", "merge", str(tmp_path / "a"), str(tmp_path / "b"), "--out",
+                 str(tmp_path / "m")]) == 1
+    err = capsys.readouterr().err
+    assert str(tmp_path / "a") in err and str(tmp_path / "b") in err and "fx " in err
+    assert not (tmp_path / "m").exists()

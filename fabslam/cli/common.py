@@ -28,7 +28,10 @@ class ProgressBar:
         if self._bar is None:
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, desc=self._desc, unit="it", leave=False)
+            # Started at the first report's count: the rate is then measured from the next
+            # report on, not as `done` items in no time (a first sample of "16513 it/s").
+            self._bar = tqdm(total=total, initial=done, desc=self._desc, unit="it",
+                             leave=False)
         self._bar.total = total
         self._bar.n = done
         if message:
