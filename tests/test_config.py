@@ -17,7 +17,7 @@ import yaml
 from backend.graph.g2o import write_g2o
 from backend.graph.optimize import OptimizeConfig
 from backend.graph.posegraph import Edge, PoseGraph
-from fabslam.app.config import DEFAULTS, SECTIONS, command_config, dump_defaults
+from fabslam.app.config import SECTIONS, command_config, default_config, dump_defaults
 from fabslam.app.pipeline import RunConfig
 from fabslam.app.places import PlacesConfig
 from fabslam.cli import config as config_cmd
@@ -110,7 +110,7 @@ def test_defaults_dump_loads_back_identically(tmp_path: Path) -> None:
     path = _write(tmp_path / "all.yaml", dump_defaults())
     assert list(yaml.safe_load(path.read_text())) == list(SECTIONS)
     for section in SECTIONS:
-        assert command_config(section, path) == DEFAULTS[section]()
+        assert command_config(section, path) == default_config(section)
     assert SECTIONS == config_cmd.SECTIONS
 
 

@@ -113,3 +113,15 @@ def test_optimize_and_places_example_gives_what_the_commands_give(tmp_path: Path
     for key in ("images", "places", "matches", "precision_recall", "config"):
         assert cli[key] == matches[key], key
     assert (tmp_path / "cli.csv").read_text() == (runs / "matches.csv").read_text()
+
+
+def test_every_function_the_readme_names_exists() -> None:
+    import importlib
+
+    text = README.read_text(encoding="utf-8")
+    section = text[text.index("### Python API"):]
+    section = section[:section.index("\n## ")].replace(".\n", ".")
+    names = re.findall(r"`(fabslam\.app\.[a-z_]+)\.([a-z_]+)`", section)
+    assert len(names) >= 7
+    for module, name in names:
+        assert callable(getattr(importlib.import_module(module), name)), f"{module}.{name}"

@@ -11,22 +11,28 @@ section under "config", which `--config` reads back.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import importlib
+from collections.abc import Sequence
 from os import PathLike
 from typing import Any
 
-from backend.graph.optimize import OptimizeConfig
-from fabslam.app.pipeline import RunConfig
-from fabslam.app.places import PlacesConfig
 from fabslam.core.config import dump_yaml, load_config, read_sections
 
-# Section name -> the defaults of the command(s) reading it.
-DEFAULTS: dict[str, Callable[[], Any]] = {
-    "run": RunConfig,
-    "places": PlacesConfig,
-    "optimize": OptimizeConfig,
+# Section name -> "module:class" of the defaults of the command(s) reading it. Imported when
+# asked for: `fabslam optimize --config` then imports the optimiser only, not the VO, the
+# readers and matplotlib that `run` and `places` need.
+DEFAULT_CLASSES: dict[str, str] = {
+    "run": "fabslam.app.pipeline:RunConfig",
+    "places": "fabslam.app.places:PlacesConfig",
+    "optimize": "backend.graph.optimize:OptimizeConfig",
 }
-SECTIONS = tuple(DEFAULTS)
+SECTIONS = tuple(DEFAULT_CLASSES)
+
+
+def default_config(section: str) -> Any:
+    """The default configuration of a section (e.g. `RunConfig()` for "run")."""
+    module, name = DEFAULT_CLASSES[section].split(":")
+    return getattr(importlib.import_module(module), name)()
 
 
 def command_config(section: str, path: str | PathLike[str] | None = None) -> Any:
@@ -36,12 +42,12 @@ def command_config(section: str, path: str | PathLike[str] | None = None) -> Any
     Raises:
         ConfigError: naming the file and the key path.
     """
-    return load_config(path, section, DEFAULTS[section](), SECTIONS)
+    return load_config(path, section, default_config(section), SECTIONS)
 
 
 def dump_defaults(sections: Sequence[str] = SECTIONS) -> str:
     """YAML of the default configuration of `sections`, which loads back to the defaults."""
-    return dump_yaml({name: DEFAULTS[name]() for name in sections})
+    return dump_yaml({name: default_config(name) for name in sections})
 
 
 def check_file(path: str | PathLike[str], section: str | None = None) -> dict[str, Any]:

@@ -17,7 +17,7 @@ from pathlib import Path
 from backend.evaluation.plots import plot_trajectories_top
 from backend.graph.g2o import write_g2o
 from backend.maps.loops import loops_csv
-from backend.maps.sessions import SessionMap, camera_record
+from backend.maps.sessions import SessionMap, camera_record, load_map
 from fabslam.app.multisession import evaluate_map
 from fabslam.app.pipeline import loop_segments
 from fabslam.core.atomic import atomic_directory, write_text_atomic
@@ -78,3 +78,16 @@ def export_map(smap: SessionMap, out_dir: str | Path) -> dict:
         write_text_atomic(tmp / "report.json", dumps(report))
     return report
 
+
+def export_map_folder(map_dir: str | Path, out_dir: str | Path) -> dict:
+    """What `fabslam export` does: a map folder's export written into `out_dir`.
+
+    Returns:
+        out, components and metrics (the rest is in out_dir/report.json).
+
+    Raises:
+        MapError: `map_dir` is not a readable map; nothing is written.
+    """
+    report = export_map(load_map(map_dir), out_dir)
+    return {"out": str(out_dir), "components": report["components"],
+            "metrics": report["metrics"]}

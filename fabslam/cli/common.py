@@ -109,9 +109,9 @@ class ConfigDefault:
 
     def __str__(self) -> str:
         # Imported only when --help is formatted: the configs pull in the libraries.
-        from fabslam.app.config import DEFAULTS
+        from fabslam.app.config import default_config
 
-        value: Any = DEFAULTS[self.section]()
+        value: Any = default_config(self.section)
         for name in self.field.split("."):
             value = getattr(value, name)
         return str(value)

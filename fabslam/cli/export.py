@@ -1,4 +1,5 @@
-"""`fabslam export`: a map's trajectories, loops and plots in one folder."""
+"""`fabslam export`: a map's trajectories, loops and plots in one folder
+(`fabslam.app.export.export_map_folder`)."""
 
 from __future__ import annotations
 
@@ -23,10 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from backend.maps.sessions import load_map
-    from fabslam.app.export import export_map
+    from fabslam.app.export import export_map_folder
 
-    report = export_map(load_map(args.map), args.out)
-    print_json({"out": str(args.out), "components": report["components"],
-                "metrics": report["metrics"]})
+    print_json(export_map_folder(args.map, args.out))
     return 0

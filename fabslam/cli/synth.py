@@ -1,4 +1,4 @@
-"""`fabslam synth`: write the synthetic town."""
+"""`fabslam synth`: write the synthetic town (`fabslam.app.synth.write_town`)."""
 
 from __future__ import annotations
 
@@ -37,30 +37,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
-    import json
-    import time
-
-    from sequences.synthetic.generate import TownConfig, ensure_town, generate_town
+    from fabslam.app.synth import write_town
+    from sequences.synthetic.generate import TownConfig
 
     config = TownConfig(
         seed=args.seed, n_sessions=args.sessions, n_frames=args.frames, width=args.width,
         height=args.height, blocks=args.blocks, movers_per_session=args.movers,
         write_depth=not args.no_depth,
     )
-    start = time.perf_counter()
-    make = ensure_town if args.reuse else generate_town
     with ProgressBar("synth", enabled=not args.quiet) as bar:
-        out = make(args.out, config, progress=bar, workers=args.workers)
-    seconds = time.perf_counter() - start
-    meta = json.loads((out / "synth.json").read_text())
-    print_json({
-        "out": str(out),
-        "sessions": [s["name"] for s in meta["sessions"]],
-        "frames_per_session": args.frames,
-        "size": [args.width, args.height],
-        "seconds": round(seconds, 2),
-        "path_length_m": [round(s["path_length_m"], 1) for s in meta["sessions"]],
-        "place_pairs": meta["places"]["pairs"],
-        "cross_session_revisit_pairs": meta["places"]["cross_session_pairs"],
-    })
+        summary = write_town(args.out, config, reuse=args.reuse, workers=args.workers,
+                             progress=bar)
+    print_json(summary)
     return 0
