@@ -163,3 +163,14 @@ def test_regression_monocular_error_comes_without_the_no_vocab_warning(tmp_path:
     err = capsys.readouterr().err
     assert "monocular" in err and "no --vocab" not in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_default_logging_shows_warnings_only_and_v_adds_info(corridor_seq: Path,
+                                                             tmp_path: Path, capsys) -> None:
+    argv = ["run", str(corridor_seq), "--out", str(tmp_path / "o"), "--frames", "3"]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert "WARNING" in err and "no --vocab" in err
+    assert "INFO" not in err
+    assert main(["-v", *argv]) == 0
+    assert "INFO fabslam.app.run: kitti-00: 3 frames" in capsys.readouterr().err
