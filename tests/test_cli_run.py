@@ -147,6 +147,13 @@ def test_report_config_block_repeats_the_run_exactly(corridor_seq: Path, tmp_pat
     assert report2["counts"] == report["counts"]
     for name in ("trajectory.kitti.txt", "trajectory.tum", "graph.g2o"):
         assert (second / name).read_bytes() == (first / name).read_bytes(), name
+    # The report itself reads as a configuration file, and names the inputs.
+    assert report["inputs"] == {"sequence": str(corridor_seq), "format": None, "frames": None,
+                                "vocabulary": None, "gps": None}
+    third = tmp_path / "third"
+    assert main(["-q", "run", report["inputs"]["sequence"], "--out", str(third), "--config",
+                 str(first / "report.json")]) == 0
+    assert (third / "graph.g2o").read_bytes() == (first / "graph.g2o").read_bytes()
 
 
 def test_regression_monocular_error_comes_without_the_no_vocab_warning(tmp_path: Path,

@@ -157,6 +157,17 @@ def test_bad_files_are_named(tmp_path: Path, text: str, needle: str) -> None:
     assert needle in str(exc.value)
 
 
+def test_a_report_reads_as_its_config_block(tmp_path: Path) -> None:
+    report = {"graph": "g.g2o", "final_chi2": 1.0,
+              "config": {"optimize": {"robust": "pcm", "max_iters": 9}}}
+    path = _write(tmp_path / "report.json", json.dumps(report))
+    assert command_config("optimize", path) == OptimizeConfig(robust="pcm", max_iters=9)
+    report["config"] = {"optimize": {"robust": "pcm", "max_iter": 9}}
+    _write(path, json.dumps(report))
+    with pytest.raises(ConfigError, match=r"report.json: optimize.max_iter: unknown key"):
+        command_config("optimize", path)
+
+
 def test_missing_file_and_missing_section(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="nope.yaml: cannot read"):
         load_config(tmp_path / "nope.yaml", "run", RunConfig(), SECTIONS)

@@ -11,7 +11,7 @@ already in memory, use `pipeline.process_sequence` and `multisession.add_session
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -155,6 +155,12 @@ def run_sequence(
         logger.warning("no --vocab given: loops are not closed (train one with `fabslam vocab "
                        "train` on images of your environment)")
     result = process_sequence(seq, config, vocab, progress=progress, gps=fixes)
+    # With "config", what repeats the run: `fabslam run SEQUENCE [--format F] [--frames N]
+    # [--vocab V] [--gps G] --config report.json`.
+    inputs = {"sequence": str(sequence), "format": fmt, "frames": frames,
+              "vocabulary": None if vocabulary is None else str(vocabulary),
+              "gps": None if gps is None else str(gps)}
+    result = replace(result, report={**result.report, "inputs": inputs})
     write_run(out_dir, seq, result)
     return RunSummary.of(Path(out_dir), result, config)
 

@@ -20,7 +20,7 @@ class ProgressBar:
     def __init__(self, desc: str, enabled: bool) -> None:
         self._desc = desc
         self._enabled = enabled and sys.stderr.isatty()
-        self._bar = None
+        self._bar: Any = None  # a tqdm bar once the first report arrives
 
     def __call__(self, done: int, total: int, message: str = "") -> None:
         if not self._enabled:

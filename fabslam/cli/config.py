@@ -19,7 +19,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="A configuration file is YAML with one section per command (run: also "
         "read by merge; places:; optimize:), each any subset of that command's settings, "
         "nested by name. `--config FILE` applies it; options on the command line override "
-        "it. Every report stores its resolved section under \"config\", which reads back "
+        "it. Every report stores its resolved section under \"config\"; a report reads back "
         "as a configuration file (JSON is YAML).",
         formatter_class=HelpFormatter,
     )

@@ -61,12 +61,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     config = resolve_config(args, "run", {"loops.enabled": False if args.no_loops else None})
     with ProgressBar("VO", enabled=not args.quiet) as bar:
         if args.map is not None:
-            report = run_into_map(args.sequence, args.map, config, fmt=args.format,
-                                  frames=args.frames, vocabulary=args.vocab, export=args.out,
-                                  progress=bar)
+            summary = run_into_map(args.sequence, args.map, config, fmt=args.format,
+                                   frames=args.frames, vocabulary=args.vocab, export=args.out,
+                                   progress=bar).as_dict()
         else:
-            report = run_sequence(args.sequence, args.out, config, fmt=args.format,
-                                  frames=args.frames, vocabulary=args.vocab, gps=args.gps,
-                                  progress=bar)
-    print_json(report.as_dict())
+            summary = run_sequence(args.sequence, args.out, config, fmt=args.format,
+                                   frames=args.frames, vocabulary=args.vocab, gps=args.gps,
+                                   progress=bar).as_dict()
+    print_json(summary)
     return 0

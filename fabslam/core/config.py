@@ -32,11 +32,14 @@ import typing
 from collections.abc import Mapping
 from os import PathLike
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from fabslam.core.errors import ConfigError
 
-T = TypeVar("T")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+T = TypeVar("T", bound="DataclassInstance")
 
 
 def to_dict(config: object) -> dict[str, Any]:
@@ -150,8 +153,8 @@ def _convert(tp: Any, value: object, path: str, current: object) -> Any:
         try:
             return tp(value)
         except ValueError:
-            allowed = ", ".join(repr(m.value) for m in tp)
-            raise ConfigError(f"{path}: expected one of {allowed}, found {_show(value)}") from None
+            members = ", ".join(repr(m.value) for m in tp)
+            raise ConfigError(f"{path}: expected one of {members}, found {_show(value)}") from None
     if tp is bool:
         if isinstance(value, bool):
             return value
@@ -210,7 +213,8 @@ def dump_yaml(sections: Mapping[str, object]) -> str:
 
 
 def read_sections(path: str | PathLike[str], known: tuple[str, ...]) -> dict[str, Any]:
-    """The sections of a configuration file (YAML, or JSON, which is YAML too).
+    """The sections of a configuration file (YAML, or JSON, which is YAML too), or of the
+    "config" block of a report (report.json or a command's saved JSON output).
 
     Args:
         path: the file.
@@ -239,6 +243,9 @@ def read_sections(path: str | PathLike[str], known: tuple[str, ...]) -> dict[str
     if not isinstance(data, Mapping):
         raise ConfigError(f"{path}: expected a mapping of sections ({', '.join(known)}), "
                           f"found {_show(data)}")
+    if isinstance(data.get("config"), Mapping) and "config" not in known:
+        # A report (report.json, a command's JSON output): its resolved configuration.
+        data = data["config"]
     for key in data:
         if key not in known:
             raise ConfigError(f"{path}: {key}: unknown section (known: {', '.join(known)})")
