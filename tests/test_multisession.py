@@ -205,6 +205,11 @@ def test_merge_error_names_both_maps_and_the_differing_values(world, tmp_path: P
     assert "day1 and day2" in msg
     assert f"fx {cam.left.fx:.3f} vs {cam.left.fx + 10:.3f}" in msg
     assert f"baseline_m {cam.baseline_m:.4f} vs 0.6000" in msg and "cx" not in msg
+    with pytest.raises(MapError) as exc:
+        join_sessions(smap, [world["b"]], other_cam, world["vocab"], CONFIG)
+    assert str(exc.value) == (
+        f"session kitti-00: calibration differs from the map's: fx {cam.left.fx + 10:.3f} vs "
+        f"{cam.left.fx:.3f}, baseline_m 0.6000 vs {cam.baseline_m:.4f} (session vs map)")
     save_map(tmp_path / "a", smap)
     save_map(tmp_path / "b", other)
     assert main(["-q", "merge", str(tmp_path / "a"), str(tmp_path / "b"), "--out",
@@ -212,3 +217,14 @@ def test_merge_error_names_both_maps_and_the_differing_values(world, tmp_path: P
     err = capsys.readouterr().err
     assert str(tmp_path / "a") in err and str(tmp_path / "b") in err and "fx " in err
     assert not (tmp_path / "m").exists()
+
+    # `run --map` with a sequence of another calibration names the sequence, the map and
+    # the values, before any VO.
+    seq = tmp_path / "seq_other_calib" / "sequences" / "00"
+    shutil.copytree(world["town"] / "sequences" / "00", seq)
+    calib = seq / "calib.txt"
+    calib.write_text(calib.read_text().replace("2.400000000000e+02", "2.500000000000e+02"))
+    assert main(["-q", "run", str(seq), "--map", str(tmp_path / "a")]) == 1
+    err = capsys.readouterr().err
+    assert f"{seq}: calibration differs from the map {tmp_path / 'a'}'s: fx 250.000 vs " \
+        "240.000" in err

@@ -237,8 +237,10 @@ def join_sessions(
     config = config or RunConfig()
     reports: list[MapUpdate] = []
     for s in sessions:
-        if smap is not None and not same_calibration(smap.camera, camera):
-            raise MapError(f"session {s.name}: calibration differs from the map's")
+        differences = [] if smap is None else calibration_differences(camera, smap.camera)
+        if differences:
+            raise MapError(f"session {s.name}: calibration differs from the map's: "
+                           + ", ".join(differences) + " (session vs map)")
         t0 = time.perf_counter()
         smap, rep = _join(smap, [s], camera, vocabulary, config, t0, t0, trace=trace)
         reports.append(rep)

@@ -18,10 +18,17 @@ from typing import Any
 from appearance.vocabulary import load_vocabulary
 from backend.evaluation.metrics import compare
 from backend.gps.readers import read_gps
-from backend.maps.sessions import SessionMap, is_map, load_map, save_map
+from backend.maps.sessions import (
+    SessionMap,
+    calibration_differences,
+    is_map,
+    load_map,
+    save_map,
+)
 from fabslam.app.export import export_map
 from fabslam.app.multisession import MapUpdate, add_session, evaluate_map
 from fabslam.app.pipeline import RunConfig, RunResult, process_sequence, require_stereo, write_run
+from fabslam.core.camera import StereoCamera
 from fabslam.core.config import to_dict
 from fabslam.core.errors import MapError
 from fabslam.core.poses_io import Trajectory
@@ -253,6 +260,11 @@ def run_into_map(
             smap = load_map(map_dir)
         elif not (map_dir.is_dir() and not any(map_dir.iterdir())):
             raise MapError(f"{map_dir}: exists and is not a fabslam map (no map.json)")
+    if smap is not None and isinstance(seq.camera, StereoCamera):
+        differences = calibration_differences(seq.camera, smap.camera)
+        if differences:
+            raise MapError(f"{seq.root}: calibration differs from the map {map_dir}'s: "
+                           + ", ".join(differences) + " (sequence vs map)")
     if smap is not None:
         vocab = smap.vocabulary
         if vocabulary is not None:
