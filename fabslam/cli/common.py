@@ -163,14 +163,6 @@ def resolve_config(args: argparse.Namespace, section: str,
     return apply_dict(config, nested) if nested else config
 
 
-def check_plot(path: Path | None) -> None:
-    """Refuse an unsupported figure suffix before any work is done."""
-    if path is not None:
-        from backend.evaluation.plots import image_format
-
-        image_format(path)
-
-
 def print_json(obj: object) -> None:
     """Print one JSON object on stdout."""
     # Imported here: jsonutil pulls in numpy, which `--help` and usage errors never need.
