@@ -45,6 +45,7 @@ from vo_frontend.features import (
     track,
 )
 from vo_frontend.keyframes import Keyframe, KeyframePolicy, OdometryEdge
+from vo_frontend.threads import frontend_threads
 
 logger = logging.getLogger(__name__)
 
@@ -141,6 +142,10 @@ class VOResult:
         return T_w_kf[self.frame_keyframe] @ self.T_kf_frame
 
 
+# The place features of a keyframe that was not described (`StereoVO(describe=False)`).
+_NO_PLACE_FEATURES = (np.empty((0, 2), np.float32), np.empty((0, 32), np.uint8), np.empty((0, 3)))
+
+
 class _Timer:
     def __init__(self) -> None:
         self.s: dict[str, float] = {}
@@ -159,6 +164,7 @@ class StereoVO:
         camera: StereoCamera,
         config: StereoVOConfig | None = None,
         executor: Executor | None = None,
+        describe: bool = True,
     ) -> None:
         """Args:
             camera: rectified stereo camera.
@@ -166,8 +172,13 @@ class StereoVO:
             executor: where the keyframes' place features are computed; they do not feed
                 back into tracking, so a worker thread takes them off the tracking path
                 (OpenCV releases the GIL). None computes them inline.
+            describe: compute the keyframes' place features (ORB + stereo points, for loop
+                verification). Without them keyframes carry no keypoints: for runs that close
+                no loops, where they cost more than the tracking itself (issue 17: ~60 ms per
+                keyframe on KITTI, about half of all frontend work).
         """
         self._executor = executor
+        self._describe_keyframes = describe
         if not isinstance(camera, StereoCamera):
             raise ConfigError("StereoVO needs a StereoCamera (rectified stereo calibration)")
         self.camera = camera
@@ -391,7 +402,9 @@ class StereoVO:
         k = len(self._kf_T_w_c) - 1
         if k > 0 and self._kf_meta[k - 1][2] == self._segment:
             self._local_ba()
-        if self._executor is None:
+        if not self._describe_keyframes:
+            self._kf_desc.append(_NO_PLACE_FEATURES)
+        elif self._executor is None:
             t0 = time.perf_counter()
             self._kf_desc.append(self._describe(frame, uv_all, uR_all))
             self._timer.add("describe", t0)
@@ -480,7 +493,8 @@ def run_stereo_vo(
         The VO result.
     """
     vo = StereoVO(camera, config)
-    for n, frame in enumerate(frames, start=1):
-        vo.process(frame)
-        progress(n, total, "")
+    with frontend_threads():
+        for n, frame in enumerate(frames, start=1):
+            vo.process(frame)
+            progress(n, total, "")
     return vo.result()

@@ -24,7 +24,6 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
 
 from backend.graph.gtsam_convert import (
     GAUGE_SIGMA,
@@ -307,6 +306,8 @@ def _residual_rounds(
 ) -> np.ndarray:
     """The rounds of `_global_check`; adds to `banned` (in place) the loops that fail the
     deleted-residual test, and returns the converged set of kept edges."""
+    from scipy.stats import chi2  # here: scipy.stats costs ~0.5 s to import
+
     loops = graph.kind_mask("loop")
     thr = chi2.ppf(config.pcm.residual_confidence, tangent_dim(graph.dim))
     for _ in range(config.pcm.rounds):
@@ -418,6 +419,8 @@ def _leave_out_threshold(
     conservative covariances a wrong loop that fits within the stated sigmas would pass an
     unscaled test although it is many real sigmas off. Never loosened above the stated model.
     """
+    from scipy.stats import chi2  # here: scipy.stats costs ~0.5 s to import
+
     d = tangent_dim(graph.dim)
     alpha = (1.0 - config.pcm.residual_confidence) / max(n_tested, 1)
     s0 = variance_factor(graph, keep, c2)

@@ -39,7 +39,6 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
-from scipy.stats import chi2
 
 from backend.graph.posegraph import (
     PoseGraph,
@@ -183,6 +182,8 @@ def pcm_filter(graph: PoseGraph, config: PcmConfig | None = None) -> PcmResult:
         d2 = _cycle_mahalanobis(
             dim, P, cum, position, a[u], b[u], a[v], b[v], Z[u], Z[v], Sigma[u], Sigma[v]
         )
+        from scipy.stats import chi2  # here: scipy.stats costs ~0.5 s to import
+
         consistent = d2 <= chi2.ppf(config.confidence, d)
     n = len(loops)
     good = pairs[consistent] if n_checked else np.zeros((0, 2), dtype=np.int64)

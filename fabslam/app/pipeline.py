@@ -25,18 +25,19 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+# GPS fusion and the plots (matplotlib) are imported where they are used, so that a run
+# without them does not pay for them (issue 17: scipy.stats alone, pulled in by the GPS
+# fusion, cost ~0.5 s CPU of a 51-frame run; matplotlib ~0.3 s, before the trajectory is
+# even computed).
 from appearance.fabmap import FabMap, FabMapConfig, fabmap_from_vocabulary
 from appearance.features import FeatureConfig, extract_descriptors
-from appearance.vocabulary import Vocabulary
 from backend.evaluation.metrics import compare
-from backend.evaluation.plots import plot_errors_over_distance, plot_trajectories_top
-from backend.gps.fusion import GpsFusionConfig, fuse_gps
-from backend.gps.readers import GpsFixes
 from backend.graph.g2o import write_g2o
 from backend.graph.optimize import OptimizeConfig, optimize
 from backend.graph.posegraph import Edge, PoseGraph
@@ -52,7 +53,12 @@ from sequences.base import Frame
 from sequences.base import Sequence as ImageSequence
 from vo_frontend.keyframes import Keyframe
 from vo_frontend.stereo import StereoVO, StereoVOConfig, VOResult
+from vo_frontend.threads import frontend_threads
 from vo_frontend.verify import VerifyConfig, verify
+
+if TYPE_CHECKING:
+    from appearance.vocabulary import Vocabulary
+    from backend.gps.readers import GpsFixes
 
 logger = logging.getLogger(__name__)
 
@@ -193,12 +199,13 @@ def run_frontend(
 ) -> Frontend:
     """Stereo VO over a sequence; each new keyframe's place features and appearance
     descriptors are computed in a worker thread while tracking goes on (OpenCV releases the
-    GIL).
+    GIL). OpenCV and BLAS run single-threaded meanwhile (`vo_frontend.threads`).
 
     Args:
         seq: a stereo sequence.
         config: run settings.
-        describe: extract appearance descriptors of keyframes.
+        describe: extract appearance descriptors and place features of keyframes (for loop
+            closing); without, keyframes carry no place features.
         progress: callback over frames.
 
     Raises:
@@ -211,8 +218,10 @@ def run_frontend(
         )
     jobs: list[Future] = []
     t_first = None
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="fabslam-keyframes") as pool:
-        vo = StereoVO(seq.camera, config.vo, executor=pool)
+    with frontend_threads(), ThreadPoolExecutor(
+        max_workers=1, thread_name_prefix="fabslam-keyframes"
+    ) as pool:
+        vo = StereoVO(seq.camera, config.vo, executor=pool, describe=describe)
         for n, frame in enumerate(prefetched(seq, config.prefetch), start=1):
             if t_first is None:
                 t_first = time.perf_counter()
@@ -435,6 +444,8 @@ def process_sequence(
     rejected: tuple[int, ...] = ()
     gps_report = None
     if gps is not None:
+        from backend.gps.fusion import GpsFusionConfig, fuse_gps
+
         fused = fuse_gps(graph, gps, GpsFusionConfig(robust=config.backend.robust, init="file"))
         graph, rejected = fused.graph, fused.rejected_edge_ids
         gps_report = {
@@ -509,6 +520,8 @@ def write_run(out_dir: str | Path, seq: ImageSequence, result: RunResult) -> Pat
     Returns:
         The output folder.
     """
+    from backend.evaluation.plots import plot_errors_over_distance, plot_trajectories_top
+
     out_dir = Path(out_dir)
     with atomic_directory(out_dir) as tmp:
         write_kitti_poses(tmp / "trajectory.kitti.txt", result.T_w_frame)
