@@ -105,7 +105,10 @@ class VOResult:
         T_kf_frame: (N, 4, 4) pose of each frame relative to its reference keyframe.
         frame_segment: (N,) segment of each frame.
         lost_frames: frames at which tracking failed and a new segment started.
-        timings_s: seconds spent per stage.
+        timings_s: wall seconds spent per stage.
+        profile: per stage, wall and CPU seconds (of the tracking thread, where the stages
+            run) and the number of calls: "track" and "pnp" run once a tracked frame,
+            "stereo" and "ba" once a keyframe.
     """
 
     keyframes: tuple[Keyframe, ...]
@@ -115,6 +118,7 @@ class VOResult:
     frame_segment: np.ndarray
     lost_frames: tuple[int, ...]
     timings_s: dict[str, float]
+    profile: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         n = len(self.frame_keyframe)
@@ -147,13 +151,27 @@ _NO_PLACE_FEATURES = (np.empty((0, 2), np.float32), np.empty((0, 32), np.uint8),
 
 
 class _Timer:
+    """Wall and CPU time (of the calling thread) and calls per stage."""
+
     def __init__(self) -> None:
         self.s: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
 
-    def add(self, key: str, t0: float) -> float:
-        t1 = time.perf_counter()
-        self.s[key] = self.s.get(key, 0.0) + t1 - t0
+    @staticmethod
+    def now() -> tuple[float, float]:
+        return time.perf_counter(), time.thread_time()
+
+    def add(self, key: str, t0: tuple[float, float]) -> tuple[float, float]:
+        t1 = self.now()
+        self.s[key] = self.s.get(key, 0.0) + t1[0] - t0[0]
+        self.cpu[key] = self.cpu.get(key, 0.0) + t1[1] - t0[1]
+        self.calls[key] = self.calls.get(key, 0) + 1
         return t1
+
+    def profile(self) -> dict[str, dict[str, float]]:
+        return {k: {"wall_s": self.s[k], "cpu_s": self.cpu[k], "calls": self.calls[k]}
+                for k in self.s}
 
 
 class StereoVO:
@@ -276,6 +294,7 @@ class StereoVO:
             np.array(self._frame_seg, dtype=np.int64),
             tuple(self._lost),
             dict(self._timer.s),
+            self._timer.profile(),
         )
 
     # ---- internals --------------------------------------------------------------------
@@ -309,7 +328,7 @@ class StereoVO:
 
     def _track(self, frame: Frame, img_l: np.ndarray) -> np.ndarray | None:
         cfg = self.cfg
-        t0 = time.perf_counter()
+        t0 = self._timer.now()
         T_w_pred = self._T_w_prev @ self._velocity
         T_c_w_pred = inverse(T_w_pred)
         p_w = self._lm_p_w[self._lm]
@@ -357,13 +376,21 @@ class StereoVO:
         """
         cfg = self.cfg
         tc = cfg.tracker
-        t0 = time.perf_counter()
+        t0 = self._timer.now()
         T_c_w = inverse(T_w_c)
         p_c_tracked = transform_points(T_c_w, self._lm_p_w[self._lm])
         disp_guess = self.camera.fb / np.maximum(p_c_tracked[:, 2], 1e-3)
-        uR_tr, ok_tr = stereo_match(frame.left, frame.right, self._uv, tc, disp_guess)
         new_uv = detect_bucketed(frame.left, self._uv, cfg.max_features - len(self._uv), tc)
-        uR_new, ok_new = stereo_match(frame.left, frame.right, new_uv, tc)
+        # One LK call for tracked and new features: each call builds both images' pyramids
+        # again (OpenCV's Python binding takes no prebuilt ones), and LK treats every point on
+        # its own, so this is the same result as two calls. New features start from zero
+        # disparity, which is what LK does without a guess.
+        n_tr = len(self._uv)
+        uR, ok = stereo_match(
+            frame.left, frame.right, np.concatenate([self._uv, new_uv]), tc,
+            np.concatenate([disp_guess, np.zeros(len(new_uv))]),
+        )
+        uR_tr, ok_tr, uR_new, ok_new = uR[:n_tr], ok[:n_tr], uR[n_tr:], ok[n_tr:]
         disp = np.where(ok_new, new_uv[:, 0] - uR_new, -np.inf)
         min_disp = self._min_disp_px
         # With a short baseline (EuRoC's 11 cm) or an open scene, few points are near enough:
@@ -405,7 +432,7 @@ class StereoVO:
         if not self._describe_keyframes:
             self._kf_desc.append(_NO_PLACE_FEATURES)
         elif self._executor is None:
-            t0 = time.perf_counter()
+            t0 = self._timer.now()
             self._kf_desc.append(self._describe(frame, uv_all, uR_all))
             self._timer.add("describe", t0)
         else:
@@ -435,7 +462,7 @@ class StereoVO:
         return uv, np.concatenate([des_t, des_o]), self.camera.left.backproject(uv, z)
 
     def _local_ba(self) -> None:
-        t0 = time.perf_counter()
+        t0 = self._timer.now()
         k_new = len(self._kf_T_w_c) - 1
         seg = self._segment
         ks = [k for k in range(max(0, k_new - self.cfg.window + 1), k_new + 1)

@@ -481,6 +481,7 @@ def process_sequence(
             "total": t_end - t_start,
             "frontend": t_vo - t_start,
             "vo_stages": vo.timings_s,
+            "vo_profile": vo.profile,
             "place_recognition_and_verification": t_loops - t_vo,
             "optimisation": t_end - t_loops,
         },
