@@ -1,22 +1,45 @@
 """Stereo VO accuracy and throughput on the shared KITTI clip; prints one JSON object.
 
     .venv/bin/python benchmarks/vo_kitti.py [SEQUENCE] [--vocab FILE]
-        (default sequence: $FABSLAM_DATA/kitti/sequences/06; with --vocab, FAB-MAP and loop
-        verification run too, so the throughput is that of the whole loop-closing run)
+        (default sequence: $FABSLAM_DATA/kitti/sequences/06; with --vocab, the command is run
+        a second time with FAB-MAP loop closing and verification on)
 
-Accuracy: ATE RMSE after SE3 alignment and end drift (from the start pose, and after the
-alignment), from the whole `fabslam run` (CLI in-process, reading to writing). Throughput:
-frames per second beyond start-up (first frame), as a ratio to real time (KITTI: 10 Hz), all
-measured in the same run. Also the evo-agreement check of `fabslam eval` on KITTI 00 (ORB-SLAM2).
+Accuracy: ATE RMSE after SE3 alignment, end drift (from the start pose, and after the
+alignment) and RPE, from the whole `fabslam run`.
+
+Throughput, as the real-time factor (sequence duration / time) of
+  * the frontend (`frames_per_s_after_first` of the run's report: from the first frame to the
+    last, image decoding in its prefetch thread included), and
+  * the whole command (`python -m fabslam -q run ...` in a subprocess: start-up, imports,
+    reading, VO, evaluation, writing, plots),
+each beside a reference workload timed in the same run on the same frames: OpenCV's
+goodFeaturesToTrack (700 corners) and pyramidal LK (11 x 11 window, 3 levels) from each left
+image to the next, the plain sparse-tracking loop a user would write with OpenCV alone. The
+machine is shared; a slower or busier machine shows up in both, so the ratio (ours / the
+reference's real-time factor) is the figure that carries from machine to machine. The
+reference is timed before and after the command and the mean used; the load average is
+printed with every measurement.
+
+Profile: the per-stage wall/CPU seconds and calls of the run (`timings_s.vo_profile` of its
+report), and a cProfile of one tracked frame and one keyframe (the first of each from frame
+10 on, frames decoded beforehand): the functions with the most own time.
+
+Start-up: `python -m fabslam --help` (best of 3) beside `python -c pass`.
+
+Also the evo-agreement check of `fabslam eval` on KITTI 00 (ORB-SLAM2).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import cProfile
 import io
 import json
 import os
+import pstats
+import resource
+import subprocess
 import sys
 import tempfile
 import time
@@ -26,6 +49,14 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from fabslam.cli.main import main  # noqa: E402
+
+# The reference workload's settings: OpenCV's usual sparse-tracking loop, sized like our
+# frontend (700 features at most, the same LK window and pyramid; vo_frontend.features).
+REF_CORNERS = 700
+REF_LK_WINDOW = 11
+REF_LK_LEVELS = 3
+PROFILE_FROM_FRAME = 10
+PROFILE_TOP = 12
 
 
 def _cli_json(argv: list[str]) -> dict:
@@ -37,39 +68,188 @@ def _cli_json(argv: list[str]) -> dict:
     return json.loads(out.getvalue())
 
 
+def _load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+def _machine() -> dict:
+    model = "unknown"
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    return {"cpu": model, "cores": os.cpu_count(), "python": sys.version.split()[0]}
+
+
+def _reference(lefts: list, duration_s: float) -> dict:
+    """goodFeaturesToTrack + pyramidal LK frame to frame over decoded images (wall, CPU)."""
+    import cv2
+
+    load = _load()
+    t0, c0 = time.perf_counter(), time.process_time()
+    for a, b in zip(lefts[:-1], lefts[1:], strict=True):
+        p = cv2.goodFeaturesToTrack(a, REF_CORNERS, 0.01, 10)
+        cv2.calcOpticalFlowPyrLK(a, b, p, None, winSize=(REF_LK_WINDOW, REF_LK_WINDOW),
+                                 maxLevel=REF_LK_LEVELS)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"wall_s": wall, "cpu_s": cpu, "frames_per_s": (len(lefts) - 1) / wall,
+            "realtime_factor": duration_s / wall, "load_1min": load}
+
+
+def _command(argv: list[str]) -> dict:
+    """Run `python -m fabslam ARGV` in a subprocess: wall and CPU seconds (user + system)."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+    load = _load()
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "fabslam", *argv], env=env,
+                          capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode != 0:
+        raise SystemExit(f"fabslam {' '.join(argv)} exited {proc.returncode}: {proc.stderr}")
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"wall_s": wall, "cpu_s": cpu, "load_1min": load, "stdout": proc.stdout}
+
+
+def _top(prof: cProfile.Profile) -> list[dict]:
+    st = pstats.Stats(prof)
+    rows = sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:PROFILE_TOP]
+    out = []
+    for (file, line, fn), (_, ncalls, tottime, cumtime, _) in rows:
+        where = f"{Path(file).name}:{line}({fn})" if file != "~" else fn
+        out.append({"function": where, "calls": ncalls, "own_cpu_ms": round(1e3 * tottime, 3),
+                    "cumulative_cpu_ms": round(1e3 * cumtime, 3)})
+    return out
+
+
+def _profile_frames(seq) -> dict:
+    """cProfile of one tracked frame and one keyframe of the VO (frames decoded first)."""
+    from vo_frontend.stereo import StereoVO
+    from vo_frontend.threads import frontend_threads
+
+    frames = [seq[i] for i in range(len(seq))]
+    vo = StereoVO(seq.camera, describe=False)
+    found: dict[str, dict] = {}
+    with frontend_threads():
+        for f in frames:
+            before = vo.n_keyframes
+            # CPU time, not wall: on a shared machine wall time charges other processes' turns
+            # to whatever function was running.
+            prof = cProfile.Profile(time.process_time)
+            t0 = time.process_time()
+            prof.enable()
+            vo.process(f)
+            prof.disable()
+            cpu = time.process_time() - t0
+            kind = "keyframe" if vo.n_keyframes > before else "frame"
+            if f.index >= PROFILE_FROM_FRAME and kind not in found:
+                found[kind] = {"frame_index": f.index, "cpu_ms_profiled": round(1e3 * cpu, 2),
+                               "top_own_time": _top(prof)}
+            if len(found) == 2:
+                break
+    return found
+
+
+def _per_call_ms(profile: dict, stages: tuple[str, ...]) -> dict:
+    out = {}
+    for key in ("wall_s", "cpu_s"):
+        out[key.replace("_s", "_ms")] = round(sum(
+            1e3 * profile[s][key] / max(profile[s]["calls"], 1) for s in stages if s in profile
+        ), 3)
+    return out
+
+
+def _run_and_measure(seq_path: Path, extra: list[str], lefts: list, duration: float,
+                     tmp: str, name: str) -> tuple[dict, dict]:
+    ref_before = _reference(lefts, duration)
+    cmd = _command(["-q", "run", str(seq_path), "--out", f"{tmp}/{name}", *extra])
+    ref_after = _reference(lefts, duration)
+    report = json.loads(Path(f"{tmp}/{name}/report.json").read_text())
+    ref_rtf = 0.5 * (ref_before["realtime_factor"] + ref_after["realtime_factor"])
+    thr = report["throughput"]
+    frontend_rtf = thr["realtime_factor"]
+    command_rtf = duration / cmd["wall_s"]
+    prof = report["timings_s"]["vo_profile"]
+    fe_cpu = thr["tracking_thread_cpu_s_after_first"]
+    ref_cpu = 0.5 * (ref_before["cpu_s"] + ref_after["cpu_s"])
+    out = {
+        "reference_workload": {"before": ref_before, "after": ref_after,
+                               "realtime_factor_mean": ref_rtf,
+                               "realtime_factor_cpu_mean": duration / ref_cpu},
+        "frontend": {
+            "frames_per_s_after_first": thr["frames_per_s_after_first"],
+            "realtime_factor": frontend_rtf,
+            "ratio_to_reference": frontend_rtf / ref_rtf,
+            "wall_s": report["timings_s"]["frontend"],
+            "tracking_thread_cpu_s": fe_cpu,
+            "realtime_factor_cpu": duration / fe_cpu if fe_cpu > 0 else None,
+            "cpu_ratio_to_reference": ref_cpu / fe_cpu if fe_cpu > 0 else None,
+        },
+        "whole_command": {
+            "argv": ["fabslam", "-q", "run", str(seq_path), "--out", "DIR", *extra],
+            "wall_s": cmd["wall_s"], "cpu_s": cmd["cpu_s"], "load_1min": cmd["load_1min"],
+            "realtime_factor": command_rtf, "ratio_to_reference": command_rtf / ref_rtf,
+            "realtime_factor_cpu": duration / cmd["cpu_s"],
+            "cpu_ratio_to_reference": ref_cpu / cmd["cpu_s"],
+        },
+        "stages": {
+            "per_tracked_frame": _per_call_ms(prof, ("track", "pnp")),
+            "per_keyframe": _per_call_ms(prof, ("stereo", "ba", "describe")),
+            "vo_profile": prof,
+            "timings_s": {k: v for k, v in report["timings_s"].items() if k != "vo_profile"},
+        },
+    }
+    return out, report
+
+
 def main_benchmark() -> dict:
     data = Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data"))
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("sequence", nargs="?", type=Path,
                     default=data / "kitti" / "sequences" / "06")
-    ap.add_argument("--vocab", type=Path, default=None)
+    ap.add_argument("--vocab", type=Path, default=None,
+                    help="also run with FAB-MAP loop closing, with this vocabulary")
     args = ap.parse_args()
-    seq = args.sequence
-    extra = ["--vocab", str(args.vocab)] if args.vocab else ["--no-loops"]
+    from sequences import open_sequence
+
+    seq = open_sequence(args.sequence)
+    duration = float(seq.timestamps[-1] - seq.timestamps[0])
+    lefts = [seq[i].left for i in range(len(seq))]
+    result: dict = {"sequence": str(args.sequence), "machine": _machine(),
+                    "duration_s": duration}
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        _cli_json(["-q", "run", str(seq), "--out", f"{tmp}/run", *extra])
-        wall = time.perf_counter() - t0
-        report = json.loads(Path(f"{tmp}/run/report.json").read_text())
-    m = report["metrics"] or {}
-    thr = report["throughput"]
-    result = {
-        "sequence": str(seq),
-        "loop_closing": args.vocab is not None,
-        "frames": report["counts"]["frames"],
-        "keyframes": report["counts"]["keyframes"],
-        "segments": report["counts"]["segments"],
-        "ate_rmse_m": m.get("ate_rmse_m"),
-        "end_drift_from_start_pct": m.get("end_drift_from_start_pct"),
-        "end_drift_aligned_pct": m.get("end_drift_pct"),
-        "rpe_trans_rmse_m": m.get("rpe_trans_rmse_m"),
-        "path_length_m": m.get("path_length_m"),
-        "frames_per_s_after_first": thr["frames_per_s_after_first"],
-        "realtime_factor": thr["realtime_factor"],
-        "wall_s_whole_cli": wall,
-        "vo_stage_s": report["timings_s"]["vo_stages"],
-        "targets": {"ate_rmse_m": 0.10, "end_drift_pct": 0.6, "realtime_factor": 3.0},
-    }
+        vo_only, report = _run_and_measure(args.sequence, ["--no-loops"], lefts, duration, tmp,
+                                           "vo")
+        m = report["metrics"] or {}
+        result.update({
+            "frames": report["counts"]["frames"],
+            "keyframes": report["counts"]["keyframes"],
+            "segments": report["counts"]["segments"],
+            "ate_rmse_m": m.get("ate_rmse_m"),
+            "end_drift_from_start_pct": m.get("end_drift_from_start_pct"),
+            "end_drift_aligned_pct": m.get("end_drift_pct"),
+            "rpe_trans_rmse_m": m.get("rpe_trans_rmse_m"),
+            "path_length_m": m.get("path_length_m"),
+            "vo_only": vo_only,
+        })
+        if args.vocab is not None:
+            loops, report_l = _run_and_measure(args.sequence, ["--vocab", str(args.vocab)],
+                                               lefts, duration, tmp, "loops")
+            loops["vocabulary"] = str(args.vocab)
+            loops["loops_accepted"] = report_l["counts"]["loops_accepted"]
+            loops["ate_rmse_m"] = (report_l["metrics"] or {}).get("ate_rmse_m")
+            result["with_fabmap"] = loops
+    result["profile_one_frame_and_keyframe"] = _profile_frames(seq)
+    helps = [_command(["--help"]) for _ in range(3)]
+    env_py = [_python_pass() for _ in range(3)]
+    result["startup"] = {"fabslam_help_s": min(h["wall_s"] for h in helps),
+                         "python_c_pass_s": min(env_py), "load_1min": _load()}
+    result["targets"] = {"ate_rmse_m": 0.09, "end_drift_pct": 0.6,
+                         "frontend_realtime_factor": 3.0, "with_fabmap_realtime_factor": 2.5,
+                         "whole_command_wall_s": 4.0, "fabslam_help_s": 0.3}
     est = data / "trajectories" / "KITTI_00_ORB.txt"
     ref = data / "kitti" / "poses_full" / "00.txt"
     if est.exists() and ref.exists():
@@ -79,5 +259,13 @@ def main_benchmark() -> dict:
     return result
 
 
+def _python_pass() -> float:
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "pass"], check=True)
+    return time.perf_counter() - t0
+
+
 if __name__ == "__main__":
-    print(json.dumps(main_benchmark(), indent=2))
+    from fabslam.core.jsonutil import dumps
+
+    print(dumps(main_benchmark()))

@@ -144,11 +144,14 @@ class Frontend:
         vo: keyframes, odometry edges and per-frame poses relative to keyframes.
         descriptors: per keyframe, (N_k, 128) float32 appearance descriptors.
         seconds_after_first_frame: VO wall time from the first frame to the last (s).
+        cpu_seconds_after_first_frame: CPU time of the tracking thread over the same span
+            (s); image decoding and keyframe description run in other threads.
     """
 
     vo: VOResult
     descriptors: tuple[np.ndarray, ...]
     seconds_after_first_frame: float
+    cpu_seconds_after_first_frame: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -224,7 +227,7 @@ def run_frontend(
         vo = StereoVO(seq.camera, config.vo, executor=pool, describe=describe)
         for n, frame in enumerate(prefetched(seq, config.prefetch), start=1):
             if t_first is None:
-                t_first = time.perf_counter()
+                t_first, c_first = time.perf_counter(), time.thread_time()
             before = vo.n_keyframes
             vo.process(frame)
             if describe and vo.n_keyframes > before:
@@ -233,7 +236,8 @@ def run_frontend(
         descriptors = tuple(j.result() for j in jobs)
         result = vo.result()
     steady = time.perf_counter() - t_first if t_first is not None else 0.0
-    return Frontend(result, descriptors, steady)
+    steady_cpu = time.thread_time() - c_first if t_first is not None else 0.0
+    return Frontend(result, descriptors, steady, steady_cpu)
 
 
 def vo_pose_graph(vo: VOResult, session: int = 0) -> PoseGraph:
@@ -488,6 +492,10 @@ def process_sequence(
         "throughput": {
             "frames_per_s_after_first": (n - 1) / steady if steady > 0 else None,
             "realtime_factor": duration / steady if steady > 0 and duration > 0 else None,
+            # The tracking thread's CPU seconds over the same frames: what the wall figures
+            # would be with a core to itself, and unlike them independent of the machine's
+            # load (the machine this is measured on is shared).
+            "tracking_thread_cpu_s_after_first": front.cpu_seconds_after_first_frame,
         },
         "notes": notes,
         "gps": gps_report,
