@@ -12,13 +12,17 @@ Throughput, as the real-time factor (sequence duration / time) of
     last, image decoding in its prefetch thread included), and
   * the whole command (`python -m fabslam -q run ...` in a subprocess: start-up, imports,
     reading, VO, evaluation, writing, plots),
-each beside a reference workload timed in the same run on the same frames: OpenCV's
-goodFeaturesToTrack (700 corners) and pyramidal LK (11 x 11 window, 3 levels) from each left
-image to the next, the plain sparse-tracking loop a user would write with OpenCV alone. The
+each beside a reference workload timed in the same run on the same frames: the stereo pairs
+read and decoded by the same reader, and OpenCV's goodFeaturesToTrack (700 corners) and
+pyramidal LK (11 x 11 window, 3 levels) from each left image to the next, the plain
+sparse-tracking loop a user would write with OpenCV alone. The
 machine is shared; a slower or busier machine shows up in both, so the ratio (ours / the
 reference's real-time factor) is the figure that carries from machine to machine. The
 reference is timed before and after the command and the mean used; the load average is
 printed with every measurement.
+
+CPU seconds beside the wall: the tracking thread's (report.json) against the reference's
+without decoding, and the whole command's (all threads) against the reference's with it.
 
 Profile: the per-stage wall/CPU seconds and calls of the run (`timings_s.vo_profile` of its
 report), and a cProfile of one tracked frame and one keyframe (the first of each from frame
@@ -82,18 +86,27 @@ def _machine() -> dict:
     return {"cpu": model, "cores": os.cpu_count(), "python": sys.version.split()[0]}
 
 
-def _reference(lefts: list, duration_s: float) -> dict:
-    """goodFeaturesToTrack + pyramidal LK frame to frame over decoded images (wall, CPU)."""
+def _reference(seq, duration_s: float) -> dict:
+    """goodFeaturesToTrack + pyramidal LK from each left image to the next, the frames read
+    and decoded by the same reader as the frontend's (stereo pairs), timed like it: from the
+    first frame to the last (wall, CPU)."""
     import cv2
 
     load = _load()
+    prev = seq[0].left
+    decode_cpu = 0.0
     t0, c0 = time.perf_counter(), time.process_time()
-    for a, b in zip(lefts[:-1], lefts[1:], strict=True):
-        p = cv2.goodFeaturesToTrack(a, REF_CORNERS, 0.01, 10)
-        cv2.calcOpticalFlowPyrLK(a, b, p, None, winSize=(REF_LK_WINDOW, REF_LK_WINDOW),
+    for i in range(1, len(seq)):
+        c1 = time.process_time()
+        cur = seq[i].left
+        decode_cpu += time.process_time() - c1
+        p = cv2.goodFeaturesToTrack(prev, REF_CORNERS, 0.01, 10)
+        cv2.calcOpticalFlowPyrLK(prev, cur, p, None, winSize=(REF_LK_WINDOW, REF_LK_WINDOW),
                                  maxLevel=REF_LK_LEVELS)
+        prev = cur
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    return {"wall_s": wall, "cpu_s": cpu, "frames_per_s": (len(lefts) - 1) / wall,
+    return {"wall_s": wall, "cpu_s": cpu, "decode_cpu_s": decode_cpu,
+            "tracking_cpu_s": cpu - decode_cpu, "frames_per_s": (len(seq) - 1) / wall,
             "realtime_factor": duration_s / wall, "load_1min": load}
 
 
@@ -162,11 +175,11 @@ def _per_call_ms(profile: dict, stages: tuple[str, ...]) -> dict:
     return out
 
 
-def _run_and_measure(seq_path: Path, extra: list[str], lefts: list, duration: float,
-                     tmp: str, name: str) -> tuple[dict, dict]:
-    ref_before = _reference(lefts, duration)
+def _run_and_measure(seq, seq_path: Path, extra: list[str], duration: float, tmp: str,
+                     name: str) -> tuple[dict, dict]:
+    ref_before = _reference(seq, duration)
     cmd = _command(["-q", "run", str(seq_path), "--out", f"{tmp}/{name}", *extra])
-    ref_after = _reference(lefts, duration)
+    ref_after = _reference(seq, duration)
     report = json.loads(Path(f"{tmp}/{name}/report.json").read_text())
     ref_rtf = 0.5 * (ref_before["realtime_factor"] + ref_after["realtime_factor"])
     thr = report["throughput"]
@@ -175,10 +188,14 @@ def _run_and_measure(seq_path: Path, extra: list[str], lefts: list, duration: fl
     prof = report["timings_s"]["vo_profile"]
     fe_cpu = thr["tracking_thread_cpu_s_after_first"]
     ref_cpu = 0.5 * (ref_before["cpu_s"] + ref_after["cpu_s"])
+    # The frontend decodes in its prefetch thread: its tracking thread's CPU compares with
+    # the reference's CPU without decoding.
+    ref_track_cpu = 0.5 * (ref_before["tracking_cpu_s"] + ref_after["tracking_cpu_s"])
     out = {
         "reference_workload": {"before": ref_before, "after": ref_after,
                                "realtime_factor_mean": ref_rtf,
-                               "realtime_factor_cpu_mean": duration / ref_cpu},
+                               "realtime_factor_cpu_mean": duration / ref_cpu,
+                               "realtime_factor_tracking_cpu_mean": duration / ref_track_cpu},
         "frontend": {
             "frames_per_s_after_first": thr["frames_per_s_after_first"],
             "realtime_factor": frontend_rtf,
@@ -186,7 +203,7 @@ def _run_and_measure(seq_path: Path, extra: list[str], lefts: list, duration: fl
             "wall_s": report["timings_s"]["frontend"],
             "tracking_thread_cpu_s": fe_cpu,
             "realtime_factor_cpu": duration / fe_cpu if fe_cpu > 0 else None,
-            "cpu_ratio_to_reference": ref_cpu / fe_cpu if fe_cpu > 0 else None,
+            "cpu_ratio_to_reference_tracking": ref_track_cpu / fe_cpu if fe_cpu > 0 else None,
         },
         "whole_command": {
             "argv": ["fabslam", "-q", "run", str(seq_path), "--out", "DIR", *extra],
@@ -217,11 +234,10 @@ def main_benchmark() -> dict:
 
     seq = open_sequence(args.sequence)
     duration = float(seq.timestamps[-1] - seq.timestamps[0])
-    lefts = [seq[i].left for i in range(len(seq))]
     result: dict = {"sequence": str(args.sequence), "machine": _machine(),
                     "duration_s": duration}
     with tempfile.TemporaryDirectory() as tmp:
-        vo_only, report = _run_and_measure(args.sequence, ["--no-loops"], lefts, duration, tmp,
+        vo_only, report = _run_and_measure(seq, args.sequence, ["--no-loops"], duration, tmp,
                                            "vo")
         m = report["metrics"] or {}
         result.update({
@@ -236,8 +252,9 @@ def main_benchmark() -> dict:
             "vo_only": vo_only,
         })
         if args.vocab is not None:
-            loops, report_l = _run_and_measure(args.sequence, ["--vocab", str(args.vocab)],
-                                               lefts, duration, tmp, "loops")
+            loops, report_l = _run_and_measure(seq, args.sequence,
+                                               ["--vocab", str(args.vocab)], duration, tmp,
+                                               "loops")
             loops["vocabulary"] = str(args.vocab)
             loops["loops_accepted"] = report_l["counts"]["loops_accepted"]
             loops["ate_rmse_m"] = (report_l["metrics"] or {}).get("ate_rmse_m")
