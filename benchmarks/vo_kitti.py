@@ -51,6 +51,11 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+# The environment the command would see from a shell: importing cv2 here sets
+# LD_LIBRARY_PATH, and a child started with it ran measurably differently (same code: 3.1
+# instead of 6.4 s of CPU and a different ATE in the last digits, before issue 17's thread
+# limits).
+_SHELL_ENV = dict(os.environ)
 
 from fabslam.cli.main import main  # noqa: E402
 
@@ -112,8 +117,8 @@ def _reference(seq, duration_s: float) -> dict:
 
 def _command(argv: list[str]) -> dict:
     """Run `python -m fabslam ARGV` in a subprocess: wall and CPU seconds (user + system)."""
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
-        [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+    env = dict(_SHELL_ENV, PYTHONPATH=os.pathsep.join(
+        [str(REPO)] + [p for p in _SHELL_ENV.get("PYTHONPATH", "").split(os.pathsep) if p]))
     load = _load()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
@@ -185,8 +190,10 @@ def _run_and_measure(seq, seq_path: Path, extra: list[str], duration: float, tmp
     thr = report["throughput"]
     frontend_rtf = thr["realtime_factor"]
     command_rtf = duration / cmd["wall_s"]
-    prof = report["timings_s"]["vo_profile"]
-    fe_cpu = thr["tracking_thread_cpu_s_after_first"]
+    # .get: the same script also measures older versions of the code (before issue 17),
+    # whose reports have neither.
+    prof = report["timings_s"].get("vo_profile", {})
+    fe_cpu = thr.get("tracking_thread_cpu_s_after_first") or 0.0
     ref_cpu = 0.5 * (ref_before["cpu_s"] + ref_after["cpu_s"])
     # The frontend decodes in its prefetch thread: its tracking thread's CPU compares with
     # the reference's CPU without decoding.
@@ -201,7 +208,7 @@ def _run_and_measure(seq, seq_path: Path, extra: list[str], duration: float, tmp
             "realtime_factor": frontend_rtf,
             "ratio_to_reference": frontend_rtf / ref_rtf,
             "wall_s": report["timings_s"]["frontend"],
-            "tracking_thread_cpu_s": fe_cpu,
+            "tracking_thread_cpu_s": fe_cpu or None,
             "realtime_factor_cpu": duration / fe_cpu if fe_cpu > 0 else None,
             "cpu_ratio_to_reference_tracking": ref_track_cpu / fe_cpu if fe_cpu > 0 else None,
         },
