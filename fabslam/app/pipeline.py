@@ -418,7 +418,8 @@ def process_sequence(
         gps: GPS fixes to fuse (their frame and clock offset are estimated), or None.
 
     Returns:
-        The run's result.
+        The run's result. Its keyframes carry place features (for verification and maps)
+        only when loops were closed: computing them costs more than tracking (issue 17).
     """
     config = config or RunConfig()
     close_loops = config.loops.enabled and vocabulary is not None
