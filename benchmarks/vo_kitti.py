@@ -51,10 +51,10 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-# The environment the command would see from a shell: importing cv2 here sets
-# LD_LIBRARY_PATH, and a child started with it ran measurably differently (same code: 3.1
-# instead of 6.4 s of CPU and a different ATE in the last digits, before issue 17's thread
-# limits).
+# The environment the command would see from the shell, taken before cv2 is imported here
+# (importing cv2 sets LD_LIBRARY_PATH). The pre-issue-17 code, started from a trimmed
+# environment with that variable added, once ran in 3.1 instead of 6.4 s of CPU with the ATE
+# changed in the fourth digit; the cause was not found, so the command gets the shell's.
 _SHELL_ENV = dict(os.environ)
 
 from fabslam.cli.main import main  # noqa: E402
