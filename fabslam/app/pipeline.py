@@ -25,18 +25,19 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+# GPS fusion and the plots (matplotlib) are imported where they are used, so that a run
+# without them does not pay for them (issue 17: scipy.stats alone, pulled in by the GPS
+# fusion, cost ~0.5 s CPU of a 51-frame run; matplotlib ~0.3 s, before the trajectory is
+# even computed).
 from appearance.fabmap import FabMap, FabMapConfig, fabmap_from_vocabulary
 from appearance.features import FeatureConfig, extract_descriptors
-from appearance.vocabulary import Vocabulary
 from backend.evaluation.metrics import compare
-from backend.evaluation.plots import plot_errors_over_distance, plot_trajectories_top
-from backend.gps.fusion import GpsFusionConfig, fuse_gps
-from backend.gps.readers import GpsFixes
 from backend.graph.g2o import write_g2o
 from backend.graph.optimize import OptimizeConfig, optimize
 from backend.graph.posegraph import Edge, PoseGraph
@@ -53,7 +54,12 @@ from sequences.base import Frame
 from sequences.base import Sequence as ImageSequence
 from vo_frontend.keyframes import Keyframe
 from vo_frontend.stereo import StereoVO, StereoVOConfig, VOResult
+from vo_frontend.threads import frontend_threads
 from vo_frontend.verify import VerifyConfig, verify
+
+if TYPE_CHECKING:
+    from appearance.vocabulary import Vocabulary
+    from backend.gps.readers import GpsFixes
 
 logger = logging.getLogger(__name__)
 
@@ -139,11 +145,14 @@ class Frontend:
         vo: keyframes, odometry edges and per-frame poses relative to keyframes.
         descriptors: per keyframe, (N_k, 128) float32 appearance descriptors.
         seconds_after_first_frame: VO wall time from the first frame to the last (s).
+        cpu_seconds_after_first_frame: CPU time of the tracking thread over the same span
+            (s); image decoding and keyframe description run in other threads.
     """
 
     vo: VOResult
     descriptors: tuple[np.ndarray, ...]
     seconds_after_first_frame: float
+    cpu_seconds_after_first_frame: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -207,12 +216,13 @@ def run_frontend(
 ) -> Frontend:
     """Stereo VO over a sequence; each new keyframe's place features and appearance
     descriptors are computed in a worker thread while tracking goes on (OpenCV releases the
-    GIL).
+    GIL). OpenCV and BLAS run single-threaded meanwhile (`vo_frontend.threads`).
 
     Args:
         seq: a stereo sequence.
         config: run settings.
-        describe: extract appearance descriptors of keyframes.
+        describe: extract appearance descriptors and place features of keyframes (for loop
+            closing); without, keyframes carry no place features.
         progress: callback over frames.
 
     Raises:
@@ -221,11 +231,13 @@ def run_frontend(
     require_stereo(seq)
     jobs: list[Future] = []
     t_first = None
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="fabslam-keyframes") as pool:
-        vo = StereoVO(seq.camera, config.vo, executor=pool)
+    with frontend_threads(), ThreadPoolExecutor(
+        max_workers=1, thread_name_prefix="fabslam-keyframes"
+    ) as pool:
+        vo = StereoVO(seq.camera, config.vo, executor=pool, describe=describe)
         for n, frame in enumerate(prefetched(seq, config.prefetch), start=1):
             if t_first is None:
-                t_first = time.perf_counter()
+                t_first, c_first = time.perf_counter(), time.thread_time()
             before = vo.n_keyframes
             vo.process(frame)
             if describe and vo.n_keyframes > before:
@@ -234,7 +246,8 @@ def run_frontend(
         descriptors = tuple(j.result() for j in jobs)
         result = vo.result()
     steady = time.perf_counter() - t_first if t_first is not None else 0.0
-    return Frontend(result, descriptors, steady)
+    steady_cpu = time.thread_time() - c_first if t_first is not None else 0.0
+    return Frontend(result, descriptors, steady, steady_cpu)
 
 
 def vo_pose_graph(vo: VOResult, session: int = 0) -> PoseGraph:
@@ -415,7 +428,8 @@ def process_sequence(
         gps: GPS fixes to fuse (their frame and clock offset are estimated), or None.
 
     Returns:
-        The run's result.
+        The run's result. Its keyframes carry place features (for verification and maps)
+        only when loops were closed: computing them costs more than tracking (issue 17).
     """
     config = config or RunConfig()
     close_loops = config.loops.enabled and vocabulary is not None
@@ -445,6 +459,8 @@ def process_sequence(
     rejected: tuple[int, ...] = ()
     gps_report = None
     if gps is not None:
+        from backend.gps.fusion import GpsFusionConfig, fuse_gps
+
         fused = fuse_gps(graph, gps, GpsFusionConfig(robust=config.backend.robust, init="file"))
         graph, rejected = fused.graph, fused.rejected_edge_ids
         gps_report = {
@@ -483,12 +499,17 @@ def process_sequence(
             "total": t_end - t_start,
             "frontend": t_vo - t_start,
             "vo_stages": vo.timings_s,
+            "vo_profile": vo.profile,
             "place_recognition_and_verification": t_loops - t_vo,
             "optimisation": t_end - t_loops,
         },
         "throughput": {
             "frames_per_s_after_first": (n - 1) / steady if steady > 0 else None,
             "realtime_factor": duration / steady if steady > 0 and duration > 0 else None,
+            # The tracking thread's CPU seconds over the same frames: what the wall figures
+            # would be with a core to itself, and unlike them independent of the machine's
+            # load (the machine this is measured on is shared).
+            "tracking_thread_cpu_s_after_first": front.cpu_seconds_after_first_frame,
         },
         "notes": notes,
         "gps": gps_report,
@@ -522,6 +543,8 @@ def write_run(out_dir: str | Path, seq: ImageSequence, result: RunResult) -> Pat
     Returns:
         The output folder.
     """
+    from backend.evaluation.plots import plot_errors_over_distance, plot_trajectories_top
+
     out_dir = Path(out_dir)
     with atomic_directory(out_dir) as tmp:
         write_kitti_poses(tmp / "trajectory.kitti.txt", result.T_w_frame)
