@@ -221,8 +221,9 @@ def add_session(
         MapError: the sequence's calibration differs from the map's.
     """
     config = config or RunConfig()
-    if not isinstance(seq.camera, StereoCamera):
-        raise MapError(f"{seq.root}: a map needs rectified stereo sequences")
+    if not isinstance(seq.camera, StereoCamera) or config.camera == "mono":
+        raise MapError(f"{seq.root}: a map needs metric sessions from rectified stereo "
+                       "(monocular sessions have no common scale without Sim(3) closures)")
     if smap is not None and not same_calibration(smap.camera, seq.camera):
         raise MapError(
             f"{seq.root}: calibration differs from the map's (fx {seq.camera.left.fx:.3f} vs "

@@ -25,6 +25,7 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal, get_args
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -33,7 +34,7 @@ from scipy.sparse.csgraph import connected_components
 from appearance.fabmap import FabMap, FabMapConfig, fabmap_from_vocabulary
 from appearance.features import FeatureConfig, extract_descriptors
 from appearance.vocabulary import Vocabulary
-from backend.evaluation.metrics import compare
+from backend.evaluation.metrics import apply_alignment, compare
 from backend.evaluation.plots import plot_errors_over_distance, plot_trajectories_top
 from backend.gps.fusion import GpsFusionConfig, fuse_gps
 from backend.gps.readers import GpsFixes
@@ -51,6 +52,7 @@ from sequences import sequence_summary
 from sequences.base import Frame
 from sequences.base import Sequence as ImageSequence
 from vo_frontend.keyframes import Keyframe
+from vo_frontend.mono import MonoVO, MonoVOConfig
 from vo_frontend.stereo import StereoVO, StereoVOConfig, VOResult
 from vo_frontend.verify import VerifyConfig, verify
 
@@ -105,12 +107,33 @@ class LoopConfig:
             raise ConfigError("LoopConfig.loop_sigma_floor: expected 6 non-negative sigmas")
 
 
+#: Which VO runs: "stereo" needs a rectified stereo sequence, "mono" uses the left (or only)
+#: camera, "auto" picks stereo when the sequence has it.
+CameraMode = Literal["auto", "stereo", "mono"]
+CAMERA_MODES: tuple[str, ...] = get_args(CameraMode)
+
+
+def is_monocular(seq: ImageSequence, config: RunConfig) -> bool:
+    """Whether `config` runs the monocular VO on `seq`.
+
+    Raises:
+        ConfigError: stereo asked of a monocular sequence.
+    """
+    stereo = isinstance(seq.camera, StereoCamera)
+    if config.camera == "stereo" and not stereo:
+        raise ConfigError(f"{seq.root}: monocular sequence; the stereo VO needs a rectified "
+                          "stereo pair (use the monocular VO)")
+    return config.camera == "mono" or not stereo
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """Settings of `fabslam run`.
 
     Attributes:
         vo: stereo VO settings.
+        mono: monocular VO settings.
+        camera: which VO runs (`CameraMode`).
         loops: loop-closing settings.
         backend: pose-graph optimisation; PCM first, because the wrong closures that survive
             verification must not be able to bend the map.
@@ -120,6 +143,8 @@ class RunConfig:
     """
 
     vo: StereoVOConfig = field(default_factory=StereoVOConfig)
+    mono: MonoVOConfig = field(default_factory=MonoVOConfig)
+    camera: CameraMode = "auto"
     loops: LoopConfig = field(default_factory=LoopConfig)
     backend: OptimizeConfig = field(default_factory=lambda: OptimizeConfig(robust="pcm"))
     prefetch: int = 3
@@ -128,6 +153,9 @@ class RunConfig:
     def __post_init__(self) -> None:
         if self.prefetch < 0:
             raise ConfigError(f"RunConfig.prefetch must be >= 0, found {self.prefetch}")
+        if self.camera not in CAMERA_MODES:
+            raise ConfigError(f"RunConfig.camera must be one of {CAMERA_MODES}, "
+                              f"found {self.camera!r}")
 
 
 @dataclass(frozen=True)
@@ -191,28 +219,25 @@ def run_frontend(
     describe: bool,
     progress: Progress = no_progress,
 ) -> Frontend:
-    """Stereo VO over a sequence; each new keyframe's place features and appearance
-    descriptors are computed in a worker thread while tracking goes on (OpenCV releases the
-    GIL).
+    """Stereo or monocular VO over a sequence (`is_monocular`); each new keyframe's place
+    features and appearance descriptors are computed in a worker thread while tracking goes on
+    (OpenCV releases the GIL).
 
     Args:
-        seq: a stereo sequence.
+        seq: a sequence.
         config: run settings.
         describe: extract appearance descriptors of keyframes.
         progress: callback over frames.
 
     Raises:
-        ConfigError: for monocular sequences.
+        ConfigError: stereo asked of a monocular sequence.
     """
-    if not isinstance(seq.camera, StereoCamera):
-        raise ConfigError(
-            f"{seq.root}: monocular sequence; `fabslam run` needs rectified stereo for now "
-            "(monocular VO is not implemented yet)"
-        )
+    mono = is_monocular(seq, config)
     jobs: list[Future] = []
     t_first = None
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="fabslam-keyframes") as pool:
-        vo = StereoVO(seq.camera, config.vo, executor=pool)
+        vo: StereoVO | MonoVO = (MonoVO(seq.intrinsics, config.mono) if mono
+                                 else StereoVO(seq.camera, config.vo, executor=pool))
         for n, frame in enumerate(prefetched(seq, config.prefetch), start=1):
             if t_first is None:
                 t_first = time.perf_counter()
@@ -408,14 +433,30 @@ def process_sequence(
         The run's result.
     """
     config = config or RunConfig()
-    close_loops = config.loops.enabled and vocabulary is not None
+    mono = is_monocular(seq, config)
+    notes = list(seq.notes)
+    if mono and gps is not None:
+        raise ConfigError(f"{seq.root}: GPS fusion of a monocular run needs the scale "
+                          "estimated with the frame (Sim(3)), which is not implemented yet")
+    skip_loops = None
+    if not config.loops.enabled:
+        skip_loops = "disabled"
+    elif vocabulary is None:
+        skip_loops = "no vocabulary"
+    elif mono:
+        # A monocular closure is known up to scale only; as an SE(3) constraint it would
+        # bend the map wherever the VO's scale has drifted. Sim(3) closures are future work.
+        skip_loops = "monocular closures need Sim(3) constraints (not implemented yet)"
+    close_loops = skip_loops is None
+    if mono:
+        notes.append("monocular: the scale is unknown; poses are in VO units (the first two "
+                     "keyframes are 1 unit apart) and metrics use a Sim(3) alignment")
     t_start = time.perf_counter()
     front = run_frontend(seq, config, close_loops, progress)
     vo = front.vo
     t_vo = time.perf_counter()
     graph = vo_pose_graph(vo)
     candidates: list[LoopCandidate] = []
-    notes = list(seq.notes)
     words: list[np.ndarray] = []
     if close_loops:
         rng = np.random.default_rng(config.seed)
@@ -429,8 +470,7 @@ def process_sequence(
         )
         graph = graph.add_edges(loop_edges)
     else:
-        notes.append("loop closing skipped: " + ("disabled" if not config.loops.enabled
-                                                 else "no vocabulary"))
+        notes.append(f"loop closing skipped: {skip_loops}")
     t_loops = time.perf_counter()
     rejected: tuple[int, ...] = ()
     gps_report = None
@@ -454,6 +494,8 @@ def process_sequence(
     steady = front.seconds_after_first_frame
     report: dict = {
         "sequence": sequence_summary(seq),
+        "vo": "mono" if mono else "stereo",
+        "scale": "unknown (monocular, VO units)" if mono else "metric (stereo baseline)",
         "settings": dataclasses.asdict(config),
         "counts": {
             "frames": n,
@@ -485,7 +527,8 @@ def process_sequence(
     if seq.ground_truth is not None:
         ev = compare(
             Trajectory(seq.timestamps, T_w_frame), Trajectory(seq.timestamps, seq.ground_truth),
-            "se3", by_index=True, est_name="estimate", ref_name="ground truth",
+            "sim3" if mono else "se3", by_index=True, est_name="estimate",
+            ref_name="ground truth",
         )
         report["metrics"] = ev.metrics
         evaluation = (ev.distance_m, ev.ate_errors_m)
@@ -518,17 +561,26 @@ def write_run(out_dir: str | Path, seq: ImageSequence, result: RunResult) -> Pat
         plots = tmp / "plots"
         plots.mkdir()
         reference = None
+        T_plot, label = result.T_w_frame, "fabslam"
+        metrics = result.report.get("metrics")
         if seq.ground_truth is not None:
             reference = ("ground truth", seq.ground_truth[:, :3, 3])
+            if result.report.get("vo") == "mono" and metrics:
+                # A monocular estimate is in VO units: drawn beside the ground truth only
+                # after its Sim(3) alignment.
+                T_plot = apply_alignment(np.asarray(metrics["T_ref_est"]), metrics["scale"],
+                                         T_plot)
+                label = "fabslam (mono, Sim3-aligned)"
         plot_trajectories_top(
-            plots / "trajectory.png", [("fabslam", result.T_w_frame[:, :3, 3])],
+            plots / "trajectory.png", [(label, T_plot[:, :3, 3])],
             loops=loop_segments(result.loops, result.graph),
             title=f"{seq.name}: top view", plane="xz", reference=reference,
         )
         if result.evaluation is not None:
             dist, err = result.evaluation
+            aligned = "Sim3" if result.report.get("vo") == "mono" else "SE3"
             plot_errors_over_distance(
-                plots / "errors.png", dist, err, title=f"{seq.name}: ATE (SE3-aligned)"
+                plots / "errors.png", dist, err, title=f"{seq.name}: ATE ({aligned}-aligned)"
             )
         report = dict(result.report)
         report["outputs"] = sorted(

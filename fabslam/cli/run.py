@@ -32,6 +32,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="FAB-MAP vocabulary (from `fabslam vocab train`) for loop closing; "
                    "without it loops are not closed")
     p.add_argument("--no-loops", action="store_true", help="VO and odometry graph only")
+    p.add_argument("--mono", action="store_true",
+                   help="monocular VO on the left camera even when the sequence is stereo "
+                   "(monocular sequences always use it); the scale is then unknown")
     p.add_argument("--gps", type=Path, default=None,
                    help="GPS log to fuse (ENU CSV, NMEA GGA, KITTI OXTS folder, lat/lon CSV); "
                    "its frame and clock offset are estimated")
@@ -51,7 +54,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.frames is not None:
         seq = seq.head(args.frames)
     logger.info("%s: %d frames (%s)", seq.name, len(seq), seq.fmt)
-    config = RunConfig(loops=LoopConfig(enabled=not args.no_loops))
+    config = RunConfig(loops=LoopConfig(enabled=not args.no_loops),
+                       camera="mono" if args.mono else "auto")
     if args.map is not None:
         return _run_into_map(args, seq, config)
     vocab = None
