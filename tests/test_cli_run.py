@@ -158,7 +158,8 @@ def test_report_config_block_repeats_the_run_exactly(corridor_seq: Path, tmp_pat
 
 def test_regression_monocular_error_comes_without_the_no_vocab_warning(tmp_path: Path,
                                                                        capsys) -> None:
-    """A monocular sequence used to get the "no --vocab" warning before its real error."""
+    """A monocular sequence used to get the "no --vocab" warning before its real error (today
+    monocular sequences run the monocular VO; the error is stereo asked of one)."""
     folder = tmp_path / "mono"
     folder.mkdir()
     for i, (left, _) in enumerate(stereo_frames(trajectory(3))):
@@ -166,9 +167,11 @@ def test_regression_monocular_error_comes_without_the_no_vocab_warning(tmp_path:
     K = CAMERA.left.K
     (folder / "calib.yaml").write_text(f"fx: {K[0, 0]}\nfy: {K[1, 1]}\ncx: {K[0, 2]}\n"
                                        f"cy: {K[1, 2]}\n")
-    assert main(["run", str(folder), "--out", str(tmp_path / "o")]) == 1
+    cfg = tmp_path / "stereo.yaml"
+    cfg.write_text("run:\n  camera: stereo\n")
+    assert main(["run", str(folder), "--out", str(tmp_path / "o"), "--config", str(cfg)]) == 1
     err = capsys.readouterr().err
-    assert "monocular" in err and "no --vocab" not in err
+    assert "monocular sequence" in err and "no --vocab" not in err
     assert len(err.strip().splitlines()) == 1
 
 

@@ -25,7 +25,7 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal, get_args
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -37,7 +37,7 @@ from scipy.sparse.csgraph import connected_components
 # even computed).
 from appearance.fabmap import FabMap, FabMapConfig, fabmap_from_vocabulary
 from appearance.features import FeatureConfig, extract_descriptors
-from backend.evaluation.metrics import compare
+from backend.evaluation.metrics import apply_alignment, compare
 from backend.graph.g2o import write_g2o
 from backend.graph.optimize import OptimizeConfig, optimize
 from backend.graph.posegraph import Edge, PoseGraph
@@ -53,6 +53,7 @@ from sequences import sequence_summary
 from sequences.base import Frame
 from sequences.base import Sequence as ImageSequence
 from vo_frontend.keyframes import Keyframe
+from vo_frontend.mono import MonoVO, MonoVOConfig
 from vo_frontend.stereo import StereoVO, StereoVOConfig, VOResult
 from vo_frontend.threads import frontend_threads
 from vo_frontend.verify import VerifyConfig, verify
@@ -112,12 +113,33 @@ class LoopConfig:
             raise ConfigError("LoopConfig.loop_sigma_floor: expected 6 non-negative sigmas")
 
 
+#: Which VO runs: "stereo" needs a rectified stereo sequence, "mono" uses the left (or only)
+#: camera, "auto" picks stereo when the sequence has it.
+CameraMode = Literal["auto", "stereo", "mono"]
+CAMERA_MODES: tuple[str, ...] = get_args(CameraMode)
+
+
+def is_monocular(seq: ImageSequence, config: RunConfig) -> bool:
+    """Whether `config` runs the monocular VO on `seq`.
+
+    Raises:
+        ConfigError: stereo asked of a monocular sequence.
+    """
+    stereo = isinstance(seq.camera, StereoCamera)
+    if config.camera == "stereo" and not stereo:
+        raise ConfigError(f"{seq.root}: monocular sequence; the stereo VO needs a rectified "
+                          "stereo pair (use the monocular VO)")
+    return config.camera == "mono" or not stereo
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """Settings of `fabslam run`.
 
     Attributes:
         vo: stereo VO settings.
+        mono: monocular VO settings.
+        camera: which VO runs (`CameraMode`).
         loops: loop-closing settings.
         backend: pose-graph optimisation; PCM first, because the wrong closures that survive
             verification must not be able to bend the map.
@@ -127,6 +149,8 @@ class RunConfig:
     """
 
     vo: StereoVOConfig = field(default_factory=StereoVOConfig)
+    mono: MonoVOConfig = field(default_factory=MonoVOConfig)
+    camera: CameraMode = "auto"
     loops: LoopConfig = field(default_factory=LoopConfig)
     backend: OptimizeConfig = field(default_factory=lambda: OptimizeConfig(robust="pcm"))
     prefetch: int = 3
@@ -135,6 +159,9 @@ class RunConfig:
     def __post_init__(self) -> None:
         if self.prefetch < 0:
             raise ConfigError(f"RunConfig.prefetch must be >= 0, found {self.prefetch}")
+        if self.camera not in CAMERA_MODES:
+            raise ConfigError(f"RunConfig.camera must be one of {CAMERA_MODES}, "
+                              f"found {self.camera!r}")
 
 
 @dataclass(frozen=True)
@@ -195,46 +222,37 @@ def prefetched(seq: ImageSequence, depth: int) -> Iterator[Frame]:
             yield frame
 
 
-def require_stereo(seq: ImageSequence) -> None:
-    """Refuse a monocular sequence.
-
-    Raises:
-        ConfigError: naming the sequence.
-    """
-    if not isinstance(seq.camera, StereoCamera):
-        raise ConfigError(
-            f"{seq.root}: monocular sequence; `fabslam run` needs rectified stereo for now "
-            "(monocular VO is not implemented yet)"
-        )
-
-
 def run_frontend(
     seq: ImageSequence,
     config: RunConfig,
     describe: bool,
     progress: Progress = no_progress,
 ) -> Frontend:
-    """Stereo VO over a sequence; each new keyframe's place features and appearance
-    descriptors are computed in a worker thread while tracking goes on (OpenCV releases the
-    GIL). OpenCV and BLAS run single-threaded meanwhile (`vo_frontend.threads`).
+    """Stereo or monocular VO over a sequence (`is_monocular`); each new keyframe's place
+    features and appearance descriptors are computed in a worker thread while tracking goes on
+    (OpenCV releases the GIL). OpenCV and BLAS run single-threaded meanwhile
+    (`vo_frontend.threads`).
 
     Args:
-        seq: a stereo sequence.
+        seq: a sequence.
         config: run settings.
         describe: extract appearance descriptors and place features of keyframes (for loop
             closing); without, keyframes carry no place features.
         progress: callback over frames.
 
     Raises:
-        ConfigError: for monocular sequences.
+        ConfigError: stereo asked of a monocular sequence.
     """
-    require_stereo(seq)
+    mono = is_monocular(seq, config)
     jobs: list[Future] = []
     t_first = None
     with frontend_threads(), ThreadPoolExecutor(
         max_workers=1, thread_name_prefix="fabslam-keyframes"
     ) as pool:
-        vo = StereoVO(seq.camera, config.vo, executor=pool, describe=describe)
+        vo: StereoVO | MonoVO = (
+            MonoVO(seq.intrinsics, config.mono) if mono
+            else StereoVO(seq.camera, config.vo, executor=pool, describe=describe)
+        )
         for n, frame in enumerate(prefetched(seq, config.prefetch), start=1):
             if t_first is None:
                 t_first, c_first = time.perf_counter(), time.thread_time()
@@ -432,14 +450,30 @@ def process_sequence(
         only when loops were closed: computing them costs more than tracking (issue 17).
     """
     config = config or RunConfig()
-    close_loops = config.loops.enabled and vocabulary is not None
+    mono = is_monocular(seq, config)
+    notes = list(seq.notes)
+    if mono and gps is not None:
+        raise ConfigError(f"{seq.root}: GPS fusion of a monocular run needs the scale "
+                          "estimated with the frame (Sim(3)), which is not implemented yet")
+    skip_loops = None
+    if not config.loops.enabled:
+        skip_loops = "disabled"
+    elif vocabulary is None:
+        skip_loops = "no vocabulary"
+    elif mono:
+        # A monocular closure is known up to scale only; as an SE(3) constraint it would
+        # bend the map wherever the VO's scale has drifted. Sim(3) closures are future work.
+        skip_loops = "monocular closures need Sim(3) constraints (not implemented yet)"
+    close_loops = skip_loops is None
+    if mono:
+        notes.append("monocular: the scale is unknown; poses are in VO units (the first two "
+                     "keyframes are 1 unit apart) and metrics use a Sim(3) alignment")
     t_start = time.perf_counter()
     front = run_frontend(seq, config, close_loops, progress)
     vo = front.vo
     t_vo = time.perf_counter()
     graph = vo_pose_graph(vo)
     candidates: list[LoopCandidate] = []
-    notes = list(seq.notes)
     words: list[np.ndarray] = []
     if close_loops:
         rng = np.random.default_rng(config.seed)
@@ -453,8 +487,7 @@ def process_sequence(
         )
         graph = graph.add_edges(loop_edges)
     else:
-        notes.append("loop closing skipped: " + ("disabled" if not config.loops.enabled
-                                                 else "no vocabulary"))
+        notes.append(f"loop closing skipped: {skip_loops}")
     t_loops = time.perf_counter()
     rejected: tuple[int, ...] = ()
     gps_report = None
@@ -480,6 +513,8 @@ def process_sequence(
     steady = front.seconds_after_first_frame
     report: dict = {
         "sequence": sequence_summary(seq),
+        "vo": "mono" if mono else "stereo",
+        "scale": "unknown (monocular, VO units)" if mono else "metric (stereo baseline)",
         "settings": dataclasses.asdict(config),
         # The same settings as a configuration file's section: `fabslam run --config` with
         # this block (JSON is YAML) repeats the run.
@@ -519,7 +554,8 @@ def process_sequence(
     if seq.ground_truth is not None:
         ev = compare(
             Trajectory(seq.timestamps, T_w_frame), Trajectory(seq.timestamps, seq.ground_truth),
-            "se3", by_index=True, est_name="estimate", ref_name="ground truth",
+            "sim3" if mono else "se3", by_index=True, est_name="estimate",
+            ref_name="ground truth",
         )
         report["metrics"] = ev.metrics
         evaluation = (ev.distance_m, ev.ate_errors_m)
@@ -554,17 +590,26 @@ def write_run(out_dir: str | Path, seq: ImageSequence, result: RunResult) -> Pat
         plots = tmp / "plots"
         plots.mkdir()
         reference = None
+        T_plot, label = result.T_w_frame, "fabslam"
+        metrics = result.report.get("metrics")
         if seq.ground_truth is not None:
             reference = ("ground truth", seq.ground_truth[:, :3, 3])
+            if result.report.get("vo") == "mono" and metrics:
+                # A monocular estimate is in VO units: drawn beside the ground truth only
+                # after its Sim(3) alignment.
+                T_plot = apply_alignment(np.asarray(metrics["T_ref_est"]), metrics["scale"],
+                                         T_plot)
+                label = "fabslam (mono, Sim3-aligned)"
         plot_trajectories_top(
-            plots / "trajectory.png", [("fabslam", result.T_w_frame[:, :3, 3])],
+            plots / "trajectory.png", [(label, T_plot[:, :3, 3])],
             loops=loop_segments(result.loops, result.graph),
             title=f"{seq.name}: top view", plane="xz", reference=reference,
         )
         if result.evaluation is not None:
             dist, err = result.evaluation
+            aligned = "Sim3" if result.report.get("vo") == "mono" else "SE3"
             plot_errors_over_distance(
-                plots / "errors.png", dist, err, title=f"{seq.name}: ATE (SE3-aligned)"
+                plots / "errors.png", dist, err, title=f"{seq.name}: ATE ({aligned}-aligned)"
             )
         report = dict(result.report)
         report["outputs"] = sorted(

@@ -27,7 +27,13 @@ from backend.maps.sessions import (
 )
 from fabslam.app.export import export_map
 from fabslam.app.multisession import MapUpdate, add_session, evaluate_map
-from fabslam.app.pipeline import RunConfig, RunResult, process_sequence, require_stereo, write_run
+from fabslam.app.pipeline import (
+    RunConfig,
+    RunResult,
+    is_monocular,
+    process_sequence,
+    write_run,
+)
 from fabslam.core.camera import StereoCamera
 from fabslam.core.config import to_dict
 from fabslam.core.errors import MapError
@@ -153,12 +159,12 @@ def run_sequence(
     seq = open_input(sequence, fmt, frames)
     # The inputs are checked before any warning, so that a warning never precedes the real
     # error (a monocular sequence used to get "no --vocab" first).
-    require_stereo(seq)
+    mono = is_monocular(seq, config)  # raises for stereo asked of a monocular sequence
     fixes = read_gps(gps) if gps is not None else None
     vocab = None
     if config.loops.enabled and vocabulary is not None:
         vocab = load_vocabulary(vocabulary)
-    elif config.loops.enabled:
+    elif config.loops.enabled and not mono:
         logger.warning("no --vocab given: loops are not closed (train one with `fabslam vocab "
                        "train` on images of your environment)")
     result = process_sequence(seq, config, vocab, progress=progress, gps=fixes)

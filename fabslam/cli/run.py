@@ -44,6 +44,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "without it loops are not closed")
     p.add_argument("--no-loops", action="store_true", default=None,
                    help="VO and odometry graph only (sets loops.enabled: false)")
+    p.add_argument("--mono", action="store_true", default=None,
+                   help="monocular VO on the left camera even when the sequence is stereo "
+                   "(monocular sequences always use it; sets camera: mono); the scale is "
+                   "then unknown")
     p.add_argument("--gps", type=Path, default=None,
                    help="GPS log to fuse (ENU CSV, NMEA GGA, KITTI OXTS folder, lat/lon CSV); "
                    "its frame and clock offset are estimated")
@@ -58,7 +62,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise usage_error(args, "run: give --out DIR, --map MAPDIR, or both")
     if args.map is not None and args.gps is not None:
         raise usage_error(args, "run: --gps fuses one session; it cannot be combined with --map")
-    config = resolve_config(args, "run", {"loops.enabled": False if args.no_loops else None})
+    config = resolve_config(args, "run", {"loops.enabled": False if args.no_loops else None,
+                                          "camera": "mono" if args.mono else None})
     with ProgressBar("VO", enabled=not args.quiet) as bar:
         if args.map is not None:
             summary = run_into_map(args.sequence, args.map, config, fmt=args.format,
