@@ -18,20 +18,22 @@ them), optional training GIST descriptors, and training statistics as JSON.
 
 from __future__ import annotations
 
-import ctypes
 import json
 import logging
 import os
+import threading
 import time
 import zipfile
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from functools import cached_property, lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
+from threadpoolctl import ThreadpoolController
 
 from appearance.chow_liu import ChowLiuTree, learn_chow_liu
 from appearance.features import DESCRIPTOR_DIM, DESCRIPTOR_KINDS
@@ -97,43 +99,35 @@ class VocabularyConfig:
 
 
 @lru_cache(maxsize=1)
-def _blas_thread_setters() -> tuple[Callable[[int], int], ...]:
-    """`openblas_set_num_threads_local` of every OpenBLAS loaded in this process (numpy's and
-    scipy's bundle their own); empty where there is none (another BLAS, not Linux, OpenBLAS
-    older than 0.3.27)."""
-    setters = []
-    try:
-        with open("/proc/self/maps") as fh:
-            libs = {line.split()[-1] for line in fh if "openblas" in line.lower()}
-    except OSError:
-        return ()
-    for lib in sorted(libs):
-        try:
-            fn = ctypes.CDLL(lib).openblas_set_num_threads_local
-        except (OSError, AttributeError):
-            continue
-        fn.argtypes, fn.restype = [ctypes.c_int], ctypes.c_int
-        setters.append(fn)
-    return tuple(setters)
+def _blas_controller() -> ThreadpoolController:
+    """threadpoolctl's view of the BLAS/OpenMP libraries loaded in this process (numpy's and
+    scipy's OpenBLAS bundle their own). Made once: scanning the loaded libraries costs ~1 ms,
+    a limit through it ~25 us."""
+    return ThreadpoolController()
+
+
+# One block at a time: OpenBLAS (pthreads build) has one process-wide thread count, and
+# threadpoolctl lets only the thread that set it restore it.
+_blas_lock = threading.RLock()
 
 
 @contextmanager
 def single_threaded_blas() -> Iterator[None]:
-    """Run the enclosed matrix products on one BLAS thread (this thread only, then restored).
+    """Run the enclosed matrix products on one BLAS thread, then restore the thread count.
 
     Quantisation is many small products (a descriptor batch against one cell's words). A
     multi-threaded OpenBLAS hands each to a second thread and waits for it; on a shared,
     loaded machine that thread often is not scheduled for a whole timeslice, which turned
     5 ms per 1000 descriptors into a 200-600 ms tail. One thread does the same work at full
     speed with no waiting.
+
+    The limit is set with threadpoolctl. OpenBLAS's thread count is process-wide: while a
+    thread is inside, every BLAS call of the process runs on one thread. Blocks of different
+    threads run one after the other (a lock), so each restores what it set; overlapping
+    blocks would otherwise restore in the wrong order or, in threadpoolctl, not at all.
     """
-    setters = _blas_thread_setters()
-    previous = [fn(1) for fn in setters]
-    try:
+    with _blas_lock, _blas_controller().limit(limits=1, user_api="blas"):
         yield
-    finally:
-        for fn, k in zip(setters, previous, strict=True):
-            fn(k)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -605,7 +599,7 @@ def save_vocabulary(vocab: Vocabulary, path: str | os.PathLike[str]) -> Path:
     if vocab.chow_liu is None:
         raise VocabularyError(f"{path}: refusing to save a vocabulary without Chow-Liu tree")
     t = vocab.chow_liu
-    arrays = {
+    arrays: dict[str, Any] = {
         "format_version": np.array(FORMAT_VERSION, dtype=np.int64),
         "kind": np.array(FILE_KIND),
         "descriptor": np.array(vocab.descriptor),

@@ -2,18 +2,19 @@
 
 from __future__ import annotations
 
+import threading
 import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from appearance.features import FeatureConfig, extract_descriptors, root_sift
 from appearance.vocabulary import (
     Vocabulary,
     VocabularyConfig,
     _allocate,
-    _blas_thread_setters,
     kmeans,
     load_vocabulary,
     save_vocabulary,
@@ -178,15 +179,47 @@ def test_features_sift_and_rootsift() -> None:
         FeatureConfig(kind="orb")
 
 
+def _blas_threads() -> list[int]:
+    return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+
 def test_single_threaded_blas_sets_one_thread_and_restores() -> None:
-    setters = _blas_thread_setters()
-    if not setters:
-        pytest.skip("no OpenBLAS with openblas_set_num_threads_local in this process")
-    original = [fn(2) for fn in setters]
-    try:
+    with threadpool_limits(limits=2, user_api="blas"):
+        if not _blas_threads():
+            pytest.skip("no BLAS library that threadpoolctl can control in this process")
+        before = _blas_threads()
         with single_threaded_blas():
-            assert [fn(1) for fn in setters] == [1] * len(setters)
-        assert [fn(2) for fn in setters] == [2] * len(setters)
-    finally:
-        for fn, k in zip(setters, original, strict=True):
-            fn(k)
+            assert _blas_threads() == [1] * len(before)
+            with single_threaded_blas():  # nested: still one thread
+                assert _blas_threads() == [1] * len(before)
+            assert _blas_threads() == [1] * len(before)
+        assert _blas_threads() == before
+
+
+def test_single_threaded_blas_overlapping_threads_restore_the_original_count() -> None:
+    """Regression: per-block save/restore of a process-wide count, overlapping over two
+    threads (A enters, B enters, A leaves, B leaves), left the process at one BLAS thread
+    (threadpoolctl also ignores a restore from a thread that did not set the limit)."""
+    if not _blas_threads():
+        pytest.skip("no BLAS library that threadpoolctl can control in this process")
+    before = _blas_threads()
+    seen: list[list[int]] = []
+    a_in = threading.Event()
+
+    def user_a() -> None:
+        with single_threaded_blas():
+            a_in.set()
+            seen.append(_blas_threads())
+
+    def user_b() -> None:
+        a_in.wait()
+        with single_threaded_blas():
+            seen.append(_blas_threads())
+
+    threads = [threading.Thread(target=user_a), threading.Thread(target=user_b)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert seen == [[1] * len(before)] * 2
+    assert _blas_threads() == before
