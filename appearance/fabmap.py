@@ -65,9 +65,10 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
-from scipy.special import expit, logit
+from scipy.special import expit, logit, logsumexp
 
 from appearance.chow_liu import ChowLiuTree
 from appearance.vocabulary import Vocabulary
@@ -76,8 +77,11 @@ from fabslam.core.progress import Progress, no_progress
 
 logger = logging.getLogger(__name__)
 
-INFERENCE_KINDS = ("dense", "inverted")
-NEW_PLACE_METHODS = ("sampled", "mean_field")
+InferenceKind = Literal["dense", "inverted"]
+NewPlaceMethod = Literal["sampled", "mean_field"]
+# The runtime choices, derived from the types so there is one list.
+INFERENCE_KINDS: tuple[InferenceKind, ...] = get_args(InferenceKind)
+NEW_PLACE_METHODS: tuple[NewPlaceMethod, ...] = get_args(NewPlaceMethod)
 
 # p(e_q = 1) is kept inside [_P_E_MIN, 1 - _P_E_MIN]: a word rarer in training than the
 # false-positive rate would otherwise get a zero (or negative) existence prior.
@@ -126,11 +130,11 @@ class FabMapConfig:
     motion_spread: int = 1
     motion_weight: float = 0.5
     n_samples: int = 200
-    new_place: str = "sampled"
+    new_place: NewPlaceMethod = "sampled"
     match_threshold: float = 0.9
     ignore_recent: int = 0
     update_on_match: bool = False
-    inference: str = "inverted"
+    inference: InferenceKind = "inverted"
     hybrid: bool = False
     gist_weight: float = 0.5
     gist_scale: float = 0.3
@@ -598,6 +602,7 @@ class InvertedStore:
             if n_codes == 1:
                 weights = np.repeat(corr[:, 0], lens)
             else:
+                assert codes is not None  # asked for when n_codes > 1
                 weights = corr.ravel()[np.repeat(np.arange(act.shape[0]) * n_codes, lens) + codes]
             out += np.bincount(places, weights=weights, minlength=n_pl)
         return out
@@ -659,13 +664,6 @@ class PlaceMatch:
     p_new: float
 
 
-def _logsumexp(x: np.ndarray) -> float:
-    m = float(np.max(x))
-    if not np.isfinite(m):
-        return m
-    return m + float(np.log(np.sum(np.exp(x - m))))
-
-
 def _unit(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
     n = np.linalg.norm(v, axis=-1, keepdims=True)
@@ -713,7 +711,7 @@ class FabMap:
         idx = np.arange(len(samples) if config.new_place == "sampled" else 0)
         if len(idx) > config.n_samples:
             idx = np.sort(rng.choice(len(samples), config.n_samples, replace=False))
-        sample_words = [self.model.check_words(samples[i]) for i in idx]
+        sample_words = [self.model.check_words(samples[int(i)]) for i in idx]
         for w in sample_words:
             self._samples.add(w)
         if config.hybrid:
@@ -845,13 +843,13 @@ class FabMap:
             ll_s = ll_s + self._hybrid_log(
                 self._samples, w, g, self._sample_gist, self._sample_support
             )
-        return self._normalise(ll, float(_logsumexp(ll_s) - np.log(ll_s.shape[0])))
+        return self._normalise(ll, float(logsumexp(ll_s) - np.log(ll_s.shape[0])))
 
     def _normalise(self, ll: np.ndarray, ll_new: float) -> Posterior:
         """The posterior from the (tempered) log-likelihoods of the places and of "new"."""
         log_pl, log_pn = self._log_prior()
         joint = np.r_[ll + log_pl, ll_new + log_pn]
-        post = np.exp(joint - _logsumexp(joint))
+        post = np.exp(joint - logsumexp(joint))
         return Posterior(post[:-1], float(post[-1]), ll, ll_new)
 
     def observe(self, words: np.ndarray, gist: np.ndarray | None = None) -> PlaceMatch:
@@ -878,6 +876,7 @@ class FabMap:
             if cfg.update_on_match:
                 self._places.update(cand, w)
                 if cfg.hybrid:
+                    assert gist is not None  # _posterior raised ConfigError otherwise
                     self._gist_sum[cand] = self._gist_sum[cand] + _unit(gist)
             self._prev = post.places / max(post.places.sum(), 1e-300)
         else:
@@ -885,6 +884,7 @@ class FabMap:
             self._places.add(w)
             self._created = np.append(self._created, k)
             if cfg.hybrid:
+                assert gist is not None  # _posterior raised ConfigError otherwise
                 self._gist_sum.append(_unit(gist))
             self._prev = np.r_[post.places, post.new]
         self._n_obs += 1
