@@ -162,6 +162,7 @@ def precision_recall(
     clean = fp[last] == 0
     if clean.any():
         k = int(np.flatnonzero(clean)[-1])
+        t100: float | None
         r100, t100 = float(rec[k]), float(thr[k])
         if tp[last][k] == 0:
             r100, t100 = 0.0, None

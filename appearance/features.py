@@ -91,7 +91,7 @@ def extract_descriptors(image: np.ndarray, config: FeatureConfig | None = None) 
         s = config.max_side / max(img.shape)
         size = (max(1, round(img.shape[1] * s)), max(1, round(img.shape[0] * s)))
         img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-    sift = cv2.SIFT_create(
+    sift = cv2.SIFT.create(
         nfeatures=config.max_features, contrastThreshold=config.contrast_threshold
     )
     _, desc = sift.detectAndCompute(img, None)

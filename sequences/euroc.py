@@ -116,7 +116,7 @@ def read_sensor_yaml(path: Path) -> EurocCamera:
 
 def _numbers(path: Path, key: str, value: object, lengths: tuple[int, ...]) -> np.ndarray:
     ok = isinstance(value, list) and len(value) in lengths
-    if ok:
+    if ok and isinstance(value, list):
         try:
             arr = np.array([float(v) for v in value], dtype=np.float64)
         except (TypeError, ValueError):
@@ -312,7 +312,7 @@ def read_euroc(
         run = ground_truth_for_frames(timestamps, t_gt, T_R_B, max_dt)
         keep = covered_frames(run, len(left), trim_to_ground_truth,
                               "state_groundtruth_estimate0/data.csv", max_dt, notes)
-        if keep is not None:
+        if keep is not None and run is not None:  # keep is None whenever run is
             timestamps, left = timestamps[keep], left[keep]
             right = right[keep] if right is not None else None
             T_R_c = run.T_w_c @ cam0.T_B_S @ T_cam0_rect

@@ -123,7 +123,7 @@ def read_tum_rgbd(
         run = ground_truth_for_frames(timestamps, gt.t, gt.T_w_c, max_dt)
         keep = covered_frames(run, len(images), trim_to_ground_truth, gt_path.name, max_dt,
                               notes)
-        if keep is not None:
+        if keep is not None and run is not None:  # keep is None whenever run is
             timestamps, images = timestamps[keep], images[keep]
             ground_truth = relative(run.T_w_c[0], run.T_w_c)
     else:

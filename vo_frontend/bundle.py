@@ -142,7 +142,7 @@ def _normal_equations(
     cam: StereoIntrinsics,
     cfg: BAConfig,
     free: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
     """Weighted normal equations, landmark blocks kept block-diagonal.
 
     Returns H_pp (6F, 6F), b_p (6F,), H_ll (M, 3, 3), b_l (M, 3), E (6F, M, 3) and the cost,
@@ -165,7 +165,7 @@ def _normal_equations(
         H_pp[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] = H_pp_blocks[k]
     # A landmark is observed at most once per pose, so each (pose, landmark) block of E is
     # one observation's: plain assignment, no accumulation.
-    E = np.zeros((n_free, m, 6, 3))
+    E: np.ndarray = np.zeros((n_free, m, 6, 3))
     E[slot[has], obs.lm_idx[has]] = JpT_W @ J_lm[has]
     E = E.transpose(0, 2, 1, 3).reshape(6 * n_free, m, 3)
     return H_pp, b_p.reshape(-1), H_ll, b_l, E, _cost(r, cfg)

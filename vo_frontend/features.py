@@ -88,7 +88,7 @@ def detect_bucketed(
     h, w = img.shape
     if cfg.cell_px is None:
         raise ConfigError("detect_bucketed needs a TrackerConfig with cell_px set")
-    kps = cv2.FastFeatureDetector_create(cfg.fast_threshold, True).detect(img)
+    kps = cv2.FastFeatureDetector.create(cfg.fast_threshold, True).detect(img)
     if not kps or max_new <= 0:
         return np.empty((0, 2), np.float32)
     uv = np.array([k.pt for k in kps], dtype=np.float32)
@@ -182,7 +182,7 @@ def stereo_match(
     if cfg.stereo_refine_window and ok.any():
         win = (cfg.stereo_refine_window, cfg.stereo_refine_window)
         p_l = np.ascontiguousarray(uv_left[ok], dtype=np.float32).reshape(-1, 1, 2)
-        p_r = np.ascontiguousarray(uv_right[ok], dtype=np.float32).reshape(-1, 1, 2)
+        p_r: np.ndarray = np.ascontiguousarray(uv_right[ok], dtype=np.float32).reshape(-1, 1, 2)
         p_r, st, _ = cv2.calcOpticalFlowPyrLK(
             left, right, p_l, p_r, winSize=win, maxLevel=0, criteria=_LK_CRITERIA,
             flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
@@ -210,7 +210,7 @@ def orb_features(img: np.ndarray, n_features: int) -> tuple[np.ndarray, np.ndarr
         uv: (N, 2) float32 keypoint positions at full resolution (px).
         descriptors: (N, 32) uint8.
     """
-    kps, des = cv2.ORB_create(n_features, scaleFactor=1.2, nlevels=8).detectAndCompute(img, None)
+    kps, des = cv2.ORB.create(n_features, scaleFactor=1.2, nlevels=8).detectAndCompute(img, None)
     if des is None or not kps:
         return np.empty((0, 2), np.float32), np.empty((0, 32), np.uint8)
     return np.array([k.pt for k in kps], dtype=np.float32), des
@@ -233,11 +233,11 @@ def orb_descriptors(
     if len(uv) == 0:
         return np.empty((0, 32), np.uint8), np.empty(0, np.int64)
     kps = [cv2.KeyPoint(float(u), float(v), size_px, -1, 0, 0, i) for i, (u, v) in enumerate(uv)]
-    orb = cv2.ORB_create(edgeThreshold=int(size_px), patchSize=int(size_px))
-    kps, des = orb.compute(img, kps)
-    if des is None or not kps:
+    orb = cv2.ORB.create(edgeThreshold=int(size_px), patchSize=int(size_px))
+    described, des = orb.compute(img, kps)
+    if des is None or not described:
         return np.empty((0, 32), np.uint8), np.empty(0, np.int64)
-    return des, np.array([k.class_id for k in kps], dtype=np.int64)
+    return des, np.array([k.class_id for k in described], dtype=np.int64)
 
 
 def match_binary(

@@ -306,6 +306,7 @@ class StereoVO:
         guess = self._uv.copy()
         front = p_c[:, 2] > 0.5
         guess[front] = self.camera.left.project(p_c[front]).astype(np.float32)
+        assert self._prev_img is not None  # set by _start_segment before any tracking
         uv, ok = track(self._prev_img, img_l, self._uv, cfg.tracker, uv_b_guess=guess)
         t0 = self._timer.add("track", t0)
         if ok.sum() < cfg.min_inliers:
@@ -346,6 +347,7 @@ class StereoVO:
         """
         cfg = self.cfg
         tc = cfg.tracker
+        assert frame.right is not None  # process() rejects frames without a right image
         t0 = time.perf_counter()
         T_c_w = inverse(T_w_c)
         p_c_tracked = transform_points(T_c_w, self._lm_p_w[self._lm])
@@ -409,6 +411,7 @@ class StereoVO:
         invariance matters when a place is revisited from farther away), all with stereo
         depth where the right image has a match and the point is within the landmark depth
         limit."""
+        assert frame.right is not None  # process() rejects frames without a right image
         des_t, kept = orb_descriptors(frame.left, uv_tracked)
         uv_o, des_o = orb_features(frame.left, self.cfg.place_features)
         uR_o, ok_o = stereo_match(frame.left, frame.right, uv_o, self.cfg.tracker)

@@ -251,6 +251,7 @@ class Verification:
         """
         if not self.accepted or not self.scale_free:
             raise FabslamError("with_scale applies to accepted scale-free (monocular) results")
+        assert self.T_a_b is not None and self.information is not None  # accepted: both set
         if not (np.isfinite(distance_m) and distance_m > 0):
             raise FabslamError(f"with_scale: distance must be finite and > 0, found {distance_m}")
         T = self.T_a_b.copy()
@@ -306,9 +307,9 @@ def verify_stereo(
     cfg = config or VerifyConfig()
     if not isinstance(camera, StereoCamera):
         raise FabslamError("verify_stereo needs a StereoCamera (its baseline models depth noise)")
-    for kf in (query, match):
-        if kf.points_c is None:
-            raise FabslamError(f"verify_stereo: keyframe {kf.id} has no points_c (monocular?)")
+    if query.points_c is None or match.points_c is None:  # written out so mypy narrows both
+        kf = query if query.points_c is None else match
+        raise FabslamError(f"verify_stereo: keyframe {kf.id} has no points_c (monocular?)")
     seeds = _seeds(rng, 2)
     K = camera.left.K
     pairs = match_binary(query.descriptors, match.descriptors, cfg.ratio, cfg.max_hamming)

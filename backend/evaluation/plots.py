@@ -11,6 +11,7 @@ import logging
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.axes import Axes
@@ -31,7 +32,9 @@ IMAGE_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg")
 
 DPI = 110
 # Drawn above the estimates (zorder) so that agreement still shows the dashes.
-REFERENCE_STYLE = {"color": "0.35", "linestyle": "--", "linewidth": 1.2, "zorder": 3}
+REFERENCE_STYLE: dict[str, Any] = {
+    "color": "0.35", "linestyle": "--", "linewidth": 1.2, "zorder": 3
+}
 
 
 def image_format(path: str | os.PathLike[str]) -> str:

@@ -294,8 +294,9 @@ def align_gps(
         centre = coarse[int(j)]
         for k in range(max(0, centre - stride), min(len(offsets), centre + stride + 1)):
             evaluate(k)
-    best = min((k for k, e in cache.items() if e is not None), key=lambda k: cache[k][1].cost)
-    idx, fit = cache[best]
+    fits = {k: e for k, e in cache.items() if e is not None}
+    best = min(fits, key=lambda k: fits[k][1].cost)
+    idx, fit = fits[best]
     inl = fit.inliers
     rmse = float(np.sqrt(np.mean(fit.residuals[inl] ** 2)))
     rmse_z = float(np.sqrt(np.mean(fit.dz[inl] ** 2)))

@@ -142,8 +142,10 @@ def fuse_gps(
     base = graph.with_gps(graph.t, None) if graph.gps is not None else graph
     loops = optimize(base, OptimizeConfig(robust=config.robust, init=config.init))
     closed = loops.graph
-    order = np.argsort(closed.t, kind="stable")
-    t_kf = closed.t[order]
+    t_closed = closed.t
+    assert t_closed is not None  # optimize keeps the vertex times checked above
+    order = np.argsort(t_closed, kind="stable")
+    t_kf = t_closed[order]
     if np.any(np.diff(t_kf) <= 0):
         raise GraphError("fuse_gps: vertex times must be distinct")
     alignment = align_gps(t_kf, closed.T_w_x[order, :3, 3], fixes, mode=config.align_mode)
@@ -171,7 +173,7 @@ def fuse_gps(
             if tried:
                 nearest = tried[min(tried, key=lambda s: abs(s - shift))]
                 start = start.with_poses(nearest.graph.T_w_x)
-            tried[shift] = optimize(start.with_gps(closed.t, gps), params)
+            tried[shift] = optimize(start.with_gps(t_closed, gps), params)
         return tried[shift]
 
     n_grid = int(np.floor(w / config.offset_step_s + 1e-9))
@@ -180,7 +182,8 @@ def fuse_gps(
     _parabolic_refine(lambda s: fused(s).final_error, tried)
     shift = min(tried, key=lambda s: tried[s].final_error)
     result = tried[shift]
-    fix, p_w = gps_positions_w(closed.with_gps(closed.t, gps_at(shift)), result.graph.T_w_x)
+    fix, p_w = gps_positions_w(closed.with_gps(t_closed, gps_at(shift)), result.graph.T_w_x)
+    assert result.T_enu_w is not None  # estimated whenever the graph has GPS factors
     res = np.linalg.norm(transform_points(result.T_enu_w, p_w) - p_in[fix], axis=1)
     inlier = res <= config.huber_k * sigma_in[fix]
     rmse = float(np.sqrt(np.mean(res[inlier] ** 2))) if inlier.any() else float("nan")

@@ -275,6 +275,7 @@ def _parse_table(path: Path, fmt: str) -> _Rows:
             f"{path}: missing columns for a {fmt} GPS file: expected a header like "
             f"{expected!r}, found {header_line!r}"
         )
+    assert i_t is not None  # `required` above holds it
     i_sigma = _find(header, _SIGMA_NAMES)
     if not rows:
         raise GpsError(f"{path}: header {header_line!r} but no GPS fixes")
@@ -300,7 +301,8 @@ def _parse_table(path: Path, fmt: str) -> _Rows:
             raise GpsError(f"{at(path, lineno)}non-finite value in column(s) {', '.join(bad)}")
         out.where.append(f"{path}:{lineno}")
         out.t.append(vals[i_t])
-        out.xyz.append(tuple(vals[c] if c is not None else 0.0 for c in cols))
+        x, y, z = (vals[c] if c is not None else 0.0 for c in cols)
+        out.xyz.append((x, y, z))
         out.sigma.append(vals[i_sigma] if i_sigma is not None else math.nan)
     if fmt == "latlon":
         lat = np.array([v[0] for v in out.xyz])

@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -139,14 +140,14 @@ def edge_factor(
     noise = _NoiseCache(robust)(edge.information)
     a, b = int(keys[0]), int(keys[1])
     if dim == 2:
-        meas = pose2(edge.T_a_b)
+        meas2 = pose2(edge.T_a_b)
         if a == b:
-            return gtsam.PriorFactorPose2(a, meas, noise)
-        return gtsam.BetweenFactorPose2(a, b, meas, noise)
-    meas = pose3(edge.T_a_b)
+            return gtsam.PriorFactorPose2(a, meas2, noise)
+        return gtsam.BetweenFactorPose2(a, b, meas2, noise)
+    meas3 = pose3(edge.T_a_b)
     if a == b:
-        return gtsam.PriorFactorPose3(a, meas, noise)
-    return gtsam.BetweenFactorPose3(a, b, meas, noise)
+        return gtsam.PriorFactorPose3(a, meas3, noise)
+    return gtsam.BetweenFactorPose3(a, b, meas3, noise)
 
 
 def build_factor_graph(
@@ -183,7 +184,7 @@ def build_factor_graph(
         if keys is None
         else np.asarray(keys, dtype=np.uint64)
     )
-    keys = key_array.tolist()
+    key_list: list[int] = key_array.tolist()
     rows = np.flatnonzero(np.ones(graph.n_edges, bool) if edge_mask is None else edge_mask)
     if robust_mask is None:
         robust_mask = graph.kind_mask("loop")
@@ -196,26 +197,27 @@ def build_factor_graph(
     plain, robustified = _NoiseCache(None), _NoiseCache(robust)
     fg = gtsam.NonlinearFactorGraph()
     planar = graph.dim == 2
-    xyt = planar_xyt(graph.T_a_b[rows]) if planar else None
-    between = gtsam.BetweenFactorPose2 if planar else gtsam.BetweenFactorPose3
-    prior = gtsam.PriorFactorPose2 if planar else gtsam.PriorFactorPose3
+    xyt = planar_xyt(graph.T_a_b[rows]) if planar else np.zeros((0, 3))
+    # Any: the factor classes and measurements are Pose2 or Pose3 together, by `planar`.
+    between: Any = gtsam.BetweenFactorPose2 if planar else gtsam.BetweenFactorPose3
+    prior: Any = gtsam.PriorFactorPose2 if planar else gtsam.PriorFactorPose3
     add = fg.add
     ea, eb, use_robust = graph.edge_a.tolist(), graph.edge_b.tolist(), robust_mask.tolist()
     for n, r in enumerate(rows.tolist()):
         noise = (robustified if robust is not None and use_robust[r] else plain)(info[r])
         meas = gtsam.Pose2(*xyt[n]) if planar else gtsam.Pose3(graph.T_a_b[r])
-        a, b = keys[ea[r]], keys[eb[r]]
+        a, b = key_list[ea[r]], key_list[eb[r]]
         add(prior(a, meas, noise) if a == b else between(a, b, meas, noise))
-    edge_rows = list(rows)
+    edge_rows: list[int] = rows.tolist()
     gauge: list[int] = []
     gps_present = with_gps and graph.gps is not None
     if add_gauge:
         has_anchor = bool(np.any(graph.edge_kind[rows] == "prior"))
-        gauge = _add_gauge(fg, graph, keys, has_anchor)
+        gauge = _add_gauge(fg, graph, key_list, has_anchor)
         edge_rows.extend([-1] * len(gauge))
     gps: list[int] = []
     if gps_present:
-        gps = add_gps_factors(fg, graph, keys)
+        gps = add_gps_factors(fg, graph, key_list)
         edge_rows.extend([-1] * len(gps))
     robust_used = robust is not None and bool(np.any(robust_mask[rows]))
     return fg, FactorIndex(
@@ -236,7 +238,7 @@ def _add_gauge(
     if not fixed and not has_anchor and graph.n_vertices:
         fixed = [0]
     planar = graph.dim == 2
-    prior = gtsam.PriorFactorPose2 if planar else gtsam.PriorFactorPose3
+    prior: Any = gtsam.PriorFactorPose2 if planar else gtsam.PriorFactorPose3  # as `meas`
     gauge_noise = gtsam.noiseModel.Isotropic.Sigma(3 if planar else 6, GAUGE_SIGMA)
     gauge = []
     for v in fixed:
@@ -408,6 +410,7 @@ def add_gps_factors(fg: gtsam.NonlinearFactorGraph, graph: PoseGraph, keys: list
         raise GraphError("GPS factors need a 3-D pose graph")
     gps = graph.gps
     fix, row_i, row_j, alpha = gps_brackets(graph)
+    assert gps is not None  # gps_brackets raised GraphError otherwise
     added = []
     for f, i, j, al in zip(
         fix.tolist(), row_i.tolist(), row_j.tolist(), alpha.tolist(), strict=True
@@ -440,6 +443,7 @@ def initial_T_enu_w(graph: PoseGraph, T_w_x: np.ndarray) -> np.ndarray:
     from fabslam.core.geometry import make_pose
 
     fix, p_w = gps_positions_w(graph, T_w_x)
+    assert graph.gps is not None  # gps_brackets raised GraphError otherwise
     if len(fix) < 3:
         raise GraphError(f"only {len(fix)} GPS fixes fall inside the keyframes' time span")
     R, t, _ = umeyama(p_w, graph.gps.p_enu[fix], with_scale=False)

@@ -21,6 +21,7 @@ import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -457,7 +458,7 @@ def _check_divergence(e0: float, e1: float, what: str) -> None:
 def _gnc(
     work: PoseGraph,
     fg: gtsam.NonlinearFactorGraph,
-    index: object,
+    index: FactorIndex,
     values: gtsam.Values,
     config: OptimizeConfig,
 ) -> tuple[gtsam.Values, np.ndarray]:
@@ -603,7 +604,7 @@ class IncrementalOptimizer:
             if key in self._known:
                 raise GraphError(f"update: vertex {key} was already added")
             gk = int(vertex_keys(np.array([key[0]]), np.array([key[1]]))[0])
-            pose = pose2(Tk) if self._dim == 2 else pose3(Tk)
+            pose: Any = pose2(Tk) if self._dim == 2 else pose3(Tk)  # Pose2 or Pose3, by dim
             values.insert(gk, pose)
             if not self._keys:
                 noise = gtsam.noiseModel.Isotropic.Sigma(tangent_dim(self._dim), GAUGE_SIGMA)

@@ -317,7 +317,9 @@ class PoseGraph:
             object.__setattr__(self, name, val)
 
     @staticmethod
-    def _packed(sessions: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    def _packed(
+        sessions: np.ndarray | np.integer, indices: np.ndarray | np.integer
+    ) -> np.ndarray:
         return (np.asarray(sessions, dtype=np.int64) << 40) + np.asarray(indices, dtype=np.int64)
 
     # ----------------------------------------------------------------------------- building

@@ -26,10 +26,13 @@ import json
 import logging
 import os
 import zipfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from numpy.typing import DTypeLike
 
 from appearance.vocabulary import Vocabulary, load_vocabulary, save_vocabulary
 from backend.graph.posegraph import PoseGraph
@@ -134,7 +137,7 @@ class SessionMap:
         return self.sessions[s].vo.frame_poses(self.session_poses(s))
 
 
-def session_components(n_sessions: int, loops: tuple[LoopCandidate, ...] | list) -> list[list[int]]:
+def session_components(n_sessions: int, loops: Sequence[LoopCandidate]) -> list[list[int]]:
     """Connected components of sessions under accepted inter-session closures."""
     parent = list(range(n_sessions))
 
@@ -181,7 +184,9 @@ def same_calibration(a: StereoCamera, b: StereoCamera, rtol: float = 1e-6) -> bo
     return all(np.isclose(ra[k], rb[k], rtol=rtol, atol=1e-9) for k in ra)
 
 
-def _ragged(arrays: list[np.ndarray], dtype: np.dtype, width: int) -> tuple[np.ndarray, np.ndarray]:
+def _ragged(
+    arrays: list[np.ndarray], dtype: DTypeLike, width: int
+) -> tuple[np.ndarray, np.ndarray]:
     offsets = np.r_[0, np.cumsum([len(a) for a in arrays])].astype(np.int64)
     flat = (np.concatenate(arrays).astype(dtype) if arrays and offsets[-1]
             else np.zeros((0, width) if width else 0, dtype))
@@ -192,11 +197,18 @@ def _unragged(flat: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, ...]:
     return tuple(flat[offsets[i]:offsets[i + 1]] for i in range(len(offsets) - 1))
 
 
-def _session_arrays(s: Session) -> dict[str, np.ndarray]:
+def _points_c(kf: Keyframe) -> np.ndarray:
+    if kf.points_c is None:
+        raise MapError(f"keyframe {kf.id} has no points_c: a map holds stereo keyframes only")
+    return kf.points_c
+
+
+def _session_arrays(s: Session) -> dict[str, Any]:
     kfs = s.vo.keyframes
     kp, kp_off = _ragged([kf.keypoints for kf in kfs], np.float32, 2)
     des, _ = _ragged([kf.descriptors for kf in kfs], np.uint8, 32)
-    pts, _ = _ragged([kf.points_c for kf in kfs], np.float64, 3)
+    # Stereo keyframes, the only ones a map holds, all have points_c.
+    pts, _ = _ragged([_points_c(kf) for kf in kfs], np.float64, 3)
     app, app_off = _ragged(list(s.descriptors), np.float16, 128)
     words, words_off = _ragged(list(s.words), np.int32, 0)
     edges = s.vo.edges
@@ -342,7 +354,7 @@ def load_map(path: str | os.PathLike[str]) -> SessionMap:
     try:
         with np.load(graph_path, allow_pickle=False) as z:
             g = {k: z[k] for k in z.files}
-        graph = PoseGraph(3, *(g[f] for f in _GRAPH_FIELDS),
+        graph = PoseGraph(3, **{f: g[f] for f in _GRAPH_FIELDS},
                           t=g["t"] if bool(g["has_t"]) else None)
     except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
         raise MapError(f"{graph_path}: corrupt or missing ({exc})") from exc

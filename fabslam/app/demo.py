@@ -30,6 +30,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -52,7 +53,8 @@ from fabslam.app.export import export_map
 from fabslam.app.multisession import join_sessions, session_from_frontend
 from fabslam.app.pipeline import RunConfig, process_sequence, write_run
 from fabslam.core.atomic import atomic_directory, write_text_atomic
-from fabslam.core.errors import FabslamError
+from fabslam.core.camera import StereoCamera
+from fabslam.core.errors import FabslamError, MapError
 from fabslam.core.geometry import inverse, rotation_angle
 from fabslam.core.jsonutil import dumps
 from fabslam.core.poses_io import Trajectory
@@ -126,7 +128,7 @@ def place_recognition_pr(smap: SessionMap, trace: list, truth: np.ndarray) -> di
                       for s, k in keys])
     revisit = truth[np.ix_(frame, frame)] == 2
     session_of = np.array([s for s, _ in keys])
-    out = {}
+    out: dict[str, Any] = {}
     curves = []
     for name, mask in (("overall", np.ones_like(revisit)),
                        ("within_session", session_of[:, None] == session_of[None, :]),
@@ -160,8 +162,8 @@ def closure_correctness(smap: SessionMap) -> dict:
         T_true = inverse(gt_a[c.match_frame]) @ gt_b[c.query_frame]
         e = smap.graph.T_a_b[smap.graph.edge_row(c.edge_id)]
         d = inverse(T_true) @ e
-        ok = (np.linalg.norm(d[:3, 3]) < CLOSURE_TOL_M
-              and np.degrees(rotation_angle(d[:3, :3])) < CLOSURE_TOL_DEG)
+        ok = bool(np.linalg.norm(d[:3, 3]) < CLOSURE_TOL_M
+                  and np.degrees(rotation_angle(d[:3, :3])) < CLOSURE_TOL_DEG)
         good += ok
         bad += not ok
         if not ok:
@@ -195,7 +197,9 @@ def vo_only_ate(seq, result) -> float | None:
         return None
     ev = compare(Trajectory(seq.timestamps, result.vo.frame_poses()),
                  Trajectory(seq.timestamps, seq.ground_truth), "se3", by_index=True)
-    return float(ev.metrics["ate_rmse_m"])
+    ate = ev.metrics["ate_rmse_m"]
+    assert isinstance(ate, float)  # `evaluate` stores it as a float
+    return float(ate)
 
 
 def _gps_figures(seq, result, town_dir: Path, name: str) -> dict:
@@ -207,8 +211,9 @@ def _gps_figures(seq, result, town_dir: Path, name: str) -> dict:
     fixes = read_gps(path)
     T = result.T_w_frame
     vs_gps = align_gps(seq.timestamps, T[:, :3, 3], fixes, mode="3d")
-    out = {"gps": {"vs_gps_rmse_m": vs_gps.rmse_m, "vs_gps_offset_s": vs_gps.offset_s,
-                   "fixes": vs_gps.n_fixes, "outliers": vs_gps.n_outliers}}
+    out: dict[str, Any] = {
+        "gps": {"vs_gps_rmse_m": vs_gps.rmse_m, "vs_gps_offset_s": vs_gps.offset_s,
+                "fixes": vs_gps.n_fixes, "outliers": vs_gps.n_outliers}}
     try:
         fused = fuse_gps(result.graph, fixes, GpsFusionConfig(init="file"))
     except FabslamError as exc:
@@ -267,6 +272,8 @@ def run_demo(
                                                   result.words))
         t_runs = time.perf_counter()
         place_trace: list = []
+        if not isinstance(camera, StereoCamera):
+            raise MapError(f"{town_dir}: no stereo sequences to build the demo map from")
         smap, _ = join_sessions(None, sessions, camera, vocab, config, place_trace)
         save_map(tmp / "map", smap)
         exported = export_map(smap, tmp / "export")

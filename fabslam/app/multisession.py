@@ -183,6 +183,8 @@ def join_sessions(
         "additions").
     """
     config = config or RunConfig()
+    if not sessions:
+        raise MapError("join_sessions: no sessions to add")
     reports = []
     for s in sessions:
         if smap is not None and not same_calibration(smap.camera, camera):
@@ -190,6 +192,7 @@ def join_sessions(
         t0 = time.perf_counter()
         smap, rep = _join(smap, [s], camera, vocabulary, config, t0, t0, trace=trace)
         reports.append(rep)
+    assert smap is not None  # at least one session was joined
     report = dict(reports[-1])
     report["additions"] = [
         {"added": r["added"], "keyframes_in_map": r["keyframes_in_map"],

@@ -342,6 +342,7 @@ def detect_loops(
         v = verify(q, m, camera, config.verify, rng)
         edge_id = -1
         if v.accepted:
+            assert v.T_a_b is not None and v.information is not None  # set when accepted
             edge_id = first_edge_id + len(edges)
             info = with_covariance_floor(v.information, config.loop_sigma_floor)
             edges.append(Edge("loop", mkey, key, v.T_a_b, info, edge_id))
@@ -352,7 +353,9 @@ def detect_loops(
     return candidates, edges
 
 
-def with_covariance_floor(information: np.ndarray, sigma_floor: np.ndarray) -> np.ndarray:
+def with_covariance_floor(
+    information: np.ndarray, sigma_floor: np.ndarray | Sequence[float]
+) -> np.ndarray:
     """Information of the covariance inv(information) + diag(sigma_floor^2).
 
     Args:
@@ -418,6 +421,8 @@ def process_sequence(
     notes = list(seq.notes)
     words: list[np.ndarray] = []
     if close_loops:
+        # run_frontend refused a monocular sequence; close_loops implies a vocabulary
+        assert vocabulary is not None and isinstance(seq.camera, StereoCamera)
         rng = np.random.default_rng(config.seed)
         fabmap = fabmap_from_vocabulary(vocabulary, config.loops.fabmap, rng)
         words = keyframe_words(vocabulary, front.descriptors)

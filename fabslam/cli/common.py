@@ -7,6 +7,7 @@ import logging
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 logger = logging.getLogger("fabslam")
 
@@ -18,7 +19,7 @@ class ProgressBar:
     def __init__(self, desc: str, enabled: bool) -> None:
         self._desc = desc
         self._enabled = enabled and sys.stderr.isatty()
-        self._bar = None
+        self._bar: Any = None  # a tqdm bar once drawn (tqdm is imported lazily)
 
     def __call__(self, done: int, total: int, message: str = "") -> None:
         if not self._enabled:

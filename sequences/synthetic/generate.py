@@ -38,6 +38,7 @@ from collections import Counter
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -409,7 +410,7 @@ def _write_places(root: Path, plans: list[SessionPlan]) -> dict[str, object]:
 
 
 def _metadata(town: Town, plans: list[SessionPlan], camera: StereoCamera,
-              gps: dict[str, object], places: dict[str, object]) -> dict[str, object]:
+              gps: dict[str, Any], places: dict[str, object]) -> dict[str, object]:
     config = town.config
     cam = camera.left
     sessions = []

@@ -19,6 +19,7 @@ ellipsoidal height and the geoid separation is 0).
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,7 +66,7 @@ def enu_to_geodetic(
 
 def simulate_gps(
     rng: np.random.Generator,
-    position_town: object,
+    position_town: Callable[[np.ndarray], np.ndarray],
     duration_s: float,
     T_enu_town: np.ndarray,
     rate_hz: float,

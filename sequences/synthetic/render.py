@@ -425,14 +425,15 @@ def render_stereo(
                   255).astype(np.uint8)
     out = []
     for k, gain in enumerate((conditions.exposure, conditions.exposure * conditions.right_gain)):
-        half = img[:, k * W : (k + 1) * W]
+        half: np.ndarray = img[:, k * W : (k + 1) * W]
         if conditions.blur_sigma > 0:
             half = cv2.GaussianBlur(half, (0, 0), conditions.blur_sigma)
         grey = cv2.LUT(cv2.convertScaleAbs(half, alpha=255.0 * gain), lut)
         if rng is not None and conditions.noise_sigma > 0:
             # triangular noise (sum of two uniforms) with the requested sigma: a close stand-in
             # for Gaussian read noise at a fifth of the cost
-            u = rng.random(grey.shape, dtype=np.float32) + rng.random(grey.shape, np.float32)
+            hw = (int(grey.shape[0]), int(grey.shape[1]))
+            u = rng.random(hw, dtype=np.float32) + rng.random(hw, np.float32)
             noise = (u - np.float32(1.0)) * np.float32(conditions.noise_sigma * 6**0.5)
             grey = cv2.add(grey, noise, dtype=cv2.CV_8U)
         out.append(grey)

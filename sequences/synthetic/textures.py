@@ -392,7 +392,7 @@ def _ground_floor(
     if kind == "shop":
         k = 0
         while k < n_bays:
-            units = int(min(rng.integers(1, 4), n_bays - k))
+            units = min(int(rng.integers(1, 4)), n_bays - k)
             x0 = x_left + k * bay + 0.15
             x1 = x_left + (k + units) * bay - 0.15
             cv.fill(x0 - 0.1, 0.0, x1 + 0.1, gh - 0.3, float(rng.uniform(0.15, 0.8)))
@@ -541,7 +541,10 @@ def ground_detail(rng: np.random.Generator, size_px: int) -> np.ndarray:
     coarse = periodic_noise(rng, size_px, 1.4)
     speck = (rng.random((size_px, size_px)) < 0.01).astype(np.float32)
     # a 3x3 blur on the torus, so the tile stays seamless
-    speck = sum(np.roll(speck, (dy, dx), (0, 1)) for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+    speck = sum(
+        (np.roll(speck, (dy, dx), (0, 1)) for dy in (-1, 0, 1) for dx in (-1, 0, 1)),
+        np.zeros_like(speck),
+    )
     speck = speck * (6.0 / 9.0)
     out = 0.7 * fine + 0.5 * coarse + speck - speck.mean()
     return ((out - out.mean()) / out.std()).astype(np.float32)

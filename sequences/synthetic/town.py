@@ -350,6 +350,12 @@ def _split(rng: np.random.Generator, length: float, lo: float, hi: float) -> lis
     return list(w / w.sum() * length)
 
 
+def _four_ints(values: np.ndarray) -> tuple[int, int, int, int]:
+    """(4,) array -> a 4-tuple of ints (a vehicle's face textures)."""
+    a, b, c, d = (int(x) for x in values)
+    return a, b, c, d
+
+
 def _block_buildings(
     rng: np.random.Generator, x0: float, y0: float, B: float
 ) -> list[tuple[float, float, float, float, float, tuple[bool, bool, bool, bool]]]:
@@ -379,7 +385,7 @@ def _block_buildings(
         for w in _split(rng, b - a, 9.0, 18.0):
             o = float(rng.uniform(0.4, 2.2)) if rng.random() < 0.55 else 0.0
             d = float(rng.uniform(10.0, 15.0))
-            front = tuple(k == side for k in range(4))
+            front = (side == 0, side == 1, side == 2, side == 3)
             if side == 0:
                 box = (pos, y0 + o, pos + w, y0 + o + d)
             elif side == 1:
@@ -594,7 +600,7 @@ def place_movers(
                 lo=lo, hi=hi, lane_m=town.lane_offset_m,
                 speed=float(rng.uniform(4.0, 11.0)), phase=float(rng.uniform(0.0, 2 * (hi - lo))),
                 length=length, width=width, height=height,
-                textures=tuple(int(x) for x in textures[v]), owner=v,
+                textures=_four_ints(textures[v]), owner=v,
             )
             x, y, psi = mover_state(m, t)
             dx, dy = cam_xy[:, 0] - x, cam_xy[:, 1] - y
