@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fabslam.core import linalg
 from fabslam.core.errors import ConfigError, FabslamError
 from fabslam.core.geometry import is_rotation, rotation_angle
 
@@ -23,15 +24,16 @@ def _check_pose(T: np.ndarray, what: str) -> np.ndarray:
 
 
 def check_information(info: np.ndarray, what: str) -> np.ndarray:
-    """Validate a 6x6 symmetric positive-definite information matrix."""
+    """Validate a 6x6 information matrix: finite, symmetric, positive definite (strictly: a
+    monocular loop's is nearly singular by design; see `fabslam.core.linalg.STRICT`).
+
+    Returns:
+        The matrix as float64, exactly symmetrised.
+    """
     info = np.asarray(info, dtype=np.float64)
     if info.shape != (6, 6) or not np.all(np.isfinite(info)):
         raise FabslamError(f"{what}: expected a finite 6x6 information matrix, found {info.shape}")
-    if not np.allclose(info, info.T, rtol=1e-6, atol=1e-9 * max(1.0, np.abs(info).max())):
-        raise FabslamError(f"{what}: information matrix is not symmetric")
-    if np.linalg.eigvalsh(info).min() <= 0:
-        raise FabslamError(f"{what}: information matrix is not positive definite")
-    return info
+    return linalg.check_information(info, f"{what}: information matrix", linalg.STRICT)
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,7 @@ import numpy as np
 from fabslam.core.camera import PinholeCamera, StereoCamera
 from fabslam.core.errors import ConfigError, FabslamError
 from fabslam.core.geometry import inverse, make_pose, rotation_angle, so3_exp
+from fabslam.core.linalg import STRICT, is_positive_definite
 from vo_frontend.bundle import (
     BAConfig,
     Observations,
@@ -50,6 +51,9 @@ from vo_frontend.features import match_binary
 from vo_frontend.keyframes import Keyframe, check_information
 
 logger = logging.getLogger(__name__)
+
+# The reason text of an accepted verification, as loops.csv has always written it.
+ACCEPTED_REASON = "ok"
 
 # Huber threshold (in sigmas) of the joint refinement: the observations are RANSAC inliers
 # already, and at 3 sigma only ~3 % of good 3-D stereo residuals are down-weighted (at the
@@ -194,7 +198,8 @@ class Verification:
         a: id of the match keyframe (the earlier place).
         b: id of the query keyframe.
         accepted: whether the loop passed every check.
-        reason: "ok", or why it was rejected (with the numbers).
+        reason: `ACCEPTED_REASON` ("ok"), or why it was rejected (with the numbers): text for
+            people and loops.csv; code decides on `accepted`.
         matches: ORB matches after the ratio and mutual tests.
         inliers: geometric inliers of the final estimate (0 if none was made).
         rmse_px: RMS reprojection residual of the inliers per pixel coordinate (px; stereo:
@@ -221,7 +226,7 @@ class Verification:
 
     def __post_init__(self) -> None:
         what = f"Verification {self.a}<-{self.b}"
-        if self.accepted != (self.reason == "ok"):
+        if self.accepted != (self.reason == ACCEPTED_REASON):
             raise FabslamError(f"{what}: reason must be 'ok' exactly when accepted")
         if self.accepted:
             if self.T_a_b is None or self.information is None:
@@ -399,9 +404,9 @@ def verify_stereo(
     if limit:
         return reject(limit, k, rmse)
     info = pose_information(T_c_w, p_w, obs, intr, fixed, ba_cfg)
-    if np.linalg.eigvalsh(info).min() <= 0:
+    if not is_positive_definite(info, STRICT):
         return reject("degenerate geometry: pose information not positive definite", k, rmse)
-    return Verification(match.id, query.id, True, "ok", n, k, rmse, T_a_b, info)
+    return Verification(match.id, query.id, True, ACCEPTED_REASON, n, k, rmse, T_a_b, info)
 
 
 def _two_view_problem(
@@ -557,7 +562,9 @@ def verify_mono(
     if limit:
         return reject(limit, k, rmse)
     info = _mono_information(T_a_b, uv_a[final], uv_b[final], K, cfg.sigma_px)
-    return Verification(match.id, query.id, True, "ok", n, k, rmse, T_a_b, info, scale_free=True)
+    return Verification(
+        match.id, query.id, True, ACCEPTED_REASON, n, k, rmse, T_a_b, info, scale_free=True
+    )
 
 
 def _perturb(T_a_b: np.ndarray, xi: np.ndarray) -> np.ndarray:

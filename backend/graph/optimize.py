@@ -21,7 +21,7 @@ import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, get_args
 
 import gtsam
 import numpy as np
@@ -54,11 +54,15 @@ from backend.graph.posegraph import (
 )
 from fabslam.core.errors import ConfigError, GraphError
 from fabslam.core.geometry import inverse
+from fabslam.core.linalg import STRICT, is_positive_definite
 
 logger = logging.getLogger(__name__)
 
-ROBUST_CHOICES = ("none", "huber", "cauchy", "gnc", "pcm")
-INIT_CHOICES = ("file", "odometry", "chordal")
+RobustKind = Literal["none", "huber", "cauchy", "gnc", "pcm"]
+InitKind = Literal["file", "odometry", "chordal"]
+# The runtime choices, derived from the types so there is one list.
+ROBUST_CHOICES: tuple[RobustKind, ...] = get_args(RobustKind)
+INIT_CHOICES: tuple[InitKind, ...] = get_args(InitKind)
 # Cauchy kernel width (sigmas) with 95 % efficiency on Gaussian residuals.
 CAUCHY_K = 2.3849
 # Weight below which GNC has turned a loop off (TLS weights end at 0 or 1).
@@ -97,8 +101,8 @@ class OptimizeConfig:
         absolute_error_tol: LM absolute cost decrease that stops (gtsam default).
     """
 
-    robust: str = "none"
-    init: str = "file"
+    robust: RobustKind = "none"
+    init: InitKind = "file"
     max_iters: int = 100
     kernel_k: float | None = None
     pcm: PcmConfig = field(default_factory=PcmConfig)
@@ -273,7 +277,7 @@ def _innovation_chi2(
         JPJ = J @ P @ J.T
         S = np.linalg.inv(graph.information[r]) + (-JPJ if leave_out else JPJ)
         e = se_log(inverse(graph.T_a_b[r]) @ inverse(T_w_x[a]) @ T_w_x[b], dim)
-        if np.linalg.eigvalsh(0.5 * (S + S.T))[0] <= 0:
+        if not is_positive_definite(0.5 * (S + S.T), STRICT):
             out[n] = np.inf
             continue
         out[n] = float(e @ np.linalg.solve(S, e))
@@ -480,7 +484,7 @@ def _gnc(
     return estimate, work.edge_id[np.asarray(off, dtype=np.int64)]
 
 
-def initial_values(graph: PoseGraph, mode: str) -> gtsam.Values:
+def initial_values(graph: PoseGraph, mode: InitKind) -> gtsam.Values:
     """Initial estimate as gtsam.Values.
 
     Args:
@@ -503,7 +507,7 @@ def initial_values(graph: PoseGraph, mode: str) -> gtsam.Values:
 
 def _initial(
     graph: PoseGraph,
-    mode: str,
+    mode: InitKind,
     fg: gtsam.NonlinearFactorGraph | None,
     index: FactorIndex,
     file_values: gtsam.Values | None,

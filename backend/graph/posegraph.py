@@ -22,16 +22,20 @@ import logging
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Literal, cast, get_args
 
 import numpy as np
 
+from fabslam.core import linalg
 from fabslam.core.errors import GraphError
 from fabslam.core.geometry import inverse, is_rotation
+from fabslam.core.linalg import PD_RTOL, not_positive_definite  # noqa: F401 (g2o imports it here)
 
 logger = logging.getLogger(__name__)
 
 Key = tuple[int, int]
-EDGE_KINDS = ("odometry", "loop", "prior")
+EdgeKind = Literal["odometry", "loop", "prior"]
+EDGE_KINDS: tuple[EdgeKind, ...] = get_args(EdgeKind)
 MAX_SESSIONS = 26
 # File vertex id of key (session, index): session * SESSION_ID_STRIDE + index (g2o files, and
 # gtsam's own parse of them).
@@ -40,9 +44,6 @@ SESSION_ID_STRIDE = 1_000_000_000
 # norm for Gaussian noise (sqrt of chi2(3) at 0.95), so ordinary fixes keep their full weight
 # and only jumps (multipath, outliers) are down-weighted.
 GPS_HUBER_K = 2.8
-# Relative tolerance on the smallest eigenvalue of an information matrix: below it the matrix
-# is singular for all practical purposes (float64 Cholesky loses every digit).
-PD_RTOL = 1e-12
 
 
 def session_char(session: int) -> str:
@@ -79,35 +80,9 @@ def planar_xyt(T: np.ndarray) -> np.ndarray:
     return np.stack([T[..., 0, 3], T[..., 1, 3], np.arctan2(T[..., 1, 0], T[..., 0, 0])], -1)
 
 
-def not_positive_definite(info: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Which of (M, d, d) symmetric finite matrices are not positive definite.
-
-    A matrix fails when its smallest eigenvalue is not above ``PD_RTOL`` times its largest
-    absolute entry. One batched Cholesky factorisation of ``info - PD_RTOL * scale * I``
-    decides the common case where all pass (several times faster than eigenvalues, which
-    matters for benchmark files with thousands of edges); eigenvalues are computed only when
-    it fails, to name the offenders.
-
-    Returns:
-        rows: (K,) indices of the failing matrices, increasing.
-        eig_min: (K,) their smallest eigenvalues.
-    """
-    info = np.asarray(info, dtype=np.float64)
-    if not len(info):
-        return np.zeros(0, dtype=np.int64), np.zeros(0)
-    scale = np.abs(info).max(axis=(1, 2))
-    shifted = info - (PD_RTOL * scale)[:, None, None] * np.eye(info.shape[-1])
-    try:
-        np.linalg.cholesky(shifted)
-        return np.zeros(0, dtype=np.int64), np.zeros(0)
-    except np.linalg.LinAlgError:
-        eig_min = np.linalg.eigvalsh(info)[:, 0]
-        bad = np.flatnonzero(~(eig_min > PD_RTOL * scale))
-        return bad, eig_min[bad]
-
-
 def check_information(info: np.ndarray, what: str = "information") -> np.ndarray:
-    """Validate (M, d, d) information matrices: finite, symmetric, positive definite.
+    """Validate (M, d, d) information matrices: finite, symmetric, positive definite to
+    `PD_RTOL` (the one check, `fabslam.core.linalg.check_information`).
 
     Returns:
         The matrices as float64, exactly symmetrised.
@@ -118,23 +93,7 @@ def check_information(info: np.ndarray, what: str = "information") -> np.ndarray
     info = np.asarray(info, dtype=np.float64)
     if info.ndim != 3 or info.shape[1] != info.shape[2]:
         raise GraphError(f"{what}: expected (M, d, d) matrices, found shape {info.shape}")
-    bad = np.flatnonzero(~np.isfinite(info).all(axis=(1, 2)))
-    if len(bad):
-        raise GraphError(f"{what} {bad[0]}: non-finite entries")
-    scale = np.abs(info).max(axis=(1, 2), initial=0.0)
-    asym = np.abs(info - np.swapaxes(info, 1, 2)).max(axis=(1, 2), initial=0.0)
-    bad = np.flatnonzero(asym > 1e-9 * np.maximum(scale, 1e-300))
-    if len(bad):
-        raise GraphError(f"{what} {bad[0]}: not symmetric")
-    info = 0.5 * (info + np.swapaxes(info, 1, 2))
-    bad, eig_min = not_positive_definite(info)
-    if len(bad):
-        k = bad[0]
-        raise GraphError(
-            f"{what} {k}: not positive definite (smallest eigenvalue {eig_min[0]:.3g}, "
-            f"largest entry {scale[k]:.3g})"
-        )
-    return info
+    return linalg.check_information(info, what, PD_RTOL, GraphError)
 
 
 @dataclass(frozen=True)
@@ -150,7 +109,7 @@ class Edge:
         id: edge identifier, unique in a graph (reported when an edge is rejected).
     """
 
-    kind: str
+    kind: EdgeKind
     a: Key
     b: Key
     T_a_b: np.ndarray
@@ -484,7 +443,7 @@ class PoseGraph:
     def edge(self, k: int) -> Edge:
         """The k-th edge (row, not id) as a record."""
         return Edge(
-            str(self.edge_kind[k]),
+            cast(EdgeKind, str(self.edge_kind[k])),  # checked in __post_init__
             self.key(self.edge_a[k]),
             self.key(self.edge_b[k]),
             self.T_a_b[k],
@@ -496,7 +455,7 @@ class PoseGraph:
         """All edges as records, in row order."""
         return (self.edge(k) for k in range(self.n_edges))
 
-    def kind_mask(self, kind: str) -> np.ndarray:
+    def kind_mask(self, kind: EdgeKind) -> np.ndarray:
         """(M,) True where the edge is of the given kind."""
         return self.edge_kind == kind
 
