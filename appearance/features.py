@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import cv2
 import numpy as np
@@ -16,7 +17,8 @@ from fabslam.core.errors import ConfigError
 
 logger = logging.getLogger(__name__)
 
-DESCRIPTOR_KINDS = ("sift", "rootsift")
+DescriptorKind = Literal["sift", "rootsift"]
+DESCRIPTOR_KINDS: tuple[DescriptorKind, ...] = get_args(DescriptorKind)
 DESCRIPTOR_DIM = 128
 
 
@@ -35,7 +37,7 @@ class FeatureConfig:
             None keeps the native size.
     """
 
-    kind: str = "rootsift"
+    kind: DescriptorKind = "rootsift"
     max_features: int = 1000
     contrast_threshold: float = 0.04
     max_side: int | None = None

@@ -29,14 +29,14 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from functools import cached_property, lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import scipy.sparse as sp
 from threadpoolctl import ThreadpoolController
 
 from appearance.chow_liu import ChowLiuTree, learn_chow_liu
-from appearance.features import DESCRIPTOR_DIM, DESCRIPTOR_KINDS
+from appearance.features import DESCRIPTOR_DIM, DESCRIPTOR_KINDS, DescriptorKind
 from fabslam.core.atomic import atomic_file
 from fabslam.core.errors import ConfigError, VocabularyError
 from fabslam.core.progress import Progress, no_progress
@@ -264,7 +264,7 @@ class Vocabulary:
     words: np.ndarray
     cell_centres: np.ndarray
     cell_offsets: np.ndarray
-    descriptor: str
+    descriptor: DescriptorKind
     n_probe: int
     chow_liu: ChowLiuTree | None
     training_indptr: np.ndarray = field(default_factory=lambda: np.zeros(1, dtype=np.int64))
@@ -460,7 +460,7 @@ def _check_arrays(v: Vocabulary, where: str) -> None:
 def train_words(
     descriptors: np.ndarray,
     config: VocabularyConfig,
-    descriptor: str,
+    descriptor: DescriptorKind,
     rng: np.random.Generator,
     progress: Progress = no_progress,
 ) -> Vocabulary:
@@ -534,7 +534,7 @@ def train_words(
 def train_vocabulary(
     descriptor_sets: list[np.ndarray],
     config: VocabularyConfig,
-    descriptor: str,
+    descriptor: DescriptorKind,
     rng: np.random.Generator,
     training_gist: np.ndarray | None = None,
     progress: Progress = no_progress,
@@ -684,7 +684,8 @@ def load_vocabulary(path: str | os.PathLike[str]) -> Vocabulary:
     try:
         vocab = Vocabulary(
             a["words"], a["cell_centres"], a["cell_offsets"].astype(np.int64),
-            str(a["descriptor"]), int(a["n_probe"]), tree,
+            cast(DescriptorKind, str(a["descriptor"])),  # checked by Vocabulary
+            int(a["n_probe"]), tree,
             a["training_indptr"].astype(np.int64), a["training_indices"].astype(np.int32),
             a["training_gist"], stats,
         )

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -28,7 +29,10 @@ from fabslam.core.poses_io import Trajectory
 
 logger = logging.getLogger(__name__)
 
-ALIGN_MODES = ("se3", "sim3", "none")
+# Alignment of an estimated trajectory to its reference (not the GPS 2d/3d modes,
+# backend.gps.align.GPS_ALIGN_MODES).
+AlignMode = Literal["se3", "sim3", "none"]
+ALIGN_MODES: tuple[AlignMode, ...] = get_args(AlignMode)
 
 # The KITTI odometry devkit's segment lengths (m) and start-frame step (every 10th frame,
 # one second at KITTI's 10 Hz).
@@ -226,7 +230,7 @@ def _positions(x: np.ndarray, what: str) -> np.ndarray:
     raise EvaluationError(f"{what}: expected (N, 4, 4) poses or (N, 3) positions, found {x.shape}")
 
 
-def align(est: np.ndarray, ref: np.ndarray, mode: str = "se3") -> tuple[np.ndarray, float]:
+def align(est: np.ndarray, ref: np.ndarray, mode: AlignMode = "se3") -> tuple[np.ndarray, float]:
     """Alignment of an estimate onto a reference from corresponding positions.
 
     Args:
@@ -339,7 +343,7 @@ def path_length(p: np.ndarray) -> float:
     return float(trajectory_distances(p)[-1])
 
 
-def ate(T_ref: np.ndarray, T_est: np.ndarray, align_mode: str = "se3") -> ErrorStats:
+def ate(T_ref: np.ndarray, T_est: np.ndarray, align_mode: AlignMode = "se3") -> ErrorStats:
     """Absolute trajectory error (evo's APE, translation part) after alignment.
 
     Args:
@@ -482,7 +486,7 @@ def end_drift_pct(p_ref: np.ndarray, p_est: np.ndarray) -> float:
 def compare(
     est: Trajectory,
     ref: Trajectory,
-    align_mode: str = "se3",
+    align_mode: AlignMode = "se3",
     max_diff: float = 0.01,
     offset: float = 0.0,
     by_index: bool = False,
@@ -579,7 +583,7 @@ def compare(
 def evaluate(
     est: Trajectory,
     ref: Trajectory,
-    align: str = "se3",
+    align: AlignMode = "se3",
     max_diff: float = 0.01,
     offset: float = 0.0,
     by_index: bool = False,

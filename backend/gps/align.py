@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -21,7 +22,9 @@ from fabslam.core.geometry import make_pose, transform_points
 
 logger = logging.getLogger(__name__)
 
-ALIGN_MODES = ("2d", "3d")
+# How a trajectory meets GPS (not the se3/sim3/none of backend.evaluation.metrics.ALIGN_MODES).
+GpsAlignMode = Literal["2d", "3d"]
+GPS_ALIGN_MODES: tuple[GpsAlignMode, ...] = get_args(GpsAlignMode)
 
 
 @dataclass(frozen=True)
@@ -57,12 +60,14 @@ class GpsAlignment:
     fix_index: np.ndarray
     residuals_m: np.ndarray
     inliers: np.ndarray
-    mode: str
+    mode: GpsAlignMode
     rmse_z_m: float
 
     def __post_init__(self) -> None:
-        if self.mode not in ALIGN_MODES:
-            raise GpsError(f"GpsAlignment: mode must be one of {ALIGN_MODES}, got {self.mode!r}")
+        if self.mode not in GPS_ALIGN_MODES:
+            raise GpsError(
+                f"GpsAlignment: mode must be one of {GPS_ALIGN_MODES}, got {self.mode!r}"
+            )
         if np.asarray(self.T_enu_w).shape != (4, 4):
             raise GpsError("GpsAlignment: T_enu_w must be (4, 4)")
         k = len(self.fix_index)
@@ -194,7 +199,7 @@ def align_gps(
     t_traj: np.ndarray,
     p_traj: np.ndarray,
     fixes: GpsFixes,
-    mode: str = "2d",
+    mode: GpsAlignMode = "2d",
     offsets: np.ndarray | None = None,
     outlier_m: float = 5.0,
     up_w: np.ndarray | None = None,
@@ -227,8 +232,8 @@ def align_gps(
         GpsError: bad shapes, an unknown mode, or fewer than 3 fixes inside the trajectory's
             time span at every offset.
     """
-    if mode not in ALIGN_MODES:
-        raise GpsError(f"align_gps: mode must be one of {ALIGN_MODES}, got {mode!r}")
+    if mode not in GPS_ALIGN_MODES:
+        raise GpsError(f"align_gps: mode must be one of {GPS_ALIGN_MODES}, got {mode!r}")
     t_traj = np.asarray(t_traj, dtype=np.float64)
     p_traj = np.asarray(p_traj, dtype=np.float64)
     if t_traj.ndim != 1 or p_traj.shape != (len(t_traj), 3) or len(t_traj) < 2:

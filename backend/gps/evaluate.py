@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from backend.gps.align import GpsAlignment, align_gps
+from backend.gps.align import GpsAlignment, GpsAlignMode, align_gps
 from backend.gps.readers import GpsReadReport, load_gps
 from fabslam.core.errors import FabslamError, GpsError
 from fabslam.core.geometry import transform_points
@@ -80,7 +80,7 @@ def evaluate_against_gps(
     gps_path: str | os.PathLike[str],
     gps_format: str | None = None,
     times: str | os.PathLike[str] | None = None,
-    mode: str = "3d",
+    mode: GpsAlignMode = "3d",
     offsets: np.ndarray | None = None,
     outlier_m: float = 5.0,
     up_w: np.ndarray | None = None,

@@ -10,12 +10,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from backend.gps.align import align_gps
+from backend.gps.align import GPS_ALIGN_MODES, GpsAlignMode, align_gps
 from backend.gps.readers import GpsFixes
 from backend.graph.gtsam_convert import (
     gps_positions_w,
 )
-from backend.graph.optimize import OptimizeConfig, OptimizeResult, optimize
+from backend.graph.optimize import InitKind, OptimizeConfig, OptimizeResult, RobustKind, optimize
 from backend.graph.posegraph import (
     GPS_HUBER_K,
     GpsFactors,
@@ -49,11 +49,11 @@ class GpsFusionConfig:
         max_iters: LM iteration limit of each fused optimisation.
     """
 
-    robust: str = "pcm"
-    init: str = "chordal"
+    robust: RobustKind = "pcm"
+    init: InitKind = "chordal"
     sigma_m: float = 1.0
     huber_k: float = GPS_HUBER_K
-    align_mode: str = "2d"
+    align_mode: GpsAlignMode = "2d"
     offset_window_s: float = 1.0
     offset_step_s: float = 0.25
     max_iters: int = 100
@@ -65,7 +65,7 @@ class GpsFusionConfig:
                 raise ConfigError(f"GpsFusionConfig: {name} must be positive")
         if not self.offset_window_s >= 0:
             raise ConfigError("GpsFusionConfig: offset_window_s must be non-negative")
-        if self.align_mode not in ("2d", "3d"):
+        if self.align_mode not in GPS_ALIGN_MODES:
             raise ConfigError(
                 f"GpsFusionConfig: align_mode must be 2d or 3d, found {self.align_mode!r}"
             )

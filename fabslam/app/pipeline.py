@@ -52,7 +52,7 @@ from sequences.base import Frame
 from sequences.base import Sequence as ImageSequence
 from vo_frontend.keyframes import Keyframe
 from vo_frontend.stereo import StereoVO, StereoVOConfig, VOResult
-from vo_frontend.verify import VerifyConfig, verify
+from vo_frontend.verify import ACCEPTED_REASON, VerifyConfig, verify
 
 logger = logging.getLogger(__name__)
 
@@ -381,7 +381,7 @@ def judge_loops(
         elif c.edge_id in rejected:
             out.append(dataclasses.replace(c, accepted=False, reason="rejected by PCM"))
         else:
-            out.append(dataclasses.replace(c, accepted=True, reason="ok"))
+            out.append(dataclasses.replace(c, accepted=True, reason=ACCEPTED_REASON))
     return tuple(out)
 
 

@@ -5,8 +5,12 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from fabslam.cli.common import ProgressBar
+
+if TYPE_CHECKING:  # annotations only: the CLI imports the libraries lazily
+    from appearance.features import DescriptorKind
 
 logger = logging.getLogger("fabslam")
 
@@ -41,7 +45,7 @@ def image_paths(inputs: Sequence[Path], dirs_only: bool) -> list[Path]:
 
 
 def describe_images(
-    paths: Sequence[Path], kind: str, n_features: int, with_gist: bool, quiet: bool
+    paths: Sequence[Path], kind: DescriptorKind, n_features: int, with_gist: bool, quiet: bool
 ) -> tuple[list, list | None]:
     from appearance.features import FeatureConfig, extract_descriptors
     from appearance.gist import gist_descriptor
@@ -59,7 +63,9 @@ def describe_images(
     return descs, (gists if with_gist else None)
 
 
-def train_vocab(descs: list, gists: list | None, words: int, kind: str, seed: int, quiet: bool):
+def train_vocab(
+    descs: list, gists: list | None, words: int, kind: DescriptorKind, seed: int, quiet: bool
+):
     import numpy as np
 
     from appearance.vocabulary import VocabularyConfig, train_vocabulary
