@@ -141,8 +141,11 @@ def read_tum(path: str | os.PathLike[str], drop_duplicate_times: bool = False) -
             )
         v = _floats(path, lineno, fields)
         q_wxyz = np.array([v[7], v[4], v[5], v[6]])
-        if np.linalg.norm(q_wxyz) < 1e-6:
+        norm = np.linalg.norm(q_wxyz)
+        if norm < 1e-6:
             raise TrajectoryError(f"{at(path, lineno)}zero quaternion")
+        if not np.isfinite(norm):  # finite components whose norm overflows (1e300)
+            q_wxyz = q_wxyz / np.abs(q_wxyz).max()
         if k > 0 and drop_duplicate_times and v[0] == t[k - 1]:
             logger.warning("%sduplicate timestamp %r skipped", at(path, lineno), float(v[0]))
             continue
@@ -160,9 +163,14 @@ def write_tum(path: str | os.PathLike[str], traj: Trajectory) -> None:
     """Write a trajectory in TUM format (x y z w quaternion order on disk; atomic)."""
     q = quat_wxyz_from_R(traj.T_w_c[:, :3, :3])
     p = traj.positions
+    stamps = [f"{t:.9f}" for t in traj.t]
+    if len(stamps) > 1 and np.any(np.diff([float(s) for s in stamps]) <= 0):
+        # Steps below the 9 decimals would be written as equal stamps: use the shortest text
+        # that reads back as the same float instead.
+        stamps = [repr(float(t)) for t in traj.t]
     lines = [
-        f"{t:.9f} {x:.9f} {y:.9f} {z:.9f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}"
-        for t, (x, y, z), (qw, qx, qy, qz) in zip(traj.t, p, q, strict=True)
+        f"{t} {x:.9f} {y:.9f} {z:.9f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}"
+        for t, (x, y, z), (qw, qx, qy, qz) in zip(stamps, p, q, strict=True)
     ]
     write_text_atomic(path, "# timestamp tx ty tz qx qy qz qw\n" + "\n".join(lines) + "\n")
 
