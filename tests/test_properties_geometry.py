@@ -124,7 +124,7 @@ def test_transform_points_matches_homogeneous_product_and_inverts(
     np.testing.assert_allclose(transform_points(inverse(T), q), p, atol=1e-9)
 
 
-@PROPS
+@settings(derandomize=True, max_examples=60, deadline=None)  # slerp is slow to build
 @given(
     st.lists(poses, min_size=2, max_size=6),
     st.floats(-1e6, 1e6),
@@ -139,12 +139,17 @@ def test_interpolation_hits_the_keys_and_holds_the_ends(
     _close_pose(at_keys, T, 1e3)
     outside = interpolate_poses(t, T, np.array([t[0] - 5.0, t[-1] + 5.0]))
     _close_pose(outside, T[[0, -1]], 1e3)
-    # the midpoint of a segment: translation halfway, rotation half the relative angle
+    # the midpoint of a segment: translation halfway, rotation half the relative angle, to
+    # within the time resolution: float64 stamps of size |t| resolve eps |t|, a fraction
+    # eps |t| / dt of the step (2e-4 for Unix seconds and 1 ms steps)
     mid = interpolate_poses(t[:2], T[:2], np.array([(t[0] + t[1]) / 2]))[0]
-    np.testing.assert_allclose(mid[:3, 3], (T[0, :3, 3] + T[1, :3, 3]) / 2, atol=1e-9)
+    frac = 4 * np.finfo(float).eps * np.abs(t[:2]).max() / (t[1] - t[0])
+    dp = np.abs(T[1, :3, 3] - T[0, :3, 3]).max()
+    np.testing.assert_allclose(mid[:3, 3], (T[0, :3, 3] + T[1, :3, 3]) / 2,
+                               atol=1e-9 + frac * dp)
     half = float(rotation_angle(T[0, :3, :3].T @ mid[:3, :3]))
     full = float(rotation_angle(T[0, :3, :3].T @ T[1, :3, :3]))
-    assert half == pytest.approx(full / 2, abs=1e-7)
+    assert half == pytest.approx(full / 2, abs=1e-7 + frac * full)
 
 
 # ---- positive definiteness -------------------------------------------------------------------
