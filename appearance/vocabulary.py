@@ -177,6 +177,22 @@ def kmeans(
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """k-means++ seeding followed by Lloyd iterations.
 
+    Ours rather than a library's, measured (benchmarks/kmeans.py: 50,000 RootSIFT descriptors
+    of the indoor training images, 2000 clusters, 20 iterations each, one inertia function;
+    two runs on the shared 2-core machine at load ~19, so compare the ratios):
+
+    - ours: 186-189 s, inertia 0.0906 (k-means++ seeding 128 s of it, Lloyd ~60 s);
+    - cv2.kmeans (KMEANS_PP_CENTERS): 266-297 s (1.4-1.6x ours), inertia 0.0879 (3 % lower);
+    - scipy.cluster.vq.kmeans2: its k-means++ seeding is quadratic in k (26 s already for
+      5000 x 200, where cv2 needed 0.6 s for seeding and 5 iterations), so not usable at
+      vocabulary size; with random-point seeding 54-71 s but inertia 0.0913 (0.7 % higher,
+      and empty clusters are only warned about); its Lloyd iterations from our seeds took
+      115 s against our ~60 s, inertia 0.0900.
+
+    None is as good and faster: cv2 is better by 3 % in inertia at 1.5x the time, scipy is
+    faster only with a worse seeding, and our Lloyd step (one BLAS product per chunk, a sparse
+    sum for the means) is the fastest of the three.
+
     Args:
         x: (n, D) points, n >= k.
         k: number of clusters.
