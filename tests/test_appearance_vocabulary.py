@@ -197,9 +197,10 @@ def test_single_threaded_blas_sets_one_thread_and_restores() -> None:
 
 
 def test_single_threaded_blas_overlapping_threads_restore_the_original_count() -> None:
-    """Regression: per-block save/restore of a process-wide count, overlapping over two
-    threads (A enters, B enters, A leaves, B leaves), left the process at one BLAS thread
-    (threadpoolctl also ignores a restore from a thread that did not set the limit)."""
+    """Blocks overlapping in two threads (A enters, B enters, A leaves, B leaves) leave the
+    original count: with a per-block save/restore of OpenBLAS's process-wide count (a first
+    threadpoolctl version of this function) they left the process at one thread, and
+    threadpoolctl ignores a restore from a thread that did not set the limit."""
     if not _blas_threads():
         pytest.skip("no BLAS library that threadpoolctl can control in this process")
     before = _blas_threads()
