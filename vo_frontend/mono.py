@@ -258,7 +258,7 @@ def two_view_init(
                        score_ratio=ratio)
     n_good, R, t, mask_p = cv2.recoverPose(E, a, b, K, mask=mask_e.copy())
     inl = np.flatnonzero(mask_p.ravel() > 0)
-    T_b_a = make_pose(R, t.ravel() / max(np.linalg.norm(t), 1e-12))
+    T_b_a = make_pose(R, t.ravel() / max(float(np.linalg.norm(t)), 1e-12))
     p_a, ang = triangulate(np.eye(4), T_b_a, a[inl], b[inl], K)
     ok = np.isfinite(ang) & (ang >= cfg.min_parallax_deg)
     if ok.sum() < cfg.min_init_points:
@@ -455,6 +455,7 @@ class MonoVO:
             self._prev_img = img
             return
         st = self._init
+        assert self._prev_img is not None  # set with the reference frame
         t0 = time.perf_counter()
         uv, ok = track(self._prev_img, img, st["uv"], cfg.tracker)
         self._timer.add("track", t0)
@@ -574,6 +575,7 @@ class MonoVO:
             g = guess[tri]
             g[front] = self.camera.project(p_c[front]).astype(np.float32)
             guess[tri] = g
+        assert self._prev_img is not None  # tracking follows an initialised frame
         uv, ok = track(self._prev_img, img, self._uv, cfg.tracker, uv_b_guess=guess)
         self._timer.add("track", t0)
         use = ok & tri

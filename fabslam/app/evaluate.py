@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from backend.evaluation.metrics import compare
+from backend.evaluation.metrics import AlignMode, compare
 from fabslam.core.errors import ConfigError
 from fabslam.core.poses_io import guess_format, read_trajectory
 
@@ -22,7 +22,7 @@ def evaluate_files(
     estimate: str | Path,
     reference: str | Path,
     *,
-    align: str = "se3",
+    align: AlignMode = "se3",
     fmt: str | None = None,
     max_diff: float = 0.01,
     offset: float = 0.0,

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from appearance.features import FeatureConfig, extract_descriptors
+from appearance.features import DescriptorKind, FeatureConfig, extract_descriptors
 from appearance.gist import gist_descriptor
 from appearance.vocabulary import Vocabulary, VocabularyConfig, train_vocabulary
 from fabslam.core.errors import DatasetError
@@ -76,7 +76,7 @@ def describe_images(
 
 def learn_vocabulary(
     descs: list[np.ndarray], gists: list[np.ndarray] | None, config: VocabularyConfig,
-    kind: str, seed: int, progress: Progress = no_progress,
+    kind: DescriptorKind, seed: int, progress: Progress = no_progress,
 ) -> Vocabulary:
     """A vocabulary over the descriptors of a set of images (see `train_vocabulary`)."""
     return train_vocabulary(

@@ -235,6 +235,8 @@ def join_sessions(
         "additions").
     """
     config = config or RunConfig()
+    if not sessions:
+        raise MapError("join_sessions: no sessions to add")
     reports: list[MapUpdate] = []
     for s in sessions:
         differences = [] if smap is None else calibration_differences(camera, smap.camera)
@@ -244,6 +246,7 @@ def join_sessions(
         t0 = time.perf_counter()
         smap, rep = _join(smap, [s], camera, vocabulary, config, t0, t0, trace=trace)
         reports.append(rep)
+    assert smap is not None  # at least one session was joined
     report = reports[-1].as_dict()
     report["additions"] = [
         {"added": list(r.added), "keyframes_in_map": r.keyframes_in_map,

@@ -56,7 +56,7 @@ from vo_frontend.keyframes import Keyframe
 from vo_frontend.mono import MonoVO, MonoVOConfig
 from vo_frontend.stereo import StereoVO, StereoVOConfig, VOResult
 from vo_frontend.threads import frontend_threads
-from vo_frontend.verify import VerifyConfig, verify
+from vo_frontend.verify import ACCEPTED_REASON, VerifyConfig, verify
 
 if TYPE_CHECKING:
     from appearance.vocabulary import Vocabulary
@@ -249,10 +249,12 @@ def run_frontend(
     with frontend_threads(), ThreadPoolExecutor(
         max_workers=1, thread_name_prefix="fabslam-keyframes"
     ) as pool:
-        vo: StereoVO | MonoVO = (
-            MonoVO(seq.intrinsics, config.mono) if mono
-            else StereoVO(seq.camera, config.vo, executor=pool, describe=describe)
-        )
+        vo: StereoVO | MonoVO
+        if mono:
+            vo = MonoVO(seq.intrinsics, config.mono)
+        else:
+            assert isinstance(seq.camera, StereoCamera)  # is_monocular said stereo
+            vo = StereoVO(seq.camera, config.vo, executor=pool, describe=describe)
         for n, frame in enumerate(prefetched(seq, config.prefetch), start=1):
             if t_first is None:
                 t_first, c_first = time.perf_counter(), time.thread_time()
@@ -383,6 +385,7 @@ def detect_loops(
         v = verify(q, m, camera, config.verify, rng)
         edge_id = -1
         if v.accepted:
+            assert v.T_a_b is not None and v.information is not None  # set when accepted
             edge_id = first_edge_id + len(edges)
             info = with_covariance_floor(v.information, config.loop_sigma_floor)
             edges.append(Edge("loop", mkey, key, v.T_a_b, info, edge_id))
@@ -393,7 +396,9 @@ def detect_loops(
     return candidates, edges
 
 
-def with_covariance_floor(information: np.ndarray, sigma_floor: np.ndarray) -> np.ndarray:
+def with_covariance_floor(
+    information: np.ndarray, sigma_floor: np.ndarray | Sequence[float]
+) -> np.ndarray:
     """Information of the covariance inv(information) + diag(sigma_floor^2).
 
     Args:
@@ -419,7 +424,7 @@ def judge_loops(
         elif c.edge_id in rejected:
             out.append(dataclasses.replace(c, accepted=False, reason="rejected by PCM"))
         else:
-            out.append(dataclasses.replace(c, accepted=True, reason="ok"))
+            out.append(dataclasses.replace(c, accepted=True, reason=ACCEPTED_REASON))
     return tuple(out)
 
 
@@ -476,6 +481,8 @@ def process_sequence(
     candidates: list[LoopCandidate] = []
     words: list[np.ndarray] = []
     if close_loops:
+        # close_loops implies a vocabulary and a stereo run (monocular runs skip loops)
+        assert vocabulary is not None and isinstance(seq.camera, StereoCamera)
         rng = np.random.default_rng(config.seed)
         fabmap = fabmap_from_vocabulary(vocabulary, config.loops.fabmap, rng)
         words = keyframe_words(vocabulary, front.descriptors)

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from appearance.features import FeatureConfig
+from appearance.features import DescriptorKind, FeatureConfig
 from appearance.vocabulary import VocabularyConfig, save_vocabulary
 from fabslam.app.images import describe_images, image_paths, learn_vocabulary
 from fabslam.core.progress import ProgressFactory, no_progress_factory
@@ -38,7 +38,7 @@ def train_vocabulary_from_images(
     words: int = 5000,
     seed: int = 0,
     features: int = 1000,
-    descriptor: str = "rootsift",
+    descriptor: DescriptorKind = "rootsift",
     progress: ProgressFactory = no_progress_factory,
 ) -> VocabularySummary:
     """Learn visual words, the Chow-Liu tree and GIST statistics from images; save them.
