@@ -16,14 +16,8 @@ from backend.evaluation.metrics import umeyama
 from fabslam.core.errors import ConfigError, DatasetError, MapError
 from fabslam.core.geometry import inverse, make_pose, rotation_angle, so3_exp, transform_points
 from sequences.base import Frame
-from vo_frontend.mono import (
-    MonoVO,
-    MonoVOConfig,
-    run_mono_vo,
-    scale_information,
-    triangulate,
-    two_view_init,
-)
+from vo_frontend.mono import MonoVO, MonoVOConfig, run_mono_vo, scale_information
+from vo_frontend.two_view import TwoViewConfig, triangulate, two_view_init
 
 CAM = CAMERA.left
 K = CAM.K
@@ -43,7 +37,7 @@ def test_two_view_init_recovers_rotation_and_translation_direction() -> None:
     T_b_a = make_pose(so3_exp([0.01, 0.05, -0.02]), [0.3, -0.05, 1.0])
     uv_a = _project(np.eye(4), p_a)
     uv_b = _project(T_b_a, p_a) + rng.normal(0, 0.3, (len(p_a), 2))
-    res = two_view_init(uv_a, uv_b, K, MonoVOConfig())
+    res = two_view_init(uv_a, uv_b, K, TwoViewConfig())
     assert res.reason == "ok"
     # OpenCV's essential matrix is the best minimal sample, not refined: with a 240 px focal
     # length, 0.3 px of noise leaves a few tenths of a degree.
@@ -63,7 +57,7 @@ def test_two_view_init_refuses_pure_rotation() -> None:
     T_b_a = make_pose(so3_exp([0.0, 0.08, 0.0]), [0.0, 0.0, 0.0])
     uv_a = _project(np.eye(4), p_a)
     uv_b = _project(T_b_a, p_a) + rng.normal(0, 0.3, (len(p_a), 2))
-    res = two_view_init(uv_a, uv_b, K, MonoVOConfig())
+    res = two_view_init(uv_a, uv_b, K, TwoViewConfig())
     assert res.reason.startswith("homography explains the motion")
     assert res.score_ratio > 0.45
 

@@ -32,7 +32,6 @@ adjustment with the landmarks marginalised (in VO units for the translation).
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 
@@ -60,7 +59,9 @@ from vo_frontend.features import (
     track,
 )
 from vo_frontend.keyframes import Keyframe, OdometryEdge
+from vo_frontend.stage_timer import StageTimer
 from vo_frontend.stereo import VOResult
+from vo_frontend.two_view import TwoViewConfig, TwoViewInit, triangulate, two_view_init
 
 logger = logging.getLogger(__name__)
 
@@ -136,168 +137,6 @@ class MonoVOConfig:
                               "min_init_points >= 8")
 
 
-def _chi2_score(err2: np.ndarray, sigma2: float, threshold: float) -> float:
-    """ORB-SLAM's model score: sum of (threshold - e^2/sigma^2) over inliers."""
-    e = err2 / sigma2
-    return float(np.sum(np.where(e < threshold, threshold - e, 0.0)))
-
-
-def _epipolar_err2(F: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray) -> np.ndarray:
-    """Symmetric squared distances (px^2) of both points to the other's epipolar line."""
-    ha = np.column_stack([uv_a, np.ones(len(uv_a))])
-    hb = np.column_stack([uv_b, np.ones(len(uv_b))])
-    lb = ha @ F.T  # lines in b
-    la = hb @ F  # lines in a
-    num = np.sum(hb * lb, axis=1) ** 2
-    return num / np.maximum(lb[:, 0] ** 2 + lb[:, 1] ** 2, 1e-12) + num / np.maximum(
-        la[:, 0] ** 2 + la[:, 1] ** 2, 1e-12
-    )
-
-
-def _transfer_err2(H: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray) -> np.ndarray:
-    """Symmetric squared transfer errors (px^2) of a homography b ~ H a."""
-    def apply(M: np.ndarray, uv: np.ndarray) -> np.ndarray:
-        h = np.column_stack([uv, np.ones(len(uv))]) @ M.T
-        return h[:, :2] / np.where(np.abs(h[:, 2:]) > 1e-12, h[:, 2:], 1e-12)
-
-    Hinv = np.linalg.inv(H)
-    return np.sum((apply(H, uv_a) - uv_b) ** 2, axis=1) + np.sum(
-        (apply(Hinv, uv_b) - uv_a) ** 2, axis=1
-    )
-
-
-def triangulate(
-    T_a_w: np.ndarray, T_b_w: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Triangulate matched pixels of two views (linear, then checked).
-
-    Args:
-        T_a_w, T_b_w: (4, 4) world-to-camera poses of the views.
-        uv_a, uv_b: (N, 2) pixels (px).
-        K: (3, 3) intrinsics.
-
-    Returns:
-        p_w (N, 3) points in w, and the parallax angle of each point's two rays (N,) (deg);
-        points behind either camera get NaN parallax.
-    """
-    if len(uv_a) == 0:
-        return np.empty((0, 3)), np.empty(0)
-    P_a = K @ T_a_w[:3]
-    P_b = K @ T_b_w[:3]
-    X = cv2.triangulatePoints(P_a, P_b, uv_a.T.astype(np.float64), uv_b.T.astype(np.float64))
-    w = X[3]
-    p_w = (X[:3] / np.where(np.abs(w) > 1e-12, w, 1e-12)).T
-    c_a = inverse(T_a_w)[:3, 3]
-    c_b = inverse(T_b_w)[:3, 3]
-    ra, rb = p_w - c_a, p_w - c_b
-    cosang = np.sum(ra * rb, axis=1) / np.maximum(
-        np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1), 1e-12
-    )
-    ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
-    z_a = transform_points(T_a_w, p_w)[:, 2]
-    z_b = transform_points(T_b_w, p_w)[:, 2]
-    ang = np.where((z_a > 0) & (z_b > 0) & np.isfinite(p_w).all(axis=1), ang, np.nan)
-    return p_w, ang
-
-
-@dataclass(frozen=True)
-class TwoViewInit:
-    """A two-view initialisation.
-
-    Attributes:
-        T_b_a: (4, 4) pose of view a in view b's camera frame... i.e. x_b = T_b_a x_a, with
-            |t| = 1 (the scale unit of the segment).
-        p_a: (N, 3) triangulated points in view a's frame.
-        inliers: (N,) indices into the matches given.
-        reason: "ok", or why the pair was refused.
-        score_ratio: S_H / (S_H + S_F).
-    """
-
-    T_b_a: np.ndarray
-    p_a: np.ndarray
-    inliers: np.ndarray
-    reason: str
-    score_ratio: float
-
-
-def two_view_init(
-    uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, cfg: MonoVOConfig, seed: int = 0
-) -> TwoViewInit:
-    """Relative pose and structure of two views from matched pixels, with a degeneracy check.
-
-    Args:
-        uv_a, uv_b: (N, 2) matched pixels (px).
-        K: (3, 3) intrinsics.
-        cfg: settings (RANSAC threshold, model selection, minimum points and parallax).
-        seed: RANSAC seed (OpenCV's RNG), so results repeat.
-
-    Returns:
-        The initialisation; `reason` != "ok" when the pair must not be used.
-    """
-    empty = TwoViewInit(np.eye(4), np.empty((0, 3)), np.empty(0, np.int64), "", float("nan"))
-    if len(uv_a) < cfg.min_init_points:
-        return replace(empty, reason=f"{len(uv_a)} matches < {cfg.min_init_points}")
-    a = uv_a.astype(np.float64)
-    b = uv_b.astype(np.float64)
-    cv2.setRNGSeed(seed)
-    E, mask_e = cv2.findEssentialMat(a, b, K, cv2.RANSAC, 0.999, cfg.ransac_px)
-    H, _ = cv2.findHomography(a, b, cv2.RANSAC, cfg.ransac_px)
-    if E is None or H is None or E.shape != (3, 3):
-        return replace(empty, reason="no two-view model")
-    Kinv = np.linalg.inv(K)
-    F = Kinv.T @ E @ Kinv
-    # ORB-SLAM's chi-square thresholds at 95 %: 5.99 (2 dof, homography), 3.84 (1 dof, F),
-    # both scored against the homography's 5.99 so the two scores are comparable.
-    sigma2 = (cfg.ransac_px / 2.0) ** 2
-    s_h = _chi2_score(_transfer_err2(H, a, b) / 2.0, sigma2, 5.99)
-    err_f = _epipolar_err2(F, a, b) / 2.0
-    s_f = _chi2_score(np.where(err_f / sigma2 < 3.84, err_f, np.inf), sigma2, 5.99)
-    ratio = s_h / max(s_h + s_f, 1e-12)
-    if ratio > cfg.homography_ratio:
-        return replace(empty, reason=f"homography explains the motion (S_H ratio {ratio:.2f})",
-                       score_ratio=ratio)
-    n_good, R, t, mask_p = cv2.recoverPose(E, a, b, K, mask=mask_e.copy())
-    inl = np.flatnonzero(mask_p.ravel() > 0)
-    T_b_a = make_pose(R, t.ravel() / max(float(np.linalg.norm(t)), 1e-12))
-    p_a, ang = triangulate(np.eye(4), T_b_a, a[inl], b[inl], K)
-    ok = np.isfinite(ang) & (ang >= cfg.min_parallax_deg)
-    if ok.sum() < cfg.min_init_points:
-        return replace(empty, reason=f"{int(ok.sum())} points with parallax >= "
-                       f"{cfg.min_parallax_deg} deg < {cfg.min_init_points}", score_ratio=ratio)
-    T_b_a, p_a = _refine_two_view(T_b_a, p_a[ok], a[inl[ok]], b[inl[ok]], K, cfg.ba)
-    return TwoViewInit(T_b_a, p_a, inl[ok], "ok", ratio)
-
-
-def _refine_two_view(
-    T_b_a: np.ndarray, p_a: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray,
-    ba: BAConfig,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Two-view bundle adjustment of a minimal-sample solution (view a fixed), then the
-    baseline rescaled to 1: the essential matrix of the best RANSAC sample is not refined,
-    and its few tenths of a degree would seed the segment's drift."""
-    intr = StereoIntrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], 0.0)
-    n = len(p_a)
-    nan = np.full((n, 1), np.nan)
-    obs = Observations(np.repeat([0, 1], n), np.tile(np.arange(n), 2),
-                       np.vstack([np.hstack([uv_a, nan]), np.hstack([uv_b, nan])]))
-    T_c_w, p, _, _ = bundle_adjust(np.stack([np.eye(4), T_b_a]), p_a, obs, intr,
-                                   np.array([True, False]), replace(ba, iterations=10))
-    d = float(np.linalg.norm(T_c_w[1, :3, 3]))
-    if not np.isfinite(d) or d <= 0:
-        return T_b_a, p_a
-    return make_pose(T_c_w[1, :3, :3], T_c_w[1, :3, 3] / d), p / d
-
-
-class _Timer:
-    def __init__(self) -> None:
-        self.s: dict[str, float] = {}
-
-    def add(self, key: str, t0: float) -> float:
-        t1 = time.perf_counter()
-        self.s[key] = self.s.get(key, 0.0) + t1 - t0
-        return t1
-
-
 class MonoVO:
     """Incremental monocular VO: feed frames with `process`, collect the result with `result`.
 
@@ -315,11 +154,13 @@ class MonoVO:
             cfg = replace(cfg, init_parallax_px=0.015 * float(np.hypot(camera.width,
                                                                        camera.height)))
         self.cfg = cfg
+        self._two_view = TwoViewConfig(cfg.ransac_px, cfg.homography_ratio, cfg.min_init_points,
+                                       cfg.min_parallax_deg, cfg.ba)
         self.camera = camera
         self._K = camera.K
         # b is unused: every observation is monocular (right u NaN).
         self._intr = StereoIntrinsics(camera.fx, camera.fy, camera.cx, camera.cy, 0.0)
-        self._timer = _Timer()
+        self._timer = StageTimer()
         # landmarks: position (NaN until triangulated), first keyframe and pixel there
         self._lm_p_w = np.empty((0, 3))
         self._lm_kf = np.empty(0, np.int64)
@@ -366,9 +207,7 @@ class MonoVO:
         if self._init is not None or self._segment < 0 or self._prev_img is None:
             self._initialise(frame)
             return
-        t0 = time.perf_counter()
         T_w_c = self._track(img)
-        self._timer.add("pnp", t0)
         if T_w_c is None:
             self._lost.append(frame.index)
             logger.warning("frame %d: monocular tracking lost; a new segment starts (its scale "
@@ -421,6 +260,7 @@ class MonoVO:
             np.array(self._frame_seg, dtype=np.int64)[order],
             tuple(self._lost),
             dict(self._timer.s),
+            self._timer.profile(),
         )
 
     # ---- bookkeeping ------------------------------------------------------------------
@@ -456,7 +296,7 @@ class MonoVO:
             return
         st = self._init
         assert self._prev_img is not None  # set with the reference frame
-        t0 = time.perf_counter()
+        t0 = self._timer.now()
         uv, ok = track(self._prev_img, img, st["uv"], cfg.tracker)
         self._timer.add("track", t0)
         st["alive"] &= ok
@@ -474,8 +314,9 @@ class MonoVO:
                 self._restart_init(frame, f"median parallax {disp:.1f} px after "
                                    f"{cfg.init_max_frames} frames (static camera?)")
             return
-        t0 = time.perf_counter()
-        res = two_view_init(st["uv0"][alive], uv[alive], self._K, cfg, seed=frame.index)
+        t0 = self._timer.now()
+        res = two_view_init(st["uv0"][alive], uv[alive], self._K, self._two_view,
+                            seed=frame.index)
         self._timer.add("init", t0)
         if res.reason != "ok":
             logger.info("frame %d: no initialisation from frame %d: %s", frame.index,
@@ -563,7 +404,7 @@ class MonoVO:
 
     def _track(self, img: np.ndarray) -> np.ndarray | None:
         cfg = self.cfg
-        t0 = time.perf_counter()
+        t0 = self._timer.now()
         T_w_pred = self._T_w_prev @ self._velocity
         T_c_w_pred = inverse(T_w_pred)
         p_w = self._lm_p_w[self._lm]
@@ -577,11 +418,12 @@ class MonoVO:
             guess[tri] = g
         assert self._prev_img is not None  # tracking follows an initialised frame
         uv, ok = track(self._prev_img, img, self._uv, cfg.tracker, uv_b_guess=guess)
-        self._timer.add("track", t0)
+        t0 = self._timer.add("track", t0)
         use = ok & tri
         if use.sum() < cfg.min_inliers:
             return None
         T_w_c = self._pnp(p_w[use], uv[use], T_c_w_pred)
+        self._timer.add("pnp", t0)
         if T_w_c is None:
             return None
         # Drop tracks whose triangulated landmark disagrees with the pose.
@@ -607,7 +449,7 @@ class MonoVO:
         self._kf_meta.append((frame.index, frame.t, self._segment))
         self._kf_obs.append((lm.copy(), uvr))
         self._kf_info.append(None)
-        t0 = time.perf_counter()
+        t0 = self._timer.now()
         des_t, kept = orb_descriptors(frame.left, uv.astype(np.float32))
         uv_o, des_o = orb_features(frame.left, self.cfg.place_features)
         self._kf_desc.append((np.concatenate([uv[kept].astype(np.float32), uv_o]),
@@ -618,7 +460,7 @@ class MonoVO:
         cfg = self.cfg
         self._push_keyframe(frame, T_w_c, self._lm, self._uv)
         k = len(self._kf_T_w_c) - 1
-        t0 = time.perf_counter()
+        t0 = self._timer.now()
         self._triangulate_new(k)
         self._timer.add("triangulate", t0)
         self._local_ba()
@@ -669,7 +511,7 @@ class MonoVO:
                     [uvr_j, np.column_stack([uv0, np.full(len(extra), np.nan)])]))
 
     def _local_ba(self) -> None:
-        t0 = time.perf_counter()
+        t0 = self._timer.now()
         k_new = len(self._kf_T_w_c) - 1
         seg = self._segment
         ks = [k for k in range(max(0, k_new - self.cfg.window + 1), k_new + 1)

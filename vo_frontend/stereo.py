@@ -15,7 +15,6 @@ GPS) links them.
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Iterable
 from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field, replace
@@ -45,6 +44,7 @@ from vo_frontend.features import (
     track,
 )
 from vo_frontend.keyframes import Keyframe, KeyframePolicy, OdometryEdge
+from vo_frontend.stage_timer import StageTimer
 from vo_frontend.threads import frontend_threads
 
 logger = logging.getLogger(__name__)
@@ -150,30 +150,6 @@ class VOResult:
 _NO_PLACE_FEATURES = (np.empty((0, 2), np.float32), np.empty((0, 32), np.uint8), np.empty((0, 3)))
 
 
-class _Timer:
-    """Wall and CPU time (of the calling thread) and calls per stage."""
-
-    def __init__(self) -> None:
-        self.s: dict[str, float] = {}
-        self.cpu: dict[str, float] = {}
-        self.calls: dict[str, int] = {}
-
-    @staticmethod
-    def now() -> tuple[float, float]:
-        return time.perf_counter(), time.thread_time()
-
-    def add(self, key: str, t0: tuple[float, float]) -> tuple[float, float]:
-        t1 = self.now()
-        self.s[key] = self.s.get(key, 0.0) + t1[0] - t0[0]
-        self.cpu[key] = self.cpu.get(key, 0.0) + t1[1] - t0[1]
-        self.calls[key] = self.calls.get(key, 0) + 1
-        return t1
-
-    def profile(self) -> dict[str, dict[str, float]]:
-        return {k: {"wall_s": self.s[k], "cpu_s": self.cpu[k], "calls": self.calls[k]}
-                for k in self.s}
-
-
 class StereoVO:
     """Incremental stereo VO: feed frames with `process`, collect the result with `result`."""
 
@@ -210,7 +186,7 @@ class StereoVO:
         self._intr = StereoIntrinsics.from_camera(camera)
         # The landmark depth limit, max_depth_baselines * b, as a disparity: f / that many.
         self._min_disp_px = camera.left.fx / cfg.max_depth_baselines
-        self._timer = _Timer()
+        self._timer = StageTimer()
         # landmarks
         self._lm_p_w = np.empty((0, 3))
         # current tracks: pixel in the previous frame and landmark id
