@@ -28,3 +28,11 @@ def need(path: Path) -> Path:
     if not path.exists():
         pytest.skip(f"needs {path} (part of the shared data; set FABSLAM_DATA)")
     return path
+
+
+@pytest.fixture(autouse=True)
+def _private_user_cache(monkeypatch: pytest.MonkeyPatch,
+                        tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Tests never read or write the user's cache (`fabslam demo` keeps towns there); they
+    share one of their own for the session."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path_factory.getbasetemp() / "xdg-cache"))

@@ -1,10 +1,12 @@
 """`fabslam demo`: the whole system on the built-in synthetic town, no download needed.
 
-Steps (each reuses what an earlier demo left in the data folder when its settings match):
+Steps (the town and the vocabulary are reused from the user's cache folder, or the data
+folder without one, when their settings match; everything after them runs every time):
 
-1. the demo town (2 sessions by default) and a separate training town (another seed: the
-   vocabulary is never learned on the images it is tested on);
-2. a FAB-MAP vocabulary from every third training frame;
+1. the demo town (2 sessions by default, no depth images: nothing here reads them);
+2. a FAB-MAP vocabulary from every third frame of a separate training town (another seed: the
+   vocabulary is never learned on the images it is tested on), of which only those cam0
+   images are rendered, in memory;
 3. every session through `fabslam run` (VO, FAB-MAP, verification, PCM-robust optimisation);
 4. all sessions into one multi-session map, exported in the common frame;
 5. evaluation against the town's ground truth and GPS: ATE per session (VO alone, with loops,
@@ -28,7 +30,7 @@ import json
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -58,8 +60,13 @@ from fabslam.core.jsonutil import dumps
 from fabslam.core.poses_io import Trajectory
 from fabslam.core.progress import Progress
 from sequences import open_sequence
-from sequences.base import list_images, load_gray
-from sequences.synthetic.generate import TownConfig, ensure_town
+from sequences.synthetic.config import FORMAT_VERSION
+from sequences.synthetic.generate import (
+    TownConfig,
+    config_key,
+    ensure_town,
+    render_left_images,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -78,35 +85,72 @@ CLOSURE_TOL_DEG = 2.0
 ProgressFactory = Callable[[str], Progress]
 
 
+def demo_town(seed: int = 0, n_sessions: int = 2, n_frames: int = 600,
+              width: int | None = None, height: int | None = None) -> TownConfig:
+    """The town `fabslam demo` drives through: the generator's defaults without depth images
+    (nothing in the demo reads them; their PNGs were a tenth of the render time), optionally
+    smaller images (for quick checks; the default size is the one the figures are quoted at).
+    """
+    size = {k: v for k, v in (("width", width), ("height", height)) if v is not None}
+    return TownConfig(seed=seed, n_sessions=n_sessions, n_frames=n_frames, write_depth=False,
+                      **size)
+
+
 def training_town(config: TownConfig) -> TownConfig:
     """The training town of a demo town: another seed, one session, no depth images."""
     return TownConfig(seed=config.seed + TRAIN_SEED_OFFSET, n_sessions=1, n_frames=TRAIN_FRAMES,
                       width=config.width, height=config.height, write_depth=False)
 
 
+def training_frames(train: TownConfig) -> list[int]:
+    """The training-town frames the vocabulary learns from: every TRAIN_STRIDE-th one."""
+    return list(range(0, train.n_frames, TRAIN_STRIDE))
+
+
 def demo_vocabulary(
-    path: Path, train_dir: Path, features: FeatureConfig, seed: int, progress: Progress
+    path: Path, train: TownConfig, features: FeatureConfig, seed: int, progress: Progress,
+    workers: int = 2,
 ) -> Vocabulary:
-    """The vocabulary learned from the training town, reused when its recipe matches."""
-    recipe = {"train": str(train_dir.resolve()), "features": asdict(features),
-              "words": VOCABULARY_WORDS, "stride": TRAIN_STRIDE, "seed": seed}
-    recipe_path = path.with_suffix(".json")
-    if path.is_file() and recipe_path.is_file():
+    """The vocabulary learned from the training town's cam0 images, reused when its recipe
+    matches.
+
+    Only the frames it learns from are rendered (cam0 only, in memory, `workers` threads);
+    they are the same images as the training town's PNGs, so the vocabulary is the one a
+    rendered training town gives.
+    """
+    recipe = vocabulary_recipe(train, features, seed)
+    if _recipe_matches(path, recipe):
         try:
-            if json.loads(recipe_path.read_text()) == recipe:
-                return load_vocabulary(path)
+            return load_vocabulary(path)
         except (OSError, ValueError, FabslamError):
-            logger.info("%s: stale or unreadable; training again", path)
-    files = list_images(train_dir / "sequences" / "00" / "image_0")[::TRAIN_STRIDE]
+            logger.info("%s: unreadable; training again", path)
+    frames = training_frames(train)
+    n = len(frames)
+    images = render_left_images(train, frames, workers=workers,
+                                progress=lambda d, t, m="": progress(d, 2 * n, "rendering"))
     sets = []
-    for k, f in enumerate(files):
-        sets.append(extract_descriptors(load_gray(f), features))
-        progress(k + 1, len(files), "descriptors")
+    for k, img in enumerate(images):
+        sets.append(extract_descriptors(img, features))
+        progress(n + k + 1, 2 * n, "descriptors")
     vocab = train_vocabulary(sets, VocabularyConfig(n_words=VOCABULARY_WORDS), features.kind,
                              np.random.default_rng(seed))
     save_vocabulary(vocab, path)
-    write_text_atomic(recipe_path, json.dumps(recipe, indent=2))
+    write_text_atomic(path.with_suffix(".json"), json.dumps(recipe, indent=2))
     return vocab
+
+
+def vocabulary_recipe(train: TownConfig, features: FeatureConfig, seed: int) -> dict:
+    """Everything the demo vocabulary depends on (kept beside it as .json)."""
+    return {"train": {"format_version": FORMAT_VERSION, "config": train.to_dict()},
+            "features": asdict(features), "words": VOCABULARY_WORDS,
+            "stride": TRAIN_STRIDE, "seed": seed}
+
+
+def _recipe_matches(path: Path, recipe: dict) -> bool:
+    try:
+        return path.is_file() and json.loads(path.with_suffix(".json").read_text()) == recipe
+    except (OSError, ValueError):
+        return False
 
 
 def _frame_offsets(smap: SessionMap) -> np.ndarray:
@@ -222,26 +266,113 @@ def _gps_figures(seq, result, town_dir: Path, name: str) -> dict:
     return out
 
 
+@dataclass(frozen=True)
+class DemoPlan:
+    """Where the demo's town and vocabulary live and whether they must be made.
+
+    Attributes:
+        town_dir: the town folder (a cache folder named by `config_key`, or DATA/town).
+        vocab_path: the vocabulary file (its recipe sits beside it as .json).
+        render_town: the town folder does not hold this config yet.
+        train_vocabulary: the vocabulary file does not hold this recipe yet.
+    """
+
+    town_dir: Path
+    vocab_path: Path
+    render_town: bool
+    train_vocabulary: bool
+
+
+def plan_demo(data_dir: Path, town: TownConfig, config: RunConfig,
+              cache_dir: Path | None) -> DemoPlan:
+    """Where the town and the vocabulary of a demo live, and which of them exist already.
+
+    With a `cache_dir` both live there, named by the hash of what determines them, so every
+    demo of the same config (any --data) reuses them; without one, under `data_dir`.
+    """
+    train = training_town(town)
+    if cache_dir is not None:
+        town_dir = cache_dir / "towns" / config_key(town)
+        vocab_path = (cache_dir / "vocabularies"
+                      / f"{config_key(train)}-{VOCABULARY_WORDS}-{config.seed}.npz")
+    else:
+        town_dir, vocab_path = data_dir / "town", data_dir / "vocab.npz"
+    meta = town_dir / "synth.json"
+    render = True
+    try:
+        data = json.loads(meta.read_text())
+        render = not (data.get("format_version") == FORMAT_VERSION
+                      and data.get("config") == town.to_dict())
+    except (OSError, ValueError):
+        pass
+    recipe = vocabulary_recipe(train, config.loops.features, config.seed)
+    return DemoPlan(town_dir, vocab_path, render, not _recipe_matches(vocab_path, recipe))
+
+
+# Cost of each step on this project's 2-core machine when idle (s), for the plan line the demo
+# prints first: measured on cold and warm demos of 2 x 600 frames (see README), per frame.
+RENDER_S_PER_FRAME = 0.035
+VOCAB_S = 12.0
+RUN_S_PER_FRAME = 0.05
+MAP_S_PER_FRAME = 0.015
+
+
+def expected_seconds(plan: DemoPlan, town: TownConfig) -> float:
+    """A rough wall time of the demo on an idle 2-core machine (s), scaled by image size."""
+    frames = town.n_sessions * town.n_frames
+    pixels = town.width * town.height / (960 * 288)
+    s = frames * (RUN_S_PER_FRAME * pixels + MAP_S_PER_FRAME)
+    if plan.render_town:
+        s += frames * RENDER_S_PER_FRAME * pixels
+    if plan.train_vocabulary:
+        s += VOCAB_S * pixels
+    return s
+
+
+def describe_plan(plan: DemoPlan, town: TownConfig) -> str:
+    """The one line the demo prints before it starts: what it will do and how long it takes."""
+    steps = []
+    steps.append(f"render the town ({town.n_sessions} x {town.n_frames} stereo frames)"
+                 if plan.render_town else "reuse the town")
+    steps.append("train the vocabulary" if plan.train_vocabulary else "reuse the vocabulary")
+    steps.append(f"run {town.n_sessions} sessions, build and evaluate the map")
+    return (f"demo: {', '.join(steps)}; about {expected_seconds(plan, town):.0f} s on an idle "
+            f"2-core machine (town in {plan.town_dir})")
+
+
 def run_demo(
     data_dir: Path,
     out_dir: Path,
     town: TownConfig,
     config: RunConfig,
     progress: ProgressFactory,
+    cache_dir: Path | None = None,
 ) -> dict:
-    """Run the whole demo; returns the report (also written to out_dir/report.json)."""
+    """Run the whole demo; returns the report (also written to out_dir/report.json).
+
+    Args:
+        data_dir: where the town and vocabulary live when there is no `cache_dir`.
+        out_dir: the results folder (written atomically).
+        town: the demo town (`demo_town`).
+        config: the `fabslam run` settings of every session.
+        progress: a progress callback per step, made from the step's name.
+        cache_dir: the user's cache folder (`default_cache_dir()`), shared by all demos; the
+            town and vocabulary live there, reused whenever their config matches.
+    """
     t0 = time.perf_counter()
-    town_dir = ensure_town(data_dir / "town", town, progress=progress("render town"))
-    train_dir = ensure_town(data_dir / "train", training_town(town),
-                            progress=progress("render training town"))
+    plan = plan_demo(data_dir, town, config, cache_dir)
+    town_dir = ensure_town(plan.town_dir, town, progress=progress("render town"))
     t_data = time.perf_counter()
-    vocab = demo_vocabulary(data_dir / "vocab.npz", train_dir, config.loops.features,
+    vocab = demo_vocabulary(plan.vocab_path, training_town(town), config.loops.features,
                             config.seed, progress("vocabulary"))
     t_vocab = time.perf_counter()
     truth_path = town_dir / "places" / "truth.npy"
     truth = np.load(truth_path) if truth_path.is_file() else None
-    report: dict = {"town": str(town_dir), "training_town": str(train_dir),
-                    "vocabulary_words": vocab.n_words, "sessions": [], "skipped": []}
+    report: dict = {"town": str(town_dir), "training_town": training_town(town).to_dict(),
+                    "vocabulary": str(plan.vocab_path),
+                    "vocabulary_words": vocab.n_words, "sessions": [], "skipped": [],
+                    "reused": {"town": not plan.render_town,
+                               "vocabulary": not plan.train_vocabulary}}
     with atomic_directory(out_dir) as tmp:
         sessions = []
         camera = None

@@ -15,28 +15,45 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo",
         help="run the whole system on the built-in synthetic town",
-        description="Generate (or reuse) the synthetic town under --data, learn a vocabulary "
-        "on a separate training town, run every session (VO, FAB-MAP, verification, robust "
+        description="Generate (or reuse, from the user cache) the synthetic town, learn (or "
+        "reuse) a vocabulary on a separate training town, run every session (VO, FAB-MAP, verification, robust "
         "optimisation), merge all sessions into one map, evaluate against ground truth, and "
         "write runs, map, export, plots and report.json into --out. Prints a summary table.",
     )
     p.add_argument("--data", type=Path, default=Path("runs") / "demo",
-                   help="where the demo town lives (default runs/demo)")
+                   help="the demo's folder (default runs/demo); holds the town with --no-cache")
     p.add_argument("--out", type=Path, default=None,
                    help="results folder (default DATA/results)")
     p.add_argument("--sessions", type=positive_int, default=2, help="drives (default 2)")
     p.add_argument("--frames", type=positive_int, default=600,
                    help="frames per session (default 600)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="town seed (default 0)")
+    p.add_argument("--width", type=positive_int, default=None,
+                   help="image width (default 960; smaller is quicker and less accurate)")
+    p.add_argument("--height", type=positive_int, default=None,
+                   help="image height (default 288)")
+    p.add_argument("--cache", type=Path, default=None,
+                   help="where towns and vocabularies are kept for every later demo "
+                   "(default $XDG_CACHE_HOME/fabslam, else ~/.cache/fabslam)")
+    p.add_argument("--no-cache", action="store_true",
+                   help="keep the town and vocabulary under --data instead of the cache")
     p.set_defaults(handler=_cmd_demo)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from fabslam.app.demo import run_demo, summary_table
+    import sys
+
+    from fabslam.app.demo import demo_town, describe_plan, plan_demo, run_demo, summary_table
     from fabslam.app.pipeline import RunConfig
-    from sequences.synthetic.generate import TownConfig
+    from sequences.synthetic.generate import default_cache_dir
 
     out = args.out or args.data / "results"
+    cache = None if args.no_cache else (args.cache or default_cache_dir())
+    town = demo_town(args.seed, args.sessions, args.frames, args.width, args.height)
+    config = RunConfig(seed=args.seed)
+    if not args.quiet:
+        print(describe_plan(plan_demo(args.data, town, config, cache), town), file=sys.stderr,
+              flush=True)
     bars: list[ProgressBar] = []
 
     def progress(name: str) -> ProgressBar:
@@ -45,9 +62,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         bars.append(ProgressBar(name, enabled=not args.quiet))
         return bars[-1]
 
-    town = TownConfig(seed=args.seed, n_sessions=args.sessions, n_frames=args.frames)
     try:
-        report = run_demo(args.data, out, town, RunConfig(seed=args.seed), progress)
+        report = run_demo(args.data, out, town, config, progress, cache)
     finally:
         for b in bars:
             b.close()

@@ -31,19 +31,23 @@ The folder appears only when complete (built under a temporary sibling, then ren
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
 from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import closing, contextmanager
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import TypeVar
 
 import cv2
 import numpy as np
 
 from fabslam.core.atomic import atomic_directory, write_text_atomic
-from fabslam.core.errors import DatasetError
+from fabslam.core.errors import ConfigError, DatasetError
 from fabslam.core.geometry import relative
 from fabslam.core.gnss import enu_pipeline
 from fabslam.core.poses_io import write_kitti_poses
@@ -80,13 +84,18 @@ __all__ = [
     "build_town",
     "camera_of",
     "cast_geometry",
+    "config_key",
+    "default_cache_dir",
     "ensure_town",
     "generate_town",
     "plan_sessions",
+    "render_left_images",
     "render_stereo",
 ]
 
 logger = logging.getLogger(__name__)
+
+_T = TypeVar("_T")
 
 DENSE_PLACES_MAX = 10000
 DEPTH_SCALE = 256.0
@@ -188,6 +197,23 @@ def plan_sessions(town: Town) -> list[SessionPlan]:
         cond = replace(_conditions(k, rng), movers=movers)
         plans.append(SessionPlan(k, best, t, T, cond))
     return plans
+
+
+def config_key(config: TownConfig) -> str:
+    """A short hash of the config and the format version: the name of a town's cache folder.
+
+    Two configs share a key only if they are equal (up to a 64-bit hash collision), and
+    `ensure_town` still compares the full config in the folder's synth.json before reusing it.
+    """
+    text = json.dumps({"format_version": FORMAT_VERSION, "config": config.to_dict()},
+                      sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def default_cache_dir() -> Path:
+    """The user's fabslam cache: `$XDG_CACHE_HOME/fabslam`, else `~/.cache/fabslam`."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "fabslam"
 
 
 def ensure_town(
@@ -297,32 +323,109 @@ def _render_frame(root: Path, town: Town, plan: SessionPlan, camera: StereoCamer
                  _DEPTH_PNG)
 
 
+@contextmanager
+def _single_threaded_opencv(workers: int) -> Iterator[None]:
+    """OpenCV's own threads off while `workers` > 1 rendering threads run, restored after.
+
+    Each frame's remaps and blurs are small; letting OpenCV split them again over the two
+    cores as well as running two frames at once cost about 20 % more CPU time for the same
+    images (measured on this project's 2-core machine: 3.4 vs 4.3 CPU s for 60 frames).
+    The images do not depend on it.
+    """
+    if workers <= 1:
+        yield
+        return
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
+
+
+def _in_order(frames: Sequence[int], fn: Callable[[int], _T], workers: int) -> Iterator[_T]:
+    """fn(k) for every frame k, results yielded in order, `workers` threads at a time."""
+    if workers <= 1:
+        for k in frames:
+            yield fn(k)
+        return
+    pool = ThreadPoolExecutor(max_workers=workers)
+    pending: list[Future[_T]] = []
+    try:
+        with _single_threaded_opencv(workers):
+            # a bounded window of frames in flight keeps memory flat and progress in order
+            nxt = 0
+            while nxt < len(frames) or pending:
+                while nxt < len(frames) and len(pending) < 2 * workers:
+                    pending.append(pool.submit(fn, frames[nxt]))
+                    nxt += 1
+                yield pending.pop(0).result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _render_session(
     root: Path, town: Town, plan: SessionPlan, camera: StereoCamera, config: TownConfig,
     workers: int, report: Progress, done: int, total: int,
 ) -> int:
-    n = len(plan.t)
-    if workers <= 1:
-        for k in range(n):
-            _render_frame(root, town, plan, camera, config, k)
+    def one(k: int) -> None:
+        _render_frame(root, town, plan, camera, config, k)
+
+    # closing(): an exception in `report` stops the threads before the caller cleans up
+    with closing(_in_order(range(len(plan.t)), one, workers)) as frames:
+        for _ in frames:
             done += 1
             report(done, total, f"session {plan.name}")
-        return done
-    pool = ThreadPoolExecutor(max_workers=workers)
-    pending: list[Future[None]] = []
-    try:
-        # a bounded window of frames in flight keeps memory flat and progress in order
-        nxt = 0
-        while nxt < n or pending:
-            while nxt < n and len(pending) < 2 * workers:
-                pending.append(pool.submit(_render_frame, root, town, plan, camera, config, nxt))
-                nxt += 1
-            pending.pop(0).result()
-            done += 1
-            report(done, total, f"session {plan.name}")
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
     return done
+
+
+def render_left_images(
+    config: TownConfig, frames: Sequence[int], session: int = 0,
+    progress: Progress | None = None, workers: int = 2,
+) -> list[np.ndarray]:
+    """cam0's images of some frames of one session, in memory, without writing a town.
+
+    Each image is byte-identical to the `sequences/NN/image_0` PNG that `generate_town` writes
+    for the same config (same poses, conditions and noise), at a fraction of the cost: no
+    other frames, no cam1, no depth, no files. For callers that only learn from the images,
+    e.g. the demo's vocabulary.
+
+    Args:
+        config: the town.
+        frames: frame indices of the session, each in [0, n_frames).
+        session: which session (in [0, n_sessions)).
+        progress: called as progress(done, total, message) after each image.
+        workers: rendering threads (the images do not depend on it).
+
+    Returns:
+        One (height, width) uint8 image per frame, in the order given.
+
+    Raises:
+        ConfigError: the config does not fit, or a frame or session is out of range.
+    """
+    if not 0 <= session < config.n_sessions:
+        raise ConfigError(f"render_left_images: session {session} not in [0, "
+                          f"{config.n_sessions})")
+    bad = [k for k in frames if not 0 <= k < config.n_frames]
+    if bad:
+        raise ConfigError(f"render_left_images: frames {bad[:5]} not in [0, {config.n_frames})")
+    report = progress or no_progress
+    town = build_town(config)
+    plan = plan_sessions(town)[session]
+    camera = camera_of(config)
+
+    def one(k: int) -> np.ndarray:
+        left, _, _ = render_stereo(town, plan.T_town_cam0[k], camera, plan.conditions,
+                                   t=float(plan.t[k]), rng=_rng(config, 0x401E, plan.index, k),
+                                   right=False)
+        return left
+
+    images: list[np.ndarray] = []
+    with closing(_in_order([int(k) for k in frames], one, workers)) as rendered:
+        for img in rendered:
+            images.append(img)
+            report(len(images), len(frames), "images")
+    return images
 
 
 def _write_gps(root: Path, plans: list[SessionPlan], config: TownConfig) -> dict[str, object]:

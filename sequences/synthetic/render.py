@@ -288,17 +288,18 @@ def scene_planes(town: Town, conditions: Conditions, t: float) -> PlaneSet:
 
 
 def _cast_both(
-    planes: PlaneSet, T_town_cam0: np.ndarray, stereo: StereoCamera
+    planes: PlaneSet, T_town_cam0: np.ndarray, stereo: StereoCamera, right: bool = True
 ) -> tuple[_Columns, np.ndarray, np.ndarray, float]:
-    """Records of cam0's columns then cam1's, with each column's origin and ray direction."""
+    """Records of cam0's columns then (if `right`) cam1's, with each column's origin and ray
+    direction."""
     o0, f, r, xn, cam_h = _camera_columns(T_town_cam0, stereo.left)
-    origins = [o0, o0 + stereo.baseline_m * r]
+    origins = [o0, o0 + stereo.baseline_m * r] if right else [o0]
     parts = [_cast(planes, o, f, r, xn, cam_h) for o in origins]
     cols = _stack(parts)
     W = len(xn)
     origin_c = np.concatenate([np.repeat(o[None], W, 0) for o in origins])
     wdir = f[None, :] + xn[:, None] * r[None, :]
-    return cols, origin_c, np.concatenate([wdir, wdir]), cam_h
+    return cols, origin_c, np.concatenate([wdir] * len(origins)), cam_h
 
 
 def cast_geometry(
@@ -342,7 +343,8 @@ def render_stereo(
     conditions: Conditions,
     t: float = 0.0,
     rng: np.random.Generator | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    right: bool = True,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """Render the rectified stereo pair and cam0's depth at one pose.
 
     Args:
@@ -353,9 +355,12 @@ def render_stereo(
         conditions: session textures, movers and photometry.
         t: time (s) for the movers.
         rng: source of sensor noise; None renders noise-free images.
+        right: also render cam1. Without it cam1 is neither cast nor textured (half the
+            work, for callers that need cam0 only, e.g. vocabulary training); cam0's image is
+            the same either way, because cam0's noise is drawn from `rng` first.
 
     Returns:
-        left, right: (H, W) uint8 images of cam0 and cam1.
+        left, right: (H, W) uint8 images of cam0 and cam1 (right is None if not `right`).
         depth: (H, W) float32 camera z of what each cam0 pixel sees (m); 0 for sky.
 
     Raises:
@@ -364,7 +369,7 @@ def render_stereo(
     cam = camera.left
     H, W = cam.height, cam.width
     planes = scene_planes(town, conditions, t)
-    cols, origin_c, wdir, cam_h = _cast_both(planes, T_town_cam0, camera)
+    cols, origin_c, wdir, cam_h = _cast_both(planes, T_town_cam0, camera, right)
     yn = ((np.arange(H) - cam.cy) / cam.fy).astype(np.float32)
 
     # per column-layer texture parameters
@@ -423,8 +428,9 @@ def render_stereo(
     img = haze_tone + (albedo - haze_tone) * (hm / (depth + hm))
     lut = np.clip(255.0 * np.linspace(0.0, 1.0, 256) ** (1.0 / conditions.gamma) + 0.5, 0,
                   255).astype(np.uint8)
-    out = []
-    for k, gain in enumerate((conditions.exposure, conditions.exposure * conditions.right_gain)):
+    out: list[np.ndarray | None] = [None, None]
+    gains = (conditions.exposure, conditions.exposure * conditions.right_gain)
+    for k, gain in enumerate(gains[: 2 if right else 1]):
         half = img[:, k * W : (k + 1) * W]
         if conditions.blur_sigma > 0:
             half = cv2.GaussianBlur(half, (0, 0), conditions.blur_sigma)
@@ -435,7 +441,7 @@ def render_stereo(
             u = rng.random(grey.shape, dtype=np.float32) + rng.random(grey.shape, np.float32)
             noise = (u - np.float32(1.0)) * np.float32(conditions.noise_sigma * 6**0.5)
             grey = cv2.add(grey, noise, dtype=cv2.CV_8U)
-        out.append(grey)
+        out[k] = grey
     return out[0], out[1], np.ascontiguousarray(depth[:, :W])
 
 
