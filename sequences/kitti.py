@@ -131,8 +131,10 @@ def read_kitti(path: str | os.PathLike[str]) -> Sequence:
         notes.append(f"no ground truth at {gt_path}")
     for note in notes:
         logger.info("%s: %s", root, note)
+    # A synthetic town (synth.json at its top) is KITTI on disk but should not say "kitti".
+    town = (root.parent.parent / "synth.json").is_file()
     return Sequence(
-        name=f"kitti-{root.name}",
+        name=f"{'synth' if town else 'kitti'}-{root.name}",
         root=root,
         fmt="kitti",
         camera=camera,

@@ -1,4 +1,5 @@
-"""`fabslam demo` end to end on a short town (the default is 600 frames per session)."""
+"""`fabslam demo` end to end on a short, small town (the default is 2 x 600 frames at 960x288),
+and its plan: what is cached, what is made, the line it prints first."""
 
 from __future__ import annotations
 
@@ -7,35 +8,75 @@ from pathlib import Path
 
 import pytest
 
+from fabslam.app.demo import demo_town, describe_plan, plan_demo
+from fabslam.app.pipeline import RunConfig
 from fabslam.cli.main import main
+from sequences.synthetic.generate import config_key
+
+# 60 frames at half the default size: the smallest town whose sessions still track without
+# loss and give the map every step (runs, map, export, evaluation, plots) to do.
+SMALL = ["--frames", "60", "--width", "480", "--height", "144"]
 
 
+@pytest.mark.slow
 def test_demo_runs_everything_and_reports(tmp_path: Path, capsys) -> None:
-    data = tmp_path / "demo"
-    assert main(["-q", "demo", "--data", str(data), "--frames", "60"]) == 0
-    table = capsys.readouterr().out
+    data, cache = tmp_path / "demo", tmp_path / "cache"
+    argv = ["demo", "--data", str(data), "--cache", str(cache), *SMALL]
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    table = captured.out
     assert "ATE VO (m)" in table and "map: components" in table
+    first = captured.err.splitlines()[0]
+    assert first.startswith("demo: render the town (2 x 60 stereo frames), train the vocabulary")
     out = data / "results"
     report = json.loads((out / "report.json").read_text())
+    assert report["reused"] == {"town": False, "vocabulary": False}
+    town = demo_town(0, 2, 60, 480, 144)
+    assert Path(report["town"]) == cache / "towns" / config_key(town)
+    assert not (data / "town").exists() and not (Path(report["town"]) / "depth").exists()
     assert [s["session"] for s in report["sessions"]] == ["00", "01"]
+    assert [s["name"] for s in report["sessions"]] == ["synth-00", "synth-01"]
     for s in report["sessions"]:
-        assert s["lost_frames"] == 0
+        assert s["frames"] == 60 and s["lost_frames"] == 0
         assert s["ate_with_loops_m"] < 0.5
     for name in ("sessions/00/trajectory.kitti.txt", "sessions/01/plots/trajectory.png",
                  "map/map.json", "export/plots/map.png", "plots/precision_recall.png"):
         assert (out / name).is_file(), name
     assert report["map"]["closure_correctness"]["wrong"] == 0
-    # A second demo reuses the town and the vocabulary instead of generating them again.
-    assert main(["-q", "demo", "--data", str(data), "--frames", "60"]) == 0
-    again = json.loads((out / "report.json").read_text())
-    assert again["timings_s"]["data"] < report["timings_s"]["data"]
+    # A second demo, into another folder, takes the town and the vocabulary from the cache
+    # and gives the same figures.
+    again_dir = tmp_path / "again"
+    assert main(["-q", "demo", "--data", str(again_dir), "--cache", str(cache), *SMALL]) == 0
+    again = json.loads((again_dir / "results" / "report.json").read_text())
+    assert again["reused"] == {"town": True, "vocabulary": True}
+    assert again["town"] == report["town"]
     assert [s["ate_vo_only_m"] for s in again["sessions"]] == [
         s["ate_vo_only_m"] for s in report["sessions"]
     ]
 
 
+def test_plan_says_what_is_made_and_where(tmp_path: Path) -> None:
+    town, config = demo_town(), RunConfig()
+    assert town.n_sessions == 2 and town.n_frames == 600 and not town.write_depth
+    cached = plan_demo(tmp_path / "data", town, config, tmp_path / "cache")
+    assert cached.town_dir == tmp_path / "cache" / "towns" / config_key(town)
+    assert cached.render_town and cached.train_vocabulary
+    line = describe_plan(cached, town)
+    assert line.startswith("demo: render the town (2 x 600 stereo frames), train the vocabulary")
+    assert "s on an idle 2-core machine" in line and "\n" not in line
+    local = plan_demo(tmp_path / "data", town, config, None)
+    assert local.town_dir == tmp_path / "data" / "town"
+    assert local.vocab_path == tmp_path / "data" / "vocab.npz"
+    # another seed or size is another cache folder; the default demo and its half-size
+    # variant never share a town
+    assert plan_demo(tmp_path, demo_town(seed=1), config, tmp_path).town_dir != cached.town_dir
+    assert (plan_demo(tmp_path, demo_town(width=480, height=144), config, tmp_path).town_dir
+            != cached.town_dir)
+
+
 def test_demo_bad_arguments_exit_2() -> None:
-    for argv in (["demo", "--frames", "-5"], ["demo", "--sessions", "0"], ["demo", "--bogus"]):
+    for argv in (["demo", "--frames", "-5"], ["demo", "--sessions", "0"], ["demo", "--bogus"],
+                 ["demo", "--width", "0"]):
         with pytest.raises(SystemExit) as exc:
             main(argv)
         assert exc.value.code == 2

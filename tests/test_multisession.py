@@ -117,7 +117,7 @@ def test_cli_run_into_map_export_and_bad_input(world, tmp_path: Path, capsys) ->
     assert main(["-q", "export", str(mapdir), "--out", str(tmp_path / "exp")]) == 0
     exp = tmp_path / "exp"
     for name in ("graph.g2o", "loops.csv", "report.json", "plots/map.png",
-                 "sessions/00_kitti-00.kitti.txt", "sessions/01_kitti-00.tum"):
+                 "sessions/00_synth-00.kitti.txt", "sessions/01_synth-00.tum"):
         assert (exp / name).is_file(), name
     assert json.loads((exp / "report.json").read_text())["components"] == [[0, 1]]
     capsys.readouterr()

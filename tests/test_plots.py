@@ -51,6 +51,35 @@ def test_top_view_with_reference_and_loops(tmp_path: Path) -> None:
     _assert_only_png(tmp_path, "traj.png")
 
 
+def test_top_view_legend_names_markers_closures_and_one_ground_truth() -> None:
+    # regression (issue 18): closures were thin red lines under the paths, the start dots had
+    # no legend entry and a map had no ground truth
+    from matplotlib.collections import LineCollection
+    from matplotlib.figure import Figure
+
+    from backend.evaluation.plots import ACCEPTED_STYLE, REJECTED_STYLE, _draw_top
+
+    p = _loop_path()
+    ax = Figure().add_subplot()
+    _draw_top(ax, [("synth-00", p), ("synth-01", p + 1.0)], None,
+              [(p[0], p[-1]), (p[10], p[50])], "xz", rejected=[(p[5], p[60])],
+              references=[("ground truth", p), ("ground truth", p + 1.0)])
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == ["ground truth", "synth-00", "synth-01", "rejected closures (1)",
+                      "accepted closures (2)", "start", "end"]
+    lines = {ln.get_label(): ln for ln in ax.get_lines()}
+    closures = [c for c in ax.collections if isinstance(c, LineCollection)]
+    assert len(closures) == 2
+    assert [len(c.get_segments()) for c in closures] == [1, 2]
+    top_path = max(lines["synth-00"].get_zorder(), lines["synth-01"].get_zorder())
+    assert all(c.get_zorder() > top_path for c in closures)
+    assert {c.get_alpha() for c in closures} == {ACCEPTED_STYLE["alpha"], REJECTED_STYLE["alpha"]}
+    # the two sessions and the closure colours are all distinct
+    colours = {lines["synth-00"].get_color(), lines["synth-01"].get_color(),
+               ACCEPTED_STYLE["color"], REJECTED_STYLE["color"]}
+    assert len(colours) == 4
+
+
 def test_errors_over_distance_and_precision_recall(tmp_path: Path) -> None:
     d = np.linspace(0, 60, 51)
     plot_errors_over_distance(tmp_path / "err.png", d, 0.01 * d, title="ATE")

@@ -12,6 +12,7 @@ import pyproj
 import pytest
 
 from fabslam.cli.main import main
+from fabslam.core.errors import ConfigError
 from fabslam.core.geometry import relative, transform_points
 from fabslam.core.poses_io import read_kitti_poses, read_times
 from sequences import open_sequence
@@ -22,6 +23,7 @@ from sequences.synthetic.generate import (
     ensure_town,
     generate_town,
     plan_sessions,
+    render_left_images,
 )
 from sequences.synthetic.gps import nmea_checksum
 from sequences.synthetic.render import scene_planes
@@ -70,6 +72,8 @@ def test_layout_is_complete(root: Path, meta: dict) -> None:
 def test_kitti_reader_reads_a_session_unchanged(root: Path) -> None:
     seq = open_sequence(root / "sequences" / "01", fmt="synthetic")
     assert len(seq) == CONFIG.n_frames and seq.is_stereo
+    # regression (issue 18): town sessions were labelled "kitti-01" in plots and reports
+    assert seq.name == "synth-01" and open_sequence(root / "sequences" / "00").name == "synth-00"
     assert seq.camera.baseline_m == pytest.approx(CONFIG.baseline_m)
     assert seq.intrinsics.fx == pytest.approx(CONFIG.focal_px)
     assert (seq.intrinsics.width, seq.intrinsics.height) == (CONFIG.width, CONFIG.height)
@@ -251,6 +255,22 @@ def test_same_seed_gives_byte_identical_files_and_another_seed_differs(tmp_path:
                                                                    "seed": 1})))
     images = [k for k in a if k.endswith(".png")]
     assert all(a[k] != c[k] for k in images)
+
+
+def test_left_images_in_memory_equal_the_town_pngs(tmp_path: Path) -> None:
+    # the demo learns its vocabulary from these instead of a rendered training town
+    root = generate_town(tmp_path / "town", TINY)
+    frames = [4, 0, 3]
+    for workers in (1, 2):
+        images = render_left_images(TINY, frames, session=1, workers=workers)
+        for k, img in zip(frames, images, strict=True):
+            png = cv2.imread(str(root / "sequences" / "01" / "image_0" / f"{k:06d}.png"),
+                             cv2.IMREAD_UNCHANGED)
+            np.testing.assert_array_equal(img, png)
+    with pytest.raises(ConfigError, match=r"frames \[5\] not in \[0, 5\)"):
+        render_left_images(TINY, [5])
+    with pytest.raises(ConfigError, match=r"session 2 not in \[0, 2\)"):
+        render_left_images(TINY, [0], session=2)
 
 
 def test_interrupted_generation_leaves_no_folder(tmp_path: Path) -> None:

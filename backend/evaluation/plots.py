@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 
 from fabslam.core.atomic import atomic_file
@@ -32,6 +33,13 @@ IMAGE_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg")
 DPI = 110
 # Drawn above the estimates (zorder) so that agreement still shows the dashes.
 REFERENCE_STYLE = {"color": "0.35", "linestyle": "--", "linewidth": 1.2, "zorder": 3}
+# Trajectories take matplotlib's tab10 colours without green and red, which mean accepted and
+# rejected closures; closures are translucent (many overlap) and drawn above the paths.
+TRAJECTORY_COLORS = ("tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink",
+                     "tab:olive", "tab:cyan", "tab:gray")
+ACCEPTED_STYLE = {"color": "tab:green", "alpha": 0.6, "zorder": 6}
+REJECTED_STYLE = {"color": "tab:red", "alpha": 0.6, "zorder": 5}
+START_MARKER, END_MARKER = "o", "s"
 
 
 def image_format(path: str | os.PathLike[str]) -> str:
@@ -69,36 +77,62 @@ def _check_positions(p: np.ndarray, what: str) -> np.ndarray:
     return p
 
 
+def _segments(loops: Sequence[tuple[np.ndarray, np.ndarray]], what: str) -> np.ndarray:
+    """(K, 2, 3) loop segments from (p_a (3,), p_b (3,)) pairs."""
+    segs = np.zeros((len(loops), 2, 3))
+    for k, (p_a, p_b) in enumerate(loops):
+        seg = np.stack([np.asarray(p_a, dtype=np.float64), np.asarray(p_b, dtype=np.float64)])
+        if seg.shape != (2, 3):
+            raise TrajectoryError(f"{what} {k}: expected two (3,) positions, found {seg.shape}")
+        segs[k] = seg
+    return segs
+
+
+def _draw_loops(ax: Axes, segs: np.ndarray, i: int, j: int, style: dict, label: str) -> None:
+    """Closures as translucent segments with a dot at both ends, above the trajectories: a
+    closure found on the spot (its ends a few cm apart once optimised) still shows as a dot."""
+    if not len(segs):
+        return
+    ax.add_collection(LineCollection(segs[:, :, [i, j]], colors=style["color"],
+                                     linewidths=1.3, alpha=style["alpha"],
+                                     zorder=style["zorder"]))
+    ends = segs.reshape(-1, 3)
+    ax.scatter(ends[:, i], ends[:, j], s=9, color=style["color"], alpha=style["alpha"],
+               linewidths=0, zorder=style["zorder"], label=f"{label} ({len(segs)})")
+
+
 def _draw_top(
     ax: Axes,
     trajectories: Sequence[tuple[str, np.ndarray]],
     reference: tuple[str, np.ndarray] | None,
     loops: Sequence[tuple[np.ndarray, np.ndarray]],
     plane: str,
+    rejected: Sequence[tuple[np.ndarray, np.ndarray]] = (),
+    references: Sequence[tuple[str, np.ndarray]] = (),
 ) -> None:
     if plane not in PLANES:
         raise ConfigError(f"unknown plot plane {plane!r}: expected one of {', '.join(PLANES)}")
     i, j = PLANES[plane]
-    if reference is not None:
-        label, p = reference
+    labelled: set[str] = set()
+    for label, p in ([reference] if reference is not None else []) + list(references):
         p = _check_positions(p, f"plot reference {label!r}")
-        ax.plot(p[:, i], p[:, j], label=label, **REFERENCE_STYLE)
-    for label, p in trajectories:
+        ax.plot(p[:, i], p[:, j], label=None if label in labelled else label,
+                **REFERENCE_STYLE)
+        labelled.add(label)
+    for k, (label, p) in enumerate(trajectories):
         p = _check_positions(p, f"plot trajectory {label!r}")
-        ax.plot(p[:, i], p[:, j], linewidth=1.4, label=label)
-        ax.plot(p[0, i], p[0, j], marker="o", color="k", markersize=4)
-    for k, (p_a, p_b) in enumerate(loops):
-        seg = np.stack([np.asarray(p_a, dtype=np.float64), np.asarray(p_b, dtype=np.float64)])
-        if seg.shape != (2, 3):
-            raise TrajectoryError(f"loop {k}: expected two (3,) positions, found {seg.shape}")
-        ax.plot(
-            seg[:, i],
-            seg[:, j],
-            color="tab:red",
-            linewidth=0.6,
-            alpha=0.8,
-            label="loops" if k == 0 else None,
-        )
+        color = TRAJECTORY_COLORS[k % len(TRAJECTORY_COLORS)]
+        ax.plot(p[:, i], p[:, j], linewidth=1.4, label=label, color=color, zorder=2)
+        for idx, marker in ((0, START_MARKER), (-1, END_MARKER)):
+            ax.plot(p[idx, i], p[idx, j], marker=marker, markersize=7, color=color,
+                    markeredgecolor="k", linestyle="none", zorder=7)
+    _draw_loops(ax, _segments(rejected, "rejected loop"), i, j, REJECTED_STYLE,
+                "rejected closures")
+    _draw_loops(ax, _segments(loops, "loop"), i, j, ACCEPTED_STYLE, "accepted closures")
+    # one legend entry each for the start and end markers of all trajectories
+    for marker, label in ((START_MARKER, "start"), (END_MARKER, "end")):
+        ax.plot([], [], marker=marker, markersize=7, color="w", markeredgecolor="k",
+                linestyle="none", label=label)
     ax.set_xlabel(f"{plane[0]} (m)")
     ax.set_ylabel(f"{plane[1]} (m)")
     ax.set_aspect("equal", adjustable="datalim")
@@ -131,23 +165,30 @@ def plot_trajectories_top(
     title: str = "",
     plane: str = "xz",
     reference: tuple[str, np.ndarray] | None = None,
+    rejected: Sequence[tuple[np.ndarray, np.ndarray]] = (),
+    references: Sequence[tuple[str, np.ndarray]] = (),
 ) -> Path:
-    """Top view of trajectories, with optional ground truth and loop-closure segments.
+    """Top view of trajectories with start and end markers, optional ground truth and
+    loop-closure segments.
 
     Args:
         path: output image (.png, .pdf, .svg, .jpg); written atomically.
         trajectories: (label, positions (N, 3) in m) pairs, all in one world frame.
-        loops: (p_a (3,), p_b (3,)) position pairs drawn as thin lines (closed loops).
+        loops: (p_a (3,), p_b (3,)) position pairs of accepted closures, drawn green.
         title: figure title.
         plane: "xz" for KITTI camera frames (x right, z forward), "xy" for z-up worlds.
         reference: (label, positions (N, 3)) ground truth, drawn dashed gray.
+        rejected: (p_a (3,), p_b (3,)) pairs of closures that were verified but rejected by
+            the optimiser, drawn red.
+        references: more (label, positions (N, 3)) ground truths in the same frame (e.g. one
+            per session), dashed gray; a label repeated is shown once in the legend.
 
     Returns:
         The written path.
     """
     fig = Figure(figsize=(7.0, 6.0))
     ax = fig.add_subplot()
-    _draw_top(ax, trajectories, reference, loops, plane)
+    _draw_top(ax, trajectories, reference, loops, plane, rejected, references)
     if title:
         ax.set_title(title)
     return _save(fig, path)

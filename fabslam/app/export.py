@@ -5,7 +5,9 @@
     graph.g2o                      the pose graph of all sessions (accepted loops only)
     loops.csv                      every candidate within and across sessions, with verdicts
     report.json                    sessions, components, closures, metrics vs ground truth
-    plots/map.png                  all sessions in one top view, one colour each, closures drawn
+    plots/map.png                  all sessions in one top view, one colour each, start and end
+                                   marked, closures drawn (accepted green, rejected red),
+                                   ground truth dashed where the sessions have it
 
 Written atomically: the folder is built aside and renamed when complete.
 """
@@ -14,6 +16,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
+from backend.evaluation.metrics import align, apply_alignment
 from backend.evaluation.plots import plot_trajectories_top
 from backend.graph.g2o import write_g2o
 from backend.maps.loops import loops_csv
@@ -50,6 +55,33 @@ def map_report(smap: SessionMap) -> dict:
     }
 
 
+def ground_truth_in_map_frame(smap: SessionMap) -> list[tuple[str, np.ndarray]]:
+    """Each session's ground-truth positions (N, 3) in its component's frame, for plots.
+
+    A component whose sessions all have world ground truth gets one SE3 alignment for all of
+    them (as its joint ATE does), so the plot shows how the sessions sit relative to each
+    other; otherwise each session with its own ground truth is aligned to its own poses.
+    Sessions without ground truth are left out.
+    """
+    out = []
+    for comp in smap.components():
+        sessions = [smap.sessions[s] for s in comp]
+        if all(s.world_ground_truth is not None for s in sessions):
+            est = np.concatenate([smap.frame_poses(s) for s in comp])
+            ref = np.concatenate([s.world_ground_truth for s in sessions])
+            T_est_ref, _ = align(ref, est, "se3")
+            for sess in sessions:
+                out.append((sess.name, apply_alignment(T_est_ref, 1.0,
+                                                       sess.world_ground_truth)[:, :3, 3]))
+            continue
+        for s, sess in zip(comp, sessions, strict=True):
+            if sess.ground_truth is not None:
+                T_est_ref, _ = align(sess.ground_truth, smap.frame_poses(s), "se3")
+                out.append((sess.name,
+                            apply_alignment(T_est_ref, 1.0, sess.ground_truth)[:, :3, 3]))
+    return out
+
+
 def export_map(smap: SessionMap, out_dir: str | Path) -> dict:
     """Write the export folder; returns the report it wrote."""
     out_dir = Path(out_dir)
@@ -72,6 +104,9 @@ def export_map(smap: SessionMap, out_dir: str | Path) -> dict:
         n_comp = len(report["components"])
         plot_trajectories_top(
             tmp / "plots" / "map.png", trajectories, loops=segments,
+            rejected=loop_segments(smap.loops, smap.graph, accepted=False),
+            references=[("ground truth (SE3-aligned)", p)
+                        for _, p in ground_truth_in_map_frame(smap)],
             title=f"{len(smap.sessions)} sessions, {n_comp} component(s), "
             f"{report['closures']['accepted']} closures", plane="xz",
         )

@@ -494,12 +494,13 @@ def process_sequence(
 
 
 def loop_segments(
-    loops: Sequence[LoopCandidate], graph: PoseGraph
+    loops: Sequence[LoopCandidate], graph: PoseGraph, accepted: bool = True
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Positions of both ends of every accepted loop, from the graph's poses."""
+    """Positions of both ends of every accepted loop (or, with `accepted=False`, of every
+    loop verified but rejected by the optimiser), from the graph's poses."""
     return [
         (graph.T_w_x[graph.row(c.match), :3, 3], graph.T_w_x[graph.row(c.query), :3, 3])
-        for c in loops if c.accepted
+        for c in loops if c.verified and c.accepted == accepted
     ]
 
 
@@ -523,6 +524,7 @@ def write_run(out_dir: str | Path, seq: ImageSequence, result: RunResult) -> Pat
         plot_trajectories_top(
             plots / "trajectory.png", [("fabslam", result.T_w_frame[:, :3, 3])],
             loops=loop_segments(result.loops, result.graph),
+            rejected=loop_segments(result.loops, result.graph, accepted=False),
             title=f"{seq.name}: top view", plane="xz", reference=reference,
         )
         if result.evaluation is not None:

@@ -16,9 +16,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "demo",
         help="run the whole system on the built-in synthetic town",
         description="Generate (or reuse, from the user cache) the synthetic town, learn (or "
-        "reuse) a vocabulary on a separate training town, run every session (VO, FAB-MAP, verification, robust "
-        "optimisation), merge all sessions into one map, evaluate against ground truth, and "
-        "write runs, map, export, plots and report.json into --out. Prints a summary table.",
+        "reuse) a vocabulary on a separate training town, run every session (VO, FAB-MAP, "
+        "verification, robust optimisation), merge all sessions into one map, evaluate "
+        "against ground truth, and write runs, map, export, plots and report.json into "
+        "--out. Prints a summary table.",
     )
     p.add_argument("--data", type=Path, default=Path("runs") / "demo",
                    help="the demo's folder (default runs/demo); holds the town with --no-cache")
