@@ -81,8 +81,9 @@ def main() -> dict:
     config = RunConfig()
     town = TownConfig()
     town_dir = ensure_town(args.data / "town", town)
+    # the training town's drive is also a third session below
     train_dir = ensure_town(args.data / "train", training_town(town))
-    vocab = demo_vocabulary(args.data / "vocab.npz", train_dir, config.loops.features,
+    vocab = demo_vocabulary(args.data / "vocab.npz", training_town(town), config.loops.features,
                             config.seed, no_progress)
     truth = np.load(town_dir / "places" / "truth.npy")
     seqs = [open_sequence(p) for p in sorted((town_dir / "sequences").iterdir())]
