@@ -3,6 +3,7 @@
 # and fabslam installed into it (editable) with its test tools.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+echo "setup: when this is done, run: source .venv/bin/activate   (or call .venv/bin/fabslam)"
 if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
     if command -v apt-get >/dev/null 2>&1; then
         SUDO=""
