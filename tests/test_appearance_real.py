@@ -33,6 +33,7 @@ from sequences.base import list_images, load_gray
 from tests.conftest import need
 
 
+@pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
     reason="street-trained new-place term too low for desk scenes: 2->1 at p=0.92 (see docstring)",

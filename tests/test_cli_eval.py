@@ -192,6 +192,7 @@ def test_kitti_00_orb_target(shared_data: Path, capsys: pytest.CaptureFixture[st
     assert res["ate_rmse_m"] == pytest.approx(1.303, abs=1e-3)  # evo_ape on the same pair
 
 
+@pytest.mark.slow
 def test_tum_fr2_desk_real_pair(
     shared_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -61,6 +61,7 @@ def test_run_writes_every_documented_output(corridor_seq: Path, tmp_path: Path, 
     assert not list(tmp_path.glob(".run.*"))
 
 
+@pytest.mark.slow
 def test_run_replaces_a_previous_output_only_when_complete(corridor_seq: Path, tmp_path: Path,
                                                            capsys) -> None:
     out = tmp_path / "run"
@@ -105,6 +106,7 @@ def test_run_calib_without_p1_names_the_file(tmp_path: Path, capsys) -> None:
     assert "calib.txt" in err and "P1" in err
 
 
+@pytest.mark.slow
 def test_run_on_real_kitti_clip(shared_data: Path, tmp_path: Path, capsys) -> None:
     seq = need(shared_data / "kitti" / "sequences" / "06")
     assert main(["-q", "run", str(seq), "--out", str(tmp_path / "r")]) == 0

@@ -161,6 +161,7 @@ def test_malformed_groundtruth(tmp_path: Path) -> None:
 # ---- real data ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_real_fr2_desk_ground_truth(tmp_path: Path, shared_data: Path) -> None:
     """The real fr2/desk ground truth (with its repeated stamps) against image stamps taken
     from a real estimate of that sequence (the images themselves are stand-ins)."""

@@ -28,11 +28,14 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from appearance.evaluation import precision_recall
@@ -52,13 +55,13 @@ from backend.gps.readers import read_gps
 from backend.maps.sessions import SessionMap, save_map
 from fabslam.app.export import export_map
 from fabslam.app.multisession import join_sessions, session_from_frontend
-from fabslam.app.pipeline import RunConfig, process_sequence, write_run
+from fabslam.app.pipeline import RunConfig, RunResult, process_sequence, write_run
 from fabslam.core.atomic import atomic_directory, write_text_atomic
 from fabslam.core.errors import FabslamError
 from fabslam.core.geometry import inverse, rotation_angle
 from fabslam.core.jsonutil import dumps
 from fabslam.core.poses_io import Trajectory
-from fabslam.core.progress import Progress
+from fabslam.core.progress import Progress, no_progress
 from sequences import open_sequence
 from sequences.synthetic.config import FORMAT_VERSION
 from sequences.synthetic.generate import (
@@ -347,6 +350,7 @@ def run_demo(
     config: RunConfig,
     progress: ProgressFactory,
     cache_dir: Path | None = None,
+    workers: int = 2,
 ) -> dict:
     """Run the whole demo; returns the report (also written to out_dir/report.json).
 
@@ -358,13 +362,16 @@ def run_demo(
         progress: a progress callback per step, made from the step's name.
         cache_dir: the user's cache folder (`default_cache_dir()`), shared by all demos; the
             town and vocabulary live there, reused whenever their config matches.
+        workers: rendering threads and session processes (`run_sessions`); the results do
+            not depend on it.
     """
     t0 = time.perf_counter()
     plan = plan_demo(data_dir, town, config, cache_dir)
-    town_dir = ensure_town(plan.town_dir, town, progress=progress("render town"))
+    town_dir = ensure_town(plan.town_dir, town, progress=progress("render town"),
+                           workers=workers)
     t_data = time.perf_counter()
     vocab = demo_vocabulary(plan.vocab_path, training_town(town), config.loops.features,
-                            config.seed, progress("vocabulary"))
+                            config.seed, progress("vocabulary"), workers=workers)
     t_vocab = time.perf_counter()
     truth_path = town_dir / "places" / "truth.npy"
     truth = np.load(truth_path) if truth_path.is_file() else None
@@ -376,10 +383,11 @@ def run_demo(
     with atomic_directory(out_dir) as tmp:
         sessions = []
         camera = None
-        for seq_dir in sorted((town_dir / "sequences").iterdir()):
+        seq_dirs = sorted((town_dir / "sequences").iterdir())
+        for seq_dir, result in zip(seq_dirs, run_sessions(seq_dirs, config, vocab, progress,
+                                                          workers), strict=True):
             seq = open_sequence(seq_dir)
             camera = seq.camera
-            result = process_sequence(seq, config, vocab, progress(f"session {seq_dir.name}"))
             write_run(tmp / "sessions" / seq_dir.name, seq, result)
             m = result.report["metrics"] or {}
             c = result.report["counts"]
@@ -420,6 +428,61 @@ def run_demo(
                                "total": time.perf_counter() - t0}
         write_text_atomic(tmp / "report.json", dumps(report))
     return report
+
+
+def _run_session_process(seq_dir: Path, config: RunConfig, vocab: Vocabulary) -> RunResult:
+    """One session's `fabslam run` in a worker process (module level: it is pickled)."""
+    cv2.setNumThreads(1)
+    return _run_session(seq_dir, config, vocab, no_progress)
+
+
+def _run_session(seq_dir: Path, config: RunConfig, vocab: Vocabulary,
+                 progress: Progress) -> RunResult:
+    # OpenCV's RANSAC (the VO's PnP) draws from a per-thread global RNG; reset to its initial
+    # state (seed 0 means that), every session's result is the one of `fabslam run` on it
+    # alone, whichever process runs it and whatever ran before.
+    cv2.setRNGSeed(0)
+    return process_sequence(open_sequence(seq_dir), config, vocab, progress)
+
+
+def run_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
+                 progress: ProgressFactory, workers: int = 2) -> list[RunResult]:
+    """`process_sequence` of every session, `workers` at a time, results in order.
+
+    Sessions are independent until the map joins them, so they run in parallel: this process
+    takes sessions 0, workers, 2 workers, ... (with a progress bar each), fresh worker
+    processes (spawned, so no state is shared) the others. Each result is the one a
+    sequential run gives: the runs are seeded and depend on nothing else. (Spawned workers
+    import the caller's main module again: a script calling this with workers > 1 needs the
+    usual ``if __name__ == "__main__":`` guard.)
+    """
+    if workers <= 1 or len(seq_dirs) <= 1:
+        return [_run_session(d, config, vocab, progress(f"session {d.name}")) for d in seq_dirs]
+    results: dict[int, RunResult] = {}
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers - 1, mp_context=ctx) as pool:
+        # BLAS keeps its default threads in the workers too: a single-threaded BLAS sums in
+        # another order, and the runs would no longer equal sequential ones bit for bit
+        futures = {k: pool.submit(_run_session_process, d, config, vocab)
+                   for k, d in enumerate(seq_dirs) if k % workers}
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)  # as in the workers: one session per core
+        try:
+            for k, d in enumerate(seq_dirs):
+                if k % workers == 0:
+                    results[k] = _run_session(d, config, vocab, progress(f"session {d.name}"))
+            for k, fut in futures.items():
+                bar = progress(f"session {seq_dirs[k].name} (in parallel)")
+                bar(0, 1)
+                results[k] = fut.result()
+                bar(1, 1)
+        except BaseException:
+            for fut in futures.values():
+                fut.cancel()
+            raise
+        finally:
+            cv2.setNumThreads(threads)
+    return [results[k] for k in range(len(seq_dirs))]
 
 
 def summary_table(report: dict) -> str:
