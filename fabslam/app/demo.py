@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import logging
 import multiprocessing
+import os
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -365,14 +366,14 @@ def run_demo(
         workers: rendering threads and session processes (`run_sessions`); the results do
             not depend on it.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_s()
     plan = plan_demo(data_dir, town, config, cache_dir)
     town_dir = ensure_town(plan.town_dir, town, progress=progress("render town"),
                            workers=workers)
-    t_data = time.perf_counter()
+    t_data, c_data = time.perf_counter(), _cpu_s()
     vocab = demo_vocabulary(plan.vocab_path, training_town(town), config.loops.features,
                             config.seed, progress("vocabulary"), workers=workers)
-    t_vocab = time.perf_counter()
+    t_vocab, c_vocab = time.perf_counter(), _cpu_s()
     truth_path = town_dir / "places" / "truth.npy"
     truth = np.load(truth_path) if truth_path.is_file() else None
     report: dict = {"town": str(town_dir), "training_town": training_town(town).to_dict(),
@@ -404,12 +405,12 @@ def run_demo(
             report["sessions"][-1].update(_gps_figures(seq, result, town_dir, seq_dir.name))
             sessions.append(session_from_frontend(seq, result.vo, result.descriptors,
                                                   result.words))
-        t_runs = time.perf_counter()
+        t_runs, c_runs = time.perf_counter(), _cpu_s()
         place_trace: list = []
         smap, _ = join_sessions(None, sessions, camera, vocab, config, place_trace)
         save_map(tmp / "map", smap)
         exported = export_map(smap, tmp / "export")
-        t_map = time.perf_counter()
+        t_map, c_map = time.perf_counter(), _cpu_s()
         report["map"] = {"components": exported["components"],
                          "closures": exported["closures"],
                          "metrics": exported["metrics"],
@@ -426,6 +427,11 @@ def run_demo(
         report["timings_s"] = {"data": t_data - t0, "vocabulary": t_vocab - t_data,
                                "runs": t_runs - t_vocab, "map": t_map - t_runs,
                                "total": time.perf_counter() - t0}
+        # CPU time (this process and its finished workers) tells a busy machine's story:
+        # the wall time grows with the load, the CPU time hardly
+        report["cpu_s"] = {"data": c_data - c0, "vocabulary": c_vocab - c_data,
+                           "runs": c_runs - c_vocab, "map": c_map - c_runs,
+                           "total": _cpu_s() - c0}
         write_text_atomic(tmp / "report.json", dumps(report))
     return report
 
@@ -485,6 +491,12 @@ def run_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
     return [results[k] for k in range(len(seq_dirs))]
 
 
+def _cpu_s() -> float:
+    """User + system CPU time of this process and of its waited-for children (s)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def summary_table(report: dict) -> str:
     """The terminal summary of a demo report."""
     lines = ["session  frames  kfs  seg  loops  ATE VO (m)  ATE loops (m)  ATE map (m)  "
@@ -517,7 +529,9 @@ def summary_table(report: dict) -> str:
             f"{k} {_f(v['recall_at_100_precision'], 3)}" for k, v in pr.items()))
     for s in report["skipped"]:
         lines.append(f"skipped: {s}")
-    lines.append(f"total {report['timings_s']['total']:.0f} s")
+    cpu = report.get("cpu_s", {}).get("total")
+    lines.append(f"total {report['timings_s']['total']:.0f} s"
+                 + (f" ({cpu:.0f} s CPU)" if cpu is not None else ""))
     return "\n".join(lines)
 
 
