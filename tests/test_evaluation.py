@@ -343,6 +343,7 @@ def test_kitti_00_orb_matches_evo_ape(shared_data) -> None:
     assert m["n_matched"] == 4541
 
 
+@pytest.mark.slow
 def test_tum_fr2_desk_orb_evaluates(shared_data) -> None:
     est = read_trajectory(need(shared_data / "trajectories" / "fr2_desk_ORB.txt"))
     ref = read_trajectory(

@@ -107,6 +107,7 @@ def test_eval_gps_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     assert "--gps-offsets: expected MIN < MAX" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_kitti00_ground_truth_against_real_gps(
     shared_data: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

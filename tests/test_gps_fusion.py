@@ -170,6 +170,7 @@ def test_fuse_gps_bad_input() -> None:
         GpsFusionConfig(robust="tukey")
 
 
+@pytest.mark.slow
 def test_kitti00_gps_fusion_ate_below_one_metre(shared_data: Path) -> None:
     """The benchmark's KITTI 00 problem at every 20th frame: ATE <= 1 m, offset near -0.6 s."""
     need(shared_data / "kitti" / "gps" / "00_gps_enu.csv")

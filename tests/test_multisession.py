@@ -1,4 +1,7 @@
-"""Multi-session maps on a tiny synthetic town: add, order, merge, save/load, bad input."""
+"""Multi-session maps on a tiny synthetic town: add, order, merge, save/load, bad input.
+
+The town tests are slow (two towns, three runs); the rendered corridor gives the fast tier a
+map of two sessions to join, save, load and export."""
 
 from __future__ import annotations
 
@@ -13,6 +16,7 @@ import pytest
 from appearance.features import FeatureConfig, extract_descriptors
 from appearance.vocabulary import VocabularyConfig, save_vocabulary, train_vocabulary
 from backend.maps.sessions import MAP_VERSION, load_map, save_map
+from fabslam.app.export import export_map
 from fabslam.app.multisession import evaluate_map, join_sessions, merge_maps, session_from_sequence
 from fabslam.app.pipeline import LoopConfig, RunConfig
 from fabslam.cli.main import main
@@ -53,6 +57,7 @@ def _start_offset(smap, s0: int, s1: int) -> float:
     return float(np.linalg.norm(T[:3, 3]))
 
 
+@pytest.mark.slow
 def test_second_session_joins_the_first_through_verified_closures(world) -> None:
     smap, report = join_sessions(None, [world["a"], world["b"]], world["camera"],
                                  world["vocab"], CONFIG)
@@ -66,6 +71,7 @@ def test_second_session_joins_the_first_through_verified_closures(world) -> None
         assert joint[name] <= 1.5 * alone[name] + 0.02
 
 
+@pytest.mark.slow
 def test_order_of_sessions_and_merge_give_the_same_structure(world) -> None:
     ab, _ = join_sessions(None, [world["a"], world["b"]], world["camera"], world["vocab"], CONFIG)
     ba, _ = join_sessions(None, [world["b"], world["a"]], world["camera"], world["vocab"], CONFIG)
@@ -80,6 +86,7 @@ def test_order_of_sessions_and_merge_give_the_same_structure(world) -> None:
     assert abs(ate[0] - ate[1]) <= 0.1 * ate[0] + 0.01
 
 
+@pytest.mark.slow
 def test_a_session_with_no_overlap_stays_its_own_component(world, caplog) -> None:
     smap, report = join_sessions(None, [world["a"], world["far"]], world["camera"],
                                  world["vocab"], CONFIG)
@@ -88,6 +95,7 @@ def test_a_session_with_no_overlap_stays_its_own_component(world, caplog) -> Non
     assert "not joined to any other session" in caplog.text
 
 
+@pytest.mark.slow
 def test_map_save_load_round_trip(world, tmp_path: Path) -> None:
     smap, _ = join_sessions(None, [world["a"], world["b"]], world["camera"], world["vocab"],
                             CONFIG)
@@ -106,6 +114,7 @@ def test_map_save_load_round_trip(world, tmp_path: Path) -> None:
     np.testing.assert_array_equal(back.frame_poses(1), smap.frame_poses(1))
 
 
+@pytest.mark.slow
 def test_cli_run_into_map_export_and_bad_input(world, tmp_path: Path, capsys) -> None:
     seq = str(world["town"] / "sequences" / "00")
     vocab = str(world["root"] / "vocab.npz")
@@ -148,6 +157,7 @@ def test_cli_run_into_map_export_and_bad_input(world, tmp_path: Path, capsys) ->
     assert not (tmp_path / "exp2").exists()
 
 
+@pytest.mark.slow
 def test_corrupt_session_file_is_named(world, tmp_path: Path) -> None:
     smap, _ = join_sessions(None, [world["a"]], world["camera"], world["vocab"], CONFIG)
     save_map(tmp_path / "m", smap)
@@ -156,6 +166,7 @@ def test_corrupt_session_file_is_named(world, tmp_path: Path) -> None:
         load_map(tmp_path / "m")
 
 
+@pytest.mark.slow
 def test_regression_loopless_session_beside_closed_ones_is_gauged_not_fatal(world) -> None:
     """A map whose sessions 0 and 1 share closures while session 2 has none used to reach
     gtsam with session 2 held only by a weak prior, where the marginals of the residual check
@@ -166,3 +177,30 @@ def test_regression_loopless_session_beside_closed_ones_is_gauged_not_fatal(worl
     far_poses = smap.session_poses(1)
     np.testing.assert_allclose(far_poses, np.stack([kf.T_w_c for kf in world["far"].vo.keyframes]),
                                atol=1e-6)
+
+
+def test_corridor_sessions_join_save_load_and_export(tmp_path: Path) -> None:
+    """The whole map path in seconds: two runs of the rendered corridor (12 frames, one the
+    first 8 of the other), a vocabulary of its own frames, join, save, load, export. The
+    corridor is too short for FAB-MAP to close anything (the town tests check joining), so
+    the two sessions stay two components, each in its own frame."""
+    from test_cli_run import _kitti_layout
+
+    seq = open_sequence(_kitti_layout(tmp_path / "corridor"))
+    sets = [extract_descriptors(f.left, FEATURES) for f in seq]
+    vocab = train_vocabulary(sets, VocabularyConfig(n_words=50), FEATURES.kind,
+                             np.random.default_rng(0))
+    a = session_from_sequence(seq.head(8), vocab, CONFIG, lambda *_: None)
+    b = session_from_sequence(seq, vocab, CONFIG, lambda *_: None)
+    smap, report = join_sessions(None, [a, b], seq.camera, vocab, CONFIG)
+    assert [len(s.timestamps) for s in smap.sessions] == [8, 12]
+    assert smap.components() == [[0], [1]] and report["inter_session_accepted"] == 0
+    save_map(tmp_path / "m", smap)
+    back = load_map(tmp_path / "m")
+    assert back.components() == smap.components()
+    np.testing.assert_array_equal(back.frame_poses(1), smap.frame_poses(1))
+    exported = export_map(back, tmp_path / "exp")
+    assert exported["components"] == smap.components()
+    assert (tmp_path / "exp" / "plots" / "map.png").is_file()
+    for rec in evaluate_map(back)["sessions"]:
+        assert rec["ate_alone_m"] < 0.02

@@ -241,6 +241,7 @@ def test_initial_values_file_roundtrip() -> None:
     assert np.allclose(v.atPose3(gtsam.symbol("a", 7)).matrix(), g.T_w_x[7])
 
 
+@pytest.mark.slow
 def test_manhattan_reaches_known_optimum(shared_data: Path) -> None:
     g = read_g2o(need(shared_data / "posegraphs" / "manhattanOlson3500.g2o"))
     r = optimize(g, OptimizeConfig(init="chordal"))

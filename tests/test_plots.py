@@ -114,6 +114,7 @@ def test_bad_input_leaves_no_file(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_plots_do_not_use_pyplot(tmp_path: Path) -> None:
     code = (
         "import sys, numpy as np\n"

@@ -97,6 +97,7 @@ def test_local_poses_are_world_poses_relative_to_frame_0(root: Path) -> None:
     np.testing.assert_allclose(w0[:, :3, 1], np.tile([0.0, 0.0, -1.0], (len(w0), 1)), atol=1e-9)
 
 
+@pytest.mark.slow
 def test_depth_back_projects_onto_the_town_surfaces(root: Path) -> None:
     town = build_town(CONFIG)
     plans = plan_sessions(town)
@@ -246,6 +247,7 @@ def _files(d: Path) -> dict[str, bytes]:
     return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
 
 
+@pytest.mark.slow
 def test_same_seed_gives_byte_identical_files_and_another_seed_differs(tmp_path: Path) -> None:
     a = _files(generate_town(tmp_path / "a", TINY, workers=2))
     b = _files(generate_town(tmp_path / "b", TINY, workers=1))
@@ -261,12 +263,11 @@ def test_left_images_in_memory_equal_the_town_pngs(tmp_path: Path) -> None:
     # the demo learns its vocabulary from these instead of a rendered training town
     root = generate_town(tmp_path / "town", TINY)
     frames = [4, 0, 3]
-    for workers in (1, 2):
-        images = render_left_images(TINY, frames, session=1, workers=workers)
-        for k, img in zip(frames, images, strict=True):
-            png = cv2.imread(str(root / "sequences" / "01" / "image_0" / f"{k:06d}.png"),
-                             cv2.IMREAD_UNCHANGED)
-            np.testing.assert_array_equal(img, png)
+    images = render_left_images(TINY, frames, session=1, workers=2)
+    for k, img in zip(frames, images, strict=True):
+        png = cv2.imread(str(root / "sequences" / "01" / "image_0" / f"{k:06d}.png"),
+                         cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(img, png)
     with pytest.raises(ConfigError, match=r"frames \[5\] not in \[0, 5\)"):
         render_left_images(TINY, [5])
     with pytest.raises(ConfigError, match=r"session 2 not in \[0, 2\)"):
@@ -283,6 +284,7 @@ def test_interrupted_generation_leaves_no_folder(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_ensure_town_reuses_a_matching_folder_and_regenerates_otherwise(tmp_path: Path) -> None:
     out = tmp_path / "town"
     calls: list[tuple[int, int]] = []

@@ -60,6 +60,7 @@ def _brute_force(planes: PlaneSet, T: np.ndarray, cam: PinholeCamera, u: int, v:
     return (best if np.isfinite(best) else 0.0), best_id
 
 
+@pytest.mark.slow
 def test_cast_matches_brute_force_ray_plane_intersection(town, plans) -> None:
     rng = np.random.default_rng(0)
     cam = PinholeCamera(100.0, 100.0, 79.5, 23.5, 160, 48)

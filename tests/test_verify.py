@@ -145,6 +145,7 @@ def test_stereo_is_deterministic_with_the_default_seed() -> None:
     assert v1.inliers == v2.inliers
 
 
+@pytest.mark.slow
 def test_stereo_information_matches_monte_carlo() -> None:
     rng = np.random.default_rng(4)
     p_a = _scene(rng, 120)
@@ -259,6 +260,7 @@ def test_mono_recovers_rotation_and_direction() -> None:
     assert ev[0] > 0 and ev[1] > 1e3
 
 
+@pytest.mark.slow
 def test_mono_information_matches_monte_carlo() -> None:
     rng = np.random.default_rng(15)
     p_a = _scene(rng, 120)

@@ -152,6 +152,7 @@ def test_vo_rejects_monocular_frames_and_bad_config() -> None:
         KeyframePolicy(min_tracked_ratio=0.0)
 
 
+@pytest.mark.slow
 def test_regression_short_baseline_in_wide_scene_keeps_tracking() -> None:
     """With an 11 cm baseline (EuRoC's) in a 12 m wide corridor, no point lay within the
     50-baseline depth limit, keyframes got no landmarks and tracking was lost at once. The
