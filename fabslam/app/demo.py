@@ -313,12 +313,15 @@ def plan_demo(data_dir: Path, town: TownConfig, config: RunConfig,
     return DemoPlan(town_dir, vocab_path, render, not _recipe_matches(vocab_path, recipe))
 
 
-# Cost of each step on this project's 2-core machine when idle (s), for the plan line the demo
-# prints first: measured on cold and warm demos of 2 x 600 frames (see README), per frame.
+# Wall time of each step on an idle 2-core machine (s), for the plan line the demo prints
+# first: the CPU time per step of a cold 2 x 600-frame demo on this project's 2-core machine
+# (report.json "cpu_s": render 83 s, vocabulary 18.6 s, runs 91.5 s, map 16.6 s), divided by
+# the cores each step keeps busy (render and runs 2, vocabulary about 1.5, map 1) and, where
+# it scales so, by the 1200 frames.
 RENDER_S_PER_FRAME = 0.035
 VOCAB_S = 12.0
-RUN_S_PER_FRAME = 0.05
-MAP_S_PER_FRAME = 0.015
+RUN_S_PER_FRAME = 0.038
+MAP_S_PER_FRAME = 0.014
 
 
 def expected_seconds(plan: DemoPlan, town: TownConfig) -> float:
