@@ -74,6 +74,19 @@ def test_plan_says_what_is_made_and_where(tmp_path: Path) -> None:
             != cached.town_dir)
 
 
+def test_sessions_run_in_parallel_only_with_a_core_to_spare(monkeypatch) -> None:
+    import os
+
+    from fabslam.app.demo import session_workers
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.4, 0.4, 0.4))
+    assert session_workers(2) == 2
+    monkeypatch.setattr(os, "getloadavg", lambda: (9.5, 9.0, 8.0))
+    assert session_workers(2) == 1
+    assert session_workers(1) == 1
+
+
 def test_demo_bad_arguments_exit_2() -> None:
     for argv in (["demo", "--frames", "-5"], ["demo", "--sessions", "0"], ["demo", "--bogus"],
                  ["demo", "--width", "0"]):

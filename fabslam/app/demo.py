@@ -388,8 +388,10 @@ def run_demo(
         sessions = []
         camera = None
         seq_dirs = sorted((town_dir / "sequences").iterdir())
+        report["session_workers"] = session_workers(workers)
         for seq_dir, result in zip(seq_dirs, run_sessions(seq_dirs, config, vocab, progress,
-                                                          workers), strict=True):
+                                                          report["session_workers"]),
+                                   strict=True):
             seq = open_sequence(seq_dir)
             camera = seq.camera
             write_run(tmp / "sessions" / seq_dir.name, seq, result)
@@ -437,6 +439,22 @@ def run_demo(
                            "total": _cpu_s() - c0}
         write_text_atomic(tmp / "report.json", dumps(report))
     return report
+
+
+def session_workers(workers: int) -> int:
+    """How many sessions to run at once: `workers` when the machine has a core to spare for
+    the second one (1-minute load average at least one below the core count), else 1.
+
+    A second session process pays only on an idle core: on a busy 2-core machine (load ~10,
+    measured) it made the warm demo 19 % more CPU time (111 vs 94 s) and no quicker, since
+    the extra worker's imports and both processes' BLAS threads compete for the same cores.
+    The results do not depend on it (`run_sessions`).
+    """
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # not available on this platform
+        return workers
+    return workers if (os.cpu_count() or 1) - load >= 1.0 else 1
 
 
 def _run_session_process(seq_dir: Path, config: RunConfig, vocab: Vocabulary) -> RunResult:
