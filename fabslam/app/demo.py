@@ -1,10 +1,12 @@
 """`fabslam demo`: the whole system on the built-in synthetic town, no download needed.
 
-Steps (each reuses what an earlier demo left in the data folder when its settings match):
+Steps (the town and the vocabulary are reused from the user's cache folder, or the data
+folder without one, when their settings match; everything after them runs every time):
 
-1. the demo town (2 sessions by default) and a separate training town (another seed: the
-   vocabulary is never learned on the images it is tested on);
-2. a FAB-MAP vocabulary from every third training frame;
+1. the demo town (2 sessions by default, no depth images: nothing here reads them);
+2. a FAB-MAP vocabulary from every third frame of a separate training town (another seed: the
+   vocabulary is never learned on the images it is tested on), of which only those cam0
+   images are rendered, in memory;
 3. every session through `fabslam run` (VO, FAB-MAP, verification, PCM-robust optimisation);
 4. all sessions into one multi-session map, exported in the common frame;
 5. evaluation against the town's ground truth and GPS: ATE per session (VO alone, with loops,
@@ -26,12 +28,15 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
+import os
 import time
-from collections.abc import Callable
-from dataclasses import asdict
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from appearance.evaluation import precision_recall
@@ -51,17 +56,22 @@ from backend.gps.readers import read_gps
 from backend.maps.sessions import SessionMap, save_map
 from fabslam.app.export import export_map
 from fabslam.app.multisession import join_sessions, session_from_frontend
-from fabslam.app.pipeline import RunConfig, process_sequence, write_run
+from fabslam.app.pipeline import RunConfig, RunResult, process_sequence, write_run
 from fabslam.core.atomic import atomic_directory, write_text_atomic
 from fabslam.core.camera import StereoCamera
 from fabslam.core.errors import FabslamError, MapError
 from fabslam.core.geometry import inverse, rotation_angle
 from fabslam.core.jsonutil import dumps
 from fabslam.core.poses_io import Trajectory
-from fabslam.core.progress import Progress
+from fabslam.core.progress import Progress, ProgressFactory, no_progress
 from sequences import open_sequence
-from sequences.base import list_images, load_gray
-from sequences.synthetic.generate import TownConfig, ensure_town
+from sequences.synthetic.config import FORMAT_VERSION
+from sequences.synthetic.generate import (
+    TownConfig,
+    config_key,
+    ensure_town,
+    render_left_images,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -77,7 +87,17 @@ VOCABULARY_WORDS = 5000
 CLOSURE_TOL_M = 0.5
 CLOSURE_TOL_DEG = 2.0
 
-ProgressFactory = Callable[[str], Progress]
+
+
+def demo_town(seed: int = 0, n_sessions: int = 2, n_frames: int = 600,
+              width: int | None = None, height: int | None = None) -> TownConfig:
+    """The town `fabslam demo` drives through: the generator's defaults without depth images
+    (nothing in the demo reads them; their PNGs were a tenth of the render time), optionally
+    smaller images (for quick checks; the default size is the one the figures are quoted at).
+    """
+    base = TownConfig(seed=seed, n_sessions=n_sessions, n_frames=n_frames, write_depth=False)
+    return replace(base, width=base.width if width is None else width,
+                   height=base.height if height is None else height)
 
 
 def training_town(config: TownConfig) -> TownConfig:
@@ -86,29 +106,55 @@ def training_town(config: TownConfig) -> TownConfig:
                       width=config.width, height=config.height, write_depth=False)
 
 
+def training_frames(train: TownConfig) -> list[int]:
+    """The training-town frames the vocabulary learns from: every TRAIN_STRIDE-th one."""
+    return list(range(0, train.n_frames, TRAIN_STRIDE))
+
+
 def demo_vocabulary(
-    path: Path, train_dir: Path, features: FeatureConfig, seed: int, progress: Progress
+    path: Path, train: TownConfig, features: FeatureConfig, seed: int, progress: Progress,
+    workers: int = 2,
 ) -> Vocabulary:
-    """The vocabulary learned from the training town, reused when its recipe matches."""
-    recipe = {"train": str(train_dir.resolve()), "features": asdict(features),
-              "words": VOCABULARY_WORDS, "stride": TRAIN_STRIDE, "seed": seed}
-    recipe_path = path.with_suffix(".json")
-    if path.is_file() and recipe_path.is_file():
+    """The vocabulary learned from the training town's cam0 images, reused when its recipe
+    matches.
+
+    Only the frames it learns from are rendered (cam0 only, in memory, `workers` threads);
+    they are the same images as the training town's PNGs, so the vocabulary is the one a
+    rendered training town gives.
+    """
+    recipe = vocabulary_recipe(train, features, seed)
+    if _recipe_matches(path, recipe):
         try:
-            if json.loads(recipe_path.read_text()) == recipe:
-                return load_vocabulary(path)
+            return load_vocabulary(path)
         except (OSError, ValueError, FabslamError):
-            logger.info("%s: stale or unreadable; training again", path)
-    files = list_images(train_dir / "sequences" / "00" / "image_0")[::TRAIN_STRIDE]
+            logger.info("%s: unreadable; training again", path)
+    frames = training_frames(train)
+    n = len(frames)
+    images = render_left_images(train, frames, workers=workers,
+                                progress=lambda d, t, m="": progress(d, 2 * n, "rendering"))
     sets = []
-    for k, f in enumerate(files):
-        sets.append(extract_descriptors(load_gray(f), features))
-        progress(k + 1, len(files), "descriptors")
+    for k, img in enumerate(images):
+        sets.append(extract_descriptors(img, features))
+        progress(n + k + 1, 2 * n, "descriptors")
     vocab = train_vocabulary(sets, VocabularyConfig(n_words=VOCABULARY_WORDS), features.kind,
                              np.random.default_rng(seed))
     save_vocabulary(vocab, path)
-    write_text_atomic(recipe_path, json.dumps(recipe, indent=2))
+    write_text_atomic(path.with_suffix(".json"), json.dumps(recipe, indent=2))
     return vocab
+
+
+def vocabulary_recipe(train: TownConfig, features: FeatureConfig, seed: int) -> dict:
+    """Everything the demo vocabulary depends on (kept beside it as .json)."""
+    return {"train": {"format_version": FORMAT_VERSION, "config": train.to_dict()},
+            "features": asdict(features), "words": VOCABULARY_WORDS,
+            "stride": TRAIN_STRIDE, "seed": seed}
+
+
+def _recipe_matches(path: Path, recipe: dict) -> bool:
+    try:
+        return path.is_file() and json.loads(path.with_suffix(".json").read_text()) == recipe
+    except (OSError, ValueError):
+        return False
 
 
 def _frame_offsets(smap: SessionMap) -> np.ndarray:
@@ -227,33 +273,130 @@ def _gps_figures(seq, result, town_dir: Path, name: str) -> dict:
     return out
 
 
+@dataclass(frozen=True)
+class DemoPlan:
+    """Where the demo's town and vocabulary live and whether they must be made.
+
+    Attributes:
+        town_dir: the town folder (a cache folder named by `config_key`, or DATA/town).
+        vocab_path: the vocabulary file (its recipe sits beside it as .json).
+        render_town: the town folder does not hold this config yet.
+        train_vocabulary: the vocabulary file does not hold this recipe yet.
+    """
+
+    town_dir: Path
+    vocab_path: Path
+    render_town: bool
+    train_vocabulary: bool
+
+
+def plan_demo(data_dir: Path, town: TownConfig, config: RunConfig,
+              cache_dir: Path | None) -> DemoPlan:
+    """Where the town and the vocabulary of a demo live, and which of them exist already.
+
+    With a `cache_dir` both live there, named by the hash of what determines them, so every
+    demo of the same config (any --data) reuses them; without one, under `data_dir`.
+    """
+    train = training_town(town)
+    if cache_dir is not None:
+        town_dir = cache_dir / "towns" / config_key(town)
+        vocab_path = (cache_dir / "vocabularies"
+                      / f"{config_key(train)}-{VOCABULARY_WORDS}-{config.seed}.npz")
+    else:
+        town_dir, vocab_path = data_dir / "town", data_dir / "vocab.npz"
+    meta = town_dir / "synth.json"
+    render = True
+    try:
+        data = json.loads(meta.read_text())
+        render = not (data.get("format_version") == FORMAT_VERSION
+                      and data.get("config") == town.to_dict())
+    except (OSError, ValueError):
+        pass
+    recipe = vocabulary_recipe(train, config.loops.features, config.seed)
+    return DemoPlan(town_dir, vocab_path, render, not _recipe_matches(vocab_path, recipe))
+
+
+# Wall time of each step on an idle 2-core machine (s), for the plan line the demo prints
+# first: the CPU time per step of a cold 2 x 600-frame demo on this project's 2-core machine
+# (report.json "cpu_s": render 83 s, vocabulary 18.6 s, runs 91.5 s, map 16.6 s), divided by
+# the cores each step keeps busy (render and runs 2, vocabulary about 1.5, map 1) and, where
+# it scales so, by the 1200 frames.
+RENDER_S_PER_FRAME = 0.035
+VOCAB_S = 12.0
+RUN_S_PER_FRAME = 0.038
+MAP_S_PER_FRAME = 0.014
+
+
+def expected_seconds(plan: DemoPlan, town: TownConfig) -> float:
+    """A rough wall time of the demo on an idle 2-core machine (s), scaled by image size."""
+    frames = town.n_sessions * town.n_frames
+    pixels = town.width * town.height / (960 * 288)
+    s = frames * (RUN_S_PER_FRAME * pixels + MAP_S_PER_FRAME)
+    if plan.render_town:
+        s += frames * RENDER_S_PER_FRAME * pixels
+    if plan.train_vocabulary:
+        s += VOCAB_S * pixels
+    return s
+
+
+def describe_plan(plan: DemoPlan, town: TownConfig) -> str:
+    """The one line the demo prints before it starts: what it will do and how long it takes."""
+    steps = []
+    steps.append(f"render the town ({town.n_sessions} x {town.n_frames} stereo frames)"
+                 if plan.render_town else "reuse the town")
+    steps.append("train the vocabulary" if plan.train_vocabulary else "reuse the vocabulary")
+    steps.append(f"run {town.n_sessions} sessions, build and evaluate the map")
+    return (f"demo: {', '.join(steps)}; about {expected_seconds(plan, town):.0f} s on an idle "
+            f"2-core machine (town in {plan.town_dir})")
+
+
 def run_demo(
     data_dir: Path,
     out_dir: Path,
     town: TownConfig,
     config: RunConfig,
     progress: ProgressFactory,
+    cache_dir: Path | None = None,
+    workers: int = 2,
 ) -> dict:
-    """Run the whole demo; returns the report (also written to out_dir/report.json)."""
-    t0 = time.perf_counter()
-    town_dir = ensure_town(data_dir / "town", town, progress=progress("render town"))
-    train_dir = ensure_town(data_dir / "train", training_town(town),
-                            progress=progress("render training town"))
-    t_data = time.perf_counter()
-    vocab = demo_vocabulary(data_dir / "vocab.npz", train_dir, config.loops.features,
-                            config.seed, progress("vocabulary"))
-    t_vocab = time.perf_counter()
+    """Run the whole demo; returns the report (also written to out_dir/report.json).
+
+    Args:
+        data_dir: where the town and vocabulary live when there is no `cache_dir`.
+        out_dir: the results folder (written atomically).
+        town: the demo town (`demo_town`).
+        config: the `fabslam run` settings of every session.
+        progress: a progress callback per step, made from the step's name.
+        cache_dir: the user's cache folder (`default_cache_dir()`), shared by all demos; the
+            town and vocabulary live there, reused whenever their config matches.
+        workers: rendering threads and session processes (`run_sessions`); the results do
+            not depend on it.
+    """
+    t0, c0 = time.perf_counter(), _cpu_s()
+    plan = plan_demo(data_dir, town, config, cache_dir)
+    town_dir = ensure_town(plan.town_dir, town, progress=progress("render town"),
+                           workers=workers)
+    t_data, c_data = time.perf_counter(), _cpu_s()
+    vocab = demo_vocabulary(plan.vocab_path, training_town(town), config.loops.features,
+                            config.seed, progress("vocabulary"), workers=workers)
+    t_vocab, c_vocab = time.perf_counter(), _cpu_s()
     truth_path = town_dir / "places" / "truth.npy"
     truth = np.load(truth_path) if truth_path.is_file() else None
-    report: dict = {"town": str(town_dir), "training_town": str(train_dir),
-                    "vocabulary_words": vocab.n_words, "sessions": [], "skipped": []}
+    report: dict = {"town": str(town_dir), "training_town": training_town(town).to_dict(),
+                    "vocabulary": str(plan.vocab_path),
+                    "vocabulary_words": vocab.n_words, "sessions": [], "skipped": [],
+                    "reused": {"town": not plan.render_town,
+                               "vocabulary": not plan.train_vocabulary}}
     with atomic_directory(out_dir) as tmp:
         sessions = []
         camera = None
-        for seq_dir in sorted((town_dir / "sequences").iterdir()):
+        seq_dirs = sorted((town_dir / "sequences").iterdir())
+        report["session_workers"] = session_workers(workers)
+        for seq_dir, result in zip(seq_dirs, run_sessions(seq_dirs, config, vocab, progress,
+                                                          report["session_workers"]),
+                                   strict=True):
             seq = open_sequence(seq_dir)
             camera = seq.camera
-            result = process_sequence(seq, config, vocab, progress(f"session {seq_dir.name}"))
             write_run(tmp / "sessions" / seq_dir.name, seq, result)
             m = result.report["metrics"] or {}
             c = result.report["counts"]
@@ -270,14 +413,14 @@ def run_demo(
             report["sessions"][-1].update(_gps_figures(seq, result, town_dir, seq_dir.name))
             sessions.append(session_from_frontend(seq, result.vo, result.descriptors,
                                                   result.words))
-        t_runs = time.perf_counter()
+        t_runs, c_runs = time.perf_counter(), _cpu_s()
         place_trace: list = []
         if not isinstance(camera, StereoCamera):
             raise MapError(f"{town_dir}: no stereo sequences to build the demo map from")
         smap, _ = join_sessions(None, sessions, camera, vocab, config, place_trace)
         save_map(tmp / "map", smap)
         exported = export_map(smap, tmp / "export")
-        t_map = time.perf_counter()
+        t_map, c_map = time.perf_counter(), _cpu_s()
         report["map"] = {"components": exported["components"],
                          "closures": exported["closures"],
                          "metrics": exported["metrics"],
@@ -294,8 +437,90 @@ def run_demo(
         report["timings_s"] = {"data": t_data - t0, "vocabulary": t_vocab - t_data,
                                "runs": t_runs - t_vocab, "map": t_map - t_runs,
                                "total": time.perf_counter() - t0}
+        # CPU time (this process and its finished workers) tells a busy machine's story:
+        # the wall time grows with the load, the CPU time hardly
+        report["cpu_s"] = {"data": c_data - c0, "vocabulary": c_vocab - c_data,
+                           "runs": c_runs - c_vocab, "map": c_map - c_runs,
+                           "total": _cpu_s() - c0}
         write_text_atomic(tmp / "report.json", dumps(report))
     return report
+
+
+def session_workers(workers: int) -> int:
+    """How many sessions to run at once: `workers` when the machine has a core to spare for
+    the second one (1-minute load average at least one below the core count), else 1.
+
+    A second session process pays only on an idle core: on a busy 2-core machine (load ~10,
+    measured) it made the warm demo 19 % more CPU time (111 vs 94 s) and no quicker, since
+    the extra worker's imports and both processes' BLAS threads compete for the same cores.
+    The results do not depend on it (`run_sessions`).
+    """
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # not available on this platform
+        return workers
+    return workers if (os.cpu_count() or 1) - load >= 1.0 else 1
+
+
+def _run_session_process(seq_dir: Path, config: RunConfig, vocab: Vocabulary) -> RunResult:
+    """One session's `fabslam run` in a worker process (module level: it is pickled)."""
+    cv2.setNumThreads(1)
+    return _run_session(seq_dir, config, vocab, no_progress)
+
+
+def _run_session(seq_dir: Path, config: RunConfig, vocab: Vocabulary,
+                 progress: Progress) -> RunResult:
+    # OpenCV's RANSAC (the VO's PnP) draws from a per-thread global RNG; reset to its initial
+    # state (seed 0 means that), every session's result is the one of `fabslam run` on it
+    # alone, whichever process runs it and whatever ran before.
+    cv2.setRNGSeed(0)
+    return process_sequence(open_sequence(seq_dir), config, vocab, progress)
+
+
+def run_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
+                 progress: ProgressFactory, workers: int = 2) -> list[RunResult]:
+    """`process_sequence` of every session, `workers` at a time, results in order.
+
+    Sessions are independent until the map joins them, so they run in parallel: this process
+    takes sessions 0, workers, 2 workers, ... (with a progress bar each), fresh worker
+    processes (spawned, so no state is shared) the others. Each result is the one a
+    sequential run gives: the runs are seeded and depend on nothing else. (Spawned workers
+    import the caller's main module again: a script calling this with workers > 1 needs the
+    usual ``if __name__ == "__main__":`` guard.)
+    """
+    if workers <= 1 or len(seq_dirs) <= 1:
+        return [_run_session(d, config, vocab, progress(f"session {d.name}")) for d in seq_dirs]
+    results: dict[int, RunResult] = {}
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers - 1, mp_context=ctx) as pool:
+        # BLAS keeps its default threads in the workers too: a single-threaded BLAS sums in
+        # another order, and the runs would no longer equal sequential ones bit for bit
+        futures = {k: pool.submit(_run_session_process, d, config, vocab)
+                   for k, d in enumerate(seq_dirs) if k % workers}
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)  # as in the workers: one session per core
+        try:
+            for k, d in enumerate(seq_dirs):
+                if k % workers == 0:
+                    results[k] = _run_session(d, config, vocab, progress(f"session {d.name}"))
+            for k, fut in futures.items():
+                bar = progress(f"session {seq_dirs[k].name} (in parallel)")
+                bar(0, 1)
+                results[k] = fut.result()
+                bar(1, 1)
+        except BaseException:
+            for fut in futures.values():
+                fut.cancel()
+            raise
+        finally:
+            cv2.setNumThreads(threads)
+    return [results[k] for k in range(len(seq_dirs))]
+
+
+def _cpu_s() -> float:
+    """User + system CPU time of this process and of its waited-for children (s)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def summary_table(report: dict) -> str:
@@ -330,7 +555,9 @@ def summary_table(report: dict) -> str:
             f"{k} {_f(v['recall_at_100_precision'], 3)}" for k, v in pr.items()))
     for s in report["skipped"]:
         lines.append(f"skipped: {s}")
-    lines.append(f"total {report['timings_s']['total']:.0f} s")
+    cpu = report.get("cpu_s", {}).get("total")
+    lines.append(f"total {report['timings_s']['total']:.0f} s"
+                 + (f" ({cpu:.0f} s CPU)" if cpu is not None else ""))
     return "\n".join(lines)
 
 
