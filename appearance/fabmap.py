@@ -481,7 +481,7 @@ class InvertedStore:
         order = np.argsort(words, kind="stable")
         ws = words[order]
         starts = np.flatnonzero(np.r_[True, ws[1:] != ws[:-1]]) if ws.size else np.zeros(0, int)
-        ends = np.r_[starts[1:], ws.size]
+        ends = np.r_[starts[1:], ws.size] if ws.size else np.zeros(0, int)
         pos_sorted = np.empty(ws.size, dtype=np.int32)
         code = self._code(1, 1)
         for s, e in zip(starts, ends, strict=True):
@@ -500,8 +500,9 @@ class InvertedStore:
         p1 = model.place_model(words, np.ones_like(words), 1)
         t = model.log_terms(words, np.zeros(words.shape[0], np.int8), p1)
         t -= self._defaults(1)[1][words]
-        const = np.add.reduceat(t, bounds[:-1]) if t.size else np.zeros(k)
-        const[lens == 0] = 0.0
+        # Summed per place by bincount: reduceat mishandles places that saw no word (an
+        # image without features), whose constant is 0.
+        const = np.bincount(np.repeat(np.arange(k), lens), weights=t, minlength=k)
         for i in range(k):
             a, b = bounds[i], bounds[i + 1]
             self._support.append(words[a:b])
