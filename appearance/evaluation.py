@@ -169,3 +169,157 @@ def precision_recall(
         r100, t100 = 0.0, None
     ap = float(np.sum((tp / np.arange(1, tp.size + 1))[c_sorted]) / n_pos) if n_pos else 0.0
     return PrecisionRecall(thr, prec, rec, r100, t100, ap, n_pos, int(m.shape[0]))
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop-closure protocol
+
+
+@dataclass(frozen=True, eq=False)
+class ClosureReport:
+    """Loop-closure decisions of one method on one sequence, against ground truth.
+
+    The protocol: every query i proposes its best earlier observation j < i - exclude (the
+    `exclude` most recent observations are never candidates, so a camera standing still
+    does not "close loops"); the proposal is correct when truth[i, j]. A query is a positive
+    when truth[i, j] holds for some j < i - exclude.
+
+    Attributes:
+        best: (n,) int64 proposed earlier observation of each query (-1: none).
+        score: (n,) float64 its score (similarity or posterior; larger = more confident).
+        correct: (n,) bool, proposal correct.
+        exclude: recent observations excluded.
+        threshold: the method's own acceptance threshold (None when it has none).
+        accepted: proposals with score >= threshold (0 without threshold).
+        accepted_correct: correct ones among them.
+        recall_at_threshold: accepted_correct / positives (None without threshold).
+        precision_at_threshold: accepted_correct / accepted (None without threshold or
+            when nothing was accepted).
+        swept: precision-recall with the threshold swept over the scores.
+    """
+
+    best: np.ndarray
+    score: np.ndarray
+    correct: np.ndarray
+    exclude: int
+    threshold: float | None
+    accepted: int
+    accepted_correct: int
+    recall_at_threshold: float | None
+    precision_at_threshold: float | None
+    swept: PrecisionRecall
+
+    def summary(self) -> dict[str, object]:
+        """JSON-ready figures (no per-query arrays)."""
+        return {
+            "exclude_recent": self.exclude,
+            "positives": self.swept.n_positives,
+            "best_earlier_correct": int(self.correct.sum()),
+            "threshold": self.threshold,
+            "accepted": self.accepted,
+            "accepted_correct": self.accepted_correct,
+            "recall_at_threshold": self.recall_at_threshold,
+            "precision_at_threshold": self.precision_at_threshold,
+            "swept_recall_at_100_precision": self.swept.recall_at_100,
+            "swept_threshold_at_100_precision": self.swept.threshold_at_100,
+            "pr_auc": self.swept.average_precision,
+        }
+
+
+def check_exclude(exclude: int, n: int) -> None:
+    """Raise EvaluationError unless 0 <= exclude < n - 1 (some query keeps a candidate)."""
+    if exclude < 0:
+        raise EvaluationError(f"exclusion window: expected >= 0 frames, found {exclude}")
+    if n - 1 - exclude <= 0:
+        raise EvaluationError(
+            f"exclusion window of {exclude} recent frames leaves no earlier candidate in a "
+            f"sequence of {n} images (use a window below {max(n - 1, 0)})"
+        )
+
+
+def best_earlier(scores: np.ndarray, exclude: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each query's best earlier observation in a score matrix.
+
+    Args:
+        scores: (n, n) float, scores[i, j] = evidence that i shows the place of j (only the
+            strictly lower triangle j < i - exclude is read; NaN = no evidence).
+        exclude: number of most recent observations that are not candidates.
+
+    Returns:
+        best (n,) int64 (-1 where query i has no candidate, i.e. i <= exclude) and its
+        score (n,) float64 (0 there).
+
+    Raises:
+        EvaluationError: scores not square, or the window leaves no candidate at all.
+    """
+    s = np.asarray(scores, dtype=np.float64)
+    if s.ndim != 2 or s.shape[0] != s.shape[1]:
+        raise EvaluationError(f"scores must be a square matrix, found shape {s.shape}")
+    n = s.shape[0]
+    check_exclude(exclude, n)
+    i, j = np.indices((n, n))
+    masked = np.where((j < i - exclude) & ~np.isnan(s), s, -np.inf)
+    best = np.argmax(masked, axis=1).astype(np.int64)
+    score = masked[np.arange(n), best]
+    none = ~np.isfinite(score)
+    best[none] = -1
+    score[none] = 0.0
+    return best, score
+
+
+def evaluate_closures(
+    best: np.ndarray,
+    score: np.ndarray,
+    truth: np.ndarray,
+    exclude: int,
+    threshold: float | None = None,
+) -> ClosureReport:
+    """Score per-query proposals with the loop-closure protocol (see `ClosureReport`).
+
+    Args:
+        best: (n,) proposed earlier observation per query (-1: none); proposals inside the
+            exclusion window are an error of the method, counted as wrong.
+        score: (n,) confidence of each proposal.
+        truth: (n, n) bool ground truth.
+        exclude: recent observations excluded from candidates and from the positives.
+        threshold: the method's acceptance threshold, or None.
+
+    Returns:
+        The report.
+
+    Raises:
+        EvaluationError: shapes disagree with the truth, an index is outside it, or the
+            window leaves no candidate.
+    """
+    t = np.asarray(truth, dtype=bool)
+    if t.ndim != 2 or t.shape[0] != t.shape[1]:
+        raise EvaluationError(f"truth must be a square matrix, found shape {t.shape}")
+    n = t.shape[0]
+    b = np.asarray(best, dtype=np.int64).ravel()
+    s = np.asarray(score, dtype=np.float64).ravel()
+    if b.shape != (n,) or s.shape != (n,):
+        raise EvaluationError(
+            f"proposals for {b.shape[0]} queries and {s.shape[0]} scores, truth for {n} images"
+        )
+    if b.size and (b.min() < -1 or b.max() >= n):
+        raise EvaluationError(f"proposed indices must lie in [-1, {n})")
+    check_exclude(exclude, n)
+    q = np.arange(n)
+    has = b >= 0
+    inside = has & (b >= q - exclude)
+    correct = np.zeros(n, dtype=bool)
+    correct[has] = t[q[has], b[has]] & ~inside[has]
+    # Positives and correctness both ignore the excluded band.
+    band = np.tril(t, k=-exclude - 1)
+    swept = precision_recall(np.column_stack([q, b, s]), band | band.T)
+    # precision_recall judges with the banded truth; a proposal inside the band is wrong.
+    n_pos = int(band.any(axis=1).sum())
+    if threshold is None:
+        acc = acc_ok = 0
+        rec = prec = None
+    else:
+        a = has & (s >= threshold)
+        acc, acc_ok = int(a.sum()), int((a & correct).sum())
+        rec = acc_ok / n_pos if n_pos else 0.0
+        prec = acc_ok / acc if acc else None
+    return ClosureReport(b, s, correct, exclude, threshold, acc, acc_ok, rec, prec, swept)
