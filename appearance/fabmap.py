@@ -64,7 +64,8 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Literal
 
 import numpy as np
 from scipy.special import expit, logit
@@ -78,6 +79,9 @@ logger = logging.getLogger(__name__)
 
 INFERENCE_KINDS = ("dense", "inverted")
 NEW_PLACE_METHODS = ("sampled", "mean_field")
+DECISIONS = ("neighbourhood", "place")
+MOTION_MODELS = ("frontier", "clipped")
+CALIBRATIONS = ("vocabulary", "fixed")
 
 # p(e_q = 1) is kept inside [_P_E_MIN, 1 - _P_E_MIN]: a word rarer in training than the
 # false-positive rate would otherwise get a zero (or negative) existence prior.
@@ -118,6 +122,24 @@ class FabMapConfig:
         bow_weight, bow_scale: w_bow and d_bow of the hybrid term.
         likelihood_exponent: kappa in (0, 1], the tempering of the Chow-Liu likelihood (see
             the module notes); 1 is the untempered model.
+        calibration: "vocabulary" (default): p_detect, p_false and likelihood_exponent come
+            from the vocabulary's calibration on its training sequences
+            (`appearance.calibration`, stored by `train_vocabulary` when it was given the
+            sequences), the fields above only when it has none; "fixed": the fields as set.
+        motion_model: "frontier" (FAB-MAP's topological model): the previous belief moves
+            to the neighbours of each place, and the neighbour after the newest place is the
+            new place, so exploring the frontier predicts a new place while following an old
+            route predicts its next place; "clipped": neighbours clipped to the map (the
+            new-place prior is then p_new_place whatever the previous belief).
+        decision: what must reach `match_threshold`: "neighbourhood" (default), the
+            posterior mass of the best place and its topological neighbours (places created
+            within `motion_spread` of it: consecutive frames of one physical place, which
+            share the belief between them), or "place", the best place's posterior alone
+            (the published rule). The match is the best place either way.
+        sequence_length: L of the temporal-consistency filter: the evidence for place j is
+            the mean log-likelihood ratio (against the new place) of the last L queries at
+            places j, j-1, .., j-L+1 (a revisit follows the old route in order; an alias
+            rarely lines up over L frames); 1 = off.
     """
 
     p_detect: float = 0.39
@@ -137,8 +159,24 @@ class FabMapConfig:
     bow_weight: float = 0.5
     bow_scale: float = 0.3
     likelihood_exponent: float = 0.05
+    calibration: Literal["vocabulary", "fixed"] = "vocabulary"
+    decision: Literal["neighbourhood", "place"] = "neighbourhood"
+    motion_model: Literal["frontier", "clipped"] = "frontier"
+    sequence_length: int = 1
 
     def __post_init__(self) -> None:
+        if self.calibration not in CALIBRATIONS:
+            raise ConfigError(
+                f"calibration: expected one of {CALIBRATIONS}, found {self.calibration!r}"
+            )
+        if self.motion_model not in MOTION_MODELS:
+            raise ConfigError(
+                f"motion_model: expected one of {MOTION_MODELS}, found {self.motion_model!r}"
+            )
+        if self.decision not in DECISIONS:
+            raise ConfigError(f"decision: expected one of {DECISIONS}, found {self.decision!r}")
+        if self.sequence_length < 1:
+            raise ConfigError(f"sequence_length: expected >= 1, found {self.sequence_length}")
         if not 0 < self.p_false < self.p_detect < 1:
             raise ConfigError(
                 f"detector model: expected 0 < p_false < p_detect < 1, found "
@@ -628,12 +666,15 @@ class Posterior:
             hybrid term when enabled.
         log_likelihood_new: the same for a new place: log of the mean tempered likelihood of
             the sampled places, or the tempered likelihood of the mean-field place.
+        single_ratio: (n_places,) this observation's own log_likelihood - log_likelihood_new
+            before the sequence filter (what the filter remembers).
     """
 
     places: np.ndarray
     new: float
     log_likelihood: np.ndarray
     log_likelihood_new: float
+    single_ratio: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -643,11 +684,13 @@ class PlaceMatch:
     Attributes:
         query: observation index (0-based, in the order observed).
         match: matched place id, or -1 when the observation founded a new place.
-        probability: posterior of the matched place, or of "new" when match == -1.
+        probability: the decision's posterior of the matched place (with its neighbours
+            under config.decision == "neighbourhood"), or of "new" when match == -1.
         place: id of the place the observation now belongs to.
         candidate: best existing place regardless of the threshold (-1 when the map was
             empty or every place was excluded); for precision-recall sweeps.
-        candidate_probability: its posterior (0 when candidate == -1).
+        candidate_probability: its posterior as the decision counts it (0 when
+            candidate == -1).
         p_new: posterior of a new place.
     """
 
@@ -688,6 +731,7 @@ class FabMap:
         config: FabMapConfig,
         rng: np.random.Generator,
         sample_gist: np.ndarray | None = None,
+        sample_frames: np.ndarray | None = None,
     ) -> None:
         """Create an empty map.
 
@@ -699,6 +743,11 @@ class FabMap:
             rng: seeded generator for the choice of samples.
             sample_gist: (len(samples), G) GIST of the training images, needed when
                 config.hybrid is on.
+            sample_frames: (len(samples),) int, for samples that are images of the
+                observed sequence itself (a vocabulary trained on the evaluated images), the
+                observation index each will have; -1 for other images. A sample within
+                max(ignore_recent, 1) observations of the query is left out of its new-place
+                term (leave-one-out: the query and its neighbours never explain themselves).
 
         Raises:
             ConfigError: no samples, or the hybrid term without sample GIST.
@@ -715,6 +764,14 @@ class FabMap:
         if len(idx) > config.n_samples:
             idx = np.sort(rng.choice(len(samples), config.n_samples, replace=False))
         sample_words = [self.model.check_words(samples[i]) for i in idx]
+        frames = (np.full(len(samples), -1, np.int64) if sample_frames is None
+                  else np.asarray(sample_frames, dtype=np.int64).ravel())
+        if frames.shape[0] != len(samples):
+            raise ConfigError(f"sample_frames: {frames.shape[0]} entries for {len(samples)} "
+                              "samples")
+        self._sample_frames = frames[idx]
+        # Past (tempered) log-likelihood ratios of the last queries, for the sequence filter.
+        self._history: list[np.ndarray] = []
         for w in sample_words:
             self._samples.add(w)
         if config.hybrid:
@@ -732,6 +789,7 @@ class FabMap:
         self._created = np.zeros(0, dtype=np.int64)
         self._n_obs = 0
         self._prev: np.ndarray | None = None
+        self.last_posterior: Posterior | None = None
 
     @property
     def n_places(self) -> int:
@@ -774,6 +832,8 @@ class FabMap:
         if n == 0:
             return np.zeros(0), 0.0
         uniform = np.full(n, 1.0 / n)
+        if self._prev is not None and cfg.motion_weight > 0 and cfg.motion_model == "frontier":
+            return self._frontier_prior(uniform)
         if self._prev is None or cfg.motion_weight == 0:
             mix = uniform
         else:
@@ -795,7 +855,42 @@ class FabMap:
             log_pl = np.log(mix / total) + np.log1p(-cfg.p_new_place)
         return log_pl, float(np.log(cfg.p_new_place))
 
+    def _frontier_prior(self, uniform: np.ndarray) -> tuple[np.ndarray, float]:
+        """The "frontier" motion model: positions 0..n, n being the new place; the previous
+        belief over places 0..n-1 spreads evenly over each place's neighbours i-s..i+s
+        clipped to 0..n, the "new" neighbour of the newest place included; blended with
+        (1 - motion_weight) of the stationary prior (uniform places, p_new_place new)."""
+        cfg = self.config
+        n = uniform.shape[0]
+        s = cfg.motion_spread
+        prev = np.zeros(n)
+        m = min(n, self._prev.shape[0])
+        prev[:m] = self._prev[:m]
+        prev /= max(prev.sum(), 1e-300)
+        j = np.arange(n)
+        lo, hi = np.maximum(j - s, 0), np.minimum(j + s, n)
+        c = np.r_[0.0, np.cumsum(prev / (hi - lo + 1))]
+        k = np.arange(n + 1)
+        # Position k receives from places i with lo(i) <= k <= hi(i), i.e. i in [k-s, k+s].
+        a, b = np.maximum(k - s, 0), np.minimum(k + s, n - 1)
+        spread = np.where(b >= a, c[np.minimum(b, n - 1) + 1] - c[a], 0.0)
+        mix = cfg.motion_weight * spread
+        mix[:n] += (1 - cfg.motion_weight) * (1 - cfg.p_new_place) * uniform
+        mix[n] += (1 - cfg.motion_weight) * cfg.p_new_place
+        if cfg.ignore_recent:
+            first_recent = np.searchsorted(self._created, self._n_obs - cfg.ignore_recent)
+            mix[first_recent:n] = 0.0
+        total = mix.sum()
+        with np.errstate(divide="ignore"):
+            log_mix = np.log(mix / total)
+        return log_mix[:n], float(log_mix[n])
+
     # -- likelihoods ----------------------------------------------------------------------------
+
+    def log_likelihood(self, words: np.ndarray) -> np.ndarray:
+        """(n_places,) untempered log p(Z | L) of every place (no prior, map unchanged)."""
+        w = self.model.check_words(words)
+        return self._places.log_likelihood(w, self.model.states(w))
 
     def _hybrid_log(
         self, store: DenseStore | InvertedStore, words: np.ndarray, gist: np.ndarray,
@@ -834,6 +929,11 @@ class FabMap:
             )
             return self._normalise(ll, ll_new)
         ll_s = kappa * self._samples.log_likelihood(w, states)
+        near = (self._sample_frames >= 0) & (
+            np.abs(self._sample_frames - self._n_obs) <= max(self.config.ignore_recent, 1))
+        if near.all():
+            raise ConfigError("every new-place sample is within the exclusion window of "
+                              f"observation {self._n_obs}: too few samples")
         if self.config.hybrid:
             if gist is None:
                 raise ConfigError("hybrid likelihood: a GIST descriptor is needed per image")
@@ -846,14 +946,30 @@ class FabMap:
             ll_s = ll_s + self._hybrid_log(
                 self._samples, w, g, self._sample_gist, self._sample_support
             )
+        ll_s = ll_s[~near]
         return self._normalise(ll, float(_logsumexp(ll_s) - np.log(ll_s.shape[0])))
+
+    def _sequence_ll(self, ll: np.ndarray, ll_new: float) -> np.ndarray:
+        """The temporal-consistency filter (config.sequence_length): mean log-likelihood
+        ratio along the route, L_j = (1/L) sum_k r_{i-k}[j-k], r = ll - ll_new, with 0 (no
+        evidence either way) where query i-k did not know place j-k; returned as ll_new + L."""
+        length = self.config.sequence_length
+        total = ll - ll_new
+        for k, past in enumerate(reversed(self._history[-(length - 1):]), start=1):
+            m = min(past.shape[0], total.shape[0] - k)
+            if m > 0:
+                total[k : k + m] += past[:m]
+        return ll_new + total / length
 
     def _normalise(self, ll: np.ndarray, ll_new: float) -> Posterior:
         """The posterior from the (tempered) log-likelihoods of the places and of "new"."""
+        raw = ll - ll_new
+        if self.config.sequence_length > 1:
+            ll = self._sequence_ll(ll, ll_new)
         log_pl, log_pn = self._log_prior()
         joint = np.r_[ll + log_pl, ll_new + log_pn]
         post = np.exp(joint - _logsumexp(joint))
-        return Posterior(post[:-1], float(post[-1]), ll, ll_new)
+        return Posterior(post[:-1], float(post[-1]), ll, ll_new, raw)
 
     def observe(self, words: np.ndarray, gist: np.ndarray | None = None) -> PlaceMatch:
         """Localise one observation, then add it to the map (new place or matched place).
@@ -871,7 +987,8 @@ class FabMap:
         k = self._n_obs
         if post.places.size and post.places.max() > 0:
             cand = int(np.argmax(post.places))
-            p_cand = float(post.places[cand])
+            s = cfg.motion_spread if cfg.decision == "neighbourhood" else 0
+            p_cand = float(post.places[max(cand - s, 0) : cand + s + 1].sum())
         else:
             cand, p_cand = -1, 0.0
         if cand >= 0 and p_cand >= cfg.match_threshold:
@@ -889,6 +1006,10 @@ class FabMap:
                 self._gist_sum.append(_unit(gist))
             self._prev = np.r_[post.places, post.new]
         self._n_obs += 1
+        if cfg.sequence_length > 1:
+            self._history = [*self._history[-(cfg.sequence_length - 2):], post.single_ratio] \
+                if cfg.sequence_length > 2 else [post.single_ratio]
+        self.last_posterior = post
         return PlaceMatch(k, match, prob, place, cand, p_cand, post.new)
 
 
@@ -905,7 +1026,19 @@ def fabmap_from_vocabulary(
         raise VocabularyError("vocabulary has no Chow-Liu tree or training images")
     samples = [vocab.training_words(i) for i in range(vocab.n_training_images)]
     gist = vocab.training_gist if vocab.training_gist.size else None
-    return FabMap(vocab.chow_liu, samples, config, rng, gist)
+    frames = vocab.stats.get("sample_frames")
+    return FabMap(vocab.chow_liu, samples, calibrated(config, vocab), rng, gist,
+                  None if frames is None else np.asarray(frames, dtype=np.int64))
+
+
+def calibrated(config: FabMapConfig, vocab: Vocabulary) -> FabMapConfig:
+    """The config with the vocabulary's learned detector model and exponent when
+    config.calibration == "vocabulary" and the vocabulary has a calibration."""
+    cal = vocab.stats.get("calibration")
+    if config.calibration != "vocabulary" or not cal:
+        return config
+    return replace(config, p_detect=float(cal["p_detect"]), p_false=float(cal["p_false"]),
+                   likelihood_exponent=float(cal["likelihood_exponent"]))
 
 
 def run_places(

@@ -33,12 +33,18 @@ class FeatureConfig:
         max_side: images whose longer side exceeds this (px) are downscaled first, so that
             a 1226x370 KITTI frame and a 640x480 TUM frame yield comparable feature scales;
             None keeps the native size.
+        min_side: images whose longer side is below this (px) are upscaled to it first
+            (bilinear): SIFT's finest octave then sees structure a 160x120 frame has only a
+            few pixels for. 640 px is the size of the indoor training images and of
+            `fabslam run`'s max_side, so small test images are seen at the vocabulary's
+            scale. None keeps the native size.
     """
 
     kind: str = "rootsift"
     max_features: int = 1000
     contrast_threshold: float = 0.04
     max_side: int | None = None
+    min_side: int | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in DESCRIPTOR_KINDS:
@@ -53,6 +59,10 @@ class FeatureConfig:
             )
         if self.max_side is not None and self.max_side < 16:
             raise ConfigError(f"max_side: expected >= 16 px or None, found {self.max_side}")
+        if self.min_side is not None and not 16 <= self.min_side <= (self.max_side or 1 << 30):
+            raise ConfigError(
+                f"min_side: expected 16 px .. max_side or None, found {self.min_side}"
+            )
 
 
 def root_sift(descriptors: np.ndarray) -> np.ndarray:
@@ -91,6 +101,10 @@ def extract_descriptors(image: np.ndarray, config: FeatureConfig | None = None) 
         s = config.max_side / max(img.shape)
         size = (max(1, round(img.shape[1] * s)), max(1, round(img.shape[0] * s)))
         img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+    if config.min_side is not None and max(img.shape) < config.min_side:
+        s = config.min_side / max(img.shape)
+        size = (max(1, round(img.shape[1] * s)), max(1, round(img.shape[0] * s)))
+        img = cv2.resize(img, size, interpolation=cv2.INTER_LINEAR)
     sift = cv2.SIFT_create(
         nfeatures=config.max_features, contrastThreshold=config.contrast_threshold
     )

@@ -24,7 +24,7 @@ import logging
 import os
 import time
 import zipfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from functools import cached_property, lru_cache
@@ -544,6 +544,7 @@ def train_vocabulary(
     rng: np.random.Generator,
     training_gist: np.ndarray | None = None,
     progress: Progress = no_progress,
+    sequence_lengths: Sequence[int] | None = None,
 ) -> Vocabulary:
     """Learn words, quantise the training images, and learn the Chow-Liu tree over them.
 
@@ -555,6 +556,9 @@ def train_vocabulary(
         training_gist: optional (n_images, G) global descriptors, stored for the hybrid
             new-place term.
         progress: progress callback.
+        sequence_lengths: when the images are recorded sequences in order (e.g. one folder
+            each), their lengths: FAB-MAP's detector model and likelihood exponent are then
+            learned from them (`appearance.calibration`) and stored in stats["calibration"].
 
     Returns:
         The complete vocabulary.
@@ -589,6 +593,12 @@ def train_vocabulary(
         vocab.n_words, vocab.n_cells, len(descriptor_sets), allx.shape[0],
         vocab.stats["index_agreement"],
     )
+    if sequence_lengths is not None and max(sequence_lengths, default=0) >= 3:
+        from appearance.calibration import calibrate
+
+        cal = calibrate(tree, trained.training_occurrence(), sequence_lengths)
+        stats["calibration"] = cal.as_dict()
+        logger.info("calibration on the training sequences: %s", cal.as_dict())
     return replace(trained, chow_liu=tree, stats={**trained.stats, **stats})
 
 

@@ -31,6 +31,7 @@ class BruteForce:
         self.places: list[np.ndarray] = []
         self.created: list[int] = []
         self.prev: np.ndarray | None = None
+        self.history: list[np.ndarray] = []
         self.k = 0
 
     def _z(self, words: np.ndarray) -> np.ndarray:
@@ -76,6 +77,24 @@ class BruteForce:
         if n == 0:
             return np.zeros(0), 1.0
         mix = np.full(n, 1.0 / n)
+        if self.prev is not None and c.motion_model == "frontier" and c.motion_weight > 0:
+            # Positions 0..n, n = the new place, reached from the newest place.
+            prev = np.zeros(n)
+            prev[: min(n, len(self.prev))] = self.prev[:n]
+            prev /= prev.sum()
+            full = np.zeros(n + 1)
+            for i in range(n):
+                nb = [j for j in range(i - c.motion_spread, i + c.motion_spread + 1)
+                      if 0 <= j <= n]
+                for j in nb:
+                    full[j] += c.motion_weight * prev[i] / len(nb)
+            full[:n] += (1 - c.motion_weight) * (1 - c.p_new_place) / n
+            full[n] += (1 - c.motion_weight) * c.p_new_place
+            for i in range(n):
+                if self.created[i] >= self.k - c.ignore_recent:
+                    full[i] = 0.0
+            full /= full.sum()
+            return full[:n], float(full[n])
         if self.prev is not None:
             spread = np.zeros(n)
             for i in range(n):
@@ -98,6 +117,17 @@ class BruteForce:
             lik_new = self.likelihood(z, self.prior_e) ** kappa
         else:
             lik_new = np.mean([self.likelihood(z, p) ** kappa for p in self.samples])
+        ratio = np.log(lik) - np.log(lik_new)
+        self.ratio = ratio
+        if self.cfg.sequence_length > 1:
+            # Mean log-ratio along the route: query k-d at place j-d, 0 where unknown.
+            total = ratio.copy()
+            for d, past in enumerate(reversed(self.history[-(self.cfg.sequence_length - 1):]),
+                                     start=1):
+                for j in range(d, len(total)):
+                    if j - d < len(past):
+                        total[j] += past[j - d]
+            lik = lik_new * np.exp(total / self.cfg.sequence_length)
         pr, pn = self.prior()
         joint = np.r_[pr * lik, pn * lik_new]
         joint /= joint.sum()
@@ -105,9 +135,11 @@ class BruteForce:
 
     def observe(self, words: np.ndarray) -> int:
         post, new = self.posterior(words)
+        self.history.append(self.ratio)
         z = self._z(words)
-        if post.size and post.max() >= self.cfg.match_threshold:
-            j = int(np.argmax(post))
+        s = self.cfg.motion_spread if self.cfg.decision == "neighbourhood" else 0
+        j = int(np.argmax(post)) if post.size else -1
+        if post.size and post[max(j - s, 0) : j + s + 1].sum() >= self.cfg.match_threshold:
             if self.cfg.update_on_match:
                 self.places[j] = self._update(self.places[j], z)
             self.prev = post / post.sum()
@@ -131,13 +163,16 @@ def _stream(rng: np.random.Generator, v: int, n: int, protos: int, size: int) ->
 
 
 @pytest.mark.parametrize(
-    ("inference", "kappa", "update", "new_place"),
-    [("dense", 1.0, True, "sampled"), ("inverted", 1.0, True, "sampled"),
-     ("dense", 0.4, False, "sampled"), ("inverted", 0.4, False, "sampled"),
-     ("dense", 1.0, True, "mean_field"), ("inverted", 0.4, False, "mean_field")],
+    ("inference", "kappa", "update", "new_place", "extra"),
+    [("dense", 1.0, True, "sampled", {}), ("inverted", 1.0, True, "sampled", {}),
+     ("dense", 0.4, False, "sampled", {}), ("inverted", 0.4, False, "sampled", {}),
+     ("dense", 1.0, True, "mean_field", {}), ("inverted", 0.4, False, "mean_field", {}),
+     ("inverted", 0.4, False, "sampled", {"motion_model": "clipped", "decision": "place"}),
+     ("dense", 0.4, True, "sampled", {"sequence_length": 3}),
+     ("inverted", 1.0, False, "sampled", {"sequence_length": 4, "motion_spread": 2})],
 )
 def test_posterior_equals_brute_force(
-    inference: str, kappa: float, update: bool, new_place: str
+    inference: str, kappa: float, update: bool, new_place: str, extra: dict
 ) -> None:
     rng = np.random.default_rng(3)
     tree = _tiny_tree(rng, 5)
@@ -145,7 +180,7 @@ def test_posterior_equals_brute_force(
     cfg = FabMapConfig(
         p_detect=0.6, p_false=0.05, p_new_place=0.3, motion_weight=0.6, n_samples=6,
         match_threshold=0.5, ignore_recent=1, inference=inference,
-        likelihood_exponent=kappa, update_on_match=update, new_place=new_place,
+        likelihood_exponent=kappa, update_on_match=update, new_place=new_place, **extra,
     )
     fm = FabMap(tree, samples, cfg, np.random.default_rng(0))
     bf = BruteForce(tree, samples, cfg)
@@ -250,8 +285,11 @@ def test_revisits_are_matched_and_new_places_are_new() -> None:
     tree, samples = _learned_tree(rng, v)
     # Places drawn from the same distribution as the training images (as FAB-MAP assumes).
     protos = [np.flatnonzero(r) for r in _occurrences(rng, 10, v)]
-    fm = FabMap(tree, samples, FabMapConfig(n_samples=50, likelihood_exponent=1.0),
-                np.random.default_rng(0))
+    # Independent protos, not a route: the motion prior of the published model ("clipped",
+    # new place always at p_new_place); the frontier model would give the places next to
+    # the newest one a route's prior, and proto 9 resembles proto 7.
+    fm = FabMap(tree, samples, FabMapConfig(n_samples=50, likelihood_exponent=1.0,
+                                            motion_model="clipped"), np.random.default_rng(0))
     first = [fm.observe(p[rng.random(p.size) < 0.8]) for p in protos]
     assert all(m.match == -1 for m in first)
     again = [fm.observe(p[rng.random(p.size) < 0.8]) for p in protos]
