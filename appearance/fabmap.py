@@ -63,7 +63,7 @@ Everything is in log space; the posterior is normalised with logsumexp.
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -692,6 +692,8 @@ class PlaceMatch:
         candidate_probability: its posterior as the decision counts it (0 when
             candidate == -1).
         p_new: posterior of a new place.
+        rejected: the candidate reached the threshold but the caller's check (geometric
+            verification) refused it, so the observation founded a new place.
     """
 
     query: int
@@ -701,6 +703,7 @@ class PlaceMatch:
     candidate: int
     candidate_probability: float
     p_new: float
+    rejected: bool = False
 
 
 def _logsumexp(x: np.ndarray) -> float:
@@ -971,12 +974,21 @@ class FabMap:
         post = np.exp(joint - _logsumexp(joint))
         return Posterior(post[:-1], float(post[-1]), ll, ll_new, raw)
 
-    def observe(self, words: np.ndarray, gist: np.ndarray | None = None) -> PlaceMatch:
+    def observe(
+        self,
+        words: np.ndarray,
+        gist: np.ndarray | None = None,
+        verify: Callable[[int], bool] | None = None,
+    ) -> PlaceMatch:
         """Localise one observation, then add it to the map (new place or matched place).
 
         Args:
             words: observed word ids.
             gist: (G,) global descriptor; required when config.hybrid.
+            verify: called with the place id when a match reaches the threshold; False
+                turns the match down (the observation founds a new place, as if FAB-MAP
+                had not matched): geometric verification inside the decision, so a
+                rejected view is not absorbed into a place it does not show.
 
         Returns:
             The decision.
@@ -991,7 +1003,9 @@ class FabMap:
             p_cand = float(post.places[max(cand - s, 0) : cand + s + 1].sum())
         else:
             cand, p_cand = -1, 0.0
-        if cand >= 0 and p_cand >= cfg.match_threshold:
+        accept = cand >= 0 and p_cand >= cfg.match_threshold
+        rejected = bool(accept and verify is not None and not verify(cand))
+        if accept and not rejected:
             match, place, prob = cand, cand, p_cand
             if cfg.update_on_match:
                 self._places.update(cand, w)
@@ -1010,7 +1024,7 @@ class FabMap:
             self._history = [*self._history[-(cfg.sequence_length - 2):], post.single_ratio] \
                 if cfg.sequence_length > 2 else [post.single_ratio]
         self.last_posterior = post
-        return PlaceMatch(k, match, prob, place, cand, p_cand, post.new)
+        return PlaceMatch(k, match, prob, place, cand, p_cand, post.new, rejected)
 
 
 def fabmap_from_vocabulary(

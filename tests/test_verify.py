@@ -304,16 +304,34 @@ def test_verify_dispatches_on_depth() -> None:
     assert mono.accepted and mono.scale_free
 
 
-def test_mono_planar_scene_rejected_as_degenerate() -> None:
-    rng = np.random.default_rng(14)
+def _wall_pair(seed: int, off_plane: int) -> tuple[Keyframe, Keyframe]:
+    """A wall 20 m ahead, facing the camera (300 points obeying one homography), plus
+    `off_plane` street points elsewhere."""
+    rng = np.random.default_rng(seed)
     uv = np.column_stack([rng.uniform(50, 1170, 300), rng.uniform(20, 350, 300)])
-    # A wall 20 m ahead, facing the camera: every correspondence obeys one homography.
     p_a = CAM.left.backproject(uv, np.full(300, 20.0))
+    if off_plane:
+        p_a = np.concatenate([p_a, _scene(rng, off_plane)])
     p_b = p_a @ T_A_B[:3, :3] - T_A_B[:3, :3].T @ T_A_B[:3, 3]
-    keep = _visible(p_b, CAM.left)
-    query, match = _pair(rng, p_a[keep], mono=True)
-    v = verify_mono(query, match, CAM.left, CFG)
-    assert not v.accepted and v.reason.startswith("degenerate")
+    return _pair(rng, p_a[_visible(p_b, CAM.left)], mono=True)
+
+
+@pytest.mark.parametrize("seed", [14, 15])
+def test_mono_pure_plane_is_ambiguous(seed: int) -> None:
+    # Every correspondence obeys one homography: two decompositions explain all of them.
+    v = verify_mono(*_wall_pair(seed, 0), CAM.left, CFG)
+    assert not v.accepted and v.reason.startswith("dominant plane")
+    assert "ambiguous" in v.reason and v.inliers > 200
+
+
+@pytest.mark.parametrize("seed", [14, 15, 16])
+def test_mono_dominant_plane_takes_the_homography_pose(seed: int) -> None:
+    # ~80 % of the inliers on the wall: the essential matrix is unreliable, the homography's
+    # decomposition is not, and the 60 points off the wall pick the physical solution.
+    v = verify_mono(*_wall_pair(seed, 60), CAM.left, CFG)
+    assert v.accepted, v.reason
+    dt, dr = _pose_error(v.with_scale(float(np.linalg.norm(T_A_B[:3, 3]))).T_a_b, T_A_B)
+    assert dt < 0.08 and dr < 0.3, (dt, dr)
 
 
 # ---- records and config ---------------------------------------------------------------------
@@ -367,14 +385,16 @@ def test_real_tum_frames_same_and_different_place(shared_data) -> None:
     assert not other.accepted and "too few" in other.reason
 
 
-def test_real_tum_planar_revisit_rejected_as_degenerate(shared_data) -> None:
+def test_real_tum_planar_revisit_takes_the_homography_path(shared_data) -> None:
     """5-6 is the same place, but the desk plane dominates: a homography explains ~72 % of
     the essential-matrix inliers and the essential-matrix rotation varies by tens of degrees
-    between RANSAC seeds, so the monocular path must not accept it."""
+    between RANSAC seeds. The homography path takes over; here the few points off the desk
+    do not tell its two decompositions apart (7 vs 6), so it refuses to guess the pose."""
     folder = need(shared_data / "places" / "tum_fr2_desk")
     kf = {i: _orb_keyframe(str(need(folder / f"{i}.png")), i) for i in (5, 6)}
     v = verify_mono(kf[6], kf[5], TUM_FR2)
-    assert not v.accepted and v.reason.startswith("degenerate")
+    assert not v.accepted and v.reason.startswith("dominant plane")
+    assert v.inliers >= 40
 
 
 def _kitti_keyframe(seq, i: int) -> Keyframe:

@@ -19,9 +19,10 @@ Stereo keyframes (both with `points_c`):
     5. Inlier count, inlier ratio, spatial spread and optional sanity limits.
 
 Monocular keyframes: essential matrix (USAC RANSAC) + cheirality (`recoverPose`), a homography
-degeneracy test, Gauss-Newton refinement of the Sampson error over rotation and translation
-direction. The translation comes back with unit norm, the information has (near) zero weight
-along it and the result is marked ``scale_free``; see `Verification.with_scale`.
+degeneracy test (a dominant plane takes the homography's pose instead), Gauss-Newton
+refinement of the Sampson error over rotation and translation direction. The translation
+comes back with unit norm, the information has (near) zero weight along it and the result is
+marked ``scale_free``; see `Verification.with_scale`.
 
 Information matrices are 6x6 in GTSAM order (rotation rad, then translation m) for the right
 perturbation T_a_b * Exp(xi), the convention of `vo_frontend.keyframes`.
@@ -66,6 +67,16 @@ _SCALE_FREE_INFORMATION = 1e-6
 # sqrt(chi2_2dof(95 %) / chi2_1dof(95 %)) = sqrt(5.991 / 3.841) = 1.25 (as in ORB-SLAM's
 # model selection).
 _HOMOGRAPHY_TO_EPIPOLAR = 1.25
+# Shortest translation-over-plane-distance |t|/d of a homography decomposition that still
+# gives a direction: below it the two views differ by a rotation alone (1 % of the distance
+# to the plane).
+_MIN_PLANE_BASELINE = 0.01
+# A homography's second-best decomposition may explain at most 0.75 of the off-plane
+# correspondences the best one explains (ORB-SLAM's initialiser asks the same of its
+# good-point counts), and the best at least 10 of them (fewer decide nothing: a few stray
+# matches agree with any pose).
+_PLANE_AMBIGUITY = 0.75
+_MIN_OFF_PLANE = 10
 
 
 @dataclass(frozen=True)
@@ -119,7 +130,8 @@ class VerifyConfig:
             hence the rotation, is ambiguous (ORB-SLAM switches to a homography when
             S_H / (S_H + S_F) > 0.45). On the shared TUM fr2/desk frames the clean revisit 1-10
             measures 0.38 and the desk-dominated 5-6 0.72, whose essential-matrix rotation
-            then varies from 3 to 50 deg between RANSAC seeds.
+            then varies from 3 to 50 deg between RANSAC seeds. Such pairs take the pose
+            of the homography's decomposition instead (`_verify_homography`).
         max_translation_m: optional sanity limit on |t_a_b| (m, stereo), None for none.
         max_rotation_deg: optional sanity limit on the relative rotation (deg), None for none.
     """
@@ -533,8 +545,10 @@ def verify_mono(
         h_mask = None
     k_h = 0 if h_mask is None else int(h_mask.sum())
     if k_h > cfg.max_homography_ratio * k:
-        return reject(f"degenerate: a homography explains {k_h} of {k} essential-matrix "
-                      f"inliers (planar scene or pure rotation; rotation ambiguous)", k)
+        # A dominant plane (or a pure rotation): the essential matrix is ambiguous, the
+        # homography is not. Its pose (ORB-SLAM's homography path) replaces E's.
+        return _verify_homography(query, match, cam, cfg, uv_a[inl], uv_b[inl],
+                                  h_mask.ravel().astype(bool), n, k, reject)
     n_front, R, t, pose_mask = cv2.recoverPose(E[:3], uv_a, uv_b, K, mask=mask.copy())
     front = pose_mask.ravel().astype(bool)
     if int(n_front) < cfg.min_inliers:
@@ -549,6 +563,74 @@ def verify_mono(
     rmse = float(np.sqrt(np.mean(r[final] ** 2))) if k else float("nan")
     if k < cfg.min_inliers:
         return reject(f"too few inliers after refinement ({k} < {cfg.min_inliers})", k, rmse)
+    narrow = _spread_reason(uv_a[final], uv_b[final], cam, cfg)
+    if narrow:
+        return reject(narrow, k, rmse)
+    limit = _sanity(T_a_b, cfg, metric=False)
+    if limit:
+        return reject(limit, k, rmse)
+    info = _mono_information(T_a_b, uv_a[final], uv_b[final], K, cfg.sigma_px)
+    return Verification(match.id, query.id, True, "ok", n, k, rmse, T_a_b, info, scale_free=True)
+
+
+def _verify_homography(
+    query: Keyframe, match: Keyframe, cam: PinholeCamera, cfg: VerifyConfig,
+    uv_a: np.ndarray, uv_b: np.ndarray, h_inl: np.ndarray, n: int, k_e: int, reject,
+) -> Verification:
+    """The monocular verification of a dominant-plane pair from its homography.
+
+    H (a -> b) decomposes into up to four (R, t/d, normal) solutions (Malis & Vargas); the
+    physical one sees the plane's inliers in front of both cameras (OpenCV's visible-points
+    filter), and of those the one that explains the most essential-matrix inliers (the points
+    off the plane decide) is kept, unless the second explains nearly as many. The pose then is
+    checked like the essential-matrix one (inliers, spread, sanity); t/d too short to give
+    a direction (a pure rotation) is rejected, since the edge would carry no translation.
+    """
+    K = cam.K
+    a, b = uv_a[h_inl], uv_b[h_inl]
+    H, _ = cv2.findHomography(a, b, 0)
+    if H is None:
+        return reject(f"dominant plane ({int(h_inl.sum())} of {k_e} inliers): no homography",
+                      k_e)
+    count, Rs, ts, normals = cv2.decomposeHomographyMat(H, K)
+    # The visibility test wants normalised camera coordinates (K^-1 applied), float32.
+    pa = cv2.undistortPoints(a.reshape(-1, 1, 2), K, None).astype(np.float32)
+    pb = cv2.undistortPoints(b.reshape(-1, 1, 2), K, None).astype(np.float32)
+    keep = cv2.filterHomographyDecompByVisibleRefpoints(Rs, normals, pa, pb)
+    sols = []
+    for i in ([] if keep is None else keep.ravel().tolist()):
+        t = ts[i].ravel()
+        if np.linalg.norm(t) < _MIN_PLANE_BASELINE:
+            continue
+        T_a_b = inverse(make_pose(Rs[i], t / np.linalg.norm(t)))
+        # Points on the plane fit every decomposition exactly (they all induce H); only
+        # the essential-matrix inliers off the plane tell the physical one apart.
+        off = ~h_inl
+        good = int(np.sum(np.abs(_sampson_px(T_a_b, uv_a[off], uv_b[off], K)) <= cfg.epipolar_px))
+        sols.append((good, i, T_a_b))
+    if not sols:
+        return reject(f"dominant plane ({int(h_inl.sum())} of {k_e} inliers) seen under a "
+                      "pure rotation: no translation direction", k_e)
+    sols.sort(key=lambda x: -x[0])
+    if sols[0][0] < _MIN_OFF_PLANE or (len(sols) > 1
+                                        and sols[1][0] >= _PLANE_AMBIGUITY * sols[0][0]):
+        # Two physical decompositions explain about as many correspondences: the pose is
+        # one of two, and a loop edge must not guess (ORB-SLAM's initialiser refuses such a
+        # homography the same way).
+        return reject(f"dominant plane ({int(h_inl.sum())} of {k_e} inliers): pose ambiguous "
+                      f"between its decompositions ({sols[0][0]} vs "
+                      f"{sols[1][0] if len(sols) > 1 else 0} off-plane epipolar inliers)",
+                      int(h_inl.sum()))
+    T_a_b = sols[0][2]
+    r = _sampson_px(T_a_b, uv_a, uv_b, K)
+    # The inliers are the homography's (its RANSAC gate is the epipolar one scaled to a 2-D
+    # transfer error): the pose from one decomposition is not refined, so an epipolar gate
+    # at 1 px would judge the decomposition's rounding, not the correspondences.
+    final = h_inl
+    k = int(final.sum())
+    rmse = float(np.sqrt(np.mean(r[final] ** 2))) if k else float("nan")
+    if k < cfg.min_inliers:
+        return reject(f"too few inliers of the plane's pose ({k} < {cfg.min_inliers})", k, rmse)
     narrow = _spread_reason(uv_a[final], uv_b[final], cam, cfg)
     if narrow:
         return reject(narrow, k, rmse)
