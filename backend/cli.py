@@ -586,7 +586,9 @@ def _add_vocab(sub: argparse._SubParsersAction) -> None:
                    "train one on the given images (biased: say so in reports)")
     q.add_argument("--out", type=Path, required=True, help="matches CSV")
     q.add_argument("--truth", type=Path, default=None, help="ground truth (.csv pairs or .npy)")
-    q.add_argument("--plot", type=Path, default=None, help="precision-recall figure (.png)")
+    q.add_argument("--plot", type=Path, default=None,
+                   help="precision-recall figure (.png); the posterior matrix beside the "
+                        "truth goes to NAME_matrix.png")
     q.add_argument("--threshold", type=_positive_float, default=None,
                    help="posterior a match needs (default 0.9)")
     q.add_argument("--words", type=_positive_int, default=5000,
@@ -594,16 +596,24 @@ def _add_vocab(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--seed", type=_nonneg_int, default=0, help="random seed")
     q.add_argument("--features", type=_positive_int, default=1000, help="features per image")
     q.add_argument("--inference", choices=("inverted", "dense"), default="inverted")
-    q.add_argument("--ignore-recent", type=_nonneg_int, default=0,
-                   help="places of the last N images are not candidates")
+    q.add_argument("--ignore-recent", "--exclude", type=_nonneg_int, default=0, metavar="N",
+                   help="exclusion window: places of the last N images are not candidates, "
+                        "nor counted as revisits by --truth (video: ~10; default 0)")
+    q.add_argument("--sequence", type=_positive_int, default=1, metavar="L",
+                   help="temporal-consistency filter over the last L images (default 1: off)")
+    q.add_argument("--verify", action="store_true",
+                   help="verify each accepted match geometrically (monocular, ORB); adds "
+                        "the CSV columns verified,inliers")
+    q.add_argument("--calib", type=Path, default=None,
+                   help="calib.yaml for --verify (default: the one beside the images)")
     q.add_argument("--hybrid", action="store_true",
                    help="multiply in the GIST + BoW likelihood of Yang & Wang")
     q.add_argument("--new-place", choices=("sampled", "mean-field"), default="sampled",
                    help="new-place likelihood: mean over sampled training places (default) or "
                         "the mean-field average place")
     q.add_argument("--likelihood-exponent", type=_positive_float, default=None, metavar="K",
-                   help="tempering of the FAB-MAP likelihood, in (0, 1] (default 0.05, tuned "
-                        "for 10k-word vocabularies; 1 = untempered)")
+                   help="tempering of the FAB-MAP likelihood, in (0, 1] (default: the "
+                        "vocabulary's calibration on its training sequences; 1 = untempered)")
     q.set_defaults(handler=_cmd_places)
 
 
@@ -643,7 +653,8 @@ def _describe_images(
     from appearance.gist import gist_descriptor
     from vo_frontend.datasets.base import load_gray
 
-    cfg = FeatureConfig(kind=kind, max_features=n_features)
+    # Small images upscaled to the 640 px of the indoor training images (FeatureConfig).
+    cfg = FeatureConfig(kind=kind, max_features=n_features, min_side=640)
     descs, gists = [], []
     with ProgressBar("features", enabled=not quiet) as bar:
         for k, path in enumerate(paths):
@@ -655,7 +666,8 @@ def _describe_images(
     return descs, (gists if with_gist else None)
 
 
-def _train_vocab(descs: list, gists: list | None, words: int, kind: str, seed: int, quiet: bool):
+def _train_vocab(descs: list, gists: list | None, words: int, kind: str, seed: int, quiet: bool,
+                 lengths: list[int] | None = None):
     import numpy as np
 
     from appearance.vocabulary import VocabularyConfig, train_vocabulary
@@ -663,8 +675,15 @@ def _train_vocab(descs: list, gists: list | None, words: int, kind: str, seed: i
     with ProgressBar("vocabulary", enabled=not quiet) as bar:
         return train_vocabulary(
             descs, VocabularyConfig(n_words=words), kind, np.random.default_rng(seed),
-            None if gists is None else np.asarray(gists), progress=bar,
+            None if gists is None else np.asarray(gists), progress=bar, sequence_lengths=lengths,
         )
+
+
+def _input_lengths(inputs: Sequence[Path]) -> list[int]:
+    """Images per input (a folder is one recorded sequence, a file one image)."""
+    from vo_frontend.datasets.base import list_images
+
+    return [len(list_images(p)) if p.is_dir() else 1 for p in inputs]
 
 
 def _cmd_vocab_train(args: argparse.Namespace) -> int:
@@ -672,7 +691,10 @@ def _cmd_vocab_train(args: argparse.Namespace) -> int:
 
     paths = _image_paths(args.inputs, dirs_only=False)
     descs, gists = _describe_images(paths, args.descriptor, args.features, True, args.quiet)
-    vocab = _train_vocab(descs, gists, args.words, args.descriptor, args.seed, args.quiet)
+    # Each folder is a training sequence: FAB-MAP's detector model and likelihood exponent are
+    # calibrated on its consecutive frames (appearance.calibration).
+    vocab = _train_vocab(descs, gists, args.words, args.descriptor, args.seed, args.quiet,
+                         _input_lengths(args.inputs))
     save_vocabulary(vocab, args.out)
     print_json({"out": str(args.out), "images": len(paths), **vocab.stats})
     return 0
@@ -681,78 +703,75 @@ def _cmd_vocab_train(args: argparse.Namespace) -> int:
 def _cmd_places(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from appearance.evaluation import load_truth, precision_recall
-    from appearance.fabmap import (
-        FabMapConfig,
-        fabmap_from_vocabulary,
-        founding_observations,
-        run_places,
-    )
+    from appearance.evaluation import check_exclude, load_truth
+    from appearance.fabmap import FabMapConfig, calibrated, fabmap_from_vocabulary
+    from appearance.recognition import recognise, with_leave_out_samples
     from appearance.vocabulary import load_vocabulary
+    from backend.places import (
+        PairVerifier,
+        find_calibration,
+        places_csv,
+        places_summary,
+        plot_places,
+    )
     from fabslam.atomic import write_text_atomic
-    from fabslam.errors import ConfigError
+    from fabslam.errors import ConfigError, DatasetError
 
     if args.plot is not None and args.truth is None:
         raise ConfigError("--plot draws the precision-recall curve and needs --truth")
     _check_plot(args.plot)
     paths = _image_paths(args.dirs, dirs_only=True)
+    calib = find_calibration(args.calib, args.dirs) if args.verify else None
+    if len(paths) > 1:
+        check_exclude(args.ignore_recent, len(paths))
+    truth = load_truth(args.truth, len(paths)) if args.truth is not None else None
     vocab = load_vocabulary(args.vocab) if args.vocab is not None else None
     kind = vocab.descriptor if vocab is not None else "rootsift"
     descs, gists = _describe_images(paths, kind, args.features, args.hybrid, args.quiet)
+    empty = [str(p) for p, d in zip(paths, descs, strict=True) if d.shape[0] == 0]
+    if len(empty) == len(paths):
+        raise DatasetError(f"{args.dirs[0]}: no features in any of the {len(paths)} images")
+    if len(paths) < 2:
+        write_text_atomic(args.out, "index,path,match_index,match_path,probability\n"
+                          f"0,{paths[0]},-1,,1.000000\n")
+        print_json({"out": str(args.out), "images": 1, "matches": 0,
+                    "note": "a single image: no earlier place to match"})
+        return 0
     if vocab is None:
-        n_desc = sum(d.shape[0] for d in descs)
-        words = min(args.words, max(2, n_desc // 4))
-        logger.warning(
-            "no --vocab: training a %d-word vocabulary on the %d images being evaluated; "
-            "results are optimistically biased (use a vocabulary trained on other images)",
-            words, len(paths),
-        )
+        words = min(args.words, max(2, sum(d.shape[0] for d in descs) // 4))
+        logger.warning("no --vocab: training a %d-word vocabulary on the %d images being "
+                       "evaluated; each query's new-place term leaves out its own image and "
+                       "its neighbours", words, len(paths))
         vocab = _train_vocab(descs, gists, words, kind, args.seed, args.quiet)
+        vocab = with_leave_out_samples(vocab, len(paths))
         words_per_image = [vocab.training_words(i) for i in range(len(descs))]
+        source = (f"trained on the {len(paths)} evaluated images (optimistic); new-place "
+                  f"samples: the same images, each query's own and its +-"
+                  f"{max(args.ignore_recent, 1)} neighbours left out")
     else:
         words_per_image = [vocab.observed_words(d) for d in descs]
-    truth = load_truth(args.truth, len(paths)) if args.truth is not None else None
+        source = f"{args.vocab}; new-place samples: its {vocab.n_training_images} training images"
     cfg = FabMapConfig(
         inference=args.inference, ignore_recent=args.ignore_recent, hybrid=args.hybrid,
-        new_place=args.new_place.replace("-", "_"),
+        new_place=args.new_place.replace("-", "_"), sequence_length=args.sequence,
         **({} if args.threshold is None else {"match_threshold": args.threshold}),
         **({} if args.likelihood_exponent is None
-           else {"likelihood_exponent": args.likelihood_exponent}),
+           else {"likelihood_exponent": args.likelihood_exponent, "calibration": "fixed"}),
     )
     fm = fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(args.seed))
+    verifier = PairVerifier(paths, calib, seed=args.seed) if calib is not None else None
     with ProgressBar("FAB-MAP", enabled=not args.quiet) as bar:
-        matches = run_places(fm, words_per_image, gists, progress=bar)
-    import csv
-    import io
-
-    # A place is named by the first image that founded it.
-    match_image, cand_image = founding_observations(matches)
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(["index", "path", "match_index", "match_path", "probability"])
-    predictions = []
-    for k, m in enumerate(matches):
-        j = int(match_image[k])
-        writer.writerow([k, paths[k], j, paths[j] if j >= 0 else "", f"{m.probability:.6f}"])
-        predictions.append((k, int(cand_image[k]), m.candidate_probability))
-    write_text_atomic(args.out, buf.getvalue())
-    summary: dict[str, object] = {
-        "out": str(args.out),
-        "images": len(paths),
-        "places": fm.n_places,
-        "matches": sum(m.match >= 0 for m in matches),
-        "vocabulary": str(args.vocab) if args.vocab is not None else "trained on the inputs",
-        "threshold": cfg.match_threshold,
-    }
-    if truth is not None:
-        pr = precision_recall(predictions, truth)
-        summary["precision_recall"] = pr.summary()
-        if args.plot is not None:
-            from backend.plots import plot_precision_recall
-
-            plot_precision_recall(args.plot, [("FAB-MAP", pr.precision, pr.recall)],
-                                  title="FAB-MAP place recognition")
-            summary["plot"] = str(args.plot)
+        rec = recognise(fm, words_per_image, gists, progress=bar, verify=verifier)
+    checks = verifier.checks if verifier is not None else None
+    write_text_atomic(args.out, places_csv(paths, rec, checks))
+    cal = vocab.stats.get("calibration") if cfg.calibration == "vocabulary" else None
+    summary, report = places_summary(rec, calibrated(cfg, vocab), truth, checks)
+    summary = {"out": str(args.out), **summary, "vocabulary": source,
+               "calibration": ("the vocabulary's training sequences" if cal else
+                               "none in the vocabulary: FabMapConfig defaults"),
+               "images_without_features": empty}
+    if args.plot is not None and report is not None:
+        summary["plots"] = [str(args.plot), str(plot_places(args.plot, report, rec, truth))]
     print_json(summary)
     return 0
 

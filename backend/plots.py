@@ -252,3 +252,35 @@ def plot_precision_recall(
     if title:
         ax.set_title(title)
     return _save(fig, path)
+
+
+def plot_place_matrices(
+    path: str | os.PathLike[str],
+    scores: np.ndarray,
+    truth: np.ndarray,
+    label: str = "posterior",
+    title: str = "place recognition",
+) -> Path:
+    """A method's (n, n) score matrix (posterior or similarity of query row to earlier
+    image column) beside the (n, n) truth matrix, both as images.
+
+    Raises:
+        EvaluationError: the two are not square matrices of one size.
+    """
+    s = np.asarray(scores, dtype=np.float64)
+    t = np.asarray(truth, dtype=bool)
+    if s.ndim != 2 or s.shape[0] != s.shape[1] or s.shape != t.shape:
+        raise EvaluationError(
+            f"place matrices: expected two (n, n) arrays, found {s.shape} and {t.shape}"
+        )
+    fig = Figure(figsize=(11.0, 5.0))
+    for k, (img, name) in enumerate(((s, label), (t.astype(float), "truth"))):
+        ax = fig.add_subplot(1, 2, k + 1)
+        im = ax.imshow(img, cmap="viridis", interpolation="nearest", origin="upper")
+        ax.set_xlabel("earlier image")
+        ax.set_ylabel("query image")
+        ax.set_title(name)
+        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
