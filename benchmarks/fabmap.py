@@ -57,18 +57,34 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from appearance.evaluation import precision_recall  # noqa: E402
+from appearance.bow_baseline import BowConfig, bow_scores, idf_weights  # noqa: E402
+from appearance.evaluation import (  # noqa: E402
+    best_earlier,
+    evaluate_closures,
+    load_truth,
+    precision_recall,
+)
 from appearance.fabmap import (  # noqa: E402
     FabMap,
     FabMapConfig,
+    calibrated,
     fabmap_from_vocabulary,
     founding_observations,
     run_places,
 )
 from appearance.features import FeatureConfig, extract_descriptors  # noqa: E402
 from appearance.gist import gist_descriptor  # noqa: E402
+from appearance.recognition import recognise  # noqa: E402
 from appearance.vocabulary import VocabularyConfig, train_vocabulary  # noqa: E402
+from backend.places import PairVerifier  # noqa: E402
 from vo_frontend.datasets.base import list_images, load_gray  # noqa: E402
+
+# The temporal-consistency filter length reported beside the single-image model: chosen on
+# the synthetic town (2 sessions x 300 frames, seeds 0/1), where L = 3 gave the highest
+# recall at 100 % precision of L in {1, 3, 5} (0.95 overall at 10k words, 0.84 at 5k).
+FILTER_LENGTH = 3
+# The baseline's sequence filter: the 10 frames of the issue's DBoW measurement.
+BASELINE_FILTER = 10
 
 
 def _rss_mb() -> float:
@@ -299,6 +315,112 @@ def _tum_run(vocab, words: list[np.ndarray], cfg: FabMapConfig) -> dict:
     }
 
 
+def _round(d: dict) -> dict:
+    return {k: round(v, 4) if isinstance(v, float) else v for k, v in d.items()}
+
+
+def _closures_fabmap(vocab, words: list[np.ndarray], truth: np.ndarray, cfg: FabMapConfig,
+                     verify=None) -> dict:
+    rec = recognise(fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(0)), words,
+                    verify=verify)
+    rep = evaluate_closures(rec.candidate_image, rec.candidate_probability, truth,
+                            cfg.ignore_recent, cfg.match_threshold)
+    return _round(rep.summary())
+
+
+def _closures_bow(vocab, ids: list[np.ndarray], truth: np.ndarray, exclude: int,
+                  length: int) -> dict:
+    s = bow_scores(ids, idf_weights(vocab.training_occurrence()), BowConfig(length))
+    return _round(evaluate_closures(*best_earlier(s, exclude), truth, exclude).summary())
+
+
+def bench_real_places(data: Path, sizes: tuple[int, ...]) -> dict:
+    """The issue's real-image protocol: a vocabulary trained on places/indoor_train only (each
+    folder one training sequence: FAB-MAP's detector model and exponent are calibrated on
+    it), then rtabmap_corridor (each frame's best earlier frame, the previous 10 excluded)
+    with FAB-MAP and the DBoW-style baseline side by side, and TUM fr2/desk through
+    FAB-MAP + geometric verification (its calib.yaml)."""
+    places = data / "places"
+    train_dirs = [places / "indoor_train" / "office_d435", places / "indoor_train" /
+                  "tum_fr3_office"]
+    rtab, tum = places / "rtabmap_corridor", places / "tum_fr2_desk"
+    if not all(d.is_dir() for d in (*train_dirs, rtab, tum)):
+        return {"measured": False, "reason": f"{places}: indoor_train, rtabmap_corridor or "
+                                             "tum_fr2_desk missing"}
+    fcfg = FeatureConfig(min_side=640)  # as `fabslam places` and `vocab train`
+    train_paths = [list_images(d) for d in train_dirs]
+    t0 = time.perf_counter()
+    train = [extract_descriptors(load_gray(p), fcfg) for ps in train_paths for p in ps]
+    rtab_paths, tum_paths = list_images(rtab), list_images(tum)
+    rtab_d = [extract_descriptors(load_gray(p), fcfg) for p in rtab_paths]
+    tum_d = [extract_descriptors(load_gray(p), fcfg) for p in tum_paths]
+    truth = load_truth(rtab / "truth.npy", len(rtab_paths))
+    out: dict[str, object] = {
+        "measured": True, "training_images": len(train),
+        "feature_seconds": round(time.perf_counter() - t0, 1),
+        "rtabmap_frames": len(rtab_paths),
+        "rtabmap_frames_without_features": [p.name for p, d in zip(rtab_paths, rtab_d,
+                                                                    strict=True) if not len(d)],
+        "exclude_recent": 10, "fabmap_filter_length": FILTER_LENGTH,
+        "baseline_filter_length": BASELINE_FILTER,
+    }
+    for n_words in sizes:
+        vocab = train_vocabulary(train, VocabularyConfig(n_words=n_words), fcfg.kind,
+                                 np.random.default_rng(0),
+                                 sequence_lengths=[len(p) for p in train_paths])
+        words = [vocab.observed_words(d) for d in rtab_d]
+        ids = [vocab.quantise(d) for d in rtab_d]
+        base = FabMapConfig(ignore_recent=10)
+        cal = calibrated(base, vocab)
+        res: dict[str, object] = {
+            "calibration": _round(vocab.stats["calibration"]),
+            "fabmap": _closures_fabmap(vocab, words, truth, base),
+            f"fabmap_filter_{FILTER_LENGTH}": _closures_fabmap(
+                vocab, words, truth, replace(base, sequence_length=FILTER_LENGTH)),
+            "fabmap_mean_field": _closures_fabmap(vocab, words, truth,
+                                                  replace(base, new_place="mean_field")),
+            "fabmap_published_rules": _closures_fabmap(
+                vocab, words, truth, replace(base, calibration="fixed", motion_model="clipped",
+                                             decision="place")),
+            "baseline_bow": _closures_bow(vocab, ids, truth, 10, 1),
+            f"baseline_bow_filter_{BASELINE_FILTER}": _closures_bow(vocab, ids, truth, 10,
+                                                                    BASELINE_FILTER),
+        }
+        r = res["fabmap"]["recall_at_threshold"]
+        rf = res[f"fabmap_filter_{FILTER_LENGTH}"]["recall_at_threshold"]
+        res["rtabmap_target"] = {
+            "fabmap_recall_at_threshold_100_precision": r
+            if res["fabmap"]["precision_at_threshold"] == 1.0 else 0.0,
+            "target": 0.95, "met": bool(r >= 0.95 and res["fabmap"]["precision_at_threshold"]
+                                        == 1.0),
+            "filtered_recall_at_threshold": rf, "filtered_target": 1.0,
+            "filtered_met": bool(rf >= 1.0),
+        }
+        res["tum_fr2_desk"] = _tum_verified(vocab, tum_paths, tum_d, tum / "calib.yaml")
+        res["fabmap_config"] = {k: getattr(cal, k) for k in (
+            "p_detect", "p_false", "likelihood_exponent", "p_new_place", "motion_model",
+            "motion_spread", "motion_weight", "decision", "match_threshold")}
+        out[f"words_{n_words}"] = res
+    return out
+
+
+def _tum_verified(vocab, paths: list[Path], descs: list[np.ndarray], calib: Path) -> dict:
+    """`fabslam places tum_fr2_desk --verify`: FAB-MAP's accepted matches, each verified
+    (a rejected one founds a new place); target: exactly 10-1 and 6-5 accepted and verified."""
+    words = [vocab.observed_words(d) for d in descs]
+    verifier = PairVerifier(paths, calib)
+    rec = recognise(fabmap_from_vocabulary(vocab, FabMapConfig(), np.random.default_rng(0)),
+                    words, verify=verifier)
+    name = {i: p.stem for i, p in enumerate(paths)}
+    checks = [{"pair": f"{name[c.query]}-{name[c.match]}", "verified": c.verified,
+               "inliers": c.inliers, "reason": c.reason} for c in verifier.checks]
+    good = {f"{name[c.query]}-{name[c.match]}" for c in verifier.checks if c.verified}
+    best = [f"{name[k]}-{name[int(j)]}" if j >= 0 else f"{name[k]}-none"
+            for k, j in enumerate(rec.candidate_image)]
+    return {"accepted_and_checked": checks, "best_earlier": best,
+            "met": good == {"10-1", "6-5"}}
+
+
 def _town_frames(town: Path) -> tuple[list[Path], np.ndarray]:
     """cam0 images of every session of a town in global (session-major) order, and the
     session of each."""
@@ -342,8 +464,8 @@ def _town_eval(vocab, words: list[np.ndarray], cfg: FabMapConfig, revisit: np.nd
         f"matches_p>={cfg.match_threshold}": {"correct": int((above & correct).sum()),
                                               "wrong": int((above & ~correct).sum())},
         "places": fm.n_places, "fabmap_ms_per_image": round(run_s / len(words) * 1e3, 2),
-        "met": bool(min(within["recall_at_100_precision"], across["recall_at_100_precision"],
-                        overall["recall_at_100_precision"]) >= 0.6),
+        "met": bool(min(r["recall_at_100_precision"] for r in (within, across, overall)
+                        if r["positives"]) >= 0.8),
     }
 
 
@@ -382,18 +504,32 @@ def bench_town(town: Path | None, train_town: Path | None, step: int, quick: boo
     }
     sizes = (10000,) if quick else (2000, 5000, 10000)
     for n_words in sizes:
+        # The training town is one drive observed every 3rd frame: one calibration sequence.
         vocab = train_vocabulary(train, VocabularyConfig(n_words=n_words), fcfg.kind,
-                                 np.random.default_rng(0))
+                                 np.random.default_rng(0), sequence_lengths=[len(train)])
         words = [vocab.observed_words(d) for d in descs]
+        s = bow_scores([vocab.quantise(d) for d in descs],
+                       idf_weights(vocab.training_occurrence()))
+        bj, bs = best_earlier(s, cfg.ignore_recent)
+        bow = np.column_stack([np.arange(len(descs)), bj, bs])
         out[f"words_{n_words}"] = {
             "mean_words_per_image": round(float(np.mean([len(w) for w in words])), 1),
+            "calibration": vocab.stats["calibration"],
             **_town_eval(vocab, words, cfg, revisit, sess),
-            # The published mean-field normaliser, untempered, for comparison.
-            "mean_field_kappa_1": _town_eval(
-                vocab, words, replace(cfg, new_place="mean_field", likelihood_exponent=1.0),
-                revisit, sess),
+            f"filter_{FILTER_LENGTH}": _town_eval(
+                vocab, words, replace(cfg, sequence_length=FILTER_LENGTH), revisit, sess),
+            "baseline_bow": {
+                "overall": _town_pr(bow, revisit, np.ones(len(descs), dtype=bool)),
+                "within_session": _town_pr(bow, revisit, sess == 0),
+                "across_sessions": _town_pr(bow, revisit, sess > 0),
+            },
+            # The published rules (fixed detector model and exponent, clipped motion prior,
+            # single-place decision), for comparison.
+            "published_rules": _town_eval(
+                vocab, words, replace(cfg, calibration="fixed", motion_model="clipped",
+                                      decision="place"), revisit, sess),
         }
-    out["target_recall_at_100_precision"] = 0.6
+    out["target_recall_at_100_precision"] = 0.8
     return out
 
 
@@ -409,7 +545,19 @@ def main() -> None:
                     help="image folders to train the TUM vocabulary and new-place samples on "
                          "(default: KITTI 06)")
     ap.add_argument("--quick", action="store_true", help="fewer images and sizes")
+    ap.add_argument("--places-only", action="store_true",
+                    help="only the real-image place-recognition protocol (and the town if given)")
+    ap.add_argument("--places-words", type=int, nargs="+", default=[5000],
+                    help="vocabulary sizes for the real-image protocol (default: 5000, the "
+                         "issue's baseline setting)")
     args = ap.parse_args()
+    if args.places_only:
+        result = {"load_average_1min": round(os.getloadavg()[0], 2),
+                  "real_places": bench_real_places(args.data, tuple(args.places_words)),
+                  "synthetic_town": bench_town(args.town, args.train_town, args.town_step,
+                                               args.quick)}
+        print(json.dumps(result, indent=2))
+        return
     rng = np.random.default_rng(0)
     fcfg = FeatureConfig(max_features=1000)
     t0 = time.perf_counter()
@@ -425,6 +573,7 @@ def main() -> None:
     result["inverted_vs_dense"] = bench_agreement(vocab, rng)
     result["inference"] = bench_inference(vocab, rng, args.quick)
     result["tum_fr2_desk"] = bench_tum(args.data, vocab, fcfg, args.tum_train)
+    result["real_places"] = bench_real_places(args.data, tuple(args.places_words))
     result["synthetic_town"] = bench_town(args.town, args.train_town, args.town_step,
                                           args.quick)
     result["exactness"] = ("FAB-MAP 1.0 and 2.0 posteriors (tempered or not) equal a "
