@@ -52,7 +52,7 @@ from vo_frontend.datasets.base import Frame
 from vo_frontend.datasets.base import Sequence as ImageSequence
 from vo_frontend.keyframes import Keyframe
 from vo_frontend.stereo import StereoVO, StereoVOConfig, VOResult
-from vo_frontend.verify import VerifyConfig, verify
+from vo_frontend.verify import Verification, VerifyConfig, verify
 
 logger = logging.getLogger(__name__)
 
@@ -338,6 +338,11 @@ def detect_loops(
 ) -> tuple[list[LoopCandidate], list[Edge]]:
     """Observe keyframes with FAB-MAP in order and verify every match geometrically.
 
+    Verification is part of FAB-MAP's decision: a match it accepts but geometry refutes
+    founds a new place instead of being absorbed into one it does not show (the decision of
+    `fabslam places --verify`). Candidates below FAB-MAP's threshold but above
+    `config.min_probability` are verified too, for closures FAB-MAP was unsure of.
+
     Args:
         fabmap: the place map (grows: a keyframe that matches nothing founds a new place).
         place_keys: keyframe key of each FAB-MAP place, in place order (appended to here).
@@ -357,7 +362,15 @@ def detect_loops(
     candidates: list[LoopCandidate] = []
     edges: list[Edge] = []
     for key, words in queries:
-        decision = fabmap.observe(words)
+        checked: dict[int, Verification] = {}
+
+        def check(place: int, key: tuple[int, int] = key,
+                  checked: dict[int, Verification] = checked) -> bool:
+            checked[place] = verify(keyframes[key], keyframes[place_keys[place]], camera,
+                                    config.verify, rng)
+            return checked[place].accepted
+
+        decision = fabmap.observe(words, verify=check)
         if trace is not None:
             best = place_keys[decision.candidate] if decision.candidate >= 0 else None
             trace.append((key, best, decision.candidate_probability))
@@ -367,7 +380,7 @@ def detect_loops(
             continue
         mkey = place_keys[decision.candidate]
         q, m = keyframes[key], keyframes[mkey]
-        v = verify(q, m, camera, config.verify, rng)
+        v = checked.get(decision.candidate) or verify(q, m, camera, config.verify, rng)
         edge_id = -1
         if v.accepted:
             edge_id = first_edge_id + len(edges)
