@@ -701,6 +701,8 @@ def _cmd_vocab_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_places(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     import numpy as np
 
     from appearance.evaluation import check_exclude, load_truth
@@ -755,20 +757,24 @@ def _cmd_places(args: argparse.Namespace) -> int:
         inference=args.inference, ignore_recent=args.ignore_recent, hybrid=args.hybrid,
         new_place=args.new_place.replace("-", "_"), sequence_length=args.sequence,
         **({} if args.threshold is None else {"match_threshold": args.threshold}),
-        **({} if args.likelihood_exponent is None
-           else {"likelihood_exponent": args.likelihood_exponent, "calibration": "fixed"}),
     )
+    if args.likelihood_exponent is not None:
+        # The learned detector model stays; only the exponent is the user's.
+        cfg = replace(calibrated(cfg, vocab), likelihood_exponent=args.likelihood_exponent,
+                      calibration="fixed")
     fm = fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(args.seed))
     verifier = PairVerifier(paths, calib, seed=args.seed) if calib is not None else None
     with ProgressBar("FAB-MAP", enabled=not args.quiet) as bar:
         rec = recognise(fm, words_per_image, gists, progress=bar, verify=verifier)
     checks = verifier.checks if verifier is not None else None
     write_text_atomic(args.out, places_csv(paths, rec, checks))
-    cal = vocab.stats.get("calibration") if cfg.calibration == "vocabulary" else None
+    cal = vocab.stats.get("calibration")
     summary, report = places_summary(rec, calibrated(cfg, vocab), truth, checks)
     summary = {"out": str(args.out), **summary, "vocabulary": source,
-               "calibration": ("the vocabulary's training sequences" if cal else
-                               "none in the vocabulary: FabMapConfig defaults"),
+               "calibration": ("none in the vocabulary: FabMapConfig defaults" if not cal else
+                               "the vocabulary's training sequences" +
+                               (" (exponent from --likelihood-exponent)"
+                                if args.likelihood_exponent is not None else "")),
                "images_without_features": empty}
     if args.plot is not None and report is not None:
         summary["plots"] = [str(args.plot), str(plot_places(args.plot, report, rec, truth))]

@@ -73,8 +73,12 @@ def test_places_writes_matches_and_precision_recall(
     assert all(r["match_index"] == "-1" for r in rows[1:4])
     assert float(rows[4]["probability"]) >= 0.9
     assert summary["images"] == 6 and summary["places"] == 4
-    assert summary["precision_recall"]["recall_at_100_precision"] == 1.0
+    assert summary["closures"]["swept_recall_at_100_precision"] == 1.0
+    assert summary["closures"]["recall_at_threshold"] == 1.0
+    assert summary["closures"]["precision_at_threshold"] == 1.0
     assert plot.stat().st_size > 1000
+    assert Path(summary["plots"][1]).name == "pr_matrix.png"
+    assert Path(summary["plots"][1]).stat().st_size > 1000
 
 
 def test_places_mean_field_normaliser_finds_the_same_revisits(
