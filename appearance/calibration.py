@@ -213,9 +213,20 @@ def calibrate_exponent(
         kappas: candidates (default: 60 values log-spaced over [0.005, 1]).
 
     Returns:
-        (kappa, mean log-loss in nats).
+        (kappa, mean log-loss in nats) over the queries that have a sample and a place
+        apart from them.
+
+    Raises:
+        VocabularyError: no such query.
     """
     ks = np.geomspace(0.005, 1.0, 60) if kappas is None else np.asarray(kappas)
+    # A query needs a sample and a place apart from it to be asked as a new place.
+    ok = sample_mask.any(axis=1) & revisit_mask.any(axis=1)
+    if not ok.any():
+        raise VocabularyError("calibration: no training frame lies farther than the repeat "
+                              "gap from another (the training sequences are too short)")
+    ll_place, revisit_mask = ll_place[ok], revisit_mask[ok]
+    ll_sample, sample_mask = ll_sample[ok], sample_mask[ok]
     best = (np.inf, 1.0)
     for k in ks:
         lls = np.where(sample_mask, k * ll_sample, -np.inf)

@@ -596,9 +596,14 @@ def train_vocabulary(
     if sequence_lengths is not None and max(sequence_lengths, default=0) >= 3:
         from appearance.calibration import calibrate
 
-        cal = calibrate(tree, trained.training_occurrence(), sequence_lengths)
-        stats["calibration"] = cal.as_dict()
-        logger.info("calibration on the training sequences: %s", cal.as_dict())
+        try:
+            cal = calibrate(tree, trained.training_occurrence(), sequence_lengths)
+        except VocabularyError as exc:
+            # A vocabulary is still useful without it: FAB-MAP then uses its config's values.
+            logger.warning("no FAB-MAP calibration stored: %s", exc)
+        else:
+            stats["calibration"] = cal.as_dict()
+            logger.info("calibration on the training sequences: %s", cal.as_dict())
     return replace(trained, chow_liu=tree, stats={**trained.stats, **stats})
 
 
