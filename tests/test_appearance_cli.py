@@ -146,3 +146,66 @@ def test_bad_input(images: dict[str, Path], vocab: Path, tmp_path: Path, capsys)
     _fails(["-q", "places", str(images["test"]), "--vocab", str(vocab), "--out", out,
             "--plot", str(tmp_path / "p.png")], capsys, "needs --truth")
     assert not Path(out).exists()
+
+
+def test_places_bad_sequences(images: dict[str, Path], vocab: Path, tmp_path: Path,
+                              capsys) -> None:
+    out = tmp_path / "m.csv"
+    # A window as long as the sequence leaves no candidate: an error naming the window.
+    _fails(["-q", "places", str(images["test"]), "--vocab", str(vocab), "--out", str(out),
+            "--exclude", "5"], capsys, "exclusion window of 5", "6 images")
+    # Images without any feature.
+    blank = tmp_path / "blank"
+    blank.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(blank / f"{k}.png"), np.full((120, 160), 128, np.uint8))
+    _fails(["-q", "places", str(blank), "--vocab", str(vocab), "--out", str(out)], capsys,
+           str(blank), "no features in any of the 3 images")
+    # A truth file of another size.
+    pairs = tmp_path / "t.csv"
+    pairs.write_text("9,0\n")
+    _fails(["-q", "places", str(images["test"]), "--vocab", str(vocab), "--out", str(out),
+            "--truth", str(pairs)], capsys, str(pairs), "out of range")
+    # A single image: a stated empty result.
+    one = tmp_path / "one"
+    one.mkdir()
+    cv2.imwrite(str(one / "a.png"), _texture(7))
+    capsys.readouterr()
+    assert main(["-q", "places", str(one), "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["matches"] == 0 and "single image" in summary["note"]
+    assert len(out.read_text().splitlines()) == 2
+    # Some images without features: stated, and they never match.
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    for k, p in enumerate(sorted(images["test"].iterdir())):
+        cv2.imwrite(str(mixed / f"{k:02d}.png"), cv2.imread(str(p), cv2.IMREAD_GRAYSCALE))
+    cv2.imwrite(str(mixed / "03.png"), np.full((160, 200), 90, np.uint8))
+    assert main(["-q", "places", str(mixed), "--vocab", str(vocab), "--out", str(out),
+                 "--features", "150"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["images_without_features"] == [str(mixed / "03.png")]
+
+
+def test_places_verify_adds_columns_and_needs_intrinsics(
+    images: dict[str, Path], vocab: Path, tmp_path: Path, capsys
+) -> None:
+    out = tmp_path / "m.csv"
+    _fails(["-q", "places", str(images["test"]), "--vocab", str(vocab), "--out", str(out),
+            "--verify"], capsys, "--calib")
+    calib = tmp_path / "calib.yaml"
+    calib.write_text("fx: 200\nfy: 200\ncx: 100\ncy: 80\n")
+    capsys.readouterr()
+    assert main(["-q", "places", str(images["test"]), "--vocab", str(vocab), "--out", str(out),
+                 "--features", "150", "--likelihood-exponent", "1", "--verify",
+                 "--calib", str(calib)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    rows = list(csv.DictReader(out.open()))
+    assert list(rows[0]) == ["index", "path", "match_index", "match_path", "probability",
+                             "verified", "inliers"]
+    checked = [r for r in rows if r["verified"] != ""]
+    # Each match FAB-MAP accepted was verified; the 3 px shifted copies of a random texture
+    # are the same image up to a translation: a pure rotation or a plane, never a pose.
+    assert checked and all(r["match_index"] != "-1" for r in checked)
+    assert len(summary["verified"]) + len(summary["rejected_by_verification"]) == len(checked)
+    assert all(r["verified"] in ("0", "1") and int(r["inliers"]) >= 0 for r in checked)
