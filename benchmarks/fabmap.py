@@ -36,7 +36,25 @@ DIR/places/truth.npy restricted to the observed frames. The convention (decided 
   session; a correct match to a revisited place of the same later session also counts).
 
 Without --train-town the town is not measured: a vocabulary learned on the test images would
-flatter the result.
+flatter the result. On the town the DBoW-style baseline (appearance/bow_baseline.py: tf-idf,
+L1 score, same vocabulary, same window) is reported beside FAB-MAP, and the vocabulary is
+calibrated on the training town (one drive: its detector model and likelihood exponent).
+
+"real_places" (always; alone with --places-only): the issue's real-image protocol. The
+vocabulary (5000 words by default, --places-words) is trained on DIR/places/indoor_train only,
+each folder one training sequence, so FAB-MAP's calibration comes from there. Then:
+
+- rtabmap_corridor: each frame's best earlier frame, the previous 10 frames excluded, recall
+  at 100 % precision and PR area, at FAB-MAP's default threshold and swept
+  (appearance.evaluation.evaluate_closures); FAB-MAP as shipped, with its temporal filter
+  (FILTER_LENGTH, chosen on the town), with the mean-field normaliser, and with the published
+  rules (fixed detector model and exponent, clipped motion prior, single-place decision);
+  beside it the baseline, single images and with its 10-frame sequence filter.
+- TUM fr2/desk: `fabslam places --verify` (calib.yaml beside the frames): every match FAB-MAP
+  accepts is verified, a refuted one founds a new place; the target is exactly 10-1 and 6-5
+  accepted and verified.
+
+    .venv/bin/python benchmarks/fabmap.py --places-only [--town DIR --train-town DIR2]
 """
 
 from __future__ import annotations

@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from appearance.bow_baseline import bow_scores, idf_weights, sequence_filter
+from appearance.evaluation import best_earlier, evaluate_closures, load_truth
 from appearance.fabmap import (
     FabMapConfig,
     fabmap_from_vocabulary,
@@ -28,6 +30,7 @@ from appearance.fabmap import (
     run_places,
 )
 from appearance.features import FeatureConfig, extract_descriptors
+from appearance.recognition import recognise
 from appearance.vocabulary import VocabularyConfig, train_vocabulary
 from tests.conftest import need
 from vo_frontend.datasets.base import list_images, load_gray
@@ -54,3 +57,44 @@ def test_tum_desk_revisits(shared_data: Path) -> None:
     assert best[9][0] == 1 and best[9][1] >= 0.9
     assert best[5][0] == 5 and best[5][1] >= 0.9
     assert all(p <= 0.5 for k, (_, p) in enumerate(best) if k not in (5, 9))
+
+
+@pytest.fixture(scope="module")
+def indoor(shared_data: Path):
+    """A 5000-word vocabulary trained (and calibrated) on places/indoor_train only, and the
+    rtabmap_corridor frames described with the same features."""
+    train_dirs = [need(shared_data / "places" / "indoor_train" / d)
+                  for d in ("office_d435", "tum_fr3_office")]
+    rtab = need(shared_data / "places" / "rtabmap_corridor")
+    fcfg = FeatureConfig(min_side=640)
+    paths = [list_images(d) for d in train_dirs]
+    train = [extract_descriptors(load_gray(p), fcfg) for ps in paths for p in ps]
+    vocab = train_vocabulary(train, VocabularyConfig(n_words=5000), "rootsift",
+                             np.random.default_rng(0), sequence_lengths=[len(p) for p in paths])
+    descs = [extract_descriptors(load_gray(p), fcfg) for p in list_images(rtab)]
+    return vocab, descs, load_truth(rtab / "truth.npy", len(descs))
+
+
+@pytest.mark.slow
+def test_rtabmap_corridor_fabmap_beside_the_baseline(indoor) -> None:
+    """The issue's protocol (previous 10 frames excluded). Measured: FAB-MAP accepts 34 of
+    the 44 revisits at its default threshold, all correct (0.77; the target 0.95 is not
+    reached), best earlier place right for all 44; the baseline reaches 0.89 swept (1.00
+    with its 10-frame filter). Nothing here was chosen on these frames: the calibration
+    comes from indoor_train (p_detect 0.65, p_false 0.0103, exponent 0.0885)."""
+    vocab, descs, truth = indoor
+    cal = vocab.stats["calibration"]
+    assert cal["p_detect"] == pytest.approx(0.65, abs=0.02)
+    assert cal["likelihood_exponent"] == pytest.approx(0.0885, rel=0.2)
+    rec = recognise(fabmap_from_vocabulary(vocab, FabMapConfig(ignore_recent=10),
+                                           np.random.default_rng(0)),
+                    [vocab.observed_words(d) for d in descs])
+    fab = evaluate_closures(rec.candidate_image, rec.candidate_probability, truth, 10, 0.9)
+    assert fab.precision_at_threshold == 1.0
+    assert fab.recall_at_threshold >= 0.7
+    assert int(fab.correct.sum()) >= 43
+    s = bow_scores([vocab.quantise(d) for d in descs], idf_weights(vocab.training_occurrence()))
+    base = evaluate_closures(*best_earlier(s, 10), truth, 10)
+    assert base.swept.recall_at_100 >= 0.8
+    filt = evaluate_closures(*best_earlier(sequence_filter(s, 10), 10), truth, 10)
+    assert filt.swept.recall_at_100 >= 0.95
