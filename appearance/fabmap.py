@@ -98,7 +98,11 @@ class FabMapConfig:
         p_false: p(z = 1 | e = 0), false-positive probability (0 < p_false < p_detect).
         p_new_place: prior probability that an observation comes from an unseen place.
         motion_spread: the motion model moves the previous belief to places created within
-            this many steps of it (topological neighbours along the route).
+            this many steps of it (topological neighbours along the route); the
+            "neighbourhood" decision sums over the same places. 2 was chosen on the synthetic
+            town (2 sessions x 300 frames, every 2nd frame): recall at 100 % precision 0.74 /
+            0.88 with 5k / 10k words against 0.55 / 0.69 with 1 (0.88 / 0.97 against 0.84 /
+            0.95 with the temporal filter L = 3).
         motion_weight: share of the place prior mass given by the motion model; the rest is
             spread uniformly over all places (so loops to far-away places stay possible).
         n_samples: training images used as sampled places for the new-place likelihood.
@@ -139,13 +143,15 @@ class FabMapConfig:
         sequence_length: L of the temporal-consistency filter: the evidence for place j is
             the mean log-likelihood ratio (against the new place) of the last L queries at
             places j, j-1, .., j-L+1 (a revisit follows the old route in order; an alias
-            rarely lines up over L frames); 1 = off.
+            rarely lines up over L frames); 1 = off (images need not be a sequence).
+            On the synthetic town L = 3 beat 1 and 5 (see motion_spread), so `fabslam run`,
+            whose keyframes are a sequence, uses 3.
     """
 
     p_detect: float = 0.39
     p_false: float = 0.005
     p_new_place: float = 0.9
-    motion_spread: int = 1
+    motion_spread: int = 2
     motion_weight: float = 0.5
     n_samples: int = 200
     new_place: str = "sampled"

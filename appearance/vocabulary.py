@@ -463,6 +463,20 @@ def _check_arrays(v: Vocabulary, where: str) -> None:
         )
 
 
+# Default vocabulary size: 10k words, chosen on the synthetic town (recall at 100 % precision
+# 0.88 / 0.97 with 10k words against 0.74 / 0.88 with 5k, benchmarks/fabmap.py --town), but at
+# least 10 training descriptors per word (the town's 10k words had about 10 each), so a small
+# training set (indoor_train: 64k descriptors, 6.4k words) does not split its clusters into
+# words of one or two descriptors.
+DEFAULT_WORDS = 10_000
+MIN_DESCRIPTORS_PER_WORD = 10
+
+
+def default_vocabulary_size(n_descriptors: int) -> int:
+    """The default number of words for a training set of n_descriptors (see DEFAULT_WORDS)."""
+    return int(max(2, min(DEFAULT_WORDS, n_descriptors // MIN_DESCRIPTORS_PER_WORD)))
+
+
 def train_words(
     descriptors: np.ndarray,
     config: VocabularyConfig,

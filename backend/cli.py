@@ -566,7 +566,9 @@ def _add_vocab(sub: argparse._SubParsersAction) -> None:
     )
     t.add_argument("inputs", nargs="+", type=Path, metavar="IMAGES_OR_DIRS")
     t.add_argument("--out", type=Path, required=True, help="vocabulary file (.npz)")
-    t.add_argument("--words", type=_positive_int, default=5000, help="vocabulary size")
+    t.add_argument("--words", type=_positive_int, default=None,
+                   help="vocabulary size (default: 10000, at most a tenth of the training "
+                        "descriptors)")
     t.add_argument("--seed", type=_nonneg_int, default=0, help="random seed")
     t.add_argument("--features", type=_positive_int, default=1000, help="features per image")
     t.add_argument("--descriptor", choices=("rootsift", "sift"), default="rootsift")
@@ -591,7 +593,7 @@ def _add_vocab(sub: argparse._SubParsersAction) -> None:
                         "truth goes to NAME_matrix.png")
     q.add_argument("--threshold", type=_positive_float, default=None,
                    help="posterior a match needs (default 0.9)")
-    q.add_argument("--words", type=_positive_int, default=5000,
+    q.add_argument("--words", type=_positive_int, default=None,
                    help="vocabulary size when training without --vocab")
     q.add_argument("--seed", type=_nonneg_int, default=0, help="random seed")
     q.add_argument("--features", type=_positive_int, default=1000, help="features per image")
@@ -679,6 +681,17 @@ def _train_vocab(descs: list, gists: list | None, words: int, kind: str, seed: i
         )
 
 
+def _words(requested: int | None, descs: list, cap: bool = False) -> int:
+    """--words, or the default size for these descriptors; `cap` keeps 4 descriptors per
+    word at least (training on the evaluated images, which may be few)."""
+    from appearance.vocabulary import default_vocabulary_size
+
+    n = sum(d.shape[0] for d in descs)
+    if requested is None:
+        return default_vocabulary_size(n)
+    return min(requested, max(2, n // 4)) if cap else requested
+
+
 def _input_lengths(inputs: Sequence[Path]) -> list[int]:
     """Images per input (a folder is one recorded sequence, a file one image)."""
     from vo_frontend.datasets.base import list_images
@@ -693,7 +706,8 @@ def _cmd_vocab_train(args: argparse.Namespace) -> int:
     descs, gists = _describe_images(paths, args.descriptor, args.features, True, args.quiet)
     # Each folder is a training sequence: FAB-MAP's detector model and likelihood exponent are
     # calibrated on its consecutive frames (appearance.calibration).
-    vocab = _train_vocab(descs, gists, args.words, args.descriptor, args.seed, args.quiet,
+    vocab = _train_vocab(descs, gists, _words(args.words, descs), args.descriptor, args.seed,
+                         args.quiet,
                          _input_lengths(args.inputs))
     save_vocabulary(vocab, args.out)
     print_json({"out": str(args.out), "images": len(paths), **vocab.stats})
@@ -740,7 +754,7 @@ def _cmd_places(args: argparse.Namespace) -> int:
                     "note": "a single image: no earlier place to match"})
         return 0
     if vocab is None:
-        words = min(args.words, max(2, sum(d.shape[0] for d in descs) // 4))
+        words = _words(args.words, descs, cap=True)
         logger.warning("no --vocab: training a %d-word vocabulary on the %d images being "
                        "evaluated; each query's new-place term leaves out its own image and "
                        "its neighbours", words, len(paths))

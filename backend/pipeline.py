@@ -76,7 +76,9 @@ class LoopConfig:
             at KITTI's full 1226 px costs ~110 ms a frame, at 640 px ~38 ms, with the same
             words once the vocabulary was learned at that scale too.
         fabmap: FAB-MAP settings. `ignore_recent` keeps the last keyframes out of the
-            candidates (consecutive keyframes share most words; a "loop" to them is no loop).
+            candidates (consecutive keyframes share most words; a "loop" to them is no loop);
+            keyframes are a sequence, so the temporal filter is on (L = 3, chosen on the
+            synthetic town, see `FabMapConfig.sequence_length`).
         min_probability: FAB-MAP's best place for a keyframe becomes a loop candidate from
             this posterior on, whether or not FAB-MAP itself calls it the same place
             (`fabmap.match_threshold` decides whether the keyframe founds a new place).
@@ -91,7 +93,8 @@ class LoopConfig:
 
     enabled: bool = True
     features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_side=640))
-    fabmap: FabMapConfig = field(default_factory=lambda: FabMapConfig(ignore_recent=20))
+    fabmap: FabMapConfig = field(
+        default_factory=lambda: FabMapConfig(ignore_recent=20, sequence_length=3))
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     loop_sigma_floor: tuple[float, ...] = (0.004, 0.004, 0.004, 0.03, 0.03, 0.03)
     min_probability: float = 0.1
