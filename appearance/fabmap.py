@@ -25,8 +25,14 @@ logit p(e_q | L) = logit p(e_q) + m log(p_detect / p_false) + (n - m) log((1 - p
 (1 - p_false)).
 
 The location prior comes from a topological motion model: the previous posterior is spread
-evenly over each place's neighbours (places created within `motion_spread` steps of it),
-blended with a uniform share, and `p_new_place` is held out for an unseen place. The new
+evenly over each place's neighbours (places created within `motion_spread` steps of it);
+with the default "frontier" model the neighbour after the newest place is the new place, so
+a camera exploring is expected at a new place and one following an old route at that
+route's next place. It is blended with a stationary share (uniform over places,
+`p_new_place` for an unseen one). Consecutive frames of one physical place share the
+belief, so by default a match is decided on the posterior mass of the best place and its
+topological neighbours ("neighbourhood" decision). An optional temporal-consistency filter
+averages the evidence of the last few queries along the route (`sequence_length`). The new
 place's likelihood is, by default, the mean likelihood of place models built from sampled
 training images (the "sampling" normaliser); the alternative Cummins & Newman also give is the
 "mean field" one, the likelihood of a single average place whose p(e_q) is the prior of a
@@ -44,9 +50,13 @@ p(Z | L)^kappa (`likelihood_exponent`), i.e. the evidence of about kappa times t
 words counted as independent; the sampled new-place term is tempered alike (it is the mean of
 the tempered sample likelihoods), so kappa = 1 is the model as published. kappa only rescales
 log-likelihoods: the ranking of places for one query is unchanged, the probabilities become
-graded. The default was chosen on the synthetic town and TUM benchmarks (benchmarks/fabmap.py)
-with 10k-word vocabularies; smaller vocabularies give less evidence per image and want a
-larger kappa (about 0.1 at 2k words).
+graded. By default (`calibration="vocabulary"`) kappa and the detector model p_detect /
+p_false are learned from the vocabulary's training sequences (`appearance.calibration`:
+word repeat rates between consecutive frames, and the kappa of least log-loss on revisits
+simulated from them); indoor_train gives p_detect 0.65, p_false 0.0103, kappa 0.089 (5k
+words), one drive of the synthetic town 0.49, 0.016, 0.089 (10k words). The config's own
+values (the published 0.39 / 0.005, kappa 0.05 chosen earlier on the town) apply only to
+vocabularies without a calibration.
 
 Two inference paths compute the same numbers:
 
