@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from fabslam.errors import ConfigError, VocabularyError
+from fabslam.core.errors import ConfigError, VocabularyError
 
 
 @dataclass(frozen=True)

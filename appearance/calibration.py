@@ -41,7 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from appearance.chow_liu import ChowLiuTree
-from fabslam.errors import VocabularyError
+from fabslam.core.errors import VocabularyError
 
 # p(e_q) clipping of `appearance.fabmap` (a rare word's prior stays positive).
 _P_E_MIN = 1e-4

@@ -75,23 +75,28 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from typing import Literal
+from typing import Any, Literal, Protocol, get_args
 
 import numpy as np
-from scipy.special import expit, logit
+from scipy.special import expit, logit, logsumexp
 
 from appearance.chow_liu import ChowLiuTree
-from appearance.vocabulary import Vocabulary
-from fabslam.errors import ConfigError, VocabularyError
-from fabslam.progress import Progress, no_progress
+from fabslam.core.errors import ConfigError, VocabularyError
+from fabslam.core.progress import Progress, no_progress
 
 logger = logging.getLogger(__name__)
 
-INFERENCE_KINDS = ("dense", "inverted")
-NEW_PLACE_METHODS = ("sampled", "mean_field")
-DECISIONS = ("neighbourhood", "place")
-MOTION_MODELS = ("frontier", "clipped")
-CALIBRATIONS = ("vocabulary", "fixed")
+InferenceKind = Literal["dense", "inverted"]
+NewPlaceMethod = Literal["sampled", "mean_field"]
+DecisionRule = Literal["neighbourhood", "place"]
+MotionModel = Literal["frontier", "clipped"]
+CalibrationSource = Literal["vocabulary", "fixed"]
+# The runtime choices, derived from the types so there is one list.
+INFERENCE_KINDS: tuple[InferenceKind, ...] = get_args(InferenceKind)
+NEW_PLACE_METHODS: tuple[NewPlaceMethod, ...] = get_args(NewPlaceMethod)
+DECISIONS: tuple[DecisionRule, ...] = get_args(DecisionRule)
+MOTION_MODELS: tuple[MotionModel, ...] = get_args(MotionModel)
+CALIBRATIONS: tuple[CalibrationSource, ...] = get_args(CalibrationSource)
 
 # p(e_q = 1) is kept inside [_P_E_MIN, 1 - _P_E_MIN]: a word rarer in training than the
 # false-positive rate would otherwise get a zero (or negative) existence prior.
@@ -164,20 +169,20 @@ class FabMapConfig:
     motion_spread: int = 2
     motion_weight: float = 0.5
     n_samples: int = 200
-    new_place: str = "sampled"
+    new_place: NewPlaceMethod = "sampled"
     match_threshold: float = 0.9
     ignore_recent: int = 0
     update_on_match: bool = False
-    inference: str = "inverted"
+    inference: InferenceKind = "inverted"
     hybrid: bool = False
     gist_weight: float = 0.5
     gist_scale: float = 0.3
     bow_weight: float = 0.5
     bow_scale: float = 0.3
     likelihood_exponent: float = 0.05
-    calibration: Literal["vocabulary", "fixed"] = "vocabulary"
-    decision: Literal["neighbourhood", "place"] = "neighbourhood"
-    motion_model: Literal["frontier", "clipped"] = "frontier"
+    calibration: CalibrationSource = "vocabulary"
+    decision: DecisionRule = "neighbourhood"
+    motion_model: MotionModel = "frontier"
     sequence_length: int = 1
 
     def __post_init__(self) -> None:
@@ -234,6 +239,29 @@ class FabMapConfig:
         for name in ("gist_scale", "bow_scale"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name}: expected > 0, found {getattr(self, name)}")
+
+
+class TrainedVocabulary(Protocol):
+    """What FAB-MAP reads of a trained vocabulary (`appearance.vocabulary.Vocabulary`).
+
+    Named structurally, not imported: training a vocabulary calibrates FAB-MAP on its training
+    sequences (`appearance.calibration`, which runs FAB-MAP), so this module must not import
+    the vocabulary module back.
+    """
+
+    @property
+    def chow_liu(self) -> ChowLiuTree | None: ...
+
+    @property
+    def n_training_images(self) -> int: ...
+
+    @property
+    def training_gist(self) -> np.ndarray: ...
+
+    @property
+    def stats(self) -> dict[str, Any]: ...
+
+    def training_words(self, i: int) -> np.ndarray: ...
 
 
 # ---------------------------------------------------------------------------------------------
@@ -653,6 +681,7 @@ class InvertedStore:
             if n_codes == 1:
                 weights = np.repeat(corr[:, 0], lens)
             else:
+                assert codes is not None  # asked for when n_codes > 1
                 weights = corr.ravel()[np.repeat(np.arange(act.shape[0]) * n_codes, lens) + codes]
             out += np.bincount(places, weights=weights, minlength=n_pl)
         return out
@@ -722,13 +751,6 @@ class PlaceMatch:
     rejected: bool = False
 
 
-def _logsumexp(x: np.ndarray) -> float:
-    m = float(np.max(x))
-    if not np.isfinite(m):
-        return m
-    return m + float(np.log(np.sum(np.exp(x - m))))
-
-
 def _unit(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
     n = np.linalg.norm(v, axis=-1, keepdims=True)
@@ -782,7 +804,7 @@ class FabMap:
         idx = np.arange(len(samples) if config.new_place == "sampled" else 0)
         if len(idx) > config.n_samples:
             idx = np.sort(rng.choice(len(samples), config.n_samples, replace=False))
-        sample_words = [self.model.check_words(samples[i]) for i in idx]
+        sample_words = [self.model.check_words(samples[int(i)]) for i in idx]
         frames = (np.full(len(samples), -1, np.int64) if sample_frames is None
                   else np.asarray(sample_frames, dtype=np.int64).ravel())
         if frames.shape[0] != len(samples):
@@ -882,6 +904,7 @@ class FabMap:
         cfg = self.config
         n = uniform.shape[0]
         s = cfg.motion_spread
+        assert self._prev is not None  # the caller checked
         prev = np.zeros(n)
         m = min(n, self._prev.shape[0])
         prev[:m] = self._prev[:m]
@@ -966,7 +989,7 @@ class FabMap:
                 self._samples, w, g, self._sample_gist, self._sample_support
             )
         ll_s = ll_s[~near]
-        return self._normalise(ll, float(_logsumexp(ll_s) - np.log(ll_s.shape[0])))
+        return self._normalise(ll, float(logsumexp(ll_s) - np.log(ll_s.shape[0])))
 
     def _sequence_ll(self, ll: np.ndarray, ll_new: float) -> np.ndarray:
         """The temporal-consistency filter (config.sequence_length): mean log-likelihood
@@ -987,7 +1010,7 @@ class FabMap:
             ll = self._sequence_ll(ll, ll_new)
         log_pl, log_pn = self._log_prior()
         joint = np.r_[ll + log_pl, ll_new + log_pn]
-        post = np.exp(joint - _logsumexp(joint))
+        post = np.exp(joint - logsumexp(joint))
         return Posterior(post[:-1], float(post[-1]), ll, ll_new, raw)
 
     def observe(
@@ -1026,6 +1049,7 @@ class FabMap:
             if cfg.update_on_match:
                 self._places.update(cand, w)
                 if cfg.hybrid:
+                    assert gist is not None  # _posterior raised ConfigError otherwise
                     self._gist_sum[cand] = self._gist_sum[cand] + _unit(gist)
             self._prev = post.places / max(post.places.sum(), 1e-300)
         else:
@@ -1033,10 +1057,12 @@ class FabMap:
             self._places.add(w)
             self._created = np.append(self._created, k)
             if cfg.hybrid:
+                assert gist is not None  # _posterior raised ConfigError otherwise
                 self._gist_sum.append(_unit(gist))
             self._prev = np.r_[post.places, post.new]
         self._n_obs += 1
         if cfg.sequence_length > 1:
+            assert post.single_ratio is not None  # _normalise sets it
             self._history = [*self._history[-(cfg.sequence_length - 2):], post.single_ratio] \
                 if cfg.sequence_length > 2 else [post.single_ratio]
         self.last_posterior = post
@@ -1044,7 +1070,7 @@ class FabMap:
 
 
 def fabmap_from_vocabulary(
-    vocab: Vocabulary, config: FabMapConfig, rng: np.random.Generator
+    vocab: TrainedVocabulary, config: FabMapConfig, rng: np.random.Generator
 ) -> FabMap:
     """An empty map using a vocabulary's Chow-Liu tree and training images as samples.
 
@@ -1061,7 +1087,7 @@ def fabmap_from_vocabulary(
                   None if frames is None else np.asarray(frames, dtype=np.int64))
 
 
-def calibrated(config: FabMapConfig, vocab: Vocabulary) -> FabMapConfig:
+def calibrated(config: FabMapConfig, vocab: TrainedVocabulary) -> FabMapConfig:
     """The config with the vocabulary's learned detector model and exponent when
     config.calibration == "vocabulary" and the vocabulary has a calibration."""
     cal = vocab.stats.get("calibration")

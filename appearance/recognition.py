@@ -14,8 +14,8 @@ import numpy as np
 
 from appearance.fabmap import FabMap, PlaceMatch
 from appearance.vocabulary import Vocabulary
-from fabslam.errors import VocabularyError
-from fabslam.progress import Progress, no_progress
+from fabslam.core.errors import VocabularyError
+from fabslam.core.progress import Progress, no_progress
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,6 +84,7 @@ def recognise(
     for k, w in enumerate(word_lists):
         check = None if verify is None else (lambda p, k=k: verify(k, founders[p]))
         m = fabmap.observe(w, None if gists is None else gists[k], check)
+        assert fabmap.last_posterior is not None  # observe sets it
         places = fabmap.last_posterior.places
         post[k, founders] = places  # the posterior came before this image founded a place
         if m.match >= 0:

@@ -18,26 +18,28 @@ them), optional training GIST descriptors, and training statistics as JSON.
 
 from __future__ import annotations
 
-import ctypes
 import json
 import logging
 import os
+import threading
 import time
 import zipfile
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from functools import cached_property, lru_cache
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import scipy.sparse as sp
+from threadpoolctl import ThreadpoolController
 
 from appearance.chow_liu import ChowLiuTree, learn_chow_liu
-from appearance.features import DESCRIPTOR_DIM, DESCRIPTOR_KINDS
-from fabslam.atomic import atomic_file
-from fabslam.errors import ConfigError, VocabularyError
-from fabslam.progress import Progress, no_progress
+from appearance.features import DESCRIPTOR_DIM, DESCRIPTOR_KINDS, DescriptorKind
+from fabslam.core.atomic import atomic_file
+from fabslam.core.errors import ConfigError, VocabularyError
+from fabslam.core.progress import Progress, no_progress
 
 logger = logging.getLogger(__name__)
 
@@ -97,43 +99,35 @@ class VocabularyConfig:
 
 
 @lru_cache(maxsize=1)
-def _blas_thread_setters() -> tuple[Callable[[int], int], ...]:
-    """`openblas_set_num_threads_local` of every OpenBLAS loaded in this process (numpy's and
-    scipy's bundle their own); empty where there is none (another BLAS, not Linux, OpenBLAS
-    older than 0.3.27)."""
-    setters = []
-    try:
-        with open("/proc/self/maps") as fh:
-            libs = {line.split()[-1] for line in fh if "openblas" in line.lower()}
-    except OSError:
-        return ()
-    for lib in sorted(libs):
-        try:
-            fn = ctypes.CDLL(lib).openblas_set_num_threads_local
-        except (OSError, AttributeError):
-            continue
-        fn.argtypes, fn.restype = [ctypes.c_int], ctypes.c_int
-        setters.append(fn)
-    return tuple(setters)
+def _blas_controller() -> ThreadpoolController:
+    """threadpoolctl's view of the BLAS/OpenMP libraries loaded in this process (numpy's and
+    scipy's OpenBLAS bundle their own). Made once: scanning the loaded libraries costs ~1 ms,
+    a limit through it ~25 us."""
+    return ThreadpoolController()
+
+
+# One block at a time: OpenBLAS (pthreads build) has one process-wide thread count, and
+# threadpoolctl lets only the thread that set it restore it.
+_blas_lock = threading.RLock()
 
 
 @contextmanager
 def single_threaded_blas() -> Iterator[None]:
-    """Run the enclosed matrix products on one BLAS thread (this thread only, then restored).
+    """Run the enclosed matrix products on one BLAS thread, then restore the thread count.
 
     Quantisation is many small products (a descriptor batch against one cell's words). A
     multi-threaded OpenBLAS hands each to a second thread and waits for it; on a shared,
     loaded machine that thread often is not scheduled for a whole timeslice, which turned
     5 ms per 1000 descriptors into a 200-600 ms tail. One thread does the same work at full
     speed with no waiting.
+
+    The limit is set with threadpoolctl. OpenBLAS's thread count is process-wide: while a
+    thread is inside, every BLAS call of the process runs on one thread. Blocks of different
+    threads run one after the other (a lock), so each restores what it set; overlapping
+    blocks would otherwise restore in the wrong order or, in threadpoolctl, not at all.
     """
-    setters = _blas_thread_setters()
-    previous = [fn(1) for fn in setters]
-    try:
+    with _blas_lock, _blas_controller().limit(limits=1, user_api="blas"):
         yield
-    finally:
-        for fn, k in zip(setters, previous, strict=True):
-            fn(k)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -182,6 +176,22 @@ def kmeans(
     x: np.ndarray, k: int, rng: np.random.Generator, max_iter: int = 20, tol: float = 1e-4
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """k-means++ seeding followed by Lloyd iterations.
+
+    Ours rather than a library's, measured (benchmarks/kmeans.py: 50,000 RootSIFT descriptors
+    of the indoor training images, 2000 clusters, 20 iterations each, one inertia function;
+    two runs on the shared 2-core machine at load ~19, so compare the ratios):
+
+    - ours: 186-189 s, inertia 0.0906 (k-means++ seeding 128 s of it, Lloyd ~60 s);
+    - cv2.kmeans (KMEANS_PP_CENTERS): 266-297 s (1.4-1.6x ours), inertia 0.0879 (3 % lower);
+    - scipy.cluster.vq.kmeans2: its k-means++ seeding is quadratic in k (26 s already for
+      5000 x 200, where cv2 needed 0.6 s for seeding and 5 iterations), so not usable at
+      vocabulary size; with random-point seeding 54-71 s but inertia 0.0913 (0.7 % higher,
+      and empty clusters are only warned about); its Lloyd iterations from our seeds took
+      115 s against our ~60 s, inertia 0.0900.
+
+    None is as good and faster: cv2 is better by 3 % in inertia at 1.5x the time, scipy is
+    faster only with a worse seeding, and our Lloyd step (one BLAS product per chunk, a sparse
+    sum for the means) is the fastest of the three.
 
     Args:
         x: (n, D) points, n >= k.
@@ -270,7 +280,7 @@ class Vocabulary:
     words: np.ndarray
     cell_centres: np.ndarray
     cell_offsets: np.ndarray
-    descriptor: str
+    descriptor: DescriptorKind
     n_probe: int
     chow_liu: ChowLiuTree | None
     training_indptr: np.ndarray = field(default_factory=lambda: np.zeros(1, dtype=np.int64))
@@ -480,7 +490,7 @@ def default_vocabulary_size(n_descriptors: int) -> int:
 def train_words(
     descriptors: np.ndarray,
     config: VocabularyConfig,
-    descriptor: str,
+    descriptor: DescriptorKind,
     rng: np.random.Generator,
     progress: Progress = no_progress,
 ) -> Vocabulary:
@@ -554,7 +564,7 @@ def train_words(
 def train_vocabulary(
     descriptor_sets: list[np.ndarray],
     config: VocabularyConfig,
-    descriptor: str,
+    descriptor: DescriptorKind,
     rng: np.random.Generator,
     training_gist: np.ndarray | None = None,
     progress: Progress = no_progress,
@@ -596,7 +606,7 @@ def train_vocabulary(
     observed = [vocab.observed_words(d) for d in descriptor_sets]
     trained = vocab.with_training(None, observed, training_gist, {})
     tree = learn_chow_liu(trained.training_occurrence(), config.smoothing, progress)
-    stats = {
+    stats: dict[str, Any] = {
         "n_images": len(descriptor_sets),
         "mean_words_per_image": float(np.mean([len(o) for o in observed])),
         "smoothing": config.smoothing,
@@ -634,7 +644,7 @@ def save_vocabulary(vocab: Vocabulary, path: str | os.PathLike[str]) -> Path:
     if vocab.chow_liu is None:
         raise VocabularyError(f"{path}: refusing to save a vocabulary without Chow-Liu tree")
     t = vocab.chow_liu
-    arrays = {
+    arrays: dict[str, Any] = {
         "format_version": np.array(FORMAT_VERSION, dtype=np.int64),
         "kind": np.array(FILE_KIND),
         "descriptor": np.array(vocab.descriptor),
@@ -719,7 +729,8 @@ def load_vocabulary(path: str | os.PathLike[str]) -> Vocabulary:
     try:
         vocab = Vocabulary(
             a["words"], a["cell_centres"], a["cell_offsets"].astype(np.int64),
-            str(a["descriptor"]), int(a["n_probe"]), tree,
+            cast(DescriptorKind, str(a["descriptor"])),  # checked by Vocabulary
+            int(a["n_probe"]), tree,
             a["training_indptr"].astype(np.int64), a["training_indices"].astype(np.int32),
             a["training_gist"], stats,
         )

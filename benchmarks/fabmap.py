@@ -94,8 +94,8 @@ from appearance.features import FeatureConfig, extract_descriptors  # noqa: E402
 from appearance.gist import gist_descriptor  # noqa: E402
 from appearance.recognition import recognise  # noqa: E402
 from appearance.vocabulary import VocabularyConfig, train_vocabulary  # noqa: E402
-from backend.places import PairVerifier  # noqa: E402
-from vo_frontend.datasets.base import list_images, load_gray  # noqa: E402
+from fabslam.app.places import PairVerifier  # noqa: E402
+from sequences.base import list_images, load_gray  # noqa: E402
 
 # The temporal-consistency filter length reported beside the single-image model: chosen on
 # the synthetic town (2 sessions x 300 frames, seeds 0/1), where L = 3 gave the highest

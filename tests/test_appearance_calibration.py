@@ -19,7 +19,7 @@ from appearance.chow_liu import learn_chow_liu
 from appearance.fabmap import FabMap, FabMapConfig, calibrated, fabmap_from_vocabulary
 from appearance.recognition import recognise, with_leave_out_samples
 from appearance.vocabulary import VocabularyConfig, train_vocabulary
-from fabslam.errors import ConfigError, VocabularyError
+from fabslam.core.errors import ConfigError, VocabularyError
 
 
 def _route(rng: np.random.Generator, n: int, v: int, pd: float, pf: float,

@@ -15,7 +15,7 @@ from appearance.bow_baseline import (
     tfidf_vectors,
 )
 from appearance.evaluation import best_earlier, check_exclude, evaluate_closures, truth_from_pairs
-from fabslam.errors import ConfigError, EvaluationError, VocabularyError
+from fabslam.core.errors import ConfigError, EvaluationError, VocabularyError
 
 
 def test_best_earlier_respects_the_exclusion_window() -> None:

@@ -1,0 +1,30 @@
+"""`fabslam export`: a map's trajectories, loops and plots in one folder
+(`fabslam.app.export.export_map_folder`)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from fabslam.cli.common import HelpFormatter, print_json
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "export",
+        help="write a map's trajectories, graph, loops, report and plots",
+        description="Per-session trajectories in the common frame (KITTI and TUM), graph.g2o, "
+        "loops.csv, report.json (sessions, components, closures, metrics when ground truth "
+        "is found) and plots/ (all sessions in one top view, closures drawn).",
+        formatter_class=HelpFormatter,
+    )
+    p.add_argument("map", type=Path, help="map folder")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.set_defaults(handler=_cmd_export)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from fabslam.app.export import export_map_folder
+
+    print_json(export_map_folder(args.map, args.out))
+    return 0

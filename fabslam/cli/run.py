@@ -1,0 +1,77 @@
+"""`fabslam run`: one sequence end to end, into a run folder or a map
+(`fabslam.app.run.run_sequence` / `run_into_map`)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from fabslam.cli.common import (
+    SEQUENCE_FORMATS,
+    HelpFormatter,
+    ProgressBar,
+    add_config_option,
+    positive_int,
+    print_json,
+    resolve_config,
+    usage_error,
+)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run",
+        help="reconstruct the trajectory of one sequence",
+        description="Stereo VO over SEQUENCE, pose graph, evaluation against ground truth when "
+        "found. Writes trajectory.kitti.txt, trajectory.tum, graph.g2o, loops.csv, report.json "
+        "and plots/ into --out (atomically: built aside, renamed when complete). Prints the "
+        "summary, with the accuracy when ground truth is found (also with --map: the new "
+        "session's and the map's).",
+        formatter_class=HelpFormatter,
+    )
+    p.add_argument("sequence", type=Path, help="sequence folder (KITTI, EuRoC, TUM, image folder)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (required unless --map is given)")
+    p.add_argument("--map", type=Path, default=None,
+                   help="multi-session map folder: created, or the sequence is added to it as "
+                   "a new session")
+    p.add_argument("--format", choices=SEQUENCE_FORMATS, default=None,
+                   help="force the sequence format (default: detected)")
+    p.add_argument("--frames", type=positive_int, default=None,
+                   help="only the first N frames (default: all)")
+    p.add_argument("--vocab", type=Path, default=None,
+                   help="FAB-MAP vocabulary (from `fabslam vocab train`) for loop closing; "
+                   "without it loops are not closed")
+    p.add_argument("--no-loops", action="store_true", default=None,
+                   help="VO and odometry graph only (sets loops.enabled: false)")
+    p.add_argument("--mono", action="store_true", default=None,
+                   help="monocular VO on the left camera even when the sequence is stereo "
+                   "(monocular sequences always use it; sets camera: mono); the scale is "
+                   "then unknown")
+    p.add_argument("--gps", type=Path, default=None,
+                   help="GPS log to fuse (ENU CSV, NMEA GGA, KITTI OXTS folder, lat/lon CSV); "
+                   "its frame and clock offset are estimated")
+    add_config_option(p, "run")
+    p.set_defaults(handler=_cmd_run)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from fabslam.app.run import run_into_map, run_sequence
+
+    if args.out is None and args.map is None:
+        raise usage_error(args, "run: give --out DIR, --map MAPDIR, or both")
+    if args.map is not None and args.gps is not None:
+        raise usage_error(args, "run: --gps fuses one session; it cannot be combined with --map")
+    config = resolve_config(args, "run", {"loops.enabled": False if args.no_loops else None,
+                                          "camera": "mono" if args.mono else None})
+    with ProgressBar("VO", enabled=not args.quiet) as bar:
+        if args.map is not None:
+            summary = run_into_map(args.sequence, args.map, config, fmt=args.format,
+                                   frames=args.frames, vocabulary=args.vocab, export=args.out,
+                                   progress=bar).as_dict()
+        else:
+            summary = run_sequence(args.sequence, args.out, config, fmt=args.format,
+                                   frames=args.frames, vocabulary=args.vocab, gps=args.gps,
+                                   progress=bar).as_dict()
+    print_json(summary)
+    return 0
