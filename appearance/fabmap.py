@@ -25,8 +25,14 @@ logit p(e_q | L) = logit p(e_q) + m log(p_detect / p_false) + (n - m) log((1 - p
 (1 - p_false)).
 
 The location prior comes from a topological motion model: the previous posterior is spread
-evenly over each place's neighbours (places created within `motion_spread` steps of it),
-blended with a uniform share, and `p_new_place` is held out for an unseen place. The new
+evenly over each place's neighbours (places created within `motion_spread` steps of it);
+with the default "frontier" model the neighbour after the newest place is the new place, so
+a camera exploring is expected at a new place and one following an old route at that
+route's next place. It is blended with a stationary share (uniform over places,
+`p_new_place` for an unseen one). Consecutive frames of one physical place share the
+belief, so by default a match is decided on the posterior mass of the best place and its
+topological neighbours ("neighbourhood" decision). An optional temporal-consistency filter
+averages the evidence of the last few queries along the route (`sequence_length`). The new
 place's likelihood is, by default, the mean likelihood of place models built from sampled
 training images (the "sampling" normaliser); the alternative Cummins & Newman also give is the
 "mean field" one, the likelihood of a single average place whose p(e_q) is the prior of a
@@ -44,9 +50,13 @@ p(Z | L)^kappa (`likelihood_exponent`), i.e. the evidence of about kappa times t
 words counted as independent; the sampled new-place term is tempered alike (it is the mean of
 the tempered sample likelihoods), so kappa = 1 is the model as published. kappa only rescales
 log-likelihoods: the ranking of places for one query is unchanged, the probabilities become
-graded. The default was chosen on the synthetic town and TUM benchmarks (benchmarks/fabmap.py)
-with 10k-word vocabularies; smaller vocabularies give less evidence per image and want a
-larger kappa (about 0.1 at 2k words).
+graded. By default (`calibration="vocabulary"`) kappa and the detector model p_detect /
+p_false are learned from the vocabulary's training sequences (`appearance.calibration`:
+word repeat rates between consecutive frames, and the kappa of least log-loss on revisits
+simulated from them); indoor_train gives p_detect 0.65, p_false 0.0103, kappa 0.089 (5k
+words), one drive of the synthetic town 0.49, 0.016, 0.089 (10k words). The config's own
+values (the published 0.39 / 0.005, kappa 0.05 chosen earlier on the town) apply only to
+vocabularies without a calibration.
 
 Two inference paths compute the same numbers:
 
@@ -63,15 +73,14 @@ Everything is in log space; the posterior is normalised with logsumexp.
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Literal, get_args
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from typing import Any, Literal, Protocol, get_args
 
 import numpy as np
 from scipy.special import expit, logit, logsumexp
 
 from appearance.chow_liu import ChowLiuTree
-from appearance.vocabulary import Vocabulary
 from fabslam.core.errors import ConfigError, VocabularyError
 from fabslam.core.progress import Progress, no_progress
 
@@ -79,9 +88,15 @@ logger = logging.getLogger(__name__)
 
 InferenceKind = Literal["dense", "inverted"]
 NewPlaceMethod = Literal["sampled", "mean_field"]
+DecisionRule = Literal["neighbourhood", "place"]
+MotionModel = Literal["frontier", "clipped"]
+CalibrationSource = Literal["vocabulary", "fixed"]
 # The runtime choices, derived from the types so there is one list.
 INFERENCE_KINDS: tuple[InferenceKind, ...] = get_args(InferenceKind)
 NEW_PLACE_METHODS: tuple[NewPlaceMethod, ...] = get_args(NewPlaceMethod)
+DECISIONS: tuple[DecisionRule, ...] = get_args(DecisionRule)
+MOTION_MODELS: tuple[MotionModel, ...] = get_args(MotionModel)
+CALIBRATIONS: tuple[CalibrationSource, ...] = get_args(CalibrationSource)
 
 # p(e_q = 1) is kept inside [_P_E_MIN, 1 - _P_E_MIN]: a word rarer in training than the
 # false-positive rate would otherwise get a zero (or negative) existence prior.
@@ -98,7 +113,11 @@ class FabMapConfig:
         p_false: p(z = 1 | e = 0), false-positive probability (0 < p_false < p_detect).
         p_new_place: prior probability that an observation comes from an unseen place.
         motion_spread: the motion model moves the previous belief to places created within
-            this many steps of it (topological neighbours along the route).
+            this many steps of it (topological neighbours along the route); the
+            "neighbourhood" decision sums over the same places. 2 was chosen on the synthetic
+            town (2 sessions x 300 frames, every 2nd frame): recall at 100 % precision 0.74 /
+            0.88 with 5k / 10k words against 0.55 / 0.69 with 1 (0.88 / 0.97 against 0.84 /
+            0.95 with the temporal filter L = 3).
         motion_weight: share of the place prior mass given by the motion model; the rest is
             spread uniformly over all places (so loops to far-away places stay possible).
         n_samples: training images used as sampled places for the new-place likelihood.
@@ -122,12 +141,32 @@ class FabMapConfig:
         bow_weight, bow_scale: w_bow and d_bow of the hybrid term.
         likelihood_exponent: kappa in (0, 1], the tempering of the Chow-Liu likelihood (see
             the module notes); 1 is the untempered model.
+        calibration: "vocabulary" (default): p_detect, p_false and likelihood_exponent come
+            from the vocabulary's calibration on its training sequences
+            (`appearance.calibration`, stored by `train_vocabulary` when it was given the
+            sequences), the fields above only when it has none; "fixed": the fields as set.
+        motion_model: "frontier" (FAB-MAP's topological model): the previous belief moves
+            to the neighbours of each place, and the neighbour after the newest place is the
+            new place, so exploring the frontier predicts a new place while following an old
+            route predicts its next place; "clipped": neighbours clipped to the map (the
+            new-place prior is then p_new_place whatever the previous belief).
+        decision: what must reach `match_threshold`: "neighbourhood" (default), the
+            posterior mass of the best place and its topological neighbours (places created
+            within `motion_spread` of it: consecutive frames of one physical place, which
+            share the belief between them), or "place", the best place's posterior alone
+            (the published rule). The match is the best place either way.
+        sequence_length: L of the temporal-consistency filter: the evidence for place j is
+            the mean log-likelihood ratio (against the new place) of the last L queries at
+            places j, j-1, .., j-L+1 (a revisit follows the old route in order; an alias
+            rarely lines up over L frames); 1 = off (images need not be a sequence).
+            On the synthetic town L = 3 beat 1 and 5 (see motion_spread), so `fabslam run`,
+            whose keyframes are a sequence, uses 3.
     """
 
     p_detect: float = 0.39
     p_false: float = 0.005
     p_new_place: float = 0.9
-    motion_spread: int = 1
+    motion_spread: int = 2
     motion_weight: float = 0.5
     n_samples: int = 200
     new_place: NewPlaceMethod = "sampled"
@@ -141,8 +180,24 @@ class FabMapConfig:
     bow_weight: float = 0.5
     bow_scale: float = 0.3
     likelihood_exponent: float = 0.05
+    calibration: CalibrationSource = "vocabulary"
+    decision: DecisionRule = "neighbourhood"
+    motion_model: MotionModel = "frontier"
+    sequence_length: int = 1
 
     def __post_init__(self) -> None:
+        if self.calibration not in CALIBRATIONS:
+            raise ConfigError(
+                f"calibration: expected one of {CALIBRATIONS}, found {self.calibration!r}"
+            )
+        if self.motion_model not in MOTION_MODELS:
+            raise ConfigError(
+                f"motion_model: expected one of {MOTION_MODELS}, found {self.motion_model!r}"
+            )
+        if self.decision not in DECISIONS:
+            raise ConfigError(f"decision: expected one of {DECISIONS}, found {self.decision!r}")
+        if self.sequence_length < 1:
+            raise ConfigError(f"sequence_length: expected >= 1, found {self.sequence_length}")
         if not 0 < self.p_false < self.p_detect < 1:
             raise ConfigError(
                 f"detector model: expected 0 < p_false < p_detect < 1, found "
@@ -184,6 +239,29 @@ class FabMapConfig:
         for name in ("gist_scale", "bow_scale"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name}: expected > 0, found {getattr(self, name)}")
+
+
+class TrainedVocabulary(Protocol):
+    """What FAB-MAP reads of a trained vocabulary (`appearance.vocabulary.Vocabulary`).
+
+    Named structurally, not imported: training a vocabulary calibrates FAB-MAP on its training
+    sequences (`appearance.calibration`, which runs FAB-MAP), so this module must not import
+    the vocabulary module back.
+    """
+
+    @property
+    def chow_liu(self) -> ChowLiuTree | None: ...
+
+    @property
+    def n_training_images(self) -> int: ...
+
+    @property
+    def training_gist(self) -> np.ndarray: ...
+
+    @property
+    def stats(self) -> dict[str, Any]: ...
+
+    def training_words(self, i: int) -> np.ndarray: ...
 
 
 # ---------------------------------------------------------------------------------------------
@@ -485,7 +563,7 @@ class InvertedStore:
         order = np.argsort(words, kind="stable")
         ws = words[order]
         starts = np.flatnonzero(np.r_[True, ws[1:] != ws[:-1]]) if ws.size else np.zeros(0, int)
-        ends = np.r_[starts[1:], ws.size]
+        ends = np.r_[starts[1:], ws.size] if ws.size else np.zeros(0, int)
         pos_sorted = np.empty(ws.size, dtype=np.int32)
         code = self._code(1, 1)
         for s, e in zip(starts, ends, strict=True):
@@ -504,8 +582,9 @@ class InvertedStore:
         p1 = model.place_model(words, np.ones_like(words), 1)
         t = model.log_terms(words, np.zeros(words.shape[0], np.int8), p1)
         t -= self._defaults(1)[1][words]
-        const = np.add.reduceat(t, bounds[:-1]) if t.size else np.zeros(k)
-        const[lens == 0] = 0.0
+        # Summed per place by bincount: reduceat mishandles places that saw no word (an
+        # image without features), whose constant is 0.
+        const = np.bincount(np.repeat(np.arange(k), lens), weights=t, minlength=k)
         for i in range(k):
             a, b = bounds[i], bounds[i + 1]
             self._support.append(words[a:b])
@@ -632,12 +711,15 @@ class Posterior:
             hybrid term when enabled.
         log_likelihood_new: the same for a new place: log of the mean tempered likelihood of
             the sampled places, or the tempered likelihood of the mean-field place.
+        single_ratio: (n_places,) this observation's own log_likelihood - log_likelihood_new
+            before the sequence filter (what the filter remembers).
     """
 
     places: np.ndarray
     new: float
     log_likelihood: np.ndarray
     log_likelihood_new: float
+    single_ratio: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -647,12 +729,16 @@ class PlaceMatch:
     Attributes:
         query: observation index (0-based, in the order observed).
         match: matched place id, or -1 when the observation founded a new place.
-        probability: posterior of the matched place, or of "new" when match == -1.
+        probability: the decision's posterior of the matched place (with its neighbours
+            under config.decision == "neighbourhood"), or of "new" when match == -1.
         place: id of the place the observation now belongs to.
         candidate: best existing place regardless of the threshold (-1 when the map was
             empty or every place was excluded); for precision-recall sweeps.
-        candidate_probability: its posterior (0 when candidate == -1).
+        candidate_probability: its posterior as the decision counts it (0 when
+            candidate == -1).
         p_new: posterior of a new place.
+        rejected: the candidate reached the threshold but the caller's check (geometric
+            verification) refused it, so the observation founded a new place.
     """
 
     query: int
@@ -662,6 +748,7 @@ class PlaceMatch:
     candidate: int
     candidate_probability: float
     p_new: float
+    rejected: bool = False
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -685,6 +772,7 @@ class FabMap:
         config: FabMapConfig,
         rng: np.random.Generator,
         sample_gist: np.ndarray | None = None,
+        sample_frames: np.ndarray | None = None,
     ) -> None:
         """Create an empty map.
 
@@ -696,6 +784,11 @@ class FabMap:
             rng: seeded generator for the choice of samples.
             sample_gist: (len(samples), G) GIST of the training images, needed when
                 config.hybrid is on.
+            sample_frames: (len(samples),) int, for samples that are images of the
+                observed sequence itself (a vocabulary trained on the evaluated images), the
+                observation index each will have; -1 for other images. A sample within
+                max(ignore_recent, 1) observations of the query is left out of its new-place
+                term (leave-one-out: the query and its neighbours never explain themselves).
 
         Raises:
             ConfigError: no samples, or the hybrid term without sample GIST.
@@ -712,6 +805,14 @@ class FabMap:
         if len(idx) > config.n_samples:
             idx = np.sort(rng.choice(len(samples), config.n_samples, replace=False))
         sample_words = [self.model.check_words(samples[int(i)]) for i in idx]
+        frames = (np.full(len(samples), -1, np.int64) if sample_frames is None
+                  else np.asarray(sample_frames, dtype=np.int64).ravel())
+        if frames.shape[0] != len(samples):
+            raise ConfigError(f"sample_frames: {frames.shape[0]} entries for {len(samples)} "
+                              "samples")
+        self._sample_frames = frames[idx]
+        # Past (tempered) log-likelihood ratios of the last queries, for the sequence filter.
+        self._history: list[np.ndarray] = []
         for w in sample_words:
             self._samples.add(w)
         if config.hybrid:
@@ -729,6 +830,7 @@ class FabMap:
         self._created = np.zeros(0, dtype=np.int64)
         self._n_obs = 0
         self._prev: np.ndarray | None = None
+        self.last_posterior: Posterior | None = None
 
     @property
     def n_places(self) -> int:
@@ -771,6 +873,8 @@ class FabMap:
         if n == 0:
             return np.zeros(0), 0.0
         uniform = np.full(n, 1.0 / n)
+        if self._prev is not None and cfg.motion_weight > 0 and cfg.motion_model == "frontier":
+            return self._frontier_prior(uniform)
         if self._prev is None or cfg.motion_weight == 0:
             mix = uniform
         else:
@@ -792,7 +896,43 @@ class FabMap:
             log_pl = np.log(mix / total) + np.log1p(-cfg.p_new_place)
         return log_pl, float(np.log(cfg.p_new_place))
 
+    def _frontier_prior(self, uniform: np.ndarray) -> tuple[np.ndarray, float]:
+        """The "frontier" motion model: positions 0..n, n being the new place; the previous
+        belief over places 0..n-1 spreads evenly over each place's neighbours i-s..i+s
+        clipped to 0..n, the "new" neighbour of the newest place included; blended with
+        (1 - motion_weight) of the stationary prior (uniform places, p_new_place new)."""
+        cfg = self.config
+        n = uniform.shape[0]
+        s = cfg.motion_spread
+        assert self._prev is not None  # the caller checked
+        prev = np.zeros(n)
+        m = min(n, self._prev.shape[0])
+        prev[:m] = self._prev[:m]
+        prev /= max(prev.sum(), 1e-300)
+        j = np.arange(n)
+        lo, hi = np.maximum(j - s, 0), np.minimum(j + s, n)
+        c = np.r_[0.0, np.cumsum(prev / (hi - lo + 1))]
+        k = np.arange(n + 1)
+        # Position k receives from places i with lo(i) <= k <= hi(i), i.e. i in [k-s, k+s].
+        a, b = np.maximum(k - s, 0), np.minimum(k + s, n - 1)
+        spread = np.where(b >= a, c[np.minimum(b, n - 1) + 1] - c[a], 0.0)
+        mix = cfg.motion_weight * spread
+        mix[:n] += (1 - cfg.motion_weight) * (1 - cfg.p_new_place) * uniform
+        mix[n] += (1 - cfg.motion_weight) * cfg.p_new_place
+        if cfg.ignore_recent:
+            first_recent = np.searchsorted(self._created, self._n_obs - cfg.ignore_recent)
+            mix[first_recent:n] = 0.0
+        total = mix.sum()
+        with np.errstate(divide="ignore"):
+            log_mix = np.log(mix / total)
+        return log_mix[:n], float(log_mix[n])
+
     # -- likelihoods ----------------------------------------------------------------------------
+
+    def log_likelihood(self, words: np.ndarray) -> np.ndarray:
+        """(n_places,) untempered log p(Z | L) of every place (no prior, map unchanged)."""
+        w = self.model.check_words(words)
+        return self._places.log_likelihood(w, self.model.states(w))
 
     def _hybrid_log(
         self, store: DenseStore | InvertedStore, words: np.ndarray, gist: np.ndarray,
@@ -831,6 +971,11 @@ class FabMap:
             )
             return self._normalise(ll, ll_new)
         ll_s = kappa * self._samples.log_likelihood(w, states)
+        near = (self._sample_frames >= 0) & (
+            np.abs(self._sample_frames - self._n_obs) <= max(self.config.ignore_recent, 1))
+        if near.all():
+            raise ConfigError("every new-place sample is within the exclusion window of "
+                              f"observation {self._n_obs}: too few samples")
         if self.config.hybrid:
             if gist is None:
                 raise ConfigError("hybrid likelihood: a GIST descriptor is needed per image")
@@ -843,21 +988,46 @@ class FabMap:
             ll_s = ll_s + self._hybrid_log(
                 self._samples, w, g, self._sample_gist, self._sample_support
             )
+        ll_s = ll_s[~near]
         return self._normalise(ll, float(logsumexp(ll_s) - np.log(ll_s.shape[0])))
+
+    def _sequence_ll(self, ll: np.ndarray, ll_new: float) -> np.ndarray:
+        """The temporal-consistency filter (config.sequence_length): mean log-likelihood
+        ratio along the route, L_j = (1/L) sum_k r_{i-k}[j-k], r = ll - ll_new, with 0 (no
+        evidence either way) where query i-k did not know place j-k; returned as ll_new + L."""
+        length = self.config.sequence_length
+        total = ll - ll_new
+        for k, past in enumerate(reversed(self._history[-(length - 1):]), start=1):
+            m = min(past.shape[0], total.shape[0] - k)
+            if m > 0:
+                total[k : k + m] += past[:m]
+        return ll_new + total / length
 
     def _normalise(self, ll: np.ndarray, ll_new: float) -> Posterior:
         """The posterior from the (tempered) log-likelihoods of the places and of "new"."""
+        raw = ll - ll_new
+        if self.config.sequence_length > 1:
+            ll = self._sequence_ll(ll, ll_new)
         log_pl, log_pn = self._log_prior()
         joint = np.r_[ll + log_pl, ll_new + log_pn]
         post = np.exp(joint - logsumexp(joint))
-        return Posterior(post[:-1], float(post[-1]), ll, ll_new)
+        return Posterior(post[:-1], float(post[-1]), ll, ll_new, raw)
 
-    def observe(self, words: np.ndarray, gist: np.ndarray | None = None) -> PlaceMatch:
+    def observe(
+        self,
+        words: np.ndarray,
+        gist: np.ndarray | None = None,
+        verify: Callable[[int], bool] | None = None,
+    ) -> PlaceMatch:
         """Localise one observation, then add it to the map (new place or matched place).
 
         Args:
             words: observed word ids.
             gist: (G,) global descriptor; required when config.hybrid.
+            verify: called with the place id when a match reaches the threshold; False
+                turns the match down (the observation founds a new place, as if FAB-MAP
+                had not matched): geometric verification inside the decision, so a
+                rejected view is not absorbed into a place it does not show.
 
         Returns:
             The decision.
@@ -868,10 +1038,13 @@ class FabMap:
         k = self._n_obs
         if post.places.size and post.places.max() > 0:
             cand = int(np.argmax(post.places))
-            p_cand = float(post.places[cand])
+            s = cfg.motion_spread if cfg.decision == "neighbourhood" else 0
+            p_cand = float(post.places[max(cand - s, 0) : cand + s + 1].sum())
         else:
             cand, p_cand = -1, 0.0
-        if cand >= 0 and p_cand >= cfg.match_threshold:
+        accept = cand >= 0 and p_cand >= cfg.match_threshold
+        rejected = bool(accept and verify is not None and not verify(cand))
+        if accept and not rejected:
             match, place, prob = cand, cand, p_cand
             if cfg.update_on_match:
                 self._places.update(cand, w)
@@ -888,11 +1061,16 @@ class FabMap:
                 self._gist_sum.append(_unit(gist))
             self._prev = np.r_[post.places, post.new]
         self._n_obs += 1
-        return PlaceMatch(k, match, prob, place, cand, p_cand, post.new)
+        if cfg.sequence_length > 1:
+            assert post.single_ratio is not None  # _normalise sets it
+            self._history = [*self._history[-(cfg.sequence_length - 2):], post.single_ratio] \
+                if cfg.sequence_length > 2 else [post.single_ratio]
+        self.last_posterior = post
+        return PlaceMatch(k, match, prob, place, cand, p_cand, post.new, rejected)
 
 
 def fabmap_from_vocabulary(
-    vocab: Vocabulary, config: FabMapConfig, rng: np.random.Generator
+    vocab: TrainedVocabulary, config: FabMapConfig, rng: np.random.Generator
 ) -> FabMap:
     """An empty map using a vocabulary's Chow-Liu tree and training images as samples.
 
@@ -904,7 +1082,19 @@ def fabmap_from_vocabulary(
         raise VocabularyError("vocabulary has no Chow-Liu tree or training images")
     samples = [vocab.training_words(i) for i in range(vocab.n_training_images)]
     gist = vocab.training_gist if vocab.training_gist.size else None
-    return FabMap(vocab.chow_liu, samples, config, rng, gist)
+    frames = vocab.stats.get("sample_frames")
+    return FabMap(vocab.chow_liu, samples, calibrated(config, vocab), rng, gist,
+                  None if frames is None else np.asarray(frames, dtype=np.int64))
+
+
+def calibrated(config: FabMapConfig, vocab: TrainedVocabulary) -> FabMapConfig:
+    """The config with the vocabulary's learned detector model and exponent when
+    config.calibration == "vocabulary" and the vocabulary has a calibration."""
+    cal = vocab.stats.get("calibration")
+    if config.calibration != "vocabulary" or not cal:
+        return config
+    return replace(config, p_detect=float(cal["p_detect"]), p_false=float(cal["p_false"]),
+                   likelihood_exponent=float(cal["likelihood_exponent"]))
 
 
 def run_places(

@@ -24,7 +24,7 @@ import os
 import threading
 import time
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from functools import cached_property, lru_cache
@@ -473,6 +473,20 @@ def _check_arrays(v: Vocabulary, where: str) -> None:
         )
 
 
+# Default vocabulary size: 10k words, chosen on the synthetic town (recall at 100 % precision
+# 0.88 / 0.97 with 10k words against 0.74 / 0.88 with 5k, benchmarks/fabmap.py --town), but at
+# least 10 training descriptors per word (the town's 10k words had about 10 each), so a small
+# training set (indoor_train: 64k descriptors, 6.4k words) does not split its clusters into
+# words of one or two descriptors.
+DEFAULT_WORDS = 10_000
+MIN_DESCRIPTORS_PER_WORD = 10
+
+
+def default_vocabulary_size(n_descriptors: int) -> int:
+    """The default number of words for a training set of n_descriptors (see DEFAULT_WORDS)."""
+    return int(max(2, min(DEFAULT_WORDS, n_descriptors // MIN_DESCRIPTORS_PER_WORD)))
+
+
 def train_words(
     descriptors: np.ndarray,
     config: VocabularyConfig,
@@ -554,6 +568,7 @@ def train_vocabulary(
     rng: np.random.Generator,
     training_gist: np.ndarray | None = None,
     progress: Progress = no_progress,
+    sequence_lengths: Sequence[int] | None = None,
 ) -> Vocabulary:
     """Learn words, quantise the training images, and learn the Chow-Liu tree over them.
 
@@ -565,6 +580,9 @@ def train_vocabulary(
         training_gist: optional (n_images, G) global descriptors, stored for the hybrid
             new-place term.
         progress: progress callback.
+        sequence_lengths: when the images are recorded sequences in order (e.g. one folder
+            each), their lengths: FAB-MAP's detector model and likelihood exponent are then
+            learned from them (`appearance.calibration`) and stored in stats["calibration"].
 
     Returns:
         The complete vocabulary.
@@ -588,7 +606,7 @@ def train_vocabulary(
     observed = [vocab.observed_words(d) for d in descriptor_sets]
     trained = vocab.with_training(None, observed, training_gist, {})
     tree = learn_chow_liu(trained.training_occurrence(), config.smoothing, progress)
-    stats = {
+    stats: dict[str, Any] = {
         "n_images": len(descriptor_sets),
         "mean_words_per_image": float(np.mean([len(o) for o in observed])),
         "smoothing": config.smoothing,
@@ -599,6 +617,17 @@ def train_vocabulary(
         vocab.n_words, vocab.n_cells, len(descriptor_sets), allx.shape[0],
         vocab.stats["index_agreement"],
     )
+    if sequence_lengths is not None and max(sequence_lengths, default=0) >= 3:
+        from appearance.calibration import calibrate
+
+        try:
+            cal = calibrate(tree, trained.training_occurrence(), sequence_lengths)
+        except VocabularyError as exc:
+            # A vocabulary is still useful without it: FAB-MAP then uses its config's values.
+            logger.warning("no FAB-MAP calibration stored: %s", exc)
+        else:
+            stats["calibration"] = cal.as_dict()
+            logger.info("calibration on the training sequences: %s", cal.as_dict())
     return replace(trained, chow_liu=tree, stats={**trained.stats, **stats})
 
 

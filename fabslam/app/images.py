@@ -74,12 +74,23 @@ def describe_images(
     return descs, (gists if with_gist else None)
 
 
+def input_lengths(inputs: Sequence[Path]) -> list[int]:
+    """Images per input (a folder is one recorded sequence, a file one image), in the order
+    `image_paths` lists them."""
+    return [len(list_images(p)) if Path(p).is_dir() else 1 for p in inputs]
+
+
 def learn_vocabulary(
     descs: list[np.ndarray], gists: list[np.ndarray] | None, config: VocabularyConfig,
     kind: DescriptorKind, seed: int, progress: Progress = no_progress,
+    sequence_lengths: Sequence[int] | None = None,
 ) -> Vocabulary:
-    """A vocabulary over the descriptors of a set of images (see `train_vocabulary`)."""
+    """A vocabulary over the descriptors of a set of images (see `train_vocabulary`); with
+    `sequence_lengths` (images per recorded sequence, in order) FAB-MAP's detector model and
+    likelihood exponent are calibrated on their consecutive frames (`appearance.calibration`).
+    """
     return train_vocabulary(
         descs, config, kind, np.random.default_rng(seed),
         None if gists is None else np.asarray(gists), progress=progress,
+        sequence_lengths=sequence_lengths,
     )

@@ -56,7 +56,7 @@ from vo_frontend.keyframes import Keyframe
 from vo_frontend.mono import MonoVO, MonoVOConfig
 from vo_frontend.stereo import StereoVO, StereoVOConfig, VOResult
 from vo_frontend.threads import frontend_threads
-from vo_frontend.verify import ACCEPTED_REASON, VerifyConfig, verify
+from vo_frontend.verify import ACCEPTED_REASON, Verification, VerifyConfig, verify
 
 if TYPE_CHECKING:
     from appearance.vocabulary import Vocabulary
@@ -84,7 +84,9 @@ class LoopConfig:
             at KITTI's full 1226 px costs ~110 ms a frame, at 640 px ~38 ms, with the same
             words once the vocabulary was learned at that scale too.
         fabmap: FAB-MAP settings. `ignore_recent` keeps the last keyframes out of the
-            candidates (consecutive keyframes share most words; a "loop" to them is no loop).
+            candidates (consecutive keyframes share most words; a "loop" to them is no loop);
+            keyframes are a sequence, so the temporal filter is on (L = 3, chosen on the
+            synthetic town, see `FabMapConfig.sequence_length`).
         min_probability: FAB-MAP's best place for a keyframe becomes a loop candidate from
             this posterior on, whether or not FAB-MAP itself calls it the same place
             (`fabmap.match_threshold` decides whether the keyframe founds a new place).
@@ -99,7 +101,8 @@ class LoopConfig:
 
     enabled: bool = True
     features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_side=640))
-    fabmap: FabMapConfig = field(default_factory=lambda: FabMapConfig(ignore_recent=20))
+    fabmap: FabMapConfig = field(
+        default_factory=lambda: FabMapConfig(ignore_recent=20, sequence_length=3))
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     loop_sigma_floor: tuple[float, ...] = (0.004, 0.004, 0.004, 0.03, 0.03, 0.03)
     min_probability: float = 0.1
@@ -353,6 +356,11 @@ def detect_loops(
 ) -> tuple[list[LoopCandidate], list[Edge]]:
     """Observe keyframes with FAB-MAP in order and verify every match geometrically.
 
+    Verification is part of FAB-MAP's decision: a match it accepts but geometry refutes
+    founds a new place instead of being absorbed into one it does not show (the decision of
+    `fabslam places --verify`). Candidates below FAB-MAP's threshold but above
+    `config.min_probability` are verified too, for closures FAB-MAP was unsure of.
+
     Args:
         fabmap: the place map (grows: a keyframe that matches nothing founds a new place).
         place_keys: keyframe key of each FAB-MAP place, in place order (appended to here).
@@ -372,7 +380,15 @@ def detect_loops(
     candidates: list[LoopCandidate] = []
     edges: list[Edge] = []
     for key, words in queries:
-        decision = fabmap.observe(words)
+        checked: dict[int, Verification] = {}
+
+        def check(place: int, key: tuple[int, int] = key,
+                  checked: dict[int, Verification] = checked) -> bool:
+            checked[place] = verify(keyframes[key], keyframes[place_keys[place]], camera,
+                                    config.verify, rng)
+            return checked[place].accepted
+
+        decision = fabmap.observe(words, verify=check)
         if trace is not None:
             best = place_keys[decision.candidate] if decision.candidate >= 0 else None
             trace.append((key, best, decision.candidate_probability))
@@ -382,7 +398,7 @@ def detect_loops(
             continue
         mkey = place_keys[decision.candidate]
         q, m = keyframes[key], keyframes[mkey]
-        v = verify(q, m, camera, config.verify, rng)
+        v = checked.get(decision.candidate) or verify(q, m, camera, config.verify, rng)
         edge_id = -1
         if v.accepted:
             assert v.T_a_b is not None and v.information is not None  # set when accepted

@@ -1,5 +1,5 @@
-"""`fabslam places`: FAB-MAP over image folders, with precision-recall against a truth
-(`fabslam.app.places.recognise_places`)."""
+"""`fabslam places`: FAB-MAP over image folders, with the loop-closure protocol against a truth
+and geometric verification (`fabslam.app.places.recognise_places`)."""
 
 from __future__ import annotations
 
@@ -26,9 +26,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="FAB-MAP place recognition over image folders",
         description="Run FAB-MAP over the images of DIR... in order (name order within a "
         "folder, folders one after another). Writes one CSV row per image: "
-        "index,path,match_index,match_path,probability (match_index -1: a new place). "
-        "With --truth (CSV of index pairs i,j or a square 0/1 .npy matrix) prints "
-        "precision-recall; --plot draws the curve.",
+        "index,path,match_index,match_path,probability (match_index -1: a new place), and "
+        "verified,inliers with --verify. With --truth (CSV of index pairs i,j or a square 0/1 "
+        ".npy matrix) prints the loop-closure protocol (each image's best earlier place, the "
+        "exclusion window, recall at 100 % precision at the threshold and swept) and "
+        "precision-recall; --plot draws the curve and the posterior matrix beside the truth.",
         formatter_class=HelpFormatter,
     )
 
@@ -40,7 +42,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "train one on the given images (biased: say so in reports)")
     q.add_argument("--out", type=Path, required=True, help="matches CSV")
     q.add_argument("--truth", type=Path, default=None, help="ground truth (.csv pairs or .npy)")
-    q.add_argument("--plot", type=Path, default=None, help="precision-recall figure (.png)")
+    q.add_argument("--plot", type=Path, default=None,
+                   help="precision-recall figure (.png); the posterior matrix beside the "
+                   "truth goes to NAME_matrix.png")
     q.add_argument("--threshold", type=positive_float, default=default("fabmap.match_threshold"),
                    help="posterior a match needs")
     q.add_argument("--words", type=positive_int, default=default("vocabulary.n_words"),
@@ -55,18 +59,28 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "FAB-MAP 2.0's inverted index (touches only the places sharing words with "
                    "the image; scales) or FAB-MAP 1.0's dense pass over every word of every "
                    "place")
-    q.add_argument("--ignore-recent", type=nonneg_int, default=default("fabmap.ignore_recent"),
-                   help="places of the last N images are not candidates")
+    q.add_argument("--ignore-recent", "--exclude", type=nonneg_int, metavar="N",
+                   default=default("fabmap.ignore_recent"),
+                   help="exclusion window: places of the last N images are not candidates, "
+                   "nor counted as revisits by --truth (video: ~10)")
+    q.add_argument("--sequence", type=positive_int, metavar="L",
+                   default=default("fabmap.sequence_length"),
+                   help="temporal-consistency filter over the last L images (1: off)")
+    q.add_argument("--verify", action="store_true", default=None,
+                   help="verify each accepted match geometrically (monocular, ORB); adds "
+                   "the CSV columns verified,inliers")
+    q.add_argument("--calib", type=Path, default=None,
+                   help="calib.yaml for --verify; without it, the one beside the images")
     q.add_argument("--hybrid", action="store_true", default=None,
                    help="multiply in the GIST + BoW likelihood of Yang & Wang")
     q.add_argument("--new-place", choices=("sampled", "mean-field"),
                    default=default("fabmap.new_place"),
                    help="new-place likelihood: mean over sampled training places or the "
                    "mean-field average place")
-    q.add_argument("--likelihood-exponent", type=positive_float, metavar="K",
-                   default=default("fabmap.likelihood_exponent"),
-                   help="tempering of the FAB-MAP likelihood, in (0, 1] (tuned for 10k-word "
-                   "vocabularies; 1 = untempered)")
+    q.add_argument("--likelihood-exponent", type=positive_float, metavar="K", default=None,
+                   help="tempering of the FAB-MAP likelihood, in (0, 1]; by default the "
+                   "vocabulary's calibration on its training sequences gives it (1 = "
+                   "untempered)")
     add_config_option(q, "places")
     q.set_defaults(handler=_cmd_places)
 
@@ -82,12 +96,15 @@ def _cmd_places(args: argparse.Namespace) -> int:
         "features.max_features": args.features,
         "fabmap.inference": args.inference,
         "fabmap.ignore_recent": args.ignore_recent,
+        "fabmap.sequence_length": args.sequence,
+        "verify": args.verify,
         "fabmap.hybrid": args.hybrid,
         "fabmap.new_place": None if new_place is None else new_place.replace("-", "_"),
-        "fabmap.likelihood_exponent": args.likelihood_exponent,
+        "likelihood_exponent": args.likelihood_exponent,
     })
     with ProgressBars(enabled=not args.quiet) as bars:
         summary = recognise_places(args.dirs, args.out, config, vocabulary=args.vocab,
-                                   truth=args.truth, plot=args.plot, progress=bars)
+                                   truth=args.truth, plot=args.plot, calib=args.calib,
+                                   progress=bars)
     print_json(summary)
     return 0

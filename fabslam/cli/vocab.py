@@ -23,7 +23,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Learn visual words from the SIFT/RootSIFT descriptors of IMAGES_OR_DIRS "
         "(folders: their images in name order), the Chow-Liu tree over the training images' "
         "word occurrences, and store both with the training word lists (FAB-MAP's new-place "
-        "samples) in one versioned .npz.",
+        "samples) in one versioned .npz. Each folder is a training sequence: FAB-MAP's "
+        "detector model and likelihood exponent are calibrated on its consecutive frames.",
         formatter_class=HelpFormatter,
     )
     t.add_argument("inputs", nargs="+", type=Path, metavar="IMAGES_OR_DIRS")
