@@ -56,8 +56,9 @@ FILES = {
 KNOWN_CHI2 = {"manhattanOlson3500": 146.1, "parking-garage": 1.268}
 
 
-def _gtsam_direct(path: Path, is3d: bool, init: str) -> tuple[float, float, int]:
-    """gtsam alone: readG2o, gauge prior on vertex 0, initialiser, LM. Returns time, error, its.
+def _gtsam_direct(path: Path, out: Path, is3d: bool, init: str) -> tuple[float, float, int]:
+    """gtsam alone: readG2o, gauge prior on vertex 0, initialiser, LM, writeG2o. Returns time,
+    error, iterations.
 
     Written as lean as gtsam allows: lago gets readG2o's own graph when its noise models are
     diagonal (gtsam's "smart" models are, for a diagonal information matrix) and otherwise a
@@ -96,6 +97,7 @@ def _gtsam_direct(path: Path, is3d: bool, init: str) -> tuple[float, float, int]
                 values = gtsam.lago.initialize(diag)
     opt = gtsam.LevenbergMarquardtOptimizer(fg, values, gtsam.LevenbergMarquardtParams())
     result = opt.optimize()
+    gtsam.writeG2o(fg, result, str(out))
     return time.perf_counter() - t0, fg.error(result), opt.iterations()
 
 
@@ -110,46 +112,83 @@ def _fabslam(path: Path, out: Path, init: str) -> tuple[float, dict]:
     return dt, json.loads(buf.getvalue())
 
 
-def standard(repeats: int) -> dict:
+# Which bare-gtsam run each of our starts is timed against: gtsam has no odometry start and
+# no automatic choice; "auto" is compared with gtsam's chordal start (the one that reaches the
+# optimum on every file, what a user who knows gtsam would pick), "odometry" with the file
+# start (the same work: LM from poses given in Python).
+BASELINE_OF = {"auto": "chordal", "chordal": "chordal", "file": "file", "odometry": "file"}
+# Final errors within this relative distance count as the same optimum (LM stops at a
+# relative decrease of 1e-5 per iteration, so two runs to one optimum agree to about that).
+SAME_OPTIMUM_RTOL = 1e-4
+# The start `optimize` picks may end at most this much above the best start's final error.
+START_TOL = 0.005
+TIME_TARGET = 1.1
+
+
+def standard(repeats: int, names: list[str] | None = None) -> dict:
     out: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
         for name, is3d in FILES.items():
+            if names and name not in names:
+                continue
             path = DATA / "posegraphs" / f"{name}.g2o"
             if not path.is_file():
                 out[name] = {"skipped": f"{path} not found"}
                 continue
-            entry: dict[str, object] = {}
-            for init in ("chordal", "file"):
-                ours, base = [], []
-                for _ in range(repeats):
-                    dt, rep = _fabslam(path, Path(tmp) / "out.g2o", init)
-                    ours.append(dt)
-                    bt, berr, bits = _gtsam_direct(path, is3d, init)
-                    base.append(bt)
-                ratio = statistics.median(ours) / statistics.median(base)
-                reread = read_g2o(Path(tmp) / "out.g2o")
+            ours: dict[str, list[float]] = {k: [] for k in BASELINE_OF}
+            base: dict[str, list[float]] = {"file": [], "chordal": []}
+            reps: dict[str, dict] = {}
+            berr: dict[str, tuple[float, int]] = {}
+            # Alternated in one loop so that both see the same load on the shared machine.
+            for _ in range(repeats):
+                for init in ("file", "chordal"):
+                    bt, e, its = _gtsam_direct(path, tmp / "gtsam.g2o", is3d, init)
+                    base[init].append(bt)
+                    berr[init] = (e, its)
+                for init in BASELINE_OF:
+                    dt, rep = _fabslam(path, tmp / "out.g2o", init)
+                    ours[init].append(dt)
+                    reps[init] = rep
+            reread = read_g2o(tmp / "out.g2o")
+            entry: dict[str, object] = {
+                "n_vertices": reread.n_vertices,
+                "gtsam": {
+                    init: {
+                        "final_gtsam_error": berr[init][0],
+                        "iterations": berr[init][1],
+                        "time_s": statistics.median(base[init]),
+                    }
+                    for init in base
+                },
+            }
+            for init, rep in reps.items():
+                ref = BASELINE_OF[init]
+                ratio = statistics.median(ours[init]) / statistics.median(base[ref])
                 entry[init] = {
-                    "final_chi2": rep["final_chi2"],
+                    "init_used": rep["init_used"],
+                    "init_errors": rep["init_errors"],
                     "final_gtsam_error": rep["final_gtsam_error"],
-                    "gtsam_direct_error": berr,
                     "iterations": rep["iterations"],
-                    "gtsam_direct_iterations": bits,
-                    "fabslam_s": statistics.median(ours),
-                    "gtsam_direct_s": statistics.median(base),
+                    "time_s": statistics.median(ours[init]),
                     "time_ratio": ratio,
-                    "time_target_met": ratio <= 1.2,
-                    "output_vertices": reread.n_vertices,
+                    "time_ratio_vs": f"gtsam {ref}",
+                    "time_target_met": ratio <= TIME_TARGET,
                 }
-            c = entry["chordal"]
+            best = min(reps[k]["final_gtsam_error"] for k in ("file", "odometry", "chordal"))
             known = KNOWN_CHI2.get(name)
-            if known is not None:
-                c["known_chi2"] = known
-                c["optimum_reached"] = abs(c["final_chi2"] - known) <= 0.05 * known / 100 + 0.05
-            else:
-                c["optimum_reached"] = abs(
-                    c["final_gtsam_error"] - c["gtsam_direct_error"]
-                ) <= 1e-6 * max(1.0, c["gtsam_direct_error"])
+            optimum = 0.5 * known if known is not None else berr["chordal"][0]
+            a = reps["auto"]["final_gtsam_error"]
+            entry["optimum_gtsam_error"] = optimum
+            entry["optimum_source"] = "published" if known is not None else "gtsam chordal + LM"
+            # Published optima are printed to 4 digits: 0.05 of slack on top for those.
+            slack = SAME_OPTIMUM_RTOL * max(optimum, 1.0) + (0.05 if known is not None else 0.0)
+            entry["auto_optimum_reached"] = bool(abs(a - optimum) <= slack)
+            entry["auto_vs_best_start"] = a / best - 1.0 if best > 0 else 0.0
+            entry["auto_start_target_met"] = bool(a <= best * (1.0 + START_TOL))
             out[name] = entry
+    ratios = [e[k]["time_ratio"] for e in out.values() if "auto" in e for k in BASELINE_OF]
+    out["time_ratio_max"] = max(ratios, default=float("nan"))
     return out
 
 
@@ -366,9 +405,18 @@ def gps() -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--only", choices=("standard", "outliers", "gps"), action="append")
+    parser.add_argument("--graphs", nargs="*", help="standard: only these files")
     args = parser.parse_args()
-    result = {"standard": standard(args.repeats), "outliers": outliers(), "gps": gps()}
+    parts = args.only or ["standard", "outliers", "gps"]
+    result = {}
+    if "standard" in parts:
+        result["standard"] = standard(args.repeats, args.graphs)
+    if "outliers" in parts:
+        result["outliers"] = outliers()
+    if "gps" in parts:
+        result["gps"] = gps()
     print(json.dumps(result, indent=2, default=float))
 
 

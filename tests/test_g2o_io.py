@@ -204,51 +204,46 @@ def _perturbed(graph, rng: np.random.Generator) -> np.ndarray:  # noqa: ANN001
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_gtsam_parse_of_a_canonical_file_is_the_same_problem(tmp_path: Path, dim: int) -> None:
-    """`g2o_factor_graph` (gtsam's own reader) and `build_factor_graph` (from the validated
-    arrays) give the same error at any poses, and the same optimum through `optimize`."""
-    from backend.graph.gtsam_convert import g2o_factor_graph
-    from backend.graph.optimize import OptimizeConfig, optimize
-
+def test_our_factors_pose_the_problem_gtsam_reads(tmp_path: Path, dim: int) -> None:
+    """The factor graph built from our parse and gtsam.readG2o's of the same file give the
+    same error at any poses (gtsam's reader is the reference here only; `optimize` never
+    uses it)."""
     rng = np.random.default_rng(30 + dim)
     g = laps_2d(rng)[0] if dim == 2 else sphere_3d(rng)[0]
     path = tmp_path / "g.g2o"
     write_g2o(path, g)
     f = load_g2o(path)
-    assert f.gtsam_path == path
-    parsed = g2o_factor_graph(path, f.graph)
-    assert parsed is not None
-    fg_gt, values_gt, index = parsed
-    assert np.array_equal(index.keys, f.graph.indices.astype(np.uint64)) and index.plain
-    fg_ours, index_ours = build_factor_graph(f.graph)
+    fg_gt, _ = gtsam.readG2o(str(path), dim == 3)
+    fg_ours, index = build_factor_graph(f.graph, add_gauge=False)
     T = _perturbed(f.graph, rng)
     ours = build_values(f.graph, T)
     theirs = gtsam.Values()
-    for k, v in zip(index.keys.tolist(), index_ours.keys.tolist(), strict=True):
+    for k, v in zip(f.graph.indices.tolist(), index.keys.tolist(), strict=True):
         theirs.insert(k, ours.atPose2(v) if dim == 2 else ours.atPose3(v))
     assert fg_gt.error(theirs) == pytest.approx(fg_ours.error(ours), rel=1e-9)
-    assert fg_gt.size() == fg_ours.size() == f.graph.n_edges + 1  # edges and the gauge
-    for init in ("file", "chordal"):
-        fast = optimize(f.graph, OptimizeConfig(init=init), g2o_path=path)
-        slow = optimize(f.graph, OptimizeConfig(init=init))
-        assert fast.final_error == pytest.approx(slow.final_error, rel=1e-6)
-        assert np.allclose(fast.graph.T_w_x, slow.graph.T_w_x, atol=1e-5)
+    assert fg_gt.size() == fg_ours.size() == f.graph.n_edges
 
 
-def test_gtsam_parse_is_refused_where_gtsam_reads_differently(tmp_path: Path) -> None:
-    """gtsam stops at a comment line and does not normalise quaternions: such files are built
-    from the validated arrays instead."""
-    from backend.graph.gtsam_convert import g2o_factor_graph
-
+def test_fast_and_slow_grouping_read_the_same_graph(tmp_path: Path) -> None:
+    """A comment between the edges and blank lines (the fast grouping) and a tab after a tag
+    (the line-by-line path) give the same graph and the same edge records."""
     g = laps_2d(np.random.default_rng(33))[0]
     path = tmp_path / "c.g2o"
     write_g2o(path, g)
     lines = path.read_text().splitlines()
     lines.insert(g.n_vertices + 5, "# a comment between the edges")
-    path.write_text("\n".join(lines) + "\n")
-    f = load_g2o(path)
-    assert f.graph.n_edges == g.n_edges
-    assert g2o_factor_graph(path, f.graph) is None
+    lines.insert(3, "")
+    fast = tmp_path / "fast.g2o"
+    fast.write_text("\n".join(lines) + "\n")
+    slow = tmp_path / "slow.g2o"
+    slow.write_text("\n".join(lines).replace("EDGE_SE2 ", "EDGE_SE2\t", 1) + "\n")
+    a, b = load_g2o(fast), load_g2o(slow)
+    _same(a.graph, g)
+    _same(b.graph, g)
+    assert a.edge_records[1:] == b.edge_records[1:] and len(a.edge_records) == g.n_edges
+
+
+def test_quaternions_are_normalised(tmp_path: Path) -> None:
     q = tmp_path / "q.g2o"
     q.write_text(
         "VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nVERTEX_SE3:QUAT 1 1 0 0 0 0 0 2\n"
@@ -258,8 +253,7 @@ def test_gtsam_parse_is_refused_where_gtsam_reads_differently(tmp_path: Path) ->
     )
     fq = load_g2o(q)
     assert fq.quaternion_norm_error == pytest.approx(1.0)
-    assert fq.gtsam_path is None
-    assert np.allclose(fq.graph.T_w_x[1][:3, :3], np.eye(3))  # normalised here
+    assert np.allclose(fq.graph.T_w_x[1][:3, :3], np.eye(3))
 
 
 @pytest.mark.parametrize("dim", [2, 3])

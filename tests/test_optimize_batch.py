@@ -53,7 +53,7 @@ def test_lm_square_with_exact_measurements_reaches_truth() -> None:
         np.tile(np.eye(3) * 100, (4, 1, 1)),
         np.arange(4),
     )
-    r = optimize(g, OptimizeConfig())
+    r = optimize(g, OptimizeConfig(init="file"))
     assert r.initial_error > 1.0
     assert r.final_error < 1e-12
     assert np.allclose(r.graph.T_w_x, T, atol=1e-6)
@@ -187,7 +187,10 @@ def test_cli_optimize_prints_json_and_writes(
     ):
         assert key in rep
     assert rep["final_chi2"] == pytest.approx(2 * rep["final_gtsam_error"])
-    assert set(wrong.tolist()) <= set(rep["rejected_edges"])
+    rejected = {e["id"] for e in rep["rejected_edges"]}
+    assert all(isinstance(e["reason"], str) and e["reason"] for e in rep["rejected_edges"])
+    assert set(wrong.tolist()) <= rejected
+    assert rep["init_used"] == "chordal" and set(rep["init_errors"]) == {"chordal"}
     back = read_g2o(out)
     assert back.n_edges == g.n_edges - len(rep["rejected_edges"])
     assert back.n_vertices == g.n_vertices

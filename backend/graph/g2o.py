@@ -24,8 +24,10 @@ edges' positions in the file (0-based); an edge between consecutive indices of o
 is odometry, every other edge a loop closure. g2o has no prior record here: prior edges are
 not written (a warning is logged) and FIX lines carry the gauge.
 
-Parsing is vectorised (one `numpy.loadtxt` per record type); only when that fails is the file
-re-read line by line to name the offending line.
+This is the only g2o parser: `fabslam optimize` builds its gtsam factors from the graph read
+here (`backend.graph.gtsam_convert.build_factor_graph`), not from gtsam.readG2o. Parsing is
+vectorised (records grouped by one C-level scan per tag, one `numpy.loadtxt` per record type);
+only when that fails is the file re-read line by line to name the offending line.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from backend.graph.gtsam_convert import reorder_information
+from backend.graph.gtsam_convert import G2O_SE3_TO_GTSAM, reorder_information
 from backend.graph.posegraph import (
     MAX_SESSIONS,
     SESSION_ID_STRIDE,
@@ -52,9 +54,6 @@ from fabslam.core.geometry import R_from_quat_wxyz, inverse, make_pose, quat_wxy
 
 logger = logging.getLogger(__name__)
 
-# Quaternions whose norm is this close to 1 are unit to the precision the files print (about
-# 6 digits): gtsam's parse, which does not normalise them, then poses the same problem.
-G2O_UNIT_QUATERNION_TOL = 1e-6
 # Numbers of fields after the tag.
 _FIELDS = {"VERTEX_SE2": 4, "EDGE_SE2": 11, "VERTEX_SE3:QUAT": 8, "EDGE_SE3:QUAT": 30}
 _DIM = {"VERTEX_SE2": 2, "EDGE_SE2": 2, "VERTEX_SE3:QUAT": 3, "EDGE_SE3:QUAT": 3}
@@ -70,22 +69,13 @@ class G2oFile:
             them back verbatim is exact and costs nothing (see `write_g2o`).
         path: the file read, or None.
         quaternion_norm_error: largest deviation of a quaternion's norm from 1 in the file
-            (0 for SE2 files); the reader normalises them, gtsam.readG2o does not.
+            (0 for SE2 files); the reader normalises them.
     """
 
     graph: PoseGraph
     edge_records: tuple[str, ...]
     path: Path | None = None
     quaternion_norm_error: float = 0.0
-
-    @property
-    def gtsam_path(self) -> Path | None:
-        """The file, when gtsam's own parse of it can be the same problem as `graph` (its
-        quaternions are unit to the file's printed precision), else None; for the
-        `g2o_path` of `backend.graph.optimize.optimize`, which checks the rest."""
-        if self.path is None or not self.quaternion_norm_error <= G2O_UNIT_QUATERNION_TOL:
-            return None
-        return self.path
 
 
 def read_g2o(path: str | os.PathLike[str]) -> PoseGraph:
@@ -115,7 +105,7 @@ def load_g2o(path: str | os.PathLike[str]) -> G2oFile:
     except (OSError, UnicodeDecodeError) as exc:
         raise GraphError(f"{at(path)}cannot read: {exc}") from exc
     lines = text.splitlines()
-    fast = _group_fast(lines)
+    fast = _group_fast(text, lines)
     if fast is not None:
         try:
             return _parse(path, fast)
@@ -127,23 +117,28 @@ def load_g2o(path: str | os.PathLike[str]) -> G2oFile:
 _Groups = dict[str, tuple[list[int], list[str], list[str]]]
 
 
-def _group_fast(lines: list[str]) -> _Groups | None:
-    """Records by tag in one pass, or None when the file has anything but canonical records
-    (tabs, leading blanks, unknown tags): then `_group_slow` decides. Line numbers are
-    placeholders (record order); they are only needed for error messages."""
-    groups: dict[str, tuple[list[str], list[str]]] = {}
-    for line in lines:
-        tag, _, rest = line.partition(" ")
-        entry = groups.get(tag)
-        if entry is None:
-            entry = groups[tag] = ([], [])
-        entry[0].append(rest)
-        entry[1].append(line)
+def _group_fast(text: str, lines: list[str]) -> _Groups | None:
+    """Records by tag, or None when the file has anything but canonical records (tabs after
+    the tag, leading blanks, unknown tags): then `_group_slow` decides. One C-level
+    `startswith` scan per tag present in the file (a Python loop with a dict per line costs
+    three times as much on the benchmark files). Line numbers are placeholders (record
+    order); they are only needed for error messages, which come from `_group_slow`."""
     out: _Groups = {}
-    for tag, (rests, full) in groups.items():
-        if tag in _FIELDS or tag == "FIX":
-            out[tag] = (list(range(len(rests))), rests, full)
-        elif not (tag.startswith("#") or (tag == "" and all(not r or r.isspace() for r in rests))):
+    n_records = 0
+    for tag in (*_FIELDS, "FIX"):
+        prefix = tag + " "
+        if prefix not in text:
+            continue
+        n = len(prefix)
+        full = [line for line in lines if line.startswith(prefix)]
+        if full:
+            out[tag] = (list(range(len(full))), [line[n:] for line in full], full)
+            n_records += len(full)
+    if n_records != len(lines):
+        known = tuple(t + " " for t in out)
+        for line in lines:
+            if line.startswith(known) or not line or line.isspace() or line.startswith("#"):
+                continue
             return None
     return out
 
@@ -189,7 +184,7 @@ def _parse(path: Path, groups: _Groups) -> G2oFile:
         info = _symmetric(e[:, 5:11], 3)
     else:
         T_a_b, q_err = _se3(path, e[:, 2:9], e_lines)
-        info = reorder_information(_symmetric(e[:, 9:30], 6))
+        info = _symmetric(e[:, 9:30], 6, G2O_SE3_TO_GTSAM)
     _check_pd(path, info, e_lines)
 
     if vert_tag in groups:
@@ -321,13 +316,16 @@ def _rows_of(
     return order[pos]
 
 
-def _symmetric(upper: np.ndarray, d: int) -> np.ndarray:
-    """Row-major upper triangles (n, d(d+1)/2) -> symmetric (n, d, d) matrices."""
+def _symmetric(upper: np.ndarray, d: int, perm: np.ndarray | None = None) -> np.ndarray:
+    """Row-major upper triangles (n, d(d+1)/2) -> symmetric (n, d, d) matrices, with rows and
+    columns permuted by `perm` (out[k, l] = full[perm[k], perm[l]]) if given: one gather."""
     iu, ju = np.triu_indices(d)
-    out = np.zeros((len(upper), d, d))
-    out[:, iu, ju] = upper
-    out[:, ju, iu] = upper
-    return out
+    pos = np.empty((d, d), dtype=np.int64)
+    pos[iu, ju] = np.arange(len(iu))
+    pos[ju, iu] = pos[iu, ju]
+    if perm is not None:
+        pos = pos[perm][:, perm]
+    return np.ascontiguousarray(upper[:, pos.ravel()]).reshape(-1, d, d)
 
 
 def _check_pd(path: Path, info: np.ndarray, linenos: list[int]) -> None:

@@ -13,14 +13,12 @@ Keys: vertex (session s, index i) is ``gtsam.symbol(chr(ord('a') + s), i)``.
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 
 from backend.graph.posegraph import (
-    SESSION_ID_STRIDE,
     Edge,
     PoseGraph,
     planar_poses,
@@ -107,8 +105,7 @@ class FactorIndex:
             (gauge priors, GPS factors).
         gauge: factor indices of the gauge priors.
         gps: factor indices of the GPS factors.
-        keys: (N,) uint64 gtsam key of each vertex row (`vertex_keys`, or the file's vertex ids
-            when gtsam parsed a g2o file itself: `g2o_factor_graph`).
+        keys: (N,) uint64 gtsam key of each vertex row (`vertex_keys`).
         plain: every factor is a Gaussian BetweenFactor/PriorFactor (no robust kernel, no GPS):
             the graph can go to the chordal initialisers as it is.
     """
@@ -147,6 +144,35 @@ def edge_factor(
     if a == b:
         return gtsam.PriorFactorPose3(a, meas, noise)
     return gtsam.BetweenFactorPose3(a, b, meas, noise)
+
+
+def _measurements(T: np.ndarray, planar: bool) -> list:
+    """(M, 4, 4) poses as gtsam Pose2/Pose3 objects. Pose3 from a Rot3 of nine floats and a
+    translation costs a third of Pose3 from the 4x4 matrix (pybind's conversion of numpy
+    matrices dominates)."""
+    if planar:
+        return [gtsam.Pose2(x, y, th) for x, y, th in planar_xyt(T).tolist()]
+    R = T[:, :3, :3].reshape(-1, 9).tolist()
+    t = np.ascontiguousarray(T[:, :3, 3])
+    Rot3, Pose3 = gtsam.Rot3, gtsam.Pose3
+    return [Pose3(Rot3(*r), p) for r, p in zip(R, t, strict=True)]
+
+
+def _noise_models(
+    info: np.ndarray,
+    robust: gtsam.noiseModel.mEstimator.Base | None,
+    robust_mask: np.ndarray | None,
+) -> list:
+    """One Gaussian noise model per distinct information matrix (benchmark files repeat a few
+    matrices thousands of times; a dict on the matrix bytes finds them faster than np.unique),
+    wrapped in `robust` where `robust_mask` is set; (M,) list."""
+    plain = _NoiseCache(None)
+    models = [plain(i) for i in info]
+    if robust is None or robust_mask is None or not robust_mask.any():
+        return models
+    robustified = _NoiseCache(robust)
+    flags = robust_mask.tolist()
+    return [robustified(i) if r else n for i, n, r in zip(info, models, flags, strict=True)]
 
 
 def build_factor_graph(
@@ -193,25 +219,23 @@ def build_factor_graph(
         sigma = np.sqrt(np.diagonal(np.linalg.inv(info[rows]), axis1=1, axis2=2))
         info = np.zeros((graph.n_edges, d, d))
         info[rows] = np.eye(d) / sigma[:, :, None] ** 2
-    plain, robustified = _NoiseCache(None), _NoiseCache(robust)
     fg = gtsam.NonlinearFactorGraph()
     planar = graph.dim == 2
-    xyt = planar_xyt(graph.T_a_b[rows]) if planar else None
     between = gtsam.BetweenFactorPose2 if planar else gtsam.BetweenFactorPose3
     prior = gtsam.PriorFactorPose2 if planar else gtsam.PriorFactorPose3
     add = fg.add
-    ea, eb, use_robust = graph.edge_a.tolist(), graph.edge_b.tolist(), robust_mask.tolist()
-    for n, r in enumerate(rows.tolist()):
-        noise = (robustified if robust is not None and use_robust[r] else plain)(info[r])
-        meas = gtsam.Pose2(*xyt[n]) if planar else gtsam.Pose3(graph.T_a_b[r])
-        a, b = keys[ea[r]], keys[eb[r]]
+    noises = _noise_models(info[rows], robust, robust_mask[rows] if robust is not None else None)
+    ka = key_array[graph.edge_a[rows]].tolist()
+    kb = key_array[graph.edge_b[rows]].tolist()
+    meas_all = _measurements(graph.T_a_b[rows], planar)
+    for meas, a, b, noise in zip(meas_all, ka, kb, noises, strict=True):
         add(prior(a, meas, noise) if a == b else between(a, b, meas, noise))
     edge_rows = list(rows)
     gauge: list[int] = []
     gps_present = with_gps and graph.gps is not None
     if add_gauge:
         has_anchor = bool(np.any(graph.edge_kind[rows] == "prior"))
-        gauge = _add_gauge(fg, graph, keys, has_anchor)
+        gauge = _add_gauge(fg, graph, keys, has_anchor, rows)
         edge_rows.extend([-1] * len(gauge))
     gps: list[int] = []
     if gps_present:
@@ -228,13 +252,19 @@ def build_factor_graph(
 
 
 def _add_gauge(
-    fg: gtsam.NonlinearFactorGraph, graph: PoseGraph, keys: list[int], has_anchor: bool
+    fg: gtsam.NonlinearFactorGraph,
+    graph: PoseGraph,
+    keys: list[int],
+    has_anchor: bool,
+    rows: np.ndarray | None = None,
 ) -> list[int]:
-    """Tight priors on the fixed vertices (or the first vertex, when nothing else anchors the
-    graph) at their poses in `graph`; returns their factor indices."""
+    """Tight priors on the fixed vertices (or, when nothing else anchors the graph, on the first
+    vertex of every connected component of the edges `rows`: a disconnected graph is then
+    determinate, each part in its own frame) at their poses in `graph`; returns their factor
+    indices."""
     fixed = graph.fixed.tolist()
     if not fixed and not has_anchor and graph.n_vertices:
-        fixed = [0]
+        fixed = component_roots(graph, rows).tolist()
     planar = graph.dim == 2
     prior = gtsam.PriorFactorPose2 if planar else gtsam.PriorFactorPose3
     gauge_noise = gtsam.noiseModel.Isotropic.Sigma(3 if planar else 6, GAUGE_SIGMA)
@@ -246,58 +276,22 @@ def _add_gauge(
     return gauge
 
 
-# Largest difference (m, or rotation-matrix entry) between gtsam's parse of a g2o file and the
-# validated graph for the two to count as the same problem: the files print about 6 digits.
-G2O_SAME_TOL = 1e-6
+def component_roots(graph: PoseGraph, rows: np.ndarray | None = None) -> np.ndarray:
+    """First vertex row of every connected component of the graph's edges `rows` (all if
+    None), increasing; [0] for a connected graph."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
 
-
-def g2o_factor_graph(
-    path: str | os.PathLike[str], graph: PoseGraph
-) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, FactorIndex] | None:
-    """gtsam's own parse of the g2o file that `graph` was read from (`backend.graph.g2o.load_g2o`),
-    with the same gauge priors as `build_factor_graph`.
-
-    gtsam.readG2o builds the factors and values in C++, several times faster than building them
-    from Python, but it stops at the first comment or FIX line, ignores what it cannot parse
-    and keys the vertices by their file ids. The result is used only when it is the problem of
-    `graph`: one factor per edge, the same vertex ids, the same vertex poses (within
-    `G2O_SAME_TOL`) and unit edge quaternions; otherwise None (build with
-    `build_factor_graph`). Plain Gaussian edges only: no robust kernels, no priors, no GPS.
-
-    Returns:
-        (factor graph, file values, index) or None.
-    """
-    if graph.gps is not None or np.any(graph.kind_mask("prior")):
-        return None
-    is3d = graph.dim == 3
-    try:
-        fg, values = gtsam.readG2o(str(path), is3d)
-    except RuntimeError:
-        return None
-    vid = graph.sessions * SESSION_ID_STRIDE + graph.indices
-    if fg.size() != graph.n_edges or values.size() != graph.n_vertices:
-        return None
-    order = np.argsort(vid, kind="stable")
-    if not np.array_equal(np.asarray(values.keys(), dtype=np.int64), vid[order]):
-        return None
-    if is3d:
-        flat = gtsam.utilities.extractPose3(values)
-        T_sorted = graph.T_w_x[order]
-        diff = max(
-            np.abs(flat[:, :9].reshape(-1, 3, 3) - T_sorted[:, :3, :3]).max(initial=0.0),
-            np.abs(flat[:, 9:] - T_sorted[:, :3, 3]).max(initial=0.0),
-        )
-    else:
-        flat = gtsam.utilities.extractPose2(values)
-        xyt = planar_xyt(graph.T_w_x[order])
-        dth = np.angle(np.exp(1j * (flat[:, 2] - xyt[:, 2])))
-        diff = max(np.abs(flat[:, :2] - xyt[:, :2]).max(initial=0.0), np.abs(dth).max(initial=0.0))
-    if not diff <= G2O_SAME_TOL:
-        return None
-    keys = vid.astype(np.uint64)
-    gauge = _add_gauge(fg, graph, keys.tolist(), has_anchor=False)
-    edge_rows = np.r_[np.arange(graph.n_edges), np.full(len(gauge), -1)].astype(np.int64)
-    return fg, values, FactorIndex(edge_rows, tuple(gauge), (), keys, plain=True)
+    n = graph.n_vertices
+    rows = np.arange(graph.n_edges) if rows is None else np.asarray(rows)
+    adj = coo_matrix(
+        (np.ones(len(rows)), (graph.edge_a[rows], graph.edge_b[rows])), shape=(n, n)
+    )
+    n_comp, label = connected_components(adj, directed=False)
+    if n_comp == 1:
+        return np.zeros(1, dtype=np.int64)
+    _, first = np.unique(label, return_index=True)
+    return np.sort(first).astype(np.int64)
 
 
 def build_values(graph: PoseGraph, T_w_x: np.ndarray | None = None) -> gtsam.Values:
@@ -305,12 +299,9 @@ def build_values(graph: PoseGraph, T_w_x: np.ndarray | None = None) -> gtsam.Val
     T = graph.T_w_x if T_w_x is None else np.asarray(T_w_x, dtype=np.float64)
     keys = vertex_keys(graph.sessions, graph.indices).tolist()
     values = gtsam.Values()
-    if graph.dim == 2:
-        for k, (x, y, th) in zip(keys, planar_xyt(T).tolist(), strict=True):
-            values.insert(k, gtsam.Pose2(x, y, th))
-    else:
-        for k, Tk in zip(keys, T, strict=True):
-            values.insert(k, gtsam.Pose3(Tk))
+    insert = values.insert
+    for k, p in zip(keys, _measurements(T, graph.dim == 2), strict=True):
+        insert(k, p)
     return values
 
 

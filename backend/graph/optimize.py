@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -34,7 +33,6 @@ from backend.graph.gtsam_convert import (
     build_values,
     edge_factor,
     extract_poses,
-    g2o_factor_graph,
     initial_T_enu_w,
     kernel,
     matrix,
@@ -42,22 +40,24 @@ from backend.graph.gtsam_convert import (
     pose3,
     vertex_keys,
 )
-from backend.graph.pcm import PcmConfig, adjoint, pcm_filter, se_log
+from backend.graph.pcm import PcmConfig, adjoint, se_log
 from backend.graph.posegraph import (
     Edge,
     Key,
     PoseGraph,
+    edge_costs,
     odometry_poses,
     planar_poses,
     tangent_dim,
 )
 from fabslam.core.errors import ConfigError, GraphError
 from fabslam.core.geometry import inverse
+from fabslam.core.progress import Progress
 
 logger = logging.getLogger(__name__)
 
 ROBUST_CHOICES = ("none", "huber", "cauchy", "gnc", "pcm")
-INIT_CHOICES = ("file", "odometry", "chordal")
+INIT_CHOICES = ("auto", "file", "odometry", "chordal")
 # Cauchy kernel width (sigmas) with 95 % efficiency on Gaussian residuals.
 CAUCHY_K = 2.3849
 # Weight below which GNC has turned a loop off (TLS weights end at 0 or 1).
@@ -86,7 +86,8 @@ class OptimizeConfig:
 
     Attributes:
         robust: "none", "huber", "cauchy", "gnc" or "pcm".
-        init: "file", "odometry" or "chordal".
+        init: "auto" (the candidate start with the lowest cost, `choose_start`), "file",
+            "odometry" or "chordal".
         max_iters: LM iteration limit (gtsam default 100).
         kernel_k: Huber/Cauchy threshold in sigmas (defaults: 1.345 / 2.3849, the usual 95 %
             efficiency constants).
@@ -97,7 +98,7 @@ class OptimizeConfig:
     """
 
     robust: str = "none"
-    init: str = "file"
+    init: str = "auto"
     max_iters: int = 100
     kernel_k: float | None = None
     pcm: PcmConfig = field(default_factory=PcmConfig)
@@ -130,6 +131,10 @@ class OptimizeResult:
         rejected_edge_ids: ids of the loop closures judged wrong.
         time_s: wall time of initialisation and optimisation (s).
         T_enu_w: (4, 4) estimated GPS-frame pose of the map frame, when GPS was fused.
+        init_used: the start LM ran from ("file", "odometry" or "chordal").
+        init_errors: Gaussian cost (0.5 chi2) of every candidate start evaluated.
+        init_notes: why a candidate start was unavailable, if one was.
+        rejected_reasons: rejected edge id -> why it was rejected.
     """
 
     graph: PoseGraph
@@ -140,6 +145,10 @@ class OptimizeResult:
     rejected_edge_ids: tuple[int, ...]
     time_s: float
     T_enu_w: np.ndarray | None = None
+    init_used: str = "file"
+    init_errors: dict[str, float] = field(default_factory=dict)
+    init_notes: tuple[str, ...] = ()
+    rejected_reasons: dict[int, str] = field(default_factory=dict)
 
     @property
     def initial_chi2(self) -> float:
@@ -154,51 +163,50 @@ def optimize(
     graph: PoseGraph,
     config: OptimizeConfig | None = None,
     *,
-    g2o_path: str | os.PathLike[str] | None = None,
+    progress: Progress | None = None,
 ) -> OptimizeResult:
     """Optimise a pose graph in batch.
 
     Args:
         graph: the pose graph (its `T_w_x` is the "file" initial guess).
-        config: settings; defaults to LM from the file poses, no robust handling.
-        g2o_path: the g2o file `graph` was read from (`backend.graph.g2o.load_g2o`), if any. For a
-            plain problem (robust "none", no GPS) gtsam then parses the file itself, which is
-            faster than building the factors from Python; its parse is checked against `graph`
-            and not used when it differs (`backend.graph.gtsam_convert.g2o_factor_graph`).
+        config: settings; defaults to LM from the automatically chosen start, no robust
+            handling.
+        progress: called as progress(iteration, max_iters, "error ...") after every LM
+            iteration of the final optimisation (`fabslam.core.progress`).
 
     Returns:
-        The optimised graph and the costs.
+        The optimised graph, the costs, the start used and the cost of every candidate start.
 
     Raises:
         OptimizationDivergedError: final cost non-finite or above the initial cost.
-        GraphError: chordal initialisation or the linear solver failed.
+        GraphError: the linear solver failed.
     """
     config = config or OptimizeConfig()
     t0 = time.perf_counter()
     keep = np.ones(graph.n_edges, dtype=bool)
+    reasons: dict[int, str] = {}
     if config.robust == "pcm":
+        from backend.graph.pcm import pcm_filter
+
         keep = _global_check(graph, pcm_filter(graph, config.pcm).accepted, config)
+        reasons = {int(i): "PCM and residual checks" for i in graph.edge_id[~keep]}
     work = graph.select_edges(keep)
     k = config.kernel_k
     if config.robust == "cauchy" and k is None:
         k = CAUCHY_K
     robust = kernel(config.robust, k) if config.robust in ("huber", "cauchy") else None
-    problem = None
-    if g2o_path is not None and config.robust == "none":
-        problem = g2o_factor_graph(g2o_path, work)
-    if problem is not None:
-        fg, file_values, index = problem
-    else:
-        fg, index = build_factor_graph(work, robust=robust)
-        file_values = None
-    values = _initial(work, config.init, fg, index, file_values)
+    fg, index = build_factor_graph(work, robust=robust)
+    start = choose_start(work, config.init, fg, index)
+    values = start.values
     gnc = config.robust == "gnc" or (config.robust == "pcm" and config.gnc_after_pcm)
     if gnc:
         values, gnc_rejected = _gnc(work, fg, index, values, config)
+        for i in gnc_rejected.tolist():
+            reasons[int(i)] = "GNC (truncated least squares) weight below 0.5"
         keep_work = ~np.isin(work.edge_id, gnc_rejected)
         work = work.select_edges(keep_work)
         fg, index = build_factor_graph(work)
-    params = _lm_params(config)
+    params = _lm_params(config, progress)
     try:
         opt = gtsam.LevenbergMarquardtOptimizer(fg, values, params)
         # The optimiser has evaluated the graph error at the start and at the end already.
@@ -224,7 +232,87 @@ def optimize(
         rejected_edge_ids=tuple(int(i) for i in rejected),
         time_s=time.perf_counter() - t0,
         T_enu_w=T_enu_w,
+        init_used=start.used,
+        init_errors=start.errors,
+        init_notes=start.notes,
+        rejected_reasons={int(i): reasons.get(int(i), "rejected") for i in rejected},
     )
+
+
+@dataclass(frozen=True)
+class Start:
+    """The initial estimate chosen by `choose_start`.
+
+    Attributes:
+        values: gtsam.Values of every vertex (and T_enu_w with GPS).
+        used: "file", "odometry" or "chordal".
+        errors: candidate -> Gaussian cost (0.5 chi2 over the graph's edges, no kernels, no
+            gauge or GPS) of that start; only the candidates evaluated.
+        notes: why a candidate was not available (e.g. chordal failed on a disconnected graph).
+    """
+
+    values: gtsam.Values
+    used: str
+    errors: dict[str, float]
+    notes: tuple[str, ...] = ()
+
+
+def choose_start(
+    graph: PoseGraph, mode: str, fg: gtsam.NonlinearFactorGraph, index: FactorIndex
+) -> Start:
+    """The initial estimate for `fg` (built from `graph` with `index`).
+
+    "auto" evaluates the file poses, odometry chaining and the chordal relaxation (gtsam lago
+    for 2-D, InitializePose3 for 3-D) and starts from the one with the lowest cost. The costs
+    are computed in numpy from the poses (`edge_costs`), so only the chosen start is turned
+    into gtsam values. Why the lowest cost: the chordal start is a global estimate, the file
+    and odometry starts are local; a start with a lower cost is closer to the optimum's basin
+    on every shared benchmark graph (benchmarks/posegraph.py measures the final error from
+    each start beside it), and a file that is already optimised keeps its own poses. When the
+    chordal relaxation fails (e.g. a graph the initialiser cannot handle) the remaining
+    candidates are used and the failure is noted. A forced mode that fails falls back to the
+    file poses with a note, never a traceback.
+    """
+    if mode not in INIT_CHOICES:
+        raise ConfigError(f"init must be one of {INIT_CHOICES}, found {mode!r}")
+    notes: list[str] = []
+    errors: dict[str, float] = {}
+    poses: dict[str, np.ndarray] = {}
+    chordal_values = None
+    want = ("file", "odometry", "chordal") if mode == "auto" else (mode,)
+    for cand in want:
+        if cand == "chordal":
+            try:
+                chordal_values = _chordal(graph, fg, index)
+            except GraphError as exc:
+                other = "the best other start" if mode == "auto" else "the file poses"
+                notes.append(f"{exc}; started from {other}")
+                logger.warning("%s", notes[-1])
+                continue
+            poses[cand] = extract_poses(graph, chordal_values, index.keys)
+        elif cand == "odometry":
+            if not graph.kind_mask("odometry").any():
+                notes.append("odometry start: the graph has no odometry edges")
+                continue
+            poses[cand] = odometry_poses(graph)
+        else:
+            poses[cand] = graph.T_w_x
+        errors[cand] = float(np.sum(edge_costs(graph, poses[cand])))
+    if not poses:
+        poses["file"] = graph.T_w_x
+        errors["file"] = float(np.sum(edge_costs(graph, graph.T_w_x)))
+    finite = {c: e for c, e in errors.items() if math.isfinite(e)}
+    used = min(finite, key=finite.get) if finite else next(iter(poses))
+    values = chordal_values if used == "chordal" else build_values(graph, poses[used])
+    if graph.gps is not None:
+        values.insert(T_ENU_W_KEY, pose3(initial_T_enu_w(graph, poses[used])))
+    if mode == "auto":
+        logger.info(
+            "start: %s (cost %s)",
+            used,
+            ", ".join(f"{c} {e:.6g}" for c, e in errors.items()),
+        )
+    return Start(values, used, errors, tuple(notes))
 
 
 def loop_chi2(graph: PoseGraph, T_w_x: np.ndarray) -> np.ndarray:
@@ -314,7 +402,7 @@ def _residual_rounds(
         # Cauchy on the loops: a wrong loop that slipped through the pairwise stage must not
         # bend the estimate into agreeing with it before its residual is judged.
         fg, index = build_factor_graph(work, robust=kernel("cauchy", CAUCHY_K))
-        values = _initial(work, config.init, fg, index, None)
+        values = _initial(work, config.init, fg, index)
         try:
             result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
         except RuntimeError as exc:
@@ -367,7 +455,7 @@ def _final_check(graph: PoseGraph, keep: np.ndarray, config: OptimizeConfig) -> 
     """
     work = graph.select_edges(keep)
     fg, index = build_factor_graph(work)
-    values = _initial(work, config.init, fg, index, None)
+    values = _initial(work, config.init, fg, index)
     try:
         result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
     except RuntimeError as exc:
@@ -425,11 +513,20 @@ def _leave_out_threshold(
     return float(chi2.isf(alpha, d) * scale)
 
 
-def _lm_params(config: OptimizeConfig) -> gtsam.LevenbergMarquardtParams:
+def _lm_params(
+    config: OptimizeConfig, progress: Progress | None = None
+) -> gtsam.LevenbergMarquardtParams:
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(config.max_iters)
     params.setRelativeErrorTol(config.relative_error_tol)
     params.setAbsoluteErrorTol(config.absolute_error_tol)
+    if progress is not None:
+        total = config.max_iters
+
+        def hook(iteration: int, error_before: float, error_after: float) -> None:
+            progress(int(iteration), total, f"error {error_after:.6g}")
+
+        params.iterationHook = hook
     return params
 
 
@@ -484,20 +581,17 @@ def initial_values(graph: PoseGraph, mode: str) -> gtsam.Values:
 
     Args:
         graph: the pose graph.
-        mode: "file" (graph.T_w_x), "odometry" (compose the odometry edges along each chain from
-            the chain's first pose) or "chordal" (gtsam lago / InitializePose3 on the pose
-            factors: the graph's edges and gauge).
+        mode: "auto" (the lowest-cost of the others: `choose_start`), "file" (graph.T_w_x),
+            "odometry" (compose the odometry edges along each chain from the chain's first
+            pose) or "chordal" (gtsam lago / InitializePose3 on the pose factors: the graph's
+            edges and gauge).
 
     Returns:
         Values for every vertex (and T_enu_w when the graph has GPS factors), keyed by
         `vertex_keys`.
     """
-    if mode not in INIT_CHOICES:
-        raise ConfigError(f"init must be one of {INIT_CHOICES}, found {mode!r}")
-    index = FactorIndex(
-        np.zeros(0, dtype=np.int64), (), (), vertex_keys(graph.sessions, graph.indices), False
-    )
-    return _initial(graph, mode, None, index, None)
+    fg, index = build_factor_graph(graph, with_gps=False)
+    return choose_start(graph, mode, fg, index).values
 
 
 def _initial(
@@ -505,22 +599,11 @@ def _initial(
     mode: str,
     fg: gtsam.NonlinearFactorGraph | None,
     index: FactorIndex,
-    file_values: gtsam.Values | None,
 ) -> gtsam.Values:
-    """`initial_values` for the factor graph `fg` (with `index`) built from `graph`;
-    `file_values` holds graph.T_w_x already (keyed by index.keys) when gtsam read the file."""
-    if mode == "file":
-        values = file_values if file_values is not None else build_values(graph)
-    elif mode == "odometry":
-        values = build_values(graph, odometry_poses(graph))
-    elif mode == "chordal":
-        values = _chordal(graph, fg, index)
-    else:
-        raise ConfigError(f"init must be one of {INIT_CHOICES}, found {mode!r}")
-    if graph.gps is not None:
-        T_w_x = extract_poses(graph, values, index.keys)
-        values.insert(T_ENU_W_KEY, pose3(initial_T_enu_w(graph, T_w_x)))
-    return values
+    """`choose_start(...).values` for the factor graph `fg` (with `index`) built from `graph`."""
+    if fg is None:
+        fg, index = build_factor_graph(graph, with_gps=False)
+    return choose_start(graph, mode, fg, index).values
 
 
 def _chordal(
@@ -544,8 +627,10 @@ def _chordal(
         if planar:
             return gtsam.lago.initialize(fg)
         return gtsam.InitializePose3.initialize(fg)
-    except RuntimeError as exc:
-        raise GraphError(f"chordal initialisation failed: {exc}") from exc
+    except (RuntimeError, IndexError, ValueError) as exc:
+        # gtsam's initialisers raise std::out_of_range ("map::at", IndexError here) on graphs
+        # they cannot relax, e.g. one without a spanning tree from the anchor.
+        raise GraphError(f"chordal initialisation failed ({type(exc).__name__}: {exc})") from exc
 
 
 class IncrementalOptimizer:

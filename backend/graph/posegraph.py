@@ -613,3 +613,61 @@ def _compose_planar(
     out[child, 1] = xyt[root, 1] + seg_cumsum(sn * s[:, 0] + c * s[:, 1])
     out[child, 2] = theta
     return planar_poses(out)
+
+
+def pose_log(T: np.ndarray, dim: int) -> np.ndarray:
+    """Exact logarithm of poses in GTSAM tangent order (gtsam Pose2/Pose3 ``Logmap``).
+
+    Args:
+        T: (..., 4, 4) poses (planar for dim 2).
+        dim: 2 -> (x, y, theta) with the translation mapped by V^-1 of SE(2); 3 -> (rotation
+            vector, V^-1 t) of SE(3).
+
+    Returns:
+        (..., 3) or (..., 6) tangent vectors, equal to gtsam's to rounding.
+    """
+    from fabslam.core.geometry import so3_log
+
+    T = np.asarray(T, dtype=np.float64)
+    t = T[..., :3, 3]
+    if dim == 2:
+        th = np.arctan2(T[..., 1, 0], T[..., 0, 0])
+        c1, s = np.cos(th) - 1.0, np.sin(th)
+        det = c1 * c1 + s * s
+        small = np.abs(th) < 1e-10
+        # gtsam Pose2::Logmap: v = th / det * R(pi/2) (R^T t - t).
+        ut = np.stack(
+            [
+                T[..., 0, 0] * t[..., 0] + T[..., 1, 0] * t[..., 1],
+                T[..., 0, 1] * t[..., 0] + T[..., 1, 1] * t[..., 1],
+            ],
+            -1,
+        ) - t[..., :2]
+        k = np.where(small, 0.0, th / np.where(small, 1.0, det))
+        v = np.stack([-ut[..., 1], ut[..., 0]], -1) * k[..., None]
+        v = np.where(small[..., None], t[..., :2], v)
+        return np.concatenate([v, th[..., None]], -1)
+    w = so3_log(T[..., :3, :3])
+    th = np.linalg.norm(w, axis=-1)
+    small = th < 1e-10
+    th_safe = np.where(small, 1.0, th)
+    W = w / th_safe[..., None]
+    WT = np.cross(W, t)
+    WWT = np.cross(W, WT)
+    # gtsam Pose3::Logmap: u = t - (th/2) [W] t + (1 - th / (2 tan(th/2))) [W]^2 t.
+    c = 1.0 - th_safe / (2.0 * np.tan(0.5 * th_safe))
+    u = t - (0.5 * th_safe)[..., None] * WT + c[..., None] * WWT
+    u = np.where(small[..., None], t, u)
+    return np.concatenate([w, u], -1)
+
+
+def edge_costs(graph: PoseGraph, T_w_x: np.ndarray) -> np.ndarray:
+    """(M,) gtsam factor error (0.5 chi2, Gaussian) of every edge at the poses (N, 4, 4):
+    0.5 r^T I r with r = Log(Z^-1 T_a^-1 T_b) (a prior edge: Log(Z^-1 T_a)), as gtsam's
+    BetweenFactor/PriorFactor evaluate it, without building gtsam values."""
+    T_w_x = np.asarray(T_w_x, dtype=np.float64)
+    Z_inv = inverse(graph.T_a_b)
+    T_a, T_b = T_w_x[graph.edge_a], T_w_x[graph.edge_b]
+    prior = graph.kind_mask("prior")[:, None, None]
+    r = pose_log(Z_inv @ np.where(prior, T_a, inverse(T_a) @ T_b), graph.dim)
+    return 0.5 * np.einsum("mi,mij,mj->m", r, graph.information, r)

@@ -27,8 +27,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="handling of wrong loop closures (default none)",
     )
     p.add_argument(
-        "--init", choices=("file", "odometry", "chordal"), default="file",
-        help="initial guess: the file's vertices, odometry chaining or chordal relaxation",
+        "--init", choices=("auto", "file", "odometry", "chordal"), default="auto",
+        help="initial guess: auto (default: whichever of the others has the lowest cost), the "
+        "file's vertices, odometry chaining or chordal relaxation",
     )
     p.add_argument("--max-iters", type=positive_int, default=100, help="LM iteration limit")
     p.set_defaults(handler=_cmd_optimize)
@@ -39,12 +40,14 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
 
     from backend.graph.g2o import load_g2o, write_g2o
     from backend.graph.optimize import OptimizeConfig, optimize
+    from fabslam.cli.common import ProgressBar
 
     t0 = time.perf_counter()
     g2o = load_g2o(args.graph)
     graph = g2o.graph
     config = OptimizeConfig(robust=args.robust, init=args.init, max_iters=args.max_iters)
-    result = optimize(graph, config, g2o_path=g2o.gtsam_path)
+    with ProgressBar("optimize", enabled=not args.quiet) as bar:
+        result = optimize(graph, config, progress=bar)
     write_g2o(args.out, result.graph, g2o.edge_records)
     print_json(
         {
@@ -52,6 +55,9 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
             "out": str(args.out),
             "robust": args.robust,
             "init": args.init,
+            "init_used": result.init_used,
+            "init_errors": result.init_errors,
+            "init_notes": list(result.init_notes),
             "initial_chi2": result.initial_chi2,
             "final_chi2": result.final_chi2,
             "initial_gtsam_error": result.initial_error,
@@ -63,7 +69,10 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
             "n_vertices": graph.n_vertices,
             "n_edges": graph.n_edges,
             "n_loops": int(graph.kind_mask("loop").sum()),
-            "rejected_edges": list(result.rejected_edge_ids),
+            "rejected_edges": [
+                {"id": i, "reason": result.rejected_reasons.get(i, "rejected")}
+                for i in result.rejected_edge_ids
+            ],
         }
     )
     return 0
