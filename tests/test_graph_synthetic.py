@@ -146,3 +146,43 @@ def test_planar_round_trip_and_chains() -> None:
     broken = g.without_edges([10])  # odometry 10 -> 11 removed: two chains
     chain, pos = broken.odometry_chains()
     assert chain[10] == 0 and chain[11] == 1 and pos[11] == 0
+
+
+def torus_3d(
+    rng: np.random.Generator,
+    rings: int = 12,
+    per_ring: int = 30,
+    noise_r: float = 0.05,
+    noise_t: float = 0.05,
+) -> tuple[PoseGraph, np.ndarray]:
+    """A spiral around a torus (tube radius 3 m, ring radius 10 m): odometry along the spiral,
+    a loop from every vertex to the one a turn of the tube later. File poses = chained
+    odometry. Returns the graph and the true poses (N, 4, 4)."""
+    n = rings * per_ring
+    k = np.arange(n)
+    u = 2 * np.pi * k / per_ring
+    v = 2 * np.pi * k / n
+    p = np.column_stack(
+        [(10 + 3 * np.cos(u)) * np.cos(v), (10 + 3 * np.cos(u)) * np.sin(v), 3 * np.sin(u)]
+    )
+    T = make_pose(so3_exp(np.column_stack([u, np.zeros(n), v])), p)
+    cov = np.diag([noise_r**2] * 3 + [noise_t**2] * 3)
+    pairs = [(i, i + 1) for i in range(n - 1)] + [(i, i + per_ring) for i in range(n - per_ring)]
+    Z = []
+    for i, j in pairs:
+        xi = rng.multivariate_normal(np.zeros(6), cov)
+        Z.append(inverse(T[i]) @ T[j] @ make_pose(so3_exp(xi[:3]), xi[3:]))
+    Z = np.stack(Z)
+    graph = PoseGraph(
+        3,
+        np.zeros(n),
+        k,
+        chain(Z[: n - 1], T[0]),
+        np.array(["odometry" if j == i + 1 else "loop" for i, j in pairs]),
+        np.array([i for i, _ in pairs]),
+        np.array([j for _, j in pairs]),
+        Z,
+        np.tile(np.linalg.inv(cov), (len(Z), 1, 1)),
+        np.arange(len(Z)),
+    )
+    return graph, T

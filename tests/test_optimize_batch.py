@@ -282,3 +282,71 @@ def test_final_check_rejects_a_wrong_loop_hidden_by_conservative_covariances() -
     r = optimize(wrong, OptimizeConfig(robust="pcm", init="chordal"))
     assert 10_000 in r.rejected_edge_ids
     assert len(r.rejected_edge_ids) <= 2  # the wrong one, at most one true loop besides
+
+
+def test_issue13_auto_start_reaches_the_optimum_where_the_file_start_is_stuck() -> None:
+    """A torus whose stored poses are far off (rotations ~1 rad): LM from the file stops in a
+    local minimum; the default start (auto) picks chordal and reaches the optimum, and
+    reports every candidate's cost."""
+    from tests.test_graph_synthetic import torus_3d
+
+    g, T = torus_3d(np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    perturb = make_pose(so3_exp(rng.normal(0, 1.0, (len(T), 3))), rng.normal(0, 1.0, (len(T), 3)))
+    g = g.with_poses(T @ perturb)
+    stuck = optimize(g, OptimizeConfig(init="file"))
+    best = optimize(g, OptimizeConfig(init="chordal"))
+    auto = optimize(g, OptimizeConfig())
+    assert stuck.final_error > 10 * best.final_error
+    assert auto.init_used == "chordal"
+    assert set(auto.init_errors) == {"file", "odometry", "chordal"}
+    assert auto.init_errors["chordal"] < auto.init_errors["odometry"] < auto.init_errors["file"]
+    assert auto.final_error == pytest.approx(best.final_error, rel=1e-6)
+
+
+def test_issue13_candidate_costs_are_gtsam_errors() -> None:
+    """The numpy costs of the candidate starts equal gtsam's error of the same poses."""
+    from backend.graph.gtsam_convert import build_factor_graph, build_values
+    from backend.graph.posegraph import edge_costs
+
+    for g in (
+        laps_2d(np.random.default_rng(3), noise=0.2)[0],
+        sphere_3d(np.random.default_rng(4))[0],
+    ):
+        fg, _ = build_factor_graph(g, add_gauge=False)
+        T = odometry_poses(g) @ make_pose(so3_exp(np.zeros((g.n_vertices, 3))), np.ones(3) * 0.1)
+        if g.dim == 2:
+            T = planar_poses(
+                np.column_stack([T[:, 0, 3], T[:, 1, 3], np.arctan2(T[:, 1, 0], T[:, 0, 0])])
+            )
+        assert edge_costs(g, T).sum() == pytest.approx(fg.error(build_values(g, T)), rel=1e-10)
+
+
+def test_issue13_disconnected_graph_falls_back_with_a_note(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """lago fails on a graph of two parts (map::at): the start falls back with a note, each part
+    gets its own gauge, and the CLI exits 0 with the note in its JSON."""
+    g, T, _ = laps_2d(np.random.default_rng(5), noise=0.05)
+    h = g.n_vertices // 2
+    g = g.select_edges((g.edge_a < h) == (g.edge_b < h))
+    for init in ("auto", "chordal"):
+        r = optimize(g, OptimizeConfig(init=init))
+        assert r.init_used in ("file", "odometry")
+        assert any("chordal initialisation failed" in n for n in r.init_notes)
+    src, out = tmp_path / "two.g2o", tmp_path / "out.g2o"
+    write_g2o(src, g)
+    assert cli.main(["-q", "optimize", str(src), "--out", str(out), "--init", "chordal"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["init_used"] == "file" and "chordal" in rep["init_notes"][0]
+    assert read_g2o(out).n_vertices == g.n_vertices
+
+
+def test_issue13_progress_callback_sees_every_iteration() -> None:
+    g, _, _ = laps_2d(np.random.default_rng(6), noise=0.1)
+    calls: list[tuple[int, int, str]] = []
+    r = optimize(
+        g, OptimizeConfig(init="odometry"), progress=lambda d, t, m="": calls.append((d, t, m))
+    )
+    assert len(calls) == r.iterations and calls[-1][0] == r.iterations
+    assert all(t == 100 and m.startswith("error ") for _, t, m in calls)
