@@ -40,7 +40,7 @@ sys.path.insert(0, str(REPO))
 
 from backend.graph.g2o import read_g2o  # noqa: E402
 from backend.graph.optimize import OptimizeConfig, optimize  # noqa: E402
-from backend.graph.posegraph import PoseGraph, planar_poses  # noqa: E402
+from backend.graph.posegraph import PoseGraph  # noqa: E402
 from fabslam.cli import main as cli  # noqa: E402
 
 DATA = Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data"))
@@ -192,73 +192,163 @@ def standard(repeats: int, names: list[str] | None = None) -> dict:
     return out
 
 
-def with_wrong_loops(
-    graph: PoseGraph, fraction: float, rng: np.random.Generator
-) -> tuple[PoseGraph, np.ndarray]:
-    """Add random wrong loops so that `fraction` of all loops are wrong; returns their ids."""
-    n_true = int(graph.kind_mask("loop").sum())
-    n_wrong = int(round(n_true * fraction / (1.0 - fraction)))
-    a = rng.integers(0, graph.n_vertices, n_wrong)
-    b = (a + rng.integers(1, graph.n_vertices, n_wrong)) % graph.n_vertices  # b != a
-    xyt = np.column_stack(
+# Wrong-closure families (issue 13): 2-D and 3-D benchmark graphs cut to at most 2,500
+# poses, plus a generated torus; 50 % and 80 % wrong, random and clustered.
+OUTLIER_FAMILIES = {
+    "manhattanOlson3500": "g2o",
+    "intel": "g2o",
+    "kitti_00": "g2o",
+    "sphere2500": "g2o",
+    "torus": "generated",
+}
+OUTLIER_POSES = 2500
+OUTLIER_TARGETS = {"wrong_kept": 0, "true_lost_frac": 0.01, "rmse_m": 0.05, "time_s": 5.0}
+
+
+def _torus() -> PoseGraph:
+    """A spiral around a torus, as tests/test_graph_synthetic.torus_3d: 12 rings of 30 poses,
+    odometry along the spiral, a loop to the pose one turn of the tube later, sigmas 0.05."""
+    from fabslam.core.geometry import chain, inverse, make_pose, so3_exp
+
+    rng = np.random.default_rng(0)
+    rings, per_ring = 12, 30
+    n = rings * per_ring
+    k = np.arange(n)
+    u, v = 2 * np.pi * k / per_ring, 2 * np.pi * k / n
+    p = np.column_stack(
+        [(10 + 3 * np.cos(u)) * np.cos(v), (10 + 3 * np.cos(u)) * np.sin(v), 3 * np.sin(u)]
+    )
+    T = make_pose(so3_exp(np.column_stack([u, np.zeros(n), v])), p)
+    cov = np.diag([0.05**2] * 6)
+    pairs = [(i, i + 1) for i in range(n - 1)] + [(i, i + per_ring) for i in range(n - per_ring)]
+    noise = rng.multivariate_normal(np.zeros(6), cov, len(pairs))
+    Z = np.stack(
         [
-            rng.uniform(-5, 5, n_wrong),
-            rng.uniform(-5, 5, n_wrong),
-            rng.uniform(-np.pi, np.pi, n_wrong),
+            inverse(T[i]) @ T[j] @ make_pose(so3_exp(x[:3]), x[3:])
+            for (i, j), x in zip(pairs, noise, strict=True)
         ]
     )
-    info = np.tile(np.diag([1 / 0.1**2, 1 / 0.1**2, 1 / 0.05**2]), (n_wrong, 1, 1))
-    ids = graph.next_edge_id() + np.arange(n_wrong)
-    bad = PoseGraph(
-        graph.dim,
-        graph.sessions,
-        graph.indices,
-        graph.T_w_x,
-        np.r_[graph.edge_kind, np.full(n_wrong, "loop")],
-        np.r_[graph.edge_a, a],
-        np.r_[graph.edge_b, b],
-        np.concatenate([graph.T_a_b, planar_poses(xyt)]),
-        np.concatenate([graph.information, info]),
-        np.r_[graph.edge_id, ids],
-        fixed=graph.fixed,
+    return PoseGraph(
+        3,
+        np.zeros(n),
+        k,
+        chain(Z[: n - 1], T[0]),
+        np.array(["odometry" if j == i + 1 else "loop" for i, j in pairs]),
+        np.array([i for i, _ in pairs]),
+        np.array([j for _, j in pairs]),
+        Z,
+        np.tile(np.linalg.inv(cov), (len(Z), 1, 1)),
+        np.arange(len(Z)),
     )
-    return bad, ids
 
 
-def outliers(seeds: tuple[int, ...] = (5, 6, 7)) -> dict:
-    path = DATA / "posegraphs" / "manhattanOlson3500.g2o"
-    if not path.is_file():
-        return {"skipped": f"{path} not found"}
-    graph = read_g2o(path)
-    ref = optimize(graph, OptimizeConfig(init="chordal"))
-    out: dict[str, object] = {"reference_chi2": ref.final_chi2}
+def _gnc_baseline(graph: PoseGraph, threshold_chi2: float) -> tuple[np.ndarray, np.ndarray]:
+    """gtsam.GncLMOptimizer with TLS as a user would run it: all edges, odometry and gauge as
+    known inliers, from odometry chaining, inlier threshold the same chi2 as ours (gtsam
+    compares 0.5 chi2). Returns the poses and the rejected loop ids."""
+    from backend.graph.gtsam_convert import build_factor_graph, build_values, extract_poses
+    from backend.graph.posegraph import odometry_poses
+
+    fg, index = build_factor_graph(graph)
+    values = build_values(graph, odometry_poses(graph))
+    params = gtsam.GncLMParams(gtsam.LevenbergMarquardtParams())
+    params.setLossType(gtsam.GncLossType.TLS)
+    rows = index.edge_rows
+    loop_f = [i for i, r in enumerate(rows.tolist()) if r >= 0 and graph.edge_kind[r] == "loop"]
+    params.setKnownInliers(sorted(set(range(fg.size())) - set(loop_f)))
+    gnc = gtsam.GncLMOptimizer(fg, values, params)
+    gnc.setInlierCostThresholds(0.5 * threshold_chi2)
+    est = gnc.optimize()
+    w = np.asarray(gnc.getWeights())
+    off = np.asarray([rows[i] for i in loop_f if w[i] < 0.5], dtype=np.int64)
+    return extract_poses(graph, est), graph.edge_id[off]
+
+
+def _clique_baseline(graph: PoseGraph) -> tuple[np.ndarray, np.ndarray]:
+    """Maximum-clique PCM (`backend.graph.pcm.pcm_max_clique`), then LM on what it keeps."""
+    from backend.graph.pcm import pcm_max_clique
+
+    keep, _ = pcm_max_clique(graph)
+    res = optimize(graph.select_edges(keep), OptimizeConfig(init="odometry"))
+    return res.graph.T_w_x, graph.edge_id[~keep]
+
+
+def _score(
+    wrong: np.ndarray,
+    rejected: np.ndarray,
+    n_true: int,
+    T: np.ndarray,
+    T_ref: np.ndarray,
+    dt: float,
+) -> dict:
+    err = T[:, :3, 3] - T_ref[:, :3, 3]
+    true_lost = int((~np.isin(rejected, wrong)).sum())
+    out = {
+        "wrong_kept": int((~np.isin(wrong, rejected)).sum()),
+        "true_lost": true_lost,
+        "true_lost_frac": true_lost / max(n_true, 1),
+        "rmse_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
+        "time_s": dt,
+    }
+    t = OUTLIER_TARGETS
+    out["target_met"] = bool(
+        out["wrong_kept"] <= t["wrong_kept"]
+        and out["true_lost_frac"] <= t["true_lost_frac"]
+        and out["rmse_m"] <= t["rmse_m"]
+        and dt <= t["time_s"]
+    )
+    return out
+
+
+def outliers(seed: int = 0, baselines: bool = True, families: list[str] | None = None) -> dict:
+    """Wrong closures on every family: ours (`--robust pcm`), gtsam GNC, max-clique PCM."""
+    from backend.graph.optimize import loop_threshold
+    from backend.graph.outliers import add_wrong_loops, first_vertices
+
+    out: dict[str, object] = {}
     all_met = True
-    for fraction in (0.5, 0.8):
-        runs = []
-        for seed in seeds:
-            bad, wrong_ids = with_wrong_loops(graph, fraction, np.random.default_rng(seed))
-            t0 = time.perf_counter()
-            res = optimize(bad, OptimizeConfig(robust="pcm", init="chordal"))
-            dt = time.perf_counter() - t0
-            rej = np.asarray(res.rejected_edge_ids, dtype=np.int64)
-            err = res.graph.T_w_x[:, :2, 3] - ref.graph.T_w_x[:, :2, 3]
-            rmse = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
-            met = bool(rmse <= 0.1 and dt <= 10.0)
-            all_met &= met
-            runs.append(
-                {
-                    "seed": seed,
-                    "n_loops": int(bad.kind_mask("loop").sum()),
-                    "n_wrong": len(wrong_ids),
-                    "time_s": dt,
-                    "rmse_m": rmse,
-                    "final_chi2": res.final_chi2,
-                    "wrong_kept": int((~np.isin(wrong_ids, rej)).sum()),
-                    "true_rejected": int((~np.isin(rej, wrong_ids)).sum()),
-                    "target_met": met,
+    for fam, src in OUTLIER_FAMILIES.items():
+        if families and fam not in families:
+            continue
+        if src == "generated":
+            graph = _torus()
+        else:
+            path = DATA / "posegraphs" / f"{fam}.g2o"
+            if not path.is_file():
+                out[fam] = {"skipped": f"{path} not found"}
+                continue
+            graph = first_vertices(read_g2o(path), OUTLIER_POSES)
+        ref = optimize(graph)
+        n_true = int(graph.kind_mask("loop").sum())
+        fam_out: dict[str, object] = {"poses": graph.n_vertices, "true_loops": n_true}
+        for kind in ("random", "clustered"):
+            for fraction in (0.5, 0.8):
+                rng = np.random.default_rng(seed)
+                bad, wrong = add_wrong_loops(graph, fraction, kind, rng, T_ref=ref.graph.T_w_x)
+                case: dict[str, object] = {"n_wrong": len(wrong)}
+                t0 = time.perf_counter()
+                res = optimize(bad, OptimizeConfig(robust="pcm"))
+                dt = time.perf_counter() - t0
+                rej = np.asarray(res.rejected_edge_ids, dtype=np.int64)
+                case["ours"] = _score(wrong, rej, n_true, res.graph.T_w_x, ref.graph.T_w_x, dt)
+                all_met &= case["ours"]["target_met"]
+                runs = {
+                    "gtsam_gnc": lambda g=bad: _gnc_baseline(g, loop_threshold(g, 0.999)),
+                    "max_clique_pcm": lambda g=bad: _clique_baseline(g),
                 }
-            )
-        out[f"{int(fraction * 100)}pct_wrong"] = runs
+                for name, fn in runs.items() if baselines else ():
+                    t0 = time.perf_counter()
+                    try:
+                        T, rj = fn()
+                    except Exception as exc:  # noqa: BLE001 - a baseline's failure is a result
+                        case[name] = {"failed": f"{type(exc).__name__}: {exc}"}
+                        continue
+                    dt = time.perf_counter() - t0
+                    case[name] = _score(wrong, rj, n_true, T, ref.graph.T_w_x, dt)
+                fam_out[f"{kind}_{int(fraction * 100)}pct"] = case
+                print(fam, kind, fraction, json.dumps(case, default=float), file=sys.stderr)
+        out[fam] = fam_out
+    out["targets"] = OUTLIER_TARGETS
     out["target_met_all"] = all_met
     return out
 
@@ -408,13 +498,15 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--only", choices=("standard", "outliers", "gps"), action="append")
     parser.add_argument("--graphs", nargs="*", help="standard: only these files")
+    parser.add_argument("--families", nargs="*", help="outliers: only these families")
+    parser.add_argument("--no-baselines", action="store_true", help="outliers: ours only")
     args = parser.parse_args()
     parts = args.only or ["standard", "outliers", "gps"]
     result = {}
     if "standard" in parts:
         result["standard"] = standard(args.repeats, args.graphs)
     if "outliers" in parts:
-        result["outliers"] = outliers()
+        result["outliers"] = outliers(baselines=not args.no_baselines, families=args.families)
     if "gps" in parts:
         result["gps"] = gps()
     print(json.dumps(result, indent=2, default=float))

@@ -250,38 +250,62 @@ def test_manhattan_reaches_known_optimum(shared_data: Path) -> None:
     assert r.final_chi2 == pytest.approx(146.1, abs=0.05)
 
 
-def test_variance_factor_is_one_with_the_true_covariances() -> None:
-    from backend.graph.optimize import loop_chi2, variance_factor
-
-    g, _, _ = laps_2d(np.random.default_rng(40), laps=4)
-    r = optimize(g, OptimizeConfig(init="chordal"))
-    c2 = loop_chi2(g, r.graph.T_w_x)
-    s0 = variance_factor(g, np.ones(g.n_edges, bool), c2)
-    assert 0.7 < s0 < 1.3
-    assert np.sum(c2) == pytest.approx(r.final_chi2, rel=1e-3)
-    # Covariances stated ten times too large in sigma: the factor says so.
-    loose = g._replace(information=g.information / 100.0)
-    assert variance_factor(loose, np.ones(g.n_edges, bool), c2 / 100.0) == pytest.approx(s0 / 100)
-
-
-def test_final_check_rejects_a_wrong_loop_hidden_by_conservative_covariances() -> None:
-    """Sigmas stated ten times the real ones: a wrong loop 2 stated sigmas (20 real ones) off
-    passes every unscaled chi2 test; the variance-scaled final check removes it and no true
-    loop."""
-    rng = np.random.default_rng(41)
-    g, _, _ = laps_2d(rng, laps=3, noise=0.002)
+def test_issue13_conservative_covariances_reject_no_true_loop() -> None:
+    """Sigmas stated ten times the real ones (as in most benchmark files): the residual check
+    with the loops' own information keeps every true loop (the variance-scaled test it
+    replaces rejected 20 of parking-garage's loops and 4 of CSAIL's)."""
+    g, _, _ = laps_2d(np.random.default_rng(41), laps=3, noise=0.002)
     g = g._replace(information=g.information / 100.0)
-    k = int(np.flatnonzero(g.kind_mask("loop"))[10])
-    a, b = int(g.edge_a[k]), int(g.edge_b[k])
-    off = planar_poses(np.array([0.04, -0.04, 0.0016]))  # 2 stated sigmas per component
-    wrong = g.add_edges(
-        [type(g.edge(k))("loop", g.key(a), g.key(b), g.T_a_b[k] @ off, g.information[k], 10_000)]
+    r = optimize(g, OptimizeConfig(robust="pcm"))
+    plain = optimize(g)
+    assert r.rejected_edge_ids == ()
+    assert r.final_error == pytest.approx(plain.final_error, rel=1e-6)
+
+
+def test_issue13_loop_chi2_uses_the_exact_logarithm() -> None:
+    """A loop 0.26 rad off under a strongly correlated information matrix (MIT's loop 815):
+    the first-order residual (translation not mapped by V^-1) gave chi2 2085, the exact one
+    is gtsam's 2x factor error."""
+    from backend.graph.gtsam_convert import build_factor_graph, build_values
+    from backend.graph.optimize import loop_chi2
+
+    info = np.array([[6316.8, 31153.1, 0.0], [31153.1, 153684.9, 0.0], [0.0, 0.0, 277.8]])
+    T = planar_poses(np.array([[0.0, 0.0, 0.0], [3.0, 1.0, 0.4]]))
+    Z = planar_poses(np.array([[3.8, 0.9, 0.14]]))
+    g = PoseGraph(
+        2,
+        np.zeros(2),
+        np.array([0, 5]),
+        T,
+        np.array(["loop"]),
+        np.array([0]),
+        np.array([1]),
+        Z,
+        info[None],
+        np.arange(1),
     )
-    plain = optimize(wrong.without_edges([int(g.edge_id[k])]))
-    assert plain.final_chi2 < 30  # consistent by the stated covariances
-    r = optimize(wrong, OptimizeConfig(robust="pcm", init="chordal"))
-    assert 10_000 in r.rejected_edge_ids
-    assert len(r.rejected_edge_ids) <= 2  # the wrong one, at most one true loop besides
+    fg, _ = build_factor_graph(g, add_gauge=False)
+    assert loop_chi2(g, T)[0] == pytest.approx(2 * fg.error(build_values(g)), rel=1e-9)
+
+
+@pytest.mark.parametrize("name", ["MIT", "CSAIL", "intel"])
+def test_issue13_pcm_keeps_the_loops_of_benchmark_graphs(shared_data: Path, name: str) -> None:
+    """The shared graphs hold no wrong loops: `--robust pcm` rejects at most 1 % of them and
+    ends at the optimum of `--robust none` (it rejected 18 of MIT's 20 loops and 4 of CSAIL's
+    128 before)."""
+    g = read_g2o(need(shared_data / "posegraphs" / f"{name}.g2o"))
+    plain = optimize(g)
+    r = optimize(g, OptimizeConfig(robust="pcm"))
+    assert len(r.rejected_edge_ids) <= 0.01 * g.kind_mask("loop").sum()
+    assert r.final_error == pytest.approx(plain.final_error, rel=1e-4)
+
+
+def test_issue13_rejected_loops_carry_a_reason() -> None:
+    g, _, wrong = laps_2d(np.random.default_rng(12), laps=3, n_wrong=20)
+    r = optimize(g, OptimizeConfig(robust="pcm"))
+    assert set(wrong.tolist()) <= set(r.rejected_edge_ids)
+    assert set(r.rejected_reasons) == set(r.rejected_edge_ids)
+    assert all("residual chi2" in why for why in r.rejected_reasons.values())
 
 
 def test_issue13_auto_start_reaches_the_optimum_where_the_file_start_is_stuck() -> None:

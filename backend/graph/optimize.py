@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
 
 from backend.graph.gtsam_convert import (
     GAUGE_SIGMA,
@@ -40,7 +39,7 @@ from backend.graph.gtsam_convert import (
     pose3,
     vertex_keys,
 )
-from backend.graph.pcm import PcmConfig, adjoint, se_log
+from backend.graph.pcm import PcmConfig, PcmResult, adjoint, se_log
 from backend.graph.posegraph import (
     Edge,
     Key,
@@ -70,10 +69,7 @@ DIVERGENCE_RTOL = 1e-9
 # enough and bound the cost of the marginal covariances.
 INNOVATION_SCREEN = 10.0
 MAX_INNOVATION_TESTS = 200
-# Kept loops with the largest residuals that get the deleted-residual test per round.
-MAX_LEAVE_OUT_TESTS = 300
-# Loops the final variance-scaled check may drop (one per pass of the residual rounds).
-MAX_FINAL_ROUNDS = 20
+MAX_LATER_TESTS = 50
 
 
 class OptimizationDivergedError(GraphError):
@@ -188,8 +184,7 @@ def optimize(
     if config.robust == "pcm":
         from backend.graph.pcm import pcm_filter
 
-        keep = _global_check(graph, pcm_filter(graph, config.pcm).accepted, config)
-        reasons = {int(i): "PCM and residual checks" for i in graph.edge_id[~keep]}
+        keep, reasons = _global_check(graph, pcm_filter(graph, config.pcm), config)
     work = graph.select_edges(keep)
     k = config.kernel_k
     if config.robust == "cauchy" and k is None:
@@ -316,12 +311,11 @@ def choose_start(
 
 
 def loop_chi2(graph: PoseGraph, T_w_x: np.ndarray) -> np.ndarray:
-    """(M,) chi2 of every edge's residual Log(Z^-1 T_a^-1 T_b) at the poses (N, 4, 4)."""
-    Z_inv = inverse(graph.T_a_b)
-    T_a, T_b = T_w_x[graph.edge_a], T_w_x[graph.edge_b]
-    E = Z_inv @ np.where(graph.kind_mask("prior")[:, None, None], T_a, inverse(T_a) @ T_b)
-    r = se_log(E, graph.dim)
-    return np.einsum("mi,mij,mj->m", r, graph.information, r)
+    """(M,) chi2 of every edge's residual Log(Z^-1 T_a^-1 T_b) at the poses (N, 4, 4), with the
+    exact logarithm (`edge_costs`: 2x gtsam's factor error). The first-order one (translation
+    not mapped by V^-1) is off by orders of magnitude for a residual of a few tenths of a
+    radian under a correlated information matrix: 2085 instead of 19.9 for MIT's loop 815."""
+    return 2.0 * edge_costs(graph, T_w_x)
 
 
 def _innovation_chi2(
@@ -331,8 +325,12 @@ def _innovation_chi2(
     T_w_x: np.ndarray,
     rows: np.ndarray,
     leave_out: bool = False,
+    p_scale: float = 1.0,
 ) -> np.ndarray:
     """chi2 of edge residuals against the estimate's own uncertainty.
+
+    `p_scale` multiplies P: the estimate's covariance from the stated information, scaled to
+    the residuals actually seen (`_p_scale`).
 
     P is the joint marginal covariance of an edge's two poses in the estimate `result` of
     `fg` and J P J^T that of their relative pose. For an edge not in `fg` the innovation
@@ -357,7 +355,7 @@ def _innovation_chi2(
         P = marginals.jointMarginalCovariance(kv).fullMatrix()
         # Relative pose T_a^-1 T_b under right perturbations: d/d xi_a = -Ad(T_b^-1 T_a).
         J = np.hstack([-adjoint(inverse(T_w_x[b]) @ T_w_x[a], dim), np.eye(d)])
-        JPJ = J @ P @ J.T
+        JPJ = p_scale * (J @ P @ J.T)
         S = np.linalg.inv(graph.information[r]) + (-JPJ if leave_out else JPJ)
         e = se_log(inverse(graph.T_a_b[r]) @ inverse(T_w_x[a]) @ T_w_x[b], dim)
         if np.linalg.eigvalsh(0.5 * (S + S.T))[0] <= 0:
@@ -367,150 +365,137 @@ def _innovation_chi2(
     return out
 
 
-def _global_check(graph: PoseGraph, keep: np.ndarray, config: OptimizeConfig) -> np.ndarray:
-    """Residual check of every loop against the estimate from the kept ones, in rounds, then
-    the final variance-scaled test (`_final_check`).
+def loop_threshold(graph: PoseGraph, confidence: float) -> float:
+    """chi2 threshold of the residual test of one loop: the quantile of chi2(d) at the
+    family-wise level 1 - confidence over all L loops (Bonferroni: alpha / L each), so that
+    on a graph without wrong loops all true loops pass together with probability `confidence`
+    whatever the number of loops. The chi2 is that of the loop's own information: no number
+    here depends on one graph's noise scale."""
+    from scipy.stats import chi2
 
-    Pairwise PCM cannot judge loops that no other loop is near; once the verified loops have
-    removed the drift, a loop belongs when its residual passes chi2(dof, residual_confidence)
-    with its own information (the estimate's uncertainty is neglected: stricter, not looser).
-    When the final test drops a loop, the rounds run again without it and with the bans of
-    the earlier rounds lifted: a true loop that the dropped one had pushed out (a wrong loop
-    and a true one can pass PCM together, and then the true one fails its deleted-residual
-    test) is judged again.
+    n_loops = max(int(graph.kind_mask("loop").sum()), 1)
+    return float(chi2.isf((1.0 - confidence) / n_loops, tangent_dim(graph.dim)))
+
+
+# Fewest verified loops from which their residuals set the scale of the estimate's covariance.
+MIN_SCALE_LOOPS = 10
+
+
+def _p_scale(graph: PoseGraph, c2: np.ndarray, verified: np.ndarray) -> float:
+    """How much smaller the real errors are than the stated covariances say, from the loops
+    PCM verified: median chi2 / median of chi2(d), capped at 1 (never looser than stated).
+
+    Benchmark files state covariances 10 to 10^5 times too large (intel's loops have a
+    median chi2 of 0.016 on 3 dof); the estimate's covariance propagated from them is as
+    inflated, and a wrong loop in a stretch that only odometry holds would pass an
+    innovation test with it. The median breaks down only when wrong loops are half of the
+    verified ones, and the cap makes that harmless (the stated model is used). 1 with fewer
+    than MIN_SCALE_LOOPS verified loops (MIT has none)."""
+    from scipy.stats import chi2
+
+    c = c2[verified & graph.kind_mask("loop")]
+    if len(c) < MIN_SCALE_LOOPS:
+        return 1.0
+    return float(min(1.0, np.median(c) / chi2.median(tangent_dim(graph.dim))))
+
+
+def _robust_start(graph: PoseGraph) -> gtsam.Values:
+    """Start of the robust rounds: odometry chaining (the trusted edges alone) when the graph
+    has odometry, else the file poses. Not chordal: the relaxation is Gaussian, and wrong
+    loops among the candidates would bend the start itself."""
+    if graph.kind_mask("odometry").any():
+        return build_values(graph, odometry_poses(graph))
+    return build_values(graph)
+
+
+def _global_check(
+    graph: PoseGraph, pcm: PcmResult, config: OptimizeConfig
+) -> tuple[np.ndarray, dict[int, str]]:
+    """Residual check of every loop against the estimate from the kept ones, in rounds.
+
+    Round 0 keeps the odometry and the loops PCM verified in clusters; each round optimises
+    the kept edges with a Cauchy kernel on the loops (a wrong loop that slipped through must
+    not bend the estimate into agreeing with it), then keeps every loop, verified or not,
+    whose residual chi2 with its own information passes `loop_threshold`; a loop that fails
+    by less than INNOVATION_SCREEN times the threshold is tested again with the estimate's
+    own uncertainty added (drift that the loops kept so far have not removed yet). A loop
+    not kept is judged against an estimate without it, so it cannot pass by bending the
+    estimate. The rounds end when the kept set repeats.
+
+    Returns:
+        (M,) edges kept, and a reason per rejected loop id.
     """
-    dropped = np.zeros(graph.n_edges, dtype=bool)
-    for _ in range(MAX_FINAL_ROUNDS):
-        keep = _residual_rounds(graph, keep, dropped.copy(), config)
-        drop = _final_check(graph, keep, config)
-        if drop is None:
-            break
-        dropped[drop] = True
-        keep = keep & ~dropped
-    return keep
-
-
-def _residual_rounds(
-    graph: PoseGraph, keep: np.ndarray, banned: np.ndarray, config: OptimizeConfig
-) -> np.ndarray:
-    """The rounds of `_global_check`; adds to `banned` (in place) the loops that fail the
-    deleted-residual test, and returns the converged set of kept edges."""
     loops = graph.kind_mask("loop")
-    thr = chi2.ppf(config.pcm.residual_confidence, tangent_dim(graph.dim))
-    for _ in range(config.pcm.rounds):
+    thr = loop_threshold(graph, config.pcm.residual_confidence)
+    keep = pcm.accepted.copy()
+    reasons: dict[int, str] = {}
+    values = None
+    c2 = np.zeros(graph.n_edges)
+    c2_innov = np.full(graph.n_edges, np.inf)
+    seen: list[np.ndarray] = []
+    first, scale = True, 1.0
+    for _ in range(max(config.pcm.rounds, 1)):
         work = graph.select_edges(keep)
-        # Cauchy on the loops: a wrong loop that slipped through the pairwise stage must not
-        # bend the estimate into agreeing with it before its residual is judged.
         fg, index = build_factor_graph(work, robust=kernel("cauchy", CAUCHY_K))
-        values = _initial(work, config.init, fg, index)
+        if values is None:
+            values = _robust_start(work)
         try:
             result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
         except RuntimeError as exc:
             raise GraphError(
                 f"Levenberg-Marquardt failed in the PCM residual check: {exc}"
             ) from exc
+        values = result
         T_w_x = extract_poses(graph, result)
         c2 = loop_chi2(graph, T_w_x)
         new_keep = ~loops | (c2 <= thr)
-        near = np.flatnonzero(loops & (c2 > thr) & (c2 <= INNOVATION_SCREEN * thr))
-        near = near[np.argsort(c2[near])][:MAX_INNOVATION_TESTS]
-        # Marginals from the Gaussian factors at the Cauchy estimate: the kernel's reweighting
-        # does not give a covariance consistent with the edges' own information.
-        plain_fg, _ = build_factor_graph(work)
+        # Loops that fail: verified ones only when narrowly (drift the kept loops have not
+        # removed yet), loops PCM could not verify (no partner near both ends, like every loop
+        # of MIT) whatever their residual, since at an estimate that only the odometry holds
+        # the residual says nothing without the drift's uncertainty; the closest first.
+        if first:
+            scale = _p_scale(graph, c2, pcm.accepted & ~pcm.unverified)
+        # Loops that fail get the test with the estimate's uncertainty: every loop PCM could
+        # not verify (no partner near both ends, like every loop of MIT: at an estimate that
+        # only the odometry holds there, the residual says nothing without the drift's
+        # uncertainty) and the narrow failures (drift the kept loops have not removed yet);
+        # the closest first, fewer after the first round.
+        screen = (c2 <= INNOVATION_SCREEN * thr) | pcm.unverified
+        near = np.flatnonzero(loops & (c2 > thr) & screen)
+        near = near[np.argsort(c2[near])][: MAX_INNOVATION_TESTS if first else MAX_LATER_TESTS]
+        c2_innov[:] = np.inf
         if len(near):
-            c2_innov = _innovation_chi2(graph, plain_fg, result, T_w_x, near)
-            new_keep[near[c2_innov <= thr]] = True
-        # Kept loops with the largest residuals get the deleted-residual test.
-        kept = np.flatnonzero(loops & keep & new_keep)
-        worst = kept[np.argsort(-c2[kept])][:MAX_LEAVE_OUT_TESTS]
-        if len(worst):
-            c2_loo = _innovation_chi2(graph, plain_fg, result, T_w_x, worst, leave_out=True)
-            # Sticky: the innovation test would re-admit such a loop in the next round, once
-            # the estimate no longer bends towards it, and the rounds would oscillate.
-            banned[worst[c2_loo > thr]] = True
-        new_keep &= ~banned
+            # Marginals from the Gaussian factors at the Cauchy estimate: the kernel's
+            # reweighting does not give a covariance consistent with the edges' information.
+            plain_fg, _ = build_factor_graph(work)
+            c2_innov[near] = _innovation_chi2(
+                graph, plain_fg, result, T_w_x, near, p_scale=scale
+            )
+            new_keep[near[c2_innov[near] <= thr]] = True
+        first = False
         logger.info(
-            "PCM residual check: %d of %d loops pass",
+            "PCM residual check: %d of %d loops pass (threshold chi2 %.3g)",
             int((new_keep & loops).sum()),
             int(loops.sum()),
+            thr,
         )
-        if np.array_equal(new_keep, keep):
+        if np.array_equal(new_keep, keep) or any(np.array_equal(new_keep, k) for k in seen):
+            keep = new_keep
             break
+        seen.append(keep)
         keep = new_keep
-    return keep
-
-
-def _final_check(graph: PoseGraph, keep: np.ndarray, config: OptimizeConfig) -> int | None:
-    """Deleted-residual test of the kept loops at the converged estimate, against the
-    covariances scaled by the a-posteriori variance factor (`_leave_out_threshold`).
-
-    The last line against a wrong loop that fits within conservative stated covariances: it
-    is many real sigmas off, which only the variance factor of the whole graph reveals. Run
-    on a converged set only (while the estimate is still moving a scaled test would ban true
-    loops), and only the worst offender is dropped at a time, so that a true loop it
-    distorted is judged again without it.
-
-    Returns:
-        The edge row to drop, or None when every kept loop passes.
-    """
-    work = graph.select_edges(keep)
-    fg, index = build_factor_graph(work)
-    values = _initial(work, config.init, fg, index)
-    try:
-        result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
-    except RuntimeError as exc:
-        raise GraphError(f"Levenberg-Marquardt failed in the final loop check: {exc}") from exc
-    T_w_x = extract_poses(graph, result)
-    c2 = loop_chi2(graph, T_w_x)
-    kept = np.flatnonzero(graph.kind_mask("loop") & keep)
-    worst = kept[np.argsort(-c2[kept])][:MAX_LEAVE_OUT_TESTS]
-    if not len(worst):
-        return None
-    c2_loo = _innovation_chi2(graph, fg, result, T_w_x, worst, leave_out=True)
-    excess = c2_loo / _leave_out_threshold(graph, keep, c2, len(kept), config)
-    if not excess.max() > 1.0:
-        return None
-    drop = int(worst[np.argmax(excess)])
-    logger.info("final loop check: edge %d rejected", int(graph.edge_id[drop]))
-    return drop
-
-
-def variance_factor(graph: PoseGraph, edge_mask: np.ndarray, c2: np.ndarray) -> float:
-    """A-posteriori variance factor of the stated edge covariances (Pope's estimate).
-
-    Args:
-        graph: the pose graph.
-        edge_mask: (M,) edges in the estimate.
-        c2: (M,) chi2 of every edge at the estimate (`loop_chi2`).
-
-    Returns:
-        Total chi2 of the masked edges over the redundancy d (M_used - N + 1) (d the tangent
-        dimension, one pose fixed by the gauge); about 1 when the stated covariances are
-        right, below 1 when they are conservative (manhattanOlson3500's loops state 0.15 m
-        and 0.15 rad; their residuals are near 0.015), nan without redundancy.
-    """
-    d = tangent_dim(graph.dim)
-    redundancy = d * (int(edge_mask.sum()) - graph.n_vertices + 1)
-    if redundancy <= 0:
-        return float("nan")
-    return float(np.sum(c2[edge_mask]) / redundancy)
-
-
-def _leave_out_threshold(
-    graph: PoseGraph, keep: np.ndarray, c2: np.ndarray, n_tested: int, config: OptimizeConfig
-) -> float:
-    """chi2 threshold of the deleted-residual test of the kept loops.
-
-    The chi2 quantile is Bonferroni-corrected for the `n_tested` loops (family-wise level
-    1 - residual_confidence) and scaled by the variance factor when that is below 1: with
-    conservative covariances a wrong loop that fits within the stated sigmas would pass an
-    unscaled test although it is many real sigmas off. Never loosened above the stated model.
-    """
-    d = tangent_dim(graph.dim)
-    alpha = (1.0 - config.pcm.residual_confidence) / max(n_tested, 1)
-    s0 = variance_factor(graph, keep, c2)
-    scale = min(1.0, s0) if math.isfinite(s0) and s0 > 0 else 1.0
-    return float(chi2.isf(alpha, d) * scale)
+    for r in np.flatnonzero(loops & ~keep).tolist():
+        where = "verified by PCM" if pcm.accepted[r] else "not verified pairwise"
+        extra = (
+            f", {c2_innov[r]:.3g} with the estimate's uncertainty"
+            if math.isfinite(c2_innov[r])
+            else ""
+        )
+        reasons[int(graph.edge_id[r])] = (
+            f"residual chi2 {c2[r]:.3g}{extra} > {thr:.3g} (chi2({tangent_dim(graph.dim)}) "
+            f"at family-wise {config.pcm.residual_confidence:g}); {where}"
+        )
+    return keep, reasons
 
 
 def _lm_params(

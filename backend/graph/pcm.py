@@ -46,6 +46,7 @@ from backend.graph.posegraph import (
     odometry_poses,
     odometry_steps,
     planar_xyt,
+    pose_log,
     tangent_dim,
 )
 from fabslam.core.errors import ConfigError
@@ -299,7 +300,7 @@ def _cycle_mahalanobis(
         + _congruence(adjoint(ZuA, dim), S_v)
         + _congruence(adjoint(ZuAZv, dim), S_B)
     )
-    xi = se_log(C, dim)
+    xi = pose_log(C, dim)
     sol = np.linalg.solve(S_C, xi[..., None])[..., 0]
     return np.einsum("...i,...i->...", xi, sol)
 
@@ -374,3 +375,52 @@ def _exact_mis(adj: np.ndarray, support: np.ndarray) -> np.ndarray:
 
     rec((1 << n) - 1, 0, 0)
     return np.array([bool(best[2] >> i & 1) for i in range(n)])
+
+
+def pcm_max_clique(
+    graph: PoseGraph, window: int = 100, confidence: float = 0.99
+) -> tuple[np.ndarray, int]:
+    """Classic PCM (Mangelson et al. 2018) as a baseline: the loops of a maximum clique of the
+    pairwise-consistency graph, nothing else (no clusters, no residual check).
+
+    Pairs are tested as in `pcm_filter` (cycle through the odometry, propagated covariance,
+    chi2(d) at `confidence`) for every loop pair whose odometry segments are both at most
+    `window` steps long; longer pairs count as consistent, which is what the original's test
+    of all pairs finds for them (O(L^2): 26 million pairs for 7,000 loops, minutes in numpy,
+    and over segments of hundreds of steps the propagated covariance admits nearly anything).
+    The maximum clique of the consistency graph is the maximum independent set of the graph
+    of inconsistent pairs: exact per small component, greedy above (`_max_independent_set`).
+
+    Returns:
+        (M,) accepted edges (all non-loops and the clique's loops), and the number of pairs
+        tested.
+    """
+    dim = graph.dim
+    d = tangent_dim(dim)
+    loops = np.flatnonzero(graph.kind_mask("loop"))
+    accepted = ~graph.kind_mask("loop")
+    if len(loops) == 0:
+        return accepted, 0
+    chain, position = graph.odometry_chains()
+    P, cum = _chain_frames(graph, chain, position)
+    a, b = graph.edge_a[loops], graph.edge_b[loops]
+    Z = graph.T_a_b[loops]
+    Sigma = np.linalg.inv(graph.information[loops])
+    swap = (chain[a] > chain[b]) | ((chain[a] == chain[b]) & (position[a] > position[b]))
+    a, b = np.where(swap, b, a), np.where(swap, a, b)
+    Sigma = np.where(swap[:, None, None], _congruence(adjoint(Z, dim), Sigma), Sigma)
+    Z = np.where(swap[:, None, None], inverse(Z), Z)
+    pairs = _local_pairs(chain[a], chain[b], position[a], position[b], window)
+    n = len(loops)
+    ok = [np.zeros(0, dtype=bool)]
+    for lo in range(0, len(pairs), 200_000):
+        u, v = pairs[lo : lo + 200_000, 0], pairs[lo : lo + 200_000, 1]
+        d2 = _cycle_mahalanobis(
+            dim, P, cum, position, a[u], b[u], a[v], b[v], Z[u], Z[v], Sigma[u], Sigma[v]
+        )
+        ok.append(d2 <= chi2.ppf(confidence, d))
+    consistent = np.concatenate(ok)
+    support = np.bincount(pairs[consistent].ravel(), minlength=n) if len(pairs) else np.zeros(n)
+    keep = _max_independent_set(np.ones(n, dtype=bool), pairs[~consistent], support, 20)
+    accepted[loops[keep]] = True
+    return accepted, len(pairs)
