@@ -181,17 +181,19 @@ def optimize(
     t0 = time.perf_counter()
     keep = np.ones(graph.n_edges, dtype=bool)
     reasons: dict[int, str] = {}
+    robust_values = None
     if config.robust == "pcm":
         from backend.graph.pcm import pcm_filter
 
-        keep, reasons = _global_check(graph, pcm_filter(graph, config.pcm), config)
+        keep, reasons, robust_values = _global_check(graph, pcm_filter(graph, config.pcm), config)
     work = graph.select_edges(keep)
     k = config.kernel_k
     if config.robust == "cauchy" and k is None:
         k = CAUCHY_K
     robust = kernel(config.robust, k) if config.robust in ("huber", "cauchy") else None
     fg, index = build_factor_graph(work, robust=robust)
-    start = choose_start(work, config.init, fg, index)
+    extra = {"pcm": robust_values} if robust_values is not None and config.init == "auto" else {}
+    start = choose_start(work, config.init, fg, index, extra)
     values = start.values
     gnc = config.robust == "gnc" or (config.robust == "pcm" and config.gnc_after_pcm)
     if gnc:
@@ -212,6 +214,18 @@ def optimize(
         raise GraphError(f"Levenberg-Marquardt failed: {exc}") from exc
     iterations = int(opt.iterations())
     _check_divergence(e0, e1, "Levenberg-Marquardt")
+    if config.init == "auto" and not gnc and _inconsistent(work, e1):
+        escaped = _escape(work, fg, index, config, progress)
+        if escaped is not None and escaped[1] < e1 * (1.0 - 1e-6):
+            notes = (
+                *start.notes,
+                f"the optimum from the {start.used} start (cost {e1:.6g}) failed the chi2 test "
+                f"of the whole graph; LM with a Cauchy kernel from the odometry, then without, "
+                f"reached {escaped[1]:.6g}",
+            )
+            logger.warning("%s", notes[-1])
+            result, e1, iterations = escaped
+            start = Start(start.values, f"{start.used}, then Cauchy restart", start.errors, notes)
     T_enu_w = None
     if work.gps is not None:
         T_enu_w = matrix(result.atPose3(T_ENU_W_KEY))
@@ -234,6 +248,42 @@ def optimize(
     )
 
 
+def _inconsistent(graph: PoseGraph, error: float) -> bool:
+    """The optimum fails the chi2 test of the whole graph: 2 x error above the 0.999 quantile
+    of chi2(r), r = d (M - N + components) the redundancy. Then LM may have stopped in a
+    local minimum (MIT: cost 385.1 from the chordal and the file starts; 20.6 exists)."""
+    from scipy.stats import chi2
+
+    from backend.graph.gtsam_convert import component_roots
+
+    d = tangent_dim(graph.dim)
+    r = d * (graph.n_edges - graph.n_vertices + len(component_roots(graph)))
+    return r > 0 and 2.0 * error > chi2.isf(1e-3, r)
+
+
+def _escape(
+    graph: PoseGraph,
+    fg: gtsam.NonlinearFactorGraph,
+    index: FactorIndex,
+    config: OptimizeConfig,
+    progress: Progress | None,
+) -> tuple[gtsam.Values, float, int] | None:
+    """LM with a Cauchy kernel on the loops from the odometry (the kernel lets the loops that
+    disagree with the odometry pull less until the others have removed the drift), then
+    plain LM from there. Returns (estimate, cost, iterations) or None when it fails."""
+    if graph.gps is not None or not graph.kind_mask("odometry").any():
+        return None
+    try:
+        cfg, _ = build_factor_graph(graph, robust=kernel("cauchy", CAUCHY_K))
+        start = build_values(graph, odometry_poses(graph))
+        robust = gtsam.LevenbergMarquardtOptimizer(cfg, start, _lm_params(config)).optimize()
+        opt = gtsam.LevenbergMarquardtOptimizer(fg, robust, _lm_params(config, progress))
+        result = opt.optimize()
+        return result, _problem_error(fg, index, result, opt.error()), int(opt.iterations())
+    except RuntimeError:
+        return None
+
+
 @dataclass(frozen=True)
 class Start:
     """The initial estimate chosen by `choose_start`.
@@ -253,7 +303,11 @@ class Start:
 
 
 def choose_start(
-    graph: PoseGraph, mode: str, fg: gtsam.NonlinearFactorGraph, index: FactorIndex
+    graph: PoseGraph,
+    mode: str,
+    fg: gtsam.NonlinearFactorGraph,
+    index: FactorIndex,
+    extra: dict[str, gtsam.Values] | None = None,
 ) -> Start:
     """The initial estimate for `fg` (built from `graph` with `index`).
 
@@ -266,7 +320,8 @@ def choose_start(
     each start beside it), and a file that is already optimised keeps its own poses. When the
     chordal relaxation fails (e.g. a graph the initialiser cannot handle) the remaining
     candidates are used and the failure is noted. A forced mode that fails falls back to the
-    file poses with a note, never a traceback.
+    file poses with a note, never a traceback. `extra` adds candidates (name -> values of
+    every vertex), e.g. the Cauchy estimate of the PCM residual rounds.
     """
     if mode not in INIT_CHOICES:
         raise ConfigError(f"init must be one of {INIT_CHOICES}, found {mode!r}")
@@ -292,6 +347,10 @@ def choose_start(
             poses[cand] = odometry_poses(graph)
         else:
             poses[cand] = graph.T_w_x
+        errors[cand] = float(np.sum(edge_costs(graph, poses[cand])))
+    extra_values = dict(extra or {})
+    for cand, vals in extra_values.items():
+        poses[cand] = extract_poses(graph, vals, index.keys)
         errors[cand] = float(np.sum(edge_costs(graph, poses[cand])))
     if not poses:
         poses["file"] = graph.T_w_x
@@ -377,6 +436,13 @@ def loop_threshold(graph: PoseGraph, confidence: float) -> float:
     return float(chi2.isf((1.0 - confidence) / n_loops, tangent_dim(graph.dim)))
 
 
+# Smallest PCM cluster trusted from the start of the residual rounds (the others must pass the
+# residual test like any loop). Chance clusters of random wrong loops: at 80 % wrong on 2,500
+# poses (7,255 loops) a loop has ~0.5 others within 10 steps of both its ends, so chance
+# chains of 3-4 consistent wrong loops occur and bent manhattan's estimate by 43 m; chains of
+# 10 are vanishingly rare, while a revisit of ten poses or more gives a true cluster that
+# long. When no cluster is that long, all PCM clusters form the core.
+CORE_CLUSTER = 10
 # Fewest verified loops from which their residuals set the scale of the estimate's covariance.
 MIN_SCALE_LOOPS = 10
 
@@ -397,6 +463,15 @@ def _p_scale(graph: PoseGraph, c2: np.ndarray, verified: np.ndarray) -> float:
     if len(c) < MIN_SCALE_LOOPS:
         return 1.0
     return float(min(1.0, np.median(c) / chi2.median(tangent_dim(graph.dim))))
+
+
+def _gaussian_spread(graph: PoseGraph, config: OptimizeConfig) -> float:
+    """How far above the median of L chi2(d) values the largest stays with probability
+    `residual_confidence`: the family-wise quantile over the median (13.3 for 785 loops in 2-D)."""
+    from scipy.stats import chi2
+
+    d = tangent_dim(graph.dim)
+    return loop_threshold(graph, config.pcm.residual_confidence) / float(chi2.median(d))
 
 
 def _robust_start(graph: PoseGraph) -> gtsam.Values:
@@ -423,17 +498,26 @@ def _global_check(
     estimate. The rounds end when the kept set repeats.
 
     Returns:
-        (M,) edges kept, and a reason per rejected loop id.
+        (M,) edges kept, a reason per rejected loop id, and the last Cauchy estimate.
     """
     loops = graph.kind_mask("loop")
     thr = loop_threshold(graph, config.pcm.residual_confidence)
-    keep = pcm.accepted.copy()
+    size = pcm.cluster_size if pcm.cluster_size is not None else np.zeros(graph.n_edges, int)
+    core = pcm.accepted & (~loops | (size >= CORE_CLUSTER))
+    if not (core & loops).any():
+        core = pcm.accepted.copy()
+    # Everything outside the core must pass the residual tests; chance clusters of wrong
+    # loops (three random loops near each other, common at 80 % wrong) are not trusted.
+    outside = loops & ~core
+    keep = core.copy()
     reasons: dict[int, str] = {}
     values = None
     c2 = np.zeros(graph.n_edges)
     c2_innov = np.full(graph.n_edges, np.inf)
     seen: list[np.ndarray] = []
     first, scale = True, 1.0
+    banned = np.zeros(graph.n_edges, dtype=bool)
+    c2_loo_all = np.full(graph.n_edges, np.nan)
     for _ in range(max(config.pcm.rounds, 1)):
         work = graph.select_edges(keep)
         fg, index = build_factor_graph(work, robust=kernel("cauchy", CAUCHY_K))
@@ -449,18 +533,14 @@ def _global_check(
         T_w_x = extract_poses(graph, result)
         c2 = loop_chi2(graph, T_w_x)
         new_keep = ~loops | (c2 <= thr)
-        # Loops that fail: verified ones only when narrowly (drift the kept loops have not
-        # removed yet), loops PCM could not verify (no partner near both ends, like every loop
-        # of MIT) whatever their residual, since at an estimate that only the odometry holds
-        # the residual says nothing without the drift's uncertainty; the closest first.
         if first:
-            scale = _p_scale(graph, c2, pcm.accepted & ~pcm.unverified)
+            scale = _p_scale(graph, c2, core)
         # Loops that fail get the test with the estimate's uncertainty: every loop PCM could
         # not verify (no partner near both ends, like every loop of MIT: at an estimate that
         # only the odometry holds there, the residual says nothing without the drift's
         # uncertainty) and the narrow failures (drift the kept loops have not removed yet);
         # the closest first, fewer after the first round.
-        screen = (c2 <= INNOVATION_SCREEN * thr) | pcm.unverified
+        screen = (c2 <= INNOVATION_SCREEN * thr) | outside
         near = np.flatnonzero(loops & (c2 > thr) & screen)
         near = near[np.argsort(c2[near])][: MAX_INNOVATION_TESTS if first else MAX_LATER_TESTS]
         c2_innov[:] = np.inf
@@ -472,6 +552,27 @@ def _global_check(
                 graph, plain_fg, result, T_w_x, near, p_scale=scale
             )
             new_keep[near[c2_innov[near] <= thr]] = True
+            plain = (plain_fg, result)
+        else:
+            plain = None
+        # Kept loops that stand out from the kept ones (chi2 above the median by more than a
+        # Gaussian's family-wise quantile over its median would) get the deleted-residual
+        # test: a wrong loop with tighter information than the graph's (or than a graph with
+        # conservative covariances, like intel's) pulls the estimate onto itself, and only
+        # Sigma - J P J^T (its own information in P) reveals it. Banned for good once failed.
+        kept_loops = np.flatnonzero(loops & keep & new_keep)
+        if len(kept_loops) >= MIN_SCALE_LOOPS:
+            med = float(np.median(c2[kept_loops]))
+            odd = kept_loops[c2[kept_loops] > med * _gaussian_spread(graph, config)]
+            odd = odd[np.argsort(-c2[odd])][:MAX_LATER_TESTS]
+            if len(odd):
+                if plain is None:
+                    plain = (build_factor_graph(work)[0], result)
+                c2_loo = _innovation_chi2(graph, plain[0], plain[1], T_w_x, odd, leave_out=True)
+                banned[odd[c2_loo > thr]] = True
+                for r, v in zip(odd.tolist(), c2_loo.tolist(), strict=True):
+                    c2_loo_all[r] = v
+        new_keep &= ~banned
         first = False
         logger.info(
             "PCM residual check: %d of %d loops pass (threshold chi2 %.3g)",
@@ -486,6 +587,12 @@ def _global_check(
         keep = new_keep
     for r in np.flatnonzero(loops & ~keep).tolist():
         where = "verified by PCM" if pcm.accepted[r] else "not verified pairwise"
+        if banned[r]:
+            reasons[int(graph.edge_id[r])] = (
+                f"deleted-residual chi2 {c2_loo_all[r]:.3g} > {thr:.3g}: the estimate bent to "
+                f"fit it (chi2 {c2[r]:.3g} at the estimate with it); {where}"
+            )
+            continue
         extra = (
             f", {c2_innov[r]:.3g} with the estimate's uncertainty"
             if math.isfinite(c2_innov[r])
@@ -495,7 +602,7 @@ def _global_check(
             f"residual chi2 {c2[r]:.3g}{extra} > {thr:.3g} (chi2({tangent_dim(graph.dim)}) "
             f"at family-wise {config.pcm.residual_confidence:g}); {where}"
         )
-    return keep, reasons
+    return keep, reasons, values
 
 
 def _lm_params(
@@ -553,6 +660,9 @@ def _gnc(
     params.setKnownInliers(inliers)
     try:
         gnc = gtsam.GncLMOptimizer(fg, values, params)
+        # The same family-wise chi2 as the PCM residual check (gtsam compares 0.5 chi2); the
+        # default (0.5 chi2 = 1) would call most true loops of a well-stated graph outliers.
+        gnc.setInlierCostThresholds(0.5 * loop_threshold(work, config.pcm.residual_confidence))
         estimate = gnc.optimize()
     except RuntimeError as exc:
         raise GraphError(f"GNC failed: {exc}") from exc

@@ -39,7 +39,6 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
-from scipy.stats import chi2
 
 from backend.graph.posegraph import (
     PoseGraph,
@@ -94,12 +93,14 @@ class PcmResult:
         unverified: (M,) loops with no consistent checked partner (neither kept nor judged).
         checked_pairs: pairs of loops tested.
         consistent_pairs: of those, consistent.
+        cluster_size: (M,) loops in the cluster of each accepted loop (0 elsewhere).
     """
 
     accepted: np.ndarray
     unverified: np.ndarray
     checked_pairs: int
     consistent_pairs: int
+    cluster_size: np.ndarray | None = None
 
 
 def se_log(T: np.ndarray, dim: int) -> np.ndarray:
@@ -154,6 +155,8 @@ def pcm_filter(graph: PoseGraph, config: PcmConfig | None = None) -> PcmResult:
     Returns:
         Which loops form the maximum consistent set, and which could not be verified.
     """
+    from scipy.stats import chi2
+
     config = config or PcmConfig()
     dim = graph.dim
     d = tangent_dim(dim)
@@ -161,7 +164,7 @@ def pcm_filter(graph: PoseGraph, config: PcmConfig | None = None) -> PcmResult:
     accepted = ~graph.kind_mask("loop")
     unverified = np.zeros(graph.n_edges, dtype=bool)
     if len(loops) == 0:
-        return PcmResult(accepted, unverified, 0, 0)
+        return PcmResult(accepted, unverified, 0, 0, np.zeros(graph.n_edges, dtype=np.int64))
     chain, position = graph.odometry_chains()
     P, cum = _chain_frames(graph, chain, position)
 
@@ -210,7 +213,9 @@ def pcm_filter(graph: PoseGraph, config: PcmConfig | None = None) -> PcmResult:
         int(keep.sum()),
         int((~candidate).sum()),
     )
-    return PcmResult(accepted, unverified, n_checked, int(consistent.sum()))
+    cluster_size = np.zeros(graph.n_edges, dtype=np.int64)
+    cluster_size[loops[keep]] = size[keep]
+    return PcmResult(accepted, unverified, n_checked, int(consistent.sum()), cluster_size)
 
 
 def _chain_frames(
@@ -395,6 +400,8 @@ def pcm_max_clique(
         (M,) accepted edges (all non-loops and the clique's loops), and the number of pairs
         tested.
     """
+    from scipy.stats import chi2
+
     dim = graph.dim
     d = tangent_dim(dim)
     loops = np.flatnonzero(graph.kind_mask("loop"))
