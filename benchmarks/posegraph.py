@@ -53,7 +53,7 @@ FILES = {
     "parking-garage": True,
     "sphere2500": True,
 }
-KNOWN_CHI2 = {"manhattanOlson3500": 146.1, "parking-garage": 1.268}
+KNOWN_CHI2 = {"manhattanOlson3500": 146.1, "parking-garage": 1.268}  # published chi2 optima
 
 
 def _gtsam_direct(path: Path, out: Path, is3d: bool, init: str) -> tuple[float, float, int]:
@@ -177,10 +177,14 @@ def standard(repeats: int, names: list[str] | None = None) -> dict:
                 }
             best = min(reps[k]["final_gtsam_error"] for k in ("file", "odometry", "chordal"))
             known = KNOWN_CHI2.get(name)
-            optimum = 0.5 * known if known is not None else berr["chordal"][0]
+            # The optimum: the lowest cost any run reached (gtsam's or ours, any start) or the
+            # published one. MIT's chordal and file starts both stop at 385.12 while a lower
+            # minimum (20.60) exists, so "gtsam's result" is not the optimum per se.
+            finals = [r["final_gtsam_error"] for r in reps.values()]
+            finals += [berr[k][0] for k in berr]
+            optimum = min(finals + ([0.5 * known] if known is not None else []))
             a = reps["auto"]["final_gtsam_error"]
             entry["optimum_gtsam_error"] = optimum
-            entry["optimum_source"] = "published" if known is not None else "gtsam chordal + LM"
             # Published optima are printed to 4 digits: 0.05 of slack on top for those.
             slack = SAME_OPTIMUM_RTOL * max(optimum, 1.0) + (0.05 if known is not None else 0.0)
             entry["auto_optimum_reached"] = bool(abs(a - optimum) <= slack)

@@ -1,10 +1,16 @@
 """Pose-graph optimisation: batch Levenberg-Marquardt (with robust options) and iSAM2.
 
-* `optimize(graph, config)`: initial guess from the file, by odometry chaining or chordal
-  relaxation (gtsam lago for 2-D, gtsam.InitializePose3 for 3-D), then LM. Wrong loop closures
+* `optimize(graph, config)`: the start is chosen automatically by default (`choose_start`:
+  the lowest cost of the file poses, odometry chaining and the chordal relaxation, gtsam lago
+  for 2-D and InitializePose3 for 3-D; costs computed in numpy; a relaxation that fails falls
+  back with a note; an optimum that fails the chi2 test of the whole graph is retried from a
+  Cauchy-kernel run from the odometry), or forced with `init`. Then LM. Wrong loop closures
   are handled by a robust kernel on the loops (Huber, Cauchy), by GNC with truncated least
   squares (odometry and gauge as known inliers), or by the PCM pre-filter (`backend.graph.pcm`)
-  followed by LM on the surviving closures. The result names the rejected edge ids.
+  followed by the residual rounds of `_global_check` and LM on the surviving closures. Every
+  threshold of the residual rounds is a chi2 quantile of the loops' own information at a
+  family-wise level (`loop_threshold`), so no number depends on one graph's noise scale. The
+  result names the rejected edge ids and why each was rejected.
 * `IncrementalOptimizer`: iSAM2 fed keyframe by keyframe (used by `fabslam run`).
 
 Costs are gtsam's ``graph.error`` (= 0.5 chi2) of the edges that were optimised, with the gauge

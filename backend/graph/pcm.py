@@ -25,7 +25,10 @@ inconsistent pairs: solved exactly per connected component up to `exact_max` loo
 A loop that no checked pair supports cannot be verified pairwise (a random wrong loop is such
 a loop: nothing is near both of its ends); it is set aside here (`unverified`) and left to the
 global residual check in `backend.graph.optimize` (which re-admits isolated true loops once the
-verified ones have fixed the drift).
+verified ones have fixed the drift). The cycle residual uses the exact SE(2)/SE(3) logarithm.
+
+`pcm_max_clique` is the classic PCM (maximum clique of the consistency graph and nothing else),
+kept as the baseline `benchmarks/posegraph.py` compares with.
 
 Pure numpy/scipy: no gtsam.
 """
