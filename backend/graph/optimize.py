@@ -524,9 +524,15 @@ def _global_check(
     first, scale = True, 1.0
     banned = np.zeros(graph.n_edges, dtype=bool)
     c2_loo_all = np.full(graph.n_edges, np.nan)
+    # gtsam applies the kernel to the norm of the whitened d-dim residual, whose typical
+    # square is d. CAUCHY_K as it stands was measured on the 3-dof loops (manhattan, intel:
+    # sqrt(d) wider kept 25 instead of 5 wrong loops of intel at 80 % clustered); 6-dof
+    # loops get it scaled by sqrt(d / 3), so that a typical loop is weighted as a typical
+    # 3-dof one (unscaled, true loops of the generated torus kept chi2 50, 10 at the optimum).
+    k_loops = CAUCHY_K * math.sqrt(tangent_dim(graph.dim) / 3.0)
     for _ in range(max(config.pcm.rounds, 1)):
         work = graph.select_edges(keep)
-        fg, index = build_factor_graph(work, robust=kernel("cauchy", CAUCHY_K))
+        fg, index = build_factor_graph(work, robust=kernel("cauchy", k_loops))
         if values is None:
             values = _robust_start(work)
         try:
