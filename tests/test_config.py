@@ -203,7 +203,7 @@ def test_optimize_command_line_overrides_the_file_which_overrides_defaults(
     assert rep["robust"] == "huber"
     used = rep["config"]["optimize"]
     assert (used["robust"], used["max_iters"], used["pcm"]["window"]) == ("huber", 5, 4)
-    assert used["init"] == "file"
+    assert used["init"] == "auto"  # the default start (issue 13)
     # The stored block reproduces the configuration.
     again = _write(tmp_path / "again.json", json.dumps(rep["config"]))
     assert command_config("optimize", again) == OptimizeConfig(
@@ -287,7 +287,7 @@ def test_help_shows_every_default_once_and_no_stale_names() -> None:
         assert "(default " not in text, name  # hand-written duplicates are gone
         assert "MAP_C" not in text
     opt = " ".join(commands["optimize"].format_help().split())
-    assert "(default: file)" in opt and "(default: 100)" in opt and "(default: none)" in opt
+    assert "(default: auto)" in opt and "(default: 100)" in opt and "(default: none)" in opt
     train = " ".join(commands["vocab train"].format_help().split())
     for default in ("(default: 5000)", "(default: 0)", "(default: 1000)", "(default: rootsift)"):
         assert default in train

@@ -1,10 +1,16 @@
 """Pose-graph optimisation: batch Levenberg-Marquardt (with robust options) and iSAM2.
 
-* `optimize(graph, config)`: initial guess from the file, by odometry chaining or chordal
-  relaxation (gtsam lago for 2-D, gtsam.InitializePose3 for 3-D), then LM. Wrong loop closures
+* `optimize(graph, config)`: the start is chosen automatically by default (`choose_start`:
+  the lowest cost of the file poses, odometry chaining and the chordal relaxation, gtsam lago
+  for 2-D and InitializePose3 for 3-D; costs computed in numpy; a relaxation that fails falls
+  back with a note; an optimum that fails the chi2 test of the whole graph is retried from a
+  Cauchy-kernel run from the odometry), or forced with `init`. Then LM. Wrong loop closures
   are handled by a robust kernel on the loops (Huber, Cauchy), by GNC with truncated least
   squares (odometry and gauge as known inliers), or by the PCM pre-filter (`backend.graph.pcm`)
-  followed by LM on the surviving closures. The result names the rejected edge ids.
+  followed by the residual rounds of `_global_check` and LM on the surviving closures. Every
+  threshold of the residual rounds is a chi2 quantile of the loops' own information at a
+  family-wise level (`loop_threshold`), so no number depends on one graph's noise scale. The
+  result names the rejected edge ids and why each was rejected.
 * `IncrementalOptimizer`: iSAM2 fed keyframe by keyframe (used by `fabslam run`).
 
 Costs are gtsam's ``graph.error`` (= 0.5 chi2) of the edges that were optimised, with the gauge
@@ -17,11 +23,10 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal, get_args
+from typing import Any, Literal, SupportsFloat, SupportsIndex, SupportsInt, get_args
 
 import gtsam
 import numpy as np
@@ -34,7 +39,6 @@ from backend.graph.gtsam_convert import (
     build_values,
     edge_factor,
     extract_poses,
-    g2o_factor_graph,
     initial_T_enu_w,
     kernel,
     matrix,
@@ -42,11 +46,12 @@ from backend.graph.gtsam_convert import (
     pose3,
     vertex_keys,
 )
-from backend.graph.pcm import PcmConfig, adjoint, pcm_filter, se_log
+from backend.graph.pcm import PcmConfig, PcmResult, adjoint, se_log
 from backend.graph.posegraph import (
     Edge,
     Key,
     PoseGraph,
+    edge_costs,
     odometry_poses,
     planar_poses,
     tangent_dim,
@@ -54,11 +59,12 @@ from backend.graph.posegraph import (
 from fabslam.core.errors import ConfigError, GraphError
 from fabslam.core.geometry import inverse
 from fabslam.core.linalg import STRICT, is_positive_definite
+from fabslam.core.progress import Progress
 
 logger = logging.getLogger(__name__)
 
 RobustKind = Literal["none", "huber", "cauchy", "gnc", "pcm"]
-InitKind = Literal["file", "odometry", "chordal"]
+InitKind = Literal["auto", "file", "odometry", "chordal"]
 # The runtime choices, derived from the types so there is one list.
 ROBUST_CHOICES: tuple[RobustKind, ...] = get_args(RobustKind)
 INIT_CHOICES: tuple[InitKind, ...] = get_args(InitKind)
@@ -74,10 +80,7 @@ DIVERGENCE_RTOL = 1e-9
 # enough and bound the cost of the marginal covariances.
 INNOVATION_SCREEN = 10.0
 MAX_INNOVATION_TESTS = 200
-# Kept loops with the largest residuals that get the deleted-residual test per round.
-MAX_LEAVE_OUT_TESTS = 300
-# Loops the final variance-scaled check may drop (one per pass of the residual rounds).
-MAX_FINAL_ROUNDS = 20
+MAX_LATER_TESTS = 50
 
 
 class OptimizationDivergedError(GraphError):
@@ -90,7 +93,8 @@ class OptimizeConfig:
 
     Attributes:
         robust: "none", "huber", "cauchy", "gnc" or "pcm".
-        init: "file", "odometry" or "chordal".
+        init: "auto" (the candidate start with the lowest cost, `choose_start`), "file",
+            "odometry" or "chordal".
         max_iters: LM iteration limit (gtsam default 100).
         kernel_k: Huber/Cauchy threshold in sigmas (defaults: 1.345 / 2.3849, the usual 95 %
             efficiency constants).
@@ -101,7 +105,7 @@ class OptimizeConfig:
     """
 
     robust: RobustKind = "none"
-    init: InitKind = "file"
+    init: InitKind = "auto"
     max_iters: int = 100
     kernel_k: float | None = None
     pcm: PcmConfig = field(default_factory=PcmConfig)
@@ -134,6 +138,10 @@ class OptimizeResult:
         rejected_edge_ids: ids of the loop closures judged wrong.
         time_s: wall time of initialisation and optimisation (s).
         T_enu_w: (4, 4) estimated GPS-frame pose of the map frame, when GPS was fused.
+        init_used: the start LM ran from ("file", "odometry" or "chordal").
+        init_errors: Gaussian cost (0.5 chi2) of every candidate start evaluated.
+        init_notes: why a candidate start was unavailable, if one was.
+        rejected_reasons: rejected edge id -> why it was rejected.
     """
 
     graph: PoseGraph
@@ -144,6 +152,10 @@ class OptimizeResult:
     rejected_edge_ids: tuple[int, ...]
     time_s: float
     T_enu_w: np.ndarray | None = None
+    init_used: str = "file"
+    init_errors: dict[str, float] = field(default_factory=dict)
+    init_notes: tuple[str, ...] = ()
+    rejected_reasons: dict[int, str] = field(default_factory=dict)
 
     @property
     def initial_chi2(self) -> float:
@@ -158,51 +170,53 @@ def optimize(
     graph: PoseGraph,
     config: OptimizeConfig | None = None,
     *,
-    g2o_path: str | os.PathLike[str] | None = None,
+    progress: Progress | None = None,
 ) -> OptimizeResult:
     """Optimise a pose graph in batch.
 
     Args:
         graph: the pose graph (its `T_w_x` is the "file" initial guess).
-        config: settings; defaults to LM from the file poses, no robust handling.
-        g2o_path: the g2o file `graph` was read from (`backend.graph.g2o.load_g2o`), if any. For a
-            plain problem (robust "none", no GPS) gtsam then parses the file itself, which is
-            faster than building the factors from Python; its parse is checked against `graph`
-            and not used when it differs (`backend.graph.gtsam_convert.g2o_factor_graph`).
+        config: settings; defaults to LM from the automatically chosen start, no robust
+            handling.
+        progress: called as progress(iteration, max_iters, "error ...") after every LM
+            iteration of the final optimisation (`fabslam.core.progress`).
 
     Returns:
-        The optimised graph and the costs.
+        The optimised graph, the costs, the start used and the cost of every candidate start.
 
     Raises:
         OptimizationDivergedError: final cost non-finite or above the initial cost.
-        GraphError: chordal initialisation or the linear solver failed.
+        GraphError: the linear solver failed.
     """
     config = config or OptimizeConfig()
     t0 = time.perf_counter()
     keep = np.ones(graph.n_edges, dtype=bool)
+    reasons: dict[int, str] = {}
+    robust_values = None
     if config.robust == "pcm":
-        keep = _global_check(graph, pcm_filter(graph, config.pcm).accepted, config)
+        from backend.graph.pcm import pcm_filter
+
+        keep, reasons, robust_values = _global_check(graph, pcm_filter(graph, config.pcm), config)
     work = graph.select_edges(keep)
     k = config.kernel_k
     if config.robust == "cauchy" and k is None:
         k = CAUCHY_K
     robust = kernel(config.robust, k) if config.robust in ("huber", "cauchy") else None
-    problem = None
-    if g2o_path is not None and config.robust == "none":
-        problem = g2o_factor_graph(g2o_path, work)
-    if problem is not None:
-        fg, file_values, index = problem
-    else:
-        fg, index = build_factor_graph(work, robust=robust)
-        file_values = None
-    values = _initial(work, config.init, fg, index, file_values)
+    fg, index = build_factor_graph(work, robust=robust)
+    extra: dict[str, gtsam.Values] = (
+        {"pcm": robust_values} if robust_values is not None and config.init == "auto" else {}
+    )
+    start = choose_start(work, config.init, fg, index, extra)
+    values = start.values
     gnc = config.robust == "gnc" or (config.robust == "pcm" and config.gnc_after_pcm)
     if gnc:
         values, gnc_rejected = _gnc(work, fg, index, values, config)
+        for i in gnc_rejected.tolist():
+            reasons[int(i)] = "GNC (truncated least squares) weight below 0.5"
         keep_work = ~np.isin(work.edge_id, gnc_rejected)
         work = work.select_edges(keep_work)
         fg, index = build_factor_graph(work)
-    params = _lm_params(config)
+    params = _lm_params(config, progress)
     try:
         opt = gtsam.LevenbergMarquardtOptimizer(fg, values, params)
         # The optimiser has evaluated the graph error at the start and at the end already.
@@ -213,6 +227,18 @@ def optimize(
         raise GraphError(f"Levenberg-Marquardt failed: {exc}") from exc
     iterations = int(opt.iterations())
     _check_divergence(e0, e1, "Levenberg-Marquardt")
+    if config.init == "auto" and not gnc and _inconsistent(work, e1):
+        escaped = _escape(work, fg, index, config, progress)
+        if escaped is not None and escaped[1] < e1 * (1.0 - 1e-6):
+            notes = (
+                *start.notes,
+                f"the optimum from the {start.used} start (cost {e1:.6g}) failed the chi2 test "
+                f"of the whole graph; LM with a Cauchy kernel from the odometry, then without, "
+                f"reached {escaped[1]:.6g}",
+            )
+            logger.warning("%s", notes[-1])
+            result, e1, iterations = escaped
+            start = Start(start.values, f"{start.used}, then Cauchy restart", start.errors, notes)
     T_enu_w = None
     if work.gps is not None:
         T_enu_w = matrix(result.atPose3(T_ENU_W_KEY))
@@ -228,16 +254,141 @@ def optimize(
         rejected_edge_ids=tuple(int(i) for i in rejected),
         time_s=time.perf_counter() - t0,
         T_enu_w=T_enu_w,
+        init_used=start.used,
+        init_errors=start.errors,
+        init_notes=start.notes,
+        rejected_reasons={int(i): reasons.get(int(i), "rejected") for i in rejected},
     )
 
 
+def _inconsistent(graph: PoseGraph, error: float) -> bool:
+    """The optimum fails the chi2 test of the whole graph: 2 x error above the 0.999 quantile
+    of chi2(r), r = d (M - N + components) the redundancy. Then LM may have stopped in a
+    local minimum (MIT: cost 385.1 from the chordal and the file starts; 20.6 exists)."""
+    from scipy.stats import chi2
+
+    from backend.graph.gtsam_convert import component_roots
+
+    d = tangent_dim(graph.dim)
+    r = d * (graph.n_edges - graph.n_vertices + len(component_roots(graph)))
+    return r > 0 and 2.0 * error > chi2.isf(1e-3, r)
+
+
+def _escape(
+    graph: PoseGraph,
+    fg: gtsam.NonlinearFactorGraph,
+    index: FactorIndex,
+    config: OptimizeConfig,
+    progress: Progress | None,
+) -> tuple[gtsam.Values, float, int] | None:
+    """LM with a Cauchy kernel on the loops from the odometry (the kernel lets the loops that
+    disagree with the odometry pull less until the others have removed the drift), then
+    plain LM from there. Returns (estimate, cost, iterations) or None when it fails."""
+    if graph.gps is not None or not graph.kind_mask("odometry").any():
+        return None
+    try:
+        cfg, _ = build_factor_graph(graph, robust=kernel("cauchy", CAUCHY_K))
+        start = build_values(graph, odometry_poses(graph))
+        robust = gtsam.LevenbergMarquardtOptimizer(cfg, start, _lm_params(config)).optimize()
+        opt = gtsam.LevenbergMarquardtOptimizer(fg, robust, _lm_params(config, progress))
+        result = opt.optimize()
+        return result, _problem_error(fg, index, result, opt.error()), int(opt.iterations())
+    except RuntimeError:
+        return None
+
+
+@dataclass(frozen=True)
+class Start:
+    """The initial estimate chosen by `choose_start`.
+
+    Attributes:
+        values: gtsam.Values of every vertex (and T_enu_w with GPS).
+        used: "file", "odometry" or "chordal".
+        errors: candidate -> Gaussian cost (0.5 chi2 over the graph's edges, no kernels, no
+            gauge or GPS) of that start; only the candidates evaluated.
+        notes: why a candidate was not available (e.g. chordal failed on a disconnected graph).
+    """
+
+    values: gtsam.Values
+    used: str
+    errors: dict[str, float]
+    notes: tuple[str, ...] = ()
+
+
+def choose_start(
+    graph: PoseGraph,
+    mode: str,
+    fg: gtsam.NonlinearFactorGraph,
+    index: FactorIndex,
+    extra: dict[str, gtsam.Values] | None = None,
+) -> Start:
+    """The initial estimate for `fg` (built from `graph` with `index`).
+
+    "auto" evaluates the file poses, odometry chaining and the chordal relaxation (gtsam lago
+    for 2-D, InitializePose3 for 3-D) and starts from the one with the lowest cost. The costs
+    are computed in numpy from the poses (`edge_costs`), so only the chosen start is turned
+    into gtsam values. Why the lowest cost: the chordal start is a global estimate, the file
+    and odometry starts are local; a start with a lower cost is closer to the optimum's basin
+    on every shared benchmark graph (benchmarks/posegraph.py measures the final error from
+    each start beside it), and a file that is already optimised keeps its own poses. When the
+    chordal relaxation fails (e.g. a graph the initialiser cannot handle) the remaining
+    candidates are used and the failure is noted. A forced mode that fails falls back to the
+    file poses with a note, never a traceback. `extra` adds candidates (name -> values of
+    every vertex), e.g. the Cauchy estimate of the PCM residual rounds.
+    """
+    if mode not in INIT_CHOICES:
+        raise ConfigError(f"init must be one of {INIT_CHOICES}, found {mode!r}")
+    notes: list[str] = []
+    errors: dict[str, float] = {}
+    poses: dict[str, np.ndarray] = {}
+    chordal_values = None
+    want = ("file", "odometry", "chordal") if mode == "auto" else (mode,)
+    for cand in want:
+        if cand == "chordal":
+            try:
+                chordal_values = _chordal(graph, fg, index)
+            except GraphError as exc:
+                other = "the best other start" if mode == "auto" else "the file poses"
+                notes.append(f"{exc}; started from {other}")
+                logger.warning("%s", notes[-1])
+                continue
+            poses[cand] = extract_poses(graph, chordal_values, index.keys)
+        elif cand == "odometry":
+            if not graph.kind_mask("odometry").any():
+                notes.append("odometry start: the graph has no odometry edges")
+                continue
+            poses[cand] = odometry_poses(graph)
+        else:
+            poses[cand] = graph.T_w_x
+        errors[cand] = float(np.sum(edge_costs(graph, poses[cand])))
+    extra_values = dict(extra or {})
+    for cand, vals in extra_values.items():
+        poses[cand] = extract_poses(graph, vals, index.keys)
+        errors[cand] = float(np.sum(edge_costs(graph, poses[cand])))
+    if not poses:
+        poses["file"] = graph.T_w_x
+        errors["file"] = float(np.sum(edge_costs(graph, graph.T_w_x)))
+    finite = {c: e for c, e in errors.items() if math.isfinite(e)}
+    used = min(finite, key=lambda c: finite[c]) if finite else next(iter(poses))
+    values = (chordal_values if used == "chordal" and chordal_values is not None
+              else build_values(graph, poses[used]))
+    if graph.gps is not None:
+        values.insert(T_ENU_W_KEY, pose3(initial_T_enu_w(graph, poses[used])))
+    if mode == "auto":
+        logger.info(
+            "start: %s (cost %s)",
+            used,
+            ", ".join(f"{c} {e:.6g}" for c, e in errors.items()),
+        )
+    return Start(values, used, errors, tuple(notes))
+
+
 def loop_chi2(graph: PoseGraph, T_w_x: np.ndarray) -> np.ndarray:
-    """(M,) chi2 of every edge's residual Log(Z^-1 T_a^-1 T_b) at the poses (N, 4, 4)."""
-    Z_inv = inverse(graph.T_a_b)
-    T_a, T_b = T_w_x[graph.edge_a], T_w_x[graph.edge_b]
-    E = Z_inv @ np.where(graph.kind_mask("prior")[:, None, None], T_a, inverse(T_a) @ T_b)
-    r = se_log(E, graph.dim)
-    return np.einsum("mi,mij,mj->m", r, graph.information, r)
+    """(M,) chi2 of every edge's residual Log(Z^-1 T_a^-1 T_b) at the poses (N, 4, 4), with the
+    exact logarithm (`edge_costs`: 2x gtsam's factor error). The first-order one (translation
+    not mapped by V^-1) is off by orders of magnitude for a residual of a few tenths of a
+    radian under a correlated information matrix: 2085 instead of 19.9 for MIT's loop 815."""
+    return 2.0 * edge_costs(graph, T_w_x)
 
 
 def _innovation_chi2(
@@ -247,8 +398,12 @@ def _innovation_chi2(
     T_w_x: np.ndarray,
     rows: np.ndarray,
     leave_out: bool = False,
+    p_scale: float = 1.0,
 ) -> np.ndarray:
     """chi2 of edge residuals against the estimate's own uncertainty.
+
+    `p_scale` multiplies P: the estimate's covariance from the stated information, scaled to
+    the residuals actually seen (`_p_scale`).
 
     P is the joint marginal covariance of an edge's two poses in the estimate `result` of
     `fg` and J P J^T that of their relative pose. For an edge not in `fg` the innovation
@@ -273,7 +428,7 @@ def _innovation_chi2(
         P = marginals.jointMarginalCovariance(kv).fullMatrix()
         # Relative pose T_a^-1 T_b under right perturbations: d/d xi_a = -Ad(T_b^-1 T_a).
         J = np.hstack([-adjoint(inverse(T_w_x[b]) @ T_w_x[a], dim), np.eye(d)])
-        JPJ = J @ P @ J.T
+        JPJ = p_scale * (J @ P @ J.T)
         S = np.linalg.inv(graph.information[r]) + (-JPJ if leave_out else JPJ)
         e = se_log(inverse(graph.T_a_b[r]) @ inverse(T_w_x[a]) @ T_w_x[b], dim)
         if not is_positive_definite(0.5 * (S + S.T), STRICT):
@@ -283,161 +438,212 @@ def _innovation_chi2(
     return out
 
 
-def _global_check(graph: PoseGraph, keep: np.ndarray, config: OptimizeConfig) -> np.ndarray:
-    """Residual check of every loop against the estimate from the kept ones, in rounds, then
-    the final variance-scaled test (`_final_check`).
+def loop_threshold(graph: PoseGraph, confidence: float) -> float:
+    """chi2 threshold of the residual test of one loop: the quantile of chi2(d) at the
+    family-wise level 1 - confidence over all L loops (Bonferroni: alpha / L each), so that
+    on a graph without wrong loops all true loops pass together with probability `confidence`
+    whatever the number of loops. The chi2 is that of the loop's own information: no number
+    here depends on one graph's noise scale."""
+    from scipy.stats import chi2
 
-    Pairwise PCM cannot judge loops that no other loop is near; once the verified loops have
-    removed the drift, a loop belongs when its residual passes chi2(dof, residual_confidence)
-    with its own information (the estimate's uncertainty is neglected: stricter, not looser).
-    When the final test drops a loop, the rounds run again without it and with the bans of
-    the earlier rounds lifted: a true loop that the dropped one had pushed out (a wrong loop
-    and a true one can pass PCM together, and then the true one fails its deleted-residual
-    test) is judged again.
+    n_loops = max(int(graph.kind_mask("loop").sum()), 1)
+    return float(chi2.isf((1.0 - confidence) / n_loops, tangent_dim(graph.dim)))
+
+
+# Smallest PCM cluster trusted from the start of the residual rounds (the others must pass the
+# residual test like any loop). Chance clusters of random wrong loops: at 80 % wrong on 2,500
+# poses (7,255 loops) a loop has ~0.5 others within 10 steps of both its ends, so chance
+# chains of 3-4 consistent wrong loops occur and bent manhattan's estimate by 43 m; chains of
+# 10 are vanishingly rare, while a revisit of ten poses or more gives a true cluster that
+# long. When no cluster is that long, all PCM clusters form the core.
+CORE_CLUSTER = 10
+# Fewest verified loops from which their residuals set the scale of the estimate's covariance.
+MIN_SCALE_LOOPS = 10
+
+
+def _p_scale(graph: PoseGraph, c2: np.ndarray, verified: np.ndarray) -> float:
+    """How much smaller the real errors are than the stated covariances say, from the loops
+    PCM verified: median chi2 / median of chi2(d), capped at 1 (never looser than stated).
+
+    Benchmark files state covariances 10 to 10^5 times too large (intel's loops have a
+    median chi2 of 0.016 on 3 dof); the estimate's covariance propagated from them is as
+    inflated, and a wrong loop in a stretch that only odometry holds would pass an
+    innovation test with it. The median breaks down only when wrong loops are half of the
+    verified ones, and the cap makes that harmless (the stated model is used). 1 with fewer
+    than MIN_SCALE_LOOPS verified loops (MIT has none)."""
+    from scipy.stats import chi2
+
+    c = c2[verified & graph.kind_mask("loop")]
+    if len(c) < MIN_SCALE_LOOPS:
+        return 1.0
+    return float(min(1.0, np.median(c) / chi2.median(tangent_dim(graph.dim))))
+
+
+def _gaussian_spread(graph: PoseGraph, config: OptimizeConfig) -> float:
+    """How far above the median of L chi2(d) values the largest stays with probability
+    `residual_confidence`: the family-wise quantile over the median (13.3 for 785 loops in 2-D)."""
+    from scipy.stats import chi2
+
+    d = tangent_dim(graph.dim)
+    return loop_threshold(graph, config.pcm.residual_confidence) / float(chi2.median(d))
+
+
+def _robust_start(graph: PoseGraph) -> gtsam.Values:
+    """Start of the robust rounds: odometry chaining (the trusted edges alone) when the graph
+    has odometry, else the file poses. Not chordal: the relaxation is Gaussian, and wrong
+    loops among the candidates would bend the start itself."""
+    if graph.kind_mask("odometry").any():
+        return build_values(graph, odometry_poses(graph))
+    return build_values(graph)
+
+
+def _global_check(
+    graph: PoseGraph, pcm: PcmResult, config: OptimizeConfig
+) -> tuple[np.ndarray, dict[int, str], gtsam.Values | None]:
+    """Residual check of every loop against the estimate from the kept ones, in rounds.
+
+    Round 0 keeps the odometry and the loops PCM verified in clusters; each round optimises
+    the kept edges with a Cauchy kernel on the loops (a wrong loop that slipped through must
+    not bend the estimate into agreeing with it), then keeps every loop, verified or not,
+    whose residual chi2 with its own information passes `loop_threshold`; a loop that fails
+    by less than INNOVATION_SCREEN times the threshold is tested again with the estimate's
+    own uncertainty added (drift that the loops kept so far have not removed yet). A loop
+    not kept is judged against an estimate without it, so it cannot pass by bending the
+    estimate. The rounds end when the kept set repeats.
+
+    Returns:
+        (M,) edges kept, a reason per rejected loop id, and the last Cauchy estimate.
     """
-    dropped = np.zeros(graph.n_edges, dtype=bool)
-    for _ in range(MAX_FINAL_ROUNDS):
-        keep = _residual_rounds(graph, keep, dropped.copy(), config)
-        drop = _final_check(graph, keep, config)
-        if drop is None:
-            break
-        dropped[drop] = True
-        keep = keep & ~dropped
-    return keep
-
-
-def _residual_rounds(
-    graph: PoseGraph, keep: np.ndarray, banned: np.ndarray, config: OptimizeConfig
-) -> np.ndarray:
-    """The rounds of `_global_check`; adds to `banned` (in place) the loops that fail the
-    deleted-residual test, and returns the converged set of kept edges."""
-    from scipy.stats import chi2  # here: scipy.stats costs ~0.5 s to import
-
     loops = graph.kind_mask("loop")
-    thr = chi2.ppf(config.pcm.residual_confidence, tangent_dim(graph.dim))
-    for _ in range(config.pcm.rounds):
+    thr = loop_threshold(graph, config.pcm.residual_confidence)
+    size = pcm.cluster_size if pcm.cluster_size is not None else np.zeros(graph.n_edges, int)
+    core = pcm.accepted & (~loops | (size >= CORE_CLUSTER))
+    if not (core & loops).any():
+        core = pcm.accepted.copy()
+    # Everything outside the core must pass the residual tests; chance clusters of wrong
+    # loops (three random loops near each other, common at 80 % wrong) are not trusted.
+    outside = loops & ~core
+    keep = core.copy()
+    reasons: dict[int, str] = {}
+    values = None
+    c2 = np.zeros(graph.n_edges)
+    c2_innov = np.full(graph.n_edges, np.inf)
+    seen: list[np.ndarray] = []
+    first, scale = True, 1.0
+    banned = np.zeros(graph.n_edges, dtype=bool)
+    c2_loo_all = np.full(graph.n_edges, np.nan)
+    # gtsam applies the kernel to the norm of the whitened d-dim residual, whose typical
+    # square is d. CAUCHY_K as it stands was measured on the 3-dof loops (manhattan, intel:
+    # sqrt(d) wider kept 25 instead of 5 wrong loops of intel at 80 % clustered); 6-dof
+    # loops get it scaled by sqrt(d / 3), so that a typical loop is weighted as a typical
+    # 3-dof one (unscaled, true loops of the generated torus kept chi2 50, 10 at the optimum).
+    k_loops = CAUCHY_K * math.sqrt(tangent_dim(graph.dim) / 3.0)
+    for _ in range(max(config.pcm.rounds, 1)):
         work = graph.select_edges(keep)
-        # Cauchy on the loops: a wrong loop that slipped through the pairwise stage must not
-        # bend the estimate into agreeing with it before its residual is judged.
-        fg, index = build_factor_graph(work, robust=kernel("cauchy", CAUCHY_K))
-        values = _initial(work, config.init, fg, index, None)
+        fg, index = build_factor_graph(work, robust=kernel("cauchy", k_loops))
+        if values is None:
+            values = _robust_start(work)
         try:
             result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
         except RuntimeError as exc:
             raise GraphError(
                 f"Levenberg-Marquardt failed in the PCM residual check: {exc}"
             ) from exc
+        values = result
         T_w_x = extract_poses(graph, result)
         c2 = loop_chi2(graph, T_w_x)
         new_keep = ~loops | (c2 <= thr)
-        near = np.flatnonzero(loops & (c2 > thr) & (c2 <= INNOVATION_SCREEN * thr))
-        near = near[np.argsort(c2[near])][:MAX_INNOVATION_TESTS]
-        # Marginals from the Gaussian factors at the Cauchy estimate: the kernel's reweighting
-        # does not give a covariance consistent with the edges' own information.
-        plain_fg, _ = build_factor_graph(work)
+        if first:
+            scale = _p_scale(graph, c2, core)
+        # Loops that fail get the test with the estimate's uncertainty: every loop PCM could
+        # not verify (no partner near both ends, like every loop of MIT: at an estimate that
+        # only the odometry holds there, the residual says nothing without the drift's
+        # uncertainty) and the narrow failures (drift the kept loops have not removed yet);
+        # the closest first, fewer after the first round.
+        screen = (c2 <= INNOVATION_SCREEN * thr) | outside
+        near = np.flatnonzero(loops & (c2 > thr) & screen)
+        near = near[np.argsort(c2[near])][: MAX_INNOVATION_TESTS if first else MAX_LATER_TESTS]
+        c2_innov[:] = np.inf
         if len(near):
-            c2_innov = _innovation_chi2(graph, plain_fg, result, T_w_x, near)
-            new_keep[near[c2_innov <= thr]] = True
-        # Kept loops with the largest residuals get the deleted-residual test.
-        kept = np.flatnonzero(loops & keep & new_keep)
-        worst = kept[np.argsort(-c2[kept])][:MAX_LEAVE_OUT_TESTS]
-        if len(worst):
-            c2_loo = _innovation_chi2(graph, plain_fg, result, T_w_x, worst, leave_out=True)
-            # Sticky: the innovation test would re-admit such a loop in the next round, once
-            # the estimate no longer bends towards it, and the rounds would oscillate.
-            banned[worst[c2_loo > thr]] = True
+            # Marginals from the Gaussian factors at the Cauchy estimate: the kernel's
+            # reweighting does not give a covariance consistent with the edges' information.
+            plain_fg, _ = build_factor_graph(work)
+            c2_innov[near] = _innovation_chi2(
+                graph, plain_fg, result, T_w_x, near, p_scale=scale
+            )
+            new_keep[near[c2_innov[near] <= thr]] = True
+            plain = (plain_fg, result)
+        else:
+            plain = None
+        # Kept loops that stand out from the kept ones (chi2 above the median by more than a
+        # Gaussian's family-wise quantile over its median would) get the deleted-residual
+        # test: a wrong loop with tighter information than the graph's (or than a graph with
+        # conservative covariances, like intel's) pulls the estimate onto itself, and only
+        # Sigma - J P J^T (its own information in P) reveals it. Banned for good once failed.
+        kept_loops = np.flatnonzero(loops & keep & new_keep)
+        if len(kept_loops) >= MIN_SCALE_LOOPS:
+            med = float(np.median(c2[kept_loops]))
+            odd = kept_loops[c2[kept_loops] > med * _gaussian_spread(graph, config)]
+            odd = odd[np.argsort(-c2[odd])][:MAX_LATER_TESTS]
+            if len(odd):
+                if plain is None:
+                    plain = (build_factor_graph(work)[0], result)
+                c2_loo = _innovation_chi2(graph, plain[0], plain[1], T_w_x, odd, leave_out=True)
+                banned[odd[c2_loo > thr]] = True
+                for r, v in zip(odd.tolist(), c2_loo.tolist(), strict=True):
+                    c2_loo_all[r] = v
         new_keep &= ~banned
+        first = False
         logger.info(
-            "PCM residual check: %d of %d loops pass",
+            "PCM residual check: %d of %d loops pass (threshold chi2 %.3g)",
             int((new_keep & loops).sum()),
             int(loops.sum()),
+            thr,
         )
-        if np.array_equal(new_keep, keep):
+        if np.array_equal(new_keep, keep) or any(np.array_equal(new_keep, k) for k in seen):
+            keep = new_keep
             break
+        seen.append(keep)
         keep = new_keep
-    return keep
+    for r in np.flatnonzero(loops & ~keep).tolist():
+        where = "verified by PCM" if pcm.accepted[r] else "not verified pairwise"
+        if banned[r]:
+            reasons[int(graph.edge_id[r])] = (
+                f"deleted-residual chi2 {c2_loo_all[r]:.3g} > {thr:.3g}: the estimate bent to "
+                f"fit it (chi2 {c2[r]:.3g} at the estimate with it); {where}"
+            )
+            continue
+        extra = (
+            f", {c2_innov[r]:.3g} with the estimate's uncertainty"
+            if math.isfinite(c2_innov[r])
+            else ""
+        )
+        reasons[int(graph.edge_id[r])] = (
+            f"residual chi2 {c2[r]:.3g}{extra} > {thr:.3g} (chi2({tangent_dim(graph.dim)}) "
+            f"at family-wise {config.pcm.residual_confidence:g}); {where}"
+        )
+    return keep, reasons, values
 
 
-def _final_check(graph: PoseGraph, keep: np.ndarray, config: OptimizeConfig) -> int | None:
-    """Deleted-residual test of the kept loops at the converged estimate, against the
-    covariances scaled by the a-posteriori variance factor (`_leave_out_threshold`).
-
-    The last line against a wrong loop that fits within conservative stated covariances: it
-    is many real sigmas off, which only the variance factor of the whole graph reveals. Run
-    on a converged set only (while the estimate is still moving a scaled test would ban true
-    loops), and only the worst offender is dropped at a time, so that a true loop it
-    distorted is judged again without it.
-
-    Returns:
-        The edge row to drop, or None when every kept loop passes.
-    """
-    work = graph.select_edges(keep)
-    fg, index = build_factor_graph(work)
-    values = _initial(work, config.init, fg, index, None)
-    try:
-        result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
-    except RuntimeError as exc:
-        raise GraphError(f"Levenberg-Marquardt failed in the final loop check: {exc}") from exc
-    T_w_x = extract_poses(graph, result)
-    c2 = loop_chi2(graph, T_w_x)
-    kept = np.flatnonzero(graph.kind_mask("loop") & keep)
-    worst = kept[np.argsort(-c2[kept])][:MAX_LEAVE_OUT_TESTS]
-    if not len(worst):
-        return None
-    c2_loo = _innovation_chi2(graph, fg, result, T_w_x, worst, leave_out=True)
-    excess = c2_loo / _leave_out_threshold(graph, keep, c2, len(kept), config)
-    if not excess.max() > 1.0:
-        return None
-    drop = int(worst[np.argmax(excess)])
-    logger.info("final loop check: edge %d rejected", int(graph.edge_id[drop]))
-    return drop
-
-
-def variance_factor(graph: PoseGraph, edge_mask: np.ndarray, c2: np.ndarray) -> float:
-    """A-posteriori variance factor of the stated edge covariances (Pope's estimate).
-
-    Args:
-        graph: the pose graph.
-        edge_mask: (M,) edges in the estimate.
-        c2: (M,) chi2 of every edge at the estimate (`loop_chi2`).
-
-    Returns:
-        Total chi2 of the masked edges over the redundancy d (M_used - N + 1) (d the tangent
-        dimension, one pose fixed by the gauge); about 1 when the stated covariances are
-        right, below 1 when they are conservative (manhattanOlson3500's loops state 0.15 m
-        and 0.15 rad; their residuals are near 0.015), nan without redundancy.
-    """
-    d = tangent_dim(graph.dim)
-    redundancy = d * (int(edge_mask.sum()) - graph.n_vertices + 1)
-    if redundancy <= 0:
-        return float("nan")
-    return float(np.sum(c2[edge_mask]) / redundancy)
-
-
-def _leave_out_threshold(
-    graph: PoseGraph, keep: np.ndarray, c2: np.ndarray, n_tested: int, config: OptimizeConfig
-) -> float:
-    """chi2 threshold of the deleted-residual test of the kept loops.
-
-    The chi2 quantile is Bonferroni-corrected for the `n_tested` loops (family-wise level
-    1 - residual_confidence) and scaled by the variance factor when that is below 1: with
-    conservative covariances a wrong loop that fits within the stated sigmas would pass an
-    unscaled test although it is many real sigmas off. Never loosened above the stated model.
-    """
-    from scipy.stats import chi2  # here: scipy.stats costs ~0.5 s to import
-
-    d = tangent_dim(graph.dim)
-    alpha = (1.0 - config.pcm.residual_confidence) / max(n_tested, 1)
-    s0 = variance_factor(graph, keep, c2)
-    scale = min(1.0, s0) if math.isfinite(s0) and s0 > 0 else 1.0
-    return float(chi2.isf(alpha, d) * scale)
-
-
-def _lm_params(config: OptimizeConfig) -> gtsam.LevenbergMarquardtParams:
+def _lm_params(
+    config: OptimizeConfig, progress: Progress | None = None
+) -> gtsam.LevenbergMarquardtParams:
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(config.max_iters)
     params.setRelativeErrorTol(config.relative_error_tol)
     params.setAbsoluteErrorTol(config.absolute_error_tol)
+    if progress is not None:
+        total = config.max_iters
+
+        # gtsam's stub types the hook's arguments as int-like and float-like numbers
+        def hook(
+            iteration: SupportsInt | SupportsIndex,
+            error_before: SupportsFloat | SupportsIndex,
+            error_after: SupportsFloat | SupportsIndex,
+        ) -> None:
+            progress(int(iteration), total, f"error {float(error_after):.6g}")
+
+        params.iterationHook = hook
     return params
 
 
@@ -479,6 +685,9 @@ def _gnc(
     params.setKnownInliers(inliers)
     try:
         gnc = gtsam.GncLMOptimizer(fg, values, params)
+        # The same family-wise chi2 as the PCM residual check (gtsam compares 0.5 chi2); the
+        # default (0.5 chi2 = 1) would call most true loops of a well-stated graph outliers.
+        gnc.setInlierCostThresholds(0.5 * loop_threshold(work, config.pcm.residual_confidence))
         estimate = gnc.optimize()
     except RuntimeError as exc:
         raise GraphError(f"GNC failed: {exc}") from exc
@@ -492,20 +701,17 @@ def initial_values(graph: PoseGraph, mode: InitKind) -> gtsam.Values:
 
     Args:
         graph: the pose graph.
-        mode: "file" (graph.T_w_x), "odometry" (compose the odometry edges along each chain from
-            the chain's first pose) or "chordal" (gtsam lago / InitializePose3 on the pose
-            factors: the graph's edges and gauge).
+        mode: "auto" (the lowest-cost of the others: `choose_start`), "file" (graph.T_w_x),
+            "odometry" (compose the odometry edges along each chain from the chain's first
+            pose) or "chordal" (gtsam lago / InitializePose3 on the pose factors: the graph's
+            edges and gauge).
 
     Returns:
         Values for every vertex (and T_enu_w when the graph has GPS factors), keyed by
         `vertex_keys`.
     """
-    if mode not in INIT_CHOICES:
-        raise ConfigError(f"init must be one of {INIT_CHOICES}, found {mode!r}")
-    index = FactorIndex(
-        np.zeros(0, dtype=np.int64), (), (), vertex_keys(graph.sessions, graph.indices), False
-    )
-    return _initial(graph, mode, None, index, None)
+    fg, index = build_factor_graph(graph, with_gps=False)
+    return choose_start(graph, mode, fg, index).values
 
 
 def _initial(
@@ -513,22 +719,11 @@ def _initial(
     mode: InitKind,
     fg: gtsam.NonlinearFactorGraph | None,
     index: FactorIndex,
-    file_values: gtsam.Values | None,
 ) -> gtsam.Values:
-    """`initial_values` for the factor graph `fg` (with `index`) built from `graph`;
-    `file_values` holds graph.T_w_x already (keyed by index.keys) when gtsam read the file."""
-    if mode == "file":
-        values = file_values if file_values is not None else build_values(graph)
-    elif mode == "odometry":
-        values = build_values(graph, odometry_poses(graph))
-    elif mode == "chordal":
-        values = _chordal(graph, fg, index)
-    else:
-        raise ConfigError(f"init must be one of {INIT_CHOICES}, found {mode!r}")
-    if graph.gps is not None:
-        T_w_x = extract_poses(graph, values, index.keys)
-        values.insert(T_ENU_W_KEY, pose3(initial_T_enu_w(graph, T_w_x)))
-    return values
+    """`choose_start(...).values` for the factor graph `fg` (with `index`) built from `graph`."""
+    if fg is None:
+        fg, index = build_factor_graph(graph, with_gps=False)
+    return choose_start(graph, mode, fg, index).values
 
 
 def _chordal(
@@ -552,8 +747,10 @@ def _chordal(
         if planar:
             return gtsam.lago.initialize(fg)
         return gtsam.InitializePose3.initialize(fg)
-    except RuntimeError as exc:
-        raise GraphError(f"chordal initialisation failed: {exc}") from exc
+    except (RuntimeError, IndexError, ValueError) as exc:
+        # gtsam's initialisers raise std::out_of_range ("map::at", IndexError here) on graphs
+        # they cannot relax, e.g. one without a spanning tree from the anchor.
+        raise GraphError(f"chordal initialisation failed ({type(exc).__name__}: {exc})") from exc
 
 
 class IncrementalOptimizer:

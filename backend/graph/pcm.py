@@ -25,7 +25,10 @@ inconsistent pairs: solved exactly per connected component up to `exact_max` loo
 A loop that no checked pair supports cannot be verified pairwise (a random wrong loop is such
 a loop: nothing is near both of its ends); it is set aside here (`unverified`) and left to the
 global residual check in `backend.graph.optimize` (which re-admits isolated true loops once the
-verified ones have fixed the drift).
+verified ones have fixed the drift). The cycle residual uses the exact SE(2)/SE(3) logarithm.
+
+`pcm_max_clique` is the classic PCM (maximum clique of the consistency graph and nothing else),
+kept as the baseline `benchmarks/posegraph.py` compares with.
 
 Pure numpy/scipy: no gtsam.
 """
@@ -45,6 +48,7 @@ from backend.graph.posegraph import (
     odometry_poses,
     odometry_steps,
     planar_xyt,
+    pose_log,
     tangent_dim,
 )
 from fabslam.core.errors import ConfigError
@@ -92,12 +96,14 @@ class PcmResult:
         unverified: (M,) loops with no consistent checked partner (neither kept nor judged).
         checked_pairs: pairs of loops tested.
         consistent_pairs: of those, consistent.
+        cluster_size: (M,) loops in the cluster of each accepted loop (0 elsewhere).
     """
 
     accepted: np.ndarray
     unverified: np.ndarray
     checked_pairs: int
     consistent_pairs: int
+    cluster_size: np.ndarray | None = None
 
 
 def se_log(T: np.ndarray, dim: int) -> np.ndarray:
@@ -152,6 +158,8 @@ def pcm_filter(graph: PoseGraph, config: PcmConfig | None = None) -> PcmResult:
     Returns:
         Which loops form the maximum consistent set, and which could not be verified.
     """
+    from scipy.stats import chi2
+
     config = config or PcmConfig()
     dim = graph.dim
     d = tangent_dim(dim)
@@ -159,7 +167,7 @@ def pcm_filter(graph: PoseGraph, config: PcmConfig | None = None) -> PcmResult:
     accepted = ~graph.kind_mask("loop")
     unverified = np.zeros(graph.n_edges, dtype=bool)
     if len(loops) == 0:
-        return PcmResult(accepted, unverified, 0, 0)
+        return PcmResult(accepted, unverified, 0, 0, np.zeros(graph.n_edges, dtype=np.int64))
     chain, position = graph.odometry_chains()
     P, cum = _chain_frames(graph, chain, position)
 
@@ -210,7 +218,9 @@ def pcm_filter(graph: PoseGraph, config: PcmConfig | None = None) -> PcmResult:
         int(keep.sum()),
         int((~candidate).sum()),
     )
-    return PcmResult(accepted, unverified, n_checked, int(consistent.sum()))
+    cluster_size = np.zeros(graph.n_edges, dtype=np.int64)
+    cluster_size[loops[keep]] = size[keep]
+    return PcmResult(accepted, unverified, n_checked, int(consistent.sum()), cluster_size)
 
 
 def _chain_frames(
@@ -300,7 +310,7 @@ def _cycle_mahalanobis(
         + _congruence(adjoint(ZuA, dim), S_v)
         + _congruence(adjoint(ZuAZv, dim), S_B)
     )
-    xi = se_log(C, dim)
+    xi = pose_log(C, dim)
     sol = np.linalg.solve(S_C, xi[..., None])[..., 0]
     return np.einsum("...i,...i->...", xi, sol)
 
@@ -375,3 +385,54 @@ def _exact_mis(adj: np.ndarray, support: np.ndarray) -> np.ndarray:
 
     rec((1 << n) - 1, 0, 0)
     return np.array([bool(best[2] >> i & 1) for i in range(n)])
+
+
+def pcm_max_clique(
+    graph: PoseGraph, window: int = 100, confidence: float = 0.99
+) -> tuple[np.ndarray, int]:
+    """Classic PCM (Mangelson et al. 2018) as a baseline: the loops of a maximum clique of the
+    pairwise-consistency graph, nothing else (no clusters, no residual check).
+
+    Pairs are tested as in `pcm_filter` (cycle through the odometry, propagated covariance,
+    chi2(d) at `confidence`) for every loop pair whose odometry segments are both at most
+    `window` steps long; longer pairs count as consistent, which is what the original's test
+    of all pairs finds for them (O(L^2): 26 million pairs for 7,000 loops, minutes in numpy,
+    and over segments of hundreds of steps the propagated covariance admits nearly anything).
+    The maximum clique of the consistency graph is the maximum independent set of the graph
+    of inconsistent pairs: exact per small component, greedy above (`_max_independent_set`).
+
+    Returns:
+        (M,) accepted edges (all non-loops and the clique's loops), and the number of pairs
+        tested.
+    """
+    from scipy.stats import chi2
+
+    dim = graph.dim
+    d = tangent_dim(dim)
+    loops = np.flatnonzero(graph.kind_mask("loop"))
+    accepted = ~graph.kind_mask("loop")
+    if len(loops) == 0:
+        return accepted, 0
+    chain, position = graph.odometry_chains()
+    P, cum = _chain_frames(graph, chain, position)
+    a, b = graph.edge_a[loops], graph.edge_b[loops]
+    Z = graph.T_a_b[loops]
+    Sigma = np.linalg.inv(graph.information[loops])
+    swap = (chain[a] > chain[b]) | ((chain[a] == chain[b]) & (position[a] > position[b]))
+    a, b = np.where(swap, b, a), np.where(swap, a, b)
+    Sigma = np.where(swap[:, None, None], _congruence(adjoint(Z, dim), Sigma), Sigma)
+    Z = np.where(swap[:, None, None], inverse(Z), Z)
+    pairs = _local_pairs(chain[a], chain[b], position[a], position[b], window)
+    n = len(loops)
+    ok = [np.zeros(0, dtype=bool)]
+    for lo in range(0, len(pairs), 200_000):
+        u, v = pairs[lo : lo + 200_000, 0], pairs[lo : lo + 200_000, 1]
+        d2 = _cycle_mahalanobis(
+            dim, P, cum, position, a[u], b[u], a[v], b[v], Z[u], Z[v], Sigma[u], Sigma[v]
+        )
+        ok.append(d2 <= chi2.ppf(confidence, d))
+    consistent = np.concatenate(ok)
+    support = np.bincount(pairs[consistent].ravel(), minlength=n) if len(pairs) else np.zeros(n)
+    keep = _max_independent_set(np.ones(n, dtype=bool), pairs[~consistent], support, 20)
+    accepted[loops[keep]] = True
+    return accepted, len(pairs)

@@ -8,6 +8,7 @@ from pathlib import Path
 from fabslam.cli.common import (
     ConfigDefault,
     HelpFormatter,
+    ProgressBar,
     add_config_option,
     positive_int,
     print_json,
@@ -33,9 +34,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="handling of wrong loop closures",
     )
     p.add_argument(
-        "--init", choices=("file", "odometry", "chordal"),
+        "--init", choices=("auto", "file", "odometry", "chordal"),
         default=ConfigDefault("optimize", "init"),
-        help="initial guess: the file's vertices, odometry chaining or chordal relaxation",
+        help="initial guess: auto (whichever of the others has the lowest cost), the file's "
+        "vertices, odometry chaining or chordal relaxation",
     )
     p.add_argument("--max-iters", type=positive_int, default=ConfigDefault("optimize",
                    "max_iters"), help="LM iteration limit")
@@ -49,5 +51,6 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
     config = resolve_config(args, "optimize", {
         "robust": args.robust, "init": args.init, "max_iters": args.max_iters,
     })
-    print_json(optimize_file(args.graph, args.out, config))
+    with ProgressBar("optimize", enabled=not args.quiet) as bar:
+        print_json(optimize_file(args.graph, args.out, config, progress=bar))
     return 0
