@@ -15,18 +15,24 @@ On disk (format "fabslam-map", version MAP_VERSION), one folder:
                           appearance descriptors (float16) and word lists, per-frame references
                           and timestamps, ground truth when it was found
 
-The whole folder is written under a temporary sibling name and renamed when complete, so an
-interrupted write leaves the previous map intact.
+The whole folder is written under a temporary sibling name and switched in when complete
+(`fabslam.core.atomic`), so an interrupted write leaves the previous map intact. map.json
+carries a random `write_id` per write: a reader that finds the same id before and after
+reading the parts has read one version, not a mix. One writer at a time: `update_map` holds
+the map's lock for the whole read-modify-write.
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import logging
 import os
+import secrets
 import zipfile
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,9 +41,9 @@ from appearance.vocabulary import Vocabulary, load_vocabulary, save_vocabulary
 from backend.graph.posegraph import PoseGraph
 from backend.maps.loops import LOOP_FIELDS, LoopCandidate, loops_csv
 from fabslam.core import __version__
-from fabslam.core.atomic import atomic_directory, write_text_atomic
+from fabslam.core.atomic import atomic_directory, clean_leftovers, path_lock, write_text_atomic
 from fabslam.core.camera import PinholeCamera, StereoCamera
-from fabslam.core.errors import MapError
+from fabslam.core.errors import FabslamError, GraphError, MapError
 from fabslam.core.jsonutil import dumps
 from vo_frontend.keyframes import Keyframe, OdometryEdge
 from vo_frontend.stereo import VOResult
@@ -67,6 +73,9 @@ class Session:
         ground_truth: (N, 4, 4) per-frame cam0 poses in the session's own frame, or None.
         world_ground_truth: (N, 4, 4) per-frame poses in a frame common to all sessions
             (e.g. the synthetic town's), or None.
+        fingerprint: hash of the input sequence's content (`sequence_fingerprint`), "" when
+            unknown (maps written before it was recorded); recognises the same recording
+            added twice whatever its path.
     """
 
     name: str
@@ -77,6 +86,7 @@ class Session:
     timestamps: np.ndarray
     ground_truth: np.ndarray | None = None
     world_ground_truth: np.ndarray | None = None
+    fingerprint: str = ""
 
     def __post_init__(self) -> None:
         k = len(self.vo.keyframes)
@@ -132,6 +142,54 @@ class SessionMap:
     def frame_poses(self, s: int) -> np.ndarray:
         """(N, 4, 4) per-frame poses of session s in its component's frame."""
         return self.sessions[s].vo.frame_poses(self.session_poses(s))
+
+
+def sequence_fingerprint(seq) -> str:
+    """Hash of what identifies a recording: frame count, timestamps, calibration, and the
+    bytes of its first, middle and last left images (not its path: a copy is the same
+    recording).
+
+    Args:
+        seq: a `sequences.base.Sequence`.
+    """
+    h = hashlib.sha256()
+    h.update(np.int64(len(seq)).tobytes())
+    h.update(np.ascontiguousarray(seq.timestamps, np.float64).tobytes())
+    cam = seq.camera
+    h.update(json.dumps(camera_record(cam) if isinstance(cam, StereoCamera) else
+                        repr(cam), sort_keys=True).encode())
+    n = len(seq.left_paths)
+    for i in sorted({0, n // 2, n - 1}):
+        try:
+            h.update(Path(seq.left_paths[i]).read_bytes())
+        except OSError as exc:
+            raise MapError(f"{seq.left_paths[i]}: cannot read ({exc.strerror})") from exc
+    return h.hexdigest()[:32]
+
+
+def _content_key(s: Session) -> str:
+    """Hash of a session's own data (times and first keyframe's features): recognises a
+    session copied from one map into another, with or without a recorded fingerprint."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(s.timestamps, np.float64).tobytes())
+    if s.vo.keyframes:
+        kf = s.vo.keyframes[0]
+        h.update(np.ascontiguousarray(kf.descriptors).tobytes())
+        h.update(np.ascontiguousarray(kf.keypoints, np.float32).tobytes())
+    return h.hexdigest()[:32]
+
+
+def same_recording(a: Session, b: Session) -> bool:
+    """True when two sessions come from the same recording (by content, not by path)."""
+    if a.fingerprint and a.fingerprint == b.fingerprint:
+        return True
+    return _content_key(a) == _content_key(b)
+
+
+def duplicate_sessions(smap: SessionMap, sessions) -> list[tuple[int, int]]:
+    """(map session, new session) index pairs of the same recording."""
+    return [(i, j) for j, new in enumerate(sessions) for i, old in enumerate(smap.sessions)
+            if same_recording(old, new)]
 
 
 def session_components(n_sessions: int, loops: tuple[LoopCandidate, ...] | list) -> list[list[int]]:
@@ -245,10 +303,15 @@ def _session_from_arrays(a: dict, name: str, source: str, where: Path) -> Sessio
         raise MapError(f"{where}: corrupt session record ({type(exc).__name__}: {exc})") from exc
 
 
-def save_map(path: str | os.PathLike[str], smap: SessionMap) -> Path:
-    """Write a map folder atomically (a previous map at `path` survives until complete)."""
+def save_map(path: str | os.PathLike[str], smap: SessionMap, force: bool = False) -> Path:
+    """Write a map folder atomically (a previous map at `path` survives until complete).
+
+    Raises:
+        OutputError: `path` holds something that is not a map (and not `force`), or cannot
+            be written.
+    """
     path = Path(path)
-    with atomic_directory(path) as tmp:
+    with atomic_directory(path, kind="map", legacy=("map.json",), force=force) as tmp:
         save_vocabulary(smap.vocabulary, tmp / "vocabulary.npz")
         g = smap.graph
         np.savez_compressed(tmp / "graph.npz", **{f: getattr(g, f) for f in _GRAPH_FIELDS},
@@ -261,10 +324,12 @@ def save_map(path: str | os.PathLike[str], smap: SessionMap) -> Path:
             "format": MAP_FORMAT,
             "version": MAP_VERSION,
             "created_by": f"fabslam {__version__}",
+            "write_id": secrets.token_hex(8),
             "camera": camera_record(smap.camera),
             "sessions": [
                 {"name": s.name, "source": s.source, "keyframes": len(s.vo.keyframes),
-                 "frames": len(s.timestamps), "file": f"sessions/{i:02d}.npz"}
+                 "frames": len(s.timestamps), "file": f"sessions/{i:02d}.npz",
+                 "fingerprint": s.fingerprint}
                 for i, s in enumerate(smap.sessions)
             ],
             "components": smap.components(),
@@ -287,10 +352,15 @@ def read_map_meta(path: str | os.PathLike[str]) -> dict:
     path = Path(path)
     meta_path = path / "map.json"
     if not meta_path.is_file():
+        clean_leftovers(path)
+    if not meta_path.is_file():
         raise MapError(f"{path}: not a fabslam map (no map.json)")
     try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+        meta = json.loads(meta_path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise MapError(f"{meta_path}: not UTF-8 text (byte {exc.start}); the file is "
+                       "damaged") from exc
+    except (OSError, ValueError) as exc:
         raise MapError(f"{meta_path}: unreadable ({exc})") from exc
     if not isinstance(meta, dict) or meta.get("format") != MAP_FORMAT:
         raise MapError(f"{meta_path}: not a fabslam map (format {meta.get('format')!r}, "
@@ -303,12 +373,39 @@ def read_map_meta(path: str | os.PathLike[str]) -> dict:
             f"version {MAP_VERSION} (no migration from {version} exists; rebuild the map "
             "from its sequences)"
         )
+    recs = meta.get("sessions")
+    if not isinstance(recs, list):
+        raise MapError(f"{meta_path}: \"sessions\" must be a list of session records, found "
+                       f"{type(recs).__name__}")
+    for i, rec in enumerate(recs):
+        if not isinstance(rec, dict):
+            raise MapError(f"{meta_path}: session record {i} is not an object")
+        for key in ("name", "source", "file"):
+            if not isinstance(rec.get(key), str):
+                raise MapError(f"{meta_path}: session record {i} has no {key!r} string")
+        f = Path(rec["file"])
+        if f.is_absolute() or ".." in f.parts:
+            raise MapError(f"{meta_path}: session record {i}: file {rec['file']!r} is not "
+                           "inside the map folder")
+    if not isinstance(meta.get("camera"), dict):
+        raise MapError(f"{meta_path}: no camera record")
     return meta
 
 
 def _read_loops(path: Path) -> tuple[LoopCandidate, ...]:
+    try:
+        return _parse_loops(path)
+    except FileNotFoundError as exc:
+        raise MapError(f"{path}: missing (the map folder is damaged)") from exc
+    except UnicodeDecodeError as exc:
+        raise MapError(f"{path}: not UTF-8 text (byte {exc.start})") from exc
+    except (OSError, csv.Error) as exc:
+        raise MapError(f"{path}: unreadable ({exc})") from exc
+
+
+def _parse_loops(path: Path) -> tuple[LoopCandidate, ...]:
     out = []
-    with path.open(newline="") as fh:
+    with path.open(newline="", encoding="utf-8") as fh:
         reader = csv.DictReader(fh)
         if tuple(reader.fieldnames or ()) != LOOP_FIELDS:
             raise MapError(f"{path}: header {reader.fieldnames}, expected {list(LOOP_FIELDS)}")
@@ -322,21 +419,44 @@ def _read_loops(path: Path) -> tuple[LoopCandidate, ...]:
                     bool(int(row["verified"])), bool(int(row["accepted"])), row["reason"],
                     int(row["edge_id"]),
                 ))
-            except (TypeError, ValueError) as exc:
+            except (TypeError, ValueError, FabslamError) as exc:
                 raise MapError(f"{path}:{lineno}: bad loop row ({exc})") from exc
     return tuple(out)
 
 
 def load_map(path: str | os.PathLike[str]) -> SessionMap:
-    """Read a map folder.
+    """Read a map folder (one consistent version, even while a writer replaces it).
+
+    Leftovers of writers that died mid-write are cleaned first (and logged).
 
     Raises:
         MapError: not a map, another format version, or a corrupt or missing part (the
             message names the file).
     """
     path = Path(path)
-    meta = read_map_meta(path)
-    camera = camera_from_record(meta.get("camera", {}), path / "map.json")
+    clean_leftovers(path)
+    for attempt in range(5):
+        meta = read_map_meta(path)
+        try:
+            smap = _load_parts(path, meta)
+        except MapError:
+            if attempt < 4 and _write_id(path) != meta.get("write_id"):
+                continue  # replaced while we read: read the new version
+            raise
+        if _write_id(path) == meta.get("write_id"):
+            return smap
+    raise MapError(f"{path}: replaced five times while being read; try again")
+
+
+def _write_id(path: Path) -> object:
+    try:
+        return json.loads((path / "map.json").read_bytes()).get("write_id")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def _load_parts(path: Path, meta: dict) -> SessionMap:
+    camera = camera_from_record(meta["camera"], path / "map.json")
     vocab = load_vocabulary(path / "vocabulary.npz")
     graph_path = path / "graph.npz"
     try:
@@ -344,16 +464,72 @@ def load_map(path: str | os.PathLike[str]) -> SessionMap:
             g = {k: z[k] for k in z.files}
         graph = PoseGraph(3, *(g[f] for f in _GRAPH_FIELDS),
                           t=g["t"] if bool(g["has_t"]) else None)
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+    except (OSError, KeyError, ValueError, TypeError, IndexError, EOFError, GraphError,
+            zipfile.BadZipFile) as exc:
         raise MapError(f"{graph_path}: corrupt or missing ({exc})") from exc
     sessions = []
-    for rec in meta.get("sessions", []):
+    for rec in meta["sessions"]:
         f = path / rec["file"]
         try:
             with np.load(f, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
-        except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
             raise MapError(f"{f}: corrupt or missing ({exc})") from exc
-        sessions.append(_session_from_arrays(arrays, rec["name"], rec["source"], f))
-    loops = _read_loops(path / "loops.csv")
-    return SessionMap(camera, vocab, tuple(sessions), graph, loops)
+        sess = _session_from_arrays(arrays, rec["name"], rec["source"], f)
+        fp = rec.get("fingerprint")
+        sessions.append(replace(sess, fingerprint=fp) if isinstance(fp, str) else sess)
+    loops_path = path / "loops.csv"
+    loops = _read_loops(loops_path)
+    n = len(sessions)
+    if np.any(graph.sessions >= n):
+        raise MapError(f"{graph_path}: vertices of session {int(graph.sessions.max())}, but "
+                       f"map.json lists {n} sessions")
+    for k, c in enumerate(loops):
+        for key in (c.query, c.match):
+            if not 0 <= key[0] < n:
+                raise MapError(f"{loops_path}:{k + 2}: loop names session {key[0]}, the map has "
+                               f"sessions 0-{n - 1}")
+            try:
+                graph.row(key)
+            except GraphError as exc:
+                raise MapError(f"{loops_path}:{k + 2}: loop names keyframe {key}, which the "
+                               "graph does not have") from exc
+        if c.verified and c.edge_id >= 0 and not np.any(graph.edge_id == c.edge_id):
+            raise MapError(f"{loops_path}:{k + 2}: loop edge {c.edge_id} is not in the graph")
+    try:
+        return SessionMap(camera, vocab, tuple(sessions), graph, loops)
+    except (ValueError, IndexError) as exc:
+        raise MapError(f"{path}: parts of the map do not fit together ({exc})") from exc
+
+
+def update_map(
+    path: str | os.PathLike[str],
+    update: Callable[[SessionMap | None], tuple[SessionMap, dict]],
+    wait: bool = True,
+) -> tuple[SessionMap, dict]:
+    """Read-modify-write a map under its exclusive lock (one writer at a time).
+
+    Args:
+        path: the map folder; absent or an empty folder: a new map.
+        update: given the current map (None for a new one), returns the new map and a
+            report; called with the lock held, so no other writer's session is lost.
+        wait: wait for another writer (logged) or fail at once.
+
+    Returns:
+        What `update` returned (the map is saved at `path`).
+
+    Raises:
+        MapError: `path` is something other than a map or an empty folder.
+        OutputError: locked by another process and not `wait`, or not writable.
+    """
+    path = Path(path)
+    with path_lock(path, wait=wait, what="map"):
+        clean_leftovers(path)
+        smap = None
+        if is_map(path):
+            smap = load_map(path)
+        elif os.path.lexists(path) and not (path.is_dir() and not any(path.iterdir())):
+            raise MapError(f"{path}: exists and is not a fabslam map (no map.json)")
+        new_map, report = update(smap)
+        save_map(path, new_map)
+    return new_map, report

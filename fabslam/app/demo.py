@@ -51,7 +51,7 @@ from backend.maps.sessions import SessionMap, save_map
 from fabslam.app.export import export_map
 from fabslam.app.multisession import join_sessions, session_from_frontend
 from fabslam.app.pipeline import RunConfig, process_sequence, write_run
-from fabslam.core.atomic import atomic_directory, write_text_atomic
+from fabslam.core.atomic import atomic_directory, check_output_dir, write_text_atomic
 from fabslam.core.errors import FabslamError
 from fabslam.core.geometry import inverse, rotation_angle
 from fabslam.core.jsonutil import dumps
@@ -222,14 +222,25 @@ def _gps_figures(seq, result, town_dir: Path, name: str) -> dict:
     return out
 
 
+# What a demo results folder written before output markers holds.
+_DEMO_LEGACY = ("report.json", "map", "export")
+
+
 def run_demo(
     data_dir: Path,
     out_dir: Path,
     town: TownConfig,
     config: RunConfig,
     progress: ProgressFactory,
+    force: bool = False,
 ) -> dict:
-    """Run the whole demo; returns the report (also written to out_dir/report.json)."""
+    """Run the whole demo; returns the report (also written to out_dir/report.json).
+
+    Raises:
+        OutputError: `out_dir` holds files fabslam did not write (and not `force`).
+    """
+    # Refused before the town is rendered, not an hour later.
+    check_output_dir(out_dir, "demo", _DEMO_LEGACY, force)
     t0 = time.perf_counter()
     town_dir = ensure_town(data_dir / "town", town, progress=progress("render town"))
     train_dir = ensure_town(data_dir / "train", training_town(town),
@@ -242,7 +253,7 @@ def run_demo(
     truth = np.load(truth_path) if truth_path.is_file() else None
     report: dict = {"town": str(town_dir), "training_town": str(train_dir),
                     "vocabulary_words": vocab.n_words, "sessions": [], "skipped": []}
-    with atomic_directory(out_dir) as tmp:
+    with atomic_directory(out_dir, kind="demo", legacy=_DEMO_LEGACY, force=force) as tmp:
         sessions = []
         camera = None
         for seq_dir in sorted((town_dir / "sequences").iterdir()):

@@ -50,11 +50,16 @@ def map_report(smap: SessionMap) -> dict:
     }
 
 
-def export_map(smap: SessionMap, out_dir: str | Path) -> dict:
-    """Write the export folder; returns the report it wrote."""
+def export_map(smap: SessionMap, out_dir: str | Path, force: bool = False) -> dict:
+    """Write the export folder; returns the report it wrote.
+
+    Raises:
+        OutputError: `out_dir` holds files fabslam did not write (and not `force`).
+    """
     out_dir = Path(out_dir)
     report = map_report(smap)
-    with atomic_directory(out_dir) as tmp:
+    with atomic_directory(out_dir, kind="export", legacy=("report.json", "graph.g2o"),
+                          force=force) as tmp:
         (tmp / "sessions").mkdir()
         trajectories = []
         for i, s in enumerate(smap.sessions):

@@ -30,7 +30,15 @@ from backend.graph.optimize import optimize
 from backend.graph.pcm import pcm_filter
 from backend.graph.posegraph import PoseGraph
 from backend.maps.loops import LoopCandidate
-from backend.maps.sessions import Session, SessionMap, same_calibration, session_components
+from backend.maps.sessions import (
+    Session,
+    SessionMap,
+    duplicate_sessions,
+    same_calibration,
+    same_recording,
+    sequence_fingerprint,
+    session_components,
+)
 from fabslam.app.pipeline import (
     RunConfig,
     detect_loops,
@@ -156,7 +164,8 @@ def session_from_frontend(
 ) -> Session:
     """A map session from a sequence's VO result, keyframe descriptors and their words."""
     return Session(seq.name, str(seq.root), vo, tuple(descriptors), tuple(words),
-                   seq.timestamps, seq.ground_truth, world_ground_truth(seq))
+                   seq.timestamps, seq.ground_truth, world_ground_truth(seq),
+                   sequence_fingerprint(seq))
 
 
 def join_sessions(
@@ -204,6 +213,7 @@ def add_session(
     vocabulary: Vocabulary,
     config: RunConfig | None = None,
     progress: Progress = no_progress,
+    replace_existing: bool = False,
 ) -> tuple[SessionMap, dict]:
     """Create a map from a sequence, or add the sequence to a map as a new session.
 
@@ -213,12 +223,15 @@ def add_session(
         vocabulary: the map's vocabulary (for a new map: the one it will keep).
         config: run settings.
         progress: callback over frames.
+        replace_existing: if the map holds this recording already (same content, whatever
+            the path), replace that session instead of refusing.
 
     Returns:
         The new map and a report of what happened (closures, components, timings).
 
     Raises:
-        MapError: the sequence's calibration differs from the map's.
+        MapError: the sequence's calibration differs from the map's, or the map holds
+            the same recording already (and not `replace_existing`).
     """
     config = config or RunConfig()
     if not isinstance(seq.camera, StereoCamera):
@@ -230,10 +243,48 @@ def add_session(
             f"{smap.camera.baseline_m:.4f} m, size {seq.camera.left.width}x"
             f"{seq.camera.left.height} vs {smap.camera.left.width}x{smap.camera.left.height})"
         )
+    replaced: list[str] = []
+    if smap is not None:
+        fp = sequence_fingerprint(seq)
+        dups = [i for i, s in enumerate(smap.sessions) if s.fingerprint == fp]
+        if dups and not replace_existing:
+            raise MapError(_duplicate_message(seq.root, smap, dups[0]))
+        if dups:
+            replaced = [smap.sessions[i].name for i in dups]
+            smap = without_sessions(smap, dups, config)
     t0 = time.perf_counter()
     session = session_from_sequence(seq, vocabulary, config, progress)
     t_front = time.perf_counter()
-    return _join(smap, [session], seq.camera, vocabulary, config, t0, t_front)
+    if smap is not None and replace_existing:
+        # Recognised by the session's own data (maps that predate fingerprints).
+        dups = [i for i, _ in duplicate_sessions(smap, [session])]
+        if dups:
+            replaced += [smap.sessions[i].name for i in dups]
+            smap = without_sessions(smap, dups, config)
+    new_map, report = _join(smap, [session], seq.camera, vocabulary, config, t0, t_front)
+    report["replaced"] = replaced
+    return new_map, report
+
+
+def _duplicate_message(source: object, smap: SessionMap, i: int) -> str:
+    old = smap.sessions[i]
+    return (f"{source}: the same recording as map session {i} ({old.name}, added from "
+            f"{old.source}); it is in the map already (give --replace to replace it)")
+
+
+def without_sessions(
+    smap: SessionMap, drop: Sequence[int], config: RunConfig | None = None
+) -> SessionMap | None:
+    """The map rebuilt from its sessions except `drop` (None when none is left).
+
+    Closures are searched and the graph optimised again over the remaining sessions, as if
+    they had been added in their order.
+    """
+    keep = [s for i, s in enumerate(smap.sessions) if i not in set(drop)]
+    if not keep:
+        return None
+    logger.info("rebuilding the map without session(s) %s", sorted(set(drop)))
+    return join_sessions(None, keep, smap.camera, smap.vocabulary, config)[0]
 
 
 def _join(
@@ -253,6 +304,14 @@ def _join(
     (`pipeline.detect_loops`)."""
     old_sessions = list(smap.sessions) if smap else []
     n_old = len(old_sessions)
+    if smap is not None:
+        for i, j in duplicate_sessions(smap, new_sessions):
+            raise MapError(_duplicate_message(f"session {new_sessions[j].name}", smap, i))
+    for j, s in enumerate(new_sessions):
+        for k in range(j):
+            if same_recording(new_sessions[k], s):
+                raise MapError(f"sessions {new_sessions[k].name} and {s.name}: the same "
+                               "recording twice in one addition")
     if new_graph is None:
         new_graph = PoseGraph.empty(3)
         for i, s in enumerate(new_sessions):
@@ -333,6 +392,10 @@ def merge_maps(
     config = config or RunConfig()
     if not same_calibration(map_a.camera, map_b.camera):
         raise MapError("the two maps were built with different calibrations")
+    for i, j in duplicate_sessions(map_a, map_b.sessions):
+        raise MapError(f"the second map's session {j} ({map_b.sessions[j].name}) is the same "
+                       f"recording as the first map's session {i} ({map_a.sessions[i].name}); "
+                       "a map cannot hold one recording twice")
     t0 = time.perf_counter()
     requant = not same_vocabulary(map_a.vocabulary, map_b.vocabulary)
     if requant:

@@ -503,14 +503,26 @@ def loop_segments(
     ]
 
 
-def write_run(out_dir: str | Path, seq: ImageSequence, result: RunResult) -> Path:
+def write_run(
+    out_dir: str | Path, seq: ImageSequence, result: RunResult, force: bool = False
+) -> Path:
     """Write a run's files into `out_dir` atomically (built aside, renamed when complete).
+
+    Args:
+        out_dir: the run folder: absent, empty, or a previous run folder.
+        seq: the sequence that was run.
+        result: what `process_sequence` returned.
+        force: replace whatever `out_dir` holds.
 
     Returns:
         The output folder.
+
+    Raises:
+        OutputError: `out_dir` holds files fabslam did not write (and not `force`).
     """
     out_dir = Path(out_dir)
-    with atomic_directory(out_dir) as tmp:
+    with atomic_directory(out_dir, kind="run", legacy=("report.json", "trajectory.kitti.txt"),
+                          force=force) as tmp:
         write_kitti_poses(tmp / "trajectory.kitti.txt", result.T_w_frame)
         write_tum(tmp / "trajectory.tum", Trajectory(seq.timestamps, result.T_w_frame))
         write_g2o(tmp / "graph.g2o", result.graph)

@@ -28,6 +28,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=positive_int, default=600,
                    help="frames per session (default 600)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="town seed (default 0)")
+    p.add_argument("--force", action="store_true",
+                   help="replace --out even if it holds files fabslam did not write")
     p.set_defaults(handler=_cmd_demo)
 
 
@@ -47,7 +49,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     town = TownConfig(seed=args.seed, n_sessions=args.sessions, n_frames=args.frames)
     try:
-        report = run_demo(args.data, out, town, RunConfig(seed=args.seed), progress)
+        report = run_demo(args.data, out, town, RunConfig(seed=args.seed), progress,
+                          force=args.force)
     finally:
         for b in bars:
             b.close()

@@ -21,14 +21,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("map", type=Path)
     p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--force", action="store_true",
+                   help="replace --out even if it holds files fabslam did not write")
     p.set_defaults(handler=_cmd_export)
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from backend.maps.sessions import load_map
     from fabslam.app.export import export_map
+    from fabslam.core.atomic import check_output_dir
 
-    report = export_map(load_map(args.map), args.out)
+    # Refused before the map is read (and its metrics computed).
+    check_output_dir(args.out, "export", ("report.json", "graph.g2o"), args.force)
+    report = export_map(load_map(args.map), args.out, force=args.force)
     print_json({"out": str(args.out), "components": report["components"],
                 "metrics": report["metrics"]})
     return 0

@@ -2,16 +2,25 @@
 
 `build_parser()` builds the argparse tree from the command modules (one per command, each
 with `add_parser`); `run_command(args)` executes a parsed namespace and returns an exit code;
-`main()` maps `FabslamError` to a one-line message (exit 1) and usage errors to exit 2.
-Library code never prints: everything the user sees is written here.
+`main()` is the error boundary: `FabslamError` and OS errors (read-only folder, full disk,
+missing file) become one line `fabslam: error: ...` and exit 1, usage errors exit 2, a
+closed stdout (`fabslam eval ... | head -1`) ends quietly with 141 as for a tool killed by
+SIGPIPE, Ctrl-C exits 130, and anything else (a bug) prints one line naming a log file that
+holds the traceback, and exits 70 (EX_SOFTWARE). Library code never prints: everything the
+user sees is written here.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import logging
+import os
 import sys
+import tempfile
+import traceback
 from collections.abc import Sequence
+from pathlib import Path
 
 from fabslam.cli import demo, export, merge, optimize, places, run, synth, vocab
 from fabslam.cli import eval as eval_cmd
@@ -57,19 +66,85 @@ def _setup_logging(verbose: bool, quiet: bool) -> None:
     root.setLevel(level)
 
 
+EXIT_ERROR = 1
+EXIT_INTERNAL = 70  # sysexits.h EX_SOFTWARE: a bug, not bad input
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what a shell reports for `yes | head -1`
+
+
+def one_line(text: object) -> str:
+    """A message on one line (messages embedding other libraries' text may hold newlines)."""
+    return " ".join(str(text).split())
+
+
+def os_error_message(exc: OSError) -> str:
+    """`path: reason` of an OS error."""
+    where = exc.filename if exc.filename is not None else ""
+    reason = exc.strerror or str(exc)
+    if exc.filename2 is not None:
+        where = f"{where} -> {exc.filename2}"
+    return one_line(f"{where}: {reason}" if where != "" else reason)
+
+
+def crash_log_dir() -> Path:
+    """Where internal-error tracebacks go: $FABSLAM_LOG_DIR, else the temp folder."""
+    return Path(os.environ.get("FABSLAM_LOG_DIR") or tempfile.gettempdir())
+
+
+def _write_crash_log(argv: Sequence[str] | None) -> Path | None:
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    path = crash_log_dir() / f"fabslam-internal-error-{stamp}-{os.getpid()}.log"
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("w", encoding="utf-8") as fh:
+            fh.write(f"fabslam {__version__}\nargv: {list(sys.argv if argv is None else argv)}\n")
+            fh.write(traceback.format_exc())
+    except OSError:
+        return None
+    return path
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null so that the interpreter's final flush cannot fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Console entry point."""
+    """Console entry point: the error boundary of every command."""
     parser = build_parser()
     args = parser.parse_args(argv)
     _setup_logging(args.verbose, args.quiet)
     try:
-        return run_command(args)
+        code = run_command(args)
+        sys.stdout.flush()  # a closed pipe shows here, inside the boundary
+        return code
     except FabslamError as exc:
-        print(f"fabslam: error: {exc}", file=sys.stderr)
-        return 1
+        print(f"fabslam: error: {one_line(exc)}", file=sys.stderr)
+        return EXIT_ERROR
     except KeyboardInterrupt:
         print("fabslam: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        _quiet_stdout()
+        return EXIT_BROKEN_PIPE
+    except MemoryError:
+        print("fabslam: error: out of memory (try a smaller input or fewer frames)",
+              file=sys.stderr)
+        return EXIT_ERROR
+    except OSError as exc:
+        print(f"fabslam: error: {os_error_message(exc)}", file=sys.stderr)
+        return EXIT_ERROR
+    except Exception as exc:  # the last resort: a bug must still not dump a traceback
+        log = _write_crash_log(argv)
+        where = f"details in {log}" if log is not None else "no log could be written"
+        print(f"fabslam: internal error: {type(exc).__name__}: {one_line(exc)[:300]}; "
+              f"{where}", file=sys.stderr)
+        if args.verbose:
+            traceback.print_exc()
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

@@ -32,6 +32,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="FAB-MAP vocabulary (from `fabslam vocab train`) for loop closing; "
                    "without it loops are not closed")
     p.add_argument("--no-loops", action="store_true", help="VO and odometry graph only")
+    p.add_argument("--replace", action="store_true",
+                   help="with --map: if the map holds this recording already (recognised by "
+                   "content, not path), replace that session instead of refusing")
+    p.add_argument("--no-wait", action="store_true",
+                   help="with --map: fail at once if another fabslam process is writing the "
+                   "map (default: wait for it)")
+    p.add_argument("--force", action="store_true",
+                   help="replace --out even if it holds files fabslam did not write")
     p.add_argument("--gps", type=Path, default=None,
                    help="GPS log to fuse (ENU CSV, NMEA GGA, KITTI OXTS folder, lat/lon CSV); "
                    "its frame and clock offset are estimated")
@@ -47,6 +55,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise usage_error(args, "run: give --out DIR, --map MAPDIR, or both")
     if args.map is not None and args.gps is not None:
         raise usage_error(args, "run: --gps fuses one session; it cannot be combined with --map")
+    if args.out is not None:
+        from fabslam.core.atomic import check_output_dir
+
+        # Refused before the run, not after it.
+        kind = ("export", ("report.json", "graph.g2o")) if args.map else (
+            "run", ("report.json", "trajectory.kitti.txt"))
+        check_output_dir(args.out, *kind, args.force)
     seq = open_sequence(args.sequence, args.format)
     if args.frames is not None:
         seq = seq.head(args.frames)
@@ -67,7 +82,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         gps = read_gps(args.gps)
     with ProgressBar("VO", enabled=not args.quiet) as bar:
         result = process_sequence(seq, config, vocab, progress=bar, gps=gps)
-    write_run(args.out, seq, result)
+    write_run(args.out, seq, result, force=args.force)
     counts = result.report["counts"]
     summary = {
         "out": str(args.out),
@@ -91,35 +106,33 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _run_into_map(args: argparse.Namespace, seq, config) -> int:
     from appearance.vocabulary import load_vocabulary
-    from backend.maps.sessions import is_map, load_map, save_map
+    from backend.maps.sessions import update_map
     from fabslam.app.multisession import add_session
     from fabslam.core.errors import MapError
 
-    smap = None
-    if args.map.exists():
-        if is_map(args.map):
-            smap = load_map(args.map)
-        elif args.map.is_dir() and not any(args.map.iterdir()):
-            pass
+    new_vocab = load_vocabulary(args.vocab) if args.vocab is not None else None
+
+    def add(smap):
+        if smap is not None:
+            vocab = smap.vocabulary
+            if new_vocab is not None:
+                logger.warning("--vocab ignored: the map keeps the vocabulary it was built with")
+        elif new_vocab is not None:
+            vocab = new_vocab
         else:
-            raise MapError(f"{args.map}: exists and is not a fabslam map (no map.json)")
-    if smap is not None:
-        vocab = smap.vocabulary
-        if args.vocab is not None:
-            logger.warning("--vocab ignored: the map keeps the vocabulary it was built with")
-    elif args.vocab is not None:
-        vocab = load_vocabulary(args.vocab)
-    else:
-        raise MapError("a new map needs a vocabulary: give --vocab FILE "
-                       "(train one with `fabslam vocab train`)")
-    with ProgressBar(f"VO {seq.name}", enabled=not args.quiet) as bar:
-        new_map, report = add_session(smap, seq, vocab, config, progress=bar)
-    save_map(args.map, new_map)
+            raise MapError("a new map needs a vocabulary: give --vocab FILE "
+                           "(train one with `fabslam vocab train`)")
+        with ProgressBar(f"VO {seq.name}", enabled=not args.quiet) as bar:
+            return add_session(smap, seq, vocab, config, progress=bar,
+                               replace_existing=args.replace)
+
+    # The map's lock is held from reading to writing: a concurrent run waits, none is lost.
+    new_map, report = update_map(args.map, add, wait=not args.no_wait)
     report["map"] = str(args.map)
     if args.out is not None:
         from fabslam.app.export import export_map
 
-        export_map(new_map, args.out)
+        export_map(new_map, args.out, force=args.force)
         report["export"] = str(args.out)
     print_json(report)
     return 0

@@ -35,6 +35,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reuse", action="store_true",
                    help="keep --out as is if its synth.json holds the same settings")
     p.add_argument("--workers", type=positive_int, default=2, help="render threads")
+    p.add_argument("--force", action="store_true",
+                   help="replace --out even if it holds files fabslam did not write")
     p.set_defaults(handler=_cmd_synth)
 
 
@@ -52,7 +54,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     make = ensure_town if args.reuse else generate_town
     with ProgressBar("synth", enabled=not args.quiet) as bar:
-        out = make(args.out, config, progress=bar, workers=args.workers)
+        out = make(args.out, config, progress=bar, workers=args.workers, force=args.force)
     seconds = time.perf_counter() - start
     meta = json.loads((out / "synth.json").read_text())
     print_json({

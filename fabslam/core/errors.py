@@ -52,3 +52,8 @@ class ConfigError(FabslamError):
 def at(path: str | PathLike[str], line: int | None = None) -> str:
     """Format a location prefix for error messages: ``"path:line: "`` or ``"path: "``."""
     return f"{path}:{line}: " if line is not None else f"{path}: "
+
+
+class OutputError(FabslamError):
+    """An output path cannot be written: it holds data fabslam did not write, the folder is
+    read-only, the disk is full, or another process holds the path's lock."""

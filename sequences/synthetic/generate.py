@@ -192,7 +192,7 @@ def plan_sessions(town: Town) -> list[SessionPlan]:
 
 def ensure_town(
     out_dir: str | os.PathLike[str], config: TownConfig, progress: Progress | None = None,
-    workers: int = 2,
+    workers: int = 2, force: bool = False,
 ) -> Path:
     """The town folder for `config`: reused if its synth.json matches, else (re)generated."""
     out = Path(out_dir)
@@ -206,14 +206,14 @@ def ensure_town(
                 return out
         except (OSError, ValueError):
             logger.info("%s: unreadable synth.json; regenerating", out)
-    return generate_town(out, config, progress=progress, workers=workers)
+    return generate_town(out, config, progress=progress, workers=workers, force=force)
 
 
 def generate_town(
     out_dir: str | os.PathLike[str], config: TownConfig, progress: Progress | None = None,
-    workers: int = 2,
+    workers: int = 2, force: bool = False,
 ) -> Path:
-    """Generate the whole dataset of `config` into `out_dir` (replacing what is there).
+    """Generate the whole dataset of `config` into `out_dir` (replacing a previous town).
 
     Args:
         out_dir: the folder to create; written under a temporary sibling and renamed at the
@@ -222,6 +222,7 @@ def generate_town(
         progress: called as progress(done, total, message) before the town is built, before
             the drives are planned, and after each stereo frame.
         workers: rendering threads (the output does not depend on it).
+        force: replace `out_dir` even when it is not empty and not a synthetic town.
 
     Returns:
         `out_dir` as a Path.
@@ -229,6 +230,7 @@ def generate_town(
     Raises:
         ConfigError: the config does not fit (e.g. textures too large for the atlas).
         DatasetError: an image cannot be written.
+        OutputError: `out_dir` holds files fabslam did not write (and not `force`).
     """
     report = progress or no_progress
     out = Path(out_dir)
@@ -238,7 +240,7 @@ def generate_town(
     report(0, total, "planning the drives")
     plans = plan_sessions(town)
     camera = camera_of(config)
-    with atomic_directory(out) as tmp:
+    with atomic_directory(out, kind="synth", legacy=("synth.json",), force=force) as tmp:
         done = 0
         for plan in plans:
             _write_session_files(tmp, plan, camera, config)
