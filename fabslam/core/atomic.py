@@ -98,11 +98,10 @@ _WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EP
 
 
 def _cannot_write(path: Path, exc: OSError) -> OutputError:
-    where = exc.filename or path
+    """The output error naming the final path (not a temporary name inside it)."""
     reason = exc.strerror or str(exc)
-    hint = {errno.ENOSPC: " (the disk is full)", errno.EDQUOT: " (disk quota exceeded)",
-            errno.EROFS: " (read-only file system)"}.get(exc.errno or 0, "")
-    return OutputError(f"{where}: cannot write {path.name}: {reason}{hint}")
+    hint = " (the disk is full)" if exc.errno == errno.ENOSPC else ""
+    return OutputError(f"{path}: cannot write: {reason}{hint}")
 
 
 @contextlib.contextmanager
@@ -314,6 +313,9 @@ def atomic_directory(
         _switch_in(tmp, path)
     except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OutputError) and isinstance(exc.__cause__, OSError):
+            # A file inside the folder: name the output, not its temporary name.
+            raise _cannot_write(path, exc.__cause__) from exc.__cause__
         if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:
             raise _cannot_write(path, exc) from exc
         raise
