@@ -16,7 +16,6 @@ from fabslam.core import atomic
 from fabslam.core.atomic import (
     MARKER,
     atomic_directory,
-    atomic_file,
     check_output_dir,
     clean_leftovers,
     path_lock,
@@ -257,9 +256,9 @@ def test_lock_refuses_a_second_writer_with_no_wait_and_waits_otherwise(tmp_path:
     p.start()
     try:
         assert ready.wait(30)
-        with pytest.raises(OutputError, match=rf"another fabslam process \(pid {p.pid}\)"):
-            with path_lock(target, wait=False, what="map"):
-                pass
+        with pytest.raises(OutputError, match=rf"another fabslam process \(pid {p.pid}\)"), \
+                path_lock(target, wait=False, what="map"):
+            pass
         # Released shortly: a waiting writer gets it, and says it waited.
         threading.Timer(0.5, release.set).start()
         with caplog.at_level(logging.WARNING), path_lock(target, what="map"):

@@ -24,6 +24,7 @@ import numpy as np
 
 from fabslam.core.errors import EvaluationError
 from fabslam.core.geometry import inverse, make_pose, relative, rotation_angle, so3_log
+from fabslam.core.limits import MAX_COORDINATE_M, first_beyond
 from fabslam.core.poses_io import Trajectory
 
 logger = logging.getLogger(__name__)
@@ -150,10 +151,20 @@ def _umeyama_nd(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple:
     n, m = src.shape
     if n < m:
         raise EvaluationError(f"umeyama: need at least {m} point pairs, found {n}")
+    for name, x in (("source", src), ("destination", dst)):
+        k = first_beyond(x, MAX_COORDINATE_M)
+        if k is not None:
+            # Checked before the SVD: LAPACK does not return on a matrix of infinities.
+            raise EvaluationError(
+                f"umeyama: {name} point {k // m} has coordinate {x.reshape(-1)[k]:.3g}: "
+                f"non-finite or beyond {MAX_COORDINATE_M:g} m"
+            )
     mean_src = src.mean(axis=0)
     mean_dst = dst.mean(axis=0)
     src_c = src - mean_src
     dst_c = dst - mean_dst
+    _check_spread(src_c, float(np.max(np.abs(src))), "source")
+    _check_spread(dst_c, float(np.max(np.abs(dst))), "destination")
     cov = dst_c.T @ src_c / n
     U, d, Vt = np.linalg.svd(cov)
     S = np.eye(m)
@@ -171,6 +182,35 @@ def _umeyama_nd(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple:
         s = 1.0
     t = mean_dst - s * R @ mean_src
     return R, t, s
+
+
+# Spread below which points count as identical (relative to the coordinates' magnitude, at
+# least 1 m: 1e-12 m, the old scale test's 1e-24 m^2) or collinear (relative to the spread
+# along the line): far above float64 rounding (1e-16), far below any real trajectory.
+_IDENTICAL_REL = 1e-12
+_COLLINEAR_REL = 1e-9
+
+
+def _check_spread(x_c: np.ndarray, magnitude: float, name: str) -> None:
+    """Refuse identical points, warn about collinear ones (3-D), naming what is undetermined.
+
+    Raises:
+        EvaluationError: every point is the same: the rotation (and scale) is undetermined.
+    """
+    n, m = x_c.shape
+    sv = np.linalg.svd(x_c, compute_uv=False)
+    rot_dof = {2: "1 rotational degree of freedom", 3: "all 3 rotational degrees of freedom"}
+    if sv[0] / np.sqrt(n) <= _IDENTICAL_REL * max(1.0, magnitude):
+        raise EvaluationError(
+            f"umeyama: all {n} {name} points are the same point: the alignment's rotation "
+            f"({rot_dof.get(m, 'all rotational degrees of freedom')}) and scale are "
+            "undetermined"
+        )
+    if m == 3 and sv[1] <= _COLLINEAR_REL * sv[0]:
+        logger.warning(
+            "umeyama: the %d %s points lie on one line: the rotation about that line (1 "
+            "degree of freedom) is undetermined and was chosen arbitrarily", n, name
+        )
 
 
 def umeyama(

@@ -85,7 +85,31 @@ class GpsAlignment:
         }
 
 
-def _principal_axes(p_w: np.ndarray, undetermined: str) -> np.ndarray:
+# At most this many candidate clock offsets: each costs a robust fit, and 100 000 (e.g. -500 s
+# to 500 s in 0.01 s steps) already takes minutes; more is a typo in MIN MAX STEP.
+MAX_OFFSETS = 100_000
+
+
+def offset_grid(lo: float, hi: float, step: float) -> np.ndarray:
+    """Candidate clock offsets lo, lo + step, ... below hi (s), checked before allocating.
+
+    Raises:
+        GpsError: not lo < hi and step > 0, non-finite, or more than MAX_OFFSETS values.
+    """
+    if not (np.isfinite([lo, hi, step]).all() and step > 0 and hi > lo):
+        raise GpsError(f"GPS offsets: expected finite MIN < MAX and STEP > 0, found {lo} {hi} "
+                       f"{step}")
+    count = (hi - lo) / step
+    if not count <= MAX_OFFSETS:
+        raise GpsError(f"GPS offsets: {lo} to {hi} in steps of {step} s are {count:.3g} "
+                       f"candidates, more than {MAX_OFFSETS}; use a coarser step or a narrower "
+                       "range")
+    # Rounded to the step's decimals so that grid values print as typed (-0.59, not -0.5899).
+    return np.round(lo + np.arange(int(np.ceil(count - 1e-9))) * step, 9)
+
+
+def _principal_axes(p_w: np.ndarray, undetermined: str, what: str = "the trajectory"
+                    ) -> np.ndarray:
     """(3, 3) principal directions (rows, by decreasing spread) of positions (N, 3).
 
     Raises:
@@ -98,7 +122,7 @@ def _principal_axes(p_w: np.ndarray, undetermined: str) -> np.ndarray:
     # length, the rotation about the line is fitted to noise.
     if std[1] < 0.1 or std[1] < 1e-3 * std[0]:
         raise GpsError(
-            f"GPS alignment: the trajectory is nearly a straight line ({std[0]:.2f} m spread "
+            f"GPS alignment: {what} is nearly a straight line ({std[0]:.2f} m spread "
             f"along it, {std[1]:.3f} m across): {undetermined}"
         )
     return Vt
@@ -270,6 +294,8 @@ def align_gps(
         R_p_w = _ground_plane(p_w0, up_w, fixes.p_gps[idx0])
     else:
         _principal_axes(p_traj, "the rotation about it is undetermined; use 2-D mode with up_w")
+        _principal_axes(fixes.p_gps, "the rotation about it is undetermined; use 2-D mode",
+                        f"the GPS log {fixes.source}".rstrip())
 
     cache: dict[int, tuple[np.ndarray, _Fit] | None] = {}
 

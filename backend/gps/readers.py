@@ -49,6 +49,7 @@ import numpy as np
 from backend.gps.geodesy import GeodeticOrigin, lla_to_enu
 from fabslam.core.errors import GpsError, at
 from fabslam.core.gnss import nmea_checksum
+from fabslam.core.limits import MAX_COORDINATE_M, MAX_TIME_S, first_beyond
 from fabslam.core.textio import data_lines
 
 logger = logging.getLogger(__name__)
@@ -90,6 +91,14 @@ class GpsFixes:
             raise GpsError(f"{where}GPS positions must have shape ({len(t)}, 3), found {p.shape}")
         if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
             raise GpsError(f"{where}GPS times and positions must be finite")
+        k = first_beyond(p, MAX_COORDINATE_M)
+        if k is not None:
+            raise GpsError(f"{where}GPS fix {k // 3} is at {p.reshape(-1)[k]:.3g} m, beyond "
+                           f"{MAX_COORDINATE_M:g} m from the origin: not a position on Earth")
+        k = first_beyond(t, MAX_TIME_S)
+        if k is not None:
+            raise GpsError(f"{where}GPS fix {k} has time {t[k]:.6g} s, beyond {MAX_TIME_S:g} s "
+                           "(the year 2286)")
         if len(t) > 1 and not np.all(np.diff(t) > 0):
             k = int(np.argmax(np.diff(t) <= 0))
             raise GpsError(

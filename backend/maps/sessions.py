@@ -229,7 +229,7 @@ def camera_from_record(rec: dict, where: Path) -> StereoCamera:
         left = PinholeCamera(float(rec["fx"]), float(rec["fy"]), float(rec["cx"]),
                              float(rec["cy"]), int(rec["width"]), int(rec["height"]))
         return StereoCamera(left, float(rec["baseline_m"]))
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, FabslamError) as exc:
         raise MapError(f"{where}: bad camera record ({exc})") from exc
 
 

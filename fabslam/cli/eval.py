@@ -113,14 +113,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _cmd_eval_gps(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from backend.gps.align import offset_grid
     from backend.gps.evaluate import evaluate_against_gps
     from fabslam.core.errors import ConfigError
 
     lo, hi, step = args.gps_offsets
     if not (step > 0 and hi > lo):
         raise ConfigError(f"--gps-offsets: expected MIN < MAX and STEP > 0, found {lo} {hi} {step}")
-    # Round to the step's decimals so that grid values print as typed (-0.59, not -0.5899...).
-    offsets = np.round(lo + np.arange(int(np.ceil((hi - lo) / step - 1e-9))) * step, 9)
+    offsets = offset_grid(lo, hi, step)
     check_plot(args.plot)
     ev = evaluate_against_gps(
         args.estimate,

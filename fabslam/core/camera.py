@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fabslam.core.errors import CalibrationError
+from fabslam.core.limits import MAX_BASELINE_M, MAX_FOCAL_PER_PX
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,17 @@ class PinholeCamera:
         if self.width <= 0 or self.height <= 0:
             raise CalibrationError(
                 f"PinholeCamera: image size must be positive, found {self.width}x{self.height}"
+            )
+        side = max(self.width, self.height)
+        if max(self.fx, self.fy) > MAX_FOCAL_PER_PX * side:
+            raise CalibrationError(
+                f"PinholeCamera: focal length fx={self.fx:g} fy={self.fy:g} px is more than "
+                f"{MAX_FOCAL_PER_PX:g} x the image side ({side} px): not a camera calibration"
+            )
+        if abs(self.cx) > 10 * self.width or abs(self.cy) > 10 * self.height:
+            raise CalibrationError(
+                f"PinholeCamera: principal point ({self.cx:g}, {self.cy:g}) px is far outside "
+                f"the {self.width}x{self.height} image"
             )
 
     @property
@@ -75,9 +87,10 @@ class StereoCamera:
     baseline_m: float
 
     def __post_init__(self) -> None:
-        if not np.isfinite(self.baseline_m) or self.baseline_m <= 0:
+        if not np.isfinite(self.baseline_m) or not 0 < self.baseline_m <= MAX_BASELINE_M:
             raise CalibrationError(
-                f"StereoCamera: baseline must be positive (m), found {self.baseline_m}"
+                f"StereoCamera: baseline must be in (0, {MAX_BASELINE_M:g}] m, found "
+                f"{self.baseline_m}"
             )
 
     @property

@@ -21,6 +21,7 @@ from fabslam.core.geometry import (
     make_pose,
     quat_wxyz_from_R,
 )
+from fabslam.core.limits import MAX_COORDINATE_M, MAX_TIME_S, first_beyond
 from fabslam.core.textio import data_lines
 
 logger = logging.getLogger(__name__)
@@ -80,6 +81,18 @@ def _floats(path: Path, lineno: int, fields: list[str]) -> np.ndarray:
     return vals
 
 
+def _check_position(path: Path, lineno: int, p: np.ndarray) -> None:
+    if first_beyond(p, MAX_COORDINATE_M) is not None:
+        raise TrajectoryError(f"{at(path, lineno)}position {np.max(np.abs(p)):.3g} m is beyond "
+                              f"{MAX_COORDINATE_M:g} m: not a trajectory")
+
+
+def _check_time(path: Path, lineno: int, t: float) -> None:
+    if not abs(t) <= MAX_TIME_S:
+        raise TrajectoryError(f"{at(path, lineno)}timestamp {t:.6g} s is beyond "
+                              f"{MAX_TIME_S:g} s (the year 2286); nanoseconds? give seconds")
+
+
 def read_kitti_poses(path: str | os.PathLike[str], expected_rows: int | None = None) -> np.ndarray:
     """Read a KITTI pose file: one row-major 3x4 matrix (12 numbers) per line.
 
@@ -104,6 +117,7 @@ def read_kitti_poses(path: str | os.PathLike[str], expected_rows: int | None = N
         M = _floats(path, lineno, fields).reshape(3, 4)
         if not is_rotation(M[:, :3], tol=ROTATION_TOL):
             raise TrajectoryError(f"{at(path, lineno)}rotation block is not a rotation matrix")
+        _check_position(path, lineno, M[:, 3])
         out[k] = make_pose(M[:, :3], M[:, 3])
     if expected_rows is not None and len(out) != expected_rows:
         raise TrajectoryError(f"{path}: expected {expected_rows} poses, found {len(out)}")
@@ -140,8 +154,13 @@ def read_tum(path: str | os.PathLike[str], drop_duplicate_times: bool = False) -
                 f"{at(path, lineno)}expected 8 numbers (t x y z qx qy qz qw), found {len(fields)}"
             )
         v = _floats(path, lineno, fields)
+        _check_time(path, lineno, v[0])
+        _check_position(path, lineno, v[1:4])
         q_wxyz = np.array([v[7], v[4], v[5], v[6]])
-        if np.linalg.norm(q_wxyz) < 1e-6:
+        # Scaled before the norm: a quaternion of 1e308 is a valid direction whose squared
+        # norm overflows.
+        q_max = np.max(np.abs(q_wxyz))
+        if q_max * np.linalg.norm(q_wxyz / max(q_max, 1e-300)) < 1e-6:
             raise TrajectoryError(f"{at(path, lineno)}zero quaternion")
         if k > 0 and drop_duplicate_times and v[0] == t[k - 1]:
             logger.warning("%sduplicate timestamp %r skipped", at(path, lineno), float(v[0]))
@@ -151,7 +170,7 @@ def read_tum(path: str | os.PathLike[str], drop_duplicate_times: bool = False) -
                 f"{at(path, lineno)}timestamp {v[0]} not after previous {t[k - 1]}"
             )
         t[k] = v[0]
-        T[k] = make_pose(R_from_quat_wxyz(q_wxyz), v[1:4])
+        T[k] = make_pose(R_from_quat_wxyz(q_wxyz / q_max), v[1:4])
         k += 1
     return Trajectory(t[:k], T[:k])
 
@@ -180,6 +199,7 @@ def read_times(path: str | os.PathLike[str], expected_rows: int | None = None) -
         if len(fields) != 1:
             raise TrajectoryError(f"{at(path, lineno)}expected one number, found {len(fields)}")
         t[k] = _floats(path, lineno, fields)[0]
+        _check_time(path, lineno, t[k])
         if k > 0 and t[k] <= t[k - 1]:
             raise TrajectoryError(f"{at(path, lineno)}time {t[k]} not after previous {t[k - 1]}")
     if expected_rows is not None and len(t) != expected_rows:
