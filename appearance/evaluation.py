@@ -13,6 +13,7 @@ same place), read from a CSV of index pairs `i,j` or a 0/1 .npy matrix. The conv
 from __future__ import annotations
 
 import os
+import tokenize
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,13 +96,16 @@ def load_truth(path: str | os.PathLike[str], n: int) -> np.ndarray:
     if path.suffix.lower() == ".npy":
         try:
             m = np.load(path, allow_pickle=False)
-        except (OSError, ValueError, EOFError) as exc:
+            if not isinstance(m, np.ndarray):
+                raise ValueError(f"holds {type(m).__name__}, not one array")
+        except (OSError, ValueError, EOFError, SyntaxError, tokenize.TokenError) as exc:
+            # (SyntaxError, TokenError: a damaged .npy header, which numpy parses as Python.)
             raise DatasetError(f"{path}: cannot read .npy truth matrix ({exc})") from exc
         if m.shape != (n, n):
             raise DatasetError(
                 f"{path}: truth matrix must be ({n}, {n}) for {n} images, found {m.shape}"
             )
-        if m.dtype != bool and not np.all(np.isin(m, (0, 1))):
+        if m.dtype != bool and (m.dtype.kind not in "iuf" or not np.all(np.isin(m, (0, 1)))):
             raise DatasetError(f"{path}: truth matrix must hold only 0 and 1")
         m = m.astype(bool)
         return m | m.T
@@ -119,6 +123,10 @@ def load_truth(path: str | os.PathLike[str], n: int) -> np.ndarray:
         if not (0 <= i < n and 0 <= j < n):
             raise DatasetError(f"{at(path, k)}index out of range [0, {n}): {s!r}")
         pairs.append((i, j))
+    if not pairs:
+        # A zero-byte file used to be read as "0 positives", and every recall as 0.
+        raise DatasetError(f"{path}: no 'i,j' pairs (the file is empty or holds only comments "
+                           "and a header); a truth file lists at least one revisit")
     return truth_from_pairs(np.array(pairs, dtype=np.int64).reshape(-1, 2), n)
 
 

@@ -24,6 +24,7 @@ import logging
 import os
 import time
 import zipfile
+import zlib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -668,9 +669,19 @@ def load_vocabulary(path: str | os.PathLike[str]) -> Vocabulary:
             a = {k: z[k] for k in _REQUIRED}
     except VocabularyError:
         raise
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+    except (OSError, ValueError, EOFError, KeyError, TypeError, zipfile.BadZipFile,
+            zlib.error) as exc:
         raise VocabularyError(f"{path}: cannot read vocabulary ({exc})") from exc
     where = str(path)
+    try:
+        return _vocabulary_from_arrays(a, where)
+    except (ValueError, TypeError, IndexError, KeyError) as exc:
+        # Arrays of the wrong dtype or shape for their field: a damaged or foreign file.
+        raise VocabularyError(f"{where}: corrupt vocabulary ({type(exc).__name__}: "
+                              f"{exc})") from exc
+
+
+def _vocabulary_from_arrays(a: dict, where: str) -> Vocabulary:
     try:
         tree = ChowLiuTree(
             a["cl_parent"].astype(np.int32),

@@ -59,7 +59,9 @@ def read_yaml(path: Path, strip_directives: bool = False) -> object:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = mark.line + 1 if mark is not None else None
-        raise CalibrationError(f"{at(path, line)}invalid YAML ({exc})") from exc
+        # PyYAML's text spans lines (with a caret drawing); its one-line problem suffices.
+        problem = " ".join(str(getattr(exc, "problem", None) or exc).split())
+        raise CalibrationError(f"{at(path, line)}invalid YAML ({problem})") from exc
 
 
 def load_gray(path: Path) -> np.ndarray:

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from fabslam.core.errors import CalibrationError, DatasetError, TrajectoryError, at
+from fabslam.core.limits import MAX_COORDINATE_M, MAX_TIME_S, first_beyond
 from fabslam.core.geometry import (
     R_from_quat_wxyz,
     check_poses,
@@ -154,6 +155,9 @@ def read_image_csv(path: Path) -> tuple[np.ndarray, tuple[Path, ...]]:
             raise DatasetError(
                 f"{at(path, lineno)}timestamp {fields[0]!r} is not an integer (ns)"
             ) from exc
+        if not 0 <= t <= MAX_TIME_S * 1e9:
+            raise DatasetError(f"{at(path, lineno)}timestamp {t} ns is not in [0, "
+                               f"{MAX_TIME_S:g} s]")
         if stamps and t <= stamps[-1]:
             raise DatasetError(f"{at(path, lineno)}timestamp {t} not after previous {stamps[-1]}")
         image = path.parent / "data" / fields[1]
@@ -189,8 +193,15 @@ def read_groundtruth_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
             vals = [float(f) for f in fields[1:8]]
         except ValueError as exc:
             raise TrajectoryError(f"{at(path, lineno)}non-numeric value ({exc})") from exc
-        if not np.all(np.isfinite(vals)) or np.linalg.norm(vals[3:7]) < 1e-6:
+        q_max = float(np.max(np.abs(vals[3:7]))) if np.all(np.isfinite(vals)) else 0.0
+        if (not np.all(np.isfinite(vals))
+                or q_max * np.linalg.norm(np.divide(vals[3:7], max(q_max, 1e-300))) < 1e-6):
             raise TrajectoryError(f"{at(path, lineno)}non-finite value or zero quaternion")
+        if not 0 <= t <= MAX_TIME_S * 1e9 or first_beyond(vals[:3], MAX_COORDINATE_M) is not None:
+            raise TrajectoryError(f"{at(path, lineno)}timestamp {t} ns or position beyond "
+                                  f"{MAX_TIME_S:g} s / {MAX_COORDINATE_M:g} m")
+        # Scaled so that a quaternion of 1e308 keeps its direction (its norm overflows).
+        vals[3:7] = [v / q_max for v in vals[3:7]]
         if stamps and t <= stamps[-1]:
             raise TrajectoryError(
                 f"{at(path, lineno)}timestamp {t} not after previous {stamps[-1]}"

@@ -223,9 +223,12 @@ def read_folder(path: str | os.PathLike[str]) -> Sequence:
     height, width = load_gray(left[0]).shape
     intrinsics = calib.camera(width, height)
     # A baseline is given exactly when right/ exists (checked above).
-    camera: StereoCamera | PinholeCamera = (
-        intrinsics if calib.baseline_m is None else StereoCamera(intrinsics, calib.baseline_m)
-    )
+    try:
+        camera: StereoCamera | PinholeCamera = (
+            intrinsics if calib.baseline_m is None else StereoCamera(intrinsics, calib.baseline_m)
+        )
+    except CalibrationError as exc:
+        raise CalibrationError(f"{calib_path}: {exc}") from exc
     remap = undistorter(calib, intrinsics)
     if remap is not None:
         notes.append("images undistorted with calib.yaml 'distortion' (same fx, fy, cx, cy)")

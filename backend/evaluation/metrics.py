@@ -163,8 +163,8 @@ def _umeyama_nd(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple:
     mean_dst = dst.mean(axis=0)
     src_c = src - mean_src
     dst_c = dst - mean_dst
-    _check_spread(src_c, float(np.max(np.abs(src))), "source")
-    _check_spread(dst_c, float(np.max(np.abs(dst))), "destination")
+    _check_spread(src_c, float(np.max(np.abs(src))), "source", with_scale)
+    _check_spread(dst_c, float(np.max(np.abs(dst))), "destination", with_scale)
     cov = dst_c.T @ src_c / n
     U, d, Vt = np.linalg.svd(cov)
     S = np.eye(m)
@@ -191,7 +191,7 @@ _IDENTICAL_REL = 1e-12
 _COLLINEAR_REL = 1e-9
 
 
-def _check_spread(x_c: np.ndarray, magnitude: float, name: str) -> None:
+def _check_spread(x_c: np.ndarray, magnitude: float, name: str, with_scale: bool) -> None:
     """Refuse identical points, warn about collinear ones (3-D), naming what is undetermined.
 
     Raises:
@@ -203,8 +203,8 @@ def _check_spread(x_c: np.ndarray, magnitude: float, name: str) -> None:
     if sv[0] / np.sqrt(n) <= _IDENTICAL_REL * max(1.0, magnitude):
         raise EvaluationError(
             f"umeyama: all {n} {name} points are the same point: the alignment's rotation "
-            f"({rot_dof.get(m, 'all rotational degrees of freedom')}) and scale are "
-            "undetermined"
+            f"({rot_dof.get(m, 'all rotational degrees of freedom')}) is undetermined"
+            + ("; the scale is undetermined" if with_scale else "")
         )
     if m == 3 and sv[1] <= _COLLINEAR_REL * sv[0]:
         logger.warning(

@@ -49,6 +49,7 @@ from backend.graph.posegraph import (
 from fabslam.core.atomic import write_text_atomic
 from fabslam.core.errors import GraphError, at
 from fabslam.core.geometry import R_from_quat_wxyz, inverse, make_pose, quat_wxyz_from_R
+from fabslam.core.limits import MAX_COORDINATE_M, MAX_EXACT_ID
 
 logger = logging.getLogger(__name__)
 
@@ -191,6 +192,7 @@ def _parse(path: Path, groups: _Groups) -> G2oFile:
         T_a_b, q_err = _se3(path, e[:, 2:9], e_lines)
         info = reorder_information(_symmetric(e[:, 9:30], 6))
     _check_pd(path, info, e_lines)
+    _check_translations(path, T_a_b, e_lines, "edge")
 
     if vert_tag in groups:
         v_lines, v_rests, _ = groups[vert_tag]
@@ -206,6 +208,7 @@ def _parse(path: Path, groups: _Groups) -> G2oFile:
         else:
             T_w_x, q_err_v = _se3(path, v[:, 1:8], v_lines)
             q_err = max(q_err, q_err_v)
+        _check_translations(path, T_w_x, v_lines, "vertex")
         row_a = _rows_of(path, vid, order, ids_a, e_lines)
         row_b = _rows_of(path, vid, order, ids_b, e_lines)
     else:
@@ -305,6 +308,14 @@ def _ids(path: Path, col: np.ndarray, linenos: list[int]) -> np.ndarray:
             f"{at(path, linenos[bad[0]])}vertex id {float(col[bad[0]]):g} is not a "
             "non-negative integer"
         )
+    big = np.flatnonzero(col > MAX_EXACT_ID)
+    if len(big):
+        # Parsed as float64: beyond 2**53 ids are not exact, and beyond int64 they used to be
+        # written back as -9223372036854775808.
+        raise GraphError(
+            f"{at(path, linenos[big[0]])}vertex id {float(col[big[0]]):.6g} is beyond 2^53 "
+            f"({MAX_EXACT_ID}): ids must be exact integers"
+        )
     return col.astype(np.int64)
 
 
@@ -321,6 +332,13 @@ def _rows_of(
     return order[pos]
 
 
+def _check_translations(path: Path, T: np.ndarray, linenos: list[int], what: str) -> None:
+    bad = np.flatnonzero(~(np.abs(T[:, :3, 3]).max(axis=1, initial=0.0) <= MAX_COORDINATE_M))
+    if len(bad):
+        raise GraphError(f"{at(path, linenos[bad[0]])}{what} translation "
+                         f"{np.abs(T[bad[0], :3, 3]).max():.3g} is beyond {MAX_COORDINATE_M:g}")
+
+
 def _symmetric(upper: np.ndarray, d: int) -> np.ndarray:
     """Row-major upper triangles (n, d(d+1)/2) -> symmetric (n, d, d) matrices."""
     iu, ju = np.triu_indices(d)
@@ -330,6 +348,15 @@ def _symmetric(upper: np.ndarray, d: int) -> np.ndarray:
     return out
 
 
+# Information matrices beyond these are numerically meaningless: an eigenvalue of 1e12 is a
+# standard deviation of 1e-6 (m or rad), and a condition number of 1e12 leaves 4 of float64's
+# 16 digits to the solver. The benchmark graphs in $FABSLAM_DATA/posegraphs reach at most
+# 4e8 (CSAIL) and 2.7e9 (parking-garage). An information of 1e308 used to give 0 iterations
+# and "converged": true.
+MAX_INFORMATION = 1e12
+MAX_INFORMATION_CONDITION = 1e12
+
+
 def _check_pd(path: Path, info: np.ndarray, linenos: list[int]) -> None:
     bad, eig_min = not_positive_definite(info)
     if len(bad):
@@ -337,12 +364,32 @@ def _check_pd(path: Path, info: np.ndarray, linenos: list[int]) -> None:
             f"{at(path, linenos[bad[0]])}information matrix is singular or not positive definite "
             f"(smallest eigenvalue {eig_min[0]:.3g})"
         )
+    big = np.flatnonzero(~(np.abs(info).reshape(len(info), -1).max(axis=1, initial=0.0)
+                           <= MAX_INFORMATION))
+    if len(big):
+        raise GraphError(
+            f"{at(path, linenos[big[0]])}information matrix entry "
+            f"{np.abs(info[big[0]]).max():.3g} is beyond {MAX_INFORMATION:g} (a standard "
+            "deviation below 1e-6): not a measurement uncertainty"
+        )
+    ev = np.linalg.eigvalsh(info)
+    cond = ev[:, -1] / ev[:, 0]
+    bad = np.flatnonzero(~(cond <= MAX_INFORMATION_CONDITION))
+    if len(bad):
+        raise GraphError(
+            f"{at(path, linenos[bad[0]])}information matrix is ill-conditioned (condition "
+            f"number {cond[bad[0]]:.3g} > {MAX_INFORMATION_CONDITION:g})"
+        )
 
 
 def _se3(path: Path, xyzq: np.ndarray, linenos: list[int]) -> tuple[np.ndarray, float]:
     """(n, 7) x y z qx qy qz qw -> (n, 4, 4) poses (quaternions normalised) and the largest
     deviation of a quaternion norm from 1."""
     q = xyzq[:, [6, 3, 4, 5]]
+    # Scaled before the norm: a quaternion of 1e308 is a direction whose squared norm overflows.
+    q_max = np.abs(q).max(axis=1, initial=0.0)
+    big = q_max > 1e100
+    q = np.where(big[:, None], q / np.where(big, q_max, 1.0)[:, None], q)
     norm = np.linalg.norm(q, axis=1)
     bad = np.flatnonzero(~(norm > 1e-9))
     if len(bad):

@@ -534,6 +534,7 @@ def _chordal(
     without kernels and GPS factors, 2-D ones with the diagonal of their covariance.
     """
     planar = graph.dim == 2
+    _require_connected(graph)
     info = graph.information
     diagonal = bool(np.all(info == np.einsum("mii->mi", info)[:, :, None] * np.eye(info.shape[-1])))
     if fg is None or not index.plain or (planar and not diagonal):
@@ -544,8 +545,30 @@ def _chordal(
         if planar:
             return gtsam.lago.initialize(fg)
         return gtsam.InitializePose3.initialize(fg)
-    except RuntimeError as exc:
+    except (RuntimeError, IndexError) as exc:  # IndexError: gtsam's std::out_of_range
         raise GraphError(f"chordal initialisation failed: {exc}") from exc
+
+
+def _require_connected(graph: PoseGraph) -> None:
+    """Chordal relaxation solves for all rotations at once: it needs one connected graph
+    (gtsam's lago used to fail with `IndexError: map::at` on a disconnected one).
+
+    Raises:
+        GraphError: the edges leave the vertices in more than one part.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = graph.n_vertices
+    adj = coo_matrix((np.ones(len(graph.edge_a)), (graph.edge_a, graph.edge_b)), shape=(n, n))
+    parts, label = connected_components(adj, directed=False)
+    if parts > 1:
+        other = int(np.flatnonzero(label != label[0])[0])
+        raise GraphError(
+            f"chordal initialisation needs a connected graph; the edges leave {n} vertices in "
+            f"{parts} parts (vertex {graph.key(0)} and vertex {graph.key(other)} are not "
+            "linked): use --init file or --init odometry"
+        )
 
 
 class IncrementalOptimizer:

@@ -31,6 +31,7 @@ import logging
 import os
 import secrets
 import zipfile
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -299,7 +300,7 @@ def _session_from_arrays(a: dict, name: str, source: str, where: Path) -> Sessio
         words = _unragged(a["words"], a["words_off"])
         return Session(name, source, vo, app, words, a["timestamps"], a.get("ground_truth"),
                        a.get("world_ground_truth"))
-    except (KeyError, ValueError, IndexError) as exc:
+    except (KeyError, ValueError, IndexError, TypeError, FabslamError) as exc:
         raise MapError(f"{where}: corrupt session record ({type(exc).__name__}: {exc})") from exc
 
 
@@ -465,7 +466,7 @@ def _load_parts(path: Path, meta: dict) -> SessionMap:
         graph = PoseGraph(3, *(g[f] for f in _GRAPH_FIELDS),
                           t=g["t"] if bool(g["has_t"]) else None)
     except (OSError, KeyError, ValueError, TypeError, IndexError, EOFError, GraphError,
-            zipfile.BadZipFile) as exc:
+            zipfile.BadZipFile, zlib.error) as exc:
         raise MapError(f"{graph_path}: corrupt or missing ({exc})") from exc
     sessions = []
     for rec in meta["sessions"]:
@@ -473,7 +474,7 @@ def _load_parts(path: Path, meta: dict) -> SessionMap:
         try:
             with np.load(f, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
             raise MapError(f"{f}: corrupt or missing ({exc})") from exc
         sess = _session_from_arrays(arrays, rec["name"], rec["source"], f)
         fp = rec.get("fingerprint")
