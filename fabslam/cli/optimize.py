@@ -39,7 +39,9 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
 
     from backend.graph.g2o import load_g2o, write_g2o
     from backend.graph.optimize import OptimizeConfig, optimize
+    from fabslam.core.atomic import check_output_file
 
+    check_output_file(args.out)
     t0 = time.perf_counter()
     g2o = load_g2o(args.graph)
     graph = g2o.graph

@@ -66,12 +66,15 @@ def _cmd_places(args: argparse.Namespace) -> int:
         run_places,
     )
     from appearance.vocabulary import load_vocabulary
-    from fabslam.core.atomic import write_text_atomic
+    from fabslam.core.atomic import check_output_file, write_text_atomic
     from fabslam.core.errors import ConfigError
 
     if args.plot is not None and args.truth is None:
         raise ConfigError("--plot draws the precision-recall curve and needs --truth")
     check_plot(args.plot)
+    check_output_file(args.out)
+    if args.plot is not None:
+        check_output_file(args.plot)
     paths = image_paths(args.dirs, dirs_only=True)
     vocab = load_vocabulary(args.vocab) if args.vocab is not None else None
     kind = vocab.descriptor if vocab is not None else "rootsift"

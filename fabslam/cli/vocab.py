@@ -39,7 +39,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_vocab_train(args: argparse.Namespace) -> int:
     from appearance.vocabulary import save_vocabulary
+    from fabslam.core.atomic import check_output_file
 
+    check_output_file(args.out)  # before the training, not after
     paths = image_paths(args.inputs, dirs_only=False)
     descs, gists = describe_images(paths, args.descriptor, args.features, True, args.quiet)
     vocab = train_vocab(descs, gists, args.words, args.descriptor, args.seed, args.quiet)

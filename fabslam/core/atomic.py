@@ -120,8 +120,7 @@ def atomic_file(path: str | os.PathLike[str], mode: str = "w") -> Iterator[objec
             message names the path.
     """
     path = Path(path)
-    if path.is_dir():
-        raise OutputError(f"{path}: is a folder; give a file name to write")
+    check_output_file(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -141,6 +140,16 @@ def atomic_file(path: str | os.PathLike[str], mode: str = "w") -> Iterator[objec
         if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:
             raise _cannot_write(path, exc) from exc
         raise
+
+
+def check_output_file(path: str | os.PathLike[str]) -> None:
+    """Refuse, before any work, an output file path that is a folder.
+
+    Raises:
+        OutputError: `path` is a folder.
+    """
+    if Path(path).is_dir():
+        raise OutputError(f"{path}: is a folder; give a file name to write")
 
 
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
