@@ -109,7 +109,10 @@ def read_kitti(path: str | os.PathLike[str]) -> Sequence:
             raise CalibrationError(f"{calib_path}: {exc}") from exc
     else:
         P0 = mats["P0"]
-        camera = PinholeCamera(P0[0, 0], P0[1, 1], P0[0, 2], P0[1, 2], width, height)
+        try:
+            camera = PinholeCamera(P0[0, 0], P0[1, 1], P0[0, 2], P0[1, 2], width, height)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{calib_path}: {exc}") from exc
 
     n = len(left)
     times_path = root / "times.txt"

@@ -40,6 +40,7 @@ import numpy as np
 from backend.graph.gtsam_convert import reorder_information
 from backend.graph.posegraph import (
     MAX_SESSIONS,
+    PD_RTOL,
     SESSION_ID_STRIDE,
     PoseGraph,
     not_positive_definite,
@@ -348,22 +349,14 @@ def _symmetric(upper: np.ndarray, d: int) -> np.ndarray:
     return out
 
 
-# Information matrices beyond these are numerically meaningless: an eigenvalue of 1e12 is a
-# standard deviation of 1e-6 (m or rad), and a condition number of 1e12 leaves 4 of float64's
-# 16 digits to the solver. The benchmark graphs in $FABSLAM_DATA/posegraphs reach at most
-# 4e8 (CSAIL) and 2.7e9 (parking-garage). An information of 1e308 used to give 0 iterations
-# and "converged": true.
+# Information entries beyond this are numerically meaningless: 1e12 is a standard deviation of
+# 1e-6 (m or rad). The benchmark graphs in $FABSLAM_DATA/posegraphs reach at most 4e8 (CSAIL;
+# their condition numbers at most 2.7e9, parking-garage, below the 1e12 PD_RTOL allows). An
+# information of 1e308 used to give 0 iterations and "converged": true.
 MAX_INFORMATION = 1e12
-MAX_INFORMATION_CONDITION = 1e12
 
 
 def _check_pd(path: Path, info: np.ndarray, linenos: list[int]) -> None:
-    bad, eig_min = not_positive_definite(info)
-    if len(bad):
-        raise GraphError(
-            f"{at(path, linenos[bad[0]])}information matrix is singular or not positive definite "
-            f"(smallest eigenvalue {eig_min[0]:.3g})"
-        )
     big = np.flatnonzero(~(np.abs(info).reshape(len(info), -1).max(axis=1, initial=0.0)
                            <= MAX_INFORMATION))
     if len(big):
@@ -372,13 +365,15 @@ def _check_pd(path: Path, info: np.ndarray, linenos: list[int]) -> None:
             f"{np.abs(info[big[0]]).max():.3g} is beyond {MAX_INFORMATION:g} (a standard "
             "deviation below 1e-6): not a measurement uncertainty"
         )
-    ev = np.linalg.eigvalsh(info)
-    cond = ev[:, -1] / ev[:, 0]
-    bad = np.flatnonzero(~(cond <= MAX_INFORMATION_CONDITION))
+    # Conditioning: the smallest eigenvalue must exceed PD_RTOL (1e-12) times the largest
+    # entry, so the condition number stays below about 1e12.
+    bad, eig_min = not_positive_definite(info)
     if len(bad):
+        scale = float(np.abs(info[bad[0]]).max())
         raise GraphError(
-            f"{at(path, linenos[bad[0]])}information matrix is ill-conditioned (condition "
-            f"number {cond[bad[0]]:.3g} > {MAX_INFORMATION_CONDITION:g})"
+            f"{at(path, linenos[bad[0]])}information matrix is singular or not positive definite "
+            f"(smallest eigenvalue {eig_min[0]:.3g}, {eig_min[0] / scale:.3g} of the largest "
+            f"entry; at least {PD_RTOL:g} is needed)"
         )
 
 
