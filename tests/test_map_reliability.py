@@ -278,6 +278,9 @@ def _damage(path: Path, how: str) -> None:
     elif how == "no camera":
         del meta["camera"]
         meta_path.write_text(json.dumps(meta))
+    elif how == "version is a string":
+        meta["version"] = "1"
+        meta_path.write_text(json.dumps(meta))
     elif how == "camera fx is NaN":
         meta["camera"]["fx"] = float("nan")
         meta_path.write_text(json.dumps(meta))
@@ -285,7 +288,7 @@ def _damage(path: Path, how: str) -> None:
 
 DAMAGE = ("no loops.csv", "loop names a missing session", "session without file",
           "sessions is a string", "map.json not UTF-8", "file outside the map", "no graph.npz",
-          "truncated graph.npz", "no camera", "camera fx is NaN")
+          "truncated graph.npz", "no camera", "camera fx is NaN", "version is a string")
 
 
 @pytest.mark.parametrize("how", DAMAGE)

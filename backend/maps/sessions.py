@@ -368,6 +368,9 @@ def read_map_meta(path: str | os.PathLike[str]) -> dict:
                        f"expected {MAP_FORMAT!r})" if isinstance(meta, dict)
                        else f"{meta_path}: not a fabslam map")
     version = meta.get("version")
+    if not isinstance(version, int) or isinstance(version, bool):
+        # Not "version 1, this fabslam reads version 1" for a version written as "1".
+        raise MapError(f"{meta_path}: \"version\" must be an integer, found {version!r}")
     if version != MAP_VERSION:
         raise MapError(
             f"{meta_path}: map format version {version}, this fabslam {__version__} reads "
