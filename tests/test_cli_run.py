@@ -66,6 +66,9 @@ def test_run_replaces_a_previous_output_only_when_complete(corridor_seq: Path, t
     out = tmp_path / "run"
     out.mkdir()
     (out / "old.txt").write_text("previous result")
+    # A previous run folder (its marker): replaced; a folder of the user's is refused
+    # (tests/test_cli_errors.py).
+    (out / ".fabslam-output").write_text('{"kind": "run"}\n')
     broken = tmp_path / "broken"
     _kitti_layout(broken, n=6)
     (broken / "sequences" / "00" / "image_1" / "000004.png").write_bytes(b"not a png")
