@@ -119,6 +119,8 @@ def is_rotation(R: np.ndarray, tol: float = ROTATION_TOL) -> bool:
     R = np.asarray(R, dtype=np.float64)
     if R.shape[-2:] != (3, 3) or not np.all(np.isfinite(R)):
         return False
+    if np.abs(R).max(initial=0.0) > 2.0:  # no rotation entry exceeds 1 (and R^T R overflows)
+        return False
     eye = np.eye(3)
     err = np.abs(np.swapaxes(R, -1, -2) @ R - eye).max(initial=0.0)
     return bool(err <= tol and np.all(np.abs(np.linalg.det(R) - 1.0) <= tol))
