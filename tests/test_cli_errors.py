@@ -118,6 +118,9 @@ def _cases(tmp: Path) -> list[tuple[str, list[str], str]]:
         ("synth", ["synth", "--out", s(afile), "--frames", "2"], "a_file.txt"),
         ("synth", ["synth", "--out", s(folder), "--frames", "2"], "photos"),
         ("demo", ["demo", "--data", s(tmp / "d"), "--out", s(folder)], "photos"),
+        ("config", ["config", "--check", s(tmp / "noconfig.yaml")], "noconfig.yaml"),
+        ("config", ["config", "--check", s(latin)], "latin.txt"),
+        ("config", ["config", "--check", s(afile)], "a_file.txt"),
     ]
 
 

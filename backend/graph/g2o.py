@@ -377,14 +377,23 @@ def _check_pd(path: Path, info: np.ndarray, linenos: list[int]) -> None:
         )
 
 
+# Largest |component| of a g2o quaternion accepted (then normalised, its norm error reported).
+MAX_QUATERNION_COMPONENT = 1e6
+
+
 def _se3(path: Path, xyzq: np.ndarray, linenos: list[int]) -> tuple[np.ndarray, float]:
     """(n, 7) x y z qx qy qz qw -> (n, 4, 4) poses (quaternions normalised) and the largest
     deviation of a quaternion norm from 1."""
     q = xyzq[:, [6, 3, 4, 5]]
-    # Scaled before the norm: a quaternion of 1e308 is a direction whose squared norm overflows.
+    # g2o quaternions are unit quaternions written to a few decimals: a component beyond
+    # MAX_QUATERNION_COMPONENT is a corrupt field, not rounding (1e300 used to overflow the
+    # norm and reach scipy). Below it the norm cannot overflow.
     q_max = np.abs(q).max(axis=1, initial=0.0)
-    big = q_max > 1e100
-    q = np.where(big[:, None], q / np.where(big, q_max, 1.0)[:, None], q)
+    huge = np.flatnonzero(q_max > MAX_QUATERNION_COMPONENT)
+    if len(huge):
+        raise GraphError(f"{at(path, linenos[huge[0]])}quaternion component "
+                         f"{q_max[huge[0]]:.3g} is beyond {MAX_QUATERNION_COMPONENT:g}: not a "
+                         "unit quaternion")
     norm = np.linalg.norm(q, axis=1)
     bad = np.flatnonzero(~(norm > 1e-9))
     if len(bad):

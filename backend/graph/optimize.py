@@ -21,10 +21,10 @@ import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any, Literal, get_args
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
 
 from backend.graph.gtsam_convert import (
     GAUGE_SIGMA,
@@ -53,11 +53,15 @@ from backend.graph.posegraph import (
 )
 from fabslam.core.errors import ConfigError, GraphError
 from fabslam.core.geometry import inverse
+from fabslam.core.linalg import STRICT, is_positive_definite
 
 logger = logging.getLogger(__name__)
 
-ROBUST_CHOICES = ("none", "huber", "cauchy", "gnc", "pcm")
-INIT_CHOICES = ("file", "odometry", "chordal")
+RobustKind = Literal["none", "huber", "cauchy", "gnc", "pcm"]
+InitKind = Literal["file", "odometry", "chordal"]
+# The runtime choices, derived from the types so there is one list.
+ROBUST_CHOICES: tuple[RobustKind, ...] = get_args(RobustKind)
+INIT_CHOICES: tuple[InitKind, ...] = get_args(InitKind)
 # Cauchy kernel width (sigmas) with 95 % efficiency on Gaussian residuals.
 CAUCHY_K = 2.3849
 # Weight below which GNC has turned a loop off (TLS weights end at 0 or 1).
@@ -96,8 +100,8 @@ class OptimizeConfig:
         absolute_error_tol: LM absolute cost decrease that stops (gtsam default).
     """
 
-    robust: str = "none"
-    init: str = "file"
+    robust: RobustKind = "none"
+    init: InitKind = "file"
     max_iters: int = 100
     kernel_k: float | None = None
     pcm: PcmConfig = field(default_factory=PcmConfig)
@@ -272,7 +276,7 @@ def _innovation_chi2(
         JPJ = J @ P @ J.T
         S = np.linalg.inv(graph.information[r]) + (-JPJ if leave_out else JPJ)
         e = se_log(inverse(graph.T_a_b[r]) @ inverse(T_w_x[a]) @ T_w_x[b], dim)
-        if np.linalg.eigvalsh(0.5 * (S + S.T))[0] <= 0:
+        if not is_positive_definite(0.5 * (S + S.T), STRICT):
             out[n] = np.inf
             continue
         out[n] = float(e @ np.linalg.solve(S, e))
@@ -307,6 +311,8 @@ def _residual_rounds(
 ) -> np.ndarray:
     """The rounds of `_global_check`; adds to `banned` (in place) the loops that fail the
     deleted-residual test, and returns the converged set of kept edges."""
+    from scipy.stats import chi2  # here: scipy.stats costs ~0.5 s to import
+
     loops = graph.kind_mask("loop")
     thr = chi2.ppf(config.pcm.residual_confidence, tangent_dim(graph.dim))
     for _ in range(config.pcm.rounds):
@@ -418,6 +424,8 @@ def _leave_out_threshold(
     conservative covariances a wrong loop that fits within the stated sigmas would pass an
     unscaled test although it is many real sigmas off. Never loosened above the stated model.
     """
+    from scipy.stats import chi2  # here: scipy.stats costs ~0.5 s to import
+
     d = tangent_dim(graph.dim)
     alpha = (1.0 - config.pcm.residual_confidence) / max(n_tested, 1)
     s0 = variance_factor(graph, keep, c2)
@@ -457,7 +465,7 @@ def _check_divergence(e0: float, e1: float, what: str) -> None:
 def _gnc(
     work: PoseGraph,
     fg: gtsam.NonlinearFactorGraph,
-    index: object,
+    index: FactorIndex,
     values: gtsam.Values,
     config: OptimizeConfig,
 ) -> tuple[gtsam.Values, np.ndarray]:
@@ -479,7 +487,7 @@ def _gnc(
     return estimate, work.edge_id[np.asarray(off, dtype=np.int64)]
 
 
-def initial_values(graph: PoseGraph, mode: str) -> gtsam.Values:
+def initial_values(graph: PoseGraph, mode: InitKind) -> gtsam.Values:
     """Initial estimate as gtsam.Values.
 
     Args:
@@ -502,7 +510,7 @@ def initial_values(graph: PoseGraph, mode: str) -> gtsam.Values:
 
 def _initial(
     graph: PoseGraph,
-    mode: str,
+    mode: InitKind,
     fg: gtsam.NonlinearFactorGraph | None,
     index: FactorIndex,
     file_values: gtsam.Values | None,
@@ -626,7 +634,7 @@ class IncrementalOptimizer:
             if key in self._known:
                 raise GraphError(f"update: vertex {key} was already added")
             gk = int(vertex_keys(np.array([key[0]]), np.array([key[1]]))[0])
-            pose = pose2(Tk) if self._dim == 2 else pose3(Tk)
+            pose: Any = pose2(Tk) if self._dim == 2 else pose3(Tk)  # Pose2 or Pose3, by dim
             values.insert(gk, pose)
             if not self._keys:
                 noise = gtsam.noiseModel.Isotropic.Sigma(tangent_dim(self._dim), GAUGE_SIGMA)

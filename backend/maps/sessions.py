@@ -32,11 +32,13 @@ import os
 import secrets
 import zipfile
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
+from numpy.typing import DTypeLike
 
 from appearance.vocabulary import Vocabulary, load_vocabulary, save_vocabulary
 from backend.graph.posegraph import PoseGraph
@@ -145,7 +147,7 @@ class SessionMap:
         return self.sessions[s].vo.frame_poses(self.session_poses(s))
 
 
-def sequence_fingerprint(seq) -> str:
+def sequence_fingerprint(seq: Any) -> str:
     """Hash of what identifies a recording: frame count, timestamps, calibration, and the
     bytes of its first, middle and last left images (not its path: a copy is the same
     recording).
@@ -187,13 +189,13 @@ def same_recording(a: Session, b: Session) -> bool:
     return _content_key(a) == _content_key(b)
 
 
-def duplicate_sessions(smap: SessionMap, sessions) -> list[tuple[int, int]]:
+def duplicate_sessions(smap: SessionMap, sessions: Sequence[Session]) -> list[tuple[int, int]]:
     """(map session, new session) index pairs of the same recording."""
     return [(i, j) for j, new in enumerate(sessions) for i, old in enumerate(smap.sessions)
             if same_recording(old, new)]
 
 
-def session_components(n_sessions: int, loops: tuple[LoopCandidate, ...] | list) -> list[list[int]]:
+def session_components(n_sessions: int, loops: Sequence[LoopCandidate]) -> list[list[int]]:
     """Connected components of sessions under accepted inter-session closures."""
     parent = list(range(n_sessions))
 
@@ -236,11 +238,21 @@ def camera_from_record(rec: dict, where: Path) -> StereoCamera:
 
 def same_calibration(a: StereoCamera, b: StereoCamera, rtol: float = 1e-6) -> bool:
     """True when two stereo cameras have the same intrinsics, size and baseline."""
+    return not calibration_differences(a, b, rtol)
+
+
+def calibration_differences(a: StereoCamera, b: StereoCamera, rtol: float = 1e-6) -> list[str]:
+    """The calibration values in which two stereo cameras differ, as "name a vs b" texts
+    (e.g. "fx 240.000 vs 250.000"); empty when they agree (see `same_calibration`)."""
     ra, rb = camera_record(a), camera_record(b)
-    return all(np.isclose(ra[k], rb[k], rtol=rtol, atol=1e-9) for k in ra)
+    digits = {"width": 0, "height": 0, "baseline_m": 4}  # pixels whole, metres to 0.1 mm
+    return [f"{k} {ra[k]:.{digits.get(k, 3)}f} vs {rb[k]:.{digits.get(k, 3)}f}"
+            for k in ra if not np.isclose(ra[k], rb[k], rtol=rtol, atol=1e-9)]
 
 
-def _ragged(arrays: list[np.ndarray], dtype: np.dtype, width: int) -> tuple[np.ndarray, np.ndarray]:
+def _ragged(
+    arrays: list[np.ndarray], dtype: DTypeLike, width: int
+) -> tuple[np.ndarray, np.ndarray]:
     offsets = np.r_[0, np.cumsum([len(a) for a in arrays])].astype(np.int64)
     flat = (np.concatenate(arrays).astype(dtype) if arrays and offsets[-1]
             else np.zeros((0, width) if width else 0, dtype))
@@ -251,11 +263,18 @@ def _unragged(flat: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, ...]:
     return tuple(flat[offsets[i]:offsets[i + 1]] for i in range(len(offsets) - 1))
 
 
-def _session_arrays(s: Session) -> dict[str, np.ndarray]:
+def _points_c(kf: Keyframe) -> np.ndarray:
+    if kf.points_c is None:
+        raise MapError(f"keyframe {kf.id} has no points_c: a map holds stereo keyframes only")
+    return kf.points_c
+
+
+def _session_arrays(s: Session) -> dict[str, Any]:
     kfs = s.vo.keyframes
     kp, kp_off = _ragged([kf.keypoints for kf in kfs], np.float32, 2)
     des, _ = _ragged([kf.descriptors for kf in kfs], np.uint8, 32)
-    pts, _ = _ragged([kf.points_c for kf in kfs], np.float64, 3)
+    # Stereo keyframes, the only ones a map holds, all have points_c.
+    pts, _ = _ragged([_points_c(kf) for kf in kfs], np.float64, 3)
     app, app_off = _ragged(list(s.descriptors), np.float16, 128)
     words, words_off = _ragged(list(s.words), np.int32, 0)
     edges = s.vo.edges
@@ -466,7 +485,7 @@ def _load_parts(path: Path, meta: dict) -> SessionMap:
     try:
         with np.load(graph_path, allow_pickle=False) as z:
             g = {k: z[k] for k in z.files}
-        graph = PoseGraph(3, *(g[f] for f in _GRAPH_FIELDS),
+        graph = PoseGraph(3, **{f: g[f] for f in _GRAPH_FIELDS},
                           t=g["t"] if bool(g["has_t"]) else None)
     except (OSError, KeyError, ValueError, TypeError, IndexError, EOFError, GraphError,
             zipfile.BadZipFile, zlib.error) as exc:
@@ -506,11 +525,14 @@ def _load_parts(path: Path, meta: dict) -> SessionMap:
         raise MapError(f"{path}: parts of the map do not fit together ({exc})") from exc
 
 
+_R = TypeVar("_R")
+
+
 def update_map(
     path: str | os.PathLike[str],
-    update: Callable[[SessionMap | None], tuple[SessionMap, dict]],
+    update: Callable[[SessionMap | None], tuple[SessionMap, _R]],
     wait: bool = True,
-) -> tuple[SessionMap, dict]:
+) -> tuple[SessionMap, _R]:
     """Read-modify-write a map under its exclusive lock (one writer at a time).
 
     Args:

@@ -25,24 +25,26 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Literal, get_args
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+# GPS fusion and the plots (matplotlib) are imported where they are used, so that a run
+# without them does not pay for them (issue 17: scipy.stats alone, pulled in by the GPS
+# fusion, cost ~0.5 s CPU of a 51-frame run; matplotlib ~0.3 s, before the trajectory is
+# even computed).
 from appearance.fabmap import FabMap, FabMapConfig, fabmap_from_vocabulary
 from appearance.features import FeatureConfig, extract_descriptors
-from appearance.vocabulary import Vocabulary
-from backend.evaluation.metrics import compare
-from backend.evaluation.plots import plot_errors_over_distance, plot_trajectories_top
-from backend.gps.fusion import GpsFusionConfig, fuse_gps
-from backend.gps.readers import GpsFixes
+from backend.evaluation.metrics import apply_alignment, compare
 from backend.graph.g2o import write_g2o
 from backend.graph.optimize import OptimizeConfig, optimize
 from backend.graph.posegraph import Edge, PoseGraph
 from backend.maps.loops import LoopCandidate, loops_csv
 from fabslam.core.atomic import atomic_directory, write_text_atomic
 from fabslam.core.camera import StereoCamera
+from fabslam.core.config import to_dict
 from fabslam.core.errors import ConfigError
 from fabslam.core.jsonutil import dumps
 from fabslam.core.poses_io import Trajectory, write_kitti_poses, write_tum
@@ -51,8 +53,14 @@ from sequences import sequence_summary
 from sequences.base import Frame
 from sequences.base import Sequence as ImageSequence
 from vo_frontend.keyframes import Keyframe
+from vo_frontend.mono import MonoVO, MonoVOConfig
 from vo_frontend.stereo import StereoVO, StereoVOConfig, VOResult
-from vo_frontend.verify import VerifyConfig, verify
+from vo_frontend.threads import frontend_threads
+from vo_frontend.verify import ACCEPTED_REASON, VerifyConfig, verify
+
+if TYPE_CHECKING:
+    from appearance.vocabulary import Vocabulary
+    from backend.gps.readers import GpsFixes
 
 logger = logging.getLogger(__name__)
 
@@ -105,12 +113,33 @@ class LoopConfig:
             raise ConfigError("LoopConfig.loop_sigma_floor: expected 6 non-negative sigmas")
 
 
+#: Which VO runs: "stereo" needs a rectified stereo sequence, "mono" uses the left (or only)
+#: camera, "auto" picks stereo when the sequence has it.
+CameraMode = Literal["auto", "stereo", "mono"]
+CAMERA_MODES: tuple[str, ...] = get_args(CameraMode)
+
+
+def is_monocular(seq: ImageSequence, config: RunConfig) -> bool:
+    """Whether `config` runs the monocular VO on `seq`.
+
+    Raises:
+        ConfigError: stereo asked of a monocular sequence.
+    """
+    stereo = isinstance(seq.camera, StereoCamera)
+    if config.camera == "stereo" and not stereo:
+        raise ConfigError(f"{seq.root}: monocular sequence; the stereo VO needs a rectified "
+                          "stereo pair (use the monocular VO)")
+    return config.camera == "mono" or not stereo
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """Settings of `fabslam run`.
 
     Attributes:
         vo: stereo VO settings.
+        mono: monocular VO settings.
+        camera: which VO runs (`CameraMode`).
         loops: loop-closing settings.
         backend: pose-graph optimisation; PCM first, because the wrong closures that survive
             verification must not be able to bend the map.
@@ -120,6 +149,8 @@ class RunConfig:
     """
 
     vo: StereoVOConfig = field(default_factory=StereoVOConfig)
+    mono: MonoVOConfig = field(default_factory=MonoVOConfig)
+    camera: CameraMode = "auto"
     loops: LoopConfig = field(default_factory=LoopConfig)
     backend: OptimizeConfig = field(default_factory=lambda: OptimizeConfig(robust="pcm"))
     prefetch: int = 3
@@ -128,6 +159,9 @@ class RunConfig:
     def __post_init__(self) -> None:
         if self.prefetch < 0:
             raise ConfigError(f"RunConfig.prefetch must be >= 0, found {self.prefetch}")
+        if self.camera not in CAMERA_MODES:
+            raise ConfigError(f"RunConfig.camera must be one of {CAMERA_MODES}, "
+                              f"found {self.camera!r}")
 
 
 @dataclass(frozen=True)
@@ -138,11 +172,14 @@ class Frontend:
         vo: keyframes, odometry edges and per-frame poses relative to keyframes.
         descriptors: per keyframe, (N_k, 128) float32 appearance descriptors.
         seconds_after_first_frame: VO wall time from the first frame to the last (s).
+        cpu_seconds_after_first_frame: CPU time of the tracking thread over the same span
+            (s); image decoding and keyframe description run in other threads.
     """
 
     vo: VOResult
     descriptors: tuple[np.ndarray, ...]
     seconds_after_first_frame: float
+    cpu_seconds_after_first_frame: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -154,7 +191,7 @@ class RunResult:
         graph: the optimised pose graph over keyframes (session 0), rejected loops removed.
         T_w_frame: (N, 4, 4) per-frame cam0 poses (frame of cam0 at frame 0).
         loops: every loop candidate.
-        report: JSON-able report (settings, timings, counts, metrics).
+        report: JSON-able report (settings, config, timings, counts, metrics).
         evaluation: per-pose (distance (N,), ATE (N,)) against ground truth, or None.
         descriptors: per keyframe appearance descriptors (empty when loops were not closed).
         words: per keyframe observed word ids of those descriptors (empty likewise).
@@ -191,31 +228,36 @@ def run_frontend(
     describe: bool,
     progress: Progress = no_progress,
 ) -> Frontend:
-    """Stereo VO over a sequence; each new keyframe's place features and appearance
-    descriptors are computed in a worker thread while tracking goes on (OpenCV releases the
-    GIL).
+    """Stereo or monocular VO over a sequence (`is_monocular`); each new keyframe's place
+    features and appearance descriptors are computed in a worker thread while tracking goes on
+    (OpenCV releases the GIL). OpenCV and BLAS run single-threaded meanwhile
+    (`vo_frontend.threads`).
 
     Args:
-        seq: a stereo sequence.
+        seq: a sequence.
         config: run settings.
-        describe: extract appearance descriptors of keyframes.
+        describe: extract appearance descriptors and place features of keyframes (for loop
+            closing); without, keyframes carry no place features.
         progress: callback over frames.
 
     Raises:
-        ConfigError: for monocular sequences.
+        ConfigError: stereo asked of a monocular sequence.
     """
-    if not isinstance(seq.camera, StereoCamera):
-        raise ConfigError(
-            f"{seq.root}: monocular sequence; `fabslam run` needs rectified stereo for now "
-            "(monocular VO is not implemented yet)"
-        )
+    mono = is_monocular(seq, config)
     jobs: list[Future] = []
     t_first = None
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="fabslam-keyframes") as pool:
-        vo = StereoVO(seq.camera, config.vo, executor=pool)
+    with frontend_threads(), ThreadPoolExecutor(
+        max_workers=1, thread_name_prefix="fabslam-keyframes"
+    ) as pool:
+        vo: StereoVO | MonoVO
+        if mono:
+            vo = MonoVO(seq.intrinsics, config.mono)
+        else:
+            assert isinstance(seq.camera, StereoCamera)  # is_monocular said stereo
+            vo = StereoVO(seq.camera, config.vo, executor=pool, describe=describe)
         for n, frame in enumerate(prefetched(seq, config.prefetch), start=1):
             if t_first is None:
-                t_first = time.perf_counter()
+                t_first, c_first = time.perf_counter(), time.thread_time()
             before = vo.n_keyframes
             vo.process(frame)
             if describe and vo.n_keyframes > before:
@@ -224,7 +266,8 @@ def run_frontend(
         descriptors = tuple(j.result() for j in jobs)
         result = vo.result()
     steady = time.perf_counter() - t_first if t_first is not None else 0.0
-    return Frontend(result, descriptors, steady)
+    steady_cpu = time.thread_time() - c_first if t_first is not None else 0.0
+    return Frontend(result, descriptors, steady, steady_cpu)
 
 
 def vo_pose_graph(vo: VOResult, session: int = 0) -> PoseGraph:
@@ -342,6 +385,7 @@ def detect_loops(
         v = verify(q, m, camera, config.verify, rng)
         edge_id = -1
         if v.accepted:
+            assert v.T_a_b is not None and v.information is not None  # set when accepted
             edge_id = first_edge_id + len(edges)
             info = with_covariance_floor(v.information, config.loop_sigma_floor)
             edges.append(Edge("loop", mkey, key, v.T_a_b, info, edge_id))
@@ -352,7 +396,9 @@ def detect_loops(
     return candidates, edges
 
 
-def with_covariance_floor(information: np.ndarray, sigma_floor: np.ndarray) -> np.ndarray:
+def with_covariance_floor(
+    information: np.ndarray, sigma_floor: np.ndarray | Sequence[float]
+) -> np.ndarray:
     """Information of the covariance inv(information) + diag(sigma_floor^2).
 
     Args:
@@ -378,7 +424,7 @@ def judge_loops(
         elif c.edge_id in rejected:
             out.append(dataclasses.replace(c, accepted=False, reason="rejected by PCM"))
         else:
-            out.append(dataclasses.replace(c, accepted=True, reason="ok"))
+            out.append(dataclasses.replace(c, accepted=True, reason=ACCEPTED_REASON))
     return tuple(out)
 
 
@@ -405,19 +451,38 @@ def process_sequence(
         gps: GPS fixes to fuse (their frame and clock offset are estimated), or None.
 
     Returns:
-        The run's result.
+        The run's result. Its keyframes carry place features (for verification and maps)
+        only when loops were closed: computing them costs more than tracking (issue 17).
     """
     config = config or RunConfig()
-    close_loops = config.loops.enabled and vocabulary is not None
+    mono = is_monocular(seq, config)
+    notes = list(seq.notes)
+    if mono and gps is not None:
+        raise ConfigError(f"{seq.root}: GPS fusion of a monocular run needs the scale "
+                          "estimated with the frame (Sim(3)), which is not implemented yet")
+    skip_loops = None
+    if not config.loops.enabled:
+        skip_loops = "disabled"
+    elif vocabulary is None:
+        skip_loops = "no vocabulary"
+    elif mono:
+        # A monocular closure is known up to scale only; as an SE(3) constraint it would
+        # bend the map wherever the VO's scale has drifted. Sim(3) closures are future work.
+        skip_loops = "monocular closures need Sim(3) constraints (not implemented yet)"
+    close_loops = skip_loops is None
+    if mono:
+        notes.append("monocular: the scale is unknown; poses are in VO units (the first two "
+                     "keyframes are 1 unit apart) and metrics use a Sim(3) alignment")
     t_start = time.perf_counter()
     front = run_frontend(seq, config, close_loops, progress)
     vo = front.vo
     t_vo = time.perf_counter()
     graph = vo_pose_graph(vo)
     candidates: list[LoopCandidate] = []
-    notes = list(seq.notes)
     words: list[np.ndarray] = []
     if close_loops:
+        # close_loops implies a vocabulary and a stereo run (monocular runs skip loops)
+        assert vocabulary is not None and isinstance(seq.camera, StereoCamera)
         rng = np.random.default_rng(config.seed)
         fabmap = fabmap_from_vocabulary(vocabulary, config.loops.fabmap, rng)
         words = keyframe_words(vocabulary, front.descriptors)
@@ -429,12 +494,13 @@ def process_sequence(
         )
         graph = graph.add_edges(loop_edges)
     else:
-        notes.append("loop closing skipped: " + ("disabled" if not config.loops.enabled
-                                                 else "no vocabulary"))
+        notes.append(f"loop closing skipped: {skip_loops}")
     t_loops = time.perf_counter()
     rejected: tuple[int, ...] = ()
     gps_report = None
     if gps is not None:
+        from backend.gps.fusion import GpsFusionConfig, fuse_gps
+
         fused = fuse_gps(graph, gps, GpsFusionConfig(robust=config.backend.robust, init="file"))
         graph, rejected = fused.graph, fused.rejected_edge_ids
         gps_report = {
@@ -454,7 +520,12 @@ def process_sequence(
     steady = front.seconds_after_first_frame
     report: dict = {
         "sequence": sequence_summary(seq),
+        "vo": "mono" if mono else "stereo",
+        "scale": "unknown (monocular, VO units)" if mono else "metric (stereo baseline)",
         "settings": dataclasses.asdict(config),
+        # The same settings as a configuration file's section: `fabslam run --config` with
+        # this block (JSON is YAML) repeats the run.
+        "config": {"run": to_dict(config)},
         "counts": {
             "frames": n,
             "keyframes": len(vo.keyframes),
@@ -470,12 +541,17 @@ def process_sequence(
             "total": t_end - t_start,
             "frontend": t_vo - t_start,
             "vo_stages": vo.timings_s,
+            "vo_profile": vo.profile,
             "place_recognition_and_verification": t_loops - t_vo,
             "optimisation": t_end - t_loops,
         },
         "throughput": {
             "frames_per_s_after_first": (n - 1) / steady if steady > 0 else None,
             "realtime_factor": duration / steady if steady > 0 and duration > 0 else None,
+            # The tracking thread's CPU seconds over the same frames: what the wall figures
+            # would be with a core to itself, and unlike them independent of the machine's
+            # load (the machine this is measured on is shared).
+            "tracking_thread_cpu_s_after_first": front.cpu_seconds_after_first_frame,
         },
         "notes": notes,
         "gps": gps_report,
@@ -485,7 +561,8 @@ def process_sequence(
     if seq.ground_truth is not None:
         ev = compare(
             Trajectory(seq.timestamps, T_w_frame), Trajectory(seq.timestamps, seq.ground_truth),
-            "se3", by_index=True, est_name="estimate", ref_name="ground truth",
+            "sim3" if mono else "se3", by_index=True, est_name="estimate",
+            ref_name="ground truth",
         )
         report["metrics"] = ev.metrics
         evaluation = (ev.distance_m, ev.ate_errors_m)
@@ -520,6 +597,8 @@ def write_run(
     Raises:
         OutputError: `out_dir` holds files fabslam did not write (and not `force`).
     """
+    from backend.evaluation.plots import plot_errors_over_distance, plot_trajectories_top
+
     out_dir = Path(out_dir)
     with atomic_directory(out_dir, kind="run", legacy=("report.json", "trajectory.kitti.txt"),
                           force=force) as tmp:
@@ -530,17 +609,26 @@ def write_run(
         plots = tmp / "plots"
         plots.mkdir()
         reference = None
+        T_plot, label = result.T_w_frame, "fabslam"
+        metrics = result.report.get("metrics")
         if seq.ground_truth is not None:
             reference = ("ground truth", seq.ground_truth[:, :3, 3])
+            if result.report.get("vo") == "mono" and metrics:
+                # A monocular estimate is in VO units: drawn beside the ground truth only
+                # after its Sim(3) alignment.
+                T_plot = apply_alignment(np.asarray(metrics["T_ref_est"]), metrics["scale"],
+                                         T_plot)
+                label = "fabslam (mono, Sim3-aligned)"
         plot_trajectories_top(
-            plots / "trajectory.png", [("fabslam", result.T_w_frame[:, :3, 3])],
+            plots / "trajectory.png", [(label, T_plot[:, :3, 3])],
             loops=loop_segments(result.loops, result.graph),
             title=f"{seq.name}: top view", plane="xz", reference=reference,
         )
         if result.evaluation is not None:
             dist, err = result.evaluation
+            aligned = "Sim3" if result.report.get("vo") == "mono" else "SE3"
             plot_errors_over_distance(
-                plots / "errors.png", dist, err, title=f"{seq.name}: ATE (SE3-aligned)"
+                plots / "errors.png", dist, err, title=f"{seq.name}: ATE ({aligned}-aligned)"
             )
         report = dict(result.report)
         report["outputs"] = sorted(

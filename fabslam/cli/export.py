@@ -1,14 +1,12 @@
-"""`fabslam export`: a map's trajectories, loops and plots in one folder."""
+"""`fabslam export`: a map's trajectories, loops and plots in one folder
+(`fabslam.app.export.export_map_folder`)."""
 
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
-from fabslam.cli.common import print_json
-
-logger = logging.getLogger("fabslam")
+from fabslam.cli.common import HelpFormatter, print_json
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -18,8 +16,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Per-session trajectories in the common frame (KITTI and TUM), graph.g2o, "
         "loops.csv, report.json (sessions, components, closures, metrics when ground truth "
         "is found) and plots/ (all sessions in one top view, closures drawn).",
+        formatter_class=HelpFormatter,
     )
-    p.add_argument("map", type=Path)
+    p.add_argument("map", type=Path, help="map folder")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--force", action="store_true",
                    help="replace --out even if it holds files fabslam did not write")
@@ -27,13 +26,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from backend.maps.sessions import load_map
-    from fabslam.app.export import export_map
-    from fabslam.core.atomic import check_output_dir
+    from fabslam.app.export import export_map_folder
 
-    # Refused before the map is read (and its metrics computed).
-    check_output_dir(args.out, "export", ("report.json", "graph.g2o"), args.force)
-    report = export_map(load_map(args.map), args.out, force=args.force)
-    print_json({"out": str(args.out), "components": report["components"],
-                "metrics": report["metrics"]})
+    print_json(export_map_folder(args.map, args.out, force=args.force))
     return 0

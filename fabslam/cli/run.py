@@ -1,14 +1,21 @@
-"""`fabslam run`: one sequence end to end, into a run folder or a map."""
+"""`fabslam run`: one sequence end to end, into a run folder or a map
+(`fabslam.app.run.run_sequence` / `run_into_map`)."""
 
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
-from fabslam.cli.common import SEQUENCE_FORMATS, ProgressBar, positive_int, print_json, usage_error
-
-logger = logging.getLogger("fabslam")
+from fabslam.cli.common import (
+    SEQUENCE_FORMATS,
+    HelpFormatter,
+    ProgressBar,
+    add_config_option,
+    positive_int,
+    print_json,
+    resolve_config,
+    usage_error,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -17,7 +24,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="reconstruct the trajectory of one sequence",
         description="Stereo VO over SEQUENCE, pose graph, evaluation against ground truth when "
         "found. Writes trajectory.kitti.txt, trajectory.tum, graph.g2o, loops.csv, report.json "
-        "and plots/ into --out (atomically: built aside, renamed when complete).",
+        "and plots/ into --out (atomically: built aside, renamed when complete). Prints the "
+        "summary, with the accuracy when ground truth is found (also with --map: the new "
+        "session's and the map's).",
+        formatter_class=HelpFormatter,
     )
     p.add_argument("sequence", type=Path, help="sequence folder (KITTI, EuRoC, TUM, image folder)")
     p.add_argument("--out", type=Path, default=None,
@@ -26,12 +36,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="multi-session map folder: created, or the sequence is added to it as "
                    "a new session")
     p.add_argument("--format", choices=SEQUENCE_FORMATS, default=None,
-                   help="force the sequence format")
-    p.add_argument("--frames", type=positive_int, default=None, help="only the first N frames")
+                   help="force the sequence format (default: detected)")
+    p.add_argument("--frames", type=positive_int, default=None,
+                   help="only the first N frames (default: all)")
     p.add_argument("--vocab", type=Path, default=None,
                    help="FAB-MAP vocabulary (from `fabslam vocab train`) for loop closing; "
                    "without it loops are not closed")
-    p.add_argument("--no-loops", action="store_true", help="VO and odometry graph only")
+    p.add_argument("--no-loops", action="store_true", default=None,
+                   help="VO and odometry graph only (sets loops.enabled: false)")
+    p.add_argument("--mono", action="store_true", default=None,
+                   help="monocular VO on the left camera even when the sequence is stereo "
+                   "(monocular sequences always use it; sets camera: mono); the scale is "
+                   "then unknown")
     p.add_argument("--replace", action="store_true",
                    help="with --map: if the map holds this recording already (recognised by "
                    "content, not path), replace that session instead of refusing")
@@ -43,96 +59,28 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gps", type=Path, default=None,
                    help="GPS log to fuse (ENU CSV, NMEA GGA, KITTI OXTS folder, lat/lon CSV); "
                    "its frame and clock offset are estimated")
+    add_config_option(p, "run")
     p.set_defaults(handler=_cmd_run)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from appearance.vocabulary import load_vocabulary
-    from fabslam.app.pipeline import LoopConfig, RunConfig, process_sequence, write_run
-    from sequences import open_sequence
+    from fabslam.app.run import run_into_map, run_sequence
 
     if args.out is None and args.map is None:
         raise usage_error(args, "run: give --out DIR, --map MAPDIR, or both")
     if args.map is not None and args.gps is not None:
         raise usage_error(args, "run: --gps fuses one session; it cannot be combined with --map")
-    if args.out is not None:
-        from fabslam.core.atomic import check_output_dir
-
-        # Refused before the run, not after it.
-        kind = ("export", ("report.json", "graph.g2o")) if args.map else (
-            "run", ("report.json", "trajectory.kitti.txt"))
-        check_output_dir(args.out, *kind, args.force)
-    seq = open_sequence(args.sequence, args.format)
-    if args.frames is not None:
-        seq = seq.head(args.frames)
-    logger.info("%s: %d frames (%s)", seq.name, len(seq), seq.fmt)
-    config = RunConfig(loops=LoopConfig(enabled=not args.no_loops))
-    if args.map is not None:
-        return _run_into_map(args, seq, config)
-    vocab = None
-    if args.vocab is not None and not args.no_loops:
-        vocab = load_vocabulary(args.vocab)
-    elif not args.no_loops:
-        logger.warning("no --vocab given: loops are not closed (train one with `fabslam vocab "
-                       "train` on images of your environment)")
-    gps = None
-    if args.gps is not None:
-        from backend.gps.readers import read_gps
-
-        gps = read_gps(args.gps)
+    config = resolve_config(args, "run", {"loops.enabled": False if args.no_loops else None,
+                                          "camera": "mono" if args.mono else None})
     with ProgressBar("VO", enabled=not args.quiet) as bar:
-        result = process_sequence(seq, config, vocab, progress=bar, gps=gps)
-    write_run(args.out, seq, result, force=args.force)
-    counts = result.report["counts"]
-    summary = {
-        "out": str(args.out),
-        "frames": counts["frames"],
-        "keyframes": counts["keyframes"],
-        "segments": counts["segments"],
-        "loops_accepted": counts["loops_accepted"],
-        "frames_per_s": result.report["throughput"]["frames_per_s_after_first"],
-    }
-    if result.report["gps"] is not None:
-        summary["gps"] = {k: result.report["gps"][k]
-                          for k in ("fixes_used", "gps_rmse_m", "offset_s")}
-    metrics = result.report.get("metrics")
-    if metrics:
-        summary.update(
-            {k: metrics[k] for k in ("ate_rmse_m", "end_drift_pct", "kitti_t_err_pct")}
-        )
-    print_json(summary)
-    return 0
-
-
-def _run_into_map(args: argparse.Namespace, seq, config) -> int:
-    from appearance.vocabulary import load_vocabulary
-    from backend.maps.sessions import update_map
-    from fabslam.app.multisession import add_session
-    from fabslam.core.errors import MapError
-
-    new_vocab = load_vocabulary(args.vocab) if args.vocab is not None else None
-
-    def add(smap):
-        if smap is not None:
-            vocab = smap.vocabulary
-            if new_vocab is not None:
-                logger.warning("--vocab ignored: the map keeps the vocabulary it was built with")
-        elif new_vocab is not None:
-            vocab = new_vocab
+        if args.map is not None:
+            summary = run_into_map(args.sequence, args.map, config, fmt=args.format,
+                                   frames=args.frames, vocabulary=args.vocab, export=args.out,
+                                   progress=bar, replace_existing=args.replace,
+                                   wait=not args.no_wait, force=args.force).as_dict()
         else:
-            raise MapError("a new map needs a vocabulary: give --vocab FILE "
-                           "(train one with `fabslam vocab train`)")
-        with ProgressBar(f"VO {seq.name}", enabled=not args.quiet) as bar:
-            return add_session(smap, seq, vocab, config, progress=bar,
-                               replace_existing=args.replace)
-
-    # The map's lock is held from reading to writing: a concurrent run waits, none is lost.
-    new_map, report = update_map(args.map, add, wait=not args.no_wait)
-    report["map"] = str(args.map)
-    if args.out is not None:
-        from fabslam.app.export import export_map
-
-        export_map(new_map, args.out, force=args.force)
-        report["export"] = str(args.out)
-    print_json(report)
+            summary = run_sequence(args.sequence, args.out, config, fmt=args.format,
+                                   frames=args.frames, vocabulary=args.vocab, gps=args.gps,
+                                   progress=bar, force=args.force).as_dict()
+    print_json(summary)
     return 0

@@ -29,6 +29,7 @@ import shutil
 import tempfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import IO, Any
 
 from fabslam.core.errors import OutputError
 
@@ -105,7 +106,7 @@ def _cannot_write(path: Path, exc: OSError) -> OutputError:
 
 
 @contextlib.contextmanager
-def atomic_file(path: str | os.PathLike[str], mode: str = "w") -> Iterator[object]:
+def atomic_file(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[Any]]:
     """Open a temporary sibling of `path` for writing; rename it onto `path` on success.
 
     Args:
@@ -179,7 +180,8 @@ def _leftovers(path: Path) -> tuple[list[tuple[Path, int | None]], list[tuple[Pa
     for names of fabslam versions that did not record it)."""
     partial = re.compile(rf"^\.{re.escape(path.name)}\.(?:partial-(\d+)-\w+|\w+\.partial)$")
     old = re.compile(rf"^\.{re.escape(path.name)}\.old-(\d+)$")
-    partials, olds = [], []
+    partials: list[tuple[Path, int | None]] = []
+    olds: list[tuple[Path, int | None]] = []
     try:
         entries = list(os.scandir(path.parent))
     except OSError:
@@ -206,7 +208,7 @@ def clean_leftovers(path: str | os.PathLike[str]) -> list[str]:
     partials, olds = _leftovers(path)
     done = []
     for p, pid in sorted(olds, key=lambda x: x[0].name):
-        if _pid_alive(pid):
+        if pid is not None and _pid_alive(pid):
             continue
         if not os.path.lexists(path):
             try:

@@ -8,6 +8,7 @@ frame into a lost one) and a bad value is reported where it was read.
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 # Positions (m): 1e9 m is 150 Earth radii; ECEF coordinates are below 6.4e6 m + altitude.
 # Squares (1e18) and sums over 1e8 poses stay far from overflow, and float64 still resolves
@@ -29,7 +30,7 @@ MAX_FOCAL_PER_PX = 1e3
 MAX_BASELINE_M = 1e3
 
 
-def first_beyond(values: np.ndarray, limit: float) -> int | None:
+def first_beyond(values: ArrayLike, limit: float) -> int | None:
     """Index (into the flattened array) of the first non-finite or |value| > limit, or None."""
     v = np.asarray(values, dtype=np.float64).reshape(-1)
     bad = np.flatnonzero(~(np.abs(v) <= limit))

@@ -157,8 +157,8 @@ def read_tum(path: str | os.PathLike[str], drop_duplicate_times: bool = False) -
         _check_time(path, lineno, v[0])
         _check_position(path, lineno, v[1:4])
         q_wxyz = np.array([v[7], v[4], v[5], v[6]])
-        # Scaled before the norm: a quaternion of 1e308 is a valid direction whose squared
-        # norm overflows.
+        # Scaled before the norm: a quaternion of 1e308 (or finite components whose norm
+        # overflows, 1e300) is a valid direction whose squared norm overflows.
         q_max = np.max(np.abs(q_wxyz))
         if q_max * np.linalg.norm(q_wxyz / max(q_max, 1e-300)) < 1e-6:
             raise TrajectoryError(f"{at(path, lineno)}zero quaternion")
@@ -179,9 +179,14 @@ def write_tum(path: str | os.PathLike[str], traj: Trajectory) -> None:
     """Write a trajectory in TUM format (x y z w quaternion order on disk; atomic)."""
     q = quat_wxyz_from_R(traj.T_w_c[:, :3, :3])
     p = traj.positions
+    stamps = [f"{t:.9f}" for t in traj.t]
+    if len(stamps) > 1 and np.any(np.diff([float(s) for s in stamps]) <= 0):
+        # Steps below the 9 decimals would be written as equal stamps: use the shortest text
+        # that reads back as the same float instead.
+        stamps = [repr(float(t)) for t in traj.t]
     lines = [
-        f"{t:.9f} {x:.9f} {y:.9f} {z:.9f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}"
-        for t, (x, y, z), (qw, qx, qy, qz) in zip(traj.t, p, q, strict=True)
+        f"{t} {x:.9f} {y:.9f} {z:.9f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}"
+        for t, (x, y, z), (qw, qx, qy, qz) in zip(stamps, p, q, strict=True)
     ]
     write_text_atomic(path, "# timestamp tx ty tz qx qy qz qw\n" + "\n".join(lines) + "\n")
 
