@@ -174,9 +174,9 @@ def corrupted(draw: st.DrawFn, text: str) -> bytes:
     return "".join(lines).encode()
 
 
-# Bugs these properties found in the g2o reader, which this branch does not own (another
-# engineer rewrites the parser): each is pinned by a strict xfail test below and tolerated
-# here only in exactly that form, so the property stays strict for everything else.
+# Bugs these properties found in the g2o reader (fixed by the reliability branch: the two
+# regression tests below) tolerated here only in exactly that form, so the property stays
+# strict for everything else.
 KNOWN_G2O_BUGS = ("Found zero norm quaternions",)
 
 
@@ -222,9 +222,6 @@ def _one_field(text: str, line: int, field: int, value: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="g2o reader bug (parser owned by another branch): a quaternion with "
-                          "finite components whose norm overflows (1e300) reaches scipy")
 def test_g2o_quaternion_with_overflowing_norm_is_a_graph_error() -> None:
     edge = next(i for i, line in enumerate(SE3_FILE.splitlines()) if line.startswith("EDGE"))
     with _tmp() as d:
@@ -234,9 +231,6 @@ def test_g2o_quaternion_with_overflowing_norm_is_a_graph_error() -> None:
             read_g2o(path)
 
 
-@pytest.mark.xfail(strict=True,
-                   reason="g2o reader bug (parser owned by another branch): vertex ids beyond "
-                          "int64 wrap to a negative session instead of a GraphError")
 def test_g2o_vertex_id_beyond_int64_is_a_graph_error() -> None:
     big = "9300000000000000000"  # > 2**63 - 1
     text = SE2_FILE.replace("VERTEX_SE2 3 ", f"VERTEX_SE2 {big} ", 1)

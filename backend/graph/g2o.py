@@ -42,6 +42,7 @@ import numpy as np
 from backend.graph.gtsam_convert import G2O_SE3_TO_GTSAM, reorder_information
 from backend.graph.posegraph import (
     MAX_SESSIONS,
+    PD_RTOL,
     SESSION_ID_STRIDE,
     PoseGraph,
     not_positive_definite,
@@ -51,6 +52,7 @@ from backend.graph.posegraph import (
 from fabslam.core.atomic import write_text_atomic
 from fabslam.core.errors import GraphError, at
 from fabslam.core.geometry import R_from_quat_wxyz, inverse, make_pose, quat_wxyz_from_R
+from fabslam.core.limits import MAX_COORDINATE_M, MAX_EXACT_ID
 
 logger = logging.getLogger(__name__)
 
@@ -186,6 +188,7 @@ def _parse(path: Path, groups: _Groups) -> G2oFile:
         T_a_b, q_err = _se3(path, e[:, 2:9], e_lines)
         info = _symmetric(e[:, 9:30], 6, G2O_SE3_TO_GTSAM)
     _check_pd(path, info, e_lines)
+    _check_translations(path, T_a_b, e_lines, "edge")
 
     if vert_tag in groups:
         v_lines, v_rests, _ = groups[vert_tag]
@@ -201,6 +204,7 @@ def _parse(path: Path, groups: _Groups) -> G2oFile:
         else:
             T_w_x, q_err_v = _se3(path, v[:, 1:8], v_lines)
             q_err = max(q_err, q_err_v)
+        _check_translations(path, T_w_x, v_lines, "vertex")
         row_a = _rows_of(path, vid, order, ids_a, e_lines)
         row_b = _rows_of(path, vid, order, ids_b, e_lines)
     else:
@@ -300,6 +304,14 @@ def _ids(path: Path, col: np.ndarray, linenos: list[int]) -> np.ndarray:
             f"{at(path, linenos[bad[0]])}vertex id {float(col[bad[0]]):g} is not a "
             "non-negative integer"
         )
+    big = np.flatnonzero(col > MAX_EXACT_ID)
+    if len(big):
+        # Parsed as float64: beyond 2**53 ids are not exact, and beyond int64 they used to be
+        # written back as -9223372036854775808.
+        raise GraphError(
+            f"{at(path, linenos[big[0]])}vertex id {float(col[big[0]]):.6g} is beyond 2^53 "
+            f"({MAX_EXACT_ID}): ids must be exact integers"
+        )
     return col.astype(np.int64)
 
 
@@ -316,6 +328,13 @@ def _rows_of(
     return order[pos]
 
 
+def _check_translations(path: Path, T: np.ndarray, linenos: list[int], what: str) -> None:
+    bad = np.flatnonzero(~(np.abs(T[:, :3, 3]).max(axis=1, initial=0.0) <= MAX_COORDINATE_M))
+    if len(bad):
+        raise GraphError(f"{at(path, linenos[bad[0]])}{what} translation "
+                         f"{np.abs(T[bad[0], :3, 3]).max():.3g} is beyond {MAX_COORDINATE_M:g}")
+
+
 def _symmetric(upper: np.ndarray, d: int, perm: np.ndarray | None = None) -> np.ndarray:
     """Row-major upper triangles (n, d(d+1)/2) -> symmetric (n, d, d) matrices, with rows and
     columns permuted by `perm` (out[k, l] = full[perm[k], perm[l]]) if given: one gather."""
@@ -328,19 +347,51 @@ def _symmetric(upper: np.ndarray, d: int, perm: np.ndarray | None = None) -> np.
     return np.ascontiguousarray(upper[:, pos.ravel()]).reshape(-1, d, d)
 
 
+# Information entries beyond this are numerically meaningless: 1e12 is a standard deviation of
+# 1e-6 (m or rad). The benchmark graphs in $FABSLAM_DATA/posegraphs reach at most 4e8 (CSAIL;
+# their condition numbers at most 2.7e9, parking-garage, below the 1e12 PD_RTOL allows). An
+# information of 1e308 used to give 0 iterations and "converged": true.
+MAX_INFORMATION = 1e12
+
+
 def _check_pd(path: Path, info: np.ndarray, linenos: list[int]) -> None:
+    big = np.flatnonzero(~(np.abs(info).reshape(len(info), -1).max(axis=1, initial=0.0)
+                           <= MAX_INFORMATION))
+    if len(big):
+        raise GraphError(
+            f"{at(path, linenos[big[0]])}information matrix entry "
+            f"{np.abs(info[big[0]]).max():.3g} is beyond {MAX_INFORMATION:g} (a standard "
+            "deviation below 1e-6): not a measurement uncertainty"
+        )
+    # Conditioning: the smallest eigenvalue must exceed PD_RTOL (1e-12) times the largest
+    # entry, so the condition number stays below about 1e12.
     bad, eig_min = not_positive_definite(info)
     if len(bad):
+        scale = float(np.abs(info[bad[0]]).max())
         raise GraphError(
             f"{at(path, linenos[bad[0]])}information matrix is singular or not positive definite "
-            f"(smallest eigenvalue {eig_min[0]:.3g})"
+            f"(smallest eigenvalue {eig_min[0]:.3g}, {eig_min[0] / scale:.3g} of the largest "
+            f"entry; at least {PD_RTOL:g} is needed)"
         )
+
+
+# Largest |component| of a g2o quaternion accepted (then normalised, its norm error reported).
+MAX_QUATERNION_COMPONENT = 1e6
 
 
 def _se3(path: Path, xyzq: np.ndarray, linenos: list[int]) -> tuple[np.ndarray, float]:
     """(n, 7) x y z qx qy qz qw -> (n, 4, 4) poses (quaternions normalised) and the largest
     deviation of a quaternion norm from 1."""
     q = xyzq[:, [6, 3, 4, 5]]
+    # g2o quaternions are unit quaternions written to a few decimals: a component beyond
+    # MAX_QUATERNION_COMPONENT is a corrupt field, not rounding (1e300 used to overflow the
+    # norm and reach scipy). Below it the norm cannot overflow.
+    q_max = np.abs(q).max(axis=1, initial=0.0)
+    huge = np.flatnonzero(q_max > MAX_QUATERNION_COMPONENT)
+    if len(huge):
+        raise GraphError(f"{at(path, linenos[huge[0]])}quaternion component "
+                         f"{q_max[huge[0]]:.3g} is beyond {MAX_QUATERNION_COMPONENT:g}: not a "
+                         "unit quaternion")
     norm = np.linalg.norm(q, axis=1)
     bad = np.flatnonzero(~(norm > 1e-9))
     if len(bad):

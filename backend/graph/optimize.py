@@ -737,6 +737,7 @@ def _chordal(
     without kernels and GPS factors, 2-D ones with the diagonal of their covariance.
     """
     planar = graph.dim == 2
+    _require_connected(graph)
     info = graph.information
     diagonal = bool(np.all(info == np.einsum("mii->mi", info)[:, :, None] * np.eye(info.shape[-1])))
     if fg is None or not index.plain or (planar and not diagonal):
@@ -751,6 +752,28 @@ def _chordal(
         # gtsam's initialisers raise std::out_of_range ("map::at", IndexError here) on graphs
         # they cannot relax, e.g. one without a spanning tree from the anchor.
         raise GraphError(f"chordal initialisation failed ({type(exc).__name__}: {exc})") from exc
+
+
+def _require_connected(graph: PoseGraph) -> None:
+    """Chordal relaxation solves for all rotations at once: it needs one connected graph
+    (gtsam's lago used to fail with `IndexError: map::at` on a disconnected one).
+
+    Raises:
+        GraphError: the edges leave the vertices in more than one part.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = graph.n_vertices
+    adj = coo_matrix((np.ones(len(graph.edge_a)), (graph.edge_a, graph.edge_b)), shape=(n, n))
+    parts, label = connected_components(adj, directed=False)
+    if parts > 1:
+        other = int(np.flatnonzero(label != label[0])[0])
+        raise GraphError(
+            f"chordal initialisation needs a connected graph; the edges leave {n} vertices in "
+            f"{parts} parts (vertex {graph.key(0)} and vertex {graph.key(other)} are not "
+            "linked): use --init file or --init odometry"
+        )
 
 
 class IncrementalOptimizer:

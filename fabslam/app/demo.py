@@ -57,7 +57,7 @@ from backend.maps.sessions import SessionMap, save_map
 from fabslam.app.export import export_map
 from fabslam.app.multisession import join_sessions, session_from_frontend
 from fabslam.app.pipeline import RunConfig, RunResult, process_sequence, write_run
-from fabslam.core.atomic import atomic_directory, write_text_atomic
+from fabslam.core.atomic import atomic_directory, check_output_dir, write_text_atomic
 from fabslam.core.camera import StereoCamera
 from fabslam.core.errors import FabslamError, MapError
 from fabslam.core.geometry import inverse, rotation_angle
@@ -350,6 +350,10 @@ def describe_plan(plan: DemoPlan, town: TownConfig) -> str:
             f"2-core machine (town in {plan.town_dir})")
 
 
+# What a demo results folder written before output markers holds.
+_DEMO_LEGACY = ("report.json", "map", "export")
+
+
 def run_demo(
     data_dir: Path,
     out_dir: Path,
@@ -358,6 +362,7 @@ def run_demo(
     progress: ProgressFactory,
     cache_dir: Path | None = None,
     workers: int = 2,
+    force: bool = False,
 ) -> dict:
     """Run the whole demo; returns the report (also written to out_dir/report.json).
 
@@ -371,7 +376,13 @@ def run_demo(
             town and vocabulary live there, reused whenever their config matches.
         workers: rendering threads and session processes (`run_sessions`); the results do
             not depend on it.
+        force: replace `out_dir` even if it holds files fabslam did not write.
+
+    Raises:
+        OutputError: `out_dir` holds files fabslam did not write (and not `force`).
     """
+    # Refused before the town is rendered, not minutes later.
+    check_output_dir(out_dir, "demo", _DEMO_LEGACY, force)
     t0, c0 = time.perf_counter(), _cpu_s()
     plan = plan_demo(data_dir, town, config, cache_dir)
     town_dir = ensure_town(plan.town_dir, town, progress=progress("render town"),
@@ -387,7 +398,7 @@ def run_demo(
                     "vocabulary_words": vocab.n_words, "sessions": [], "skipped": [],
                     "reused": {"town": not plan.render_town,
                                "vocabulary": not plan.train_vocabulary}}
-    with atomic_directory(out_dir) as tmp:
+    with atomic_directory(out_dir, kind="demo", legacy=_DEMO_LEGACY, force=force) as tmp:
         sessions = []
         camera = None
         seq_dirs = sorted((town_dir / "sequences").iterdir())

@@ -82,15 +82,18 @@ def evaluate_files(
 
 
 def offset_grid(lo: float, hi: float, step: float) -> np.ndarray:
-    """Clock offsets lo, lo + step, ... below hi (s).
+    """Clock offsets lo, lo + step, ... below hi (s), bounded before allocating
+    (`backend.gps.align.offset_grid`).
 
     Raises:
         ConfigError: unless lo < hi and step > 0.
+        GpsError: non-finite values, or more than `backend.gps.align.MAX_OFFSETS` offsets.
     """
+    from backend.gps.align import offset_grid as bounded_offset_grid
+
     if not (step > 0 and hi > lo):
         raise ConfigError(f"--gps-offsets: expected MIN < MAX and STEP > 0, found {lo} {hi} {step}")
-    # Round to the step's decimals so that grid values print as typed (-0.59, not -0.5899...).
-    return np.round(lo + np.arange(int(np.ceil((hi - lo) / step - 1e-9))) * step, 9)
+    return bounded_offset_grid(lo, hi, step)
 
 
 def evaluate_gps_file(

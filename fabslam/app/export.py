@@ -25,9 +25,12 @@ from backend.maps.loops import loops_csv
 from backend.maps.sessions import SessionMap, camera_record, load_map
 from fabslam.app.multisession import evaluate_map
 from fabslam.app.pipeline import loop_segments
-from fabslam.core.atomic import atomic_directory, write_text_atomic
+from fabslam.core.atomic import atomic_directory, check_output_dir, write_text_atomic
 from fabslam.core.jsonutil import dumps
 from fabslam.core.poses_io import Trajectory, write_kitti_poses, write_tum
+
+# What an export folder written before output markers holds.
+EXPORT_LEGACY = ("report.json", "graph.g2o")
 
 
 def map_report(smap: SessionMap) -> dict:
@@ -83,11 +86,15 @@ def ground_truth_in_map_frame(smap: SessionMap) -> list[tuple[str, np.ndarray]]:
     return out
 
 
-def export_map(smap: SessionMap, out_dir: str | Path) -> dict:
-    """Write the export folder; returns the report it wrote."""
+def export_map(smap: SessionMap, out_dir: str | Path, force: bool = False) -> dict:
+    """Write the export folder; returns the report it wrote.
+
+    Raises:
+        OutputError: `out_dir` holds files fabslam did not write (and not `force`).
+    """
     out_dir = Path(out_dir)
     report = map_report(smap)
-    with atomic_directory(out_dir) as tmp:
+    with atomic_directory(out_dir, kind="export", legacy=EXPORT_LEGACY, force=force) as tmp:
         (tmp / "sessions").mkdir()
         trajectories = []
         for i, s in enumerate(smap.sessions):
@@ -115,15 +122,23 @@ def export_map(smap: SessionMap, out_dir: str | Path) -> dict:
     return report
 
 
-def export_map_folder(map_dir: str | Path, out_dir: str | Path) -> dict:
+def export_map_folder(map_dir: str | Path, out_dir: str | Path, force: bool = False) -> dict:
     """What `fabslam export` does: a map folder's export written into `out_dir`.
+
+    Args:
+        map_dir: the map folder (read under no lock: one consistent version is read).
+        out_dir: the export folder: absent, empty or a previous export (replaced atomically).
+        force: replace `out_dir` even if it holds files fabslam did not write.
 
     Returns:
         out, components and metrics (the rest is in out_dir/report.json).
 
     Raises:
         MapError: `map_dir` is not a readable map; nothing is written.
+        OutputError: `out_dir` holds files fabslam did not write (and not `force`).
     """
-    report = export_map(load_map(map_dir), out_dir)
+    # Refused before the map is read (and its metrics computed).
+    check_output_dir(out_dir, "export", EXPORT_LEGACY, force)
+    report = export_map(load_map(map_dir), out_dir, force=force)
     return {"out": str(out_dir), "components": report["components"],
             "metrics": report["metrics"]}

@@ -36,9 +36,12 @@ from backend.maps.sessions import (
     Session,
     SessionMap,
     calibration_differences,
+    duplicate_sessions,
     load_map,
     same_calibration,
+    same_recording,
     save_map,
+    sequence_fingerprint,
     session_components,
 )
 from fabslam.app.pipeline import (
@@ -50,6 +53,7 @@ from fabslam.app.pipeline import (
     run_frontend,
     vo_pose_graph,
 )
+from fabslam.core.atomic import check_output_dir, path_lock
 from fabslam.core.camera import StereoCamera
 from fabslam.core.config import to_dict
 from fabslam.core.errors import GraphError, MapError
@@ -83,6 +87,8 @@ class MapUpdate:
         loops_accepted_total: closures the optimiser kept, whole map.
         components: sessions joined by accepted closures (one frame each).
         timings_s: frontend, place_recognition, optimisation and total wall times (s).
+        replaced: names of the map's sessions of the same recording that the addition
+            replaced (`add_session(..., replace_existing=True)`).
     """
 
     sessions: int
@@ -95,6 +101,7 @@ class MapUpdate:
     loops_accepted_total: int
     components: list[list[int]]
     timings_s: dict[str, float] = field(default_factory=dict)
+    replaced: tuple[str, ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
         """The JSON record (keys in declaration order)."""
@@ -106,6 +113,7 @@ class MapUpdate:
             "inter_session_accepted": self.inter_session_accepted,
             "loops_accepted_total": self.loops_accepted_total,
             "components": self.components, "timings_s": dict(self.timings_s),
+            "replaced": list(self.replaced),
         }
 
 
@@ -208,7 +216,8 @@ def session_from_frontend(
 ) -> Session:
     """A map session from a sequence's VO result, keyframe descriptors and their words."""
     return Session(seq.name, str(seq.root), vo, tuple(descriptors), tuple(words),
-                   seq.timestamps, seq.ground_truth, world_ground_truth(seq))
+                   seq.timestamps, seq.ground_truth, world_ground_truth(seq),
+                   sequence_fingerprint(seq))
 
 
 def join_sessions(
@@ -261,6 +270,7 @@ def add_session(
     vocabulary: Vocabulary,
     config: RunConfig | None = None,
     progress: Progress = no_progress,
+    replace_existing: bool = False,
 ) -> tuple[SessionMap, MapUpdate]:
     """Create a map from a sequence, or add the sequence to a map as a new session.
 
@@ -270,12 +280,15 @@ def add_session(
         vocabulary: the map's vocabulary (for a new map: the one it will keep).
         config: run settings.
         progress: callback over frames.
+        replace_existing: if the map holds this recording already (same content, whatever
+            the path), replace that session instead of refusing.
 
     Returns:
         The new map and a report of what happened (closures, components, timings).
 
     Raises:
-        MapError: the sequence's calibration differs from the map's.
+        MapError: the sequence's calibration differs from the map's, or the map holds
+            the same recording already (and not `replace_existing`).
     """
     config = config or RunConfig()
     if not isinstance(seq.camera, StereoCamera) or config.camera == "mono":
@@ -288,10 +301,47 @@ def add_session(
             f"{smap.camera.baseline_m:.4f} m, size {seq.camera.left.width}x"
             f"{seq.camera.left.height} vs {smap.camera.left.width}x{smap.camera.left.height})"
         )
+    replaced: list[str] = []
+    if smap is not None:
+        fp = sequence_fingerprint(seq)
+        dups = [i for i, s in enumerate(smap.sessions) if s.fingerprint == fp]
+        if dups and not replace_existing:
+            raise MapError(_duplicate_message(seq.root, smap, dups[0]))
+        if dups:
+            replaced = [smap.sessions[i].name for i in dups]
+            smap = without_sessions(smap, dups, config)
     t0 = time.perf_counter()
     session = session_from_sequence(seq, vocabulary, config, progress)
     t_front = time.perf_counter()
-    return _join(smap, [session], seq.camera, vocabulary, config, t0, t_front)
+    if smap is not None and replace_existing:
+        # Recognised by the session's own data (maps that predate fingerprints).
+        dups = [i for i, _ in duplicate_sessions(smap, [session])]
+        if dups:
+            replaced += [smap.sessions[i].name for i in dups]
+            smap = without_sessions(smap, dups, config)
+    new_map, report = _join(smap, [session], seq.camera, vocabulary, config, t0, t_front)
+    return new_map, replace(report, replaced=tuple(replaced))
+
+
+def _duplicate_message(source: object, smap: SessionMap, i: int) -> str:
+    old = smap.sessions[i]
+    return (f"{source}: the same recording as map session {i} ({old.name}, added from "
+            f"{old.source}); it is in the map already (give --replace to replace it)")
+
+
+def without_sessions(
+    smap: SessionMap, drop: Sequence[int], config: RunConfig | None = None
+) -> SessionMap | None:
+    """The map rebuilt from its sessions except `drop` (None when none is left).
+
+    Closures are searched and the graph optimised again over the remaining sessions, as if
+    they had been added in their order.
+    """
+    keep = [s for i, s in enumerate(smap.sessions) if i not in set(drop)]
+    if not keep:
+        return None
+    logger.info("rebuilding the map without session(s) %s", sorted(set(drop)))
+    return join_sessions(None, keep, smap.camera, smap.vocabulary, config)[0]
 
 
 def _join(
@@ -311,6 +361,14 @@ def _join(
     (`pipeline.detect_loops`)."""
     old_sessions = list(smap.sessions) if smap else []
     n_old = len(old_sessions)
+    if smap is not None:
+        for i, j in duplicate_sessions(smap, new_sessions):
+            raise MapError(_duplicate_message(f"session {new_sessions[j].name}", smap, i))
+    for j, s in enumerate(new_sessions):
+        for k in range(j):
+            if same_recording(new_sessions[k], s):
+                raise MapError(f"sessions {new_sessions[k].name} and {s.name}: the same "
+                               "recording twice in one addition")
     if new_graph is None:
         new_graph = PoseGraph.empty(3)
         for i, s in enumerate(new_sessions):
@@ -404,6 +462,10 @@ def merge_maps(
     if differences:
         raise MapError(f"{names[0]} and {names[1]} were built with different calibrations: "
                        + ", ".join(differences))
+    for i, j in duplicate_sessions(map_a, map_b.sessions):
+        raise MapError(f"{names[1]}'s session {j} ({map_b.sessions[j].name}) is the same "
+                       f"recording as {names[0]}'s session {i} ({map_a.sessions[i].name}); "
+                       "a map cannot hold one recording twice")
     t0 = time.perf_counter()
     requant = not same_vocabulary(map_a.vocabulary, map_b.vocabulary)
     if requant:
@@ -457,19 +519,37 @@ def evaluate_map(smap: SessionMap) -> dict:
 
 
 def merge_map_folders(
-    map_a: str | Path, map_b: str | Path, out: str | Path, config: RunConfig | None = None
+    map_a: str | Path, map_b: str | Path, out: str | Path, config: RunConfig | None = None,
+    *, wait: bool = True, force: bool = False,
 ) -> dict[str, Any]:
     """What `fabslam merge` does: two map folders merged into a third (inputs unchanged).
+
+    Args:
+        map_a, map_b: the two map folders (`merge_maps`: map_a's vocabulary and frame).
+        out: the merged map folder: absent, empty or a map (replaced atomically).
+        config: run settings.
+        wait: another process writing `out` (holding its lock): wait for it (logged), or
+            fail at once.
+        force: replace `out` even if it holds files fabslam did not write.
 
     Returns:
         The `merge_maps` report with "map" (the output folder) and "config" (the resolved
         run configuration).
 
     Raises:
-        MapError: a folder is not a map, or the calibrations differ (both maps named).
+        MapError: a folder is not a map, the two are one map, the calibrations differ
+            (both maps named), or they hold the same recording.
+        OutputError: `out` holds what fabslam did not write (and not `force`), or is
+            locked by another writer (and not `wait`).
     """
     config = config or RunConfig()
-    merged, report = merge_maps(load_map(map_a), load_map(map_b), config,
-                                names=(str(map_a), str(map_b)))
-    save_map(out, merged)
+    map_a, map_b, out = Path(map_a), Path(map_b), Path(out)
+    if map_a.resolve() == map_b.resolve():
+        raise MapError(f"{map_a}: merging a map with itself (give two different maps)")
+    check_output_dir(out, "map", ("map.json",), force)  # before the maps are read
+    # `out` may be one of the inputs or another writer's map: one writer at a time.
+    with path_lock(out, wait=wait, what="map"):
+        merged, report = merge_maps(load_map(map_a), load_map(map_b), config,
+                                    names=(str(map_a), str(map_b)))
+        save_map(out, merged, force=force)
     return {**report, "map": str(out), "config": {"run": to_dict(config)}}

@@ -8,6 +8,7 @@ from typing import Any
 
 from backend.graph.g2o import load_g2o, write_g2o
 from backend.graph.optimize import OptimizeConfig, optimize
+from fabslam.core.atomic import check_output_file
 from fabslam.core.config import to_dict
 from fabslam.core.progress import Progress
 
@@ -32,8 +33,10 @@ def optimize_file(
 
     Raises:
         GraphError: an unreadable graph, or a diverging optimisation (nothing is written).
+        OutputError: `out` is a folder (refused before any work).
     """
     config = config or OptimizeConfig()
+    check_output_file(out)
     t0 = time.perf_counter()
     g2o = load_g2o(graph)
     pose_graph = g2o.graph

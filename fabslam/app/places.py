@@ -38,7 +38,7 @@ from appearance.recognition import Recognition, recognise, with_leave_out_sample
 from appearance.vocabulary import DEFAULT_WORDS, VocabularyConfig, load_vocabulary
 from backend.evaluation.plots import image_format, plot_place_matrices, plot_precision_recall
 from fabslam.app.images import describe_images, image_paths, learn_vocabulary
-from fabslam.core.atomic import write_text_atomic
+from fabslam.core.atomic import check_output_file, write_text_atomic
 from fabslam.core.camera import PinholeCamera
 from fabslam.core.config import to_dict
 from fabslam.core.errors import CalibrationError, ConfigError, DatasetError
@@ -147,12 +147,16 @@ def recognise_places(
         CalibrationError: verification without intrinsics, or with invalid ones.
         DatasetError: a folder is missing or holds no images, or no image has features.
         EvaluationError: a truth file that does not fit the images.
+        OutputError: `out` or `plot` is a folder (refused before any work).
     """
     config = config or PlacesConfig()
     if plot is not None and truth is None:
         raise ConfigError("--plot draws the precision-recall curve and needs --truth")
     if plot is not None:
         image_format(Path(plot))
+    check_output_file(out)
+    if plot is not None:
+        check_output_file(plot)
     dir_paths = [Path(d) for d in dirs]
     paths = image_paths(dir_paths, dirs_only=True)
     calib_path = (find_calibration(None if calib is None else Path(calib), dir_paths)

@@ -18,14 +18,8 @@ from typing import Any
 from appearance.vocabulary import load_vocabulary
 from backend.evaluation.metrics import compare
 from backend.gps.readers import read_gps
-from backend.maps.sessions import (
-    SessionMap,
-    calibration_differences,
-    is_map,
-    load_map,
-    save_map,
-)
-from fabslam.app.export import export_map
+from backend.maps.sessions import SessionMap, calibration_differences, update_map
+from fabslam.app.export import EXPORT_LEGACY, export_map
 from fabslam.app.multisession import MapUpdate, add_session, evaluate_map
 from fabslam.app.pipeline import (
     RunConfig,
@@ -34,6 +28,7 @@ from fabslam.app.pipeline import (
     process_sequence,
     write_run,
 )
+from fabslam.core.atomic import check_output_dir
 from fabslam.core.camera import StereoCamera
 from fabslam.core.config import to_dict
 from fabslam.core.errors import MapError
@@ -43,6 +38,9 @@ from sequences import open_sequence
 from sequences.base import Sequence as ImageSequence
 
 logger = logging.getLogger(__name__)
+
+# What a run folder written before output markers holds.
+RUN_LEGACY = ("report.json", "trajectory.kitti.txt")
 
 # The accuracy figures a run's summary shows (all of `compare(...).metrics` is in report.json).
 SUMMARY_METRICS = ("ate_rmse_m", "end_drift_pct", "kitti_t_err_pct")
@@ -137,13 +135,15 @@ def run_sequence(
     vocabulary: str | Path | None = None,
     gps: str | Path | None = None,
     progress: Progress = no_progress,
+    force: bool = False,
 ) -> RunSummary:
     """Stereo VO, loop closing and the robust pose graph of one sequence, written into a run
     folder (see `pipeline.write_run`: trajectories, graph, loops, report.json, plots).
 
     Args:
         sequence: the sequence folder (KITTI, EuRoC, TUM, image folder, synthetic).
-        out_dir: the run folder, replaced atomically when complete.
+        out_dir: the run folder: absent, empty or a previous run folder (replaced
+            atomically when complete).
         config: run settings (default `RunConfig()`); stored in report.json under "config".
         fmt: force the sequence format.
         frames: only the first N frames.
@@ -151,11 +151,15 @@ def run_sequence(
             `config.loops.enabled` False) loops are not closed.
         gps: a GPS log to fuse (its frame and clock offset are estimated).
         progress: callback over frames.
+        force: replace `out_dir` even if it holds files fabslam did not write.
 
     Raises:
         DatasetError, ConfigError, FabslamError: bad input, named; nothing is written.
+        OutputError: `out_dir` is a file, or holds files fabslam did not write (and not
+            `force`); refused before the run, not after it.
     """
     config = config or RunConfig()
+    check_output_dir(out_dir, "run", RUN_LEGACY, force)
     seq = open_input(sequence, fmt, frames)
     # The inputs are checked before any warning, so that a warning never precedes the real
     # error (a monocular sequence used to get "no --vocab" first).
@@ -174,7 +178,7 @@ def run_sequence(
               "vocabulary": None if vocabulary is None else str(vocabulary),
               "gps": None if gps is None else str(gps)}
     result = replace(result, report={**result.report, "inputs": inputs})
-    write_run(out_dir, seq, result)
+    write_run(out_dir, seq, result, force=force)
     return RunSummary.of(Path(out_dir), result, config)
 
 
@@ -238,6 +242,9 @@ def run_into_map(
     vocabulary: str | Path | None = None,
     export: str | Path | None = None,
     progress: Progress = no_progress,
+    replace_existing: bool = False,
+    wait: bool = True,
+    force: bool = False,
 ) -> MapRunReport:
     """Create a map from a sequence, or add the sequence to a map as a new session.
 
@@ -252,37 +259,48 @@ def run_into_map(
             warning, for an existing map, which keeps its own).
         export: also write the map's export folder here (`export.export_map`).
         progress: callback over frames.
+        replace_existing: if the map holds this recording already (recognised by content,
+            not path), replace that session instead of refusing.
+        wait: another process writing the map (holding its lock): wait for it (logged), or
+            fail at once.
+        force: replace `export` even if it holds files fabslam did not write.
 
     Raises:
         MapError: `map_dir` is something else than a map, a new map without a vocabulary,
-            a calibration that differs from the map's. The map on disk is then unchanged.
+            a calibration that differs from the map's, the same recording as a session of
+            the map (and not `replace_existing`). The map on disk is then unchanged.
+        OutputError: the map is locked by another writer (and not `wait`), or `export`
+            holds files fabslam did not write (and not `force`).
     """
     config = config or RunConfig()
     map_dir = Path(map_dir)
-    seq = open_input(sequence, fmt, frames)
-    smap = None
-    if map_dir.exists():
-        if is_map(map_dir):
-            smap = load_map(map_dir)
-        elif not (map_dir.is_dir() and not any(map_dir.iterdir())):
-            raise MapError(f"{map_dir}: exists and is not a fabslam map (no map.json)")
-    if smap is not None and isinstance(seq.camera, StereoCamera):
-        differences = calibration_differences(seq.camera, smap.camera)
-        if differences:
-            raise MapError(f"{seq.root}: calibration differs from the map {map_dir}'s: "
-                           + ", ".join(differences) + " (sequence vs map)")
-    if smap is not None:
-        vocab = smap.vocabulary
-        if vocabulary is not None:
-            logger.warning("--vocab ignored: the map keeps the vocabulary it was built with")
-    elif vocabulary is not None:
-        vocab = load_vocabulary(vocabulary)
-    else:
-        raise MapError("a new map needs a vocabulary: give --vocab FILE "
-                       "(train one with `fabslam vocab train`)")
-    new_map, update = add_session(smap, seq, vocab, config, progress=progress)
-    save_map(map_dir, new_map)
     if export is not None:
-        export_map(new_map, export)
+        check_output_dir(export, "export", EXPORT_LEGACY, force)  # before the run
+    seq = open_input(sequence, fmt, frames)
+    new_vocab = load_vocabulary(vocabulary) if vocabulary is not None else None
+
+    def add(smap: SessionMap | None) -> tuple[SessionMap, MapUpdate]:
+        if smap is not None and isinstance(seq.camera, StereoCamera):
+            differences = calibration_differences(seq.camera, smap.camera)
+            if differences:
+                raise MapError(f"{seq.root}: calibration differs from the map {map_dir}'s: "
+                               + ", ".join(differences) + " (sequence vs map)")
+        if smap is not None:
+            vocab = smap.vocabulary
+            if new_vocab is not None:
+                logger.warning("--vocab ignored: the map keeps the vocabulary it was built "
+                               "with")
+        elif new_vocab is not None:
+            vocab = new_vocab
+        else:
+            raise MapError("a new map needs a vocabulary: give --vocab FILE "
+                           "(train one with `fabslam vocab train`)")
+        return add_session(smap, seq, vocab, config, progress=progress,
+                           replace_existing=replace_existing)
+
+    # The map's lock is held from reading to writing: a concurrent run waits, none is lost.
+    new_map, update = update_map(map_dir, add, wait=wait)
+    if export is not None:
+        export_map(new_map, export, force=force)
     return MapRunReport(update, map_dir, None if export is None else Path(export),
                         map_metrics(new_map, len(new_map.sessions) - 1), config)

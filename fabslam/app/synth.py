@@ -18,6 +18,7 @@ def write_town(
     reuse: bool = False,
     workers: int = 2,
     progress: Progress = no_progress,
+    force: bool = False,
 ) -> dict[str, Any]:
     """Render the town of `config` into `out` (KITTI layout, world_poses/, depth/, gps/,
     places/, synth.json), atomically; the same config gives byte-identical files.
@@ -28,15 +29,20 @@ def write_town(
         reuse: keep `out` as it is if its synth.json holds the same settings.
         workers: render threads.
         progress: callback over rendered frames.
+        force: replace `out` even if it holds files fabslam did not write.
 
     Returns:
         out, session names, frames per session, image size (px), wall time (s), path lengths
         (m), place-truth pairs and cross-session revisit pairs.
+
+    Raises:
+        OutputError: `out` is a file, or a non-empty folder that is not a town fabslam
+            wrote (and not `force`).
     """
     config = config or TownConfig()
     start = time.perf_counter()
     make = ensure_town if reuse else generate_town
-    folder = make(Path(out), config, progress=progress, workers=workers)
+    folder = make(Path(out), config, progress=progress, workers=workers, force=force)
     seconds = time.perf_counter() - start
     meta = json.loads((folder / "synth.json").read_text())
     return {

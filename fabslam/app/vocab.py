@@ -10,6 +10,7 @@ from typing import Any
 from appearance.features import DescriptorKind, FeatureConfig
 from appearance.vocabulary import VocabularyConfig, default_vocabulary_size, save_vocabulary
 from fabslam.app.images import describe_images, image_paths, input_lengths, learn_vocabulary
+from fabslam.core.atomic import check_output_file
 from fabslam.core.progress import ProgressFactory, no_progress_factory
 
 
@@ -61,7 +62,9 @@ def train_vocabulary_from_images(
 
     Raises:
         DatasetError: an input is missing, empty or not an image.
+        OutputError: `out` is a folder (refused before the training, not after it).
     """
+    check_output_file(out)
     paths = image_paths([Path(p) for p in inputs], dirs_only=False)
     fcfg = FeatureConfig(kind=descriptor, max_features=features, min_side=640)
     descs, gists = describe_images(paths, fcfg, True, progress("features"))

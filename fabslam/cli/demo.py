@@ -36,6 +36,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "($XDG_CACHE_HOME/fabslam, else ~/.cache/fabslam, when not given)")
     p.add_argument("--no-cache", action="store_true",
                    help="keep the town and vocabulary under --data instead of the cache")
+    p.add_argument("--force", action="store_true",
+                   help="replace --out even if it holds files fabslam did not write")
     p.set_defaults(handler=_cmd_demo)
 
 
@@ -54,7 +56,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         print(describe_plan(plan_demo(args.data, town, config, cache), town), file=sys.stderr,
               flush=True)
     with ProgressBars(enabled=not args.quiet) as bars:
-        report = run_demo(args.data, out, town, config, bars, cache)
+        report = run_demo(args.data, out, town, config, bars, cache, force=args.force)
     print(summary_table(report))
     print(f"results: {out} (report.json, sessions/, map/, export/plots/map.png)")
     return 0

@@ -20,11 +20,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("map", type=Path, help="map folder")
     p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--force", action="store_true",
+                   help="replace --out even if it holds files fabslam did not write")
     p.set_defaults(handler=_cmd_export)
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from fabslam.app.export import export_map_folder
 
-    print_json(export_map_folder(args.map, args.out))
+    print_json(export_map_folder(args.map, args.out, force=args.force))
     return 0

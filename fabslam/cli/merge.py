@@ -21,6 +21,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "the merged map keeps")
     p.add_argument("map_b", type=Path, metavar="MAP_B", help="map joined to it")
     p.add_argument("--out", type=Path, required=True, help="the merged map folder")
+    p.add_argument("--no-wait", action="store_true",
+                   help="fail at once if another fabslam process is writing --out "
+                   "(default: wait for it)")
+    p.add_argument("--force", action="store_true",
+                   help="replace --out even if it holds files fabslam did not write")
     add_config_option(p, "run")
     p.set_defaults(handler=_cmd_merge)
 
@@ -29,5 +34,6 @@ def _cmd_merge(args: argparse.Namespace) -> int:
     from fabslam.app.multisession import merge_map_folders
 
     config = resolve_config(args, "run", {})
-    print_json(merge_map_folders(args.map_a, args.map_b, args.out, config))
+    print_json(merge_map_folders(args.map_a, args.map_b, args.out, config,
+                                 wait=not args.no_wait, force=args.force))
     return 0

@@ -48,6 +48,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="monocular VO on the left camera even when the sequence is stereo "
                    "(monocular sequences always use it; sets camera: mono); the scale is "
                    "then unknown")
+    p.add_argument("--replace", action="store_true",
+                   help="with --map: if the map holds this recording already (recognised by "
+                   "content, not path), replace that session instead of refusing")
+    p.add_argument("--no-wait", action="store_true",
+                   help="with --map: fail at once if another fabslam process is writing the "
+                   "map (default: wait for it)")
+    p.add_argument("--force", action="store_true",
+                   help="replace --out even if it holds files fabslam did not write")
     p.add_argument("--gps", type=Path, default=None,
                    help="GPS log to fuse (ENU CSV, NMEA GGA, KITTI OXTS folder, lat/lon CSV); "
                    "its frame and clock offset are estimated")
@@ -68,10 +76,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if args.map is not None:
             summary = run_into_map(args.sequence, args.map, config, fmt=args.format,
                                    frames=args.frames, vocabulary=args.vocab, export=args.out,
-                                   progress=bar).as_dict()
+                                   progress=bar, replace_existing=args.replace,
+                                   wait=not args.no_wait, force=args.force).as_dict()
         else:
             summary = run_sequence(args.sequence, args.out, config, fmt=args.format,
                                    frames=args.frames, vocabulary=args.vocab, gps=args.gps,
-                                   progress=bar).as_dict()
+                                   progress=bar, force=args.force).as_dict()
     print_json(summary)
     return 0

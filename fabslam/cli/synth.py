@@ -33,6 +33,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reuse", action="store_true",
                    help="keep --out as is if its synth.json holds the same settings")
     p.add_argument("--workers", type=positive_int, default=2, help="render threads")
+    p.add_argument("--force", action="store_true",
+                   help="replace --out even if it holds files fabslam did not write")
     p.set_defaults(handler=_cmd_synth)
 
 
@@ -47,6 +49,6 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     )
     with ProgressBar("synth", enabled=not args.quiet) as bar:
         summary = write_town(args.out, config, reuse=args.reuse, workers=args.workers,
-                             progress=bar)
+                             progress=bar, force=args.force)
     print_json(summary)
     return 0
