@@ -239,7 +239,7 @@ def test_regression_same_sequence_twice_into_a_map_is_refused_or_replaced(world,
     assert {p: p.read_bytes() for p in Path(m).rglob("*") if p.is_file()} == before
     assert main(["-q", "run", str(copy), "--frames", "12", "--map", m, "--replace"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["sessions"] == 1 and report["replaced"] == ["kitti-00"]
+    assert report["sessions"] == 1 and report["replaced"] == ["synth-00"]
     smap = load_map(m)
     assert [s.source for s in smap.sessions] == [str(copy)]
 

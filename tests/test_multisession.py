@@ -244,8 +244,8 @@ def test_merge_error_names_both_maps_and_the_differing_values(world, tmp_path: P
 def test_corridor_sessions_join_save_load_and_export(tmp_path: Path) -> None:
     """The whole map path in seconds: two runs of the rendered corridor (12 frames, one the
     first 8 of the other), a vocabulary of its own frames, join, save, load, export. The
-    corridor is too short for FAB-MAP to close anything (the town tests check joining), so
-    the two sessions stay two components, each in its own frame."""
+    first session's images are the second's first 8, so FAB-MAP (calibrated, verifying inside
+    its decision) joins them: one component, both sessions still within 2 cm of the truth."""
     from test_cli_run import _kitti_layout
 
     seq = open_sequence(_kitti_layout(tmp_path / "corridor"))
@@ -256,7 +256,7 @@ def test_corridor_sessions_join_save_load_and_export(tmp_path: Path) -> None:
     b = session_from_sequence(seq, vocab, CONFIG, lambda *_: None)
     smap, report = join_sessions(None, [a, b], seq.camera, vocab, CONFIG)
     assert [len(s.timestamps) for s in smap.sessions] == [8, 12]
-    assert smap.components() == [[0], [1]] and report["inter_session_accepted"] == 0
+    assert smap.components() == [[0, 1]] and report["inter_session_accepted"] > 0
     save_map(tmp_path / "m", smap)
     back = load_map(tmp_path / "m")
     assert back.components() == smap.components()

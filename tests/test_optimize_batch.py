@@ -22,7 +22,7 @@ from backend.graph.optimize import (
 from backend.graph.pcm import PcmConfig, adjoint, pcm_filter
 from backend.graph.posegraph import PoseGraph, planar_poses
 from fabslam.cli import main as cli
-from fabslam.core.errors import ConfigError
+from fabslam.core.errors import ConfigError, GraphError
 from fabslam.core.geometry import chain, inverse, make_pose, so3_exp
 from tests.conftest import need
 from tests.test_graph_synthetic import laps_2d, sphere_3d
@@ -350,21 +350,26 @@ def test_issue13_candidate_costs_are_gtsam_errors() -> None:
 def test_issue13_disconnected_graph_falls_back_with_a_note(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """lago fails on a graph of two parts (map::at): the start falls back with a note, each part
-    gets its own gauge, and the CLI exits 0 with the note in its JSON."""
+    """lago fails on a graph of two parts (map::at): the automatic start falls back with a
+    note, each part gets its own gauge, and the CLI exits 0 with the note in its JSON; a
+    forced chordal start is a one-line error naming the parts (issue 16)."""
     g, T, _ = laps_2d(np.random.default_rng(5), noise=0.05)
     h = g.n_vertices // 2
     g = g.select_edges((g.edge_a < h) == (g.edge_b < h))
-    for init in ("auto", "chordal"):
-        r = optimize(g, OptimizeConfig(init=init))
-        assert r.init_used in ("file", "odometry")
-        assert any("chordal initialisation failed" in n for n in r.init_notes)
+    r = optimize(g, OptimizeConfig(init="auto"))
+    assert r.init_used in ("file", "odometry")
+    assert any("chordal start skipped" in n and "2 parts" in n for n in r.init_notes)
+    with pytest.raises(GraphError, match="2 parts"):
+        optimize(g, OptimizeConfig(init="chordal"))
     src, out = tmp_path / "two.g2o", tmp_path / "out.g2o"
     write_g2o(src, g)
-    assert cli.main(["-q", "optimize", str(src), "--out", str(out), "--init", "chordal"]) == 0
+    assert cli.main(["-q", "optimize", str(src), "--out", str(out)]) == 0
     rep = json.loads(capsys.readouterr().out)
-    assert rep["init_used"] == "file" and "chordal" in rep["init_notes"][0]
+    assert rep["init_used"] in ("file", "odometry") and "chordal" in rep["init_notes"][0]
     assert read_g2o(out).n_vertices == g.n_vertices
+    assert cli.main(["-q", "optimize", str(src), "--out", str(tmp_path / "o2.g2o"),
+                     "--init", "chordal"]) == 1
+    assert "2 parts" in capsys.readouterr().err
 
 
 def test_issue13_progress_callback_sees_every_iteration() -> None:

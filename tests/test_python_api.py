@@ -94,7 +94,7 @@ def test_optimize_and_places_example_gives_what_the_commands_give(tmp_path: Path
     })
     capsys.readouterr()
     result, matches = ns["result"], ns["matches"]
-    assert set(wrong.tolist()) <= set(result["rejected_edges"])
+    assert set(wrong.tolist()) <= {e["id"] for e in result["rejected_edges"]}
     assert matches["images"] == 6
 
     assert main(["-q", "optimize", str(tmp_path / "graph.g2o"), "--out",

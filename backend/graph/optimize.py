@@ -332,8 +332,9 @@ def choose_start(
     on every shared benchmark graph (benchmarks/posegraph.py measures the final error from
     each start beside it), and a file that is already optimised keeps its own poses. When the
     chordal relaxation fails (e.g. a graph the initialiser cannot handle) the remaining
-    candidates are used and the failure is noted. A forced mode that fails falls back to the
-    file poses with a note, never a traceback. `extra` adds candidates (name -> values of
+    candidates are used and the failure is noted. A forced chordal start that cannot be made
+    (a disconnected graph) is a `GraphError`: the user asked for it, and the message names
+    the parts and the other starts. `extra` adds candidates (name -> values of
     every vertex), e.g. the Cauchy estimate of the PCM residual rounds.
     """
     if mode not in INIT_CHOICES:
@@ -348,8 +349,9 @@ def choose_start(
             try:
                 chordal_values = _chordal(graph, fg, index)
             except GraphError as exc:
-                other = "the best other start" if mode == "auto" else "the file poses"
-                notes.append(f"{exc}; started from {other}")
+                if mode != "auto":
+                    raise
+                notes.append(f"chordal start skipped: {exc}; started from the best other start")
                 logger.warning("%s", notes[-1])
                 continue
             poses[cand] = extract_poses(graph, chordal_values, index.keys)
