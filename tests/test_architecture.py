@@ -11,6 +11,7 @@ Layers, bottom up (a package may import its own modules and those of the layers 
     backend.graph       pose graphs, g2o, gtsam, optimisation     (core, evaluation)
     backend.gps         GPS readers, alignment, fusion            (core, evaluation, graph)
     backend.maps        the map format on disk                    (everything below but gps)
+    backend.dense       TSDF fusion, score volumes, PLY files     (core)
     fabslam.app         one sequence, many sessions, export, demo (everything below)
     fabslam.cli         the command line                          (everything)
 """
@@ -36,6 +37,7 @@ ALLOWED: dict[str, tuple[str, ...]] = {
     "backend.gps": ("fabslam.core", "backend.evaluation", "backend.graph", "backend.gps"),
     "backend.maps": ("fabslam.core", "sequences", "vo_frontend", "appearance",
                      "backend.evaluation", "backend.graph", "backend.maps"),
+    "backend.dense": ("fabslam.core", "backend.dense"),
     "backend": ("backend",),  # the package's own __init__
     "fabslam.app": ("fabslam.core", "sequences", "vo_frontend", "appearance", "backend",
                     "fabslam.app"),

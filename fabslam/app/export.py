@@ -6,6 +6,8 @@
     loops.csv                      every candidate within and across sessions, with verdicts
     report.json                    sessions, components, closures, metrics vs ground truth
     plots/map.png                  all sessions in one top view, one colour each, closures drawn
+    cloud.ply, mesh.ply, objects.json, plots/cloud.png
+                                   (with a dense result) see fabslam.app.dense
 
 Written atomically: the folder is built aside and renamed when complete.
 """
@@ -18,6 +20,7 @@ from backend.evaluation.plots import plot_trajectories_top
 from backend.graph.g2o import write_g2o
 from backend.maps.loops import loops_csv
 from backend.maps.sessions import SessionMap, camera_record
+from fabslam.app.dense import DenseResult, write_dense
 from fabslam.app.multisession import evaluate_map
 from fabslam.app.pipeline import loop_segments
 from fabslam.core.atomic import atomic_directory, write_text_atomic
@@ -50,10 +53,17 @@ def map_report(smap: SessionMap) -> dict:
     }
 
 
-def export_map(smap: SessionMap, out_dir: str | Path) -> dict:
-    """Write the export folder; returns the report it wrote."""
+def export_map(smap: SessionMap, out_dir: str | Path, dense: DenseResult | None = None) -> dict:
+    """Write the export folder; returns the report it wrote.
+
+    Args:
+        dense: dense maps of `smap`'s current poses (`fabslam.app.dense.dense_map`), written
+            beside the trajectories and reported under "dense".
+    """
     out_dir = Path(out_dir)
     report = map_report(smap)
+    if dense is not None:
+        report["dense"] = dense.report
     with atomic_directory(out_dir) as tmp:
         (tmp / "sessions").mkdir()
         trajectories = []
@@ -75,6 +85,8 @@ def export_map(smap: SessionMap, out_dir: str | Path) -> dict:
             title=f"{len(smap.sessions)} sessions, {n_comp} component(s), "
             f"{report['closures']['accepted']} closures", plane="xz",
         )
+        if dense is not None:
+            write_dense(tmp, dense)
         write_text_atomic(tmp / "report.json", dumps(report))
     return report
 

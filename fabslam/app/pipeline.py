@@ -25,6 +25,7 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -53,6 +54,9 @@ from sequences.base import Sequence as ImageSequence
 from vo_frontend.keyframes import Keyframe
 from vo_frontend.stereo import StereoVO, StereoVOConfig, VOResult
 from vo_frontend.verify import VerifyConfig, verify
+
+if TYPE_CHECKING:
+    from fabslam.app.dense import DenseResult
 
 logger = logging.getLogger(__name__)
 
@@ -503,8 +507,13 @@ def loop_segments(
     ]
 
 
-def write_run(out_dir: str | Path, seq: ImageSequence, result: RunResult) -> Path:
+def write_run(out_dir: str | Path, seq: ImageSequence, result: RunResult,
+              dense: DenseResult | None = None) -> Path:
     """Write a run's files into `out_dir` atomically (built aside, renamed when complete).
+
+    Args:
+        dense: dense maps of the run (`fabslam.app.dense.dense_run`), written beside the
+            trajectory (cloud.ply, ...) and reported under "dense".
 
     Returns:
         The output folder.
@@ -531,6 +540,11 @@ def write_run(out_dir: str | Path, seq: ImageSequence, result: RunResult) -> Pat
                 plots / "errors.png", dist, err, title=f"{seq.name}: ATE (SE3-aligned)"
             )
         report = dict(result.report)
+        if dense is not None:
+            from fabslam.app.dense import write_dense
+
+            write_dense(tmp, dense)
+            report["dense"] = dense.report
         report["outputs"] = sorted(
             str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()
         ) + ["report.json"]

@@ -7,6 +7,7 @@ import logging
 from pathlib import Path
 
 from fabslam.cli.common import SEQUENCE_FORMATS, ProgressBar, positive_int, print_json, usage_error
+from fabslam.cli.dense_options import add_dense_arguments, dense_config
 
 logger = logging.getLogger("fabslam")
 
@@ -35,6 +36,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gps", type=Path, default=None,
                    help="GPS log to fuse (ENU CSV, NMEA GGA, KITTI OXTS folder, lat/lon CSV); "
                    "its frame and clock offset are estimated")
+    add_dense_arguments(p)
     p.set_defaults(handler=_cmd_run)
 
 
@@ -45,6 +47,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     if args.out is None and args.map is None:
         raise usage_error(args, "run: give --out DIR, --map MAPDIR, or both")
+    if args.map is not None and args.out is None and dense_config(args) is not None:
+        raise usage_error(args, "run: --cloud/--scores write into --out; give --out DIR too")
     if args.map is not None and args.gps is not None:
         raise usage_error(args, "run: --gps fuses one session; it cannot be combined with --map")
     seq = open_sequence(args.sequence, args.format)
@@ -67,7 +71,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
         gps = read_gps(args.gps)
     with ProgressBar("VO", enabled=not args.quiet) as bar:
         result = process_sequence(seq, config, vocab, progress=bar, gps=gps)
-    write_run(args.out, seq, result)
+    dense = None
+    if (dcfg := dense_config(args)) is not None:
+        from fabslam.app.dense import dense_run
+
+        frames = sorted(kf.frame_index for kf in result.vo.keyframes)
+        with ProgressBar("dense", enabled=not args.quiet) as bar:
+            dense = dense_run(seq, result.T_w_frame, frames, dcfg, args.scores, progress=bar)
+    write_run(args.out, seq, result, dense=dense)
     counts = result.report["counts"]
     summary = {
         "out": str(args.out),
@@ -77,6 +88,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         "loops_accepted": counts["loops_accepted"],
         "frames_per_s": result.report["throughput"]["frames_per_s_after_first"],
     }
+    if dense is not None:
+        summary["dense"] = dense.report
     if result.report["gps"] is not None:
         summary["gps"] = {k: result.report["gps"][k]
                           for k in ("fixes_used", "gps_rmse_m", "offset_s")}
@@ -119,7 +132,14 @@ def _run_into_map(args: argparse.Namespace, seq, config) -> int:
     if args.out is not None:
         from fabslam.app.export import export_map
 
-        export_map(new_map, args.out)
+        dense = None
+        if (dcfg := dense_config(args)) is not None:
+            from fabslam.app.dense import dense_map
+
+            with ProgressBar("dense", enabled=not args.quiet) as bar:
+                dense = dense_map(new_map, dcfg, args.scores, progress=bar)
+            report["dense"] = dense.report
+        export_map(new_map, args.out, dense=dense)
         report["export"] = str(args.out)
     print_json(report)
     return 0

@@ -32,6 +32,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--movers", type=nonneg_int, default=6,
                    help="moving vehicles per session (default 6)")
     p.add_argument("--no-depth", action="store_true", help="do not write depth images")
+    p.add_argument("--objects", type=nonneg_int, default=0,
+                   help="objects of each of three classes to detect, with per-frame detector "
+                   "score images in scores/ (default 0: none)")
     p.add_argument("--reuse", action="store_true",
                    help="keep --out as is if its synth.json holds the same settings")
     p.add_argument("--workers", type=positive_int, default=2, help="render threads")
@@ -47,7 +50,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     config = TownConfig(
         seed=args.seed, n_sessions=args.sessions, n_frames=args.frames, width=args.width,
         height=args.height, blocks=args.blocks, movers_per_session=args.movers,
-        write_depth=not args.no_depth,
+        write_depth=not args.no_depth, objects_per_class=args.objects,
     )
     start = time.perf_counter()
     make = ensure_town if args.reuse else generate_town

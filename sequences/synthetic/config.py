@@ -47,6 +47,9 @@ class TownConfig:
         gps_dropout_rate: probability per fix that a dropout (3-10 missing fixes) starts.
         gps_outlier_rate: probability per fix of a multipath outlier (15-50 m off).
         write_depth: also write depth images of cam0.
+        objects_per_class: objects of each class to detect (sequences.synthetic.objects)
+            placed on the sidewalks, with per-frame detector score images; 0 (the default)
+            leaves the town and its files exactly as without the option.
     """
 
     seed: int = 0
@@ -72,6 +75,7 @@ class TownConfig:
     gps_dropout_rate: float = 0.02
     gps_outlier_rate: float = 0.02
     write_depth: bool = True
+    objects_per_class: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "speed_range_mps", tuple(float(v) for v in self.speed_range_mps))
@@ -84,6 +88,7 @@ class TownConfig:
         _check_int("blocks", self.blocks, 3, 20)
         _check_int("movers_per_session", self.movers_per_session, 0, 200)
         _check_int("changed_facades", self.changed_facades, 0)
+        _check_int("objects_per_class", self.objects_per_class, 0, 1000)
         if self.fx is not None:
             _check_positive("fx", self.fx)
         for name in (
@@ -141,6 +146,9 @@ class TownConfig:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples become lists)."""
         out = asdict(self)
+        if not self.objects_per_class:
+            # absent when off, so synth.json of towns without objects stays byte-identical
+            del out["objects_per_class"]
         for k, v in out.items():
             if isinstance(v, tuple):
                 out[k] = list(v)

@@ -16,6 +16,9 @@ several sessions, GPS and place ground truth (the embedded default of fabslam).
     gps/NN_gga.nmea                the same epochs as $GPGGA sentences around `gps_origin`
     gps/truth.json                 origin, ENU pipeline, T_enu_town, per-session time offsets,
                                    outlier epochs
+    scores/NN/%06d.png             (if objects_per_class) detector scores of cam0, RGB = the
+                                   three object classes, score = value / 255; classes.txt
+    objects/NN_visible.csv         (likewise) frame,object,pixels: objects visible in cam0
     places/index.csv               global frame index -> session, frame, time, image, pose
     places/pairs.csv               same-place pairs i < j (global indices), revisit flag
     places/truth.npy               (if N <= DENSE_PLACES_MAX) N x N uint8: 2 revisit, 1 same
@@ -56,6 +59,7 @@ from sequences.synthetic.gps import (
     write_enu_csv,
     write_gga,
 )
+from sequences.synthetic.objects import OBJECT_CLASSES, classes_txt, score_maps
 from sequences.synthetic.places import (
     PLACE_DIST_M,
     PLACE_HEADING_DEG,
@@ -70,7 +74,7 @@ from sequences.synthetic.render import (
     render_stereo,
 )
 from sequences.synthetic.route import Route, plan_route
-from sequences.synthetic.town import Town, build_town, place_movers
+from sequences.synthetic.town import KIND_OBJECT, Town, build_town, place_movers
 
 __all__ = [
     "Conditions",
@@ -243,9 +247,12 @@ def generate_town(
         for plan in plans:
             _write_session_files(tmp, plan, camera, config)
             done = _render_session(tmp, town, plan, camera, config, workers, report, done, total)
+        objects = _write_objects(tmp, town, plans, camera, config) if town.objects else None
         gps_truth = _write_gps(tmp, plans, config)
         places = _write_places(tmp, plans)
         meta = _metadata(town, plans, camera, gps_truth, places)
+        if objects is not None:
+            meta["objects"] = objects
         write_text_atomic(tmp / "synth.json", json.dumps(meta, indent=2) + "\n")
     return out
 
@@ -323,6 +330,45 @@ def _render_session(
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
     return done
+
+
+def _write_objects(root: Path, town: Town, plans: list[SessionPlan], camera: StereoCamera,
+                   config: TownConfig) -> dict[str, object]:
+    """Score images and visibility of the town's objects in every frame (objects opt-in)."""
+    static = town.planes
+    is_obj = static.kind == KIND_OBJECT
+    obj_class = np.array([ob.cls for ob in town.objects])
+    seen_frames = {}
+    for plan in plans:
+        folder = root / "scores" / plan.name
+        folder.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(folder / "classes.txt", classes_txt())
+        rows = ["frame,object,pixels"]
+        frames = np.zeros(len(town.objects), np.int64)
+        for k in range(len(plan.t)):
+            geo = cast_geometry(town, plan.T_town_cam0[k], camera.left, plan.conditions,
+                                float(plan.t[k]))
+            pl = geo.plane
+            ok = (pl >= 0) & (pl < len(static))
+            hit = np.where(ok, pl, 0)
+            oid = np.where(ok & is_obj[hit], static.owner[hit], -1)
+            ids, counts = np.unique(oid[oid >= 0], return_counts=True)
+            rows.extend(f"{k},{i},{n}" for i, n in zip(ids, counts, strict=True))
+            frames[ids] += 1
+            scores = score_maps(_rng(config, 0x5C0E, plan.index, k), oid, obj_class,
+                                len(OBJECT_CLASSES))
+            rgb = np.clip(scores * 255.0 + 0.5, 0, 255).astype(np.uint8)
+            _imwrite(folder / f"{k:06d}.png", np.ascontiguousarray(rgb[:, :, ::-1]))
+        write_text_atomic(root / "objects" / f"{plan.name}_visible.csv", "\n".join(rows) + "\n")
+        seen_frames[plan.name] = frames.tolist()
+    return {
+        "classes": [{"name": n, "size_m": w, "height_m": h} for n, w, h in OBJECT_CLASSES],
+        "position": "town frame (m): footprint centre at half height",
+        "items": [ob.to_json() for ob in town.objects],
+        "frames_visible": seen_frames,
+        "scores": "scores/NN/%06d.png: RGB = classes 0, 1, 2, score = value / 255",
+        "visible": "objects/NN_visible.csv: frame,object,pixels of cam0",
+    }
 
 
 def _write_gps(root: Path, plans: list[SessionPlan], config: TownConfig) -> dict[str, object]:

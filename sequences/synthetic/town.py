@@ -26,6 +26,13 @@ import numpy as np
 
 from fabslam.core.errors import ConfigError
 from sequences.synthetic.config import TownConfig
+from sequences.synthetic.objects import (
+    OBJECT_CLASSES,
+    TownObject,
+    object_rows,
+    object_texture,
+    place_objects,
+)
 from sequences.synthetic.textures import (
     Atlas,
     Motifs,
@@ -56,6 +63,7 @@ MOVER_H_RANGE = (2.6, 3.4)
 SKY_ROWS = 256
 
 KIND_STREET_FACE, KIND_OTHER_FACE, KIND_POLE, KIND_COLUMN, KIND_MOVER = range(5)
+KIND_OBJECT = 5  # the objects to detect (sequences.synthetic.objects), owner = object index
 
 
 @dataclass(frozen=True)
@@ -170,6 +178,7 @@ class Town:
         extent_m: town side (m); blocks span [0, extent_m]^2.
         lane_offset_m: lane centre distance from the street centre line (m).
         n_buildings: number of buildings.
+        objects: the objects to detect (empty unless `config.objects_per_class`).
     """
 
     config: TownConfig
@@ -187,6 +196,7 @@ class Town:
     extent_m: float
     lane_offset_m: float
     n_buildings: int
+    objects: tuple[TownObject, ...] = ()
 
     def session_planes(self, session: int) -> PlaneSet:
         """The static planes with the textures of `session`."""
@@ -268,6 +278,14 @@ def build_town(config: TownConfig) -> Town:
             rows.append((p0, p1, h, False, tex, 0.0, kind, b))
 
     rows.extend(_furniture(rng_layout, rng_tex, motifs, texs, lines, B, P, nb, res))
+    objects: list[TownObject] = []
+    if config.objects_per_class:
+        # a generator of its own, so that the rest of the town is the same with or without them
+        rng_obj = np.random.default_rng(np.random.SeedSequence([config.seed, 0x0B7EC7]))
+        objects = place_objects(rng_obj, lines, B, P, nb, config.objects_per_class)
+        obj_tex = [texs.add(object_texture(c, w, h, max(res, 40.0)), w, h)
+                   for c, (_, w, h) in enumerate(OBJECT_CLASSES)]
+        rows.extend(object_rows(objects, obj_tex, KIND_OBJECT))
     static = _planes(rows)
 
     session_textures = [static.texture.copy()]
@@ -329,6 +347,7 @@ def build_town(config: TownConfig) -> Town:
         extent_m=float(extent),
         lane_offset_m=lane_offset(config),
         n_buildings=len(boxes),
+        objects=tuple(objects),
     )
 
 

@@ -1,0 +1,380 @@
+"""Voxel maps of per-frame detector scores: 3-D objects from 2-D score images (the Hough-volume
+method of the thesis chapter in ../shared/references/voxel-hough-object-maps-thesis-ch5.txt).
+
+Every frame's score image (one channel per class) is back-projected with its depth along the
+frame's (optimised) pose into a sparse voxel volume per class; the volumes are summed over all
+frames, and only at the end thresholded and non-maximum-suppressed with each class's
+approximate bounding volume. Unlike the thesis, which spreads each score along the whole ray,
+a vote lands at the pixel's depth pushed half the object's size further along the ray: the
+centre of a convex object lies about that far behind its visible surface, whichever side the
+camera sees.
+
+A vote weighs score x the pixel's footprint at its depth (z^2 / (fx fy), m^2), so an object's
+vote per frame is about its visible area times the detector's confidence, whatever its distance.
+
+Score folder layout (`read_score_folder`):
+
+    DIR/classes.txt   optional; one line per class, in channel order: "name width_m
+                      [height_m]" (the object's approximate horizontal and vertical extent:
+                      the bounding volume of the non-maximum suppression; height = width when
+                      absent). Without it: classes class0, class1, ... of 1 m.
+    DIR/%06d.npy      one per input frame (file k = frame k): (H, W, C) or (H, W) float scores
+                      >= 0; or
+    DIR/%06d.png      8-bit grey (one class) or RGB (up to three classes: R = class 0, G = 1,
+                      B = 2); score = value / 255.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from fabslam.core.camera import PinholeCamera
+from fabslam.core.errors import ConfigError, DatasetError, FabslamError
+
+_BITS = 21
+_OFF = 1 << (_BITS - 1)
+
+
+@dataclass(frozen=True)
+class ObjectClass:
+    """A detector class: its name and approximate size.
+
+    Attributes:
+        name: one word.
+        width_m: horizontal extent (m): votes land half of it behind the visible surface, and
+            it is the horizontal diameter of the bounding volume.
+        height_m: vertical extent (m) of the bounding volume; `width_m` when None.
+    """
+
+    name: str
+    width_m: float = 1.0
+    height_m: float | None = None
+
+    def __post_init__(self) -> None:
+        if not self.name or any(c.isspace() for c in self.name):
+            raise ConfigError(f"ObjectClass: name must be one word, found {self.name!r}")
+        if self.height_m is None:
+            object.__setattr__(self, "height_m", self.width_m)
+        for v in (self.width_m, self.height_m):
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"ObjectClass {self.name}: sizes must be > 0, found {v}")
+
+
+@dataclass(frozen=True)
+class DetectionConfig:
+    """Settings of the score volume and its detections.
+
+    Attributes:
+        voxel_m: voxel side of the score volumes (m); 0.1 m is a third of the smallest town
+            object (0.3 m bollards).
+        min_score: pixels scoring below this are not back-projected (noise floor; the town's
+            simulated detector has 0.05 pixel noise, so 0.1 drops nearly all of it).
+        threshold: minimum summed vote in an object's bounding volume (m^2 of visible area x
+            score, summed over frames). Chosen on the synthetic town seed 1 (never the
+            benchmark's seed 0): true objects collect 0.8-20, single-frame false responses
+            rarely 0.3.
+        min_frames: a detection must be supported by at least this many frames (false responses
+            of a detector are not consistent across views; true objects are).
+        depth_max_m: votes deeper than this are dropped (stereo depth error grows as z^2;
+            the fusion's 15 m, see FusionConfig).
+    """
+
+    voxel_m: float = 0.1
+    min_score: float = 0.1
+    threshold: float = 0.5
+    min_frames: int = 3
+    depth_max_m: float = 15.0
+
+    def __post_init__(self) -> None:
+        for name in ("voxel_m", "threshold", "depth_max_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"DetectionConfig.{name} must be > 0, found {v}")
+        if not (math.isfinite(self.min_score) and self.min_score >= 0):
+            raise ConfigError(f"DetectionConfig.min_score must be >= 0, found {self.min_score}")
+        if isinstance(self.min_frames, bool) or not isinstance(self.min_frames, int) \
+                or self.min_frames < 1:
+            raise ConfigError(f"DetectionConfig.min_frames must be an integer >= 1, found "
+                              f"{self.min_frames!r}")
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One 3-D object.
+
+    Attributes:
+        class_index, class_name: its class.
+        position: (3,) score-weighted centre of the votes in its bounding volume (map frame, m).
+        score: summed vote in the bounding volume (m^2 x score).
+        frames: number of frames that voted inside the bounding volume.
+    """
+
+    class_index: int
+    class_name: str
+    position: np.ndarray
+    score: float
+    frames: int
+
+    def to_json(self) -> dict:
+        return {"class": self.class_name, "class_index": self.class_index,
+                "position": [round(float(v), 4) for v in self.position],
+                "score": round(self.score, 5), "frames": self.frames}
+
+
+def _pack(ijk: np.ndarray) -> np.ndarray:
+    q = ijk.astype(np.int64) + _OFF
+    return (q[:, 0] << (2 * _BITS)) | (q[:, 1] << _BITS) | q[:, 2]
+
+
+def _unpack(keys: np.ndarray) -> np.ndarray:
+    mask = (1 << _BITS) - 1
+    return np.stack([(keys >> (2 * _BITS)) & mask, (keys >> _BITS) & mask, keys & mask],
+                    axis=1) - _OFF
+
+
+class ScoreVolume:
+    """Sparse per-class voxel volumes of summed detector votes.
+
+    Args:
+        classes: the detector's classes, in channel order.
+        camera: intrinsics of the score and depth images.
+        config: volume and detection settings.
+        up: (3,) the map frame's up direction, for the bounding volumes (a vertical cylinder-
+            like ellipsoid of the class's width and height); None: spheres of the width.
+    """
+
+    def __init__(self, classes: tuple[ObjectClass, ...], camera: PinholeCamera,
+                 config: DetectionConfig | None = None, up: np.ndarray | None = None) -> None:
+        if not classes:
+            raise ConfigError("ScoreVolume: no classes")
+        self.classes = tuple(classes)
+        self.camera = camera
+        self.config = config or DetectionConfig()
+        self.up = None if up is None else np.asarray(up, np.float64) / np.linalg.norm(up)
+        self._keys: list[list[np.ndarray]] = [[] for _ in classes]
+        self._votes: list[list[np.ndarray]] = [[] for _ in classes]
+        self._frames: list[list[np.ndarray]] = [[] for _ in classes]
+        cam = camera
+        vv, uu = np.mgrid[0 : cam.height, 0 : cam.width]
+        self._xn = ((uu - cam.cx) / cam.fx).astype(np.float64)
+        self._yn = ((vv - cam.cy) / cam.fy).astype(np.float64)
+        self.n_frames = 0
+
+    def add(self, scores: np.ndarray, depth: np.ndarray, T_w_c: np.ndarray,
+            frame: int) -> None:
+        """Vote with one frame.
+
+        Args:
+            scores: (H, W, C) float scores >= 0, C = number of classes.
+            depth: (H, W) depth z (m) of the same pixels; 0 = none.
+            T_w_c: (4, 4) camera pose in the map frame.
+            frame: the frame's index (counted per detection).
+
+        Raises:
+            FabslamError: shapes do not match the camera or the classes.
+        """
+        cam, cfg = self.camera, self.config
+        s = np.asarray(scores, np.float32)
+        if s.ndim == 2:
+            s = s[:, :, None]
+        if s.shape != (cam.height, cam.width, len(self.classes)):
+            raise FabslamError(f"score volume: scores are {s.shape}, expected "
+                               f"({cam.height}, {cam.width}, {len(self.classes)})")
+        if np.shape(depth) != (cam.height, cam.width):
+            raise FabslamError(f"score volume: depth is {np.shape(depth)}, expected "
+                               f"({cam.height}, {cam.width})")
+        d = np.asarray(depth, np.float64)
+        valid = np.isfinite(d) & (d > 0) & (d <= cfg.depth_max_m)
+        T = np.asarray(T_w_c, np.float64)
+        for c, cls in enumerate(self.classes):
+            ok = valid & (s[:, :, c] > cfg.min_score)
+            if not ok.any():
+                continue
+            z = d[ok]
+            ray = np.stack([self._xn[ok], self._yn[ok], np.ones_like(z)], axis=1)
+            norm = np.linalg.norm(ray, axis=1)
+            # push the vote half the object's size behind the visible surface, along the ray
+            z_c = z + 0.5 * cls.width_m / norm
+            p = (ray * z_c[:, None]) @ T[:3, :3].T + T[:3, 3]
+            w = s[:, :, c][ok].astype(np.float64) * z**2 / (cam.fx * cam.fy)
+            keys = _pack(np.floor(p / cfg.voxel_m))
+            uk, inv = np.unique(keys, return_inverse=True)
+            self._keys[c].append(uk)
+            self._votes[c].append(np.bincount(inv.reshape(-1), weights=w, minlength=len(uk)))
+            self._frames[c].append(np.full(len(uk), frame, np.int64))
+        self.n_frames += 1
+
+    def volume(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """Centres (M, 3) of the occupied voxels of class c and their summed votes (M,)."""
+        if not self._keys[c]:
+            return np.zeros((0, 3)), np.zeros(0)
+        keys = np.concatenate(self._keys[c])
+        uk, inv = np.unique(keys, return_inverse=True)
+        votes = np.bincount(inv.reshape(-1), weights=np.concatenate(self._votes[c]),
+                            minlength=len(uk))
+        return (_unpack(uk) + 0.5) * self.config.voxel_m, votes
+
+    def detect(self) -> list[Detection]:
+        """Threshold and non-maximum suppression of every class's summed volume.
+
+        For each voxel the votes within the class's bounding volume (an ellipsoid of the
+        class's width and height centred on it) are summed; the best voxel above the threshold
+        becomes a detection (if enough frames voted in it), every candidate within twice the
+        bounding volume is suppressed, and so on.
+
+        Raises:
+            FabslamError: no frame was added.
+        """
+        if self.n_frames == 0:
+            raise FabslamError("score volume: empty (no frame was added)")
+        cfg = self.config
+        out: list[Detection] = []
+        for c, cls in enumerate(self.classes):
+            if not self._keys[c]:
+                continue
+            keys = np.concatenate(self._keys[c])
+            frames = np.concatenate(self._frames[c])
+            uk, inv = np.unique(keys, return_inverse=True)
+            inv = inv.reshape(-1)
+            votes = np.bincount(inv, weights=np.concatenate(self._votes[c]), minlength=len(uk))
+            pos = (_unpack(uk) + 0.5) * cfg.voxel_m
+            r = max(0.5 * cls.width_m, cfg.voxel_m)
+            q = pos
+            if self.up is not None:
+                # scale heights so that the ellipsoid becomes a sphere of radius r
+                q = pos + np.outer(pos @ self.up, self.up) * (cls.width_m / cls.height_m - 1.0)
+            tree = cKDTree(q)
+            near = tree.sparse_distance_matrix(tree, r, output_type="coo_matrix")
+            smooth = np.bincount(near.row, weights=votes[near.col], minlength=len(uk))
+            # candidates in decreasing summed vote; each accepted one suppresses its neighbours
+            order = np.argsort(-smooth, kind="stable")
+            order = order[smooth[order] >= cfg.threshold]
+            suppressed = np.zeros(len(uk), bool)
+            for i in order:
+                if suppressed[i]:
+                    continue
+                members = np.asarray(tree.query_ball_point(q[i], r), np.int64)
+                n_frames = len(np.unique(frames[np.isin(inv, members)]))
+                suppressed[np.asarray(tree.query_ball_point(q[i], 2 * r), np.int64)] = True
+                if n_frames < cfg.min_frames:
+                    continue
+                w = votes[members]
+                centre = (pos[members] * w[:, None]).sum(0) / w.sum()
+                out.append(Detection(c, cls.name, centre, float(smooth[i]), int(n_frames)))
+        return out
+
+
+@dataclass(frozen=True)
+class ScoreFolder:
+    """A folder of per-frame score images (layout in the module docstring).
+
+    Attributes:
+        root: the folder.
+        classes: the classes, in channel order.
+        paths: one file per frame.
+    """
+
+    root: Path
+    classes: tuple[ObjectClass, ...]
+    paths: tuple[Path, ...]
+
+    def read(self, frame: int, height: int, width: int) -> np.ndarray:
+        """(H, W, C) float32 scores of one frame.
+
+        Raises:
+            DatasetError: unreadable file, wrong size or wrong number of channels.
+        """
+        path = self.paths[frame]
+        if path.suffix == ".npy":
+            try:
+                s = np.load(path, allow_pickle=False)
+            except (OSError, ValueError) as exc:
+                raise DatasetError(f"{path}: cannot read score array ({exc})") from exc
+            if s.dtype.kind not in "fiu":
+                raise DatasetError(f"{path}: score array has dtype {s.dtype}, expected float")
+            s = s.astype(np.float32)
+        else:
+            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise DatasetError(f"{path}: cannot read score image")
+            if img.dtype != np.uint8:
+                raise DatasetError(f"{path}: score image is {img.dtype}, expected 8-bit")
+            if img.ndim == 3:
+                img = img[:, :, 2::-1] if img.shape[2] >= 3 else img
+            s = img.astype(np.float32) / 255.0
+        if s.ndim == 2:
+            s = s[:, :, None]
+        n = len(self.classes)
+        if s.ndim != 3 or s.shape[:2] != (height, width):
+            raise DatasetError(f"{path}: score image is {s.shape[1] if s.ndim > 1 else '?'}x"
+                               f"{s.shape[0]}, the camera is {width}x{height}")
+        if path.suffix == ".png" and s.shape[2] == 3 and n < 3:
+            s = s[:, :, :n]
+        if s.shape[2] != n:
+            raise DatasetError(f"{path}: {s.shape[2]} score channel(s), {self.root} has {n} "
+                               "class(es)")
+        if not np.all(np.isfinite(s)) or s.min() < 0:
+            raise DatasetError(f"{path}: scores must be finite and >= 0")
+        return s
+
+
+_FRAME_FILE = re.compile(r"^(\d+)\.(npy|png)$")
+
+
+def read_score_folder(root: str | Path, n_frames: int) -> ScoreFolder:
+    """The score images of a sequence of `n_frames` frames.
+
+    Raises:
+        DatasetError: missing folder, a bad classes.txt, or not exactly one score file per
+            frame (named %06d by frame index).
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: score folder not found")
+    files = {}
+    for p in sorted(root.iterdir()):
+        m = _FRAME_FILE.match(p.name)
+        if m:
+            k = int(m.group(1))
+            if k in files:
+                raise DatasetError(f"{p}: frame {k} has two score files ({files[k].name})")
+            files[k] = p
+    if len(files) != n_frames or (files and max(files) != n_frames - 1):
+        raise DatasetError(f"{root}: {len(files)} score file(s) for {n_frames} frames (expected "
+                           f"one per frame, 000000 to {n_frames - 1:06d})")
+    classes_txt = root / "classes.txt"
+    if classes_txt.is_file():
+        classes = []
+        for ln, line in enumerate(classes_txt.read_text().splitlines(), 1):
+            parts = line.split("#")[0].split()
+            if not parts:
+                continue
+            try:
+                if len(parts) > 3:
+                    raise ValueError("too many fields")
+                sizes = [float(v) for v in parts[1:]]
+                classes.append(ObjectClass(parts[0], *sizes))
+            except (ValueError, ConfigError) as exc:
+                raise DatasetError(f"{classes_txt}:{ln}: expected 'name width_m [height_m]', found "
+                                   f"{line!r}") from exc
+        if not classes:
+            raise DatasetError(f"{classes_txt}: no classes")
+    else:
+        first = files[0]
+        if first.suffix == ".npy":
+            shape = np.load(first, mmap_mode="r", allow_pickle=False).shape
+            n = 1 if len(shape) == 2 else shape[2]
+        else:
+            img = cv2.imread(str(first), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise DatasetError(f"{first}: cannot read score image")
+            n = 1 if img.ndim == 2 else 3
+        classes = [ObjectClass(f"class{k}") for k in range(n)]
+    return ScoreFolder(root, tuple(classes), tuple(files[k] for k in range(n_frames)))
