@@ -145,6 +145,7 @@ class TsdfFusion:
         )
         self._K = o3c.Tensor(camera.K.astype(np.float64), o3c.float64)
         self.frames = 0
+        self.frames_without_depth = 0
 
     def integrate(self, depth: np.ndarray, image: np.ndarray, T_w_c: np.ndarray) -> None:
         """Fuse one depth image.
@@ -174,6 +175,10 @@ class TsdfFusion:
         cimg = o3d.t.geometry.Image(o3c.Tensor(color))
         extrinsic = o3c.Tensor(np.linalg.inv(np.asarray(T_w_c, np.float64)), o3c.float64)
         c = self.config
+        if not np.any((d > 0) & (d <= c.depth_max_m)):
+            # open3d aborts on a frame that touches no block; such a frame adds nothing
+            self.frames_without_depth += 1
+            return
         blocks = self._vbg.compute_unique_block_coordinates(
             dimg, self._K, extrinsic, 1.0, float(c.depth_max_m), float(c.trunc_voxels))
         self._vbg.integrate(blocks, dimg, cimg, self._K, self._K, extrinsic, 1.0,
@@ -198,6 +203,10 @@ class TsdfFusion:
             FabslamError: nothing was fused, or no voxel reached `min_weight`.
         """
         if self.frames == 0:
+            if self.frames_without_depth:
+                raise FabslamError(f"fusion: the volume holds no surface: none of the "
+                                   f"{self.frames_without_depth} frame(s) has depth within "
+                                   f"{self.config.depth_max_m:g} m")
             raise FabslamError("fusion: the volume is empty (no frame was integrated)")
         m = self._vbg.extract_triangle_mesh(float(self.config.min_weight))
         v = m.vertex.positions.numpy().astype(np.float64)

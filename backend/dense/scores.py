@@ -9,8 +9,10 @@ a vote lands at the pixel's depth pushed half the object's size further along th
 centre of a convex object lies about that far behind its visible surface, whichever side the
 camera sees.
 
-A vote weighs score x the pixel's footprint at its depth (z^2 / (fx fy), m^2), so an object's
-vote per frame is about its visible area times the detector's confidence, whatever its distance.
+A vote weighs score x the pixel's footprint at its depth (z^2 / (fx fy), m^2) divided by the
+class's frontal area (width x height), so an object's vote per frame is about the detector's
+confidence times the share of the object it sees, whatever its distance and size: a summed
+score of 3 is about three full views at full confidence.
 
 Score folder layout (`read_score_folder`):
 
@@ -76,10 +78,9 @@ class DetectionConfig:
             object (0.3 m bollards).
         min_score: pixels scoring below this are not back-projected (noise floor; the town's
             simulated detector has 0.05 pixel noise, so 0.1 drops nearly all of it).
-        threshold: minimum summed vote in an object's bounding volume (m^2 of visible area x
-            score, summed over frames). Chosen on the synthetic town seed 1 (never the
-            benchmark's seed 0): true objects collect 0.8-20, single-frame false responses
-            rarely 0.3.
+        threshold: minimum summed vote in an object's bounding volume (about the number of
+            full views at full confidence, see the module docstring). Chosen on the synthetic
+            town seed 1 (never the benchmark's seed 0).
         min_frames: a detection must be supported by at least this many frames (false responses
             of a detector are not consistent across views; true objects are).
         depth_max_m: votes deeper than this are dropped (stereo depth error grows as z^2;
@@ -112,7 +113,7 @@ class Detection:
     Attributes:
         class_index, class_name: its class.
         position: (3,) score-weighted centre of the votes in its bounding volume (map frame, m).
-        score: summed vote in the bounding volume (m^2 x score).
+        score: summed vote in the bounding volume (about full views x confidence).
         frames: number of frames that voted inside the bounding volume.
     """
 
@@ -146,8 +147,8 @@ class ScoreVolume:
         classes: the detector's classes, in channel order.
         camera: intrinsics of the score and depth images.
         config: volume and detection settings.
-        up: (3,) the map frame's up direction, for the bounding volumes (a vertical cylinder-
-            like ellipsoid of the class's width and height); None: spheres of the width.
+        up: (3,) the map frame's up direction, for the bounding volumes (boxes of the class's
+            width and height); None: cubes of the width.
     """
 
     def __init__(self, classes: tuple[ObjectClass, ...], camera: PinholeCamera,
@@ -203,7 +204,8 @@ class ScoreVolume:
             # push the vote half the object's size behind the visible surface, along the ray
             z_c = z + 0.5 * cls.width_m / norm
             p = (ray * z_c[:, None]) @ T[:3, :3].T + T[:3, 3]
-            w = s[:, :, c][ok].astype(np.float64) * z**2 / (cam.fx * cam.fy)
+            area = cls.width_m * cls.height_m
+            w = s[:, :, c][ok].astype(np.float64) * z**2 / (cam.fx * cam.fy * area)
             keys = _pack(np.floor(p / cfg.voxel_m))
             uk, inv = np.unique(keys, return_inverse=True)
             self._keys[c].append(uk)
@@ -224,8 +226,8 @@ class ScoreVolume:
     def detect(self) -> list[Detection]:
         """Threshold and non-maximum suppression of every class's summed volume.
 
-        For each voxel the votes within the class's bounding volume (an ellipsoid of the
-        class's width and height centred on it) are summed; the best voxel above the threshold
+        For each voxel the votes within the class's bounding volume (a box of the class's
+        width and height centred on it, its sides along the map axes) are summed; the best voxel above the threshold
         becomes a detection (if enough frames voted in it), every candidate within twice the
         bounding volume is suppressed, and so on.
 
@@ -248,10 +250,10 @@ class ScoreVolume:
             r = max(0.5 * cls.width_m, cfg.voxel_m)
             q = pos
             if self.up is not None:
-                # scale heights so that the ellipsoid becomes a sphere of radius r
+                # scale heights so that the bounding box becomes a cube of half-side r
                 q = pos + np.outer(pos @ self.up, self.up) * (cls.width_m / cls.height_m - 1.0)
             tree = cKDTree(q)
-            near = tree.sparse_distance_matrix(tree, r, output_type="coo_matrix")
+            near = tree.sparse_distance_matrix(tree, r, p=np.inf, output_type="coo_matrix")
             smooth = np.bincount(near.row, weights=votes[near.col], minlength=len(uk))
             # candidates in decreasing summed vote; each accepted one suppresses its neighbours
             order = np.argsort(-smooth, kind="stable")
@@ -260,9 +262,9 @@ class ScoreVolume:
             for i in order:
                 if suppressed[i]:
                     continue
-                members = np.asarray(tree.query_ball_point(q[i], r), np.int64)
+                members = np.asarray(tree.query_ball_point(q[i], r, p=np.inf), np.int64)
                 n_frames = len(np.unique(frames[np.isin(inv, members)]))
-                suppressed[np.asarray(tree.query_ball_point(q[i], 2 * r), np.int64)] = True
+                suppressed[np.asarray(tree.query_ball_point(q[i], 2 * r, p=np.inf), np.int64)] = True
                 if n_frames < cfg.min_frames:
                     continue
                 w = votes[members]

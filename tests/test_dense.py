@@ -1,0 +1,321 @@
+"""Dense maps: TSDF fusion of exact depth of known geometry, F-scores, voxel score volumes with
+known object positions, score-folder and depth errors, the town's opt-in objects, the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from backend.dense.evaluate import fscore, match_objects
+from backend.dense.fusion import FusionConfig, NaiveCloud, TsdfFusion, backproject, block_count_for
+from backend.dense.io import write_ply_cloud, write_ply_mesh
+from backend.dense.scores import DetectionConfig, ObjectClass, ScoreVolume, read_score_folder
+from fabslam.core.camera import PinholeCamera
+from fabslam.core.errors import ConfigError, DatasetError, FabslamError
+
+CAM = PinholeCamera(160.0, 160.0, 79.5, 59.5, 160, 120)
+WALL_Z = 6.0  # a wall at world z = 6 m, facing the cameras
+GROUND_Y = 1.5  # the ground plane y = 1.5 m (camera y points down)
+
+
+def _pose(x: float) -> np.ndarray:
+    T = np.eye(4)
+    T[0, 3] = x
+    return T
+
+
+def _scene_depth(T_w_c: np.ndarray) -> np.ndarray:
+    """Exact depth of the wall and the ground seen by a camera translated along x."""
+    vv, uu = np.mgrid[0 : CAM.height, 0 : CAM.width].astype(np.float64)
+    yn = (vv - CAM.cy) / CAM.fy
+    z_wall = np.full_like(yn, WALL_Z - T_w_c[2, 3])
+    with np.errstate(divide="ignore"):
+        z_ground = np.where(yn > 0, (GROUND_Y - T_w_c[1, 3]) / yn, np.inf)
+    return np.minimum(z_wall, z_ground).astype(np.float32)
+
+
+def _truth_samples(poses: list[np.ndarray], spacing: float = 0.02) -> np.ndarray:
+    """The visible wall and ground, sampled analytically (not from the depth images)."""
+    xs = [T[0, 3] for T in poses]
+    half = WALL_Z * (CAM.width / 2) / CAM.fx
+    x = np.arange(min(xs) - half, max(xs) + half, spacing)
+    y = np.arange(-WALL_Z * CAM.cy / CAM.fy, GROUND_Y, spacing)
+    X, Y = np.meshgrid(x, y)
+    wall = np.stack([X.ravel(), Y.ravel(), np.full(X.size, WALL_Z)], 1)
+    # the ground is visible from z = GROUND_Y * fy / (H - 1 - cy) to the wall
+    z0 = GROUND_Y * CAM.fy / (CAM.height - 1 - CAM.cy)
+    z = np.arange(z0, WALL_Z, spacing)
+    X, Z = np.meshgrid(x, z)
+    ground = np.stack([X.ravel(), np.full(X.size, GROUND_Y), Z.ravel()], 1)
+    pts = np.concatenate([wall, ground])
+    # keep what at least one camera sees (inside its horizontal field of view)
+    seen = np.zeros(len(pts), bool)
+    for T in poses:
+        seen |= np.abs(pts[:, 0] - T[0, 3]) <= pts[:, 2] * (CAM.width / 2 - 1) / CAM.fx
+    return pts[seen]
+
+
+POSES = [_pose(0.3 * k) for k in range(6)]
+
+
+def test_fscore_counts_points_within_the_distance() -> None:
+    pts = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    truth = np.array([[0.0, 0, 0.05], [5.0, 0, 0]])
+    r = fscore(pts, truth, 0.1)
+    assert r == {"precision": 0.5, "recall": 0.5, "fscore": 0.5}
+    assert fscore(pts, truth, 10.0)["fscore"] == 1.0
+    with pytest.raises(FabslamError):
+        fscore(np.zeros((0, 3)), truth, 0.1)
+
+
+def test_tsdf_fusion_of_exact_depth_recovers_wall_and_ground() -> None:
+    cfg = FusionConfig(voxel_m=0.05, depth_max_m=10.0)
+    fusion = TsdfFusion(CAM, cfg, block_count_for(np.array(POSES), cfg))
+    img = np.full((CAM.height, CAM.width), 100, np.uint8)
+    for T in POSES:
+        fusion.integrate(_scene_depth(T), img, T)
+    cloud = fusion.cloud()
+    truth = _truth_samples(POSES)
+    f = fscore(cloud.points, truth, 0.05)
+    assert f["precision"] > 0.99 and f["recall"] > 0.97
+    on_wall = np.abs(cloud.points[:, 2] - WALL_Z) < 0.1
+    assert on_wall.sum() > 1000
+    assert abs(np.median(cloud.points[on_wall, 2]) - WALL_Z) < 0.01
+    assert np.all(cloud.colors == 100)
+    mesh = fusion.mesh()
+    assert len(mesh.triangles) > len(mesh.vertices)  # a connected surface, not scattered points
+
+
+def test_naive_cloud_is_the_downsampled_back_projection() -> None:
+    naive = NaiveCloud(CAM, 0.1, 10.0)
+    for T in POSES[:2]:
+        naive.add(_scene_depth(T), None, T)
+    pts = naive.cloud().points
+    # one point per 0.1 m voxel, each the mean of exact surface points
+    keys = np.floor(pts / 0.1).astype(int)
+    assert len(np.unique(keys, axis=0)) == len(pts)
+    dist_wall = np.abs(pts[:, 2] - WALL_Z)
+    dist_ground = np.abs(pts[:, 1] - GROUND_Y)
+    assert np.minimum(dist_wall, dist_ground).max() < 0.06
+
+
+def test_empty_volume_is_a_clear_error() -> None:
+    fusion = TsdfFusion(CAM, FusionConfig())
+    with pytest.raises(FabslamError, match="empty"):
+        fusion.mesh()
+    fusion.integrate(np.zeros((CAM.height, CAM.width), np.float32),
+                     np.zeros((CAM.height, CAM.width), np.uint8), np.eye(4))
+    with pytest.raises(FabslamError, match="no surface"):
+        fusion.cloud()
+    with pytest.raises(FabslamError, match="depth"):
+        fusion.integrate(np.zeros((10, 10), np.float32), np.zeros((10, 10), np.uint8), np.eye(4))
+    with pytest.raises(ConfigError):
+        FusionConfig(voxel_m=0.0)
+
+
+def _box_scene(T_w_c: np.ndarray, centre: np.ndarray, size: float) -> tuple[np.ndarray,
+                                                                         np.ndarray]:
+    """Depth of the wall plus the front face of a box (size^3, centre given) and its mask."""
+    depth = _scene_depth(T_w_c).astype(np.float64)
+    vv, uu = np.mgrid[0 : CAM.height, 0 : CAM.width].astype(np.float64)
+    zf = centre[2] - size / 2 - T_w_c[2, 3]
+    x = (uu - CAM.cx) / CAM.fx * zf + T_w_c[0, 3]
+    y = (vv - CAM.cy) / CAM.fy * zf + T_w_c[1, 3]
+    mask = (np.abs(x - centre[0]) <= size / 2) & (np.abs(y - centre[1]) <= size / 2)
+    depth = np.where(mask, zf, depth)
+    return depth.astype(np.float32), mask
+
+
+def test_score_volume_finds_objects_at_their_centres() -> None:
+    rng = np.random.default_rng(0)
+    centres = [np.array([0.5, 0.5, 4.0]), np.array([1.0, -0.3, 3.5])]  # seen by all
+    size = 0.5
+    classes = (ObjectClass("crate", size, size), ObjectClass("post", size, size))
+    vol = ScoreVolume(classes, CAM, DetectionConfig(voxel_m=0.05, threshold=1.0, min_frames=3),
+                      up=np.array([0.0, -1.0, 0.0]))
+    for k, T in enumerate(POSES):
+        scores = np.abs(rng.normal(0, 0.02, (CAM.height, CAM.width, 2))).astype(np.float32)
+        depth = _scene_depth(T)
+        for c, centre in enumerate(centres):
+            d, mask = _box_scene(T, centre, size)
+            depth = np.where(mask, d, depth)
+            scores[mask, c] = 0.9
+        if k == 2:  # a false response in one frame only
+            scores[10:30, 10:30, 0] = 1.0
+        vol.add(scores, depth, T, k)
+    det = sorted(vol.detect(), key=lambda d: d.class_index)
+    assert [d.class_name for d in det] == ["crate", "post"]
+    for d, centre in zip(det, centres, strict=True):
+        # votes land half the size behind the front face: at the centre, up to the voxel
+        assert np.linalg.norm(d.position - centre) < 0.1
+        assert d.frames == len(POSES)
+        # about one full view at 0.9 per frame (the box may sit a voxel off the face)
+        assert 0.7 * len(POSES) * 0.9 < d.score < 1.05 * len(POSES) * 0.9
+    m = match_objects(np.array([d.class_index for d in det]),
+                      np.array([d.position for d in det]), np.array([d.score for d in det]),
+                      np.array([0, 1]), np.array(centres), 0.3)
+    assert (m.true_positives, m.false_positives, m.false_negatives) == (2, 0, 0)
+
+
+def test_score_volume_rejects_wrong_shapes_and_empty() -> None:
+    vol = ScoreVolume((ObjectClass("a"),), CAM)
+    with pytest.raises(FabslamError, match="empty"):
+        vol.detect()
+    with pytest.raises(FabslamError, match="scores are"):
+        vol.add(np.zeros((10, 10, 1)), np.zeros((CAM.height, CAM.width)), np.eye(4), 0)
+
+
+def _score_folder(root: Path, n: int, shape=(CAM.height, CAM.width, 3)) -> Path:
+    root.mkdir()
+    for k in range(n):
+        cv2.imwrite(str(root / f"{k:06d}.png"), np.zeros(shape, np.uint8))
+    return root
+
+
+def test_score_folder_layout_and_errors(tmp_path: Path) -> None:
+    folder = _score_folder(tmp_path / "s", 3)
+    (folder / "classes.txt").write_text("bollard 0.3 1.0\nbin 0.7\ncabinet 1 1.6\n")
+    sf = read_score_folder(folder, 3)
+    assert [c.name for c in sf.classes] == ["bollard", "bin", "cabinet"]
+    assert sf.classes[1].height_m == 0.7
+    img = np.zeros((CAM.height, CAM.width, 3), np.uint8)
+    img[5, 7] = (10, 20, 255)  # BGR on disk: R (class 0) = 255, B (class 2) = 10
+    cv2.imwrite(str(folder / "000001.png"), img)
+    s = sf.read(1, CAM.height, CAM.width)
+    assert s.shape == (CAM.height, CAM.width, 3)
+    assert s[5, 7].tolist() == pytest.approx([1.0, 20 / 255, 10 / 255])
+    with pytest.raises(DatasetError, match=r"2 score file\(s\) for 3 frames"):
+        read_score_folder(_score_folder(tmp_path / "few", 2), 3)
+    with pytest.raises(DatasetError, match="000000.png: score image is 8x4"):
+        read_score_folder(_score_folder(tmp_path / "small", 1, (4, 8, 3)), 1).read(
+            0, CAM.height, CAM.width)
+    (folder / "classes.txt").write_text("bollard x\n")
+    with pytest.raises(DatasetError, match="classes.txt:1"):
+        read_score_folder(folder, 3)
+    # two classes in an RGB image: the third channel is unused
+    (folder / "classes.txt").write_text("a\nb\n")
+    assert read_score_folder(folder, 3).read(1, CAM.height, CAM.width).shape[2] == 2
+    npy = tmp_path / "npy"
+    npy.mkdir()
+    for k in range(2):
+        np.save(npy / f"{k:06d}.npy", np.zeros((CAM.height, CAM.width, 2), np.float32))
+    (npy / "classes.txt").write_text("a 1\nb 1\nc 1\n")
+    with pytest.raises(DatasetError, match="000001.npy: 2 score channel"):
+        read_score_folder(npy, 2).read(1, CAM.height, CAM.width)
+    with pytest.raises(DatasetError, match="not found"):
+        read_score_folder(tmp_path / "missing", 3)
+
+
+def test_ply_files_open_in_open3d(tmp_path: Path) -> None:
+    import open3d as o3d
+
+    cfg = FusionConfig(voxel_m=0.1, depth_max_m=10.0)
+    fusion = TsdfFusion(CAM, cfg)
+    for T in POSES[:2]:
+        fusion.integrate(_scene_depth(T), np.full((CAM.height, CAM.width), 200, np.uint8), T)
+    cloud, mesh = fusion.cloud(), fusion.mesh()
+    write_ply_cloud(tmp_path / "c.ply", cloud)
+    write_ply_mesh(tmp_path / "m.ply", mesh)
+    pc = o3d.io.read_point_cloud(str(tmp_path / "c.ply"))
+    assert np.allclose(np.asarray(pc.points), cloud.points, atol=1e-5)
+    assert np.allclose(np.asarray(pc.colors), 200 / 255, atol=1e-6)
+    m = o3d.io.read_triangle_mesh(str(tmp_path / "m.ply"))
+    assert np.array_equal(np.asarray(m.triangles), mesh.triangles)
+
+
+def test_backproject_inverts_the_projection() -> None:
+    T = _pose(0.7)
+    d = _scene_depth(T)
+    p, _ = backproject(d, CAM, T, 100.0)
+    pc = p - T[:3, 3]
+    u = CAM.fx * pc[:, 0] / pc[:, 2] + CAM.cx
+    assert u.min() == pytest.approx(0.0, abs=1e-6) and u.max() == pytest.approx(CAM.width - 1)
+
+
+# --- the town's opt-in objects and the command line -------------------------------------
+
+TOWN = {"blocks": 3, "texture_px_per_m": 5.0, "n_frames": 16, "width": 480, "height": 144,
+        "n_sessions": 1, "movers_per_session": 0}
+
+
+def test_objects_are_opt_in_and_leave_the_town_unchanged() -> None:
+    from sequences.synthetic.config import TownConfig
+    from sequences.synthetic.town import KIND_OBJECT, build_town
+
+    plain = TownConfig(**TOWN)
+    assert "objects_per_class" not in plain.to_dict()
+    with_obj = TownConfig(objects_per_class=4, **TOWN)
+    assert TownConfig.from_dict(with_obj.to_dict()) == with_obj
+    a, b = build_town(plain), build_town(with_obj)
+    n = len(a.planes)
+    assert np.array_equal(a.planes.p0, b.planes.p0[:n])
+    assert np.array_equal(a.planes.texture, b.planes.texture[:n])
+    assert (b.planes.kind[n:] == KIND_OBJECT).all() and len(b.planes) == n + 4 * 12
+    assert len(b.objects) == 12 and a.objects == ()
+
+
+@pytest.fixture(scope="module")
+def town(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from sequences.synthetic.generate import TownConfig, generate_town
+
+    return generate_town(tmp_path_factory.mktemp("dense") / "town",
+                         TownConfig(objects_per_class=8, **TOWN))
+
+
+def test_town_writes_scores_and_truth(town: Path) -> None:
+    meta = json.loads((town / "synth.json").read_text())
+    items = meta["objects"]["items"]
+    assert len(items) == 24 and {o["class"] for o in items} == {"bollard", "bin", "cabinet"}
+    sf = read_score_folder(town / "scores" / "00", TOWN["n_frames"])
+    assert [c.name for c in sf.classes] == ["bollard", "bin", "cabinet"]
+    s = sf.read(0, TOWN["height"], TOWN["width"])
+    assert s.shape == (TOWN["height"], TOWN["width"], 3) and 0 <= s.min() and s.max() <= 1
+
+
+@pytest.mark.slow
+def test_cli_run_cloud_and_objects(town: Path, tmp_path: Path) -> None:
+    import open3d as o3d
+
+    from fabslam.cli.main import main
+
+    out = tmp_path / "run"
+    rc = main(["-q", "run", str(town / "sequences" / "00"), "--out", str(out), "--no-loops",
+               "--cloud", "--mesh", "--depth", "exact", "--voxel", "0.1",
+               "--scores", str(town / "scores" / "00")])
+    assert rc == 0
+    for name in ("cloud.ply", "mesh.ply", "objects.json", "plots/cloud.png"):
+        assert (out / name).is_file(), name
+    report = json.loads((out / "report.json").read_text())
+    assert report["dense"]["keyframes_fused"] >= 3
+    assert len(o3d.io.read_point_cloud(str(out / "cloud.ply")).points) == \
+        report["dense"]["components"][0]["points"]
+    objs = json.loads((out / "objects.json").read_text())
+    assert [c["name"] for c in objs["classes"]] == ["bollard", "bin", "cabinet"]
+
+
+def test_cli_bad_dense_input(town: Path, tmp_path: Path, capsys) -> None:
+    from fabslam.cli.main import main
+
+    scores = _score_folder(tmp_path / "few", 3, (TOWN["height"], TOWN["width"], 3))
+    rc = main(["-q", "run", str(town / "sequences" / "00"), "--out", str(tmp_path / "o"),
+               "--no-loops", "--scores", str(scores)])
+    assert rc == 1 and not (tmp_path / "o").exists()
+    assert "3 score file(s) for 16 frames" in capsys.readouterr().err
+
+
+def test_monocular_sequence_gives_no_cloud(tmp_path: Path) -> None:
+    from fabslam.app.dense import DenseConfig, dense_run
+    from sequences.base import Sequence
+
+    paths = []
+    for k in range(2):
+        p = tmp_path / f"{k:06d}.png"
+        cv2.imwrite(str(p), np.zeros((CAM.height, CAM.width), np.uint8))
+        paths.append(p)
+    seq = Sequence("mono", tmp_path, "folder", CAM, np.arange(2.0), tuple(paths))
+    with pytest.raises(DatasetError, match="no dense cloud can be made"):
+        dense_run(seq, np.stack([np.eye(4)] * 2), np.array([0, 1]), DenseConfig())
