@@ -284,8 +284,10 @@ def main() -> None:
         f = TsdfFusion(cam, fcfg, block_count_for(Ts, fcfg))
         for d, img, T in items_:
             f.integrate(d, img, T)
+        mem.append(f.memory_bytes)
         return f.cloud().points
 
+    mem: list[int] = []
     s0 = list(zip(depths, lefts, T0[frames], strict=True))
     s1 = list(zip(depths1, lefts1, T1[frames1], strict=True))
     c0, c1, c01 = fuse(s0), fuse(s1), fuse(s0 + s1)
@@ -296,6 +298,8 @@ def main() -> None:
         "session_01_alone": _f(fscores(c1, truth1))["d=0.2"],
         "merged_vs_union_truth": _f(fscores(c01, both))["d=0.2"],
         "points": {"00": len(c0), "01": len(c1), "merged": len(c01)},
+        "volume_mb_merged_0.1m": round(mem[2] / 2**20, 1),
+        "keyframes_merged": len(s0) + len(s1),
     }
     out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     print(dumps(out))

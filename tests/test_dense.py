@@ -273,7 +273,7 @@ def test_town_writes_scores_and_truth(town: Path) -> None:
     sf = read_score_folder(town / "scores" / "00", TOWN["n_frames"])
     assert [c.name for c in sf.classes] == ["bollard", "bin", "cabinet"]
     s = sf.read(0, TOWN["height"], TOWN["width"])
-    assert s.shape == (TOWN["height"], TOWN["width"], 3) and 0 <= s.min() and s.max() <= 1
+    assert s.shape == (TOWN["height"], TOWN["width"], 3) and s.min() >= 0 and s.max() <= 1
 
 
 @pytest.mark.slow

@@ -227,9 +227,10 @@ class ScoreVolume:
         """Threshold and non-maximum suppression of every class's summed volume.
 
         For each voxel the votes within the class's bounding volume (a box of the class's
-        width and height centred on it, its sides along the map axes) are summed; the best voxel above the threshold
-        becomes a detection (if enough frames voted in it), every candidate within twice the
-        bounding volume is suppressed, and so on.
+        width and height centred on it, its sides along the map axes) are summed; the best
+        voxel above the threshold becomes a detection (if enough frames voted in it), every
+        candidate within twice the bounding volume is suppressed, and so on; last, where
+        detections of different classes overlap only the best one stays.
 
         Raises:
             FabslamError: no frame was added.
@@ -264,13 +265,30 @@ class ScoreVolume:
                     continue
                 members = np.asarray(tree.query_ball_point(q[i], r, p=np.inf), np.int64)
                 n_frames = len(np.unique(frames[np.isin(inv, members)]))
-                suppressed[np.asarray(tree.query_ball_point(q[i], 2 * r, p=np.inf), np.int64)] = True
+                around = tree.query_ball_point(q[i], 2 * r, p=np.inf)
+                suppressed[np.asarray(around, np.int64)] = True
                 if n_frames < cfg.min_frames:
                     continue
                 w = votes[members]
                 centre = (pos[members] * w[:, None]).sum(0) / w.sum()
                 out.append(Detection(c, cls.name, centre, float(smooth[i]), int(n_frames)))
-        return out
+        return _one_object_per_place(out, self.classes)
+
+
+def _one_object_per_place(dets: list[Detection], classes: tuple[ObjectClass, ...]
+                          ) -> list[Detection]:
+    """Non-maximum suppression across classes: where detections of different classes overlap
+    (centres closer than half the larger class width), only the best-scoring one stays. A
+    detector's confusion between classes is consistent across views, so it survives the
+    summing; one place holds one object."""
+    keep: list[Detection] = []
+    for d in sorted(dets, key=lambda d: -d.score):
+        if all(k.class_index == d.class_index
+               or np.linalg.norm(k.position - d.position)
+               >= 0.5 * max(classes[k.class_index].width_m, classes[d.class_index].width_m)
+               for k in keep):
+            keep.append(d)
+    return keep
 
 
 @dataclass(frozen=True)
