@@ -80,7 +80,9 @@ class DetectionConfig:
             simulated detector has 0.05 pixel noise, so 0.1 drops nearly all of it).
         threshold: minimum summed vote in an object's bounding volume (about the number of
             full views at full confidence, see the module docstring). Chosen on the synthetic
-            town seed 1 (never the benchmark's seed 0).
+            town seed 1 (never the benchmark's seed 0; SGBM depth, true poses, every 3rd
+            frame): 1.0 found 8 of its 9 objects with no false one; 0.5 all 9 with 5 false,
+            1.5 6 of 9.
         min_frames: a detection must be supported by at least this many frames (false responses
             of a detector are not consistent across views; true objects are).
         depth_max_m: votes deeper than this are dropped (stereo depth error grows as z^2;
@@ -89,7 +91,7 @@ class DetectionConfig:
 
     voxel_m: float = 0.1
     min_score: float = 0.1
-    threshold: float = 0.5
+    threshold: float = 1.0
     min_frames: int = 3
     depth_max_m: float = 15.0
 
