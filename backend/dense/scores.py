@@ -350,8 +350,15 @@ class ScoreFolder:
 _FRAME_FILE = re.compile(r"^(\d+)\.(npy|png)$")
 
 
-def read_score_folder(root: str | Path, n_frames: int) -> ScoreFolder:
-    """The score images of a sequence of `n_frames` frames.
+def read_score_folder(root: str | Path, n_frames: int,
+                      sequence_frames: int | None = None) -> ScoreFolder:
+    """The score images of the first `n_frames` frames of a sequence.
+
+    Args:
+        root: the folder.
+        n_frames: frames used.
+        sequence_frames: frames of the whole sequence (when only its first `n_frames` are
+            used, e.g. `run --frames`): the folder must hold one file for each of them.
 
     Raises:
         DatasetError: missing folder, a bad classes.txt, or not exactly one score file per
@@ -368,9 +375,10 @@ def read_score_folder(root: str | Path, n_frames: int) -> ScoreFolder:
             if k in files:
                 raise DatasetError(f"{p}: frame {k} has two score files ({files[k].name})")
             files[k] = p
-    if len(files) != n_frames or (files and max(files) != n_frames - 1):
-        raise DatasetError(f"{root}: {len(files)} score file(s) for {n_frames} frames (expected "
-                           f"one per frame, 000000 to {n_frames - 1:06d})")
+    total = n_frames if sequence_frames is None else max(sequence_frames, n_frames)
+    if len(files) != total or (files and max(files) != total - 1):
+        raise DatasetError(f"{root}: {len(files)} score file(s) for {total} frames (expected "
+                           f"one per frame, 000000 to {total - 1:06d})")
     classes_txt = root / "classes.txt"
     if classes_txt.is_file():
         classes = []

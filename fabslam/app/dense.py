@@ -266,6 +266,7 @@ def _names(i: int) -> dict[str, str]:
 def dense_run(
     seq: Sequence, T_w_frame: np.ndarray, keyframe_frames: np.ndarray, config: DenseConfig,
     scores: str | Path | None = None, progress: Progress | None = None,
+    sequence_frames: int | None = None,
 ) -> DenseResult:
     """Dense map of one run.
 
@@ -276,12 +277,16 @@ def dense_run(
         config: what to build.
         scores: folder of per-frame score images (backend.dense.scores layout), or None.
         progress: called per fused keyframe.
+        sequence_frames: frames of the whole sequence when `seq` is its head (the score
+            folder holds one file for each).
 
     Raises:
         DatasetError: no depth can be had (monocular, no depth images), bad score images.
         FabslamError: the volume holds no surface.
     """
-    folder = read_score_folder(scores, len(seq)) if scores is not None else None
+    folder = None
+    if scores is not None:
+        folder = read_score_folder(scores, len(seq), sequence_frames)
     timing = _timing()
     comp = _fuse([(0, seq.name, seq, np.asarray(T_w_frame), np.asarray(keyframe_frames),
                    folder)], config, progress or no_progress, timing)
@@ -304,6 +309,12 @@ def dense_map(
     """
     comps = []
     timing = _timing()
+    if scores is not None:
+        if not Path(scores).is_dir():
+            raise DatasetError(f"{scores}: score folder not found")
+        if not any((Path(scores) / f"{s:02d}").is_dir() for s in range(len(smap.sessions))):
+            raise DatasetError(f"{scores}: no score folder for any session (expected "
+                               f"{scores}/00, {scores}/01, ...)")
     for members in smap.components():
         parts = []
         for s in members:
@@ -313,17 +324,15 @@ def dense_map(
             except DatasetError as exc:
                 raise DatasetError(f"session {s} ({sess.name}): its sequence cannot be read "
                                    f"for the dense map: {exc}") from exc
-            n = len(sess.timestamps)
-            if len(seq) < n:
-                raise DatasetError(f"{sess.source}: {len(seq)} frames, the map's session {s} "
+            n, n_all = len(sess.timestamps), len(seq)
+            if n_all < n:
+                raise DatasetError(f"{sess.source}: {n_all} frames, the map's session {s} "
                                    f"has {n}")
             seq = seq.head(n)
             folder = None
             if scores is not None:
                 sub = Path(scores) / f"{s:02d}"
-                if not Path(scores).is_dir():
-                    raise DatasetError(f"{scores}: score folder not found")
-                folder = read_score_folder(sub, n) if sub.is_dir() else None
+                folder = read_score_folder(sub, n, n_all) if sub.is_dir() else None
             frames = np.array(sorted(kf.frame_index for kf in sess.vo.keyframes), np.int64)
             parts.append((s, f"{s}: {sess.name}", seq, smap.frame_poses(s), frames, folder))
         comps.append(_fuse(parts, config, progress or no_progress, timing))

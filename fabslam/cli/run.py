@@ -52,6 +52,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.map is not None and args.gps is not None:
         raise usage_error(args, "run: --gps fuses one session; it cannot be combined with --map")
     seq = open_sequence(args.sequence, args.format)
+    n_all = len(seq)
     if args.frames is not None:
         seq = seq.head(args.frames)
     logger.info("%s: %d frames (%s)", seq.name, len(seq), seq.fmt)
@@ -77,7 +78,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
         frames = sorted(kf.frame_index for kf in result.vo.keyframes)
         with ProgressBar("dense", enabled=not args.quiet) as bar:
-            dense = dense_run(seq, result.T_w_frame, frames, dcfg, args.scores, progress=bar)
+            dense = dense_run(seq, result.T_w_frame, frames, dcfg, args.scores, progress=bar,
+                              sequence_frames=n_all)
     write_run(args.out, seq, result, dense=dense)
     counts = result.report["counts"]
     summary = {
