@@ -41,6 +41,7 @@ from fabslam.core.camera import PinholeCamera
 from fabslam.core.errors import ConfigError, DatasetError, FabslamError
 
 _BITS = 21
+_CHUNK = 20_000
 _OFF = 1 << (_BITS - 1)
 
 
@@ -256,8 +257,14 @@ class ScoreVolume:
                 # scale heights so that the bounding box becomes a cube of half-side r
                 q = pos + np.outer(pos @ self.up, self.up) * (cls.width_m / cls.height_m - 1.0)
             tree = cKDTree(q)
-            near = tree.sparse_distance_matrix(tree, r, p=np.inf, output_type="coo_matrix")
-            smooth = np.bincount(near.row, weights=votes[near.col], minlength=len(uk))
+            smooth = np.zeros(len(uk))
+            # in chunks: the pairs within a bounding volume of every voxel at once would take
+            # gigabytes for a long drive
+            for a in range(0, len(uk), _CHUNK):
+                sub = cKDTree(q[a : a + _CHUNK])
+                near = sub.sparse_distance_matrix(tree, r, p=np.inf, output_type="coo_matrix")
+                smooth[a : a + _CHUNK] = np.bincount(near.row, weights=votes[near.col],
+                                                     minlength=len(sub.data))
             # candidates in decreasing summed vote; each accepted one suppresses its neighbours
             order = np.argsort(-smooth, kind="stable")
             order = order[smooth[order] >= cfg.threshold]
