@@ -8,6 +8,8 @@
     plots/map.png                  all sessions in one top view, one colour each, start and end
                                    marked, closures drawn (accepted green, rejected red),
                                    ground truth dashed where the sessions have it
+    cloud.ply, mesh.ply, objects.json, plots/cloud.png
+                                   (with a dense result) see fabslam.app.dense
 
 Written atomically: the folder is built aside and renamed when complete.
 """
@@ -23,11 +25,13 @@ from backend.evaluation.plots import plot_trajectories_top
 from backend.graph.g2o import write_g2o
 from backend.maps.loops import loops_csv
 from backend.maps.sessions import SessionMap, camera_record, load_map
+from fabslam.app.dense import DenseConfig, DenseResult, dense_map, write_dense
 from fabslam.app.multisession import evaluate_map
 from fabslam.app.pipeline import loop_segments
 from fabslam.core.atomic import atomic_directory, check_output_dir, write_text_atomic
 from fabslam.core.jsonutil import dumps
 from fabslam.core.poses_io import Trajectory, write_kitti_poses, write_tum
+from fabslam.core.progress import Progress, no_progress
 
 # What an export folder written before output markers holds.
 EXPORT_LEGACY = ("report.json", "graph.g2o")
@@ -86,14 +90,24 @@ def ground_truth_in_map_frame(smap: SessionMap) -> list[tuple[str, np.ndarray]]:
     return out
 
 
-def export_map(smap: SessionMap, out_dir: str | Path, force: bool = False) -> dict:
+def export_map(smap: SessionMap, out_dir: str | Path, force: bool = False,
+               dense: DenseResult | None = None) -> dict:
     """Write the export folder; returns the report it wrote.
+
+    Args:
+        smap: the map.
+        out_dir: the export folder: absent, empty or a previous export (replaced atomically).
+        force: replace `out_dir` even if it holds files fabslam did not write.
+        dense: dense maps of `smap`'s current poses (`fabslam.app.dense.dense_map`), written
+            beside the trajectories and reported under "dense".
 
     Raises:
         OutputError: `out_dir` holds files fabslam did not write (and not `force`).
     """
     out_dir = Path(out_dir)
     report = map_report(smap)
+    if dense is not None:
+        report["dense"] = dense.report
     with atomic_directory(out_dir, kind="export", legacy=EXPORT_LEGACY, force=force) as tmp:
         (tmp / "sessions").mkdir()
         trajectories = []
@@ -118,20 +132,30 @@ def export_map(smap: SessionMap, out_dir: str | Path, force: bool = False) -> di
             title=f"{len(smap.sessions)} sessions, {n_comp} component(s), "
             f"{report['closures']['accepted']} closures", plane="xz",
         )
+        if dense is not None:
+            write_dense(tmp, dense)
         write_text_atomic(tmp / "report.json", dumps(report))
     return report
 
 
-def export_map_folder(map_dir: str | Path, out_dir: str | Path, force: bool = False) -> dict:
+def export_map_folder(
+    map_dir: str | Path, out_dir: str | Path, force: bool = False,
+    dense: DenseConfig | None = None, scores: str | Path | None = None,
+    progress: Progress = no_progress,
+) -> dict:
     """What `fabslam export` does: a map folder's export written into `out_dir`.
 
     Args:
         map_dir: the map folder (read under no lock: one consistent version is read).
         out_dir: the export folder: absent, empty or a previous export (replaced atomically).
         force: replace `out_dir` even if it holds files fabslam did not write.
+        dense: dense maps to build along the map's current poses (`dense_map`), or None.
+        scores: with `dense`, the per-session score folders (one subfolder per session).
+        progress: callback over the fused keyframes.
 
     Returns:
-        out, components and metrics (the rest is in out_dir/report.json).
+        out, components and metrics, and "dense" with dense maps (the rest is in
+        out_dir/report.json).
 
     Raises:
         MapError: `map_dir` is not a readable map; nothing is written.
@@ -139,6 +163,11 @@ def export_map_folder(map_dir: str | Path, out_dir: str | Path, force: bool = Fa
     """
     # Refused before the map is read (and its metrics computed).
     check_output_dir(out_dir, "export", EXPORT_LEGACY, force)
-    report = export_map(load_map(map_dir), out_dir, force=force)
-    return {"out": str(out_dir), "components": report["components"],
-            "metrics": report["metrics"]}
+    smap = load_map(map_dir)
+    result = None if dense is None else dense_map(smap, dense, scores, progress=progress)
+    report = export_map(smap, out_dir, force=force, dense=result)
+    out = {"out": str(out_dir), "components": report["components"],
+           "metrics": report["metrics"]}
+    if result is not None:
+        out["dense"] = result.report
+    return out

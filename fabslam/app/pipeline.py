@@ -62,6 +62,9 @@ if TYPE_CHECKING:
     from appearance.vocabulary import Vocabulary
     from backend.gps.readers import GpsFixes
 
+if TYPE_CHECKING:
+    from fabslam.app.dense import DenseResult
+
 logger = logging.getLogger(__name__)
 
 # Gauge priors. The first keyframe of a map (session 0, first segment) is held tight (1 mm,
@@ -598,7 +601,8 @@ def loop_segments(
 
 
 def write_run(
-    out_dir: str | Path, seq: ImageSequence, result: RunResult, force: bool = False
+    out_dir: str | Path, seq: ImageSequence, result: RunResult, force: bool = False,
+    dense: DenseResult | None = None,
 ) -> Path:
     """Write a run's files into `out_dir` atomically (built aside, renamed when complete).
 
@@ -607,6 +611,8 @@ def write_run(
         seq: the sequence that was run.
         result: what `process_sequence` returned.
         force: replace whatever `out_dir` holds.
+        dense: dense maps of the run (`fabslam.app.dense.dense_run`), written beside the
+            trajectory (cloud.ply, ...) and reported under "dense".
 
     Returns:
         The output folder.
@@ -649,6 +655,11 @@ def write_run(
                 plots / "errors.png", dist, err, title=f"{seq.name}: ATE ({aligned}-aligned)"
             )
         report = dict(result.report)
+        if dense is not None:
+            from fabslam.app.dense import write_dense
+
+            write_dense(tmp, dense)
+            report["dense"] = dense.report
         report["outputs"] = sorted(
             str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()
         ) + ["report.json"]

@@ -15,10 +15,13 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from appearance.vocabulary import load_vocabulary
 from backend.evaluation.metrics import compare
 from backend.gps.readers import read_gps
 from backend.maps.sessions import SessionMap, calibration_differences, update_map
+from fabslam.app.dense import DenseConfig, dense_map, dense_run
 from fabslam.app.export import EXPORT_LEGACY, export_map
 from fabslam.app.multisession import MapUpdate, add_session, evaluate_map
 from fabslam.app.pipeline import (
@@ -93,6 +96,7 @@ class RunSummary:
     gps: GpsSummary | None
     metrics: dict[str, float | None] | None
     config: RunConfig
+    dense: dict[str, Any] | None = None
 
     @classmethod
     def of(cls, out: Path, result: RunResult, config: RunConfig) -> RunSummary:
@@ -120,6 +124,8 @@ class RunSummary:
         }
         if self.gps is not None:
             out["gps"] = self.gps.as_dict()
+        if self.dense is not None:
+            out["dense"] = self.dense
         if self.metrics:
             out.update(self.metrics)
         return out
@@ -136,6 +142,9 @@ def run_sequence(
     gps: str | Path | None = None,
     progress: Progress = no_progress,
     force: bool = False,
+    dense: DenseConfig | None = None,
+    scores: str | Path | None = None,
+    dense_progress: Progress = no_progress,
 ) -> RunSummary:
     """Stereo VO, loop closing and the robust pose graph of one sequence, written into a run
     folder (see `pipeline.write_run`: trajectories, graph, loops, report.json, plots).
@@ -152,6 +161,9 @@ def run_sequence(
         gps: a GPS log to fuse (its frame and clock offset are estimated).
         progress: callback over frames.
         force: replace `out_dir` even if it holds files fabslam did not write.
+        dense: dense maps to fuse along the optimised poses (`fabslam.app.dense`), or None.
+        scores: with `dense`, the folder of per-frame detector score images.
+        dense_progress: callback over the fused keyframes.
 
     Raises:
         DatasetError, ConfigError, FabslamError: bad input, named; nothing is written.
@@ -161,6 +173,8 @@ def run_sequence(
     config = config or RunConfig()
     check_output_dir(out_dir, "run", RUN_LEGACY, force)
     seq = open_input(sequence, fmt, frames)
+    # A score folder holds one image per frame of the whole sequence, not only of its head.
+    n_all = len(open_sequence(sequence, fmt)) if frames is not None and scores else len(seq)
     # The inputs are checked before any warning, so that a warning never precedes the real
     # error (a monocular sequence used to get "no --vocab" first).
     mono = is_monocular(seq, config)  # raises for stereo asked of a monocular sequence
@@ -178,8 +192,14 @@ def run_sequence(
               "vocabulary": None if vocabulary is None else str(vocabulary),
               "gps": None if gps is None else str(gps)}
     result = replace(result, report={**result.report, "inputs": inputs})
-    write_run(out_dir, seq, result, force=force)
-    return RunSummary.of(Path(out_dir), result, config)
+    dense_result = None
+    if dense is not None:
+        keyframes = np.array(sorted(kf.frame_index for kf in result.vo.keyframes))
+        dense_result = dense_run(seq, result.T_w_frame, keyframes, dense, scores,
+                                 progress=dense_progress, sequence_frames=n_all)
+    write_run(out_dir, seq, result, force=force, dense=dense_result)
+    summary = RunSummary.of(Path(out_dir), result, config)
+    return summary if dense_result is None else replace(summary, dense=dense_result.report)
 
 
 @dataclass(frozen=True)
@@ -201,6 +221,7 @@ class MapRunReport:
     export: Path | None
     metrics: dict[str, Any] | None
     config: RunConfig
+    dense: dict[str, Any] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         out = self.update.as_dict()
@@ -210,6 +231,8 @@ class MapRunReport:
         if self.metrics is not None:
             out["metrics"] = self.metrics
         out["config"] = {"run": to_dict(self.config)}
+        if self.dense is not None:
+            out["dense"] = self.dense
         return out
 
 
@@ -245,6 +268,9 @@ def run_into_map(
     replace_existing: bool = False,
     wait: bool = True,
     force: bool = False,
+    dense: DenseConfig | None = None,
+    scores: str | Path | None = None,
+    dense_progress: Progress = no_progress,
 ) -> MapRunReport:
     """Create a map from a sequence, or add the sequence to a map as a new session.
 
@@ -264,6 +290,9 @@ def run_into_map(
         wait: another process writing the map (holding its lock): wait for it (logged), or
             fail at once.
         force: replace `export` even if it holds files fabslam did not write.
+        dense: with `export`, dense maps of the whole map to fuse along its poses, or None.
+        scores: with `dense`, the per-session score folders (one subfolder per session).
+        dense_progress: callback over the fused keyframes.
 
     Raises:
         MapError: `map_dir` is something else than a map, a new map without a vocabulary,
@@ -300,7 +329,11 @@ def run_into_map(
 
     # The map's lock is held from reading to writing: a concurrent run waits, none is lost.
     new_map, update = update_map(map_dir, add, wait=wait)
+    dense_result = None
     if export is not None:
-        export_map(new_map, export, force=force)
+        if dense is not None:
+            dense_result = dense_map(new_map, dense, scores, progress=dense_progress)
+        export_map(new_map, export, force=force, dense=dense_result)
     return MapRunReport(update, map_dir, None if export is None else Path(export),
-                        map_metrics(new_map, len(new_map.sessions) - 1), config)
+                        map_metrics(new_map, len(new_map.sessions) - 1), config,
+                        None if dense_result is None else dense_result.report)

@@ -6,7 +6,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fabslam.cli.common import HelpFormatter, print_json
+from fabslam.cli.common import HelpFormatter, ProgressBar, print_json
+from fabslam.cli.dense_options import add_dense_arguments, dense_config
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -22,11 +23,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--force", action="store_true",
                    help="replace --out even if it holds files fabslam did not write")
+    add_dense_arguments(p)
     p.set_defaults(handler=_cmd_export)
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from fabslam.app.export import export_map_folder
 
-    print_json(export_map_folder(args.map, args.out, force=args.force))
+    with ProgressBar("dense", enabled=not args.quiet) as bar:
+        print_json(export_map_folder(args.map, args.out, force=args.force,
+                                     dense=dense_config(args), scores=args.scores,
+                                     progress=bar))
     return 0

@@ -16,6 +16,7 @@ from fabslam.cli.common import (
     resolve_config,
     usage_error,
 )
+from fabslam.cli.dense_options import add_dense_arguments, dense_config
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -60,6 +61,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="GPS log to fuse (ENU CSV, NMEA GGA, KITTI OXTS folder, lat/lon CSV); "
                    "its frame and clock offset are estimated")
     add_config_option(p, "run")
+    add_dense_arguments(p)
     p.set_defaults(handler=_cmd_run)
 
 
@@ -68,19 +70,25 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     if args.out is None and args.map is None:
         raise usage_error(args, "run: give --out DIR, --map MAPDIR, or both")
+    if args.map is not None and args.out is None and dense_config(args) is not None:
+        raise usage_error(args, "run: --cloud/--scores write into --out; give --out DIR too")
     if args.map is not None and args.gps is not None:
         raise usage_error(args, "run: --gps fuses one session; it cannot be combined with --map")
     config = resolve_config(args, "run", {"loops.enabled": False if args.no_loops else None,
                                           "camera": "mono" if args.mono else None})
-    with ProgressBar("VO", enabled=not args.quiet) as bar:
+    dense = dense_config(args)
+    with ProgressBar("VO", enabled=not args.quiet) as bar, \
+            ProgressBar("dense", enabled=not args.quiet) as dense_bar:
         if args.map is not None:
             summary = run_into_map(args.sequence, args.map, config, fmt=args.format,
                                    frames=args.frames, vocabulary=args.vocab, export=args.out,
                                    progress=bar, replace_existing=args.replace,
-                                   wait=not args.no_wait, force=args.force).as_dict()
+                                   wait=not args.no_wait, force=args.force, dense=dense,
+                                   scores=args.scores, dense_progress=dense_bar).as_dict()
         else:
             summary = run_sequence(args.sequence, args.out, config, fmt=args.format,
                                    frames=args.frames, vocabulary=args.vocab, gps=args.gps,
-                                   progress=bar, force=args.force).as_dict()
+                                   progress=bar, force=args.force, dense=dense,
+                                   scores=args.scores, dense_progress=dense_bar).as_dict()
     print_json(summary)
     return 0
