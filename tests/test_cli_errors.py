@@ -129,6 +129,7 @@ def test_every_command_has_bad_input_cases(tmp_path: Path) -> None:
     assert {c for c, _, _ in _cases(tmp_path)} == names
 
 
+@pytest.mark.slow
 def test_regression_bad_inputs_of_every_command_give_one_line_exit_1(tmp_path: Path, capsys,
                                                                      monkeypatch) -> None:
     """274 hostile inputs once gave 30 tracebacks, 2 hangs and flawed messages; these are

@@ -342,6 +342,7 @@ def test_fuzz_tum_sequence(tmp_path: Path) -> None:
     _assert_none(failures)
 
 
+@pytest.mark.slow
 def test_fuzz_euroc_sequence(tmp_path: Path) -> None:
     root = make_euroc(tmp_path)
     read = _read_sequence(root)

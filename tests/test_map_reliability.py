@@ -89,6 +89,7 @@ def _hold(path: Path, ready, release) -> None:
         release.wait(60)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("writers", [2, 4])
 def test_regression_concurrent_writers_on_one_map_lose_no_session(world, tmp_path: Path,
                                                                   writers: int) -> None:
@@ -168,6 +169,7 @@ def _save_and_die(path: Path, smap, step: int) -> None:
     os._exit(0)
 
 
+@pytest.mark.slow
 def test_regression_kill_between_any_two_steps_of_a_map_write(world, tmp_path: Path) -> None:
     """Replacing a map was two renames with nothing at the path between them; stale
     .partial folders were never cleaned. Killed before each file-system call of save_map

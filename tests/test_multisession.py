@@ -180,6 +180,7 @@ def test_regression_loopless_session_beside_closed_ones_is_gauged_not_fatal(worl
                                atol=1e-6)
 
 
+@pytest.mark.slow
 def test_cli_run_into_map_prints_session_and_map_metrics_and_merge_reports(
     world, tmp_path: Path, capsys
 ) -> None:
@@ -204,6 +205,7 @@ def test_cli_run_into_map_prints_session_and_map_metrics_and_merge_reports(
     assert rep["requantised"] is False and "run" in rep["config"]
 
 
+@pytest.mark.slow
 def test_merge_error_names_both_maps_and_the_differing_values(world, tmp_path: Path,
                                                                capsys) -> None:
     smap, _ = join_sessions(None, [world["a"]], world["camera"], world["vocab"], CONFIG)

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from backend.graph.g2o import read_g2o, write_g2o
+from backend.graph.isam import IncrementalOptimizer
 from backend.graph.optimize import (
-    IncrementalOptimizer,
     OptimizationDivergedError,
     OptimizeConfig,
     _check_divergence,
