@@ -7,13 +7,14 @@ translation (m), for a right perturbation T_i_j * Exp(xi).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from fabslam.core import linalg
 from fabslam.core.errors import ConfigError, FabslamError
-from fabslam.core.geometry import is_rotation, rotation_angle
+from fabslam.core.geometry import is_rotation, relative, rotation_angle
 
 
 def _check_pose(T: np.ndarray, what: str) -> np.ndarray:
@@ -140,3 +141,24 @@ class KeyframePolicy:
             or np.degrees(rotation_angle(T_kf_c[:3, :3])) > self.max_rotation_deg
             or frames_since >= self.max_frames
         )
+
+
+def odometry_edges(
+    keyframes: Sequence[Keyframe], information: Sequence[np.ndarray | None]
+) -> tuple[OdometryEdge, ...]:
+    """The odometry edges between consecutive keyframes of the same tracking segment.
+
+    Args:
+        keyframes: keyframes in order (ids 0..K-1).
+        information: (6, 6) information of the edge into keyframe k, or None where the VO
+            has none (the first keyframe of a segment).
+
+    Returns:
+        One edge k-1 -> k per keyframe k with information, within a segment.
+    """
+    return tuple(
+        OdometryEdge(k - 1, k, relative(keyframes[k - 1].T_w_c, keyframes[k].T_w_c), info)
+        for k in range(1, len(keyframes))
+        if (info := information[k]) is not None
+        and keyframes[k].segment == keyframes[k - 1].segment
+    )

@@ -35,7 +35,6 @@ import logging
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 
-import cv2
 import numpy as np
 
 from fabslam.core.camera import PinholeCamera
@@ -58,7 +57,8 @@ from vo_frontend.features import (
     orb_features,
     track,
 )
-from vo_frontend.keyframes import Keyframe, OdometryEdge
+from vo_frontend.keyframes import Keyframe, odometry_edges
+from vo_frontend.pnp import pnp_pose
 from vo_frontend.stage_timer import StageTimer
 from vo_frontend.stereo import VOResult
 from vo_frontend.two_view import TwoViewConfig, TwoViewInit, triangulate, two_view_init
@@ -240,12 +240,7 @@ class MonoVO:
                 zip(self._kf_T_w_c, self._kf_meta, self._kf_desc, strict=True)
             )
         ]
-        edges = []
-        for k in range(1, len(kfs)):
-            info = self._kf_info[k]
-            if info is None or kfs[k].segment != kfs[k - 1].segment:
-                continue
-            edges.append(OdometryEdge(k - 1, k, relative(kfs[k - 1].T_w_c, kfs[k].T_w_c), info))
+        edges = odometry_edges(kfs, self._kf_info)
         if not kfs:
             raise DatasetError(
                 f"monocular VO: no frame could be initialised ({len(self._frame_idx)} frames; "
@@ -254,7 +249,7 @@ class MonoVO:
         order = np.argsort(np.array(self._frame_idx, dtype=np.int64), kind="stable")
         return VOResult(
             tuple(kfs),
-            tuple(edges),
+            edges,
             np.array(self._frame_kf, dtype=np.int64)[order],
             np.array(self._frame_T_kf_c).reshape(-1, 4, 4)[order],
             np.array(self._frame_seg, dtype=np.int64)[order],
@@ -386,21 +381,9 @@ class MonoVO:
     # ---- tracking ---------------------------------------------------------------------
     def _pnp(self, p_w: np.ndarray, uv: np.ndarray, T_c_w_guess: np.ndarray) -> np.ndarray | None:
         cfg = self.cfg
-        obj = np.ascontiguousarray(p_w, dtype=np.float64)
-        img = np.ascontiguousarray(uv, dtype=np.float64)
-        rvec, _ = cv2.Rodrigues(T_c_w_guess[:3, :3])
-        tvec = T_c_w_guess[:3, 3].copy().reshape(3, 1)
-        found, rvec, tvec, inl = cv2.solvePnPRansac(
-            obj, img, self._K, None, rvec, tvec, useExtrinsicGuess=True,
-            iterationsCount=cfg.ransac_iterations, reprojectionError=cfg.ransac_px,
-            confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE,
-        )
-        if not found or inl is None or len(inl) < cfg.min_inliers:
-            return None
-        inl = inl.ravel()
-        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self._K, None, rvec, tvec)
-        R, _ = cv2.Rodrigues(rvec)
-        return inverse(make_pose(R, tvec.ravel()))
+        T_c_w = pnp_pose(p_w, uv, self._K, T_c_w_guess, cfg.ransac_px, cfg.ransac_iterations,
+                         cfg.min_inliers)
+        return None if T_c_w is None else inverse(T_c_w)
 
     def _track(self, img: np.ndarray) -> np.ndarray | None:
         cfg = self.cfg

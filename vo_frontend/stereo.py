@@ -19,12 +19,11 @@ from collections.abc import Iterable
 from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field, replace
 
-import cv2
 import numpy as np
 
 from fabslam.core.camera import StereoCamera
 from fabslam.core.errors import ConfigError, DatasetError
-from fabslam.core.geometry import inverse, make_pose, relative, transform_points
+from fabslam.core.geometry import inverse, relative, transform_points
 from fabslam.core.progress import Progress, no_progress
 from sequences.base import Frame
 from vo_frontend.bundle import (
@@ -43,7 +42,8 @@ from vo_frontend.features import (
     stereo_match,
     track,
 )
-from vo_frontend.keyframes import Keyframe, KeyframePolicy, OdometryEdge
+from vo_frontend.keyframes import Keyframe, KeyframePolicy, OdometryEdge, odometry_edges
+from vo_frontend.pnp import pnp_pose
 from vo_frontend.stage_timer import StageTimer
 from vo_frontend.threads import frontend_threads
 
@@ -256,15 +256,10 @@ class StereoVO:
             zip(self._kf_T_w_c, self._kf_meta, described, strict=True)
         ):
             kfs.append(Keyframe(k, fi, t, T_w_c, seg, uv, des, p_c))
-        edges = []
-        for k in range(1, len(kfs)):
-            info = self._kf_info[k]
-            if info is None or kfs[k].segment != kfs[k - 1].segment:
-                continue
-            edges.append(OdometryEdge(k - 1, k, relative(kfs[k - 1].T_w_c, kfs[k].T_w_c), info))
+        edges = odometry_edges(kfs, self._kf_info)
         return VOResult(
             tuple(kfs),
-            tuple(edges),
+            edges,
             np.array(self._frame_kf, dtype=np.int64),
             np.array(self._frame_T_kf_c).reshape(-1, 4, 4),
             np.array(self._frame_seg, dtype=np.int64),
@@ -319,19 +314,10 @@ class StereoVO:
             return None
         obj = np.ascontiguousarray(p_w[ok])
         img = np.ascontiguousarray(uv[ok], dtype=np.float64)
-        rvec, _ = cv2.Rodrigues(T_c_w_pred[:3, :3])
-        tvec = T_c_w_pred[:3, 3].copy()
-        found, rvec, tvec, inl = cv2.solvePnPRansac(
-            obj, img, self._K, None, rvec, tvec.reshape(3, 1), useExtrinsicGuess=True,
-            iterationsCount=cfg.ransac_iterations, reprojectionError=cfg.ransac_px,
-            confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE,
-        )
-        if not found or inl is None or len(inl) < cfg.min_inliers:
+        T_c_w = pnp_pose(obj, img, self._K, T_c_w_pred, cfg.ransac_px, cfg.ransac_iterations,
+                         cfg.min_inliers)
+        if T_c_w is None:
             return None
-        inl = inl.ravel()
-        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self._K, None, rvec, tvec)
-        R, _ = cv2.Rodrigues(rvec)
-        T_c_w = make_pose(R, tvec.ravel())
         proj = self.camera.left.project(transform_points(T_c_w, obj))
         good = np.linalg.norm(proj - img, axis=1) < cfg.ransac_px
         if good.sum() < cfg.min_inliers:
