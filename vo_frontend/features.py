@@ -8,7 +8,7 @@ All pixel arrays are float32 (N, 2) in (u, v) order.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -58,6 +58,15 @@ class TrackerConfig:
             raise ConfigError(f"TrackerConfig.cell_px must be >= 4, found {self.cell_px}")
         if not 0 < self.min_disparity_px < self.max_disparity_px:
             raise ConfigError("TrackerConfig: need 0 < min_disparity_px < max_disparity_px")
+
+
+def with_cell_for(cfg: TrackerConfig, width: int, height: int, n_features: int) -> TrackerConfig:
+    """`cfg` with `cell_px` sized so the grid of a (width x height) image has about
+    `n_features` cells (6 to 32 px), unless `cfg` sets a cell size itself."""
+    if cfg.cell_px is not None:
+        return cfg
+    cell = int(np.clip(np.sqrt(width * height / n_features), 6, 32))
+    return replace(cfg, cell_px=cell)
 
 
 _LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)

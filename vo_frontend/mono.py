@@ -56,6 +56,7 @@ from vo_frontend.features import (
     orb_descriptors,
     orb_features,
     track,
+    with_cell_for,
 )
 from vo_frontend.keyframes import Keyframe, odometry_edges
 from vo_frontend.pnp import pnp_pose
@@ -147,9 +148,8 @@ class MonoVO:
 
     def __init__(self, camera: PinholeCamera, config: MonoVOConfig | None = None) -> None:
         cfg = config or MonoVOConfig()
-        if cfg.tracker.cell_px is None:
-            cell = int(np.clip(np.sqrt(camera.width * camera.height / cfg.max_features), 6, 32))
-            cfg = replace(cfg, tracker=replace(cfg.tracker, cell_px=cell))
+        cfg = replace(cfg, tracker=with_cell_for(cfg.tracker, camera.width, camera.height,
+                                                 cfg.max_features))
         if cfg.init_parallax_px is None:
             cfg = replace(cfg, init_parallax_px=0.015 * float(np.hypot(camera.width,
                                                                        camera.height)))

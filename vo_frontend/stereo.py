@@ -41,6 +41,7 @@ from vo_frontend.features import (
     orb_features,
     stereo_match,
     track,
+    with_cell_for,
 )
 from vo_frontend.keyframes import Keyframe, KeyframePolicy, OdometryEdge, odometry_edges
 from vo_frontend.pnp import pnp_pose
@@ -177,10 +178,8 @@ class StereoVO:
             raise ConfigError("StereoVO needs a StereoCamera (rectified stereo calibration)")
         self.camera = camera
         cfg = config or StereoVOConfig()
-        if cfg.tracker.cell_px is None:
-            c = camera.left
-            cell = int(np.clip(np.sqrt(c.width * c.height / cfg.max_features), 6, 32))
-            cfg = replace(cfg, tracker=replace(cfg.tracker, cell_px=cell))
+        cfg = replace(cfg, tracker=with_cell_for(cfg.tracker, camera.left.width,
+                                                 camera.left.height, cfg.max_features))
         self.cfg = cfg
         self._K = camera.left.K
         self._intr = StereoIntrinsics.from_camera(camera)
