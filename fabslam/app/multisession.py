@@ -323,6 +323,41 @@ def add_session(
     return new_map, replace(report, replaced=tuple(replaced))
 
 
+def join_session(
+    smap: SessionMap | None,
+    session: Session,
+    camera: StereoCamera,
+    vocabulary: Vocabulary,
+    config: RunConfig | None = None,
+) -> tuple[SessionMap, MapUpdate]:
+    """Add a session whose frontend already ran (elsewhere: `fabslam batch`'s workers) to a
+    map, or start a map with it: the join `add_session` does after its frontend.
+
+    Args:
+        smap: the map, or None to start one.
+        session: the session (`session_from_sequence` with the map's vocabulary).
+        camera: its calibration.
+        vocabulary: the map's vocabulary (for a new map: the one it will keep).
+        config: run settings.
+
+    Returns:
+        The new map and the addition's report (its "frontend" timing is 0: the frontend
+        was timed where it ran).
+
+    Raises:
+        MapError: the calibration differs from the map's, or the map holds the same
+            recording already.
+    """
+    config = config or RunConfig()
+    if smap is not None:
+        differences = calibration_differences(camera, smap.camera)
+        if differences:
+            raise MapError(f"{session.source}: calibration differs from the map's: "
+                           + ", ".join(differences) + " (sequence vs map)")
+    t0 = time.perf_counter()
+    return _join(smap, [session], camera, vocabulary, config, t0, t0)
+
+
 def _duplicate_message(source: object, smap: SessionMap, i: int) -> str:
     old = smap.sessions[i]
     return (f"{source}: the same recording as map session {i} ({old.name}, added from "

@@ -22,7 +22,7 @@ import traceback
 from collections.abc import Sequence
 from pathlib import Path
 
-from fabslam.cli import config, demo, export, merge, optimize, places, run, synth, vocab
+from fabslam.cli import batch, config, demo, export, merge, optimize, places, run, synth, vocab
 from fabslam.cli import eval as eval_cmd
 from fabslam.cli.common import Handler, HelpFormatter
 from fabslam.core import __version__
@@ -31,7 +31,7 @@ from fabslam.core.errors import FabslamError
 logger = logging.getLogger("fabslam")
 
 # One module per command, each with `add_parser(sub)`; the order is the order of `--help`.
-COMMANDS = (eval_cmd, run, merge, export, optimize, vocab, places, synth, demo, config)
+COMMANDS = (eval_cmd, run, batch, merge, export, optimize, vocab, places, synth, demo, config)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -57,3 +57,8 @@ def at(path: str | PathLike[str], line: int | None = None) -> str:
 class OutputError(FabslamError):
     """An output path cannot be written: it holds data fabslam did not write, the folder is
     read-only, the disk is full, or another process holds the path's lock."""
+
+
+class ClusterError(FabslamError):
+    """A compute cluster (a Dask scheduler for `fabslam batch`) cannot be reached or has no
+    workers to run on."""
