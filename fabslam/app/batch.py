@@ -370,8 +370,10 @@ def run_batch(
         # One copy of the vocabulary per worker, not one per task.
         vocab_future = client.scatter(vocab, broadcast=True, hash=False)
         token = secrets.token_hex(4)
-        futures = [client.submit(frontend_task, p, vocab_future, config, fmt, frames,
-                                 key=f"fabslam-frontend-{token}-{i}", pure=False)
+        # Absolute paths: a worker's working folder need not be the driver's (with a shared
+        # file system the same absolute path names the same sequence on every machine).
+        futures = [client.submit(frontend_task, str(Path(p).absolute()), vocab_future, config,
+                                 fmt, frames, key=f"fabslam-frontend-{token}-{i}", pure=False)
                    for i, p in enumerate(paths)]
         n = len(futures)
         frontend_progress(0, n, "")
@@ -392,7 +394,7 @@ def run_batch(
                                              outcome.worker))
             else:
                 try:
-                    record, smap = _join_one(map_dir, outcome, vocab, config, wait)
+                    record, smap = _join_one(map_dir, paths[i], outcome, vocab, config, wait)
                 except MapError as exc:
                     logger.warning("%s: not joined: %s", paths[i], exc)
                     failures.append(BatchFailure(paths[i], "join", " ".join(str(exc).split()),
@@ -425,7 +427,8 @@ def _outcome(future: Any, sequence: str) -> FrontendOutcome:
 
 
 def _join_one(
-    map_dir: Path, outcome: FrontendOutcome, vocab: Vocabulary, config: RunConfig, wait: bool
+    map_dir: Path, sequence: str, outcome: FrontendOutcome, vocab: Vocabulary,
+    config: RunConfig, wait: bool,
 ) -> tuple[BatchSession, SessionMap]:
     """Join one frontend's session to the map on disk (read, join, write under the lock)."""
     assert outcome.session is not None and outcome.camera is not None
@@ -442,7 +445,7 @@ def _join_one(
     join_s = time.perf_counter() - t0
     index = len(smap.sessions) - 1
     record = BatchSession(
-        sequence=outcome.sequence, name=session.name, index=index, worker=outcome.worker,
+        sequence=sequence, name=session.name, index=index, worker=outcome.worker,
         frontend_s=outcome.seconds, frontend_cpu_s=outcome.cpu_seconds, join_s=join_s,
         keyframes_in_map=update.keyframes_in_map,
         loops_in_map=sum(c.verified for c in smap.loops), update=update)

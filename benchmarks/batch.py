@@ -1,0 +1,131 @@
+"""`fabslam batch --workers 2` beside sequential `fabslam run --map`; prints one JSON object.
+
+    .venv/bin/python benchmarks/batch.py [--data runs/bench-batch] [--sessions 8]
+        [--frames 120] [--workers 2]
+
+On a synthetic town of 8 drives around one block (`fabslam synth --sessions 8 --blocks 3`,
+480x144 px, so that every drive revisits the others' streets) and a vocabulary learned on
+another town (seed 1000), in the same run:
+
+- sequential: `run_into_map` (what `fabslam run SEQ --map M` does) for every drive, one after
+  another, in one process;
+- batch: `run_batch` (what `fabslam batch SEQ... --map M --workers 2` does): a LocalCluster
+  of 2 single-threaded worker processes (start-up included), joins in the driver;
+
+and reports the wall-time ratio batch / sequential (target <= 0.6 on the 2-core machine), the
+CPU time of each (this process and its children), whether the two maps are the same
+(`batch.map_differences`: same sessions, same accepted closures, keyframe poses equal to
+1e-9), and the join time of every session against the map's size (keyframes and verified
+closures before it) with the closures it brings: the cost of a join grows with the whole map
+if PCM and the optimisation re-judge everything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import shutil
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this process and of its waited-for children (the local cluster)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def main() -> dict:
+    from backend.maps.sessions import load_map
+    from fabslam.app.batch import map_differences, run_batch
+    from fabslam.app.pipeline import RunConfig
+    from fabslam.app.run import run_into_map
+    from fabslam.app.vocab import train_vocabulary_from_images
+    from sequences.synthetic.generate import TownConfig, ensure_town
+
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--data", type=Path, default=REPO / "runs" / "bench-batch")
+    ap.add_argument("--sessions", type=int, default=8)
+    ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    size = {"width": 480, "height": 144, "write_depth": False}
+    town = ensure_town(args.data / "town", TownConfig(seed=0, n_sessions=args.sessions,
+                                                      n_frames=args.frames, blocks=3, **size))
+    train = ensure_town(args.data / "train", TownConfig(seed=1000, n_sessions=1, n_frames=60,
+                                                        **size))
+    vocab = args.data / "vocab.npz"
+    if not vocab.is_file():
+        train_vocabulary_from_images([train / "sequences" / "00" / "image_0"], vocab,
+                                     words=1000)
+    seqs = sorted(str(p) for p in (town / "sequences").iterdir())
+    config = RunConfig()
+    maps = {k: args.data / f"map-{k}" for k in ("sequential", "batch")}
+    for m in maps.values():
+        shutil.rmtree(m, ignore_errors=True)
+    load_before = os.getloadavg()
+
+    t0, c0 = time.perf_counter(), _cpu_s()
+    joins = []
+    for k, s in enumerate(seqs):
+        # `fabslam run SEQ --map M [--vocab V]`: the vocabulary only for the map's first run
+        rep = run_into_map(s, maps["sequential"], config, vocabulary=vocab if k == 0 else None)
+        u = rep.update
+        joins.append({"session": u.added[0], "keyframes_in_map": u.keyframes_in_map,
+                      "new_verified": u.new_verified,
+                      "seconds_excluding_vo": u.timings_s["place_recognition"]
+                      + u.timings_s["optimisation"],
+                      "frontend_s": u.timings_s["frontend"]})
+    wall_seq, cpu_seq = time.perf_counter() - t0, _cpu_s() - c0
+
+    t0, c0 = time.perf_counter(), _cpu_s()
+    report = run_batch(seqs, maps["batch"], config, vocabulary=vocab, workers=args.workers)
+    wall_batch, cpu_batch = time.perf_counter() - t0, _cpu_s() - c0
+    load_after = os.getloadavg()
+
+    seq_map, batch_map = load_map(maps["sequential"]), load_map(maps["batch"])
+    differences = map_differences(seq_map, batch_map, atol=1e-9)
+    # Map size before each join: keyframes and verified closures (what PCM judges) of the
+    # sessions already in it, from the final map's loops (a closure belongs to the later of
+    # its two sessions' joins).
+    per_join = []
+    verified_before = 0
+    for k, (j, b) in enumerate(zip(joins, report.sessions, strict=True)):
+        per_join.append({**j, "keyframes_before": j["keyframes_in_map"]
+                         - len(seq_map.sessions[k].vo.keyframes),
+                         "verified_closures_before": verified_before,
+                         "batch_join_s": b.join_s,
+                         "batch_join_excluding_io_s": b.update.timings_s["total"],
+                         "batch_worker": b.worker, "batch_frontend_s": b.frontend_s})
+        verified_before = sum(c.verified for c in seq_map.loops
+                              if max(c.query[0], c.match[0]) <= k)
+    j2, j8 = per_join[1], per_join[-1]
+    return {
+        "town": str(town), "sessions": len(seqs), "frames_per_session": args.frames,
+        "workers": args.workers, "cpu_count": os.cpu_count(),
+        "load_average_before": list(load_before), "load_average_after": list(load_after),
+        "sequential": {"wall_s": wall_seq, "cpu_s": cpu_seq},
+        "batch": {"wall_s": wall_batch, "cpu_s": cpu_batch, "report_s": report.seconds,
+                  "failures": [f.as_dict() for f in report.failures]},
+        "wall_ratio_batch_over_sequential": wall_batch / wall_seq,
+        "same_map": not differences, "map_differences": differences,
+        "accepted_closures": sum(c.accepted for c in seq_map.loops),
+        "verified_closures": sum(c.verified for c in seq_map.loops),
+        "components": seq_map.components(),
+        "joins": per_join,
+        "last_over_second_join": (j8["seconds_excluding_vo"] / j2["seconds_excluding_vo"]
+                                  if j2["seconds_excluding_vo"] > 0 else None),
+        "targets": {"wall_ratio": 0.6, "last_over_second_join_at_equal_overlap": 1.5},
+    }
+
+
+if __name__ == "__main__":  # the cluster's worker processes import this file: guard the work
+    from fabslam.core.jsonutil import dumps
+
+    print(dumps(main()))

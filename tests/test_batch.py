@@ -1,0 +1,189 @@
+"""`fabslam batch`: frontends on a real Dask LocalCluster (2 worker processes, no mocks), joins
+in order; the batch map equals the sequential `run --map` map; a failing sequence; an
+unreachable scheduler; a worker killed mid-task.
+
+The cluster tests are slow (a tiny town of three drives, a cluster start of a few seconds
+each); the unreachable scheduler is in the fast tier."""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import shutil
+import signal
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from appearance.features import FeatureConfig, extract_descriptors
+from appearance.vocabulary import VocabularyConfig, save_vocabulary, train_vocabulary
+from backend.maps.sessions import load_map
+from fabslam.app.batch import frontend_task, map_differences, run_batch
+from fabslam.app.pipeline import LoopConfig, RunConfig
+from fabslam.app.run import run_into_map
+from fabslam.cli.main import main
+from fabslam.core.errors import ClusterError
+from sequences.synthetic.generate import TownConfig, ensure_town
+
+FEATURES = FeatureConfig(max_features=300, max_side=640)
+CONFIG = RunConfig(loops=LoopConfig(features=FEATURES))
+SMALL = {"width": 480, "height": 144, "write_depth": False}
+UNREACHABLE = "tcp://127.0.0.1:1"  # port 1 (tcpmux): nothing listens there
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """Three 40-frame drives around one block (they share streets) and a vocabulary learned
+    on another town."""
+    root = tmp_path_factory.mktemp("batch")
+    town = ensure_town(root / "town", TownConfig(seed=3, n_sessions=3, n_frames=40, blocks=3,
+                                                 **SMALL))
+    other = ensure_town(root / "other", TownConfig(seed=4, n_sessions=1, n_frames=30, **SMALL))
+    images = sorted((other / "sequences" / "00" / "image_0").glob("*.png"))
+    sets = [extract_descriptors(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), FEATURES)
+            for f in images]
+    vocab = train_vocabulary(sets, VocabularyConfig(n_words=1000), FEATURES.kind,
+                             np.random.default_rng(0))
+    save_vocabulary(vocab, root / "vocab.npz")
+    seqs = sorted(str(p) for p in (town / "sequences").iterdir())
+    return {"root": root, "seqs": seqs, "vocab_file": root / "vocab.npz", "vocab": vocab}
+
+
+@pytest.fixture(scope="module")
+def sequential_map(world):
+    """The map of `fabslam run SEQ --map M` for the three drives, one after another."""
+    out = world["root"] / "sequential"
+    for s in world["seqs"]:
+        run_into_map(s, out, CONFIG, vocabulary=world["vocab_file"])
+    return load_map(out)
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file()}
+
+
+@pytest.mark.slow
+def test_frontend_task_returns_plain_arrays_without_gtsam(world) -> None:
+    out = frontend_task(world["seqs"][0], world["vocab"], CONFIG)
+    assert out.error == "" and out.session is not None and out.worker == ""
+    blob = pickle.dumps(out)
+    assert b"gtsam" not in blob  # nothing of the backend's types crosses to the driver
+    assert len(out.session.vo.keyframes) == len(out.session.words) > 5
+    assert out.seconds > 0 and out.cpu_seconds > 0
+
+
+@pytest.mark.slow
+def test_batch_on_two_local_workers_writes_the_sequential_map(world, sequential_map) -> None:
+    out = world["root"] / "batch"
+    calls: list[tuple[str, int, int]] = []
+    report = run_batch(world["seqs"], out, CONFIG, vocabulary=world["vocab_file"], workers=2,
+                       frontend_progress=lambda d, t, m="": calls.append(("front", d, t)),
+                       join_progress=lambda d, t, m="": calls.append(("join", d, t)))
+    assert report.ok and report.local_cluster and report.workers == 2
+    assert [s.index for s in report.sessions] == [0, 1, 2]
+    assert [s.sequence for s in report.sessions] == world["seqs"]  # joined in the given order
+    assert all(s.worker.startswith("tcp://") and s.frontend_s > 0 and s.join_s > 0
+               for s in report.sessions)
+    assert ("front", 3, 3) in calls and calls[-1] == ("join", 3, 3)
+    batch_map = load_map(out)
+    assert map_differences(batch_map, sequential_map, atol=1e-9) == []
+    assert sum(c.accepted for c in batch_map.loops) == sum(c.accepted
+                                                           for c in sequential_map.loops)
+    assert report.components == sequential_map.components()
+
+
+@pytest.mark.slow
+def test_a_failing_sequence_is_reported_the_others_join_exit_1(world, tmp_path, capsys
+                                                               ) -> None:
+    bad = tmp_path / "bad"
+    shutil.copytree(world["seqs"][1], bad)
+    (bad / "calib.txt").write_text("P0: 240 0 240\n")  # a projection row of 3 numbers, not 12
+    seqs = [world["seqs"][0], str(bad), world["seqs"][2]]
+    out = tmp_path / "map"
+    code = main(["-q", "batch", *seqs, "--map", str(out), "--vocab", str(world["vocab_file"]),
+                 "--workers", "2"])
+    captured = capsys.readouterr()
+    assert code == 1
+    report = json.loads(captured.out)
+    assert report["joined"] == 2 and report["failed"] == 1
+    failure = report["failures"][0]
+    assert failure["sequence"] == str(bad) and failure["stage"] == "frontend"
+    assert "calib.txt" in failure["message"] and failure["worker"].startswith("tcp://")
+    assert [s["sequence"] for s in report["sessions"]] == [seqs[0], seqs[2]]
+    assert "calib.txt" in captured.err and "1 of 3 sequences failed" in captured.err
+    assert "Traceback" not in captured.err
+    assert [s.name for s in load_map(out).sessions] == ["synth-00", "synth-02"]
+
+    # Against an unreachable scheduler: a clear error before any work, the map untouched.
+    before = _snapshot(out)
+    t0 = time.perf_counter()
+    with pytest.raises(ClusterError, match="cannot reach the Dask scheduler"):
+        run_batch([world["seqs"][1]], out, CONFIG, scheduler=UNREACHABLE,
+                  connect_timeout_s=1.0)
+    assert time.perf_counter() - t0 < 30  # gave up at its timeout, not Dask's default
+    assert _snapshot(out) == before
+
+
+def test_unreachable_scheduler_is_one_clear_error_before_any_work(tmp_path, capsys) -> None:
+    rng = np.random.default_rng(0)
+    sets = [rng.random((50, 128), dtype=np.float32) for _ in range(4)]
+    vocab = train_vocabulary(sets, VocabularyConfig(n_words=20), "rootsift", rng)
+    save_vocabulary(vocab, tmp_path / "vocab.npz")
+    seq = tmp_path / "seq"  # never opened: the scheduler is checked first
+    out = tmp_path / "map"
+    code = main(["-q", "batch", str(seq), "--map", str(out), "--vocab",
+                 str(tmp_path / "vocab.npz"), "--scheduler", UNREACHABLE])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert err.startswith(f"fabslam: error: {UNREACHABLE}: cannot reach the Dask scheduler")
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists()
+    with pytest.raises(ClusterError, match="cannot reach"):
+        run_batch([seq], out, vocabulary=tmp_path / "vocab.npz", scheduler="nonsense:xx",
+                  connect_timeout_s=1.0)
+
+
+@pytest.mark.slow
+def test_a_worker_killed_mid_task_is_retried_and_the_map_is_the_same(world, sequential_map,
+                                                                      tmp_path) -> None:
+    from distributed import Client, LocalCluster
+
+    killed: list[str] = []
+
+    def kill_one_busy_worker(address: str, stop: threading.Event) -> None:
+        """SIGKILL the process of the first worker seen running a frontend for 0.5 s."""
+        with Client(address, timeout=10) as client:
+            while not stop.is_set():
+                busy = [w for w, keys in client.processing().items()
+                        if any(str(k).startswith("fabslam-frontend") for k in keys)]
+                if busy:
+                    time.sleep(0.5)  # into the task, not at its start
+                    pid = client.run(os.getpid, workers=busy[:1])[busy[0]]
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append(busy[0])
+                    return
+                time.sleep(0.05)
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        stop = threading.Event()
+        killer = threading.Thread(target=kill_one_busy_worker,
+                                  args=(cluster.scheduler_address, stop), daemon=True)
+        killer.start()
+        try:
+            report = run_batch(world["seqs"], tmp_path / "map", CONFIG,
+                               vocabulary=world["vocab_file"],
+                               scheduler=cluster.scheduler_address)
+        finally:
+            stop.set()
+            killer.join(timeout=30)
+    assert killed, "no frontend was seen running: nothing was killed"
+    assert report.ok and not report.local_cluster
+    assert len(report.sessions) == 3
+    assert map_differences(load_map(tmp_path / "map"), sequential_map, atol=1e-9) == []
