@@ -51,7 +51,7 @@ from fabslam.app.pipeline import RunConfig
 from fabslam.app.run import map_metrics, open_input
 from fabslam.core.camera import StereoCamera
 from fabslam.core.config import to_dict
-from fabslam.core.errors import ClusterError, ConfigError, FabslamError, MapError
+from fabslam.core.errors import ClusterError, ConfigError, FabslamError, MapError, OutputError
 from fabslam.core.progress import Progress, no_progress
 from vo_frontend.threads import frontend_threads
 
@@ -395,7 +395,9 @@ def run_batch(
             else:
                 try:
                     record, smap = _join_one(map_dir, paths[i], outcome, vocab, config, wait)
-                except MapError as exc:
+                except OutputError:
+                    raise  # the map cannot be written (locked, read-only, full): no join can
+                except FabslamError as exc:  # this session's join: refused, or it failed
                     logger.warning("%s: not joined: %s", paths[i], exc)
                     failures.append(BatchFailure(paths[i], "join", " ".join(str(exc).split()),
                                                  outcome.worker))
