@@ -89,6 +89,30 @@ def _hold(path: Path, ready, release) -> None:
         release.wait(60)
 
 
+def test_adding_a_session_links_the_session_files_it_did_not_change(world, tmp_path: Path
+                                                                   ) -> None:
+    """Each addition writes the new session, not every session again (issue 14: the map's
+    write grew with its size); the map read back is the one joined in memory."""
+    path = tmp_path / "map"
+    s0, s1 = world["sessions"][:2]
+
+    def add(session):
+        return lambda smap: join_sessions(smap, [session], world["camera"], world["vocab"],
+                                          CONFIG)
+
+    update_map(path, add(s0))
+    inode = (path / "sessions" / "00.npz").stat().st_ino
+    joined, _ = update_map(path, add(s1))
+    assert (path / "sessions" / "00.npz").stat().st_ino == inode  # linked, not rewritten
+    loaded = load_map(path)
+    assert [s.name for s in loaded.sessions] == [s.name for s in joined.sessions]
+    for a, b in zip(loaded.sessions, joined.sessions, strict=True):
+        assert np.array_equal(a.timestamps, b.timestamps)
+        assert np.array_equal(a.vo.T_kf_frame, b.vo.T_kf_frame)
+        assert all(np.array_equal(x, y) for x, y in zip(a.words, b.words, strict=True))
+    assert np.array_equal(loaded.graph.T_w_x, joined.graph.T_w_x)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("writers", [2, 4])
 def test_regression_concurrent_writers_on_one_map_lose_no_session(world, tmp_path: Path,

@@ -30,6 +30,7 @@ import json
 import logging
 import os
 import secrets
+import shutil
 import zipfile
 import zlib
 from collections.abc import Callable, Sequence
@@ -323,8 +324,21 @@ def _session_from_arrays(a: dict, name: str, source: str, where: Path) -> Sessio
         raise MapError(f"{where}: corrupt session record ({type(exc).__name__}: {exc})") from exc
 
 
-def save_map(path: str | os.PathLike[str], smap: SessionMap, force: bool = False) -> Path:
+def save_map(
+    path: str | os.PathLike[str], smap: SessionMap, force: bool = False,
+    unchanged: dict[int, Path] | None = None,
+) -> Path:
     """Write a map folder atomically (a previous map at `path` survives until complete).
+
+    Args:
+        path: the map folder.
+        smap: the map.
+        force: replace `path` even if it holds something that is not a map.
+        unchanged: session index -> a session file that holds exactly that session (the
+            previous version's, when the session was loaded from it and not changed): linked
+            (or copied) instead of compressed again. Adding a session to a map then writes
+            the new session, the graph and the loops, not every session again (the
+            compression of 8 sessions of 120 frames took 2.7 s of CPU, that of one ~0.3 s).
 
     Raises:
         OutputError: `path` holds something that is not a map (and not `force`), or cannot
@@ -338,7 +352,10 @@ def save_map(path: str | os.PathLike[str], smap: SessionMap, force: bool = False
                             t=g.t if g.t is not None else np.zeros(0), has_t=g.t is not None)
         (tmp / "sessions").mkdir()
         for s, sess in enumerate(smap.sessions):
-            np.savez_compressed(tmp / "sessions" / f"{s:02d}.npz", **_session_arrays(sess))
+            target = tmp / "sessions" / f"{s:02d}.npz"
+            source = (unchanged or {}).get(s)
+            if source is None or not _link_or_copy(source, target):
+                np.savez_compressed(target, **_session_arrays(sess))
         write_text_atomic(tmp / "loops.csv", loops_csv(smap.loops))
         meta = {
             "format": MAP_FORMAT,
@@ -356,6 +373,21 @@ def save_map(path: str | os.PathLike[str], smap: SessionMap, force: bool = False
         }
         write_text_atomic(tmp / "map.json", dumps(meta))
     return path
+
+
+def _link_or_copy(source: Path, target: Path) -> bool:
+    """Hard-link `source` as `target` (the same file system: the map's temporary sibling),
+    else copy it; False when neither works (the caller writes the file afresh)."""
+    try:
+        os.link(source, target)
+        return True
+    except OSError:
+        pass
+    try:
+        shutil.copyfile(source, target)
+        return True
+    except OSError:
+        return False
 
 
 def is_map(path: str | os.PathLike[str]) -> bool:
@@ -557,5 +589,16 @@ def update_map(
         elif os.path.lexists(path) and not (path.is_dir() and not any(path.iterdir())):
             raise MapError(f"{path}: exists and is not a fabslam map (no map.json)")
         new_map, report = update(smap)
-        save_map(path, new_map)
+        save_map(path, new_map, unchanged=_unchanged_files(path, smap, new_map))
     return new_map, report
+
+
+def _unchanged_files(path: Path, old: SessionMap | None, new: SessionMap) -> dict[int, Path]:
+    """Session files of the map at `path` (read as `old`, under the lock) that hold the new
+    map's sessions as they are: the same session objects at the same index."""
+    if old is None:
+        return {}
+    records = read_map_meta(path)["sessions"]
+    return {i: path / records[i]["file"]
+            for i in range(min(len(old.sessions), len(new.sessions), len(records)))
+            if new.sessions[i] is old.sessions[i]}
