@@ -128,7 +128,8 @@ def main() -> dict:
                          "verified_closures_before": verified_before,
                          "batch_join_s": b.join_s,
                          "batch_join_excluding_io_s": b.update.timings_s["total"],
-                         "batch_worker": b.worker, "batch_frontend_s": b.frontend_s})
+                         "batch_worker": b.worker, "batch_frontend_s": b.frontend_s,
+                         "batch_frontend_cpu_s": b.frontend_cpu_s})
         verified_before = sum(c.verified for c in seq_map.loops
                               if max(c.query[0], c.match[0]) <= k)
     j2, j8 = per_join[1], per_join[-1]
