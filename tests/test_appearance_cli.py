@@ -104,6 +104,36 @@ def test_places_without_vocab_trains_and_says_so(
     assert len(out.read_text().splitlines()) == 9
 
 
+def test_places_without_vocab_is_calibrated_on_the_images_frame_order(
+    images: dict[str, Path], tmp_path: Path, capsys
+) -> None:
+    """Regression (issue 10): without --vocab FAB-MAP ran on its uncalibrated defaults
+    (exponent 0.05, p_detect 0.39) and accepted no match on real images."""
+    from appearance.fabmap import FabMapConfig
+
+    out = tmp_path / "m.csv"
+    assert main(["-q", "places", str(images["test"]), "--out", str(out), "--words", "40",
+                 "--features", "100"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["calibration"].startswith("the evaluated images' frame order")
+    assert summary["likelihood_exponent"] != FabMapConfig().likelihood_exponent
+    assert 0 < summary["p_false"] < summary["p_detect"] < 1
+
+
+def test_vocab_train_default_size_follows_the_training_set(images: dict[str, Path],
+                                                           tmp_path: Path) -> None:
+    """Regression (issue 18): the CLI default was a fixed 5000 words, whatever the number
+    of training descriptors; without --words the library's default size applies."""
+    from appearance.vocabulary import MIN_DESCRIPTORS_PER_WORD, load_vocabulary
+
+    out = tmp_path / "v.npz"
+    assert main(["-q", "vocab", "train", str(images["train"]), "--out", str(out),
+                 "--features", "150"]) == 0
+    v = load_vocabulary(out)
+    # 8 images x at most 150 descriptors, at least 10 descriptors per word
+    assert 2 <= v.n_words <= 8 * 150 // MIN_DESCRIPTORS_PER_WORD
+
+
 def _fails(argv: list[str], capsys, *needles: str) -> None:
     assert main(argv) == 1
     err = capsys.readouterr().err

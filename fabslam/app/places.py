@@ -37,7 +37,7 @@ from appearance.features import FeatureConfig
 from appearance.recognition import Recognition, recognise, with_leave_out_samples
 from appearance.vocabulary import DEFAULT_WORDS, VocabularyConfig, load_vocabulary
 from backend.evaluation.plots import image_format, plot_place_matrices, plot_precision_recall
-from fabslam.app.images import describe_images, image_paths, learn_vocabulary
+from fabslam.app.images import describe_images, image_paths, input_lengths, learn_vocabulary
 from fabslam.core.atomic import check_output_file, write_text_atomic
 from fabslam.core.camera import PinholeCamera
 from fabslam.core.config import to_dict
@@ -183,9 +183,16 @@ def recognise_places(
         words = trained_words(config.vocabulary, sum(d.shape[0] for d in descs))
         logger.warning("no --vocab: training a %d-word vocabulary on the %d images being "
                        "evaluated; each query's new-place term leaves out its own image and "
-                       "its neighbours", words, len(paths))
+                       "its neighbours, but not its revisits, so posteriors come out low "
+                       "(train one on other sequences with `fabslam vocab train`)",
+                       words, len(paths))
+        # Calibrated on the same images' frame order (no labels: consecutive frames as
+        # revisits, frames beyond the repeat gap as new places), as a vocabulary trained with
+        # `fabslam vocab train` is on its training sequences; without it FAB-MAP's default
+        # tempering accepts no match on real images (rtabmap_corridor: 0 of 44 revisits).
         vocab = learn_vocabulary(descs, gists, replace(config.vocabulary, n_words=words),
-                                 features.kind, config.seed, progress("vocabulary"))
+                                 features.kind, config.seed, progress("vocabulary"),
+                                 sequence_lengths=input_lengths(dir_paths))
         vocab = with_leave_out_samples(vocab, len(paths))
         words_per_image = [vocab.training_words(i) for i in range(len(descs))]
         source = (f"trained on the {len(paths)} evaluated images (optimistic); new-place "
@@ -209,7 +216,9 @@ def recognise_places(
     summary: dict[str, Any] = {
         "out": str(out), **figures, "vocabulary": source,
         "calibration": ("none in the vocabulary: FabMapConfig defaults" if not cal else
-                        "the vocabulary's training sequences" +
+                        ("the evaluated images' frame order (no labels; biased low: their "
+                         "revisits are among the new-place samples)" if vocabulary is None
+                         else "the vocabulary's training sequences") +
                         (" (exponent from --likelihood-exponent)"
                          if config.likelihood_exponent is not None else "")),
         "images_without_features": empty,

@@ -29,7 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     t.add_argument("inputs", nargs="+", type=Path, metavar="IMAGES_OR_DIRS")
     t.add_argument("--out", type=Path, required=True, help="vocabulary file (.npz)")
-    t.add_argument("--words", type=positive_int, default=5000, help="vocabulary size")
+    t.add_argument("--words", type=positive_int, default=None,
+                   help="vocabulary size (default: 10000, at most a tenth of the training "
+                   "descriptors: appearance.vocabulary.default_vocabulary_size)")
     t.add_argument("--seed", type=nonneg_int, default=0, help="random seed")
     t.add_argument("--features", type=positive_int, default=1000, help="features per image")
     t.add_argument("--descriptor", choices=("rootsift", "sift"), default="rootsift",
