@@ -41,10 +41,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from appearance.chow_liu import ChowLiuTree
+from appearance.fabmap_model import P_E_MIN
 from fabslam.core.errors import VocabularyError
-
-# p(e_q) clipping of `appearance.fabmap` (a rare word's prior stays positive).
-_P_E_MIN = 1e-4
 
 
 @dataclass(frozen=True)
@@ -114,7 +112,7 @@ def _pair_tables(z: sp.csr_matrix, pairs: np.ndarray) -> tuple[np.ndarray, ...]:
 def _pair_loglik(tables: tuple[np.ndarray, ...], p_word: np.ndarray, pd: float,
                  pf: float) -> float:
     n11, n10, n00 = tables
-    pi = np.clip((p_word - pf) / (pd - pf), _P_E_MIN, 1 - _P_E_MIN)
+    pi = np.clip((p_word - pf) / (pd - pf), P_E_MIN, 1 - P_E_MIN)
     p11 = pi * pd * pd + (1 - pi) * pf * pf
     p01 = pi * pd * (1 - pd) + (1 - pi) * pf * (1 - pf)
     p00 = pi * (1 - pd) ** 2 + (1 - pi) * (1 - pf) ** 2
