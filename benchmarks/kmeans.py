@@ -7,7 +7,7 @@ points, the same number of clusters and the same number of Lloyd iterations (k-m
 seeding for ours and cv2, random points for scipy unless --scipy-init ++; ours with tol=0 so it
 does not stop early), and are scored by one function:
 the final inertia (mean squared distance of a point to its nearest final centre, computed by
-`appearance.vocabulary._assign`). Times are wall-clock seconds measured in the same run, on
+`appearance.kmeans.assign_nearest`). Times are wall-clock seconds measured in the same run, on
 the same (shared) machine: compare them as ratios.
 
     .venv/bin/python benchmarks/kmeans.py [--data DIR] [--n 50000] [--k 2000] [--iters 20]
@@ -26,7 +26,7 @@ import numpy as np
 from scipy.cluster.vq import kmeans2
 
 from appearance.features import FeatureConfig, extract_descriptors
-from appearance.vocabulary import _assign, _kmeans_pp, kmeans
+from appearance.kmeans import assign_nearest, kmeans, kmeans_pp
 from sequences.base import list_images, load_gray
 
 
@@ -38,7 +38,7 @@ def descriptors(folder: Path, n: int, per_image: int, seed: int) -> np.ndarray:
 
 
 def inertia(x: np.ndarray, centres: np.ndarray) -> float:
-    return float(_assign(x, np.ascontiguousarray(centres, dtype=np.float32))[1].mean())
+    return float(assign_nearest(x, np.ascontiguousarray(centres, dtype=np.float32))[1].mean())
 
 
 def main() -> None:
@@ -85,7 +85,7 @@ def main() -> None:
     # Lloyd alone, apples to apples: our k-means++ seeds (same seeding as inside `kmeans`, on
     # all points when n <= 64 k) handed to scipy's Lloyd iterations.
     t0 = time.perf_counter()
-    seeds = _kmeans_pp(x, args.k, np.random.default_rng(args.seed + 1))
+    seeds = kmeans_pp(x, args.k, np.random.default_rng(args.seed + 1))
     t_seed = time.perf_counter() - t0
     t0 = time.perf_counter()
     c_sm, _ = kmeans2(x, seeds.copy(), iter=args.iters, minit="matrix")

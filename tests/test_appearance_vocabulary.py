@@ -11,11 +11,10 @@ import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
 from appearance.features import FeatureConfig, extract_descriptors, root_sift
+from appearance.kmeans import allocate_words, kmeans
 from appearance.vocabulary import (
     Vocabulary,
     VocabularyConfig,
-    _allocate,
-    kmeans,
     load_vocabulary,
     save_vocabulary,
     single_threaded_blas,
@@ -43,9 +42,9 @@ def test_kmeans_recovers_separated_blobs() -> None:
 
 
 def test_allocate_is_proportional_and_exact() -> None:
-    a = _allocate(np.array([100, 50, 1, 49]), 20)
+    a = allocate_words(np.array([100, 50, 1, 49]), 20)
     assert a.sum() == 20 and a[2] == 1 and a[0] > a[1] >= a[3]
-    assert np.all(_allocate(np.array([3, 3, 3]), 9) == 3)
+    assert np.all(allocate_words(np.array([3, 3, 3]), 9) == 3)
 
 
 def _vocab(rng: np.random.Generator, n_words: int = 400, n_images: int = 30) -> Vocabulary:
