@@ -217,7 +217,7 @@ def test_places_options_override_the_file(tmp_path: Path, monkeypatch) -> None:
 
     def fake(dirs, out, config, **kwargs):  # noqa: ANN001, ANN003
         seen["config"] = config
-        return {}
+        return places.PlacesSummary(Path(out), images=0, matches=0, config=config)
 
     monkeypatch.setattr(places, "recognise_places", fake)
     cfg = _write(tmp_path / "c.yaml", "places:\n  seed: 4\n  fabmap:\n    match_threshold: 0.5\n"
@@ -289,7 +289,8 @@ def test_help_shows_every_default_once_and_no_stale_names() -> None:
     opt = " ".join(commands["optimize"].format_help().split())
     assert "(default: auto)" in opt and "(default: 100)" in opt and "(default: none)" in opt
     train = " ".join(commands["vocab train"].format_help().split())
-    for default in ("(default: 5000)", "(default: 0)", "(default: 1000)", "(default: rootsift)"):
+    for default in ("(default: 10000, at most a tenth", "(default: 0)", "(default: 1000)",
+                    "(default: rootsift)"):
         assert default in train
     places = " ".join(commands["places"].format_help().split())
     assert "2500 words" in places and "FAB-MAP 2.0" in places

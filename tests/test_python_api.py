@@ -93,9 +93,9 @@ def test_optimize_and_places_example_gives_what_the_commands_give(tmp_path: Path
         '"truth.csv"': f'"{tmp_path / "truth.csv"}"',
     })
     capsys.readouterr()
-    result, matches = ns["result"], ns["matches"]
-    assert set(wrong.tolist()) <= {e["id"] for e in result["rejected_edges"]}
-    assert matches["images"] == 6
+    result, matches = ns["result"].as_dict(), ns["matches"].as_dict()
+    assert set(wrong.tolist()) <= {e.id for e in ns["result"].rejected_edges}
+    assert ns["matches"].images == 6 and matches["images"] == 6
 
     assert main(["-q", "optimize", str(tmp_path / "graph.g2o"), "--out",
                  str(tmp_path / "cli.g2o"), "--robust", "pcm"]) == 0

@@ -101,6 +101,65 @@ class PlacesConfig:
             )
 
 
+@dataclass(frozen=True)
+class PlacesSummary:
+    """What `recognise_places` did (the JSON `fabslam places` prints, `as_dict`).
+
+    Attributes:
+        out: the matches CSV.
+        images: images observed; matches: matches FAB-MAP accepted (those verification
+            refuted included).
+        config: the resolved settings.
+        figures: the settings FAB-MAP used (threshold, decision, exclusion window, detector
+            model, exponent), places founded; with a truth "closures" (the loop-closure
+            protocol); with verification "verified" and "rejected_by_verification".
+        vocabulary: where the vocabulary and the new-place samples came from.
+        calibration: where the detector model and exponent came from.
+        images_without_features: images that gave no feature.
+        precision_recall: with a truth, the swept curve over each image's best place.
+        plots: the precision-recall figure and the posterior matrix beside the truth.
+        note: why the result is empty (a single image), else None.
+    """
+
+    out: Path
+    images: int
+    matches: int
+    config: PlacesConfig
+    figures: dict[str, Any] = field(default_factory=dict)
+    vocabulary: str | None = None
+    calibration: str | None = None
+    images_without_features: tuple[str, ...] = ()
+    precision_recall: dict[str, Any] | None = None
+    plots: tuple[Path, ...] = ()
+    note: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.images < 0 or not 0 <= self.matches <= self.images:
+            raise ConfigError(f"places summary: {self.matches} matches of {self.images} images")
+
+    @property
+    def closures(self) -> dict[str, Any] | None:
+        """The loop-closure protocol's figures (with a truth), else None."""
+        return self.figures.get("closures")
+
+    def as_dict(self) -> dict[str, Any]:
+        """The printed JSON, the resolved configuration under "config"."""
+        out: dict[str, Any] = {"out": str(self.out)}
+        if self.note is not None:
+            out.update(images=self.images, matches=self.matches, note=self.note)
+        else:
+            out.update(self.figures)
+            out.update(vocabulary=self.vocabulary, calibration=self.calibration,
+                       images_without_features=list(self.images_without_features))
+        if self.precision_recall is not None:
+            out["precision_recall"] = self.precision_recall
+        if self.plots:
+            out["plot"] = str(self.plots[0])
+            out["plots"] = [str(p) for p in self.plots]
+        out["config"] = {"places": to_dict(self.config)}
+        return out
+
+
 def trained_words(config: VocabularyConfig, n_descriptors: int) -> int:
     """Words of a vocabulary trained on the evaluated images: at most a quarter of their
     descriptors."""
@@ -117,7 +176,7 @@ def recognise_places(
     plot: str | Path | None = None,
     calib: str | Path | None = None,
     progress: ProgressFactory = no_progress_factory,
-) -> dict[str, Any]:
+) -> PlacesSummary:
     """FAB-MAP over the images of `dirs`; the matches CSV written to `out` atomically.
 
     Args:
@@ -134,12 +193,8 @@ def recognise_places(
         progress: progress of the stages "features", "vocabulary", "FAB-MAP".
 
     Returns:
-        The summary: out, images, places, matches, the settings FAB-MAP used, vocabulary,
-        calibration, images_without_features; with a truth precision_recall (the swept
-        curve over each image's best place), closures (the loop-closure protocol with the
-        exclusion window) and plots; with verification verified and
-        rejected_by_verification; and the resolved configuration under "config". A single
-        image gives a stated empty result (matches 0 and a note).
+        The summary (`PlacesSummary`). A single image gives a stated empty result (matches 0
+        and a note).
 
     Raises:
         ConfigError: a plot without truth, an unsupported plot format, an exclusion window
@@ -176,9 +231,8 @@ def recognise_places(
     if len(paths) < 2:
         write_text_atomic(out, "index,path,match_index,match_path,probability\n"
                           f"0,{paths[0]},-1,,1.000000\n")
-        return {"out": str(out), "images": 1, "matches": 0,
-                "note": "a single image: no earlier place to match",
-                "config": {"places": to_dict(config)}}
+        return PlacesSummary(Path(out), images=1, matches=0, config=config,
+                             note="a single image: no earlier place to match")
     if vocab is None:
         words = trained_words(config.vocabulary, sum(d.shape[0] for d in descs))
         logger.warning("no --vocab: training a %d-word vocabulary on the %d images being "
@@ -213,27 +267,25 @@ def recognise_places(
     write_text_atomic(out, places_csv(paths, rec, checks))
     cal = vocab.stats.get("calibration")
     figures, report = places_summary(rec, calibrated(fcfg, vocab), truth_matrix, checks)
-    summary: dict[str, Any] = {
-        "out": str(out), **figures, "vocabulary": source,
-        "calibration": ("none in the vocabulary: FabMapConfig defaults" if not cal else
-                        ("the evaluated images' frame order (no labels; biased low: their "
-                         "revisits are among the new-place samples)" if vocabulary is None
-                         else "the vocabulary's training sequences") +
-                        (" (exponent from --likelihood-exponent)"
-                         if config.likelihood_exponent is not None else "")),
-        "images_without_features": empty,
-    }
+    calibration = ("none in the vocabulary: FabMapConfig defaults" if not cal else
+                   ("the evaluated images' frame order (no labels; biased low: their "
+                    "revisits are among the new-place samples)" if vocabulary is None
+                    else "the vocabulary's training sequences") +
+                   (" (exponent from --likelihood-exponent)"
+                    if config.likelihood_exponent is not None else ""))
+    pr_summary = None
+    plots: tuple[Path, ...] = ()
     if truth_matrix is not None:
         predictions = [(k, int(rec.candidate_image[k]), float(rec.candidate_probability[k]))
                        for k in range(len(paths))]
-        pr = precision_recall(predictions, truth_matrix)
-        summary["precision_recall"] = pr.summary()
+        pr_summary = precision_recall(predictions, truth_matrix).summary()
         if plot is not None and report is not None:
-            second = plot_places(Path(plot), report, rec, truth_matrix)
-            summary["plot"] = str(plot)
-            summary["plots"] = [str(plot), str(second)]
-    summary["config"] = {"places": to_dict(config)}
-    return summary
+            plots = (Path(plot), plot_places(Path(plot), report, rec, truth_matrix))
+    return PlacesSummary(
+        Path(out), images=len(paths), matches=int(figures["matches"]), config=config,
+        figures=figures, vocabulary=source, calibration=calibration,
+        images_without_features=tuple(empty), precision_recall=pr_summary, plots=plots,
+    )
 
 
 @dataclass(frozen=True)
@@ -346,10 +398,10 @@ def places_summary(
     config: FabMapConfig,
     truth: np.ndarray | None,
     checks: Sequence[PairCheck] | None = None,
-) -> tuple[dict[str, object], ClosureReport | None]:
+) -> tuple[dict[str, Any], ClosureReport | None]:
     """JSON-ready figures of a `places` run; with truth, the loop-closure protocol with the
     exclusion window `config.ignore_recent` (the window FAB-MAP itself used)."""
-    out: dict[str, object] = {
+    out: dict[str, Any] = {
         "images": len(rec.matches),
         "places": rec.n_places,
         "matches": int(np.sum(rec.match_image >= 0)) + sum(m.rejected for m in rec.matches),

@@ -52,5 +52,5 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
         "robust": args.robust, "init": args.init, "max_iters": args.max_iters,
     })
     with ProgressBar("optimize", enabled=not args.quiet) as bar:
-        print_json(optimize_file(args.graph, args.out, config, progress=bar))
+        print_json(optimize_file(args.graph, args.out, config, progress=bar).as_dict())
     return 0

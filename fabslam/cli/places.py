@@ -106,5 +106,5 @@ def _cmd_places(args: argparse.Namespace) -> int:
         summary = recognise_places(args.dirs, args.out, config, vocabulary=args.vocab,
                                    truth=args.truth, plot=args.plot, calib=args.calib,
                                    progress=bars)
-    print_json(summary)
+    print_json(summary.as_dict())
     return 0
