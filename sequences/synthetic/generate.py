@@ -50,12 +50,12 @@ import cv2
 import numpy as np
 
 from fabslam.core.atomic import atomic_directory, write_text_atomic
+from fabslam.core.camera import PinholeCamera, StereoCamera
 from fabslam.core.errors import ConfigError, DatasetError
 from fabslam.core.geometry import relative
 from fabslam.core.gnss import enu_pipeline
 from fabslam.core.poses_io import write_kitti_poses
 from fabslam.core.progress import Progress, no_progress
-from fabslam.core.camera import PinholeCamera, StereoCamera
 from sequences.synthetic.config import FORMAT_VERSION, TownConfig
 from sequences.synthetic.gps import (
     random_T_enu_town,
