@@ -297,6 +297,29 @@ def test_cli_run_cloud_and_objects(town: Path, tmp_path: Path) -> None:
     assert [c["name"] for c in objs["classes"]] == ["bollard", "bin", "cabinet"]
 
 
+@pytest.mark.slow
+def test_cli_export_cloud_of_a_map(town: Path, tmp_path: Path) -> None:
+    """`export MAP --cloud` fuses every session of a map along its optimised poses (the
+    path `run --cloud` does not take: keyframes read back from the map folder)."""
+    import open3d as o3d
+
+    from fabslam.cli.main import main
+
+    mapdir, out, vocab = tmp_path / "map", tmp_path / "export", tmp_path / "v.npz"
+    assert main(["-q", "vocab", "train", str(town / "sequences" / "00" / "image_0"), "--out",
+                 str(vocab), "--words", "200", "--features", "300"]) == 0
+    assert main(["-q", "run", str(town / "sequences" / "00"), "--map", str(mapdir),
+                 "--vocab", str(vocab), "--no-loops"]) == 0
+    assert main(["-q", "export", str(mapdir), "--out", str(out), "--cloud", "--depth",
+                 "exact", "--voxel", "0.1"]) == 0
+    for name in ("cloud.ply", "plots/cloud.png", "report.json"):
+        assert (out / name).is_file(), name
+    dense = json.loads((out / "report.json").read_text())["dense"]
+    assert dense["keyframes_fused"] >= 3
+    points = len(o3d.io.read_point_cloud(str(out / "cloud.ply")).points)
+    assert points > 1000 and points == sum(c["points"] for c in dense["components"])
+
+
 def test_cli_bad_dense_input(town: Path, tmp_path: Path, capsys) -> None:
     from fabslam.cli.main import main
 
