@@ -443,7 +443,10 @@ def _join_one(
         return join_session(smap, session, camera, vocab, config)
 
     t0 = time.perf_counter()
-    smap, update = update_map(map_dir, add, wait=wait)
+    # The join runs beside the busy workers: OpenCV's and BLAS's pools one thread, as in the
+    # workers (their threads would wait for cores the workers hold; `vo_frontend.threads`).
+    with frontend_threads():
+        smap, update = update_map(map_dir, add, wait=wait)
     join_s = time.perf_counter() - t0
     index = len(smap.sessions) - 1
     record = BatchSession(
