@@ -16,16 +16,21 @@ import threading
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
-from appearance.features import FeatureConfig, extract_descriptors
-from appearance.vocabulary import VocabularyConfig, save_vocabulary, train_vocabulary
+from appearance.features import FeatureConfig
+from appearance.vocabulary import (
+    VocabularyConfig,
+    load_vocabulary,
+    save_vocabulary,
+    train_vocabulary,
+)
 from backend.maps.sessions import load_map
 from fabslam.app.batch import frontend_task, map_differences, run_batch
 from fabslam.app.pipeline import LoopConfig, RunConfig
 from fabslam.app.run import run_into_map
+from fabslam.app.vocab import train_vocabulary_from_images
 from fabslam.cli.main import main
 from fabslam.core.errors import ClusterError
 from sequences.synthetic.generate import TownConfig, ensure_town
@@ -38,19 +43,28 @@ UNREACHABLE = "tcp://127.0.0.1:1"  # port 1 (tcpmux): nothing listens there
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    """Three 40-frame drives around one block (they share streets) and a vocabulary learned
-    on another town."""
+    """Two 40-frame drives around one block, a revisit of the first one's street, and a
+    vocabulary learned on another town."""
     root = tmp_path_factory.mktemp("batch")
-    town = ensure_town(root / "town", TownConfig(seed=3, n_sessions=3, n_frames=40, blocks=3,
+    town = ensure_town(root / "town", TownConfig(seed=3, n_sessions=2, n_frames=40, blocks=3,
                                                  **SMALL))
     other = ensure_town(root / "other", TownConfig(seed=4, n_sessions=1, n_frames=30, **SMALL))
-    images = sorted((other / "sequences" / "00" / "image_0").glob("*.png"))
-    sets = [extract_descriptors(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), FEATURES)
-            for f in images]
-    vocab = train_vocabulary(sets, VocabularyConfig(n_words=1000), FEATURES.kind,
-                             np.random.default_rng(0))
-    save_vocabulary(vocab, root / "vocab.npz")
-    seqs = sorted(str(p) for p in (town / "sequences").iterdir())
+    train_vocabulary_from_images([other / "sequences" / "00" / "image_0"], root / "vocab.npz",
+                                 words=1000, features=FEATURES.max_features)
+    vocab = load_vocabulary(root / "vocab.npz")
+    drives = sorted((town / "sequences").iterdir())
+    # A second, shorter recording of drive 00's street (its first 30 frames): the sessions
+    # then close loops between them (the three drives alone start apart and share no street
+    # within 40 frames).
+    revisit = root / "revisit"
+    for cam in ("image_0", "image_1"):
+        (revisit / cam).mkdir(parents=True)
+        for f in sorted((drives[0] / cam).glob("*.png"))[:30]:
+            shutil.copy(f, revisit / cam / f.name)
+    shutil.copy(drives[0] / "calib.txt", revisit / "calib.txt")
+    times = (drives[0] / "times.txt").read_text().splitlines()[:30]
+    (revisit / "times.txt").write_text("\n".join(times) + "\n")
+    seqs = [str(drives[0]), str(revisit), str(drives[1])]
     return {"root": root, "seqs": seqs, "vocab_file": root / "vocab.npz", "vocab": vocab}
 
 
@@ -92,6 +106,8 @@ def test_batch_on_two_local_workers_writes_the_sequential_map(world, sequential_
                for s in report.sessions)
     assert ("front", 3, 3) in calls and calls[-1] == ("join", 3, 3)
     batch_map = load_map(out)
+    # The drives share streets: the maps compared hold closures between sessions.
+    assert any(c.accepted and c.query[0] != c.match[0] for c in sequential_map.loops)
     assert map_differences(batch_map, sequential_map, atol=1e-9) == []
     assert sum(c.accepted for c in batch_map.loops) == sum(c.accepted
                                                            for c in sequential_map.loops)
@@ -118,7 +134,7 @@ def test_a_failing_sequence_is_reported_the_others_join_exit_1(world, tmp_path, 
     assert [s["sequence"] for s in report["sessions"]] == [seqs[0], seqs[2]]
     assert "calib.txt" in captured.err and "1 of 3 sequences failed" in captured.err
     assert "Traceback" not in captured.err
-    assert [s.name for s in load_map(out).sessions] == ["synth-00", "synth-02"]
+    assert [s.name for s in load_map(out).sessions] == ["synth-00", "synth-01"]
 
     # Against an unreachable scheduler: a clear error before any work, the map untouched.
     before = _snapshot(out)
