@@ -357,50 +357,37 @@ def outliers(seed: int = 0, baselines: bool = True, families: list[str] | None =
     return out
 
 
-KITTI_STEP = 10  # keyframe every 10 frames (about 1 s and 8 m on KITTI 00)
+def _drifting_odometry(T_gt: np.ndarray, rng: np.random.Generator
+                       ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Relative motions (K-1 of (4, 4)) of keyframe poses T_gt (K, 4, 4) with the drift of
+    `kitti_gps_problem` (+0.5 % scale, 5e-5 rad/m yaw, 0.5 % / 1e-3 rad noise), and their
+    (6, 6) information matrices."""
+    from fabslam.core.geometry import consecutive_relative, make_pose, so3_exp
 
-
-def kitti_gps_problem(rng: np.random.Generator, step: int = KITTI_STEP) -> dict | None:
-    """KITTI 00 keyframes with drifting odometry, loops from ground-truth proximity plus 30 %
-    wrong ones, and the real GPS log. Returns None when the data is missing.
-
-    Odometry: each keyframe step is the true motion with a systematic scale error (+0.5 %),
-    a systematic yaw error (5e-5 rad per metre, about the camera's vertical y axis) and
-    random noise (0.5 % of the step length per axis, 1e-3 rad per axis), the random part
-    stated as its information: about 1 % KITTI segment error. Loops: for every keyframe the
-    nearest earlier one at least 30 keyframes back and within 5 m, true relative pose plus
-    noise (0.1 m, 0.01 rad). Wrong loops: random keyframe pairs, relative pose uniform in
-    +-5 m (x, z), +-0.5 m (y) and a yaw in +-pi, with the true loops' information.
-    """
-    from backend.gps.readers import load_gps
-    from fabslam.core.geometry import chain, consecutive_relative, inverse, make_pose, so3_exp
-    from fabslam.core.poses_io import read_kitti_poses, read_times
-
-    root = DATA / "kitti"
-    paths = [root / "poses_full" / "00.txt", root / "poses_full" / "00_times.txt"]
-    paths.append(root / "gps" / "00_gps_enu.csv")
-    if not all(p.is_file() for p in paths):
-        return None
-    T_gt_all = read_kitti_poses(paths[0])
-    t_all = read_times(paths[1], expected_rows=len(T_gt_all))
-    fixes = load_gps(paths[2]).fixes
-    T_gt = T_gt_all[::step]
-    t = t_all[::step]
-    n = len(T_gt)
     rel = consecutive_relative(T_gt)
     dist = np.linalg.norm(rel[:, :3, 3], axis=1)
     sig_t = np.maximum(0.005 * dist, 0.01)
     sig_r = 1e-3
     noisy = []
     info_odo = []
-    for k in range(n - 1):
+    for k in range(len(T_gt) - 1):
         yaw = 5e-5 * dist[k]
         R_bias = so3_exp(np.array([0.0, yaw, 0.0]))
         dR = so3_exp(rng.normal(0.0, sig_r, 3))
         dt = rng.normal(0.0, sig_t[k], 3)
         noisy.append(make_pose(rel[k, :3, :3] @ R_bias @ dR, 1.005 * rel[k, :3, 3] + dt))
         info_odo.append(np.diag(np.r_[np.full(3, sig_r**-2), np.full(3, sig_t[k] ** -2)]))
-    T_odo = T_gt[0] @ chain(np.stack(noisy))
+    return noisy, info_odo
+
+
+def _proximity_loops(T_gt: np.ndarray, rng: np.random.Generator
+                     ) -> tuple[list[tuple[int, int]], list[np.ndarray], np.ndarray]:
+    """True loops of keyframe poses T_gt (K, 4, 4): for every keyframe the nearest earlier one
+    at least 30 keyframes back and within 5 m, with noise (0.1 m, 0.01 rad); returns the
+    pairs, the measurements and the (6, 6) information they share."""
+    from fabslam.core.geometry import inverse, make_pose, so3_exp
+
+    n = len(T_gt)
     p = T_gt[:, :3, 3]
     loops_ij = []
     for j in range(30, n):
@@ -418,6 +405,42 @@ def kitti_gps_problem(rng: np.random.Generator, step: int = KITTI_STEP) -> dict 
                 Z[:3, :3] @ so3_exp(rng.normal(0, sig_lr, 3)), Z[:3, 3] + rng.normal(0, sig_lt, 3)
             )
         )
+    return loops_ij, Z_loop, info_loop
+
+
+KITTI_STEP = 10  # keyframe every 10 frames (about 1 s and 8 m on KITTI 00)
+
+
+def kitti_gps_problem(rng: np.random.Generator, step: int = KITTI_STEP) -> dict | None:
+    """KITTI 00 keyframes with drifting odometry, loops from ground-truth proximity plus 30 %
+    wrong ones, and the real GPS log. Returns None when the data is missing.
+
+    Odometry: each keyframe step is the true motion with a systematic scale error (+0.5 %),
+    a systematic yaw error (5e-5 rad per metre, about the camera's vertical y axis) and
+    random noise (0.5 % of the step length per axis, 1e-3 rad per axis), the random part
+    stated as its information: about 1 % KITTI segment error. Loops: for every keyframe the
+    nearest earlier one at least 30 keyframes back and within 5 m, true relative pose plus
+    noise (0.1 m, 0.01 rad). Wrong loops: random keyframe pairs, relative pose uniform in
+    +-5 m (x, z), +-0.5 m (y) and a yaw in +-pi, with the true loops' information.
+    """
+    from backend.gps.readers import load_gps
+    from fabslam.core.geometry import chain, make_pose, so3_exp
+    from fabslam.core.poses_io import read_kitti_poses, read_times
+
+    root = DATA / "kitti"
+    paths = [root / "poses_full" / "00.txt", root / "poses_full" / "00_times.txt"]
+    paths.append(root / "gps" / "00_gps_enu.csv")
+    if not all(p.is_file() for p in paths):
+        return None
+    T_gt_all = read_kitti_poses(paths[0])
+    t_all = read_times(paths[1], expected_rows=len(T_gt_all))
+    fixes = load_gps(paths[2]).fixes
+    T_gt = T_gt_all[::step]
+    t = t_all[::step]
+    n = len(T_gt)
+    noisy, info_odo = _drifting_odometry(T_gt, rng)
+    T_odo = T_gt[0] @ chain(np.stack(noisy))
+    loops_ij, Z_loop, info_loop = _proximity_loops(T_gt, rng)
     n_true = len(loops_ij)
     n_wrong = int(round(n_true * 0.3 / 0.7))
     wa = rng.integers(0, n, n_wrong)
@@ -497,15 +520,111 @@ def gps() -> dict:
     }
 
 
+def _session_graph(T_gt: np.ndarray, t: np.ndarray, session: int, rng: np.random.Generator,
+                   gauge: float) -> PoseGraph:
+    """One session of KITTI keyframes in its own frame (its first pose the identity): drifting
+    odometry, true proximity loops within it, a gauge prior of information `gauge`."""
+    from fabslam.core.geometry import chain, inverse
+
+    noisy, info_odo = _drifting_odometry(T_gt, rng)
+    T_own = chain(np.stack(noisy))
+    loops_ij, Z_loop, info_loop = _proximity_loops(T_gt, rng)
+    n, m = len(T_gt), len(T_gt) - 1
+    ia = np.array([i for i, _ in loops_ij], dtype=np.int64).reshape(-1)
+    ib = np.array([j for _, j in loops_ij], dtype=np.int64).reshape(-1)
+    T_a_b = [*noisy, *Z_loop, inverse(T_own[0]) @ T_own[0]]
+    infos = [*info_odo, *([info_loop] * len(ia)), np.eye(6) * gauge]
+    return PoseGraph(
+        3, np.full(n, session), np.arange(n), T_own,
+        np.r_[np.full(m, "odometry"), np.full(len(ia), "loop"), ["prior"]],
+        np.r_[np.arange(m), ia, [0]], np.r_[np.arange(1, n), ib, [0]],
+        np.stack(T_a_b), np.stack(infos), np.arange(m + len(ia) + 1), t=t,
+    )
+
+
+def gps_sessions() -> dict:
+    """KITTI 00 split in two halves as two sessions (no images in the shared data: keyframe
+    odometry from the ground truth with drift, as `gps()`), no closure between them, the
+    real GPS log for both: one map frame through GPS (`backend.gps.sessions.
+    fuse_sessions_gps`) beside each half fused alone and put in ENU by its own T_enu_w (what
+    a user would do with two `fabslam run --gps`); joint ATE of both halves in one frame."""
+    from backend.evaluation.metrics import ate
+    from backend.gps.fusion import GpsFusionConfig, fuse_gps
+    from backend.gps.readers import load_gps
+    from backend.gps.sessions import SessionFixes, covering_offsets, fuse_sessions_gps
+    from fabslam.core.geometry import transform_points
+    from fabslam.core.poses_io import read_kitti_poses, read_times
+
+    root = DATA / "kitti"
+    paths = [root / "poses_full" / "00.txt", root / "poses_full" / "00_times.txt",
+             root / "gps" / "00_gps_enu.csv"]
+    if not all(p.is_file() for p in paths):
+        return {"skipped": f"KITTI 00 poses, times or GPS not found under {DATA / 'kitti'}"}
+    rng = np.random.default_rng(1)
+    T_gt_all = read_kitti_poses(paths[0])
+    t_all = read_times(paths[1], expected_rows=len(T_gt_all))
+    fixes = load_gps(paths[2]).fixes
+    T_gt, t = T_gt_all[::KITTI_STEP], t_all[::KITTI_STEP]
+    half = len(T_gt) // 2
+    parts = [slice(0, half), slice(half, len(T_gt))]
+    # Gauge priors as a map holds them: tight (1e6) on each part's first keyframe, the weak
+    # one (1.0) for a part placed by GPS (fabslam.app.pipeline's GAUGE / WEAK_GAUGE).
+    graphs = [_session_graph(T_gt[p], t[p], s, rng, 1e6) for s, p in enumerate(parts)]
+    t0 = time.perf_counter()
+    # Each half starts inside the one log: the clock is searched over every shift at which
+    # the log covers the half (covering_offsets), not only +-2 s around starting together.
+    alone = [fuse_gps(g, fixes, GpsFusionConfig(robust="pcm", init="file"),
+                      offsets=covering_offsets(g.t, g.T_w_x[:, :3, 3], fixes))
+             for g in graphs]
+    t_alone = time.perf_counter() - t0
+    enu_alone = np.concatenate([transform_points(r.T_enu_w, r.graph.T_w_x[:, :3, 3])
+                                for r in alone])
+    # Ours: each half's closures judged alone (as a map judges them before GPS), its clock
+    # from its own fusion, then both halves in one graph with one T_enu_w.
+    t0 = time.perf_counter()
+    judged = [optimize(g, OptimizeConfig(robust="pcm", init="file")).graph for g in graphs]
+    union = judged[0]
+    shift = union.next_edge_id()
+    b = judged[1]
+    union = union.add_vertices(list(zip(b.sessions.tolist(), b.indices.tolist(), strict=True)),
+                               b.T_w_x, t=b.t).add_edges(
+        [e.__class__(e.kind, e.a, e.b, e.T_a_b, e.information, e.id + shift)
+         for e in b.edges()])
+    per = {s: SessionFixes(fixes.t, fixes.p_gps, 1.0, r.clock_shift_s)
+           for s, r in enumerate(alone)}
+    fused = fuse_sessions_gps(union, per, np.eye(6))
+    t_ours = time.perf_counter() - t0 + t_alone
+    enu_ours = transform_points(fused.T_enu_w, fused.graph.T_w_x[:, :3, 3])
+    ref = T_gt[:, :3, 3]
+    ate_ours = ate(ref, enu_ours).rmse
+    ate_alone = ate(ref, enu_alone).rmse
+    return {
+        "sessions": [int(p.stop - p.start) for p in parts],
+        "gps_fixes": len(fixes),
+        "inter_session_closures": 0,
+        "clock_shift_s": [r.clock_shift_s for r in alone],
+        "joined_by_gps": list(fused.joined_by_gps),
+        "ate_fused_m": ate_ours,
+        "ate_fused_per_session_m": [ate(ref[p], enu_ours[p]).rmse for p in parts],
+        "gps_rmse_m": fused.rmse_m,
+        "baseline_each_alone_in_enu_ate_m": ate_alone,
+        "time_s": t_ours,
+        "baseline_time_s": t_alone,
+        "target": "<= 1.0 m",
+        "target_met": bool(ate_ours <= 1.0),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--only", choices=("standard", "outliers", "gps"), action="append")
+    parser.add_argument("--only", choices=("standard", "outliers", "gps", "gps_sessions"),
+                        action="append")
     parser.add_argument("--graphs", nargs="*", help="standard: only these files")
     parser.add_argument("--families", nargs="*", help="outliers: only these families")
     parser.add_argument("--no-baselines", action="store_true", help="outliers: ours only")
     args = parser.parse_args()
-    parts = args.only or ["standard", "outliers", "gps"]
+    parts = args.only or ["standard", "outliers", "gps", "gps_sessions"]
     result = {}
     if "standard" in parts:
         result["standard"] = standard(args.repeats, args.graphs)
@@ -513,6 +632,8 @@ def main() -> None:
         result["outliers"] = outliers(baselines=not args.no_baselines, families=args.families)
     if "gps" in parts:
         result["gps"] = gps()
+    if "gps_sessions" in parts:
+        result["gps_sessions"] = gps_sessions()
     print(json.dumps(result, indent=2, default=float))
 
 

@@ -102,7 +102,8 @@ class GpsFusionResult(OptimizeResult):
 
 
 def fuse_gps(
-    graph: PoseGraph, fixes: GpsFixes, config: GpsFusionConfig | None = None
+    graph: PoseGraph, fixes: GpsFixes, config: GpsFusionConfig | None = None,
+    offsets: np.ndarray | None = None,
 ) -> GpsFusionResult:
     """Fuse GPS fixes into a pose graph, estimating the GPS frame and the receiver clock offset.
 
@@ -122,6 +123,9 @@ def fuse_gps(
         fixes: GPS fixes in a local ENU frame (receiver clock); their `sigma_m` when present,
             else `config.sigma_m`.
         config: settings.
+        offsets: candidate clock offsets of the first alignment (`align_gps`'s, relative to
+            starting both logs together), or None for its default (+-2 s): a session that
+            starts inside a longer log needs `backend.gps.sessions.covering_offsets`.
 
     Returns:
         The fused result (`GpsFusionResult`: an `OptimizeResult` with T_enu_w, the clock shift
@@ -148,7 +152,8 @@ def fuse_gps(
     t_kf = t_closed[order]
     if np.any(np.diff(t_kf) <= 0):
         raise GraphError("fuse_gps: vertex times must be distinct")
-    alignment = align_gps(t_kf, closed.T_w_x[order, :3, 3], fixes, mode=config.align_mode)
+    alignment = align_gps(t_kf, closed.T_w_x[order, :3, 3], fixes, mode=config.align_mode,
+                          offsets=offsets)
     shift0 = alignment.clock_shift_s
     w = config.offset_window_s
     inside = (fixes.t + shift0 - w >= t_kf[0]) & (fixes.t + shift0 + w <= t_kf[-1])

@@ -13,7 +13,13 @@ On disk (format "fabslam-map", version MAP_VERSION), one folder:
     loops.csv             every loop candidate, within and across sessions
     sessions/NN.npz       per session: keyframes (poses, times, features, stereo points),
                           appearance descriptors (float16) and word lists, per-frame references
-                          and timestamps, ground truth when it was found
+                          and timestamps, ground truth when it was found, GPS fixes (in the
+                          map's ENU frame) and their clock shift when the session had GPS
+
+GPS (optional keys, so maps written before them read unchanged and the version stays 1):
+map.json "gps" holds the map's one ENU frame (the geodetic origin set by the first session
+with a geodetic log, or null for a local ENU log), T_enu_w (the GPS-linked component's frame
+in ENU) and the sessions joined through GPS; each session record's "gps" names its log.
 
 The whole folder is written under a temporary sibling name and switched in when complete
 (`fabslam.core.atomic`), so an interrupted write leaves the previous map intact. map.json
@@ -61,6 +67,86 @@ _GRAPH_FIELDS = ("sessions", "indices", "T_w_x", "edge_kind", "edge_a", "edge_b"
 
 
 @dataclass(frozen=True)
+class SessionGps:
+    """A session's GPS fixes in the map's ENU frame, with the session's receiver clock.
+
+    Attributes:
+        t: (F,) receiver times (s), strictly increasing.
+        p_enu: (F, 3) positions in the map's ENU frame (m: east, north, up).
+        sigma_m: (F,) 1-sigma position noise (m, isotropic).
+        clock_shift_s: keyframe time minus receiver time (s): a fix stamped t belongs to
+            sequence time t + clock_shift_s (estimated per session).
+        offset_s: the same relative to starting both logs together (s).
+        source: the log the fixes were read from.
+    """
+
+    t: np.ndarray
+    p_enu: np.ndarray
+    sigma_m: np.ndarray
+    clock_shift_s: float
+    offset_s: float = 0.0
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.t, dtype=np.float64).reshape(-1)
+        p = np.asarray(self.p_enu, dtype=np.float64)
+        sigma = np.asarray(self.sigma_m, dtype=np.float64).reshape(-1)
+        if p.shape != (len(t), 3) or sigma.shape != t.shape:
+            raise MapError(f"SessionGps: expected t (F,), p_enu (F, 3), sigma_m (F,), found "
+                           f"{t.shape}, {p.shape}, {sigma.shape}")
+        if not (np.isfinite(t).all() and np.isfinite(p).all() and np.all(sigma > 0)
+                and np.isfinite([self.clock_shift_s, self.offset_s]).all()):
+            raise MapError("SessionGps: times, positions and clock must be finite, sigmas "
+                           "positive")
+        if np.any(np.diff(t) <= 0):
+            raise MapError("SessionGps: times must be strictly increasing")
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "p_enu", p)
+        object.__setattr__(self, "sigma_m", sigma)
+        object.__setattr__(self, "clock_shift_s", float(self.clock_shift_s))
+        object.__setattr__(self, "offset_s", float(self.offset_s))
+
+
+@dataclass(frozen=True)
+class MapGpsFrame:
+    """The one ENU frame every GPS session of a map is expressed in.
+
+    Attributes:
+        origin_lat_lon_h: geodetic origin (WGS84 deg, deg, m) of the ENU frame, or None when
+            it came from a local ENU log (then every later log must be local ENU too).
+        source: the log that set the frame.
+        T_enu_w: (4, 4) pose of the GPS-linked component's frame in ENU, None before any
+            fusion.
+        joined: sessions whose GPS was fused: one frame together, whatever their closures.
+    """
+
+    origin_lat_lon_h: tuple[float, float, float] | None
+    source: str = ""
+    T_enu_w: np.ndarray | None = None
+    joined: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.origin_lat_lon_h is not None:
+            o = tuple(float(v) for v in self.origin_lat_lon_h)
+            if len(o) != 3 or not np.isfinite(o).all() or not -90 <= o[0] <= 90:
+                raise MapError(f"MapGpsFrame: bad geodetic origin {self.origin_lat_lon_h!r}")
+            object.__setattr__(self, "origin_lat_lon_h", o)
+        if self.T_enu_w is not None:
+            T = np.asarray(self.T_enu_w, dtype=np.float64)
+            if T.shape != (4, 4) or not np.isfinite(T).all():
+                raise MapError("MapGpsFrame: T_enu_w must be a finite (4, 4) pose")
+            object.__setattr__(self, "T_enu_w", T)
+        object.__setattr__(self, "joined", tuple(sorted(int(s) for s in self.joined)))
+
+    def record(self) -> dict[str, Any]:
+        """The map.json record."""
+        return {"origin_lat_lon_h": None if self.origin_lat_lon_h is None
+                else list(self.origin_lat_lon_h), "source": self.source,
+                "T_enu_w": None if self.T_enu_w is None else self.T_enu_w.tolist(),
+                "joined": list(self.joined)}
+
+
+@dataclass(frozen=True)
 class Session:
     """One drive in a map.
 
@@ -79,6 +165,7 @@ class Session:
         fingerprint: hash of the input sequence's content (`sequence_fingerprint`), "" when
             unknown (maps written before it was recorded); recognises the same recording
             added twice whatever its path.
+        gps: the session's GPS fixes in the map's ENU frame, or None.
     """
 
     name: str
@@ -90,6 +177,7 @@ class Session:
     ground_truth: np.ndarray | None = None
     world_ground_truth: np.ndarray | None = None
     fingerprint: str = ""
+    gps: SessionGps | None = None
 
     def __post_init__(self) -> None:
         k = len(self.vo.keyframes)
@@ -118,6 +206,7 @@ class SessionMap:
         sessions: the sessions; session s owns graph vertices (s, k).
         graph: the pose graph of all sessions (optimised poses).
         loops: every loop candidate with its verdict.
+        gps_frame: the map's ENU frame once a session brought GPS, else None.
     """
 
     camera: StereoCamera
@@ -125,6 +214,7 @@ class SessionMap:
     sessions: tuple[Session, ...]
     graph: PoseGraph
     loops: tuple[LoopCandidate, ...]
+    gps_frame: MapGpsFrame | None = None
 
     def __post_init__(self) -> None:
         expected = sum(len(s.vo.keyframes) for s in self.sessions)
@@ -133,8 +223,20 @@ class SessionMap:
                            f"{expected} keyframes")
 
     def components(self) -> list[list[int]]:
-        """Sessions grouped by the accepted closures that join them (sorted, first = lowest)."""
-        return session_components(len(self.sessions), self.loops)
+        """Sessions grouped by the accepted closures that join them, and by GPS: the sessions
+        whose GPS was fused share one frame (sorted, first = lowest)."""
+        joined = self.gps_frame.joined if self.gps_frame is not None else ()
+        return session_components(len(self.sessions), self.loops, joined)
+
+    def joined_by_gps(self) -> list[int]:
+        """Sessions that share their component's frame through GPS only: no chain of accepted
+        closures links them to the component's first GPS-fused session."""
+        if self.gps_frame is None or len(self.gps_frame.joined) < 2:
+            return []
+        by_loops = session_components(len(self.sessions), self.loops)
+        part = {s: k for k, comp in enumerate(by_loops) for s in comp}
+        anchor = part[self.gps_frame.joined[0]]
+        return [s for s in self.gps_frame.joined if part[s] != anchor]
 
     def session_poses(self, s: int) -> np.ndarray:
         """(K, 4, 4) keyframe poses of session s in its component's frame."""
@@ -195,8 +297,11 @@ def duplicate_sessions(smap: SessionMap, sessions: Sequence[Session]) -> list[tu
             if same_recording(old, new)]
 
 
-def session_components(n_sessions: int, loops: Sequence[LoopCandidate]) -> list[list[int]]:
-    """Connected components of sessions under accepted inter-session closures."""
+def session_components(
+    n_sessions: int, loops: Sequence[LoopCandidate], linked: Sequence[int] = ()
+) -> list[list[int]]:
+    """Connected components of sessions under accepted inter-session closures, the sessions
+    in `linked` (e.g. those joined by GPS) counted as one more link between them all."""
     parent = list(range(n_sessions))
 
     def find(x: int) -> int:
@@ -205,11 +310,12 @@ def session_components(n_sessions: int, loops: Sequence[LoopCandidate]) -> list[
             x = parent[x]
         return x
 
-    for c in loops:
-        if c.accepted and c.query[0] != c.match[0]:
-            ra, rb = find(c.query[0]), find(c.match[0])
-            if ra != rb:
-                parent[max(ra, rb)] = min(ra, rb)
+    links = [(c.query[0], c.match[0]) for c in loops if c.accepted and c.query[0] != c.match[0]]
+    links += [(int(linked[0]), int(s)) for s in linked[1:]]
+    for a, b in links:
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
     groups: dict[int, list[int]] = {}
     for s in range(n_sessions):
         groups.setdefault(find(s), []).append(s)
@@ -298,6 +404,9 @@ def _session_arrays(s: Session) -> dict[str, Any]:
         arrays["ground_truth"] = s.ground_truth
     if s.world_ground_truth is not None:
         arrays["world_ground_truth"] = s.world_ground_truth
+    if s.gps is not None:
+        arrays.update(gps_t=s.gps.t, gps_p_enu=s.gps.p_enu, gps_sigma_m=s.gps.sigma_m,
+                      gps_clock=np.array([s.gps.clock_shift_s, s.gps.offset_s]))
     return arrays
 
 
@@ -317,8 +426,12 @@ def _session_from_arrays(a: dict, name: str, source: str, where: Path) -> Sessio
                       tuple(int(x) for x in a["lost_frames"]), {})
         app = tuple(x.astype(np.float32) for x in _unragged(a["app"], a["app_off"]))
         words = _unragged(a["words"], a["words_off"])
+        gps = None
+        if "gps_t" in a:
+            gps = SessionGps(a["gps_t"], a["gps_p_enu"], a["gps_sigma_m"],
+                             float(a["gps_clock"][0]), float(a["gps_clock"][1]))
         return Session(name, source, vo, app, words, a["timestamps"], a.get("ground_truth"),
-                       a.get("world_ground_truth"))
+                       a.get("world_ground_truth"), gps=gps)
     except (KeyError, ValueError, IndexError, TypeError, FabslamError) as exc:
         raise MapError(f"{where}: corrupt session record ({type(exc).__name__}: {exc})") from exc
 
@@ -349,13 +462,38 @@ def save_map(path: str | os.PathLike[str], smap: SessionMap, force: bool = False
             "sessions": [
                 {"name": s.name, "source": s.source, "keyframes": len(s.vo.keyframes),
                  "frames": len(s.timestamps), "file": f"sessions/{i:02d}.npz",
-                 "fingerprint": s.fingerprint}
+                 "fingerprint": s.fingerprint, **_gps_record(smap, i)}
                 for i, s in enumerate(smap.sessions)
             ],
             "components": smap.components(),
         }
+        if smap.gps_frame is not None:
+            meta["gps"] = smap.gps_frame.record()
         write_text_atomic(tmp / "map.json", dumps(meta))
     return path
+
+
+def _gps_record(smap: SessionMap, i: int) -> dict[str, Any]:
+    """A session's GPS entry of map.json (nothing for a session without GPS)."""
+    g = smap.sessions[i].gps
+    if g is None:
+        return {}
+    return {"gps": {"source": g.source, "fixes": len(g.t), "clock_shift_s": g.clock_shift_s,
+                    "offset_s": g.offset_s, "joined_by_gps": i in smap.joined_by_gps()}}
+
+
+def _gps_frame_from_record(rec: object, where: Path) -> MapGpsFrame | None:
+    if rec is None:
+        return None
+    try:
+        assert isinstance(rec, dict)
+        origin = rec.get("origin_lat_lon_h")
+        T = rec.get("T_enu_w")
+        return MapGpsFrame(None if origin is None else tuple(origin), str(rec.get("source", "")),
+                           None if T is None else np.asarray(T, dtype=np.float64),
+                           tuple(rec.get("joined", ())))
+    except (AssertionError, TypeError, ValueError, FabslamError) as exc:
+        raise MapError(f"{where}: bad \"gps\" record ({exc})") from exc
 
 
 def is_map(path: str | os.PathLike[str]) -> bool:
@@ -500,7 +638,11 @@ def _load_parts(path: Path, meta: dict) -> SessionMap:
             raise MapError(f"{f}: corrupt or missing ({exc})") from exc
         sess = _session_from_arrays(arrays, rec["name"], rec["source"], f)
         fp = rec.get("fingerprint")
-        sessions.append(replace(sess, fingerprint=fp) if isinstance(fp, str) else sess)
+        if isinstance(fp, str):
+            sess = replace(sess, fingerprint=fp)
+        if sess.gps is not None and isinstance(rec.get("gps"), dict):
+            sess = replace(sess, gps=replace(sess.gps, source=str(rec["gps"].get("source", ""))))
+        sessions.append(sess)
     loops_path = path / "loops.csv"
     loops = _read_loops(loops_path)
     n = len(sessions)
@@ -519,8 +661,12 @@ def _load_parts(path: Path, meta: dict) -> SessionMap:
                                "graph does not have") from exc
         if c.verified and c.edge_id >= 0 and not np.any(graph.edge_id == c.edge_id):
             raise MapError(f"{loops_path}:{k + 2}: loop edge {c.edge_id} is not in the graph")
+    gps_frame = _gps_frame_from_record(meta.get("gps"), path / "map.json")
+    if gps_frame is not None and any(not 0 <= s < n for s in gps_frame.joined):
+        raise MapError(f"{path / 'map.json'}: \"gps\" joins sessions {list(gps_frame.joined)}, "
+                       f"the map has sessions 0-{n - 1}")
     try:
-        return SessionMap(camera, vocab, tuple(sessions), graph, loops)
+        return SessionMap(camera, vocab, tuple(sessions), graph, loops, gps_frame)
     except (ValueError, IndexError) as exc:
         raise MapError(f"{path}: parts of the map do not fit together ({exc})") from exc
 

@@ -5,6 +5,7 @@
     graph.g2o                      the pose graph of all sessions (accepted loops only)
     loops.csv                      every candidate within and across sessions, with verdicts
     report.json                    sessions, components, closures, metrics vs ground truth
+                                   and, for sessions with GPS, vs their fixes ("gps")
     plots/map.png                  all sessions in one top view, one colour each, start and end
                                    marked, closures drawn (accepted green, rejected red),
                                    ground truth dashed where the sessions have it
@@ -38,10 +39,12 @@ EXPORT_LEGACY = ("report.json", "graph.g2o")
 
 
 def map_report(smap: SessionMap) -> dict:
-    """JSON-able summary of a map: sessions, components, closures and metrics."""
+    """JSON-able summary of a map: sessions, components, closures and metrics (against ground
+    truth under "metrics"; against GPS under "gps" when a session has GPS: the map's ENU frame
+    and, per session, `fabslam.app.gpsmap.gps_accuracy`)."""
     loops = smap.loops
     inter = [c for c in loops if c.query[0] != c.match[0]]
-    return {
+    report = {
         "camera": camera_record(smap.camera),
         "sessions": [
             {"session": i, "name": s.name, "source": s.source, "frames": len(s.timestamps),
@@ -60,6 +63,12 @@ def map_report(smap: SessionMap) -> dict:
         },
         "metrics": evaluate_map(smap),
     }
+    if smap.gps_frame is not None:
+        from fabslam.app.gpsmap import gps_accuracy
+
+        report["gps"] = {"frame": smap.gps_frame.record(), "joined_by_gps": smap.joined_by_gps(),
+                         "sessions": gps_accuracy(smap)}
+    return report
 
 
 def ground_truth_in_map_frame(smap: SessionMap) -> list[tuple[str, np.ndarray]]:
@@ -168,6 +177,8 @@ def export_map_folder(
     report = export_map(smap, out_dir, force=force, dense=result)
     out = {"out": str(out_dir), "components": report["components"],
            "metrics": report["metrics"]}
+    if "gps" in report:
+        out["gps"] = {k: report["gps"][k] for k in ("joined_by_gps", "sessions")}
     if result is not None:
         out["dense"] = result.report
     return out

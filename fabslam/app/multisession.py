@@ -21,7 +21,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,6 +33,7 @@ from backend.graph.pcm import pcm_filter
 from backend.graph.posegraph import PoseGraph
 from backend.maps.loops import LoopCandidate
 from backend.maps.sessions import (
+    MapGpsFrame,
     Session,
     SessionMap,
     calibration_differences,
@@ -64,6 +65,9 @@ from sequences.base import Sequence as ImageSequence
 from sequences.kitti import world_ground_truth
 from vo_frontend.stereo import VOResult
 
+if TYPE_CHECKING:
+    from backend.gps.readers import GpsFixes
+
 logger = logging.getLogger(__name__)
 
 # Two closure-implied alignments of a session agree within these bounds (verified closures
@@ -89,6 +93,10 @@ class MapUpdate:
         timings_s: frontend, place_recognition, optimisation and total wall times (s).
         replaced: names of the map's sessions of the same recording that the addition
             replaced (`add_session(..., replace_existing=True)`).
+        joined_by_gps: sessions in a component only through GPS (no closure to its first
+            GPS session), when the map has GPS.
+        gps: per GPS session, its clock shift and residuals in the map's ENU frame
+            (`fabslam.app.gpsmap.gps_accuracy`), when the map has GPS.
     """
 
     sessions: int
@@ -102,6 +110,8 @@ class MapUpdate:
     components: list[list[int]]
     timings_s: dict[str, float] = field(default_factory=dict)
     replaced: tuple[str, ...] = ()
+    joined_by_gps: tuple[int, ...] = ()
+    gps: tuple[dict[str, Any], ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
         """The JSON record (keys in declaration order)."""
@@ -114,6 +124,8 @@ class MapUpdate:
             "loops_accepted_total": self.loops_accepted_total,
             "components": self.components, "timings_s": dict(self.timings_s),
             "replaced": list(self.replaced),
+            **({"joined_by_gps": list(self.joined_by_gps), "gps": list(self.gps)}
+               if self.gps else {}),
         }
 
 
@@ -227,6 +239,7 @@ def join_sessions(
     vocabulary: Vocabulary,
     config: RunConfig | None = None,
     trace: list | None = None,
+    gps_frame: MapGpsFrame | None = None,
 ) -> tuple[SessionMap, dict]:
     """Add already-processed sessions to a map (or start one), one after another.
 
@@ -238,6 +251,8 @@ def join_sessions(
         config: run settings.
         trace: if given, gets (query key, best candidate key or None, its posterior) for every
             keyframe FAB-MAP judged, over all additions.
+        gps_frame: the ENU frame of the sessions' GPS (`Session.gps`) when `smap` has none
+            yet (`fabslam.app.gpsmap.read_map_gps`).
 
     Returns:
         The map and the report of the last addition (with per-addition timings in
@@ -253,7 +268,8 @@ def join_sessions(
             raise MapError(f"session {s.name}: calibration differs from the map's: "
                            + ", ".join(differences) + " (session vs map)")
         t0 = time.perf_counter()
-        smap, rep = _join(smap, [s], camera, vocabulary, config, t0, t0, trace=trace)
+        smap, rep = _join(smap, [s], camera, vocabulary, config, t0, t0, trace=trace,
+                          gps_frame=gps_frame)
         reports.append(rep)
     assert smap is not None  # at least one session was joined
     report = reports[-1].as_dict()
@@ -271,6 +287,8 @@ def add_session(
     config: RunConfig | None = None,
     progress: Progress = no_progress,
     replace_existing: bool = False,
+    gps: GpsFixes | None = None,
+    gps_frame: MapGpsFrame | None = None,
 ) -> tuple[SessionMap, MapUpdate]:
     """Create a map from a sequence, or add the sequence to a map as a new session.
 
@@ -282,6 +300,9 @@ def add_session(
         progress: callback over frames.
         replace_existing: if the map holds this recording already (same content, whatever
             the path), replace that session instead of refusing.
+        gps: the session's GPS fixes in the map's ENU frame (`gpsmap.read_map_gps`): its
+            clock is estimated, its fixes fused into the map's graph and stored with it.
+        gps_frame: that ENU frame (the map's, or the one this session's log sets).
 
     Returns:
         The new map and a report of what happened (closures, components, timings).
@@ -289,6 +310,7 @@ def add_session(
     Raises:
         MapError: the sequence's calibration differs from the map's, or the map holds
             the same recording already (and not `replace_existing`).
+        GpsError: the GPS clock cannot be aligned with the sequence (no overlap in time).
     """
     config = config or RunConfig()
     if not isinstance(seq.camera, StereoCamera) or config.camera == "mono":
@@ -312,6 +334,10 @@ def add_session(
             smap = without_sessions(smap, dups, config)
     t0 = time.perf_counter()
     session = session_from_sequence(seq, vocabulary, config, progress)
+    if gps is not None:
+        from fabslam.app.gpsmap import session_gps
+
+        session = replace(session, gps=session_gps(session, gps, config))
     t_front = time.perf_counter()
     if smap is not None and replace_existing:
         # Recognised by the session's own data (maps that predate fingerprints).
@@ -319,7 +345,8 @@ def add_session(
         if dups:
             replaced += [smap.sessions[i].name for i in dups]
             smap = without_sessions(smap, dups, config)
-    new_map, report = _join(smap, [session], seq.camera, vocabulary, config, t0, t_front)
+    new_map, report = _join(smap, [session], seq.camera, vocabulary, config, t0, t_front,
+                            gps_frame=gps_frame)
     return new_map, replace(report, replaced=tuple(replaced))
 
 
@@ -341,7 +368,8 @@ def without_sessions(
     if not keep:
         return None
     logger.info("rebuilding the map without session(s) %s", sorted(set(drop)))
-    return join_sessions(None, keep, smap.camera, smap.vocabulary, config)[0]
+    return join_sessions(None, keep, smap.camera, smap.vocabulary, config,
+                         gps_frame=smap.gps_frame)[0]
 
 
 def _join(
@@ -355,10 +383,12 @@ def _join(
     new_graph: PoseGraph | None = None,
     new_loops: Sequence[LoopCandidate] = (),
     trace: list | None = None,
+    gps_frame: MapGpsFrame | None = None,
 ) -> tuple[SessionMap, MapUpdate]:
     """Join new sessions (with their own graph and loops, or fresh VO graphs) to a map;
     FAB-MAP's best candidate of every query is appended to `trace` if given
-    (`pipeline.detect_loops`)."""
+    (`pipeline.detect_loops`). Sessions with GPS are fused in the map's ENU frame (`smap`'s,
+    else `gps_frame`) after the closures are judged (`gpsmap.fuse_map_gps`)."""
     old_sessions = list(smap.sessions) if smap else []
     n_old = len(old_sessions)
     if smap is not None:
@@ -402,7 +432,19 @@ def _join(
         logger.info("pre-aligned %d of %d new session groups by their closures",
                     len(aligned), len(groups))
     graph, loops, t_opt = _optimise_and_judge(graph, all_candidates, config)
-    new_map = SessionMap(camera, vocabulary, tuple(sessions), graph, loops)
+    frame = smap.gps_frame if smap is not None and smap.gps_frame is not None else gps_frame
+    gps_report: tuple[dict[str, Any], ...] = ()
+    if frame is not None and any(s.gps is not None for s in sessions):
+        from fabslam.app.gpsmap import fuse_map_gps, gps_accuracy
+
+        t_gps = time.perf_counter()
+        graph, frame = fuse_map_gps(graph, sessions, loops, frame, config)
+        t_opt += time.perf_counter() - t_gps
+    elif frame is not None:
+        frame = replace(frame, T_enu_w=None, joined=())  # no session left with GPS
+    new_map = SessionMap(camera, vocabulary, tuple(sessions), graph, loops, frame)
+    if frame is not None and frame.T_enu_w is not None:
+        gps_report = tuple(gps_accuracy(new_map))
     comps = new_map.components()
     inter = [c for c in loops if c.query[0] != c.match[0]]
     report = MapUpdate(
@@ -417,9 +459,14 @@ def _join(
         components=comps,
         timings_s={"frontend": t_front - t0, "place_recognition": t_loops - t_front,
                    "optimisation": t_opt, "total": time.perf_counter() - t0},
+        joined_by_gps=tuple(new_map.joined_by_gps()),
+        gps=gps_report,
     )
     for i in new_ids if len(sessions) > 1 else ():
-        if not any(i in c and len(c) > 1 for c in comps):
+        if i in report.joined_by_gps:
+            logger.info("session %d (%s) is joined to the map by GPS (no closure to it)", i,
+                        sessions[i].name)
+        elif not any(i in c and len(c) > 1 for c in comps):
             logger.warning("session %d (%s) is not joined to any other session yet: it stays "
                            "its own component in its own frame", i, sessions[i].name)
     return new_map, report
@@ -431,7 +478,8 @@ def requantised(smap: SessionMap, vocabulary: Vocabulary) -> SessionMap:
         replace(s, words=tuple(keyframe_words(vocabulary, s.descriptors)))
         for s in smap.sessions
     )
-    return SessionMap(smap.camera, vocabulary, sessions, smap.graph, smap.loops)
+    return SessionMap(smap.camera, vocabulary, sessions, smap.graph, smap.loops,
+                      smap.gps_frame)
 
 
 def same_vocabulary(a: Vocabulary, b: Vocabulary) -> bool:
@@ -478,7 +526,15 @@ def merge_maps(
                        match=(c.match[0] + n_a, c.match[1]),
                        edge_id=c.edge_id + shift if c.edge_id >= 0 else -1)
                for c in map_b.loops]
-    new_map, update = _join(map_a, list(map_b.sessions), map_a.camera, map_a.vocabulary,
+    sessions_b, frame = list(map_b.sessions), map_a.gps_frame
+    if map_b.gps_frame is not None:
+        from fabslam.app.gpsmap import convert_sessions_gps
+
+        sessions_b, frame = convert_sessions_gps(sessions_b, map_b.gps_frame, map_a.gps_frame,
+                                                 f"{names[0]} and {names[1]}")
+    if frame is not None and map_a.gps_frame is None:
+        map_a = replace(map_a, gps_frame=frame)
+    new_map, update = _join(map_a, sessions_b, map_a.camera, map_a.vocabulary,
                             config, t0, t0, new_graph=graph_b, new_loops=loops_b)
     return new_map, {**update.as_dict(), "requantised": requant}
 

@@ -263,6 +263,7 @@ def run_into_map(
     fmt: str | None = None,
     frames: int | None = None,
     vocabulary: str | Path | None = None,
+    gps: str | Path | None = None,
     export: str | Path | None = None,
     progress: Progress = no_progress,
     replace_existing: bool = False,
@@ -283,6 +284,10 @@ def run_into_map(
         frames: only the first N frames.
         vocabulary: the vocabulary a new map keeps (required then; ignored, with a
             warning, for an existing map, which keeps its own).
+        gps: the session's GPS log: read into the map's ENU frame (the first log with GPS
+            sets it; `fabslam.app.gpsmap`), its clock estimated, its fixes fused into the
+            map's graph and stored with the session; a session without closures to the
+            others joins the map's frame through it.
         export: also write the map's export folder here (`export.export_map`).
         progress: callback over frames.
         replace_existing: if the map holds this recording already (recognised by content,
@@ -298,6 +303,9 @@ def run_into_map(
         MapError: `map_dir` is something else than a map, a new map without a vocabulary,
             a calibration that differs from the map's, the same recording as a session of
             the map (and not `replace_existing`). The map on disk is then unchanged.
+        GpsError: the GPS log is unreadable, far from the map's (another area), in another
+            kind of frame, or its clock cannot be aligned with the sequence; the map on disk
+            is then unchanged.
         OutputError: the map is locked by another writer (and not `wait`), or `export`
             holds files fabslam did not write (and not `force`).
     """
@@ -324,8 +332,15 @@ def run_into_map(
         else:
             raise MapError("a new map needs a vocabulary: give --vocab FILE "
                            "(train one with `fabslam vocab train`)")
+        fixes, frame = None, None
+        if gps is not None:
+            from fabslam.app.gpsmap import read_map_gps
+
+            known = [s.gps.p_enu for s in smap.sessions if s.gps is not None] if smap else []
+            fixes, frame = read_map_gps(gps, smap.gps_frame if smap else None,
+                                        gps_fixes=known)
         return add_session(smap, seq, vocab, config, progress=progress,
-                           replace_existing=replace_existing)
+                           replace_existing=replace_existing, gps=fixes, gps_frame=frame)
 
     # The map's lock is held from reading to writing: a concurrent run waits, none is lost.
     new_map, update = update_map(map_dir, add, wait=wait)

@@ -59,7 +59,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="replace --out even if it holds files fabslam did not write")
     p.add_argument("--gps", type=Path, default=None,
                    help="GPS log to fuse (ENU CSV, NMEA GGA, KITTI OXTS folder, lat/lon CSV); "
-                   "its frame and clock offset are estimated")
+                   "its frame and clock offset are estimated (with --map: in the map's one ENU "
+                   "frame, stored with the session; a session without closures joins the map "
+                   "through it)")
     add_config_option(p, "run")
     add_dense_arguments(p)
     p.set_defaults(handler=_cmd_run)
@@ -72,8 +74,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise usage_error(args, "run: give --out DIR, --map MAPDIR, or both")
     if args.map is not None and args.out is None and dense_config(args) is not None:
         raise usage_error(args, "run: --cloud/--scores write into --out; give --out DIR too")
-    if args.map is not None and args.gps is not None:
-        raise usage_error(args, "run: --gps fuses one session; it cannot be combined with --map")
     config = resolve_config(args, "run", {"loops.enabled": False if args.no_loops else None,
                                           "camera": "mono" if args.mono else None})
     dense = dense_config(args)
@@ -81,7 +81,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             ProgressBar("dense", enabled=not args.quiet) as dense_bar:
         if args.map is not None:
             summary = run_into_map(args.sequence, args.map, config, fmt=args.format,
-                                   frames=args.frames, vocabulary=args.vocab, export=args.out,
+                                   frames=args.frames, vocabulary=args.vocab, gps=args.gps,
+                                   export=args.out,
                                    progress=bar, replace_existing=args.replace,
                                    wait=not args.no_wait, force=args.force, dense=dense,
                                    scores=args.scores, dense_progress=dense_bar).as_dict()
