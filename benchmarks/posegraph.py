@@ -542,7 +542,7 @@ def _session_graph(T_gt: np.ndarray, t: np.ndarray, session: int, rng: np.random
     )
 
 
-def gps_sessions() -> dict:
+def gps_sessions(step: int = KITTI_STEP) -> dict:
     """KITTI 00 split in two halves as two sessions (no images in the shared data: keyframe
     odometry from the ground truth with drift, as `gps()`), no closure between them, the
     real GPS log for both: one map frame through GPS (`backend.gps.sessions.
@@ -564,7 +564,7 @@ def gps_sessions() -> dict:
     T_gt_all = read_kitti_poses(paths[0])
     t_all = read_times(paths[1], expected_rows=len(T_gt_all))
     fixes = load_gps(paths[2]).fixes
-    T_gt, t = T_gt_all[::KITTI_STEP], t_all[::KITTI_STEP]
+    T_gt, t = T_gt_all[::step], t_all[::step]
     half = len(T_gt) // 2
     parts = [slice(0, half), slice(half, len(T_gt))]
     # Gauge priors as a map holds them: tight (1e6) on each part's first keyframe, the weak

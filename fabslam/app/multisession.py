@@ -412,8 +412,10 @@ def _join(
     fabmap.add_places([w for s in old_sessions for w in s.words], past=True)
     queries = [((n_old + i, kf.id), w) for i, s in enumerate(new_sessions)
                for kf, w in zip(s.vo.keyframes, s.words, strict=True)]
-    candidates, edges = detect_loops(fabmap, place_keys, keyframes, queries, camera,
-                                     config.loops, graph.next_edge_id(), rng, trace)
+    candidates, edges = [], []
+    if config.loops.enabled:  # `run --map --no-loops`: sessions join by GPS or not at all
+        candidates, edges = detect_loops(fabmap, place_keys, keyframes, queries, camera,
+                                         config.loops, graph.next_edge_id(), rng, trace)
     if new_loops:
         # The new part's own loops are already in its graph; only closures to the old map
         # (or, for a fresh session, to itself) are new.
