@@ -13,7 +13,11 @@ when present, generated otherwise):
   100 % precision) and their recall over keyframes that revisit another session (>= 50 %);
 - the same result in the other order and through `merge` of two single-session maps;
 - the cost of adding a session (place recognition + optimisation, VO excluded) to two maps
-  of different size that hold the same overlap with it, against the growth of the map.
+  of different size that hold the same overlap with it, against the growth of the map;
+- gps: the two sessions with their GPS logs and no closure detection (`run --map --gps
+  --no-loops`): joined through GPS alone, the ATE of each in the common frame, beside each
+  session fused with its GPS on its own and put in ENU by its own T_enu_w (two
+  `fabslam run --gps`); `--only gps` runs this part alone.
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from backend.evaluation.metrics import align  # noqa: E402
+from backend.gps.readers import GpsFixes  # noqa: E402
 from fabslam.app.demo import (  # noqa: E402
     closure_correctness,
     closure_recall,
@@ -74,9 +80,63 @@ def summarise(smap, truth: np.ndarray, processed_alone: dict[str, float]) -> dic
             "inter_session_recall": closure_recall(smap, truth)}
 
 
+def gps_case(town_dir: Path, seqs: list, sessions: list, vocab, config: RunConfig) -> dict:
+    """Sessions joined by GPS only (closure detection off) against each fused alone."""
+    from dataclasses import replace
+
+    from backend.evaluation.metrics import ate
+    from backend.gps.fusion import GpsFusionConfig, fuse_gps
+    from fabslam.app.gpsmap import read_map_gps, session_gps
+    from fabslam.app.pipeline import vo_pose_graph
+    from fabslam.core.geometry import transform_points
+
+    cfg = replace(config, loops=replace(config.loops, enabled=False))
+    frame, with_gps, known = None, [], []
+    t0 = time.perf_counter()
+    for seq, sess in zip(seqs, sessions, strict=True):
+        fixes, frame = read_map_gps(town_dir / "gps" / f"{Path(seq.root).name}_enu.csv", frame,
+                                    gps_fixes=known)
+        known.append(fixes.p_gps)
+        with_gps.append(replace(sess, gps=session_gps(sess, fixes, cfg)))
+    smap, report = join_sessions(None, with_gps, seqs[0].camera, vocab, cfg, gps_frame=frame)
+    t_ours = time.perf_counter() - t0
+    metrics = evaluate_map(smap)
+    # Baseline: each session fused alone, in ENU by its own estimated frame.
+    t0 = time.perf_counter()
+    enu = []
+    for sess in with_gps:
+        g = vo_pose_graph(sess.vo, 0)
+        fixes = GpsFixes(sess.gps.t, sess.gps.p_enu, sess.gps.sigma_m)
+        r = fuse_gps(g, fixes, GpsFusionConfig(robust="none", init="file"))
+        enu.append(transform_points(r.T_enu_w, sess.vo.frame_poses(r.graph.T_w_x)[:, :3, 3]))
+    t_base = time.perf_counter() - t0
+    ref = np.concatenate([s.world_ground_truth[:, :3, 3] for s in with_gps])
+    p_all = np.concatenate(enu)
+    T_ref, _ = align(p_all, ref, "se3")
+    err = np.linalg.norm(transform_points(T_ref, p_all) - ref, axis=1)
+    n0 = len(enu[0])
+    comp = metrics["components"][0]
+    return {
+        "components": smap.components(),
+        "joined_by_gps": smap.joined_by_gps(),
+        "inter_session_accepted": report["inter_session_accepted"],
+        "ate_joint_per_session_m": comp.get("ate_joint_per_session_m"),
+        "ate_alone_m": {s["name"]: s["ate_alone_m"] for s in metrics["sessions"]},
+        "gps": report.get("gps"),
+        "baseline_each_fused_alone_in_enu_ate_per_session_m": {
+            with_gps[0].name: float(np.sqrt(np.mean(err[:n0] ** 2))),
+            with_gps[1].name: float(np.sqrt(np.mean(err[n0:] ** 2)))},
+        "baseline_ate_joint_m": float(ate(ref, p_all).rmse),
+        "time_s_excluding_vo": t_ours, "baseline_time_s": t_base,
+        "target": "session 1 <= 1.5 m in the common frame (town GPS noise 1.5 m here)",
+    }
+
+
 def main() -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--data", type=Path, default=REPO / "runs" / "demo")
+    ap.add_argument("--only", choices=("gps",), default=None,
+                    help="only the GPS case (sessions joined by GPS alone)")
     args = ap.parse_args()
     config = RunConfig()
     town = TownConfig()
@@ -91,6 +151,8 @@ def main() -> dict:
     sessions = [session_from_sequence(s, vocab, config, no_progress) for s in seqs]
     t_front = time.perf_counter() - t0
     cam = seqs[0].camera
+    if args.only == "gps":
+        return {"town": str(town_dir), "gps": gps_case(town_dir, seqs, sessions, vocab, config)}
 
     ab, rep_ab = join_sessions(None, sessions, cam, vocab, config)
     ba, _ = join_sessions(None, sessions[::-1], cam, vocab, config)
@@ -139,6 +201,7 @@ def main() -> dict:
     res["merge_vs_incremental_ate_relative_difference"] = (
         abs(a - b) / a if a is not None and b is not None else None
     )
+    res["gps"] = gps_case(town_dir, seqs, sessions, vocab, config)
     return res
 
 
