@@ -551,7 +551,8 @@ def gps_sessions(step: int = KITTI_STEP) -> dict:
     from backend.evaluation.metrics import ate
     from backend.gps.fusion import GpsFusionConfig, fuse_gps
     from backend.gps.readers import load_gps
-    from backend.gps.sessions import SessionFixes, covering_offsets, fuse_sessions_gps
+    from backend.gps.sessions import covering_offsets, fuse_sessions_gps
+    from backend.graph.posegraph import GpsFactors
     from fabslam.core.geometry import transform_points
     from fabslam.core.poses_io import read_kitti_poses, read_times
 
@@ -590,7 +591,7 @@ def gps_sessions(step: int = KITTI_STEP) -> dict:
                                b.T_w_x, t=b.t).add_edges(
         [e.__class__(e.kind, e.a, e.b, e.T_a_b, e.information, e.id + shift)
          for e in b.edges()])
-    per = {s: SessionFixes(fixes.t, fixes.p_gps, 1.0, r.clock_shift_s)
+    per = {s: GpsFactors(fixes.t, fixes.p_gps, np.ones(len(fixes)), r.clock_shift_s)
            for s, r in enumerate(alone)}
     fused = fuse_sessions_gps(union, per, np.eye(6))
     t_ours = time.perf_counter() - t0 + t_alone

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +21,7 @@ from fabslam.core.geometry import (
     so3_exp,
     transform_points,
 )
-from tests.conftest import REPO, need
+from tests.conftest import benchmark_module, need
 
 SHIFT_TRUE = -5000.37  # keyframe time minus receiver time (s)
 T_ENU_W_TRUE = make_pose(so3_exp(np.array([0.02, -0.01, 1.1])), np.array([120.0, -40.0, 3.0]))
@@ -175,12 +174,7 @@ def test_kitti00_gps_fusion_ate_below_one_metre(shared_data: Path) -> None:
     """The benchmark's KITTI 00 problem at every 20th frame: ATE <= 1 m, offset near -0.6 s."""
     need(shared_data / "kitti" / "gps" / "00_gps_enu.csv")
     need(shared_data / "kitti" / "poses_full" / "00.txt")
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    try:
-        import posegraph as bench
-    finally:
-        sys.path.remove(str(REPO / "benchmarks"))
-    prob = bench.kitti_gps_problem(np.random.default_rng(1), step=20)
+    prob = benchmark_module("posegraph").kitti_gps_problem(np.random.default_rng(1), step=20)
     assert prob is not None
     res = fuse_gps(prob["graph"], prob["fixes"])
     assert ate(prob["T_gt"], res.graph.T_w_x).rmse <= 1.0

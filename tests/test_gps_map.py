@@ -9,7 +9,6 @@ real GPS with the sequence split in two sessions.
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,14 +16,14 @@ import pytest
 
 from backend.evaluation.metrics import ate
 from backend.gps.readers import GpsFixes
-from backend.gps.sessions import SessionFixes, covering_offsets, fuse_sessions_gps
-from backend.graph.posegraph import PoseGraph
+from backend.gps.sessions import covering_offsets, fuse_sessions_gps
+from backend.graph.posegraph import GpsFactors, PoseGraph
 from backend.maps.loops import LoopCandidate
 from backend.maps.sessions import MapGpsFrame, session_components
 from fabslam.app.gpsmap import MAX_DISTANCE_M, read_map_gps
 from fabslam.core.errors import GpsError
 from fabslam.core.geometry import consecutive_relative, make_pose, so3_exp, transform_points
-from tests.conftest import REPO, need
+from tests.conftest import benchmark_module, need
 
 # ENU = this rigid transform of the generated world (yaw 30 deg, a few hundred metres off).
 T_ENU_WORLD = make_pose(so3_exp(np.array([0.0, 0.0, np.radians(30.0)])),
@@ -82,7 +81,7 @@ def test_a_session_without_closures_joins_the_map_frame_through_its_gps() -> Non
     fixes = {}
     for s, T in enumerate(truths):
         t, p = _fixes(T, shifts[s], rng)
-        fixes[s] = SessionFixes(t, p, 1.0, shifts[s])
+        fixes[s] = GpsFactors(t, p, np.ones(len(t)), shifts[s])
     fused = fuse_sessions_gps(graph, fixes, np.eye(6))
     assert fused.fused == (0, 1)
     assert fused.joined_by_gps == (1,)
@@ -172,12 +171,7 @@ def test_kitti00_in_two_halves_one_frame_through_real_gps(shared_data: Path) -> 
     truth, as the GPS benchmark builds it) in two sessions without closures between them."""
     need(shared_data / "kitti" / "gps" / "00_gps_enu.csv")
     need(shared_data / "kitti" / "poses_full" / "00.txt")
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    try:
-        import posegraph as bench
-    finally:
-        sys.path.remove(str(REPO / "benchmarks"))
-    out = bench.gps_sessions(step=20)
+    out = benchmark_module("posegraph").gps_sessions(step=20)
     assert out["joined_by_gps"] == [1]
     assert out["ate_fused_m"] <= 1.0
     # The same receiver and sequence clock: both halves find the same shift.

@@ -49,37 +49,6 @@ PREALIGN_OUTLIER_M = 5.0
 
 
 @dataclass(frozen=True)
-class SessionFixes:
-    """One session's GPS fixes in the common ENU frame, its receiver clock known.
-
-    Attributes:
-        t: (F,) receiver times (s), strictly increasing.
-        p_enu: (F, 3) positions in the common ENU frame (m).
-        sigma_m: (F,) 1-sigma position noise (m, isotropic).
-        clock_shift_s: keyframe time minus receiver time (s).
-    """
-
-    t: np.ndarray
-    p_enu: np.ndarray
-    sigma_m: np.ndarray
-    clock_shift_s: float
-
-    def __post_init__(self) -> None:
-        t = np.asarray(self.t, dtype=np.float64).reshape(-1)
-        p = np.asarray(self.p_enu, dtype=np.float64)
-        s = np.broadcast_to(np.asarray(self.sigma_m, dtype=np.float64), t.shape).copy()
-        if p.shape != (len(t), 3) or not (np.isfinite(t).all() and np.isfinite(p).all()):
-            raise GpsError(f"SessionFixes: expected finite t (F,) and p_enu (F, 3), found "
-                           f"{t.shape}, {p.shape}")
-        if not np.all(s > 0) or not np.isfinite(self.clock_shift_s):
-            raise GpsError("SessionFixes: sigmas must be positive, the clock shift finite")
-        object.__setattr__(self, "t", t)
-        object.__setattr__(self, "p_enu", p)
-        object.__setattr__(self, "sigma_m", s)
-        object.__setattr__(self, "clock_shift_s", float(self.clock_shift_s))
-
-
-@dataclass(frozen=True)
 class SessionsGpsFusion:
     """What `fuse_sessions_gps` estimated.
 
@@ -184,7 +153,7 @@ def _fit_enu(p_w: np.ndarray, p_enu: np.ndarray) -> np.ndarray:
 
 def fuse_sessions_gps(
     graph: PoseGraph,
-    fixes: Mapping[int, SessionFixes],
+    fixes: Mapping[int, GpsFactors],
     weak_information: np.ndarray,
     huber_k: float = GPS_HUBER_K,
     max_iters: int = 100,
@@ -197,7 +166,9 @@ def fuse_sessions_gps(
     Args:
         graph: a 3-D pose graph with vertex times (each session's own clock), gauge priors
             (one tight prior per connected part, as `fabslam.app.pipeline.regauge` sets).
-        fixes: session -> its fixes in the common ENU frame with its clock shift.
+        fixes: session -> its fixes in the common ENU frame with its clock shift
+            (`GpsFactors.clock_offset_s`: keyframe time minus receiver time; its huber_k is
+            not used, `huber_k` is).
         weak_information: (6, 6) information given to the gauge priors of the parts placed
             by GPS (their tight prior would hold them where they were).
         huber_k: Huber threshold of the GPS factors (sigmas of the 3-D residual norm).
@@ -221,7 +192,7 @@ def fuse_sessions_gps(
         rows = graph.sessions == s
         if not rows.any():
             continue
-        tq = f.t + f.clock_shift_s + shift[s]
+        tq = f.t + f.clock_offset_s + shift[s]
         inside = (tq >= t_virtual[rows].min()) & (tq <= t_virtual[rows].max())
         if inside.sum() >= MIN_FIXES:
             chosen[s] = (tq[inside], f.p_enu[inside], f.sigma_m[inside])

@@ -26,8 +26,8 @@ import numpy as np
 from backend.gps.fusion import GpsFusionConfig, fuse_gps
 from backend.gps.geodesy import GeodeticOrigin, enu_to_lla, lla_to_enu
 from backend.gps.readers import GpsFixes, load_gps
-from backend.gps.sessions import SessionFixes, covering_offsets, fuse_sessions_gps
-from backend.graph.posegraph import PoseGraph
+from backend.gps.sessions import covering_offsets, fuse_sessions_gps
+from backend.graph.posegraph import GpsFactors, PoseGraph
 from backend.maps.loops import LoopCandidate
 from backend.maps.sessions import MapGpsFrame, Session, SessionGps, SessionMap
 from fabslam.app.pipeline import WEAK_GAUGE_INFORMATION, RunConfig, regauge, vo_pose_graph
@@ -159,7 +159,7 @@ def fuse_map_gps(
     """
     rejected = [c.edge_id for c in loops if c.verified and not c.accepted]
     work = graph.without_edges(rejected)
-    fixes = {s: SessionFixes(x.gps.t, x.gps.p_enu, x.gps.sigma_m, x.gps.clock_shift_s)
+    fixes = {s: GpsFactors(x.gps.t, x.gps.p_enu, x.gps.sigma_m, x.gps.clock_shift_s)
              for s, x in enumerate(sessions) if x.gps is not None}
     fused = fuse_sessions_gps(work, fixes, WEAK_GAUGE_INFORMATION,
                               max_iters=config.backend.max_iters)

@@ -30,7 +30,7 @@ from appearance.vocabulary import Vocabulary
 from backend.evaluation.metrics import compare
 from backend.graph.optimize import optimize
 from backend.graph.pcm import pcm_filter
-from backend.graph.posegraph import PoseGraph
+from backend.graph.posegraph import Edge, PoseGraph
 from backend.maps.loops import LoopCandidate
 from backend.maps.sessions import (
     MapGpsFrame,
@@ -412,7 +412,8 @@ def _join(
     fabmap.add_places([w for s in old_sessions for w in s.words], past=True)
     queries = [((n_old + i, kf.id), w) for i, s in enumerate(new_sessions)
                for kf, w in zip(s.vo.keyframes, s.words, strict=True)]
-    candidates, edges = [], []
+    candidates: list[LoopCandidate] = []
+    edges: list[Edge] = []
     if config.loops.enabled:  # `run --map --no-loops`: sessions join by GPS or not at all
         candidates, edges = detect_loops(fabmap, place_keys, keyframes, queries, camera,
                                          config.loops, graph.next_edge_id(), rng, trace)
