@@ -9,6 +9,7 @@ real GPS with the sequence split in two sessions.
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ import pytest
 from backend.evaluation.metrics import ate
 from backend.gps.readers import GpsFixes
 from backend.gps.sessions import covering_offsets, fuse_sessions_gps
-from backend.graph.posegraph import GpsFactors, PoseGraph
+from backend.graph.posegraph import Edge, GpsFactors, PoseGraph
 from backend.maps.loops import LoopCandidate
 from backend.maps.sessions import MapGpsFrame, session_components
 from fabslam.app.gpsmap import MAX_DISTANCE_M, read_map_gps
@@ -97,6 +98,24 @@ def test_a_session_without_closures_joins_the_map_frame_through_its_gps() -> Non
     alone = fuse_sessions_gps(graph, {0: fixes[0]}, np.eye(6))
     assert alone.joined_by_gps == ()
     np.testing.assert_allclose(alone.graph.T_w_x[60:], graph.T_w_x[60:], atol=1e-6)
+
+
+def test_a_tracking_gap_is_bridged_by_gps() -> None:
+    """A session whose tracking was lost halfway: the second segment, held in a wrong place
+    by its own gauge prior, is placed by its fixes; fixes across the gap are not used."""
+    rng = np.random.default_rng(2)
+    T_true = _drive(rng, np.zeros(3), 80)
+    g = _session_graph(T_true, 0, rng)
+    g = g.select_edges(~((g.edge_kind == "odometry") & (g.edge_a == 39)))
+    T = g.T_w_x.copy()
+    T[40:] = make_pose(so3_exp(np.array([0.0, 0.0, 0.3])), np.array([20.0, -5.0, 0.0])) @ T[40:]
+    g = g.with_poses(T).add_edges(
+        [Edge("prior", (0, 40), (0, 40), T[40], np.eye(6) * 1e6, g.next_edge_id())])
+    t, p = _fixes(T_true, 0.0, rng)
+    fused = fuse_sessions_gps(g, {0: GpsFactors(t, p, np.ones(len(t)), 0.0)}, np.eye(6))
+    assert fused.fused == (0,) and fused.joined_by_gps == ()
+    assert fused.n_fixes[0] == 79  # of 80: the fix at 39 s lies between keyframes 39 and 40
+    assert ate(T_true, fused.graph.T_w_x).rmse <= 0.5
 
 
 def test_wide_clock_search_finds_a_session_that_starts_inside_a_longer_log() -> None:
@@ -208,6 +227,7 @@ def test_town_session_without_closures_joins_by_gps(tmp_path: Path, capsys) -> N
                  str(tmp_path / "vocab.npz"), "--gps", str(gps / "00_gga.nmea"), "--no-loops",
                  "--config", str(cfg)]) == 0
     capsys.readouterr()
+    shutil.copytree(mapdir, tmp_path / "map00")  # session 00 alone, for the merge below
     assert main(["-q", "run", str(seq / "01"), "--map", str(mapdir), "--gps",
                  str(gps / "01_gga.nmea"), "--no-loops", "--config", str(cfg)]) == 0
     report = json.loads(capsys.readouterr().out)
@@ -229,6 +249,20 @@ def test_town_session_without_closures_joins_by_gps(tmp_path: Path, capsys) -> N
     assert rec["synth-01"]["joined_by_gps"] is True
     assert 0.5 <= rec["synth-01"]["rmse_common_2d_m"] <= 3.0
     assert "ate_joint_m" in exported["metrics"]["components"][0]
+
+    # merge keeps the sessions' GPS: a map of 01 alone merged into the map of 00 alone.
+    assert main(["-q", "run", str(seq / "01"), "--map", str(tmp_path / "map01"), "--vocab",
+                 str(tmp_path / "vocab.npz"), "--gps", str(gps / "01_gga.nmea"), "--no-loops",
+                 "--config", str(cfg)]) == 0
+    no_loops = tmp_path / "merge.yaml"
+    no_loops.write_text("run:\n  loops:\n    enabled: false\n")
+    assert main(["-q", "merge", str(tmp_path / "map00"), str(tmp_path / "map01"), "--out",
+                 str(tmp_path / "merged"), "--config", str(no_loops)]) == 0
+    capsys.readouterr()
+    merged = json.loads((tmp_path / "merged" / "map.json").read_text())
+    assert merged["components"] == [[0, 1]]
+    assert [s["gps"]["joined_by_gps"] for s in merged["sessions"]] == [False, True]
+    assert merged["gps"]["origin_lat_lon_h"] == meta["gps"]["origin_lat_lon_h"]
 
     # Bad input: the map stays byte for byte what it was.
     before = {p.name: p.read_bytes() for p in mapdir.iterdir() if p.is_file()}

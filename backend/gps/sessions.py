@@ -9,9 +9,10 @@ its fixes shifted by the same amount, with a gap between sessions), so that each
 interpolated between keyframes of its own session only.
 
 Parts of the graph that no odometry or closure connects (sessions without closures to the
-others) are joined through GPS: each part with fixes is first moved into the frame of the
-first part with fixes (the anchor, which keeps the map's gauge) by a rigid fit of its poses to
-its fixes, its gauge prior is made weak, and the joint optimisation places it by its fixes.
+others, tracking segments after a loss) are joined through GPS: each part with fixes is first
+moved into the frame of the first part with fixes (the anchor, which keeps the map's gauge)
+by a rigid fit of its poses to its fixes, its gauge prior is made weak, and the joint
+optimisation places it by its fixes. A fix between two parts (in a tracking gap) is not used.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from scipy.sparse.csgraph import connected_components
 
 from backend.evaluation.metrics import umeyama
 from backend.gps.readers import GpsFixes
-from backend.graph.gtsam_convert import gps_positions_w
+from backend.graph.gtsam_convert import gps_brackets
 from backend.graph.optimize import OptimizeConfig, optimize
 from backend.graph.posegraph import GPS_HUBER_K, GpsFactors, PoseGraph
 from fabslam.core.errors import GpsError, GraphError
@@ -178,74 +179,81 @@ def fuse_sessions_gps(
         The fused poses, T_enu_w and per-session GPS figures.
 
     Raises:
-        GpsError: no session has MIN_FIXES fixes inside its keyframes' time span.
+        GpsError: no part of the graph has MIN_FIXES fixes inside its keyframes' time span.
         GraphError: not a 3-D graph with vertex times; OptimizationDivergedError.
     """
     if graph.dim != 3 or graph.t is None:
         raise GraphError("fuse_sessions_gps needs a 3-D pose graph with vertex times")
     t_virtual, shift = _virtual_times(graph)
     parts = graph_parts(graph)
-    T = graph.T_w_x.copy()
-    # Fixes of each session inside its own keyframes' span, on the virtual axis.
-    chosen: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    # Every session's fixes inside its own keyframes' span, on the virtual time axis.
+    t_l, p_l, s_l = [], [], []
     for s, f in sorted(fixes.items()):
         rows = graph.sessions == s
         if not rows.any():
             continue
         tq = f.t + f.clock_offset_s + shift[s]
         inside = (tq >= t_virtual[rows].min()) & (tq <= t_virtual[rows].max())
-        if inside.sum() >= MIN_FIXES:
-            chosen[s] = (tq[inside], f.p_enu[inside], f.sigma_m[inside])
-        else:
-            logger.warning("session %d: only %d GPS fixes inside its time span; not fused", s,
-                           int(inside.sum()))
-    if not chosen:
-        raise GpsError(f"no session has {MIN_FIXES} GPS fixes inside its keyframes' time span")
+        t_l.append(tq[inside])
+        p_l.append(f.p_enu[inside])
+        s_l.append(f.sigma_m[inside])
+    if not t_l or not sum(len(t) for t in t_l):
+        raise GpsError("no session has GPS fixes inside its keyframes' time span")
+    t_all, p_all, sig_all = (np.concatenate(x) for x in (t_l, p_l, s_l))
+    order = np.argsort(t_all)
+    t_all, p_all, sig_all = t_all[order], p_all[order], sig_all[order]
+    timed = dataclasses.replace(graph, t=t_virtual)
+    fix, row_i, row_j, alpha = gps_brackets(timed.with_gps(t_virtual,
+                                                           GpsFactors(t_all, p_all, sig_all)))
+    # A fix between two tracking segments (no odometry across the gap) belongs to neither.
+    same = parts[row_i] == parts[row_j]
+    fix, row_i, row_j, alpha = fix[same], row_i[same], row_j[same], alpha[same]
+    fix_part = parts[row_i]
+    counts = np.bincount(fix_part, minlength=int(parts.max()) + 1)
+    placed = counts >= MIN_FIXES
+    if not placed.any():
+        raise GpsError(f"no part of the map has {MIN_FIXES} GPS fixes inside its keyframes' "
+                       "time span")
+    keep = placed[fix_part]
+    fix, row_i, row_j, alpha, fix_part = (x[keep] for x in (fix, row_i, row_j, alpha, fix_part))
 
-    def session_graph(sessions: list[int], poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Positions (K, 3) in w interpolated at those sessions' fixes, and the fixes."""
-        t_all = np.concatenate([chosen[s][0] for s in sessions])
-        p_all = np.concatenate([chosen[s][1] for s in sessions])
-        order = np.argsort(t_all)
-        g = dataclasses.replace(graph, t=t_virtual).with_poses(poses).with_gps(
-            t_virtual, GpsFactors(t_all[order], p_all[order], np.ones(len(order))))
-        fix, p_w = gps_positions_w(g, poses)
-        return p_w, p_all[order][fix]
+    def positions(poses: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        a = alpha[mask, None]
+        return (1.0 - a) * poses[row_i[mask], :3, 3] + a * poses[row_j[mask], :3, 3]
 
-    part_of = {s: int(parts[np.flatnonzero(graph.sessions == s)[0]]) for s in chosen}
-    gps_parts = sorted(set(part_of.values()), key=lambda p: int(np.flatnonzero(parts == p)[0]))
+    # Parts in the order of their first vertex: the first with fixes keeps its gauge.
+    gps_parts = sorted(np.unique(fix_part).tolist(),
+                       key=lambda q: int(np.flatnonzero(parts == q)[0]))
     anchor = gps_parts[0]
-    anchor_sessions = [s for s in chosen if part_of[s] == anchor]
-    T_enu_anchor = _fit_enu(*session_graph(anchor_sessions, T))
+    T = graph.T_w_x.copy()
+    on_anchor = fix_part == anchor
+    T_enu_anchor = _fit_enu(positions(T, on_anchor), p_all[fix[on_anchor]])
     info = graph.information.copy()
     T_ab = graph.T_a_b.copy()
     priors = np.flatnonzero(graph.kind_mask("prior"))
-    for p in gps_parts[1:]:
-        members = [s for s in chosen if part_of[s] == p]
-        T_enu_part = _fit_enu(*session_graph(members, T))
-        move = inverse(T_enu_anchor) @ T_enu_part
-        rows = np.flatnonzero(parts == p)
+    for q in gps_parts[1:]:
+        mine = fix_part == q
+        move = inverse(T_enu_anchor) @ _fit_enu(positions(T, mine), p_all[fix[mine]])
+        rows = np.flatnonzero(parts == q)
         T[rows] = move @ T[rows]
-        mine = priors[np.isin(graph.edge_a[priors], rows)]
-        T_ab[mine] = move @ T_ab[mine]
-        info[mine] = weak_information
-    fused_sessions = sorted(chosen)
-    t_all = np.concatenate([chosen[s][0] for s in fused_sessions])
-    p_all = np.concatenate([chosen[s][1] for s in fused_sessions])
-    sig_all = np.concatenate([chosen[s][2] for s in fused_sessions])
-    order = np.argsort(t_all)
+        held = priors[np.isin(graph.edge_a[priors], rows)]
+        T_ab[held] = move @ T_ab[held]
+        info[held] = weak_information
+    used = np.zeros(len(t_all), dtype=bool)
+    used[fix] = True
     work = dataclasses.replace(graph, information=info, T_a_b=T_ab).with_poses(T).with_gps(
-        t_virtual, GpsFactors(t_all[order], p_all[order], sig_all[order], 0.0, huber_k))
+        t_virtual, GpsFactors(t_all[used], p_all[used], sig_all[used], 0.0, huber_k))
     result = optimize(work, OptimizeConfig(init="file", max_iters=max_iters))
     assert result.T_enu_w is not None  # estimated whenever the graph has GPS factors
     poses = result.graph.T_w_x
-    n_fixes, rmse = {}, {}
-    for s in fused_sessions:
-        p_w, p_enu = session_graph([s], poses)
-        res = np.linalg.norm(transform_points(result.T_enu_w, p_w) - p_enu, axis=1)
-        n_fixes[s] = len(res)
-        rmse[s] = float(np.sqrt(np.mean(res**2)))
-    joined = tuple(s for s in fused_sessions if part_of[s] != anchor)
+    res = np.linalg.norm(
+        transform_points(result.T_enu_w, positions(poses, np.ones(len(fix), bool)))
+        - p_all[fix], axis=1)
+    fix_session = graph.sessions[row_i]
+    fused_sessions = sorted(int(x) for x in np.unique(fix_session))
+    n_fixes = {s: int(np.sum(fix_session == s)) for s in fused_sessions}
+    rmse = {s: float(np.sqrt(np.mean(res[fix_session == s] ** 2))) for s in fused_sessions}
+    joined = tuple(s for s in fused_sessions if not np.any(fix_part[fix_session == s] == anchor))
     logger.info("GPS of sessions %s fused in one ENU frame (%s joined by GPS)", fused_sessions,
                 list(joined) or "none")
     out = dataclasses.replace(graph, information=info, T_a_b=T_ab).with_poses(poses)
