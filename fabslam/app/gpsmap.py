@@ -213,8 +213,9 @@ def gps_accuracy(smap: SessionMap) -> list[dict[str, Any]]:
 
     Returns:
         One record per session with GPS: session, name, source, clock_shift_s, fixes (inside
-        its span), rmse_common_m and rmse_common_2d_m (3-D and horizontal, m; null when not
-        fused), rmse_alone_m (3-D, own alignment), joined_by_gps.
+        its span), rmse_common_m, rmse_common_2d_m and median_common_2d_m (3-D and horizontal
+        RMS, horizontal median, m; null when not fused), rmse_alone_m (3-D, own alignment),
+        joined_by_gps.
     """
     from backend.evaluation.metrics import umeyama
 
@@ -231,7 +232,8 @@ def gps_accuracy(smap: SessionMap) -> list[dict[str, Any]]:
         rec: dict[str, Any] = {"session": s, "name": sess.name, "source": g.source,
                                "clock_shift_s": g.clock_shift_s, "fixes": int(inside.sum()),
                                "rmse_common_m": None, "rmse_common_2d_m": None,
-                               "rmse_alone_m": None, "joined_by_gps": s in joined_by_gps}
+                               "median_common_2d_m": None, "rmse_alone_m": None,
+                               "joined_by_gps": s in joined_by_gps}
         if inside.sum() >= 3:
             p = smap.frame_poses(s)[:, :3, 3]
             p_w = np.column_stack([np.interp(tq[inside], t, p[:, i]) for i in range(3)])
@@ -240,6 +242,8 @@ def gps_accuracy(smap: SessionMap) -> list[dict[str, Any]]:
                 d = transform_points(frame.T_enu_w, p_w) - z
                 rec["rmse_common_m"] = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
                 rec["rmse_common_2d_m"] = float(np.sqrt(np.mean(np.sum(d[:, :2]**2, axis=1))))
+                # Multipath outliers (tens of metres) dominate an RMS of a few dozen fixes.
+                rec["median_common_2d_m"] = float(np.median(np.linalg.norm(d[:, :2], axis=1)))
             R, tr, _ = umeyama(p_w, z, with_scale=False)
             d = p_w @ R.T + tr - z
             rec["rmse_alone_m"] = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
