@@ -247,7 +247,7 @@ def test_town_session_without_closures_joins_by_gps(tmp_path: Path, capsys) -> N
     exported = json.loads(capsys.readouterr().out)
     rec = {r["name"]: r for r in exported["gps"]["sessions"]}
     assert rec["synth-01"]["joined_by_gps"] is True
-    assert 0.5 <= rec["synth-01"]["rmse_common_2d_m"] <= 3.0
+    assert 0.3 <= rec["synth-01"]["median_common_2d_m"] <= 2.5  # 1 m noise per axis
     assert "ate_joint_m" in exported["metrics"]["components"][0]
 
     # merge keeps the sessions' GPS: a map of 01 alone merged into the map of 00 alone.
