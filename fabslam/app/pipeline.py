@@ -42,6 +42,7 @@ from backend.graph.g2o import write_g2o
 from backend.graph.optimize import OptimizeConfig, optimize
 from backend.graph.posegraph import Edge, PoseGraph
 from backend.maps.loops import LoopCandidate, loops_csv
+from backend.refine import RefineConfig
 from fabslam.core.atomic import atomic_directory, write_text_atomic
 from fabslam.core.camera import StereoCamera
 from fabslam.core.config import to_dict
@@ -152,6 +153,7 @@ class RunConfig:
         prefetch: frames decoded ahead of the VO in a background thread (image decoding
             releases the GIL, so it overlaps with tracking on a second core).
         seed: seed of every random choice (FAB-MAP samples, RANSAC).
+        refine: the offline refinement after the pass (`fabslam.app.refine`; stereo only).
     """
 
     vo: StereoVOConfig = field(default_factory=StereoVOConfig)
@@ -161,6 +163,7 @@ class RunConfig:
     backend: OptimizeConfig = field(default_factory=lambda: OptimizeConfig(robust="pcm"))
     prefetch: int = 3
     seed: int = 0
+    refine: RefineConfig = field(default_factory=RefineConfig)
 
     def __post_init__(self) -> None:
         if self.prefetch < 0:
@@ -233,6 +236,7 @@ def run_frontend(
     config: RunConfig,
     describe: bool,
     progress: Progress = no_progress,
+    place_features: bool | None = None,
 ) -> Frontend:
     """Stereo or monocular VO over a sequence (`is_monocular`); each new keyframe's place
     features and appearance descriptors are computed in a worker thread while tracking goes on
@@ -245,6 +249,8 @@ def run_frontend(
         describe: extract appearance descriptors and place features of keyframes (for loop
             closing); without, keyframes carry no place features.
         progress: callback over frames.
+        place_features: the keyframes' place features (ORB + stereo points) without the
+            appearance descriptors, e.g. for the refinement; None: as `describe`.
 
     Raises:
         ConfigError: stereo asked of a monocular sequence.
@@ -260,7 +266,8 @@ def run_frontend(
             vo = MonoVO(seq.intrinsics, config.mono)
         else:
             assert isinstance(seq.camera, StereoCamera)  # is_monocular said stereo
-            vo = StereoVO(seq.camera, config.vo, executor=pool, describe=describe)
+            vo = StereoVO(seq.camera, config.vo, executor=pool,
+                          describe=describe if place_features is None else place_features)
         for n, frame in enumerate(prefetched(seq, config.prefetch), start=1):
             if t_first is None:
                 t_first, c_first = time.perf_counter(), time.thread_time()
@@ -493,7 +500,10 @@ def process_sequence(
         notes.append("monocular: the scale is unknown; poses are in VO units (the first two "
                      "keyframes are 1 unit apart) and metrics use a Sim(3) alignment")
     t_start = time.perf_counter()
-    front = run_frontend(seq, config, close_loops, progress)
+    # The refinement matches the keyframes' place features (their tracked corners with
+    # descriptors and stereo points).
+    front = run_frontend(seq, config, close_loops, progress,
+                         place_features=close_loops or config.refine.enabled)
     vo = front.vo
     t_vo = time.perf_counter()
     graph = vo_pose_graph(vo)
@@ -575,18 +585,32 @@ def process_sequence(
         "notes": notes,
         "gps": gps_report,
     }
-    evaluation = None
-    report["metrics"] = None
-    if seq.ground_truth is not None:
-        ev = compare(
-            Trajectory(seq.timestamps, T_w_frame), Trajectory(seq.timestamps, seq.ground_truth),
-            "sim3" if mono else "se3", by_index=True, est_name="estimate",
-            ref_name="ground truth",
-        )
-        report["metrics"] = ev.metrics
-        evaluation = (ev.distance_m, ev.ate_errors_m)
+    report["metrics"], evaluation = evaluate_frames(seq, T_w_frame, mono)
     return RunResult(vo, graph, T_w_frame, loops, report, evaluation, front.descriptors,
                      tuple(words))
+
+
+def evaluate_frames(
+    seq: ImageSequence, T_w_frame: np.ndarray, mono: bool
+) -> tuple[dict | None, tuple[np.ndarray, np.ndarray] | None]:
+    """A run's per-frame poses against the sequence's ground truth, if it has one.
+
+    Args:
+        seq: the sequence.
+        T_w_frame: (N, 4, 4) per-frame cam0 poses.
+        mono: align with Sim(3) (monocular, VO units) instead of SE(3).
+
+    Returns:
+        The metrics (`compare(...).metrics`) and (distance (N,) m, ATE (N,) m), or
+        (None, None) without ground truth.
+    """
+    if seq.ground_truth is None:
+        return None, None
+    ev = compare(
+        Trajectory(seq.timestamps, T_w_frame), Trajectory(seq.timestamps, seq.ground_truth),
+        "sim3" if mono else "se3", by_index=True, est_name="estimate", ref_name="ground truth",
+    )
+    return ev.metrics, (ev.distance_m, ev.ate_errors_m)
 
 
 def loop_segments(
@@ -603,6 +627,7 @@ def loop_segments(
 def write_run(
     out_dir: str | Path, seq: ImageSequence, result: RunResult, force: bool = False,
     dense: DenseResult | None = None,
+    vo_pass: RunResult | None = None,
 ) -> Path:
     """Write a run's files into `out_dir` atomically (built aside, renamed when complete).
 
@@ -613,6 +638,8 @@ def write_run(
         force: replace whatever `out_dir` holds.
         dense: dense maps of the run (`fabslam.app.dense.dense_run`), written beside the
             trajectory (cloud.ply, ...) and reported under "dense".
+        vo_pass: the run before its refinement (`fabslam.app.refine`), whose trajectories
+            and graph go into `out_dir/vo/` (the same files); `result` is then the refined run.
 
     Returns:
         The output folder.
@@ -629,6 +656,11 @@ def write_run(
         write_tum(tmp / "trajectory.tum", Trajectory(seq.timestamps, result.T_w_frame))
         write_g2o(tmp / "graph.g2o", result.graph)
         write_text_atomic(tmp / "loops.csv", loops_csv(result.loops))
+        if vo_pass is not None:
+            (tmp / "vo").mkdir()
+            write_kitti_poses(tmp / "vo" / "trajectory.kitti.txt", vo_pass.T_w_frame)
+            write_tum(tmp / "vo" / "trajectory.tum", Trajectory(seq.timestamps, vo_pass.T_w_frame))
+            write_g2o(tmp / "vo" / "graph.g2o", vo_pass.graph)
         plots = tmp / "plots"
         plots.mkdir()
         reference = None

@@ -31,10 +31,11 @@ from fabslam.app.pipeline import (
     process_sequence,
     write_run,
 )
+from fabslam.app.refine import check_refinable, refine_run
 from fabslam.core.atomic import check_output_dir
 from fabslam.core.camera import StereoCamera
 from fabslam.core.config import to_dict
-from fabslam.core.errors import MapError
+from fabslam.core.errors import ConfigError, MapError
 from fabslam.core.poses_io import Trajectory
 from fabslam.core.progress import Progress, no_progress
 from sequences import open_sequence
@@ -97,6 +98,7 @@ class RunSummary:
     metrics: dict[str, float | None] | None
     config: RunConfig
     dense: dict[str, Any] | None = None
+    refine: dict[str, Any] | None = None
 
     @classmethod
     def of(cls, out: Path, result: RunResult, config: RunConfig) -> RunSummary:
@@ -112,6 +114,7 @@ class RunSummary:
                                                     gps["offset_s"]),
             metrics={k: metrics[k] for k in SUMMARY_METRICS} if metrics else None,
             config=config,
+            refine=refine_summary(report),
         )
 
     def as_dict(self) -> dict[str, Any]:
@@ -126,9 +129,24 @@ class RunSummary:
             out["gps"] = self.gps.as_dict()
         if self.dense is not None:
             out["dense"] = self.dense
+        if self.refine is not None:
+            out["refine"] = self.refine
         if self.metrics:
             out.update(self.metrics)
         return out
+
+
+def refine_summary(report: dict[str, Any]) -> dict[str, Any] | None:
+    """What the summary shows of a refinement: status (and reason), keyframes registered,
+    reprojection error after (px), the VO pass's SUMMARY_METRICS; None without one."""
+    refine = report.get("refine")
+    if refine is None:
+        return None
+    out = {k: refine[k] for k in ("status", "reason", "keyframes_registered", "points",
+                                  "mean_reprojection_px_after") if k in refine}
+    vo_metrics = report.get("vo_pass", {}).get("metrics")
+    out["vo"] = {k: vo_metrics[k] for k in SUMMARY_METRICS} if vo_metrics else None
+    return out
 
 
 def run_sequence(
@@ -178,6 +196,8 @@ def run_sequence(
     # The inputs are checked before any warning, so that a warning never precedes the real
     # error (a monocular sequence used to get "no --vocab" first).
     mono = is_monocular(seq, config)  # raises for stereo asked of a monocular sequence
+    if config.refine.enabled:
+        check_refinable(seq, mono)
     fixes = read_gps(gps) if gps is not None else None
     vocab = None
     if config.loops.enabled and vocabulary is not None:
@@ -192,12 +212,15 @@ def run_sequence(
               "vocabulary": None if vocabulary is None else str(vocabulary),
               "gps": None if gps is None else str(gps)}
     result = replace(result, report={**result.report, "inputs": inputs})
+    vo_pass = None
+    if config.refine.enabled:
+        vo_pass, result = result, refine_run(seq, result, config.refine)
     dense_result = None
     if dense is not None:
         keyframes = np.array(sorted(kf.frame_index for kf in result.vo.keyframes))
         dense_result = dense_run(seq, result.T_w_frame, keyframes, dense, scores,
                                  progress=dense_progress, sequence_frames=n_all)
-    write_run(out_dir, seq, result, force=force, dense=dense_result)
+    write_run(out_dir, seq, result, force=force, dense=dense_result, vo_pass=vo_pass)
     summary = RunSummary.of(Path(out_dir), result, config)
     return summary if dense_result is None else replace(summary, dense=dense_result.report)
 
@@ -302,6 +325,9 @@ def run_into_map(
             holds files fabslam did not write (and not `force`).
     """
     config = config or RunConfig()
+    if config.refine.enabled:
+        raise ConfigError("--refine (run.refine.enabled) refines one run folder (--out); it "
+                          "does not apply to a map (--map)")
     map_dir = Path(map_dir)
     if export is not None:
         check_output_dir(export, "export", EXPORT_LEGACY, force)  # before the run

@@ -49,6 +49,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="monocular VO on the left camera even when the sequence is stereo "
                    "(monocular sequences always use it; sets camera: mono); the scale is "
                    "then unknown")
+    p.add_argument("--refine", action="store_true", default=None,
+                   help="refine the stereo VO offline with pycolmap (rig bundle adjustment "
+                   "of the keyframes; sets refine.enabled: true): trajectory.kitti.txt, "
+                   "trajectory.tum and graph.g2o in --out are the refined ones, vo/ keeps the "
+                   "VO pass; a refinement that fails keeps the VO pass and the report says why")
     p.add_argument("--replace", action="store_true",
                    help="with --map: if the map holds this recording already (recognised by "
                    "content, not path), replace that session instead of refusing")
@@ -72,10 +77,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise usage_error(args, "run: give --out DIR, --map MAPDIR, or both")
     if args.map is not None and args.out is None and dense_config(args) is not None:
         raise usage_error(args, "run: --cloud/--scores write into --out; give --out DIR too")
+    if args.map is not None and args.refine:
+        raise usage_error(args, "run: --refine refines a run folder (--out), not a map (--map)")
     if args.map is not None and args.gps is not None:
         raise usage_error(args, "run: --gps fuses one session; it cannot be combined with --map")
     config = resolve_config(args, "run", {"loops.enabled": False if args.no_loops else None,
-                                          "camera": "mono" if args.mono else None})
+                                          "camera": "mono" if args.mono else None,
+                                          "refine.enabled": True if args.refine else None})
     dense = dense_config(args)
     with ProgressBar("VO", enabled=not args.quiet) as bar, \
             ProgressBar("dense", enabled=not args.quiet) as dense_bar:

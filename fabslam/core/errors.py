@@ -45,6 +45,10 @@ class MapError(FabslamError):
     """A multi-session map directory is missing, corrupt or of another version."""
 
 
+class RefineError(FabslamError):
+    """An offline refinement (pycolmap) cannot be done: too few points or keyframes."""
+
+
 class ConfigError(FabslamError):
     """A configuration value or file is invalid."""
 

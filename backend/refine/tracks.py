@@ -1,0 +1,210 @@
+"""Feature tracks across keyframes from the VO's keyframe features (pure numpy).
+
+The stereo VO keeps, per keyframe, its described features: the tracked Lucas-Kanade corners
+(sub-pixel) and multi-scale ORB features, each with an ORB descriptor and, where the right
+image has a match, a stereo point in cam0. Tracks are built by guided matching between
+keyframe pairs (consecutive keyframes of a segment and verified loop pairs): a feature with
+stereo depth in keyframe i is projected into keyframe j with the VO's poses, and matched to
+the keyframe-j feature within `radius_px` of the prediction whose descriptor is nearest
+(Hamming), if near enough. Matches are joined into tracks (union-find); a track that reaches
+one keyframe twice keeps its first feature there.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from fabslam.core.camera import PinholeCamera
+from fabslam.core.errors import ConfigError
+from fabslam.core.geometry import inverse, transform_points
+
+
+@dataclass(frozen=True)
+class KeyframeFeatures:
+    """The features of one keyframe, as the refinement reads them.
+
+    Attributes:
+        uv: (N, 2) float64 left-image pixels (u, v).
+        descriptors: (N, 32) uint8 ORB descriptors.
+        points_c: (N, 3) float64 stereo points in cam0 (m), NaN rows without stereo depth.
+    """
+
+    uv: np.ndarray
+    descriptors: np.ndarray
+    points_c: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.uv)
+        if (self.uv.shape != (n, 2) or self.descriptors.shape != (n, 32)
+                or self.points_c.shape != (n, 3)):
+            raise ConfigError(f"KeyframeFeatures: uv {self.uv.shape}, descriptors "
+                              f"{self.descriptors.shape}, points_c {self.points_c.shape} "
+                              "disagree (expected (N, 2), (N, 32), (N, 3))")
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """Guided matching between keyframes.
+
+    Attributes:
+        radius_px: search radius around a feature's predicted position (px).
+        max_hamming: largest ORB descriptor distance of a match (bits of 256).
+        neighbours: each keyframe is matched with this many following keyframes of its
+            segment (and with its verified loop partners).
+    """
+
+    radius_px: float = 6.0
+    max_hamming: int = 64
+    neighbours: int = 3
+
+    def __post_init__(self) -> None:
+        if self.radius_px <= 0 or not 0 < self.max_hamming <= 256 or self.neighbours < 1:
+            raise ConfigError("TrackConfig: radius_px > 0, max_hamming in (0, 256] and "
+                              "neighbours >= 1 needed")
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """Feature tracks: observation m is feature `feature[m]` of keyframe `keyframe[m]`,
+    belonging to track `track[m]` (0..n_tracks-1, each over >= 2 keyframes, one feature per
+    keyframe).
+
+    Attributes:
+        track, keyframe, feature: (M,) int64.
+        n_tracks: number of tracks.
+    """
+
+    track: np.ndarray
+    keyframe: np.ndarray
+    feature: np.ndarray
+    n_tracks: int
+
+
+def _bits(descriptors: np.ndarray) -> np.ndarray:
+    return np.unpackbits(np.ascontiguousarray(descriptors, dtype=np.uint8), axis=1).astype(bool)
+
+
+def guided_matches(
+    a: KeyframeFeatures, bits_a: np.ndarray, b: KeyframeFeatures, bits_b: np.ndarray,
+    T_cb_ca: np.ndarray, camera: PinholeCamera, cfg: TrackConfig,
+) -> np.ndarray:
+    """Matches of a's features with stereo depth into b, guided by the relative pose.
+
+    Args:
+        a, b: the two keyframes' features; bits_a, bits_b: their unpacked descriptors.
+        T_cb_ca: (4, 4) pose of camera a in camera b.
+        camera: the left camera.
+        cfg: matching settings.
+
+    Returns:
+        (K, 2) int64 feature indices (in a, in b), each b feature at most once.
+    """
+    ia = np.flatnonzero(np.isfinite(a.points_c[:, 2]))
+    if len(ia) == 0 or len(b.uv) == 0:
+        return np.empty((0, 2), np.int64)
+    p_b = transform_points(T_cb_ca, a.points_c[ia])
+    front = p_b[:, 2] > 0.1
+    ia, p_b = ia[front], p_b[front]
+    if len(ia) == 0:
+        return np.empty((0, 2), np.int64)
+    pred = camera.project(p_b)
+    near = cKDTree(b.uv).query_ball_point(pred, cfg.radius_px)
+    lengths = np.fromiter((len(c) for c in near), np.int64, len(near))
+    if lengths.sum() == 0:
+        return np.empty((0, 2), np.int64)
+    qa = np.repeat(ia, lengths)
+    qb = np.fromiter((j for c in near for j in c), np.int64, int(lengths.sum()))
+    dist = np.count_nonzero(bits_a[qa] != bits_b[qb], axis=1)
+    ok = dist <= cfg.max_hamming
+    qa, qb, dist = qa[ok], qb[ok], dist[ok]
+    if len(qa) == 0:
+        return np.empty((0, 2), np.int64)
+    # The nearest descriptor per a feature, then per b feature.
+    order = np.lexsort((dist, qa))
+    qa, qb, dist = qa[order], qb[order], dist[order]
+    first = np.r_[True, qa[1:] != qa[:-1]]
+    qa, qb, dist = qa[first], qb[first], dist[first]
+    order = np.lexsort((dist, qb))
+    qa, qb = qa[order], qb[order]
+    first = np.r_[True, qb[1:] != qb[:-1]]
+    return np.column_stack([qa[first], qb[first]])
+
+
+def keyframe_pairs(segments: np.ndarray, loops: np.ndarray, neighbours: int) -> np.ndarray:
+    """The keyframe pairs to match: each keyframe with its next `neighbours` in its segment,
+    and the loop pairs.
+
+    Args:
+        segments: (K,) tracking segment of each keyframe.
+        loops: (L, 2) keyframe ids of verified loop pairs.
+        neighbours: following keyframes per keyframe.
+
+    Returns:
+        (P, 2) int64 pairs (i < j), unique.
+    """
+    k = len(segments)
+    pairs = [(i, j) for i in range(k) for j in range(i + 1, min(k, i + neighbours + 1))
+             if segments[i] == segments[j]]
+    pairs += [(min(int(i), int(j)), max(int(i), int(j))) for i, j in loops if i != j]
+    return np.unique(np.array(pairs, np.int64).reshape(-1, 2), axis=0)
+
+
+def build_tracks(
+    features: Sequence[KeyframeFeatures], T_w_c: np.ndarray, pairs: np.ndarray,
+    camera: PinholeCamera, cfg: TrackConfig,
+) -> Tracks:
+    """Feature tracks over keyframes by guided matching of the given pairs (both ways).
+
+    Args:
+        features: per keyframe, its features.
+        T_w_c: (K, 4, 4) keyframe poses (cam0 in the world frame).
+        pairs: (P, 2) keyframe pairs to match.
+        camera: the left camera.
+        cfg: matching settings.
+
+    Returns:
+        The tracks.
+    """
+    offsets = np.r_[0, np.cumsum([len(f.uv) for f in features])].astype(np.int64)
+    bits = [_bits(f.descriptors) for f in features]
+    edges = []
+    for i, j in pairs:
+        T_cj_ci = inverse(T_w_c[j]) @ T_w_c[i]
+        m = guided_matches(features[i], bits[i], features[j], bits[j], T_cj_ci, camera, cfg)
+        edges.append(np.column_stack([m[:, 0] + offsets[i], m[:, 1] + offsets[j]]))
+        m = guided_matches(features[j], bits[j], features[i], bits[i], inverse(T_cj_ci),
+                           camera, cfg)
+        edges.append(np.column_stack([m[:, 1] + offsets[i], m[:, 0] + offsets[j]]))
+    e = np.concatenate(edges) if edges else np.empty((0, 2), np.int64)
+    n = int(offsets[-1])
+    parent = np.arange(n)
+
+    def find(x: int) -> int:
+        root = x
+        while parent[root] != root:
+            root = parent[root]
+        while parent[x] != root:
+            parent[x], x = root, parent[x]
+        return root
+
+    for u, v in e:
+        ru, rv = find(int(u)), find(int(v))
+        if ru != rv:
+            parent[max(ru, rv)] = min(ru, rv)
+    roots = np.array([find(x) for x in range(n)], np.int64)
+    node_kf = np.repeat(np.arange(len(features)), np.diff(offsets))
+    node_feat = np.arange(n) - offsets[node_kf]
+    # One feature per keyframe per track (the first), and tracks over >= 2 keyframes.
+    order = np.lexsort((node_feat, node_kf, roots))
+    roots, node_kf, node_feat = roots[order], node_kf[order], node_feat[order]
+    first = np.r_[True, (roots[1:] != roots[:-1]) | (node_kf[1:] != node_kf[:-1])]
+    roots, node_kf, node_feat = roots[first], node_kf[first], node_feat[first]
+    _, inv, counts = np.unique(roots, return_inverse=True, return_counts=True)
+    keep = counts[inv] >= 2
+    _, track = np.unique(roots[keep], return_inverse=True)
+    return Tracks(track.astype(np.int64), node_kf[keep], node_feat[keep],
+                  int(track.max()) + 1 if keep.any() else 0)

@@ -1,0 +1,130 @@
+"""Offline refinement (`fabslam run --refine`) beside the VO and pycolmap from scratch;
+prints one JSON object.
+
+    .venv/bin/python benchmarks/refine.py [SEQUENCE ...] [--no-pycolmap] [--town SEEDS]
+        (default: $FABSLAM_DATA/kitti/sequences/06)
+
+For each sequence, in the same run and on the same frames:
+
+- `fabslam run` (stereo VO + pose graph), evaluated with SE(3);
+- `fabslam run --refine` (the same VO pass, then pycolmap's rig bundle adjustment of the
+  keyframes with the fixed stereo baseline), SE(3);
+- pycolmap's own incremental mapping from scratch on the left images (SIFT extraction,
+  exhaustive matching, incremental mapping with known intrinsics; default options find "no
+  good initial image pair" on forward driving, so `init_min_tri_angle=4`), Sim(3): the
+  anchor a user would otherwise pick.
+
+Each with ATE RMSE, end drift and CPU seconds per frame (this process's CPU time, all
+threads: independent of how loaded the shared machine is). `refine_cpu_ratio_to_pycolmap`
+is the whole `--refine` run's CPU time over pycolmap's (target <= 1/3).
+
+`--town 0,1,2` runs the same rows (without pycolmap) on synthetic-town sessions of those
+seeds (150 frames, exact truth): where the refinement's parameters were chosen.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from vo_mono import _metrics, pycolmap_incremental  # noqa: E402
+
+from backend.refine import RefineConfig  # noqa: E402
+from fabslam.app.pipeline import RunConfig  # noqa: E402
+from fabslam.app.run import run_sequence  # noqa: E402
+from fabslam.app.synth import write_town  # noqa: E402
+from fabslam.core.poses_io import read_kitti_poses  # noqa: E402
+from sequences import open_sequence  # noqa: E402
+from sequences.synthetic.config import TownConfig  # noqa: E402
+
+
+def _cpu(fn):  # -> (result, cpu_s)
+    c0 = time.process_time()
+    out = fn()
+    return out, time.process_time() - c0
+
+
+def _run_row(path: Path, out: Path, refine: bool) -> dict:
+    config = RunConfig(refine=RefineConfig(enabled=refine))
+    summary, cpu = _cpu(lambda: run_sequence(path, out, config, force=True))
+    report = json.loads((out / "report.json").read_text())
+    m = report["metrics"] or {}
+    n = summary.frames
+    row = {"ate_rmse_m": m.get("ate_rmse_m"), "end_drift_pct": m.get("end_drift_pct"),
+           "scale_sim3": None, "keyframes": summary.keyframes, "cpu_s": cpu,
+           "cpu_s_per_frame": cpu / n}
+    if refine:
+        r = report["refine"]
+        row["refine"] = {k: r.get(k) for k in (
+            "status", "reason", "keyframes_registered", "points", "observations_after",
+            "mean_reprojection_px_before", "mean_reprojection_px_after", "cpu_s")}
+    seq = open_sequence(path)
+    T = read_kitti_poses(out / "trajectory.kitti.txt")
+    row["scale_sim3"] = _metrics(seq, T, "sim3", np.ones(n, bool)).get("scale")
+    return row
+
+
+def bench(path: Path, with_pycolmap: bool, work: Path) -> dict:
+    seq = open_sequence(path)
+    n = len(seq)
+    out: dict = {"sequence": str(path), "frames": n,
+                 "load_average": os.getloadavg()}
+    out["vo"] = _run_row(path, work / "vo", refine=False)
+    out["refine"] = _run_row(path, work / "refine", refine=True)
+    if with_pycolmap:
+        with tempfile.TemporaryDirectory() as tmp:
+            (T_c, valid, note), cpu = _cpu(lambda: pycolmap_incremental(seq, Path(tmp)))
+        entry = {"note": note, "frames_reconstructed": int(valid.sum()), "cpu_s": cpu,
+                 "cpu_s_per_frame": cpu / n}
+        if valid.sum() >= 3:
+            entry.update(_metrics(seq, T_c, "sim3", valid))
+        out["pycolmap_incremental"] = entry
+        out["refine_cpu_ratio_to_pycolmap"] = out["refine"]["cpu_s"] / cpu
+    out["load_average_after"] = os.getloadavg()
+    return out
+
+
+def main() -> dict:
+    data = Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data"))
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("sequences", nargs="*", type=Path,
+                    default=[data / "kitti" / "sequences" / "06"])
+    ap.add_argument("--no-pycolmap", action="store_true", help="skip the pycolmap anchor")
+    ap.add_argument("--town", default=None,
+                    help="comma-separated seeds: synthetic-town sessions instead (no pycolmap)")
+    args = ap.parse_args()
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        paths = list(args.sequences)
+        with_pycolmap = not args.no_pycolmap
+        if args.town:
+            paths, with_pycolmap = [], False
+            for seed in (int(s) for s in args.town.split(",")):
+                town = work / f"town{seed}"
+                write_town(town, TownConfig(seed=seed, n_sessions=1, n_frames=150,
+                                            write_depth=False), workers=1)
+                paths.append(town / "sequences" / "00")
+        for k, p in enumerate(paths):
+            (work / str(k)).mkdir()
+            results.append(bench(p, with_pycolmap, work / str(k)))
+    return {
+        "benchmark": "offline refinement (--refine)",
+        "targets": {"kitti06_refine_ate_se3_m": 0.02, "refine_cpu_ratio_to_pycolmap": 1 / 3},
+        "results": results,
+    }
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(), indent=1, default=float))

@@ -1,0 +1,105 @@
+"""`fabslam run --refine`: the VO pass refined offline with pycolmap (`backend.refine`).
+
+    refine_run(seq, result, config)   the refined RunResult of a stereo run
+
+The keyframes' poses (after loop closing), their place features and the accepted loop pairs
+go to `backend.refine.refine_stereo_keyframes`; every frame is then carried by its keyframe.
+When the refinement cannot be done (too few points, too few keyframes registered) the VO
+pass is kept as the trajectory and the report says why.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from backend.refine import KeyframeFeatures, RefineConfig, refine_stereo_keyframes
+from fabslam.app.pipeline import RunResult, evaluate_frames
+from fabslam.core.camera import StereoCamera
+from fabslam.core.errors import ConfigError, RefineError
+from sequences.base import Sequence as ImageSequence
+
+logger = logging.getLogger(__name__)
+
+
+def check_refinable(seq: ImageSequence, mono: bool) -> None:
+    """Refuse `--refine` where it cannot run, before any work.
+
+    Raises:
+        ConfigError: a monocular run (the refinement needs the stereo baseline to stay metric;
+            a monocular refinement is not built).
+    """
+    if mono or not isinstance(seq.camera, StereoCamera):
+        raise ConfigError(f"{seq.root}: --refine needs a stereo run (the fixed stereo baseline "
+                          "keeps the refined trajectory metric); monocular refinement is not "
+                          "built yet")
+
+
+def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> RunResult:
+    """The run refined by a pycolmap bundle adjustment of its keyframes.
+
+    Args:
+        seq: the (stereo) sequence that was run.
+        result: the VO pass (`pipeline.process_sequence` with `config.refine.enabled`, so
+            that keyframes carry their place features).
+        config: refinement settings.
+
+    Returns:
+        The refined run: keyframe poses in its graph, per-frame poses, metrics against the
+        ground truth; its report has "refine" (status "ok" or "failed" with the reason, and
+        the refinement's figures) and "vo_pass" (the VO pass's metrics). On failure the poses
+        are the VO pass's.
+
+    Raises:
+        ConfigError: a monocular run (`check_refinable`).
+    """
+    mono = result.report.get("vo") == "mono"
+    check_refinable(seq, mono)
+    assert isinstance(seq.camera, StereoCamera)  # check_refinable
+    t0, c0 = time.perf_counter(), time.process_time()
+    vo = result.vo
+    graph = result.graph
+    rows = np.array([graph.row((0, kf.id)) for kf in vo.keyframes])
+    T_w_kf = graph.T_w_x[rows]
+    report = dict(result.report)
+    report["vo_pass"] = {"metrics": result.report.get("metrics")}
+    notes = list(report.get("notes", []))
+    try:
+        if any(kf.points_c is None or len(kf.keypoints) == 0 for kf in vo.keyframes):
+            raise RefineError("refine: keyframes without place features (run the VO with "
+                              "RunConfig.refine.enabled)")
+        features = [KeyframeFeatures(kf.keypoints.astype(np.float64), kf.descriptors,
+                                     np.asarray(kf.points_c, np.float64))
+                    for kf in vo.keyframes]
+        loops = np.array([(c.query[1], c.match[1]) for c in result.loops
+                          if c.verified and c.accepted and c.query[0] == c.match[0] == 0],
+                         np.int64).reshape(-1, 2)
+        refined = refine_stereo_keyframes(
+            T_w_kf, features, np.array([kf.segment for kf in vo.keyframes]), loops,
+            seq.camera, config)
+    except RefineError as e:
+        logger.warning("%s; the VO pass is kept as the trajectory", e)
+        notes.append(f"refinement failed, VO pass kept: {e}")
+        report.update(notes=notes, refine={"status": "failed", "reason": str(e)})
+        return replace(result, report=report)
+    T_w_x = graph.T_w_x.copy()
+    T_w_x[rows] = refined.T_w_c
+    T_w_frame = vo.frame_poses(refined.T_w_c)
+    metrics, evaluation = evaluate_frames(seq, T_w_frame, mono)
+    report["metrics"] = metrics
+    report["refine"] = {
+        "status": "ok",
+        "registered": [int(kf.id) for kf, r in zip(vo.keyframes, refined.registered,
+                                                    strict=True) if r],
+        **refined.report,
+        "wall_s": time.perf_counter() - t0,
+        "app_cpu_s": time.process_time() - c0,
+    }
+    notes.append("trajectory refined with pycolmap (rig bundle adjustment); the VO pass is "
+                 "in vo/")
+    report["notes"] = notes
+    return replace(result, graph=graph.with_poses(T_w_x), T_w_frame=T_w_frame, report=report,
+                   evaluation=evaluation)

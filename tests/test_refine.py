@@ -1,0 +1,225 @@
+"""Offline refinement with pycolmap (`backend.refine`, `fabslam run --refine`).
+
+Generated scenes with exact truth: a stereo rig driving forward through random points, each
+point with its own ORB-like descriptor (a few bits flipped per view), observations with
+0.3 px noise; the keyframe poses are perturbed by a drifting error the refinement must remove.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scene import CAMERA, stereo_frames, trajectory
+
+from backend.evaluation.metrics import compare
+from backend.refine import KeyframeFeatures, RefineConfig, refine_stereo_keyframes
+from backend.refine.tracks import TrackConfig, build_tracks, keyframe_pairs
+from fabslam.app.pipeline import RunConfig
+from fabslam.app.run import run_sequence
+from fabslam.cli.main import main
+from fabslam.core.camera import PinholeCamera, StereoCamera
+from fabslam.core.errors import ConfigError, RefineError
+from fabslam.core.geometry import inverse, make_pose, so3_exp
+from fabslam.core.poses_io import Trajectory, read_kitti_poses, write_kitti_poses
+
+KITTI_LIKE = StereoCamera(PinholeCamera(700.0, 700.0, 600.0, 180.0, 1200, 360), 0.54)
+
+
+def _scene(rng: np.random.Generator, k: int = 12, n_points: int = 3000, step_m: float = 1.5,
+           noise_px: float = 0.3) -> tuple[np.ndarray, list[KeyframeFeatures]]:
+    """True keyframe poses (k, 4, 4) and their features (stereo points from noisy disparity)."""
+    cam = KITTI_LIKE.left
+    T_w_c = np.stack([make_pose(so3_exp(np.array([0.0, 0.01 * i, 0.0])),
+                                np.array([0.02 * i * i, 0.0, step_m * i])) for i in range(k)])
+    length = step_m * k
+    p_w = np.column_stack([rng.uniform(-15, 15, n_points), rng.uniform(-3, 2, n_points),
+                           rng.uniform(4, length + 30, n_points)])
+    desc = rng.integers(0, 256, (n_points, 32), dtype=np.uint8)
+    feats = []
+    for T in T_w_c:
+        p_c = (p_w - T[:3, 3]) @ T[:3, :3]
+        z = p_c[:, 2]
+        vis = z > 2.0
+        uv = np.full((n_points, 2), -1.0)
+        uv[vis] = cam.project(p_c[vis])
+        vis &= (uv[:, 0] > 5) & (uv[:, 0] < cam.width - 5) & (uv[:, 1] > 5) & (
+            uv[:, 1] < cam.height - 5)
+        idx = np.flatnonzero(vis)
+        uv_obs = uv[idx] + rng.normal(0, noise_px, (len(idx), 2))
+        disp = KITTI_LIKE.fb / z[idx] + rng.normal(0, noise_px, len(idx))
+        depth = np.where(disp > 3.0, KITTI_LIKE.fb / np.maximum(disp, 1e-6), np.nan)
+        d = desc[idx].copy()
+        flips = rng.integers(0, 32, (len(idx), 2))
+        d[np.arange(len(idx))[:, None], flips] ^= np.uint8(1)  # a few bits differ per view
+        pts = cam.backproject(uv_obs, np.where(np.isfinite(depth), depth, 1.0))
+        pts[~np.isfinite(depth)] = np.nan
+        feats.append(KeyframeFeatures(uv_obs, d, pts))
+    return T_w_c, feats
+
+
+def _drift(T_w_c: np.ndarray, rng: np.random.Generator, rot: float = 2e-3,
+           trans: float = 0.03) -> np.ndarray:
+    """Poses with an accumulating random error (a VO's drift); the first is exact."""
+    out = T_w_c.copy()
+    err = np.eye(4)
+    for i in range(1, len(T_w_c)):
+        err = err @ make_pose(so3_exp(rng.normal(0, rot, 3)), rng.normal(0, trans, 3))
+        out[i] = T_w_c[i] @ err
+    return out
+
+
+def _ate(T: np.ndarray, T_true: np.ndarray, align: str = "se3") -> dict:
+    t = np.arange(len(T), dtype=float)
+    return compare(Trajectory(t, T), Trajectory(t, T_true), align, by_index=True).metrics
+
+
+def test_tracks_follow_the_true_correspondences() -> None:
+    rng = np.random.default_rng(1)
+    T_true, feats = _scene(rng, k=6, n_points=800)
+    pairs = keyframe_pairs(np.zeros(6, int), np.empty((0, 2)), 3)
+    tracks = build_tracks(feats, T_true, pairs, KITTI_LIKE.left, TrackConfig())
+    assert tracks.n_tracks > 100
+    # One feature per keyframe per track, and every track over >= 2 keyframes.
+    key = tracks.track * 100 + tracks.keyframe
+    assert len(np.unique(key)) == len(key)
+    assert np.bincount(tracks.track).min() >= 2
+
+
+def test_refinement_removes_most_of_a_drift_and_stays_metric() -> None:
+    rng = np.random.default_rng(0)
+    T_true, feats = _scene(rng)
+    T_vo = _drift(T_true, rng)
+    before = _ate(T_vo, T_true)["ate_rmse_m"]
+    out = refine_stereo_keyframes(T_vo, feats, np.zeros(len(T_vo), int), np.empty((0, 2)),
+                                  KITTI_LIKE)
+    after = _ate(out.T_w_c, T_true)
+    assert out.registered.all()
+    assert after["ate_rmse_m"] < 0.25 * before, (before, after["ate_rmse_m"])
+    # The fixed stereo baseline keeps the scale: a Sim(3) alignment finds none to correct.
+    assert _ate(out.T_w_c, T_true, "sim3")["scale"] == pytest.approx(1.0, abs=1e-3)
+    rep = out.report
+    assert rep["mean_reprojection_px_after"] < rep["mean_reprojection_px_before"]
+    assert rep["points"] > 500 and rep["keyframes_registered"] == len(T_vo)
+    np.testing.assert_allclose(out.T_w_c[0], T_vo[0], atol=1e-9)  # the gauge: held
+
+
+def test_a_keyframe_without_points_is_carried_by_its_neighbour() -> None:
+    rng = np.random.default_rng(2)
+    T_true, feats = _scene(rng)
+    feats[5] = KeyframeFeatures(feats[5].uv[:5], feats[5].descriptors[:5],
+                                feats[5].points_c[:5])
+    T_vo = _drift(T_true, rng)
+    out = refine_stereo_keyframes(T_vo, feats, np.zeros(len(T_vo), int), np.empty((0, 2)),
+                                  KITTI_LIKE)
+    assert not out.registered[5] and out.registered.sum() == len(T_vo) - 1
+    assert "5" in out.report["not_registered"]
+    assert "points (< 20)" in out.report["not_registered"]["5"]
+    # Keyframe 5 moved with keyframe 4 (or 6): the VO's relative pose kept.
+    rel_vo = inverse(T_vo[4]) @ T_vo[5]
+    rel_new = inverse(out.T_w_c[4]) @ out.T_w_c[5]
+    rel_vo6 = inverse(T_vo[6]) @ T_vo[5]
+    rel_new6 = inverse(out.T_w_c[6]) @ out.T_w_c[5]
+    assert np.allclose(rel_vo, rel_new, atol=1e-9) or np.allclose(rel_vo6, rel_new6, atol=1e-9)
+
+
+def test_too_little_to_adjust_is_a_refine_error() -> None:
+    rng = np.random.default_rng(3)
+    _, feats = _scene(rng, k=3, n_points=30)
+    with pytest.raises(RefineError, match="too little to adjust"):
+        refine_stereo_keyframes(np.tile(np.eye(4), (3, 1, 1)), feats, np.zeros(3, int),
+                                np.empty((0, 2)), KITTI_LIKE)
+    with pytest.raises(RefineError, match="at least 2"):
+        refine_stereo_keyframes(np.eye(4)[None], feats[:1], np.zeros(1, int),
+                                np.empty((0, 2)), KITTI_LIKE)
+
+
+def test_refine_config_is_checked() -> None:
+    with pytest.raises(ConfigError, match="loss"):
+        RefineConfig(loss="l2")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="max_reproj_px"):
+        RefineConfig(max_reproj_px=0.0)
+    with pytest.raises(ConfigError, match="radius_px"):
+        TrackConfig(radius_px=-1.0)
+
+
+# ---- fabslam run --refine on a rendered corridor (KITTI layout) -----------------------------
+
+def _kitti_layout(root: Path, n: int = 12) -> Path:
+    seq = root / "sequences" / "00"
+    (seq / "image_0").mkdir(parents=True)
+    (seq / "image_1").mkdir()
+    T_w_c = trajectory(n)
+    for i, (left, right) in enumerate(stereo_frames(T_w_c)):
+        cv2.imwrite(str(seq / "image_0" / f"{i:06d}.png"), left)
+        cv2.imwrite(str(seq / "image_1" / f"{i:06d}.png"), right)
+    P0 = np.hstack([CAMERA.left.K, np.zeros((3, 1))])
+    P1 = P0.copy()
+    P1[0, 3] = -CAMERA.fb
+    (seq / "calib.txt").write_text("".join(
+        f"{name}: " + " ".join(f"{v:.12e}" for v in P.ravel()) + "\n"
+        for name, P in (("P0", P0), ("P1", P1))))
+    (root / "poses").mkdir()
+    write_kitti_poses(root / "poses" / "00.txt", T_w_c)
+    return seq
+
+
+@pytest.fixture(scope="module")
+def corridor(tmp_path_factory) -> Path:
+    return _kitti_layout(tmp_path_factory.mktemp("corridor"))
+
+
+def test_run_refine_writes_refined_and_vo_pass(corridor: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    assert main(["-q", "run", str(corridor), "--out", str(out), "--refine"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    for name in ("trajectory.kitti.txt", "trajectory.tum", "graph.g2o"):
+        assert (out / name).is_file() and (out / "vo" / name).is_file(), name
+    report = json.loads((out / "report.json").read_text())
+    assert report["refine"]["status"] == "ok", report["refine"]
+    assert report["vo_pass"]["metrics"]["ate_rmse_m"] < 0.05
+    assert report["metrics"]["ate_rmse_m"] < 0.05
+    assert summary["refine"]["status"] == "ok"
+    assert summary["refine"]["vo"]["ate_rmse_m"] == pytest.approx(
+        report["vo_pass"]["metrics"]["ate_rmse_m"])
+    T_vo = read_kitti_poses(out / "vo" / "trajectory.kitti.txt")
+    assert T_vo.shape == (12, 4, 4)
+    assert _ate(T_vo, read_kitti_poses(out / "trajectory.kitti.txt"))["ate_rmse_m"] < 0.05
+
+
+def test_failed_refinement_keeps_the_vo_pass(corridor: Path, tmp_path: Path) -> None:
+    # More points per keyframe than the corridor has: nothing can be registered.
+    config = replace(RunConfig(), refine=RefineConfig(enabled=True, min_points=100000))
+    summary = run_sequence(corridor, tmp_path / "run", config)
+    out = tmp_path / "run"
+    report = json.loads((out / "report.json").read_text())
+    assert report["refine"]["status"] == "failed"
+    assert "too little to adjust" in report["refine"]["reason"]
+    assert any("VO pass kept" in n for n in report["notes"])
+    assert (out / "trajectory.kitti.txt").read_bytes() == (
+        out / "vo" / "trajectory.kitti.txt").read_bytes()
+    assert summary.refine is not None and summary.refine["status"] == "failed"
+    assert report["metrics"] == report["vo_pass"]["metrics"]
+
+
+def test_refine_of_a_monocular_run_is_refused_before_any_work(corridor: Path, tmp_path: Path,
+                                                             capsys) -> None:
+    out = tmp_path / "mono"
+    assert main(["-q", "run", str(corridor), "--out", str(out), "--mono", "--refine"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("fabslam: error:") and "--refine needs a stereo run" in err
+    assert len(err.splitlines()) == 1
+    assert not out.exists()
+    with pytest.raises(ConfigError, match="monocular refinement is not built"):
+        run_sequence(corridor, out, RunConfig(camera="mono",
+                                              refine=RefineConfig(enabled=True)))
+
+
+def test_refine_with_map_is_a_usage_error(corridor: Path, tmp_path: Path) -> None:
+    with pytest.raises(SystemExit) as e:
+        main(["run", str(corridor), "--map", str(tmp_path / "m"), "--refine"])
+    assert e.value.code == 2
