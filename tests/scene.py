@@ -9,10 +9,13 @@ renderings of known geometry.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 
 from fabslam.core.camera import PinholeCamera, StereoCamera
+from fabslam.core.poses_io import write_kitti_poses
 
 WIDTH, HEIGHT = 480, 160
 CAMERA = StereoCamera(PinholeCamera(240.0, 240.0, 239.5, 79.5, WIDTH, HEIGHT), 0.5)
@@ -80,3 +83,25 @@ def stereo_frames(
         right = render(T @ camera.T_cam0_cam1, tex, camera.left, **scene)
         out.append((left, right))
     return out
+
+
+def kitti_layout(root: Path, n: int = 12) -> Path:
+    """Write the rendered corridor as KITTI odometry: sequences/00 + poses/00.txt."""
+    seq = root / "sequences" / "00"
+    (seq / "image_0").mkdir(parents=True)
+    (seq / "image_1").mkdir()
+    T_w_c = trajectory(n)
+    for i, (left, right) in enumerate(stereo_frames(T_w_c)):
+        cv2.imwrite(str(seq / "image_0" / f"{i:06d}.png"), left)
+        cv2.imwrite(str(seq / "image_1" / f"{i:06d}.png"), right)
+    K = CAMERA.left.K
+    P0 = np.hstack([K, np.zeros((3, 1))])
+    P1 = P0.copy()
+    P1[0, 3] = -CAMERA.fb
+    (seq / "calib.txt").write_text(
+        "".join(f"{n}: " + " ".join(f"{v:.12e}" for v in P.ravel()) + "\n"
+                for n, P in (("P0", P0), ("P1", P1)))
+    )
+    (root / "poses").mkdir()
+    write_kitti_poses(root / "poses" / "00.txt", T_w_c)
+    return seq

@@ -12,8 +12,11 @@ Layers, bottom up (a package may import its own modules and those of the layers 
     backend.gps         GPS readers, alignment, fusion            (core, evaluation, graph)
     backend.maps        the map format on disk                    (everything below but gps)
     backend.dense       TSDF fusion, score volumes, PLY files     (core)
+    backend.refine      offline refinement with pycolmap          (core)
     fabslam.app         one sequence, many sessions, export, demo (everything below)
     fabslam.cli         the command line                          (everything)
+
+pycolmap is imported only in backend.refine (`test_pycolmap_only_in_backend_refine`).
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ ALLOWED: dict[str, tuple[str, ...]] = {
     "backend.maps": ("fabslam.core", "sequences", "vo_frontend", "appearance",
                      "backend.evaluation", "backend.graph", "backend.maps"),
     "backend.dense": ("fabslam.core", "backend.dense"),
+    "backend.refine": ("fabslam.core", "backend.refine"),
     "backend": ("backend",),  # the package's own __init__
     "fabslam.app": ("fabslam.core", "sequences", "vo_frontend", "appearance", "backend",
                     "fabslam.app"),
@@ -133,3 +137,16 @@ def test_no_import_cycles() -> None:
 
 def test_every_module_belongs_to_a_layer() -> None:
     assert all(_layer(m) for m in MODULES)
+
+
+def test_pycolmap_only_in_backend_refine() -> None:
+    """pycolmap types stay inside backend/refine (numpy at its boundary)."""
+    users = []
+    for package in PACKAGES:
+        for path in (ROOT / package).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                         else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+                if any(n.split(".")[0] == "pycolmap" for n in names):
+                    users.append(_module_name(path))
+    assert users and all(u.startswith("backend.refine") for u in users), users

@@ -9,37 +9,15 @@ import cv2
 import numpy as np
 import pytest
 from conftest import need
-from scene import CAMERA, stereo_frames, trajectory
+from scene import CAMERA, kitti_layout, stereo_frames, trajectory
 
 from fabslam.cli.main import main
-from fabslam.core.poses_io import read_kitti_poses, read_tum, write_kitti_poses
-
-
-def _kitti_layout(root: Path, n: int = 12) -> Path:
-    """Write the rendered corridor as KITTI odometry: sequences/00 + poses/00.txt."""
-    seq = root / "sequences" / "00"
-    (seq / "image_0").mkdir(parents=True)
-    (seq / "image_1").mkdir()
-    T_w_c = trajectory(n)
-    for i, (left, right) in enumerate(stereo_frames(T_w_c)):
-        cv2.imwrite(str(seq / "image_0" / f"{i:06d}.png"), left)
-        cv2.imwrite(str(seq / "image_1" / f"{i:06d}.png"), right)
-    K = CAMERA.left.K
-    P0 = np.hstack([K, np.zeros((3, 1))])
-    P1 = P0.copy()
-    P1[0, 3] = -CAMERA.fb
-    (seq / "calib.txt").write_text(
-        "".join(f"{n}: " + " ".join(f"{v:.12e}" for v in P.ravel()) + "\n"
-                for n, P in (("P0", P0), ("P1", P1)))
-    )
-    (root / "poses").mkdir()
-    write_kitti_poses(root / "poses" / "00.txt", T_w_c)
-    return seq
+from fabslam.core.poses_io import read_kitti_poses, read_tum
 
 
 @pytest.fixture(scope="module")
 def corridor_seq(tmp_path_factory) -> Path:
-    return _kitti_layout(tmp_path_factory.mktemp("corridor"))
+    return kitti_layout(tmp_path_factory.mktemp("corridor"))
 
 
 def test_run_writes_every_documented_output(corridor_seq: Path, tmp_path: Path, capsys) -> None:
@@ -71,7 +49,7 @@ def test_run_replaces_a_previous_output_only_when_complete(corridor_seq: Path, t
     # (tests/test_cli_errors.py).
     (out / ".fabslam-output").write_text('{"kind": "run"}\n')
     broken = tmp_path / "broken"
-    _kitti_layout(broken, n=6)
+    kitti_layout(broken, n=6)
     (broken / "sequences" / "00" / "image_1" / "000004.png").write_bytes(b"not a png")
     assert main(["-q", "run", str(broken / "sequences" / "00"), "--out", str(out)]) == 1
     err = [line for line in capsys.readouterr().err.splitlines() if "error" in line]
@@ -101,7 +79,7 @@ def test_run_usage_errors_exit_2(tmp_path: Path) -> None:
 
 
 def test_run_calib_without_p1_names_the_file(tmp_path: Path, capsys) -> None:
-    seq = _kitti_layout(tmp_path, n=3)
+    seq = kitti_layout(tmp_path, n=3)
     calib = seq / "calib.txt"
     calib.write_text(calib.read_text().splitlines()[0] + "\n")
     assert main(["-q", "run", str(seq), "--out", str(tmp_path / "o")]) == 1

@@ -11,10 +11,9 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
-from scene import CAMERA, stereo_frames, trajectory
+from scene import kitti_layout
 
 from backend.evaluation.metrics import compare
 from backend.refine import KeyframeFeatures, RefineConfig, refine_stereo_keyframes
@@ -25,7 +24,7 @@ from fabslam.cli.main import main
 from fabslam.core.camera import PinholeCamera, StereoCamera
 from fabslam.core.errors import ConfigError, RefineError
 from fabslam.core.geometry import inverse, make_pose, so3_exp
-from fabslam.core.poses_io import Trajectory, read_kitti_poses, write_kitti_poses
+from fabslam.core.poses_io import Trajectory, read_kitti_poses
 
 KITTI_LIKE = StereoCamera(PinholeCamera(700.0, 700.0, 600.0, 180.0, 1200, 360), 0.54)
 
@@ -110,7 +109,7 @@ def test_refinement_removes_most_of_a_drift_and_stays_metric() -> None:
 
 def test_a_keyframe_without_points_is_carried_by_its_neighbour() -> None:
     rng = np.random.default_rng(2)
-    T_true, feats = _scene(rng)
+    T_true, feats = _scene(rng, n_points=1500)
     feats[5] = KeyframeFeatures(feats[5].uv[:5], feats[5].descriptors[:5],
                                 feats[5].points_c[:5])
     T_vo = _drift(T_true, rng)
@@ -149,30 +148,12 @@ def test_refine_config_is_checked() -> None:
 
 # ---- fabslam run --refine on a rendered corridor (KITTI layout) -----------------------------
 
-def _kitti_layout(root: Path, n: int = 12) -> Path:
-    seq = root / "sequences" / "00"
-    (seq / "image_0").mkdir(parents=True)
-    (seq / "image_1").mkdir()
-    T_w_c = trajectory(n)
-    for i, (left, right) in enumerate(stereo_frames(T_w_c)):
-        cv2.imwrite(str(seq / "image_0" / f"{i:06d}.png"), left)
-        cv2.imwrite(str(seq / "image_1" / f"{i:06d}.png"), right)
-    P0 = np.hstack([CAMERA.left.K, np.zeros((3, 1))])
-    P1 = P0.copy()
-    P1[0, 3] = -CAMERA.fb
-    (seq / "calib.txt").write_text("".join(
-        f"{name}: " + " ".join(f"{v:.12e}" for v in P.ravel()) + "\n"
-        for name, P in (("P0", P0), ("P1", P1))))
-    (root / "poses").mkdir()
-    write_kitti_poses(root / "poses" / "00.txt", T_w_c)
-    return seq
-
-
 @pytest.fixture(scope="module")
 def corridor(tmp_path_factory) -> Path:
-    return _kitti_layout(tmp_path_factory.mktemp("corridor"))
+    return kitti_layout(tmp_path_factory.mktemp("corridor"))
 
 
+@pytest.mark.slow
 def test_run_refine_writes_refined_and_vo_pass(corridor: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "run"
     assert main(["-q", "run", str(corridor), "--out", str(out), "--refine"]) == 0

@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -29,28 +29,35 @@ LOSSES: tuple[str, ...] = get_args(RobustLoss)
 class RefineConfig:
     """Settings of the offline refinement (`fabslam run --refine`).
 
-    Every value was chosen on the synthetic town (`fabslam synth`, exact truth; sessions of
-    seeds 0-2, see `benchmarks/refine.py --town`), not on KITTI.
+    Every value was chosen on the synthetic town (`fabslam synth`, exact truth): sessions
+    of seeds 0, 1, 2 (150 frames), the refined ATE over the VO's, averaged (the sweep:
+    `benchmarks/refine.py --town 0,1,2` gives the defaults' row), never on KITTI.
 
     Attributes:
         enabled: refine after the VO pass (the `--refine` option).
         tracks: guided matching between keyframes.
-        loss: pycolmap's robust loss of the bundle adjustment.
-        loss_scale_px: its scale (px): residuals beyond it are down-weighted. On the town,
-            1 px beat 0.5 and 2-4 px (wrong matches the filter has not removed yet are what
-            bend the keyframes).
+        loss: pycolmap's robust loss of the bundle adjustment. Town, 3 neighbours: Cauchy
+            1.05x, no robust loss 1.08x.
+        loss_scale_px: its scale (px): residuals beyond it are down-weighted. Town, 16
+            neighbours: 0.58x at 1 px, 0.60x at 0.5 px (3 neighbours: 2 px 1.07x).
         max_reproj_px: observations farther than this from the triangulated point's
-            projection are dropped, before the adjustment and after each round (px). The VO's
-            PnP inlier gate is 2 px; at 2 px the town kept 97 % of the observations.
-        min_tri_angle_deg: points seen under a smaller largest angle between rays (left and
-            right cameras of all keyframes) are dropped: too far to constrain translation.
+            projection are dropped, before the adjustment and after each round (px); the VO's
+            PnP inlier gate is 2 px. Town, 16 neighbours: 0.58x at 2 px, 0.61x at 1 px
+            (3 neighbours: 4 px 1.07x).
+        min_tri_angle_deg: points whose rays (left and right cameras of all keyframes)
+            spread less than this are dropped: too far to place. Town, 3 neighbours: 2 deg
+            1.08x against 1.05x at 0.5 deg.
         min_points: a keyframe observing fewer triangulated points is not registered (its
             pose is carried by a registered neighbour): 20 points hold its 6 degrees of
             freedom several times over when a few matches are wrong.
         min_total_points: fewer points in all, or fewer than 2 registered keyframes, is a
             failure (the VO poses are kept).
         max_stereo_depth_baselines: right-image observations only for points nearer than
-            this many baselines (the VO's landmark depth limit, 50).
+            this many baselines: the VO's landmark depth limit (50); town, 3 neighbours: 20
+            baselines 1.18x.
+        refine_right_principal_point: also estimate the right camera's principal point
+            (a constant disparity offset). Off: on the town (exact calibration) it made the
+            refined ATE 2.9x the VO's (scale and offset trade off).
         rounds: bundle adjustment rounds, each followed by the reprojection filter.
         max_iterations: Ceres iterations per round.
         threads: Ceres threads (1: the machine is shared, and results repeat exactly).
@@ -65,6 +72,7 @@ class RefineConfig:
     min_points: int = 20
     min_total_points: int = 100
     max_stereo_depth_baselines: float = 50.0
+    refine_right_principal_point: bool = False
     rounds: int = 2
     max_iterations: int = 50
     threads: int = 1
@@ -98,13 +106,15 @@ class RefineResult:
     report: dict
 
 
-def _rigid(T_a_b: np.ndarray):  # type: ignore[no-untyped-def]
+def _rigid(T_a_b: np.ndarray) -> Any:
+    """The pycolmap.Rigid3d of a (4, 4) pose T_a_b (maps points in b to a)."""
     import pycolmap
 
     return pycolmap.Rigid3d(pycolmap.Rotation3d(T_a_b[:3, :3]), T_a_b[:3, 3].copy())
 
 
-def _matrix(rigid) -> np.ndarray:  # type: ignore[no-untyped-def]
+def _matrix(rigid: Any) -> np.ndarray:
+    """The (4, 4) pose of a pycolmap.Rigid3d."""
     T = np.eye(4)
     T[:3, :] = rigid.matrix()
     return T
@@ -286,8 +296,8 @@ def refine_stereo_keyframes(
     np.add.at(kf_count, tracks.track[keep_l], 1)
     keep_l &= kf_count[tracks.track] >= 2
     keep_r &= keep_l
-    for kf in np.flatnonzero(registered):
-        rec.register_frame(int(kf) + 1)
+    for i in np.flatnonzero(registered):
+        rec.register_frame(int(i) + 1)
     point_id: dict[int, int] = {}
     for t in np.unique(tracks.track[keep_l]):
         point_id[int(t)] = rec.add_point3D(p_w[t], pycolmap.Track())
@@ -313,7 +323,7 @@ def refine_stereo_keyframes(
     parts = _components(k, tracks.track[keep_l], tracks.keyframe[keep_l], registered)
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = False
-    options.refine_principal_point = False
+    options.refine_principal_point = cfg.refine_right_principal_point
     options.refine_extra_params = False
     options.refine_sensor_from_rig = False
     options.print_summary = False
@@ -332,15 +342,17 @@ def refine_stereo_keyframes(
             ba_cfg.add_image(iid)
         for first in parts:
             ba_cfg.set_constant_rig_from_world_pose(int(first) + 1)
+        ba_cfg.set_constant_cam_intrinsics(1)
         summary = pycolmap.create_default_bundle_adjuster(options, ba_cfg, rec).solve()
         terminations.append(str(summary.termination_type).rsplit(".", 1)[-1])
         obs_mgr.filter_points3D_with_large_reprojection_error(
             cfg.max_reproj_px, set(rec.point3D_ids()))
     rec.update_point_3d_errors()
     err_after = float(rec.compute_mean_reprojection_error())
+    right_pp = [float(x) for x in rec.camera(2).params[2:4]]
     T_new = T_w_c.copy()
-    for kf in np.flatnonzero(registered):
-        T_new[kf] = inverse(_matrix(rec.frame(int(kf) + 1).rig_from_world))
+    for i in np.flatnonzero(registered):
+        T_new[i] = inverse(_matrix(rec.frame(int(i) + 1).rig_from_world))
     T_new = _carry(T_w_c, T_new, registered, np.asarray(segments))
     report = {
         "keyframes": k,
@@ -354,6 +366,7 @@ def refine_stereo_keyframes(
         "mean_reprojection_px_before": err_before,
         "mean_reprojection_px_after": err_after,
         "parts": len(parts),
+        "right_principal_point_px": right_pp,
         "ba_terminations": terminations,
         "cpu_s": time.process_time() - t_cpu,
     }

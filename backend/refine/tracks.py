@@ -51,15 +51,21 @@ class TrackConfig:
     """Guided matching between keyframes.
 
     Attributes:
-        radius_px: search radius around a feature's predicted position (px).
-        max_hamming: largest ORB descriptor distance of a match (bits of 256).
+        radius_px: search radius around a feature's predicted position (px): the VO's pose
+            error between keyframes 16 apart. On the town (refined ATE over the VO's, mean
+            of seeds 0-2 at 16 neighbours): 0.58x at 6 px, 0.51x at 10 px, 0.61x at 15 px.
+        max_hamming: largest ORB descriptor distance of a match (bits of 256); between
+            ORB-SLAM's guided-search thresholds (50 and 100), not tuned.
         neighbours: each keyframe is matched with this many following keyframes of its
-            segment (and with its verified loop partners).
+            segment (and with its verified loop partners). Longer tracks are what the
+            refinement adds to the VO's window: on the synthetic town (seeds 0-2, 150 frames)
+            the refined ATE over the VO's was 1.05x at 3, 0.74x at 8, 0.58x at 16 and 0.59x
+            with every keyframe of the segment.
     """
 
-    radius_px: float = 6.0
+    radius_px: float = 10.0
     max_hamming: int = 64
-    neighbours: int = 3
+    neighbours: int = 16
 
     def __post_init__(self) -> None:
         if self.radius_px <= 0 or not 0 < self.max_hamming <= 256 or self.neighbours < 1:
