@@ -204,3 +204,9 @@ def test_refine_with_map_is_a_usage_error(corridor: Path, tmp_path: Path) -> Non
     with pytest.raises(SystemExit) as e:
         main(["run", str(corridor), "--map", str(tmp_path / "m"), "--refine"])
     assert e.value.code == 2
+
+
+def test_pairs_are_neighbours_within_a_segment_and_the_loops() -> None:
+    segments = np.array([0, 0, 0, 1, 1])
+    pairs = keyframe_pairs(segments, np.array([[4, 0], [2, 2]]), 2)
+    assert pairs.tolist() == [[0, 1], [0, 2], [0, 4], [1, 2], [3, 4]]
