@@ -248,9 +248,9 @@ def test_corridor_sessions_join_save_load_and_export(tmp_path: Path) -> None:
     first 8 of the other), a vocabulary of its own frames, join, save, load, export. The
     first session's images are the second's first 8, so FAB-MAP (calibrated, verifying inside
     its decision) joins them: one component, both sessions still within 2 cm of the truth."""
-    from test_cli_run import _kitti_layout
+    from scene import kitti_layout
 
-    seq = open_sequence(_kitti_layout(tmp_path / "corridor"))
+    seq = open_sequence(kitti_layout(tmp_path / "corridor"))
     sets = [extract_descriptors(f.left, FEATURES) for f in seq]
     vocab = train_vocabulary(sets, VocabularyConfig(n_words=50), FEATURES.kind,
                              np.random.default_rng(0))

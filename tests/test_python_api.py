@@ -9,8 +9,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scene import kitti_layout
 from test_appearance_cli import _texture
-from test_cli_run import _kitti_layout
 from test_graph_synthetic import laps_2d
 
 from backend.graph.g2o import write_g2o
@@ -46,7 +46,7 @@ def test_readme_has_the_two_examples() -> None:
 
 
 def test_run_example_gives_what_the_command_gives(tmp_path: Path, capsys) -> None:
-    seq = _kitti_layout(tmp_path / "corridor")
+    seq = kitti_layout(tmp_path / "corridor")
     runs = tmp_path / "runs"
     runs.mkdir()
     (runs / "run.yaml").write_text(dump_defaults(("run",)))
