@@ -343,7 +343,13 @@ def refine_stereo_keyframes(
         for first in parts:
             ba_cfg.set_constant_rig_from_world_pose(int(first) + 1)
         ba_cfg.set_constant_cam_intrinsics(1)
-        summary = pycolmap.create_default_bundle_adjuster(options, ba_cfg, rec).solve()
+        try:
+            summary = pycolmap.create_default_bundle_adjuster(options, ba_cfg, rec).solve()
+        except RuntimeError as e:  # pycolmap's failed checks (a degenerate problem)
+            raise RefineError(f"refine: pycolmap's bundle adjustment failed: {e}") from e
+        if not summary.is_solution_usable():
+            raise RefineError("refine: pycolmap's bundle adjustment found no usable solution "
+                              f"({summary.termination_type})")
         terminations.append(str(summary.termination_type).rsplit(".", 1)[-1])
         obs_mgr.filter_points3D_with_large_reprojection_error(
             cfg.max_reproj_px, set(rec.point3D_ids()))
