@@ -51,6 +51,10 @@ class Keyframe:
         descriptors: (N, 32) uint8 ORB descriptors at those pixels.
         points_c: (N, 3) float64 stereo-triangulated points in cam0 (m), NaN rows where the
             feature has no stereo depth; None for monocular input.
+        landmarks_c: (N, 3) float64 monocular landmarks in cam0, in VO units (the keyframe's
+            own, drifting, unit of length), NaN rows where the feature has no triangulated
+            landmark; None for stereo input. What a Sim(3) loop closure aligns
+            (`vo_frontend.verify.verify_sim3`).
     """
 
     id: int
@@ -61,6 +65,7 @@ class Keyframe:
     keypoints: np.ndarray
     descriptors: np.ndarray
     points_c: np.ndarray | None = None
+    landmarks_c: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "T_w_c", _check_pose(self.T_w_c, f"Keyframe {self.id}"))
@@ -72,6 +77,10 @@ class Keyframe:
         if self.points_c is not None and self.points_c.shape != (n, 3):
             raise FabslamError(
                 f"Keyframe {self.id}: points_c {self.points_c.shape}, expected ({n}, 3)"
+            )
+        if self.landmarks_c is not None and self.landmarks_c.shape != (n, 3):
+            raise FabslamError(
+                f"Keyframe {self.id}: landmarks_c {self.landmarks_c.shape}, expected ({n}, 3)"
             )
 
 

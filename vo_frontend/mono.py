@@ -173,6 +173,7 @@ class MonoVO:
         self._kf_meta: list[tuple[int, float, int]] = []
         self._kf_obs: list[tuple[np.ndarray, np.ndarray]] = []  # lm ids, (n, 3) u v NaN
         self._kf_desc: list[tuple[np.ndarray, np.ndarray]] = []
+        self._kf_desc_lm: list[np.ndarray] = []  # landmark of each described feature, -1: none
         self._kf_info: list[np.ndarray | None] = []
         self._kf_n_tri = 0
         # frames
@@ -235,9 +236,9 @@ class MonoVO:
             self._hold(f.index, "monocular initialisation not reached by the end")
         self._pending = []
         kfs = [
-            Keyframe(k, fi, t, T_w_c, seg, uv, des, None)
-            for k, (T_w_c, (fi, t, seg), (uv, des)) in enumerate(
-                zip(self._kf_T_w_c, self._kf_meta, self._kf_desc, strict=True)
+            Keyframe(k, fi, t, T_w_c, seg, uv, des, None, self._landmarks_c(T_w_c, lm))
+            for k, (T_w_c, (fi, t, seg), (uv, des), lm) in enumerate(
+                zip(self._kf_T_w_c, self._kf_meta, self._kf_desc, self._kf_desc_lm, strict=True)
             )
         ]
         edges = odometry_edges(kfs, self._kf_info)
@@ -257,6 +258,14 @@ class MonoVO:
             dict(self._timer.s),
             self._timer.profile(),
         )
+
+    def _landmarks_c(self, T_w_c: np.ndarray, lm: np.ndarray) -> np.ndarray:
+        """(n, 3) landmarks of a keyframe's described features in its camera frame (VO
+        units, the final bundle-adjusted positions), NaN where a feature has none."""
+        p_w = np.full((len(lm), 3), np.nan)
+        has = lm >= 0
+        p_w[has] = self._lm_p_w[lm[has]]
+        return transform_points(inverse(T_w_c), p_w)
 
     # ---- bookkeeping ------------------------------------------------------------------
     def _record_frame(self, kf: int, T_kf_c: np.ndarray, index: int) -> None:
@@ -437,6 +446,7 @@ class MonoVO:
         uv_o, des_o = orb_features(frame.left, self.cfg.place_features)
         self._kf_desc.append((np.concatenate([uv[kept].astype(np.float32), uv_o]),
                               np.concatenate([des_t, des_o])))
+        self._kf_desc_lm.append(np.concatenate([lm[kept], np.full(len(uv_o), -1)]))
         self._timer.add("describe", t0)
 
     def _add_keyframe(self, frame: Frame, T_w_c: np.ndarray) -> None:

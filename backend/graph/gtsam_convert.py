@@ -439,3 +439,74 @@ def initial_T_enu_w(graph: PoseGraph, T_w_x: np.ndarray) -> np.ndarray:
         raise GraphError(f"only {len(fix)} GPS fixes fall inside the keyframes' time span")
     R, t, _ = umeyama(p_w, graph.gps.p_enu[fix], with_scale=False)
     return make_pose(R, t)
+
+
+# ---- Sim(3) graphs (monocular runs; `backend.graph.sim3graph`) -----------------------------
+def similarity3(S: np.ndarray) -> gtsam.Similarity3:
+    """A 4x4 similarity [[s R, t], [0, 1]] (`fabslam.core.sim3`) as a gtsam.Similarity3
+    (which stores [[R, t / s], [0, 1 / s]], the same map)."""
+    from fabslam.core.sim3 import sim_parts
+
+    R, t, s = sim_parts(S)
+    return gtsam.Similarity3(gtsam.Rot3(R), t / s, float(s))
+
+
+def sim_matrix(g: gtsam.Similarity3) -> np.ndarray:
+    """A gtsam.Similarity3 as a 4x4 similarity [[s R, t], [0, 1]]."""
+    out = np.asarray(g.matrix(), dtype=np.float64) * g.scale()
+    out[3] = [0.0, 0.0, 0.0, 1.0]
+    return out
+
+
+def sim3_logs(S: np.ndarray) -> np.ndarray:
+    """gtsam Similarity3 logarithms (M, 7) of (M, 4, 4) similarities (the closed form, ~100x
+    faster than `fabslam.core.sim3.sim_log`'s matrix exponentials; equal to rounding)."""
+    log = gtsam.Similarity3.Logmap
+    return np.array([log(similarity3(x)) for x in S]).reshape(-1, 7)
+
+
+def sim3_factor_graph(graph: Any) -> gtsam.NonlinearFactorGraph:
+    """BetweenFactorSimilarity3 / PriorFactorSimilarity3 of every edge of a `SimPoseGraph`,
+    plus a tight prior (`GAUGE_SIGMA`, scale included) on the first vertex when no edge is a
+    prior (the 7-dof gauge)."""
+    keys = vertex_keys(graph.sessions, graph.indices).tolist()
+    fg = gtsam.NonlinearFactorGraph()
+    noise = _NoiseCache(None)
+    for k in range(graph.n_edges):
+        a, b = keys[graph.edge_a[k]], keys[graph.edge_b[k]]
+        meas = similarity3(graph.S_a_b[k])
+        model = noise(graph.information[k])
+        if a == b:
+            fg.add(gtsam.PriorFactorSimilarity3(a, meas, model))
+        else:
+            fg.add(gtsam.BetweenFactorSimilarity3(a, b, meas, model))
+    if graph.n_vertices and not np.any(graph.edge_kind == "prior"):
+        fg.add(gtsam.PriorFactorSimilarity3(keys[0], similarity3(graph.S_w_x[0]),
+                                            gtsam.noiseModel.Isotropic.Sigma(7, GAUGE_SIGMA)))
+    return fg
+
+
+def sim3_optimize(graph: Any, fg: gtsam.NonlinearFactorGraph, max_iters: int,
+                  relative_error_tol: float) -> tuple[np.ndarray, float, int]:
+    """LM from the graph's own similarities.
+
+    Returns:
+        (N, 4, 4) optimised S_w_x, final error (0.5 chi2), iterations.
+
+    Raises:
+        GraphError: the cost at the result is not finite.
+    """
+    keys = vertex_keys(graph.sessions, graph.indices).tolist()
+    values = gtsam.Values()
+    for k, S in zip(keys, graph.S_w_x, strict=True):
+        values.insert(k, similarity3(S))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iters)
+    params.setRelativeErrorTol(relative_error_tol)
+    opt = gtsam.LevenbergMarquardtOptimizer(fg, values, params)
+    result = opt.optimize()
+    err = float(fg.error(result))
+    if not np.isfinite(err):
+        raise GraphError(f"Sim(3) optimisation diverged: final cost {err}")
+    S_out = np.stack([sim_matrix(result.atSimilarity3(k)) for k in keys])
+    return S_out, err, int(opt.iterations())

@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,16 +39,25 @@ from appearance.fabmap import FabMap, FabMapConfig, fabmap_from_vocabulary
 from appearance.features import FeatureConfig, extract_descriptors
 from backend.evaluation.metrics import apply_alignment, compare
 from backend.graph.g2o import write_g2o
+from backend.graph.g2o_sim3 import write_sim3_g2o
 from backend.graph.optimize import OptimizeConfig, optimize
 from backend.graph.posegraph import Edge, PoseGraph
+from backend.graph.sim3graph import (
+    SimEdge,
+    SimOptimizeConfig,
+    SimPoseGraph,
+    optimize_sim3,
+    sim_frame_poses,
+)
 from backend.maps.loops import LoopCandidate, loops_csv
 from fabslam.core.atomic import atomic_directory, write_text_atomic
-from fabslam.core.camera import StereoCamera
+from fabslam.core.camera import PinholeCamera, StereoCamera
 from fabslam.core.config import to_dict
-from fabslam.core.errors import ConfigError
+from fabslam.core.errors import ConfigError, FabslamError
 from fabslam.core.jsonutil import dumps
 from fabslam.core.poses_io import Trajectory, write_kitti_poses, write_tum
 from fabslam.core.progress import Progress, no_progress
+from fabslam.core.sim3 import sim_from_pose, sim_rigid
 from sequences import sequence_summary
 from sequences.base import Frame
 from sequences.base import Sequence as ImageSequence
@@ -56,7 +65,7 @@ from vo_frontend.keyframes import Keyframe
 from vo_frontend.mono import MonoVO, MonoVOConfig
 from vo_frontend.stereo import StereoVO, StereoVOConfig, VOResult
 from vo_frontend.threads import frontend_threads
-from vo_frontend.verify import ACCEPTED_REASON, Verification, VerifyConfig, verify
+from vo_frontend.verify import ACCEPTED_REASON, Verification, VerifyConfig, verify, verify_sim3
 
 if TYPE_CHECKING:
     from appearance.vocabulary import Vocabulary
@@ -99,7 +108,13 @@ class LoopConfig:
             verified closure's covariance. The verification's pixel-noise model ignores what
             it cannot see (calibration error, correlated feature errors, changed scenes); a
             closure claiming millimetres would make the consistency checks reject true
-            closures for the VO's own small inconsistencies.
+            closures for the VO's own small inconsistencies. Monocular closures take the
+            same values in VO units (the first keyframes' distance is one unit).
+        loop_scale_sigma_floor: standard deviation of the log-scale added in quadrature to
+            every monocular Sim(3) closure's covariance, for the same reason: the landmarks
+            the scale comes from are held exact in the fit. 0.02 (2 % of scale) is below the
+            mono VO's per-edge scale uncertainty (`MonoVOConfig.scale_sigma_rel`, 5 %);
+            chosen on the synthetic towns of seeds 0 and 3.
     """
 
     enabled: bool = True
@@ -109,6 +124,7 @@ class LoopConfig:
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     loop_sigma_floor: tuple[float, ...] = (0.004, 0.004, 0.004, 0.03, 0.03, 0.03)
     min_probability: float = 0.1
+    loop_scale_sigma_floor: float = 0.02
 
     def __post_init__(self) -> None:
         if not 0 < self.min_probability <= 1:
@@ -117,12 +133,23 @@ class LoopConfig:
             )
         if len(self.loop_sigma_floor) != 6 or min(self.loop_sigma_floor) < 0:
             raise ConfigError("LoopConfig.loop_sigma_floor: expected 6 non-negative sigmas")
+        if not self.loop_scale_sigma_floor >= 0:
+            raise ConfigError("LoopConfig.loop_scale_sigma_floor must be >= 0, found "
+                              f"{self.loop_scale_sigma_floor}")
 
 
 #: Which VO runs: "stereo" needs a rectified stereo sequence, "mono" uses the left (or only)
 #: camera, "auto" picks stereo when the sequence has it.
 CameraMode = Literal["auto", "stereo", "mono"]
 CAMERA_MODES: tuple[str, ...] = get_args(CameraMode)
+#: A geometric check of a place match: (query, match, camera, settings, rng) -> verdict.
+Verifier = Callable[[Keyframe, Keyframe, PinholeCamera | StereoCamera, VerifyConfig | None,
+                     np.random.Generator | None], Verification]
+#: The pose graph of a monocular run: "sim3" carries each keyframe's scale, so that a loop
+#: closure corrects the scale drift; "se3" takes the closures' rigid parts as SE(3) loops
+#: (the graph a user without Sim(3) would build; the baseline of `benchmarks/vo_mono.py`).
+MonoGraphKind = Literal["sim3", "se3"]
+MONO_GRAPHS: tuple[str, ...] = get_args(MonoGraphKind)
 
 
 def is_monocular(seq: ImageSequence, config: RunConfig) -> bool:
@@ -149,6 +176,8 @@ class RunConfig:
         loops: loop-closing settings.
         backend: pose-graph optimisation; PCM first, because the wrong closures that survive
             verification must not be able to bend the map.
+        mono_graph: the pose graph of a monocular run (`MonoGraphKind`).
+        sim3: optimisation of a monocular run's Sim(3) graph.
         prefetch: frames decoded ahead of the VO in a background thread (image decoding
             releases the GIL, so it overlaps with tracking on a second core).
         seed: seed of every random choice (FAB-MAP samples, RANSAC).
@@ -159,6 +188,8 @@ class RunConfig:
     camera: CameraMode = "auto"
     loops: LoopConfig = field(default_factory=LoopConfig)
     backend: OptimizeConfig = field(default_factory=lambda: OptimizeConfig(robust="pcm"))
+    mono_graph: MonoGraphKind = "sim3"
+    sim3: SimOptimizeConfig = field(default_factory=SimOptimizeConfig)
     prefetch: int = 3
     seed: int = 0
 
@@ -168,6 +199,9 @@ class RunConfig:
         if self.camera not in CAMERA_MODES:
             raise ConfigError(f"RunConfig.camera must be one of {CAMERA_MODES}, "
                               f"found {self.camera!r}")
+        if self.mono_graph not in MONO_GRAPHS:
+            raise ConfigError(f"RunConfig.mono_graph must be one of {MONO_GRAPHS}, "
+                              f"found {self.mono_graph!r}")
 
 
 @dataclass(frozen=True)
@@ -201,6 +235,8 @@ class RunResult:
         evaluation: per-pose (distance (N,), ATE (N,)) against ground truth, or None.
         descriptors: per keyframe appearance descriptors (empty when loops were not closed).
         words: per keyframe observed word ids of those descriptors (empty likewise).
+        sim_graph: a monocular run's optimised Sim(3) graph (keyframe scales, Sim(3) loops),
+            or None; `graph` is then its rigid view (`SimPoseGraph.rigid_graph`).
     """
 
     vo: VOResult
@@ -211,6 +247,7 @@ class RunResult:
     evaluation: tuple[np.ndarray, np.ndarray] | None = None
     descriptors: tuple[np.ndarray, ...] = ()
     words: tuple[np.ndarray, ...] = ()
+    sim_graph: SimPoseGraph | None = None
 
 
 def prefetched(seq: ImageSequence, depth: int) -> Iterator[Frame]:
@@ -351,11 +388,13 @@ def detect_loops(
     place_keys: list[tuple[int, int]],
     keyframes: dict[tuple[int, int], Keyframe],
     queries: Sequence[tuple[tuple[int, int], np.ndarray]],
-    camera: StereoCamera,
+    camera: StereoCamera | PinholeCamera,
     config: LoopConfig,
     first_edge_id: int,
     rng: np.random.Generator,
     trace: list[tuple[tuple[int, int], tuple[int, int] | None, float]] | None = None,
+    verifier: Verifier = verify,
+    sim_edges: list[SimEdge] | None = None,
 ) -> tuple[list[LoopCandidate], list[Edge]]:
     """Observe keyframes with FAB-MAP in order and verify every match geometrically.
 
@@ -375,20 +414,27 @@ def detect_loops(
         rng: RANSAC seed source.
         trace: if given, gets (query key, best candidate key or None, its posterior) for
             every query, matched or not: the input of precision-recall curves.
+        verifier: the geometric check (`verify`; `verify_sim3` for a monocular Sim(3) run).
+        sim_edges: receives the loop edges of Sim(3) verifications (`SimEdge`, S_a_b =
+            query in match); needed when `verifier` gives them.
 
     Returns:
-        All candidates (verified or not) and the loop edges of the verified ones
+        All candidates (verified or not) and the SE(3) loop edges of the verified ones
         (a = matched keyframe, b = query keyframe, T_a_b = query in match).
+
+    Raises:
+        FabslamError: a Sim(3) verification was accepted and `sim_edges` is None.
     """
     candidates: list[LoopCandidate] = []
     edges: list[Edge] = []
+    n_sim = 0
     for key, words in queries:
         checked: dict[int, Verification] = {}
 
         def check(place: int, key: tuple[int, int] = key,
                   checked: dict[int, Verification] = checked) -> bool:
-            checked[place] = verify(keyframes[key], keyframes[place_keys[place]], camera,
-                                    config.verify, rng)
+            checked[place] = verifier(keyframes[key], keyframes[place_keys[place]], camera,
+                                      config.verify, rng)
             return checked[place].accepted
 
         decision = fabmap.observe(words, verify=check)
@@ -401,13 +447,21 @@ def detect_loops(
             continue
         mkey = place_keys[decision.candidate]
         q, m = keyframes[key], keyframes[mkey]
-        v = checked.get(decision.candidate) or verify(q, m, camera, config.verify, rng)
+        v = checked.get(decision.candidate) or verifier(q, m, camera, config.verify, rng)
         edge_id = -1
         if v.accepted:
             assert v.T_a_b is not None and v.information is not None  # set when accepted
-            edge_id = first_edge_id + len(edges)
-            info = with_covariance_floor(v.information, config.loop_sigma_floor)
-            edges.append(Edge("loop", mkey, key, v.T_a_b, info, edge_id))
+            edge_id = first_edge_id + len(edges) + n_sim
+            if v.scale is not None:
+                if sim_edges is None:
+                    raise FabslamError("detect_loops: a Sim(3) verifier needs sim_edges")
+                floor = (*config.loop_sigma_floor, config.loop_scale_sigma_floor)
+                sim_edges.append(SimEdge("loop", mkey, key, sim_from_pose(v.T_a_b, v.scale),
+                                         with_covariance_floor(v.information, floor), edge_id))
+                n_sim += 1
+            else:
+                info = with_covariance_floor(v.information, config.loop_sigma_floor)
+                edges.append(Edge("loop", mkey, key, v.T_a_b, info, edge_id))
         candidates.append(
             LoopCandidate(key, mkey, q.frame_index, m.frame_index, decision.candidate_probability,
                           v.inliers, v.accepted, False, v.reason, edge_id)
@@ -421,8 +475,9 @@ def with_covariance_floor(
     """Information of the covariance inv(information) + diag(sigma_floor^2).
 
     Args:
-        information: (6, 6) information, rotation first.
-        sigma_floor: (6,) standard deviations added in quadrature (rad, rad, rad, m, m, m).
+        information: (6, 6) information, rotation first (or (7, 7) of a Sim(3) closure).
+        sigma_floor: (6,) standard deviations added in quadrature (rad, rad, rad, m, m, m);
+            (7,) with the log-scale's last.
     """
     cov = np.linalg.inv(information) + np.diag(np.asarray(sigma_floor, dtype=np.float64) ** 2)
     out = np.linalg.inv(cov)
@@ -430,18 +485,19 @@ def with_covariance_floor(
 
 
 def judge_loops(
-    candidates: list[LoopCandidate], rejected_edge_ids: Sequence[int]
+    candidates: list[LoopCandidate], rejected_edge_ids: Sequence[int],
+    rejected_reason: str = "rejected by PCM",
 ) -> tuple[LoopCandidate, ...]:
     """The optimiser's verdict on every verified candidate (an earlier verdict is replaced:
     maps judge all their closures again at every addition); unverified ones keep the
-    verification's reason."""
+    verification's reason; rejected ones get `rejected_reason`."""
     rejected = set(int(i) for i in rejected_edge_ids)
     out = []
     for c in candidates:
         if not c.verified:
             out.append(dataclasses.replace(c, accepted=False))
         elif c.edge_id in rejected:
-            out.append(dataclasses.replace(c, accepted=False, reason="rejected by PCM"))
+            out.append(dataclasses.replace(c, accepted=False, reason=rejected_reason))
         else:
             out.append(dataclasses.replace(c, accepted=True, reason=ACCEPTED_REASON))
     return tuple(out)
@@ -477,17 +533,16 @@ def process_sequence(
     mono = is_monocular(seq, config)
     notes = list(seq.notes)
     if mono and gps is not None:
-        raise ConfigError(f"{seq.root}: GPS fusion of a monocular run needs the scale "
-                          "estimated with the frame (Sim(3)), which is not implemented yet")
+        # GPS factors tie positions in metres to the map; a monocular map's unit drifts, so
+        # they would need a Sim(3) graph with GPS factors on scaled poses (not built yet).
+        raise ConfigError(f"{seq.root}: GPS fusion of a monocular run needs GPS factors in "
+                          "the Sim(3) graph, which are not implemented yet (run without --gps, "
+                          "or with the stereo VO)")
     skip_loops = None
     if not config.loops.enabled:
         skip_loops = "disabled"
     elif vocabulary is None:
         skip_loops = "no vocabulary"
-    elif mono:
-        # A monocular closure is known up to scale only; as an SE(3) constraint it would
-        # bend the map wherever the VO's scale has drifted. Sim(3) closures are future work.
-        skip_loops = "monocular closures need Sim(3) constraints (not implemented yet)"
     close_loops = skip_loops is None
     if mono:
         notes.append("monocular: the scale is unknown; poses are in VO units (the first two "
@@ -499,25 +554,48 @@ def process_sequence(
     graph = vo_pose_graph(vo)
     candidates: list[LoopCandidate] = []
     words: list[np.ndarray] = []
+    sim_loops: list[SimEdge] = []
     if close_loops:
-        # close_loops implies a vocabulary and a stereo run (monocular runs skip loops)
-        assert vocabulary is not None and isinstance(seq.camera, StereoCamera)
+        assert vocabulary is not None  # close_loops implies a vocabulary
         rng = np.random.default_rng(config.seed)
         fabmap = fabmap_from_vocabulary(vocabulary, config.loops.fabmap, rng)
         words = keyframe_words(vocabulary, front.descriptors)
         kf_by_key = {(0, kf.id): kf for kf in vo.keyframes}
+        camera: StereoCamera | PinholeCamera = seq.intrinsics if mono else seq.camera
         candidates, loop_edges = detect_loops(
             fabmap, [], kf_by_key, [((0, kf.id), w) for kf, w in zip(vo.keyframes, words,
                                                                     strict=True)],
-            seq.camera, config.loops, graph.next_edge_id(), rng,
+            camera, config.loops, graph.next_edge_id(), rng,
+            verifier=verify_sim3 if mono else verify, sim_edges=sim_loops,
         )
         graph = graph.add_edges(loop_edges)
     else:
         notes.append(f"loop closing skipped: {skip_loops}")
     t_loops = time.perf_counter()
     rejected: tuple[int, ...] = ()
+    rejected_reason = "rejected by PCM"
     gps_report = None
-    if gps is not None:
+    sim_graph = None
+    if mono and close_loops and config.mono_graph == "sim3":
+        # Sim(3): each keyframe carries its scale, odometry states that consecutive
+        # keyframes share it (to the VO's per-edge scale uncertainty).
+        sim_graph = SimPoseGraph.from_pose_graph(graph, config.mono.scale_sigma_rel)
+        sim_graph = sim_graph.add_edges(sim_loops)
+        if sim_loops:
+            sopt = optimize_sim3(sim_graph, config.sim3)
+            sim_graph, rejected = sopt.graph, sopt.rejected_edge_ids
+            rejected_reason = "rejected by the Sim(3) residual check"
+        graph = sim_graph.rigid_graph()
+        notes.append("monocular Sim(3) pose graph: loop closures correct the scale drift")
+    elif mono and sim_loops:
+        # The SE(3) baseline: each closure's rigid part (translation in the match's unit).
+        graph = graph.add_edges([Edge("loop", e.a, e.b, sim_rigid(e.S_a_b), e.information[:6, :6],
+                                      e.id) for e in sim_loops])
+        notes.append("monocular closures used as SE(3) loops (mono_graph: se3): their scale "
+                     "is ignored")
+    if sim_graph is not None:
+        pass  # optimised above
+    elif gps is not None:
         from backend.gps.fusion import GpsFusionConfig, fuse_gps
 
         fused = fuse_gps(graph, gps, GpsFusionConfig(robust=config.backend.robust, init="file"))
@@ -531,9 +609,12 @@ def process_sequence(
     elif graph.kind_mask("loop").any():
         opt = optimize(graph, config.backend)
         graph, rejected = opt.graph, opt.rejected_edge_ids
-    loops = judge_loops(candidates, rejected)
+    loops = judge_loops(candidates, rejected, rejected_reason)
     t_end = time.perf_counter()
-    T_w_frame = vo.frame_poses(graph.T_w_x)
+    if sim_graph is not None:
+        T_w_frame = sim_frame_poses(sim_graph.S_w_x, vo.frame_keyframe, vo.T_kf_frame)
+    else:
+        T_w_frame = vo.frame_poses(graph.T_w_x)
     n = len(seq)
     duration = float(seq.timestamps[-1] - seq.timestamps[0]) if n > 1 else 0.0
     steady = front.seconds_after_first_frame
@@ -541,6 +622,7 @@ def process_sequence(
         "sequence": sequence_summary(seq),
         "vo": "mono" if mono else "stereo",
         "scale": "unknown (monocular, VO units)" if mono else "metric (stereo baseline)",
+        "graph": "sim3" if sim_graph is not None else "se3",
         "settings": dataclasses.asdict(config),
         # The same settings as a configuration file's section: `fabslam run --config` with
         # this block (JSON is YAML) repeats the run.
@@ -586,7 +668,7 @@ def process_sequence(
         report["metrics"] = ev.metrics
         evaluation = (ev.distance_m, ev.ate_errors_m)
     return RunResult(vo, graph, T_w_frame, loops, report, evaluation, front.descriptors,
-                     tuple(words))
+                     tuple(words), sim_graph)
 
 
 def loop_segments(
@@ -627,7 +709,10 @@ def write_run(
                           force=force) as tmp:
         write_kitti_poses(tmp / "trajectory.kitti.txt", result.T_w_frame)
         write_tum(tmp / "trajectory.tum", Trajectory(seq.timestamps, result.T_w_frame))
-        write_g2o(tmp / "graph.g2o", result.graph)
+        if result.sim_graph is not None:
+            write_sim3_g2o(tmp / "graph.g2o", result.sim_graph)
+        else:
+            write_g2o(tmp / "graph.g2o", result.graph)
         write_text_atomic(tmp / "loops.csv", loops_csv(result.loops))
         plots = tmp / "plots"
         plots.mkdir()

@@ -177,12 +177,13 @@ def run_sequence(
     n_all = len(open_sequence(sequence, fmt)) if frames is not None and scores else len(seq)
     # The inputs are checked before any warning, so that a warning never precedes the real
     # error (a monocular sequence used to get "no --vocab" first).
-    mono = is_monocular(seq, config)  # raises for stereo asked of a monocular sequence
+    is_monocular(seq, config)  # raises for stereo asked of a monocular sequence
     fixes = read_gps(gps) if gps is not None else None
     vocab = None
     if config.loops.enabled and vocabulary is not None:
         vocab = load_vocabulary(vocabulary)
-    elif config.loops.enabled and not mono:
+    elif config.loops.enabled:
+        # Monocular runs close loops too (Sim(3) closures), so they get the warning too.
         logger.warning("no --vocab given: loops are not closed (train one with `fabslam vocab "
                        "train` on images of your environment)")
     result = process_sequence(seq, config, vocab, progress=progress, gps=fixes)
