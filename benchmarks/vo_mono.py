@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/vo_mono.py [SEQUENCE ...] [--no-pycolmap] [--frames N]
         (default: $FABSLAM_DATA/kitti/sequences/06, the left camera only)
+    .venv/bin/python benchmarks/vo_mono.py --loops TOWN_SEQUENCE ... --vocab VOCAB.npz
+        (monocular loop closing on sequences with revisits, e.g. a synthetic town's)
 
 For each sequence, in the same run and on the same frames:
 
@@ -17,6 +19,11 @@ For each sequence, in the same run and on the same frames:
 Each with ATE RMSE after a Sim(3) alignment (SE(3) for stereo), end drift, the share of
 frames reconstructed and CPU seconds per frame. Speed is also given as a ratio to the plain
 OpenCV VO timed in the same run, which does not depend on how loaded the machine is.
+
+With `--loops`, each sequence runs `fabslam run --mono` (`process_sequence`) three ways in
+the same run: without loop closing, with Sim(3) closures in a Sim(3) graph (the default),
+and with the same closures' rigid parts as SE(3) loops in the SE(3) graph (PCM and all:
+what a graph without scale would do; `mono_graph: se3`), each with its Sim(3) ATE.
 """
 
 from __future__ import annotations
@@ -35,7 +42,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from appearance.vocabulary import load_vocabulary  # noqa: E402
 from backend.evaluation.metrics import compare  # noqa: E402
+from fabslam.app.pipeline import RunConfig, process_sequence  # noqa: E402
 from fabslam.core.camera import PinholeCamera  # noqa: E402
 from fabslam.core.geometry import inverse, make_pose  # noqa: E402
 from fabslam.core.poses_io import Trajectory  # noqa: E402
@@ -194,6 +203,32 @@ def bench_sequence(path: Path, frames: int | None, with_pycolmap: bool) -> dict:
     return out
 
 
+def bench_loops(path: Path, vocab_path: Path, frames: int | None) -> dict:
+    """Monocular runs without loops, with Sim(3) loops and with SE(3) loops, same frames."""
+    from dataclasses import replace
+
+    seq = open_sequence(path)
+    if frames is not None:
+        seq = seq.head(frames)
+    vocab = load_vocabulary(vocab_path)
+    base = RunConfig(camera="mono")
+    out: dict = {"sequence": str(path), "frames": len(seq), "vocabulary": str(vocab_path)}
+    variants = {"no_loops": replace(base, loops=replace(base.loops, enabled=False)),
+                "sim3_loops": base, "se3_graph_loops": replace(base, mono_graph="se3")}
+    for name, cfg in variants.items():
+        res, cpu, _ = _timed(lambda cfg=cfg: process_sequence(seq, cfg, vocab))
+        m, c = res.report["metrics"] or {}, res.report["counts"]
+        out[name] = {"ate_rmse_m": m.get("ate_rmse_m"), "end_drift_pct": m.get("end_drift_pct"),
+                     "kitti_t_err_pct": m.get("kitti_t_err_pct"),
+                     "loops_verified": c["loops_verified"],
+                     "loops_accepted": c["loops_accepted"], "cpu_s": cpu}
+    if out["no_loops"]["ate_rmse_m"]:
+        for name in ("sim3_loops", "se3_graph_loops"):
+            out[name]["ate_ratio_to_no_loops"] = (out[name]["ate_rmse_m"]
+                                                  / out["no_loops"]["ate_rmse_m"])
+    return out
+
+
 def main() -> dict:
     data = Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data"))
     ap = argparse.ArgumentParser(description=__doc__)
@@ -201,7 +236,18 @@ def main() -> dict:
                     default=[data / "kitti" / "sequences" / "06"])
     ap.add_argument("--frames", type=int, default=None, help="only the first N frames")
     ap.add_argument("--no-pycolmap", action="store_true", help="skip the pycolmap anchor")
+    ap.add_argument("--loops", nargs="+", type=Path, default=None, metavar="SEQUENCE",
+                    help="monocular loop closing on these sequences instead (needs --vocab)")
+    ap.add_argument("--vocab", type=Path, default=None, help="vocabulary for --loops")
     args = ap.parse_args()
+    if args.loops is not None:
+        if args.vocab is None:
+            ap.error("--loops needs --vocab")
+        return {
+            "benchmark": "monocular loop closing (Sim(3) vs SE(3) graph vs no loops)",
+            "targets": {"sim3_loops_ate_ratio_to_no_loops": 0.5},
+            "results": [bench_loops(p, args.vocab, args.frames) for p in args.loops],
+        }
     return {
         "benchmark": "monocular VO",
         "targets": {"mono_kitti06_ate_sim3_m": 0.06, "mono_end_drift_pct": 1.0,

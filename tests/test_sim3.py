@@ -296,3 +296,33 @@ def test_keyframe_refuses_landmarks_of_the_wrong_shape() -> None:
     with pytest.raises(FabslamError, match="landmarks_c"):
         Keyframe(0, 0, 0.0, np.eye(4), 0, np.zeros((3, 2), np.float32),
                  np.zeros((3, 32), np.uint8), None, np.zeros((2, 3)))
+
+
+# ---- the monocular VO's keyframes carry what a Sim(3) closure needs -------------------------
+def test_mono_keyframes_carry_landmarks_that_verify_consecutive_keyframes() -> None:
+    """On the rendered corridor: each keyframe's landmarks reproject onto its keypoints, and
+    two consecutive keyframes (same unit) verify with scale 1 and the VO's relative pose."""
+    from scene import CAMERA, stereo_frames, trajectory
+
+    from sequences.base import Frame
+    from vo_frontend.mono import run_mono_vo
+
+    T_w_c = trajectory(30)
+    frames = [Frame(i, 0.1 * i, left, None) for i, (left, _) in enumerate(stereo_frames(T_w_c))]
+    res, _ = run_mono_vo(frames, CAMERA.left)
+    kfs = res.keyframes
+    assert len(kfs) >= 4
+    for kf in kfs:
+        assert kf.landmarks_c is not None and kf.points_c is None
+        has = np.isfinite(kf.landmarks_c).all(1)
+        assert has.sum() > 30
+        err = np.linalg.norm(CAMERA.left.project(kf.landmarks_c[has]) - kf.keypoints[has], axis=1)
+        assert np.median(err) < 0.5
+    a, b = kfs[1], kfs[2]
+    # the corridor's 320x240 images give ~25 ORB matches with landmarks on both sides
+    v = verify_sim3(b, a, CAMERA.left, VerifyConfig(min_inliers=15), np.random.default_rng(0))
+    assert v.accepted, v.reason
+    assert v.scale is not None and abs(v.scale - 1.0) < 0.01
+    T_vo = inverse(a.T_w_c) @ b.T_w_c
+    assert v.T_a_b is not None
+    assert np.linalg.norm(v.T_a_b[:3, 3] - T_vo[:3, 3]) < 0.01 * np.linalg.norm(T_vo[:3, 3]) + 1e-3

@@ -197,6 +197,10 @@ class MonoVO:
     def n_keyframes(self) -> int:
         return len(self._kf_T_w_c)
 
+    def keyframe_frame_index(self, k: int) -> int:
+        """Input frame index of keyframe k."""
+        return self._kf_meta[k][0]
+
     @property
     def not_reconstructed(self) -> dict[int, str]:
         """Frames held at the last pose instead of being reconstructed, with the reason."""

@@ -780,6 +780,26 @@ def _sim3_residuals(S_a_b: np.ndarray, P_a: np.ndarray, P_b: np.ndarray, uv_a: n
     return out
 
 
+def _sim3_inlier_counts(S: np.ndarray, P_a: np.ndarray, P_b: np.ndarray, uv_a: np.ndarray,
+                        uv_b: np.ndarray, K: np.ndarray, px: float) -> np.ndarray:
+    """(H,) number of pairs that reproject within `px` in both images under each of the
+    (H, 4, 4) hypotheses S_a_b (`_sim3_residuals` over a batch; a point behind a camera is
+    no inlier)."""
+    R, t, s = sim_parts(S)
+    inv_s = 1.0 / s
+    ok = np.ones((len(S), len(P_a)), bool)
+    f, c = np.array([K[0, 0], K[1, 1]]), np.array([K[0, 2], K[1, 2]])
+    # b's landmarks in a: s R p + t; a's in b: R^T (p - t) / s
+    q_a = s[:, None, None] * np.einsum("hij,nj->hni", R, P_b) + t[:, None, :]
+    q_b = inv_s[:, None, None] * np.einsum("hji,hnj->hni", R, P_a[None] - t[:, None, :])
+    for q, uv in ((q_a, uv_a), (q_b, uv_b)):
+        z = q[..., 2]
+        front = z > 1e-9
+        proj = f * q[..., :2] / np.where(front, z, 1.0)[..., None] + c
+        ok &= front & np.all(np.abs(proj - uv[None]) <= px, axis=-1)
+    return ok.sum(axis=1)
+
+
 def _sim3_jacobian(S_a_b: np.ndarray, *args: np.ndarray) -> np.ndarray:
     """(4 n, 7) central-difference Jacobian of the residuals for S_a_b * Exp(xi)."""
     h = _SIM3_JACOBIAN_STEP
@@ -859,14 +879,14 @@ def verify_sim3(
         sample = np.argsort(gen.random((h, m)), axis=1)[:, :3]
         S = similarity_fit(P_b[sample], P_a[sample])
         ok = np.isfinite(S).all((1, 2)) & (np.linalg.det(S[:, :3, :3]) > 0)
-        for j in np.flatnonzero(ok):
-            r = _sim3_residuals(S[j], *args)
-            k = int(np.sum(np.all(np.abs(r) <= cfg.ransac_px, axis=1)))
-            if k > best_k:
-                best_S, best_k = S[j], k
-                w = k / m
-                needed = int(np.ceil(np.log(1 - cfg.ransac_confidence)
-                                     / np.log(max(1 - w**3, 1e-12))))
+        counts = np.zeros(h, np.int64)
+        counts[ok] = _sim3_inlier_counts(S[ok], P_a, P_b, uv_a, uv_b, K, cfg.ransac_px)
+        j = int(np.argmax(counts))
+        if counts[j] > best_k:
+            best_S, best_k = S[j], int(counts[j])
+            w = best_k / m
+            needed = int(np.ceil(np.log(1 - cfg.ransac_confidence)
+                                 / np.log(max(1 - w**3, 1e-12))))
         drawn += h
     if best_k < cfg.min_inliers:
         return reject(f"too few Sim(3) RANSAC inliers ({best_k} < {cfg.min_inliers}, of {m} "

@@ -458,13 +458,6 @@ def sim_matrix(g: gtsam.Similarity3) -> np.ndarray:
     return out
 
 
-def sim3_logs(S: np.ndarray) -> np.ndarray:
-    """gtsam Similarity3 logarithms (M, 7) of (M, 4, 4) similarities (the closed form, ~100x
-    faster than `fabslam.core.sim3.sim_log`'s matrix exponentials; equal to rounding)."""
-    log = gtsam.Similarity3.Logmap
-    return np.array([log(similarity3(x)) for x in S]).reshape(-1, 7)
-
-
 def sim3_factor_graph(graph: Any) -> gtsam.NonlinearFactorGraph:
     """BetweenFactorSimilarity3 / PriorFactorSimilarity3 of every edge of a `SimPoseGraph`,
     plus a tight prior (`GAUGE_SIGMA`, scale included) on the first vertex when no edge is a

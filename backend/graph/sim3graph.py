@@ -45,6 +45,7 @@ from fabslam.core.sim3 import (
     check_similarities,
     sim_from_pose,
     sim_inverse,
+    sim_log,
     sim_rigid,
     sim_scale,
 )
@@ -306,13 +307,11 @@ class SimPoseGraph:
 def sim_edge_costs(graph: SimPoseGraph, S_w_x: np.ndarray | None = None) -> np.ndarray:
     """(M,) gtsam factor error (0.5 chi2) of every edge at the vertex similarities
     (the graph's own if None): 0.5 r^T I r, r = Log(Z^-1 S_a^-1 S_b) (prior: Log(Z^-1 S_a))."""
-    from backend.graph.gtsam_convert import sim3_logs
-
     S = graph.S_w_x if S_w_x is None else np.asarray(S_w_x, dtype=np.float64)
     S_a, S_b = S[graph.edge_a], S[graph.edge_b]
     prior = graph.kind_mask("prior")[:, None, None]
     rel = np.where(prior, S_a, sim_inverse(S_a) @ S_b)
-    r = sim3_logs(sim_inverse(graph.S_a_b) @ rel)
+    r = sim_log(sim_inverse(graph.S_a_b) @ rel)
     return 0.5 * np.einsum("mi,mij,mj->m", r, graph.information, r)
 
 

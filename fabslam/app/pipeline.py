@@ -288,6 +288,7 @@ def run_frontend(
     """
     mono = is_monocular(seq, config)
     jobs: list[Future] = []
+    recent: dict[int, np.ndarray] = {}  # monocular: left images of the last frames, by index
     t_first = None
     with frontend_threads(), ThreadPoolExecutor(
         max_workers=1, thread_name_prefix="fabslam-keyframes"
@@ -303,7 +304,17 @@ def run_frontend(
                 t_first, c_first = time.perf_counter(), time.thread_time()
             before = vo.n_keyframes
             vo.process(frame)
-            if describe and vo.n_keyframes > before:
+            if describe and isinstance(vo, MonoVO):
+                # A monocular initialisation makes two keyframes at once, the first at the
+                # frame it waited from (at most init_max_frames back).
+                recent[frame.index] = frame.left
+                for k in range(before, vo.n_keyframes):
+                    img = recent[vo.keyframe_frame_index(k)]
+                    jobs.append(pool.submit(extract_descriptors, img, config.loops.features))
+                for old in [i for i in recent
+                            if i < frame.index - config.mono.init_max_frames - 1]:
+                    del recent[old]
+            elif describe and vo.n_keyframes > before:
                 jobs.append(pool.submit(extract_descriptors, frame.left, config.loops.features))
             progress(n, len(seq), f"{vo.n_keyframes} keyframes")
         descriptors = tuple(j.result() for j in jobs)

@@ -8,17 +8,17 @@ A rigid pose ``T_a_b`` is the similarity with s = 1.
 gtsam's ``Similarity3`` stores ``[[R, t/s], [0, 1/s]]``, which is ``S_a_b / s``: the same
 projective map, so products and inverses agree; `fabslam`'s tangent order is gtsam's
 ``(w, u, lambda)``: rotation vector (rad), translation part, log-scale last, with
-``Exp(xi) = expm([[hat(w) + lambda I, u], [0, 0]])`` (= s times gtsam's ``Expmap``).
+``Exp(xi) = expm([[hat(w) + lambda I, u], [0, 0]])`` (= s times gtsam's ``Expmap``; computed
+in closed form but for the translation's integral, which is a 16-node quadrature).
 Perturbations are on the right, ``S * Exp(xi)``, as gtsam's ``retract``.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import expm
 
 from fabslam.core.errors import GraphError
-from fabslam.core.geometry import is_rotation, make_pose, so3_log
+from fabslam.core.geometry import is_rotation, make_pose, so3_exp, so3_log
 
 #: Tangent dimension of Sim(3): rotation (3), translation (3), log-scale (1).
 SIM3_DIM = 7
@@ -91,44 +91,40 @@ def check_similarities(S: np.ndarray, what: str) -> np.ndarray:
     return S
 
 
-def _hat(xi: np.ndarray) -> np.ndarray:
-    w, u, lam = xi[:3], xi[3:6], xi[6]
-    A = np.zeros((4, 4))
-    A[:3, :3] = np.array([[lam, -w[2], w[1]], [w[2], lam, -w[0]], [-w[1], w[0], lam]])
-    A[:3, 3] = u
-    return A
+# Gauss-Legendre nodes and weights on [0, 1] for W = int_0^1 exp(tau lambda) Exp(tau w) dtau,
+# the integrand an entire function: 16 nodes are exact to rounding (~1e-15) for
+# |lambda| + |w| up to ~10 (a scale ratio of e^7 with a half-turn), far beyond closures.
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(16)
+_GL_T, _GL_W = 0.5 * (_GL_X + 1.0), 0.5 * _GL_W
+
+
+def _translation_map(w: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) matrices W with t = W u in Exp((w, u, lambda)); w (n, 3), lam (n,)."""
+    R = so3_exp(_GL_T[None, :, None] * w[:, None, :])  # (n, k, 3, 3)
+    weight = _GL_W[None, :] * np.exp(_GL_T[None, :] * lam[:, None])
+    return np.einsum("nk,nkij->nij", weight, R)
 
 
 def sim_exp(xi: np.ndarray) -> np.ndarray:
-    """Exponential of tangent vectors (..., 7) ``(w, u, lambda)`` -> similarities (..., 4, 4)."""
+    """Exponential of tangent vectors (..., 7) ``(w, u, lambda)`` -> similarities (..., 4, 4):
+    rotation Exp(w), scale e^lambda, translation W u (`_translation_map`)."""
     xi = np.asarray(xi, dtype=np.float64)
     flat = xi.reshape(-1, SIM3_DIM)
-    out = np.stack([expm(_hat(x)) for x in flat]) if len(flat) else np.zeros((0, 4, 4))
-    out[:, 3, :] = [0.0, 0.0, 0.0, 1.0]
+    w, u, lam = flat[:, :3], flat[:, 3:6], flat[:, 6]
+    t = np.einsum("nij,nj->ni", _translation_map(w, lam), u)
+    out = make_sim(so3_exp(w), t, np.exp(lam))
     return out.reshape(xi.shape[:-1] + (4, 4))
 
 
 def sim_log(S: np.ndarray) -> np.ndarray:
-    """Logarithm of similarities (..., 4, 4) -> tangent vectors (..., 7), inverse of `sim_exp`.
-
-    The rotation vector and log-scale are read off directly; the translation part solves
-    ``t = W u`` with W the top-right block of expm([[A, I], [0, 0]]), A = hat(w) + lambda I
-    (W is the integral of exp(tau A) over tau in [0, 1]).
-    """
+    """Logarithm of similarities (..., 4, 4) -> tangent vectors (..., 7), inverse of `sim_exp`
+    (rotation angles below pi)."""
     R, t, s = sim_parts(S)
-    w = so3_log(R)
-    lam = np.log(s)
-    shape = lam.shape
-    w2, t2, l2 = w.reshape(-1, 3), t.reshape(-1, 3), lam.reshape(-1)
-    u = np.empty_like(t2)
-    for k in range(len(l2)):
-        A = _hat(np.r_[w2[k], 0.0, 0.0, 0.0, l2[k]])[:3, :3]
-        M = np.zeros((6, 6))
-        M[:3, :3] = A
-        M[:3, 3:] = np.eye(3)
-        W = expm(M)[:3, 3:]
-        u[k] = np.linalg.solve(W, t2[k])
-    return np.concatenate([w2, u, l2[:, None]], -1).reshape(shape + (SIM3_DIM,))
+    shape = s.shape
+    w = so3_log(R).reshape(-1, 3)
+    lam = np.log(s).reshape(-1)
+    u = np.linalg.solve(_translation_map(w, lam), t.reshape(-1, 3)[..., None])[..., 0]
+    return np.concatenate([w, u, lam[:, None]], -1).reshape(shape + (SIM3_DIM,))
 
 
 def similarity_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
