@@ -1,0 +1,88 @@
+"""Monocular loop closing end to end: a synthetic town whose drive revisits its streets, the
+monocular VO, FAB-MAP, Sim(3) verification and the Sim(3) graph (slow: a 600-frame town)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from appearance.features import extract_descriptors
+from appearance.vocabulary import VocabularyConfig, save_vocabulary, train_vocabulary
+from backend.evaluation.metrics import compare
+from backend.graph.g2o_sim3 import read_sim3_g2o
+from fabslam.app.pipeline import RunConfig, process_sequence
+from fabslam.cli.main import main
+from fabslam.core.errors import ConfigError
+from fabslam.core.poses_io import Trajectory
+from sequences import open_sequence
+from sequences.synthetic.generate import TownConfig, ensure_town
+
+SMALL = {"n_sessions": 1, "width": 480, "height": 144, "write_depth": False}
+
+
+@pytest.fixture(scope="module")
+def town(tmp_path_factory) -> tuple[Path, Path]:
+    """Town seed 11 (600 frames: the drive comes back to its first streets after ~350
+    frames) and a vocabulary from every third frame of another town (seed 1011)."""
+    root = tmp_path_factory.mktemp("monoloops")
+    town = ensure_town(root / "town", TownConfig(seed=11, n_frames=600, **SMALL))
+    train = ensure_town(root / "train", TownConfig(seed=1011, n_frames=300, **SMALL))
+    features = RunConfig().loops.features
+    images = sorted((train / "sequences" / "00" / "image_0").glob("*.png"))[::3]
+    sets = [extract_descriptors(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), features)
+            for f in images]
+    vocab = train_vocabulary(sets, VocabularyConfig(n_words=2000), features.kind,
+                             np.random.default_rng(0), sequence_lengths=[len(sets)])
+    save_vocabulary(vocab, root / "vocab.npz")
+    return town / "sequences" / "00", root / "vocab.npz"
+
+
+@pytest.mark.slow
+def test_sim3_closures_halve_the_monocular_ate(town: tuple[Path, Path], tmp_path: Path,
+                                              capsys) -> None:
+    seq_dir, vocab = town
+    out = tmp_path / "run"
+    assert main(["-q", "run", str(seq_dir), "--out", str(out), "--mono", "--vocab",
+                 str(vocab)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["graph"] == "sim3" and report["counts"]["loops_accepted"] >= 5
+    graph = read_sim3_g2o(out / "graph.g2o")
+    assert graph.kind_mask("loop").sum() == report["counts"]["loops_accepted"]
+    # the closures change the keyframes' scales (the drift they correct)
+    assert np.ptp(np.log(graph.scales)) > 0.02
+    # the same run's VO alone: what `--no-loops` gives
+    seq = open_sequence(seq_dir)
+    result = process_sequence(seq, RunConfig(camera="mono"), None)
+    ate_vo = compare(Trajectory(seq.timestamps, result.T_w_frame),
+                     Trajectory(seq.timestamps, seq.ground_truth), "sim3",
+                     by_index=True).metrics["ate_rmse_m"]
+    assert report["metrics"]["ate_rmse_m"] <= 0.5 * ate_vo
+
+
+def test_gps_of_a_monocular_run_is_refused_with_the_reason(tmp_path: Path) -> None:
+    """GPS factors on a monocular map need the scale in the GPS factors (not built): the
+    refusal comes before the VO runs and names the sequence."""
+    from scene import CAMERA, stereo_frames, trajectory
+
+    from backend.gps.readers import GpsFixes
+
+    folder = tmp_path / "mono"
+    folder.mkdir()
+    for i, (left, _) in enumerate(stereo_frames(trajectory(3))):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), left)
+    K = CAMERA.left.K
+    (folder / "calib.yaml").write_text(f"fx: {K[0, 0]}\nfy: {K[1, 1]}\ncx: {K[0, 2]}\n"
+                                       f"cy: {K[1, 2]}\n")
+    fixes = GpsFixes(np.arange(3.0), np.zeros((3, 3)))
+    with pytest.raises(ConfigError, match="mono.*GPS fusion of a monocular run needs GPS "
+                                          "factors in the Sim"):
+        process_sequence(open_sequence(folder), RunConfig(), None, gps=fixes)
+
+
+def test_monocular_graph_kind_is_checked() -> None:
+    with pytest.raises(ConfigError, match="mono_graph"):
+        RunConfig(mono_graph="se2")  # type: ignore[arg-type]
