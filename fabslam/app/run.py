@@ -202,7 +202,8 @@ def run_sequence(
     vocab = None
     if config.loops.enabled and vocabulary is not None:
         vocab = load_vocabulary(vocabulary)
-    elif config.loops.enabled and not mono:
+    elif config.loops.enabled:
+        # Monocular runs close loops too (Sim(3) closures), so they get the warning too.
         logger.warning("no --vocab given: loops are not closed (train one with `fabslam vocab "
                        "train` on images of your environment)")
     result = process_sequence(seq, config, vocab, progress=progress, gps=fixes)
