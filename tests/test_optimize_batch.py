@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import gtsam
@@ -348,15 +349,20 @@ def test_issue13_candidate_costs_are_gtsam_errors() -> None:
 
 
 def test_issue13_disconnected_graph_falls_back_with_a_note(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
 ) -> None:
     """lago fails on a graph of two parts (map::at): the automatic start falls back with a
     note, each part gets its own gauge, and the CLI exits 0 with the note in its JSON; a
-    forced chordal start is a one-line error naming the parts (issue 16)."""
+    forced chordal start is a one-line error naming the parts (issue 16). The skipped start
+    is logged as one INFO line, no warning (issue 18: the demo printed gtsam's many lines)."""
     g, T, _ = laps_2d(np.random.default_rng(5), noise=0.05)
     h = g.n_vertices // 2
     g = g.select_edges((g.edge_a < h) == (g.edge_b < h))
-    r = optimize(g, OptimizeConfig(init="auto"))
+    with caplog.at_level(logging.INFO, logger="backend.graph.optimize"):
+        r = optimize(g, OptimizeConfig(init="auto"))
+    skipped = [rec for rec in caplog.records if "chordal start skipped" in rec.getMessage()]
+    assert [rec.levelno for rec in skipped] == [logging.INFO]
+    assert "\n" not in skipped[0].getMessage() and "2 parts" in skipped[0].getMessage()
     assert r.init_used in ("file", "odometry")
     assert any("chordal start skipped" in n and "2 parts" in n for n in r.init_notes)
     with pytest.raises(GraphError, match="2 parts"):

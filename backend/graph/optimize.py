@@ -345,7 +345,11 @@ def choose_start(
                 if mode != "auto":
                     raise
                 notes.append(f"chordal start skipped: {exc}; started from the best other start")
-                logger.warning("%s", notes[-1])
+                # Not a warning: the automatic choice has other starts. gtsam's message runs
+                # over many lines (its first paragraph says what failed, the rest where to
+                # read about it): one line of it here, the report's notes keep it whole.
+                logger.info("chordal start skipped: %s; started from the best other start",
+                            " ".join(str(exc).split("\n\n")[0].split()))
                 continue
             poses[cand] = extract_poses(graph, chordal_values, index.keys)
         elif cand == "odometry":
