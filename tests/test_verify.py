@@ -422,3 +422,34 @@ def test_real_kitti_stereo_against_ground_truth(shared_data) -> None:
     assert v.T_a_b[2, 3] == pytest.approx(2.38, abs=0.08)  # drove 2.4 m forward
     far = verify_stereo(kf[50], kf[0], seq.camera)  # 60 m on, no overlap
     assert not far.accepted and "too few" in far.reason
+
+
+def _mutual_ratio_matches(des_a: np.ndarray, des_b: np.ndarray, ratio: float = 0.8,
+                          max_hamming: int = 64) -> np.ndarray:
+    """The definition `match_binary` implements, searched in full: every b's nearest a."""
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+    back = {m.queryIdx: m.trainIdx for m in bf.match(des_b, des_a)}
+    pairs = [(m.queryIdx, m.trainIdx) for m, n in (p for p in bf.knnMatch(des_a, des_b, k=2)
+                                                   if len(p) == 2)
+             if m.distance < ratio * n.distance and m.distance <= max_hamming
+             and back.get(m.trainIdx) == m.queryIdx]
+    return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+def test_match_binary_back_search_of_chosen_only_gives_the_full_mutual_matches() -> None:
+    """The mutual check searches back only from the b that some a chose: the same pairs as a
+    back search of every b, with ties (repeated descriptors) and unrelated ones mixed in."""
+    from vo_frontend.features import match_binary
+
+    rng = np.random.default_rng(7)
+    for trial in range(20):
+        na, nb = (int(n) for n in rng.integers(2, 800, 2))
+        base = rng.integers(0, 256, (max(na, nb), 32), dtype=np.uint8)
+        a = base[:na].copy()
+        b = base[rng.permutation(max(na, nb))[:nb]]
+        b = np.where(rng.random(b.shape) < 0.05, rng.integers(0, 256, b.shape, np.uint8), b)
+        if trial % 3 == 0:
+            b[: nb // 2] = b[0]  # many equal descriptors: ties in both directions
+        got = match_binary(a, b)
+        np.testing.assert_array_equal(got, _mutual_ratio_matches(a, b))
+        assert trial % 3 == 0 or len(got) > 0

@@ -269,12 +269,17 @@ def match_binary(
         return np.empty((0, 2), np.int64)
     bf = cv2.BFMatcher(cv2.NORM_HAMMING)
     knn = bf.knnMatch(des_a, des_b, k=2)
-    back = {m.queryIdx: m.trainIdx for m in bf.match(des_b, des_a)}
-    pairs = [
+    forward = [
         (m.queryIdx, m.trainIdx)
         for m, n in (p for p in knn if len(p) == 2)
-        if m.distance < ratio * n.distance
-        and m.distance <= max_hamming
-        and back.get(m.trainIdx) == m.queryIdx
+        if m.distance < ratio * n.distance and m.distance <= max_hamming
     ]
+    if not forward:
+        return np.empty((0, 2), np.int64)
+    # The mutual check needs the nearest neighbour in a of only those b that some a chose
+    # (a few in ten): each b's nearest neighbour does not depend on the other b searched with
+    # it, so the pairs are the ones a search of every b gives, at a fraction of the cost.
+    chosen = np.unique(np.array([j for _, j in forward], dtype=np.int64))
+    back = {int(chosen[m.queryIdx]): m.trainIdx for m in bf.match(des_b[chosen], des_a)}
+    pairs = [(i, j) for i, j in forward if back.get(j) == i]
     return np.array(pairs, dtype=np.int64).reshape(-1, 2)
