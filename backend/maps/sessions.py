@@ -323,6 +323,20 @@ def _session_from_arrays(a: dict, name: str, source: str, where: Path) -> Sessio
         raise MapError(f"{where}: corrupt session record ({type(exc).__name__}: {exc})") from exc
 
 
+# zlib level of the map's .npz files. numpy's savez_compressed uses 6; level 1 wrote a demo
+# session (195 keyframes) in 1.4 instead of 2.5 s of CPU, 3 % larger (38.2 vs 37.3 MB):
+# appearance descriptors, most of the bytes, hardly compress at any level.
+_NPZ_LEVEL = 1
+
+
+def _savez(path: Path, arrays: dict[str, Any]) -> None:
+    """`np.savez_compressed` at `_NPZ_LEVEL`: the same .npz layout, read by `np.load`."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=_NPZ_LEVEL) as zf:
+        for name, value in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
+
+
 def save_map(path: str | os.PathLike[str], smap: SessionMap, force: bool = False) -> Path:
     """Write a map folder atomically (a previous map at `path` survives until complete).
 
@@ -334,11 +348,12 @@ def save_map(path: str | os.PathLike[str], smap: SessionMap, force: bool = False
     with atomic_directory(path, kind="map", legacy=("map.json",), force=force) as tmp:
         save_vocabulary(smap.vocabulary, tmp / "vocabulary.npz")
         g = smap.graph
-        np.savez_compressed(tmp / "graph.npz", **{f: getattr(g, f) for f in _GRAPH_FIELDS},
-                            t=g.t if g.t is not None else np.zeros(0), has_t=g.t is not None)
+        _savez(tmp / "graph.npz", {**{f: getattr(g, f) for f in _GRAPH_FIELDS},
+                                   "t": g.t if g.t is not None else np.zeros(0),
+                                   "has_t": np.asarray(g.t is not None)})
         (tmp / "sessions").mkdir()
         for s, sess in enumerate(smap.sessions):
-            np.savez_compressed(tmp / "sessions" / f"{s:02d}.npz", **_session_arrays(sess))
+            _savez(tmp / "sessions" / f"{s:02d}.npz", _session_arrays(sess))
         write_text_atomic(tmp / "loops.csv", loops_csv(smap.loops))
         meta = {
             "format": MAP_FORMAT,
