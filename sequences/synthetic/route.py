@@ -239,11 +239,17 @@ def _arc(c: np.ndarray, a: np.ndarray, b: np.ndarray, r: float, clockwise: bool)
 
 
 def _speed_profile(v_lim: np.ndarray, step: np.ndarray, v0: float) -> np.ndarray:
-    """Speeds under `v_lim` with bounded acceleration (forward pass) and braking (backward)."""
-    v = v_lim.copy()
+    """Speeds under `v_lim` with bounded acceleration (forward pass) and braking (backward).
+
+    The passes are sequential, so they run over Python floats: the same double arithmetic
+    as over numpy scalars (identical speeds, so identical towns), without a numpy scalar
+    per step (the passes were most of the 48 candidate drives' planning time).
+    """
+    v = v_lim.tolist()
+    ds = step.tolist()
     v[0] = min(v[0], v0)
     for i in range(1, len(v)):
-        v[i] = min(v[i], math.sqrt(v[i - 1] ** 2 + 2 * A_ACC * step[i - 1]))
+        v[i] = min(v[i], math.sqrt(v[i - 1] ** 2 + 2 * A_ACC * ds[i - 1]))
     for i in range(len(v) - 2, -1, -1):
-        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * A_DEC * step[i]))
-    return np.maximum(v, 0.5)
+        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * A_DEC * ds[i]))
+    return np.maximum(np.array(v, dtype=np.float64), 0.5)
