@@ -268,3 +268,31 @@ def test_corridor_sessions_join_save_load_and_export(tmp_path: Path) -> None:
     assert (tmp_path / "exp" / "plots" / "map.png").is_file()
     for rec in evaluate_map(back)["sessions"]:
         assert rec["ate_alone_m"] < 0.02
+
+
+def test_map_from_run_is_the_first_addition_of_the_run(tmp_path: Path) -> None:
+    """A one-session map made from a finished run (its loops and FAB-MAP trace, not searched
+    again: what the demo does) equals `join_sessions(None, [session])`: the same poses,
+    verdicts and trace (the corridor has no revisit: FAB-MAP's decisions and the optimisation
+    are compared, the loops only as the empty case; the demo's test covers closures)."""
+    from test_cli_run import _kitti_layout
+
+    from fabslam.app.multisession import map_from_run, session_from_frontend
+    from fabslam.app.pipeline import process_sequence
+
+    seq = open_sequence(_kitti_layout(tmp_path / "corridor"))
+    sets = [extract_descriptors(f.left, FEATURES) for f in seq]
+    vocab = train_vocabulary(sets, VocabularyConfig(n_words=50), FEATURES.kind,
+                             np.random.default_rng(0))
+    config = replace(CONFIG, loops=replace(CONFIG.loops, fabmap=replace(
+        CONFIG.loops.fabmap, ignore_recent=1)))
+    run = process_sequence(seq, config, vocab)
+    assert len(run.place_trace) == len(run.vo.keyframes)
+    session = session_from_frontend(seq, run.vo, run.descriptors, run.words)
+    made = map_from_run(session, seq.camera, vocab, run.loops, run.loop_edges, config)
+    trace: list = []
+    joined, _ = join_sessions(None, [session], seq.camera, vocab, config, trace)
+    np.testing.assert_array_equal(made.graph.T_w_x, joined.graph.T_w_x)
+    np.testing.assert_array_equal(made.graph.information, joined.graph.information)
+    assert made.loops == joined.loops
+    assert list(run.place_trace) == trace

@@ -55,7 +55,7 @@ from backend.gps.fusion import GpsFusionConfig, fuse_gps
 from backend.gps.readers import read_gps
 from backend.maps.sessions import SessionMap, save_map
 from fabslam.app.export import export_map
-from fabslam.app.multisession import join_sessions, session_from_frontend
+from fabslam.app.multisession import join_sessions, map_from_run, session_from_frontend
 from fabslam.app.pipeline import RunConfig, RunResult, process_sequence, write_run
 from fabslam.core.atomic import atomic_directory, check_output_dir, write_text_atomic
 from fabslam.core.camera import StereoCamera
@@ -400,6 +400,7 @@ def run_demo(
                                "vocabulary": not plan.train_vocabulary}}
     with atomic_directory(out_dir, kind="demo", legacy=_DEMO_LEGACY, force=force) as tmp:
         sessions = []
+        results: list[RunResult] = []
         camera = None
         seq_dirs = sorted((town_dir / "sequences").iterdir())
         report["session_workers"] = session_workers(workers)
@@ -424,11 +425,18 @@ def run_demo(
             report["sessions"][-1].update(_gps_figures(seq, result, town_dir, seq_dir.name))
             sessions.append(session_from_frontend(seq, result.vo, result.descriptors,
                                                   result.words))
+            results.append(result)
         t_runs, c_runs = time.perf_counter(), _cpu_s()
-        place_trace: list = []
         if not isinstance(camera, StereoCamera):
             raise MapError(f"{town_dir}: no stereo sequences to build the demo map from")
-        smap, _ = join_sessions(None, sessions, camera, vocab, config, place_trace)
+        # The map's first session is the first run: its loops were searched exactly as the
+        # map's first addition searches them (`map_from_run`), so only the later sessions
+        # go through FAB-MAP and verification again (against the map).
+        smap = map_from_run(sessions[0], camera, vocab, results[0].loops,
+                            results[0].loop_edges, config)
+        place_trace: list = list(results[0].place_trace)
+        if len(sessions) > 1:
+            smap, _ = join_sessions(smap, sessions[1:], camera, vocab, config, place_trace)
         save_map(tmp / "map", smap)
         exported = export_map(smap, tmp / "export")
         t_map, c_map = time.perf_counter(), _cpu_s()

@@ -30,7 +30,7 @@ from appearance.vocabulary import Vocabulary
 from backend.evaluation.metrics import compare
 from backend.graph.optimize import optimize
 from backend.graph.pcm import pcm_filter
-from backend.graph.posegraph import PoseGraph
+from backend.graph.posegraph import Edge, PoseGraph
 from backend.maps.loops import LoopCandidate
 from backend.maps.sessions import (
     Session,
@@ -218,6 +218,32 @@ def session_from_frontend(
     return Session(seq.name, str(seq.root), vo, tuple(descriptors), tuple(words),
                    seq.timestamps, seq.ground_truth, world_ground_truth(seq),
                    sequence_fingerprint(seq))
+
+
+def map_from_run(
+    session: Session, camera: StereoCamera, vocabulary: Vocabulary, loops: Sequence[LoopCandidate],
+    loop_edges: Sequence[Edge], config: RunConfig | None = None,
+) -> SessionMap:
+    """A one-session map from a finished `process_sequence` run of that session: the map
+    `join_sessions(None, [session], ...)` builds, without searching the loops again.
+
+    The run searched them as a first map addition does (the same FAB-MAP over the same
+    words, seeded with `config.seed`, the same verification, edge ids from the same VO
+    graph), so its candidates and loop edges are that addition's; only the optimisation and
+    the verdicts are made here, as the addition makes them.
+
+    Args:
+        session: the run's session (`session_from_frontend` of its result).
+        camera: its calibration.
+        vocabulary: the vocabulary the run quantised with (the map's).
+        loops: the run's loop candidates (`RunResult.loops`).
+        loop_edges: the run's loop edges, rejected ones included (`RunResult.loop_edges`).
+        config: the run's settings.
+    """
+    config = config or RunConfig()
+    graph = vo_pose_graph(session.vo, 0).add_edges(list(loop_edges))
+    graph, judged, _ = _optimise_and_judge(graph, list(loops), config)
+    return SessionMap(camera, vocabulary, (session,), graph, judged)
 
 
 def join_sessions(

@@ -201,6 +201,10 @@ class RunResult:
         evaluation: per-pose (distance (N,), ATE (N,)) against ground truth, or None.
         descriptors: per keyframe appearance descriptors (empty when loops were not closed).
         words: per keyframe observed word ids of those descriptors (empty likewise).
+        loop_edges: the loop edges of every verified candidate, before the optimiser's
+            verdict (`graph` keeps only the accepted ones); empty without loop closing.
+        place_trace: FAB-MAP's best candidate of every keyframe, (query key, candidate key
+            or None, its posterior), as `detect_loops` traces it; empty likewise.
     """
 
     vo: VOResult
@@ -211,6 +215,8 @@ class RunResult:
     evaluation: tuple[np.ndarray, np.ndarray] | None = None
     descriptors: tuple[np.ndarray, ...] = ()
     words: tuple[np.ndarray, ...] = ()
+    loop_edges: tuple[Edge, ...] = ()
+    place_trace: tuple[tuple[tuple[int, int], tuple[int, int] | None, float], ...] = ()
 
 
 def prefetched(seq: ImageSequence, depth: int) -> Iterator[Frame]:
@@ -499,6 +505,8 @@ def process_sequence(
     graph = vo_pose_graph(vo)
     candidates: list[LoopCandidate] = []
     words: list[np.ndarray] = []
+    loop_edges: list[Edge] = []
+    trace: list[tuple[tuple[int, int], tuple[int, int] | None, float]] = []
     if close_loops:
         # close_loops implies a vocabulary and a stereo run (monocular runs skip loops)
         assert vocabulary is not None and isinstance(seq.camera, StereoCamera)
@@ -509,7 +517,7 @@ def process_sequence(
         candidates, loop_edges = detect_loops(
             fabmap, [], kf_by_key, [((0, kf.id), w) for kf, w in zip(vo.keyframes, words,
                                                                     strict=True)],
-            seq.camera, config.loops, graph.next_edge_id(), rng,
+            seq.camera, config.loops, graph.next_edge_id(), rng, trace,
         )
         graph = graph.add_edges(loop_edges)
     else:
@@ -586,7 +594,7 @@ def process_sequence(
         report["metrics"] = ev.metrics
         evaluation = (ev.distance_m, ev.ate_errors_m)
     return RunResult(vo, graph, T_w_frame, loops, report, evaluation, front.descriptors,
-                     tuple(words))
+                     tuple(words), tuple(loop_edges), tuple(trace))
 
 
 def loop_segments(
