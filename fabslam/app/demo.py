@@ -8,7 +8,9 @@ folder without one, when their settings match; everything after them runs every 
    vocabulary is never learned on the images it is tested on), of which only those cam0
    images are rendered, in memory;
 3. every session through `fabslam run` (VO, FAB-MAP, verification, PCM-robust optimisation);
-4. all sessions into one multi-session map, exported in the common frame;
+4. all sessions into one multi-session map, exported in the common frame (the first
+   session's part is its run's graph and loops, `map_from_run`: the map's first addition
+   would search the same loops again);
 5. evaluation against the town's ground truth and GPS: ATE per session (VO alone, with loops,
    in the joint map frame with one alignment for all sessions, and with the session's GPS
    fused), the trajectory against GPS (clock offset and frame estimated), place recognition
@@ -318,13 +320,13 @@ def plan_demo(data_dir: Path, town: TownConfig, config: RunConfig,
 
 # Wall time of each step on an idle 2-core machine (s), for the plan line the demo prints
 # first: the CPU time per step of a cold 2 x 600-frame demo on this project's 2-core machine
-# (report.json "cpu_s": render 83 s, vocabulary 18.6 s, runs 91.5 s, map 16.6 s), divided by
-# the cores each step keeps busy (render and runs 2, vocabulary about 1.5, map 1) and, where
-# it scales so, by the 1200 frames.
-RENDER_S_PER_FRAME = 0.035
-VOCAB_S = 12.0
-RUN_S_PER_FRAME = 0.038
-MAP_S_PER_FRAME = 0.014
+# (report.json "cpu_s", 2026-12-15, load 5-20: render 78.5 s, vocabulary 17.0 s, runs 67.7 s,
+# map 9.7 s), divided by the cores each step keeps busy (render and runs 2, vocabulary about
+# 1.5, map 1) and, where it scales so, by the 1200 frames.
+RENDER_S_PER_FRAME = 0.033
+VOCAB_S = 11.0
+RUN_S_PER_FRAME = 0.028
+MAP_S_PER_FRAME = 0.008
 
 
 def expected_seconds(plan: DemoPlan, town: TownConfig) -> float:
