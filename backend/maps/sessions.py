@@ -502,8 +502,10 @@ def _load_parts(path: Path, meta: dict) -> SessionMap:
             g = {k: z[k] for k in z.files}
         graph = PoseGraph(3, **{f: g[f] for f in _GRAPH_FIELDS},
                           t=g["t"] if bool(g["has_t"]) else None)
+    # zipfile raises NotImplementedError for a flipped flag bit (e.g. "strong encryption")
+    # or compression method: corruption too.
     except (OSError, KeyError, ValueError, TypeError, IndexError, EOFError, GraphError,
-            zipfile.BadZipFile, zlib.error) as exc:
+            zipfile.BadZipFile, zlib.error, NotImplementedError) as exc:
         raise MapError(f"{graph_path}: corrupt or missing ({exc})") from exc
     sessions = []
     for rec in meta["sessions"]:
@@ -511,7 +513,8 @@ def _load_parts(path: Path, meta: dict) -> SessionMap:
         try:
             with np.load(f, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error,
+                NotImplementedError) as exc:
             raise MapError(f"{f}: corrupt or missing ({exc})") from exc
         sess = _session_from_arrays(arrays, rec["name"], rec["source"], f)
         fp = rec.get("fingerprint")
