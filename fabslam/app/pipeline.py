@@ -240,6 +240,10 @@ class RunResult:
         words: per keyframe observed word ids of those descriptors (empty likewise).
         sim_graph: a monocular run's optimised Sim(3) graph (keyframe scales, Sim(3) loops),
             or None; `graph` is then its rigid view (`SimPoseGraph.rigid_graph`).
+        loop_edges: the loop edges of every verified candidate, before the optimiser's
+            verdict (`graph` keeps only the accepted ones); empty without loop closing.
+        place_trace: FAB-MAP's best candidate of every keyframe, (query key, candidate key
+            or None, its posterior), as `detect_loops` traces it; empty likewise.
     """
 
     vo: VOResult
@@ -251,6 +255,8 @@ class RunResult:
     descriptors: tuple[np.ndarray, ...] = ()
     words: tuple[np.ndarray, ...] = ()
     sim_graph: SimPoseGraph | None = None
+    loop_edges: tuple[Edge, ...] = ()
+    place_trace: tuple[tuple[tuple[int, int], tuple[int, int] | None, float], ...] = ()
 
 
 def prefetched(seq: ImageSequence, depth: int) -> Iterator[Frame]:
@@ -576,6 +582,8 @@ def process_sequence(
     candidates: list[LoopCandidate] = []
     words: list[np.ndarray] = []
     sim_loops: list[SimEdge] = []
+    loop_edges: list[Edge] = []
+    trace: list[tuple[tuple[int, int], tuple[int, int] | None, float]] = []
     if close_loops:
         assert vocabulary is not None  # close_loops implies a vocabulary
         rng = np.random.default_rng(config.seed)
@@ -586,7 +594,7 @@ def process_sequence(
         candidates, loop_edges = detect_loops(
             fabmap, [], kf_by_key, [((0, kf.id), w) for kf, w in zip(vo.keyframes, words,
                                                                     strict=True)],
-            camera, config.loops, graph.next_edge_id(), rng,
+            camera, config.loops, graph.next_edge_id(), rng, trace,
             verifier=verify_sim3 if mono else verify, sim_edges=sim_loops,
         )
         graph = graph.add_edges(loop_edges)
@@ -680,7 +688,7 @@ def process_sequence(
     }
     report["metrics"], evaluation = evaluate_frames(seq, T_w_frame, mono)
     return RunResult(vo, graph, T_w_frame, loops, report, evaluation, front.descriptors,
-                     tuple(words), sim_graph)
+                     tuple(words), sim_graph, tuple(loop_edges), tuple(trace))
 
 
 def evaluate_frames(
