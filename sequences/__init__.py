@@ -11,8 +11,8 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-from fabslam.core.errors import DatasetError
 from fabslam.core.camera import StereoCamera
+from fabslam.core.errors import DatasetError
 from sequences.base import Frame, Sequence
 from sequences.euroc import is_euroc, read_euroc
 from sequences.folder import is_folder, read_folder

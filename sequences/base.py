@@ -16,9 +16,9 @@ import cv2
 import numpy as np
 import yaml
 
+from fabslam.core.camera import PinholeCamera, StereoCamera
 from fabslam.core.errors import CalibrationError, DatasetError, at
 from fabslam.core.geometry import interpolate_poses
-from fabslam.core.camera import PinholeCamera, StereoCamera
 
 
 @dataclass(frozen=True)

@@ -16,16 +16,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from fabslam.core.camera import PinholeCamera, StereoCamera
 from fabslam.core.errors import CalibrationError, DatasetError, TrajectoryError, at
-from fabslam.core.limits import MAX_COORDINATE_M, MAX_TIME_S, first_beyond
 from fabslam.core.geometry import (
     R_from_quat_wxyz,
     check_poses,
     make_pose,
     relative,
 )
+from fabslam.core.limits import MAX_COORDINATE_M, MAX_TIME_S, first_beyond
 from fabslam.core.textio import data_lines
-from fabslam.core.camera import PinholeCamera, StereoCamera
 from sequences.base import (
     Remap,
     Sequence,

@@ -27,10 +27,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from fabslam.core.camera import PinholeCamera, StereoCamera
 from fabslam.core.errors import CalibrationError, DatasetError, TrajectoryError
 from fabslam.core.geometry import relative
 from fabslam.core.poses_io import read_kitti_poses, read_times
-from fabslam.core.camera import PinholeCamera, StereoCamera
 from sequences.base import Remap, Sequence, list_images, load_gray, read_yaml
 
 logger = logging.getLogger(__name__)

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
+from fabslam.core.camera import PinholeCamera, StereoCamera
 from fabslam.core.errors import CalibrationError, DatasetError, TrajectoryError, at
 from fabslam.core.geometry import relative
 from fabslam.core.poses_io import read_kitti_poses, read_times
 from fabslam.core.textio import data_lines
-from fabslam.core.camera import PinholeCamera, StereoCamera
 from sequences.base import Sequence, list_images, load_gray
 
 logger = logging.getLogger(__name__)

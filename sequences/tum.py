@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
+from fabslam.core.camera import PinholeCamera
 from fabslam.core.errors import CalibrationError, DatasetError, at
 from fabslam.core.geometry import relative
 from fabslam.core.poses_io import read_tum
 from fabslam.core.textio import data_lines
-from fabslam.core.camera import PinholeCamera
 from sequences.base import (
     Remap,
     Sequence,

@@ -36,6 +36,14 @@ class TrackerConfig:
         min_disparity_px: smallest accepted disparity (px); below it depth is meaningless.
         max_disparity_px: largest accepted disparity (px), limits near-field mismatches.
         border_px: features closer than this to the border are dropped (LK window support).
+        warp_min: tracks whose predicted patch deformation (largest entry of A - I, A the
+            local affine map of a fronto-parallel patch under the predicted motion) exceeds
+            this are tracked in patches warped by A (`track_warped`); None tracks every point
+            with plain LK. On the synthetic fast drive (2.5 m a frame) ground points 10 m ahead
+            grow by a third from frame to frame, and plain LK loses most of them even from an
+            exact prediction; 0.05 (a 5 % scale change, 0.3 px at the border of an 11 px
+            window) keeps plain LK, and its results, wherever it already works (the KITTI
+            06 clip and the street towns, whose near points change scale by 2-10 %).
     """
 
     fast_threshold: int = 20
@@ -48,8 +56,12 @@ class TrackerConfig:
     min_disparity_px: float = 0.5
     max_disparity_px: float = 250.0
     border_px: int = 10
+    warp_min: float | None = 0.05
 
     def __post_init__(self) -> None:
+        if self.warp_min is not None and not self.warp_min > 0:
+            raise ConfigError(f"TrackerConfig.warp_min must be > 0 or None, found "
+                              f"{self.warp_min}")
         if self.lk_window < 5 or self.lk_window % 2 == 0:
             raise ConfigError(
                 f"TrackerConfig.lk_window must be odd and >= 5, found {self.lk_window}"
@@ -161,6 +173,117 @@ def track(
     fb = np.linalg.norm(p_back.reshape(-1, 2) - uv_a, axis=1)
     inside = _inside(uv_b, img_b.shape[:2], cfg.border_px)
     ok = (st.ravel() == 1) & (st_back.ravel() == 1) & (fb < cfg.fb_max_px) & inside
+    return uv_b, ok
+
+
+# Side of the square tile (px) each point gets in `track_warped`'s mosaics: an 11 px LK window
+# at pyramid levels 0 and 1 plus a residual of up to ~12 px from the prediction.
+WARP_TILE_PX = 48
+WARP_LEVELS = 1
+
+
+def patch_affine(T_b_a: np.ndarray, p_a: np.ndarray, fx: float, fy: float) -> np.ndarray:
+    """Local affine maps of fronto-parallel patches from image a to image b.
+
+    Args:
+        T_b_a: (4, 4) pose of camera a in camera b (maps points of a into b).
+        p_a: (N, 3) patch centres in camera a (m), z > 0.
+        fx, fy: focal lengths (px) of both cameras.
+
+    Returns:
+        (N, 2, 2) float64 A with d(uv_b) = A d(uv_a) for pixels near each centre, the patch
+        taken at the centre's depth in a (its normal along a's optical axis).
+    """
+    R, t = T_b_a[:3, :3], T_b_a[:3, 3]
+    q = p_a @ R.T + t
+    z_a = p_a[:, 2]
+    # d q / d(u, v) = R diag(z / fx, z / fy, 0)[:, :2]
+    dq = np.stack([R[:, 0][None, :] * (z_a / fx)[:, None],
+                   R[:, 1][None, :] * (z_a / fy)[:, None]], axis=2)  # (N, 3, 2)
+    iz = 1.0 / q[:, 2]
+    J = np.zeros((len(q), 2, 3))
+    J[:, 0, 0] = fx * iz
+    J[:, 0, 2] = -fx * q[:, 0] * iz**2
+    J[:, 1, 1] = fy * iz
+    J[:, 1, 2] = -fy * q[:, 1] * iz**2
+    out: np.ndarray = J @ dq
+    return out
+
+
+def track_warped(
+    img_a: np.ndarray,
+    img_b: np.ndarray,
+    uv_a: np.ndarray,
+    uv_b_pred: np.ndarray,
+    A: np.ndarray,
+    cfg: TrackerConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Track points whose patches deform, with the deformation predicted (as SVO's feature
+    alignment does): each point's neighbourhood in b is resampled through its affine map A
+    around the predicted position, so that it looks like the patch in a, and LK (with the
+    forward-backward check) finds the remaining offset d; the track is uv_b_pred + A d.
+
+    All points are tracked in one LK call: their patches are laid side by side in two mosaic
+    images (one of a's patches, one of b's warped ones), `WARP_TILE_PX` square each.
+
+    Args:
+        img_a, img_b: (H, W) uint8 images.
+        uv_a: (N, 2) points in a (px).
+        uv_b_pred: (N, 2) predicted positions in b (px).
+        A: (N, 2, 2) predicted local affine maps from a to b (`patch_affine`).
+        cfg: tracker configuration (window, forward-backward bound, border).
+
+    Returns:
+        uv_b: (N, 2) float32 tracked positions in b (undefined where not ok).
+        ok: (N,) bool, tracked, consistent, within the tile and inside the image.
+    """
+    n = len(uv_a)
+    if n == 0:
+        return np.empty((0, 2), np.float32), np.zeros(0, bool)
+    tile, h = WARP_TILE_PX, WARP_TILE_PX // 2
+    cols = int(np.ceil(np.sqrt(n)))
+    rows = int(np.ceil(n / cols))
+    pad = rows * cols - n
+    off = np.arange(tile, dtype=np.float32) - np.float32(h)
+    gx, gy = off[None, :], off[:, None]  # pixel offsets from a tile's centre (cols, rows)
+
+    def mosaic(cu: np.ndarray, cv: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Sampling maps of the tiles: centre (cu, cv) + a @ offset, laid out row-major."""
+        a = np.concatenate([a, np.tile(np.eye(2, dtype=np.float32), (pad, 1, 1))])
+        cu = np.concatenate([cu, np.full(pad, -1e4, np.float32)])[:, None, None]
+        cv = np.concatenate([cv, np.full(pad, -1e4, np.float32)])[:, None, None]
+        mx = cu + a[:, 0, 0, None, None] * gx + a[:, 0, 1, None, None] * gy
+        my = cv + a[:, 1, 0, None, None] * gx + a[:, 1, 1, None, None] * gy
+        # (rows * cols, tile, tile) -> (rows * tile, cols * tile)
+        return tuple(np.ascontiguousarray(m.reshape(rows, cols, tile, tile).transpose(0, 2, 1, 3)
+                                          .reshape(rows * tile, cols * tile)) for m in (mx, my))
+
+    ua = np.asarray(uv_a, np.float32)
+    ub = np.asarray(uv_b_pred, np.float64)
+    eye = np.tile(np.eye(2, dtype=np.float32), (n, 1, 1))
+    maps = (*mosaic(ua[:, 0], ua[:, 1], eye),
+            *mosaic(ub[:, 0].astype(np.float32), ub[:, 1].astype(np.float32),
+                    A.astype(np.float32)))
+    idx = np.arange(n)
+    oy, ox = (idx // cols) * tile, (idx % cols) * tile
+    mos_a = cv2.remap(img_a, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    mos_b = cv2.remap(img_b, maps[2], maps[3], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    centre = np.stack([ox + h, oy + h], axis=1).astype(np.float32).reshape(-1, 1, 2)
+    win = (cfg.lk_window, cfg.lk_window)
+    q, st, _ = cv2.calcOpticalFlowPyrLK(
+        mos_a, mos_b, centre, centre.copy(), winSize=win, maxLevel=WARP_LEVELS,
+        criteria=_LK_CRITERIA, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+    )
+    back, st_back, _ = cv2.calcOpticalFlowPyrLK(
+        mos_b, mos_a, q, centre.copy(), winSize=win, maxLevel=WARP_LEVELS,
+        criteria=_LK_CRITERIA, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+    )
+    d = (q - centre).reshape(-1, 2).astype(np.float64)
+    fb = np.linalg.norm((back - centre).reshape(-1, 2), axis=1)
+    uv_b = (ub + np.einsum("nij,nj->ni", A, d)).astype(np.float32)
+    in_tile = np.abs(d).max(axis=1) < h - cfg.lk_window // 2 - 1
+    inside = _inside(uv_b, img_b.shape[:2], cfg.border_px)
+    ok = (st.ravel() == 1) & (st_back.ravel() == 1) & (fb < cfg.fb_max_px) & in_tile & inside
     return uv_b, ok
 
 

@@ -37,10 +37,13 @@ from vo_frontend.bundle import (
 from vo_frontend.features import (
     TrackerConfig,
     detect_bucketed,
+    match_binary,
     orb_descriptors,
     orb_features,
+    patch_affine,
     stereo_match,
     track,
+    track_warped,
     with_cell_for,
 )
 from vo_frontend.keyframes import Keyframe, KeyframePolicy, OdometryEdge, odometry_edges
@@ -67,6 +70,10 @@ class StereoVOConfig:
         min_landmarks: stereo landmarks a keyframe should have; when fewer than this lie
             within `max_depth_baselines`, the nearest farther ones are taken too.
         window: keyframes in the bundle-adjustment window.
+        rematch: where LK from the constant-velocity prediction fails, find the pose from ORB
+            matches of the tracks instead and track again from it (`StereoVO._rematch`).
+        rematch_ratio: Lowe's ratio bound of those matches (0.8, Lowe's own value; with
+            guard-rail posts every 2 m, most look-alike matches fail it).
         tracker, keyframes, ba: component settings.
     """
 
@@ -78,6 +85,8 @@ class StereoVOConfig:
     max_depth_baselines: float = 50.0
     min_landmarks: int = 150
     window: int = 6
+    rematch: bool = True
+    rematch_ratio: float = 0.8
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     keyframes: KeyframePolicy = field(default_factory=KeyframePolicy)
     ba: BAConfig = field(default_factory=BAConfig)
@@ -91,6 +100,10 @@ class StereoVOConfig:
             )
         if self.window < 2:
             raise ConfigError(f"StereoVOConfig.window must be >= 2, found {self.window}")
+        if not 0 < self.rematch_ratio <= 1:
+            raise ConfigError(
+                f"StereoVOConfig.rematch_ratio must be in (0, 1], found {self.rematch_ratio}"
+            )
         if self.ransac_px <= 0 or self.max_depth_baselines <= 0:
             raise ConfigError("StereoVOConfig: ransac_px and max_depth_baselines must be > 0")
 
@@ -282,7 +295,9 @@ class StereoVO:
         """
         self._uv = np.empty((0, 2), np.float32)
         self._lm = np.empty(0, np.int64)
-        self._velocity = np.eye(4)
+        # The velocity is kept: the vehicle does not stop when tracking does, and the
+        # constant-velocity prediction is only the next frame's starting point (LK seeds,
+        # PnP guess), never claimed as the motion across the gap.
         self._prev_img = img_l
         candidate = self._stereo_features(frame, self._T_w_prev)
         if len(candidate[0]) < self.cfg.min_inliers and self._kf_T_w_c:
@@ -297,17 +312,56 @@ class StereoVO:
         self._tracking = True
 
     def _track(self, frame: Frame, img_l: np.ndarray) -> np.ndarray | None:
+        """The current pose T_w_c, tracked from the constant-velocity prediction; where that
+        fails (too few LK tracks or PnP inliers: a motion the prediction does not know, as
+        on the first frames of a segment at speed), from descriptor matches instead
+        (`_rematch`), whose pose then seeds LK again. None when both fail."""
+        T_w_c = self._track_from(img_l, self._T_w_prev @ self._velocity)
+        if T_w_c is not None or not self.cfg.rematch:
+            return T_w_c
+        T_w_guess = self._rematch(img_l)
+        if T_w_guess is None:
+            T_w_guess = self._coarse_pose(img_l)
+        if T_w_guess is None:
+            return None
+        return self._track_from(img_l, T_w_guess)
+
+    def _coarse_pose(self, img_l: np.ndarray) -> np.ndarray | None:
+        """A rough pose of the current frame for `_track_from` to start from, when neither
+        the prediction nor descriptor matches give one: plain LK without a prediction, two
+        pyramid levels wider (a reach of about 4x), then PnP on whatever it tracked. Far
+        points move little and keep their shape, so some track even when near ones cannot;
+        this pose only seeds the tracking, whose own PnP must then pass `min_inliers`.
+        T_w_c or None."""
         cfg = self.cfg
         t0 = self._timer.now()
-        T_w_pred = self._T_w_prev @ self._velocity
+        assert self._prev_img is not None  # set by _start_segment before any tracking
+        wide = replace(cfg.tracker, lk_levels=cfg.tracker.lk_levels + 2)
+        uv, ok = track(self._prev_img, img_l, self._uv, wide)
+        T_w_c = None
+        # PnP needs 6 points; twice that for RANSAC to have a choice
+        seed_min = max(12, cfg.min_inliers // 2)
+        if ok.sum() >= seed_min:
+            T_c_w = pnp_pose(self._lm_p_w[self._lm[ok]], uv[ok].astype(np.float64), self._K,
+                             inverse(self._T_w_prev), cfg.ransac_px, cfg.ransac_iterations,
+                             seed_min)
+            T_w_c = None if T_c_w is None else inverse(T_c_w)
+        logger.debug("coarse pose: %d of %d tracked, pose %s", int(ok.sum()), len(ok),
+                     "found" if T_w_c is not None else "not found")
+        self._timer.add("rematch", t0)
+        return T_w_c
+
+    def _track_from(self, img_l: np.ndarray, T_w_pred: np.ndarray) -> np.ndarray | None:
+        """LK tracks seeded by the prediction T_w_pred, then PnP: T_w_c or None."""
+        cfg = self.cfg
+        t0 = self._timer.now()
         T_c_w_pred = inverse(T_w_pred)
         p_w = self._lm_p_w[self._lm]
         p_c = transform_points(T_c_w_pred, p_w)
         guess = self._uv.copy()
         front = p_c[:, 2] > 0.5
         guess[front] = self.camera.left.project(p_c[front]).astype(np.float32)
-        assert self._prev_img is not None  # set by _start_segment before any tracking
-        uv, ok = track(self._prev_img, img_l, self._uv, cfg.tracker, uv_b_guess=guess)
+        uv, ok = self._track_lk(img_l, p_w, front, guess, relative(self._T_w_prev, T_w_pred))
         t0 = self._timer.add("track", t0)
         if ok.sum() < cfg.min_inliers:
             return None
@@ -326,6 +380,70 @@ class StereoVO:
         self._lm = self._lm[idx]
         self._timer.add("pnp", t0)
         return inverse(T_c_w)
+
+    def _rematch(self, img_l: np.ndarray) -> np.ndarray | None:
+        """A pose for the current frame from ORB matches between the tracks in the previous
+        image and multi-scale ORB features of the current one, whatever the motion: mutual
+        nearest neighbours that pass Lowe's ratio test (which drops the look-alikes of
+        repeated structure, e.g. guard-rail posts), then PnP RANSAC. T_w_c or None."""
+        cfg = self.cfg
+        t0 = self._timer.now()
+        assert self._prev_img is not None  # set by _start_segment before any tracking
+        des_t, kept = orb_descriptors(self._prev_img, self._uv)
+        uv_o, des_o = orb_features(img_l, cfg.place_features)
+        pairs = match_binary(des_t, des_o, cfg.rematch_ratio)
+        T_w_c = None
+        if len(pairs) >= cfg.min_inliers:
+            obj = self._lm_p_w[self._lm[kept[pairs[:, 0]]]]
+            T_c_w = pnp_pose(obj, uv_o[pairs[:, 1]].astype(np.float64), self._K,
+                             inverse(self._T_w_prev), cfg.ransac_px, cfg.ransac_iterations,
+                             cfg.min_inliers)
+            T_w_c = None if T_c_w is None else inverse(T_c_w)
+        logger.debug("rematch: %d tracks described, %d matches, pose %s", len(kept),
+                     len(pairs), "found" if T_w_c is not None else "not found")
+        self._timer.add("rematch", t0)
+        return T_w_c
+
+    def _track_lk(
+        self, img_l: np.ndarray, p_w: np.ndarray, front: np.ndarray, guess: np.ndarray,
+        T_prev_pred: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """LK from the previous frame, seeded with the predicted pixels; the landmarks whose
+        patches the predicted motion deforms by more than `warp_min` (fast forward motion:
+        near points grow from frame to frame, and plain LK loses them) are tracked in
+        patches warped by that motion (`track_warped`), the others with plain LK.
+
+        Args:
+            img_l: the current left image.
+            p_w: (N, 3) the tracks' landmarks (world, m); front: (N,) predicted in front.
+            guess: (N, 2) predicted pixels.
+            T_prev_pred: (4, 4) the predicted pose in the previous frame.
+
+        Returns:
+            uv (N, 2) float32 tracked pixels and ok (N,) bool.
+        """
+        tc = self.cfg.tracker
+        assert self._prev_img is not None  # set by _start_segment before any tracking
+        warp = np.zeros(len(p_w), bool)
+        A = np.empty((0, 2, 2))
+        if tc.warp_min is not None and len(p_w):
+            cam = self.camera.left
+            p_prev = transform_points(inverse(self._T_w_prev), p_w)
+            cand = np.flatnonzero(front & (p_prev[:, 2] > 0.5))
+            A = patch_affine(inverse(T_prev_pred), p_prev[cand], cam.fx, cam.fy)
+            deform = np.abs(A - np.eye(2)).reshape(len(A), -1).max(axis=1)
+            big = deform > tc.warp_min
+            warp[cand[big]] = True
+            A = A[big]
+        uv = np.empty((len(p_w), 2), np.float32)
+        ok = np.zeros(len(p_w), bool)
+        plain = ~warp
+        uv[plain], ok[plain] = track(self._prev_img, img_l, self._uv[plain], tc,
+                                     uv_b_guess=guess[plain])
+        if warp.any():
+            uv[warp], ok[warp] = track_warped(self._prev_img, img_l, self._uv[warp],
+                                              guess[warp], A, tc)
+        return uv, ok
 
     def _stereo_features(
         self, frame: Frame, T_w_c: np.ndarray

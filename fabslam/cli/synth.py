@@ -33,6 +33,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--objects", type=nonneg_int, default=0,
                    help="objects of each of three classes to detect, with detector score "
                    "images of every frame in scores/ (0: none)")
+    p.add_argument("--drive", choices=("town", "fast"), default="town",
+                   help="town: drives through the street grid; fast: a straight highway at "
+                   "25 m/s (2.5 m per frame) between guard rails, open sky, far scenery "
+                   "(at most 1000 frames; --blocks, --movers and --objects do not apply)")
     p.add_argument("--reuse", action="store_true",
                    help="keep --out as is if its synth.json holds the same settings")
     p.add_argument("--workers", type=positive_int, default=2, help="render threads")
@@ -48,7 +52,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     config = TownConfig(
         seed=args.seed, n_sessions=args.sessions, n_frames=args.frames, width=args.width,
         height=args.height, blocks=args.blocks, movers_per_session=args.movers,
-        write_depth=not args.no_depth, objects_per_class=args.objects,
+        write_depth=not args.no_depth, objects_per_class=args.objects, drive=args.drive,
     )
     with ProgressBar("synth", enabled=not args.quiet) as bar:
         summary = write_town(args.out, config, reuse=args.reuse, workers=args.workers,

@@ -50,12 +50,12 @@ import cv2
 import numpy as np
 
 from fabslam.core.atomic import atomic_directory, write_text_atomic
+from fabslam.core.camera import PinholeCamera, StereoCamera
 from fabslam.core.errors import ConfigError, DatasetError
 from fabslam.core.geometry import relative
 from fabslam.core.gnss import enu_pipeline
 from fabslam.core.poses_io import write_kitti_poses
 from fabslam.core.progress import Progress, no_progress
-from fabslam.core.camera import PinholeCamera, StereoCamera
 from sequences.synthetic.config import FORMAT_VERSION, TownConfig
 from sequences.synthetic.gps import (
     random_T_enu_town,
@@ -63,6 +63,7 @@ from sequences.synthetic.gps import (
     write_enu_csv,
     write_gga,
 )
+from sequences.synthetic.highway import build_highway, fast_route
 from sequences.synthetic.objects import OBJECT_CLASSES, classes_txt, score_maps
 from sequences.synthetic.places import (
     PLACE_DIST_M,
@@ -78,7 +79,7 @@ from sequences.synthetic.render import (
     render_stereo,
 )
 from sequences.synthetic.route import Route, plan_route
-from sequences.synthetic.town import KIND_OBJECT, Town, build_town, place_movers
+from sequences.synthetic.town import KIND_OBJECT, Town, build_street_town, place_movers
 
 __all__ = [
     "Conditions",
@@ -141,6 +142,14 @@ class SessionPlan:
         return f"{self.index:02d}"
 
 
+def build_town(config: TownConfig) -> Town:
+    """The scene model of `config`: the street grid (`town.build_street_town`) or, for
+    `drive="fast"`, the highway (`highway.build_highway`)."""
+    if config.drive == "fast":
+        return build_highway(config)
+    return build_street_town(config)
+
+
 def _rng(config: TownConfig, *key: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([config.seed, *key]))
 
@@ -188,6 +197,15 @@ def plan_sessions(town: Town) -> list[SessionPlan]:
     duration = (config.n_frames - 1) / config.rate_hz
     plans: list[SessionPlan] = []
     routes: list[Route] = []
+    t = np.arange(config.n_frames) / config.rate_hz
+    if config.drive == "fast":
+        # every session drives the same road from its start, in its own conditions, no movers
+        for k in range(config.n_sessions):
+            rng = _rng(config, 0x5E55, k)
+            route = fast_route(rng, config)
+            cond = _conditions(k, rng)
+            plans.append(SessionPlan(k, route, t, route.poses(t, config.camera_height_m), cond))
+        return plans
     for k in range(config.n_sessions):
         rng = _rng(config, 0x5E55, k)
         cands = [plan_route(rng, town.lines, town.lane_offset_m, duration, config.speed_range_mps)
@@ -195,7 +213,6 @@ def plan_sessions(town: Town) -> list[SessionPlan]:
         scores = [_route_score(c, duration, routes) for c in cands]
         best = cands[int(np.argmax(scores))]
         routes.append(best)
-        t = np.arange(config.n_frames) / config.rate_hz
         T = best.poses(t, config.camera_height_m)
         movers = place_movers(rng, town, k, T[:, :2, 3], t)
         cond = replace(_conditions(k, rng), movers=movers)

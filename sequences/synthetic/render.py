@@ -27,8 +27,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from fabslam.core.errors import ConfigError
 from fabslam.core.camera import PinholeCamera, StereoCamera
+from fabslam.core.errors import ConfigError
 from sequences.synthetic.textures import ATLAS_LEVELS
 from sequences.synthetic.town import (
     DETAIL_RES,

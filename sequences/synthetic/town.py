@@ -231,12 +231,16 @@ class _TextureList:
         return len(self.images) - 1
 
 
-def build_town(config: TownConfig) -> Town:
+def build_street_town(config: TownConfig) -> Town:
     """Build the town model that `config` determines (same config -> identical town).
 
     Raises:
-        ConfigError: the textures do not fit the atlas (town too large for the texel density).
+        ConfigError: the textures do not fit the atlas (town too large for the texel density),
+            or the config asks for the fast drive (`sequences.synthetic.highway`; the
+            generator's `build_town` picks the right model).
     """
+    if config.drive != "town":
+        raise ConfigError(f"build_street_town: needs drive 'town', found {config.drive!r}")
     root = np.random.SeedSequence([config.seed, 0x70E0])
     rng_layout, rng_tex, rng_ground, rng_sessions = (
         np.random.default_rng(s) for s in root.spawn(4)
@@ -630,3 +634,10 @@ def place_movers(
                 out.append(m)
                 break
     return tuple(out)
+
+
+def build_town(config: TownConfig) -> Town:
+    """The street town of `config` (`build_street_town`; kept under this name for callers
+    that build only towns; `sequences.synthetic.generate.build_town` also builds the fast
+    drive)."""
+    return build_street_town(config)
