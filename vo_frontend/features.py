@@ -177,8 +177,10 @@ def track(
 
 
 # Side of the square tile (px) each point gets in `track_warped`'s mosaics: an 11 px LK window
-# at pyramid levels 0 and 1 plus a residual of up to ~12 px from the prediction.
-WARP_TILE_PX = 48
+# at pyramid levels 0 and 1 plus a residual of up to ~10 px from the prediction (the
+# constant-velocity prediction is within 1-2 px on the towns and the KITTI 06 clip; 48 px
+# tiles tracked the same and cost twice as much).
+WARP_TILE_PX = 32
 WARP_LEVELS = 1
 
 
@@ -244,19 +246,19 @@ def track_warped(
     cols = int(np.ceil(np.sqrt(n)))
     rows = int(np.ceil(n / cols))
     pad = rows * cols - n
-    off = np.arange(tile, dtype=np.float32) - np.float32(h)
-    gx, gy = off[None, :], off[:, None]  # pixel offsets from a tile's centre (cols, rows)
+    off = np.arange(tile, dtype=np.float32) - np.float32(h)  # pixel offsets from a centre
 
     def mosaic(cu: np.ndarray, cv: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Sampling maps of the tiles: centre (cu, cv) + a @ offset, laid out row-major."""
+        """Sampling maps of the tiles: centre (cu, cv) + a @ offset, laid out row-major,
+        built in the (rows, tile, cols, tile) layout of the mosaic directly."""
         a = np.concatenate([a, np.tile(np.eye(2, dtype=np.float32), (pad, 1, 1))])
-        cu = np.concatenate([cu, np.full(pad, -1e4, np.float32)])[:, None, None]
-        cv = np.concatenate([cv, np.full(pad, -1e4, np.float32)])[:, None, None]
-        mx = cu + a[:, 0, 0, None, None] * gx + a[:, 0, 1, None, None] * gy
-        my = cv + a[:, 1, 0, None, None] * gx + a[:, 1, 1, None, None] * gy
-        # (rows * cols, tile, tile) -> (rows * tile, cols * tile)
-        return tuple(np.ascontiguousarray(m.reshape(rows, cols, tile, tile).transpose(0, 2, 1, 3)
-                                          .reshape(rows * tile, cols * tile)) for m in (mx, my))
+        a = a.reshape(rows, 1, cols, 1, 2, 2)
+        cu = np.concatenate([cu, np.full(pad, -1e4, np.float32)]).reshape(rows, 1, cols, 1)
+        cv = np.concatenate([cv, np.full(pad, -1e4, np.float32)]).reshape(rows, 1, cols, 1)
+        ox_, oy_ = off.reshape(1, 1, 1, tile), off.reshape(1, tile, 1, 1)
+        mx = cu + a[..., 0, 0] * ox_ + a[..., 0, 1] * oy_
+        my = cv + a[..., 1, 0] * ox_ + a[..., 1, 1] * oy_
+        return mx.reshape(rows * tile, cols * tile), my.reshape(rows * tile, cols * tile)
 
     ua = np.asarray(uv_a, np.float32)
     ub = np.asarray(uv_b_pred, np.float64)
