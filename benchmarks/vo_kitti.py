@@ -1,8 +1,18 @@
 """Stereo VO accuracy and throughput on the shared KITTI clip; prints one JSON object.
 
-    .venv/bin/python benchmarks/vo_kitti.py [SEQUENCE] [--vocab FILE]
+    .venv/bin/python benchmarks/vo_kitti.py [SEQUENCE] [--vocab FILE] [--fast-frames N]
         (default sequence: $FABSLAM_DATA/kitti/sequences/06; with --vocab, the command is run
         a second time with FAB-MAP loop closing and verification on)
+
+Side by side (`side_by_side`), on the KITTI clip and on the synthetic fast drive (issue 11:
+`TownConfig(drive="fast")`, N frames at 2.5 m a frame, 300 by default, generated once into
+the fabslam cache; --fast-frames 0 skips it), in one process on frames decoded beforehand:
+the stereo VO as it is, the stereo VO with the tracking it had before issue 11 (plain LK
+from the prediction only: `rematch=False`, `tracker.warp_min=None`), and the plain OpenCV
+stereo VO a user would write (GFTT + pyramidal LK frame to frame, depth by LK in the right
+image, solvePnPRansac, no keyframes or BA): ATE (SE3), end drift from the start, lost frames
+and CPU seconds per frame, with the CPU ratio to the reference workload (below) timed in the
+same run.
 
 Accuracy: ATE RMSE after SE3 alignment, end drift (from the start pose, and after the
 alignment) and RPE, from the whole `fabslam run`.
@@ -56,6 +66,8 @@ sys.path.insert(0, str(REPO))
 # environment with that variable added, once ran in 3.1 instead of 6.4 s of CPU with the ATE
 # changed in the fourth digit; the cause was not found, so the command gets the shell's.
 _SHELL_ENV = dict(os.environ)
+
+import numpy as np  # noqa: E402
 
 from fabslam.cli.main import main  # noqa: E402
 
@@ -229,6 +241,118 @@ def _run_and_measure(seq, seq_path: Path, extra: list[str], duration: float, tmp
     return out, report
 
 
+FAST_SEED = 0
+
+
+def _opencv_stereo_vo(frames: list, camera) -> tuple[np.ndarray, int]:
+    """The plain stereo VO a user would write with OpenCV alone: GFTT corners in the previous
+    left image, their depth by LK into its right image (same row, positive disparity), LK into
+    the current left image, solvePnPRansac of those 3-D points, poses chained; a frame whose
+    PnP fails keeps the previous motion. Returns (N, 4, 4) T_w_c and the failed frames."""
+    import cv2
+
+    from fabslam.core.geometry import inverse, make_pose
+
+    K = camera.left.K
+    T = [np.eye(4)]
+    velocity = np.eye(4)
+    failed = 0
+    lk = {"winSize": (REF_LK_WINDOW, REF_LK_WINDOW), "maxLevel": REF_LK_LEVELS}
+    for a, b in zip(frames[:-1], frames[1:], strict=True):
+        p = cv2.goodFeaturesToTrack(a.left, REF_CORNERS, 0.01, 10)
+        ok_pose = False
+        if p is not None:
+            pr, st_r, _ = cv2.calcOpticalFlowPyrLK(a.left, a.right, p, None, **lk)
+            pb, st_b, _ = cv2.calcOpticalFlowPyrLK(a.left, b.left, p, None, **lk)
+            uv, uvr, uvb = p.reshape(-1, 2), pr.reshape(-1, 2), pb.reshape(-1, 2)
+            disp = uv[:, 0] - uvr[:, 0]
+            ok = ((st_r.ravel() == 1) & (st_b.ravel() == 1) & (disp > 0.5)
+                  & (np.abs(uv[:, 1] - uvr[:, 1]) < 1.0))
+            if ok.sum() >= 6:
+                z = camera.fb / disp[ok]
+                P = camera.left.backproject(uv[ok], z)
+                found, rvec, tvec, inl = cv2.solvePnPRansac(
+                    P, uvb[ok].astype(np.float64), K, None, reprojectionError=2.0,
+                    iterationsCount=100, confidence=0.999)
+                if found and inl is not None and len(inl) >= 6:
+                    R, _ = cv2.Rodrigues(rvec)
+                    velocity = inverse(make_pose(R, tvec.ravel()))  # T_a_b
+                    ok_pose = True
+        failed += not ok_pose
+        T.append(T[-1] @ velocity)
+    return np.stack(T), failed
+
+
+def _vo_rows(frames: list, camera, truth: np.ndarray, ref_cpu_per_frame: float) -> dict:
+    """Stereo VO now, before issue 11's tracking, and the OpenCV baseline on the same frames."""
+    from backend.evaluation.metrics import anchor_at_start, ate, end_drift_pct
+    from fabslam.core.config import apply_dict
+    from vo_frontend.stereo import StereoVO, StereoVOConfig
+    from vo_frontend.threads import frontend_threads
+
+    variants = {
+        "stereo_vo": StereoVOConfig(),
+        "stereo_vo_before_issue11_tracking": apply_dict(
+            StereoVOConfig(), {"rematch": False, "tracker": {"warp_min": None}}),
+    }
+    rows: dict = {}
+
+    def row(T: np.ndarray, cpu: float, lost: int, segments: int) -> dict:
+        return {"ate_rmse_m": round(ate(truth, T).rmse, 4),
+                "end_drift_from_start_pct": round(end_drift_pct(
+                    truth[:, :3, 3], anchor_at_start(truth, T)[:, :3, 3]), 3),
+                "lost_frames": lost, "segments": segments,
+                "cpu_s_per_frame": round(cpu / len(frames), 5),
+                "cpu_ratio_to_reference": round(cpu / len(frames) / ref_cpu_per_frame, 3),
+                "load_1min": _load()}
+
+    for name, cfg in variants.items():
+        vo = StereoVO(camera, cfg, describe=False)
+        c0 = time.process_time()
+        with frontend_threads():
+            for f in frames:
+                vo.process(f)
+        cpu = time.process_time() - c0
+        r = vo.result()
+        rows[name] = row(r.frame_poses(), cpu, len(r.lost_frames), r.n_segments)
+    c0 = time.process_time()
+    T, failed = _opencv_stereo_vo(frames, camera)
+    rows["opencv_gftt_lk_pnp"] = row(T, time.process_time() - c0, failed, 1)
+    return rows
+
+
+def side_by_side(seq) -> dict:
+    """`_vo_rows` on a sequence, frames decoded first, with the reference workload's CPU per
+    frame (without decoding) timed before and after in the same run."""
+    frames = [seq[i] for i in range(len(seq))]
+    duration = float(seq.timestamps[-1] - seq.timestamps[0])
+    ref = [_reference(seq, duration)]
+    out = _vo_rows(frames, seq.camera, seq.ground_truth, 1.0)
+    ref.append(_reference(seq, duration))
+    ref_cpu = 0.5 * sum(r["tracking_cpu_s"] for r in ref) / (len(seq) - 1)
+    for r in out.values():
+        r["cpu_ratio_to_reference"] = round(r["cpu_s_per_frame"] / ref_cpu, 3)
+    out["reference_workload_cpu_s_per_frame"] = round(ref_cpu, 5)
+    new, old = out["stereo_vo"], out["stereo_vo_before_issue11_tracking"]
+    out["cpu_now_over_before"] = round(new["cpu_s_per_frame"] / old["cpu_s_per_frame"], 3)
+    return out
+
+
+def fast_drive_sequence(frames: int, seed: int = FAST_SEED):
+    """The synthetic fast drive (session 00), generated into the fabslam cache once."""
+    from sequences import open_sequence
+    from sequences.synthetic.generate import (
+        TownConfig,
+        config_key,
+        default_cache_dir,
+        ensure_town,
+    )
+
+    config = TownConfig(seed=seed, n_sessions=1, n_frames=frames, drive="fast")
+    folder = ensure_town(default_cache_dir() / "towns" / config_key(config), config)
+    return open_sequence(folder / "sequences" / "00")
+
+
 def main_benchmark() -> dict:
     data = Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data"))
     ap = argparse.ArgumentParser(description=__doc__)
@@ -236,6 +360,9 @@ def main_benchmark() -> dict:
                     default=data / "kitti" / "sequences" / "06")
     ap.add_argument("--vocab", type=Path, default=None,
                     help="also run with FAB-MAP loop closing, with this vocabulary")
+    ap.add_argument("--fast-frames", type=int, default=300,
+                    help="frames of the synthetic fast drive for the side-by-side rows "
+                    "(0: skip it)")
     args = ap.parse_args()
     from sequences import open_sequence
 
@@ -266,6 +393,12 @@ def main_benchmark() -> dict:
             loops["loops_accepted"] = report_l["counts"]["loops_accepted"]
             loops["ate_rmse_m"] = (report_l["metrics"] or {}).get("ate_rmse_m")
             result["with_fabmap"] = loops
+    result["side_by_side"] = {"kitti": side_by_side(seq)}
+    if args.fast_frames > 0:
+        fast = fast_drive_sequence(args.fast_frames)
+        result["side_by_side"]["fast_drive"] = {
+            "frames": args.fast_frames, "seed": FAST_SEED, "m_per_frame": 2.5,
+            **side_by_side(fast)}
     result["profile_one_frame_and_keyframe"] = _profile_frames(seq)
     helps = [_command(["--help"]) for _ in range(3)]
     env_py = [_python_pass() for _ in range(3)]
