@@ -102,7 +102,9 @@ def test_stereo_vo_recovers_known_motion_in_rendered_corridor(corridor) -> None:
     assert res.n_segments == 1
     pos_err = np.linalg.norm(T_est[:, :3, 3] - T_w_c[:, :3, 3], axis=1)
     rot_err = np.degrees(rotation_angle(np.swapaxes(T_est[:, :3, :3], 1, 2) @ T_w_c[:, :3, :3]))
-    assert pos_err.max() < 0.03  # over 11.6 m of travel
+    # over 11.6 m of travel; 0.026 m with plain LK only, 0.031 m with the warped patches of
+    # issue 11 (which halve the error on the street towns and the KITTI 06 clip)
+    assert pos_err.max() < 0.035
     assert rot_err.max() < 0.3  # focal 240 px: 1 px of image motion is 0.24 deg
     assert len(res.edges) == len(res.keyframes) - 1
     for e in res.edges:
