@@ -42,6 +42,7 @@ from sequences.synthetic.town import (
     SKY_ROWS,
     Town,
     _planes,
+    sky_gradient,
 )
 
 # 90 km/h: the speed of the highway clip (1.5-2.5 m per frame at 10 Hz), its top end.
@@ -145,9 +146,7 @@ def build_highway(config: TownConfig) -> Town:
                  0.0, KIND_COLUMN, -1))
     static = _planes(rows)
 
-    yn = np.linspace(-1.0, 0.0, SKY_ROWS, dtype=np.float32)
-    sky = np.repeat((1.0 - 0.45 * np.minimum(1.0, -yn * 1.8))[:, None], 8, axis=1)
-    sky_texture = add(sky, 8.0, float(SKY_ROWS))
+    sky_texture = add(sky_gradient(), 8.0, float(SKY_ROWS))
     try:
         atlas = pack_atlas(images)
     except ValueError as exc:

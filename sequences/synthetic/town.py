@@ -324,9 +324,7 @@ def build_street_town(config: TownConfig) -> Town:
                 vt[v, f] = texs.add(img, wm, height)
         vehicles.append((sizes, vt))
 
-    yn = np.linspace(-1.0, 0.0, SKY_ROWS, dtype=np.float32)
-    sky = np.repeat((1.0 - 0.45 * np.minimum(1.0, -yn * 1.8))[:, None], 8, axis=1)
-    sky_texture = texs.add(sky, 8.0, float(SKY_ROWS))
+    sky_texture = texs.add(sky_gradient(), 8.0, float(SKY_ROWS))
     try:
         atlas = pack_atlas(texs.images)
     except ValueError as exc:
@@ -353,6 +351,12 @@ def build_street_town(config: TownConfig) -> Town:
         n_buildings=len(boxes),
         objects=tuple(objects),
     )
+
+
+def sky_gradient() -> np.ndarray:
+    """The sky texture: (SKY_ROWS, 8) float32, brightest at the horizon (the last row)."""
+    yn = np.linspace(-1.0, 0.0, SKY_ROWS, dtype=np.float32)
+    return np.repeat((1.0 - 0.45 * np.minimum(1.0, -yn * 1.8))[:, None], 8, axis=1)
 
 
 def _can_be_seen(p0: np.ndarray, p1: np.ndarray, side: int, lo: float, hi: float) -> bool:
