@@ -36,14 +36,17 @@ class TrackerConfig:
         min_disparity_px: smallest accepted disparity (px); below it depth is meaningless.
         max_disparity_px: largest accepted disparity (px), limits near-field mismatches.
         border_px: features closer than this to the border are dropped (LK window support).
-        warp_min: tracks whose predicted patch deformation (largest entry of A - I, A the
-            local affine map of a fronto-parallel patch under the predicted motion) exceeds
-            this are tracked in patches warped by A (`track_warped`); None tracks every point
-            with plain LK. On the synthetic fast drive (2.5 m a frame) ground points 10 m ahead
-            grow by a third from frame to frame, and plain LK loses most of them even from an
-            exact prediction; 0.05 (a 5 % scale change, 0.3 px at the border of an 11 px
-            window) keeps plain LK, and its results, wherever it already works (the KITTI
-            06 clip and the street towns, whose near points change scale by 2-10 %).
+        warp_min: (stereo VO only; the monocular VO does not use it) tracks whose predicted
+            patch deformation (largest entry of A - I, A the local affine map of a
+            fronto-parallel patch under the predicted motion) exceeds this are tracked in
+            patches warped by A (`track_warped`); None tracks every point with plain LK. On
+            the synthetic fast drive (2.5 m a frame) ground points 10 m ahead grow by a third
+            from frame to frame, and plain LK loses most of them even from an exact
+            prediction. 0.05 was chosen on the synthetic towns: street town seed 2, ATE
+            0.11 m at 0.05, 0.14 m at 0.1, 0.25 m without; fast drives seeds 0 and 1 no lost
+            frame at either (drift 1.46 / 2.6 % at 0.05, 1.43 / 2.9 % at 0.1). Below it the
+            deformation moves the border of an 11 px window by under 0.3 px, and the cheaper
+            plain LK is kept.
     """
 
     fast_threshold: int = 20
