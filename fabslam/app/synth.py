@@ -25,7 +25,9 @@ def write_town(
 
     Args:
         out: the town folder.
-        config: the town (default `TownConfig()`).
+        config: the town (default `TownConfig()`); `TownConfig(drive="fast", n_sessions=1,
+            n_frames=300)` is the fast drive of issue 11 (a straight highway at 25 m/s
+            between guard rails, `sequences.synthetic.highway`).
         reuse: keep `out` as it is if its synth.json holds the same settings.
         workers: render threads.
         progress: callback over rendered frames.
