@@ -44,7 +44,7 @@ class TrackerConfig:
             from frame to frame, and plain LK loses most of them even from an exact
             prediction. 0.05 was chosen on the synthetic towns: street town seed 2, ATE
             0.11 m at 0.05, 0.14 m at 0.1, 0.25 m without; fast drives seeds 0 and 1 no lost
-            frame at either (drift 1.46 / 2.6 % at 0.05, 1.43 / 2.9 % at 0.1). Below it the
+            frame at either (drift 1.46 / 2.7 % at 0.05, 1.43 / 2.9 % at 0.1). Below it the
             deformation moves the border of an 11 px window by under 0.3 px, and the cheaper
             plain LK is kept.
     """
