@@ -231,12 +231,16 @@ class _TextureList:
         return len(self.images) - 1
 
 
-def build_town(config: TownConfig) -> Town:
+def build_street_town(config: TownConfig) -> Town:
     """Build the town model that `config` determines (same config -> identical town).
 
     Raises:
-        ConfigError: the textures do not fit the atlas (town too large for the texel density).
+        ConfigError: the textures do not fit the atlas (town too large for the texel density),
+            or the config asks for the fast drive (`sequences.synthetic.highway`; the
+            generator's `build_town` picks the right model).
     """
+    if config.drive != "town":
+        raise ConfigError(f"build_street_town: needs drive 'town', found {config.drive!r}")
     root = np.random.SeedSequence([config.seed, 0x70E0])
     rng_layout, rng_tex, rng_ground, rng_sessions = (
         np.random.default_rng(s) for s in root.spawn(4)
@@ -320,9 +324,7 @@ def build_town(config: TownConfig) -> Town:
                 vt[v, f] = texs.add(img, wm, height)
         vehicles.append((sizes, vt))
 
-    yn = np.linspace(-1.0, 0.0, SKY_ROWS, dtype=np.float32)
-    sky = np.repeat((1.0 - 0.45 * np.minimum(1.0, -yn * 1.8))[:, None], 8, axis=1)
-    sky_texture = texs.add(sky, 8.0, float(SKY_ROWS))
+    sky_texture = texs.add(sky_gradient(), 8.0, float(SKY_ROWS))
     try:
         atlas = pack_atlas(texs.images)
     except ValueError as exc:
@@ -349,6 +351,12 @@ def build_town(config: TownConfig) -> Town:
         n_buildings=len(boxes),
         objects=tuple(objects),
     )
+
+
+def sky_gradient() -> np.ndarray:
+    """The sky texture: (SKY_ROWS, 8) float32, brightest at the horizon (the last row)."""
+    yn = np.linspace(-1.0, 0.0, SKY_ROWS, dtype=np.float32)
+    return np.repeat((1.0 - 0.45 * np.minimum(1.0, -yn * 1.8))[:, None], 8, axis=1)
 
 
 def _can_be_seen(p0: np.ndarray, p1: np.ndarray, side: int, lo: float, hi: float) -> bool:
@@ -630,3 +638,10 @@ def place_movers(
                 out.append(m)
                 break
     return tuple(out)
+
+
+def build_town(config: TownConfig) -> Town:
+    """The street town of `config` (`build_street_town`; kept under this name for callers
+    that build only towns; `sequences.synthetic.generate.build_town` also builds the fast
+    drive)."""
+    return build_street_town(config)
