@@ -76,6 +76,27 @@ def test_chordal_initialisation_beats_odometry_on_noisy_loops(dim: int) -> None:
     assert full_c.final_error == pytest.approx(full_o.final_error, rel=1e-4)
 
 
+def test_chordal_start_survives_information_spanning_decades(caplog) -> None:
+    """Regression (the demo map, "chordal start skipped: Indeterminate linear system"):
+    gtsam's InitializePose3 refuses a well-posed graph whose odometry rotation information is
+    1e5-1e8 times the loops'; the chordal start then comes from the unit-information
+    relaxation instead of being lost."""
+    from dataclasses import replace
+
+    g, _ = sphere_3d(np.random.default_rng(7), n=80, noise=0.05)
+    info = g.information.copy()
+    info[g.kind_mask("odometry"), :3, :3] *= 1e6
+    g = replace(g, information=info)
+    with caplog.at_level(logging.INFO, logger="backend.graph.optimize"):
+        chordal = optimize(g, OptimizeConfig(init="chordal"))
+    assert "used unit information" in caplog.text
+    odo = optimize(g, OptimizeConfig(init="odometry"))
+    assert chordal.converged
+    assert chordal.final_error == pytest.approx(odo.final_error, rel=1e-4)
+    auto = optimize(g, OptimizeConfig())
+    assert "chordal" in auto.init_errors and not auto.init_notes
+
+
 def test_odometry_poses_planar_matches_sequential_chain() -> None:
     g, _, _ = laps_2d(np.random.default_rng(8))
     T = odometry_poses(g)

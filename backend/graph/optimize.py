@@ -24,7 +24,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal, SupportsFloat, SupportsIndex, SupportsInt, get_args
 
 import gtsam
@@ -744,13 +744,34 @@ def _chordal(
             graph, with_gps=False, diagonal=planar and not diagonal, keys=index.keys
         )
     try:
-        if planar:
-            return gtsam.lago.initialize(fg)
-        return gtsam.InitializePose3.initialize(fg)
+        return _relax(fg, planar)
     except (RuntimeError, IndexError, ValueError) as exc:
         # gtsam's initialisers raise std::out_of_range ("map::at", IndexError here) on graphs
         # they cannot relax, e.g. one without a spanning tree from the anchor.
-        raise GraphError(f"chordal initialisation failed ({type(exc).__name__}: {exc})") from exc
+        first = exc
+    # InitializePose3 also refuses well-posed graphs whose information spans many decades (the
+    # demo map: odometry rotation information up to 1e8 beside loop closures near 1e2;
+    # "Indeterminate linear system" in its position step): the relaxation with unit
+    # information (the unweighted chordal relaxation) is still a global start, and the
+    # automatic choice compares it by its cost under the true information like any other.
+    unit = replace(graph, information=np.broadcast_to(
+        np.eye(info.shape[-1]), info.shape).copy())
+    fg_unit, _ = build_factor_graph(unit, with_gps=False, keys=index.keys)
+    try:
+        values = _relax(fg_unit, planar)
+    except (RuntimeError, IndexError, ValueError):
+        raise GraphError(
+            f"chordal initialisation failed ({type(first).__name__}: {first})") from first
+    logger.info("chordal relaxation with the graph's information failed (%s); used unit "
+                "information", " ".join(str(first).split("\n\n")[0].split()))
+    return values
+
+
+def _relax(fg: gtsam.NonlinearFactorGraph, planar: bool) -> gtsam.Values:
+    """gtsam's chordal relaxation of `fg`: lago in 2-D, InitializePose3 in 3-D."""
+    if planar:
+        return gtsam.lago.initialize(fg)
+    return gtsam.InitializePose3.initialize(fg)
 
 
 def _require_connected(graph: PoseGraph) -> None:
