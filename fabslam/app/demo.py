@@ -8,7 +8,9 @@ folder without one, when their settings match; everything after them runs every 
    vocabulary is never learned on the images it is tested on), of which only those cam0
    images are rendered, in memory;
 3. every session through `fabslam run` (VO, FAB-MAP, verification, PCM-robust optimisation);
-4. all sessions into one multi-session map, exported in the common frame;
+4. all sessions into one multi-session map, exported in the common frame (the first
+   session's part is its run's graph and loops, `map_from_run`: the map's first addition
+   would search the same loops again);
 5. evaluation against the town's ground truth and GPS: ATE per session (VO alone, with loops,
    in the joint map frame with one alignment for all sessions, and with the session's GPS
    fused), the trajectory against GPS (clock offset and frame estimated), place recognition
@@ -55,7 +57,7 @@ from backend.gps.fusion import GpsFusionConfig, fuse_gps
 from backend.gps.readers import read_gps
 from backend.maps.sessions import SessionMap, save_map
 from fabslam.app.export import export_map
-from fabslam.app.multisession import join_sessions, session_from_frontend
+from fabslam.app.multisession import join_sessions, map_from_run, session_from_frontend
 from fabslam.app.pipeline import RunConfig, RunResult, process_sequence, write_run
 from fabslam.core.atomic import atomic_directory, check_output_dir, write_text_atomic
 from fabslam.core.camera import StereoCamera
@@ -318,13 +320,13 @@ def plan_demo(data_dir: Path, town: TownConfig, config: RunConfig,
 
 # Wall time of each step on an idle 2-core machine (s), for the plan line the demo prints
 # first: the CPU time per step of a cold 2 x 600-frame demo on this project's 2-core machine
-# (report.json "cpu_s": render 83 s, vocabulary 18.6 s, runs 91.5 s, map 16.6 s), divided by
-# the cores each step keeps busy (render and runs 2, vocabulary about 1.5, map 1) and, where
-# it scales so, by the 1200 frames.
-RENDER_S_PER_FRAME = 0.035
-VOCAB_S = 12.0
-RUN_S_PER_FRAME = 0.038
-MAP_S_PER_FRAME = 0.014
+# (report.json "cpu_s", 2026-12-15, load 5-20: render 78.5 s, vocabulary 17.0 s, runs 67.7 s,
+# map 9.7 s), divided by the cores each step keeps busy (render and runs 2, vocabulary about
+# 1.5, map 1) and, where it scales so, by the 1200 frames.
+RENDER_S_PER_FRAME = 0.033
+VOCAB_S = 11.0
+RUN_S_PER_FRAME = 0.028
+MAP_S_PER_FRAME = 0.008
 
 
 def expected_seconds(plan: DemoPlan, town: TownConfig) -> float:
@@ -400,6 +402,7 @@ def run_demo(
                                "vocabulary": not plan.train_vocabulary}}
     with atomic_directory(out_dir, kind="demo", legacy=_DEMO_LEGACY, force=force) as tmp:
         sessions = []
+        results: list[RunResult] = []
         camera = None
         seq_dirs = sorted((town_dir / "sequences").iterdir())
         report["session_workers"] = session_workers(workers)
@@ -424,11 +427,18 @@ def run_demo(
             report["sessions"][-1].update(_gps_figures(seq, result, town_dir, seq_dir.name))
             sessions.append(session_from_frontend(seq, result.vo, result.descriptors,
                                                   result.words))
+            results.append(result)
         t_runs, c_runs = time.perf_counter(), _cpu_s()
-        place_trace: list = []
         if not isinstance(camera, StereoCamera):
             raise MapError(f"{town_dir}: no stereo sequences to build the demo map from")
-        smap, _ = join_sessions(None, sessions, camera, vocab, config, place_trace)
+        # The map's first session is the first run: its loops were searched exactly as the
+        # map's first addition searches them (`map_from_run`), so only the later sessions
+        # go through FAB-MAP and verification again (against the map).
+        smap = map_from_run(sessions[0], camera, vocab, results[0].loops,
+                            results[0].loop_edges, config)
+        place_trace: list = list(results[0].place_trace)
+        if len(sessions) > 1:
+            smap, _ = join_sessions(smap, sessions[1:], camera, vocab, config, place_trace)
         save_map(tmp / "map", smap)
         exported = export_map(smap, tmp / "export")
         t_map, c_map = time.perf_counter(), _cpu_s()

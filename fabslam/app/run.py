@@ -31,10 +31,11 @@ from fabslam.app.pipeline import (
     process_sequence,
     write_run,
 )
+from fabslam.app.refine import check_refinable, refine_run
 from fabslam.core.atomic import check_output_dir
 from fabslam.core.camera import StereoCamera
 from fabslam.core.config import to_dict
-from fabslam.core.errors import MapError
+from fabslam.core.errors import ConfigError, MapError
 from fabslam.core.poses_io import Trajectory
 from fabslam.core.progress import Progress, no_progress
 from sequences import open_sequence
@@ -97,6 +98,7 @@ class RunSummary:
     metrics: dict[str, float | None] | None
     config: RunConfig
     dense: dict[str, Any] | None = None
+    refine: dict[str, Any] | None = None
 
     @classmethod
     def of(cls, out: Path, result: RunResult, config: RunConfig) -> RunSummary:
@@ -112,6 +114,7 @@ class RunSummary:
                                                     gps["offset_s"]),
             metrics={k: metrics[k] for k in SUMMARY_METRICS} if metrics else None,
             config=config,
+            refine=refine_summary(report),
         )
 
     def as_dict(self) -> dict[str, Any]:
@@ -126,9 +129,24 @@ class RunSummary:
             out["gps"] = self.gps.as_dict()
         if self.dense is not None:
             out["dense"] = self.dense
+        if self.refine is not None:
+            out["refine"] = self.refine
         if self.metrics:
             out.update(self.metrics)
         return out
+
+
+def refine_summary(report: dict[str, Any]) -> dict[str, Any] | None:
+    """What the summary shows of a refinement: status (and reason), keyframes registered,
+    reprojection error after (px), the VO pass's SUMMARY_METRICS; None without one."""
+    refine = report.get("refine")
+    if refine is None:
+        return None
+    out = {k: refine[k] for k in ("status", "reason", "keyframes_registered", "points",
+                                  "mean_reprojection_px_after") if k in refine}
+    vo_metrics = report.get("vo_pass", {}).get("metrics")
+    out["vo"] = {k: vo_metrics[k] for k in SUMMARY_METRICS} if vo_metrics else None
+    return out
 
 
 def run_sequence(
@@ -178,11 +196,14 @@ def run_sequence(
     # The inputs are checked before any warning, so that a warning never precedes the real
     # error (a monocular sequence used to get "no --vocab" first).
     mono = is_monocular(seq, config)  # raises for stereo asked of a monocular sequence
+    if config.refine.enabled:
+        check_refinable(seq, mono)
     fixes = read_gps(gps) if gps is not None else None
     vocab = None
     if config.loops.enabled and vocabulary is not None:
         vocab = load_vocabulary(vocabulary)
-    elif config.loops.enabled and not mono:
+    elif config.loops.enabled:
+        # Monocular runs close loops too (Sim(3) closures), so they get the warning too.
         logger.warning("no --vocab given: loops are not closed (train one with `fabslam vocab "
                        "train` on images of your environment)")
     result = process_sequence(seq, config, vocab, progress=progress, gps=fixes)
@@ -192,12 +213,15 @@ def run_sequence(
               "vocabulary": None if vocabulary is None else str(vocabulary),
               "gps": None if gps is None else str(gps)}
     result = replace(result, report={**result.report, "inputs": inputs})
+    vo_pass = None
+    if config.refine.enabled:
+        vo_pass, result = result, refine_run(seq, result, config.refine)
     dense_result = None
     if dense is not None:
         keyframes = np.array(sorted(kf.frame_index for kf in result.vo.keyframes))
         dense_result = dense_run(seq, result.T_w_frame, keyframes, dense, scores,
                                  progress=dense_progress, sequence_frames=n_all)
-    write_run(out_dir, seq, result, force=force, dense=dense_result)
+    write_run(out_dir, seq, result, force=force, dense=dense_result, vo_pass=vo_pass)
     summary = RunSummary.of(Path(out_dir), result, config)
     return summary if dense_result is None else replace(summary, dense=dense_result.report)
 
@@ -263,6 +287,7 @@ def run_into_map(
     fmt: str | None = None,
     frames: int | None = None,
     vocabulary: str | Path | None = None,
+    gps: str | Path | None = None,
     export: str | Path | None = None,
     progress: Progress = no_progress,
     replace_existing: bool = False,
@@ -283,6 +308,10 @@ def run_into_map(
         frames: only the first N frames.
         vocabulary: the vocabulary a new map keeps (required then; ignored, with a
             warning, for an existing map, which keeps its own).
+        gps: the session's GPS log: read into the map's ENU frame (the first log with GPS
+            sets it; `fabslam.app.gpsmap`), its clock estimated, its fixes fused into the
+            map's graph and stored with the session; a session without closures to the
+            others joins the map's frame through it.
         export: also write the map's export folder here (`export.export_map`).
         progress: callback over frames.
         replace_existing: if the map holds this recording already (recognised by content,
@@ -298,10 +327,16 @@ def run_into_map(
         MapError: `map_dir` is something else than a map, a new map without a vocabulary,
             a calibration that differs from the map's, the same recording as a session of
             the map (and not `replace_existing`). The map on disk is then unchanged.
+        GpsError: the GPS log is unreadable, far from the map's (another area), in another
+            kind of frame, or its clock cannot be aligned with the sequence; the map on disk
+            is then unchanged.
         OutputError: the map is locked by another writer (and not `wait`), or `export`
             holds files fabslam did not write (and not `force`).
     """
     config = config or RunConfig()
+    if config.refine.enabled:
+        raise ConfigError("--refine (run.refine.enabled) refines one run folder (--out); it "
+                          "does not apply to a map (--map)")
     map_dir = Path(map_dir)
     if export is not None:
         check_output_dir(export, "export", EXPORT_LEGACY, force)  # before the run
@@ -324,8 +359,15 @@ def run_into_map(
         else:
             raise MapError("a new map needs a vocabulary: give --vocab FILE "
                            "(train one with `fabslam vocab train`)")
+        fixes, frame = None, None
+        if gps is not None:
+            from fabslam.app.gpsmap import read_map_gps
+
+            known = [s.gps.p_enu for s in smap.sessions if s.gps is not None] if smap else []
+            fixes, frame = read_map_gps(gps, smap.gps_frame if smap else None,
+                                        gps_fixes=known)
         return add_session(smap, seq, vocab, config, progress=progress,
-                           replace_existing=replace_existing)
+                           replace_existing=replace_existing, gps=fixes, gps_frame=frame)
 
     # The map's lock is held from reading to writing: a concurrent run waits, none is lost.
     new_map, update = update_map(map_dir, add, wait=wait)

@@ -49,6 +49,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="monocular VO on the left camera even when the sequence is stereo "
                    "(monocular sequences always use it; sets camera: mono); the scale is "
                    "then unknown")
+    p.add_argument("--refine", action="store_true", default=None,
+                   help="refine the stereo VO offline with pycolmap (rig bundle adjustment "
+                   "of the keyframes; sets refine.enabled: true): trajectory.kitti.txt, "
+                   "trajectory.tum and graph.g2o in --out are the refined ones, vo/ keeps the "
+                   "VO pass; a refinement that fails keeps the VO pass and the report says why")
     p.add_argument("--replace", action="store_true",
                    help="with --map: if the map holds this recording already (recognised by "
                    "content, not path), replace that session instead of refusing")
@@ -59,7 +64,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="replace --out even if it holds files fabslam did not write")
     p.add_argument("--gps", type=Path, default=None,
                    help="GPS log to fuse (ENU CSV, NMEA GGA, KITTI OXTS folder, lat/lon CSV); "
-                   "its frame and clock offset are estimated")
+                   "its frame and clock offset are estimated (with --map: in the map's one ENU "
+                   "frame, stored with the session; a session without closures joins the map "
+                   "through it)")
     add_config_option(p, "run")
     add_dense_arguments(p)
     p.set_defaults(handler=_cmd_run)
@@ -72,16 +79,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise usage_error(args, "run: give --out DIR, --map MAPDIR, or both")
     if args.map is not None and args.out is None and dense_config(args) is not None:
         raise usage_error(args, "run: --cloud/--scores write into --out; give --out DIR too")
-    if args.map is not None and args.gps is not None:
-        raise usage_error(args, "run: --gps fuses one session; it cannot be combined with --map")
+    if args.map is not None and args.refine:
+        raise usage_error(args, "run: --refine refines a run folder (--out), not a map (--map)")
     config = resolve_config(args, "run", {"loops.enabled": False if args.no_loops else None,
-                                          "camera": "mono" if args.mono else None})
+                                          "camera": "mono" if args.mono else None,
+                                          "refine.enabled": True if args.refine else None})
     dense = dense_config(args)
     with ProgressBar("VO", enabled=not args.quiet) as bar, \
             ProgressBar("dense", enabled=not args.quiet) as dense_bar:
         if args.map is not None:
             summary = run_into_map(args.sequence, args.map, config, fmt=args.format,
-                                   frames=args.frames, vocabulary=args.vocab, export=args.out,
+                                   frames=args.frames, vocabulary=args.vocab, gps=args.gps,
+                                   export=args.out,
                                    progress=bar, replace_existing=args.replace,
                                    wait=not args.no_wait, force=args.force, dense=dense,
                                    scores=args.scores, dense_progress=dense_bar).as_dict()
