@@ -54,9 +54,9 @@ def main() -> dict:
     ap.add_argument("--sessions", type=int, default=8)
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--workers", type=int, default=2)
-    # Seed 1: on seed 0's 120-frame town the third session's join fails in the backend
-    # (gtsam: indeterminate system in the PCM residual check's marginals, in `run --map` as
-    # in `batch`), a limitation of the joins that this benchmark does not measure.
+    # Seed 1: when this benchmark was written, seed 0's third join failed in gtsam (an
+    # indeterminate system in the PCM residual check's marginals, with `run --map` as with
+    # `batch`; it joins since main's chordal-start fix); kept so that runs compare.
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
     size = {"width": 480, "height": 144, "write_depth": False}
