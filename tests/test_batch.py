@@ -146,6 +146,7 @@ def test_a_failing_sequence_is_reported_the_others_join_exit_1(world, tmp_path, 
     assert _snapshot(out) == before
 
 
+@pytest.mark.slow
 def test_unreachable_scheduler_is_one_clear_error_before_any_work(tmp_path, capsys) -> None:
     rng = np.random.default_rng(0)
     sets = [rng.random((50, 128), dtype=np.float32) for _ in range(4)]

@@ -89,6 +89,7 @@ def _hold(path: Path, ready, release) -> None:
         release.wait(60)
 
 
+@pytest.mark.slow
 def test_adding_a_session_links_the_session_files_it_did_not_change(world, tmp_path: Path
                                                                    ) -> None:
     """Each addition writes the new session, not every session again (issue 14: the map's

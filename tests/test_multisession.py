@@ -270,6 +270,7 @@ def test_corridor_sessions_join_save_load_and_export(tmp_path: Path) -> None:
         assert rec["ate_alone_m"] < 0.02
 
 
+@pytest.mark.slow
 def test_map_from_run_is_the_first_addition_of_the_run(tmp_path: Path) -> None:
     """A one-session map made from a finished run (its loops and FAB-MAP trace, not searched
     again: what the demo does) equals `join_sessions(None, [session])`: the same poses,

@@ -89,6 +89,7 @@ def test_tracks_follow_the_true_correspondences() -> None:
     assert np.bincount(tracks.track).min() >= 2
 
 
+@pytest.mark.slow
 def test_refinement_removes_most_of_a_drift_and_stays_metric() -> None:
     rng = np.random.default_rng(0)
     T_true, feats = _scene(rng)

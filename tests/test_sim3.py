@@ -299,6 +299,7 @@ def test_keyframe_refuses_landmarks_of_the_wrong_shape() -> None:
 
 
 # ---- the monocular VO's keyframes carry what a Sim(3) closure needs -------------------------
+@pytest.mark.slow
 def test_mono_keyframes_carry_landmarks_that_verify_consecutive_keyframes() -> None:
     """On the rendered corridor: each keyframe's landmarks reproject onto its keypoints, and
     two consecutive keyframes (same unit) verify with scale 1 and the VO's relative pose."""
