@@ -339,7 +339,7 @@ def test_export_during_replacement_reads_one_version(world, tmp_path: Path,
     path = tmp_path / "map"
     save_map(path, _map(world, [0]))
     newer = _map(world, [0, 1])
-    from backend.maps import sessions as mod
+    from backend.maps import storage as mod
 
     real = mod._load_parts
     swapped = queue.SimpleQueue()
