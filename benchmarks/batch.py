@@ -78,7 +78,7 @@ def main() -> dict:
     # Where a sequential join's time goes: PCM (backend.graph.pcm.pcm_filter, looked up at
     # each call by backend.graph.optimize) inside the whole robust optimisation.
     import backend.graph.pcm as pcm_module
-    import fabslam.app.multisession as multisession
+    import fabslam.app.mapjoin as mapjoin
 
     spent = {"pcm_s": 0.0, "optimize_s": 0.0}
 
@@ -91,9 +91,9 @@ def main() -> dict:
                 spent[what] += time.perf_counter() - t
         return wrapper
 
-    real_pcm, real_opt = pcm_module.pcm_filter, multisession.optimize
+    real_pcm, real_opt = pcm_module.pcm_filter, mapjoin.optimize
     pcm_module.pcm_filter = timed(real_pcm, "pcm_s")
-    multisession.optimize = timed(real_opt, "optimize_s")
+    mapjoin.optimize = timed(real_opt, "optimize_s")
 
     t0, c0 = time.perf_counter(), _cpu_s()
     joins = []
@@ -108,7 +108,7 @@ def main() -> dict:
                       + u.timings_s["optimisation"],
                       "frontend_s": u.timings_s["frontend"], **spent})
     wall_seq, cpu_seq = time.perf_counter() - t0, _cpu_s() - c0
-    pcm_module.pcm_filter, multisession.optimize = real_pcm, real_opt
+    pcm_module.pcm_filter, mapjoin.optimize = real_pcm, real_opt
 
     t0, c0 = time.perf_counter(), _cpu_s()
     report = run_batch(seqs, maps["batch"], config, vocabulary=vocab, workers=args.workers)
