@@ -68,6 +68,8 @@ Two inference paths compute the same numbers:
   seen. A query touches only the places that share active words.
 
 Everything is in log space; the posterior is normalised with logsumexp.
+
+Size (over 500 lines, one algorithm): the FAB-MAP model and its inference, above.
 """
 
 from __future__ import annotations

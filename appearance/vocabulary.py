@@ -15,6 +15,9 @@ the index returns the exact nearest word.
 File format (.npz, no pickles): `format_version`, `kind`, `descriptor`, the words and index,
 the Chow-Liu tree, the training images' word lists (FAB-MAP samples its new-place models from
 them), optional training GIST descriptors, and training statistics as JSON.
+
+Size (over 500 lines, one cohesive piece): the `Vocabulary` record, its training and its file
+format.
 """
 
 from __future__ import annotations

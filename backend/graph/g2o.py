@@ -28,6 +28,9 @@ This is the only g2o parser: `fabslam optimize` builds its gtsam factors from th
 here (`backend.graph.gtsam_convert.build_factor_graph`), not from gtsam.readG2o. Parsing is
 vectorised (records grouped by one C-level scan per tag, one `numpy.loadtxt` per record type);
 only when that fails is the file re-read line by line to name the offending line.
+
+Size (over 500 lines, one cohesive piece): one file format, its vectorised parser with the
+line-numbered fallback, and its writer.
 """
 
 from __future__ import annotations

@@ -8,6 +8,9 @@
 * `PoseGraph` -> ``gtsam.NonlinearFactorGraph`` + ``gtsam.Values`` and estimates back.
 
 Keys: vertex (session s, index i) is ``gtsam.symbol(chr(ord('a') + s), i)``.
+
+Size (over 500 lines, one cohesive piece): the one boundary between numpy poses and gtsam
+types, kept in one module so that gtsam stays behind it.
 """
 
 from __future__ import annotations

@@ -18,6 +18,9 @@ rectangles that face away (closed boxes only) or lie outside the horizontal fiel
 Textures are then looked up with `cv2.remap` (bilinear) in a mip-mapped atlas, the ground in a
 town-wide image times a tileable grain. Photometry (sun shading per facade orientation, haze,
 exposure, gamma, optical blur, sensor noise) is applied last and never moves geometry.
+
+Size (over 500 lines, one algorithm): the column-wise ray casting above and the photometry
+applied to its result.
 """
 
 from __future__ import annotations

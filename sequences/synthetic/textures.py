@@ -7,6 +7,10 @@ aliasing is part of the design. What makes each building distinct is its own ran
 tones, sign texts and grime.
 
 All randomness comes from the `numpy.random.Generator` passed in.
+
+Size (over 500 lines, one cohesive piece): the texture generator (motifs, noise, facades,
+signs, vehicles, ground) and the atlas they are packed into, drawn from one generator in a
+fixed order.
 """
 
 from __future__ import annotations
