@@ -5,27 +5,9 @@ graph vertices (s, k), k its keyframe ids (gtsam symbol 'a' + s). Sessions joine
 loop closures form a component and share one frame; a session with no closure to the others
 is its own component, kept in its own frame (reported, never forced into a wrong one).
 
-On disk (format "fabslam-map", version MAP_VERSION), one folder:
-
-    map.json              format, version, camera, sessions (name, source, counts), creator
-    vocabulary.npz        the vocabulary every session's words were quantised with
-    graph.npz             the pose graph of all sessions (arrays of `PoseGraph`, lossless)
-    loops.csv             every loop candidate, within and across sessions
-    sessions/NN.npz       per session: keyframes (poses, times, features, stereo points),
-                          appearance descriptors (float16) and word lists, per-frame references
-                          and timestamps, ground truth when it was found, GPS fixes (in the
-                          map's ENU frame) and their clock shift when the session had GPS
-
-GPS (optional keys, so maps written before them read unchanged and the version stays 1):
-map.json "gps" holds the map's one ENU frame (the geodetic origin set by the first session
-with a geodetic log, or null for a local ENU log), T_enu_w (the GPS-linked component's frame
-in ENU) and the sessions joined through GPS; each session record's "gps" names its log.
-
-The whole folder is written under a temporary sibling name and switched in when complete
-(`fabslam.core.atomic`), so an interrupted write leaves the previous map intact. map.json
-carries a random `write_id` per write: a reader that finds the same id before and after
-reading the parts has read one version, not a mix. One writer at a time: `update_map` holds
-the map's lock for the whole read-modify-write.
+On disk (format "fabslam-map", version MAP_VERSION), one folder: map.json, vocabulary.npz,
+graph.npz, loops.csv and sessions/NN.npz, written atomically, read as one version, one
+writer at a time (`update_map`); the layout is described in `backend.maps.storage`.
 
 The records and the component bookkeeping are `backend.maps.records`, the folder on disk
 `backend.maps.storage`; every public name of both is importable from here, as before.

@@ -5,24 +5,12 @@ module checks the claim with geometry and, when it holds, measures the relative 
 pose graph uses as a loop edge (a = match, b = query, T_a_b = pose of the query's cam0 in the
 match's cam0 frame, so that ``p_in_a = T_a_b @ p_in_b``).
 
-Stereo keyframes (both with `points_c`):
-    1. ORB matching (mutual nearest neighbours + ratio test).
-    2. Forward PnP RANSAC: the query's pixels against the match's triangulated points.
-    3. Reverse PnP RANSAC: the match's pixels against the query's triangulated points. The two
-       estimates come from independent 3-D data; a place that only looks alike (repeated
-       facades, aliasing) rarely yields the same rigid motion both ways.
-    4. Joint refinement: a two-view stereo bundle adjustment (`vo_frontend.bundle`) with the
-       match's pose fixed, every inlier seen in stereo where it has depth; the information is
-       the query pose's Hessian with the landmarks marginalised. Stereo depth uncertainty
-       (sigma_z = z^2 / (f b) * sigma_disparity) is thereby propagated exactly to first order,
-       because each stereo observation constrains (u, v, u_right) with the pixel noise.
-    5. Inlier count, inlier ratio, spatial spread and optional sanity limits.
-
-Monocular keyframes: essential matrix (USAC RANSAC) + cheirality (`recoverPose`), a homography
-degeneracy test (a dominant plane takes the homography's pose instead), Gauss-Newton
-refinement of the Sampson error over rotation and translation direction. The translation
-comes back with unit norm, the information has (near) zero weight along it and the result is
-marked ``scale_free``; see `Verification.with_scale`.
+Stereo keyframes (both with `points_c`): forward and reverse PnP RANSAC, which must agree,
+then a joint two-view stereo bundle adjustment whose Hessian gives the information
+(`vo_frontend.verify.stereo`). Monocular keyframes: an essential matrix (or, for a dominant
+plane, a homography) refined on the Sampson error, the translation's scale left free
+(`vo_frontend.verify.mono`); with the keyframes' landmarks, a Sim(3) fit whose scale corrects
+the monocular drift (`vo_frontend.verify.sim3`).
 
 Information matrices are 6x6 in GTSAM order (rotation rad, then translation m) for the right
 perturbation T_a_b * Exp(xi), the convention of `vo_frontend.keyframes`.
