@@ -211,8 +211,9 @@ def join_into_map(
 ) -> tuple[SessionMap, MapUpdate]:
     """Join new sessions (with their own graph and loops, or fresh VO graphs) to a map;
     FAB-MAP's best candidate of every query is appended to `trace` if given
-    (`pipeline.detect_loops`). Sessions with GPS are fused in the map's ENU frame (`smap`'s,
-    else `gps_frame`) after the closures are judged (`gpsmap.fuse_map_gps`)."""
+    (`fabslam.app.loopclosing.detect_loops`). Sessions with GPS are fused in the map's ENU
+    frame (`smap`'s, else `gps_frame`) after the closures are judged
+    (`gpsmap.fuse_map_gps`)."""
     old_sessions = list(smap.sessions) if smap else []
     n_old = len(old_sessions)
     if smap is not None:
