@@ -30,6 +30,7 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -55,8 +56,12 @@ def _cpu(fn):  # -> (result, cpu_s)
     return out, time.process_time() - c0
 
 
-def _run_row(path: Path, out: Path, refine: bool) -> dict:
-    config = RunConfig(refine=RefineConfig(enabled=refine))
+def _run_row(path: Path, out: Path, refine: bool, source: str = "landmarks",
+             setting: tuple[str, float] | None = None) -> dict:
+    rc = RefineConfig(enabled=refine, track_source=source)  # type: ignore[arg-type]
+    if setting is not None:
+        rc = replace(rc, **{setting[0]: type(getattr(rc, setting[0]))(setting[1])})
+    config = RunConfig(refine=rc)
     summary, cpu = _cpu(lambda: run_sequence(path, out, config, force=True))
     report = json.loads((out / "report.json").read_text())
     m = report["metrics"] or {}
@@ -71,17 +76,25 @@ def _run_row(path: Path, out: Path, refine: bool) -> dict:
             "mean_reprojection_px_before", "mean_reprojection_px_after", "cpu_s")}
     seq = open_sequence(path)
     T = read_kitti_poses(out / "trajectory.kitti.txt")
-    row["scale_sim3"] = _metrics(seq, T, "sim3", np.ones(n, bool)).get("scale")
+    sim3 = _metrics(seq, T, "sim3", np.ones(n, bool))
+    row["scale_sim3"] = sim3.get("scale")
+    row["ate_sim3_m"] = sim3.get("ate_rmse_m")
     return row
 
 
-def bench(path: Path, with_pycolmap: bool, work: Path) -> dict:
+def bench(path: Path, with_pycolmap: bool, work: Path, sources: list[str],
+          settings: list[tuple[str, float] | None]) -> dict:
     seq = open_sequence(path)
     n = len(seq)
     out: dict = {"sequence": str(path), "frames": n,
                  "load_average": os.getloadavg()}
     out["vo"] = _run_row(path, work / "vo", refine=False)
-    out["refine"] = _run_row(path, work / "refine", refine=True)
+    for source in sources:
+        for setting in settings:
+            key = "refine" if (source, setting) == (sources[0], settings[0]) else (
+                f"refine_{source}" + ("" if setting is None else f"_{setting[0]}={setting[1]:g}"))
+            out[key] = _run_row(path, work / key, True, source, setting)
+            out[key]["track_source"] = source
     if with_pycolmap:
         with tempfile.TemporaryDirectory() as tmp:
             (T_c, valid, note), cpu = _cpu(lambda: pycolmap_incremental(seq, Path(tmp)))
@@ -103,7 +116,18 @@ def main() -> dict:
     ap.add_argument("--no-pycolmap", action="store_true", help="skip the pycolmap anchor")
     ap.add_argument("--town", default=None,
                     help="comma-separated seeds: synthetic-town sessions instead (no pycolmap)")
+    ap.add_argument("--sources", default="landmarks",
+                    help="comma-separated track sources to refine with (landmarks, guided); "
+                         "the first is the 'refine' row")
+    ap.add_argument("--sweep", default="",
+                    help="FIELD=V1,V2,...: refine rows with each value of that RefineConfig "
+                         "field (e.g. loss_scale_px=0.5,1,2); default: the config's")
     args = ap.parse_args()
+    sources = args.sources.split(",")
+    settings: list[tuple[str, float] | None] = [None]
+    if args.sweep:
+        name, values = args.sweep.split("=", 1)
+        settings = [(name, float(v)) for v in values.split(",")]
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
@@ -118,7 +142,7 @@ def main() -> dict:
                 paths.append(town / "sequences" / "00")
         for k, p in enumerate(paths):
             (work / str(k)).mkdir()
-            results.append(bench(p, with_pycolmap, work / str(k)))
+            results.append(bench(p, with_pycolmap, work / str(k), sources, settings))
     return {
         "benchmark": "offline refinement (--refine)",
         "targets": {"kitti06_refine_ate_se3_m": 0.02, "refine_cpu_ratio_to_pycolmap": 1 / 3},

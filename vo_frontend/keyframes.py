@@ -55,6 +55,12 @@ class Keyframe:
             own, drifting, unit of length), NaN rows where the feature has no triangulated
             landmark; None for stereo input. What a Sim(3) loop closure aligns
             (`vo_frontend.verify.verify_sim3`).
+        track_ids: (M,) int64 ids of the VO's landmarks observed at this keyframe (stereo
+            VO: the Lucas-Kanade tracks, one id per landmark across all the keyframes that
+            saw it); None where the VO does not expose them. What the offline refinement
+            joins into long tracks (`backend.refine.tracks.landmark_tracks`).
+        track_uvr: (M, 3) float64 their observations: left pixel (u, v) and the right image's
+            u of the stereo match (NaN where the right image has none).
     """
 
     id: int
@@ -66,6 +72,8 @@ class Keyframe:
     descriptors: np.ndarray
     points_c: np.ndarray | None = None
     landmarks_c: np.ndarray | None = None
+    track_ids: np.ndarray | None = None
+    track_uvr: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "T_w_c", _check_pose(self.T_w_c, f"Keyframe {self.id}"))
@@ -81,6 +89,13 @@ class Keyframe:
         if self.landmarks_c is not None and self.landmarks_c.shape != (n, 3):
             raise FabslamError(
                 f"Keyframe {self.id}: landmarks_c {self.landmarks_c.shape}, expected ({n}, 3)"
+            )
+        if (self.track_ids is None) != (self.track_uvr is None) or (
+                self.track_ids is not None and self.track_uvr is not None
+                and self.track_uvr.shape != (len(self.track_ids), 3)):
+            raise FabslamError(
+                f"Keyframe {self.id}: track_ids and track_uvr must come together, (M,) and "
+                "(M, 3)"
             )
 
 

@@ -264,10 +264,11 @@ class StereoVO:
         """The keyframes, edges and per-frame poses so far."""
         kfs = []
         described = [d.result() if isinstance(d, Future) else d for d in self._kf_desc]
-        for k, (T_w_c, (fi, t, seg), (uv, des, p_c)) in enumerate(
-            zip(self._kf_T_w_c, self._kf_meta, described, strict=True)
+        for k, (T_w_c, (fi, t, seg), (uv, des, p_c), (lm, uvr)) in enumerate(
+            zip(self._kf_T_w_c, self._kf_meta, described, self._kf_obs, strict=True)
         ):
-            kfs.append(Keyframe(k, fi, t, T_w_c, seg, uv, des, p_c))
+            kfs.append(Keyframe(k, fi, t, T_w_c, seg, uv, des, p_c, track_ids=lm.copy(),
+                                track_uvr=uvr.copy()))
         edges = odometry_edges(kfs, self._kf_info)
         return VOResult(
             tuple(kfs),

@@ -15,7 +15,13 @@ from typing import Any, Literal, get_args
 
 import numpy as np
 
-from backend.refine.tracks import KeyframeFeatures, TrackConfig, build_tracks, keyframe_pairs
+from backend.refine.tracks import (
+    KeyframeFeatures,
+    TrackConfig,
+    Tracks,
+    build_tracks,
+    keyframe_pairs,
+)
 from fabslam.core.camera import StereoCamera
 from fabslam.core.errors import ConfigError, RefineError
 from fabslam.core.geometry import inverse
@@ -23,6 +29,9 @@ from fabslam.core.geometry import inverse
 #: pycolmap's robust losses by name.
 RobustLoss = Literal["trivial", "huber", "soft_l1", "cauchy"]
 LOSSES: tuple[str, ...] = get_args(RobustLoss)
+#: Where the tracks come from: the VO's landmark ids, or guided matching of place features.
+TrackSource = Literal["landmarks", "guided"]
+TRACK_SOURCES: tuple[str, ...] = get_args(TrackSource)
 
 
 @dataclass(frozen=True)
@@ -35,7 +44,11 @@ class RefineConfig:
 
     Attributes:
         enabled: refine after the VO pass (the `--refine` option).
-        tracks: guided matching between keyframes.
+        track_source: "landmarks": the stereo VO's own landmark tracks (LK across every
+            frame, with their stereo matches; `landmark_tracks`); "guided": guided ORB
+            matching of the keyframes' place features (`build_tracks`, settings in
+            `tracks`). TRACK_SOURCE_NOTE
+        tracks: guided matching between keyframes (track_source "guided").
         loss: pycolmap's robust loss of the bundle adjustment. Town, 3 neighbours: Cauchy
             1.05x, no robust loss 1.08x.
         loss_scale_px: its scale (px): residuals beyond it are down-weighted. Town, 16
@@ -64,6 +77,7 @@ class RefineConfig:
     """
 
     enabled: bool = False
+    track_source: TrackSource = "landmarks"
     tracks: TrackConfig = field(default_factory=TrackConfig)
     loss: RobustLoss = "cauchy"
     loss_scale_px: float = 1.0
@@ -78,6 +92,9 @@ class RefineConfig:
     threads: int = 1
 
     def __post_init__(self) -> None:
+        if self.track_source not in TRACK_SOURCES:
+            raise ConfigError(f"RefineConfig.track_source must be one of {TRACK_SOURCES}, "
+                              f"found {self.track_source!r}")
         if self.loss not in LOSSES:
             raise ConfigError(f"RefineConfig.loss must be one of {LOSSES}, found {self.loss!r}")
         if self.loss_scale_px <= 0 or self.max_reproj_px <= 0 or self.min_tri_angle_deg < 0:
@@ -144,6 +161,7 @@ def refine_stereo_keyframes(
     loop_pairs: np.ndarray,
     camera: StereoCamera,
     config: RefineConfig | None = None,
+    tracks: Tracks | None = None,
 ) -> RefineResult:
     """Refine stereo keyframe poses by a rig bundle adjustment in pycolmap.
 
@@ -155,6 +173,8 @@ def refine_stereo_keyframes(
         loop_pairs: (L, 2) keyframe ids of verified loop closures.
         camera: the rectified stereo camera (its baseline is held fixed).
         config: refinement settings.
+        tracks: the tracks over `features` when known (the VO's landmarks,
+            `landmark_tracks`); None: built by guided matching (`build_tracks`).
 
     Returns:
         The refined poses, which keyframes were registered, and the report.
@@ -176,9 +196,12 @@ def refine_stereo_keyframes(
         raise RefineError(f"refine: {k} keyframe(s); at least 2 are needed")
     left = camera.left
     b = camera.baseline_m
-    pairs = keyframe_pairs(np.asarray(segments), np.asarray(loop_pairs).reshape(-1, 2),
-                           cfg.tracks.neighbours)
-    tracks = build_tracks(features, T_w_c, pairs, left, cfg.tracks)
+    if tracks is None:
+        pairs = keyframe_pairs(np.asarray(segments), np.asarray(loop_pairs).reshape(-1, 2),
+                               cfg.tracks.neighbours)
+        tracks = build_tracks(features, T_w_c, pairs, left, cfg.tracks)
+    else:
+        pairs = np.empty((0, 2), np.int64)
     # Observations: left always, right where the feature has stereo depth (u_R = u - f b / z,
     # the VO's own stereo match).
     uv_l = np.concatenate([f.uv for f in features])

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from fabslam.core.camera import PinholeCamera
+from fabslam.core.camera import PinholeCamera, StereoCamera
 from fabslam.core.errors import ConfigError
 from fabslam.core.geometry import inverse, transform_points
 
@@ -213,4 +213,49 @@ def build_tracks(
     keep = counts[inv] >= 2
     _, track = np.unique(roots[keep], return_inverse=True)
     return Tracks(track.astype(np.int64), node_kf[keep], node_feat[keep],
+                  int(track.max()) + 1 if keep.any() else 0)
+
+
+def landmark_features(track_uvr: np.ndarray, camera: StereoCamera) -> KeyframeFeatures:
+    """A keyframe's VO landmark observations as refinement features.
+
+    Args:
+        track_uvr: (M, 3) left pixel (u, v) and right-image u of the stereo match (NaN where
+            none), as the stereo VO records them (`Keyframe.track_uvr`).
+        camera: the rectified stereo camera.
+
+    Returns:
+        The features: uv the left pixels, points_c from the disparity (NaN rows without a
+        positive one), descriptors zero (these are joined by landmark id, never matched).
+    """
+    uvr = np.asarray(track_uvr, np.float64).reshape(-1, 3)
+    disp = uvr[:, 0] - uvr[:, 2]
+    ok = np.isfinite(disp) & (disp > 0)
+    z = np.where(ok, camera.fb / np.where(ok, disp, 1.0), np.nan)
+    p_c = camera.left.backproject(uvr[:, :2], np.where(ok, z, 1.0))
+    p_c[~ok] = np.nan
+    return KeyframeFeatures(uvr[:, :2].copy(), np.zeros((len(uvr), 32), np.uint8), p_c)
+
+
+def landmark_tracks(track_ids: Sequence[np.ndarray]) -> Tracks:
+    """Tracks from the VO's own landmark ids: every landmark seen by >= 2 keyframes is one
+    track (its Lucas-Kanade track, as long as the VO followed it), no matching.
+
+    Args:
+        track_ids: per keyframe, (M_k,) landmark ids of its observations (`Keyframe.track_ids`;
+            an id appears at most once per keyframe).
+
+    Returns:
+        The tracks; `feature` indexes each keyframe's observations in the given order.
+    """
+    kf = np.concatenate([np.full(len(ids), k, np.int64) for k, ids in enumerate(track_ids)]
+                        or [np.empty(0, np.int64)])
+    feat = np.concatenate([np.arange(len(ids), dtype=np.int64) for ids in track_ids]
+                          or [np.empty(0, np.int64)])
+    lm = np.concatenate([np.asarray(ids, np.int64) for ids in track_ids]
+                        or [np.empty(0, np.int64)])
+    uniq, inv, counts = np.unique(lm, return_inverse=True, return_counts=True)
+    keep = counts[inv] >= 2
+    _, track = np.unique(inv[keep], return_inverse=True)
+    return Tracks(track.astype(np.int64), kf[keep], feat[keep],
                   int(track.max()) + 1 if keep.any() else 0)

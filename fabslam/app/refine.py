@@ -17,6 +17,7 @@ from dataclasses import replace
 import numpy as np
 
 from backend.refine import KeyframeFeatures, RefineConfig, refine_stereo_keyframes
+from backend.refine.tracks import landmark_features, landmark_tracks
 from fabslam.app.pipeline import RunResult, evaluate_frames
 from fabslam.core.camera import StereoCamera
 from fabslam.core.errors import ConfigError, RefineError
@@ -68,18 +69,26 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
     report["vo_pass"] = {"metrics": result.report.get("metrics")}
     notes = list(report.get("notes", []))
     try:
-        if any(kf.points_c is None or len(kf.keypoints) == 0 for kf in vo.keyframes):
-            raise RefineError("refine: keyframes without place features (run the VO with "
-                              "RunConfig.refine.enabled)")
-        features = [KeyframeFeatures(kf.keypoints.astype(np.float64), kf.descriptors,
-                                     np.asarray(kf.points_c, np.float64))
-                    for kf in vo.keyframes]
+        tracks = None
+        if config.track_source == "landmarks":
+            if any(kf.track_ids is None or kf.track_uvr is None for kf in vo.keyframes):
+                raise RefineError("refine: keyframes without the VO's landmark tracks")
+            features = [landmark_features(np.asarray(kf.track_uvr), seq.camera)
+                        for kf in vo.keyframes]
+            tracks = landmark_tracks([np.asarray(kf.track_ids) for kf in vo.keyframes])
+        else:
+            if any(kf.points_c is None or len(kf.keypoints) == 0 for kf in vo.keyframes):
+                raise RefineError("refine: keyframes without place features (run the VO "
+                                  "with RunConfig.refine.enabled)")
+            features = [KeyframeFeatures(kf.keypoints.astype(np.float64), kf.descriptors,
+                                         np.asarray(kf.points_c, np.float64))
+                        for kf in vo.keyframes]
         loops = np.array([(c.query[1], c.match[1]) for c in result.loops
                           if c.verified and c.accepted and c.query[0] == c.match[0] == 0],
                          np.int64).reshape(-1, 2)
         refined = refine_stereo_keyframes(
             T_w_kf, features, np.array([kf.segment for kf in vo.keyframes]), loops,
-            seq.camera, config)
+            seq.camera, config, tracks)
     except RefineError as e:
         logger.warning("%s; the VO pass is kept as the trajectory", e)
         notes.append(f"refinement failed, VO pass kept: {e}")
