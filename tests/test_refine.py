@@ -17,7 +17,13 @@ from scene import kitti_layout
 
 from backend.evaluation.metrics import compare
 from backend.refine import KeyframeFeatures, RefineConfig, refine_stereo_keyframes
-from backend.refine.tracks import TrackConfig, build_tracks, keyframe_pairs
+from backend.refine.tracks import (
+    TrackConfig,
+    build_tracks,
+    keyframe_pairs,
+    landmark_features,
+    landmark_tracks,
+)
 from fabslam.app.pipeline import RunConfig
 from fabslam.app.run import run_sequence
 from fabslam.cli.main import main
@@ -29,9 +35,11 @@ from fabslam.core.poses_io import Trajectory, read_kitti_poses
 KITTI_LIKE = StereoCamera(PinholeCamera(700.0, 700.0, 600.0, 180.0, 1200, 360), 0.54)
 
 
-def _scene(rng: np.random.Generator, k: int = 12, n_points: int = 3000, step_m: float = 1.5,
-           noise_px: float = 0.3) -> tuple[np.ndarray, list[KeyframeFeatures]]:
-    """True keyframe poses (k, 4, 4) and their features (stereo points from noisy disparity)."""
+def _scene_ids(rng: np.random.Generator, k: int = 12, n_points: int = 3000,
+               step_m: float = 1.5, noise_px: float = 0.3,
+               ) -> tuple[np.ndarray, list[KeyframeFeatures], list[np.ndarray]]:
+    """True keyframe poses (k, 4, 4), their features (stereo points from noisy disparity)
+    and each feature's point id (what the VO's landmark ids are)."""
     cam = KITTI_LIKE.left
     T_w_c = np.stack([make_pose(so3_exp(np.array([0.0, 0.01 * i, 0.0])),
                                 np.array([0.02 * i * i, 0.0, step_m * i])) for i in range(k)])
@@ -39,7 +47,7 @@ def _scene(rng: np.random.Generator, k: int = 12, n_points: int = 3000, step_m: 
     p_w = np.column_stack([rng.uniform(-15, 15, n_points), rng.uniform(-3, 2, n_points),
                            rng.uniform(4, length + 30, n_points)])
     desc = rng.integers(0, 256, (n_points, 32), dtype=np.uint8)
-    feats = []
+    feats, ids = [], []
     for T in T_w_c:
         p_c = (p_w - T[:3, 3]) @ T[:3, :3]
         z = p_c[:, 2]
@@ -58,6 +66,14 @@ def _scene(rng: np.random.Generator, k: int = 12, n_points: int = 3000, step_m: 
         pts = cam.backproject(uv_obs, np.where(np.isfinite(depth), depth, 1.0))
         pts[~np.isfinite(depth)] = np.nan
         feats.append(KeyframeFeatures(uv_obs, d, pts))
+        ids.append(idx.astype(np.int64))
+    return T_w_c, feats, ids
+
+
+def _scene(rng: np.random.Generator, k: int = 12, n_points: int = 3000, step_m: float = 1.5,
+           noise_px: float = 0.3) -> tuple[np.ndarray, list[KeyframeFeatures]]:
+    """True keyframe poses (k, 4, 4) and their features (stereo points from noisy disparity)."""
+    T_w_c, feats, _ = _scene_ids(rng, k, n_points, step_m, noise_px)
     return T_w_c, feats
 
 
@@ -126,6 +142,44 @@ def test_a_keyframe_without_points_is_carried_by_its_neighbour() -> None:
     assert np.allclose(rel_vo, rel_new, atol=1e-9) or np.allclose(rel_vo6, rel_new6, atol=1e-9)
 
 
+def test_landmark_tracks_join_observations_by_id() -> None:
+    tracks = landmark_tracks([np.array([5, 7, 9]), np.array([7, 3, 5]), np.array([9, 11])])
+    # Landmarks 5, 7, 9 are seen twice; 3 and 11 once (no track).
+    assert tracks.n_tracks == 3
+    obs = sorted(zip(tracks.track.tolist(), tracks.keyframe.tolist(),
+                     tracks.feature.tolist(), strict=True))
+    assert obs == [(0, 0, 0), (0, 1, 2), (1, 0, 1), (1, 1, 0), (2, 0, 2), (2, 2, 0)]
+    assert landmark_tracks([np.empty(0, np.int64)]).n_tracks == 0
+
+
+def test_landmark_features_triangulate_the_stereo_match() -> None:
+    cam = KITTI_LIKE
+    p_c = np.array([[1.0, -0.5, 10.0], [-2.0, 0.3, 25.0]])
+    uv = cam.left.project(p_c)
+    uvr = np.column_stack([uv, uv[:, 0] - cam.fb / p_c[:, 2]])
+    uvr = np.vstack([uvr, [100.0, 50.0, np.nan], [100.0, 50.0, 101.0]])  # none; negative
+    f = landmark_features(uvr, cam)
+    np.testing.assert_allclose(f.points_c[:2], p_c, atol=1e-9)
+    assert np.isnan(f.points_c[2:]).all()
+    np.testing.assert_array_equal(f.uv, uvr[:, :2])
+
+
+def test_refinement_on_landmark_tracks_removes_most_of_a_drift() -> None:
+    # The scene's observations as landmark observations (u, v, uR) with their ids.
+    rng = np.random.default_rng(4)
+    T_true, feats, ids = _scene_ids(rng)
+    T_vo = _drift(T_true, rng)
+    lm_feats = [landmark_features(np.column_stack(
+        [f.uv, f.uv[:, 0] - KITTI_LIKE.fb / f.points_c[:, 2]]), KITTI_LIKE) for f in feats]
+    before = _ate(T_vo, T_true)["ate_rmse_m"]
+    out = refine_stereo_keyframes(T_vo, lm_feats, np.zeros(len(T_vo), int), np.empty((0, 2)),
+                                  KITTI_LIKE, tracks=landmark_tracks(ids))
+    assert out.registered.all()
+    assert out.report["pairs_matched"] == 0  # no matching: the ids are the tracks
+    assert _ate(out.T_w_c, T_true)["ate_rmse_m"] < 0.25 * before
+    assert _ate(out.T_w_c, T_true, "sim3")["scale"] == pytest.approx(1.0, abs=1e-3)
+
+
 def test_too_little_to_adjust_is_a_refine_error() -> None:
     rng = np.random.default_rng(3)
     _, feats = _scene(rng, k=3, n_points=30)
@@ -144,6 +198,8 @@ def test_refine_config_is_checked() -> None:
         RefineConfig(max_reproj_px=0.0)
     with pytest.raises(ConfigError, match="radius_px"):
         TrackConfig(radius_px=-1.0)
+    with pytest.raises(ConfigError, match="track_source"):
+        RefineConfig(track_source="orb")  # type: ignore[arg-type]
 
 
 # ---- fabslam run --refine on a rendered corridor (KITTI layout) -----------------------------
@@ -210,3 +266,17 @@ def test_pairs_are_neighbours_within_a_segment_and_the_loops() -> None:
     segments = np.array([0, 0, 0, 1, 1])
     pairs = keyframe_pairs(segments, np.array([[4, 0], [2, 2]]), 2)
     assert pairs.tolist() == [[0, 1], [0, 2], [0, 4], [1, 2], [3, 4]]
+
+
+def test_keyframe_track_fields_come_together() -> None:
+    from fabslam.core.errors import FabslamError
+    from vo_frontend.keyframes import Keyframe
+
+    empty = (np.empty((0, 2), np.float32), np.empty((0, 32), np.uint8))
+    Keyframe(0, 0, 0.0, np.eye(4), 0, *empty, track_ids=np.arange(3),
+             track_uvr=np.zeros((3, 3)))
+    with pytest.raises(FabslamError, match="track_ids and track_uvr"):
+        Keyframe(0, 0, 0.0, np.eye(4), 0, *empty, track_ids=np.arange(3))
+    with pytest.raises(FabslamError, match="track_ids and track_uvr"):
+        Keyframe(0, 0, 0.0, np.eye(4), 0, *empty, track_ids=np.arange(3),
+                 track_uvr=np.zeros((2, 3)))
