@@ -123,6 +123,11 @@ class VOResult:
         profile: per stage, wall and CPU seconds (of the tracking thread, where the stages
             run) and the number of calls: "track" and "pnp" run once a tracked frame,
             "stereo" and "ba" once a keyframe.
+        frame_tracks: per input frame that was tracked but is no keyframe, the landmark ids
+            (M,) int64 and left pixels (M, 2) float32 of its PnP-inlier tracks; None for
+            keyframes (their observations are `Keyframe.track_ids`) and frames not tracked.
+            Empty where the VO does not record them. What the offline refinement adds to
+            the keyframes' observations (`backend.refine`).
     """
 
     keyframes: tuple[Keyframe, ...]
@@ -133,9 +138,12 @@ class VOResult:
     lost_frames: tuple[int, ...]
     timings_s: dict[str, float]
     profile: dict[str, dict[str, float]] = field(default_factory=dict)
+    frame_tracks: tuple[tuple[np.ndarray, np.ndarray] | None, ...] = ()
 
     def __post_init__(self) -> None:
         n = len(self.frame_keyframe)
+        if self.frame_tracks and len(self.frame_tracks) != n:
+            raise ValueError("VOResult: frame_tracks disagrees with the frames in length")
         if self.T_kf_frame.shape != (n, 4, 4) or self.frame_segment.shape != (n,):
             raise ValueError("VOResult: per-frame arrays disagree in length")
 
@@ -215,6 +223,7 @@ class StereoVO:
         self._frame_kf: list[int] = []
         self._frame_T_kf_c: list[np.ndarray] = []
         self._frame_seg: list[int] = []
+        self._frame_tracks: list[tuple[np.ndarray, np.ndarray] | None] = []
         self._lost: list[int] = []
         self._segment = -1
         self._prev_img: np.ndarray | None = None
@@ -250,7 +259,8 @@ class StereoVO:
             self._add_keyframe(frame, img_l, T_w_c)
             T_w_c = self._kf_T_w_c[-1]
         else:
-            self._record_frame(len(self._kf_T_w_c) - 1, T_kf_c)
+            self._record_frame(len(self._kf_T_w_c) - 1, T_kf_c,
+                               (self._lm.copy(), self._uv.copy()))
         self._velocity = relative(self._T_w_prev, T_w_c)
         self._T_w_prev = T_w_c
         self._prev_img = img_l
@@ -279,10 +289,13 @@ class StereoVO:
             tuple(self._lost),
             dict(self._timer.s),
             self._timer.profile(),
+            tuple(self._frame_tracks),
         )
 
     # ---- internals --------------------------------------------------------------------
-    def _record_frame(self, kf: int, T_kf_c: np.ndarray) -> None:
+    def _record_frame(self, kf: int, T_kf_c: np.ndarray,
+                      tracks: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        self._frame_tracks.append(tracks)
         self._frame_kf.append(kf)
         self._frame_T_kf_c.append(T_kf_c)
         self._frame_seg.append(self._segment)

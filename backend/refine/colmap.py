@@ -48,6 +48,10 @@ class RefineConfig:
             frame, with their stereo matches; `landmark_tracks`); "guided": guided ORB
             matching of the keyframes' place features (`build_tracks`, settings in
             `tracks`). TRACK_SOURCE_NOTE
+        frames: with track_source "landmarks", also adjust the tracked frames between
+            keyframes (their left observations of the landmarks), each as a view of its
+            own: the frames' poses are refined rather than carried by their keyframe.
+            FRAMES_NOTE
         tracks: guided matching between keyframes (track_source "guided").
         loss: pycolmap's robust loss of the bundle adjustment. Town, 3 neighbours: Cauchy
             1.05x, no robust loss 1.08x.
@@ -78,6 +82,7 @@ class RefineConfig:
 
     enabled: bool = False
     track_source: TrackSource = "landmarks"
+    frames: bool = True
     tracks: TrackConfig = field(default_factory=TrackConfig)
     loss: RobustLoss = "cauchy"
     loss_scale_px: float = 1.0

@@ -68,6 +68,10 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
     report = dict(result.report)
     report["vo_pass"] = {"metrics": result.report.get("metrics")}
     notes = list(report.get("notes", []))
+    k = len(vo.keyframes)
+    segments = np.array([kf.segment for kf in vo.keyframes], np.int64)
+    T_w_view = T_w_kf
+    frame_views = np.empty(0, np.int64)  # input frames adjusted as views of their own
     try:
         tracks = None
         if config.track_source == "landmarks":
@@ -75,7 +79,20 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
                 raise RefineError("refine: keyframes without the VO's landmark tracks")
             features = [landmark_features(np.asarray(kf.track_uvr), seq.camera)
                         for kf in vo.keyframes]
-            tracks = landmark_tracks([np.asarray(kf.track_ids) for kf in vo.keyframes])
+            ids = [np.asarray(kf.track_ids) for kf in vo.keyframes]
+            if config.frames and vo.frame_tracks:
+                # The tracked frames between keyframes: left observations only (the VO
+                # matches the right image at keyframes), each frame a view with its pose.
+                frame_views = np.array([f for f, tr in enumerate(vo.frame_tracks)
+                                        if tr is not None], np.int64)
+                for f in frame_views:
+                    lm, uv = vo.frame_tracks[f]  # type: ignore[misc]
+                    features.append(landmark_features(
+                        np.column_stack([uv, np.full(len(uv), np.nan)]), seq.camera))
+                    ids.append(np.asarray(lm))
+                T_w_view = np.concatenate([T_w_kf, vo.frame_poses(T_w_kf)[frame_views]])
+                segments = np.concatenate([segments, vo.frame_segment[frame_views]])
+            tracks = landmark_tracks(ids)
         else:
             if any(kf.points_c is None or len(kf.keypoints) == 0 for kf in vo.keyframes):
                 raise RefineError("refine: keyframes without place features (run the VO "
@@ -86,23 +103,27 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
         loops = np.array([(c.query[1], c.match[1]) for c in result.loops
                           if c.verified and c.accepted and c.query[0] == c.match[0] == 0],
                          np.int64).reshape(-1, 2)
-        refined = refine_stereo_keyframes(
-            T_w_kf, features, np.array([kf.segment for kf in vo.keyframes]), loops,
-            seq.camera, config, tracks)
+        refined = refine_stereo_keyframes(T_w_view, features, segments, loops, seq.camera,
+                                          config, tracks)
     except RefineError as e:
         logger.warning("%s; the VO pass is kept as the trajectory", e)
         notes.append(f"refinement failed, VO pass kept: {e}")
         report.update(notes=notes, refine={"status": "failed", "reason": str(e)})
         return replace(result, report=report)
     T_w_x = graph.T_w_x.copy()
-    T_w_x[rows] = refined.T_w_c
-    T_w_frame = vo.frame_poses(refined.T_w_c)
+    T_w_x[rows] = refined.T_w_c[:k]
+    T_w_frame = vo.frame_poses(refined.T_w_c[:k])
+    # A frame adjusted on its own takes its refined pose; the others (and frames too poorly
+    # observed to register) are carried by their keyframe.
+    own = refined.registered[k:]
+    T_w_frame[frame_views[own]] = refined.T_w_c[k:][own]
     metrics, evaluation = evaluate_frames(seq, T_w_frame, mono)
     report["metrics"] = metrics
     report["refine"] = {
         "status": "ok",
-        "registered": [int(kf.id) for kf, r in zip(vo.keyframes, refined.registered,
+        "registered": [int(kf.id) for kf, r in zip(vo.keyframes, refined.registered[:k],
                                                     strict=True) if r],
+        "frames_adjusted": int(own.sum()),
         **refined.report,
         "wall_s": time.perf_counter() - t0,
         "app_cpu_s": time.process_time() - c0,
