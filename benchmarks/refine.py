@@ -73,7 +73,8 @@ def _run_row(path: Path, out: Path, refine: bool, source: str = "landmarks",
         r = report["refine"]
         row["refine"] = {k: r.get(k) for k in (
             "status", "reason", "keyframes_registered", "points", "observations_after",
-            "mean_reprojection_px_before", "mean_reprojection_px_after", "cpu_s")}
+            "mean_reprojection_px_before", "mean_reprojection_px_after", "cpu_s",
+            "disparity_residual_px")}
     seq = open_sequence(path)
     T = read_kitti_poses(out / "trajectory.kitti.txt")
     sim3 = _metrics(seq, T, "sim3", np.ones(n, bool))

@@ -383,10 +383,16 @@ def refine_stereo_keyframes(
             cfg.max_reproj_px, set(rec.point3D_ids()))
     rec.update_point_3d_errors()
     err_after = float(rec.compute_mean_reprojection_error())
-    right_pp = [float(x) for x in rec.camera(2).params[2:4]]
     T_new = T_w_c.copy()
     for i in np.flatnonzero(registered):
         T_new[i] = inverse(_matrix(rec.frame(int(i) + 1).rig_from_world))
+    # Every stereo match of an adjusted point, also those beyond the depth limit of the
+    # right-image observations: the check of the stereo calibration sees all depths.
+    stereo = keep_l & np.isfinite(z) & (z > 0)
+    uv_r_all = uv[:, 0] - camera.fb / np.where(stereo, z, 1.0)
+    disparity = _disparity_residuals(rec, point_id, tracks, stereo, uv[:, 0] - uv_r_all,
+                                     T_new, camera)
+    right_pp = [float(x) for x in rec.camera(2).params[2:4]]
     T_new = _carry(T_w_c, T_new, registered, np.asarray(segments))
     report = {
         "keyframes": k,
@@ -402,9 +408,37 @@ def refine_stereo_keyframes(
         "parts": len(parts),
         "right_principal_point_px": right_pp,
         "ba_terminations": terminations,
+        "disparity_residual_px": disparity,
         "cpu_s": time.process_time() - t_cpu,
     }
     return RefineResult(T_new, registered, report)
+
+
+def _disparity_residuals(rec: Any, point_id: dict[int, int], tracks: Tracks,
+                         stereo: np.ndarray, disp: np.ndarray, T_w_c: np.ndarray,
+                         camera: StereoCamera) -> dict[str, Any]:
+    """Median disparity residual (observed u_L - u_R minus f b / z of the adjusted point, px)
+    of the stereo matches `stereo` (M,) bool with disparities `disp` (M,) px, near
+    (z < 20 baselines) and far, from the adjusted points and poses T_w_c: with an exact
+    calibration both are ~0; a bias that differs with depth is a stereo error no rigid
+    motion explains (a baseline or rectification error), and the metric scale then depends
+    on which depths the adjustment trusts."""
+    ids = set(rec.point3D_ids())
+    alive = np.array([point_id.get(int(t), -1) in ids for t in tracks.track], bool)
+    m = np.flatnonzero(stereo & alive) if len(alive) else np.empty(0, np.int64)
+    out: dict[str, Any] = {"near": None, "far": None, "n_near": 0, "n_far": 0}
+    if len(m) == 0:
+        return out
+    p_w = np.array([rec.point3D(point_id[int(t)]).xyz for t in tracks.track[m]])
+    p_c = transform_points_batch(inverse(T_w_c[tracks.keyframe[m]]), p_w)
+    z = np.maximum(p_c[:, 2], 1e-6)
+    res = disp[m] - camera.fb / z
+    near = z < 20 * camera.baseline_m
+    for name, sel in (("near", near), ("far", ~near)):
+        if sel.any():
+            out[name] = float(np.median(res[sel]))
+            out[f"n_{name}"] = int(sel.sum())
+    return out
 
 
 def transform_points_batch(T_b_a: np.ndarray, p_a: np.ndarray) -> np.ndarray:
