@@ -74,7 +74,7 @@ def _run_row(path: Path, out: Path, refine: bool, source: str = "landmarks",
         row["refine"] = {k: r.get(k) for k in (
             "status", "reason", "keyframes_registered", "points", "observations_after",
             "mean_reprojection_px_before", "mean_reprojection_px_after", "cpu_s",
-            "disparity_residual_px")}
+            "disparity_residual_px", "scale_vs_vo", "warning")}
     seq = open_sequence(path)
     T = read_kitti_poses(out / "trajectory.kitti.txt")
     sim3 = _metrics(seq, T, "sim3", np.ones(n, bool))

@@ -75,6 +75,11 @@ class RefineConfig:
         refine_right_principal_point: also estimate the right camera's principal point
             (a constant disparity offset). Off: on the town (exact calibration) it made the
             refined ATE 2.9x the VO's (scale and offset trade off).
+        max_disparity_bias_px: the stereo check after the adjustment: when the median
+            disparity residuals of near (< 20 baselines) and far points differ by more than
+            this (px), the stereo matches disagree with any one metric scale (a calibration
+            error) and `fabslam run --refine` warns that the refined scale is uncertain.
+            BIAS_NOTE
         rounds: bundle adjustment rounds, each followed by the reprojection filter.
         max_iterations: Ceres iterations per round.
         threads: Ceres threads (1: the machine is shared, and results repeat exactly).
@@ -92,6 +97,7 @@ class RefineConfig:
     min_total_points: int = 100
     max_stereo_depth_baselines: float = 50.0
     refine_right_principal_point: bool = False
+    max_disparity_bias_px: float = 0.05
     rounds: int = 2
     max_iterations: int = 50
     threads: int = 1

@@ -18,9 +18,11 @@ import numpy as np
 
 from backend.refine import KeyframeFeatures, RefineConfig, refine_stereo_keyframes
 from backend.refine.tracks import landmark_features, landmark_tracks
+from backend.evaluation.metrics import compare
 from fabslam.app.pipeline import RunResult, evaluate_frames
 from fabslam.core.camera import StereoCamera
 from fabslam.core.errors import ConfigError, RefineError
+from fabslam.core.poses_io import Trajectory
 from sequences.base import Sequence as ImageSequence
 
 logger = logging.getLogger(__name__)
@@ -128,6 +130,24 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
         "wall_s": time.perf_counter() - t0,
         "app_cpu_s": time.process_time() - c0,
     }
+    # What the run can know without ground truth: the stereo check, and how the refined
+    # keyframes' scale compares with the VO's.
+    t_kf = np.arange(k, dtype=np.float64)
+    scale_vs_vo = compare(Trajectory(t_kf, refined.T_w_c[:k]), Trajectory(t_kf, T_w_kf),
+                          "sim3", by_index=True).metrics["scale"] if k >= 3 else None
+    report["refine"]["scale_vs_vo"] = scale_vs_vo
+    disp = refined.report.get("disparity_residual_px") or {}
+    if disp.get("near") is not None and disp.get("far") is not None and min(
+            disp["n_near"], disp["n_far"]) >= 50:
+        bias = float(disp["far"] - disp["near"])
+        if abs(bias) > config.max_disparity_bias_px:
+            warning = (f"refine: far stereo matches disagree with near ones by {bias:+.2f} px "
+                       "of disparity after the adjustment (a stereo calibration error no "
+                       "motion explains): the refined metric scale is uncertain; compare "
+                       "with the VO pass in vo/")
+            logger.warning("%s", warning)
+            notes.append(warning)
+            report["refine"]["warning"] = warning
     notes.append("trajectory refined with pycolmap (rig bundle adjustment); the VO pass is "
                  "in vo/")
     report["notes"] = notes
