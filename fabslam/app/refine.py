@@ -16,9 +16,9 @@ from dataclasses import replace
 
 import numpy as np
 
+from backend.evaluation.metrics import compare
 from backend.refine import KeyframeFeatures, RefineConfig, refine_stereo_keyframes
 from backend.refine.tracks import landmark_features, landmark_tracks
-from backend.evaluation.metrics import compare
 from fabslam.app.pipeline import RunResult, evaluate_frames
 from fabslam.core.camera import StereoCamera
 from fabslam.core.errors import ConfigError, RefineError
