@@ -19,7 +19,9 @@ from backend.evaluation.metrics import compare
 from backend.refine import KeyframeFeatures, RefineConfig, refine_stereo_keyframes
 from backend.refine.tracks import (
     TrackConfig,
+    Tracks,
     build_tracks,
+    combined_tracks,
     keyframe_pairs,
     landmark_features,
     landmark_tracks,
@@ -150,6 +152,33 @@ def test_landmark_tracks_join_observations_by_id() -> None:
                      tracks.feature.tolist(), strict=True))
     assert obs == [(0, 0, 0), (0, 1, 2), (1, 0, 1), (1, 1, 0), (2, 0, 2), (2, 2, 0)]
     assert landmark_tracks([np.empty(0, np.int64)]).n_tracks == 0
+
+
+def test_combined_tracks_rejoin_landmarks_the_vo_lost() -> None:
+    rng = np.random.default_rng(5)
+    T_true, feats, ids = _scene_ids(rng, k=8, n_points=800)
+    # The VO lost every track at keyframe 4 and detected the points again as new landmarks.
+    ids = [i if k < 4 else i + 100000 for k, i in enumerate(ids)]
+    lm_feats = [KeyframeFeatures(f.uv, np.zeros_like(f.descriptors), f.points_c)
+                for f in feats]
+    alone = landmark_tracks(ids)
+    pairs = keyframe_pairs(np.zeros(8, int), np.empty((0, 2)), 3)
+    both = combined_tracks(ids, lm_feats, feats, T_true, pairs, KITTI_LIKE.left,
+                           TrackConfig())
+
+    def spans(t: Tracks) -> int:  # tracks over keyframes on both sides of the loss
+        lo = np.zeros(t.n_tracks, bool)
+        hi = np.zeros(t.n_tracks, bool)
+        lo[t.track[t.keyframe < 4]] = True
+        hi[t.track[t.keyframe >= 4]] = True
+        return int((lo & hi).sum())
+
+    assert spans(alone) == 0 and spans(both) > 100
+    # Each track holds one feature per keyframe, and a place feature at a landmark's pixel
+    # is that landmark's observation (no track of its own).
+    key = both.track * 100 + both.keyframe
+    assert len(np.unique(key)) == len(key)
+    assert both.n_tracks <= alone.n_tracks + 800
 
 
 def test_landmark_features_triangulate_the_stereo_match() -> None:

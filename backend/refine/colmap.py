@@ -30,7 +30,7 @@ from fabslam.core.geometry import inverse
 RobustLoss = Literal["trivial", "huber", "soft_l1", "cauchy"]
 LOSSES: tuple[str, ...] = get_args(RobustLoss)
 #: Where the tracks come from: the VO's landmark ids, or guided matching of place features.
-TrackSource = Literal["landmarks", "guided"]
+TrackSource = Literal["landmarks", "guided", "both"]
 TRACK_SOURCES: tuple[str, ...] = get_args(TrackSource)
 
 
@@ -47,7 +47,8 @@ class RefineConfig:
         track_source: "landmarks": the stereo VO's own landmark tracks (LK across every
             frame, with their stereo matches; `landmark_tracks`); "guided": guided ORB
             matching of the keyframes' place features (`build_tracks`, settings in
-            `tracks`). TRACK_SOURCE_NOTE
+            `tracks`); "both": the landmark tracks joined by guided matches of the place
+            features (`combined_tracks`). TRACK_SOURCE_NOTE
         frames: with track_source "landmarks", also adjust the tracked frames between
             keyframes (their left observations of the landmarks), each as a view of its
             own: the frames' poses are refined rather than carried by their keyframe.

@@ -186,6 +186,13 @@ def build_tracks(
                            camera, cfg)
         edges.append(np.column_stack([m[:, 1] + offsets[i], m[:, 0] + offsets[j]]))
     e = np.concatenate(edges) if edges else np.empty((0, 2), np.int64)
+    return tracks_from_links(offsets, e)
+
+
+def tracks_from_links(offsets: np.ndarray, e: np.ndarray) -> Tracks:
+    """Tracks from links between features: features of view k are nodes
+    offsets[k]..offsets[k+1]-1, e (E, 2) int64 node pairs seen as the same point; joined by
+    union-find, one feature per view per track (the first), tracks over >= 2 views."""
     n = int(offsets[-1])
     parent = np.arange(n)
 
@@ -202,7 +209,7 @@ def build_tracks(
         if ru != rv:
             parent[max(ru, rv)] = min(ru, rv)
     roots = np.array([find(x) for x in range(n)], np.int64)
-    node_kf = np.repeat(np.arange(len(features)), np.diff(offsets))
+    node_kf = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
     node_feat = np.arange(n) - offsets[node_kf]
     # One feature per keyframe per track (the first), and tracks over >= 2 keyframes.
     order = np.lexsort((node_feat, node_kf, roots))
@@ -259,3 +266,57 @@ def landmark_tracks(track_ids: Sequence[np.ndarray]) -> Tracks:
     _, track = np.unique(inv[keep], return_inverse=True)
     return Tracks(track.astype(np.int64), kf[keep], feat[keep],
                   int(track.max()) + 1 if keep.any() else 0)
+
+
+def combined_tracks(
+    track_ids: Sequence[np.ndarray], landmarks: Sequence[KeyframeFeatures],
+    places: Sequence[KeyframeFeatures], T_w_c: np.ndarray,
+    pairs: np.ndarray, camera: PinholeCamera, cfg: TrackConfig,
+) -> Tracks:
+    """The VO's landmark tracks joined with guided matches of place features: a landmark the
+    VO lost and a later one it detected at the same point become one track.
+
+    Args:
+        track_ids: per view, (M_k,) landmark ids of its observations.
+        landmarks: per view, those observations (`landmark_features`).
+        places: per view, its place features (none for views without them); the features of
+            view k are its M_k landmark observations, then these.
+        T_w_c: (V, 4, 4) view poses; pairs: (P, 2) views to match (`keyframe_pairs`).
+        camera: the left camera; cfg: matching settings.
+
+    Returns:
+        The tracks over each view's landmark observations followed by its place features.
+    """
+    sizes = [len(ids) + len(p.uv) for ids, p in zip(track_ids, places, strict=True)]
+    offsets = np.r_[0, np.cumsum(sizes)].astype(np.int64)
+    links = []
+    # Landmark links: consecutive observations of one id.
+    node = np.concatenate([offsets[k] + np.arange(len(ids)) for k, ids in enumerate(track_ids)]
+                          or [np.empty(0, np.int64)]).astype(np.int64)
+    lm = np.concatenate([np.asarray(ids, np.int64) for ids in track_ids]
+                        or [np.empty(0, np.int64)])
+    order = np.lexsort((node, lm))
+    lm, node = lm[order], node[order]
+    same = np.flatnonzero(lm[1:] == lm[:-1])
+    links.append(np.column_stack([node[same], node[same + 1]]))
+    # Guided matches between place features (offset past each view's landmark observations).
+    base = offsets[:-1] + np.array([len(ids) for ids in track_ids], np.int64)
+    bits = [_bits(p.descriptors) for p in places]
+    for i, j in pairs:
+        if len(places[i].uv) == 0 or len(places[j].uv) == 0:
+            continue
+        T_cj_ci = inverse(T_w_c[j]) @ T_w_c[i]
+        m = guided_matches(places[i], bits[i], places[j], bits[j], T_cj_ci, camera, cfg)
+        links.append(np.column_stack([m[:, 0] + base[i], m[:, 1] + base[j]]))
+        m = guided_matches(places[j], bits[j], places[i], bits[i], inverse(T_cj_ci), camera,
+                           cfg)
+        links.append(np.column_stack([m[:, 1] + base[i], m[:, 0] + base[j]]))
+    # A place feature at a tracked corner's pixel (the VO describes its tracks) is that
+    # landmark's observation.
+    for k, p in enumerate(places):
+        if len(landmarks[k].uv) == 0 or len(p.uv) == 0:
+            continue
+        d, idx = cKDTree(landmarks[k].uv).query(p.uv, distance_upper_bound=1e-3)
+        hit = np.flatnonzero(np.isfinite(d))
+        links.append(np.column_stack([offsets[k] + idx[hit], base[k] + hit]))
+    return tracks_from_links(offsets, np.concatenate(links).astype(np.int64))

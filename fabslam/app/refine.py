@@ -18,7 +18,12 @@ import numpy as np
 
 from backend.evaluation.metrics import compare
 from backend.refine import KeyframeFeatures, RefineConfig, refine_stereo_keyframes
-from backend.refine.tracks import landmark_features, landmark_tracks
+from backend.refine.tracks import (
+    combined_tracks,
+    keyframe_pairs,
+    landmark_features,
+    landmark_tracks,
+)
 from fabslam.app.pipeline import RunResult, evaluate_frames
 from fabslam.core.camera import StereoCamera
 from fabslam.core.errors import ConfigError, RefineError
@@ -74,9 +79,12 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
     segments = np.array([kf.segment for kf in vo.keyframes], np.int64)
     T_w_view = T_w_kf
     frame_views = np.empty(0, np.int64)  # input frames adjusted as views of their own
+    loops = np.array([(c.query[1], c.match[1]) for c in result.loops
+                      if c.verified and c.accepted and c.query[0] == c.match[0] == 0],
+                     np.int64).reshape(-1, 2)
     try:
         tracks = None
-        if config.track_source == "landmarks":
+        if config.track_source in ("landmarks", "both"):
             if any(kf.track_ids is None or kf.track_uvr is None for kf in vo.keyframes):
                 raise RefineError("refine: keyframes without the VO's landmark tracks")
             features = [landmark_features(np.asarray(kf.track_uvr), seq.camera)
@@ -94,7 +102,25 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
                     ids.append(np.asarray(lm))
                 T_w_view = np.concatenate([T_w_kf, vo.frame_poses(T_w_kf)[frame_views]])
                 segments = np.concatenate([segments, vo.frame_segment[frame_views]])
-            tracks = landmark_tracks(ids)
+            if config.track_source == "landmarks":
+                tracks = landmark_tracks(ids)
+            else:
+                if any(kf.points_c is None for kf in vo.keyframes):
+                    raise RefineError("refine: keyframes without place features (run the VO "
+                                      "with RunConfig.refine.enabled)")
+                no_places = KeyframeFeatures(np.empty((0, 2)), np.empty((0, 32), np.uint8),
+                                             np.empty((0, 3)))
+                places = [KeyframeFeatures(kf.keypoints.astype(np.float64), kf.descriptors,
+                                           np.asarray(kf.points_c, np.float64))
+                          for kf in vo.keyframes]
+                places += [no_places] * (len(features) - k)
+                pairs = keyframe_pairs(segments[:k], loops, config.tracks.neighbours)
+                tracks = combined_tracks(ids, features, places, T_w_view, pairs,
+                                         seq.camera.left, config.tracks)
+                features = [KeyframeFeatures(np.concatenate([f.uv, p.uv]),
+                                             np.concatenate([f.descriptors, p.descriptors]),
+                                             np.concatenate([f.points_c, p.points_c]))
+                            for f, p in zip(features, places, strict=True)]
         else:
             if any(kf.points_c is None or len(kf.keypoints) == 0 for kf in vo.keyframes):
                 raise RefineError("refine: keyframes without place features (run the VO "
@@ -102,9 +128,6 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
             features = [KeyframeFeatures(kf.keypoints.astype(np.float64), kf.descriptors,
                                          np.asarray(kf.points_c, np.float64))
                         for kf in vo.keyframes]
-        loops = np.array([(c.query[1], c.match[1]) for c in result.loops
-                          if c.verified and c.accepted and c.query[0] == c.match[0] == 0],
-                         np.int64).reshape(-1, 2)
         refined = refine_stereo_keyframes(T_w_view, features, segments, loops, seq.camera,
                                           config, tracks)
     except RefineError as e:
