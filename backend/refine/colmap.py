@@ -52,7 +52,8 @@ class RefineConfig:
         frames: with track_source "landmarks", also adjust the tracked frames between
             keyframes (their left observations of the landmarks), each as a view of its
             own: the frames' poses are refined rather than carried by their keyframe.
-            FRAMES_NOTE
+            Off: on the town (seeds 0-2, landmarks, 50 baselines) the refined ATE over the
+            VO's was 1.04x with the frames and 1.03x without, at 1.2x the CPU.
         tracks: guided matching between keyframes (track_source "guided").
         loss: pycolmap's robust loss of the bundle adjustment. Town, 3 neighbours: Cauchy
             1.05x, no robust loss 1.08x.
@@ -80,7 +81,8 @@ class RefineConfig:
             disparity residuals of near (< 20 baselines) and far points differ by more than
             this (px), the stereo matches disagree with any one metric scale (a calibration
             error) and `fabslam run --refine` warns that the refined scale is uncertain.
-            BIAS_NOTE
+            Town (exact calibration, seeds 0-2): at most 0.027 px; 0.05 px is twice that.
+            (The KITTI 06 clip, only reported: 0.21 px.)
         rounds: bundle adjustment rounds, each followed by the reprojection filter.
         max_iterations: Ceres iterations per round.
         threads: Ceres threads (1: the machine is shared, and results repeat exactly).
@@ -88,7 +90,7 @@ class RefineConfig:
 
     enabled: bool = False
     track_source: TrackSource = "landmarks"
-    frames: bool = True
+    frames: bool = False
     tracks: TrackConfig = field(default_factory=TrackConfig)
     loss: RobustLoss = "cauchy"
     loss_scale_px: float = 1.0
