@@ -207,6 +207,26 @@ def test_refinement_on_landmark_tracks_removes_most_of_a_drift() -> None:
     assert out.report["pairs_matched"] == 0  # no matching: the ids are the tracks
     assert _ate(out.T_w_c, T_true)["ate_rmse_m"] < 0.25 * before
     assert _ate(out.T_w_c, T_true, "sim3")["scale"] == pytest.approx(1.0, abs=1e-3)
+    # Exact calibration: near and far stereo matches agree with one scale.
+    disp = out.report["disparity_residual_px"]
+    assert disp["n_near"] > 100 and disp["n_far"] > 100
+    assert abs(disp["far"] - disp["near"]) < RefineConfig().max_disparity_bias_px
+
+
+def test_a_disparity_bias_of_far_matches_is_reported() -> None:
+    rng = np.random.default_rng(4)
+    T_true, feats, ids = _scene_ids(rng)
+    T_vo = _drift(T_true, rng)
+    lm_feats = []
+    for f in feats:
+        z = f.points_c[:, 2]
+        # Far matches (beyond 20 baselines) 0.3 px short of their disparity.
+        u_r = f.uv[:, 0] - KITTI_LIKE.fb / z + np.where(z > 20 * KITTI_LIKE.baseline_m, 0.3, 0)
+        lm_feats.append(landmark_features(np.column_stack([f.uv, u_r]), KITTI_LIKE))
+    out = refine_stereo_keyframes(T_vo, lm_feats, np.zeros(len(T_vo), int), np.empty((0, 2)),
+                                  KITTI_LIKE, tracks=landmark_tracks(ids))
+    disp = out.report["disparity_residual_px"]
+    assert disp["far"] - disp["near"] < -0.15, disp
 
 
 def test_too_little_to_adjust_is_a_refine_error() -> None:

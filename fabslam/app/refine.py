@@ -2,8 +2,11 @@
 
     refine_run(seq, result, config)   the refined RunResult of a stereo run
 
-The keyframes' poses (after loop closing), their place features and the accepted loop pairs
-go to `backend.refine.refine_stereo_keyframes`; every frame is then carried by its keyframe.
+The keyframes' poses (after loop closing) and the VO's landmark tracks (or, by
+`RefineConfig.track_source`, their place features matched across keyframes and the accepted
+loop pairs) go to `backend.refine.refine_stereo_keyframes`; every frame is then carried by
+its keyframe (or, with `RefineConfig.frames`, adjusted too). A warning says when the stereo
+matches disagree with one metric scale after the adjustment (`max_disparity_bias_px`).
 When the refinement cannot be done (too few points, too few keyframes registered) the VO
 pass is kept as the trajectory and the report says why.
 """
