@@ -56,7 +56,7 @@ def _cpu(fn):  # -> (result, cpu_s)
     return out, time.process_time() - c0
 
 
-def _run_row(path: Path, out: Path, refine: bool, source: str = "landmarks",
+def _run_row(path: Path, out: Path, refine: bool, source: str = "guided",
              setting: tuple[str, float] | None = None) -> dict:
     rc = RefineConfig(enabled=refine, track_source=source)  # type: ignore[arg-type]
     if setting is not None:
@@ -117,7 +117,7 @@ def main() -> dict:
     ap.add_argument("--no-pycolmap", action="store_true", help="skip the pycolmap anchor")
     ap.add_argument("--town", default=None,
                     help="comma-separated seeds: synthetic-town sessions instead (no pycolmap)")
-    ap.add_argument("--sources", default="landmarks",
+    ap.add_argument("--sources", default="guided",
                     help="comma-separated track sources to refine with (landmarks, guided); "
                          "the first is the 'refine' row")
     ap.add_argument("--sweep", default="",

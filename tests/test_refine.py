@@ -292,6 +292,22 @@ def test_failed_refinement_keeps_the_vo_pass(corridor: Path, tmp_path: Path) -> 
     assert report["metrics"] == report["vo_pass"]["metrics"]
 
 
+@pytest.mark.parametrize("source", ["landmarks", "both"])
+def test_refine_on_the_vo_landmark_tracks_with_the_frames(corridor: Path, tmp_path: Path,
+                                                          source: str) -> None:
+    config = replace(RunConfig(), refine=RefineConfig(enabled=True, track_source=source,
+                                                      frames=True))  # type: ignore[arg-type]
+    run_sequence(corridor, tmp_path / "run", config)
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    r = report["refine"]
+    assert r["status"] == "ok", r
+    assert r["frames_adjusted"] > 0
+    assert (r["pairs_matched"] == 0) == (source == "landmarks")  # "both" matches pairs too
+    assert r["scale_vs_vo"] == pytest.approx(1.0, abs=0.01)
+    assert report["metrics"]["ate_rmse_m"] < 0.05
+    assert "warning" not in r  # the corridor's calibration is exact
+
+
 def test_refine_of_a_monocular_run_is_refused_before_any_work(corridor: Path, tmp_path: Path,
                                                              capsys) -> None:
     out = tmp_path / "mono"

@@ -48,8 +48,11 @@ class RefineConfig:
             frame, with their stereo matches; `landmark_tracks`); "guided": guided ORB
             matching of the keyframes' place features (`build_tracks`, settings in
             `tracks`); "both": the landmark tracks joined by guided matches of the place
-            features (`combined_tracks`). TRACK_SOURCE_NOTE
-        frames: with track_source "landmarks", also adjust the tracked frames between
+            features (`combined_tracks`). Town (seeds 0-2, 150 frames; refined ATE over
+            the VO's, mean of the seeds): guided 0.89x (0.80 / 0.82 / 1.05), both 0.92x
+            (1.18 / 0.73 / 0.86), landmarks 1.03x (1.12 / 1.01 / 0.96): guided. (The KITTI 06
+            clip, only reported, ranks them the other way: 2.7x / 1.7x / 1.25x the VO's.)
+        frames: with track_source "landmarks" or "both", also adjust the tracked frames between
             keyframes (their left observations of the landmarks), each as a view of its
             own: the frames' poses are refined rather than carried by their keyframe.
             Off: on the town (seeds 0-2, landmarks, 50 baselines) the refined ATE over the
@@ -89,7 +92,7 @@ class RefineConfig:
     """
 
     enabled: bool = False
-    track_source: TrackSource = "landmarks"
+    track_source: TrackSource = "guided"
     frames: bool = False
     tracks: TrackConfig = field(default_factory=TrackConfig)
     loss: RobustLoss = "cauchy"
