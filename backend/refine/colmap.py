@@ -84,8 +84,9 @@ class RefineConfig:
             disparity residuals of near (< 20 baselines) and far points differ by more than
             this (px), the stereo matches disagree with any one metric scale (a calibration
             error) and `fabslam run --refine` warns that the refined scale is uncertain.
-            Town (exact calibration, seeds 0-2): at most 0.027 px; 0.05 px is twice that.
-            (The KITTI 06 clip, only reported: 0.21 px.)
+            Town (exact calibration, seeds 0-2, guided and landmark tracks): at most
+            0.032 px; 0.05 px is above that with a margin. (The KITTI 06 clip, only
+            reported: 0.16 px guided, 0.21 px landmarks.)
         rounds: bundle adjustment rounds, each followed by the reprojection filter.
         max_iterations: Ceres iterations per round.
         threads: Ceres threads (1: the machine is shared, and results repeat exactly).
