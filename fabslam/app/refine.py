@@ -82,6 +82,7 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
     segments = np.array([kf.segment for kf in vo.keyframes], np.int64)
     T_w_view = T_w_kf
     frame_views = np.empty(0, np.int64)  # input frames adjusted as views of their own
+    n_pairs: int | None = None  # keyframe pairs matched here ("both"), not in backend.refine
     loops = np.array([(c.query[1], c.match[1]) for c in result.loops
                       if c.verified and c.accepted and c.query[0] == c.match[0] == 0],
                      np.int64).reshape(-1, 2)
@@ -118,6 +119,7 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
                           for kf in vo.keyframes]
                 places += [no_places] * (len(features) - k)
                 pairs = keyframe_pairs(segments[:k], loops, config.tracks.neighbours)
+                n_pairs = len(pairs)
                 tracks = combined_tracks(ids, features, places, T_w_view, pairs,
                                          seq.camera.left, config.tracks)
                 features = [KeyframeFeatures(np.concatenate([f.uv, p.uv]),
@@ -162,6 +164,8 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
     scale_vs_vo = compare(Trajectory(t_kf, refined.T_w_c[:k]), Trajectory(t_kf, T_w_kf),
                           "sim3", by_index=True).metrics["scale"] if k >= 3 else None
     report["refine"]["scale_vs_vo"] = scale_vs_vo
+    if n_pairs is not None:
+        report["refine"]["pairs_matched"] = n_pairs
     disp = refined.report.get("disparity_residual_px") or {}
     if disp.get("near") is not None and disp.get("far") is not None and min(
             disp["n_near"], disp["n_far"]) >= 50:
