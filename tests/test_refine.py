@@ -27,7 +27,7 @@ from backend.refine.tracks import (
     landmark_tracks,
 )
 from fabslam.app.pipeline import RunConfig
-from fabslam.app.run import run_sequence
+from fabslam.app.run import refine_summary, run_sequence
 from fabslam.cli.main import main
 from fabslam.core.camera import PinholeCamera, StereoCamera
 from fabslam.core.errors import ConfigError, RefineError
@@ -306,6 +306,9 @@ def test_refine_on_the_vo_landmark_tracks_with_the_frames(corridor: Path, tmp_pa
     assert r["scale_vs_vo"] == pytest.approx(1.0, abs=0.01)
     assert report["metrics"]["ate_rmse_m"] < 0.05
     assert "warning" not in r  # the corridor's calibration is exact
+    assert refine_summary(report) is not None and "warning" not in refine_summary(report)
+    report["refine"]["warning"] = "refine: far stereo matches disagree"
+    assert refine_summary(report)["warning"] == "refine: far stereo matches disagree"
 
 
 def test_refine_of_a_monocular_run_is_refused_before_any_work(corridor: Path, tmp_path: Path,

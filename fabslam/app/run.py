@@ -138,12 +138,13 @@ class RunSummary:
 
 def refine_summary(report: dict[str, Any]) -> dict[str, Any] | None:
     """What the summary shows of a refinement: status (and reason), keyframes registered,
-    reprojection error after (px), the VO pass's SUMMARY_METRICS; None without one."""
+    reprojection error after (px), the stereo check's warning, the VO pass's
+    SUMMARY_METRICS; None without one."""
     refine = report.get("refine")
     if refine is None:
         return None
     out = {k: refine[k] for k in ("status", "reason", "keyframes_registered", "points",
-                                  "mean_reprojection_px_after") if k in refine}
+                                  "mean_reprojection_px_after", "warning") if k in refine}
     vo_metrics = report.get("vo_pass", {}).get("metrics")
     out["vo"] = {k: vo_metrics[k] for k in SUMMARY_METRICS} if vo_metrics else None
     return out
