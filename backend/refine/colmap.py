@@ -15,7 +15,13 @@ from typing import Any, Literal, get_args
 
 import numpy as np
 
-from backend.refine.tracks import KeyframeFeatures, TrackConfig, build_tracks, keyframe_pairs
+from backend.refine.tracks import (
+    KeyframeFeatures,
+    TrackConfig,
+    Tracks,
+    build_tracks,
+    keyframe_pairs,
+)
 from fabslam.core.camera import StereoCamera
 from fabslam.core.errors import ConfigError, RefineError
 from fabslam.core.geometry import inverse
@@ -23,6 +29,9 @@ from fabslam.core.geometry import inverse
 #: pycolmap's robust losses by name.
 RobustLoss = Literal["trivial", "huber", "soft_l1", "cauchy"]
 LOSSES: tuple[str, ...] = get_args(RobustLoss)
+#: Where the tracks come from: the VO's landmark ids, or guided matching of place features.
+TrackSource = Literal["landmarks", "guided", "both"]
+TRACK_SOURCES: tuple[str, ...] = get_args(TrackSource)
 
 
 @dataclass(frozen=True)
@@ -35,7 +44,20 @@ class RefineConfig:
 
     Attributes:
         enabled: refine after the VO pass (the `--refine` option).
-        tracks: guided matching between keyframes.
+        track_source: "landmarks": the stereo VO's own landmark tracks (LK across every
+            frame, with their stereo matches; `landmark_tracks`); "guided": guided ORB
+            matching of the keyframes' place features (`build_tracks`, settings in
+            `tracks`); "both": the landmark tracks joined by guided matches of the place
+            features (`combined_tracks`). Town (seeds 0-2, 150 frames; refined ATE over
+            the VO's, mean of the seeds): guided 0.89x (0.80 / 0.82 / 1.05), both 0.92x
+            (1.18 / 0.73 / 0.86), landmarks 1.03x (1.12 / 1.01 / 0.96): guided. (The KITTI 06
+            clip, only reported, ranks them the other way: 2.7x / 1.7x / 1.25x the VO's.)
+        frames: with track_source "landmarks" or "both", also adjust the tracked frames between
+            keyframes (their left observations of the landmarks), each as a view of its
+            own: the frames' poses are refined rather than carried by their keyframe.
+            Off: on the town (seeds 0-2, landmarks, 50 baselines) the refined ATE over the
+            VO's was 1.04x with the frames and 1.03x without, at 1.2x the CPU.
+        tracks: guided matching between keyframes (track_source "guided").
         loss: pycolmap's robust loss of the bundle adjustment. Town, 3 neighbours: Cauchy
             1.05x, no robust loss 1.08x.
         loss_scale_px: its scale (px): residuals beyond it are down-weighted. Town, 16
@@ -58,12 +80,21 @@ class RefineConfig:
         refine_right_principal_point: also estimate the right camera's principal point
             (a constant disparity offset). Off: on the town (exact calibration) it made the
             refined ATE 2.9x the VO's (scale and offset trade off).
+        max_disparity_bias_px: the stereo check after the adjustment: when the median
+            disparity residuals of near (< 20 baselines) and far points differ by more than
+            this (px), the stereo matches disagree with any one metric scale (a calibration
+            error) and `fabslam run --refine` warns that the refined scale is uncertain.
+            Town (exact calibration, seeds 0-2, guided and landmark tracks): at most
+            0.032 px; 0.05 px is above that with a margin. (The KITTI 06 clip, only
+            reported: 0.16 px guided, 0.21 px landmarks.)
         rounds: bundle adjustment rounds, each followed by the reprojection filter.
         max_iterations: Ceres iterations per round.
         threads: Ceres threads (1: the machine is shared, and results repeat exactly).
     """
 
     enabled: bool = False
+    track_source: TrackSource = "guided"
+    frames: bool = False
     tracks: TrackConfig = field(default_factory=TrackConfig)
     loss: RobustLoss = "cauchy"
     loss_scale_px: float = 1.0
@@ -73,11 +104,15 @@ class RefineConfig:
     min_total_points: int = 100
     max_stereo_depth_baselines: float = 50.0
     refine_right_principal_point: bool = False
+    max_disparity_bias_px: float = 0.05
     rounds: int = 2
     max_iterations: int = 50
     threads: int = 1
 
     def __post_init__(self) -> None:
+        if self.track_source not in TRACK_SOURCES:
+            raise ConfigError(f"RefineConfig.track_source must be one of {TRACK_SOURCES}, "
+                              f"found {self.track_source!r}")
         if self.loss not in LOSSES:
             raise ConfigError(f"RefineConfig.loss must be one of {LOSSES}, found {self.loss!r}")
         if self.loss_scale_px <= 0 or self.max_reproj_px <= 0 or self.min_tri_angle_deg < 0:
@@ -144,6 +179,7 @@ def refine_stereo_keyframes(
     loop_pairs: np.ndarray,
     camera: StereoCamera,
     config: RefineConfig | None = None,
+    tracks: Tracks | None = None,
 ) -> RefineResult:
     """Refine stereo keyframe poses by a rig bundle adjustment in pycolmap.
 
@@ -155,6 +191,8 @@ def refine_stereo_keyframes(
         loop_pairs: (L, 2) keyframe ids of verified loop closures.
         camera: the rectified stereo camera (its baseline is held fixed).
         config: refinement settings.
+        tracks: the tracks over `features` when known (the VO's landmarks,
+            `landmark_tracks`); None: built by guided matching (`build_tracks`).
 
     Returns:
         The refined poses, which keyframes were registered, and the report.
@@ -176,9 +214,12 @@ def refine_stereo_keyframes(
         raise RefineError(f"refine: {k} keyframe(s); at least 2 are needed")
     left = camera.left
     b = camera.baseline_m
-    pairs = keyframe_pairs(np.asarray(segments), np.asarray(loop_pairs).reshape(-1, 2),
-                           cfg.tracks.neighbours)
-    tracks = build_tracks(features, T_w_c, pairs, left, cfg.tracks)
+    if tracks is None:
+        pairs = keyframe_pairs(np.asarray(segments), np.asarray(loop_pairs).reshape(-1, 2),
+                               cfg.tracks.neighbours)
+        tracks = build_tracks(features, T_w_c, pairs, left, cfg.tracks)
+    else:
+        pairs = np.empty((0, 2), np.int64)
     # Observations: left always, right where the feature has stereo depth (u_R = u - f b / z,
     # the VO's own stereo match).
     uv_l = np.concatenate([f.uv for f in features])
@@ -355,10 +396,16 @@ def refine_stereo_keyframes(
             cfg.max_reproj_px, set(rec.point3D_ids()))
     rec.update_point_3d_errors()
     err_after = float(rec.compute_mean_reprojection_error())
-    right_pp = [float(x) for x in rec.camera(2).params[2:4]]
     T_new = T_w_c.copy()
     for i in np.flatnonzero(registered):
         T_new[i] = inverse(_matrix(rec.frame(int(i) + 1).rig_from_world))
+    # Every stereo match of an adjusted point, also those beyond the depth limit of the
+    # right-image observations: the check of the stereo calibration sees all depths.
+    stereo = keep_l & np.isfinite(z) & (z > 0)
+    uv_r_all = uv[:, 0] - camera.fb / np.where(stereo, z, 1.0)
+    disparity = _disparity_residuals(rec, point_id, tracks, stereo, uv[:, 0] - uv_r_all,
+                                     T_new, camera)
+    right_pp = [float(x) for x in rec.camera(2).params[2:4]]
     T_new = _carry(T_w_c, T_new, registered, np.asarray(segments))
     report = {
         "keyframes": k,
@@ -374,9 +421,37 @@ def refine_stereo_keyframes(
         "parts": len(parts),
         "right_principal_point_px": right_pp,
         "ba_terminations": terminations,
+        "disparity_residual_px": disparity,
         "cpu_s": time.process_time() - t_cpu,
     }
     return RefineResult(T_new, registered, report)
+
+
+def _disparity_residuals(rec: Any, point_id: dict[int, int], tracks: Tracks,
+                         stereo: np.ndarray, disp: np.ndarray, T_w_c: np.ndarray,
+                         camera: StereoCamera) -> dict[str, Any]:
+    """Median disparity residual (observed u_L - u_R minus f b / z of the adjusted point, px)
+    of the stereo matches `stereo` (M,) bool with disparities `disp` (M,) px, near
+    (z < 20 baselines) and far, from the adjusted points and poses T_w_c: with an exact
+    calibration both are ~0; a bias that differs with depth is a stereo error no rigid
+    motion explains (a baseline or rectification error), and the metric scale then depends
+    on which depths the adjustment trusts."""
+    ids = set(rec.point3D_ids())
+    alive = np.array([point_id.get(int(t), -1) in ids for t in tracks.track], bool)
+    m = np.flatnonzero(stereo & alive) if len(alive) else np.empty(0, np.int64)
+    out: dict[str, Any] = {"near": None, "far": None, "n_near": 0, "n_far": 0}
+    if len(m) == 0:
+        return out
+    p_w = np.array([rec.point3D(point_id[int(t)]).xyz for t in tracks.track[m]])
+    p_c = transform_points_batch(inverse(T_w_c[tracks.keyframe[m]]), p_w)
+    z = np.maximum(p_c[:, 2], 1e-6)
+    res = disp[m] - camera.fb / z
+    near = z < 20 * camera.baseline_m
+    for name, sel in (("near", near), ("far", ~near)):
+        if sel.any():
+            out[name] = float(np.median(res[sel]))
+            out[f"n_{name}"] = int(sel.sum())
+    return out
 
 
 def transform_points_batch(T_b_a: np.ndarray, p_a: np.ndarray) -> np.ndarray:

@@ -2,8 +2,11 @@
 
     refine_run(seq, result, config)   the refined RunResult of a stereo run
 
-The keyframes' poses (after loop closing), their place features and the accepted loop pairs
-go to `backend.refine.refine_stereo_keyframes`; every frame is then carried by its keyframe.
+The keyframes' poses (after loop closing) and the VO's landmark tracks (or, by
+`RefineConfig.track_source`, their place features matched across keyframes and the accepted
+loop pairs) go to `backend.refine.refine_stereo_keyframes`; every frame is then carried by
+its keyframe (or, with `RefineConfig.frames`, adjusted too). A warning says when the stereo
+matches disagree with one metric scale after the adjustment (`max_disparity_bias_px`).
 When the refinement cannot be done (too few points, too few keyframes registered) the VO
 pass is kept as the trajectory and the report says why.
 """
@@ -16,10 +19,18 @@ from dataclasses import replace
 
 import numpy as np
 
+from backend.evaluation.metrics import compare
 from backend.refine import KeyframeFeatures, RefineConfig, refine_stereo_keyframes
+from backend.refine.tracks import (
+    combined_tracks,
+    keyframe_pairs,
+    landmark_features,
+    landmark_tracks,
+)
 from fabslam.app.pipeline import RunResult, evaluate_frames
 from fabslam.core.camera import StereoCamera
 from fabslam.core.errors import ConfigError, RefineError
+from fabslam.core.poses_io import Trajectory
 from sequences.base import Sequence as ImageSequence
 
 logger = logging.getLogger(__name__)
@@ -67,37 +78,106 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
     report = dict(result.report)
     report["vo_pass"] = {"metrics": result.report.get("metrics")}
     notes = list(report.get("notes", []))
+    k = len(vo.keyframes)
+    segments = np.array([kf.segment for kf in vo.keyframes], np.int64)
+    T_w_view = T_w_kf
+    frame_views = np.empty(0, np.int64)  # input frames adjusted as views of their own
+    n_pairs: int | None = None  # keyframe pairs matched here ("both"), not in backend.refine
+    loops = np.array([(c.query[1], c.match[1]) for c in result.loops
+                      if c.verified and c.accepted and c.query[0] == c.match[0] == 0],
+                     np.int64).reshape(-1, 2)
     try:
-        if any(kf.points_c is None or len(kf.keypoints) == 0 for kf in vo.keyframes):
-            raise RefineError("refine: keyframes without place features (run the VO with "
-                              "RunConfig.refine.enabled)")
-        features = [KeyframeFeatures(kf.keypoints.astype(np.float64), kf.descriptors,
-                                     np.asarray(kf.points_c, np.float64))
-                    for kf in vo.keyframes]
-        loops = np.array([(c.query[1], c.match[1]) for c in result.loops
-                          if c.verified and c.accepted and c.query[0] == c.match[0] == 0],
-                         np.int64).reshape(-1, 2)
-        refined = refine_stereo_keyframes(
-            T_w_kf, features, np.array([kf.segment for kf in vo.keyframes]), loops,
-            seq.camera, config)
+        tracks = None
+        if config.track_source in ("landmarks", "both"):
+            if any(kf.track_ids is None or kf.track_uvr is None for kf in vo.keyframes):
+                raise RefineError("refine: keyframes without the VO's landmark tracks")
+            features = [landmark_features(np.asarray(kf.track_uvr), seq.camera)
+                        for kf in vo.keyframes]
+            ids = [np.asarray(kf.track_ids) for kf in vo.keyframes]
+            if config.frames and vo.frame_tracks:
+                # The tracked frames between keyframes: left observations only (the VO
+                # matches the right image at keyframes), each frame a view with its pose.
+                frame_views = np.array([f for f, tr in enumerate(vo.frame_tracks)
+                                        if tr is not None], np.int64)
+                for f in frame_views:
+                    lm, uv = vo.frame_tracks[f]  # type: ignore[misc]
+                    features.append(landmark_features(
+                        np.column_stack([uv, np.full(len(uv), np.nan)]), seq.camera))
+                    ids.append(np.asarray(lm))
+                T_w_view = np.concatenate([T_w_kf, vo.frame_poses(T_w_kf)[frame_views]])
+                segments = np.concatenate([segments, vo.frame_segment[frame_views]])
+            if config.track_source == "landmarks":
+                tracks = landmark_tracks(ids)
+            else:
+                if any(kf.points_c is None for kf in vo.keyframes):
+                    raise RefineError("refine: keyframes without place features (run the VO "
+                                      "with RunConfig.refine.enabled)")
+                no_places = KeyframeFeatures(np.empty((0, 2)), np.empty((0, 32), np.uint8),
+                                             np.empty((0, 3)))
+                places = [KeyframeFeatures(kf.keypoints.astype(np.float64), kf.descriptors,
+                                           np.asarray(kf.points_c, np.float64))
+                          for kf in vo.keyframes]
+                places += [no_places] * (len(features) - k)
+                pairs = keyframe_pairs(segments[:k], loops, config.tracks.neighbours)
+                n_pairs = len(pairs)
+                tracks = combined_tracks(ids, features, places, T_w_view, pairs,
+                                         seq.camera.left, config.tracks)
+                features = [KeyframeFeatures(np.concatenate([f.uv, p.uv]),
+                                             np.concatenate([f.descriptors, p.descriptors]),
+                                             np.concatenate([f.points_c, p.points_c]))
+                            for f, p in zip(features, places, strict=True)]
+        else:
+            if any(kf.points_c is None or len(kf.keypoints) == 0 for kf in vo.keyframes):
+                raise RefineError("refine: keyframes without place features (run the VO "
+                                  "with RunConfig.refine.enabled)")
+            features = [KeyframeFeatures(kf.keypoints.astype(np.float64), kf.descriptors,
+                                         np.asarray(kf.points_c, np.float64))
+                        for kf in vo.keyframes]
+        refined = refine_stereo_keyframes(T_w_view, features, segments, loops, seq.camera,
+                                          config, tracks)
     except RefineError as e:
         logger.warning("%s; the VO pass is kept as the trajectory", e)
         notes.append(f"refinement failed, VO pass kept: {e}")
         report.update(notes=notes, refine={"status": "failed", "reason": str(e)})
         return replace(result, report=report)
     T_w_x = graph.T_w_x.copy()
-    T_w_x[rows] = refined.T_w_c
-    T_w_frame = vo.frame_poses(refined.T_w_c)
+    T_w_x[rows] = refined.T_w_c[:k]
+    T_w_frame = vo.frame_poses(refined.T_w_c[:k])
+    # A frame adjusted on its own takes its refined pose; the others (and frames too poorly
+    # observed to register) are carried by their keyframe.
+    own = refined.registered[k:]
+    T_w_frame[frame_views[own]] = refined.T_w_c[k:][own]
     metrics, evaluation = evaluate_frames(seq, T_w_frame, mono)
     report["metrics"] = metrics
     report["refine"] = {
         "status": "ok",
-        "registered": [int(kf.id) for kf, r in zip(vo.keyframes, refined.registered,
+        "registered": [int(kf.id) for kf, r in zip(vo.keyframes, refined.registered[:k],
                                                     strict=True) if r],
+        "frames_adjusted": int(own.sum()),
         **refined.report,
         "wall_s": time.perf_counter() - t0,
         "app_cpu_s": time.process_time() - c0,
     }
+    # What the run can know without ground truth: the stereo check, and how the refined
+    # keyframes' scale compares with the VO's.
+    t_kf = np.arange(k, dtype=np.float64)
+    scale_vs_vo = compare(Trajectory(t_kf, refined.T_w_c[:k]), Trajectory(t_kf, T_w_kf),
+                          "sim3", by_index=True).metrics["scale"] if k >= 3 else None
+    report["refine"]["scale_vs_vo"] = scale_vs_vo
+    if n_pairs is not None:
+        report["refine"]["pairs_matched"] = n_pairs
+    disp = refined.report.get("disparity_residual_px") or {}
+    if disp.get("near") is not None and disp.get("far") is not None and min(
+            disp["n_near"], disp["n_far"]) >= 50:
+        bias = float(disp["far"] - disp["near"])
+        if abs(bias) > config.max_disparity_bias_px:
+            warning = (f"refine: far stereo matches disagree with near ones by {bias:+.2f} px "
+                       "of disparity after the adjustment (a stereo calibration error no "
+                       "motion explains): the refined metric scale is uncertain; compare "
+                       "with the VO pass in vo/")
+            logger.warning("%s", warning)
+            notes.append(warning)
+            report["refine"]["warning"] = warning
     notes.append("trajectory refined with pycolmap (rig bundle adjustment); the VO pass is "
                  "in vo/")
     report["notes"] = notes
