@@ -42,7 +42,7 @@ from backend.graph.gtsam_convert import (
     pose3,
     vertex_keys,
 )
-from backend.graph.pcm import PcmConfig, PcmResult, adjoint, se_log
+from backend.graph.pcm import PcmConfig, PcmResult, adjoint, loop_runs, se_log
 from backend.graph.posegraph import (
     PoseGraph,
     edge_costs,
@@ -74,6 +74,14 @@ DIVERGENCE_RTOL = 1e-9
 INNOVATION_SCREEN = 10.0
 MAX_INNOVATION_TESTS = 200
 MAX_LATER_TESTS = 50
+# Deleted-residual directions with a variance below this share of the group's largest edge
+# variance are ones the rest of the graph does not determine (float64 rounding of
+# Sigma - J P J^T is ~1e-12 relative; observed directions are above 1e-4 on every shared
+# and generated graph).
+UNOBSERVED_RTOL = 1e-8
+# Largest step (vertices, at both ends) between neighbouring loops of one run in the
+# leave-one-run-out test (`pcm.loop_runs`).
+RUN_GAP = 2
 
 
 class OptimizationDivergedError(GraphError):
@@ -437,6 +445,51 @@ def _innovation_chi2(
     return out
 
 
+def _judge_left_out(
+    graph: PoseGraph,
+    kept: np.ndarray,
+    rows: np.ndarray,
+    values: gtsam.Values,
+    k_loops: float,
+    thr: float,
+    p_scale: float,
+    config: OptimizeConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Test the loops `rows` against the estimate from the kept edges without them.
+
+    As a loop outside the kept set is tested in `_global_check`: LM (Cauchy kernel on the
+    loops, from `values`) on `kept` minus `rows`, then the residual chi2 of each loop with
+    its own information against `thr`; a loop that fails gets the test with the estimate's
+    uncertainty (scaled by `p_scale`) added, the closest MAX_INNOVATION_TESTS of them.
+
+    Returns:
+        (K,) passed, (K,) residual chi2, (K,) chi2 with the uncertainty (inf: not tested).
+    """
+    without = kept.copy()
+    without[rows] = False
+    work = graph.select_edges(without)
+    fg, _ = build_factor_graph(work, robust=kernel("cauchy", k_loops))
+    try:
+        result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
+    except RuntimeError as exc:
+        raise GraphError(f"Levenberg-Marquardt failed in the PCM residual check: {exc}") from exc
+    T_w_x = extract_poses(graph, result)
+    c2 = loop_chi2(graph, T_w_x)[rows]
+    ok = c2 <= thr
+    c2_innov = np.full(len(rows), np.inf)
+    # No screen: a true loop left out may be the one that held its stretch (CSAIL: chi2
+    # 1.5e4 against the odometry alone, whose stated covariance is ~2000x the real errors).
+    near = np.flatnonzero(~ok)
+    near = near[np.argsort(c2[near])][:MAX_INNOVATION_TESTS]
+    if len(near):
+        plain_fg, _ = build_factor_graph(work)
+        c2_innov[near] = _innovation_chi2(
+            graph, plain_fg, result, T_w_x, rows[near], p_scale=p_scale
+        )
+        ok[near[c2_innov[near] <= thr]] = True
+    return ok, c2, c2_innov
+
+
 def loop_threshold(graph: PoseGraph, confidence: float) -> float:
     """chi2 threshold of the residual test of one loop: the quantile of chi2(d) at the
     family-wise level 1 - confidence over all L loops (Bonferroni: alpha / L each), so that
@@ -531,6 +584,9 @@ def _global_check(
     first, scale = True, 1.0
     banned = np.zeros(graph.n_edges, dtype=bool)
     c2_loo_all = np.full(graph.n_edges, np.nan)
+    run_fail: dict[int, tuple[float, float]] = {}
+    # Loops a left-out run test set aside: tested like the loops outside the core after.
+    aside = np.zeros(graph.n_edges, dtype=bool)
     # gtsam applies the kernel to the norm of the whitened d-dim residual, whose typical
     # square is d. CAUCHY_K as it stands was measured on the 3-dof loops (manhattan, intel:
     # sqrt(d) wider kept 25 instead of 5 wrong loops of intel at 80 % clustered); 6-dof
@@ -559,7 +615,7 @@ def _global_check(
         # only the odometry holds there, the residual says nothing without the drift's
         # uncertainty) and the narrow failures (drift the kept loops have not removed yet);
         # the closest first, fewer after the first round.
-        screen = (c2 <= INNOVATION_SCREEN * thr) | outside
+        screen = (c2 <= INNOVATION_SCREEN * thr) | outside | aside
         near = np.flatnonzero(loops & (c2 > thr) & screen)
         near = near[np.argsort(c2[near])][: MAX_INNOVATION_TESTS if first else MAX_LATER_TESTS]
         c2_innov[:] = np.inf
@@ -591,6 +647,27 @@ def _global_check(
                 banned[odd[c2_loo > thr]] = True
                 for r, v in zip(odd.tolist(), c2_loo.tolist(), strict=True):
                     c2_loo_all[r] = v
+        # Leave runs out (RRR's clusters, Latif et al. 2013, judged against the estimate
+        # of the others): a run of mutually consistent wrong loops (perceptual aliasing: one
+        # stretch matched to another, keyframe after keyframe) bends the estimate onto
+        # itself and hides: each member's own residual is small (manhattan: chi2 0.0-0.05,
+        # below the true loops' median) and a member's deleted residual is masked by the
+        # rest of its run. The kept runs are split into two folds (neighbouring runs in
+        # different folds); each fold is judged, loop by loop and with the same tests as a
+        # loop outside the kept set, against the estimate from everything but that fold.
+        # A loop that fails is set aside for the next round, not banned.
+        runs = loop_runs(graph, np.flatnonzero(loops & keep & new_keep & ~banned), RUN_GAP)
+        for fold in (runs[0::2], runs[1::2]):
+            if not fold:
+                continue
+            rows_f = np.concatenate(fold)
+            ok_f, c2_f, c2_fi = _judge_left_out(graph, keep & new_keep & ~banned, rows_f,
+                                                result, k_loops, thr, scale, config)
+            new_keep[rows_f[~ok_f]] = False
+            aside[rows_f[~ok_f]] = True
+            for r, v, w in zip(rows_f[~ok_f].tolist(), c2_f[~ok_f].tolist(),
+                               c2_fi[~ok_f].tolist(), strict=True):
+                run_fail[r] = (v, w)
         new_keep &= ~banned
         first = False
         logger.info(
@@ -610,6 +687,14 @@ def _global_check(
             reasons[int(graph.edge_id[r])] = (
                 f"deleted-residual chi2 {c2_loo_all[r]:.3g} > {thr:.3g}: the estimate bent to "
                 f"fit it (chi2 {c2[r]:.3g} at the estimate with it); {where}"
+            )
+            continue
+        if r in run_fail and c2[r] <= thr:
+            v, w = run_fail[r]
+            innov = f", {w:.3g} with the estimate's uncertainty" if math.isfinite(w) else ""
+            reasons[int(graph.edge_id[r])] = (
+                f"residual chi2 {v:.3g}{innov} > {thr:.3g} against the estimate without its "
+                f"run of consistent loops (chi2 {c2[r]:.3g} with it); {where}"
             )
             continue
         extra = (

@@ -223,6 +223,36 @@ def pcm_filter(graph: PoseGraph, config: PcmConfig | None = None) -> PcmResult:
     return PcmResult(accepted, unverified, n_checked, int(consistent.sum()), cluster_size)
 
 
+def loop_runs(graph: PoseGraph, rows: np.ndarray, gap: int) -> list[np.ndarray]:
+    """Runs of loop closures: connected sets of the loops `rows` whose ends step along the
+    same pair of odometry chains by at most `gap` vertices at both ends (a revisit matched
+    keyframe after keyframe, or an aliased stretch matched to another; RRR's temporal
+    clusters, Latif et al. 2013). Only runs of two or more loops are returned.
+
+    Args:
+        graph: the pose graph.
+        rows: (K,) edge rows of loops.
+        gap: largest step between neighbouring loops of a run, at each end (vertices).
+
+    Returns:
+        Edge rows per run.
+    """
+    if len(rows) < 2:
+        return []
+    chain, position = graph.odometry_chains()
+    a, b = graph.edge_a[rows], graph.edge_b[rows]
+    swap = (chain[a] > chain[b]) | ((chain[a] == chain[b]) & (position[a] > position[b]))
+    a, b = np.where(swap, b, a), np.where(swap, a, b)
+    pairs = _local_pairs(chain[a], chain[b], position[a], position[b], gap)
+    if not len(pairs):
+        return []
+    n = len(rows)
+    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, label = connected_components(g, directed=False)
+    size = np.bincount(label)
+    return [rows[label == c] for c in np.flatnonzero(size >= 2).tolist()]
+
+
 def _chain_frames(
     graph: PoseGraph, chain: np.ndarray, position: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
