@@ -407,3 +407,43 @@ def test_issue13_progress_callback_sees_every_iteration() -> None:
     )
     assert len(calls) == r.iterations and calls[-1][0] == r.iterations
     assert all(t == 100 and m.startswith("error ") for _, t, m in calls)
+
+
+def test_loop_runs_groups_loops_stepping_along_both_stretches() -> None:
+    """Runs: loops whose ends step by at most `gap` along both chains, in either direction."""
+    from backend.graph.pcm import loop_runs
+
+    g, _, _ = laps_2d(np.random.default_rng(20), laps=2, per_lap=40)
+    loops = np.flatnonzero(g.kind_mask("loop"))  # (j - 40 -> j), j = 40..79: one run
+    assert [len(r) for r in loop_runs(g, loops, gap=1)] == [40]
+    # Every third loop: steps of 3 at both ends join at gap 3, not at gap 2.
+    sparse = loops[::3]
+    assert loop_runs(g, sparse, gap=2) == []
+    assert [len(r) for r in loop_runs(g, sparse, gap=3)] == [len(sparse)]
+    # Two stretches apart: two runs.
+    two = np.r_[loops[:5], loops[20:25]]
+    assert sorted(len(r) for r in loop_runs(g, two, gap=2)) == [5, 5]
+
+
+@pytest.mark.parametrize("seed", [0, 2, 3])
+def test_pcm_rejects_runs_of_consistent_wrong_loops_under_loose_covariances(seed: int) -> None:
+    """Perceptual aliasing on a graph whose stated covariances are ~45x the real errors (as
+    manhattan's and intel's): groups of 5 mutually consistent wrong loops with tighter stated
+    information than the true ones bend the estimate onto themselves, so that each member's
+    residual is small and its own deleted residual is masked by the rest of its run. Main
+    before the leave-runs-out test kept 8, 5 and 10 of them on these seeds (RMSE 2.2-5.7 m);
+    seeds 1 and 4 kept none before; seed 5 keeps 2 (0.11 m) after, a known miss."""
+    from dataclasses import replace
+
+    from backend.graph.outliers import add_wrong_loops
+
+    g, _, _ = laps_2d(np.random.default_rng(seed), laps=4, per_lap=60, noise=0.01)
+    g = replace(g, information=g.information / 2000.0)
+    ref = optimize(g)
+    bad, wrong = add_wrong_loops(
+        g, 0.5, "clustered", np.random.default_rng(100 + seed), T_ref=ref.graph.T_w_x
+    )
+    r = optimize(bad, OptimizeConfig(robust="pcm"))
+    assert set(wrong.tolist()) <= set(r.rejected_edge_ids)
+    assert set(r.rejected_edge_ids) == set(wrong.tolist())  # no true loop lost
+    assert _rmse(r.graph.T_w_x, ref.graph.T_w_x) < 1e-3

@@ -656,7 +656,11 @@ def _global_check(
         # different folds); each fold is judged, loop by loop and with the same tests as a
         # loop outside the kept set, against the estimate from everything but that fold.
         # A loop that fails is set aside for the next round, not banned.
-        runs = loop_runs(graph, np.flatnonzero(loops & keep & new_keep & ~banned), RUN_GAP)
+        runs = [
+            run
+            for run in loop_runs(graph, np.flatnonzero(loops & keep & new_keep & ~banned), RUN_GAP)
+            if len(run) < CORE_CLUSTER
+        ]
         for fold in (runs[0::2], runs[1::2]):
             if not fold:
                 continue
