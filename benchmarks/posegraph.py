@@ -7,16 +7,17 @@ GPS fusion on KITTI 00. Prints ONE JSON object.
    in one run; the ratio of the medians is reported. Known optima: manhattanOlson3500 chi2
    146.1, parking-garage 2x error 1.268; the others are checked against gtsam's own LM result
    from the same start.
-2. outliers: manhattanOlson3500 plus random wrong closures (random vertex pairs, relative pose
-   uniform in +-5 m and +-pi, sigmas 0.1 m, 0.1 m, 0.05 rad) making 50 % and 80 % of all loops
-   wrong, three seeds each; `--robust pcm` from a chordal start; RMSE of the positions against
-   the outlier-free optimum.
+2. outliers: the families of OUTLIER_FAMILIES (g2o graphs cut to 2,500 poses, a generated
+   torus) plus random or clustered (groups of 5 consistent) wrong closures
+   (`backend.graph.outliers`) making 50 % and 80 % of all loops wrong, one case per
+   `--seeds` seed; `--robust pcm` with default options beside gtsam GNC and max-clique PCM;
+   RMSE of the positions against the outlier-free optimum, CPU seconds.
 3. gps: KITTI 00 keyframes (every 10th frame) with drifting odometry from the ground truth
    (about 1 % segment error), loops from ground-truth proximity plus 30 % wrong ones, the real
    GPS log with its unknown clock offset and frame, fused by `backend.gps.fusion.fuse_gps`; ATE
    of the result against the ground truth.
 
-Usage: .venv/bin/python benchmarks/posegraph.py [--repeats N]
+Usage: .venv/bin/python benchmarks/posegraph.py [--repeats N] [--only PART] [--seeds S ...]
 """
 
 from __future__ import annotations
@@ -304,8 +305,13 @@ def _score(
     return out
 
 
-def outliers(seed: int = 0, baselines: bool = True, families: list[str] | None = None) -> dict:
-    """Wrong closures on every family: ours (`--robust pcm`), gtsam GNC, max-clique PCM."""
+def outliers(
+    seeds: tuple[int, ...] = (0,), baselines: bool = True, families: list[str] | None = None
+) -> dict:
+    """Wrong closures on every family: ours (`--robust pcm`), gtsam GNC, max-clique PCM; one
+    case per seed (keys suffixed `_seedN` beyond the first seed). Times are CPU seconds of
+    this process (`time.process_time`), which the other work on a shared machine does not
+    inflate as it does wall time."""
     from backend.graph.optimize import loop_threshold
     from backend.graph.outliers import add_wrong_loops, first_vertices
 
@@ -325,32 +331,34 @@ def outliers(seed: int = 0, baselines: bool = True, families: list[str] | None =
         ref = optimize(graph)
         n_true = int(graph.kind_mask("loop").sum())
         fam_out: dict[str, object] = {"poses": graph.n_vertices, "true_loops": n_true}
-        for kind in ("random", "clustered"):
-            for fraction in (0.5, 0.8):
-                rng = np.random.default_rng(seed)
-                bad, wrong = add_wrong_loops(graph, fraction, kind, rng, T_ref=ref.graph.T_w_x)
-                case: dict[str, object] = {"n_wrong": len(wrong)}
-                t0 = time.perf_counter()
-                res = optimize(bad, OptimizeConfig(robust="pcm"))
-                dt = time.perf_counter() - t0
-                rej = np.asarray(res.rejected_edge_ids, dtype=np.int64)
-                case["ours"] = _score(wrong, rej, n_true, res.graph.T_w_x, ref.graph.T_w_x, dt)
-                all_met &= case["ours"]["target_met"]
-                runs = {
-                    "gtsam_gnc": lambda g=bad: _gnc_baseline(g, loop_threshold(g, 0.999)),
-                    "max_clique_pcm": lambda g=bad: _clique_baseline(g),
-                }
-                for name, fn in runs.items() if baselines else ():
-                    t0 = time.perf_counter()
-                    try:
-                        T, rj = fn()
-                    except Exception as exc:  # noqa: BLE001 - a baseline's failure is a result
-                        case[name] = {"failed": f"{type(exc).__name__}: {exc}"}
-                        continue
-                    dt = time.perf_counter() - t0
-                    case[name] = _score(wrong, rj, n_true, T, ref.graph.T_w_x, dt)
-                fam_out[f"{kind}_{int(fraction * 100)}pct"] = case
-                print(fam, kind, fraction, json.dumps(case, default=float), file=sys.stderr)
+        for kind, fraction, seed in (
+            (k, f, s) for k in ("random", "clustered") for f in (0.5, 0.8) for s in seeds
+        ):
+            rng = np.random.default_rng(seed)
+            bad, wrong = add_wrong_loops(graph, fraction, kind, rng, T_ref=ref.graph.T_w_x)
+            case: dict[str, object] = {"n_wrong": len(wrong)}
+            t0 = time.process_time()
+            res = optimize(bad, OptimizeConfig(robust="pcm"))
+            dt = time.process_time() - t0
+            rej = np.asarray(res.rejected_edge_ids, dtype=np.int64)
+            case["ours"] = _score(wrong, rej, n_true, res.graph.T_w_x, ref.graph.T_w_x, dt)
+            all_met &= case["ours"]["target_met"]
+            runs = {
+                "gtsam_gnc": lambda g=bad: _gnc_baseline(g, loop_threshold(g, 0.999)),
+                "max_clique_pcm": lambda g=bad: _clique_baseline(g),
+            }
+            for name, fn in runs.items() if baselines else ():
+                t0 = time.process_time()
+                try:
+                    T, rj = fn()
+                except Exception as exc:  # noqa: BLE001 - a baseline's failure is a result
+                    case[name] = {"failed": f"{type(exc).__name__}: {exc}"}
+                    continue
+                dt = time.process_time() - t0
+                case[name] = _score(wrong, rj, n_true, T, ref.graph.T_w_x, dt)
+            key = f"{kind}_{int(fraction * 100)}pct" + (f"_seed{seed}" if seed != seeds[0] else "")
+            fam_out[key] = case
+            print(fam, kind, fraction, json.dumps(case, default=float), file=sys.stderr)
         out[fam] = fam_out
     out["targets"] = OUTLIER_TARGETS
     out["target_met_all"] = all_met
@@ -624,13 +632,17 @@ def main() -> None:
     parser.add_argument("--graphs", nargs="*", help="standard: only these files")
     parser.add_argument("--families", nargs="*", help="outliers: only these families")
     parser.add_argument("--no-baselines", action="store_true", help="outliers: ours only")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0],
+                        help="outliers: seeds of the wrong closures (default 0)")
     args = parser.parse_args()
     parts = args.only or ["standard", "outliers", "gps", "gps_sessions"]
     result = {}
     if "standard" in parts:
         result["standard"] = standard(args.repeats, args.graphs)
     if "outliers" in parts:
-        result["outliers"] = outliers(baselines=not args.no_baselines, families=args.families)
+        result["outliers"] = outliers(
+            tuple(args.seeds), baselines=not args.no_baselines, families=args.families
+        )
     if "gps" in parts:
         result["gps"] = gps()
     if "gps_sessions" in parts:
