@@ -80,7 +80,11 @@ MAX_LATER_TESTS = 50
 # and generated graph).
 UNOBSERVED_RTOL = 1e-8
 # Largest step (vertices, at both ends) between neighbouring loops of one run in the
-# leave-one-run-out test (`pcm.loop_runs`).
+# leave-runs-out test (`pcm.loop_runs`): a revisit matched at every keyframe steps by 1, one
+# matched at every other keyframe by 2. Chosen on manhattan and intel, clustered, seed 0 (the
+# training cases); seed 1 and the other families are held out. Runs of CORE_CLUSTER loops or
+# more are not left out: what remains without a long revisit may be the odometry alone
+# (sphere2500's 2,450 loops form one run), and chance runs of wrong loops are shorter.
 RUN_GAP = 2
 
 
