@@ -74,11 +74,6 @@ DIVERGENCE_RTOL = 1e-9
 INNOVATION_SCREEN = 10.0
 MAX_INNOVATION_TESTS = 200
 MAX_LATER_TESTS = 50
-# Deleted-residual directions with a variance below this share of the group's largest edge
-# variance are ones the rest of the graph does not determine (float64 rounding of
-# Sigma - J P J^T is ~1e-12 relative; observed directions are above 1e-4 on every shared
-# and generated graph).
-UNOBSERVED_RTOL = 1e-8
 # Largest step (vertices, at both ends) between neighbouring loops of one run in the
 # leave-runs-out test (`pcm.loop_runs`): a revisit matched at every keyframe steps by 1, one
 # matched at every other keyframe by 2. Chosen on manhattan and intel, clustered, seed 0 (the
@@ -565,7 +560,10 @@ def _global_check(
     by less than INNOVATION_SCREEN times the threshold is tested again with the estimate's
     own uncertainty added (drift that the loops kept so far have not removed yet). A loop
     not kept is judged against an estimate without it, so it cannot pass by bending the
-    estimate. The rounds end when the kept set repeats.
+    estimate. Runs of kept loops (`pcm.loop_runs`, fewer than CORE_CLUSTER loops) are also
+    judged in two folds against the estimate without each fold (`_judge_left_out`), so that
+    a run of mutually consistent wrong loops cannot pass by holding the estimate itself. The
+    rounds end when the kept set repeats.
 
     Returns:
         (M,) edges kept, a reason per rejected loop id, and the last Cauchy estimate.
