@@ -1,9 +1,10 @@
 """Dense maps and 3-D objects on the synthetic town; prints one JSON object.
 
-    .venv/bin/python benchmarks/dense.py [--town /tmp/dense_town0] [--frames 200] [--seed 0]
+    .venv/bin/python benchmarks/dense.py [--town /tmp/dense_town0_o150] [--frames 200] [--seed 0]
 
-The town (seed 0; parameters were chosen on seed 1) is generated with objects when the folder
-does not hold it. Session 00 is run through the VO (no loop closing: no vocabulary needed);
+The town (seed 0; the fusion's parameters were chosen on seed 1, the SGBM ones on seeds 3 and
+4) is generated with 150 objects per class (the densest the sidewalks allow at 5 m spacing:
+60 left only 5 objects to find along the 116 m drive) when the folder does not hold it. Session 00 is run through the VO (no loop closing: no vocabulary needed);
 its keyframes are fused, and everything is measured against the town's exact static geometry
 (the renderer's ray casts at the keyframes' true poses, movers left out, within the fusion's
 depth range, sampled every 3 cm):
@@ -152,10 +153,10 @@ def detections_summary(dc, dp, ds, cls_true, pos_true, exp, ign) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--town", type=Path, default=Path("/tmp/dense_town0"))
+    ap.add_argument("--town", type=Path, default=Path("/tmp/dense_town0_o150"))
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--objects", type=int, default=60, help="objects per class in the town")
+    ap.add_argument("--objects", type=int, default=150, help="objects per class in the town")
     args = ap.parse_args()
 
     cfg_town = TownConfig(seed=args.seed, n_sessions=2, n_frames=args.frames,

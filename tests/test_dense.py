@@ -342,3 +342,59 @@ def test_monocular_sequence_gives_no_cloud(tmp_path: Path) -> None:
     seq = Sequence("mono", tmp_path, "folder", CAM, np.arange(2.0), tuple(paths))
     with pytest.raises(DatasetError, match="no dense cloud can be made"):
         dense_run(seq, np.stack([np.eye(4)] * 2), np.array([0, 1]), DenseConfig())
+
+
+def _stereo_pair_with_step(fb: float, cam: PinholeCamera, z_fg: float, z_bg: float,
+                           seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Left/right images of a textured background plane at z_bg with a fronto-parallel strip
+    at z_fg in front of its middle (x in [-1, 1] m), and the left camera's exact depth."""
+    rng = np.random.default_rng(seed)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (400, 1200)).astype(np.float32), (0, 0), 1.0)
+    b = fb / cam.fx
+    vv, uu = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float32)
+
+    def render(x_cam: float) -> tuple[np.ndarray, np.ndarray]:
+        x_fg = x_cam + (uu - cam.cx) * z_fg / cam.fx
+        fg = np.abs(x_fg) <= 1.0
+        z = np.where(fg, z_fg, z_bg).astype(np.float32)
+        x = x_cam + (uu - cam.cx) * z / cam.fx
+        y = (vv - cam.cy) * z / cam.fy
+        # 50 texels per metre, the strip's texture offset from the background's
+        mx = (x * 50.0 + 600.0 + np.where(fg, 37.0, 0.0)).astype(np.float32)
+        my = (y * 50.0 + 200.0).astype(np.float32)
+        return cv2.remap(tex, mx, my, cv2.INTER_LINEAR).astype(np.uint8), z
+
+    left, depth = render(0.0)
+    right, _ = render(b)
+    return left, right, depth
+
+
+def test_sgbm_edge_and_median_filters_remove_wrong_depths_at_a_step() -> None:
+    from fabslam.core.camera import StereoCamera
+    from vo_frontend.depth import SgbmConfig, StereoDepth
+
+    cam = PinholeCamera(200.0, 200.0, 159.5, 59.5, 320, 120)
+    stereo = StereoCamera(cam, 0.5)
+    left, right, exact = _stereo_pair_with_step(stereo.fb, cam, 4.0, 8.0)
+    wrong, mixed = {}, {}
+    for name, cfg in (("off", SgbmConfig(edge_px=0.0, median=0)), ("edge", SgbmConfig(median=0)),
+                      ("default", SgbmConfig())):
+        d = StereoDepth(stereo, cfg)(left, right)
+        ok = d > 0
+        assert ok.mean() > 0.85  # (measured 0.90-0.91)
+        wrong[name] = int((ok & (np.abs(d - exact) > 0.3)).sum())
+        # depths more than 0.3 m from both planes: mixtures at the strip's edges
+        mixed[name] = int((ok & (np.abs(d - 4.0) > 0.3) & (np.abs(d - 8.0) > 0.3)).sum())
+    # measured: wrong 484 / 359 / 272, mixed 235 / 220 / 143 pixels of 38,400
+    assert wrong["edge"] < 0.85 * wrong["off"]
+    assert wrong["default"] < 0.7 * wrong["off"]
+    assert mixed["default"] < 0.75 * mixed["off"]
+
+
+def test_sgbm_config_rejects_bad_values() -> None:
+    from vo_frontend.depth import SgbmConfig
+
+    for kw in ({"mode": "fast"}, {"p1": 40, "p2": 32}, {"edge_px": -1.0}, {"edge_window": 4},
+               {"median": 7}, {"block_size": 6}):
+        with pytest.raises(ConfigError):
+            SgbmConfig(**kw)  # type: ignore[arg-type]
