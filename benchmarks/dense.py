@@ -3,11 +3,11 @@
     .venv/bin/python benchmarks/dense.py [--town /tmp/dense_town0_o150] [--frames 200] [--seed 0]
 
 The town (seed 0; the fusion's parameters were chosen on seed 1, the SGBM ones on seeds 3 and
-4) is generated with 150 objects per class (the densest the sidewalks allow at 5 m spacing:
-60 left only 5 objects to find along the 116 m drive) when the folder does not hold it. Session 00 is run through the VO (no loop closing: no vocabulary needed);
-its keyframes are fused, and everything is measured against the town's exact static geometry
-(the renderer's ray casts at the keyframes' true poses, movers left out, within the fusion's
-depth range, sampled every 3 cm):
+4) is generated with 150 objects per class (60 left only 5 objects to find along the 116 m
+drive) when the folder does not hold it. Session 00 is run through the VO (no loop closing:
+no vocabulary needed); its keyframes are fused, and everything is measured against the
+town's exact static geometry (the renderer's ray casts at the keyframes' true poses, movers
+left out, within the fusion's depth range, sampled every 3 cm):
 
 - F-score at 0.1 m and 0.2 m (precision: share of cloud points within d of the truth samples;
   recall: share of truth samples within d of the cloud) of
