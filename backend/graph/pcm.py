@@ -148,6 +148,29 @@ def _congruence(A: np.ndarray, S: np.ndarray) -> np.ndarray:
     return A @ S @ np.swapaxes(A, -1, -2)
 
 
+def _oriented_ends(
+    chain: np.ndarray, position: np.ndarray, a: np.ndarray, b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Loop ends (a, b) ordered from the lexicographically smaller (chain, position) end, and
+    which loops were swapped, so that pairs of loops on the same two chains line up."""
+    swap = (chain[a] > chain[b]) | ((chain[a] == chain[b]) & (position[a] > position[b]))
+    return np.where(swap, b, a), np.where(swap, a, b), swap
+
+
+def _oriented_loops(
+    graph: PoseGraph, loops: np.ndarray, chain: np.ndarray, position: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The loops `loops` (edge rows) oriented by `_oriented_ends`: ends a, b, (L, 4, 4)
+    measurements Z_a_b and their (L, d, d) covariances, a swapped loop as Z^-1."""
+    a, b, swap = _oriented_ends(chain, position, graph.edge_a[loops], graph.edge_b[loops])
+    Z = graph.T_a_b[loops]
+    Sigma = np.linalg.inv(graph.information[loops])
+    # A swapped loop Z^-1 with right perturbation -Ad(Z) xi: same covariance in the new frame.
+    Sigma = np.where(swap[:, None, None], _congruence(adjoint(Z, graph.dim), Sigma), Sigma)
+    Z = np.where(swap[:, None, None], inverse(Z), Z)
+    return a, b, Z, Sigma
+
+
 def pcm_filter(graph: PoseGraph, config: PcmConfig | None = None) -> PcmResult:
     """Pairwise-consistency stage over the loop closures of a graph.
 
@@ -171,16 +194,7 @@ def pcm_filter(graph: PoseGraph, config: PcmConfig | None = None) -> PcmResult:
     chain, position = graph.odometry_chains()
     P, cum = _chain_frames(graph, chain, position)
 
-    # Orient every loop from the lexicographically smaller (chain, position) end.
-    a, b = graph.edge_a[loops], graph.edge_b[loops]
-    Z = graph.T_a_b[loops]
-    Sigma = np.linalg.inv(graph.information[loops])
-    swap = (chain[a] > chain[b]) | ((chain[a] == chain[b]) & (position[a] > position[b]))
-    a, b = np.where(swap, b, a), np.where(swap, a, b)
-    Ad_Z = adjoint(Z, dim)
-    # A swapped loop Z^-1 with right perturbation -Ad(Z) xi: same covariance in the new frame.
-    Sigma = np.where(swap[:, None, None], _congruence(Ad_Z, Sigma), Sigma)
-    Z = np.where(swap[:, None, None], inverse(Z), Z)
+    a, b, Z, Sigma = _oriented_loops(graph, loops, chain, position)
 
     pairs = _local_pairs(chain[a], chain[b], position[a], position[b], config.window)
     n_checked = len(pairs)
@@ -240,9 +254,7 @@ def loop_runs(graph: PoseGraph, rows: np.ndarray, gap: int) -> list[np.ndarray]:
     if len(rows) < 2:
         return []
     chain, position = graph.odometry_chains()
-    a, b = graph.edge_a[rows], graph.edge_b[rows]
-    swap = (chain[a] > chain[b]) | ((chain[a] == chain[b]) & (position[a] > position[b]))
-    a, b = np.where(swap, b, a), np.where(swap, a, b)
+    a, b, _ = _oriented_ends(chain, position, graph.edge_a[rows], graph.edge_b[rows])
     pairs = _local_pairs(chain[a], chain[b], position[a], position[b], gap)
     if not len(pairs):
         return []
@@ -445,13 +457,7 @@ def pcm_max_clique(
         return accepted, 0
     chain, position = graph.odometry_chains()
     P, cum = _chain_frames(graph, chain, position)
-    a, b = graph.edge_a[loops], graph.edge_b[loops]
-    Z = graph.T_a_b[loops]
-    Sigma = np.linalg.inv(graph.information[loops])
-    swap = (chain[a] > chain[b]) | ((chain[a] == chain[b]) & (position[a] > position[b]))
-    a, b = np.where(swap, b, a), np.where(swap, a, b)
-    Sigma = np.where(swap[:, None, None], _congruence(adjoint(Z, dim), Sigma), Sigma)
-    Z = np.where(swap[:, None, None], inverse(Z), Z)
+    a, b, Z, Sigma = _oriented_loops(graph, loops, chain, position)
     pairs = _local_pairs(chain[a], chain[b], position[a], position[b], window)
     n = len(loops)
     ok = [np.zeros(0, dtype=bool)]
