@@ -125,17 +125,31 @@ def verify_mono(
     T_a_b = _refine_sampson(T_a_b, uv_a[front], uv_b[front], K)
     r = _sampson_px(T_a_b, uv_a, uv_b, K)
     final = front & (np.abs(r) <= cfg.epipolar_px)
+    return _judged_pose(query, match, cam, cfg, T_a_b, uv_a, uv_b, r, final, n, reject,
+                        "too few inliers after refinement")
+
+
+def _judged_pose(
+    query: Keyframe, match: Keyframe, cam: PinholeCamera, cfg: VerifyConfig,
+    T_a_b: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray, r: np.ndarray, final: np.ndarray,
+    n: int, reject, too_few: str,
+) -> Verification:
+    """The checks every monocular pose passes last, from the essential matrix or from the
+    plane's homography alike: enough inliers (`final`, (n,) bool; `r` their Sampson
+    residuals, px), their spread in both images, the pose's sanity limits; then the rank-5
+    information of the accepted, scale-free pose. `too_few` names the inlier set in the
+    rejection."""
     k = int(final.sum())
     rmse = float(np.sqrt(np.mean(r[final] ** 2))) if k else float("nan")
     if k < cfg.min_inliers:
-        return reject(f"too few inliers after refinement ({k} < {cfg.min_inliers})", k, rmse)
+        return reject(f"{too_few} ({k} < {cfg.min_inliers})", k, rmse)
     narrow = spread_reason(uv_a[final], uv_b[final], cam, cfg)
     if narrow:
         return reject(narrow, k, rmse)
     limit = sanity_reason(T_a_b, cfg, metric=False)
     if limit:
         return reject(limit, k, rmse)
-    info = _mono_information(T_a_b, uv_a[final], uv_b[final], K, cfg.sigma_px)
+    info = _mono_information(T_a_b, uv_a[final], uv_b[final], cam.K, cfg.sigma_px)
     return Verification(
         match.id, query.id, True, ACCEPTED_REASON, n, k, rmse, T_a_b, info, scale_free=True
     )
@@ -194,19 +208,8 @@ def _verify_homography(
     # The inliers are the homography's (its RANSAC gate is the epipolar one scaled to a 2-D
     # transfer error): the pose from one decomposition is not refined, so an epipolar gate
     # at 1 px would judge the decomposition's rounding, not the correspondences.
-    final = h_inl
-    k = int(final.sum())
-    rmse = float(np.sqrt(np.mean(r[final] ** 2))) if k else float("nan")
-    if k < cfg.min_inliers:
-        return reject(f"too few inliers of the plane's pose ({k} < {cfg.min_inliers})", k, rmse)
-    narrow = spread_reason(uv_a[final], uv_b[final], cam, cfg)
-    if narrow:
-        return reject(narrow, k, rmse)
-    limit = sanity_reason(T_a_b, cfg, metric=False)
-    if limit:
-        return reject(limit, k, rmse)
-    info = _mono_information(T_a_b, uv_a[final], uv_b[final], K, cfg.sigma_px)
-    return Verification(match.id, query.id, True, "ok", n, k, rmse, T_a_b, info, scale_free=True)
+    return _judged_pose(query, match, cam, cfg, T_a_b, uv_a, uv_b, r, h_inl, n, reject,
+                        "too few inliers of the plane's pose")
 
 
 def _perturb(T_a_b: np.ndarray, xi: np.ndarray) -> np.ndarray:
