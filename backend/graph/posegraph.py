@@ -26,7 +26,7 @@ import logging
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Literal, cast, get_args
+from typing import Any, ClassVar, Literal, TypeVar, cast, get_args
 
 import numpy as np
 
@@ -182,8 +182,48 @@ class GpsFactors:
         object.__setattr__(self, "clock_offset_s", float(self.clock_offset_s))
 
 
+class GraphRecords:
+    """The queries `PoseGraph` and the Sim(3) graph (`backend.graph.sim3graph`) share: both
+    hold vertices as (session, index) keys in rows and edges as parallel arrays."""
+
+    __dataclass_fields__: ClassVar[dict[str, Any]]
+    sessions: np.ndarray
+    indices: np.ndarray
+    edge_kind: np.ndarray
+    edge_id: np.ndarray
+
+    def _replace(self: _G, **changes: object) -> _G:
+        """A copy with `changes`, validated again by the class's `__post_init__`."""
+        fields = {name: getattr(self, name) for name in self.__dataclass_fields__}
+        fields.update(changes)
+        return type(self)(**fields)
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.sessions)
+
+    @property
+    def n_edges(self) -> int:
+        return len(self.edge_kind)
+
+    def key(self, row: int) -> Key:
+        """(session, index) key of a vertex row."""
+        return int(self.sessions[row]), int(self.indices[row])
+
+    def kind_mask(self, kind: EdgeKind) -> np.ndarray:
+        """(M,) True where the edge is of the given kind."""
+        return self.edge_kind == kind
+
+    def next_edge_id(self) -> int:
+        """An id no edge of this graph uses."""
+        return int(self.edge_id.max()) + 1 if self.n_edges else 0
+
+
+_G = TypeVar("_G", bound=GraphRecords)
+
+
 @dataclass(frozen=True)
-class PoseGraph:
+class PoseGraph(GraphRecords):
     """Vertices, edges and (optionally) GPS fixes; every operation returns a new graph.
 
     Attributes:
@@ -403,20 +443,7 @@ class PoseGraph:
             object.__setattr__(out, name, changes.get(name, getattr(self, name)))
         return out
 
-    def _replace(self, **changes: object) -> PoseGraph:
-        fields = {name: getattr(self, name) for name in self.__dataclass_fields__}
-        fields.update(changes)
-        return PoseGraph(**fields)
-
     # ----------------------------------------------------------------------------- queries
-
-    @property
-    def n_vertices(self) -> int:
-        return len(self.sessions)
-
-    @property
-    def n_edges(self) -> int:
-        return len(self.edge_kind)
 
     @cached_property
     def _row_of(self) -> dict[int, int]:
@@ -428,10 +455,6 @@ class PoseGraph:
             return self._row_of[int(self._packed(np.int64(key[0]), np.int64(key[1])))]
         except KeyError:
             raise GraphError(f"no vertex with key {tuple(key)}") from None
-
-    def key(self, row: int) -> Key:
-        """(session, index) key of a vertex row."""
-        return int(self.sessions[row]), int(self.indices[row])
 
     def edge_row(self, edge_id: int) -> int:
         """Row of the edge with the given id.
@@ -458,14 +481,6 @@ class PoseGraph:
     def edges(self) -> Iterator[Edge]:
         """All edges as records, in row order."""
         return (self.edge(k) for k in range(self.n_edges))
-
-    def kind_mask(self, kind: EdgeKind) -> np.ndarray:
-        """(M,) True where the edge is of the given kind."""
-        return self.edge_kind == kind
-
-    def next_edge_id(self) -> int:
-        """An id no edge of this graph uses."""
-        return int(self.edge_id.max()) + 1 if self.n_edges else 0
 
     def odometry_chains(self) -> tuple[np.ndarray, np.ndarray]:
         """Split the vertices into odometry chains (consecutive indices joined by odometry).

@@ -35,6 +35,7 @@ from backend.graph.posegraph import (
     MAX_SESSIONS,
     Edge,
     EdgeKind,
+    GraphRecords,
     Key,
     PoseGraph,
     check_information,
@@ -102,7 +103,7 @@ def sim_information(info6: np.ndarray, scale_information: float) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class SimPoseGraph:
+class SimPoseGraph(GraphRecords):
     """Vertices with Sim(3) poses and Sim(3) edges; every operation returns a new graph.
 
     Attributes:
@@ -234,20 +235,7 @@ class SimPoseGraph:
             raise GraphError(f"with_poses: expected shape {self.S_w_x.shape}, found {S.shape}")
         return self._replace(S_w_x=S)
 
-    def _replace(self, **changes: object) -> SimPoseGraph:
-        fields = {name: getattr(self, name) for name in self.__dataclass_fields__}
-        fields.update(changes)
-        return SimPoseGraph(**fields)
-
     # ----------------------------------------------------------------------------- queries
-    @property
-    def n_vertices(self) -> int:
-        return len(self.sessions)
-
-    @property
-    def n_edges(self) -> int:
-        return len(self.edge_kind)
-
     @property
     def scales(self) -> np.ndarray:
         """(N,) scale of each vertex: map units per unit of the vertex's own frame."""
@@ -269,18 +257,6 @@ class SimPoseGraph:
             return self._row_of[(int(key[0]), int(key[1]))]
         except KeyError:
             raise GraphError(f"no vertex with key {tuple(key)}") from None
-
-    def key(self, row: int) -> Key:
-        """(session, index) key of a vertex row."""
-        return int(self.sessions[row]), int(self.indices[row])
-
-    def kind_mask(self, kind: EdgeKind) -> np.ndarray:
-        """(M,) True where the edge is of the given kind."""
-        return self.edge_kind == kind
-
-    def next_edge_id(self) -> int:
-        """An id no edge of this graph uses."""
-        return int(self.edge_id.max()) + 1 if self.n_edges else 0
 
     def edge(self, k: int) -> SimEdge:
         """The k-th edge (row, not id) as a record."""
