@@ -49,6 +49,8 @@ class GpsAlignment:
         mode: "2d" or "3d".
         rmse_z_m: RMS height residual over the inliers (m) after the height offset (2-D mode),
             or the vertical part of the 3-D residual (3-D mode).
+        scale: metres per trajectory unit (`align_gps(..., with_scale=True)`, a monocular
+            trajectory); 1 for a rigid alignment. The fit maps p_enu = T_enu_w (scale p_w).
     """
 
     offset_s: float
@@ -62,8 +64,11 @@ class GpsAlignment:
     inliers: np.ndarray
     mode: GpsAlignMode
     rmse_z_m: float
+    scale: float = 1.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.scale) and self.scale > 0):
+            raise GpsError(f"GpsAlignment: scale must be finite and positive, got {self.scale}")
         if self.mode not in GPS_ALIGN_MODES:
             raise GpsError(
                 f"GpsAlignment: mode must be one of {GPS_ALIGN_MODES}, got {self.mode!r}"
@@ -157,24 +162,26 @@ def _ground_plane(p_w: np.ndarray, up_w: np.ndarray | None, p_enu: np.ndarray) -
     return np.stack([u, v, n])
 
 
-def _fit(p_w: np.ndarray, p_enu: np.ndarray, R_p_w: np.ndarray | None) -> np.ndarray:
-    """T_enu_w from matched points: 3-D Umeyama, or 2-D (yaw + xy + height) on the plane."""
+def _fit(p_w: np.ndarray, p_enu: np.ndarray, R_p_w: np.ndarray | None, with_scale: bool = False
+         ) -> tuple[np.ndarray, float]:
+    """T_enu_w and the scale from matched points (p_enu = T_enu_w (s p_w)): 3-D Umeyama, or
+    2-D (yaw + xy + height, the scale from the horizontal spread) on the plane."""
     if R_p_w is None:
-        R, t, _ = umeyama(p_w, p_enu, with_scale=False)
-        return make_pose(R, t)
+        R, t, s = umeyama(p_w, p_enu, with_scale=with_scale)
+        return make_pose(R, t), float(s)
     q = p_w @ R_p_w.T
-    R2, t2, _ = umeyama_2d(q[:, :2], p_enu[:, :2], with_scale=False)
+    R2, t2, s = umeyama_2d(q[:, :2], p_enu[:, :2], with_scale=with_scale)
     Rz = np.eye(3)
     Rz[:2, :2] = R2
-    dz = float(np.mean(p_enu[:, 2] - q[:, 2]))
-    return make_pose(Rz @ R_p_w, np.array([t2[0], t2[1], dz]))
+    dz = float(np.mean(p_enu[:, 2] - s * q[:, 2]))
+    return make_pose(Rz @ R_p_w, np.array([t2[0], t2[1], dz])), float(s)
 
 
 def _residuals(
-    T_enu_w: np.ndarray, p_w: np.ndarray, p_enu: np.ndarray, planar: bool
+    T_enu_w: np.ndarray, p_w: np.ndarray, p_enu: np.ndarray, planar: bool, scale: float = 1.0
 ) -> tuple[np.ndarray, np.ndarray]:
     """(N,) residual norms (horizontal when planar) and (N,) height residuals, m."""
-    d = p_enu - transform_points(T_enu_w, p_w)
+    d = p_enu - transform_points(T_enu_w, scale * p_w)
     r = np.linalg.norm(d[:, :2], axis=1) if planar else np.linalg.norm(d, axis=1)
     return r, d[:, 2]
 
@@ -186,6 +193,7 @@ class _Fit:
     dz: np.ndarray
     inliers: np.ndarray
     cost: float
+    scale: float = 1.0
 
 
 def _robust_fit(
@@ -194,6 +202,7 @@ def _robust_fit(
     thr_base: np.ndarray,
     R_p_w: np.ndarray | None,
     max_iter: int,
+    with_scale: bool = False,
 ) -> _Fit:
     """Fit, reject residuals above max(thr_base, 3 x median residual), refit until stable.
 
@@ -204,19 +213,19 @@ def _robust_fit(
     min_fixes = 2 if planar else 3
     inl = np.ones(len(p_w), dtype=bool)
     for _ in range(max_iter):
-        T = _fit(p_w[inl], p_enu[inl], R_p_w)
-        r, dz = _residuals(T, p_w, p_enu, planar)
+        T, s = _fit(p_w[inl], p_enu[inl], R_p_w, with_scale)
+        r, dz = _residuals(T, p_w, p_enu, planar, s)
         thr = np.maximum(thr_base, 3.0 * np.median(r[inl]))
         new = r <= thr
         if new.sum() < min_fixes or np.array_equal(new, inl):
             break
         inl = new
     else:
-        T = _fit(p_w[inl], p_enu[inl], R_p_w)
-        r, dz = _residuals(T, p_w, p_enu, planar)
+        T, s = _fit(p_w[inl], p_enu[inl], R_p_w, with_scale)
+        r, dz = _residuals(T, p_w, p_enu, planar, s)
     # Truncated quadratic: outliers cost a constant, so the offset search is not pulled by them.
     cost = float(np.mean(np.minimum(r, thr) ** 2))
-    return _Fit(T, r, dz, inl, cost)
+    return _Fit(T, r, dz, inl, cost, s)
 
 
 def align_gps(
@@ -228,6 +237,7 @@ def align_gps(
     outlier_m: float = 5.0,
     up_w: np.ndarray | None = None,
     max_iter: int = 10,
+    with_scale: bool = False,
 ) -> GpsAlignment:
     """Estimate the receiver clock offset and the rigid transform from a trajectory to GPS.
 
@@ -248,6 +258,8 @@ def align_gps(
             (when known) and 3 x the median residual.
         up_w: (3,) up direction in w for 2-D mode (e.g. (0, -1, 0) for KITTI cameras), or None.
         max_iter: outlier-rejection iterations per fit.
+        with_scale: also estimate the trajectory's scale (a monocular trajectory in VO units:
+            a similarity, `GpsAlignment.scale`); residuals and thresholds stay in metres.
 
     Returns:
         The alignment at the best offset.
@@ -309,7 +321,8 @@ def align_gps(
             idx, p_w = matched(float(offsets[k]))
             cache[k] = None
             if len(idx) >= 3:
-                fit = _robust_fit(p_w, fixes.p_gps[idx], thr_all[idx], R_p_w, max_iter)
+                fit = _robust_fit(p_w, fixes.p_gps[idx], thr_all[idx], R_p_w, max_iter,
+                                  with_scale)
                 cache[k] = (idx, fit)
         entry = cache[k]
         return math.inf if entry is None else entry[1].cost
@@ -351,6 +364,7 @@ def align_gps(
         inliers=inl,
         mode=mode,
         rmse_z_m=rmse_z,
+        scale=fit.scale,
     )
 
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -219,7 +220,14 @@ def fuse_gps(
     )
 
 
-def _parabolic_refine(f: Callable[[float], float], tried: dict[float, OptimizeResult]) -> None:
+class _Costed(Protocol):
+    """A fused optimisation's outcome, as the clock search compares them."""
+
+    @property
+    def final_error(self) -> float: ...
+
+
+def _parabolic_refine(f: Callable[[float], float], tried: Mapping[float, _Costed]) -> None:
     """Successive parabolic interpolation of the minimum of f over the shifts in `tried`
     (which `f` extends): the parabola through the best shift and its two neighbours, until
     its vertex is within `OFFSET_TOL_S` of a shift tried or the best lies at an end."""

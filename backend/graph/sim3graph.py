@@ -35,6 +35,7 @@ from backend.graph.posegraph import (
     MAX_SESSIONS,
     Edge,
     EdgeKind,
+    GpsFactors,
     GraphRecords,
     Key,
     PoseGraph,
@@ -410,3 +411,164 @@ def sim_frame_poses(S_w_kf: np.ndarray, frame_keyframe: np.ndarray,
         (N, 4, 4) rigid T_w_frame: rotation R_w_kf R_kf_f, position s R_w_kf t_kf_f + t_w_kf.
     """
     return sim_rigid(S_w_kf[frame_keyframe] @ T_kf_frame)
+
+
+# ---- GPS factors on a Sim(3) graph (a monocular run with GPS: the fixes set the scale) ----
+@dataclass(frozen=True)
+class SimGpsOptimizeResult:
+    """Outcome of `optimize_sim3_gps`.
+
+    Attributes:
+        graph: the input graph with the optimised similarities (map frame w, metres).
+        T_enu_w: (4, 4) the estimated rigid pose of the map frame w in the GPS's ENU frame.
+        initial_error: gtsam error (0.5 chi2, GPS factors robust) at the start.
+        final_error: gtsam error at the result.
+        iterations: LM iterations.
+        fix_index: (K,) indices of the fixes that became factors (inside the keyframes' span).
+        residuals_m: (K,) 3-D residual norms of those fixes at the result (m).
+    """
+
+    graph: SimPoseGraph
+    T_enu_w: np.ndarray
+    initial_error: float
+    final_error: float
+    iterations: int
+    fix_index: np.ndarray
+    residuals_m: np.ndarray
+
+
+def sim_gps_positions_w(graph: SimPoseGraph, gps: GpsFactors,
+                        S_w_x: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Keyframe positions in w interpolated at the GPS fixes inside the keyframes' span.
+
+    Args:
+        graph: a Sim(3) graph with vertex times `t` (keyframe clock, s).
+        gps: the fixes (receiver clock, shifted by `gps.clock_offset_s`).
+        S_w_x: (N, 4, 4) vertex similarities (the graph's own if None).
+
+    Returns:
+        fix: (K,) fix indices; p_w: (K, 3) interpolated positions (map units).
+    """
+    fix, row_i, row_j, alpha = _sim_gps_brackets(graph, gps)
+    S = graph.S_w_x if S_w_x is None else np.asarray(S_w_x, dtype=np.float64)
+    p = (1.0 - alpha[:, None]) * S[row_i, :3, 3] + alpha[:, None] * S[row_j, :3, 3]
+    return fix, p
+
+
+def _sim_gps_brackets(graph: SimPoseGraph, gps: GpsFactors
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`gtsam_convert.gps_brackets` of the graph's vertex times: fix indices, the rows of the
+    keyframes before and after each, and the interpolation weight of the later one."""
+    from backend.graph.gtsam_convert import gps_brackets
+
+    if graph.t is None:
+        raise GraphError("GPS factors on a Sim(3) graph need vertex times")
+    stub = PoseGraph.empty(3).add_vertices(
+        [graph.key(r) for r in range(graph.n_vertices)],
+        np.broadcast_to(np.eye(4), (graph.n_vertices, 4, 4)), t=graph.t)
+    return gps_brackets(stub.with_gps(graph.t, gps))
+
+
+def optimize_sim3_gps(graph: SimPoseGraph, gps: GpsFactors, T_enu_w: np.ndarray,
+                      config: SimOptimizeConfig | None = None) -> SimGpsOptimizeResult:
+    """Levenberg-Marquardt on a Sim(3) graph with one Huber-robust GPS factor per fix.
+
+    Each GPS factor ties the T_enu_w variable (a gtsam Pose3, `gtsam_convert.T_ENU_W_KEY`)
+    and the two keyframes around the fix: r = R_enu_w p_w(alpha) + t_enu_w - z, where
+    p_w(alpha) interpolates the keyframes' positions (the translations of their similarities,
+    map units) linearly in time. The map frame's unit must be metres for this: the graph is
+    given pre-scaled to the fixes (`fabslam` does it from a Sim(3) alignment,
+    `backend.gps.monofusion`), and its priors must leave the scale free -- the fixes set it,
+    and the odometry's scale edges carry it between the fixes. The keyframes' scales are free
+    variables, so scale drift between fixes is corrected where the fixes pull.
+
+    Args:
+        graph: the Sim(3) graph in metres with vertex times (its loops already judged:
+            every loop is kept).
+        gps: the fixes, their clock shift and Huber threshold.
+        T_enu_w: (4, 4) the initial rigid pose of w in ENU.
+        config: LM settings (`max_iters`, `relative_error_tol`).
+
+    Returns:
+        The optimised graph, T_enu_w and the fixes' residuals.
+
+    Raises:
+        GraphError: no vertex times, fewer than 3 fixes in the keyframes' span, or LM makes
+            the cost non-finite.
+    """
+    import gtsam
+
+    from backend.graph.gtsam_convert import (
+        T_ENU_W_KEY,
+        sim3_factor_graph,
+        sim_matrix,
+        similarity3,
+        vertex_keys,
+    )
+
+    cfg = config or SimOptimizeConfig()
+    fix, row_i, row_j, alpha = _sim_gps_brackets(graph, gps)
+    if len(fix) < 3:
+        raise GraphError(f"only {len(fix)} GPS fixes fall inside the keyframes' time span")
+    keys = vertex_keys(graph.sessions, graph.indices).tolist()
+    fg = sim3_factor_graph(graph)
+    for f, i, j, al in zip(fix.tolist(), row_i.tolist(), row_j.tolist(), alpha.tolist(),
+                           strict=True):
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(gps.huber_k),
+            gtsam.noiseModel.Isotropic.Sigma(3, float(gps.sigma_m[f])),
+        )
+        fg.add(gtsam.CustomFactor(noise, [T_ENU_W_KEY, keys[i], keys[j]],
+                                  _sim_gps_error(al, gps.p_enu[f])))
+    values = gtsam.Values()
+    for k, S in zip(keys, graph.S_w_x, strict=True):
+        values.insert(k, similarity3(S))
+    values.insert(T_ENU_W_KEY, gtsam.Pose3(np.asarray(T_enu_w, dtype=np.float64)))
+    initial_error = float(fg.error(values))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(cfg.max_iters)
+    params.setRelativeErrorTol(cfg.relative_error_tol)
+    opt = gtsam.LevenbergMarquardtOptimizer(fg, values, params)
+    result = opt.optimize()
+    err = float(fg.error(result))
+    if not np.isfinite(err):
+        raise GraphError(f"Sim(3) optimisation with GPS diverged: final cost {err}")
+    S_out = np.stack([sim_matrix(result.atSimilarity3(k)) for k in keys])
+    T_out = np.asarray(result.atPose3(T_ENU_W_KEY).matrix(), dtype=np.float64)
+    out = graph.with_poses(S_out)
+    _, p_w = sim_gps_positions_w(out, gps)
+    res = np.linalg.norm(p_w @ T_out[:3, :3].T + T_out[:3, 3] - gps.p_enu[fix], axis=1)
+    return SimGpsOptimizeResult(out, T_out, initial_error, err, int(opt.iterations()), fix, res)
+
+
+def _sim_gps_error(alpha: float, z_enu: np.ndarray):  # noqa: ANN202 - gtsam callback
+    """Residual T_enu_w p_w(alpha) - z of a fix between two Sim(3) keyframes, with analytic
+    Jacobians in gtsam's retractions: Pose3 as in the SE(3) GPS factor ([-R [p]x, R]);
+    Similarity3 S Exp(w, u, lambda) moves the position t by s R u to first order, so
+    d p / d(w, u, lambda) = [0, s R, 0] (s R the similarity's linear part)."""
+
+    def error(this, values, H):  # noqa: ANN001, ANN202 - gtsam callback
+        k_ew, k_i, k_j = this.keys()
+        T_ew = values.atPose3(k_ew)
+        S_i, S_j = values.atSimilarity3(k_i), values.atSimilarity3(k_j)
+        # gtsam's Similarity3 stores (R, t / s, s): the position in w is s * translation().
+        p_i = S_i.scale() * np.asarray(S_i.translation())
+        p_j = S_j.scale() * np.asarray(S_j.translation())
+        p_w = (1.0 - alpha) * p_i + alpha * p_j
+        R_ew = T_ew.rotation().matrix()
+        r = R_ew @ p_w + T_ew.translation() - z_enu
+        if H is not None:
+            H[0] = np.hstack([-R_ew @ _skew(p_w), R_ew])
+            H[1] = (1.0 - alpha) * np.hstack([np.zeros((3, 3)),
+                                              S_i.scale() * R_ew @ S_i.rotation().matrix(),
+                                              np.zeros((3, 1))])
+            H[2] = alpha * np.hstack([np.zeros((3, 3)),
+                                      S_j.scale() * R_ew @ S_j.rotation().matrix(),
+                                      np.zeros((3, 1))])
+        return r
+
+    return error
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])

@@ -148,19 +148,23 @@ def process_sequence(
     config = config or RunConfig()
     mono = is_monocular(seq, config)
     notes = list(seq.notes)
-    if mono and gps is not None:
+    mono_gps = mono and gps is not None
+    if mono_gps and config.mono_graph != "sim3":
         # GPS factors tie positions in metres to the map; a monocular map's unit drifts, so
-        # they would need a Sim(3) graph with GPS factors on scaled poses (not built yet).
-        raise ConfigError(f"{seq.root}: GPS fusion of a monocular run needs GPS factors in "
-                          "the Sim(3) graph, which are not implemented yet (run without --gps, "
-                          "or with the stereo VO)")
+        # only the Sim(3) graph (a scale per keyframe) can take them.
+        raise ConfigError(f"{seq.root}: GPS fusion of a monocular run needs the Sim(3) graph "
+                          f"(mono_graph: sim3), found mono_graph: {config.mono_graph}")
     skip_loops = None
     if not config.loops.enabled:
         skip_loops = "disabled"
     elif vocabulary is None:
         skip_loops = "no vocabulary"
     close_loops = skip_loops is None
-    if mono:
+    if mono_gps:
+        notes.append("monocular with GPS: the metric scale is fixed by the GPS fixes (GPS "
+                     "factors in the Sim(3) graph); metrics use an SE(3) alignment, "
+                     "metrics_sim3 a Sim(3) one")
+    elif mono:
         notes.append("monocular: the scale is unknown; poses are in VO units (the first two "
                      "keyframes are 1 unit apart) and metrics use a Sim(3) alignment")
     t_start = time.perf_counter()
@@ -197,17 +201,39 @@ def process_sequence(
     rejected_reason = "rejected by PCM"
     gps_report = None
     sim_graph = None
-    if mono and close_loops and config.mono_graph == "sim3":
+    if mono and (close_loops or mono_gps) and config.mono_graph == "sim3":
         # Sim(3): each keyframe carries its scale, odometry states that consecutive
         # keyframes share it (to the VO's per-edge scale uncertainty).
         sim_graph = SimPoseGraph.from_pose_graph(graph, config.mono.scale_sigma_rel)
         sim_graph = sim_graph.add_edges(sim_loops)
-        if sim_loops:
+        if gps is not None:
+            from backend.gps.fusion import GpsFusionConfig
+            from backend.gps.monofusion import fuse_gps_sim3
+
+            mfused = fuse_gps_sim3(sim_graph, gps, GpsFusionConfig(), config.sim3)
+            sim_graph, rejected = mfused.graph, mfused.rejected_edge_ids
+            rejected_reason = "rejected by the Sim(3) residual check"
+            scales = sim_graph.scales
+            gps_report = {
+                "source": gps.source, "fixes_used": mfused.n_fixes,
+                "fixes_downweighted": mfused.n_downweighted, "gps_rmse_m": mfused.gps_rmse_m,
+                "clock_shift_s": mfused.clock_shift_s, "offset_s": mfused.offset_s,
+                "T_enu_w": mfused.T_enu_w,
+                # metres per VO unit: the similarity alignment's, and the keyframes' after
+                # the fusion (their spread is the scale drift the fixes corrected)
+                "scale_alignment": mfused.initial_alignment.scale,
+                "keyframe_scale": {"min": float(scales.min()),
+                                   "median": float(np.median(scales)),
+                                   "max": float(scales.max())},
+            }
+        elif sim_loops:
             sopt = optimize_sim3(sim_graph, config.sim3)
             sim_graph, rejected = sopt.graph, sopt.rejected_edge_ids
             rejected_reason = "rejected by the Sim(3) residual check"
         graph = sim_graph.rigid_graph()
-        notes.append("monocular Sim(3) pose graph: loop closures correct the scale drift")
+        notes.append("monocular Sim(3) pose graph: "
+                     + ("GPS factors fix the scale and correct its drift" if mono_gps else
+                        "loop closures correct the scale drift"))
     elif mono and sim_loops:
         # The SE(3) baseline: each closure's rigid part (translation in the match's unit).
         graph = graph.add_edges([Edge("loop", e.a, e.b, sim_rigid(e.S_a_b), e.information[:6, :6],
@@ -242,7 +268,8 @@ def process_sequence(
     report: dict = {
         "sequence": sequence_summary(seq),
         "vo": "mono" if mono else "stereo",
-        "scale": "unknown (monocular, VO units)" if mono else "metric (stereo baseline)",
+        "scale": ("metric (fixed by GPS)" if mono_gps else
+                  "unknown (monocular, VO units)" if mono else "metric (stereo baseline)"),
         "graph": "sim3" if sim_graph is not None else "se3",
         "settings": dataclasses.asdict(config),
         # The same settings as a configuration file's section: `fabslam run --config` with
@@ -278,7 +305,11 @@ def process_sequence(
         "notes": notes,
         "gps": gps_report,
     }
-    report["metrics"], evaluation = evaluate_frames(seq, T_w_frame, mono)
+    # With GPS a monocular run is metric: evaluated as a stereo run (SE(3)), and up to scale
+    # (Sim(3)) beside it, which separates the scale's error from the shape's.
+    report["metrics"], evaluation = evaluate_frames(seq, T_w_frame, mono and not mono_gps)
+    if mono_gps:
+        report["metrics_sim3"], _ = evaluate_frames(seq, T_w_frame, True)
     return RunResult(vo, graph, T_w_frame, loops, report, evaluation, front.descriptors,
                      tuple(words), sim_graph, tuple(loop_edges), tuple(trace))
 
@@ -364,7 +395,8 @@ def write_run(
         metrics = result.report.get("metrics")
         if seq.ground_truth is not None:
             reference = ("ground truth", seq.ground_truth[:, :3, 3])
-            if result.report.get("vo") == "mono" and metrics:
+            if result.report.get("vo") == "mono" and result.report.get("gps") is None \
+                    and metrics:
                 # A monocular estimate is in VO units: drawn beside the ground truth only
                 # after its Sim(3) alignment.
                 T_plot = apply_alignment(np.asarray(metrics["T_ref_est"]), metrics["scale"],
@@ -378,7 +410,8 @@ def write_run(
         )
         if result.evaluation is not None:
             dist, err = result.evaluation
-            aligned = "Sim3" if result.report.get("vo") == "mono" else "SE3"
+            aligned = ("Sim3" if result.report.get("vo") == "mono"
+                       and result.report.get("gps") is None else "SE3")
             plot_errors_over_distance(
                 plots / "errors.png", dist, err, title=f"{seq.name}: ATE ({aligned}-aligned)"
             )
