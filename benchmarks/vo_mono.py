@@ -4,6 +4,8 @@
         (default: $FABSLAM_DATA/kitti/sequences/06, the left camera only)
     .venv/bin/python benchmarks/vo_mono.py --loops TOWN_SEQUENCE ... --vocab VOCAB.npz
         (monocular loop closing on sequences with revisits, e.g. a synthetic town's)
+    .venv/bin/python benchmarks/vo_mono.py --gps TOWN_SEQUENCE GPS_LOG [--vocab VOCAB.npz]
+        (monocular runs with GPS, e.g. a synthetic town's sequences/00 and gps/00_gga.nmea)
 
 For each sequence, in the same run and on the same frames:
 
@@ -24,6 +26,14 @@ With `--loops`, each sequence runs `fabslam run --mono` (`process_sequence`) thr
 the same run: without loop closing, with Sim(3) closures in a Sim(3) graph (the default),
 and with the same closures' rigid parts as SE(3) loops in the SE(3) graph (PCM and all:
 what a graph without scale would do; `mono_graph: se3`), each with its Sim(3) ATE.
+
+With `--gps SEQUENCE LOG` (repeatable), the sequence runs `process_sequence` three ways in the
+same run: monocular without GPS, monocular with the GPS log (GPS factors in the Sim(3) graph,
+`backend.gps.monofusion`) and stereo with the same log (`backend.gps.fusion`: what a user with
+both cameras runs), with loop closing when `--vocab` is given; each with its ATE after an
+SE(3) alignment (metric: no scale) and after a Sim(3) one, the scale error of the Sim(3)
+alignment (|s - 1|: for the monocular run without GPS the scale is its arbitrary VO unit),
+the GPS residuals and CPU seconds.
 """
 
 from __future__ import annotations
@@ -229,6 +239,54 @@ def bench_loops(path: Path, vocab_path: Path, frames: int | None) -> dict:
     return out
 
 
+def bench_gps(path: Path, gps_path: Path, frames: int | None, vocab_path: Path | None) -> dict:
+    """Monocular without GPS, monocular with GPS and stereo with GPS, same frames and log."""
+    from dataclasses import replace
+
+    from backend.gps.readers import read_gps
+
+    seq = open_sequence(path)
+    if frames is not None:
+        seq = seq.head(frames)
+    fixes = read_gps(gps_path)
+    vocab = load_vocabulary(vocab_path) if vocab_path is not None else None
+    out: dict = {"sequence": str(path), "frames": len(seq), "gps": str(gps_path),
+                 "vocabulary": None if vocab_path is None else str(vocab_path)}
+    mono = RunConfig(camera="mono")
+    if vocab is None:
+        mono = replace(mono, loops=replace(mono.loops, enabled=False))
+    variants = {"mono": (mono, None), "mono_gps": (mono, fixes)}
+    if seq.is_stereo:
+        variants["stereo_gps"] = (replace(mono, camera="stereo"), fixes)
+    for name, (cfg, gps) in variants.items():
+        res, cpu, _ = _timed(lambda cfg=cfg, gps=gps: process_sequence(seq, cfg, vocab, gps=gps))
+        entry: dict = {"scale": res.report["scale"], "cpu_s": cpu,
+                       "loops_accepted": res.report["counts"]["loops_accepted"]}
+        if seq.ground_truth is not None:
+            for align in ("se3", "sim3"):
+                m = compare(Trajectory(seq.timestamps, res.T_w_frame),
+                            Trajectory(seq.timestamps, seq.ground_truth), align,
+                            by_index=True).metrics
+                entry[f"ate_{align}_m"] = m["ate_rmse_m"]
+                if align == "sim3":
+                    entry["sim3_scale"] = m["scale"]
+                    entry["scale_error_pct"] = 100.0 * abs(m["scale"] - 1.0)
+        g = res.report.get("gps")
+        if g is not None:
+            entry.update({"gps_rmse_m": g["gps_rmse_m"], "fixes_used": g["fixes_used"],
+                          "offset_s": g["offset_s"]})
+            if "keyframe_scale" in g:
+                entry["keyframe_scale_m_per_unit"] = g["keyframe_scale"]
+        out[name] = entry
+    if "stereo_gps" in out and out["stereo_gps"].get("ate_se3_m"):
+        out["mono_gps"]["ate_se3_ratio_to_stereo_gps"] = (out["mono_gps"]["ate_se3_m"]
+                                                          / out["stereo_gps"]["ate_se3_m"])
+    if out["mono"].get("ate_se3_m"):
+        out["mono_gps"]["ate_se3_ratio_to_mono"] = (out["mono_gps"]["ate_se3_m"]
+                                                    / out["mono"]["ate_se3_m"])
+    return out
+
+
 def main() -> dict:
     data = Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data"))
     ap = argparse.ArgumentParser(description=__doc__)
@@ -238,8 +296,20 @@ def main() -> dict:
     ap.add_argument("--no-pycolmap", action="store_true", help="skip the pycolmap anchor")
     ap.add_argument("--loops", nargs="+", type=Path, default=None, metavar="SEQUENCE",
                     help="monocular loop closing on these sequences instead (needs --vocab)")
-    ap.add_argument("--vocab", type=Path, default=None, help="vocabulary for --loops")
+    ap.add_argument("--vocab", type=Path, default=None,
+                    help="vocabulary for --loops (and loop closing in --gps runs)")
+    ap.add_argument("--gps", nargs=2, type=Path, action="append", default=None,
+                    metavar=("SEQUENCE", "GPS_LOG"),
+                    help="monocular with and without GPS beside stereo with GPS (repeatable)")
     args = ap.parse_args()
+    if args.gps is not None:
+        return {
+            "benchmark": "monocular runs with GPS (GPS factors in the Sim(3) graph) beside "
+                         "monocular without GPS and stereo with GPS",
+            "targets": {"mono_gps_ate_se3_close_to_stereo_gps": True,
+                        "mono_gps_ate_se3_far_below_mono": True},
+            "results": [bench_gps(p, g, args.frames, args.vocab) for p, g in args.gps],
+        }
     if args.loops is not None:
         if args.vocab is None:
             ap.error("--loops needs --vocab")

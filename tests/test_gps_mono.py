@@ -168,3 +168,119 @@ def test_fuse_gps_sim3_bad_logs_are_named_errors() -> None:
         fuse_gps_sim3(graph, walk, GpsFusionConfig(sigma_m=0.3))
     with pytest.raises(GraphError, match="vertex times"):
         fuse_gps_sim3(graph._replace(t=None), fixes)
+
+
+def test_fuse_gps_sim3_judges_the_loops_before_the_gps() -> None:
+    """Sim(3) closures from the second lap to the first (their scale ratio the drift between
+    the two) and two wrong ones: the wrong ones are rejected before any GPS factor is added
+    (`optimize_sim3`'s chi2 test, as `run --mono --vocab`), the right ones kept."""
+    from backend.graph.sim3graph import SimEdge, sim_information
+    from fabslam.core.sim3 import sim_inverse
+
+    rng = np.random.default_rng(23)
+    _, T_true, _ = _circuit(rng, n_wrong=0)
+    n = len(T_true)
+    t = 100.0 + np.arange(n, dtype=float)
+    graph, m_per_unit = _mono_graph(rng, T_true, t)
+    S_true = make_sim(T_true[:, :3, :3], T_true[:, :3, 3], m_per_unit)
+    info = sim_information(np.diag(np.r_[np.full(3, 1e-2**-2), np.full(3, 0.02**-2)]),
+                           0.02**-2)
+    loops = [SimEdge("loop", (0, j - 80), (0, j), sim_inverse(S_true[j - 80]) @ S_true[j],
+                     info, 1000 + j) for j in range(80, n, 2)]
+    wrong = [SimEdge("loop", (0, a), (0, b), make_sim(so3_exp(np.array([0.0, 0.0, 2.0])),
+                                                      np.array([3.0, 1.0, 0.0]), 1.5), info,
+                     2000 + a) for a, b in ((5, 60), (20, 90))]
+    fixes = _gps(rng, T_true, t, outliers=())
+    res = fuse_gps_sim3(graph.add_edges(loops + wrong), fixes, GpsFusionConfig(sigma_m=0.3))
+    assert set(res.rejected_edge_ids) == {2005, 2020}
+    assert res.graph.kind_mask("loop").sum() == len(loops)
+    assert ate(T_true, res.graph.S_w_x[:, :3, 3], "se3").rmse < 0.3
+
+
+@pytest.fixture(scope="module")
+def gps_town(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Town seed 13, 500 frames (50 s, 50 fixes at 1 Hz, one multipath outlier, no dropout
+    at the start: the start alignment's +-2 s assumes the log starts with the drive), GPS
+    noise 1 m as in the stereo GPS tests (`tests/test_gps_map.py`)."""
+    from sequences.synthetic.generate import TownConfig, ensure_town
+
+    return ensure_town(tmp_path_factory.mktemp("monogps") / "town", TownConfig(
+        seed=13, n_sessions=1, n_frames=500, width=480, height=144, write_depth=False,
+        gps_sigma_m=1.0))
+
+
+@pytest.mark.slow
+def test_town_monocular_run_with_gps_is_metric(gps_town: Path, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """`run --mono --gps` on the town: SE(3) ATE (no scale) within 3x the stereo run's with
+    the same log and far below the monocular run's without GPS (which is in VO units); the
+    report marks the scale as fixed by GPS and evaluates in SE(3) and Sim(3)."""
+    from fabslam.cli.main import main
+
+    seq, log = gps_town / "sequences" / "00", gps_town / "gps" / "00_enu.csv"
+    runs = {}
+    for name, extra in (("mono", ["--mono"]), ("mono_gps", ["--mono", "--gps", str(log)]),
+                        ("stereo_gps", ["--gps", str(log)])):
+        assert main(["-q", "run", str(seq), "--out", str(tmp_path / name), "--no-loops",
+                     *extra]) == 0
+        capsys.readouterr()
+        runs[name] = json.loads((tmp_path / name / "report.json").read_text())
+    mono, fused, stereo = runs["mono"], runs["mono_gps"], runs["stereo_gps"]
+    assert fused["scale"] == "metric (fixed by GPS)" and fused["graph"] == "sim3"
+    assert mono["scale"].startswith("unknown")
+    se3 = fused["metrics"]["ate_rmse_m"]
+    assert fused["metrics"]["scale"] == 1.0  # an SE(3) alignment
+    assert abs(fused["metrics_sim3"]["scale"] - 1.0) < 0.02  # metres: the scale is right
+    assert fused["metrics_sim3"]["ate_rmse_m"] <= se3
+    assert se3 <= 3.0 * stereo["metrics"]["ate_rmse_m"]
+    assert se3 <= 1.5
+    # the monocular run alone is in VO units: rigidly aligned it is nowhere near
+    from backend.evaluation.metrics import compare
+    from fabslam.core.poses_io import Trajectory, read_kitti_poses
+    from sequences import open_sequence
+
+    s = open_sequence(seq)
+    mono_se3 = compare(Trajectory(s.timestamps, read_kitti_poses(tmp_path / "mono" /
+                                                                 "trajectory.kitti.txt")),
+                       Trajectory(s.timestamps, s.ground_truth), "se3",
+                       by_index=True).metrics["ate_rmse_m"]
+    assert se3 <= 0.1 * mono_se3
+    gps = fused["gps"]
+    assert gps["fixes_used"] >= 40 and gps["gps_rmse_m"] < 3.0
+    assert gps["offset_s"] == pytest.approx(stereo["gps"]["offset_s"], abs=0.2)
+    assert gps["keyframe_scale"]["min"] <= gps["keyframe_scale"]["median"] \
+        <= gps["keyframe_scale"]["max"]
+    assert (tmp_path / "mono_gps" / "plots" / "errors.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_town_monocular_run_with_a_bad_gps_log_is_one_error_line(
+        gps_town: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A log that does not overlap the drive in time, and one of another drive: one line
+    `fabslam: error: ...` naming the log, exit 1, nothing written (no run folder, no
+    temporary left beside it)."""
+    from fabslam.cli.main import main
+
+    seq = gps_town / "sequences" / "00"
+    rows = (gps_town / "gps" / "00_enu.csv").read_text().splitlines()
+    header, fixes = rows[0], [r.split(",") for r in rows[1:]]
+    # two fixes, then nothing for an hour: never 3 fixes inside the drive's 50 s
+    gap = tmp_path / "gap.csv"
+    gap.write_text("\n".join([header, ",".join(fixes[0]), ",".join(fixes[1]),
+                              *(",".join([str(float(f[0]) + 3600.0), *f[1:]])
+                                for f in fixes[2:])]) + "\n")
+    # another drive: the same receiver times, the positions in reverse order
+    other = tmp_path / "other.csv"
+    other.write_text("\n".join([header, *(",".join([f[0], *g[1:]])
+                                          for f, g in zip(fixes, fixes[::-1], strict=True))])
+                     + "\n")
+    out = tmp_path / "run"
+    for log, message in ((gap, "fewer than 3 GPS fixes fall inside the trajectory's time"),
+                         (other, "the fixes do not follow the trajectory")):
+        code = main(["-q", "run", str(seq), "--out", str(out), "--mono", "--no-loops",
+                     "--frames", "300", "--gps", str(log)])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 1
+        assert len(err) == 1 and err[0].startswith(f"fabslam: error: {log}") \
+            and message in err[0], err
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["gap.csv", "other.csv"]

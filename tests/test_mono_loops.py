@@ -63,9 +63,10 @@ def test_sim3_closures_halve_the_monocular_ate(town: tuple[Path, Path], tmp_path
     assert report["metrics"]["ate_rmse_m"] <= 0.5 * ate_vo
 
 
-def test_gps_of_a_monocular_run_is_refused_with_the_reason(tmp_path: Path) -> None:
-    """GPS factors on a monocular map need the scale in the GPS factors (not built): the
-    refusal comes before the VO runs and names the sequence."""
+def test_gps_of_a_monocular_se3_graph_is_refused_with_the_reason(tmp_path: Path) -> None:
+    """GPS factors on a monocular map need the scale of the Sim(3) graph: with the SE(3)
+    baseline graph (`mono_graph: se3`) the refusal comes before the VO runs and names the
+    sequence."""
     from scene import CAMERA, stereo_frames, trajectory
 
     from backend.gps.readers import GpsFixes
@@ -78,9 +79,10 @@ def test_gps_of_a_monocular_run_is_refused_with_the_reason(tmp_path: Path) -> No
     (folder / "calib.yaml").write_text(f"fx: {K[0, 0]}\nfy: {K[1, 1]}\ncx: {K[0, 2]}\n"
                                        f"cy: {K[1, 2]}\n")
     fixes = GpsFixes(np.arange(3.0), np.zeros((3, 3)))
-    with pytest.raises(ConfigError, match="mono.*GPS fusion of a monocular run needs GPS "
-                                          "factors in the Sim"):
-        process_sequence(open_sequence(folder), RunConfig(), None, gps=fixes)
+    with pytest.raises(ConfigError, match="mono.*GPS fusion of a monocular run needs the "
+                                          r"Sim\(3\) graph \(mono_graph: sim3\), found "
+                                          "mono_graph: se3"):
+        process_sequence(open_sequence(folder), RunConfig(mono_graph="se3"), None, gps=fixes)
 
 
 def test_monocular_graph_kind_is_checked() -> None:
