@@ -281,6 +281,10 @@ def test_town_monocular_run_with_a_bad_gps_log_is_one_error_line(
                      "--frames", "300", "--gps", str(log)])
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 1
-        assert len(err) == 1 and err[0].startswith(f"fabslam: error: {log}") \
-            and message in err[0], err
+        # one error line, last (the alignment may warn first that its clock offset is at the
+        # end of the range searched, as for a stereo run), no traceback
+        errors = [line for line in err if line.startswith("fabslam: error:")]
+        assert len(errors) == 1 and err[-1] == errors[0], err
+        assert errors[0].startswith(f"fabslam: error: {log}: ") and message in errors[0]
+        assert not any("Traceback" in line for line in err)
         assert sorted(p.name for p in tmp_path.iterdir()) == ["gap.csv", "other.csv"]
