@@ -269,10 +269,11 @@ def test_town_monocular_run_with_a_bad_gps_log_is_one_error_line(
     gap.write_text("\n".join([header, ",".join(fixes[0]), ",".join(fixes[1]),
                               *(",".join([str(float(f[0]) + 3600.0), *f[1:]])
                                 for f in fixes[2:])]) + "\n")
-    # another drive: the same receiver times, the positions in reverse order
+    # another drive: the same receiver times, the positions a random walk (15 m steps)
+    walk = np.cumsum(np.random.default_rng(0).normal(0.0, 15.0, (len(fixes), 3)), axis=0)
     other = tmp_path / "other.csv"
-    other.write_text("\n".join([header, *(",".join([f[0], *g[1:]])
-                                          for f, g in zip(fixes, fixes[::-1], strict=True))])
+    other.write_text("\n".join([header, *(f"{f[0]},{x},{y},{z}"
+                                          for f, (x, y, z) in zip(fixes, walk, strict=True))])
                      + "\n")
     out = tmp_path / "run"
     for log, message in ((gap, "fewer than 3 GPS fixes fall inside the trajectory's time"),

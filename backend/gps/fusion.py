@@ -7,7 +7,7 @@ import logging
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, TypeVar
 
 import numpy as np
 
@@ -165,28 +165,17 @@ def fuse_gps(
         )
     sigma = fixes.sigma_m if fixes.sigma_m is not None else np.full(len(fixes), config.sigma_m)
     params = OptimizeConfig(init="file", max_iters=config.max_iters)
-    tried: dict[float, OptimizeResult] = {}
     t_in, p_in, sigma_in = fixes.t[inside], fixes.p_gps[inside], sigma[inside]
 
     def gps_at(shift: float) -> GpsFactors:
         return GpsFactors(t_in, p_in, sigma_in, shift, config.huber_k)
 
-    def fused(shift: float) -> OptimizeResult:
-        if shift not in tried:
-            gps = gps_at(shift)
-            # Warm start from the nearest shift tried: LM then needs two or three iterations.
-            start = closed
-            if tried:
-                nearest = tried[min(tried, key=lambda s: abs(s - shift))]
-                start = start.with_poses(nearest.graph.T_w_x)
-            tried[shift] = optimize(start.with_gps(t_closed, gps), params)
-        return tried[shift]
+    def fit(shift: float, nearest: OptimizeResult | None) -> OptimizeResult:
+        # Warm start from the nearest shift tried: LM then needs two or three iterations.
+        start = closed if nearest is None else closed.with_poses(nearest.graph.T_w_x)
+        return optimize(start.with_gps(t_closed, gps_at(shift)), params)
 
-    n_grid = int(np.floor(w / config.offset_step_s + 1e-9))
-    for s in shift0 + config.offset_step_s * np.arange(-n_grid, n_grid + 1):
-        fused(float(s))
-    _parabolic_refine(lambda s: fused(s).final_error, tried)
-    shift = min(tried, key=lambda s: tried[s].final_error)
+    shift, tried = search_clock_shift(fit, shift0, w, config.offset_step_s)
     result = tried[shift]
     fix, p_w = gps_positions_w(closed.with_gps(t_closed, gps_at(shift)), result.graph.T_w_x)
     assert result.T_enu_w is not None  # estimated whenever the graph has GPS factors
@@ -225,6 +214,42 @@ class _Costed(Protocol):
 
     @property
     def final_error(self) -> float: ...
+
+
+_R = TypeVar("_R", bound=_Costed)
+
+
+def search_clock_shift(
+    fit: Callable[[float, _R | None], _R], shift0: float, window_s: float, step_s: float,
+) -> tuple[float, dict[float, _R]]:
+    """The clock shift whose fused optimisation ends at the lowest cost.
+
+    Every shift on the grid shift0 + k step_s within `window_s` of shift0 is fitted, then the
+    best is refined by successive parabolic interpolation (`_parabolic_refine`).
+
+    Args:
+        fit: the fused optimisation at a shift (s), given the result of the nearest shift
+            tried so far (a warm start), or None for the first.
+        shift0: the first alignment's clock shift (s).
+        window_s: half-width of the grid (s).
+        step_s: its step (s).
+
+    Returns:
+        The best shift (s) and every shift tried with its result.
+    """
+    tried: dict[float, _R] = {}
+
+    def fused(shift: float) -> _R:
+        if shift not in tried:
+            nearest = tried[min(tried, key=lambda s: abs(s - shift))] if tried else None
+            tried[shift] = fit(shift, nearest)
+        return tried[shift]
+
+    n_grid = int(np.floor(window_s / step_s + 1e-9))
+    for s in shift0 + step_s * np.arange(-n_grid, n_grid + 1):
+        fused(float(s))
+    _parabolic_refine(lambda s: fused(s).final_error, tried)
+    return min(tried, key=lambda s: tried[s].final_error), tried
 
 
 def _parabolic_refine(f: Callable[[float], float], tried: Mapping[float, _Costed]) -> None:

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from backend.gps.align import GpsAlignment, align_gps
-from backend.gps.fusion import GpsFusionConfig, _parabolic_refine
+from backend.gps.fusion import GpsFusionConfig, search_clock_shift
 from backend.gps.readers import GpsFixes
 from backend.graph.posegraph import GpsFactors
 from backend.graph.sim3graph import (
@@ -46,13 +46,21 @@ logger = logging.getLogger(__name__)
 # segment without fixes determinate.
 PRIOR_SCALE_INFORMATION = 1.0
 
-# A log whose best similarity alignment leaves an inlier RMS residual above this share of the
-# fixes' own spread (RMS distance from their centroid) does not follow the trajectory (another
-# drive, another day): a similarity can always be fitted, but then the trajectory's shape
-# explains little of the log. Measured: the drifting figure eight of the tests 0.004, the
-# synthetic town's monocular runs without loops 0.01-0.03; fixes of a random walk beside the
-# same drive 0.3-0.6. 0.15 leaves a monocular drift five times the towns' room.
-MAX_RESIDUAL_SPREAD_RATIO = 0.15
+# Two checks that a log follows the trajectory (and is not another drive's, or aligned at a
+# wrong clock offset), since a similarity can always be fitted:
+# - before fusing, the best similarity alignment's inlier RMS residual over the fixes' own
+#   spread (RMS horizontal distance from their centroid) must stay below this. Measured on
+#   town seed 13 (monocular VO, no loops, 1 m GPS): 0.039 over 300 frames, 0.10 over 500 (the
+#   VO's drift, 2.7 m after Sim(3), over a 31 m spread); fixes of a random walk beside the same
+#   drive 0.75-0.93; town seed 11, whose log starts with a 9 s dropout so that the +-2 s
+#   search misses its clock, 0.47-0.50; the same log in reverse order 0.22 (passes). 0.3:
+#   three times the largest honest value.
+MAX_RESIDUAL_SPREAD_RATIO = 0.3
+# - after fusing, at most this share of the fixes may end beyond the Huber threshold (2.8
+#   sigma, the 95 % quantile of an honest fix's 3-D residual). Measured on town seed 13, 300
+#   frames: 4 of 27 (the log's 2 m vertical noise against the 1 m isotropic sigma), the
+#   reversed log 13 of 27 (passes), a random walk 27 of 27.
+MAX_DOWNWEIGHTED_SHARE = 0.5
 
 
 @dataclass(frozen=True)
@@ -144,7 +152,8 @@ def fuse_gps_sim3(
     Raises:
         GraphError: no vertex times, several sessions, too few fixes in the span.
         GpsError: the first alignment failed (no overlap in time, straight-line trajectory),
-            or the fixes do not follow the trajectory (`MAX_RESIDUAL_SPREAD_RATIO`).
+            or the fixes do not follow the trajectory (`MAX_RESIDUAL_SPREAD_RATIO`,
+            `MAX_DOWNWEIGHTED_SHARE`).
     """
     config = config or GpsFusionConfig()
     sim_config = sim_config or SimOptimizeConfig()
@@ -169,7 +178,7 @@ def fuse_gps_sim3(
     planar = config.align_mode == "2d"  # the alignment's residuals are horizontal in 2-D
     d = p_fit - p_fit.mean(axis=0)
     spread = float(np.sqrt(np.mean(np.sum(d[:, :2] ** 2 if planar else d**2, axis=1))))
-    if not alignment.rmse_m <= MAX_RESIDUAL_SPREAD_RATIO * spread:
+    if not alignment.rmse_m <= MAX_RESIDUAL_SPREAD_RATIO * spread:  # (NaN fails too)
         raise GpsError(
             f"{fixes.source or 'GPS'}: the fixes do not follow the trajectory: after the best "
             f"similarity alignment their residuals are {alignment.rmse_m:.1f} m RMS over a "
@@ -188,30 +197,25 @@ def fuse_gps_sim3(
     t_in, p_in, sigma_in = fixes.t[inside], fixes.p_gps[inside], sigma[inside]
     fit_config = SimOptimizeConfig(sim_config.loop_confidence, config.max_iters,
                                    sim_config.relative_error_tol)
-    tried: dict[float, SimGpsOptimizeResult] = {}
 
-    def gps_at(shift: float) -> GpsFactors:
-        return GpsFactors(t_in, p_in, sigma_in, shift, config.huber_k)
+    def fit(shift: float, nearest: SimGpsOptimizeResult | None) -> SimGpsOptimizeResult:
+        gps = GpsFactors(t_in, p_in, sigma_in, shift, config.huber_k)
+        if nearest is None:
+            return optimize_sim3_gps(metric, gps, alignment.T_enu_w, fit_config)
+        # Warm start from the nearest shift tried: LM then needs a few iterations.
+        return optimize_sim3_gps(metric.with_poses(nearest.graph.S_w_x), gps, nearest.T_enu_w,
+                                 fit_config)
 
-    def fused(shift: float) -> SimGpsOptimizeResult:
-        if shift not in tried:
-            start, T_start = metric, alignment.T_enu_w
-            if tried:
-                # Warm start from the nearest shift tried: LM then needs a few iterations.
-                nearest = tried[min(tried, key=lambda s: abs(s - shift))]
-                start, T_start = metric.with_poses(nearest.graph.S_w_x), nearest.T_enu_w
-            tried[shift] = optimize_sim3_gps(start, gps_at(shift), T_start, fit_config)
-        return tried[shift]
-
-    n_grid = int(np.floor(w / config.offset_step_s + 1e-9))
-    for s in shift0 + config.offset_step_s * np.arange(-n_grid, n_grid + 1):
-        fused(float(s))
-    _parabolic_refine(lambda s: fused(s).final_error, tried)
-    shift = min(tried, key=lambda s: tried[s].final_error)
+    shift, tried = search_clock_shift(fit, shift0, w, config.offset_step_s)
     best = tried[shift]
     inlier = best.residuals_m <= config.huber_k * sigma_in[best.fix_index]
     rmse = (float(np.sqrt(np.mean(best.residuals_m[inlier] ** 2))) if inlier.any()
             else float("nan"))
+    if np.sum(~inlier) > MAX_DOWNWEIGHTED_SHARE * len(inlier):
+        raise GpsError(
+            f"{fixes.source or 'GPS'}: the fixes do not follow the trajectory: after fusing, "
+            f"{int(np.sum(~inlier))} of {len(inlier)} are beyond {config.huber_k:g} sigma "
+            f"(more than {MAX_DOWNWEIGHTED_SHARE:g} of them: another drive?)")
     searched = np.array(sorted((s, r.final_error) for s, r in tried.items()))
     logger.info("GPS fusion (Sim(3)): %.4g m per VO unit at the alignment, clock shift %.3f s "
                 "(alignment %.3f s), %d fixes, inlier RMS %.3f m", alignment.scale, shift,
@@ -227,6 +231,7 @@ def fuse_gps_sim3(
 
 
 __all__ = [
+    "MAX_DOWNWEIGHTED_SHARE",
     "MAX_RESIDUAL_SPREAD_RATIO",
     "PRIOR_SCALE_INFORMATION",
     "SimGpsFusionResult",

@@ -6,7 +6,8 @@ I/O); `write_run` lays the results out on disk atomically in the documented run 
 
     trajectory.kitti.txt   one 3x4 row per input frame (cam0, frame of cam0 at frame 0)
     trajectory.tum         t x y z qx qy qz qw per input frame
-    graph.g2o              the optimised pose graph (VERTEX_SE3:QUAT / EDGE_SE3:QUAT)
+    graph.g2o              the optimised pose graph (VERTEX_SE3:QUAT / EDGE_SE3:QUAT; a
+                           monocular run with loops or GPS: its Sim(3) graph, g2o_sim3)
     loops.csv              every FAB-MAP candidate, its verification and the optimiser's verdict
     report.json            settings, timings, counts, metrics against ground truth if found
     plots/trajectory.png   top view, ground truth dashed when found, accepted loops drawn

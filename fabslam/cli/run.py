@@ -48,7 +48,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mono", action="store_true", default=None,
                    help="monocular VO on the left camera even when the sequence is stereo "
                    "(monocular sequences always use it; sets camera: mono); the scale is "
-                   "then unknown")
+                   "then unknown, unless --gps fixes it (GPS factors in its Sim(3) graph)")
     p.add_argument("--refine", action="store_true", default=None,
                    help="refine the stereo VO offline with pycolmap (rig bundle adjustment "
                    "of the keyframes; sets refine.enabled: true): trajectory.kitti.txt, "
