@@ -69,7 +69,7 @@ Two inference paths compute the same numbers:
 
 Everything is in log space; the posterior is normalised with logsumexp.
 
-Size (over 500 lines, one algorithm): the FAB-MAP model and its inference, above.
+Cohesion (over 500 lines, one algorithm): the FAB-MAP model and its inference, above.
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ File format (.npz, no pickles): `format_version`, `kind`, `descriptor`, the word
 the Chow-Liu tree, the training images' word lists (FAB-MAP samples its new-place models from
 them), optional training GIST descriptors, and training statistics as JSON.
 
-Size (over 500 lines, one cohesive piece): the `Vocabulary` record, its training and its file
+Cohesion (over 500 lines, one piece): the `Vocabulary` record, its training and its file
 format.
 """
 

@@ -41,6 +41,7 @@ from fabslam.app.demo import (  # noqa: E402
     training_town,
 )
 from fabslam.app.multisession import (  # noqa: E402
+    MapUpdate,
     evaluate_map,
     join_sessions,
     merge_maps,
@@ -58,13 +59,13 @@ def summarise(smap, truth: np.ndarray, processed_alone: dict[str, float]) -> dic
     the same map poses with their own alignment, and the session processed on its own),
     and the closures' correctness and recall."""
     metrics = evaluate_map(smap)
-    alone = {s["name"]: s["ate_alone_m"] for s in metrics["sessions"]}
+    alone = {s.name: s.ate_alone_m for s in metrics.sessions}
     comps = []
-    for c in metrics["components"]:
-        per = c.get("ate_joint_per_session_m", {})
+    for c in metrics.components:
+        per = c.ate_joint_per_session_m or {}
         comps.append({
-            "sessions": c["sessions"],
-            "ate_joint_m": c.get("ate_joint_m"),
+            "sessions": list(c.sessions),
+            "ate_joint_m": c.ate_joint_m,
             "per_session": {
                 n: {"joint_m": v, "alone_same_poses_m": alone[n],
                     "ratio_same_poses": v / alone[n],
@@ -115,14 +116,14 @@ def gps_case(town_dir: Path, seqs: list, sessions: list, vocab, config: RunConfi
     T_ref, _ = align(p_all, ref, "se3")
     err = np.linalg.norm(transform_points(T_ref, p_all) - ref, axis=1)
     n0 = len(enu[0])
-    comp = metrics["components"][0]
+    comp = metrics.components[0]
     return {
         "components": smap.components(),
         "joined_by_gps": smap.joined_by_gps(),
-        "inter_session_accepted": report["inter_session_accepted"],
-        "ate_joint_per_session_m": comp.get("ate_joint_per_session_m"),
-        "ate_alone_m": {s["name"]: s["ate_alone_m"] for s in metrics["sessions"]},
-        "gps": report.get("gps"),
+        "inter_session_accepted": report.last.inter_session_accepted,
+        "ate_joint_per_session_m": comp.ate_joint_per_session_m,
+        "ate_alone_m": {s.name: s.ate_alone_m for s in metrics.sessions},
+        "gps": [g.as_dict() for g in report.last.gps] or None,
         "baseline_each_fused_alone_in_enu_ate_per_session_m": {
             with_gps[0].name: float(np.sqrt(np.mean(err[:n0] ** 2))),
             with_gps[1].name: float(np.sqrt(np.mean(err[n0:] ** 2)))},
@@ -161,8 +162,8 @@ def main() -> dict:
     merged, _ = merge_maps(m0, m1, config)
     processed_alone = {}
     for single in (m0, m1):
-        rec = evaluate_map(single)["sessions"][0]
-        processed_alone[rec["name"]] = rec["ate_alone_m"]
+        rec = evaluate_map(single).sessions[0]
+        processed_alone[rec.name] = rec.ate_alone_m
     # Growth: add session 1 to a map of session 0 alone, and to a map of session 0 plus a
     # drive of the training town (same camera, no overlap with session 1): the same closures
     # to find, in a larger map.
@@ -171,10 +172,10 @@ def main() -> dict:
     m0_other, _ = join_sessions(None, [sessions[0], other], cam, vocab, config)
     _, rep_small = join_sessions(m0, sessions[1:2], cam, vocab, config)
     _, rep_large = join_sessions(m0_other, sessions[1:2], cam, vocab, config)
-    small, large = rep_small["additions"][-1], rep_large["additions"][-1]
+    small, large = rep_small.last, rep_large.last
 
-    def cost(a: dict) -> float:
-        return a["timings_s"]["place_recognition"] + a["timings_s"]["optimisation"]
+    def cost(a: MapUpdate) -> float:
+        return a.timings_s["place_recognition"] + a.timings_s["optimisation"]
 
     res = {
         "town": str(town_dir),
@@ -185,9 +186,9 @@ def main() -> dict:
         "order_1_then_0": summarise(ba, truth, processed_alone),
         "merge_of_single_session_maps": summarise(merged, truth, processed_alone),
         "add_session_cost": {
-            "closures_found": [rep_small["new_verified"], rep_large["new_verified"]],
-            "map_keyframes": [small["keyframes_in_map"] - len(sessions[1].vo.keyframes),
-                              large["keyframes_in_map"] - len(sessions[1].vo.keyframes)],
+            "closures_found": [small.new_verified, large.new_verified],
+            "map_keyframes": [small.keyframes_in_map - len(sessions[1].vo.keyframes),
+                              large.keyframes_in_map - len(sessions[1].vo.keyframes)],
             "seconds_excluding_vo": [cost(small), cost(large)],
         },
         "targets": {"joint_over_alone_ate": 1.5, "inter_session_precision": 1.0,

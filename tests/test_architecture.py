@@ -150,3 +150,40 @@ def test_pycolmap_only_in_backend_refine() -> None:
                 if any(n.split(".")[0] == "pycolmap" for n in names):
                     users.append(_module_name(path))
     assert users and all(u.startswith("backend.refine") for u in users), users
+
+
+# A module this long holds several jobs unless its docstring says why it is one piece.
+MAX_LINES = 550
+COHESION_MARKER = "Cohesion"
+# Split/noted by the issue 13/11 branches; the integrator removes them from this list.
+PENDING_COHESION = ("backend/graph/optimize.py", "vo_frontend/stereo.py")
+
+
+def _long_modules_without_cohesion_note(root: Path, max_lines: int = MAX_LINES) -> list[str]:
+    """Python files under `root` (project packages, benchmarks, tests) over `max_lines`
+    lines whose module docstring has no line starting with "Cohesion"."""
+    bad = []
+    for folder in (*PACKAGES, "benchmarks", "tests"):
+        for path in sorted((root / folder).rglob("*.py")):
+            text = path.read_text(encoding="utf-8")
+            if text.count("\n") <= max_lines:
+                continue
+            doc = ast.get_docstring(ast.parse(text, filename=str(path))) or ""
+            if not any(line.startswith(COHESION_MARKER) for line in doc.splitlines()):
+                bad.append(path.relative_to(root).as_posix())
+    return bad
+
+
+def test_long_modules_say_why_they_are_one_piece() -> None:
+    bad = [p for p in _long_modules_without_cohesion_note(ROOT) if p not in PENDING_COHESION]
+    assert bad == [], f"over {MAX_LINES} lines without a 'Cohesion' note in the docstring: {bad}"
+
+
+def test_cohesion_check_finds_a_long_module(tmp_path: Path) -> None:
+    (tmp_path / "fabslam").mkdir()
+    body = "x = 1\n" * 20
+    (tmp_path / "fabslam" / "long.py").write_text('"""Several jobs."""\n' + body)
+    (tmp_path / "fabslam" / "noted.py").write_text(
+        '"""One job.\n\nCohesion (over 500 lines, one algorithm): why.\n"""\n' + body)
+    (tmp_path / "fabslam" / "short.py").write_text('"""Short."""\nx = 1\n')
+    assert _long_modules_without_cohesion_note(tmp_path, max_lines=10) == ["fabslam/long.py"]

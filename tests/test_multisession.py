@@ -17,12 +17,13 @@ import pytest
 from appearance.features import FeatureConfig, extract_descriptors
 from appearance.vocabulary import VocabularyConfig, save_vocabulary, train_vocabulary
 from backend.maps.sessions import MAP_VERSION, load_map, save_map
-from fabslam.app.export import export_map
+from fabslam.app.export import write_export
 from fabslam.app.multisession import evaluate_map, join_sessions, merge_maps, session_from_sequence
 from fabslam.app.pipeline import LoopConfig, RunConfig
 from fabslam.cli.main import main
 from fabslam.core.errors import MapError
 from fabslam.core.geometry import inverse
+from fabslam.core.jsonutil import dumps
 from sequences import open_sequence
 from sequences.synthetic.generate import TownConfig, ensure_town
 
@@ -63,11 +64,12 @@ def test_second_session_joins_the_first_through_verified_closures(world) -> None
     smap, report = join_sessions(None, [world["a"], world["b"]], world["camera"],
                                  world["vocab"], CONFIG)
     assert smap.components() == [[0, 1]]
-    assert report["inter_session_accepted"] >= 5
+    assert report.last.inter_session_accepted >= 5
     assert _start_offset(smap, 0, 1) < 0.1
     metrics = evaluate_map(smap)
-    joint = metrics["components"][0]["ate_joint_per_session_m"]
-    alone = {s["name"]: s["ate_alone_m"] for s in metrics["sessions"]}
+    joint = metrics.components[0].ate_joint_per_session_m
+    assert joint is not None
+    alone = {s.name: s.ate_alone_m for s in metrics.sessions}
     for name in joint:
         assert joint[name] <= 1.5 * alone[name] + 0.02
 
@@ -79,11 +81,11 @@ def test_order_of_sessions_and_merge_give_the_same_structure(world) -> None:
     map_a, _ = join_sessions(None, [world["a"]], world["camera"], world["vocab"], CONFIG)
     map_b, _ = join_sessions(None, [world["b"]], world["camera"], world["vocab"], CONFIG)
     merged, report = merge_maps(map_a, map_b, CONFIG)
-    assert report["requantised"] is False
+    assert report.requantised is False
     for smap in (ab, ba, merged):
         assert smap.components() == [[0, 1]]
         assert _start_offset(smap, 0, 1) < 0.1
-    ate = [evaluate_map(m)["components"][0]["ate_joint_m"] for m in (ab, merged)]
+    ate = [evaluate_map(m).components[0].ate_joint_m for m in (ab, merged)]
     assert abs(ate[0] - ate[1]) <= 0.1 * ate[0] + 0.01
 
 
@@ -92,7 +94,7 @@ def test_a_session_with_no_overlap_stays_its_own_component(world, caplog) -> Non
     smap, report = join_sessions(None, [world["a"], world["far"]], world["camera"],
                                  world["vocab"], CONFIG)
     assert smap.components() == [[0], [1]]
-    assert report["inter_session_accepted"] == 0
+    assert report.last.inter_session_accepted == 0
     assert "not joined to any other session" in caplog.text
 
 
@@ -258,16 +260,18 @@ def test_corridor_sessions_join_save_load_and_export(tmp_path: Path) -> None:
     b = session_from_sequence(seq, vocab, CONFIG, lambda *_: None)
     smap, report = join_sessions(None, [a, b], seq.camera, vocab, CONFIG)
     assert [len(s.timestamps) for s in smap.sessions] == [8, 12]
-    assert smap.components() == [[0, 1]] and report["inter_session_accepted"] > 0
+    assert smap.components() == [[0, 1]] and report.last.inter_session_accepted > 0
     save_map(tmp_path / "m", smap)
     back = load_map(tmp_path / "m")
     assert back.components() == smap.components()
     np.testing.assert_array_equal(back.frame_poses(1), smap.frame_poses(1))
-    exported = export_map(back, tmp_path / "exp")
-    assert exported["components"] == smap.components()
+    exported = write_export(back, tmp_path / "exp")
+    assert exported.components == smap.components()
+    assert json.loads((tmp_path / "exp" / "report.json").read_text()) == json.loads(
+        dumps(exported.as_dict()))
     assert (tmp_path / "exp" / "plots" / "map.png").is_file()
-    for rec in evaluate_map(back)["sessions"]:
-        assert rec["ate_alone_m"] < 0.02
+    for rec in evaluate_map(back).sessions:
+        assert rec.ate_alone_m is not None and rec.ate_alone_m < 0.02
 
 
 @pytest.mark.slow

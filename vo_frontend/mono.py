@@ -28,7 +28,7 @@ Per segment:
 Each odometry edge carries the information of the relative pose from the window's bundle
 adjustment with the landmarks marginalised (in VO units for the translation).
 
-Size (over 500 lines, one algorithm): `MonoVO` is one state machine (initialisation, tracking,
+Cohesion (over 500 lines, one algorithm): `MonoVO` is one state machine (initialisation, tracking,
 keyframes, loss) over shared tracking state.
 """
 

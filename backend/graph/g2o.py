@@ -29,7 +29,7 @@ here (`backend.graph.gtsam_convert.build_factor_graph`), not from gtsam.readG2o.
 vectorised (records grouped by one C-level scan per tag, one `numpy.loadtxt` per record type);
 only when that fails is the file re-read line by line to name the offending line.
 
-Size (over 500 lines, one cohesive piece): one file format, its vectorised parser with the
+Cohesion (over 500 lines, one piece): one file format, its vectorised parser with the
 line-numbered fallback, and its writer.
 """
 

@@ -9,7 +9,7 @@
 
 Keys: vertex (session s, index i) is ``gtsam.symbol(chr(ord('a') + s), i)``.
 
-Size (over 500 lines, one cohesive piece): the one boundary between numpy poses and gtsam
+Cohesion (over 500 lines, one piece): the one boundary between numpy poses and gtsam
 types, kept in one module so that gtsam stays behind it.
 """
 

@@ -15,7 +15,7 @@ Conventions:
     * Information matrices are in GTSAM tangent order: 3x3 ``(x, y, theta)`` for 2-D (Pose2),
       6x6 ``(rx, ry, rz, tx, ty, tz)`` for 3-D (Pose3, rotation first).
 
-Size (over 500 lines, one cohesive piece): the `PoseGraph` record, whose methods are the
+Cohesion (over 500 lines, one piece): the `PoseGraph` record, whose methods are the
 graph's operations, and the pose algebra over its columns (odometry composition, logs, edge
 costs).
 """

@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Sequence
+from dataclasses import dataclass
 from os import PathLike
+from pathlib import Path
 from typing import Any
 
 from fabslam.core.config import dump_yaml, load_config, read_sections
@@ -50,11 +52,28 @@ def dump_defaults(sections: Sequence[str] = SECTIONS) -> str:
     return dump_yaml({name: default_config(name) for name in sections})
 
 
-def check_file(path: str | PathLike[str], section: str | None = None) -> dict[str, Any]:
+@dataclass(frozen=True)
+class ConfigCheck:
+    """A configuration file that `check_file` found valid (the JSON `fabslam config --check`
+    prints, `as_dict`).
+
+    Attributes:
+        config: the file.
+        sections: the sections it sets (of those checked), in `SECTIONS` order.
+    """
+
+    config: Path
+    sections: tuple[str, ...]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"config": str(self.config), "sections": list(self.sections)}
+
+
+def check_file(path: str | PathLike[str], section: str | None = None) -> ConfigCheck:
     """Validate a configuration file (every section, or only `section`).
 
     Returns:
-        {"config": file, "sections": names of the sections it sets}.
+        The file and the names of the sections it sets (`ConfigCheck`).
 
     Raises:
         ConfigError: naming the file and the key path.
@@ -63,4 +82,4 @@ def check_file(path: str | PathLike[str], section: str | None = None) -> dict[st
     names = [s for s in SECTIONS if s in present and section in (None, s)]
     for name in names:
         command_config(name, path)
-    return {"config": str(path), "sections": names}
+    return ConfigCheck(Path(path), tuple(names))

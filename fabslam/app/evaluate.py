@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -12,7 +13,59 @@ from backend.evaluation.metrics import AlignMode, compare
 from fabslam.core.errors import ConfigError
 from fabslam.core.poses_io import guess_format, read_trajectory
 
+if TYPE_CHECKING:  # the GPS readers are imported only by `evaluate_gps_file`
+    from backend.gps.evaluate import GpsEvaluation
+
 logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class EvaluationSummary:
+    """What `evaluate_files` measured (the JSON `fabslam eval` prints, `as_dict`).
+
+    Attributes:
+        estimate, reference: the two trajectory files.
+        format_estimate, format_reference: "kitti" or "tum", as read.
+        metrics: `backend.evaluation.metrics.compare(...).metrics`: ATE (m), RPE, KITTI
+            segment errors (null when the path is too short), end drift, alignment.
+        plot: the figure written, if any.
+    """
+
+    estimate: Path
+    reference: Path
+    format_estimate: str
+    format_reference: str
+    metrics: dict[str, Any]
+    plot: Path | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """The files, their formats, the metrics flattened in, the plot path."""
+        return {
+            "estimate": str(self.estimate),
+            "reference": str(self.reference),
+            "format_estimate": self.format_estimate,
+            "format_reference": self.format_reference,
+            **self.metrics,
+            "plot": None if self.plot is None else str(self.plot),
+        }
+
+
+@dataclass(frozen=True)
+class GpsEvaluationSummary:
+    """What `evaluate_gps_file` measured (the JSON `fabslam eval --gps` prints, `as_dict`).
+
+    Attributes:
+        evaluation: the clock offset, T_enu_w, residuals and the GPS reader's report
+            (`backend.gps.evaluate.GpsEvaluation`).
+        plot: the figure written, if any.
+    """
+
+    evaluation: GpsEvaluation
+    plot: Path | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """The alignment's numbers, where they came from, the plot path."""
+        return {**self.evaluation.as_dict(), "plot": None if self.plot is None else str(self.plot)}
 
 # The figures (matplotlib, ~1 s to import) and the GPS readers are imported inside the
 # functions that need them: `fabslam eval` without --plot starts in half the time.
@@ -27,7 +80,7 @@ def evaluate_files(
     max_diff: float = 0.01,
     offset: float = 0.0,
     plot: str | Path | None = None,
-) -> dict[str, Any]:
+) -> EvaluationSummary:
     """ATE, RPE, KITTI segment errors and end drift of a trajectory file against a reference.
 
     KITTI files are matched by index (equal pose counts required), TUM files by timestamp.
@@ -42,7 +95,8 @@ def evaluate_files(
         plot: figure of the aligned top view and the ATE along the path (.png/.pdf/.svg).
 
     Returns:
-        The files, their formats, the metrics (`compare(...).metrics`) and the plot path.
+        The files, their formats, the metrics (`compare(...).metrics`) and the plot path
+        (`EvaluationSummary`; `.as_dict()`: the JSON `fabslam eval` prints).
     """
     estimate, reference = Path(estimate), Path(reference)
     if plot is not None:
@@ -71,14 +125,8 @@ def evaluate_files(
             plane="xz" if fmt_ref == "kitti" else "xy",
             title=f"{estimate.name}: ATE RMSE {ev.metrics['ate_rmse_m']:.3f} m ({align})",
         )
-    return {
-        "estimate": str(estimate),
-        "reference": str(reference),
-        "format_estimate": fmt_est,
-        "format_reference": fmt_ref,
-        **ev.metrics,
-        "plot": None if plot is None else str(plot),
-    }
+    return EvaluationSummary(estimate, reference, fmt_est, fmt_ref, dict(ev.metrics),
+                             None if plot is None else Path(plot))
 
 
 def offset_grid(lo: float, hi: float, step: float) -> np.ndarray:
@@ -107,7 +155,7 @@ def evaluate_gps_file(
     offsets: tuple[float, float, float] = (-2.0, 2.0, 0.01),
     outlier_m: float = 5.0,
     plot: str | Path | None = None,
-) -> dict[str, Any]:
+) -> GpsEvaluationSummary:
     """Position RMSE of a trajectory file against a GPS log, with the receiver clock offset
     and the rigid frame T_enu_w estimated.
 
@@ -123,6 +171,10 @@ def evaluate_gps_file(
         offsets: (min, max, step) of the clock offsets searched (s).
         outlier_m: residual above which a fix may be rejected as multipath (m).
         plot: figure of the aligned top view and the residuals along the path.
+
+    Returns:
+        The evaluation and the plot path (`GpsEvaluationSummary`; `.as_dict()`: the JSON
+        `fabslam eval --gps` prints).
     """
     from backend.gps.evaluate import evaluate_against_gps
 
@@ -149,4 +201,4 @@ def evaluate_gps_file(
             title=f"{estimate.name} vs GPS: RMSE {ev.alignment.rmse_m:.3f} m, "
             f"offset {ev.alignment.offset_s:+.2f} s ({ev.alignment.mode})",
         )
-    return {**ev.as_dict(), "plot": None if plot is None else str(plot)}
+    return GpsEvaluationSummary(ev, None if plot is None else Path(plot))

@@ -17,7 +17,9 @@ Written atomically: the folder is built aside and renamed when complete.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -25,9 +27,9 @@ from backend.evaluation.metrics import align, apply_alignment
 from backend.evaluation.plots import plot_trajectories_top
 from backend.graph.g2o import write_g2o
 from backend.maps.loops import loops_csv
-from backend.maps.sessions import SessionMap, camera_record, load_map
+from backend.maps.sessions import SessionMap, load_map
 from fabslam.app.dense import DenseConfig, DenseResult, dense_map, write_dense
-from fabslam.app.multisession import evaluate_map
+from fabslam.app.mapreport import MapReport, map_report
 from fabslam.app.pipeline import loop_segments
 from fabslam.core.atomic import atomic_directory, check_output_dir, write_text_atomic
 from fabslam.core.jsonutil import dumps
@@ -38,37 +40,29 @@ from fabslam.core.progress import Progress, no_progress
 EXPORT_LEGACY = ("report.json", "graph.g2o")
 
 
-def map_report(smap: SessionMap) -> dict:
-    """JSON-able summary of a map: sessions, components, closures and metrics (against ground
-    truth under "metrics"; against GPS under "gps" when a session has GPS: the map's ENU frame
-    and, per session, `fabslam.app.gpsmap.gps_accuracy`)."""
-    loops = smap.loops
-    inter = [c for c in loops if c.query[0] != c.match[0]]
-    report = {
-        "camera": camera_record(smap.camera),
-        "sessions": [
-            {"session": i, "name": s.name, "source": s.source, "frames": len(s.timestamps),
-             "keyframes": len(s.vo.keyframes), "segments": s.vo.n_segments,
-             "lost_frames": list(s.vo.lost_frames)}
-            for i, s in enumerate(smap.sessions)
-        ],
-        "components": smap.components(),
-        "closures": {
-            "candidates": len(loops),
-            "verified": sum(c.verified for c in loops),
-            "accepted": sum(c.accepted for c in loops),
-            "inter_session_candidates": len(inter),
-            "inter_session_verified": sum(c.verified for c in inter),
-            "inter_session_accepted": sum(c.accepted for c in inter),
-        },
-        "metrics": evaluate_map(smap),
-    }
-    if smap.gps_frame is not None:
-        from fabslam.app.gpsmap import gps_accuracy
+@dataclass(frozen=True)
+class ExportSummary:
+    """What `export_map_folder` wrote (the JSON `fabslam export` prints, `as_dict`).
 
-        report["gps"] = {"frame": smap.gps_frame.record(), "joined_by_gps": smap.joined_by_gps(),
-                         "sessions": gps_accuracy(smap)}
-    return report
+    Attributes:
+        out: the export folder.
+        report: the map's report, as written to out/report.json (`MapReport`).
+    """
+
+    out: Path
+    report: MapReport
+
+    def as_dict(self) -> dict[str, Any]:
+        """out, components and metrics; with GPS the sessions joined by it and each GPS
+        session's accuracy; with dense maps their report (the rest is in report.json)."""
+        out: dict[str, Any] = {"out": str(self.out), "components": self.report.components,
+                               "metrics": self.report.metrics.as_dict()}
+        if self.report.gps is not None:
+            gps = self.report.gps.as_dict()
+            out["gps"] = {k: gps[k] for k in ("joined_by_gps", "sessions")}
+        if self.report.dense is not None:
+            out["dense"] = self.report.dense
+        return out
 
 
 def ground_truth_in_map_frame(smap: SessionMap) -> list[tuple[str, np.ndarray]]:
@@ -99,9 +93,9 @@ def ground_truth_in_map_frame(smap: SessionMap) -> list[tuple[str, np.ndarray]]:
     return out
 
 
-def export_map(smap: SessionMap, out_dir: str | Path, force: bool = False,
-               dense: DenseResult | None = None) -> dict:
-    """Write the export folder; returns the report it wrote.
+def write_export(smap: SessionMap, out_dir: str | Path, force: bool = False,
+                 dense: DenseResult | None = None) -> MapReport:
+    """Write the export folder; returns the report it wrote (out_dir/report.json).
 
     Args:
         smap: the map.
@@ -116,7 +110,7 @@ def export_map(smap: SessionMap, out_dir: str | Path, force: bool = False,
     out_dir = Path(out_dir)
     report = map_report(smap)
     if dense is not None:
-        report["dense"] = dense.report
+        report = replace(report, dense=dense.report)
     with atomic_directory(out_dir, kind="export", legacy=EXPORT_LEGACY, force=force) as tmp:
         (tmp / "sessions").mkdir()
         trajectories = []
@@ -132,26 +126,32 @@ def export_map(smap: SessionMap, out_dir: str | Path, force: bool = False,
         write_text_atomic(tmp / "loops.csv", loops_csv(smap.loops))
         (tmp / "plots").mkdir()
         segments = loop_segments(smap.loops, smap.graph)
-        n_comp = len(report["components"])
         plot_trajectories_top(
             tmp / "plots" / "map.png", trajectories, loops=segments,
             rejected=loop_segments(smap.loops, smap.graph, accepted=False),
             references=[("ground truth (SE3-aligned)", p)
                         for _, p in ground_truth_in_map_frame(smap)],
-            title=f"{len(smap.sessions)} sessions, {n_comp} component(s), "
-            f"{report['closures']['accepted']} closures", plane="xz",
+            title=f"{len(smap.sessions)} sessions, {len(report.components)} component(s), "
+            f"{report.closures.accepted} closures", plane="xz",
         )
         if dense is not None:
             write_dense(tmp, dense)
-        write_text_atomic(tmp / "report.json", dumps(report))
+        write_text_atomic(tmp / "report.json", dumps(report.as_dict()))
     return report
+
+
+def export_map(smap: SessionMap, out_dir: str | Path, force: bool = False,
+               dense: DenseResult | None = None) -> dict[str, Any]:
+    """`write_export`, its report as the JSON dict (`MapReport.as_dict()`), the form
+    `fabslam.app.demo` stores; new code reads `write_export`'s fields."""
+    return write_export(smap, out_dir, force=force, dense=dense).as_dict()
 
 
 def export_map_folder(
     map_dir: str | Path, out_dir: str | Path, force: bool = False,
     dense: DenseConfig | None = None, scores: str | Path | None = None,
     progress: Progress = no_progress,
-) -> dict:
+) -> ExportSummary:
     """What `fabslam export` does: a map folder's export written into `out_dir`.
 
     Args:
@@ -163,8 +163,8 @@ def export_map_folder(
         progress: callback over the fused keyframes.
 
     Returns:
-        out, components and metrics, and "dense" with dense maps (the rest is in
-        out_dir/report.json).
+        The folder and the map's report (`ExportSummary`; `.as_dict()`: out, components,
+        metrics, GPS and dense figures, the JSON `fabslam export` prints).
 
     Raises:
         MapError: `map_dir` is not a readable map; nothing is written.
@@ -174,11 +174,4 @@ def export_map_folder(
     check_output_dir(out_dir, "export", EXPORT_LEGACY, force)
     smap = load_map(map_dir)
     result = None if dense is None else dense_map(smap, dense, scores, progress=progress)
-    report = export_map(smap, out_dir, force=force, dense=result)
-    out = {"out": str(out_dir), "components": report["components"],
-           "metrics": report["metrics"]}
-    if "gps" in report:
-        out["gps"] = {k: report["gps"][k] for k in ("joined_by_gps", "sessions")}
-    if result is not None:
-        out["dense"] = result.report
-    return out
+    return ExportSummary(Path(out_dir), write_export(smap, out_dir, force=force, dense=result))

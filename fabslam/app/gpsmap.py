@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -207,19 +207,55 @@ def convert_sessions_gps(
     return out, target
 
 
-def gps_accuracy(smap: SessionMap) -> list[dict[str, Any]]:
+@dataclass(frozen=True)
+class GpsAccuracy:
+    """One GPS session of a map against its fixes (`gps_accuracy`).
+
+    Attributes:
+        session, name: the session's index and name.
+        source: its GPS log.
+        clock_shift_s: the receiver clock's shift against the session's VO (s).
+        fixes: fixes inside the session's span.
+        rmse_common_m, rmse_common_2d_m, median_common_2d_m: 3-D and horizontal RMS and
+            horizontal median of the residuals in the map's ENU frame (T_enu_w of the map, no
+            per-session alignment; m); None when the session's GPS was not fused.
+        rmse_alone_m: 3-D RMS with the session's own best rigid alignment (m); None with
+            fewer than 3 fixes.
+        joined_by_gps: whether the session joins its component through GPS only.
+    """
+
+    session: int
+    name: str
+    source: str
+    clock_shift_s: float
+    fixes: int
+    rmse_common_m: float | None = None
+    rmse_common_2d_m: float | None = None
+    median_common_2d_m: float | None = None
+    rmse_alone_m: float | None = None
+    joined_by_gps: bool = False
+
+    def as_dict(self) -> dict[str, Any]:
+        """The JSON record (keys in declaration order)."""
+        return {
+            "session": self.session, "name": self.name, "source": self.source,
+            "clock_shift_s": self.clock_shift_s, "fixes": self.fixes,
+            "rmse_common_m": self.rmse_common_m, "rmse_common_2d_m": self.rmse_common_2d_m,
+            "median_common_2d_m": self.median_common_2d_m, "rmse_alone_m": self.rmse_alone_m,
+            "joined_by_gps": self.joined_by_gps,
+        }
+
+
+def gps_accuracy(smap: SessionMap) -> list[GpsAccuracy]:
     """Each GPS session against its fixes: in the map's common ENU frame (T_enu_w of the map,
     no per-session alignment) when its GPS was fused, and with its own best rigid alignment.
 
     Returns:
-        One record per session with GPS: session, name, source, clock_shift_s, fixes (inside
-        its span), rmse_common_m, rmse_common_2d_m and median_common_2d_m (3-D and horizontal
-        RMS, horizontal median, m; null when not fused), rmse_alone_m (3-D, own alignment),
-        joined_by_gps.
+        One `GpsAccuracy` per session with GPS, in session order.
     """
     from backend.evaluation.metrics import umeyama
 
-    out: list[dict[str, Any]] = []
+    out: list[GpsAccuracy] = []
     frame = smap.gps_frame
     joined_by_gps = set(smap.joined_by_gps())
     for s, sess in enumerate(smap.sessions):
@@ -229,23 +265,23 @@ def gps_accuracy(smap: SessionMap) -> list[dict[str, Any]]:
         tq = g.t + g.clock_shift_s
         t = sess.timestamps
         inside = (tq >= t[0]) & (tq <= t[-1])
-        rec: dict[str, Any] = {"session": s, "name": sess.name, "source": g.source,
-                               "clock_shift_s": g.clock_shift_s, "fixes": int(inside.sum()),
-                               "rmse_common_m": None, "rmse_common_2d_m": None,
-                               "median_common_2d_m": None, "rmse_alone_m": None,
-                               "joined_by_gps": s in joined_by_gps}
+        rec = GpsAccuracy(session=s, name=sess.name, source=g.source,
+                          clock_shift_s=g.clock_shift_s, fixes=int(inside.sum()),
+                          joined_by_gps=s in joined_by_gps)
         if inside.sum() >= 3:
             p = smap.frame_poses(s)[:, :3, 3]
             p_w = np.column_stack([np.interp(tq[inside], t, p[:, i]) for i in range(3)])
             z = g.p_enu[inside]
             if frame is not None and frame.T_enu_w is not None and s in frame.joined:
                 d = transform_points(frame.T_enu_w, p_w) - z
-                rec["rmse_common_m"] = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
-                rec["rmse_common_2d_m"] = float(np.sqrt(np.mean(np.sum(d[:, :2]**2, axis=1))))
-                # Multipath outliers (tens of metres) dominate an RMS of a few dozen fixes.
-                rec["median_common_2d_m"] = float(np.median(np.linalg.norm(d[:, :2], axis=1)))
+                rec = replace(
+                    rec, rmse_common_m=float(np.sqrt(np.mean(np.sum(d**2, axis=1)))),
+                    rmse_common_2d_m=float(np.sqrt(np.mean(np.sum(d[:, :2]**2, axis=1)))),
+                    # Multipath outliers (tens of metres) dominate an RMS of a few dozen
+                    # fixes.
+                    median_common_2d_m=float(np.median(np.linalg.norm(d[:, :2], axis=1))))
             R, tr, _ = umeyama(p_w, z, with_scale=False)
             d = p_w @ R.T + tr - z
-            rec["rmse_alone_m"] = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
+            rec = replace(rec, rmse_alone_m=float(np.sqrt(np.mean(np.sum(d**2, axis=1)))))
         out.append(rec)
     return out

@@ -39,7 +39,7 @@ from fabslam.core.errors import GraphError, MapError
 from fabslam.core.geometry import inverse, rotation_angle
 
 if TYPE_CHECKING:
-    pass
+    from fabslam.app.gpsmap import GpsAccuracy
 
 
 logger = logging.getLogger(__name__)
@@ -85,7 +85,7 @@ class MapUpdate:
     timings_s: dict[str, float] = field(default_factory=dict)
     replaced: tuple[str, ...] = ()
     joined_by_gps: tuple[int, ...] = ()
-    gps: tuple[dict[str, Any], ...] = ()
+    gps: tuple[GpsAccuracy, ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
         """The JSON record (keys in declaration order)."""
@@ -98,7 +98,8 @@ class MapUpdate:
             "loops_accepted_total": self.loops_accepted_total,
             "components": self.components, "timings_s": dict(self.timings_s),
             "replaced": list(self.replaced),
-            **({"joined_by_gps": list(self.joined_by_gps), "gps": list(self.gps)}
+            **({"joined_by_gps": list(self.joined_by_gps),
+                "gps": [g.as_dict() for g in self.gps]}
                if self.gps else {}),
         }
 
@@ -261,7 +262,7 @@ def join_into_map(
                     len(aligned), len(groups))
     graph, loops, t_opt = optimise_and_judge(graph, all_candidates, config)
     frame = smap.gps_frame if smap is not None and smap.gps_frame is not None else gps_frame
-    gps_report: tuple[dict[str, Any], ...] = ()
+    gps_report: tuple[GpsAccuracy, ...] = ()
     if frame is not None and any(s.gps is not None for s in sessions):
         from fabslam.app.gpsmap import fuse_map_gps, gps_accuracy
 

@@ -22,14 +22,13 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from appearance.vocabulary import Vocabulary
-from backend.evaluation.metrics import compare
 from backend.graph.posegraph import Edge
 from backend.maps.loops import LoopCandidate
 from backend.maps.sessions import (
@@ -53,12 +52,12 @@ from fabslam.app.mapjoin import (
     prealign,
     shift_sessions,
 )
+from fabslam.app.mapreport import evaluate_map
 from fabslam.app.runconfig import RunConfig
 from fabslam.core.atomic import check_output_dir, path_lock
 from fabslam.core.camera import StereoCamera
 from fabslam.core.config import to_dict
 from fabslam.core.errors import MapError
-from fabslam.core.poses_io import Trajectory
 from fabslam.core.progress import Progress, no_progress
 from sequences.base import Sequence as ImageSequence
 from sequences.kitti import world_ground_truth
@@ -69,6 +68,70 @@ if TYPE_CHECKING:
 
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class JoinReport:
+    """What `join_sessions` did: every addition's `MapUpdate`, in order.
+
+    Attributes:
+        additions: one update per session added (at least one).
+    """
+
+    additions: tuple[MapUpdate, ...]
+
+    def __post_init__(self) -> None:
+        if not self.additions:
+            raise ValueError("JoinReport: no additions")
+
+    @property
+    def last(self) -> MapUpdate:
+        """The last addition (its counts and components are the map's afterwards)."""
+        return self.additions[-1]
+
+    def as_dict(self) -> dict[str, Any]:
+        """The last addition's `MapUpdate.as_dict()`, and under "additions" each addition's
+        sessions added, keyframes in the map afterwards and timings."""
+        return {**self.last.as_dict(), "additions": [
+            {"added": list(r.added), "keyframes_in_map": r.keyframes_in_map,
+             "timings_s": r.timings_s} for r in self.additions]}
+
+
+@dataclass(frozen=True)
+class MergeReport:
+    """What `merge_maps` did.
+
+    Attributes:
+        update: the join of the second map's sessions (closures, components, timings).
+        requantised: whether the second map's words were re-quantised with the first map's
+            vocabulary (the two vocabularies differed).
+    """
+
+    update: MapUpdate
+    requantised: bool
+
+    def as_dict(self) -> dict[str, Any]:
+        """`MapUpdate.as_dict()` and "requantised"."""
+        return {**self.update.as_dict(), "requantised": self.requantised}
+
+
+@dataclass(frozen=True)
+class MergeSummary:
+    """What `merge_map_folders` did (the JSON `fabslam merge` prints, `as_dict`).
+
+    Attributes:
+        merge: the merge (`merge_maps`).
+        map: the merged map folder.
+        config: the resolved run configuration.
+    """
+
+    merge: MergeReport
+    map: Path
+    config: RunConfig
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**self.merge.as_dict(), "map": str(self.map),
+                "config": {"run": to_dict(self.config)}}
 
 
 def session_from_sequence(
@@ -124,7 +187,7 @@ def join_sessions(
     config: RunConfig | None = None,
     trace: list | None = None,
     gps_frame: MapGpsFrame | None = None,
-) -> tuple[SessionMap, dict]:
+) -> tuple[SessionMap, JoinReport]:
     """Add already-processed sessions to a map (or start one), one after another.
 
     Args:
@@ -139,8 +202,7 @@ def join_sessions(
             yet (`fabslam.app.gpsmap.read_map_gps`).
 
     Returns:
-        The map and the report of the last addition (with per-addition timings in
-        "additions").
+        The map and every addition's report (`JoinReport`; `.last`: the last addition's).
     """
     config = config or RunConfig()
     if not sessions:
@@ -156,12 +218,7 @@ def join_sessions(
                           gps_frame=gps_frame)
         reports.append(rep)
     assert smap is not None  # at least one session was joined
-    report = reports[-1].as_dict()
-    report["additions"] = [
-        {"added": list(r.added), "keyframes_in_map": r.keyframes_in_map,
-         "timings_s": r.timings_s} for r in reports
-    ]
-    return smap, report
+    return smap, JoinReport(tuple(reports))
 
 
 def add_session(
@@ -302,7 +359,7 @@ def same_vocabulary(a: Vocabulary, b: Vocabulary) -> bool:
 def merge_maps(
     map_a: SessionMap, map_b: SessionMap, config: RunConfig | None = None,
     names: tuple[str, str] = ("the first map", "the second map"),
-) -> tuple[SessionMap, dict]:
+) -> tuple[SessionMap, MergeReport]:
     """Merge two independently built maps into one (map_a's vocabulary and frame).
 
     Args:
@@ -312,7 +369,7 @@ def merge_maps(
         names: how error messages name the two maps (their folders, say).
 
     Returns:
-        The merged map and the report (`MapUpdate.as_dict()` and "requantised": whether
+        The merged map and the report (`MergeReport`: the join's `MapUpdate` and whether
         map_b's words were re-quantised with map_a's vocabulary).
 
     Raises:
@@ -349,48 +406,13 @@ def merge_maps(
         map_a = replace(map_a, gps_frame=frame)
     new_map, update = join_into_map(map_a, sessions_b, map_a.camera, map_a.vocabulary,
                             config, t0, t0, new_graph=graph_b, new_loops=loops_b)
-    return new_map, {**update.as_dict(), "requantised": requant}
-
-
-def evaluate_map(smap: SessionMap) -> dict:
-    """Accuracy of every session alone and of each component in one common frame.
-
-    Per session: ATE against its own ground truth with its own SE3 alignment. Per component
-    (when every session in it has world ground truth): one SE3 alignment for all its sessions
-    together, and each session's ATE within it.
-    """
-    out: dict = {"sessions": [], "components": []}
-    for s, sess in enumerate(smap.sessions):
-        rec: dict = {"session": s, "name": sess.name, "frames": len(sess.timestamps)}
-        if sess.ground_truth is not None:
-            ev = compare(Trajectory(sess.timestamps, smap.frame_poses(s)),
-                         Trajectory(sess.timestamps, sess.ground_truth), "se3", by_index=True)
-            rec["ate_alone_m"] = ev.metrics["ate_rmse_m"]
-        out["sessions"].append(rec)
-    for comp in smap.components():
-        entry: dict = {"sessions": comp}
-        if all(smap.sessions[s].world_ground_truth is not None for s in comp):
-            est = np.concatenate([smap.frame_poses(s) for s in comp])
-            ref = np.concatenate([smap.sessions[s].world_ground_truth for s in comp])
-            t = np.arange(len(est), dtype=np.float64)
-            ev = compare(Trajectory(t, est), Trajectory(t, ref), "se3", by_index=True)
-            entry["ate_joint_m"] = ev.metrics["ate_rmse_m"]
-            start = 0
-            per = {}
-            for s in comp:
-                n = len(smap.sessions[s].timestamps)
-                e = ev.ate_errors_m[start:start + n]
-                per[smap.sessions[s].name] = float(np.sqrt(np.mean(e**2)))
-                start += n
-            entry["ate_joint_per_session_m"] = per
-        out["components"].append(entry)
-    return out
+    return new_map, MergeReport(update, requant)
 
 
 def merge_map_folders(
     map_a: str | Path, map_b: str | Path, out: str | Path, config: RunConfig | None = None,
     *, wait: bool = True, force: bool = False,
-) -> dict[str, Any]:
+) -> MergeSummary:
     """What `fabslam merge` does: two map folders merged into a third (inputs unchanged).
 
     Args:
@@ -402,8 +424,8 @@ def merge_map_folders(
         force: replace `out` even if it holds files fabslam did not write.
 
     Returns:
-        The `merge_maps` report with "map" (the output folder) and "config" (the resolved
-        run configuration).
+        The `merge_maps` report, the output folder and the resolved run configuration
+        (`MergeSummary`).
 
     Raises:
         MapError: a folder is not a map, the two are one map, the calibrations differ
@@ -421,11 +443,14 @@ def merge_map_folders(
         merged, report = merge_maps(load_map(map_a), load_map(map_b), config,
                                     names=(str(map_a), str(map_b)))
         save_map(out, merged, force=force)
-    return {**report, "map": str(out), "config": {"run": to_dict(config)}}
+    return MergeSummary(report, out, config)
 
 
 __all__ = [
+    "JoinReport",
     "MapUpdate",
+    "MergeReport",
+    "MergeSummary",
     "add_session",
     "evaluate_map",
     "join_session",

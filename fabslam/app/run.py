@@ -22,8 +22,9 @@ from backend.evaluation.metrics import compare
 from backend.gps.readers import read_gps
 from backend.maps.sessions import SessionMap, calibration_differences, update_map
 from fabslam.app.dense import DenseConfig, dense_map, dense_run
-from fabslam.app.export import EXPORT_LEGACY, export_map
-from fabslam.app.multisession import MapUpdate, add_session, evaluate_map
+from fabslam.app.export import EXPORT_LEGACY, write_export
+from fabslam.app.mapreport import evaluate_map
+from fabslam.app.multisession import MapUpdate, add_session
 from fabslam.app.pipeline import (
     RunConfig,
     RunResult,
@@ -266,7 +267,7 @@ def map_metrics(smap: SessionMap, session: int) -> dict[str, Any] | None:
 
     Returns:
         None without any ground truth; else {"session": SUMMARY_METRICS of `session` (SE3
-        alignment, null without its ground truth), "map": `evaluate_map(smap)`}.
+        alignment, null without its ground truth), "map": `evaluate_map(smap).as_dict()`}.
     """
     if all(s.ground_truth is None for s in smap.sessions):
         return None
@@ -277,7 +278,7 @@ def map_metrics(smap: SessionMap, session: int) -> dict[str, Any] | None:
                      Trajectory(s.timestamps, s.ground_truth), "se3", by_index=True,
                      est_name="estimate", ref_name="ground truth")
         alone = {k: ev.metrics[k] for k in SUMMARY_METRICS}
-    return {"session": alone, "map": evaluate_map(smap)}
+    return {"session": alone, "map": evaluate_map(smap).as_dict()}
 
 
 def run_into_map(
@@ -313,7 +314,7 @@ def run_into_map(
             sets it; `fabslam.app.gpsmap`), its clock estimated, its fixes fused into the
             map's graph and stored with the session; a session without closures to the
             others joins the map's frame through it.
-        export: also write the map's export folder here (`export.export_map`).
+        export: also write the map's export folder here (`export.write_export`).
         progress: callback over frames.
         replace_existing: if the map holds this recording already (recognised by content,
             not path), replace that session instead of refusing.
@@ -376,7 +377,7 @@ def run_into_map(
     if export is not None:
         if dense is not None:
             dense_result = dense_map(new_map, dense, scores, progress=dense_progress)
-        export_map(new_map, export, force=force, dense=dense_result)
+        write_export(new_map, export, force=force, dense=dense_result)
     return MapRunReport(update, map_dir, None if export is None else Path(export),
                         map_metrics(new_map, len(new_map.sessions) - 1), config,
                         None if dense_result is None else dense_result.report)

@@ -40,5 +40,5 @@ def _cmd_config(args: argparse.Namespace) -> int:
     if args.dump:
         print(dump_defaults(SECTIONS if args.command is None else (args.command,)), end="")
     else:
-        print_json(check_file(args.check, args.command))
+        print_json(check_file(args.check, args.command).as_dict())
     return 0

@@ -113,13 +113,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from fabslam.app.evaluate import evaluate_files, evaluate_gps_file
 
     if args.gps:
-        summary = evaluate_gps_file(
+        print_json(evaluate_gps_file(
             args.estimate, args.reference, gps_format=args.gps_format, times=args.times,
             align2d=args.align2d, up=None if args.gps_up is None else tuple(args.gps_up),
             offsets=tuple(args.gps_offsets), outlier_m=args.gps_outlier, plot=args.plot,
-        )
+        ).as_dict())
     else:
-        summary = evaluate_files(args.estimate, args.reference, align=args.align, fmt=args.fmt,
-                                 max_diff=args.max_diff, offset=args.offset, plot=args.plot)
-    print_json(summary)
+        print_json(evaluate_files(args.estimate, args.reference, align=args.align,
+                                  fmt=args.fmt, max_diff=args.max_diff, offset=args.offset,
+                                  plot=args.plot).as_dict())
     return 0

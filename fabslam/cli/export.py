@@ -33,5 +33,5 @@ def _cmd_export(args: argparse.Namespace) -> int:
     with ProgressBar("dense", enabled=not args.quiet) as bar:
         print_json(export_map_folder(args.map, args.out, force=args.force,
                                      dense=dense_config(args), scores=args.scores,
-                                     progress=bar))
+                                     progress=bar).as_dict())
     return 0

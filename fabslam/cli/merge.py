@@ -35,5 +35,5 @@ def _cmd_merge(args: argparse.Namespace) -> int:
 
     config = resolve_config(args, "run", {})
     print_json(merge_map_folders(args.map_a, args.map_b, args.out, config,
-                                 wait=not args.no_wait, force=args.force))
+                                 wait=not args.no_wait, force=args.force).as_dict())
     return 0

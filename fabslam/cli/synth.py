@@ -57,5 +57,5 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     with ProgressBar("synth", enabled=not args.quiet) as bar:
         summary = write_town(args.out, config, reuse=args.reuse, workers=args.workers,
                              progress=bar, force=args.force)
-    print_json(summary)
+    print_json(summary.as_dict())
     return 0

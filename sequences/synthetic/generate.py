@@ -31,7 +31,7 @@ is session-major (see synthetic_places). The same config gives byte-identical fi
 The folder appears only when complete (built under a temporary sibling, then renamed), and
 `ensure_town` reuses a folder whose synth.json holds the same config and format version.
 
-Size (over 500 lines, one cohesive piece): the dataset writer, session plans, ordered rendering
+Cohesion (over 500 lines, one piece): the dataset writer, session plans, ordered rendering
 and every file of the layout above, which share that layout and the byte-identical-output
 guarantee.
 """

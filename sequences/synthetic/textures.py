@@ -8,7 +8,7 @@ tones, sign texts and grime.
 
 All randomness comes from the `numpy.random.Generator` passed in.
 
-Size (over 500 lines, one cohesive piece): the texture generator (motifs, noise, facades,
+Cohesion (over 500 lines, one piece): the texture generator (motifs, noise, facades,
 signs, vehicles, ground) and the atlas they are packed into, drawn from one generator in a
 fixed order.
 """

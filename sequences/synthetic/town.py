@@ -15,7 +15,7 @@ open ends of the streets at the town border are closed by one building each. Onl
 between blocks are driven, so faces that can never be seen from them (the outward faces of the
 outer ring) are left out. Vehicles drive on the right.
 
-Size (over 500 lines, one cohesive piece): the town's geometry (planes, movers, the street
+Cohesion (over 500 lines, one piece): the town's geometry (planes, movers, the street
 layout, its buildings, furniture and ground) is one seeded construction whose parts draw from
 one generator in a fixed order, so that a seed gives one town.
 """
