@@ -26,12 +26,10 @@ import argparse
 import os
 import resource
 import shutil
-import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from _common import REPO
 
 
 def _cpu_s() -> float:

@@ -32,18 +32,14 @@ import csv
 import dataclasses
 import json
 import resource
-import sys
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from backend.dense.evaluate import fscores, match_objects  # noqa: E402
-from backend.dense.fusion import (  # noqa: E402
+from backend.dense.evaluate import fscores, match_objects
+from backend.dense.fusion import (
     FusionConfig,
     NaiveCloud,
     TsdfFusion,
@@ -51,21 +47,21 @@ from backend.dense.fusion import (  # noqa: E402
     block_count_for,
     voxel_downsample,
 )
-from backend.dense.scores import DetectionConfig, ScoreVolume, read_score_folder  # noqa: E402
-from backend.evaluation.metrics import align  # noqa: E402
-from fabslam.app.dense import DenseConfig, _read_exact_depth, dense_run, exact_depth_paths  # noqa: E402
-from fabslam.app.pipeline import LoopConfig, RunConfig, process_sequence  # noqa: E402
-from fabslam.core.jsonutil import dumps  # noqa: E402
-from fabslam.core.poses_io import read_kitti_poses  # noqa: E402
-from sequences import open_sequence  # noqa: E402
-from sequences.synthetic.generate import (  # noqa: E402
+from backend.dense.scores import DetectionConfig, ScoreVolume, read_score_folder
+from backend.evaluation.metrics import align
+from fabslam.app.dense import DenseConfig, _read_exact_depth, dense_run, exact_depth_paths
+from fabslam.app.pipeline import LoopConfig, RunConfig, process_sequence
+from fabslam.core.jsonutil import dumps
+from fabslam.core.poses_io import read_kitti_poses
+from sequences import open_sequence
+from sequences.synthetic.generate import (
     TownConfig,
     build_town,
     cast_geometry,
     ensure_town,
     plan_sessions,
 )
-from vo_frontend.depth import StereoDepth  # noqa: E402
+from vo_frontend.depth import StereoDepth
 
 TRUTH_SPACING_M = 0.03
 MIN_OBJECT_PX = 50

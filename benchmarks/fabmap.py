@@ -40,21 +40,8 @@ flatter the result. On the town the DBoW-style baseline (appearance/bow_baseline
 L1 score, same vocabulary, same window) is reported beside FAB-MAP, and the vocabulary is
 calibrated on the training town (one drive: its detector model and likelihood exponent).
 
-"real_places" (always; alone with --places-only): the issue's real-image protocol. The
-vocabulary (5000 words by default, --places-words) is trained on DIR/places/indoor_train only,
-each folder one training sequence, so FAB-MAP's calibration comes from there. Then:
-
-- rtabmap_corridor: each frame's best earlier frame, the previous 10 frames excluded, recall
-  at 100 % precision and PR area, at FAB-MAP's default threshold and swept
-  (appearance.evaluation.evaluate_closures); FAB-MAP as shipped, with its temporal filter
-  (FILTER_LENGTH, chosen on the town), with the mean-field normaliser, and with the published
-  rules (fixed detector model and exponent, clipped motion prior, single-place decision);
-  beside it the baseline, single images and with its 10-frame sequence filter.
-- TUM fr2/desk: `fabslam places --verify` (calib.yaml beside the frames): every match FAB-MAP
-  accepts is verified, a refuted one founds a new place; the target is exactly 10-1 and 6-5
-  accepted and verified.
-
-    .venv/bin/python benchmarks/fabmap.py --places-only [--town DIR --train-town DIR2]
+"real_places" (always; alone with --places-only) and TUM fr2/desk: the real-image protocols
+of `benchmarks/fabmap_real.py`, described there.
 """
 
 from __future__ import annotations
@@ -64,45 +51,29 @@ import gc
 import json
 import os
 import resource
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
+from _common import data_dir, load_1min
+from fabmap_real import FILTER_LENGTH, bench_real_places, bench_tum
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from appearance.bow_baseline import BowConfig, bow_scores, idf_weights  # noqa: E402
-from appearance.evaluation import (  # noqa: E402
+from appearance.bow_baseline import bow_scores, idf_weights
+from appearance.evaluation import (
     best_earlier,
-    evaluate_closures,
-    load_truth,
     precision_recall,
 )
-from appearance.fabmap import (  # noqa: E402
+from appearance.fabmap import (
     FabMap,
     FabMapConfig,
-    calibrated,
     fabmap_from_vocabulary,
     founding_observations,
     run_places,
 )
-from appearance.features import FeatureConfig, extract_descriptors  # noqa: E402
-from appearance.gist import gist_descriptor  # noqa: E402
-from appearance.recognition import recognise  # noqa: E402
-from appearance.vocabulary import VocabularyConfig, train_vocabulary  # noqa: E402
-from fabslam.app.places import PairVerifier  # noqa: E402
-from sequences.base import list_images, load_gray  # noqa: E402
-
-# The temporal-consistency filter length reported beside the single-image model: chosen on
-# the synthetic town (2 sessions x 300 frames, seeds 0/1), where L = 3 gave the highest
-# recall at 100 % precision of L in {1, 3, 5} (0.95 overall at 10k words, 0.84 at 5k).
-FILTER_LENGTH = 3
-# The baseline's sequence filter: the 10 frames of the issue's DBoW measurement.
-BASELINE_FILTER = 10
+from appearance.features import FeatureConfig, extract_descriptors
+from appearance.vocabulary import VocabularyConfig, train_vocabulary
+from sequences.base import list_images, load_gray
 
 
 def _rss_mb() -> float:
@@ -223,222 +194,6 @@ def bench_agreement(vocab, rng: np.random.Generator) -> dict:
             "same_decisions": bool(same), "places": maps[0].n_places}
 
 
-# Frame pairs (0-based, later first) that show the same place (data README: verified).
-_TUM_TRUE = {(9, 0), (5, 4)}
-
-
-def _tum_pair_table(values: np.ndarray, larger_is_closer: bool) -> dict:
-    """How far one pairwise measure separates the true TUM pairs from the closest false pair.
-
-    Args:
-        values: (10, 10) symmetric measure between frames 1..10 (index = frame - 1).
-        larger_is_closer: True for counts (shared words, matches), False for distances.
-
-    Returns:
-        The two true pairs' values and the closest false pair (later frame, earlier frame).
-    """
-    sign = 1.0 if larger_is_closer else -1.0
-    false = [(sign * values[i, j], i + 1, j + 1) for i in range(10) for j in range(i)
-             if (i, j) not in _TUM_TRUE]
-    _, fi, fj = max(false)
-    r = 3 if values.dtype.kind == "f" else None
-    return {
-        "10-1": round(values[9, 0].item(), r), "6-5": round(values[5, 4].item(), r),
-        "closest_false_pair": f"{fi}-{fj}",
-        "closest_false": round(values[fi - 1, fj - 1].item(), r),
-    }
-
-
-def _tum_separation(paths: list[Path], words: list[np.ndarray]) -> dict:
-    """Pairwise evidence between the ten frames from four independent cues, each compared
-    with the closest false pair: the ceiling any appearance model faces on this scene."""
-    imgs = [load_gray(p) for p in paths]
-    shared = np.array([[np.intersect1d(a, b).size for b in words] for a in words])
-    sift = cv2.SIFT_create(1000)
-    feats = [sift.detectAndCompute(im, None) for im in imgs]
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    cv2.setRNGSeed(0)
-    ratio = np.zeros((10, 10), dtype=np.int64)
-    inliers = np.zeros((10, 10), dtype=np.int64)
-    for i in range(10):
-        for j in range(i):
-            (ka, da), (kb, db) = feats[i], feats[j]
-            # Lowe's ratio test at 0.8; fundamental matrix by MAGSAC at 1 px (no calibration).
-            good = [m for m, n in matcher.knnMatch(da, db, k=2) if m.distance < 0.8 * n.distance]
-            ratio[i, j] = ratio[j, i] = len(good)
-            if len(good) >= 8:
-                pa = np.float32([ka[m.queryIdx].pt for m in good])
-                pb = np.float32([kb[m.trainIdx].pt for m in good])
-                _, mask = cv2.findFundamentalMat(pa, pb, cv2.USAC_MAGSAC, 1.0, 0.999, 2000)
-                inliers[i, j] = inliers[j, i] = 0 if mask is None else int(mask.sum())
-    g = np.array([gist_descriptor(im) for im in imgs])
-    g /= np.linalg.norm(g, axis=1, keepdims=True)
-    gist = np.linalg.norm(g[:, None] - g[None], axis=2)
-    return {
-        "shared_words": _tum_pair_table(shared, True),
-        "sift_ratio_matches": _tum_pair_table(ratio, True),
-        "fundamental_inliers": _tum_pair_table(inliers, True),
-        "gist_distance": _tum_pair_table(gist, False),
-    }
-
-
-def bench_tum(data: Path, vocab, fcfg: FeatureConfig, train_dirs: list[Path]) -> dict:
-    folder = data / "places" / "tum_fr2_desk"
-    if not folder.is_dir():
-        return {"measured": False, "reason": f"{folder} not found"}
-    source = f"{vocab.n_words} words trained on KITTI 06 (not the test images)"
-    if train_dirs:
-        train = [p for d in train_dirs for p in list_images(d)]
-        if len(train) < 2:
-            return {"measured": False, "reason": f"--tum-train {train_dirs}: < 2 images"}
-        tcfg = FeatureConfig(max_features=fcfg.max_features, max_side=640)
-        vocab = train_vocabulary([extract_descriptors(load_gray(p), tcfg) for p in train],
-                                 VocabularyConfig(n_words=vocab.n_words), "rootsift",
-                                 np.random.default_rng(0))
-        source = (f"{vocab.n_words} words trained on {len(train)} images of "
-                  f"{', '.join(str(d) for d in train_dirs)}")
-    paths = [folder / f"{k}.png" for k in range(1, 11)]
-    words = [vocab.observed_words(extract_descriptors(load_gray(p), fcfg)) for p in paths]
-    # The default (sampled, tempered) and both normalisers as published (untempered).
-    runs = {f"{method}_kappa_{kappa:g}": _tum_run(
-                vocab, words, FabMapConfig(new_place=method, likelihood_exponent=kappa))
-            for method, kappa in (("sampled", 0.05), ("sampled", 1.0), ("mean_field", 1.0))}
-    return {
-        "measured": True,
-        "vocabulary": source,
-        **runs,
-        "separation": _tum_separation(paths, words),
-        "met": any(run["met"] for run in runs.values()),
-    }
-
-
-def _tum_run(vocab, words: list[np.ndarray], cfg: FabMapConfig) -> dict:
-    """FAB-MAP over the ten frames in order, checked against the issue's TUM target."""
-    matches = run_places(fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(0)), words)
-    # Frames are numbered from 1, -1 stays "none".
-    match, cand = (np.where(f >= 0, f + 1, -1) for f in founding_observations(matches))
-    rows = [{"frame": k + 1, "match": int(match[k]), "probability": round(m.probability, 4),
-             "best_earlier": int(cand[k]), "best_probability": round(m.candidate_probability, 4)}
-            for k, m in enumerate(matches)]
-    ok_10 = rows[9]["best_earlier"] == 1 and rows[9]["best_probability"] >= 0.9
-    ok_6 = rows[5]["best_earlier"] == 5 and rows[5]["best_probability"] >= 0.9
-    others = [r for r in rows if r["frame"] not in (6, 10)]
-    ok_rest = all(r["best_probability"] <= 0.5 for r in others)
-    return {
-        "frames": rows,
-        "10_matches_1_p>=0.9": ok_10,
-        "6_matches_5_p>=0.9": ok_6,
-        "no_other_match_p>0.5": ok_rest,
-        "met": bool(ok_10 and ok_6 and ok_rest),
-    }
-
-
-def _round(d: dict) -> dict:
-    return {k: round(v, 4) if isinstance(v, float) else v for k, v in d.items()}
-
-
-def _closures_fabmap(vocab, words: list[np.ndarray], truth: np.ndarray, cfg: FabMapConfig,
-                     verify=None) -> dict:
-    rec = recognise(fabmap_from_vocabulary(vocab, cfg, np.random.default_rng(0)), words,
-                    verify=verify)
-    rep = evaluate_closures(rec.candidate_image, rec.candidate_probability, truth,
-                            cfg.ignore_recent, cfg.match_threshold)
-    return _round(rep.summary())
-
-
-def _closures_bow(vocab, ids: list[np.ndarray], truth: np.ndarray, exclude: int,
-                  length: int) -> dict:
-    s = bow_scores(ids, idf_weights(vocab.training_occurrence()), BowConfig(length))
-    return _round(evaluate_closures(*best_earlier(s, exclude), truth, exclude).summary())
-
-
-def bench_real_places(data: Path, sizes: tuple[int, ...]) -> dict:
-    """The issue's real-image protocol: a vocabulary trained on places/indoor_train only (each
-    folder one training sequence: FAB-MAP's detector model and exponent are calibrated on
-    it), then rtabmap_corridor (each frame's best earlier frame, the previous 10 excluded)
-    with FAB-MAP and the DBoW-style baseline side by side, and TUM fr2/desk through
-    FAB-MAP + geometric verification (its calib.yaml)."""
-    places = data / "places"
-    train_dirs = [places / "indoor_train" / "office_d435", places / "indoor_train" /
-                  "tum_fr3_office"]
-    rtab, tum = places / "rtabmap_corridor", places / "tum_fr2_desk"
-    if not all(d.is_dir() for d in (*train_dirs, rtab, tum)):
-        return {"measured": False, "reason": f"{places}: indoor_train, rtabmap_corridor or "
-                                             "tum_fr2_desk missing"}
-    fcfg = FeatureConfig(min_side=640)  # as `fabslam places` and `vocab train`
-    train_paths = [list_images(d) for d in train_dirs]
-    t0 = time.perf_counter()
-    train = [extract_descriptors(load_gray(p), fcfg) for ps in train_paths for p in ps]
-    rtab_paths, tum_paths = list_images(rtab), list_images(tum)
-    rtab_d = [extract_descriptors(load_gray(p), fcfg) for p in rtab_paths]
-    tum_d = [extract_descriptors(load_gray(p), fcfg) for p in tum_paths]
-    truth = load_truth(rtab / "truth.npy", len(rtab_paths))
-    out: dict[str, object] = {
-        "measured": True, "training_images": len(train),
-        "feature_seconds": round(time.perf_counter() - t0, 1),
-        "rtabmap_frames": len(rtab_paths),
-        "rtabmap_frames_without_features": [p.name for p, d in zip(rtab_paths, rtab_d,
-                                                                    strict=True) if not len(d)],
-        "exclude_recent": 10, "fabmap_filter_length": FILTER_LENGTH,
-        "baseline_filter_length": BASELINE_FILTER,
-    }
-    for n_words in sizes:
-        vocab = train_vocabulary(train, VocabularyConfig(n_words=n_words), fcfg.kind,
-                                 np.random.default_rng(0),
-                                 sequence_lengths=[len(p) for p in train_paths])
-        words = [vocab.observed_words(d) for d in rtab_d]
-        ids = [vocab.quantise(d) for d in rtab_d]
-        base = FabMapConfig(ignore_recent=10)
-        cal = calibrated(base, vocab)
-        res: dict[str, object] = {
-            "calibration": _round(vocab.stats["calibration"]),
-            "fabmap": _closures_fabmap(vocab, words, truth, base),
-            f"fabmap_filter_{FILTER_LENGTH}": _closures_fabmap(
-                vocab, words, truth, replace(base, sequence_length=FILTER_LENGTH)),
-            "fabmap_mean_field": _closures_fabmap(vocab, words, truth,
-                                                  replace(base, new_place="mean_field")),
-            "fabmap_published_rules": _closures_fabmap(
-                vocab, words, truth, replace(base, calibration="fixed", motion_model="clipped",
-                                             decision="place")),
-            "baseline_bow": _closures_bow(vocab, ids, truth, 10, 1),
-            f"baseline_bow_filter_{BASELINE_FILTER}": _closures_bow(vocab, ids, truth, 10,
-                                                                    BASELINE_FILTER),
-        }
-        r = res["fabmap"]["recall_at_threshold"]
-        rf = res[f"fabmap_filter_{FILTER_LENGTH}"]["recall_at_threshold"]
-        res["rtabmap_target"] = {
-            "fabmap_recall_at_threshold_100_precision": r
-            if res["fabmap"]["precision_at_threshold"] == 1.0 else 0.0,
-            "target": 0.95, "met": bool(r >= 0.95 and res["fabmap"]["precision_at_threshold"]
-                                        == 1.0),
-            "filtered_recall_at_threshold": rf, "filtered_target": 1.0,
-            "filtered_met": bool(rf >= 1.0),
-        }
-        res["tum_fr2_desk"] = _tum_verified(vocab, tum_paths, tum_d, tum / "calib.yaml")
-        res["fabmap_config"] = {k: getattr(cal, k) for k in (
-            "p_detect", "p_false", "likelihood_exponent", "p_new_place", "motion_model",
-            "motion_spread", "motion_weight", "decision", "match_threshold")}
-        out[f"words_{n_words}"] = res
-    return out
-
-
-def _tum_verified(vocab, paths: list[Path], descs: list[np.ndarray], calib: Path) -> dict:
-    """`fabslam places tum_fr2_desk --verify`: FAB-MAP's accepted matches, each verified
-    (a rejected one founds a new place); target: exactly 10-1 and 6-5 accepted and verified."""
-    words = [vocab.observed_words(d) for d in descs]
-    verifier = PairVerifier(paths, calib)
-    rec = recognise(fabmap_from_vocabulary(vocab, FabMapConfig(), np.random.default_rng(0)),
-                    words, verify=verifier)
-    name = {i: p.stem for i, p in enumerate(paths)}
-    checks = [{"pair": f"{name[c.query]}-{name[c.match]}", "verified": c.verified,
-               "inliers": c.inliers, "reason": c.reason} for c in verifier.checks]
-    good = {f"{name[c.query]}-{name[c.match]}" for c in verifier.checks if c.verified}
-    best = [f"{name[k]}-{name[int(j)]}" if j >= 0 else f"{name[k]}-none"
-            for k, j in enumerate(rec.candidate_image)]
-    return {"accepted_and_checked": checks, "best_earlier": best,
-            "met": good == {"10-1", "6-5"}}
-
-
 def _town_frames(town: Path) -> tuple[list[Path], np.ndarray]:
     """cam0 images of every session of a town in global (session-major) order, and the
     session of each."""
@@ -554,7 +309,7 @@ def bench_town(town: Path | None, train_town: Path | None, step: int, quick: boo
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path,
-                    default=Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data")))
+                    default=data_dir())
     ap.add_argument("--town", type=Path, default=None, help="synthetic test town")
     ap.add_argument("--train-town", type=Path, default=None,
                     help="synthetic town of another seed, for the vocabulary")
@@ -570,7 +325,7 @@ def main() -> None:
                          "issue's baseline setting)")
     args = ap.parse_args()
     if args.places_only:
-        result = {"load_average_1min": round(os.getloadavg()[0], 2),
+        result = {"load_average_1min": load_1min(),
                   "real_places": bench_real_places(args.data, tuple(args.places_words)),
                   "synthetic_town": bench_town(args.town, args.train_town, args.town_step,
                                                args.quick)}
@@ -583,7 +338,7 @@ def main() -> None:
     descs = [extract_descriptors(load_gray(p), fcfg) for p in kitti]
     result: dict[str, object] = {
         "blas_threads_env": os.environ.get("OPENBLAS_NUM_THREADS", "unset"),
-        "load_average_1min": round(os.getloadavg()[0], 2),
+        "load_average_1min": load_1min(),
         "feature_extraction_s_per_image": round((time.perf_counter() - t0) / max(1, len(kitti)),
                                                 3),
     }

@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+from _common import data_dir
 from scipy.cluster.vq import kmeans2
 
 from appearance.features import FeatureConfig, extract_descriptors
@@ -43,8 +43,7 @@ def inertia(x: np.ndarray, centres: np.ndarray) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    default = Path(os.environ.get("FABSLAM_DATA", Path(__file__).parents[1] / "../shared/data"))
-    ap.add_argument("--data", type=Path, default=default)
+    ap.add_argument("--data", type=Path, default=data_dir())
     ap.add_argument("--n", type=int, default=50_000)
     ap.add_argument("--k", type=int, default=2000)
     ap.add_argument("--iters", type=int, default=20)

@@ -23,35 +23,32 @@ when present, generated otherwise):
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from _common import REPO
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from backend.evaluation.metrics import align  # noqa: E402
-from backend.gps.readers import GpsFixes  # noqa: E402
-from fabslam.app.demo import (  # noqa: E402
+from backend.evaluation.metrics import align
+from backend.gps.readers import GpsFixes
+from fabslam.app.demo import (
     closure_correctness,
     closure_recall,
     demo_vocabulary,
     training_town,
 )
-from fabslam.app.multisession import (  # noqa: E402
+from fabslam.app.multisession import (
     MapUpdate,
     evaluate_map,
     join_sessions,
     merge_maps,
     session_from_sequence,
 )
-from fabslam.app.pipeline import RunConfig  # noqa: E402
-from fabslam.core.jsonutil import dumps  # noqa: E402
-from fabslam.core.progress import no_progress  # noqa: E402
-from sequences import open_sequence  # noqa: E402
-from sequences.synthetic.generate import TownConfig, ensure_town  # noqa: E402
+from fabslam.app.pipeline import RunConfig
+from fabslam.core.jsonutil import dumps
+from fabslam.core.progress import no_progress
+from sequences import open_sequence
+from sequences.synthetic.generate import TownConfig, ensure_town
 
 
 def summarise(smap, truth: np.ndarray, processed_alone: dict[str, float]) -> dict:

@@ -27,33 +27,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
-import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from _common import add_sequences_argument, cpu_timed
+from vo_mono import _metrics, pycolmap_incremental
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "benchmarks"))
-
-from vo_mono import _metrics, pycolmap_incremental  # noqa: E402
-
-from backend.refine import RefineConfig  # noqa: E402
-from fabslam.app.pipeline import RunConfig  # noqa: E402
-from fabslam.app.run import run_sequence  # noqa: E402
-from fabslam.app.synth import write_town  # noqa: E402
-from fabslam.core.poses_io import read_kitti_poses  # noqa: E402
-from sequences import open_sequence  # noqa: E402
-from sequences.synthetic.config import TownConfig  # noqa: E402
-
-
-def _cpu(fn):  # -> (result, cpu_s)
-    c0 = time.process_time()
-    out = fn()
-    return out, time.process_time() - c0
+from backend.refine import RefineConfig
+from fabslam.app.pipeline import RunConfig
+from fabslam.app.run import run_sequence
+from fabslam.app.synth import write_town
+from fabslam.core.poses_io import read_kitti_poses
+from sequences import open_sequence
+from sequences.synthetic.config import TownConfig
 
 
 def _run_row(path: Path, out: Path, refine: bool, source: str = "guided",
@@ -62,7 +50,7 @@ def _run_row(path: Path, out: Path, refine: bool, source: str = "guided",
     if setting is not None:
         rc = replace(rc, **{setting[0]: type(getattr(rc, setting[0]))(setting[1])})
     config = RunConfig(refine=rc)
-    summary, cpu = _cpu(lambda: run_sequence(path, out, config, force=True))
+    summary, cpu, _ = cpu_timed(lambda: run_sequence(path, out, config, force=True))
     report = json.loads((out / "report.json").read_text())
     m = report["metrics"] or {}
     n = summary.frames
@@ -98,7 +86,7 @@ def bench(path: Path, with_pycolmap: bool, work: Path, sources: list[str],
             out[key]["track_source"] = source
     if with_pycolmap:
         with tempfile.TemporaryDirectory() as tmp:
-            (T_c, valid, note), cpu = _cpu(lambda: pycolmap_incremental(seq, Path(tmp)))
+            (T_c, valid, note), cpu, _ = cpu_timed(lambda: pycolmap_incremental(seq, Path(tmp)))
         entry = {"note": note, "frames_reconstructed": int(valid.sum()), "cpu_s": cpu,
                  "cpu_s_per_frame": cpu / n}
         if valid.sum() >= 3:
@@ -110,10 +98,8 @@ def bench(path: Path, with_pycolmap: bool, work: Path, sources: list[str],
 
 
 def main() -> dict:
-    data = Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data"))
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("sequences", nargs="*", type=Path,
-                    default=[data / "kitti" / "sequences" / "06"])
+    add_sequences_argument(ap)
     ap.add_argument("--no-pycolmap", action="store_true", help="skip the pycolmap anchor")
     ap.add_argument("--town", default=None,
                     help="comma-separated seeds: synthetic-town sessions instead (no pycolmap)")

@@ -29,11 +29,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from fabslam.core.geometry import relative, transform_points  # noqa: E402
-from sequences.synthetic.generate import (  # noqa: E402
+from fabslam.core.geometry import relative, transform_points
+from sequences.synthetic.generate import (
     Conditions,
     TownConfig,
     build_town,
@@ -42,9 +39,9 @@ from sequences.synthetic.generate import (  # noqa: E402
     plan_sessions,
     render_stereo,
 )
-from sequences.synthetic.route import level_poses  # noqa: E402
-from sequences.synthetic.textures import pack_atlas  # noqa: E402
-from sequences.synthetic.town import SKY_ROWS, PlaneSet  # noqa: E402
+from sequences.synthetic.route import level_poses
+from sequences.synthetic.textures import pack_atlas
+from sequences.synthetic.town import SKY_ROWS, PlaneSet
 
 
 def _render_all(town, jobs, camera, workers: int) -> tuple[float, list]:

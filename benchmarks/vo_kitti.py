@@ -59,8 +59,8 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from _common import REPO, data_dir, kitti_sequence, load_1min
+
 # The environment the command would see from the shell, taken before cv2 is imported here
 # (importing cv2 sets LD_LIBRARY_PATH). The pre-issue-17 code, started from a trimmed
 # environment with that variable added, once ran in 3.1 instead of 6.4 s of CPU with the ATE
@@ -89,10 +89,6 @@ def _cli_json(argv: list[str]) -> dict:
     return json.loads(out.getvalue())
 
 
-def _load() -> float:
-    return round(os.getloadavg()[0], 2)
-
-
 def _machine() -> dict:
     model = "unknown"
     with contextlib.suppress(OSError):
@@ -109,7 +105,7 @@ def _reference(seq, duration_s: float) -> dict:
     first frame to the last (wall, CPU)."""
     import cv2
 
-    load = _load()
+    load = load_1min()
     prev = seq[0].left
     decode_cpu = 0.0
     t0, c0 = time.perf_counter(), time.process_time()
@@ -131,7 +127,7 @@ def _command(argv: list[str]) -> dict:
     """Run `python -m fabslam ARGV` in a subprocess: wall and CPU seconds (user + system)."""
     env = dict(_SHELL_ENV, PYTHONPATH=os.pathsep.join(
         [str(REPO)] + [p for p in _SHELL_ENV.get("PYTHONPATH", "").split(os.pathsep) if p]))
-    load = _load()
+    load = load_1min()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "fabslam", *argv], env=env,
@@ -304,7 +300,7 @@ def _vo_rows(frames: list, camera, truth: np.ndarray, ref_cpu_per_frame: float) 
                 "lost_frames": lost, "segments": segments,
                 "cpu_s_per_frame": round(cpu / len(frames), 5),
                 "cpu_ratio_to_reference": round(cpu / len(frames) / ref_cpu_per_frame, 3),
-                "load_1min": _load()}
+                "load_1min": load_1min()}
 
     for name, cfg in variants.items():
         vo = StereoVO(camera, cfg, describe=False)
@@ -354,10 +350,9 @@ def fast_drive_sequence(frames: int, seed: int = FAST_SEED):
 
 
 def main_benchmark() -> dict:
-    data = Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data"))
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("sequence", nargs="?", type=Path,
-                    default=data / "kitti" / "sequences" / "06")
+                    default=kitti_sequence())
     ap.add_argument("--vocab", type=Path, default=None,
                     help="also run with FAB-MAP loop closing, with this vocabulary")
     ap.add_argument("--fast-frames", type=int, default=300,
@@ -403,10 +398,11 @@ def main_benchmark() -> dict:
     helps = [_command(["--help"]) for _ in range(3)]
     env_py = [_python_pass() for _ in range(3)]
     result["startup"] = {"fabslam_help_s": min(h["wall_s"] for h in helps),
-                         "python_c_pass_s": min(env_py), "load_1min": _load()}
+                         "python_c_pass_s": min(env_py), "load_1min": load_1min()}
     result["targets"] = {"ate_rmse_m": 0.09, "end_drift_pct": 0.6,
                          "frontend_realtime_factor": 3.0, "with_fabmap_realtime_factor": 2.5,
                          "whole_command_wall_s": 4.0, "fabslam_help_s": 0.3}
+    data = data_dir()
     est = data / "trajectories" / "KITTI_00_ORB.txt"
     ref = data / "kitti" / "poses_full" / "00.txt"
     if est.exists() and ref.exists():

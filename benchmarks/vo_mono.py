@@ -30,28 +30,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import sys
 import tempfile
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+from _common import add_sequences_argument, cpu_timed
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from appearance.vocabulary import load_vocabulary  # noqa: E402
-from backend.evaluation.metrics import compare  # noqa: E402
-from fabslam.app.pipeline import RunConfig, process_sequence  # noqa: E402
-from fabslam.core.camera import PinholeCamera  # noqa: E402
-from fabslam.core.geometry import inverse, make_pose  # noqa: E402
-from fabslam.core.poses_io import Trajectory  # noqa: E402
-from sequences import open_sequence  # noqa: E402
-from sequences.base import Sequence  # noqa: E402
-from vo_frontend.mono import run_mono_vo  # noqa: E402
-from vo_frontend.stereo import run_stereo_vo  # noqa: E402
+from appearance.vocabulary import load_vocabulary
+from backend.evaluation.metrics import compare
+from fabslam.app.pipeline import RunConfig, process_sequence
+from fabslam.core.camera import PinholeCamera
+from fabslam.core.geometry import inverse, make_pose
+from fabslam.core.poses_io import Trajectory
+from sequences import open_sequence
+from sequences.base import Sequence
+from vo_frontend.mono import run_mono_vo
+from vo_frontend.stereo import run_stereo_vo
 
 
 def _metrics(seq: Sequence, T_w_c: np.ndarray, align: str, valid: np.ndarray) -> dict:
@@ -65,12 +60,6 @@ def _metrics(seq: Sequence, T_w_c: np.ndarray, align: str, valid: np.ndarray) ->
     return {"ate_rmse_m": m["ate_rmse_m"], "end_drift_pct": m["end_drift_pct"],
             "kitti_t_err_pct": m["kitti_t_err_pct"], "scale": m["scale"],
             "frames_evaluated": int(len(idx))}
-
-
-def _timed(fn):  # -> (result, cpu_s, wall_s)
-    c0, w0 = time.process_time(), time.perf_counter()
-    out = fn()
-    return out, time.process_time() - c0, time.perf_counter() - w0
 
 
 def plain_opencv_mono(seq: Sequence) -> tuple[np.ndarray, np.ndarray]:
@@ -172,25 +161,25 @@ def bench_sequence(path: Path, frames: int | None, with_pycolmap: bool) -> dict:
     loaded = [seq[k] for k in range(n)]
     out: dict = {"sequence": str(path), "frames": n}
 
-    (mono, not_rec), cpu, wall = _timed(lambda: run_mono_vo(loaded, seq.intrinsics))
+    (mono, not_rec), cpu, wall = cpu_timed(lambda: run_mono_vo(loaded, seq.intrinsics))
     valid = np.ones(n, bool)
     valid[list(not_rec)] = False
     out["fabslam_mono"] = {**_metrics(seq, mono.frame_poses(), "sim3", valid),
                            "keyframes": len(mono.keyframes), "segments": mono.n_segments,
                            "frames_reconstructed": int(valid.sum()),
                            "cpu_s_per_frame": cpu / n, "wall_s_per_frame": wall / n}
-    (plain, pvalid), cpu_p, wall_p = _timed(lambda: plain_opencv_mono(seq))
+    (plain, pvalid), cpu_p, wall_p = cpu_timed(lambda: plain_opencv_mono(seq))
     out["opencv_plain_mono"] = {**_metrics(seq, plain, "sim3", pvalid),
                                 "frames_reconstructed": int(pvalid.sum()),
                                 "cpu_s_per_frame": cpu_p / n, "wall_s_per_frame": wall_p / n}
     out["fabslam_mono"]["cpu_ratio_to_opencv_plain"] = cpu / cpu_p
     if seq.is_stereo:
-        stereo, cpu_s, wall_s = _timed(lambda: run_stereo_vo(loaded, seq.camera))
+        stereo, cpu_s, wall_s = cpu_timed(lambda: run_stereo_vo(loaded, seq.camera))
         out["fabslam_stereo"] = {**_metrics(seq, stereo.frame_poses(), "se3", np.ones(n, bool)),
                                  "cpu_s_per_frame": cpu_s / n, "wall_s_per_frame": wall_s / n}
     if with_pycolmap:
         with tempfile.TemporaryDirectory() as tmp:
-            (res, cpu_c, wall_c) = _timed(lambda: pycolmap_incremental(seq, Path(tmp)))
+            (res, cpu_c, wall_c) = cpu_timed(lambda: pycolmap_incremental(seq, Path(tmp)))
         T_c, cvalid, note = res
         entry = {"note": note, "frames_reconstructed": int(cvalid.sum()),
                  "cpu_s_per_frame": cpu_c / n, "wall_s_per_frame": wall_c / n}
@@ -216,7 +205,7 @@ def bench_loops(path: Path, vocab_path: Path, frames: int | None) -> dict:
     variants = {"no_loops": replace(base, loops=replace(base.loops, enabled=False)),
                 "sim3_loops": base, "se3_graph_loops": replace(base, mono_graph="se3")}
     for name, cfg in variants.items():
-        res, cpu, _ = _timed(lambda cfg=cfg: process_sequence(seq, cfg, vocab))
+        res, cpu, _ = cpu_timed(lambda cfg=cfg: process_sequence(seq, cfg, vocab))
         m, c = res.report["metrics"] or {}, res.report["counts"]
         out[name] = {"ate_rmse_m": m.get("ate_rmse_m"), "end_drift_pct": m.get("end_drift_pct"),
                      "kitti_t_err_pct": m.get("kitti_t_err_pct"),
@@ -230,10 +219,8 @@ def bench_loops(path: Path, vocab_path: Path, frames: int | None) -> dict:
 
 
 def main() -> dict:
-    data = Path(os.environ.get("FABSLAM_DATA", REPO.parent / "shared" / "data"))
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("sequences", nargs="*", type=Path,
-                    default=[data / "kitti" / "sequences" / "06"])
+    add_sequences_argument(ap)
     ap.add_argument("--frames", type=int, default=None, help="only the first N frames")
     ap.add_argument("--no-pycolmap", action="store_true", help="skip the pycolmap anchor")
     ap.add_argument("--loops", nargs="+", type=Path, default=None, metavar="SEQUENCE",

@@ -17,6 +17,10 @@ Layers, bottom up (a package may import its own modules and those of the layers 
     fabslam.cli         the command line                          (everything)
 
 pycolmap is imported only in backend.refine (`test_pycolmap_only_in_backend_refine`).
+
+A module over 550 lines (packages, benchmarks, tests) says in its docstring, on a line starting
+with "Cohesion", why it is one piece (one algorithm, one record, one file format); otherwise it
+is split by job (`test_long_modules_say_why_they_are_one_piece`).
 """
 
 from __future__ import annotations

@@ -174,7 +174,7 @@ def test_kitti00_gps_fusion_ate_below_one_metre(shared_data: Path) -> None:
     """The benchmark's KITTI 00 problem at every 20th frame: ATE <= 1 m, offset near -0.6 s."""
     need(shared_data / "kitti" / "gps" / "00_gps_enu.csv")
     need(shared_data / "kitti" / "poses_full" / "00.txt")
-    prob = benchmark_module("posegraph").kitti_gps_problem(np.random.default_rng(1), step=20)
+    prob = benchmark_module("posegraph_gps").kitti_gps_problem(np.random.default_rng(1), step=20)
     assert prob is not None
     res = fuse_gps(prob["graph"], prob["fixes"])
     assert ate(prob["T_gt"], res.graph.T_w_x).rmse <= 1.0

@@ -190,7 +190,7 @@ def test_kitti00_in_two_halves_one_frame_through_real_gps(shared_data: Path) -> 
     truth, as the GPS benchmark builds it) in two sessions without closures between them."""
     need(shared_data / "kitti" / "gps" / "00_gps_enu.csv")
     need(shared_data / "kitti" / "poses_full" / "00.txt")
-    out = benchmark_module("posegraph").gps_sessions(step=20)
+    out = benchmark_module("posegraph_gps").gps_sessions(step=20)
     assert out["joined_by_gps"] == [1]
     assert out["ate_fused_m"] <= 1.0
     # The same receiver and sequence clock: both halves find the same shift.
