@@ -3,6 +3,7 @@ what the commands give."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import re
 from pathlib import Path
@@ -125,3 +126,46 @@ def test_every_function_the_readme_names_exists() -> None:
     assert len(names) >= 7
     for module, name in names:
         assert callable(getattr(importlib.import_module(module), name)), f"{module}.{name}"
+
+
+def _api_table() -> list[tuple[str, str, str, str]]:
+    """(command, module, function, returned type or "") of each row of the README's table."""
+    text = README.read_text(encoding="utf-8")
+    section = text[text.index("### Python API"):]
+    section = section[:section.index("\n## ")]
+    rows = re.findall(r"^\| `fabslam ([^`]+)` \| `(fabslam\.app\.[a-z_]+)\.([a-z_]+)` \| (.*) \|$",
+                      section, flags=re.M)
+    return [(cmd, module, name, m.group(1) if (m := re.match(r"`([A-Za-z]+)`", ret)) else "")
+            for cmd, module, name, ret in rows]
+
+
+def test_every_command_has_a_library_call_in_the_readme_table() -> None:
+    """Each command of the parser (and each `vocab` action, each `eval` and `run` mode the
+    table names) has a row; each row's function exists and returns the record the table
+    names, a frozen dataclass with `as_dict` (the printed JSON)."""
+    import dataclasses
+    import importlib
+    import inspect
+
+    from fabslam.cli.main import build_parser
+
+    rows = _api_table()
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert {cmd.split()[0] for cmd, *_ in rows} == set(sub.choices)
+    vocab = next(a for a in sub.choices["vocab"]._actions
+                 if isinstance(a, argparse._SubParsersAction))
+    assert {cmd.split()[1] for cmd, *_ in rows if cmd.startswith("vocab ")} == set(vocab.choices)
+    typed = 0
+    for cmd, module, name, returned in rows:
+        func = getattr(importlib.import_module(module), name)
+        annotation = inspect.signature(func).return_annotation
+        if not returned:  # the YAML text; the demo's report (fabslam.app.demo is not typed yet)
+            assert annotation in ("str", "dict"), (cmd, annotation)
+            continue
+        assert annotation == returned, (cmd, annotation, returned)
+        record = getattr(importlib.import_module(module), returned)
+        assert dataclasses.is_dataclass(record) and record.__dataclass_params__.frozen, returned
+        assert callable(record.as_dict), returned
+        typed += 1
+    assert typed >= 12
