@@ -23,7 +23,7 @@ from backend.gps.readers import read_gps
 from backend.maps.sessions import SessionMap, calibration_differences, update_map
 from fabslam.app.dense import DenseConfig, dense_map, dense_run
 from fabslam.app.export import EXPORT_LEGACY, write_export
-from fabslam.app.mapreport import evaluate_map
+from fabslam.app.mapreport import MapAccuracy, evaluate_map
 from fabslam.app.multisession import MapUpdate, add_session
 from fabslam.app.pipeline import (
     RunConfig,
@@ -229,6 +229,23 @@ def run_sequence(
 
 
 @dataclass(frozen=True)
+class MapMetrics:
+    """A map's accuracy after an addition (`map_accuracy`).
+
+    Attributes:
+        session: SUMMARY_METRICS of the added session alone (SE3 alignment to its ground
+            truth); None without its ground truth.
+        map: every session alone, every component in one frame (`evaluate_map`).
+    """
+
+    session: dict[str, Any] | None
+    map: MapAccuracy
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"session": self.session, "map": self.map.as_dict()}
+
+
+@dataclass(frozen=True)
 class MapRunReport:
     """What `run_into_map` did: the JSON `fabslam run --map` prints.
 
@@ -236,16 +253,15 @@ class MapRunReport:
         update: the addition (closures, components, timings).
         map: the map folder.
         export: the export folder, if one was written.
-        metrics: when ground truth exists, "session" (SUMMARY_METRICS of the new session
-            alone, null without its ground truth) and "map" (`evaluate_map`: every session
-            alone, every component in one frame).
+        metrics: when ground truth exists, the new session's and the map's accuracy
+            (`MapMetrics`).
         config: the resolved run configuration.
     """
 
     update: MapUpdate
     map: Path
     export: Path | None
-    metrics: dict[str, Any] | None
+    metrics: MapMetrics | None
     config: RunConfig
     dense: dict[str, Any] | None = None
 
@@ -255,19 +271,19 @@ class MapRunReport:
         if self.export is not None:
             out["export"] = str(self.export)
         if self.metrics is not None:
-            out["metrics"] = self.metrics
+            out["metrics"] = self.metrics.as_dict()
         out["config"] = {"run": to_dict(self.config)}
         if self.dense is not None:
             out["dense"] = self.dense
         return out
 
 
-def map_metrics(smap: SessionMap, session: int) -> dict[str, Any] | None:
+def map_accuracy(smap: SessionMap, session: int) -> MapMetrics | None:
     """Accuracy of one session alone and of the whole map, when any ground truth exists.
 
     Returns:
-        None without any ground truth; else {"session": SUMMARY_METRICS of `session` (SE3
-        alignment, null without its ground truth), "map": `evaluate_map(smap).as_dict()`}.
+        None without any ground truth; else SUMMARY_METRICS of `session` (SE3 alignment,
+        None without its ground truth) and `evaluate_map(smap)` (`MapMetrics`).
     """
     if all(s.ground_truth is None for s in smap.sessions):
         return None
@@ -278,7 +294,14 @@ def map_metrics(smap: SessionMap, session: int) -> dict[str, Any] | None:
                      Trajectory(s.timestamps, s.ground_truth), "se3", by_index=True,
                      est_name="estimate", ref_name="ground truth")
         alone = {k: ev.metrics[k] for k in SUMMARY_METRICS}
-    return {"session": alone, "map": evaluate_map(smap).as_dict()}
+    return MapMetrics(alone, evaluate_map(smap))
+
+
+def map_metrics(smap: SessionMap, session: int) -> dict[str, Any] | None:
+    """`map_accuracy` as its JSON dict (`MapMetrics.as_dict()`), the form
+    `fabslam.app.batch.BatchReport` stores."""
+    metrics = map_accuracy(smap, session)
+    return None if metrics is None else metrics.as_dict()
 
 
 def run_into_map(
@@ -379,5 +402,5 @@ def run_into_map(
             dense_result = dense_map(new_map, dense, scores, progress=dense_progress)
         write_export(new_map, export, force=force, dense=dense_result)
     return MapRunReport(update, map_dir, None if export is None else Path(export),
-                        map_metrics(new_map, len(new_map.sessions) - 1), config,
+                        map_accuracy(new_map, len(new_map.sessions) - 1), config,
                         None if dense_result is None else dense_result.report)
