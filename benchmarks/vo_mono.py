@@ -248,7 +248,7 @@ def bench_gps(path: Path, gps_path: Path, frames: int | None, vocab_path: Path |
     if seq.is_stereo:
         variants["stereo_gps"] = (replace(mono, camera="stereo"), fixes)
     for name, (cfg, gps) in variants.items():
-        res, cpu, _ = _timed(lambda cfg=cfg, gps=gps: process_sequence(seq, cfg, vocab, gps=gps))
+        res, cpu, _ = cpu_timed(lambda cfg=cfg, gps=gps: process_sequence(seq, cfg, vocab, gps=gps))
         entry: dict = {"scale": res.report["scale"], "cpu_s": cpu,
                        "loops_accepted": res.report["counts"]["loops_accepted"]}
         if seq.ground_truth is not None:

@@ -5,7 +5,11 @@ drifts. An SE(3) graph cannot absorb a loop closure that finds the two ends at d
 scales; a Sim(3) graph can: each keyframe carries a scale, odometry states that consecutive
 keyframes share it (to the VO's scale uncertainty), and a closure measured with its scale
 ratio spreads the correction over the loop (Strasdat et al. 2010, ORB-SLAM's essential-graph
-step).
+step). With GPS (`optimize_sim3_gps`) the fixes' position factors on the keyframes make it
+metric and pull the scale drift back between them.
+
+Cohesion (over 550 lines, one piece): the `SimPoseGraph` record and its optimisations, with
+loops and with GPS factors, which share its conventions, keys and gtsam conversion.
 
 Conventions (`fabslam.core.sim3`):
     * Vertex poses ``S_w_x`` (N, 4, 4) = ``[[s R, t], [0, 1]]``: p_w = s R p_x + t, with x's
