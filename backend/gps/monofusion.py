@@ -191,8 +191,8 @@ def fuse_gps_sim3(
     inside = (fixes.t + shift0 - w >= t_first) & (fixes.t + shift0 + w <= t_last)
     if inside.sum() < 3:
         raise GraphError(
-            f"fuse_gps_sim3: only {int(inside.sum())} GPS fixes fall inside the keyframes' time "
-            f"span for every clock shift within {w} s of {shift0:.3f} s")
+            f"{fixes.source or 'fuse_gps_sim3'}: only {int(inside.sum())} GPS fixes fall inside "
+            f"the keyframes' time span for every clock shift within {w} s of {shift0:.3f} s")
     sigma = fixes.sigma_m if fixes.sigma_m is not None else np.full(len(fixes), config.sigma_m)
     t_in, p_in, sigma_in = fixes.t[inside], fixes.p_gps[inside], sigma[inside]
     fit_config = SimOptimizeConfig(sim_config.loop_confidence, config.max_iters,
