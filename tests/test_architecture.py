@@ -160,7 +160,7 @@ def test_pycolmap_only_in_backend_refine() -> None:
 MAX_LINES = 550
 COHESION_MARKER = "Cohesion"
 # Split/noted by the issue 13/11 branches; the integrator removes them from this list.
-PENDING_COHESION = ("backend/graph/optimize.py", "vo_frontend/stereo.py")
+PENDING_COHESION = ("backend/graph/optimize.py",)
 
 
 def _long_modules_without_cohesion_note(root: Path, max_lines: int = MAX_LINES) -> list[str]:

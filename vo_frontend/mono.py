@@ -61,10 +61,9 @@ from vo_frontend.features import (
     track,
     with_cell_for,
 )
-from vo_frontend.keyframes import Keyframe, odometry_edges
+from vo_frontend.keyframes import Keyframe, VOResult, odometry_edges
 from vo_frontend.pnp import pnp_pose
 from vo_frontend.stage_timer import StageTimer
-from vo_frontend.stereo import VOResult
 from vo_frontend.two_view import TwoViewConfig, TwoViewInit, triangulate, two_view_init
 
 logger = logging.getLogger(__name__)

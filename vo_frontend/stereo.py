@@ -10,6 +10,11 @@ relative pose with the shared landmarks marginalised (`bundle.pose_information`)
 A tracking failure (too few PnP inliers) does not invent motion: the frame starts a new
 segment, which the pose graph leaves unconnected to the previous one until a loop closure (or
 GPS) links them.
+
+Cohesion (over 500 lines, one algorithm): `StereoVO` is one tracker whose steps share its
+state (landmarks, velocity, the keyframe window): prediction, LK and warped tracking, the
+re-matching fallback, keyframe creation and the windowed adjustment. Its records live in
+`vo_frontend.keyframes` (`VOResult` is re-exported here for old imports).
 """
 
 from __future__ import annotations
@@ -46,7 +51,12 @@ from vo_frontend.features import (
     track_warped,
     with_cell_for,
 )
-from vo_frontend.keyframes import Keyframe, KeyframePolicy, OdometryEdge, odometry_edges
+from vo_frontend.keyframes import (
+    Keyframe,
+    KeyframePolicy,
+    VOResult,
+    odometry_edges,
+)
 from vo_frontend.pnp import pnp_pose
 from vo_frontend.stage_timer import StageTimer
 from vo_frontend.threads import frontend_threads
@@ -106,66 +116,6 @@ class StereoVOConfig:
             )
         if self.ransac_px <= 0 or self.max_depth_baselines <= 0:
             raise ConfigError("StereoVOConfig: ransac_px and max_depth_baselines must be > 0")
-
-
-@dataclass(frozen=True)
-class VOResult:
-    """What the VO produces for one sequence.
-
-    Attributes:
-        keyframes: keyframes in order (ids 0..K-1).
-        edges: odometry edges between consecutive keyframes of the same segment.
-        frame_keyframe: (N,) id of each frame's reference keyframe.
-        T_kf_frame: (N, 4, 4) pose of each frame relative to its reference keyframe.
-        frame_segment: (N,) segment of each frame.
-        lost_frames: frames at which tracking failed and a new segment started.
-        timings_s: wall seconds spent per stage.
-        profile: per stage, wall and CPU seconds (of the tracking thread, where the stages
-            run) and the number of calls: "track" and "pnp" run once a tracked frame,
-            "stereo" and "ba" once a keyframe.
-        frame_tracks: per input frame that was tracked but is no keyframe, the landmark ids
-            (M,) int64 and left pixels (M, 2) float32 of its PnP-inlier tracks; None for
-            keyframes (their observations are `Keyframe.track_ids`) and frames not tracked.
-            Empty where the VO does not record them. What the offline refinement adds to
-            the keyframes' observations (`backend.refine`).
-    """
-
-    keyframes: tuple[Keyframe, ...]
-    edges: tuple[OdometryEdge, ...]
-    frame_keyframe: np.ndarray
-    T_kf_frame: np.ndarray
-    frame_segment: np.ndarray
-    lost_frames: tuple[int, ...]
-    timings_s: dict[str, float]
-    profile: dict[str, dict[str, float]] = field(default_factory=dict)
-    frame_tracks: tuple[tuple[np.ndarray, np.ndarray] | None, ...] = ()
-
-    def __post_init__(self) -> None:
-        n = len(self.frame_keyframe)
-        if self.frame_tracks and len(self.frame_tracks) != n:
-            raise ValueError("VOResult: frame_tracks disagrees with the frames in length")
-        if self.T_kf_frame.shape != (n, 4, 4) or self.frame_segment.shape != (n,):
-            raise ValueError("VOResult: per-frame arrays disagree in length")
-
-    @property
-    def n_segments(self) -> int:
-        return int(self.frame_segment.max()) + 1 if len(self.frame_segment) else 0
-
-    def keyframe_poses(self) -> np.ndarray:
-        """(K, 4, 4) keyframe poses T_w_c as estimated by the VO."""
-        return np.stack([kf.T_w_c for kf in self.keyframes])
-
-    def frame_poses(self, T_w_kf: np.ndarray | None = None) -> np.ndarray:
-        """Per-frame poses T_w_c from (possibly optimised) keyframe poses.
-
-        Args:
-            T_w_kf: (K, 4, 4) keyframe poses; the VO's own if omitted.
-
-        Returns:
-            (N, 4, 4) poses of every input frame.
-        """
-        T_w_kf = self.keyframe_poses() if T_w_kf is None else T_w_kf
-        return T_w_kf[self.frame_keyframe] @ self.T_kf_frame
 
 
 # The place features of a keyframe that was not described (`StereoVO(describe=False)`).
