@@ -1,0 +1,175 @@
+"""Pose-graph optimisation: batch Levenberg-Marquardt with the start chosen and robust options.
+
+* `optimize(graph, config)`: the start is chosen automatically by default (`choose_start`:
+  the lowest cost of the file poses, odometry chaining and the chordal relaxation, gtsam lago
+  for 2-D and InitializePose3 for 3-D; costs computed in numpy; a relaxation that fails falls
+  back with a note; an optimum that fails the chi2 test of the whole graph is retried from a
+  Cauchy-kernel run from the odometry), or forced with `init`. Then LM. Wrong loop closures
+  are handled by a robust kernel on the loops (Huber, Cauchy), by GNC with truncated least
+  squares (odometry and gauge as known inliers), or by the PCM pre-filter (`backend.graph.pcm`)
+  followed by the residual rounds of `_global_check` and LM on the surviving closures. Every
+  threshold of the residual rounds is a chi2 quantile of the loops' own information at a
+  family-wise level (`loop_threshold`), so no number depends on one graph's noise scale. The
+  result names the rejected edge ids and why each was rejected.
+* The incremental alternative, iSAM2 fed keyframe by keyframe, is `backend.graph.isam`.
+
+The package, by job: `records` (OptimizeConfig, OptimizeResult, the divergence error), `start`
+(the candidate starts and the automatic choice), `lm` (gtsam's LM parameters with the progress
+hook, costs without the gauge, the divergence check, the Cauchy restart), `consistency` (chi2
+tests of the whole graph and of one loop), `robust` (GNC and the residual rounds after PCM);
+`optimize` here ties them together. Every name is importable from `backend.graph.optimize`.
+
+Costs are gtsam's ``graph.error`` (= 0.5 chi2) of the edges that were optimised, with the gauge
+prior excluded (it is zero at the fixed pose and not part of the problem); for Huber/Cauchy it
+is the robust cost that LM minimises. An optimisation whose final cost is not finite or above
+its initial cost raises `OptimizationDivergedError` instead of returning the worse estimate.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import gtsam
+import numpy as np
+
+from backend.graph.gtsam_convert import (
+    T_ENU_W_KEY,
+    build_factor_graph,
+    extract_poses,
+    kernel,
+    matrix,
+)
+from backend.graph.optimize.consistency import inconsistent, loop_chi2, loop_threshold
+from backend.graph.optimize.lm import _check_divergence, _escape, _lm_params, _problem_error
+from backend.graph.optimize.records import (
+    CAUCHY_K,
+    INIT_CHOICES,
+    ROBUST_CHOICES,
+    InitKind,
+    OptimizationDivergedError,
+    OptimizeConfig,
+    OptimizeResult,
+    RobustKind,
+)
+from backend.graph.optimize.robust import _global_check, _gnc
+from backend.graph.optimize.start import Start, choose_start, initial_values
+from backend.graph.posegraph import PoseGraph, odometry_poses
+from fabslam.core.errors import GraphError
+from fabslam.core.progress import Progress
+
+__all__ = [
+    "CAUCHY_K",
+    "INIT_CHOICES",
+    "ROBUST_CHOICES",
+    "InitKind",
+    "OptimizationDivergedError",
+    "OptimizeConfig",
+    "OptimizeResult",
+    "RobustKind",
+    "Start",
+    "_check_divergence",
+    "choose_start",
+    "initial_values",
+    "loop_chi2",
+    "loop_threshold",
+    "odometry_poses",
+    "optimize",
+]
+
+logger = logging.getLogger(__name__)
+
+
+def optimize(
+    graph: PoseGraph,
+    config: OptimizeConfig | None = None,
+    *,
+    progress: Progress | None = None,
+) -> OptimizeResult:
+    """Optimise a pose graph in batch.
+
+    Args:
+        graph: the pose graph (its `T_w_x` is the "file" initial guess).
+        config: settings; defaults to LM from the automatically chosen start, no robust
+            handling.
+        progress: called as progress(iteration, max_iters, "error ...") after every LM
+            iteration of the final optimisation (`fabslam.core.progress`).
+
+    Returns:
+        The optimised graph, the costs, the start used and the cost of every candidate start.
+
+    Raises:
+        OptimizationDivergedError: final cost non-finite or above the initial cost.
+        GraphError: the linear solver failed.
+    """
+    config = config or OptimizeConfig()
+    t0 = time.perf_counter()
+    keep = np.ones(graph.n_edges, dtype=bool)
+    reasons: dict[int, str] = {}
+    robust_values = None
+    if config.robust == "pcm":
+        from backend.graph.pcm import pcm_filter
+
+        keep, reasons, robust_values = _global_check(graph, pcm_filter(graph, config.pcm), config)
+    work = graph.select_edges(keep)
+    k = config.kernel_k
+    if config.robust == "cauchy" and k is None:
+        k = CAUCHY_K
+    robust = kernel(config.robust, k) if config.robust in ("huber", "cauchy") else None
+    fg, index = build_factor_graph(work, robust=robust)
+    extra: dict[str, gtsam.Values] = (
+        {"pcm": robust_values} if robust_values is not None and config.init == "auto" else {}
+    )
+    start = choose_start(work, config.init, fg, index, extra)
+    values = start.values
+    gnc = config.robust == "gnc" or (config.robust == "pcm" and config.gnc_after_pcm)
+    if gnc:
+        values, gnc_rejected = _gnc(work, fg, index, values, config)
+        for i in gnc_rejected.tolist():
+            reasons[int(i)] = "GNC (truncated least squares) weight below 0.5"
+        keep_work = ~np.isin(work.edge_id, gnc_rejected)
+        work = work.select_edges(keep_work)
+        fg, index = build_factor_graph(work)
+    params = _lm_params(config, progress)
+    try:
+        opt = gtsam.LevenbergMarquardtOptimizer(fg, values, params)
+        # The optimiser has evaluated the graph error at the start and at the end already.
+        e0 = _problem_error(fg, index, values, opt.error())
+        result = opt.optimize()
+        e1 = _problem_error(fg, index, result, opt.error())
+    except RuntimeError as exc:
+        raise GraphError(f"Levenberg-Marquardt failed: {exc}") from exc
+    iterations = int(opt.iterations())
+    _check_divergence(e0, e1, "Levenberg-Marquardt")
+    if config.init == "auto" and not gnc and inconsistent(work, e1):
+        escaped = _escape(work, fg, index, config, progress)
+        if escaped is not None and escaped[1] < e1 * (1.0 - 1e-6):
+            notes = (
+                *start.notes,
+                f"the optimum from the {start.used} start (cost {e1:.6g}) failed the chi2 test "
+                f"of the whole graph; LM with a Cauchy kernel from the odometry, then without, "
+                f"reached {escaped[1]:.6g}",
+            )
+            logger.warning("%s", notes[-1])
+            result, e1, iterations = escaped
+            start = Start(start.values, f"{start.used}, then Cauchy restart", start.errors, notes)
+    T_enu_w = None
+    if work.gps is not None:
+        T_enu_w = matrix(result.atPose3(T_ENU_W_KEY))
+    rejected = graph.edge_id[~np.isin(graph.edge_id, work.edge_id)]
+    out = graph.select_edges(np.isin(graph.edge_id, work.edge_id))
+    out = out.with_poses(extract_poses(graph, result, index.keys))
+    return OptimizeResult(
+        graph=out,
+        initial_error=e0,
+        final_error=e1,
+        iterations=iterations,
+        converged=iterations < config.max_iters,
+        rejected_edge_ids=tuple(int(i) for i in rejected),
+        time_s=time.perf_counter() - t0,
+        T_enu_w=T_enu_w,
+        init_used=start.used,
+        init_errors=start.errors,
+        init_notes=start.notes,
+        rejected_reasons={int(i): reasons.get(int(i), "rejected") for i in rejected},
+    )

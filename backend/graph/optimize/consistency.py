@@ -1,0 +1,52 @@
+"""chi2 tests of an estimate: of the whole graph (`inconsistent`, the trigger of the Cauchy
+restart) and of one loop (`loop_chi2` against `loop_threshold`, the PCM residual rounds and
+GNC's inlier threshold)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from backend.graph.optimize.records import OptimizeConfig
+from backend.graph.posegraph import PoseGraph, edge_costs, tangent_dim
+
+
+def inconsistent(graph: PoseGraph, error: float) -> bool:
+    """The optimum fails the chi2 test of the whole graph: 2 x error above the 0.999 quantile
+    of chi2(r), r = d (M - N + components) the redundancy. Then LM may have stopped in a
+    local minimum (MIT: cost 385.1 from the chordal and the file starts; 20.6 exists)."""
+    from scipy.stats import chi2
+
+    from backend.graph.gtsam_convert import component_roots
+
+    d = tangent_dim(graph.dim)
+    r = d * (graph.n_edges - graph.n_vertices + len(component_roots(graph)))
+    return r > 0 and 2.0 * error > chi2.isf(1e-3, r)
+
+
+def loop_chi2(graph: PoseGraph, T_w_x: np.ndarray) -> np.ndarray:
+    """(M,) chi2 of every edge's residual Log(Z^-1 T_a^-1 T_b) at the poses (N, 4, 4), with the
+    exact logarithm (`edge_costs`: 2x gtsam's factor error). The first-order one (translation
+    not mapped by V^-1) is off by orders of magnitude for a residual of a few tenths of a
+    radian under a correlated information matrix: 2085 instead of 19.9 for MIT's loop 815."""
+    return 2.0 * edge_costs(graph, T_w_x)
+
+
+def loop_threshold(graph: PoseGraph, confidence: float) -> float:
+    """chi2 threshold of the residual test of one loop: the quantile of chi2(d) at the
+    family-wise level 1 - confidence over all L loops (Bonferroni: alpha / L each), so that
+    on a graph without wrong loops all true loops pass together with probability `confidence`
+    whatever the number of loops. The chi2 is that of the loop's own information: no number
+    here depends on one graph's noise scale."""
+    from scipy.stats import chi2
+
+    n_loops = max(int(graph.kind_mask("loop").sum()), 1)
+    return float(chi2.isf((1.0 - confidence) / n_loops, tangent_dim(graph.dim)))
+
+
+def _gaussian_spread(graph: PoseGraph, config: OptimizeConfig) -> float:
+    """How far above the median of L chi2(d) values the largest stays with probability
+    `residual_confidence`: the family-wise quantile over the median (13.3 for 785 loops in 2-D)."""
+    from scipy.stats import chi2
+
+    d = tangent_dim(graph.dim)
+    return loop_threshold(graph, config.pcm.residual_confidence) / float(chi2.median(d))

@@ -1,0 +1,371 @@
+"""Wrong loop closures: GNC with truncated least squares (`_gnc`) and the residual rounds
+after the PCM pre-filter (`_global_check`, with the left-out tests of `_judge_left_out` and
+the innovation tests of `_innovation_chi2`)."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import gtsam
+import numpy as np
+
+from backend.graph.gtsam_convert import (
+    FactorIndex,
+    build_factor_graph,
+    build_values,
+    extract_poses,
+    kernel,
+    vertex_keys,
+)
+from backend.graph.optimize.consistency import _gaussian_spread, loop_chi2, loop_threshold
+from backend.graph.optimize.lm import _lm_params
+from backend.graph.optimize.records import CAUCHY_K, OptimizeConfig
+from backend.graph.pcm import PcmResult, adjoint, loop_runs, se_log
+from backend.graph.posegraph import PoseGraph, odometry_poses, tangent_dim
+from fabslam.core.errors import GraphError
+from fabslam.core.geometry import inverse
+from fabslam.core.linalg import STRICT, is_positive_definite
+
+logger = logging.getLogger(__name__)
+
+# Weight below which GNC has turned a loop off (TLS weights end at 0 or 1).
+GNC_OUTLIER_WEIGHT = 0.5
+# The PCM residual check tests loops that fail narrowly (chi2 up to this factor above the
+# threshold) again with the estimate's own uncertainty added; a handful of the closest are
+# enough and bound the cost of the marginal covariances.
+INNOVATION_SCREEN = 10.0
+MAX_INNOVATION_TESTS = 200
+MAX_LATER_TESTS = 50
+# Largest step (vertices, at both ends) between neighbouring loops of one run in the
+# leave-runs-out test (`pcm.loop_runs`): a revisit matched at every keyframe steps by 1, one
+# matched at every other keyframe by 2. Chosen on manhattan and intel, clustered, seed 0 (the
+# training cases); seed 1 and the other families are held out. Runs of CORE_CLUSTER loops or
+# more are not left out: what remains without a long revisit may be the odometry alone
+# (sphere2500's 2,450 loops form one run), and chance runs of wrong loops are shorter.
+RUN_GAP = 2
+
+
+def _innovation_chi2(
+    graph: PoseGraph,
+    fg: gtsam.NonlinearFactorGraph,
+    result: gtsam.Values,
+    T_w_x: np.ndarray,
+    rows: np.ndarray,
+    leave_out: bool = False,
+    p_scale: float = 1.0,
+) -> np.ndarray:
+    """chi2 of edge residuals against the estimate's own uncertainty.
+
+    `p_scale` multiplies P: the estimate's covariance from the stated information, scaled to
+    the residuals actually seen (`_p_scale`).
+
+    P is the joint marginal covariance of an edge's two poses in the estimate `result` of
+    `fg` and J P J^T that of their relative pose. For an edge not in `fg` the innovation
+    covariance is Sigma_edge + J P J^T. For an edge in `fg` (`leave_out`) the deleted residual
+    test uses Sigma_edge - J P J^T (the linear-Gaussian identity for the residual of a
+    measurement against the estimate without it): a wrong loop that bent the estimate into
+    agreeing with it has a small residual but nearly all of that edge's information in P.
+    """
+    dim = graph.dim
+    try:
+        marginals = gtsam.Marginals(fg, result)
+    except RuntimeError as exc:
+        raise GraphError(f"marginal covariances failed in the PCM residual check: {exc}") from exc
+    keys = vertex_keys(graph.sessions, graph.indices)
+    d = tangent_dim(dim)
+    out = np.empty(len(rows))
+    for n, r in enumerate(rows.tolist()):
+        a, b = int(graph.edge_a[r]), int(graph.edge_b[r])
+        kv = gtsam.KeyVector()
+        kv.append(int(keys[a]))
+        kv.append(int(keys[b]))
+        P = marginals.jointMarginalCovariance(kv).fullMatrix()
+        # Relative pose T_a^-1 T_b under right perturbations: d/d xi_a = -Ad(T_b^-1 T_a).
+        J = np.hstack([-adjoint(inverse(T_w_x[b]) @ T_w_x[a], dim), np.eye(d)])
+        JPJ = p_scale * (J @ P @ J.T)
+        S = np.linalg.inv(graph.information[r]) + (-JPJ if leave_out else JPJ)
+        e = se_log(inverse(graph.T_a_b[r]) @ inverse(T_w_x[a]) @ T_w_x[b], dim)
+        if not is_positive_definite(0.5 * (S + S.T), STRICT):
+            out[n] = np.inf
+            continue
+        out[n] = float(e @ np.linalg.solve(S, e))
+    return out
+
+
+def _judge_left_out(
+    graph: PoseGraph,
+    kept: np.ndarray,
+    rows: np.ndarray,
+    values: gtsam.Values,
+    k_loops: float,
+    thr: float,
+    p_scale: float,
+    config: OptimizeConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Test the loops `rows` against the estimate from the kept edges without them.
+
+    As a loop outside the kept set is tested in `_global_check`: LM (Cauchy kernel on the
+    loops, from `values`) on `kept` minus `rows`, then the residual chi2 of each loop with
+    its own information against `thr`; a loop that fails gets the test with the estimate's
+    uncertainty (scaled by `p_scale`) added, the closest MAX_INNOVATION_TESTS of them.
+
+    Returns:
+        (K,) passed, (K,) residual chi2, (K,) chi2 with the uncertainty (inf: not tested).
+    """
+    without = kept.copy()
+    without[rows] = False
+    work = graph.select_edges(without)
+    fg, _ = build_factor_graph(work, robust=kernel("cauchy", k_loops))
+    try:
+        result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
+    except RuntimeError as exc:
+        raise GraphError(f"Levenberg-Marquardt failed in the PCM residual check: {exc}") from exc
+    T_w_x = extract_poses(graph, result)
+    c2 = loop_chi2(graph, T_w_x)[rows]
+    ok = c2 <= thr
+    c2_innov = np.full(len(rows), np.inf)
+    # No screen: a true loop left out may be the one that held its stretch (CSAIL: chi2
+    # 1.5e4 against the odometry alone, whose stated covariance is ~2000x the real errors).
+    near = np.flatnonzero(~ok)
+    near = near[np.argsort(c2[near])][:MAX_INNOVATION_TESTS]
+    if len(near):
+        plain_fg, _ = build_factor_graph(work)
+        c2_innov[near] = _innovation_chi2(
+            graph, plain_fg, result, T_w_x, rows[near], p_scale=p_scale
+        )
+        ok[near[c2_innov[near] <= thr]] = True
+    return ok, c2, c2_innov
+
+
+# Smallest PCM cluster trusted from the start of the residual rounds (the others must pass the
+# residual test like any loop). Chance clusters of random wrong loops: at 80 % wrong on 2,500
+# poses (7,255 loops) a loop has ~0.5 others within 10 steps of both its ends, so chance
+# chains of 3-4 consistent wrong loops occur and bent manhattan's estimate by 43 m; chains of
+# 10 are vanishingly rare, while a revisit of ten poses or more gives a true cluster that
+# long. When no cluster is that long, all PCM clusters form the core.
+CORE_CLUSTER = 10
+# Fewest verified loops from which their residuals set the scale of the estimate's covariance.
+MIN_SCALE_LOOPS = 10
+
+
+def _p_scale(graph: PoseGraph, c2: np.ndarray, verified: np.ndarray) -> float:
+    """How much smaller the real errors are than the stated covariances say, from the loops
+    PCM verified: median chi2 / median of chi2(d), capped at 1 (never looser than stated).
+
+    Benchmark files state covariances 10 to 10^5 times too large (intel's loops have a
+    median chi2 of 0.016 on 3 dof); the estimate's covariance propagated from them is as
+    inflated, and a wrong loop in a stretch that only odometry holds would pass an
+    innovation test with it. The median breaks down only when wrong loops are half of the
+    verified ones, and the cap makes that harmless (the stated model is used). 1 with fewer
+    than MIN_SCALE_LOOPS verified loops (MIT has none)."""
+    from scipy.stats import chi2
+
+    c = c2[verified & graph.kind_mask("loop")]
+    if len(c) < MIN_SCALE_LOOPS:
+        return 1.0
+    return float(min(1.0, np.median(c) / chi2.median(tangent_dim(graph.dim))))
+
+
+def _robust_start(graph: PoseGraph) -> gtsam.Values:
+    """Start of the robust rounds: odometry chaining (the trusted edges alone) when the graph
+    has odometry, else the file poses. Not chordal: the relaxation is Gaussian, and wrong
+    loops among the candidates would bend the start itself."""
+    if graph.kind_mask("odometry").any():
+        return build_values(graph, odometry_poses(graph))
+    return build_values(graph)
+
+
+def _global_check(
+    graph: PoseGraph, pcm: PcmResult, config: OptimizeConfig
+) -> tuple[np.ndarray, dict[int, str], gtsam.Values | None]:
+    """Residual check of every loop against the estimate from the kept ones, in rounds.
+
+    Round 0 keeps the odometry and the loops PCM verified in clusters; each round optimises
+    the kept edges with a Cauchy kernel on the loops (a wrong loop that slipped through must
+    not bend the estimate into agreeing with it), then keeps every loop, verified or not,
+    whose residual chi2 with its own information passes `loop_threshold`; a loop that fails
+    by less than INNOVATION_SCREEN times the threshold is tested again with the estimate's
+    own uncertainty added (drift that the loops kept so far have not removed yet). A loop
+    not kept is judged against an estimate without it, so it cannot pass by bending the
+    estimate. Runs of kept loops (`pcm.loop_runs`, fewer than CORE_CLUSTER loops) are also
+    judged in two folds against the estimate without each fold (`_judge_left_out`), so that
+    a run of mutually consistent wrong loops cannot pass by holding the estimate itself. The
+    rounds end when the kept set repeats.
+
+    Returns:
+        (M,) edges kept, a reason per rejected loop id, and the last Cauchy estimate.
+    """
+    loops = graph.kind_mask("loop")
+    thr = loop_threshold(graph, config.pcm.residual_confidence)
+    size = pcm.cluster_size if pcm.cluster_size is not None else np.zeros(graph.n_edges, int)
+    core = pcm.accepted & (~loops | (size >= CORE_CLUSTER))
+    if not (core & loops).any():
+        core = pcm.accepted.copy()
+    # Everything outside the core must pass the residual tests; chance clusters of wrong
+    # loops (three random loops near each other, common at 80 % wrong) are not trusted.
+    outside = loops & ~core
+    keep = core.copy()
+    reasons: dict[int, str] = {}
+    values = None
+    c2 = np.zeros(graph.n_edges)
+    c2_innov = np.full(graph.n_edges, np.inf)
+    seen: list[np.ndarray] = []
+    first, scale = True, 1.0
+    banned = np.zeros(graph.n_edges, dtype=bool)
+    c2_loo_all = np.full(graph.n_edges, np.nan)
+    run_fail: dict[int, tuple[float, float]] = {}
+    # Loops a left-out run test set aside: tested like the loops outside the core after.
+    aside = np.zeros(graph.n_edges, dtype=bool)
+    # gtsam applies the kernel to the norm of the whitened d-dim residual, whose typical
+    # square is d. CAUCHY_K as it stands was measured on the 3-dof loops (manhattan, intel:
+    # sqrt(d) wider kept 25 instead of 5 wrong loops of intel at 80 % clustered); 6-dof
+    # loops get it scaled by sqrt(d / 3), so that a typical loop is weighted as a typical
+    # 3-dof one (unscaled, true loops of the generated torus kept chi2 50, 10 at the optimum).
+    k_loops = CAUCHY_K * math.sqrt(tangent_dim(graph.dim) / 3.0)
+    for _ in range(max(config.pcm.rounds, 1)):
+        work = graph.select_edges(keep)
+        fg, index = build_factor_graph(work, robust=kernel("cauchy", k_loops))
+        if values is None:
+            values = _robust_start(work)
+        try:
+            result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
+        except RuntimeError as exc:
+            raise GraphError(
+                f"Levenberg-Marquardt failed in the PCM residual check: {exc}"
+            ) from exc
+        values = result
+        T_w_x = extract_poses(graph, result)
+        c2 = loop_chi2(graph, T_w_x)
+        new_keep = ~loops | (c2 <= thr)
+        if first:
+            scale = _p_scale(graph, c2, core)
+        # Loops that fail get the test with the estimate's uncertainty: every loop PCM could
+        # not verify (no partner near both ends, like every loop of MIT: at an estimate that
+        # only the odometry holds there, the residual says nothing without the drift's
+        # uncertainty) and the narrow failures (drift the kept loops have not removed yet);
+        # the closest first, fewer after the first round.
+        screen = (c2 <= INNOVATION_SCREEN * thr) | outside | aside
+        near = np.flatnonzero(loops & (c2 > thr) & screen)
+        near = near[np.argsort(c2[near])][: MAX_INNOVATION_TESTS if first else MAX_LATER_TESTS]
+        c2_innov[:] = np.inf
+        if len(near):
+            # Marginals from the Gaussian factors at the Cauchy estimate: the kernel's
+            # reweighting does not give a covariance consistent with the edges' information.
+            plain_fg, _ = build_factor_graph(work)
+            c2_innov[near] = _innovation_chi2(
+                graph, plain_fg, result, T_w_x, near, p_scale=scale
+            )
+            new_keep[near[c2_innov[near] <= thr]] = True
+            plain = (plain_fg, result)
+        else:
+            plain = None
+        # Kept loops that stand out from the kept ones (chi2 above the median by more than a
+        # Gaussian's family-wise quantile over its median would) get the deleted-residual
+        # test: a wrong loop with tighter information than the graph's (or than a graph with
+        # conservative covariances, like intel's) pulls the estimate onto itself, and only
+        # Sigma - J P J^T (its own information in P) reveals it. Banned for good once failed.
+        kept_loops = np.flatnonzero(loops & keep & new_keep)
+        if len(kept_loops) >= MIN_SCALE_LOOPS:
+            med = float(np.median(c2[kept_loops]))
+            odd = kept_loops[c2[kept_loops] > med * _gaussian_spread(graph, config)]
+            odd = odd[np.argsort(-c2[odd])][:MAX_LATER_TESTS]
+            if len(odd):
+                if plain is None:
+                    plain = (build_factor_graph(work)[0], result)
+                c2_loo = _innovation_chi2(graph, plain[0], plain[1], T_w_x, odd, leave_out=True)
+                banned[odd[c2_loo > thr]] = True
+                for r, v in zip(odd.tolist(), c2_loo.tolist(), strict=True):
+                    c2_loo_all[r] = v
+        # Leave runs out (RRR's clusters, Latif et al. 2013, judged against the estimate
+        # of the others): a run of mutually consistent wrong loops (perceptual aliasing: one
+        # stretch matched to another, keyframe after keyframe) bends the estimate onto
+        # itself and hides: each member's own residual is small (manhattan: chi2 0.0-0.05,
+        # below the true loops' median) and a member's deleted residual is masked by the
+        # rest of its run. The kept runs are split into two folds (neighbouring runs in
+        # different folds); each fold is judged, loop by loop and with the same tests as a
+        # loop outside the kept set, against the estimate from everything but that fold.
+        # A loop that fails is set aside for the next round, not banned.
+        runs = [
+            run
+            for run in loop_runs(graph, np.flatnonzero(loops & keep & new_keep & ~banned), RUN_GAP)
+            if len(run) < CORE_CLUSTER
+        ]
+        for fold in (runs[0::2], runs[1::2]):
+            if not fold:
+                continue
+            rows_f = np.concatenate(fold)
+            ok_f, c2_f, c2_fi = _judge_left_out(graph, keep & new_keep & ~banned, rows_f,
+                                                result, k_loops, thr, scale, config)
+            new_keep[rows_f[~ok_f]] = False
+            aside[rows_f[~ok_f]] = True
+            for r, v, w in zip(rows_f[~ok_f].tolist(), c2_f[~ok_f].tolist(),
+                               c2_fi[~ok_f].tolist(), strict=True):
+                run_fail[r] = (v, w)
+        new_keep &= ~banned
+        first = False
+        logger.info(
+            "PCM residual check: %d of %d loops pass (threshold chi2 %.3g)",
+            int((new_keep & loops).sum()),
+            int(loops.sum()),
+            thr,
+        )
+        if np.array_equal(new_keep, keep) or any(np.array_equal(new_keep, k) for k in seen):
+            keep = new_keep
+            break
+        seen.append(keep)
+        keep = new_keep
+    for r in np.flatnonzero(loops & ~keep).tolist():
+        where = "verified by PCM" if pcm.accepted[r] else "not verified pairwise"
+        if banned[r]:
+            reasons[int(graph.edge_id[r])] = (
+                f"deleted-residual chi2 {c2_loo_all[r]:.3g} > {thr:.3g}: the estimate bent to "
+                f"fit it (chi2 {c2[r]:.3g} at the estimate with it); {where}"
+            )
+            continue
+        if r in run_fail and c2[r] <= thr:
+            v, w = run_fail[r]
+            innov = f", {w:.3g} with the estimate's uncertainty" if math.isfinite(w) else ""
+            reasons[int(graph.edge_id[r])] = (
+                f"residual chi2 {v:.3g}{innov} > {thr:.3g} against the estimate without its "
+                f"run of consistent loops (chi2 {c2[r]:.3g} with it); {where}"
+            )
+            continue
+        extra = (
+            f", {c2_innov[r]:.3g} with the estimate's uncertainty"
+            if math.isfinite(c2_innov[r])
+            else ""
+        )
+        reasons[int(graph.edge_id[r])] = (
+            f"residual chi2 {c2[r]:.3g}{extra} > {thr:.3g} (chi2({tangent_dim(graph.dim)}) "
+            f"at family-wise {config.pcm.residual_confidence:g}); {where}"
+        )
+    return keep, reasons, values
+
+
+def _gnc(
+    work: PoseGraph,
+    fg: gtsam.NonlinearFactorGraph,
+    index: FactorIndex,
+    values: gtsam.Values,
+    config: OptimizeConfig,
+) -> tuple[gtsam.Values, np.ndarray]:
+    """GNC with TLS; returns GNC's estimate and the ids of the loops it turned off."""
+    params = gtsam.GncLMParams(_lm_params(config))
+    params.setLossType(gtsam.GncLossType.TLS)
+    loop_factors = [
+        i for i, r in enumerate(index.edge_rows.tolist()) if r >= 0 and work.edge_kind[r] == "loop"
+    ]
+    inliers = sorted(set(range(fg.size())) - set(loop_factors))
+    params.setKnownInliers(inliers)
+    try:
+        gnc = gtsam.GncLMOptimizer(fg, values, params)
+        # The same family-wise chi2 as the PCM residual check (gtsam compares 0.5 chi2); the
+        # default (0.5 chi2 = 1) would call most true loops of a well-stated graph outliers.
+        gnc.setInlierCostThresholds(0.5 * loop_threshold(work, config.pcm.residual_confidence))
+        estimate = gnc.optimize()
+    except RuntimeError as exc:
+        raise GraphError(f"GNC failed: {exc}") from exc
+    weights = np.asarray(gnc.getWeights())
+    off = [index.edge_rows[i] for i in loop_factors if weights[i] < GNC_OUTLIER_WEIGHT]
+    return estimate, work.edge_id[np.asarray(off, dtype=np.int64)]

@@ -1,0 +1,207 @@
+"""The initial estimate of a batch optimisation: the file poses, odometry chaining or the
+chordal relaxation, or automatically the one with the lowest cost (`choose_start`)."""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, replace
+
+import gtsam
+import numpy as np
+
+from backend.graph.gtsam_convert import (
+    T_ENU_W_KEY,
+    FactorIndex,
+    build_factor_graph,
+    build_values,
+    extract_poses,
+    initial_T_enu_w,
+    pose3,
+)
+from backend.graph.optimize.records import INIT_CHOICES, InitKind
+from backend.graph.posegraph import PoseGraph, edge_costs, odometry_poses
+from fabslam.core.errors import ConfigError, GraphError
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Start:
+    """The initial estimate chosen by `choose_start`.
+
+    Attributes:
+        values: gtsam.Values of every vertex (and T_enu_w with GPS).
+        used: "file", "odometry" or "chordal".
+        errors: candidate -> Gaussian cost (0.5 chi2 over the graph's edges, no kernels, no
+            gauge or GPS) of that start; only the candidates evaluated.
+        notes: why a candidate was not available (e.g. chordal failed on a disconnected graph).
+    """
+
+    values: gtsam.Values
+    used: str
+    errors: dict[str, float]
+    notes: tuple[str, ...] = ()
+
+
+def choose_start(
+    graph: PoseGraph,
+    mode: str,
+    fg: gtsam.NonlinearFactorGraph,
+    index: FactorIndex,
+    extra: dict[str, gtsam.Values] | None = None,
+) -> Start:
+    """The initial estimate for `fg` (built from `graph` with `index`).
+
+    "auto" evaluates the file poses, odometry chaining and the chordal relaxation (gtsam lago
+    for 2-D, InitializePose3 for 3-D) and starts from the one with the lowest cost. The costs
+    are computed in numpy from the poses (`edge_costs`), so only the chosen start is turned
+    into gtsam values. Why the lowest cost: the chordal start is a global estimate, the file
+    and odometry starts are local; a start with a lower cost is closer to the optimum's basin
+    on every shared benchmark graph (benchmarks/posegraph.py measures the final error from
+    each start beside it), and a file that is already optimised keeps its own poses. When the
+    chordal relaxation fails (e.g. a graph the initialiser cannot handle) the remaining
+    candidates are used and the failure is noted. A forced chordal start that cannot be made
+    (a disconnected graph) is a `GraphError`: the user asked for it, and the message names
+    the parts and the other starts. `extra` adds candidates (name -> values of
+    every vertex), e.g. the Cauchy estimate of the PCM residual rounds.
+    """
+    if mode not in INIT_CHOICES:
+        raise ConfigError(f"init must be one of {INIT_CHOICES}, found {mode!r}")
+    notes: list[str] = []
+    errors: dict[str, float] = {}
+    poses: dict[str, np.ndarray] = {}
+    chordal_values = None
+    want = ("file", "odometry", "chordal") if mode == "auto" else (mode,)
+    for cand in want:
+        if cand == "chordal":
+            try:
+                chordal_values = _chordal(graph, fg, index)
+            except GraphError as exc:
+                if mode != "auto":
+                    raise
+                notes.append(f"chordal start skipped: {exc}; started from the best other start")
+                # Not a warning: the automatic choice has other starts. gtsam's message runs
+                # over many lines (its first paragraph says what failed, the rest where to
+                # read about it): one line of it here, the report's notes keep it whole.
+                logger.info("chordal start skipped: %s; started from the best other start",
+                            " ".join(str(exc).split("\n\n")[0].split()))
+                continue
+            poses[cand] = extract_poses(graph, chordal_values, index.keys)
+        elif cand == "odometry":
+            if not graph.kind_mask("odometry").any():
+                notes.append("odometry start: the graph has no odometry edges")
+                continue
+            poses[cand] = odometry_poses(graph)
+        else:
+            poses[cand] = graph.T_w_x
+        errors[cand] = float(np.sum(edge_costs(graph, poses[cand])))
+    extra_values = dict(extra or {})
+    for cand, vals in extra_values.items():
+        poses[cand] = extract_poses(graph, vals, index.keys)
+        errors[cand] = float(np.sum(edge_costs(graph, poses[cand])))
+    if not poses:
+        poses["file"] = graph.T_w_x
+        errors["file"] = float(np.sum(edge_costs(graph, graph.T_w_x)))
+    finite = {c: e for c, e in errors.items() if math.isfinite(e)}
+    used = min(finite, key=lambda c: finite[c]) if finite else next(iter(poses))
+    values = (chordal_values if used == "chordal" and chordal_values is not None
+              else build_values(graph, poses[used]))
+    if graph.gps is not None:
+        values.insert(T_ENU_W_KEY, pose3(initial_T_enu_w(graph, poses[used])))
+    if mode == "auto":
+        logger.info(
+            "start: %s (cost %s)",
+            used,
+            ", ".join(f"{c} {e:.6g}" for c, e in errors.items()),
+        )
+    return Start(values, used, errors, tuple(notes))
+
+
+def initial_values(graph: PoseGraph, mode: InitKind) -> gtsam.Values:
+    """Initial estimate as gtsam.Values.
+
+    Args:
+        graph: the pose graph.
+        mode: "auto" (the lowest-cost of the others: `choose_start`), "file" (graph.T_w_x),
+            "odometry" (compose the odometry edges along each chain from the chain's first
+            pose) or "chordal" (gtsam lago / InitializePose3 on the pose factors: the graph's
+            edges and gauge).
+
+    Returns:
+        Values for every vertex (and T_enu_w when the graph has GPS factors), keyed by
+        `vertex_keys`.
+    """
+    fg, index = build_factor_graph(graph, with_gps=False)
+    return choose_start(graph, mode, fg, index).values
+
+
+def _chordal(
+    graph: PoseGraph, fg: gtsam.NonlinearFactorGraph | None, index: FactorIndex
+) -> gtsam.Values:
+    """Chordal relaxation (gtsam lago for 2-D, InitializePose3 for 3-D) on the pose factors.
+
+    `fg` goes to the initialiser as it is when it holds only Gaussian pose factors (and, for
+    lago, only diagonal noise models, as gtsam's "smart" noise models are for a diagonal
+    information matrix); otherwise the pose factors are rebuilt from the graph's arrays
+    without kernels and GPS factors, 2-D ones with the diagonal of their covariance.
+    """
+    planar = graph.dim == 2
+    _require_connected(graph)
+    info = graph.information
+    diagonal = bool(np.all(info == np.einsum("mii->mi", info)[:, :, None] * np.eye(info.shape[-1])))
+    if fg is None or not index.plain or (planar and not diagonal):
+        fg, _ = build_factor_graph(
+            graph, with_gps=False, diagonal=planar and not diagonal, keys=index.keys
+        )
+    try:
+        return _relax(fg, planar)
+    except (RuntimeError, IndexError, ValueError) as exc:
+        # gtsam's initialisers raise std::out_of_range ("map::at", IndexError here) on graphs
+        # they cannot relax, e.g. one without a spanning tree from the anchor.
+        first = exc
+    # InitializePose3 also refuses well-posed graphs whose information spans many decades (the
+    # demo map: odometry rotation information up to 1e8 beside loop closures near 1e2;
+    # "Indeterminate linear system" in its position step): the relaxation with unit
+    # information (the unweighted chordal relaxation) is still a global start, and the
+    # automatic choice compares it by its cost under the true information like any other.
+    unit = replace(graph, information=np.broadcast_to(
+        np.eye(info.shape[-1]), info.shape).copy())
+    fg_unit, _ = build_factor_graph(unit, with_gps=False, keys=index.keys)
+    try:
+        values = _relax(fg_unit, planar)
+    except (RuntimeError, IndexError, ValueError):
+        raise GraphError(
+            f"chordal initialisation failed ({type(first).__name__}: {first})") from first
+    logger.info("chordal relaxation with the graph's information failed (%s); used unit "
+                "information", " ".join(str(first).split("\n\n")[0].split()))
+    return values
+
+
+def _relax(fg: gtsam.NonlinearFactorGraph, planar: bool) -> gtsam.Values:
+    """gtsam's chordal relaxation of `fg`: lago in 2-D, InitializePose3 in 3-D."""
+    if planar:
+        return gtsam.lago.initialize(fg)
+    return gtsam.InitializePose3.initialize(fg)
+
+
+def _require_connected(graph: PoseGraph) -> None:
+    """Chordal relaxation solves for all rotations at once: it needs one connected graph
+    (gtsam's lago used to fail with `IndexError: map::at` on a disconnected one).
+
+    Raises:
+        GraphError: the edges leave the vertices in more than one part.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = graph.n_vertices
+    adj = coo_matrix((np.ones(len(graph.edge_a)), (graph.edge_a, graph.edge_b)), shape=(n, n))
+    parts, label = connected_components(adj, directed=False)
+    if parts > 1:
+        other = int(np.flatnonzero(label != label[0])[0])
+        raise GraphError(
+            f"chordal initialisation needs a connected graph; the edges leave {n} vertices in "
+            f"{parts} parts (vertex {graph.key(0)} and vertex {graph.key(other)} are not "
+            "linked): use --init file or --init odometry"
+        )
