@@ -83,21 +83,48 @@ def matrix(p: gtsam.Pose2 | gtsam.Pose3) -> np.ndarray:
 
 class _NoiseCache:
     """Gaussian noise models shared between edges with identical information (benchmark files
-    repeat one matrix thousands of times), optionally wrapped in a robust kernel."""
+    repeat one matrix thousands of times), optionally wrapped in a robust kernel.
+
+    `__call__` takes an information matrix in any memory order; `column_major` takes the
+    transpose of one (a row of `_transposed`): pybind hands a column-major array to Eigen
+    without the reordering copy, which halves the cost of a model (CSAIL: 1,171 distinct
+    matrices, 6.2 -> 3.8 ms). `precisions` makes the diagonal model of a precision vector,
+    exactly what gtsam's "smart" `Information` makes of a diagonal matrix."""
 
     def __init__(self, kernel: gtsam.noiseModel.mEstimator.Base | None) -> None:
         self._kernel = kernel
         self._models: dict[bytes, gtsam.noiseModel.Base] = {}
 
+    def _store(self, key: bytes, model: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+        if self._kernel is not None:
+            model = gtsam.noiseModel.Robust.Create(self._kernel, model)
+        self._models[key] = model
+        return model
+
     def __call__(self, info: np.ndarray) -> gtsam.noiseModel.Base:
-        key = info.tobytes()
+        return self.column_major(np.asarray(info, dtype=np.float64).T)
+
+    def column_major(self, info_t: np.ndarray) -> gtsam.noiseModel.Base:
+        """The model of the information matrix `info_t.T` ((d, d), column-major view)."""
+        key = info_t.tobytes()
         model = self._models.get(key)
         if model is None:
-            model = gtsam.noiseModel.Gaussian.Information(info)
-            if self._kernel is not None:
-                model = gtsam.noiseModel.Robust.Create(self._kernel, model)
-            self._models[key] = model
+            model = self._store(key, gtsam.noiseModel.Gaussian.Information(info_t.T))
         return model
+
+    def precisions(self, p: np.ndarray) -> gtsam.noiseModel.Base:
+        """The diagonal model of precisions `p` (d,) (1 / sigma^2)."""
+        key = p.tobytes()
+        model = self._models.get(key)
+        if model is None:
+            model = self._store(key, gtsam.noiseModel.Diagonal.Precisions(p, True))
+        return model
+
+
+def _transposed(info: np.ndarray) -> np.ndarray:
+    """(M, d, d) C-ordered copy of the transposed matrices: row k's `.T` is information
+    matrix k as a column-major view (`_NoiseCache.column_major`)."""
+    return np.ascontiguousarray(np.swapaxes(np.asarray(info, dtype=np.float64), 1, 2))
 
 
 @dataclass(frozen=True)
@@ -112,6 +139,9 @@ class FactorIndex:
         keys: (N,) uint64 gtsam key of each vertex row (`vertex_keys`).
         plain: every factor is a Gaussian BetweenFactor/PriorFactor (no robust kernel, no GPS):
             the graph can go to the chordal initialisers as it is.
+        roots: `component_roots` of all the graph's edges when the graph was built from all
+            of them and they were needed (the gauge of a graph without fixed vertices), else
+            None: kept so that the chi2 test and the chordal start need not find them again.
     """
 
     edge_rows: np.ndarray
@@ -119,6 +149,7 @@ class FactorIndex:
     gps: tuple[int, ...]
     keys: np.ndarray
     plain: bool
+    roots: np.ndarray | None = None
 
 
 def kernel(name: str, k: float | None = None) -> gtsam.noiseModel.mEstimator.Base | None:
@@ -171,12 +202,35 @@ def _noise_models(
     matrices thousands of times; a dict on the matrix bytes finds them faster than np.unique),
     wrapped in `robust` where `robust_mask` is set; (M,) list."""
     plain = _NoiseCache(None)
-    models = [plain(i) for i in info]
+    info_t = _transposed(info)
+    models = [plain.column_major(i) for i in info_t]
     if robust is None or robust_mask is None or not robust_mask.any():
         return models
     robustified = _NoiseCache(robust)
     flags = robust_mask.tolist()
-    return [robustified(i) if r else n for i, n, r in zip(info, models, flags, strict=True)]
+    return [robustified.column_major(i) if r else n
+            for i, n, r in zip(info_t, models, flags, strict=True)]
+
+
+def _diagonal_models(
+    info: np.ndarray,
+    robust: gtsam.noiseModel.mEstimator.Base | None,
+    robust_mask: np.ndarray | None,
+) -> list:
+    """(M,) diagonal Gaussian noise models with the marginal standard deviations of `info`
+    (M, d, d) (the models gtsam's lago accepts), wrapped in `robust` where `robust_mask` is
+    set. Made from the precision vectors directly: the same models as gtsam's "smart"
+    `Information` of the diagonal matrices, without building and scanning those."""
+    sigma = np.sqrt(np.diagonal(np.linalg.inv(info), axis1=1, axis2=2))
+    precisions = np.ascontiguousarray(1.0 / sigma**2)
+    plain = _NoiseCache(None)
+    models = [plain.precisions(p) for p in precisions]
+    if robust is None or robust_mask is None or not robust_mask.any():
+        return models
+    robustified = _NoiseCache(robust)
+    flags = robust_mask.tolist()
+    return [robustified.precisions(p) if r else n
+            for p, n, r in zip(precisions, models, flags, strict=True)]
 
 
 def build_factor_graph(
@@ -188,6 +242,7 @@ def build_factor_graph(
     with_gps: bool = True,
     diagonal: bool = False,
     keys: np.ndarray | None = None,
+    roots: np.ndarray | None = None,
 ) -> tuple[gtsam.NonlinearFactorGraph, FactorIndex]:
     """Build the gtsam factor graph of a PoseGraph.
 
@@ -204,6 +259,8 @@ def build_factor_graph(
         diagonal: replace each information matrix by the diagonal one with the same marginal
             standard deviations (gtsam's 2-D chordal initialiser, lago, accepts no other).
         keys: (N,) gtsam key of each vertex row; `vertex_keys` if None.
+        roots: `component_roots(graph)` when known (`FactorIndex.roots` of a graph built
+            from the same edges); used only with `edge_mask` None.
 
     Returns:
         The factor graph and the origin of each factor.
@@ -217,19 +274,16 @@ def build_factor_graph(
     rows = np.flatnonzero(np.ones(graph.n_edges, bool) if edge_mask is None else edge_mask)
     if robust_mask is None:
         robust_mask = graph.kind_mask("loop")
-    info = graph.information
-    if diagonal:
-        d = info.shape[-1]
-        sigma = np.sqrt(np.diagonal(np.linalg.inv(info[rows]), axis1=1, axis2=2))
-        info = np.zeros((graph.n_edges, d, d))
-        info[rows] = np.eye(d) / sigma[:, :, None] ** 2
     fg = gtsam.NonlinearFactorGraph()
     planar = graph.dim == 2
     # Any: the factor classes are Pose2 or Pose3 together, by `planar`.
     between: Any = gtsam.BetweenFactorPose2 if planar else gtsam.BetweenFactorPose3
     prior: Any = gtsam.PriorFactorPose2 if planar else gtsam.PriorFactorPose3
     add = fg.add
-    noises = _noise_models(info[rows], robust, robust_mask[rows] if robust is not None else None)
+    models = _diagonal_models if diagonal else _noise_models
+    noises = models(
+        graph.information[rows], robust, robust_mask[rows] if robust is not None else None
+    )
     ka = key_array[graph.edge_a[rows]].tolist()
     kb = key_array[graph.edge_b[rows]].tolist()
     meas_all = _measurements(graph.T_a_b[rows], planar)
@@ -238,9 +292,13 @@ def build_factor_graph(
     edge_rows: list[int] = rows.tolist()
     gauge: list[int] = []
     gps_present = with_gps and graph.gps is not None
+    if edge_mask is not None:
+        roots = None  # those of all the edges: not these
     if add_gauge:
         has_anchor = bool(np.any(graph.edge_kind[rows] == "prior"))
-        gauge = _add_gauge(fg, graph, key_list, has_anchor, rows)
+        if not len(graph.fixed) and not has_anchor and graph.n_vertices and roots is None:
+            roots = component_roots(graph, rows)
+        gauge = _add_gauge(fg, graph, key_list, has_anchor, roots)
         edge_rows.extend([-1] * len(gauge))
     gps: list[int] = []
     if gps_present:
@@ -253,6 +311,7 @@ def build_factor_graph(
         tuple(gps),
         key_array,
         plain=not robust_used and not gps_present,
+        roots=roots if edge_mask is None else None,
     )
 
 
@@ -261,15 +320,16 @@ def _add_gauge(
     graph: PoseGraph,
     keys: list[int],
     has_anchor: bool,
-    rows: np.ndarray | None = None,
+    roots: np.ndarray | None,
 ) -> list[int]:
     """Tight priors on the fixed vertices (or, when nothing else anchors the graph, on the first
-    vertex of every connected component of the edges `rows`: a disconnected graph is then
-    determinate, each part in its own frame) at their poses in `graph`; returns their factor
-    indices."""
+    vertex of every connected component of the edges, `roots` (`component_roots`): a
+    disconnected graph is then determinate, each part in its own frame) at their poses in
+    `graph`; returns their factor indices."""
     fixed = graph.fixed.tolist()
     if not fixed and not has_anchor and graph.n_vertices:
-        fixed = component_roots(graph, rows).tolist()
+        assert roots is not None  # build_factor_graph found them
+        fixed = roots.tolist()
     planar = graph.dim == 2
     prior: Any = gtsam.PriorFactorPose2 if planar else gtsam.PriorFactorPose3  # as `meas`
     gauge_noise = gtsam.noiseModel.Isotropic.Sigma(3 if planar else 6, GAUGE_SIGMA)
@@ -305,8 +365,15 @@ def build_values(graph: PoseGraph, T_w_x: np.ndarray | None = None) -> gtsam.Val
     keys = vertex_keys(graph.sessions, graph.indices).tolist()
     values = gtsam.Values()
     insert = values.insert
-    for k, p in zip(keys, _measurements(T, graph.dim == 2), strict=True):
-        insert(k, p)
+    # By keyword: pybind tries Values.insert's ~40 overloads in turn, and with positional
+    # arguments it first attempts the numpy-array ones on every pose; the keyword names
+    # select the Pose2/Pose3 overload at once (3,500 poses: 35 -> 20 ms).
+    if graph.dim == 2:
+        for k, p in zip(keys, _measurements(T, True), strict=True):
+            insert(j=k, pose2=p)
+    else:
+        for k, p in zip(keys, _measurements(T, False), strict=True):
+            insert(j=k, pose3=p)
     return values
 
 

@@ -141,7 +141,7 @@ def optimize(
         raise GraphError(f"Levenberg-Marquardt failed: {exc}") from exc
     iterations = int(opt.iterations())
     _check_divergence(e0, e1, "Levenberg-Marquardt")
-    if config.init == "auto" and not gnc and inconsistent(work, e1):
+    if config.init == "auto" and not gnc and inconsistent(work, e1, index.roots):
         escaped = _escape(work, fg, index, config, progress)
         if escaped is not None and escaped[1] < e1 * (1.0 - 1e-6):
             notes = (
@@ -158,7 +158,11 @@ def optimize(
         T_enu_w = matrix(result.atPose3(T_ENU_W_KEY))
     rejected = graph.edge_id[~np.isin(graph.edge_id, work.edge_id)]
     out = graph.select_edges(np.isin(graph.edge_id, work.edge_id))
-    out = out.with_poses(extract_poses(graph, result, index.keys))
+    T_w_x = extract_poses(graph, result, index.keys)
+    if not np.isfinite(T_w_x).all():
+        raise OptimizationDivergedError("Levenberg-Marquardt returned non-finite poses")
+    # gtsam's poses are rigid by construction: `with_poses`'s rotation check is skipped.
+    out = out._derive(T_w_x=T_w_x)
     return OptimizeResult(
         graph=out,
         initial_error=e0,

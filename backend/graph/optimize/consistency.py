@@ -10,17 +10,23 @@ from backend.graph.optimize.records import OptimizeConfig
 from backend.graph.posegraph import PoseGraph, edge_costs, tangent_dim
 
 
-def inconsistent(graph: PoseGraph, error: float) -> bool:
+def inconsistent(graph: PoseGraph, error: float, roots: np.ndarray | None = None) -> bool:
     """The optimum fails the chi2 test of the whole graph: 2 x error above the 0.999 quantile
     of chi2(r), r = d (M - N + components) the redundancy. Then LM may have stopped in a
-    local minimum (MIT: cost 385.1 from the chordal and the file starts; 20.6 exists)."""
-    from scipy.stats import chi2
+    local minimum (MIT: cost 385.1 from the chordal and the file starts; 20.6 exists).
+    `roots`: `component_roots(graph)` when known (`FactorIndex.roots`).
+
+    The quantile is scipy.special's chdtri, the function scipy.stats.chi2.isf calls (the same
+    value, without the import of scipy.stats and its argument checks)."""
+    from scipy.special import chdtri
 
     from backend.graph.gtsam_convert import component_roots
 
+    if roots is None:
+        roots = component_roots(graph)
     d = tangent_dim(graph.dim)
-    r = d * (graph.n_edges - graph.n_vertices + len(component_roots(graph)))
-    return r > 0 and 2.0 * error > chi2.isf(1e-3, r)
+    r = d * (graph.n_edges - graph.n_vertices + len(roots))
+    return r > 0 and 2.0 * error > float(chdtri(r, 1e-3))
 
 
 def loop_chi2(graph: PoseGraph, T_w_x: np.ndarray) -> np.ndarray:

@@ -15,6 +15,7 @@ from backend.graph.gtsam_convert import (
     FactorIndex,
     build_factor_graph,
     build_values,
+    component_roots,
     extract_poses,
     initial_T_enu_w,
     pose3,
@@ -147,12 +148,13 @@ def _chordal(
     without kernels and GPS factors, 2-D ones with the diagonal of their covariance.
     """
     planar = graph.dim == 2
-    _require_connected(graph)
+    _require_connected(graph, index.roots)
     info = graph.information
     diagonal = bool(np.all(info == np.einsum("mii->mi", info)[:, :, None] * np.eye(info.shape[-1])))
     if fg is None or not index.plain or (planar and not diagonal):
         fg, _ = build_factor_graph(
-            graph, with_gps=False, diagonal=planar and not diagonal, keys=index.keys
+            graph, with_gps=False, diagonal=planar and not diagonal, keys=index.keys,
+            roots=index.roots,
         )
     try:
         return _relax(fg, planar)
@@ -167,7 +169,7 @@ def _chordal(
     # automatic choice compares it by its cost under the true information like any other.
     unit = replace(graph, information=np.broadcast_to(
         np.eye(info.shape[-1]), info.shape).copy())
-    fg_unit, _ = build_factor_graph(unit, with_gps=False, keys=index.keys)
+    fg_unit, _ = build_factor_graph(unit, with_gps=False, keys=index.keys, roots=index.roots)
     try:
         values = _relax(fg_unit, planar)
     except (RuntimeError, IndexError, ValueError):
@@ -185,23 +187,25 @@ def _relax(fg: gtsam.NonlinearFactorGraph, planar: bool) -> gtsam.Values:
     return gtsam.InitializePose3.initialize(fg)
 
 
-def _require_connected(graph: PoseGraph) -> None:
+def _require_connected(graph: PoseGraph, roots: np.ndarray | None = None) -> None:
     """Chordal relaxation solves for all rotations at once: it needs one connected graph
     (gtsam's lago used to fail with `IndexError: map::at` on a disconnected one).
+
+    Args:
+        graph: the pose graph.
+        roots: `component_roots(graph)` when known (`FactorIndex.roots`).
 
     Raises:
         GraphError: the edges leave the vertices in more than one part.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    n = graph.n_vertices
-    adj = coo_matrix((np.ones(len(graph.edge_a)), (graph.edge_a, graph.edge_b)), shape=(n, n))
-    parts, label = connected_components(adj, directed=False)
-    if parts > 1:
-        other = int(np.flatnonzero(label != label[0])[0])
+    if roots is None:
+        roots = component_roots(graph)
+    if len(roots) > 1:
+        # roots are the first vertex of each part, increasing: roots[1] is the first vertex
+        # outside the part of vertex 0.
         raise GraphError(
-            f"chordal initialisation needs a connected graph; the edges leave {n} vertices in "
-            f"{parts} parts (vertex {graph.key(0)} and vertex {graph.key(other)} are not "
-            "linked): use --init file or --init odometry"
+            f"chordal initialisation needs a connected graph; the edges leave "
+            f"{graph.n_vertices} vertices in {len(roots)} parts (vertex {graph.key(0)} and "
+            f"vertex {graph.key(int(roots[1]))} are not linked): use --init file or --init "
+            "odometry"
         )
