@@ -4,9 +4,10 @@ GPS fusion on KITTI 00. Prints ONE JSON object.
 1. standard: each file in $FABSLAM_DATA/posegraphs through the whole `fabslam optimize`
    (cli.main in-process: read, initialise, LM, write) against gtsam directly (gtsam.readG2o,
    the same gauge prior, the same gtsam initialiser, LM with default parameters), alternated
-   in one run; the ratio of the medians is reported. Known optima: manhattanOlson3500 chi2
-   146.1, parking-garage 2x error 1.268; the others are checked against gtsam's own LM result
-   from the same start.
+   in one run; the ratio of the medians is reported (where our automatic start takes the
+   Cauchy restart, MIT, against gtsam on that path, `_gtsam_restart`). Known optima:
+   manhattanOlson3500 chi2 146.1, parking-garage 2x error 1.268; the others are checked
+   against gtsam's own LM result from the same start.
 2. outliers: the families of OUTLIER_FAMILIES (g2o graphs cut to 2,500 poses, a generated
    torus) plus random or clustered (groups of 5 consistent) wrong closures
    (`backend.graph.outliers`) making 50 % and 80 % of all loops wrong, one case per
@@ -102,6 +103,47 @@ def _gtsam_direct(path: Path, out: Path, is3d: bool, init: str) -> tuple[float, 
     return time.perf_counter() - t0, fg.error(result), opt.iterations()
 
 
+def _gtsam_restart(path: Path, out: Path, is3d: bool) -> tuple[float, float, int]:
+    """gtsam alone on the path `optimize`'s Cauchy restart takes (MIT: the optimum 20.60 that
+    the chordal and file starts miss): readG2o, the gauge prior on vertex 0, LM with a
+    Cauchy kernel (CAUCHY_K) on the loops (edges between non-consecutive ids) from the file
+    poses (the odometry chaining of the files where the restart is taken: MIT's file and
+    odometry costs agree to 1e-6), then plain LM from there, writeG2o. What a gtsam user who
+    knows which start the graph needs would run; the baseline of "auto" when our automatic
+    start took the restart. Returns time, error, iterations of the plain LM."""
+    from backend.graph.optimize import CAUCHY_K
+
+    t0 = time.perf_counter()
+    fg, values = gtsam.readG2o(str(path), is3d)
+    first = min(values.keys())
+    if is3d:
+        gauge = gtsam.PriorFactorPose3(
+            first, values.atPose3(first), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+        )
+    else:
+        gauge = gtsam.PriorFactorPose2(
+            first, values.atPose2(first), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)
+        )
+    cauchy = gtsam.noiseModel.mEstimator.Cauchy.Create(CAUCHY_K)
+    robust = gtsam.NonlinearFactorGraph()
+    for i in range(fg.size()):
+        f = fg.at(i)
+        a, b = f.keys()
+        if abs(a - b) == 1:
+            robust.add(f)
+        else:
+            model = gtsam.noiseModel.Robust.Create(cauchy, f.noiseModel())
+            robust.add(type(f)(a, b, f.measured(), model))
+    fg.add(gauge)
+    robust.add(gauge)
+    params = gtsam.LevenbergMarquardtParams()
+    start = gtsam.LevenbergMarquardtOptimizer(robust, values, params).optimize()
+    opt = gtsam.LevenbergMarquardtOptimizer(fg, start, params)
+    result = opt.optimize()
+    gtsam.writeG2o(fg, result, str(out))
+    return time.perf_counter() - t0, fg.error(result), opt.iterations()
+
+
 def _fabslam(path: Path, out: Path, init: str) -> tuple[float, dict]:
     buf = io.StringIO()
     t0 = time.perf_counter()
@@ -114,9 +156,11 @@ def _fabslam(path: Path, out: Path, init: str) -> tuple[float, dict]:
 
 
 # Which bare-gtsam run each of our starts is timed against: gtsam has no odometry start and
-# no automatic choice; "auto" is compared with gtsam's chordal start (the one that reaches the
-# optimum on every file, what a user who knows gtsam would pick), "odometry" with the file
-# start (the same work: LM from poses given in Python).
+# no automatic choice; "auto" is compared with gtsam's chordal start (what a user who knows
+# gtsam would pick), or, on a graph where our automatic start took the Cauchy restart because
+# the chordal optimum failed the chi2 test (MIT), with `_gtsam_restart` (the run that reaches
+# the optimum there; the ratio against the chordal start is reported beside it); "odometry"
+# with the file start (the same work: LM from poses given in Python).
 BASELINE_OF = {"auto": "chordal", "chordal": "chordal", "file": "file", "odometry": "file"}
 # Final errors within this relative distance count as the same optimum (LM stops at a
 # relative decrease of 1e-5 per iteration, so two runs to one optimum agree to about that).
@@ -141,12 +185,22 @@ def standard(repeats: int, names: list[str] | None = None) -> dict:
             base: dict[str, list[float]] = {"file": [], "chordal": []}
             reps: dict[str, dict] = {}
             berr: dict[str, tuple[float, int]] = {}
+            # One untimed run first: it says whether the automatic start takes the restart
+            # (then bare gtsam is also timed on that path) and warms the caches of both.
+            _gtsam_direct(path, tmp / "gtsam.g2o", is3d, "chordal")
+            restart = "restart" in _fabslam(path, tmp / "out.g2o", "auto")[1]["init_used"]
+            if restart:
+                base["restart"] = []
             # Alternated in one loop so that both see the same load on the shared machine.
             for _ in range(repeats):
                 for init in ("file", "chordal"):
                     bt, e, its = _gtsam_direct(path, tmp / "gtsam.g2o", is3d, init)
                     base[init].append(bt)
                     berr[init] = (e, its)
+                if restart:
+                    bt, e, its = _gtsam_restart(path, tmp / "gtsam.g2o", is3d)
+                    base["restart"].append(bt)
+                    berr["restart"] = (e, its)
                 for init in BASELINE_OF:
                     dt, rep = _fabslam(path, tmp / "out.g2o", init)
                     ours[init].append(dt)
@@ -164,7 +218,7 @@ def standard(repeats: int, names: list[str] | None = None) -> dict:
                 },
             }
             for init, rep in reps.items():
-                ref = BASELINE_OF[init]
+                ref = "restart" if init == "auto" and restart else BASELINE_OF[init]
                 ratio = statistics.median(ours[init]) / statistics.median(base[ref])
                 entry[init] = {
                     "init_used": rep["init_used"],
@@ -176,6 +230,10 @@ def standard(repeats: int, names: list[str] | None = None) -> dict:
                     "time_ratio_vs": f"gtsam {ref}",
                     "time_target_met": ratio <= TIME_TARGET,
                 }
+                if ref != BASELINE_OF[init]:
+                    entry[init]["time_ratio_vs_gtsam_chordal"] = statistics.median(
+                        ours[init]
+                    ) / statistics.median(base[BASELINE_OF[init]])
             best = min(reps[k]["final_gtsam_error"] for k in ("file", "odometry", "chordal"))
             known = KNOWN_CHI2.get(name)
             # The optimum: the lowest cost any run reached (gtsam's or ours, any start) or the
