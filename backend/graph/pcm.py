@@ -41,7 +41,6 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 from backend.graph.posegraph import (
     PoseGraph,
@@ -301,6 +300,8 @@ def _local_pairs(
 ) -> np.ndarray:
     """(K, 2) index pairs (u < v) of loops on the same chain pair with |pa_u - pa_v| <= window
     and |pb_u - pb_v| <= window."""
+    from scipy.spatial import cKDTree  # imported here: `optimize` without PCM never needs it
+
     groups: dict[tuple[int, int], list[int]] = {}
     for idx, key in enumerate(zip(ca.tolist(), cb.tolist(), strict=True)):
         groups.setdefault(key, []).append(idx)

@@ -9,9 +9,12 @@ the file edge (see `fabslam.core.poses_io`).
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from fabslam.core.errors import TrajectoryError
+
+# scipy.spatial.transform is imported in the functions that use it: importing it costs more
+# than a 2-D `fabslam optimize` (scipy.spatial pulls in scipy.linalg and qhull), which
+# never calls them.
 
 # Orthonormality tolerance for rotations read from text files: KITTI pose files carry 6-9
 # significant digits, so |R^T R - I| reaches ~1e-6; 1e-4 still rejects anything not a rotation.
@@ -147,6 +150,8 @@ def check_poses(T: np.ndarray, what: str = "poses") -> np.ndarray:
 
 def quat_wxyz_from_R(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4), w first, w >= 0."""
+    from scipy.spatial.transform import Rotation
+
     q_xyzw = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()
     q = np.concatenate([q_xyzw[..., 3:], q_xyzw[..., :3]], axis=-1)
     return np.where(q[..., :1] < 0, -q, q)
@@ -154,17 +159,23 @@ def quat_wxyz_from_R(R: np.ndarray) -> np.ndarray:
 
 def R_from_quat_wxyz(q: np.ndarray) -> np.ndarray:
     """Quaternions (..., 4), w first (normalised here) -> rotation matrices (..., 3, 3)."""
+    from scipy.spatial.transform import Rotation
+
     q = np.asarray(q, dtype=np.float64)
     return Rotation.from_quat(np.concatenate([q[..., 1:], q[..., :1]], axis=-1)).as_matrix()
 
 
 def so3_exp(w: np.ndarray) -> np.ndarray:
     """Rotation vectors (..., 3) in rad -> rotation matrices (..., 3, 3)."""
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_rotvec(np.asarray(w, dtype=np.float64)).as_matrix()
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) -> rotation vectors (..., 3) in rad."""
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec()
 
 
@@ -189,6 +200,8 @@ def interpolate_poses(t_key: np.ndarray, T_w_key: np.ndarray, t_query: np.ndarra
     if np.any(np.diff(t_key) <= 0):
         raise TrajectoryError("interpolate_poses: key times must be strictly increasing")
     tq = np.clip(t_query, t_key[0], t_key[-1])
+    from scipy.spatial.transform import Rotation, Slerp
+
     rot = Slerp(t_key, Rotation.from_matrix(T_w_key[:, :3, :3]))(tq).as_matrix()
     trans = np.stack([np.interp(tq, t_key, T_w_key[:, i, 3]) for i in range(3)], axis=-1)
     return make_pose(rot, trans)
