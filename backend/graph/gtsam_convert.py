@@ -16,6 +16,7 @@ types, kept in one module so that gtsam stays behind it.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -197,40 +198,30 @@ def _noise_models(
     info: np.ndarray,
     robust: gtsam.noiseModel.mEstimator.Base | None,
     robust_mask: np.ndarray | None,
+    diagonal: bool = False,
 ) -> list:
-    """One Gaussian noise model per distinct information matrix (benchmark files repeat a few
-    matrices thousands of times; a dict on the matrix bytes finds them faster than np.unique),
-    wrapped in `robust` where `robust_mask` is set; (M,) list."""
-    plain = _NoiseCache(None)
-    info_t = _transposed(info)
-    models = [plain.column_major(i) for i in info_t]
+    """One Gaussian noise model per distinct information matrix of `info` (M, d, d)
+    (benchmark files repeat a few matrices thousands of times; a dict on the matrix bytes
+    finds them faster than np.unique), wrapped in `robust` where `robust_mask` is set; (M,)
+    list. `diagonal`: the diagonal models with the marginal standard deviations of `info`
+    (the models gtsam's lago accepts), made from the precision vectors directly: the same
+    models as gtsam's "smart" `Information` of the diagonal matrices."""
+    if diagonal:
+        sigma = np.sqrt(np.diagonal(np.linalg.inv(info), axis1=1, axis2=2))
+        rows = np.ascontiguousarray(1.0 / sigma**2)
+    else:
+        rows = _transposed(info)
+
+    def maker(cache: _NoiseCache) -> Callable[[np.ndarray], gtsam.noiseModel.Base]:
+        return cache.precisions if diagonal else cache.column_major
+
+    make = maker(_NoiseCache(None))
+    models = [make(r) for r in rows]
     if robust is None or robust_mask is None or not robust_mask.any():
         return models
-    robustified = _NoiseCache(robust)
+    make_robust = maker(_NoiseCache(robust))
     flags = robust_mask.tolist()
-    return [robustified.column_major(i) if r else n
-            for i, n, r in zip(info_t, models, flags, strict=True)]
-
-
-def _diagonal_models(
-    info: np.ndarray,
-    robust: gtsam.noiseModel.mEstimator.Base | None,
-    robust_mask: np.ndarray | None,
-) -> list:
-    """(M,) diagonal Gaussian noise models with the marginal standard deviations of `info`
-    (M, d, d) (the models gtsam's lago accepts), wrapped in `robust` where `robust_mask` is
-    set. Made from the precision vectors directly: the same models as gtsam's "smart"
-    `Information` of the diagonal matrices, without building and scanning those."""
-    sigma = np.sqrt(np.diagonal(np.linalg.inv(info), axis1=1, axis2=2))
-    precisions = np.ascontiguousarray(1.0 / sigma**2)
-    plain = _NoiseCache(None)
-    models = [plain.precisions(p) for p in precisions]
-    if robust is None or robust_mask is None or not robust_mask.any():
-        return models
-    robustified = _NoiseCache(robust)
-    flags = robust_mask.tolist()
-    return [robustified.precisions(p) if r else n
-            for p, n, r in zip(precisions, models, flags, strict=True)]
+    return [make_robust(r) if f else n for r, n, f in zip(rows, models, flags, strict=True)]
 
 
 def build_factor_graph(
@@ -280,9 +271,9 @@ def build_factor_graph(
     between: Any = gtsam.BetweenFactorPose2 if planar else gtsam.BetweenFactorPose3
     prior: Any = gtsam.PriorFactorPose2 if planar else gtsam.PriorFactorPose3
     add = fg.add
-    models = _diagonal_models if diagonal else _noise_models
-    noises = models(
-        graph.information[rows], robust, robust_mask[rows] if robust is not None else None
+    noises = _noise_models(
+        graph.information[rows], robust, robust_mask[rows] if robust is not None else None,
+        diagonal,
     )
     ka = key_array[graph.edge_a[rows]].tolist()
     kb = key_array[graph.edge_b[rows]].tolist()
