@@ -20,6 +20,7 @@ from backend.graph.gtsam_convert import (
     initial_T_enu_w,
     pose3,
 )
+from backend.graph.optimize.lm import _problem_error
 from backend.graph.optimize.records import INIT_CHOICES, InitKind
 from backend.graph.posegraph import PoseGraph, edge_costs, odometry_poses
 from fabslam.core.errors import ConfigError, GraphError
@@ -56,16 +57,18 @@ def choose_start(
 
     "auto" evaluates the file poses, odometry chaining and the chordal relaxation (gtsam lago
     for 2-D, InitializePose3 for 3-D) and starts from the one with the lowest cost. The costs
-    are computed in numpy from the poses (`edge_costs`), so only the chosen start is turned
-    into gtsam values. Why the lowest cost: the chordal start is a global estimate, the file
-    and odometry starts are local; a start with a lower cost is closer to the optimum's basin
-    on every shared benchmark graph (benchmarks/posegraph.py measures the final error from
-    each start beside it), and a file that is already optimised keeps its own poses. When the
-    chordal relaxation fails (e.g. a graph the initialiser cannot handle) the remaining
-    candidates are used and the failure is noted. A forced chordal start that cannot be made
-    (a disconnected graph) is a `GraphError`: the user asked for it, and the message names
-    the parts and the other starts. `extra` adds candidates (name -> values of
-    every vertex), e.g. the Cauchy estimate of the PCM residual rounds.
+    of the file and odometry poses are computed in numpy (`edge_costs`), so only the chosen
+    start is turned into gtsam values; the chordal start, gtsam values already, is costed on
+    `fg` itself when that holds just the graph's Gaussian edges and the gauge. Why the lowest
+    cost: the chordal start is a global estimate, the file and odometry starts are local; a
+    start with a lower cost is closer to the optimum's basin on every shared benchmark graph
+    (benchmarks/posegraph.py measures the final error from each start beside it), and a file
+    that is already optimised keeps its own poses. When the chordal relaxation fails (e.g. a
+    graph the initialiser cannot handle) the remaining candidates are used and the failure is
+    noted. A forced chordal start that cannot be made (a disconnected graph) is a
+    `GraphError`: the user asked for it, and the message names the parts and the other
+    starts. `extra` adds candidates (name -> values of every vertex), e.g. the Cauchy
+    estimate of the PCM residual rounds.
     """
     if mode not in INIT_CHOICES:
         raise ConfigError(f"init must be one of {INIT_CHOICES}, found {mode!r}")
@@ -88,6 +91,9 @@ def choose_start(
                 logger.info("chordal start skipped: %s; started from the best other start",
                             " ".join(str(exc).split("\n\n")[0].split()))
                 continue
+            if _costs_in_gtsam(graph, index):
+                errors[cand] = _problem_error(fg, index, chordal_values)
+                continue
             poses[cand] = extract_poses(graph, chordal_values, index.keys)
         elif cand == "odometry":
             if not graph.kind_mask("odometry").any():
@@ -101,11 +107,11 @@ def choose_start(
     for cand, vals in extra_values.items():
         poses[cand] = extract_poses(graph, vals, index.keys)
         errors[cand] = float(np.sum(edge_costs(graph, poses[cand])))
-    if not poses:
+    if not errors:
         poses["file"] = graph.T_w_x
         errors["file"] = float(np.sum(edge_costs(graph, graph.T_w_x)))
     finite = {c: e for c, e in errors.items() if math.isfinite(e)}
-    used = min(finite, key=lambda c: finite[c]) if finite else next(iter(poses))
+    used = min(finite, key=lambda c: finite[c]) if finite else next(iter(errors))
     values = (chordal_values if used == "chordal" and chordal_values is not None
               else build_values(graph, poses[used]))
     if graph.gps is not None:
@@ -117,6 +123,14 @@ def choose_start(
             ", ".join(f"{c} {e:.6g}" for c, e in errors.items()),
         )
     return Start(values, used, errors, tuple(notes))
+
+
+def _costs_in_gtsam(graph: PoseGraph, index: FactorIndex) -> bool:
+    """The factor graph of `index` holds each of the graph's edges once, Gaussian, plus the
+    gauge and nothing else: its error without the gauge is the candidates' cost (the same
+    0.5 chi2 as `edge_costs`, to rounding), without turning values back into poses."""
+    return index.plain and len(index.edge_rows) == graph.n_edges + len(index.gauge) and bool(
+        np.array_equal(index.edge_rows[: graph.n_edges], np.arange(graph.n_edges)))
 
 
 def initial_values(graph: PoseGraph, mode: InitKind) -> gtsam.Values:
