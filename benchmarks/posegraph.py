@@ -4,7 +4,8 @@ GPS fusion on KITTI 00. Prints ONE JSON object.
 1. standard: each file in $FABSLAM_DATA/posegraphs through the whole `fabslam optimize`
    (cli.main in-process: read, initialise, LM, write) against gtsam directly (gtsam.readG2o,
    the same gauge prior, the same gtsam initialiser, LM with default parameters), alternated
-   in one run; the ratio of the medians is reported (where our automatic start takes the
+   in one run, in CPU seconds of the process (`--clock wall`: wall seconds); the ratio of
+   the medians is reported (where our automatic start takes the
    Cauchy restart, MIT, against gtsam on that path, `_gtsam_restart`). Known optima:
    manhattanOlson3500 chi2 146.1, parking-garage 2x error 1.268; the others are checked
    against gtsam's own LM result from the same start.
@@ -19,6 +20,7 @@ GPS fusion on KITTI 00. Prints ONE JSON object.
    of the result against the ground truth.
 
 Usage: .venv/bin/python benchmarks/posegraph.py [--repeats N] [--only PART] [--seeds S ...]
+       [--graphs NAME ...] [--clock cpu|wall]
 """
 
 from __future__ import annotations
@@ -65,7 +67,7 @@ def _gtsam_direct(path: Path, out: Path, is3d: bool, init: str) -> tuple[float, 
     Written as lean as gtsam allows: lago gets readG2o's own graph when its noise models are
     diagonal (gtsam's "smart" models are, for a diagonal information matrix) and otherwise a
     copy with each factor's diagonal sigmas, the one conversion lago requires."""
-    t0 = time.perf_counter()
+    t0 = CLOCK[0]()
     fg, values = gtsam.readG2o(str(path), is3d)
     first = min(values.keys())
     if is3d:
@@ -100,7 +102,7 @@ def _gtsam_direct(path: Path, out: Path, is3d: bool, init: str) -> tuple[float, 
     opt = gtsam.LevenbergMarquardtOptimizer(fg, values, gtsam.LevenbergMarquardtParams())
     result = opt.optimize()
     gtsam.writeG2o(fg, result, str(out))
-    return time.perf_counter() - t0, fg.error(result), opt.iterations()
+    return CLOCK[0]() - t0, fg.error(result), opt.iterations()
 
 
 def _gtsam_restart(path: Path, out: Path, is3d: bool) -> tuple[float, float, int]:
@@ -113,7 +115,7 @@ def _gtsam_restart(path: Path, out: Path, is3d: bool) -> tuple[float, float, int
     start took the restart. Returns time, error, iterations of the plain LM."""
     from backend.graph.optimize import CAUCHY_K
 
-    t0 = time.perf_counter()
+    t0 = CLOCK[0]()
     fg, values = gtsam.readG2o(str(path), is3d)
     first = min(values.keys())
     if is3d:
@@ -141,15 +143,15 @@ def _gtsam_restart(path: Path, out: Path, is3d: bool) -> tuple[float, float, int
     opt = gtsam.LevenbergMarquardtOptimizer(fg, start, params)
     result = opt.optimize()
     gtsam.writeG2o(fg, result, str(out))
-    return time.perf_counter() - t0, fg.error(result), opt.iterations()
+    return CLOCK[0]() - t0, fg.error(result), opt.iterations()
 
 
 def _fabslam(path: Path, out: Path, init: str) -> tuple[float, dict]:
     buf = io.StringIO()
-    t0 = time.perf_counter()
+    t0 = CLOCK[0]()
     with contextlib.redirect_stdout(buf):
         code = cli.main(["-q", "optimize", str(path), "--out", str(out), "--init", init])
-    dt = time.perf_counter() - t0
+    dt = CLOCK[0]() - t0
     if code != 0:
         raise RuntimeError(f"fabslam optimize {path} exited {code}")
     return dt, json.loads(buf.getvalue())
@@ -168,6 +170,11 @@ SAME_OPTIMUM_RTOL = 1e-4
 # The start `optimize` picks may end at most this much above the best start's final error.
 START_TOL = 0.005
 TIME_TARGET = 1.1
+# The clock of the speed comparison (`--clock`): CPU seconds of this process by default (all
+# its threads, gtsam's included), which the other work on a shared machine inflates far less
+# than wall time (at load 20 on 2 cores wall-time ratios of one case wandered 0.7-1.8).
+CLOCKS = {"cpu": time.process_time, "wall": time.perf_counter}
+CLOCK = [time.process_time]
 
 
 def standard(repeats: int, names: list[str] | None = None) -> dict:
@@ -252,6 +259,7 @@ def standard(repeats: int, names: list[str] | None = None) -> dict:
             out[name] = entry
     ratios = [e[k]["time_ratio"] for e in out.values() if "auto" in e for k in BASELINE_OF]
     out["time_ratio_max"] = max(ratios, default=float("nan"))
+    out["clock"] = next(k for k, v in CLOCKS.items() if v is CLOCK[0])
     return out
 
 
@@ -688,6 +696,8 @@ def main() -> None:
     parser.add_argument("--only", choices=("standard", "outliers", "gps", "gps_sessions"),
                         action="append")
     parser.add_argument("--graphs", nargs="*", help="standard: only these files")
+    parser.add_argument("--clock", choices=tuple(CLOCKS), default="cpu",
+                        help="standard: time ours and bare gtsam in CPU or wall seconds")
     parser.add_argument("--families", nargs="*", help="outliers: only these families")
     parser.add_argument("--no-baselines", action="store_true", help="outliers: ours only")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0],
@@ -696,6 +706,7 @@ def main() -> None:
     parts = args.only or ["standard", "outliers", "gps", "gps_sessions"]
     result = {}
     if "standard" in parts:
+        CLOCK[0] = CLOCKS[args.clock]
         result["standard"] = standard(args.repeats, args.graphs)
     if "outliers" in parts:
         result["outliers"] = outliers(
