@@ -159,8 +159,6 @@ def test_pycolmap_only_in_backend_refine() -> None:
 # A module this long holds several jobs unless its docstring says why it is one piece.
 MAX_LINES = 550
 COHESION_MARKER = "Cohesion"
-# Split/noted by the issue 13/11 branches; the integrator removes them from this list.
-PENDING_COHESION = ("backend/graph/optimize.py",)
 
 
 def _long_modules_without_cohesion_note(root: Path, max_lines: int = MAX_LINES) -> list[str]:
@@ -179,7 +177,7 @@ def _long_modules_without_cohesion_note(root: Path, max_lines: int = MAX_LINES) 
 
 
 def test_long_modules_say_why_they_are_one_piece() -> None:
-    bad = [p for p in _long_modules_without_cohesion_note(ROOT) if p not in PENDING_COHESION]
+    bad = _long_modules_without_cohesion_note(ROOT)
     assert bad == [], f"over {MAX_LINES} lines without a 'Cohesion' note in the docstring: {bad}"
 
 
