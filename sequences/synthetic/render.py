@@ -250,8 +250,13 @@ def _flat_index(cols: _Columns, H: int, cy: float, fy: float) -> np.ndarray:
         # pixel row v is above record k's top iff v < cy + fy * lo_k
         vk = np.clip(np.ceil(cy + fy * cols.lo[k, ok].astype(np.float64)), 0, H).astype(np.int64)
         D[vk, ok] += C
-    base = (cols.n_rec * C + np.arange(C)).astype(np.int32)
-    return base[None, :] - np.cumsum(D[:H], axis=0, dtype=np.int32)
+    # the running sum row by row: numpy's cumsum along axis 0 walks each column with a
+    # row stride, five times slower here (1.8 vs 0.34 ms for 288 x 1920); same integers
+    flat = np.empty((H, C), np.int32)
+    np.subtract((cols.n_rec * C + np.arange(C)).astype(np.int32), D[0], out=flat[0])
+    for v in range(1, H):
+        np.subtract(flat[v - 1], D[v], out=flat[v])
+    return flat
 
 
 def _camera_columns(
@@ -414,7 +419,10 @@ def render_stereo(
     zg = _ground_depth(yn, cam_h)
     facade = tp < zg[:, None]
     map_x = np.take(U, flat)
-    map_y = np.take(A0, flat) + yn[:, None] * np.take(Bm, flat)
+    # in place, in the same float32 operations as A0 + yn Bm (the images stay identical)
+    map_y = np.take(Bm, flat)
+    map_y *= yn[:, None]
+    map_y += np.take(A0, flat)
     albedo = cv2.remap(town.atlas.image, map_x, map_y, cv2.INTER_LINEAR,
                        borderMode=cv2.BORDER_REPLICATE) * np.take(shade, flat)
     depth = np.where(facade, tp, np.float32(0.0))
@@ -428,7 +436,12 @@ def render_stereo(
     # haze: blend towards the horizon sky with weight depth / (depth + haze_m); sky has depth 0
     hm = np.float32(conditions.haze_m)
     haze_tone = np.float32(conditions.sky * 0.85)
-    img = haze_tone + (albedo - haze_tone) * (hm / (depth + hm))
+    # haze_tone + (albedo - haze_tone) * (hm / (depth + hm)), in place
+    img = depth + hm
+    np.divide(hm, img, out=img)
+    albedo -= haze_tone
+    img *= albedo
+    img += haze_tone
     lut = np.clip(255.0 * np.linspace(0.0, 1.0, 256) ** (1.0 / conditions.gamma) + 0.5, 0,
                   255).astype(np.uint8)
     out: list[np.ndarray | None] = [None, None]
