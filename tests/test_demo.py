@@ -93,3 +93,68 @@ def test_demo_bad_arguments_exit_2() -> None:
         with pytest.raises(SystemExit) as exc:
             main(argv)
         assert exc.value.code == 2
+
+
+def _tiny_vocabulary(monkeypatch) -> None:
+    """A vocabulary recipe small enough for a test: 20 training images, 200 words."""
+    import fabslam.app.demo as demo
+
+    monkeypatch.setattr(demo, "TRAIN_FRAMES", 60)
+    monkeypatch.setattr(demo, "VOCABULARY_WORDS", 200)
+
+
+@pytest.mark.slow
+def test_vocabulary_made_beside_the_town_is_the_one_made_alone(tmp_path: Path,
+                                                               monkeypatch) -> None:
+    import numpy as np
+
+    from appearance.vocabulary import load_vocabulary
+    from fabslam.app.demo import _town_and_vocabulary
+    from fabslam.core.progress import no_progress_factory
+
+    _tiny_vocabulary(monkeypatch)
+    town, config = demo_town(0, 1, 20, 480, 144), RunConfig()
+    words = {}
+    for workers in (2, 1):  # 2: side by side with the town; 1: one after the other
+        plan = plan_demo(tmp_path, town, config, tmp_path / f"cache{workers}")
+        assert plan.render_town and plan.train_vocabulary
+        town_dir, vocab, _, _ = _town_and_vocabulary(plan, town, config, no_progress_factory,
+                                                     workers)
+        assert (town_dir / "synth.json").is_file()
+        words[workers] = load_vocabulary(plan.vocab_path).words
+        assert np.array_equal(vocab.words, words[workers])
+    assert np.array_equal(words[2], words[1])
+
+
+def test_a_failing_town_stops_the_vocabulary_beside_it(tmp_path: Path, monkeypatch) -> None:
+    import threading
+
+    import fabslam.app.demo as demo
+    from fabslam.core.errors import DatasetError
+    from fabslam.core.progress import no_progress_factory
+
+    calls: list[int] = []
+    started = threading.Event()
+
+    def endless_vocabulary(path, train, features, seed, progress, workers=2):
+        k = 0
+        while True:  # stops only when its progress callback raises
+            started.set()
+            calls.append(k)
+            progress(k, k + 1, "images")
+            k += 1
+            threading.Event().wait(0.001)
+
+    def failing_town(out, config, progress=None, workers=2, force=False):
+        started.wait(10.0)
+        raise DatasetError(f"{out}: cannot write image")
+
+    monkeypatch.setattr(demo, "demo_vocabulary", endless_vocabulary)
+    monkeypatch.setattr(demo, "ensure_town", failing_town)
+    town, config = demo_town(0, 1, 20, 480, 144), RunConfig()
+    plan = plan_demo(tmp_path, town, config, tmp_path / "cache")
+    with pytest.raises(DatasetError, match="cannot write image"):
+        demo._town_and_vocabulary(plan, town, config, no_progress_factory, 2)
+    n = len(calls)
+    threading.Event().wait(0.05)
+    assert n >= 1 and len(calls) == n  # the vocabulary thread has stopped

@@ -34,8 +34,11 @@ import json
 import logging
 import multiprocessing
 import os
+import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Generator
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from contextlib import closing
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -70,6 +73,7 @@ from fabslam.core.errors import FabslamError, MapError
 from fabslam.core.jsonutil import dumps
 from fabslam.core.progress import Progress, ProgressFactory, no_progress
 from sequences import open_sequence
+from sequences.base import Sequence
 from sequences.synthetic.config import FORMAT_VERSION
 from sequences.synthetic.generate import (
     TownConfig,
@@ -268,11 +272,8 @@ def run_demo(
     check_output_dir(out_dir, "demo", _DEMO_LEGACY, force)
     t0, c0 = time.perf_counter(), _cpu_s()
     plan = plan_demo(data_dir, town, config, cache_dir)
-    town_dir = ensure_town(plan.town_dir, town, progress=progress("render town"),
-                           workers=workers)
-    t_data, c_data = time.perf_counter(), _cpu_s()
-    vocab = demo_vocabulary(plan.vocab_path, training_town(town), config.loops.features,
-                            config.seed, progress("vocabulary"), workers=workers)
+    town_dir, vocab, t_data, c_data = _town_and_vocabulary(plan, town, config, progress,
+                                                           workers)
     t_vocab, c_vocab = time.perf_counter(), _cpu_s()
     truth_path = town_dir / "places" / "truth.npy"
     truth = np.load(truth_path) if truth_path.is_file() else None
@@ -287,28 +288,18 @@ def run_demo(
         camera = None
         seq_dirs = sorted((town_dir / "sequences").iterdir())
         report["session_workers"] = session_workers(workers)
-        for seq_dir, result in zip(seq_dirs, run_sessions(seq_dirs, config, vocab, progress,
-                                                          report["session_workers"]),
-                                   strict=True):
-            seq = open_sequence(seq_dir)
-            camera = seq.camera
-            write_run(tmp / "sessions" / seq_dir.name, seq, result)
-            m = result.report["metrics"] or {}
-            c = result.report["counts"]
-            report["sessions"].append({
-                "session": seq_dir.name, "name": seq.name, "frames": c["frames"],
-                "keyframes": c["keyframes"],
-                "segments": c["segments"], "lost_frames": len(c["lost_frames"]),
-                "loops_accepted": c["loops_accepted"],
-                "ate_vo_only_m": vo_only_ate(seq, result),
-                "ate_with_loops_m": m.get("ate_rmse_m"),
-                "kitti_t_err_pct": m.get("kitti_t_err_pct"),
-                "realtime_factor": result.report["throughput"]["realtime_factor"],
-            })
-            report["sessions"][-1].update(gps_figures(seq, result, town_dir, seq_dir.name))
-            sessions.append(session_from_frontend(seq, result.vo, result.descriptors,
-                                                  result.words))
-            results.append(result)
+        runs = iter_sessions(seq_dirs, config, vocab, progress, report["session_workers"])
+        # session 0's outputs are written while the other sessions' workers still run
+        with closing(runs):
+            for seq_dir, result in zip(seq_dirs, runs, strict=True):
+                seq = open_sequence(seq_dir)
+                camera = seq.camera
+                write_run(tmp / "sessions" / seq_dir.name, seq, result)
+                report["sessions"].append(_session_summary(seq, result, town_dir,
+                                                           seq_dir.name))
+                sessions.append(session_from_frontend(seq, result.vo, result.descriptors,
+                                                      result.words))
+                results.append(result)
         t_runs, c_runs = time.perf_counter(), _cpu_s()
         if not isinstance(camera, StereoCamera):
             raise MapError(f"{town_dir}: no stereo sequences to build the demo map from")
@@ -320,22 +311,27 @@ def run_demo(
         place_trace: list = list(results[0].place_trace)
         if len(sessions) > 1:
             smap, _ = join_sessions(smap, sessions[1:], camera, vocab, config, place_trace)
-        save_map(tmp / "map", smap)
-        exported = export_map(smap, tmp / "export")
+        # the map's zip files (zlib, which releases the GIL) are written beside the export
+        # and the evaluation (3.5 of the map step's 11 s CPU, profiled)
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="save-map") as side:
+            saved = side.submit(save_map, tmp / "map", smap)
+            exported = export_map(smap, tmp / "export")
+            report["map"] = {"components": exported["components"],
+                             "closures": exported["closures"],
+                             "metrics": exported["metrics"],
+                             "closure_correctness": closure_correctness(smap)}
+            if truth is not None:
+                pr = place_recognition_pr(smap, place_trace, truth)
+                (tmp / "plots").mkdir()
+                plot_precision_recall(tmp / "plots" / "precision_recall.png", pr.pop("curves"),
+                                      title="FAB-MAP on keyframes vs town place truth")
+                report["place_recognition"] = pr
+                report["map"]["inter_session_recall"] = closure_recall(smap, truth)
+            else:
+                report["skipped"].append("place recognition PR: no places/truth.npy in the "
+                                         "town")
+            saved.result()
         t_map, c_map = time.perf_counter(), _cpu_s()
-        report["map"] = {"components": exported["components"],
-                         "closures": exported["closures"],
-                         "metrics": exported["metrics"],
-                         "closure_correctness": closure_correctness(smap)}
-        if truth is not None:
-            pr = place_recognition_pr(smap, place_trace, truth)
-            (tmp / "plots").mkdir()
-            plot_precision_recall(tmp / "plots" / "precision_recall.png", pr.pop("curves"),
-                                  title="FAB-MAP on keyframes vs town place truth")
-            report["place_recognition"] = pr
-            report["map"]["inter_session_recall"] = closure_recall(smap, truth)
-        else:
-            report["skipped"].append("place recognition PR: no places/truth.npy in the town")
         report["timings_s"] = {"data": t_data - t0, "vocabulary": t_vocab - t_data,
                                "runs": t_runs - t_vocab, "map": t_map - t_runs,
                                "total": time.perf_counter() - t0}
@@ -346,6 +342,75 @@ def run_demo(
                            "total": _cpu_s() - c0}
         write_text_atomic(tmp / "report.json", dumps(report))
     return report
+
+
+class _CancelledError(Exception):
+    """The town failed or was interrupted: the vocabulary made beside it stops."""
+
+
+def _town_and_vocabulary(
+    plan: DemoPlan, town: TownConfig, config: RunConfig, progress: ProgressFactory,
+    workers: int,
+) -> tuple[Path, Vocabulary, float, float]:
+    """The demo town and its vocabulary, made side by side when both are to be made.
+
+    The vocabulary (training town, its cam0 images, descriptors, k-means) depends on nothing
+    of the demo town, so it runs in a thread beside the town's render threads: the town's
+    single-threaded parts (building, planning the drives) and the render threads' Python
+    parts leave a core idle that the vocabulary fills. The vocabulary is the one made alone
+    (same images, descriptors and seeded k-means; `tests/test_demo.py`).
+
+    Returns:
+        The town folder, the vocabulary, and the wall and CPU clocks when the town was done.
+    """
+    train = training_town(town)
+    if not (plan.render_town and plan.train_vocabulary and workers > 1):
+        town_dir = ensure_town(plan.town_dir, town, progress=progress("render town"),
+                               workers=workers)
+        t_data, c_data = time.perf_counter(), _cpu_s()
+        vocab = demo_vocabulary(plan.vocab_path, train, config.loops.features, config.seed,
+                                progress("vocabulary"), workers=workers)
+        return town_dir, vocab, t_data, c_data
+    stop = threading.Event()
+
+    def cancellable(done: int, total: int, message: str = "") -> None:
+        if stop.is_set():
+            raise _CancelledError
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="vocabulary") as side:
+        # one render thread for the vocabulary's images: the town keeps `workers` busy
+        future = side.submit(demo_vocabulary, plan.vocab_path, train, config.loops.features,
+                             config.seed, cancellable, 1)
+        try:
+            town_dir = ensure_town(plan.town_dir, town, progress=progress("render town"),
+                                   workers=workers)
+        except BaseException:
+            stop.set()
+            raise
+        t_data, c_data = time.perf_counter(), _cpu_s()
+        bar = progress("vocabulary (made beside the town)")
+        bar(0, 1)
+        vocab = future.result()
+        bar(1, 1)
+    return town_dir, vocab, t_data, c_data
+
+
+def _session_summary(seq: Sequence, result: RunResult, town_dir: Path, name: str) -> dict:
+    """The report.json entry of one session's run (`name`: its folder, "00", ...)."""
+    m = result.report["metrics"] or {}
+    c = result.report["counts"]
+    summary = {
+        "session": name, "name": seq.name, "frames": c["frames"],
+        "keyframes": c["keyframes"],
+        "segments": c["segments"], "lost_frames": len(c["lost_frames"]),
+        "loops_accepted": c["loops_accepted"],
+        "ate_vo_only_m": vo_only_ate(seq, result),
+        "ate_with_loops_m": m.get("ate_rmse_m"),
+        "kitti_t_err_pct": m.get("kitti_t_err_pct"),
+        "realtime_factor": result.report["throughput"]["realtime_factor"],
+    }
+    summary.update(gps_figures(seq, result, town_dir, name))
+    return summary
 
 
 def session_workers(workers: int) -> int:
@@ -381,18 +446,28 @@ def _run_session(seq_dir: Path, config: RunConfig, vocab: Vocabulary,
 
 def run_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
                  progress: ProgressFactory, workers: int = 2) -> list[RunResult]:
-    """`process_sequence` of every session, `workers` at a time, results in order.
+    """`process_sequence` of every session, `workers` at a time, results in order
+    (`iter_sessions`, collected)."""
+    return list(iter_sessions(seq_dirs, config, vocab, progress, workers))
+
+
+def iter_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
+                  progress: ProgressFactory, workers: int = 2) -> Generator[RunResult]:
+    """`process_sequence` of every session, `workers` at a time, yielded in order.
 
     Sessions are independent until the map joins them, so they run in parallel: this process
     takes sessions 0, workers, 2 workers, ... (with a progress bar each), fresh worker
-    processes (spawned, so no state is shared) the others. Each result is the one a
-    sequential run gives: the runs are seeded and depend on nothing else. (Spawned workers
-    import the caller's main module again: a script calling this with workers > 1 needs the
-    usual ``if __name__ == "__main__":`` guard.)
+    processes (spawned, so no state is shared) the others. Each result is yielded as soon as
+    it and those before it are done, so the caller writes session 0's outputs while the
+    workers still run. Each result is the one a sequential run gives: the runs are seeded
+    and depend on nothing else. (Spawned workers import the caller's main module again: a
+    script calling this with workers > 1 needs the usual ``if __name__ == "__main__":``
+    guard.)
     """
     if workers <= 1 or len(seq_dirs) <= 1:
-        return [_run_session(d, config, vocab, progress(f"session {d.name}")) for d in seq_dirs]
-    results: dict[int, RunResult] = {}
+        for d in seq_dirs:
+            yield _run_session(d, config, vocab, progress(f"session {d.name}"))
+        return
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers - 1, mp_context=ctx) as pool:
         # BLAS keeps its default threads in the workers too: a single-threaded BLAS sums in
@@ -404,19 +479,19 @@ def run_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
         try:
             for k, d in enumerate(seq_dirs):
                 if k % workers == 0:
-                    results[k] = _run_session(d, config, vocab, progress(f"session {d.name}"))
-            for k, fut in futures.items():
-                bar = progress(f"session {seq_dirs[k].name} (in parallel)")
-                bar(0, 1)
-                results[k] = fut.result()
-                bar(1, 1)
+                    yield _run_session(d, config, vocab, progress(f"session {d.name}"))
+                else:
+                    bar = progress(f"session {d.name} (in parallel)")
+                    bar(0, 1)
+                    result = futures[k].result()
+                    bar(1, 1)
+                    yield result
         except BaseException:
             for fut in futures.values():
                 fut.cancel()
             raise
         finally:
             cv2.setNumThreads(threads)
-    return [results[k] for k in range(len(seq_dirs))]
 
 
 def _cpu_s() -> float:
@@ -485,6 +560,7 @@ __all__ = [
     "demo_vocabulary",
     "describe_plan",
     "expected_seconds",
+    "iter_sessions",
     "place_recognition_pr",
     "plan_demo",
     "run_demo",
