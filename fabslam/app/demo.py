@@ -6,8 +6,11 @@ folder without one, when their settings match; everything after them runs every 
 1. the demo town (2 sessions by default, no depth images: nothing here reads them);
 2. a FAB-MAP vocabulary from every third frame of a separate training town (another seed: the
    vocabulary is never learned on the images it is tested on), of which only those cam0
-   images are rendered, in memory;
-3. every session through `fabslam run` (VO, FAB-MAP, verification, PCM-robust optimisation);
+   images are rendered, in memory; made in a thread beside the town's rendering when both
+   are to be made;
+3. every session through `fabslam run` (VO, FAB-MAP, verification, PCM-robust optimisation),
+   in parallel processes when a core is free; session 0's outputs are written while the
+   others still run;
 4. all sessions into one multi-session map, exported in the common frame (the first
    session's part is its run's graph and loops, `map_from_run`: the map's first addition
    would search the same loops again);
@@ -207,9 +210,12 @@ def plan_demo(data_dir: Path, town: TownConfig, config: RunConfig,
 # first: the CPU time per step of a cold 2 x 600-frame demo on this project's 2-core machine
 # (report.json "cpu_s", 2026-12-15, load 5-20: render 78.5 s, vocabulary 17.0 s, runs 67.7 s,
 # map 9.7 s), divided by the cores each step keeps busy (render and runs 2, vocabulary about
-# 1.5, map 1) and, where it scales so, by the 1200 frames.
-RENDER_S_PER_FRAME = 0.033
+# 1.5, map 1) and, where it scales so, by the 1200 frames. The render is 5 % cheaper since
+# (render_stereo A/B in one process: 42.5 vs 44.8 ms CPU a frame), and a vocabulary made
+# beside the town (`_town_and_vocabulary`) adds its 17 s of CPU over both cores.
+RENDER_S_PER_FRAME = 0.031
 VOCAB_S = 11.0
+VOCAB_BESIDE_TOWN_S = 8.5
 RUN_S_PER_FRAME = 0.028
 MAP_S_PER_FRAME = 0.008
 
@@ -222,7 +228,7 @@ def expected_seconds(plan: DemoPlan, town: TownConfig) -> float:
     if plan.render_town:
         s += frames * RENDER_S_PER_FRAME * pixels
     if plan.train_vocabulary:
-        s += VOCAB_S * pixels
+        s += (VOCAB_BESIDE_TOWN_S if plan.render_town else VOCAB_S) * pixels
     return s
 
 
@@ -231,7 +237,8 @@ def describe_plan(plan: DemoPlan, town: TownConfig) -> str:
     steps = []
     steps.append(f"render the town ({town.n_sessions} x {town.n_frames} stereo frames)"
                  if plan.render_town else "reuse the town")
-    steps.append("train the vocabulary" if plan.train_vocabulary else "reuse the vocabulary")
+    steps.append(("train the vocabulary beside it" if plan.render_town else
+                  "train the vocabulary") if plan.train_vocabulary else "reuse the vocabulary")
     steps.append(f"run {town.n_sessions} sessions, build and evaluate the map")
     return (f"demo: {', '.join(steps)}; about {expected_seconds(plan, town):.0f} s on an idle "
             f"2-core machine (town in {plan.town_dir})")
@@ -553,6 +560,7 @@ __all__ = [
     "TRAIN_SEED_OFFSET",
     "TRAIN_STRIDE",
     "VOCABULARY_WORDS",
+    "VOCAB_BESIDE_TOWN_S",
     "VOCAB_S",
     "closure_correctness",
     "closure_recall",

@@ -439,7 +439,7 @@ def render_stereo(
     # haze_tone + (albedo - haze_tone) * (hm / (depth + hm)), in place
     img = depth + hm
     np.divide(hm, img, out=img)
-    albedo -= haze_tone
+    np.subtract(albedo, haze_tone, out=albedo)
     img *= albedo
     img += haze_tone
     lut = np.clip(255.0 * np.linspace(0.0, 1.0, 256) ** (1.0 / conditions.gamma) + 0.5, 0,
