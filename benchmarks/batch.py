@@ -34,11 +34,16 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
-def _cpu_s() -> float:
-    """CPU seconds of this process and of its waited-for children (the local cluster)."""
+def _cpu_parts() -> tuple[float, float]:
+    """CPU seconds of this process, and of its waited-for children (the local cluster)."""
     own = resource.getrusage(resource.RUSAGE_SELF)
     kids = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+    return own.ru_utime + own.ru_stime, kids.ru_utime + kids.ru_stime
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this process and of its waited-for children (the local cluster)."""
+    return sum(_cpu_parts())
 
 
 def main() -> dict:
@@ -110,9 +115,10 @@ def main() -> dict:
     wall_seq, cpu_seq = time.perf_counter() - t0, _cpu_s() - c0
     pcm_module.pcm_filter, mapjoin.optimize = real_pcm, real_opt
 
-    t0, c0 = time.perf_counter(), _cpu_s()
+    t0, (d0, k0) = time.perf_counter(), _cpu_parts()
     report = run_batch(seqs, maps["batch"], config, vocabulary=vocab, workers=args.workers)
-    wall_batch, cpu_batch = time.perf_counter() - t0, _cpu_s() - c0
+    (d1, k1) = _cpu_parts()
+    wall_batch, cpu_batch = time.perf_counter() - t0, (d1 - d0) + (k1 - k0)
     load_after = os.getloadavg()
 
     seq_map, batch_map = load_map(maps["sequential"]), load_map(maps["batch"])
@@ -139,9 +145,13 @@ def main() -> dict:
         "workers": args.workers, "cpu_count": os.cpu_count(),
         "load_average_before": list(load_before), "load_average_after": list(load_after),
         "sequential": {"wall_s": wall_seq, "cpu_s": cpu_seq},
-        "batch": {"wall_s": wall_batch, "cpu_s": cpu_batch, "report_s": report.seconds,
+        "batch": {"wall_s": wall_batch, "cpu_s": cpu_batch, "driver_cpu_s": d1 - d0,
+                  "workers_cpu_s": k1 - k0,
+                  "frontend_tasks_cpu_s": sum(b.frontend_cpu_s for b in report.sessions),
+                  "report_s": report.seconds,
                   "failures": [f.as_dict() for f in report.failures]},
         "wall_ratio_batch_over_sequential": wall_batch / wall_seq,
+        "cpu_ratio_batch_over_sequential": cpu_batch / cpu_seq,
         "same_map": not differences, "map_differences": differences,
         "accepted_closures": sum(c.accepted for c in seq_map.loops),
         "verified_closures": sum(c.verified for c in seq_map.loops),

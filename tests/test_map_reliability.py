@@ -18,7 +18,8 @@ import pytest
 
 from appearance.features import FeatureConfig, extract_descriptors
 from appearance.vocabulary import VocabularyConfig, save_vocabulary, train_vocabulary
-from backend.maps.sessions import load_map, save_map, update_map
+from backend.maps.sessions import MapReadCache, load_map, save_map, update_map
+from backend.maps.storage import _session_arrays
 from fabslam.app.multisession import join_sessions, merge_maps, session_from_sequence
 from fabslam.app.pipeline import LoopConfig, RunConfig
 from fabslam.cli.main import main
@@ -112,6 +113,69 @@ def test_adding_a_session_links_the_session_files_it_did_not_change(world, tmp_p
         assert np.array_equal(a.vo.T_kf_frame, b.vo.T_kf_frame)
         assert all(np.array_equal(x, y) for x, y in zip(a.words, b.words, strict=True))
     assert np.array_equal(loaded.graph.T_w_x, joined.graph.T_w_x)
+
+
+def _same_map_exactly(a, b) -> None:
+    """Every stored array of every session, the graph and the loops equal, to the bit."""
+    assert [s.name for s in a.sessions] == [s.name for s in b.sessions]
+    for sa, sb in zip(a.sessions, b.sessions, strict=True):
+        xa, xb = _session_arrays(sa), _session_arrays(sb)
+        assert xa.keys() == xb.keys()
+        for k in xa:
+            assert np.asarray(xa[k]).dtype == np.asarray(xb[k]).dtype, k
+            floats = np.asarray(xa[k]).dtype.kind == "f"  # points without depth are NaN
+            assert np.array_equal(xa[k], xb[k], equal_nan=floats), k
+        assert all(x.dtype == y.dtype and np.array_equal(x, y)
+                   for x, y in zip(sa.descriptors, sb.descriptors, strict=True))
+        assert sa.fingerprint == sb.fingerprint
+    assert np.array_equal(a.graph.T_w_x, b.graph.T_w_x)
+    assert a.loops == b.loops
+
+
+def test_map_read_cache_reads_only_changed_session_files_and_gives_the_same_map(
+        world, tmp_path: Path) -> None:
+    """Issue 14: a batch's joins keep the map between them (`MapReadCache`): a join reads no
+    session file it wrote itself, reads the one another writer added meanwhile, and every
+    map it works on is the one a fresh `load_map` reads, to the bit (float16 descriptors
+    included)."""
+    path = tmp_path / "map"
+    s0, s1, s2, s3 = world["sessions"][:4]
+    cache = MapReadCache()
+
+    def add(session):
+        return lambda smap: join_sessions(smap, [session], world["camera"], world["vocab"],
+                                          CONFIG)
+
+    seen = []
+
+    def add_seen(session):
+        def f(smap):
+            seen.append(smap)
+            return add(session)(smap)
+        return f
+
+    update_map(path, add_seen(s0), cache=cache)
+    assert seen == [None] and (cache.hits, cache.misses) == (0, 0)
+    fresh = load_map(path)
+    update_map(path, add_seen(s1), cache=cache)
+    assert (cache.hits, cache.misses) == (1, 0)  # session 0 not read again
+    update_map(path, add(s2))  # another writer, without the cache
+    fresh2 = load_map(path)
+    update_map(path, add_seen(s3), cache=cache)
+    assert (cache.hits, cache.misses) == (3, 1)  # sessions 0 and 1 kept, 2 read
+    _same_map_exactly(seen[1], fresh)
+    _same_map_exactly(seen[2], fresh2)  # the other writer's session is in it
+    final = load_map(path)
+    again = load_map(path, cache)
+    assert (cache.hits, cache.misses) == (7, 1)
+    _same_map_exactly(final, again)
+    # a session file rewritten (another inode): read again, not taken from the cache
+    f = path / "sessions" / "00.npz"
+    data = f.read_bytes()
+    f.unlink()
+    f.write_bytes(data)
+    _same_map_exactly(load_map(path, cache), final)
+    assert cache.misses == 2
 
 
 @pytest.mark.slow

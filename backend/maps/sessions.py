@@ -32,6 +32,7 @@ from backend.maps.records import (
 from backend.maps.storage import (
     MAP_FORMAT,
     MAP_VERSION,
+    MapReadCache,
     is_map,
     load_map,
     read_map_meta,
@@ -43,6 +44,7 @@ __all__ = [
     "MAP_FORMAT",
     "MAP_VERSION",
     "MapGpsFrame",
+    "MapReadCache",
     "Session",
     "SessionGps",
     "SessionMap",

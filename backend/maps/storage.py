@@ -119,6 +119,18 @@ def _session_arrays(s: Session) -> dict[str, Any]:
     return arrays
 
 
+def _session_from_record(arrays: dict, rec: dict, where: Path) -> Session:
+    """The session of a file's arrays and its map.json record (name, source, fingerprint,
+    GPS log name)."""
+    sess = _session_from_arrays(arrays, rec["name"], rec["source"], where)
+    fp = rec.get("fingerprint")
+    if isinstance(fp, str):
+        sess = replace(sess, fingerprint=fp)
+    if sess.gps is not None and isinstance(rec.get("gps"), dict):
+        sess = replace(sess, gps=replace(sess.gps, source=str(rec["gps"].get("source", ""))))
+    return sess
+
+
 def _session_from_arrays(a: dict, name: str, source: str, where: Path) -> Session:
     try:
         kp = _unragged(a["kp"], a["kp_off"])
@@ -340,10 +352,67 @@ def _parse_loops(path: Path) -> tuple[LoopCandidate, ...]:
     return tuple(out)
 
 
-def load_map(path: str | os.PathLike[str]) -> SessionMap:
+class MapReadCache:
+    """The sessions of a map's files as one process last read or wrote them, so that the
+    next read of the map reads only the session files that changed (a mutable cache, not a
+    record).
+
+    A session file is never rewritten in place: a write of the map hard-links the files of
+    unchanged sessions into the new version (`save_map(unchanged=...)`) and writes changed
+    or new ones as new files. A file whose identity (device, inode, size, modification time
+    in ns) and map.json record are those of a cached session therefore holds exactly that
+    session; any other (another writer's session, a replaced one) is read from disk. What
+    is cached is what `load_map` returns for the file, to the bit: sessions this process
+    wrote are cached in their stored form (`_stored_session`: appearance descriptors
+    through float16, as the file holds them), so that a map read through the cache is the
+    map `load_map` reads.
+
+    `fabslam batch` keeps one per map across its joins: each join then reads the graph,
+    the loops and no session file (at 8 sessions of `benchmarks/batch.py` a join's full
+    read took 0.7 s of CPU).
+    """
+
+    def __init__(self) -> None:
+        self._sessions: dict[tuple[Any, ...], Session] = {}
+        self._seen: dict[tuple[Any, ...], Session] = {}
+        self.hits = 0
+        self.misses = 0
+
+    @staticmethod
+    def key(file: Path, record: dict[str, Any]) -> tuple[Any, ...] | None:
+        """The identity of a session file and its record; None when the file cannot be
+        stat'ed (then it is read, and the read reports the error)."""
+        try:
+            st = os.stat(file)
+        except OSError:
+            return None
+        return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, dumps(record))
+
+    def get(self, key: tuple[Any, ...] | None) -> Session | None:
+        """The cached session of `key`, or None."""
+        sess = self._sessions.get(key) if key is not None else None
+        if sess is None:
+            self.misses += 1
+        else:
+            self.hits += 1
+        return sess
+
+    def put(self, key: tuple[Any, ...] | None, session: Session) -> None:
+        """Keep `session` as the one `key` holds (for this read; see `finish`)."""
+        if key is not None:
+            self._seen[key] = session
+
+    def finish(self) -> None:
+        """End a read: keep only the sessions of the map just read or written."""
+        self._sessions, self._seen = self._seen, {}
+
+
+def load_map(path: str | os.PathLike[str], cache: MapReadCache | None = None) -> SessionMap:
     """Read a map folder (one consistent version, even while a writer replaces it).
 
-    Leftovers of writers that died mid-write are cleaned first (and logged).
+    Leftovers of writers that died mid-write are cleaned first (and logged). With a `cache`,
+    session files it holds unchanged are not read again (`MapReadCache`); the map is the
+    same.
 
     Raises:
         MapError: not a map, another format version, or a corrupt or missing part (the
@@ -354,12 +423,14 @@ def load_map(path: str | os.PathLike[str]) -> SessionMap:
     for attempt in range(5):
         meta = read_map_meta(path)
         try:
-            smap = _load_parts(path, meta)
+            smap = _load_parts(path, meta, cache)
         except MapError:
             if attempt < 4 and _write_id(path) != meta.get("write_id"):
                 continue  # replaced while we read: read the new version
             raise
         if _write_id(path) == meta.get("write_id"):
+            if cache is not None:
+                cache.finish()
             return smap
     raise MapError(f"{path}: replaced five times while being read; try again")
 
@@ -371,7 +442,7 @@ def _write_id(path: Path) -> object:
         return None
 
 
-def _load_parts(path: Path, meta: dict) -> SessionMap:
+def _load_parts(path: Path, meta: dict, cache: MapReadCache | None = None) -> SessionMap:
     camera = camera_from_record(meta["camera"], path / "map.json")
     vocab = load_vocabulary(path / "vocabulary.npz")
     graph_path = path / "graph.npz"
@@ -388,19 +459,19 @@ def _load_parts(path: Path, meta: dict) -> SessionMap:
     sessions = []
     for rec in meta["sessions"]:
         f = path / rec["file"]
-        try:
-            with np.load(f, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error,
-                NotImplementedError) as exc:
-            raise MapError(f"{f}: corrupt or missing ({exc})") from exc
-        sess = _session_from_arrays(arrays, rec["name"], rec["source"], f)
-        fp = rec.get("fingerprint")
-        if isinstance(fp, str):
-            sess = replace(sess, fingerprint=fp)
-        if sess.gps is not None and isinstance(rec.get("gps"), dict):
-            sess = replace(sess, gps=replace(sess.gps, source=str(rec["gps"].get("source", ""))))
+        key = cache.key(f, rec) if cache is not None else None
+        sess = cache.get(key) if cache is not None else None
+        if sess is None:
+            try:
+                with np.load(f, allow_pickle=False) as z:
+                    arrays = {k: z[k] for k in z.files}
+            except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error,
+                    NotImplementedError) as exc:
+                raise MapError(f"{f}: corrupt or missing ({exc})") from exc
+            sess = _session_from_record(arrays, rec, f)
         sessions.append(sess)
+        if cache is not None:
+            cache.put(key, sess)
     loops_path = path / "loops.csv"
     loops = _read_loops(loops_path)
     n = len(sessions)
@@ -436,6 +507,7 @@ def update_map(
     path: str | os.PathLike[str],
     update: Callable[[SessionMap | None], tuple[SessionMap, _R]],
     wait: bool = True,
+    cache: MapReadCache | None = None,
 ) -> tuple[SessionMap, _R]:
     """Read-modify-write a map under its exclusive lock (one writer at a time).
 
@@ -444,6 +516,9 @@ def update_map(
         update: given the current map (None for a new one), returns the new map and a
             report; called with the lock held, so no other writer's session is lost.
         wait: wait for another writer (logged) or fail at once.
+        cache: sessions kept from this process's previous reads and writes of the map:
+            only session files that changed since are read (another writer's included,
+            since the map is read under the lock), and the sessions written are kept.
 
     Returns:
         What `update` returned (the map is saved at `path`).
@@ -457,12 +532,34 @@ def update_map(
         clean_leftovers(path)
         smap = None
         if is_map(path):
-            smap = load_map(path)
+            smap = load_map(path, cache)
         elif os.path.lexists(path) and not (path.is_dir() and not any(path.iterdir())):
             raise MapError(f"{path}: exists and is not a fabslam map (no map.json)")
         new_map, report = update(smap)
         save_map(path, new_map, unchanged=_unchanged_files(path, smap, new_map))
+        if cache is not None:
+            _keep_written(path, new_map, cache)
     return new_map, report
+
+
+def _stored_session(session: Session, record: dict[str, Any], file: Path) -> Session:
+    """The session as `load_map` reads it back from its file: the arrays the file holds
+    (`_session_arrays`, e.g. appearance descriptors through float16) without the
+    compression round trip, which is lossless."""
+    arrays = {k: np.asarray(v) for k, v in _session_arrays(session).items()}
+    return _session_from_record(arrays, record, file)
+
+
+def _keep_written(path: Path, new_map: SessionMap, cache: MapReadCache) -> None:
+    """Cache the sessions of the map just written at `path` (under its lock): the ones read
+    through the cache as they are (their files were linked), the others in stored form."""
+    cached = {id(s) for s in cache._sessions.values()}
+    for i, rec in enumerate(read_map_meta(path)["sessions"][:len(new_map.sessions)]):
+        f = path / rec["file"]
+        sess = new_map.sessions[i]
+        cache.put(cache.key(f, rec),
+                  sess if id(sess) in cached else _stored_session(sess, rec, f))
+    cache.finish()
 
 
 def _unchanged_files(path: Path, old: SessionMap | None, new: SessionMap) -> dict[int, Path]:
@@ -479,6 +576,7 @@ def _unchanged_files(path: Path, old: SessionMap | None, new: SessionMap) -> dic
 __all__ = [
     "MAP_FORMAT",
     "MAP_VERSION",
+    "MapReadCache",
     "is_map",
     "load_map",
     "read_map_meta",
