@@ -41,6 +41,23 @@ def _cpu_parts() -> tuple[float, float]:
     return own.ru_utime + own.ru_stime, kids.ru_utime + kids.ru_stime
 
 
+def _fork_server_cpu_s() -> float:
+    """CPU seconds of the multiprocessing fork server this process started (the local
+    cluster's workers are its children, reaped by it: counted here, not in our
+    RUSAGE_CHILDREN), 0 if none runs (Linux /proc)."""
+    from multiprocessing import forkserver
+
+    pid = getattr(forkserver._forkserver, "_forkserver_pid", None)
+    if pid is None:
+        return 0.0
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    # utime, stime, cutime, cstime (fields 14-17 of proc(5)), in clock ticks
+    return sum(int(x) for x in fields[11:15]) / os.sysconf("SC_CLK_TCK")
+
+
 def _cpu_s() -> float:
     """CPU seconds of this process and of its waited-for children (the local cluster)."""
     return sum(_cpu_parts())
@@ -55,6 +72,7 @@ def main() -> dict:
     from sequences.synthetic.generate import TownConfig, ensure_town
 
     ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--case", choices=["block", "chain"])
     ap.add_argument("--data", type=Path, default=REPO / "runs" / "bench-batch")
     ap.add_argument("--sessions", type=int, default=8)
     ap.add_argument("--frames", type=int, default=120)
@@ -115,10 +133,13 @@ def main() -> dict:
     wall_seq, cpu_seq = time.perf_counter() - t0, _cpu_s() - c0
     pcm_module.pcm_filter, mapjoin.optimize = real_pcm, real_opt
 
-    t0, (d0, k0) = time.perf_counter(), _cpu_parts()
+    t0, (d0, k0), f0 = time.perf_counter(), _cpu_parts(), _fork_server_cpu_s()
     report = run_batch(seqs, maps["batch"], config, vocabulary=vocab, workers=args.workers)
-    (d1, k1) = _cpu_parts()
-    wall_batch, cpu_batch = time.perf_counter() - t0, (d1 - d0) + (k1 - k0)
+    (d1, k1), f1 = _cpu_parts(), _fork_server_cpu_s()
+    wall_batch = time.perf_counter() - t0
+    # the driver, its reaped children (spawned workers, where they are spawned) and the fork
+    # server with the workers it forked and reaped
+    cpu_batch = (d1 - d0) + (k1 - k0) + (f1 - f0)
     load_after = os.getloadavg()
 
     seq_map, batch_map = load_map(maps["sequential"]), load_map(maps["batch"])
@@ -146,7 +167,8 @@ def main() -> dict:
         "load_average_before": list(load_before), "load_average_after": list(load_after),
         "sequential": {"wall_s": wall_seq, "cpu_s": cpu_seq},
         "batch": {"wall_s": wall_batch, "cpu_s": cpu_batch, "driver_cpu_s": d1 - d0,
-                  "workers_cpu_s": k1 - k0,
+                  "children_cpu_s": k1 - k0, "fork_server_cpu_s": f1 - f0,
+                  "workers_cpu_s_reported": report.workers_cpu_s,
                   "frontend_tasks_cpu_s": sum(b.frontend_cpu_s for b in report.sessions),
                   "report_s": report.seconds,
                   "failures": [f.as_dict() for f in report.failures]},
@@ -163,7 +185,134 @@ def main() -> dict:
     }
 
 
+def _chain_sequences(drive: Path, out: Path, n: int, length: int, stride: int) -> list[Path]:
+    """`n` KITTI-layout sequences of `length` frames of one drive, started `stride` frames
+    apart (links to the drive's images): window k revisits the last `length - stride` frames
+    of window k - 1 and nothing of the earlier ones (unless the drive itself comes back)."""
+    seqs = []
+    times = (drive / "times.txt").read_text().split()
+    for k in range(n):
+        seq = out / f"{k:02d}"
+        seqs.append(seq)
+        if (seq / "times.txt").is_file():
+            continue
+        tmp = out / f".{k:02d}.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        for cam in ("image_0", "image_1"):
+            (tmp / cam).mkdir(parents=True)
+            frames = sorted((drive / cam).glob("*.png"))[k * stride:k * stride + length]
+            for i, f in enumerate(frames):
+                os.symlink(f.resolve(), tmp / cam / f"{i:06d}.png")
+        shutil.copy(drive / "calib.txt", tmp / "calib.txt")
+        (tmp / "times.txt").write_text(
+            "\n".join(times[k * stride:k * stride + length]) + "\n")
+        os.replace(tmp, seq)
+    return seqs
+
+
+def chain() -> dict:
+    """Join time against the map's size at equal overlap: every session of a chain brings
+    about the same closures (to the session before it) while the map grows."""
+    import numpy as np
+
+    from appearance.vocabulary import load_vocabulary
+    from backend.maps.sessions import MapReadCache, update_map
+    from fabslam.app.multisession import join_session, session_from_sequence
+    from fabslam.app.pipeline import RunConfig
+    from fabslam.app.run import open_input
+    from fabslam.app.vocab import train_vocabulary_from_images
+    from fabslam.core.progress import no_progress
+    from sequences.synthetic.generate import TownConfig, ensure_town
+
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--case", choices=["block", "chain"])
+    ap.add_argument("--data", type=Path, default=REPO / "runs" / "bench-batch")
+    ap.add_argument("--sessions", type=int, default=8)
+    ap.add_argument("--frames", type=int, default=120)
+    # Windows 40 frames apart: the first 80 frames of window k are in window k - 1 (the
+    # first 40 also in k - 2), so every window after the first revisits the same 80 frames of
+    # the map, whatever its size.
+    ap.add_argument("--stride", type=int, default=40)
+    ap.add_argument("--seed", type=int, default=2)
+    # The drive the windows are cut from: seed 2's 680-frame drive through a 7-block town
+    # first comes back to streets it drove before after frame ~400 (seen in a chain of
+    # stride 80 whose sixth window, frames 400-520, closed loops to windows 0-3); the default
+    # windows end at frame 400.
+    ap.add_argument("--drive-frames", type=int, default=680)
+    args = ap.parse_args()
+    size = {"width": 480, "height": 144, "write_depth": False}
+    n_frames = args.stride * (args.sessions - 1) + args.frames
+    if n_frames > args.drive_frames:
+        ap.error(f"{args.sessions} windows of {args.frames} frames {args.stride} apart need "
+                 f"{n_frames} frames; --drive-frames is {args.drive_frames}")
+    town = ensure_town(args.data / f"chain-town-{args.seed}",
+                       TownConfig(seed=args.seed, n_sessions=1, n_frames=args.drive_frames,
+                                  blocks=7, **size))
+    train = ensure_town(args.data / "train", TownConfig(seed=1000, n_sessions=1, n_frames=60,
+                                                        **size))
+    vocab_file = args.data / "vocab.npz"
+    if not vocab_file.is_file():
+        train_vocabulary_from_images([train / "sequences" / "00" / "image_0"], vocab_file,
+                                     words=1000)
+    vocab = load_vocabulary(vocab_file)
+    seqs = _chain_sequences(town / "sequences" / "00",
+                            args.data / f"chain-{args.seed}-{args.frames}-{args.stride}",
+                            args.sessions, args.frames, args.stride)
+    config = RunConfig()
+    opened = [open_input(s) for s in seqs]
+    sessions = [session_from_sequence(q, vocab, config, no_progress) for q in opened]
+    camera = opened[0].camera
+
+    def joins(map_dir: Path) -> list[dict]:
+        shutil.rmtree(map_dir, ignore_errors=True)
+        cache = MapReadCache()  # what `fabslam batch` keeps between its joins
+        out = []
+        for k, session in enumerate(sessions):
+            t, c = time.perf_counter(), time.process_time()
+            smap, u = update_map(map_dir, lambda m, s=session: join_session(m, s, camera, vocab,
+                                                                             config),
+                                 cache=cache)
+            wall, cpu = time.perf_counter() - t, time.process_time() - c
+            brought = [x for x in smap.loops if max(x.query[0], x.match[0]) == k]
+            out.append({"session": k, "keyframes_before": u.keyframes_in_map
+                        - len(session.vo.keyframes),
+                        "closures_before": sum(x.verified for x in smap.loops) - u.new_verified,
+                        "new_verified": u.new_verified,
+                        "verified_to_previous": sum(x.verified and min(x.query[0], x.match[0])
+                                                    == k - 1 for x in brought),
+                        "verified_to_earlier": sum(x.verified and min(x.query[0], x.match[0])
+                                                   < k - 1 for x in brought),
+                        "join_wall_s": wall, "join_cpu_s": cpu,
+                        "place_recognition_s": u.timings_s["place_recognition"],
+                        "optimisation_s": u.timings_s["optimisation"]})
+        return out
+
+    load_before = os.getloadavg()
+    # A first pass warms the process (PCM's and gtsam's first calls cost 0.4-1.2 s more);
+    # the second is reported.
+    joins(args.data / "map-chain-warm-up")
+    rows = joins(args.data / "map-chain")
+    load_after = os.getloadavg()
+    j2, j8 = rows[1], rows[-1]
+    per_closure = [r["join_cpu_s"] / r["new_verified"] for r in rows[1:] if r["new_verified"]]
+    return {
+        "case": "chain", "town": str(town), "seed": args.seed, "sessions": args.sessions,
+        "frames_per_session": args.frames, "stride": args.stride,
+        "load_average_before": list(load_before), "load_average_after": list(load_after),
+        "joins": rows,
+        "last_over_second_join_cpu": j8["join_cpu_s"] / j2["join_cpu_s"],
+        "last_over_second_join_wall": j8["join_wall_s"] / j2["join_wall_s"],
+        "last_over_second_closures": (j8["new_verified"] / j2["new_verified"]
+                                      if j2["new_verified"] else None),
+        "join_cpu_per_closure_s": {"min": float(np.min(per_closure)),
+                                   "max": float(np.max(per_closure))} if per_closure else None,
+        "targets": {"last_over_second_join_at_equal_overlap": 1.5},
+    }
+
+
 if __name__ == "__main__":  # the cluster's worker processes import this file: guard the work
     from fabslam.core.jsonutil import dumps
 
-    print(dumps(main()))
+    case = argparse.ArgumentParser(add_help=False)
+    case.add_argument("--case", choices=["block", "chain"], default="block")
+    print(dumps(chain() if case.parse_known_args()[0].case == "chain" else main()))

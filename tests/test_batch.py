@@ -167,8 +167,12 @@ def test_unreachable_scheduler_is_one_clear_error_before_any_work(tmp_path, caps
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("method", ["spawn", "fork"])
 def test_a_worker_killed_mid_task_is_retried_and_the_map_is_the_same(world, sequential_map,
-                                                                      tmp_path) -> None:
+                                                                      tmp_path, method) -> None:
+    """A worker killed mid-task is restarted by its nanny, the task runs again; with worker
+    processes spawned (`dask worker`) and forked (`run_batch`'s own local cluster, issue 14)."""
+    import dask.config
     from distributed import Client, LocalCluster
 
     killed: list[str] = []
@@ -187,8 +191,9 @@ def test_a_worker_killed_mid_task_is_retried_and_the_map_is_the_same(world, sequ
                     return
                 time.sleep(0.05)
 
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                      dashboard_address=None) as cluster:
+    with dask.config.set({"distributed.worker.multiprocessing-method": method}), \
+            LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                         dashboard_address=None) as cluster:
         stop = threading.Event()
         killer = threading.Thread(target=kill_one_busy_worker,
                                   args=(cluster.scheduler_address, stop), daemon=True)

@@ -26,6 +26,15 @@ one thread too: Dask's nanny sets OMP/OPENBLAS/MKL_NUM_THREADS=1 before a worker
 the task runs inside `vo_frontend.threads.frontend_threads` (OpenCV and threadpoolctl), so N
 workers use N cores rather than N times the machine.
 
+What a batch adds to the same `run --map` commands, and what is done about it (issue 14):
+the local cluster's worker processes are forked from a fork server that imported fabslam
+once (not a fresh interpreter importing numpy, OpenCV, gtsam and fabslam per worker); the
+vocabulary goes to each worker once (`scatter(broadcast=True)`), not with every task; and
+the driver keeps the map between its joins (`MapReadCache`): each join still reads the map
+under its lock, but only the files that changed since its own last write (another writer's
+session is read, so none is lost), and the join of session k runs while the frontends of
+k+1, ... run.
+
 `--refine` (pycolmap) and `--cloud` are not part of a batch task: the dense cloud of a map is
 `fabslam export MAP --out DIR --cloud` over the joined map (`export.export_map_folder`).
 """
@@ -35,7 +44,6 @@ from __future__ import annotations
 import logging
 import os
 import secrets
-import sys
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, suppress
@@ -176,6 +184,9 @@ class BatchReport:
         metrics: `run.map_metrics` of the final map (last joined session and the whole map),
             when ground truth exists and something joined.
         config: the resolved run configuration.
+        workers_cpu_s: CPU time of the worker processes since they started, summed over
+            the workers, read just before the batch let go of them (s); None when they could
+            not be asked. With `scheduler`, it counts whatever else those workers ran.
     """
 
     map: Path
@@ -188,6 +199,7 @@ class BatchReport:
     seconds: float
     metrics: dict[str, Any] | None
     config: RunConfig = field(default_factory=RunConfig)
+    workers_cpu_s: float | None = None
 
     @property
     def ok(self) -> bool:
@@ -202,6 +214,7 @@ class BatchReport:
             "sessions": [s.as_dict() for s in self.sessions],
             "failures": [f.as_dict() for f in self.failures],
             "components": self.components, "seconds": self.seconds,
+            "workers_cpu_s": self.workers_cpu_s,
         }
         if self.metrics is not None:
             out["metrics"] = self.metrics
@@ -288,20 +301,46 @@ def dask_client(
     import dask.config
 
     # No dashboard: no web server (and no port 8787 taken from another user) for a batch.
-    # Worker processes forked from the driver (Linux), not spawned: a spawned worker starts a
-    # fresh interpreter and imports Dask, numpy, OpenCV, gtsam and fabslam again. Measured
-    # with 2 workers on the 2-core machine at load 17-20 (2026-12-15): start-up and shutdown
-    # 11.4 s wall and 5.0-5.8 s of CPU spawned, 1.2-1.5 s wall and 0.2-0.3 s of CPU forked.
-    # The fork happens on the cluster's event-loop thread while the driver may be joining;
-    # the tasks set their own thread limits (`frontend_threads`), so the BLAS and OpenCV
-    # pools a worker inherits are not relied on. Kept for as long as the cluster lives, so
-    # that a worker restarted after a crash is forked too.
-    method = "fork" if sys.platform.startswith("linux") else "spawn"
-    with dask.config.set({"distributed.worker.multiprocessing-method": method}), \
-            LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                         dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
-            Client(cluster) as client:
-        yield client
+    # Worker processes forked from a fork server that imported the frontend once, rather than
+    # spawned (a fresh interpreter per worker importing numpy, OpenCV, gtsam and fabslam
+    # again) or forked from the driver (which may hold OpenCV's or OpenMP's thread pools,
+    # whose threads a forked child lacks: a batch after a `run_into_map` in the same process
+    # hung in its first task). Measured with 2 workers on the 2-core machine (2026-12-15,
+    # load 17-20): start and stop of a spawned cluster 11-12 s wall and 5.0-5.8 s of CPU, of
+    # a forked one 1.2-1.5 s and 0.2-0.3 s; the fork server costs one interpreter and its
+    # imports, once per driver process. Kept for as long as the cluster lives, so that a
+    # worker restarted after a crash comes from the fork server too.
+    method = _worker_start_method()
+    with dask.config.set({"distributed.worker.multiprocessing-method": method}):
+        if method == "forkserver":
+            _preload_fork_server()
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                          dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
+                Client(cluster) as client:
+            yield client
+
+
+#: What the fork server imports before it forks the local cluster's workers: the frontend
+#: task's module and, through it, numpy, OpenCV, gtsam and the rest of fabslam.
+WORKER_PRELOAD = ("distributed", "fabslam.app.batch")
+
+
+def _worker_start_method() -> str:
+    """How the local cluster starts its worker processes: "forkserver" where the platform
+    has it (Linux, macOS), else "spawn"."""
+    import multiprocessing
+
+    return "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+
+
+def _preload_fork_server() -> None:
+    """Have the fork server import `WORKER_PRELOAD` when it starts (no effect once it runs:
+    it then has them from an earlier batch of this process)."""
+    from distributed.utils import get_mp_context
+
+    # Dask sets its own preload list the first time it makes the context; ours replaces it
+    # (numpy and the rest come with fabslam).
+    get_mp_context().set_forkserver_preload(list(WORKER_PRELOAD))
 
 
 def _initial_vocabulary(map_dir: Path, vocabulary: str | Path | None) -> Vocabulary:
@@ -429,6 +468,7 @@ def run_batch(
                     joined.append(record)
                     last = (smap, record.index)
             join_progress(i + 1, n, f"{len(joined)} joined, {len(failures)} failed")
+        workers_cpu = _workers_cpu_s(client)
     final_map = last[0] if last else None
     return BatchReport(
         map=map_dir, scheduler=address, local_cluster=scheduler is None, workers=n_workers,
@@ -436,7 +476,27 @@ def run_batch(
         components=final_map.components() if final_map is not None else [],
         seconds=time.perf_counter() - t_start,
         metrics=map_metrics(*last) if last else None, config=config,
+        workers_cpu_s=workers_cpu,
     )
+
+
+def _process_cpu_s() -> float:
+    """CPU time of this process and its waited-for children (s): run on each worker."""
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def _workers_cpu_s(client: Client) -> float | None:
+    """The summed CPU time of the client's worker processes, or None if they do not answer
+    (a report figure, never a reason to fail a batch whose map is written)."""
+    try:
+        return float(sum(client.run(_process_cpu_s).values()))
+    except Exception as exc:  # a lost worker, a closed comm: the figure is left out
+        logger.info("worker CPU times not read: %s", exc)
+        return None
 
 
 def _outcome(future: Any, sequence: str) -> FrontendOutcome:
