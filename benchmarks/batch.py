@@ -18,6 +18,18 @@ CPU time of each (this process and its children), whether the two maps are the s
 1e-9), and the join time of every session against the map's size (keyframes and verified
 closures before it) with the closures it brings: the cost of a join grows with the whole map
 if PCM and the optimisation re-judge everything.
+
+    .venv/bin/python benchmarks/batch.py --case chain [--data runs/bench-batch] [--sessions 8]
+        [--frames 120] [--stride 40] [--seed 2] [--drive-frames 680]
+
+The join's cost at equal overlap: 8 windows of 120 frames, 40 frames apart, of one drive
+through a 7-block town (seed 2, 680 frames; links to its images, so the overlapping frames
+are the same images), so that every window after the first revisits the same 80 frames of
+the map (the last 80 of the window before) while the map grows by one window a join. Their
+frontends run once, in this process; the joins (`join_session` under `update_map`, with the
+`MapReadCache` a batch keeps) run twice, the first pass to warm the process, the second
+reported: per join its wall and CPU time, the closures it brings (to the window before it
+and to earlier ones), the map's size before it, and the 8th join over the 2nd (target 1.5).
 """
 
 from __future__ import annotations
@@ -236,8 +248,8 @@ def chain() -> dict:
     ap.add_argument("--seed", type=int, default=2)
     # The drive the windows are cut from: seed 2's 680-frame drive through a 7-block town
     # first comes back to streets it drove before after frame ~400 (seen in a chain of
-    # stride 80 whose sixth window, frames 400-520, closed loops to windows 0-3); the default
-    # windows end at frame 400.
+    # stride 80 whose sixth window, frames 400-520, closed 8 loops to windows before the
+    # fifth, the seventh and eighth 27-28); the default windows end at frame 400.
     ap.add_argument("--drive-frames", type=int, default=680)
     args = ap.parse_args()
     size = {"width": 480, "height": 144, "write_depth": False}

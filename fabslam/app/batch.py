@@ -311,7 +311,7 @@ def dask_client(
     # imports, once per driver process. Kept for as long as the cluster lives, so that a
     # worker restarted after a crash comes from the fork server too.
     method = _worker_start_method()
-    with dask.config.set({"distributed.worker.multiprocessing-method": method}):
+    with dask.config.set({"distributed.worker.multiprocessing-method": method, **QUIET_CLUSTER}):
         if method == "forkserver":
             _preload_fork_server()
         with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
@@ -319,6 +319,22 @@ def dask_client(
                 Client(cluster) as client:
             yield client
 
+
+#: Dask settings of the local cluster: its periodic work, which the sequential `run --map`
+#: does not have, slowed down or off. Dask's defaults poll the event loop's latency every
+#: 20 ms (`tick`: only for "event loop unresponsive" warnings), sample every worker's stack
+#: every 10 ms (the dashboard's profiler, also while a frontend runs), read the workers'
+#: memory every 100 ms and system figures every 500 ms (for the dashboard). Measured on the
+#: 2-core machine at load 15-16 (2026-12-15), 2 idle workers over 15 s: 0.81 s of worker
+#: and 0.55 s of driver CPU with the defaults, 0.10 s and 0.11 s with these, over a batch of
+#: 140 s some 10 s of CPU. Memory is still watched, once a second (a frontend's memory grows
+#: over seconds, not milliseconds).
+QUIET_CLUSTER = {
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.worker.profile.enabled": False,
+}
 
 #: What the fork server imports before it forks the local cluster's workers: the frontend
 #: task's module and, through it, numpy, OpenCV, gtsam and the rest of fabslam.
