@@ -409,11 +409,11 @@ def test_export_during_replacement_reads_one_version(world, tmp_path: Path,
     real = mod._load_parts
     swapped = queue.SimpleQueue()
 
-    def load_parts_then_replace(p, meta):
+    def load_parts_then_replace(p, meta, *cache):
         if swapped.empty():
             swapped.put(1)
             save_map(path, newer)  # a writer switches the map in under the reader
-        return real(p, meta)
+        return real(p, meta, *cache)
 
     monkeypatch.setattr(mod, "_load_parts", load_parts_then_replace)
     assert len(load_map(path).sessions) == 2
