@@ -105,6 +105,11 @@ def test_batch_on_two_local_workers_writes_the_sequential_map(world, sequential_
     assert all(s.worker.startswith("tcp://") and s.frontend_s > 0 and s.join_s > 0
                for s in report.sessions)
     assert ("front", 3, 3) in calls and calls[-1] == ("join", 3, 3)
+    # the workers ran the frontends (their CPU counts them); the driver had run the
+    # sequential map's OpenCV and BLAS work before (`sequential_map`): workers forked from
+    # the driver then hung in their first task, those from the fork server do not
+    assert report.workers_cpu_s is not None
+    assert report.workers_cpu_s >= sum(s.frontend_cpu_s for s in report.sessions) > 0
     batch_map = load_map(out)
     # The drives share streets: the maps compared hold closures between sessions.
     assert any(c.accepted and c.query[0] != c.match[0] for c in sequential_map.loops)
