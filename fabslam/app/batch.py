@@ -305,11 +305,11 @@ def dask_client(
     # spawned (a fresh interpreter per worker importing numpy, OpenCV, gtsam and fabslam
     # again) or forked from the driver (which may hold OpenCV's or OpenMP's thread pools,
     # whose threads a forked child lacks: a batch after a `run_into_map` in the same process
-    # hung in its first task). Measured with 2 workers on the 2-core machine (2026-12-15,
-    # load 17-20): start and stop of a spawned cluster 11-12 s wall and 5.0-5.8 s of CPU, of
-    # a forked one 1.2-1.5 s and 0.2-0.3 s; the fork server costs one interpreter and its
-    # imports, once per driver process. Kept for as long as the cluster lives, so that a
-    # worker restarted after a crash comes from the fork server too.
+    # hung in its first task). Measured with 2 workers on the 2-core machine (2026-12-15):
+    # start and stop of a spawned cluster 11-12 s wall and 5.0-5.8 s of CPU (load 17-20); from
+    # the fork server 4.2 s and 2.1 s the first time in a process (the server's one
+    # interpreter and imports), 0.4 s and 0.2 s after (load 11). Kept for as long as the
+    # cluster lives, so that a worker restarted after a crash comes from the fork server too.
     method = _worker_start_method()
     with dask.config.set({"distributed.worker.multiprocessing-method": method, **QUIET_CLUSTER}):
         if method == "forkserver":
