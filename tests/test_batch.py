@@ -105,6 +105,11 @@ def test_batch_on_two_local_workers_writes_the_sequential_map(world, sequential_
     assert all(s.worker.startswith("tcp://") and s.frontend_s > 0 and s.join_s > 0
                for s in report.sessions)
     assert ("front", 3, 3) in calls and calls[-1] == ("join", 3, 3)
+    # the workers ran the frontends (their CPU counts them); the driver had run the
+    # sequential map's OpenCV and BLAS work before (`sequential_map`): workers forked from
+    # the driver then hung in their first task, those from the fork server do not
+    assert report.workers_cpu_s is not None
+    assert report.workers_cpu_s >= sum(s.frontend_cpu_s for s in report.sessions) > 0
     batch_map = load_map(out)
     # The drives share streets: the maps compared hold closures between sessions.
     assert any(c.accepted and c.query[0] != c.match[0] for c in sequential_map.loops)
@@ -167,8 +172,12 @@ def test_unreachable_scheduler_is_one_clear_error_before_any_work(tmp_path, caps
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("method", ["spawn", "fork"])
 def test_a_worker_killed_mid_task_is_retried_and_the_map_is_the_same(world, sequential_map,
-                                                                      tmp_path) -> None:
+                                                                      tmp_path, method) -> None:
+    """A worker killed mid-task is restarted by its nanny, the task runs again; with worker
+    processes spawned (`dask worker`) and forked (`run_batch`'s own local cluster, issue 14)."""
+    import dask.config
     from distributed import Client, LocalCluster
 
     killed: list[str] = []
@@ -187,8 +196,9 @@ def test_a_worker_killed_mid_task_is_retried_and_the_map_is_the_same(world, sequ
                     return
                 time.sleep(0.05)
 
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                      dashboard_address=None) as cluster:
+    with dask.config.set({"distributed.worker.multiprocessing-method": method}), \
+            LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                         dashboard_address=None) as cluster:
         stop = threading.Event()
         killer = threading.Thread(target=kill_one_busy_worker,
                                   args=(cluster.scheduler_address, stop), daemon=True)

@@ -26,6 +26,15 @@ one thread too: Dask's nanny sets OMP/OPENBLAS/MKL_NUM_THREADS=1 before a worker
 the task runs inside `vo_frontend.threads.frontend_threads` (OpenCV and threadpoolctl), so N
 workers use N cores rather than N times the machine.
 
+What a batch adds to the same `run --map` commands, and what is done about it (issue 14):
+the local cluster's worker processes are forked from a fork server that imported fabslam
+once (not a fresh interpreter importing numpy, OpenCV, gtsam and fabslam per worker); the
+vocabulary goes to each worker once (`scatter(broadcast=True)`), not with every task; and
+the driver keeps the map between its joins (`MapReadCache`): each join still reads the map
+under its lock, but only the files that changed since its own last write (another writer's
+session is read, so none is lost), and the join of session k runs while the frontends of
+k+1, ... run.
+
 `--refine` (pycolmap) and `--cloud` are not part of a batch task: the dense cloud of a map is
 `fabslam export MAP --out DIR --cloud` over the joined map (`export.export_map_folder`).
 """
@@ -45,7 +54,14 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from appearance.vocabulary import Vocabulary, load_vocabulary
-from backend.maps.sessions import Session, SessionMap, is_map, read_map_meta, update_map
+from backend.maps.sessions import (
+    MapReadCache,
+    Session,
+    SessionMap,
+    is_map,
+    read_map_meta,
+    update_map,
+)
 from fabslam.app.multisession import MapUpdate, join_session, same_vocabulary, session_from_sequence
 from fabslam.app.pipeline import RunConfig
 from fabslam.app.run import map_metrics, open_input
@@ -168,6 +184,9 @@ class BatchReport:
         metrics: `run.map_metrics` of the final map (last joined session and the whole map),
             when ground truth exists and something joined.
         config: the resolved run configuration.
+        workers_cpu_s: CPU time of the worker processes since they started, summed over
+            the workers, read just before the batch let go of them (s); None when they could
+            not be asked. With `scheduler`, it counts whatever else those workers ran.
     """
 
     map: Path
@@ -180,6 +199,7 @@ class BatchReport:
     seconds: float
     metrics: dict[str, Any] | None
     config: RunConfig = field(default_factory=RunConfig)
+    workers_cpu_s: float | None = None
 
     @property
     def ok(self) -> bool:
@@ -194,6 +214,7 @@ class BatchReport:
             "sessions": [s.as_dict() for s in self.sessions],
             "failures": [f.as_dict() for f in self.failures],
             "components": self.components, "seconds": self.seconds,
+            "workers_cpu_s": self.workers_cpu_s,
         }
         if self.metrics is not None:
             out["metrics"] = self.metrics
@@ -277,11 +298,65 @@ def dask_client(
                                    f"`dask worker {scheduler}`") from exc
             yield client
         return
+    import dask.config
+
     # No dashboard: no web server (and no port 8787 taken from another user) for a batch.
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
-            Client(cluster) as client:
-        yield client
+    # Worker processes forked from a fork server that imported the frontend once, rather than
+    # spawned (a fresh interpreter per worker importing numpy, OpenCV, gtsam and fabslam
+    # again) or forked from the driver (which may hold OpenCV's or OpenMP's thread pools,
+    # whose threads a forked child lacks: a batch after a `run_into_map` in the same process
+    # hung in its first task). Measured with 2 workers on the 2-core machine (2026-12-15):
+    # start and stop of a spawned cluster 11-12 s wall and 5.0-5.8 s of CPU (load 17-20); from
+    # the fork server 4.2 s and 2.1 s the first time in a process (the server's one
+    # interpreter and imports), 0.4 s and 0.2 s after (load 11). Kept for as long as the
+    # cluster lives, so that a worker restarted after a crash comes from the fork server too.
+    method = _worker_start_method()
+    with dask.config.set({"distributed.worker.multiprocessing-method": method, **QUIET_CLUSTER}):
+        if method == "forkserver":
+            _preload_fork_server()
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                          dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
+                Client(cluster) as client:
+            yield client
+
+
+#: Dask settings of the local cluster: its periodic work, which the sequential `run --map`
+#: does not have, slowed down or off. Dask's defaults poll the event loop's latency every
+#: 20 ms (`tick`: only for "event loop unresponsive" warnings), sample every worker's stack
+#: every 10 ms (the dashboard's profiler, also while a frontend runs), read the workers'
+#: memory every 100 ms and system figures every 500 ms (for the dashboard). Measured on the
+#: 2-core machine at load 15-16 (2026-12-15), 2 idle workers over 15 s: 0.81 s of worker
+#: and 0.55 s of driver CPU with the defaults, 0.10 s and 0.11 s with these, over a batch of
+#: 140 s some 10 s of CPU. Memory is still watched, once a second (a frontend's memory grows
+#: over seconds, not milliseconds).
+QUIET_CLUSTER = {
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.worker.profile.enabled": False,
+}
+
+#: What the fork server imports before it forks the local cluster's workers: the frontend
+#: task's module and, through it, numpy, OpenCV, gtsam and the rest of fabslam.
+WORKER_PRELOAD = ("distributed", "fabslam.app.batch")
+
+
+def _worker_start_method() -> str:
+    """How the local cluster starts its worker processes: "forkserver" where the platform
+    has it (Linux, macOS), else "spawn"."""
+    import multiprocessing
+
+    return "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+
+
+def _preload_fork_server() -> None:
+    """Have the fork server import `WORKER_PRELOAD` when it starts (no effect once it runs:
+    it then has them from an earlier batch of this process)."""
+    from distributed.utils import get_mp_context
+
+    # Dask sets its own preload list the first time it makes the context; ours replaces it
+    # (numpy and the rest come with fabslam).
+    get_mp_context().set_forkserver_preload(list(WORKER_PRELOAD))
 
 
 def _initial_vocabulary(map_dir: Path, vocabulary: str | Path | None) -> Vocabulary:
@@ -361,6 +436,9 @@ def run_batch(
     joined: list[BatchSession] = []
     failures: list[BatchFailure] = []
     last: tuple[SessionMap, int] | None = None
+    # The map as this batch last wrote it: each join reads only what changed since (nothing,
+    # unless another writer added a session meanwhile), still under the map's lock.
+    cache = MapReadCache()
     with dask_client(workers, scheduler, connect_timeout_s) as client:
         address = str(client.scheduler.address)
         n_workers = len(client.scheduler_info()["workers"])
@@ -394,7 +472,8 @@ def run_batch(
                                              outcome.worker))
             else:
                 try:
-                    record, smap = _join_one(map_dir, paths[i], outcome, vocab, config, wait)
+                    record, smap = _join_one(map_dir, paths[i], outcome, vocab, config, wait,
+                                             cache)
                 except OutputError:
                     raise  # the map cannot be written (locked, read-only, full): no join can
                 except FabslamError as exc:  # this session's join: refused, or it failed
@@ -405,6 +484,7 @@ def run_batch(
                     joined.append(record)
                     last = (smap, record.index)
             join_progress(i + 1, n, f"{len(joined)} joined, {len(failures)} failed")
+        workers_cpu = _workers_cpu_s(client)
     final_map = last[0] if last else None
     return BatchReport(
         map=map_dir, scheduler=address, local_cluster=scheduler is None, workers=n_workers,
@@ -412,7 +492,27 @@ def run_batch(
         components=final_map.components() if final_map is not None else [],
         seconds=time.perf_counter() - t_start,
         metrics=map_metrics(*last) if last else None, config=config,
+        workers_cpu_s=workers_cpu,
     )
+
+
+def _process_cpu_s() -> float:
+    """CPU time of this process and its waited-for children (s): run on each worker."""
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def _workers_cpu_s(client: Client) -> float | None:
+    """The summed CPU time of the client's worker processes, or None if they do not answer
+    (a report figure, never a reason to fail a batch whose map is written)."""
+    try:
+        return float(sum(client.run(_process_cpu_s).values()))
+    except Exception as exc:  # a lost worker, a closed comm: the figure is left out
+        logger.info("worker CPU times not read: %s", exc)
+        return None
 
 
 def _outcome(future: Any, sequence: str) -> FrontendOutcome:
@@ -430,9 +530,10 @@ def _outcome(future: Any, sequence: str) -> FrontendOutcome:
 
 def _join_one(
     map_dir: Path, sequence: str, outcome: FrontendOutcome, vocab: Vocabulary,
-    config: RunConfig, wait: bool,
+    config: RunConfig, wait: bool, cache: MapReadCache | None = None,
 ) -> tuple[BatchSession, SessionMap]:
-    """Join one frontend's session to the map on disk (read, join, write under the lock)."""
+    """Join one frontend's session to the map on disk (read, join, write under the lock;
+    session files `cache` holds unchanged are not read again)."""
     assert outcome.session is not None and outcome.camera is not None
     session, camera = outcome.session, outcome.camera
 
@@ -446,7 +547,7 @@ def _join_one(
     # The join runs beside the busy workers: OpenCV's and BLAS's pools one thread, as in the
     # workers (their threads would wait for cores the workers hold; `vo_frontend.threads`).
     with frontend_threads():
-        smap, update = update_map(map_dir, add, wait=wait)
+        smap, update = update_map(map_dir, add, wait=wait, cache=cache)
     join_s = time.perf_counter() - t0
     index = len(smap.sessions) - 1
     record = BatchSession(
