@@ -92,7 +92,7 @@ def recognise(
         if m.candidate >= 0:
             cand_image[k] = founders[m.candidate]
             cand_p[k] = m.candidate_probability
-        if m.match < 0:
+        if m.founded:
             founders.append(k)
         matches.append(m)
         progress(k + 1, n, "FAB-MAP")

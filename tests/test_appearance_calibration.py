@@ -106,7 +106,7 @@ def test_recognise_names_places_by_image_and_leave_out_samples() -> None:
     rec = recognise(fabmap_from_vocabulary(loo, cfg, np.random.default_rng(0)), words)
     assert rec.posteriors.shape == (12, 12)
     assert np.all(rec.posteriors.sum(axis=1) <= 1 + 1e-9)
-    founders = [k for k, m in enumerate(rec.matches) if m.match < 0]
+    founders = [k for k, m in enumerate(rec.matches) if m.founded]
     # Columns of images that founded no place stay empty.
     others = sorted(set(range(12)) - set(founders))
     assert np.all(rec.posteriors[:, others] == 0)

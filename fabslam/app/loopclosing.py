@@ -170,7 +170,7 @@ def detect_loops(
         if trace is not None:
             best = place_keys[decision.candidate] if decision.candidate >= 0 else None
             trace.append((key, best, decision.candidate_probability))
-        if decision.match < 0:
+        if decision.founded:
             place_keys.append(key)
         if decision.candidate < 0 or decision.candidate_probability < config.min_probability:
             continue
