@@ -324,6 +324,8 @@ def test_mono_pure_plane_is_ambiguous(seed: int) -> None:
     v = verify_mono(*_wall_pair(seed, 0), CAM.left, CFG)
     assert not v.accepted and v.reason.startswith("dominant plane")
     assert "ambiguous" in v.reason and v.inliers > 200
+    # No loop edge, but one plane seen in both: the same place.
+    assert v.same_place and v.T_a_b is None
 
 
 @pytest.mark.parametrize("seed", [14, 15, 16])
@@ -331,7 +333,7 @@ def test_mono_dominant_plane_takes_the_homography_pose(seed: int) -> None:
     # ~80 % of the inliers on the wall: the essential matrix is unreliable, the homography's
     # decomposition is not, and the 60 points off the wall pick the physical solution.
     v = verify_mono(*_wall_pair(seed, 60), CAM.left, CFG)
-    assert v.accepted, v.reason
+    assert v.accepted and v.same_place, v.reason
     dt, dr = _pose_error(v.with_scale(float(np.linalg.norm(T_A_B[:3, 3]))).T_a_b, T_A_B)
     assert dt < 0.08 and dr < 0.3, (dt, dr)
 
@@ -391,12 +393,16 @@ def test_real_tum_planar_revisit_takes_the_homography_path(shared_data) -> None:
     """5-6 is the same place, but the desk plane dominates: a homography explains ~72 % of
     the essential-matrix inliers and the essential-matrix rotation varies by tens of degrees
     between RANSAC seeds. The homography path takes over; here the few points off the desk
-    do not tell its two decompositions apart (7 vs 6), so it refuses to guess the pose."""
+    do not tell its two decompositions apart (7 vs 6), so it refuses to guess the pose, but
+    the plane itself (>= 40 inliers, spread) shows the same place; 3-1 does not."""
     folder = need(shared_data / "places" / "tum_fr2_desk")
-    kf = {i: _orb_keyframe(str(need(folder / f"{i}.png")), i) for i in (5, 6)}
+    kf = {i: _orb_keyframe(str(need(folder / f"{i}.png")), i) for i in (1, 3, 5, 6)}
     v = verify_mono(kf[6], kf[5], TUM_FR2)
     assert not v.accepted and v.reason.startswith("dominant plane")
     assert v.inliers >= 40
+    assert v.same_place and v.T_a_b is None
+    other = verify_mono(kf[3], kf[1], TUM_FR2)
+    assert not other.same_place
 
 
 def _kitti_keyframe(seq, i: int) -> Keyframe:

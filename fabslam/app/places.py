@@ -10,7 +10,11 @@ new place; a place is named by the first image that founded it), plus verified,i
 Verification loads the matched images, describes them with ORB as the VO does for keyframes,
 and runs the monocular verifier (`vo_frontend.verify.verify_mono`, with its dominant-plane
 path) on each (query, match) pair with the intrinsics of a calib.yaml (distortion removed
-first); a match it refutes founds a new place (the decision `fabslam run` makes too).
+first); a match it refutes founds a new place (the decision `fabslam run` makes too). The
+question here is "the same place?", not "which relative pose?": a pair whose matches fit one
+dominant plane (enough inliers, spread over both images) is verified even when the plane's
+homography leaves its pose two-fold ambiguous (`Verification.same_place`), which `fabslam run`
+refuses as a loop edge.
 """
 
 from __future__ import annotations
@@ -366,8 +370,11 @@ class PairVerifier:
         b, a = self._keyframe(query), self._keyframe(match)
         assert self._camera is not None  # set by the first _keyframe
         v = verify_mono(b, a, self._camera, self.config, self.rng)
-        self.checks.append(PairCheck(query, match, v.accepted, v.inliers, v.reason))
-        return v.accepted
+        same = bool(v.same_place)
+        reason = (f"same place, no unique pose: {v.reason}" if same and not v.accepted
+                  else v.reason)
+        self.checks.append(PairCheck(query, match, same, v.inliers, reason))
+        return same
 
 
 def places_csv(

@@ -167,6 +167,11 @@ class Verification:
             S_a_b = [[s R, t], [0, 1]] (R, t those of T_a_b; p_in_a = s R p_in_b + t, each
             point in its keyframe's VO unit); the information is then 7x7, tangent
             (rotation, translation, log-scale). None for rigid results.
+        same_place: the matches agree with one rigid view of one scene: an accepted pose,
+            or (monocular) a dominant plane's homography whose pose is two-fold ambiguous or
+            a pure rotation. The images then show the same place although no loop edge can
+            be made; place verification (`fabslam places --verify`) asks this, a pose graph
+            asks `accepted`. None (the default) means `accepted`.
     """
 
     a: int
@@ -180,9 +185,14 @@ class Verification:
     information: np.ndarray | None = None
     scale_free: bool = False
     scale: float | None = None
+    same_place: bool | None = None
 
     def __post_init__(self) -> None:
         what = f"Verification {self.a}<-{self.b}"
+        if self.same_place is None:
+            object.__setattr__(self, "same_place", self.accepted)
+        elif self.accepted and not self.same_place:
+            raise FabslamError(f"{what}: an accepted loop is the same place")
         if self.accepted != (self.reason == ACCEPTED_REASON):
             raise FabslamError(f"{what}: reason must be 'ok' exactly when accepted")
         if self.accepted:

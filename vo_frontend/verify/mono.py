@@ -79,9 +79,11 @@ def verify_mono(
     pairs = match_binary(query.descriptors, match.descriptors, cfg.ratio, cfg.max_hamming)
     n = len(pairs)
 
-    def reject(reason: str, inliers: int = 0, rmse: float = float("nan")) -> Verification:
+    def reject(reason: str, inliers: int = 0, rmse: float = float("nan"),
+               same_place: bool = False) -> Verification:
         logger.debug("loop %d<-%d rejected: %s", match.id, query.id, reason)
-        return Verification(match.id, query.id, False, reason, n, inliers, rmse, scale_free=True)
+        return Verification(match.id, query.id, False, reason, n, inliers, rmse, scale_free=True,
+                            same_place=same_place)
 
     if n < cfg.min_inliers:
         return reject(f"too few matches ({n} < {cfg.min_inliers})")
@@ -170,6 +172,15 @@ def _verify_homography(
     """
     K = cam.K
     a, b = uv_a[h_inl], uv_b[h_inl]
+    k_h = int(h_inl.sum())
+    # Without a pose the pair can still be the same place: a plane seen in both images by
+    # as many inliers as any verification needs, inside an epipolar consensus (these
+    # essential-matrix inliers, which passed the inlier-ratio test) spread as widely as
+    # `_judged_pose` asks of a pose's inliers. TUM fr2/desk 5-6 is such a pair: a desk patch
+    # of 45 inliers covering 1-3 % of the image, whose two decompositions explain 8 and 9
+    # of the 22 off-plane points, while the essential matrix's rotation ranges over 3-22 deg
+    # between RANSAC seeds (each explaining 59-67 of its 83 matches; all inliers: 4 %).
+    plane_seen = k_h >= cfg.min_inliers and not spread_reason(uv_a, uv_b, cam, cfg)
     H, _ = cv2.findHomography(a, b, 0)
     if H is None:
         return reject(f"dominant plane ({int(h_inl.sum())} of {k_e} inliers): no homography",
@@ -192,7 +203,7 @@ def _verify_homography(
         sols.append((good, i, T_a_b))
     if not sols:
         return reject(f"dominant plane ({int(h_inl.sum())} of {k_e} inliers) seen under a "
-                      "pure rotation: no translation direction", k_e)
+                      "pure rotation: no translation direction", k_e, same_place=plane_seen)
     sols.sort(key=lambda x: -x[0])
     if sols[0][0] < _MIN_OFF_PLANE or (len(sols) > 1
                                         and sols[1][0] >= _PLANE_AMBIGUITY * sols[0][0]):
@@ -202,7 +213,7 @@ def _verify_homography(
         return reject(f"dominant plane ({int(h_inl.sum())} of {k_e} inliers): pose ambiguous "
                       f"between its decompositions ({sols[0][0]} vs "
                       f"{sols[1][0] if len(sols) > 1 else 0} off-plane epipolar inliers)",
-                      int(h_inl.sum()))
+                      int(h_inl.sum()), same_place=plane_seen)
     T_a_b = sols[0][2]
     r = _sampson_px(T_a_b, uv_a, uv_b, K)
     # The inliers are the homography's (its RANSAC gate is the epipolar one scaled to a 2-D
