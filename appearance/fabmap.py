@@ -31,7 +31,8 @@ a camera exploring is expected at a new place and one following an old route at 
 route's next place. It is blended with a stationary share (uniform over places,
 `p_new_place` for an unseen one). Consecutive frames of one physical place share the
 belief, so by default a match is decided on the posterior mass of the best place and its
-topological neighbours ("neighbourhood" decision). An optional temporal-consistency filter
+topological neighbours ("neighbourhood" decision). Observations without a single word (a
+blurred frame) carry no evidence and found no place. An optional temporal-consistency filter
 averages the evidence of the last few queries along the route (`sequence_length`). The new
 place's likelihood is, by default, the mean likelihood of place models built from sampled
 training images (the "sampling" normaliser); the alternative Cummins & Newman also give is the
@@ -69,7 +70,7 @@ Two inference paths compute the same numbers:
 
 Everything is in log space; the posterior is normalised with logsumexp.
 
-Size (over 500 lines, one algorithm): the FAB-MAP model and its inference, above.
+Cohesion (over 500 lines, one algorithm): the FAB-MAP model and its inference, above.
 """
 
 from __future__ import annotations
@@ -142,7 +143,7 @@ class PlaceMatch:
         probability: the decision's posterior of the matched place (with its neighbours
             under config.decision == "neighbourhood"), or of "new" when match == -1.
         place: id of the place the observation now belongs to; -1 for an observation
-            without words, which has no appearance to found or match a place with.
+            without words that was not matched (it has no appearance to found a place with).
         candidate: best existing place regardless of the threshold (-1 when the map was
             empty or every place was excluded); for precision-recall sweeps.
         candidate_probability: its posterior as the decision counts it (0 when
@@ -244,13 +245,6 @@ class FabMap:
         self._p_e_fresh = self.model.default_model(0)
         # Observation index that created each place (increasing: places are appended).
         self._created = np.zeros(0, dtype=np.int64)
-        # The route: place ids in topological order (_order[position]) and the inverse
-        # (_position[place id]); a place founded after an observation of place j is inserted
-        # right after j, so the neighbours of a place are those seen before and after it.
-        self._order = np.zeros(0, dtype=np.int64)
-        self._position = np.zeros(0, dtype=np.int64)
-        # Place of the previous observation (None: none yet, or the motion state was reset).
-        self._last: int | None = None
         self._n_obs = 0
         self._prev: np.ndarray | None = None
         self.last_posterior: Posterior | None = None
@@ -285,28 +279,7 @@ class FabMap:
         else:
             self._created = np.r_[self._created, np.arange(self._n_obs, self._n_obs + len(ws))]
             self._n_obs += len(ws)
-        n0 = self._order.shape[0]
-        self._order = np.r_[self._order, np.arange(n0, n0 + len(ws))]
-        self._position = np.r_[self._position, np.arange(n0, n0 + len(ws))]
         self._prev = None
-        self._last = None
-
-    def _insert_on_route(self, place: int) -> None:
-        """Put a newly founded place on the route after the previous observation's place (at
-        the end while exploring; inside an old route when a revisit was not recognised, so
-        that the place is not taken for a neighbour of the newest place)."""
-        n = self._order.shape[0]
-        at = n if self._last is None else int(self._position[self._last]) + 1
-        self._order = np.insert(self._order, at, place)
-        if at == n:
-            self._position = np.r_[self._position, n]
-        else:
-            self._position = np.empty_like(self._order)
-            self._position[self._order] = np.arange(n + 1)
-
-    def route_order(self) -> np.ndarray:
-        """(n_places,) int64 place ids in route (topological) order."""
-        return self._order.copy()
 
     # -- the location prior ---------------------------------------------------------------------
 
@@ -324,14 +297,11 @@ class FabMap:
         else:
             s = cfg.motion_spread
             j = np.arange(n)
-            # Mass at route position i goes evenly to positions i-s..i+s (clipped to the map).
-            prev = np.zeros(n)
-            m = min(n, self._prev.shape[0])
-            prev[:m] = self._prev[:m]
+            # Mass of place i goes evenly to its neighbours i-s..i+s (clipped to the map).
             count = np.minimum(j + s, n - 1) - np.maximum(j - s, 0) + 1
-            c = np.r_[0.0, np.cumsum(prev[self._order] / count)]
+            c = np.r_[0.0, np.cumsum(self._prev / count)]
             spread = c[np.minimum(j + s, n - 1) + 1] - c[np.maximum(j - s, 0)]
-            mix = cfg.motion_weight * spread[self._position] + (1 - cfg.motion_weight) * uniform
+            mix = cfg.motion_weight * spread + (1 - cfg.motion_weight) * uniform
         if cfg.ignore_recent:
             first_recent = np.searchsorted(self._created, self._n_obs - cfg.ignore_recent)
             mix = mix.copy()
@@ -344,10 +314,10 @@ class FabMap:
         return log_pl, float(np.log(cfg.p_new_place))
 
     def _frontier_prior(self, uniform: np.ndarray) -> tuple[np.ndarray, float]:
-        """The "frontier" motion model: route positions 0..n, n being the new place; the
-        previous belief at positions 0..n-1 spreads evenly over each position's neighbours
-        i-s..i+s clipped to 0..n, the "new" neighbour of the route's end included; blended
-        with (1 - motion_weight) of the stationary prior (uniform places, p_new_place new)."""
+        """The "frontier" motion model: positions 0..n, n being the new place; the previous
+        belief over places 0..n-1 spreads evenly over each place's neighbours i-s..i+s
+        clipped to 0..n, the "new" neighbour of the newest place included; blended with
+        (1 - motion_weight) of the stationary prior (uniform places, p_new_place new)."""
         cfg = self.config
         n = uniform.shape[0]
         s = cfg.motion_spread
@@ -355,7 +325,7 @@ class FabMap:
         prev = np.zeros(n)
         m = min(n, self._prev.shape[0])
         prev[:m] = self._prev[:m]
-        prev = prev[self._order] / max(prev.sum(), 1e-300)
+        prev /= max(prev.sum(), 1e-300)
         j = np.arange(n)
         lo, hi = np.maximum(j - s, 0), np.minimum(j + s, n)
         c = np.r_[0.0, np.cumsum(prev / (hi - lo + 1))]
@@ -363,7 +333,7 @@ class FabMap:
         # Position k receives from places i with lo(i) <= k <= hi(i), i.e. i in [k-s, k+s].
         a, b = np.maximum(k - s, 0), np.minimum(k + s, n - 1)
         spread = np.where(b >= a, c[np.minimum(b, n - 1) + 1] - c[a], 0.0)
-        mix = cfg.motion_weight * np.r_[spread[:n][self._position], spread[n]]
+        mix = cfg.motion_weight * spread
         mix[:n] += (1 - cfg.motion_weight) * (1 - cfg.p_new_place) * uniform
         mix[n] += (1 - cfg.motion_weight) * cfg.p_new_place
         if cfg.ignore_recent:
@@ -440,20 +410,15 @@ class FabMap:
 
     def _sequence_ll(self, ll: np.ndarray, ll_new: float) -> np.ndarray:
         """The temporal-consistency filter (config.sequence_length): mean log-likelihood
-        ratio along the route, L_j = (1/L) sum_k r_{i-k}[j-k], r = ll - ll_new, j - k the
-        place k route positions before j, with 0 (no evidence either way) where query i-k
-        did not know that place; returned as ll_new + L."""
+        ratio along the route, L_j = (1/L) sum_k r_{i-k}[j-k], r = ll - ll_new, with 0 (no
+        evidence either way) where query i-k did not know place j-k; returned as ll_new + L."""
         length = self.config.sequence_length
-        n = ll.shape[0]
-        total = (ll - ll_new)[self._order]
+        total = ll - ll_new
         for k, past in enumerate(reversed(self._history[-(length - 1):]), start=1):
-            if k < n:
-                on_route = np.zeros(n)
-                on_route[self._position[: past.shape[0]]] = past
-                total[k:] += on_route[: n - k]
-        out = np.empty(n)
-        out[self._order] = total
-        return ll_new + out / length
+            m = min(past.shape[0], total.shape[0] - k)
+            if m > 0:
+                total[k : k + m] += past[:m]
+        return ll_new + total / length
 
     def _normalise(self, ll: np.ndarray, ll_new: float) -> Posterior:
         """The posterior from the (tempered) log-likelihoods of the places and of "new"."""
@@ -501,8 +466,7 @@ class FabMap:
         if post.places.size and post.places.max() > 0:
             cand = int(np.argmax(post.places))
             s = cfg.motion_spread if cfg.decision == "neighbourhood" else 0
-            at = int(self._position[cand])
-            p_cand = float(post.places[self._order[max(at - s, 0) : at + s + 1]].sum())
+            p_cand = float(post.places[max(cand - s, 0) : cand + s + 1].sum())
         else:
             cand, p_cand = -1, 0.0
         accept = cand >= 0 and p_cand >= cfg.match_threshold
@@ -515,7 +479,6 @@ class FabMap:
                     assert gist is not None  # _posterior raised ConfigError otherwise
                     self._gist_sum[cand] = self._gist_sum[cand] + _unit(gist)
             self._prev = post.places / max(post.places.sum(), 1e-300)
-            self._last = cand
         elif blank:
             # No place to hand the new-place mass to: the belief over the places goes on.
             match, place, prob = -1, -1, post.new
@@ -523,8 +486,6 @@ class FabMap:
             self._prev = post.places / total if total > 0 else None
         else:
             match, place, prob = -1, self.n_places, post.new
-            self._insert_on_route(self.n_places)
-            self._last = self.n_places
             self._places.add(w)
             self._created = np.append(self._created, k)
             if cfg.hybrid:

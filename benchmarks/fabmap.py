@@ -343,7 +343,15 @@ def _closures_fabmap(vocab, words: list[np.ndarray], truth: np.ndarray, cfg: Fab
                     verify=verify)
     rep = evaluate_closures(rec.candidate_image, rec.candidate_probability, truth,
                             cfg.ignore_recent, cfg.match_threshold)
-    return _round(rep.summary())
+    # The revisits not accepted correctly (the diagnosis: which queries, which candidate,
+    # how sure; file k + 1 is image k).
+    positive = np.array([truth[i, : max(i - cfg.ignore_recent, 0)].any()
+                         for i in range(truth.shape[0])])
+    missed = [{"query": int(i), "candidate": int(rep.best[i]), "correct": bool(rep.correct[i]),
+               "probability": round(float(rep.score[i]), 3), "words": int(len(words[i]))}
+              for i in np.flatnonzero(positive)
+              if not (rep.correct[i] and rep.score[i] >= cfg.match_threshold)]
+    return {**_round(rep.summary()), "missed_revisits": missed}
 
 
 def _closures_bow(vocab, ids: list[np.ndarray], truth: np.ndarray, exclude: int,

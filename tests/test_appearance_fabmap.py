@@ -33,10 +33,6 @@ class BruteForce:
         self.prev: np.ndarray | None = None
         self.history: list[np.ndarray] = []
         self.k = 0
-        # The route: place ids in topological order; a place founded after an observation
-        # of place j goes right after j.
-        self.order: list[int] = []
-        self.last: int | None = None
 
     def _z(self, words: np.ndarray) -> np.ndarray:
         z = np.zeros(self.t.n_words, dtype=int)
@@ -82,20 +78,16 @@ class BruteForce:
             return np.zeros(0), 1.0
         mix = np.full(n, 1.0 / n)
         if self.prev is not None and c.motion_model == "frontier" and c.motion_weight > 0:
-            # Route positions 0..n, n = the new place, reached from the route's end.
+            # Positions 0..n, n = the new place, reached from the newest place.
             prev = np.zeros(n)
             prev[: min(n, len(self.prev))] = self.prev[:n]
             prev /= prev.sum()
-            at_pos = np.zeros(n + 1)
+            full = np.zeros(n + 1)
             for i in range(n):
                 nb = [j for j in range(i - c.motion_spread, i + c.motion_spread + 1)
                       if 0 <= j <= n]
                 for j in nb:
-                    at_pos[j] += c.motion_weight * prev[self.order[i]] / len(nb)
-            full = np.zeros(n + 1)
-            for i in range(n):
-                full[self.order[i]] = at_pos[i]
-            full[n] = at_pos[n]
+                    full[j] += c.motion_weight * prev[i] / len(nb)
             full[:n] += (1 - c.motion_weight) * (1 - c.p_new_place) / n
             full[n] += (1 - c.motion_weight) * c.p_new_place
             for i in range(n):
@@ -108,7 +100,7 @@ class BruteForce:
             for i in range(n):
                 nb = [j for j in range(i - c.motion_spread, i + c.motion_spread + 1) if 0 <= j < n]
                 for j in nb:
-                    spread[self.order[j]] += self.prev[self.order[i]] / len(nb)
+                    spread[j] += self.prev[i] / len(nb)
             mix = c.motion_weight * spread + (1 - c.motion_weight) * mix
         for i in range(n):
             if self.created[i] >= self.k - c.ignore_recent:
@@ -128,15 +120,13 @@ class BruteForce:
         ratio = np.log(lik) - np.log(lik_new)
         self.ratio = ratio
         if self.cfg.sequence_length > 1:
-            # Mean log-ratio along the route: query k-d at the place d route positions
-            # before, 0 where unknown.
+            # Mean log-ratio along the route: query k-d at place j-d, 0 where unknown.
             total = ratio.copy()
             for d, past in enumerate(reversed(self.history[-(self.cfg.sequence_length - 1):]),
                                      start=1):
-                for i in range(d, len(total)):
-                    before = self.order[i - d]
-                    if before < len(past):
-                        total[self.order[i]] += past[before]
+                for j in range(d, len(total)):
+                    if j - d < len(past):
+                        total[j] += past[j - d]
             lik = lik_new * np.exp(total / self.cfg.sequence_length)
         pr, pn = self.prior()
         joint = np.r_[pr * lik, pn * lik_new]
@@ -149,18 +139,12 @@ class BruteForce:
         z = self._z(words)
         s = self.cfg.motion_spread if self.cfg.decision == "neighbourhood" else 0
         j = int(np.argmax(post)) if post.size else -1
-        at = self.order.index(j) if post.size else 0
-        near = self.order[max(at - s, 0) : at + s + 1]
-        if post.size and post[near].sum() >= self.cfg.match_threshold:
+        if post.size and post[max(j - s, 0) : j + s + 1].sum() >= self.cfg.match_threshold:
             if self.cfg.update_on_match:
                 self.places[j] = self._update(self.places[j], z)
             self.prev = post / post.sum()
-            self.last = j
         else:
             j = -1
-            ins = len(self.order) if self.last is None else self.order.index(self.last) + 1
-            self.order.insert(ins, len(self.places))
-            self.last = len(self.places)
             self.places.append(self._update(self.prior_e.copy(), z))
             self.created.append(self.k)
             self.prev = np.r_[post, new]
@@ -210,35 +194,6 @@ def test_posterior_equals_brute_force(
         assert m.match == bf.observe(words)
         decisions.append(m.match)
     assert any(d >= 0 for d in decisions) and any(d < 0 for d in decisions)
-    assert fm.route_order().tolist() == bf.order
-
-
-@pytest.mark.parametrize("extra", [{}, {"motion_model": "clipped", "decision": "place"}])
-def test_place_founded_on_an_old_route_goes_after_the_revisited_place(extra: dict) -> None:
-    """Explore A, B, C; revisit A; then see something new: the new place sits between A and B
-    on the route (its neighbours are what was seen before and after it), not after C, and
-    every posterior still equals the brute force."""
-    # Independent words (a chain whose conditionals equal the marginals), each seen 1 in 5.
-    tree = ChowLiuTree(np.arange(-1, 5, dtype=np.int32), np.full(6, 0.2), np.full((6, 2), 0.2),
-                       0.1, 10)
-    cfg = FabMapConfig(p_detect=0.8, p_false=0.01, p_new_place=0.5, motion_weight=0.6,
-                       motion_spread=1, n_samples=3, match_threshold=0.7,
-                       likelihood_exponent=1.0, **extra)
-    samples = [np.array([0, 2, 4]), np.array([1, 3, 5]), np.array([0, 3])]
-    fm = FabMap(tree, samples, cfg, np.random.default_rng(0))
-    bf = BruteForce(tree, samples, cfg)
-    stream = [np.array([0, 1]), np.array([2, 3]), np.array([4, 5]), np.array([0, 1]),
-              np.array([1, 2, 5])]
-    decisions = []
-    for words in stream:
-        post = fm.posterior(words)
-        ref_places, ref_new = bf.posterior(words)
-        np.testing.assert_allclose(post.places, ref_places, rtol=0, atol=1e-9)
-        assert abs(post.new - ref_new) < 1e-9
-        decisions.append(fm.observe(words).match)
-        assert decisions[-1] == bf.observe(words)
-    assert decisions == [-1, -1, -1, 0, -1]
-    assert fm.route_order().tolist() == bf.order == [0, 3, 1, 2]
 
 
 def test_model_tables_are_conditional_distributions() -> None:
@@ -422,5 +377,5 @@ def test_observation_without_words_founds_no_place() -> None:
     assert fm.last_posterior is not None
     np.testing.assert_allclose(fm.last_posterior.places, np.exp(prior), rtol=1e-12)
     assert fm.last_posterior.new == pytest.approx(np.exp(prior_new), rel=1e-12)
-    fm.observe(np.array([4, 5]))
-    assert fm.route_order().tolist() == [0, 1, 2]
+    # The next place is the third, right after the second: the blank frame left no gap.
+    assert fm.observe(np.array([4, 5])).place == 2

@@ -78,11 +78,12 @@ def indoor(shared_data: Path):
 
 @pytest.mark.slow
 def test_rtabmap_corridor_fabmap_beside_the_baseline(indoor) -> None:
-    """The issue's protocol (previous 10 frames excluded). Measured: FAB-MAP accepts 34 of
-    the 44 revisits at its default threshold, all correct (0.77; the target 0.95 is not
-    reached), best earlier place right for all 44; the baseline reaches 0.89 swept (1.00
-    with its 10-frame filter). Nothing here was chosen on these frames: the calibration
-    comes from indoor_train (p_detect 0.65, p_false 0.0103, exponent 0.0885)."""
+    """The issue's protocol (previous 10 frames excluded). Measured: FAB-MAP accepts 39 of
+    the 44 revisits at its default threshold, all correct (0.886; the target 0.95 is not
+    reached: 58, 60 and 79 have the right place at p = 0.82-0.85, 59 the wrong one, 45 is a
+    blurred frame without features), best earlier place right for 43; the baseline reaches
+    0.89 swept (1.00 with its 10-frame filter). Nothing here was chosen on these frames: the
+    calibration comes from indoor_train (p_detect 0.65, p_false 0.0103, exponent 0.0885)."""
     vocab, descs, truth = indoor
     cal = vocab.stats["calibration"]
     assert cal["p_detect"] == pytest.approx(0.65, abs=0.02)
@@ -92,7 +93,7 @@ def test_rtabmap_corridor_fabmap_beside_the_baseline(indoor) -> None:
                     [vocab.observed_words(d) for d in descs])
     fab = evaluate_closures(rec.candidate_image, rec.candidate_probability, truth, 10, 0.9)
     assert fab.precision_at_threshold == 1.0
-    assert fab.recall_at_threshold >= 0.7
+    assert fab.recall_at_threshold >= 0.85
     assert int(fab.correct.sum()) >= 43
     s = bow_scores([vocab.quantise(d) for d in descs], idf_weights(vocab.training_occurrence()))
     base = evaluate_closures(*best_earlier(s, 10), truth, 10)
