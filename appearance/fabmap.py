@@ -455,11 +455,11 @@ class FabMap:
         # A frame without a single word is one the detector failed on (blur, over-
         # exposure), not a view of a scene without elements: "every word absent" would be
         # strong evidence for every sparse place, and a place founded from it would explain
-        # every later sparse view (measured on rtabmap_corridor, whose frames 19 and 46 are
-        # blurred: their empty places drew up to 0.41 of the posterior of unrelated
-        # queries). So it carries no evidence (log-likelihood ratio 0 everywhere: the
-        # posterior is the prior, with the route's evidence under the sequence filter) and,
-        # unless that matches it, it is left out of the map (place -1).
+        # every later sparse view (measured on rtabmap_corridor, whose files 019 and 046 are
+        # blurred: their empty places drew up to 0.41 of the posterior of other queries).
+        # So it carries no evidence (log-likelihood ratio 0 everywhere: the posterior is the
+        # prior, with the route's evidence under the sequence filter) and, unless that
+        # matches it, it is left out of the map (place -1). No threshold: exactly 0 words.
         blank = w.size == 0 and not cfg.hybrid
         post = (self._normalise(np.zeros(self.n_places), 0.0) if blank
                 else self._posterior(w, gist))

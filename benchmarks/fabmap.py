@@ -50,9 +50,12 @@ each folder one training sequence, so FAB-MAP's calibration comes from there. Th
   (FILTER_LENGTH, chosen on the town), with the mean-field normaliser, and with the published
   rules (fixed detector model and exponent, clipped motion prior, single-place decision);
   beside it the baseline, single images and with its 10-frame sequence filter.
+  "missed_revisits" lists the revisits not accepted correctly (query, candidate, posterior,
+  words): the diagnosis of the recall at the threshold.
 - TUM fr2/desk: `fabslam places --verify` (calib.yaml beside the frames): every match FAB-MAP
   accepts is verified, a refuted one founds a new place; the target is exactly 10-1 and 6-5
-  accepted and verified.
+  accepted and verified (verified: the same place, `Verification.same_place`: 6-5 is a desk
+  plane whose pose is two-fold ambiguous, so it gives no loop edge in `fabslam run`).
 
     .venv/bin/python benchmarks/fabmap.py --places-only [--town DIR --train-town DIR2]
 """

@@ -32,6 +32,7 @@ from appearance.fabmap import (
 from appearance.features import FeatureConfig, extract_descriptors
 from appearance.recognition import recognise
 from appearance.vocabulary import VocabularyConfig, train_vocabulary
+from fabslam.app.places import PairVerifier
 from sequences.base import list_images, load_gray
 from tests.conftest import need
 
@@ -100,3 +101,23 @@ def test_rtabmap_corridor_fabmap_beside_the_baseline(indoor) -> None:
     assert base.swept.recall_at_100 >= 0.8
     filt = evaluate_closures(*best_earlier(sequence_filter(s, 10), 10), truth, 10)
     assert filt.swept.recall_at_100 >= 0.95
+
+
+@pytest.mark.slow
+def test_tum_desk_places_verify_accepts_exactly_the_two_revisits(indoor, shared_data: Path) -> None:
+    """`fabslam places tum_fr2_desk --verify` with the indoor_train vocabulary: FAB-MAP's
+    accepted matches, each verified with calib.yaml; exactly 10-1 and 6-5 are verified as
+    the same place. 6-5 is a desk plane whose pose is two-fold ambiguous: same place, no
+    loop edge (`Verification.same_place`)."""
+    vocab, _, _ = indoor
+    tum = need(shared_data / "places" / "tum_fr2_desk")
+    paths = [tum / f"{k}.png" for k in range(1, 11)]
+    fcfg = FeatureConfig(min_side=640)
+    words = [vocab.observed_words(extract_descriptors(load_gray(p), fcfg)) for p in paths]
+    verifier = PairVerifier(paths, tum / "calib.yaml")
+    recognise(fabmap_from_vocabulary(vocab, FabMapConfig(), np.random.default_rng(0)), words,
+              verify=verifier)
+    verified = {(c.query + 1, c.match + 1) for c in verifier.checks if c.verified}
+    assert verified == {(10, 1), (6, 5)}
+    plane = next(c for c in verifier.checks if (c.query, c.match) == (5, 4))
+    assert plane.reason.startswith("same place, no unique pose: dominant plane")
