@@ -31,7 +31,8 @@ a camera exploring is expected at a new place and one following an old route at 
 route's next place. It is blended with a stationary share (uniform over places,
 `p_new_place` for an unseen one). Consecutive frames of one physical place share the
 belief, so by default a match is decided on the posterior mass of the best place and its
-topological neighbours ("neighbourhood" decision). An optional temporal-consistency filter
+topological neighbours ("neighbourhood" decision). Observations without a single word (a
+blurred frame) carry no evidence and found no place. An optional temporal-consistency filter
 averages the evidence of the last few queries along the route (`sequence_length`). The new
 place's likelihood is, by default, the mean likelihood of place models built from sampled
 training images (the "sampling" normaliser); the alternative Cummins & Newman also give is the
@@ -137,10 +138,12 @@ class PlaceMatch:
 
     Attributes:
         query: observation index (0-based, in the order observed).
-        match: matched place id, or -1 when the observation founded a new place.
+        match: matched place id, or -1 when the observation founded a new place (or, with
+            no words, was not mapped).
         probability: the decision's posterior of the matched place (with its neighbours
             under config.decision == "neighbourhood"), or of "new" when match == -1.
-        place: id of the place the observation now belongs to.
+        place: id of the place the observation now belongs to; -1 for an observation
+            without words that was not matched (it has no appearance to found a place with).
         candidate: best existing place regardless of the threshold (-1 when the map was
             empty or every place was excluded); for precision-recall sweeps.
         candidate_probability: its posterior as the decision counts it (0 when
@@ -158,6 +161,11 @@ class PlaceMatch:
     candidate_probability: float
     p_new: float
     rejected: bool = False
+
+    @property
+    def founded(self) -> bool:
+        """The observation founded a new place (it was not matched and had words)."""
+        return self.match < 0 and self.place >= 0
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -442,9 +450,19 @@ class FabMap:
             The decision.
         """
         w = self.model.check_words(words)
-        post = self._posterior(w, gist)
         cfg = self.config
         k = self._n_obs
+        # A frame without a single word is one the detector failed on (blur, over-
+        # exposure), not a view of a scene without elements: "every word absent" would be
+        # strong evidence for every sparse place, and a place founded from it would explain
+        # every later sparse view (measured on rtabmap_corridor, whose files 019 and 046 are
+        # blurred: their empty places drew up to 0.41 of the posterior of other queries).
+        # So it carries no evidence (log-likelihood ratio 0 everywhere: the posterior is the
+        # prior, with the route's evidence under the sequence filter) and, unless that
+        # matches it, it is left out of the map (place -1). No threshold: exactly 0 words.
+        blank = w.size == 0 and not cfg.hybrid
+        post = (self._normalise(np.zeros(self.n_places), 0.0) if blank
+                else self._posterior(w, gist))
         if post.places.size and post.places.max() > 0:
             cand = int(np.argmax(post.places))
             s = cfg.motion_spread if cfg.decision == "neighbourhood" else 0
@@ -461,6 +479,11 @@ class FabMap:
                     assert gist is not None  # _posterior raised ConfigError otherwise
                     self._gist_sum[cand] = self._gist_sum[cand] + _unit(gist)
             self._prev = post.places / max(post.places.sum(), 1e-300)
+        elif blank:
+            # No place to hand the new-place mass to: the belief over the places goes on.
+            match, place, prob = -1, -1, post.new
+            total = float(post.places.sum())
+            self._prev = post.places / total if total > 0 else None
         else:
             match, place, prob = -1, self.n_places, post.new
             self._places.add(w)
@@ -534,7 +557,8 @@ def founding_observations(matches: Sequence[PlaceMatch]) -> tuple[np.ndarray, np
     match = np.full(len(matches), -1, dtype=np.int64)
     cand = np.full(len(matches), -1, dtype=np.int64)
     for k, m in enumerate(matches):
-        founder.setdefault(m.place, m.query)
+        if m.place >= 0:
+            founder.setdefault(m.place, m.query)
         if m.match >= 0:
             match[k] = founder[m.match]
         if m.candidate >= 0:

@@ -10,9 +10,12 @@ each folder one training sequence, so FAB-MAP's calibration comes from there. Th
   (FILTER_LENGTH, chosen on the town), with the mean-field normaliser, and with the published
   rules (fixed detector model and exponent, clipped motion prior, single-place decision);
   beside it the baseline, single images and with its 10-frame sequence filter.
+  "missed_revisits" lists the revisits not accepted correctly (query, candidate, posterior,
+  words): the diagnosis of the recall at the threshold.
 - TUM fr2/desk: `fabslam places --verify` (calib.yaml beside the frames): every match FAB-MAP
   accepts is verified, a refuted one founds a new place; the target is exactly 10-1 and 6-5
-  accepted and verified.
+  accepted and verified (verified: the same place, `Verification.same_place`: 6-5 is a desk
+  plane whose pose is two-fold ambiguous, so it gives no loop edge in `fabslam run`).
 
     .venv/bin/python benchmarks/fabmap.py --places-only [--town DIR --train-town DIR2]
 """
@@ -170,7 +173,15 @@ def _closures_fabmap(vocab, words: list[np.ndarray], truth: np.ndarray, cfg: Fab
                     verify=verify)
     rep = evaluate_closures(rec.candidate_image, rec.candidate_probability, truth,
                             cfg.ignore_recent, cfg.match_threshold)
-    return _round(rep.summary())
+    # The revisits not accepted correctly (the diagnosis: which queries, which candidate,
+    # how sure; file k + 1 is image k).
+    positive = np.array([truth[i, : max(i - cfg.ignore_recent, 0)].any()
+                         for i in range(truth.shape[0])])
+    missed = [{"query": int(i), "candidate": int(rep.best[i]), "correct": bool(rep.correct[i]),
+               "probability": round(float(rep.score[i]), 3), "words": int(len(words[i]))}
+              for i in np.flatnonzero(positive)
+              if not (rep.correct[i] and rep.score[i] >= cfg.match_threshold)]
+    return {**_round(rep.summary()), "missed_revisits": missed}
 
 
 def _closures_bow(vocab, ids: list[np.ndarray], truth: np.ndarray, exclude: int,

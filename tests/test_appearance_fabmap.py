@@ -356,3 +356,26 @@ def test_founding_observations_name_places_by_their_first_image() -> None:
     match, cand = founding_observations(matches)
     np.testing.assert_array_equal(match, [-1, -1, 1, -1])
     np.testing.assert_array_equal(cand, [-1, 0, 1, 0])
+
+
+def test_observation_without_words_founds_no_place() -> None:
+    """A frame the detector found nothing in (blur) is no evidence: its posterior is the
+    prior, it founds no place (place -1), and the route goes on from the place before it."""
+    tree = ChowLiuTree(np.arange(-1, 5, dtype=np.int32), np.full(6, 0.2), np.full((6, 2), 0.2),
+                       0.1, 10)
+    cfg = FabMapConfig(p_detect=0.8, p_false=0.01, p_new_place=0.5, motion_weight=0.6,
+                       motion_spread=1, n_samples=3, match_threshold=0.7,
+                       likelihood_exponent=1.0)
+    samples = [np.array([0, 2, 4]), np.array([1, 3, 5]), np.array([0, 3])]
+    fm = FabMap(tree, samples, cfg, np.random.default_rng(0))
+    for w in (np.array([0, 1]), np.array([2, 3])):
+        fm.observe(w)
+    prior, prior_new = fm._log_prior()
+    m = fm.observe(np.zeros(0, dtype=np.int32))
+    assert (m.match, m.place, m.founded) == (-1, -1, False)
+    assert fm.n_places == 2
+    assert fm.last_posterior is not None
+    np.testing.assert_allclose(fm.last_posterior.places, np.exp(prior), rtol=1e-12)
+    assert fm.last_posterior.new == pytest.approx(np.exp(prior_new), rel=1e-12)
+    # The next place is the third, right after the second: the blank frame left no gap.
+    assert fm.observe(np.array([4, 5])).place == 2

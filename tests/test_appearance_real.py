@@ -32,6 +32,7 @@ from appearance.fabmap import (
 from appearance.features import FeatureConfig, extract_descriptors
 from appearance.recognition import recognise
 from appearance.vocabulary import VocabularyConfig, train_vocabulary
+from fabslam.app.places import PairVerifier
 from sequences.base import list_images, load_gray
 from tests.conftest import need
 
@@ -78,11 +79,12 @@ def indoor(shared_data: Path):
 
 @pytest.mark.slow
 def test_rtabmap_corridor_fabmap_beside_the_baseline(indoor) -> None:
-    """The issue's protocol (previous 10 frames excluded). Measured: FAB-MAP accepts 34 of
-    the 44 revisits at its default threshold, all correct (0.77; the target 0.95 is not
-    reached), best earlier place right for all 44; the baseline reaches 0.89 swept (1.00
-    with its 10-frame filter). Nothing here was chosen on these frames: the calibration
-    comes from indoor_train (p_detect 0.65, p_false 0.0103, exponent 0.0885)."""
+    """The issue's protocol (previous 10 frames excluded). Measured: FAB-MAP accepts 39 of
+    the 44 revisits at its default threshold, all correct (0.886; the target 0.95 is not
+    reached: 58 and 60 have the right place at p = 0.82-0.85, 59 and 79 a wrong one, 45 is
+    a blurred frame without features), best earlier place right for 42; the baseline reaches
+    0.89 swept (1.00 with its 10-frame filter). Nothing here was chosen on these frames: the
+    calibration comes from indoor_train (p_detect 0.65, p_false 0.0103, exponent 0.0885)."""
     vocab, descs, truth = indoor
     cal = vocab.stats["calibration"]
     assert cal["p_detect"] == pytest.approx(0.65, abs=0.02)
@@ -92,10 +94,30 @@ def test_rtabmap_corridor_fabmap_beside_the_baseline(indoor) -> None:
                     [vocab.observed_words(d) for d in descs])
     fab = evaluate_closures(rec.candidate_image, rec.candidate_probability, truth, 10, 0.9)
     assert fab.precision_at_threshold == 1.0
-    assert fab.recall_at_threshold >= 0.7
-    assert int(fab.correct.sum()) >= 43
+    assert fab.recall_at_threshold >= 0.85
+    assert int(fab.correct.sum()) >= 42
     s = bow_scores([vocab.quantise(d) for d in descs], idf_weights(vocab.training_occurrence()))
     base = evaluate_closures(*best_earlier(s, 10), truth, 10)
     assert base.swept.recall_at_100 >= 0.8
     filt = evaluate_closures(*best_earlier(sequence_filter(s, 10), 10), truth, 10)
     assert filt.swept.recall_at_100 >= 0.95
+
+
+@pytest.mark.slow
+def test_tum_desk_places_verify_accepts_exactly_the_two_revisits(indoor, shared_data: Path) -> None:
+    """`fabslam places tum_fr2_desk --verify` with the indoor_train vocabulary: FAB-MAP's
+    accepted matches, each verified with calib.yaml; exactly 10-1 and 6-5 are verified as
+    the same place. 6-5 is a desk plane whose pose is two-fold ambiguous: same place, no
+    loop edge (`Verification.same_place`)."""
+    vocab, _, _ = indoor
+    tum = need(shared_data / "places" / "tum_fr2_desk")
+    paths = [tum / f"{k}.png" for k in range(1, 11)]
+    fcfg = FeatureConfig(min_side=640)
+    words = [vocab.observed_words(extract_descriptors(load_gray(p), fcfg)) for p in paths]
+    verifier = PairVerifier(paths, tum / "calib.yaml")
+    recognise(fabmap_from_vocabulary(vocab, FabMapConfig(), np.random.default_rng(0)), words,
+              verify=verifier)
+    verified = {(c.query + 1, c.match + 1) for c in verifier.checks if c.verified}
+    assert verified == {(10, 1), (6, 5)}
+    plane = next(c for c in verifier.checks if (c.query, c.match) == (5, 4))
+    assert plane.reason.startswith("same place, no unique pose: dominant plane")
