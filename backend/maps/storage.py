@@ -21,6 +21,11 @@ The whole folder is written under a temporary sibling name and switched in when 
 carries a random `write_id` per write: a reader that finds the same id before and after
 reading the parts has read one version, not a mix. One writer at a time: `update_map` holds
 the map's lock for the whole read-modify-write.
+
+Cohesion (over 500 lines, one file format): the map folder's writer, reader, atomic update
+under the lock and the reader's cache (`MapReadCache`) share the format's private layout
+(the session arrays, records and file identities); split, each would import the others'
+internals.
 """
 
 from __future__ import annotations

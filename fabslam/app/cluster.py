@@ -1,0 +1,148 @@
+"""The Dask cluster a batch runs on (`fabslam.app.batch`): a local cluster of worker
+processes forked from a fork server that imported fabslam once, quietened, or a client of a
+scheduler given by address; and the workers' own figures (address, CPU time).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import TYPE_CHECKING
+
+from fabslam.core.errors import ClusterError
+
+if TYPE_CHECKING:
+    from distributed import Client
+
+logger = logging.getLogger(__name__)
+
+# Connecting to a scheduler given by address: a reachable scheduler answers within
+# milliseconds on a LAN; a few seconds tell "nothing there" without a minute's hang (Dask's
+# own default is 30 s).
+CONNECT_TIMEOUT_S = 5.0
+
+# A scheduler reached but with no worker yet (`dask worker` started after the batch): how long
+# to wait for the first one before giving up with a clear error.
+WORKER_WAIT_S = 30.0
+
+
+def worker_address() -> str:
+    """The address of the Dask worker this runs on; "" outside a worker."""
+    try:
+        from distributed import get_worker
+
+        return str(get_worker().address)
+    except (ImportError, ValueError):
+        return ""
+
+
+@contextmanager
+def dask_client(
+    workers: int = 2, scheduler: str | None = None,
+    connect_timeout_s: float = CONNECT_TIMEOUT_S,
+) -> Iterator[Client]:
+    """A Dask client: of a new `LocalCluster` of `workers` single-threaded worker processes,
+    or of the scheduler at `scheduler` (which must have at least one worker).
+
+    Raises:
+        ClusterError: the scheduler cannot be reached within `connect_timeout_s`, the address
+            is malformed, or no worker joins it within `WORKER_WAIT_S`.
+    """
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        try:
+            client = Client(scheduler, timeout=connect_timeout_s)
+        except (OSError, TimeoutError, ValueError, TypeError) as exc:
+            raise ClusterError(f"{scheduler}: cannot reach the Dask scheduler within "
+                               f"{connect_timeout_s:g} s ({' '.join(str(exc).split())}); "
+                               "start one with `dask scheduler` and give its address, or "
+                               "leave out --scheduler for a local cluster") from exc
+        with client:
+            try:
+                client.wait_for_workers(1, timeout=WORKER_WAIT_S)
+            except (TimeoutError, OSError) as exc:
+                raise ClusterError(f"{scheduler}: the Dask scheduler has no workers (none "
+                                   f"joined within {WORKER_WAIT_S:g} s); start some with "
+                                   f"`dask worker {scheduler}`") from exc
+            yield client
+        return
+    import dask.config
+
+    # No dashboard: no web server (and no port 8787 taken from another user) for a batch.
+    # Worker processes forked from a fork server that imported the frontend once, rather than
+    # spawned (a fresh interpreter per worker importing numpy, OpenCV, gtsam and fabslam
+    # again) or forked from the driver (which may hold OpenCV's or OpenMP's thread pools,
+    # whose threads a forked child lacks: a batch after a `run_into_map` in the same process
+    # hung in its first task). Measured with 2 workers on the 2-core machine (2026-12-15):
+    # start and stop of a spawned cluster 11-12 s wall and 5.0-5.8 s of CPU (load 17-20); from
+    # the fork server 4.2 s and 2.1 s the first time in a process (the server's one
+    # interpreter and imports), 0.4 s and 0.2 s after (load 11). Kept for as long as the
+    # cluster lives, so that a worker restarted after a crash comes from the fork server too.
+    method = _worker_start_method()
+    with dask.config.set({"distributed.worker.multiprocessing-method": method, **QUIET_CLUSTER}):
+        if method == "forkserver":
+            _preload_fork_server()
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                          dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
+                Client(cluster) as client:
+            yield client
+
+
+#: Dask settings of the local cluster: its periodic work, which the sequential `run --map`
+#: does not have, slowed down or off. Dask's defaults poll the event loop's latency every
+#: 20 ms (`tick`: only for "event loop unresponsive" warnings), sample every worker's stack
+#: every 10 ms (the dashboard's profiler, also while a frontend runs), read the workers'
+#: memory every 100 ms and system figures every 500 ms (for the dashboard). Measured on the
+#: 2-core machine at load 15-16 (2026-12-15), 2 idle workers over 15 s: 0.81 s of worker
+#: and 0.55 s of driver CPU with the defaults, 0.10 s and 0.11 s with these, over a batch of
+#: 140 s some 10 s of CPU. Memory is still watched, once a second (a frontend's memory grows
+#: over seconds, not milliseconds).
+QUIET_CLUSTER = {
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.worker.profile.enabled": False,
+}
+
+#: What the fork server imports before it forks the local cluster's workers: the frontend
+#: task's module and, through it, numpy, OpenCV, gtsam and the rest of fabslam.
+WORKER_PRELOAD = ("distributed", "fabslam.app.batch")
+
+
+def _worker_start_method() -> str:
+    """How the local cluster starts its worker processes: "forkserver" where the platform
+    has it (Linux, macOS), else "spawn"."""
+    import multiprocessing
+
+    return "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+
+
+def _preload_fork_server() -> None:
+    """Have the fork server import `WORKER_PRELOAD` when it starts (no effect once it runs:
+    it then has them from an earlier batch of this process)."""
+    from distributed.utils import get_mp_context
+
+    # Dask sets its own preload list the first time it makes the context; ours replaces it
+    # (numpy and the rest come with fabslam).
+    get_mp_context().set_forkserver_preload(list(WORKER_PRELOAD))
+
+
+def _process_cpu_s() -> float:
+    """CPU time of this process and its waited-for children (s): run on each worker."""
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def workers_cpu_s(client: Client) -> float | None:
+    """The summed CPU time of the client's worker processes, or None if they do not answer
+    (a report figure, never a reason to fail a batch whose map is written)."""
+    try:
+        return float(sum(client.run(_process_cpu_s).values()))
+    except Exception as exc:  # a lost worker, a closed comm: the figure is left out
+        logger.info("worker CPU times not read: %s", exc)
+        return None

@@ -1,0 +1,103 @@
+"""Several sessions' runs at once, results in order: the sessions of a town are independent
+until a map joins them, so the demo runs them in parallel processes where a core is free
+(`fabslam.app.demo`), each result exactly the one `fabslam run` gives on that session alone.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Generator
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import cv2
+
+from appearance.vocabulary import Vocabulary
+from fabslam.app.pipeline import RunConfig, RunResult, process_sequence
+from fabslam.core.progress import Progress, ProgressFactory, no_progress
+from sequences import open_sequence
+
+
+def session_workers(workers: int) -> int:
+    """How many sessions to run at once: `workers` when the machine has a core to spare for
+    the second one (1-minute load average at least one below the core count), else 1.
+
+    A second session process pays only on an idle core: on a busy 2-core machine (load ~10,
+    measured) it made the warm demo 19 % more CPU time (111 vs 94 s) and no quicker, since
+    the extra worker's imports and both processes' BLAS threads compete for the same cores.
+    The results do not depend on it (`run_sessions`).
+    """
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # not available on this platform
+        return workers
+    return workers if (os.cpu_count() or 1) - load >= 1.0 else 1
+
+
+def _run_session_process(seq_dir: Path, config: RunConfig, vocab: Vocabulary) -> RunResult:
+    """One session's `fabslam run` in a worker process (module level: it is pickled)."""
+    cv2.setNumThreads(1)
+    return _run_session(seq_dir, config, vocab, no_progress)
+
+
+def _run_session(seq_dir: Path, config: RunConfig, vocab: Vocabulary,
+                 progress: Progress) -> RunResult:
+    # OpenCV's RANSAC (the VO's PnP) draws from a per-thread global RNG; reset to its initial
+    # state (seed 0 means that), every session's result is the one of `fabslam run` on it
+    # alone, whichever process runs it and whatever ran before.
+    cv2.setRNGSeed(0)
+    return process_sequence(open_sequence(seq_dir), config, vocab, progress)
+
+
+def run_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
+                 progress: ProgressFactory, workers: int = 2) -> list[RunResult]:
+    """`process_sequence` of every session, `workers` at a time, results in order
+    (`iter_sessions`, collected)."""
+    return list(iter_sessions(seq_dirs, config, vocab, progress, workers))
+
+
+def iter_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
+                  progress: ProgressFactory, workers: int = 2) -> Generator[RunResult]:
+    """`process_sequence` of every session, `workers` at a time, yielded in order.
+
+    Sessions are independent until the map joins them, so they run in parallel: this process
+    takes sessions 0, workers, 2 workers, ... (with a progress bar each), fresh worker
+    processes (spawned, so no state is shared) the others. Each result is yielded as soon as
+    it and those before it are done, so the caller writes session 0's outputs while the
+    workers still run. Each result is the one a sequential run gives: the runs are seeded
+    and depend on nothing else. (Spawned workers import the caller's main module again: a
+    script calling this with workers > 1 needs the usual ``if __name__ == "__main__":``
+    guard.)
+    """
+    if workers <= 1 or len(seq_dirs) <= 1:
+        for d in seq_dirs:
+            yield _run_session(d, config, vocab, progress(f"session {d.name}"))
+        return
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers - 1, mp_context=ctx) as pool:
+        # BLAS keeps its default threads in the workers too: a single-threaded BLAS sums in
+        # another order, and the runs would no longer equal sequential ones bit for bit
+        futures = {k: pool.submit(_run_session_process, d, config, vocab)
+                   for k, d in enumerate(seq_dirs) if k % workers}
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)  # as in the workers: one session per core
+        try:
+            for k, d in enumerate(seq_dirs):
+                if k % workers == 0:
+                    yield _run_session(d, config, vocab, progress(f"session {d.name}"))
+                else:
+                    bar = progress(f"session {d.name} (in parallel)")
+                    bar(0, 1)
+                    result = futures[k].result()
+                    bar(1, 1)
+                    yield result
+        except BaseException:
+            for fut in futures.values():
+                fut.cancel()
+            raise
+        finally:
+            cv2.setNumThreads(threads)
+
+
+__all__ = ["iter_sessions", "run_sessions", "session_workers"]
