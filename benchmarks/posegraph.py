@@ -211,40 +211,12 @@ OUTLIER_TARGETS = {"wrong_kept": 0, "true_lost_frac": 0.01, "rmse_m": 0.05, "tim
 
 
 def _torus() -> PoseGraph:
-    """A spiral around a torus, as tests/test_graph_synthetic.torus_3d: 12 rings of 30 poses,
-    odometry along the spiral, a loop to the pose one turn of the tube later, sigmas 0.05."""
-    from fabslam.core.geometry import chain, inverse, make_pose, so3_exp
+    """The generated torus (`backend.graph.outliers.torus_graph`, seed 0): 12 rings of 30
+    poses, odometry along the spiral, a loop to the pose one turn of the tube later, sigmas
+    0.05 rad / 0.05 m."""
+    from backend.graph.outliers import torus_graph
 
-    rng = np.random.default_rng(0)
-    rings, per_ring = 12, 30
-    n = rings * per_ring
-    k = np.arange(n)
-    u, v = 2 * np.pi * k / per_ring, 2 * np.pi * k / n
-    p = np.column_stack(
-        [(10 + 3 * np.cos(u)) * np.cos(v), (10 + 3 * np.cos(u)) * np.sin(v), 3 * np.sin(u)]
-    )
-    T = make_pose(so3_exp(np.column_stack([u, np.zeros(n), v])), p)
-    cov = np.diag([0.05**2] * 6)
-    pairs = [(i, i + 1) for i in range(n - 1)] + [(i, i + per_ring) for i in range(n - per_ring)]
-    noise = rng.multivariate_normal(np.zeros(6), cov, len(pairs))
-    Z = np.stack(
-        [
-            inverse(T[i]) @ T[j] @ make_pose(so3_exp(x[:3]), x[3:])
-            for (i, j), x in zip(pairs, noise, strict=True)
-        ]
-    )
-    return PoseGraph(
-        3,
-        np.zeros(n),
-        k,
-        chain(Z[: n - 1], T[0]),
-        np.array(["odometry" if j == i + 1 else "loop" for i, j in pairs]),
-        np.array([i for i, _ in pairs]),
-        np.array([j for _, j in pairs]),
-        Z,
-        np.tile(np.linalg.inv(cov), (len(Z), 1, 1)),
-        np.arange(len(Z)),
-    )
+    return torus_graph(np.random.default_rng(0))[0]
 
 
 def _gnc_baseline(graph: PoseGraph, threshold_chi2: float) -> tuple[np.ndarray, np.ndarray]:

@@ -335,9 +335,9 @@ def test_issue13_auto_start_reaches_the_optimum_where_the_file_start_is_stuck() 
     """A torus whose stored poses are far off (rotations ~1 rad): LM from the file stops in a
     local minimum; the default start (auto) picks chordal and reaches the optimum, and
     reports every candidate's cost."""
-    from tests.test_graph_synthetic import torus_3d
+    from backend.graph.outliers import torus_graph
 
-    g, T = torus_3d(np.random.default_rng(0))
+    g, T = torus_graph(np.random.default_rng(0))
     rng = np.random.default_rng(1)
     perturb = make_pose(so3_exp(rng.normal(0, 1.0, (len(T), 3))), rng.normal(0, 1.0, (len(T), 3)))
     g = g.with_poses(T @ perturb)

@@ -2,6 +2,8 @@
 
 * `first_vertices(graph, n)`: the subgraph of the first n vertices (a benchmark graph cut to a
   size), with the edges among them.
+* `torus_graph(rng)`: a generated 3-D graph with known truth (a spiral around a torus), the
+  family the tests and `benchmarks/posegraph.py` share.
 * `add_wrong_loops(graph, fraction, kind, rng)`: wrong loops added so that `fraction` of all
   loops are wrong:
 
@@ -24,7 +26,7 @@ import numpy as np
 
 from backend.graph.posegraph import PoseGraph, planar_poses, tangent_dim
 from fabslam.core.errors import ConfigError
-from fabslam.core.geometry import inverse, make_pose
+from fabslam.core.geometry import chain, inverse, make_pose, so3_exp
 
 WrongKind = Literal["random", "clustered"]
 # Issue 13's wrong closures: offsets within +-5 m, sigma 0.1 m / 0.05 rad.
@@ -53,6 +55,59 @@ def first_vertices(graph: PoseGraph, n: int) -> PoseGraph:
         graph.edge_id[keep],
         fixed=graph.fixed[graph.fixed < n],
     )
+
+
+def torus_graph(
+    rng: np.random.Generator,
+    rings: int = 12,
+    per_ring: int = 30,
+    noise_r: float = 0.05,
+    noise_t: float = 0.05,
+) -> tuple[PoseGraph, np.ndarray]:
+    """A spiral around a torus (tube radius 3 m, ring radius 10 m): odometry along the
+    spiral, a loop from every vertex to the one a turn of the tube later, all with the true
+    (isotropic) noise as their information.
+
+    Args:
+        rng: random generator of the measurement noise.
+        rings: turns around the ring (the spiral has rings * per_ring vertices).
+        per_ring: vertices per turn of the tube.
+        noise_r: rotation noise sigma (rad) of every edge.
+        noise_t: translation noise sigma (m) of every edge.
+
+    Returns:
+        The graph (file poses = chained odometry from the true first pose) and the true
+        poses T_w_x (N, 4, 4).
+    """
+    n = rings * per_ring
+    k = np.arange(n)
+    u = 2 * np.pi * k / per_ring
+    v = 2 * np.pi * k / n
+    p = np.column_stack(
+        [(10 + 3 * np.cos(u)) * np.cos(v), (10 + 3 * np.cos(u)) * np.sin(v), 3 * np.sin(u)]
+    )
+    T = make_pose(so3_exp(np.column_stack([u, np.zeros(n), v])), p)
+    cov = np.diag([noise_r**2] * 3 + [noise_t**2] * 3)
+    pairs = np.array(
+        [(i, i + 1) for i in range(n - 1)] + [(i, i + per_ring) for i in range(n - per_ring)]
+    )
+    a, b = pairs[:, 0], pairs[:, 1]
+    # Drawn pair by pair in one call: the same stream as one draw per edge in edge order.
+    xi = rng.multivariate_normal(np.zeros(6), cov, len(pairs))
+    Z = inverse(T[a]) @ T[b] @ make_pose(so3_exp(xi[:, :3]), xi[:, 3:])
+    graph = PoseGraph(
+        3,
+        np.zeros(n),
+        k,
+        chain(Z[: n - 1], T[0]),
+        np.where(b == a + 1, "odometry", "loop"),
+        a,
+        b,
+        Z,
+        np.tile(np.linalg.inv(cov), (len(Z), 1, 1)),
+        np.arange(len(Z)),
+    )
+    return graph, T
 
 
 def _random_rotations(rng: np.random.Generator, k: int, dim: int) -> np.ndarray:
