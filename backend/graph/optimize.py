@@ -563,7 +563,10 @@ def _global_check(
     estimate. Runs of kept loops (`pcm.loop_runs`, fewer than CORE_CLUSTER loops) are also
     judged in two folds against the estimate without each fold (`_judge_left_out`), so that
     a run of mutually consistent wrong loops cannot pass by holding the estimate itself. The
-    rounds end when the kept set repeats.
+    rounds end when the kept set repeats. On a graph whose verified loops show residuals
+    smaller than stated (`_p_scale` < 1), the rounds first run with the Cauchy kernel in
+    real sigmas (width times sqrt(scale)) and without the deleted-residual bans until the
+    kept set settles (at most `rounds`), then go on from there as above (`rounds` more).
 
     Returns:
         (M,) edges kept, a reason per rejected loop id, and the last Cauchy estimate.
@@ -595,7 +598,10 @@ def _global_check(
     # loops get it scaled by sqrt(d / 3), so that a typical loop is weighted as a typical
     # 3-dof one (unscaled, true loops of the generated torus kept chi2 50, 10 at the optimum).
     k_loops = CAUCHY_K * math.sqrt(tangent_dim(graph.dim) / 3.0)
-    for _ in range(max(config.pcm.rounds, 1)):
+    k_stated, calibrated = k_loops, False
+    rounds_left = max(config.pcm.rounds, 1)
+    while rounds_left > 0:
+        rounds_left -= 1
         work = graph.select_edges(keep)
         fg, index = build_factor_graph(work, robust=kernel("cauchy", k_loops))
         if values is None:
@@ -609,9 +615,22 @@ def _global_check(
         values = result
         T_w_x = extract_poses(graph, result)
         c2 = loop_chi2(graph, T_w_x)
-        new_keep = ~loops | (c2 <= thr)
         if first:
             scale = _p_scale(graph, c2, core)
+            if scale < 1.0:
+                # Calibrated rounds: the kernel in real sigmas, its width scaled by the
+                # residual scale the verified loops show (`_p_scale`, the graph's own: 1
+                # where the statement is honest, no constant fitted). With the stated
+                # covariances ~100x too loose (manhattan, intel) every residual sits deep
+                # inside the stated width, where Cauchy is least squares, and runs of
+                # consistent wrong loops in the core pull the estimate onto themselves with
+                # full weight (manhattan 80 % clustered seed 0: 3 wrong kept, 193 true lost,
+                # 24 m). Real errors are heavier-tailed than one scale says (CSAIL, intel:
+                # the narrow kernel leaves true loops unfitted), so these rounds only sort
+                # the loops; the deleted-residual bans wait, and once the kept set settles
+                # the rounds go on with the stated kernel from it.
+                k_loops, calibrated = k_stated * math.sqrt(scale), True
+        new_keep = ~loops | (c2 <= thr)
         # Loops that fail get the test with the estimate's uncertainty: every loop PCM could
         # not verify (no partner near both ends, like every loop of MIT: at an estimate that
         # only the odometry holds there, the residual says nothing without the drift's
@@ -638,7 +657,7 @@ def _global_check(
         # conservative covariances, like intel's) pulls the estimate onto itself, and only
         # Sigma - J P J^T (its own information in P) reveals it. Banned for good once failed.
         kept_loops = np.flatnonzero(loops & keep & new_keep)
-        if len(kept_loops) >= MIN_SCALE_LOOPS:
+        if len(kept_loops) >= MIN_SCALE_LOOPS and not calibrated:
             med = float(np.median(c2[kept_loops]))
             odd = kept_loops[c2[kept_loops] > med * _gaussian_spread(graph, config)]
             odd = odd[np.argsort(-c2[odd])][:MAX_LATER_TESTS]
@@ -682,7 +701,13 @@ def _global_check(
             int(loops.sum()),
             thr,
         )
-        if np.array_equal(new_keep, keep) or any(np.array_equal(new_keep, k) for k in seen):
+        done = np.array_equal(new_keep, keep) or any(np.array_equal(new_keep, k) for k in seen)
+        if calibrated and (done or rounds_left == 0):
+            k_loops, calibrated = k_stated, False
+            rounds_left, seen = max(config.pcm.rounds, 1), []
+            keep = new_keep
+            continue
+        if done:
             keep = new_keep
             break
         seen.append(keep)
