@@ -74,6 +74,8 @@ DIVERGENCE_RTOL = 1e-9
 INNOVATION_SCREEN = 10.0
 MAX_INNOVATION_TESTS = 200
 MAX_LATER_TESTS = 50
+# Edges whose joint marginals `_innovation_chi2` asks gtsam for in one query (<= 40 poses).
+MARGINAL_CHUNK = 20
 # Largest step (vertices, at both ends) between neighbouring loops of one run in the
 # leave-runs-out test (`pcm.loop_runs`): a revisit matched at every keyframe steps by 1, one
 # matched at every other keyframe by 2. Chosen on manhattan and intel, clustered, seed 0 (the
@@ -426,12 +428,23 @@ def _innovation_chi2(
     keys = vertex_keys(graph.sessions, graph.indices)
     d = tangent_dim(dim)
     out = np.empty(len(rows))
+    joint = None
     for n, r in enumerate(rows.tolist()):
         a, b = int(graph.edge_a[r]), int(graph.edge_b[r])
-        kv = gtsam.KeyVector()
-        kv.append(int(keys[a]))
-        kv.append(int(keys[b]))
-        P = marginals.jointMarginalCovariance(kv).fullMatrix()
+        if n % MARGINAL_CHUNK == 0:
+            # One joint query for the ends of the next MARGINAL_CHUNK edges: gtsam works out
+            # a joint marginal from the Bayes tree per query, and on sphere2500 a query of
+            # one edge's two poses costs 0.25 s of CPU, one of 40 poses 0.2 s.
+            chunk = rows[n : n + MARGINAL_CHUNK]
+            kv = gtsam.KeyVector()
+            for k in np.unique(keys[np.r_[graph.edge_a[chunk], graph.edge_b[chunk]]]).tolist():
+                kv.append(int(k))
+            joint = marginals.jointMarginalCovariance(kv)
+        assert joint is not None
+        ka, kb = int(keys[a]), int(keys[b])
+        P = np.block(
+            [[joint.at(ka, ka), joint.at(ka, kb)], [joint.at(kb, ka), joint.at(kb, kb)]]
+        )
         # Relative pose T_a^-1 T_b under right perturbations: d/d xi_a = -Ad(T_b^-1 T_a).
         J = np.hstack([-adjoint(inverse(T_w_x[b]) @ T_w_x[a], dim), np.eye(d)])
         JPJ = p_scale * (J @ P @ J.T)
@@ -565,8 +578,9 @@ def _global_check(
     a run of mutually consistent wrong loops cannot pass by holding the estimate itself. The
     rounds end when the kept set repeats. On a graph whose verified loops show residuals
     smaller than stated (`_p_scale` < 1), the rounds first run with the Cauchy kernel in
-    real sigmas (width times sqrt(scale)) and without the deleted-residual bans until the
-    kept set settles (at most `rounds`), then go on from there as above (`rounds` more).
+    real sigmas (width times sqrt(scale)), without the deleted-residual bans and with the
+    kept core loops dropped only by the left-out run test, until the kept set settles (at
+    most `rounds`), then go on from there as above (`rounds` more).
 
     Returns:
         (M,) edges kept, a reason per rejected loop id, and the last Cauchy estimate.
@@ -651,6 +665,11 @@ def _global_check(
             plain = (plain_fg, result)
         else:
             plain = None
+        if calibrated:
+            # Kept core loops stay through the calibrated rounds unless their run fails the
+            # left-out test below: true loops with heavy-tailed errors (KITTI 00's, chi2
+            # ~100 in real sigmas) are not fitted under the narrow kernel.
+            new_keep |= core & keep
         # Kept loops that stand out from the kept ones (chi2 above the median by more than a
         # Gaussian's family-wise quantile over its median would) get the deleted-residual
         # test: a wrong loop with tighter information than the graph's (or than a graph with

@@ -375,9 +375,23 @@ def _max_independent_set(
     adj = (adj + adj.T).tocsr()
     involved = np.unique(conflicts)
     _, label = connected_components(adj[involved][:, involved], directed=False)
+    # Each component's dense conflict matrix from the conflict pairs grouped by component
+    # (one sort), not by slicing the sparse matrix per component (sphere2500 at 80 % wrong:
+    # 2,000 components, 1.7 s of slicing).
+    comp_of = np.full(n, -1)
+    comp_of[involved] = label
+    pair_comp = comp_of[conflicts[:, 0]]
+    by_comp = np.argsort(pair_comp, kind="stable")
+    bounds = np.searchsorted(pair_comp[by_comp], np.arange(label.max() + 2))
+    members = np.argsort(label, kind="stable")
+    node_bounds = np.searchsorted(label[members], np.arange(label.max() + 2))
     for comp in range(label.max() + 1):
-        nodes = involved[label == comp]
-        sub = adj[nodes][:, nodes].toarray() > 0
+        nodes = involved[members[node_bounds[comp] : node_bounds[comp + 1]]]
+        pc = conflicts[by_comp[bounds[comp] : bounds[comp + 1]]]
+        u, v = np.searchsorted(nodes, pc[:, 0]), np.searchsorted(nodes, pc[:, 1])
+        sub = np.zeros((len(nodes), len(nodes)), dtype=bool)
+        sub[u, v] = True
+        sub[v, u] = True
         chosen = (
             _exact_mis(sub, support[nodes])
             if len(nodes) <= exact_max
