@@ -425,14 +425,15 @@ def test_loop_runs_groups_loops_stepping_along_both_stretches() -> None:
     assert sorted(len(r) for r in loop_runs(g, two, gap=2)) == [5, 5]
 
 
-@pytest.mark.parametrize("seed", [0, 2, 3])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])
 def test_pcm_rejects_runs_of_consistent_wrong_loops_under_loose_covariances(seed: int) -> None:
     """Perceptual aliasing on a graph whose stated covariances are ~45x the real errors (as
     manhattan's and intel's): groups of 5 mutually consistent wrong loops with tighter stated
     information than the true ones bend the estimate onto themselves, so that each member's
     residual is small and its own deleted residual is masked by the rest of its run. Main
     before the leave-runs-out test kept 8, 5 and 10 of them on these seeds (RMSE 2.2-5.7 m);
-    seeds 1 and 4 kept none before; seed 5 keeps 2 (0.11 m) after, a known miss."""
+    seeds 1 and 4 kept none before; seed 5 kept 2 (0.11 m) after the test and keeps 1 (0.09 m)
+    with the calibrated rounds, a known miss."""
     from dataclasses import replace
 
     from backend.graph.outliers import add_wrong_loops
