@@ -37,6 +37,8 @@ GNC_OUTLIER_WEIGHT = 0.5
 INNOVATION_SCREEN = 10.0
 MAX_INNOVATION_TESTS = 200
 MAX_LATER_TESTS = 50
+# Edges whose joint marginals `_innovation_chi2` asks gtsam for in one query (<= 40 poses).
+MARGINAL_CHUNK = 20
 # Largest step (vertices, at both ends) between neighbouring loops of one run in the
 # leave-runs-out test (`pcm.loop_runs`): a revisit matched at every keyframe steps by 1, one
 # matched at every other keyframe by 2. Chosen on manhattan and intel, clustered, seed 0 (the
@@ -75,12 +77,23 @@ def _innovation_chi2(
     keys = vertex_keys(graph.sessions, graph.indices)
     d = tangent_dim(dim)
     out = np.empty(len(rows))
+    joint = None
     for n, r in enumerate(rows.tolist()):
         a, b = int(graph.edge_a[r]), int(graph.edge_b[r])
-        kv = gtsam.KeyVector()
-        kv.append(int(keys[a]))
-        kv.append(int(keys[b]))
-        P = marginals.jointMarginalCovariance(kv).fullMatrix()
+        if n % MARGINAL_CHUNK == 0:
+            # One joint query for the ends of the next MARGINAL_CHUNK edges: gtsam works out
+            # a joint marginal from the Bayes tree per query, and on sphere2500 a query of
+            # one edge's two poses costs 0.25 s of CPU, one of 40 poses 0.2 s.
+            chunk = rows[n : n + MARGINAL_CHUNK]
+            kv = gtsam.KeyVector()
+            for k in np.unique(keys[np.r_[graph.edge_a[chunk], graph.edge_b[chunk]]]).tolist():
+                kv.append(int(k))
+            joint = marginals.jointMarginalCovariance(kv)
+        assert joint is not None
+        ka, kb = int(keys[a]), int(keys[b])
+        P = np.block(
+            [[joint.at(ka, ka), joint.at(ka, kb)], [joint.at(kb, ka), joint.at(kb, kb)]]
+        )
         # Relative pose T_a^-1 T_b under right perturbations: d/d xi_a = -Ad(T_b^-1 T_a).
         J = np.hstack([-adjoint(inverse(T_w_x[b]) @ T_w_x[a], dim), np.eye(d)])
         JPJ = p_scale * (J @ P @ J.T)
@@ -191,7 +204,11 @@ def _global_check(
     estimate. Runs of kept loops (`pcm.loop_runs`, fewer than CORE_CLUSTER loops) are also
     judged in two folds against the estimate without each fold (`_judge_left_out`), so that
     a run of mutually consistent wrong loops cannot pass by holding the estimate itself. The
-    rounds end when the kept set repeats.
+    rounds end when the kept set repeats. On a graph whose verified loops show residuals
+    smaller than stated (`_p_scale` < 1), the rounds first run with the Cauchy kernel in
+    real sigmas (width times sqrt(scale)), without the deleted-residual bans and with the
+    kept core loops dropped only by the left-out run test, until the kept set settles (at
+    most `rounds`), then go on from there as above (`rounds` more).
 
     Returns:
         (M,) edges kept, a reason per rejected loop id, and the last Cauchy estimate.
@@ -223,7 +240,10 @@ def _global_check(
     # loops get it scaled by sqrt(d / 3), so that a typical loop is weighted as a typical
     # 3-dof one (unscaled, true loops of the generated torus kept chi2 50, 10 at the optimum).
     k_loops = CAUCHY_K * math.sqrt(tangent_dim(graph.dim) / 3.0)
-    for _ in range(max(config.pcm.rounds, 1)):
+    k_stated, calibrated = k_loops, False
+    rounds_left = max(config.pcm.rounds, 1)
+    while rounds_left > 0:
+        rounds_left -= 1
         work = graph.select_edges(keep)
         fg, index = build_factor_graph(work, robust=kernel("cauchy", k_loops))
         if values is None:
@@ -237,9 +257,22 @@ def _global_check(
         values = result
         T_w_x = extract_poses(graph, result)
         c2 = loop_chi2(graph, T_w_x)
-        new_keep = ~loops | (c2 <= thr)
         if first:
             scale = _p_scale(graph, c2, core)
+            if scale < 1.0:
+                # Calibrated rounds: the kernel in real sigmas, its width scaled by the
+                # residual scale the verified loops show (`_p_scale`, the graph's own: 1
+                # where the statement is honest, no constant fitted). With the stated
+                # covariances ~100x too loose (manhattan, intel) every residual sits deep
+                # inside the stated width, where Cauchy is least squares, and runs of
+                # consistent wrong loops in the core pull the estimate onto themselves with
+                # full weight (manhattan 80 % clustered seed 0: 3 wrong kept, 193 true lost,
+                # 24 m). Real errors are heavier-tailed than one scale says (CSAIL, intel:
+                # the narrow kernel leaves true loops unfitted), so these rounds only sort
+                # the loops; the deleted-residual bans wait, and once the kept set settles
+                # the rounds go on with the stated kernel from it.
+                k_loops, calibrated = k_stated * math.sqrt(scale), True
+        new_keep = ~loops | (c2 <= thr)
         # Loops that fail get the test with the estimate's uncertainty: every loop PCM could
         # not verify (no partner near both ends, like every loop of MIT: at an estimate that
         # only the odometry holds there, the residual says nothing without the drift's
@@ -260,13 +293,18 @@ def _global_check(
             plain = (plain_fg, result)
         else:
             plain = None
+        if calibrated:
+            # Kept core loops stay through the calibrated rounds unless their run fails the
+            # left-out test below: true loops with heavy-tailed errors (KITTI 00's, chi2
+            # ~100 in real sigmas) are not fitted under the narrow kernel.
+            new_keep |= core & keep
         # Kept loops that stand out from the kept ones (chi2 above the median by more than a
         # Gaussian's family-wise quantile over its median would) get the deleted-residual
         # test: a wrong loop with tighter information than the graph's (or than a graph with
         # conservative covariances, like intel's) pulls the estimate onto itself, and only
         # Sigma - J P J^T (its own information in P) reveals it. Banned for good once failed.
         kept_loops = np.flatnonzero(loops & keep & new_keep)
-        if len(kept_loops) >= MIN_SCALE_LOOPS:
+        if len(kept_loops) >= MIN_SCALE_LOOPS and not calibrated:
             med = float(np.median(c2[kept_loops]))
             odd = kept_loops[c2[kept_loops] > med * _gaussian_spread(graph, config)]
             odd = odd[np.argsort(-c2[odd])][:MAX_LATER_TESTS]
@@ -310,7 +348,13 @@ def _global_check(
             int(loops.sum()),
             thr,
         )
-        if np.array_equal(new_keep, keep) or any(np.array_equal(new_keep, k) for k in seen):
+        done = np.array_equal(new_keep, keep) or any(np.array_equal(new_keep, k) for k in seen)
+        if calibrated and (done or rounds_left == 0):
+            k_loops, calibrated = k_stated, False
+            rounds_left, seen = max(config.pcm.rounds, 1), []
+            keep = new_keep
+            continue
+        if done:
             keep = new_keep
             break
         seen.append(keep)
