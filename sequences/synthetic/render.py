@@ -19,7 +19,7 @@ Textures are then looked up with `cv2.remap` (bilinear) in a mip-mapped atlas, t
 town-wide image times a tileable grain. Photometry (sun shading per facade orientation, haze,
 exposure, gamma, optical blur, sensor noise) is applied last and never moves geometry.
 
-Size (over 500 lines, one algorithm): the column-wise ray casting above and the photometry
+Cohesion (over 500 lines, one algorithm): the column-wise ray casting above and the photometry
 applied to its result.
 """
 
