@@ -90,6 +90,64 @@ def test_tsdf_fusion_of_exact_depth_recovers_wall_and_ground() -> None:
     assert len(mesh.triangles) > len(mesh.vertices)  # a connected surface, not scattered points
 
 
+def test_depth_variance_weighting_matches_open3d_and_trusts_the_near_view() -> None:
+    import backend.dense.fusion as fusion_mod
+
+    cfg = FusionConfig(voxel_m=0.05, depth_max_m=16.0)
+    img = np.full((CAM.height, CAM.width), 100, np.uint8)
+    rng = np.random.default_rng(3)
+    noisy = [(_scene_depth(T) * (1 + 0.01 * rng.standard_normal((CAM.height, CAM.width)))
+              ).astype(np.float32) for T in POSES]
+
+    def fuse(weighting: str, frames: list) -> TsdfFusion:
+        f = TsdfFusion(CAM, FusionConfig(voxel_m=cfg.voxel_m, depth_max_m=cfg.depth_max_m,
+                                         weighting=weighting), 256)  # type: ignore[arg-type]
+        for d, T in frames:
+            f.integrate(d, img, T)
+        return f
+
+    # with all weights 1 the buffer update is open3d's own, voxel for voxel
+    saved = fusion_mod._VARIANCE_POWER
+    try:
+        fusion_mod._VARIANCE_POWER = 0.0
+        a = fuse("uniform", list(zip(noisy, POSES, strict=True)))
+        b = fuse("depth_variance", list(zip(noisy, POSES, strict=True)))
+    finally:
+        fusion_mod._VARIANCE_POWER = saved
+    for name in ("weight", "tsdf"):
+        # (blocks take buffer slots in hash order, which differs between two volumes)
+        assert np.allclose(np.sort(a._vbg.attribute(name).numpy().ravel()),
+                           np.sort(b._vbg.attribute(name).numpy().ravel()), atol=1e-5)
+    assert len(a.cloud()) == len(b.cloud())
+    # the wall seen exactly from 6 m and 0.3 m too far from 12 m (a far, noisy stereo view):
+    # uniform weights leave the far view's surface (measured: median 0.30 m off, the voxels
+    # beyond the near view's truncation band take the far view alone); inverse variance
+    # weighs the near view (12.3/6)^4 = 18 times more
+    near, far = np.eye(4), _pose(0.0)
+    far[2, 3] = -6.0
+    d_far = np.where(np.isfinite(_scene_depth(far)), _scene_depth(far) + 0.3, 0).astype(np.float32)
+    wall = {}
+    for w in ("uniform", "depth_variance"):
+        f = fuse(w, [(_scene_depth(near), near), (d_far, far)])
+        p = f.cloud().points
+        on = (np.abs(p[:, 2] - WALL_Z) < 0.4) & (np.abs(p[:, 0]) < 1.0) & (p[:, 1] < 0.5)
+        wall[w] = float(np.median(p[on, 2]))
+        if w == "depth_variance":
+            # weights add up in units of one view at depth_max: 1 + (16/6)^4 on the wall
+            vbg = f._vbg
+            xyz, flat = vbg.voxel_coordinates_and_flattened_indices(
+                vbg.hashmap().active_buf_indices())
+            xyz, flat = xyz.numpy(), flat.numpy()
+            at = flat[(np.abs(xyz[:, 2] - WALL_Z) < 0.01) & (np.abs(xyz[:, 0]) < 0.5)
+                      & (np.abs(xyz[:, 1]) < 0.5)]
+            wts = vbg.attribute("weight").numpy().reshape(-1)[at]
+            assert np.allclose(wts, (16 / 12.3) ** 4 + (16 / 6) ** 4, rtol=1e-3)
+    assert wall["uniform"] - WALL_Z > 0.1
+    assert abs(wall["depth_variance"] - WALL_Z) < 0.03
+    with pytest.raises(ConfigError, match="weighting"):
+        FusionConfig(weighting="count")  # type: ignore[arg-type]
+
+
 def test_naive_cloud_is_the_downsampled_back_projection() -> None:
     naive = NaiveCloud(CAM, 0.1, 10.0)
     for T in POSES[:2]:

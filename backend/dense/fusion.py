@@ -16,11 +16,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 from fabslam.core.camera import PinholeCamera
 from fabslam.core.errors import ConfigError, FabslamError
+
+if TYPE_CHECKING:
+    import open3d.core as o3c
+
+Weighting = Literal["uniform", "depth_variance"]
+# exponent of z in the inverse depth variance: stereo sigma_z grows as z^2, its variance as z^4
+_VARIANCE_POWER = 4.0
 
 
 @dataclass(frozen=True)
@@ -42,7 +50,14 @@ class FusionConfig:
         min_weight: voxels of weight above this are extracted (open3d's test is strict).
             0.5 keeps surfaces seen once: with 1 the recall of exact depth on the synthetic
             town (seed 1, every 6th frame) fell from 0.998 to 0.94 at 0.2 m, precision rose
-            only from 0.980 to 0.989.
+            only from 0.980 to 0.989. Weights are in units of one observation at
+            `depth_max_m` (see `weighting`), so a surface seen once at any depth is kept.
+        weighting: weight of one observation of a voxel. "uniform": 1 (open3d's own
+            `integrate`); "depth_variance": the inverse of the pixel's expected stereo depth
+            variance, sigma_z = z^2 sigma_d / (f b), relative to that at `depth_max_m`:
+            w = (depth_max_m / z)^4, so a view from 5 m outweighs one from 15 m 81 times
+            instead of being averaged with it (open3d's tensor `integrate` takes no weights:
+            this one writes the volume's tsdf/weight/colour buffers itself).
     """
 
     voxel_m: float = 0.1
@@ -50,8 +65,12 @@ class FusionConfig:
     depth_max_m: float = 15.0
     block_resolution: int = 8
     min_weight: float = 0.5
+    weighting: Weighting = "uniform"
 
     def __post_init__(self) -> None:
+        if self.weighting not in ("uniform", "depth_variance"):
+            raise ConfigError(f"FusionConfig.weighting must be 'uniform' or 'depth_variance', "
+                              f"found {self.weighting!r}")
         for name in ("voxel_m", "trunc_voxels", "depth_max_m", "min_weight"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
@@ -181,9 +200,70 @@ class TsdfFusion:
             return
         blocks = self._vbg.compute_unique_block_coordinates(
             dimg, self._K, extrinsic, 1.0, float(c.depth_max_m), float(c.trunc_voxels))
-        self._vbg.integrate(blocks, dimg, cimg, self._K, self._K, extrinsic, 1.0,
-                            float(c.depth_max_m), float(c.trunc_voxels))
+        if c.weighting == "uniform":
+            self._vbg.integrate(blocks, dimg, cimg, self._K, self._K, extrinsic, 1.0,
+                                float(c.depth_max_m), float(c.trunc_voxels))
+        else:
+            self._integrate_weighted(blocks, d, color, np.asarray(T_w_c, np.float64))
         self.frames += 1
+
+    def _integrate_weighted(self, blocks: o3c.Tensor, depth: np.ndarray, color: np.ndarray,
+                            T_w_c: np.ndarray) -> None:
+        """open3d's TSDF update (projective signed distance along the optical axis, nearest
+        pixel, truncated at `trunc_voxels`, voxels farther than that behind the surface left
+        alone; the pixel the voxel projects into, as open3d takes it) with per-pixel weights
+        `(depth_max_m / z)^4`, on the volume's own buffers.
+
+        Args:
+            blocks: (B, 3) int32 open3d tensor of the block coordinates the frame touches.
+            depth: (H, W) float32 depth (m), 0 = none.
+            color: (H, W, 3) float32 colour, 0-255.
+            T_w_c: (4, 4) camera pose in the map frame.
+        """
+        cam, c = self.camera, self.config
+        hm = self._vbg.hashmap()
+        new_idx, new_mask = hm.activate(blocks)
+        idx, _ = hm.find(blocks)
+        # buffers are taken after activation: a growing hash map reallocates them
+        tsdf = self._vbg.attribute("tsdf").numpy().reshape(-1)
+        weight = self._vbg.attribute("weight").numpy().reshape(-1)
+        col = self._vbg.attribute("color").numpy().reshape(-1, 3)
+        r3 = c.block_resolution**3
+        fresh = new_idx.numpy()[new_mask.numpy().astype(bool)].astype(np.int64)
+        if len(fresh):
+            # newly activated blocks hold whatever their buffer slots held before
+            v = (fresh[:, None] * r3 + np.arange(r3)).reshape(-1)
+            tsdf[v] = 0.0
+            weight[v] = 0.0
+            col[v] = 0.0
+        xyz, flat = self._vbg.voxel_coordinates_and_flattened_indices(idx.to(self._o3c.int32))
+        p_w = xyz.numpy()
+        flat_np = flat.numpy()
+        T_c_w = np.linalg.inv(T_w_c).astype(np.float32)
+        p_c = p_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+        z = p_c[:, 2]
+        front = z > 0
+        zf = np.where(front, z, 1.0)
+        u = p_c[:, 0] / zf * cam.fx + cam.cx
+        v = p_c[:, 1] / zf * cam.fy + cam.cy
+        # open3d's pixel: the one the projection falls in (truncation), inside the image
+        inside = front & (u >= 0) & (u <= cam.width - 1) & (v >= 0) & (v <= cam.height - 1)
+        sel = np.flatnonzero(inside)
+        ui, vi = u[sel].astype(np.int64), v[sel].astype(np.int64)
+        dz = depth[vi, ui]
+        trunc = float(c.trunc_voxels * c.voxel_m)
+        sdf = dz - z[sel]
+        ok = (dz > 0) & (dz <= c.depth_max_m) & (sdf >= -trunc)
+        sel, sdf, dz, ui, vi = sel[ok], sdf[ok], dz[ok], ui[ok], vi[ok]
+        obs = np.minimum(sdf / trunc, 1.0).astype(np.float32)
+        w_obs = ((c.depth_max_m / dz) ** _VARIANCE_POWER).astype(np.float32)
+        f = flat_np[sel]
+        w_old = weight[f]
+        w_new = w_old + w_obs
+        a = (w_obs / w_new).astype(np.float32)
+        tsdf[f] += (obs - tsdf[f]) * a
+        col[f] += (color[vi, ui] - col[f]) * a[:, None]
+        weight[f] = w_new
 
     @property
     def n_blocks(self) -> int:
