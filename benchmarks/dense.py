@@ -12,9 +12,12 @@ left out, within the fusion's depth range, sampled every 3 cm):
 - F-score at 0.1 m and 0.2 m (precision: share of cloud points within d of the truth samples;
   recall: share of truth samples within d of the cloud) of
   (a) the town's exact depth with true poses (isolates the fusion; target >= 0.98 at 0.2 m),
-  (b) SGBM depth with the optimised poses, SE3-aligned to the truth by the keyframe positions
-      (target >= 0.90 at 0.2 m), and the baseline beside it: (c) every back-projected SGBM
-      point of the same keyframes, voxel-downsampled to the same voxel size;
+  (b) SGBM depth with the optimised poses, SE3-aligned to the truth by the keyframe poses
+      (`pose_alignment`: positions and points 10 m along each camera's axes; positions alone
+      leave the roll about a nearly straight drive free, which moved the sidewalk objects of
+      town seed 3 by 0.47 m, median) (target >= 0.90 at 0.2 m), and the baseline beside it:
+      (c) every back-projected SGBM point of the same keyframes, voxel-downsampled to the same
+      voxel size;
 - fusion time per keyframe at 0.1 and 0.2 m voxels against the VO's time per frame in the same
   run (target <= 100 ms at 0.2 m), volume memory and the process's peak memory;
 - objects from the per-frame score images (SGBM depth, optimised poses): precision, recall and
@@ -52,9 +55,10 @@ from backend.dense.fusion import (  # noqa: E402
     voxel_downsample,
 )
 from backend.dense.scores import DetectionConfig, ScoreVolume, read_score_folder  # noqa: E402
-from backend.evaluation.metrics import align  # noqa: E402
+from backend.evaluation.alignment import umeyama  # noqa: E402
 from fabslam.app.dense import DenseConfig, _read_exact_depth, dense_run, exact_depth_paths  # noqa: E402
 from fabslam.app.pipeline import LoopConfig, RunConfig, process_sequence  # noqa: E402
+from fabslam.core.geometry import make_pose  # noqa: E402
 from fabslam.core.jsonutil import dumps  # noqa: E402
 from fabslam.core.poses_io import read_kitti_poses  # noqa: E402
 from sequences import open_sequence  # noqa: E402
@@ -69,6 +73,24 @@ from vo_frontend.depth import StereoDepth  # noqa: E402
 
 TRUTH_SPACING_M = 0.03
 MIN_OBJECT_PX = 50
+# lever arm of the orientation points in `pose_alignment` (m): about the distance the cloud and
+# the objects are seen at (within the fusion's 15 m), so orientation errors weigh as they move
+# the map
+ALIGN_ARM_M = 10.0
+
+
+def pose_alignment(T_est: np.ndarray, T_ref: np.ndarray, arm_m: float = ALIGN_ARM_M
+                   ) -> np.ndarray:
+    """T_ref_est (4, 4): the rigid transform that best maps the estimate's keyframe poses
+    (K, 4, 4) onto the reference's: Umeyama on the positions and the points `arm_m` along
+    each camera's x, y and z axes."""
+
+    def points(T: np.ndarray) -> np.ndarray:
+        p = T[:, :3, 3]
+        return np.concatenate([p] + [p + arm_m * T[:, :3, k] for k in range(3)])
+
+    R, t, _ = umeyama(points(T_est), points(T_ref), with_scale=False)
+    return make_pose(R, t)
 
 
 def truth_cloud(town, plan, frames: np.ndarray, T_w_town: np.ndarray, cam, depth_max: float
@@ -182,7 +204,7 @@ def main() -> None:
     frames = np.array(sorted(kf.frame_index for kf in result.vo.keyframes))
     T_opt = result.T_w_frame
     T_true = seq.ground_truth
-    T_align, _ = align(T_opt[frames], T_true[frames], "se3")
+    T_align = pose_alignment(T_opt[frames], T_true[frames])
     scores_dir = town_dir / "scores" / "00"
     dense = dense_run(seq, T_opt, frames, DenseConfig(), scores=scores_dir)
     comp = dense.components[0]

@@ -119,21 +119,18 @@ def test_depth_variance_weighting_matches_open3d_and_trusts_the_near_view() -> N
         assert np.allclose(np.sort(a._vbg.attribute(name).numpy().ravel()),
                            np.sort(b._vbg.attribute(name).numpy().ravel()), atol=1e-5)
     assert len(a.cloud()) == len(b.cloud())
-    # the wall seen exactly from 6 m and 0.3 m too far from 12 m (a far, noisy stereo view):
-    # uniform weights leave the far view's surface (measured: median 0.30 m off, the voxels
-    # beyond the near view's truncation band take the far view alone); inverse variance
-    # weighs the near view (12.3/6)^4 = 18 times more
+    # the wall seen exactly from 6 m and 0.3 m too far from 12.3 m (a far, noisy stereo view)
     near, far = np.eye(4), _pose(0.0)
     far[2, 3] = -6.0
     d_far = np.where(np.isfinite(_scene_depth(far)), _scene_depth(far) + 0.3, 0).astype(np.float32)
-    wall = {}
+    offsets = {}
     for w in ("uniform", "depth_variance"):
         f = fuse(w, [(_scene_depth(near), near), (d_far, far)])
         p = f.cloud().points
         on = (np.abs(p[:, 2] - WALL_Z) < 0.4) & (np.abs(p[:, 0]) < 1.0) & (p[:, 1] < 0.5)
-        wall[w] = float(np.median(p[on, 2]))
+        offsets[w] = p[on, 2] - WALL_Z
         if w == "depth_variance":
-            # weights add up in units of one view at depth_max: 1 + (16/6)^4 on the wall
+            # weights add up in units of one view at depth_max: (16/12.3)^4 + (16/6)^4
             vbg = f._vbg
             xyz, flat = vbg.voxel_coordinates_and_flattened_indices(
                 vbg.hashmap().active_buf_indices())
@@ -142,8 +139,15 @@ def test_depth_variance_weighting_matches_open3d_and_trusts_the_near_view() -> N
                       & (np.abs(xyz[:, 1]) < 0.5)]
             wts = vbg.attribute("weight").numpy().reshape(-1)[at]
             assert np.allclose(wts, (16 / 12.3) ** 4 + (16 / 6) ** 4, rtol=1e-3)
-    assert wall["uniform"] - WALL_Z > 0.1
-    assert abs(wall["depth_variance"] - WALL_Z) < 0.03
+    # uniform weights: no point of the true wall is left, only the far view's surface;
+    # inverse variance (the near view weighs 18 times more) restores the true wall (measured
+    # 2223 of 8346 points within 0.1 m) ...
+    assert np.sum(np.abs(offsets["uniform"]) < 0.1) == 0
+    assert np.sum(np.abs(offsets["depth_variance"]) < 0.1) > 0.2 * len(offsets["depth_variance"])
+    # ... but not the far view's zero crossing in the voxels beyond the near view's truncation
+    # band (0.2 m), which no weight reaches: the doubled surface stays, 0.3 m behind
+    for w in offsets:
+        assert np.sum(np.abs(offsets[w] - 0.3) < 0.05) > 1000
     with pytest.raises(ConfigError, match="weighting"):
         FusionConfig(weighting="count")  # type: ignore[arg-type]
 

@@ -57,7 +57,15 @@ class FusionConfig:
             variance, sigma_z = z^2 sigma_d / (f b), relative to that at `depth_max_m`:
             w = (depth_max_m / z)^4, so a view from 5 m outweighs one from 15 m 81 times
             instead of being averaged with it (open3d's tensor `integrate` takes no weights:
-            this one writes the volume's tsdf/weight/colour buffers itself).
+            this one writes the volume's tsdf/weight/colour buffers itself). Not the default:
+            on town seed 4 (SGBM, true poses, 0.1 m; `benchmarks/dense.py`'s two-session
+            case) it lowered F at 0.2 m of session 00 from 0.906 to 0.899, of 01 from 0.914
+            to 0.912 and of both merged from 0.910 to 0.906. The unit test
+            (`tests/test_dense.py`) shows a reason: the weights restore a near view's surface,
+            but the voxels beyond its truncation band are reached only by the farther view,
+            which keeps its noisy zero crossing there whatever the weights (a doubled
+            surface); how much of the town's loss that explains is not measured. CPU per
+            keyframe at 0.2 m 48-52 ms against open3d's 11-13 ms (same run, load ~12).
     """
 
     voxel_m: float = 0.1
