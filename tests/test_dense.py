@@ -223,6 +223,25 @@ def test_score_volume_finds_objects_at_their_centres() -> None:
     assert (m.true_positives, m.false_positives, m.false_negatives) == (2, 0, 0)
 
 
+def test_overlapping_detections_of_any_class_keep_only_the_best() -> None:
+    from backend.dense.scores import Detection, _one_object_per_place
+
+    classes = (ObjectClass("bollard", 0.3, 1.0), ObjectClass("cabinet", 1.0, 1.6))
+    up = np.array([0.0, -1.0, 0.0])
+
+    def det(c: int, x: float, y: float, score: float) -> Detection:
+        return Detection(c, classes[c].name, np.array([x, y, 5.0]), score, 5)
+
+    dets = [det(1, 0.0, 0.0, 9.0),  # a cabinet
+            det(0, 0.55, 0.0, 2.0),  # a ghost bollard inside it (boxes overlap: < 0.65 m)
+            det(1, 0.9, 0.0, 1.0),  # a second cabinet 0.9 m away (< 1.0 m)
+            det(0, 0.7, 0.0, 1.5),  # a bollard just beside it: kept
+            det(0, 0.0, -1.4, 1.2)]  # a bollard 1.4 m above its centre (> 1.3 m): kept
+    kept = _one_object_per_place(dets, classes, up)
+    assert [(d.class_name, float(d.position[0]), float(d.position[1])) for d in kept] == [
+        ("cabinet", 0.0, 0.0), ("bollard", 0.7, 0.0), ("bollard", 0.0, -1.4)]
+
+
 def test_score_volume_rejects_wrong_shapes_and_empty() -> None:
     vol = ScoreVolume((ObjectClass("a"),), CAM)
     with pytest.raises(FabslamError, match="empty"):

@@ -238,7 +238,7 @@ class ScoreVolume:
         width and height centred on it, its sides along the map axes) are summed; the best
         voxel above the threshold becomes a detection (if enough frames voted in it), every
         candidate within twice the bounding volume is suppressed, and so on; last, where
-        detections of different classes overlap only the best one stays.
+        detections (of any class) whose bounding boxes overlap only the best one stays.
 
         Raises:
             FabslamError: no frame was added.
@@ -286,21 +286,36 @@ class ScoreVolume:
                 w = votes[members]
                 centre = (pos[members] * w[:, None]).sum(0) / w.sum()
                 out.append(Detection(c, cls.name, centre, float(smooth[i]), int(n_frames)))
-        return _one_object_per_place(out, self.classes)
+        return _one_object_per_place(out, self.classes, self.up)
 
 
-def _one_object_per_place(dets: list[Detection], classes: tuple[ObjectClass, ...]
-                          ) -> list[Detection]:
-    """Non-maximum suppression across classes: where detections of different classes overlap
-    (centres closer than half the larger class width), only the best-scoring one stays. A
-    detector's confusion between classes is consistent across views, so it survives the
-    summing; one place holds one object."""
+def _one_object_per_place(dets: list[Detection], classes: tuple[ObjectClass, ...],
+                          up: np.ndarray | None = None) -> list[Detection]:
+    """Non-maximum suppression across detections of all classes: best score first, a
+    detection whose bounding box (its class's width and height, centred on it) overlaps one
+    already kept is dropped. Two objects cannot take the same space; a detector's confusion
+    between classes is consistent across views, so it survives the summing as weaker
+    detections of the other classes inside a true object (town seed 6: four "bollards" and a
+    second "cabinet" 0.4-0.9 m from a cabinet's centre, all outside the earlier test of
+    centres closer than half the larger width)."""
     keep: list[Detection] = []
     for d in sorted(dets, key=lambda d: -d.score):
-        if all(k.class_index == d.class_index
-               or np.linalg.norm(k.position - d.position)
-               >= 0.5 * max(classes[k.class_index].width_m, classes[d.class_index].width_m)
-               for k in keep):
+        cd = classes[d.class_index]
+        ok = True
+        for k in keep:
+            ck = classes[k.class_index]
+            delta = k.position - d.position
+            if up is None:  # boxes of the widths in every direction
+                horiz, vert = float(np.abs(delta).max()), 0.0
+                reach_v = np.inf
+            else:
+                v = float(delta @ up)
+                horiz, vert = float(np.linalg.norm(delta - v * up)), abs(v)
+                reach_v = 0.5 * (ck.vertical_m + cd.vertical_m)
+            if horiz < 0.5 * (ck.width_m + cd.width_m) and vert < reach_v:
+                ok = False
+                break
+        if ok:
             keep.append(d)
     return keep
 
