@@ -88,7 +88,9 @@ class DetectionConfig:
             full views at full confidence, see the module docstring). Chosen on the synthetic
             town seed 1 (never the benchmark's seed 0; SGBM depth, true poses, every 3rd
             frame): 1.0 found 8 of its 9 objects with no false one; 0.5 all 9 with 5 false,
-            1.5 6 of 9.
+            1.5 6 of 9. Checked again on seeds 3, 4 and 5 (SGBM, optimised poses, issue 12's
+            suppression of overlapping boxes): 0.5 and 0.75 find no further object and add 2
+            and 1 false ones (seed 5); 1.0 finds 46 of 54 with none false.
         min_frames: a detection must be supported by at least this many frames (false responses
             of a detector are not consistent across views; true objects are).
         depth_max_m: votes deeper than this are dropped (stereo depth error grows as z^2;
