@@ -90,6 +90,68 @@ def test_tsdf_fusion_of_exact_depth_recovers_wall_and_ground() -> None:
     assert len(mesh.triangles) > len(mesh.vertices)  # a connected surface, not scattered points
 
 
+def test_depth_variance_weighting_matches_open3d_and_trusts_the_near_view() -> None:
+    import backend.dense.fusion as fusion_mod
+
+    cfg = FusionConfig(voxel_m=0.05, depth_max_m=16.0)
+    img = np.full((CAM.height, CAM.width), 100, np.uint8)
+    rng = np.random.default_rng(3)
+    noisy = [(_scene_depth(T) * (1 + 0.01 * rng.standard_normal((CAM.height, CAM.width)))
+              ).astype(np.float32) for T in POSES]
+
+    def fuse(weighting: str, frames: list) -> TsdfFusion:
+        f = TsdfFusion(CAM, FusionConfig(voxel_m=cfg.voxel_m, depth_max_m=cfg.depth_max_m,
+                                         weighting=weighting), 256)  # type: ignore[arg-type]
+        for d, T in frames:
+            f.integrate(d, img, T)
+        return f
+
+    # with all weights 1 the buffer update is open3d's own, voxel for voxel
+    saved = fusion_mod._VARIANCE_POWER
+    try:
+        fusion_mod._VARIANCE_POWER = 0.0
+        a = fuse("uniform", list(zip(noisy, POSES, strict=True)))
+        b = fuse("depth_variance", list(zip(noisy, POSES, strict=True)))
+    finally:
+        fusion_mod._VARIANCE_POWER = saved
+    for name in ("weight", "tsdf"):
+        # (blocks take buffer slots in hash order, which differs between two volumes)
+        assert np.allclose(np.sort(a._vbg.attribute(name).numpy().ravel()),
+                           np.sort(b._vbg.attribute(name).numpy().ravel()), atol=1e-5)
+    assert len(a.cloud()) == len(b.cloud())
+    # the wall seen exactly from 6 m and 0.3 m too far from 12.3 m (a far, noisy stereo view)
+    near, far = np.eye(4), _pose(0.0)
+    far[2, 3] = -6.0
+    d_far = np.where(np.isfinite(_scene_depth(far)), _scene_depth(far) + 0.3, 0).astype(np.float32)
+    offsets = {}
+    for w in ("uniform", "depth_variance"):
+        f = fuse(w, [(_scene_depth(near), near), (d_far, far)])
+        p = f.cloud().points
+        on = (np.abs(p[:, 2] - WALL_Z) < 0.4) & (np.abs(p[:, 0]) < 1.0) & (p[:, 1] < 0.5)
+        offsets[w] = p[on, 2] - WALL_Z
+        if w == "depth_variance":
+            # weights add up in units of one view at depth_max: (16/12.3)^4 + (16/6)^4
+            vbg = f._vbg
+            xyz, flat = vbg.voxel_coordinates_and_flattened_indices(
+                vbg.hashmap().active_buf_indices())
+            xyz, flat = xyz.numpy(), flat.numpy()
+            at = flat[(np.abs(xyz[:, 2] - WALL_Z) < 0.01) & (np.abs(xyz[:, 0]) < 0.5)
+                      & (np.abs(xyz[:, 1]) < 0.5)]
+            wts = vbg.attribute("weight").numpy().reshape(-1)[at]
+            assert np.allclose(wts, (16 / 12.3) ** 4 + (16 / 6) ** 4, rtol=1e-3)
+    # uniform weights: no point of the true wall is left, only the far view's surface;
+    # inverse variance (the near view weighs 18 times more) restores the true wall (measured
+    # 2223 of 8346 points within 0.1 m) ...
+    assert np.sum(np.abs(offsets["uniform"]) < 0.1) == 0
+    assert np.sum(np.abs(offsets["depth_variance"]) < 0.1) > 0.2 * len(offsets["depth_variance"])
+    # ... but not the far view's zero crossing in the voxels beyond the near view's truncation
+    # band (0.2 m), which no weight reaches: the doubled surface stays, 0.3 m behind
+    for w in offsets:
+        assert np.sum(np.abs(offsets[w] - 0.3) < 0.05) > 1000
+    with pytest.raises(ConfigError, match="weighting"):
+        FusionConfig(weighting="count")  # type: ignore[arg-type]
+
+
 def test_naive_cloud_is_the_downsampled_back_projection() -> None:
     naive = NaiveCloud(CAM, 0.1, 10.0)
     for T in POSES[:2]:
@@ -159,6 +221,25 @@ def test_score_volume_finds_objects_at_their_centres() -> None:
                       np.array([d.position for d in det]), np.array([d.score for d in det]),
                       np.array([0, 1]), np.array(centres), 0.3)
     assert (m.true_positives, m.false_positives, m.false_negatives) == (2, 0, 0)
+
+
+def test_overlapping_detections_of_any_class_keep_only_the_best() -> None:
+    from backend.dense.scores import Detection, _one_object_per_place
+
+    classes = (ObjectClass("bollard", 0.3, 1.0), ObjectClass("cabinet", 1.0, 1.6))
+    up = np.array([0.0, -1.0, 0.0])
+
+    def det(c: int, x: float, y: float, score: float) -> Detection:
+        return Detection(c, classes[c].name, np.array([x, y, 5.0]), score, 5)
+
+    dets = [det(1, 0.0, 0.0, 9.0),  # a cabinet
+            det(0, 0.55, 0.0, 2.0),  # a ghost bollard inside it (boxes overlap: < 0.65 m)
+            det(1, 0.9, 0.0, 1.0),  # a second cabinet 0.9 m away (< 1.0 m)
+            det(0, 0.7, 0.0, 1.5),  # a bollard just beside it: kept
+            det(0, 0.0, -1.4, 1.2)]  # a bollard 1.4 m above its centre (> 1.3 m): kept
+    kept = _one_object_per_place(dets, classes, up)
+    assert [(d.class_name, float(d.position[0]), float(d.position[1])) for d in kept] == [
+        ("cabinet", 0.0, 0.0), ("bollard", 0.7, 0.0), ("bollard", 0.0, -1.4)]
 
 
 def test_score_volume_rejects_wrong_shapes_and_empty() -> None:
