@@ -85,6 +85,18 @@ def stereo_frames(
     return out
 
 
+def mono_folder(folder: Path, n: int = 3) -> Path:
+    """Write the rendered corridor's left images as a monocular image folder (calib.yaml with
+    the pinhole intrinsics, no right/)."""
+    folder.mkdir()
+    for i, (left, _) in enumerate(stereo_frames(trajectory(n))):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), left)
+    K = CAMERA.left.K
+    (folder / "calib.yaml").write_text(f"fx: {K[0, 0]}\nfy: {K[1, 1]}\ncx: {K[0, 2]}\n"
+                                       f"cy: {K[1, 2]}\n")
+    return folder
+
+
 def kitti_layout(root: Path, n: int = 12) -> Path:
     """Write the rendered corridor as KITTI odometry: sequences/00 + poses/00.txt."""
     seq = root / "sequences" / "00"

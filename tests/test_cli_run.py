@@ -5,11 +5,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 from conftest import need
-from scene import CAMERA, kitti_layout, stereo_frames, trajectory
+from scene import kitti_layout, mono_folder
 
 from fabslam.cli.main import main
 from fabslam.core.poses_io import read_kitti_poses, read_tum
@@ -143,13 +142,7 @@ def test_regression_monocular_error_comes_without_the_no_vocab_warning(tmp_path:
                                                                        capsys) -> None:
     """A monocular sequence used to get the "no --vocab" warning before its real error (today
     monocular sequences run the monocular VO; the error is stereo asked of one)."""
-    folder = tmp_path / "mono"
-    folder.mkdir()
-    for i, (left, _) in enumerate(stereo_frames(trajectory(3))):
-        cv2.imwrite(str(folder / f"{i:06d}.png"), left)
-    K = CAMERA.left.K
-    (folder / "calib.yaml").write_text(f"fx: {K[0, 0]}\nfy: {K[1, 1]}\ncx: {K[0, 2]}\n"
-                                       f"cy: {K[1, 2]}\n")
+    folder = mono_folder(tmp_path / "mono")
     cfg = tmp_path / "stereo.yaml"
     cfg.write_text("run:\n  camera: stereo\n")
     assert main(["run", str(folder), "--out", str(tmp_path / "o"), "--config", str(cfg)]) == 1

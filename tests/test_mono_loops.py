@@ -67,17 +67,11 @@ def test_gps_of_a_monocular_se3_graph_is_refused_with_the_reason(tmp_path: Path)
     """GPS factors on a monocular map need the scale of the Sim(3) graph: with the SE(3)
     baseline graph (`mono_graph: se3`) the refusal comes before the VO runs and names the
     sequence."""
-    from scene import CAMERA, stereo_frames, trajectory
+    from scene import mono_folder
 
     from backend.gps.readers import GpsFixes
 
-    folder = tmp_path / "mono"
-    folder.mkdir()
-    for i, (left, _) in enumerate(stereo_frames(trajectory(3))):
-        cv2.imwrite(str(folder / f"{i:06d}.png"), left)
-    K = CAMERA.left.K
-    (folder / "calib.yaml").write_text(f"fx: {K[0, 0]}\nfy: {K[1, 1]}\ncx: {K[0, 2]}\n"
-                                       f"cy: {K[1, 2]}\n")
+    folder = mono_folder(tmp_path / "mono")
     fixes = GpsFixes(np.arange(3.0), np.zeros((3, 3)))
     with pytest.raises(ConfigError, match="mono.*GPS fusion of a monocular run needs the "
                                           r"Sim\(3\) graph \(mono_graph: sim3\), found "
