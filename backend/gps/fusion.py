@@ -157,15 +157,9 @@ def fuse_gps(
                           offsets=offsets)
     shift0 = alignment.clock_shift_s
     w = config.offset_window_s
-    inside = (fixes.t + shift0 - w >= t_kf[0]) & (fixes.t + shift0 + w <= t_kf[-1])
-    if inside.sum() < 3:
-        raise GraphError(
-            f"fuse_gps: only {int(inside.sum())} GPS fixes fall inside the keyframes' time span "
-            f"for every clock shift within {w} s of {shift0:.3f} s"
-        )
-    sigma = fixes.sigma_m if fixes.sigma_m is not None else np.full(len(fixes), config.sigma_m)
+    t_in, p_in, sigma_in = fixes_in_window(fixes, t_kf[0], t_kf[-1], shift0, config,
+                                           "fuse_gps")
     params = OptimizeConfig(init="file", max_iters=config.max_iters)
-    t_in, p_in, sigma_in = fixes.t[inside], fixes.p_gps[inside], sigma[inside]
 
     def gps_at(shift: float) -> GpsFactors:
         return GpsFactors(t_in, p_in, sigma_in, shift, config.huber_k)
@@ -180,8 +174,7 @@ def fuse_gps(
     fix, p_w = gps_positions_w(closed.with_gps(t_closed, gps_at(shift)), result.graph.T_w_x)
     assert result.T_enu_w is not None  # estimated whenever the graph has GPS factors
     res = np.linalg.norm(transform_points(result.T_enu_w, p_w) - p_in[fix], axis=1)
-    inlier = res <= config.huber_k * sigma_in[fix]
-    rmse = float(np.sqrt(np.mean(res[inlier] ** 2))) if inlier.any() else float("nan")
+    inlier, rmse = inlier_rms(res, sigma_in[fix], config.huber_k)
     searched = np.array(sorted((s, r.final_error) for s, r in tried.items()))
     logger.info(
         "GPS fusion: clock shift %.3f s (alignment %.3f s), %d fixes, inlier RMS %.3f m",
@@ -207,6 +200,37 @@ def fuse_gps(
         gps_rmse_m=rmse,
         offsets_searched=searched,
     )
+
+
+def fixes_in_window(
+    fixes: GpsFixes, t_first: float, t_last: float, shift0: float, config: GpsFusionConfig,
+    where: str,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The fixes inside the keyframes' time span [t_first, t_last] (keyframe clock, s) for
+    every clock shift the search may try (within `config.offset_window_s` of `shift0`), as
+    (t, p_gps, sigma_m): each fix's own sigma, else `config.sigma_m`.
+
+    Raises:
+        GraphError: fewer than 3 such fixes (the message starts with `where`).
+    """
+    w = config.offset_window_s
+    inside = (fixes.t + shift0 - w >= t_first) & (fixes.t + shift0 + w <= t_last)
+    if inside.sum() < 3:
+        raise GraphError(
+            f"{where}: only {int(inside.sum())} GPS fixes fall inside the keyframes' time span "
+            f"for every clock shift within {w} s of {shift0:.3f} s"
+        )
+    sigma = fixes.sigma_m if fixes.sigma_m is not None else np.full(len(fixes), config.sigma_m)
+    return fixes.t[inside], fixes.p_gps[inside], sigma[inside]
+
+
+def inlier_rms(residuals_m: np.ndarray, sigma_m: np.ndarray,
+               huber_k: float) -> tuple[np.ndarray, float]:
+    """Fixes within the Huber threshold (`huber_k` sigma) and the RMS of their 3-D residuals
+    (m; NaN when none is)."""
+    inlier = residuals_m <= huber_k * sigma_m
+    rmse = float(np.sqrt(np.mean(residuals_m[inlier] ** 2))) if inlier.any() else float("nan")
+    return inlier, rmse
 
 
 class _Costed(Protocol):

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from backend.gps.align import GpsAlignment, align_gps
-from backend.gps.fusion import GpsFusionConfig, search_clock_shift
+from backend.gps.fusion import GpsFusionConfig, fixes_in_window, inlier_rms, search_clock_shift
 from backend.gps.readers import GpsFixes
 from backend.graph.posegraph import GpsFactors
 from backend.graph.sim3graph import (
@@ -186,15 +186,8 @@ def fuse_gps_sim3(
             "another drive?)")
     metric = metric_sim_graph(closed, alignment.scale)
     shift0 = alignment.clock_shift_s
-    w = config.offset_window_s
-    t_first, t_last = t_kf[order[0]], t_kf[order[-1]]
-    inside = (fixes.t + shift0 - w >= t_first) & (fixes.t + shift0 + w <= t_last)
-    if inside.sum() < 3:
-        raise GraphError(
-            f"{fixes.source or 'fuse_gps_sim3'}: only {int(inside.sum())} GPS fixes fall inside "
-            f"the keyframes' time span for every clock shift within {w} s of {shift0:.3f} s")
-    sigma = fixes.sigma_m if fixes.sigma_m is not None else np.full(len(fixes), config.sigma_m)
-    t_in, p_in, sigma_in = fixes.t[inside], fixes.p_gps[inside], sigma[inside]
+    t_in, p_in, sigma_in = fixes_in_window(fixes, t_kf[order[0]], t_kf[order[-1]], shift0,
+                                           config, fixes.source or "fuse_gps_sim3")
     fit_config = SimOptimizeConfig(sim_config.loop_confidence, config.max_iters,
                                    sim_config.relative_error_tol)
 
@@ -206,11 +199,10 @@ def fuse_gps_sim3(
         return optimize_sim3_gps(metric.with_poses(nearest.graph.S_w_x), gps, nearest.T_enu_w,
                                  fit_config)
 
-    shift, tried = search_clock_shift(fit, shift0, w, config.offset_step_s)
+    shift, tried = search_clock_shift(fit, shift0, config.offset_window_s,
+                                      config.offset_step_s)
     best = tried[shift]
-    inlier = best.residuals_m <= config.huber_k * sigma_in[best.fix_index]
-    rmse = (float(np.sqrt(np.mean(best.residuals_m[inlier] ** 2))) if inlier.any()
-            else float("nan"))
+    inlier, rmse = inlier_rms(best.residuals_m, sigma_in[best.fix_index], config.huber_k)
     if np.sum(~inlier) > MAX_DOWNWEIGHTED_SHARE * len(inlier):
         raise GpsError(
             f"{fixes.source or 'GPS'}: the fixes do not follow the trajectory: after fusing, "
