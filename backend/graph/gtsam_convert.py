@@ -18,12 +18,14 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import gtsam
 import numpy as np
 
 from backend.graph.posegraph import (
+    SESSION_ID_STRIDE,
     Edge,
     PoseGraph,
     planar_poses,
@@ -306,6 +308,60 @@ def build_factor_graph(
     )
 
 
+def g2o_keys(graph: PoseGraph) -> np.ndarray:
+    """(N,) uint64 keys equal to the vertices' g2o ids (session * SESSION_ID_STRIDE + index),
+    the keys gtsam.readG2o gives them; they sort as `vertex_keys` do (session, then index), so
+    gtsam orders the variables of both alike."""
+    return (graph.sessions * SESSION_ID_STRIDE + graph.indices).astype(np.uint64)
+
+
+@dataclass(frozen=True)
+class FileFactors:
+    """A g2o file's factor graph and poses as gtsam.readG2o built them in C++ (`read_factors`).
+
+    Attributes:
+        fg: one factor per edge in file order, then the gauge (as `build_factor_graph`).
+        index: its `FactorIndex` (keys: `g2o_keys`).
+        values: the file's poses (for a file without vertices, gtsam's composition of the
+            edges in file order, which `backend.graph.g2o` reproduces).
+    """
+
+    fg: gtsam.NonlinearFactorGraph
+    index: FactorIndex
+    values: gtsam.Values
+
+
+def read_factors(path: str | Path, graph: PoseGraph) -> FileFactors | None:
+    """gtsam.readG2o of a g2o file that `backend.graph.g2o.load_g2o` has read (and checked)
+    into `graph`: the factor graph of `build_factor_graph(graph, keys=g2o_keys(graph))` and
+    the file's poses as Values, built in C++ instead of factor by factor from Python (CSAIL:
+    3 ms against 9 ms; the same measurements, noise models and keys, so the same costs).
+
+    Returns None when gtsam's reader saw another graph than ours (it stops at the first line
+    it cannot parse, e.g. a comment: fewer factors or vertices), or the graph is not one
+    readG2o can hold (prior edges, GPS fixes); the caller then builds the factors itself.
+    """
+    if graph.gps is not None or bool(np.any(graph.edge_kind == "prior")):
+        return None
+    try:
+        fg, values = gtsam.readG2o(str(path), graph.dim == 3)
+    except RuntimeError:  # our reader accepted the file: gtsam's refusal means "build it"
+        return None
+    keys = g2o_keys(graph)
+    if fg.size() != graph.n_edges or values.size() != graph.n_vertices or not np.array_equal(
+        np.sort(keys), np.asarray(values.keys(), dtype=np.uint64)
+    ):
+        return None
+    roots = None
+    if not len(graph.fixed) and graph.n_vertices:
+        roots = component_roots(graph)
+    gauge = _add_gauge(fg, graph, keys.tolist(), False, roots)
+    edge_rows = np.concatenate([np.arange(graph.n_edges), np.full(len(gauge), -1)])
+    index = FactorIndex(edge_rows.astype(np.int64), tuple(gauge), (), keys, plain=True,
+                        roots=roots)
+    return FileFactors(fg, index, values)
+
+
 def _add_gauge(
     fg: gtsam.NonlinearFactorGraph,
     graph: PoseGraph,
@@ -350,20 +406,25 @@ def component_roots(graph: PoseGraph, rows: np.ndarray | None = None) -> np.ndar
     return np.sort(first).astype(np.int64)
 
 
-def build_values(graph: PoseGraph, T_w_x: np.ndarray | None = None) -> gtsam.Values:
-    """gtsam.Values holding the vertex poses (the graph's own, or (N, 4, 4) `T_w_x`)."""
+def build_values(
+    graph: PoseGraph, T_w_x: np.ndarray | None = None, keys: np.ndarray | None = None
+) -> gtsam.Values:
+    """gtsam.Values holding the vertex poses (the graph's own, or (N, 4, 4) `T_w_x`) under
+    `keys` ((N,) gtsam key of each vertex row, `FactorIndex.keys`; `vertex_keys` if None)."""
     T = graph.T_w_x if T_w_x is None else np.asarray(T_w_x, dtype=np.float64)
-    keys = vertex_keys(graph.sessions, graph.indices).tolist()
+    key_list: list[int] = (
+        vertex_keys(graph.sessions, graph.indices) if keys is None else np.asarray(keys)
+    ).tolist()
     values = gtsam.Values()
     insert = values.insert
     # By keyword: pybind tries Values.insert's ~40 overloads in turn, and with positional
     # arguments it first attempts the numpy-array ones on every pose; the keyword names
     # select the Pose2/Pose3 overload at once (3,500 poses: 35 -> 20 ms).
     if graph.dim == 2:
-        for k, p in zip(keys, _measurements(T, True), strict=True):
+        for k, p in zip(key_list, _measurements(T, True), strict=True):
             insert(j=k, pose2=p)
     else:
-        for k, p in zip(keys, _measurements(T, False), strict=True):
+        for k, p in zip(key_list, _measurements(T, False), strict=True):
             insert(j=k, pose3=p)
     return values
 

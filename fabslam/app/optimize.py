@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from backend.graph.g2o import load_g2o, write_g2o
+from backend.graph.gtsam_convert import read_factors
 from backend.graph.optimize import OptimizeConfig, optimize
 from fabslam.core.atomic import check_output_file
 from fabslam.core.config import to_dict
@@ -102,7 +103,10 @@ def optimize_file(
     t0 = time.perf_counter()
     g2o = load_g2o(graph)
     pose_graph = g2o.graph
-    result = optimize(pose_graph, config, progress=progress)
+    # Without a robust stage the factors are exactly the file's: gtsam's reader builds them
+    # in C++ (our reader has checked the file first, with its line-numbered messages).
+    factors = read_factors(graph, pose_graph) if config.robust == "none" else None
+    result = optimize(pose_graph, config, progress=progress, factors=factors)
     write_g2o(out, result.graph, g2o.edge_records)
     return OptimizeSummary(
         graph=Path(graph), out=Path(out), config=config, init_used=result.init_used,

@@ -29,12 +29,14 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import replace
 
 import gtsam
 import numpy as np
 
 from backend.graph.gtsam_convert import (
     T_ENU_W_KEY,
+    FileFactors,
     build_factor_graph,
     extract_poses,
     kernel,
@@ -85,6 +87,7 @@ def optimize(
     config: OptimizeConfig | None = None,
     *,
     progress: Progress | None = None,
+    factors: FileFactors | None = None,
 ) -> OptimizeResult:
     """Optimise a pose graph in batch.
 
@@ -94,6 +97,9 @@ def optimize(
             handling.
         progress: called as progress(iteration, max_iters, "error ...") after every LM
             iteration of the final optimisation (`fabslam.core.progress`).
+        factors: `graph`'s factor graph and poses as gtsam read them from its g2o file
+            (`backend.graph.gtsam_convert.read_factors`): used instead of building them from
+            Python when nothing is robust (`config.robust` "none"); the result is the same.
 
     Returns:
         The optimised graph, the costs, the start used and the cost of every candidate start.
@@ -116,13 +122,21 @@ def optimize(
     if config.robust == "cauchy" and k is None:
         k = CAUCHY_K
     robust = kernel(config.robust, k) if config.robust in ("huber", "cauchy") else None
-    fg, index = build_factor_graph(work, robust=robust)
+    file_values = None
+    if factors is not None and config.robust == "none" and work is graph:
+        fg, index, file_values = factors.fg, factors.index, factors.values
+    else:
+        fg, index = build_factor_graph(work, robust=robust)
     extra: dict[str, gtsam.Values] = (
         {"pcm": robust_values} if robust_values is not None and config.init == "auto" else {}
     )
-    start = choose_start(work, config.init, fg, index, extra)
-    values = start.values
     gnc = config.robust == "gnc" or (config.robust == "pcm" and config.gnc_after_pcm)
+    # A forced start on a Gaussian graph is costed by LM's own initial error (the same 0.5
+    # chi2 without the gauge), not evaluated once more before it.
+    lazy_cost = config.init != "auto" and index.plain and not gnc
+    start = choose_start(work, config.init, fg, index, extra, file_values,
+                         forced_cost=not lazy_cost)
+    values = start.values
     if gnc:
         values, gnc_rejected = _gnc(work, fg, index, values, config)
         for i in gnc_rejected.tolist():
@@ -140,6 +154,8 @@ def optimize(
     except RuntimeError as exc:
         raise GraphError(f"Levenberg-Marquardt failed: {exc}") from exc
     iterations = int(opt.iterations())
+    if lazy_cost and not start.errors:
+        start = replace(start, errors={start.used: e0})
     _check_divergence(e0, e1, "Levenberg-Marquardt")
     if config.init == "auto" and not gnc and inconsistent(work, e1, index.roots):
         escaped = _escape(work, fg, index, config, progress)
@@ -156,8 +172,11 @@ def optimize(
     T_enu_w = None
     if work.gps is not None:
         T_enu_w = matrix(result.atPose3(T_ENU_W_KEY))
-    rejected = graph.edge_id[~np.isin(graph.edge_id, work.edge_id)]
-    out = graph.select_edges(np.isin(graph.edge_id, work.edge_id))
+    if work is graph:  # nothing rejected
+        rejected, out = graph.edge_id[:0], graph
+    else:
+        kept = np.isin(graph.edge_id, work.edge_id)
+        rejected, out = graph.edge_id[~kept], graph.select_edges(kept)
     T_w_x = extract_poses(graph, result, index.keys)
     if not np.isfinite(T_w_x).all():
         raise OptimizationDivergedError("Levenberg-Marquardt returned non-finite poses")

@@ -74,8 +74,9 @@ def _escape(
     if graph.gps is not None or not graph.kind_mask("odometry").any():
         return None
     try:
-        cfg, _ = build_factor_graph(graph, robust=kernel("cauchy", CAUCHY_K))
-        start = build_values(graph, odometry_poses(graph))
+        cfg, _ = build_factor_graph(graph, robust=kernel("cauchy", CAUCHY_K), keys=index.keys,
+                                    roots=index.roots)
+        start = build_values(graph, odometry_poses(graph), keys=index.keys)
         robust = gtsam.LevenbergMarquardtOptimizer(cfg, start, _lm_params(config)).optimize()
         opt = gtsam.LevenbergMarquardtOptimizer(fg, robust, _lm_params(config, progress))
         result = opt.optimize()

@@ -52,6 +52,8 @@ def choose_start(
     fg: gtsam.NonlinearFactorGraph,
     index: FactorIndex,
     extra: dict[str, gtsam.Values] | None = None,
+    file_values: gtsam.Values | None = None,
+    forced_cost: bool = True,
 ) -> Start:
     """The initial estimate for `fg` (built from `graph` with `index`).
 
@@ -68,7 +70,11 @@ def choose_start(
     noted. A forced chordal start that cannot be made (a disconnected graph) is a
     `GraphError`: the user asked for it, and the message names the parts and the other
     starts. `extra` adds candidates (name -> values of every vertex), e.g. the Cauchy
-    estimate of the PCM residual rounds.
+    estimate of the PCM residual rounds. `file_values`: the graph's own poses as values keyed
+    by `index.keys` when gtsam has built them already (`FileFactors.values`): the file start
+    is then costed on `fg` and not built again. `forced_cost` False: a forced start is not
+    costed (`errors` empty), for a caller that takes its cost from the optimiser's own
+    initial error instead.
     """
     if mode not in INIT_CHOICES:
         raise ConfigError(f"init must be one of {INIT_CHOICES}, found {mode!r}")
@@ -76,7 +82,11 @@ def choose_start(
     errors: dict[str, float] = {}
     poses: dict[str, np.ndarray] = {}
     chordal_values = None
+    in_gtsam = _costs_in_gtsam(graph, index)
+    # The candidates that are gtsam values already (costed on `fg` when `in_gtsam`).
+    ready: dict[str, gtsam.Values] = {} if file_values is None else {"file": file_values}
     want = ("file", "odometry", "chordal") if mode == "auto" else (mode,)
+    costed = mode == "auto" or forced_cost
     for cand in want:
         if cand == "chordal":
             try:
@@ -91,7 +101,10 @@ def choose_start(
                 logger.info("chordal start skipped: %s; started from the best other start",
                             " ".join(str(exc).split("\n\n")[0].split()))
                 continue
-            if _costs_in_gtsam(graph, index):
+            ready[cand] = chordal_values
+            if not costed:
+                continue
+            if in_gtsam:
                 errors[cand] = _problem_error(fg, index, chordal_values)
                 continue
             poses[cand] = extract_poses(graph, chordal_values, index.keys)
@@ -102,7 +115,21 @@ def choose_start(
             poses[cand] = odometry_poses(graph)
         else:
             poses[cand] = graph.T_w_x
-        errors[cand] = float(np.sum(edge_costs(graph, poses[cand])))
+            if cand in ready and in_gtsam and costed:
+                errors[cand] = _problem_error(fg, index, ready[cand])
+                continue
+        if costed:
+            errors[cand] = float(np.sum(edge_costs(graph, poses[cand])))
+    if not costed and (mode in ready or mode in poses):
+        # A forced start that exists: its cost is the optimiser's initial error.
+        if mode in ready:
+            values = ready[mode]
+        else:
+            values = build_values(graph, poses[mode], keys=index.keys)
+        if graph.gps is not None:
+            T_w_x = poses[mode] if mode in poses else extract_poses(graph, values, index.keys)
+            values.insert(T_ENU_W_KEY, pose3(initial_T_enu_w(graph, T_w_x)))
+        return Start(values, mode, errors, tuple(notes))
     extra_values = dict(extra or {})
     for cand, vals in extra_values.items():
         poses[cand] = extract_poses(graph, vals, index.keys)
@@ -112,8 +139,7 @@ def choose_start(
         errors["file"] = float(np.sum(edge_costs(graph, graph.T_w_x)))
     finite = {c: e for c, e in errors.items() if math.isfinite(e)}
     used = min(finite, key=lambda c: finite[c]) if finite else next(iter(errors))
-    values = (chordal_values if used == "chordal" and chordal_values is not None
-              else build_values(graph, poses[used]))
+    values = ready[used] if used in ready else build_values(graph, poses[used], keys=index.keys)
     if graph.gps is not None:
         values.insert(T_ENU_W_KEY, pose3(initial_T_enu_w(graph, poses[used])))
     if mode == "auto":
