@@ -558,9 +558,34 @@ def odometry_poses(
     child, parent, step = child[order], parent[order], step[order]
     if graph.dim == 2:
         return _compose_planar(T, chain, position, child, step)
-    for c, p, S in zip(child.tolist(), parent.tolist(), step, strict=True):
-        T[c] = T[p] @ S
-    return T
+    return _compose_tree(T, child, parent, step)
+
+
+def _compose_tree(
+    T: np.ndarray, child: np.ndarray, parent: np.ndarray, step: np.ndarray
+) -> np.ndarray:
+    """Poses along a forest without a Python loop per vertex: T[child] = T[parent] @ step,
+    the roots (vertices that are no child) keeping their pose in `T` (N, 4, 4).
+
+    Pointer jumping: each vertex holds its pose relative to an ancestor, and each round
+    composes it with that ancestor's (halving the distance to the root), so a chain of n
+    vertices takes log2(n) batched products (sphere2500: 12 instead of 2,499 matmuls from
+    Python). The products associate differently from the chain order: equal to rounding."""
+    n = len(T)
+    up = np.arange(n)
+    up[child] = parent
+    rel = T.copy()
+    rel[child] = step
+    pending = up != np.arange(n)
+    while pending.any():
+        idx = np.flatnonzero(pending)
+        p = up[idx]
+        rel[idx] = rel[p] @ rel[idx]
+        # A vertex whose ancestor was absolute (a root or done) is now absolute itself.
+        p_done = up[p] == p
+        up[idx] = np.where(p_done, idx, up[p])
+        pending[idx] = ~p_done
+    return rel
 
 
 def _compose_planar(
