@@ -206,8 +206,8 @@ def _perturbed(graph, rng: np.random.Generator) -> np.ndarray:  # noqa: ANN001
 @pytest.mark.parametrize("dim", [2, 3])
 def test_our_factors_pose_the_problem_gtsam_reads(tmp_path: Path, dim: int) -> None:
     """The factor graph built from our parse and gtsam.readG2o's of the same file give the
-    same error at any poses (gtsam's reader is the reference here only; `optimize` never
-    uses it)."""
+    same error at any poses (`optimize_file` uses gtsam's reader when nothing is robust:
+    `backend.graph.gtsam_convert.read_factors`)."""
     rng = np.random.default_rng(30 + dim)
     g = laps_2d(rng)[0] if dim == 2 else sphere_3d(rng)[0]
     path = tmp_path / "g.g2o"

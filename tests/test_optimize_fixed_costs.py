@@ -4,15 +4,27 @@ gave: the same noise models, the same connected components, the same parsed comm
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import gtsam
 import numpy as np
 import pytest
 
-from backend.graph.gtsam_convert import build_factor_graph, build_values, component_roots
+from backend.graph.g2o import load_g2o, write_g2o
+from backend.graph.gtsam_convert import (
+    build_factor_graph,
+    build_values,
+    component_roots,
+    extract_poses,
+    g2o_keys,
+    read_factors,
+)
 from backend.graph.optimize import OptimizeConfig, optimize
 from backend.graph.optimize.consistency import inconsistent
+from backend.graph.posegraph import _compose_tree, edge_costs, odometry_poses
+from fabslam.app.optimize import optimize_file
 from fabslam.cli.main import build_parser, command_of
+from fabslam.core.geometry import chain, inverse, make_pose, so3_exp
 from tests.test_graph_synthetic import laps_2d, sphere_3d
 
 
@@ -101,3 +113,107 @@ def test_one_command_parser_parses_as_the_full_one() -> None:
     # Options left out are ConfigDefault markers, new objects per parser: compared by text.
     assert {k: repr(v) for k, v in one.items()} == {k: repr(v) for k, v in full.items()}
     assert one["init"] == "chordal" and one["max_iters"] == 7
+
+
+def _file(tmp_path: Path, graph, name: str = "g.g2o") -> Path:  # noqa: ANN001 - test helper
+    path = tmp_path / name
+    write_g2o(path, graph)
+    return path
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_gtsam_read_factors_pose_our_problem(tmp_path: Path, dim: int) -> None:
+    """`read_factors` (gtsam.readG2o in C++) gives the factor graph `build_factor_graph` builds
+    from our parse, gauge included, keyed by the file ids: the same error at any poses, and
+    the file's poses as values."""
+    rng = np.random.default_rng(40 + dim)
+    g = _correlated(laps_2d(rng)[0] if dim == 2 else sphere_3d(rng)[0], rng)
+    f = load_g2o(_file(tmp_path, g))
+    ff = read_factors(f.path, f.graph)
+    assert ff is not None
+    assert np.array_equal(ff.index.keys, g2o_keys(f.graph))
+    assert ff.index.plain and np.array_equal(ff.index.roots, [0])
+    assert np.array_equal(ff.index.edge_rows, np.r_[np.arange(f.graph.n_edges), -1])
+    ours, index = build_factor_graph(f.graph, keys=ff.index.keys)
+    assert ff.fg.size() == ours.size() == f.graph.n_edges + 1 and ff.index.gauge == index.gauge
+    T = f.graph.T_w_x @ make_pose(so3_exp(rng.normal(0, 0.05, (g.n_vertices, 3)) * (
+        [0, 0, 1] if dim == 2 else 1)), rng.normal(0, 0.05, (g.n_vertices, 3)) * (
+        [1, 1, 0] if dim == 2 else 1))
+    values = build_values(f.graph, T, keys=ff.index.keys)
+    assert ff.fg.error(values) == pytest.approx(ours.error(values), rel=1e-12)
+    np.testing.assert_allclose(extract_poses(f.graph, ff.values, ff.index.keys), f.graph.T_w_x,
+                               atol=1e-12)
+
+
+def test_gtsam_reader_that_stops_early_is_not_used(tmp_path: Path) -> None:
+    """gtsam.readG2o stops at a comment line: fewer factors than our parse, so `read_factors`
+    declines and `optimize_file` builds the factors itself, with the same result."""
+    g = laps_2d(np.random.default_rng(44))[0]
+    plain = _file(tmp_path, g)
+    lines = plain.read_text().splitlines()
+    lines.insert(g.n_vertices + 5, "# a comment between the edges")
+    commented = tmp_path / "c.g2o"
+    commented.write_text("\n".join(lines) + "\n")
+    f = load_g2o(commented)
+    assert f.graph.n_edges == g.n_edges and read_factors(commented, f.graph) is None
+    a = optimize_file(plain, tmp_path / "a.g2o")
+    b = optimize_file(commented, tmp_path / "b.g2o")
+    assert a.final_gtsam_error == pytest.approx(b.final_gtsam_error, rel=1e-12)
+    assert a.init_errors == pytest.approx(b.init_errors, rel=1e-12)
+    assert a.init_used == b.init_used and a.iterations == b.iterations
+
+
+@pytest.mark.parametrize("init", ["auto", "file", "odometry", "chordal"])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_optimize_from_gtsams_factors_equals_our_build(tmp_path: Path, init: str, dim: int) -> None:
+    """`optimize(..., factors=read_factors(...))` reaches what `optimize` reaches from the
+    factors it builds itself: the same start, candidate costs, iterations, final cost and
+    poses; a forced start's cost (LM's initial error) is the numpy cost of those poses."""
+    rng = np.random.default_rng(50 + dim)
+    g = laps_2d(rng)[0] if dim == 2 else sphere_3d(rng)[0]
+    f = load_g2o(_file(tmp_path, g))
+    cfg = OptimizeConfig(init=init)  # type: ignore[arg-type]
+    ours = optimize(f.graph, cfg)
+    fast = optimize(f.graph, cfg, factors=read_factors(f.path, f.graph))
+    assert fast.init_used == ours.init_used and fast.iterations == ours.iterations
+    assert set(fast.init_errors) == set(ours.init_errors)
+    # gtsam's InitializePose3 amplifies rounding: measurements 1e-15 rad apart move its
+    # estimate's cost by up to 2e-4 (relative) on this graph; LM then ends at one optimum.
+    chordal_rtol = 1e-3 if dim == 3 else 1e-9
+    for k, v in ours.init_errors.items():
+        assert fast.init_errors[k] == pytest.approx(v, rel=chordal_rtol if k == "chordal" else 1e-9)
+    assert fast.final_error == pytest.approx(ours.final_error, rel=1e-7)
+    # The file poses as gtsam parses them differ from ours by rounding (Pose2 from the written
+    # angle, ours through cos/sin): LM ends within its tolerance of the same optimum.
+    np.testing.assert_allclose(fast.graph.T_w_x, ours.graph.T_w_x, atol=1e-6)
+    if init in ("file", "odometry"):
+        T0 = f.graph.T_w_x if init == "file" else odometry_poses(f.graph)
+        assert fast.init_errors[init] == pytest.approx(edge_costs(f.graph, T0).sum(), rel=1e-9)
+
+
+def test_odometry_chaining_3d_matches_the_sequential_chain() -> None:
+    """Pointer-jumping composition (`_compose_tree`) equals composing one step after another,
+    on two chains (one of them stored with reversed edges) and a vertex without odometry."""
+    rng = np.random.default_rng(60)
+    n = 37
+    T_a_b = make_pose(so3_exp(rng.normal(0, 0.3, (n, 3))), rng.normal(0, 1.0, (n, 3)))
+    start = make_pose(so3_exp(rng.normal(0, 1.0, (n, 3))), rng.normal(0, 5.0, (n, 3)))
+    child = np.r_[np.arange(1, 20), np.arange(21, 36)]
+    parent = child - 1
+    T = _compose_tree(start, child, parent, T_a_b[child])
+    ref = start.copy()
+    for c, p in zip(child.tolist(), parent.tolist(), strict=True):
+        ref[c] = ref[p] @ T_a_b[c]
+    np.testing.assert_allclose(T, ref, atol=1e-9)
+    assert np.array_equal(T[[0, 20, 36]], start[[0, 20, 36]])  # roots and the lone vertex
+    # The 3-D graph's own odometry: the same as the sequential chain, edges reversed too.
+    g = sphere_3d(np.random.default_rng(61))[0]
+    odo = g.kind_mask("odometry")
+    seq = chain(g.T_a_b[odo][np.argsort(g.edge_a[odo])], g.T_w_x[0])
+    np.testing.assert_allclose(odometry_poses(g), seq, atol=1e-9)
+    rev = g._replace(
+        edge_a=np.where(odo, g.edge_b, g.edge_a),
+        edge_b=np.where(odo, g.edge_a, g.edge_b),
+        T_a_b=np.where(odo[:, None, None], inverse(g.T_a_b), g.T_a_b),
+    )
+    np.testing.assert_allclose(odometry_poses(rev), seq, atol=1e-9)

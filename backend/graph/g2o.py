@@ -24,8 +24,11 @@ edges' positions in the file (0-based); an edge between consecutive indices of o
 is odometry, every other edge a loop closure. g2o has no prior record here: prior edges are
 not written (a warning is logged) and FIX lines carry the gauge.
 
-This is the only g2o parser: `fabslam optimize` builds its gtsam factors from the graph read
-here (`backend.graph.gtsam_convert.build_factor_graph`), not from gtsam.readG2o. Parsing is
+This is the parser that checks a file and names its bad lines; every graph fabslam reads comes
+from here. Once a file has been read here, `fabslam optimize` without a robust stage lets
+gtsam.readG2o build the same factors and poses in C++ (`backend.graph.gtsam_convert.
+read_factors`, used only when gtsam's reader saw the same numbers of edges and vertices);
+otherwise the factors are built from the graph read here (`build_factor_graph`). Parsing is
 vectorised (records grouped by one C-level scan per tag, one `numpy.loadtxt` per record type);
 only when that fails is the file re-read line by line to name the offending line.
 

@@ -5,7 +5,9 @@
   ``(tx, ty, tz, rx, ry, rz)``; GTSAM's Pose3 tangent is rotation first. `G2O_SE3_TO_GTSAM`
   is the permutation between them (it is its own inverse). SE(2) needs none: g2o and Pose2
   both order ``(x, y, theta)``.
-* `PoseGraph` -> ``gtsam.NonlinearFactorGraph`` + ``gtsam.Values`` and estimates back.
+* `PoseGraph` -> ``gtsam.NonlinearFactorGraph`` + ``gtsam.Values`` and estimates back; or,
+  for a g2o file already read by `backend.graph.g2o`, gtsam.readG2o's own factors and values
+  (`read_factors`, keys = the file's ids, `g2o_keys`).
 
 Keys: vertex (session s, index i) is ``gtsam.symbol(chr(ord('a') + s), i)``.
 

@@ -13,6 +13,10 @@
   result names the rejected edge ids and why each was rejected.
 * The incremental alternative, iSAM2 fed keyframe by keyframe, is `backend.graph.isam`.
 
+Speed (issue 13, within 1.1x of bare gtsam): `fabslam optimize` without a robust stage hands
+`optimize` gtsam.readG2o's factor graph and file poses (`factors`), built in C++; a forced
+start is costed by LM's own initial error, and nothing is matched when no edge was rejected.
+
 The package, by job: `records` (OptimizeConfig, OptimizeResult, the divergence error), `start`
 (the candidate starts and the automatic choice), `lm` (gtsam's LM parameters with the progress
 hook, costs without the gauge, the divergence check, the Cauchy restart), `consistency` (chi2

@@ -122,10 +122,8 @@ def choose_start(
             errors[cand] = float(np.sum(edge_costs(graph, poses[cand])))
     if not costed and (mode in ready or mode in poses):
         # A forced start that exists: its cost is the optimiser's initial error.
-        if mode in ready:
-            values = ready[mode]
-        else:
-            values = build_values(graph, poses[mode], keys=index.keys)
+        values = (ready[mode] if mode in ready
+                  else build_values(graph, poses[mode], keys=index.keys))
         if graph.gps is not None:
             T_w_x = poses[mode] if mode in poses else extract_poses(graph, values, index.keys)
             values.insert(T_ENU_W_KEY, pose3(initial_T_enu_w(graph, T_w_x)))
