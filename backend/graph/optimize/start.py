@@ -27,6 +27,11 @@ from fabslam.core.errors import ConfigError, GraphError
 
 logger = logging.getLogger(__name__)
 
+# Poses closer than this (m, and rotation-matrix entries) are one start: rounding of the same
+# compositions in another order (gtsam's walk over CSAIL's and kitti_00's edges and our
+# chaining agree to 1e-13 and 4e-12), far below any measurement (sigmas >= 1e-6, MAX_INFORMATION).
+SAME_POSE_ATOL = 1e-9
+
 
 @dataclass(frozen=True)
 class Start:
@@ -113,6 +118,12 @@ def choose_start(
                 notes.append("odometry start: the graph has no odometry edges")
                 continue
             poses[cand] = odometry_poses(graph)
+            if "file" in ready and np.allclose(poses[cand], graph.T_w_x, rtol=0.0,
+                                               atol=SAME_POSE_ATOL):
+                # The file's poses are the odometry chained (a file without vertices whose
+                # walk over the edges places each vertex by its odometry edge: CSAIL,
+                # kitti_00): gtsam's values of them are this start, not built again.
+                ready[cand] = ready["file"]
         else:
             poses[cand] = graph.T_w_x
             if cand in ready and in_gtsam and costed:
