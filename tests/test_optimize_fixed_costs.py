@@ -217,3 +217,25 @@ def test_odometry_chaining_3d_matches_the_sequential_chain() -> None:
         T_a_b=np.where(odo[:, None, None], inverse(g.T_a_b), g.T_a_b),
     )
     np.testing.assert_allclose(odometry_poses(rev), seq, atol=1e-9)
+
+
+def test_odometry_start_of_a_file_without_vertices_is_the_file_start(tmp_path: Path) -> None:
+    """Without vertices the file's poses are the odometry chained (the edges in file order,
+    odometry first): the forced odometry start reuses gtsam's values of them and reaches what
+    the start built from our chaining reaches."""
+    g = laps_2d(np.random.default_rng(45))[0]
+    path = _file(tmp_path, g)
+    edges_only = tmp_path / "edges.g2o"
+    edges_only.write_text("".join(line + "\n" for line in path.read_text().splitlines()
+                                  if line.startswith("EDGE_SE2 ")))
+    f = load_g2o(edges_only)
+    assert np.allclose(odometry_poses(f.graph), f.graph.T_w_x, rtol=0.0, atol=1e-9)
+    ff = read_factors(f.path, f.graph)
+    assert ff is not None
+    cfg = OptimizeConfig(init="odometry")
+    fast = optimize(f.graph, cfg, factors=ff)
+    ours = optimize(f.graph, cfg)
+    assert fast.init_used == ours.init_used == "odometry" and fast.iterations == ours.iterations
+    assert fast.init_errors["odometry"] == pytest.approx(
+        edge_costs(f.graph, odometry_poses(f.graph)).sum(), rel=1e-9)
+    assert fast.final_error == pytest.approx(ours.final_error, rel=1e-9)
