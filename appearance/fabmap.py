@@ -245,6 +245,9 @@ class FabMap:
         self._p_e_fresh = self.model.default_model(0)
         # Observation index that created each place (increasing: places are appended).
         self._created = np.zeros(0, dtype=np.int64)
+        # Place of each observation of this session (-1: none), the route the sequence
+        # filter follows; a list, so that the default path pays one append per query.
+        self._obs_place: list[int] = []
         self._n_obs = 0
         self._prev: np.ndarray | None = None
         self.last_posterior: Posterior | None = None
@@ -278,6 +281,7 @@ class FabMap:
             self._created = np.r_[self._created, np.arange(first, first + len(ws))]
         else:
             self._created = np.r_[self._created, np.arange(self._n_obs, self._n_obs + len(ws))]
+            self._obs_place.extend(range(self.n_places - len(ws), self.n_places))
             self._n_obs += len(ws)
         self._prev = None
 
@@ -409,16 +413,50 @@ class FabMap:
         return self._normalise(ll, float(logsumexp(ll_s) - np.log(ll_s.shape[0])))
 
     def _sequence_ll(self, ll: np.ndarray, ll_new: float) -> np.ndarray:
-        """The temporal-consistency filter (config.sequence_length): mean log-likelihood
-        ratio along the route, L_j = (1/L) sum_k r_{i-k}[j-k], r = ll - ll_new, with 0 (no
-        evidence either way) where query i-k did not know place j-k; returned as ll_new + L."""
+        """The temporal-consistency filter (config.sequence_length): the mean log-likelihood
+        ratio r = ll - ll_new along the route in observation time, the form of the DBoW-style
+        baseline's sequence filter (`appearance.bow_baseline.sequence_filter`):
+
+            L_j = mean over k < L of r_{i-k}[route(f_j - k)],
+
+        f_j the observation that founded place j and route(t) the place observation t
+        belongs to (the one it founded or was matched to). Terms where observation f_j - k
+        has no place (before the map, a blank frame), where query i-k had no words, or where
+        query i-k did not know that place yet are left out of the mean (the baseline's
+        first rows and columns average fewer terms too). Returned as ll_new + L.
+
+        Why observation time, not place index: before issue 10 the diagonal ran over place
+        indices (r_{i-k}[j-k]) and divided by L whatever was known. Places are founded only
+        by unmatched observations, so place j-k is not k observations before place j once a
+        first pass matched some of its own frames (the 2 x 600 town: 239 places for 600
+        observations): the evidence peaked a few places after the true match (recall at 100 %
+        precision 0.09 against 0.83 without the filter); and the fixed division by L gave
+        places near the start of the map, whose diagonal leaves it, only part of their
+        evidence (rtabmap_corridor's first revisits, 40-46, went to places 13-19 at L = 10).
+        """
         length = self.config.sequence_length
         total = ll - ll_new
+        count = np.ones_like(total)
+        created = self._created[: total.shape[0]]
+        route = np.asarray(self._obs_place, dtype=np.int64)
         for k, past in enumerate(reversed(self._history[-(length - 1):]), start=1):
-            m = min(past.shape[0], total.shape[0] - k)
-            if m > 0:
-                total[k : k + m] += past[:m]
-        return ll_new + total / length
+            if past.shape[0] == 0:
+                continue
+            t = created - k
+            prev = np.full(t.shape[0], -1, dtype=np.int64)
+            now = t >= 0
+            prev[now] = route[t[now]]
+            if not now.all():
+                # Places of earlier sessions (`add_places(past=True)`) follow each other in
+                # their own (negative) observation numbers.
+                pos = np.searchsorted(self._created, t[~now])
+                hit = (pos < self._created.shape[0]) & (
+                    self._created[np.minimum(pos, self._created.shape[0] - 1)] == t[~now])
+                prev[~now] = np.where(hit, pos, -1)
+            ok = (prev >= 0) & (prev < past.shape[0])
+            total[ok] += past[prev[ok]]
+            count[ok] += 1.0
+        return ll_new + total / count
 
     def _normalise(self, ll: np.ndarray, ll_new: float) -> Posterior:
         """The posterior from the (tempered) log-likelihoods of the places and of "new"."""
@@ -493,10 +531,13 @@ class FabMap:
                 self._gist_sum.append(_unit(gist))
             self._prev = np.r_[post.places, post.new]
         self._n_obs += 1
+        self._obs_place.append(place)
         if cfg.sequence_length > 1:
             assert post.single_ratio is not None  # _normalise sets it
-            self._history = [*self._history[-(cfg.sequence_length - 2):], post.single_ratio] \
-                if cfg.sequence_length > 2 else [post.single_ratio]
+            # A query without words has no evidence of its own: left out of the filter.
+            ratio = np.zeros(0) if blank else post.single_ratio
+            self._history = [*self._history[-(cfg.sequence_length - 2):], ratio] \
+                if cfg.sequence_length > 2 else [ratio]
         self.last_posterior = post
         return PlaceMatch(k, match, prob, place, cand, p_cand, post.new, rejected)
 

@@ -32,6 +32,7 @@ class BruteForce:
         self.created: list[int] = []
         self.prev: np.ndarray | None = None
         self.history: list[np.ndarray] = []
+        self.obs_place: list[int] = []
         self.k = 0
 
     def _z(self, words: np.ndarray) -> np.ndarray:
@@ -120,14 +121,20 @@ class BruteForce:
         ratio = np.log(lik) - np.log(lik_new)
         self.ratio = ratio
         if self.cfg.sequence_length > 1:
-            # Mean log-ratio along the route: query k-d at place j-d, 0 where unknown.
-            total = ratio.copy()
-            for d, past in enumerate(reversed(self.history[-(self.cfg.sequence_length - 1):]),
-                                     start=1):
-                for j in range(d, len(total)):
-                    if j - d < len(past):
-                        total[j] += past[j - d]
-            lik = lik_new * np.exp(total / self.cfg.sequence_length)
+            # Mean log-ratio along the route in observation time: query k-d at the place of
+            # observation created[j]-d, terms without such a place (or unknown then) left out.
+            mean = ratio.copy()
+            for j in range(len(ratio)):
+                terms = [ratio[j]]
+                for d in range(1, self.cfg.sequence_length):
+                    t, q = self.created[j] - d, self.k - d
+                    if t < 0 or q < 0:
+                        continue
+                    place = self.obs_place[t]
+                    if 0 <= place < len(self.history[q]):
+                        terms.append(self.history[q][place])
+                mean[j] = np.mean(terms)
+            lik = lik_new * np.exp(mean)
         pr, pn = self.prior()
         joint = np.r_[pr * lik, pn * lik_new]
         joint /= joint.sum()
@@ -143,11 +150,13 @@ class BruteForce:
             if self.cfg.update_on_match:
                 self.places[j] = self._update(self.places[j], z)
             self.prev = post / post.sum()
+            self.obs_place.append(j)
         else:
             j = -1
             self.places.append(self._update(self.prior_e.copy(), z))
             self.created.append(self.k)
             self.prev = np.r_[post, new]
+            self.obs_place.append(len(self.places) - 1)
         self.k += 1
         return j
 
