@@ -88,10 +88,14 @@ class FabMapConfig:
             (the published rule). The match is the best place either way.
         sequence_length: L of the temporal-consistency filter: the evidence for place j is
             the mean log-likelihood ratio (against the new place) of the last L queries at
-            places j, j-1, .., j-L+1 (a revisit follows the old route in order; an alias
-            rarely lines up over L frames); 1 = off (images need not be a sequence).
-            On the synthetic town L = 3 beat 1 and 5 (see motion_spread), so `fabslam run`,
-            whose keyframes are a sequence, uses 3.
+            the places of the L observations up to the one that founded j (the route in
+            observation time, the DBoW-style baseline's diagonal; terms it does not know are
+            left out of the mean): a revisit follows the old route in order, an alias rarely
+            lines up over L frames; 1 = off (images need not be a sequence). `fabslam run`,
+            whose keyframes are a sequence, uses 3 (chosen on the town with the earlier
+            place-index filter). With the route filter the towns (benchmarks/fabmap.py,
+            2 x 300 and 2 x 600) select L = 2 of {2, 3, 5, 7, 10, 15} and prefer L = 1 to
+            all of them (`benchmarks/fabmap_real.FILTER_PROVENANCE`).
     """
 
     p_detect: float = 0.39

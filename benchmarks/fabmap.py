@@ -57,7 +57,7 @@ from pathlib import Path
 
 import numpy as np
 from _common import data_dir, load_1min
-from fabmap_real import FILTER_LENGTH, bench_real_places, bench_tum
+from fabmap_real import FILTER_LENGTH, FILTER_PROVENANCE, bench_real_places, bench_tum
 
 from appearance.bow_baseline import bow_scores, idf_weights
 from appearance.evaluation import (
@@ -272,7 +272,9 @@ def bench_town(town: Path | None, train_town: Path | None, step: int, quick: boo
         "observed": len(idx), "training_images": len(train),
         "fabmap": {"likelihood_exponent": cfg.likelihood_exponent,
                    "ignore_recent": cfg.ignore_recent, "update_on_match": cfg.update_on_match,
-                   "p_new_place": cfg.p_new_place, "match_threshold": cfg.match_threshold},
+                   "p_new_place": cfg.p_new_place, "match_threshold": cfg.match_threshold,
+                   "filter_length": FILTER_LENGTH},
+        "provenance": FILTER_PROVENANCE,
         "feature_seconds": round(feature_s, 1),
     }
     sizes = (10000,) if quick else (2000, 5000, 10000)

@@ -7,8 +7,9 @@ each folder one training sequence, so FAB-MAP's calibration comes from there. Th
 - rtabmap_corridor: each frame's best earlier frame, the previous 10 frames excluded, recall
   at 100 % precision and PR area, at FAB-MAP's default threshold and swept
   (appearance.evaluation.evaluate_closures); FAB-MAP as shipped, with its temporal filter
-  (FILTER_LENGTH, chosen on the town), with the mean-field normaliser, and with the published
+  (FILTER_LENGTH, chosen on the towns), with the mean-field normaliser, and with the published
   rules (fixed detector model and exponent, clipped motion prior, single-place decision);
+  the filter at the baseline's length too, for comparison (not selected: "provenance");
   beside it the baseline, single images and with its 10-frame sequence filter.
   "missed_revisits" lists the revisits not accepted correctly (query, candidate, posterior,
   words): the diagnosis of the recall at the threshold.
@@ -49,10 +50,34 @@ from sequences.base import list_images, load_gray
 _TUM_TRUE = {(9, 0), (5, 4)}
 
 
-# The temporal-consistency filter length reported beside the single-image model: chosen on
-# the synthetic town (2 sessions x 300 frames, seeds 0/1), where L = 3 gave the highest
-# recall at 100 % precision of L in {1, 3, 5} (0.95 overall at 10k words, 0.84 at 5k).
-FILTER_LENGTH = 3
+# The temporal-consistency filter length reported beside the single-image model, chosen on
+# the synthetic towns only (issue 10, after the filter was made to follow the route in
+# observation time, `FabMap._sequence_ll`): `benchmarks/fabmap.py`'s town protocol (10k words
+# trained on town seed 1000, every 2nd frame observed, ignore_recent 25), 2 x 300 and 2 x 600
+# frames of seed 0; criterion fixed beforehand: the issue's measure, overall recall at 100 %
+# precision, mean of the two towns; grid L in {2, 3, 5, 7, 10, 15}. Measured (2x300 / 2x600):
+# L=2 0.862 / 0.692 (mean 0.777), 3 0.830 / 0.308, 5 0.660 / 0.449, 7 0.734 / 0.596,
+# 10 0.723 / 0.722 (0.722), 15 0.691 / 0.540; no filter (L=1) 0.883 / 0.833 beats all of them,
+# so the towns do not ask for the filter at all; L = 2 is the best filter they select. (Before:
+# 3, chosen on 2 x 300 of {1, 3, 5} with the place-index filter.) The corridor was not used.
+FILTER_LENGTH = 2
+FILTER_PROVENANCE = {
+    "selected_on": "synthetic towns seed 0 (2 x 300 and 2 x 600 frames), vocabulary and "
+                   "calibration on town seed 1000; never rtabmap_corridor or TUM",
+    "criterion": "overall recall at 100 % precision, mean over the two towns, L in "
+                 "{2, 3, 5, 7, 10, 15}",
+    "town_recall_2x300_2x600": {"1 (off)": [0.883, 0.833], "2": [0.862, 0.692],
+                                "3": [0.830, 0.308], "5": [0.660, 0.449],
+                                "7": [0.734, 0.596], "10": [0.723, 0.722],
+                                "15": [0.691, 0.540]},
+    "selected": 2,
+    "note": "the towns prefer no filter (L = 1) to every L > 1",
+    "calibration": "p_detect, p_false, kappa: learned on the vocabulary's training "
+                   "sequences (indoor_train for the real images), appearance.calibration",
+    "decision_neighbourhood": "motion_spread 2 (chosen on the town before issue 10); a wider "
+                              "one (3, 4, 5) was measured and lowers the 2 x 600 town to "
+                              "0.59 / 0.47 / 0.50 overall: not changed",
+}
 # The baseline's sequence filter: the 10 frames of the issue's DBoW measurement.
 BASELINE_FILTER = 10
 
@@ -218,7 +243,7 @@ def bench_real_places(data: Path, sizes: tuple[int, ...]) -> dict:
         "rtabmap_frames_without_features": [p.name for p, d in zip(rtab_paths, rtab_d,
                                                                     strict=True) if not len(d)],
         "exclude_recent": 10, "fabmap_filter_length": FILTER_LENGTH,
-        "baseline_filter_length": BASELINE_FILTER,
+        "baseline_filter_length": BASELINE_FILTER, "provenance": FILTER_PROVENANCE,
     }
     for n_words in sizes:
         vocab = train_vocabulary(train, VocabularyConfig(n_words=n_words), fcfg.kind,
@@ -233,6 +258,9 @@ def bench_real_places(data: Path, sizes: tuple[int, ...]) -> dict:
             "fabmap": _closures_fabmap(vocab, words, truth, base),
             f"fabmap_filter_{FILTER_LENGTH}": _closures_fabmap(
                 vocab, words, truth, replace(base, sequence_length=FILTER_LENGTH)),
+            # The baseline's own length, for comparison only: not selected (see provenance).
+            f"fabmap_filter_{BASELINE_FILTER}_not_selected": _closures_fabmap(
+                vocab, words, truth, replace(base, sequence_length=BASELINE_FILTER)),
             "fabmap_mean_field": _closures_fabmap(vocab, words, truth,
                                                   replace(base, new_place="mean_field")),
             "fabmap_published_rules": _closures_fabmap(

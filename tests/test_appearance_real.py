@@ -104,6 +104,26 @@ def test_rtabmap_corridor_fabmap_beside_the_baseline(indoor) -> None:
 
 
 @pytest.mark.slow
+def test_rtabmap_corridor_route_filter(indoor) -> None:
+    """FAB-MAP's sequence filter along the route in observation time (issue 10). At the length
+    the towns select (2, `benchmarks/fabmap_real.FILTER_LENGTH`; the corridor chose nothing)
+    measured 40 of 44 at the threshold with one wrong (59 -> 16 at p 0.909); at the baseline's
+    own length (10, not selected) all 44, as the baseline's 10-frame filter. Before, the filter
+    ran over place indices and divided by L whatever it knew: 0.84 at L = 10, 0.86 at 3."""
+    vocab, descs, truth = indoor
+    words = [vocab.observed_words(d) for d in descs]
+    rep = {}
+    for length in (2, 10):
+        rec = recognise(fabmap_from_vocabulary(
+            vocab, FabMapConfig(ignore_recent=10, sequence_length=length),
+            np.random.default_rng(0)), words)
+        rep[length] = evaluate_closures(rec.candidate_image, rec.candidate_probability, truth,
+                                        10, 0.9)
+    assert rep[2].recall_at_threshold >= 0.9 and rep[2].precision_at_threshold >= 0.97
+    assert rep[10].recall_at_threshold == 1.0 and rep[10].precision_at_threshold == 1.0
+
+
+@pytest.mark.slow
 def test_tum_desk_places_verify_accepts_exactly_the_two_revisits(indoor, shared_data: Path) -> None:
     """`fabslam places tum_fr2_desk --verify` with the indoor_train vocabulary: FAB-MAP's
     accepted matches, each verified with calib.yaml; exactly 10-1 and 6-5 are verified as
