@@ -67,11 +67,20 @@ class Observations:
         pose_idx: (n,) int index of the observing pose.
         lm_idx: (n,) int index of the landmark.
         uvr: (n, 3) float64 left u, v and right u (px); right u NaN for a mono observation.
+        sqrt_info: optional (n, 3, 3) float64 upper-triangular U with U^T U the relative
+            information of (u, v, right u) (dimensionless; `sigma_px` still scales it): the
+            residual r is whitened as U r. None: the identity (isotropic pixels).
     """
 
     pose_idx: np.ndarray
     lm_idx: np.ndarray
     uvr: np.ndarray
+    sqrt_info: np.ndarray | None = None
+
+    def take(self, sel: np.ndarray) -> Observations:
+        """The observations at index or mask `sel`, landmark indices unchanged."""
+        U = None if self.sqrt_info is None else self.sqrt_info[sel]
+        return Observations(self.pose_idx[sel], self.lm_idx[sel], self.uvr[sel], U)
 
 
 def _project(
@@ -89,7 +98,10 @@ def _project(
     )
     r = pred - obs.uvr
     valid = np.isfinite(r)
-    return R, p_c, iz, np.where(valid, r, 0.0), valid
+    r = np.where(valid, r, 0.0)
+    if obs.sqrt_info is not None:
+        r = (obs.sqrt_info @ r[:, :, None])[:, :, 0]
+    return R, p_c, iz, r, valid
 
 
 def _residuals_jacobians(
@@ -106,6 +118,8 @@ def _residuals_jacobians(
     J_pc[:, 2, 0] = cam.fx * iz
     J_pc[:, 2, 2] = -cam.fx * (x - cam.b) * iz * iz
     J_pc *= valid[:, :, None]
+    if obs.sqrt_info is not None:
+        J_pc = obs.sqrt_info @ J_pc
     # d(p_c)/d(delta) = [-[p_c]x, I]; d(p_c)/d(p_w) = R
     skew = np.zeros((len(x), 3, 3))
     skew[:, 0, 1], skew[:, 0, 2] = -p_c[:, 2], p_c[:, 1]
@@ -280,6 +294,7 @@ def pose_information(
 def reprojection_errors(
     T_c_w: np.ndarray, p_w: np.ndarray, obs: Observations, cam: StereoIntrinsics
 ) -> np.ndarray:
-    """(n,) norm of each observation's residual (px), mono observations on (u, v) only."""
+    """(n,) norm of each observation's residual (px), mono observations on (u, v) only
+    (whitened by `obs.sqrt_info` when it is given)."""
     return np.linalg.norm(_project(T_c_w, p_w, obs, cam)[3], axis=1)
 

@@ -135,6 +135,47 @@ def detect_bucketed(
     return uv[best]
 
 
+def aperture_information(
+    img: np.ndarray, uv: np.ndarray, window: int, floor: float
+) -> np.ndarray:
+    """How well LK can place each point along each direction: the gradient structure tensor
+    (the Hessian of LK's cost) summed over the point's window, divided by its larger
+    eigenvalue, as an information matrix of the point's pixel position.
+
+    A corner gets about the identity; a point on a straight edge (a guard rail's stripes, a
+    lane line) only its component across the edge, because LK cannot tell where along an
+    edge it is (the aperture problem) and slides along it, in the direction of the flow
+    where the edge points at the vanishing point. Such an error is a bias, not noise: every
+    rail point slides the same way.
+
+    Args:
+        img: (H, W) uint8 image the points were found in.
+        uv: (N, 2) pixels (px), rounded to the nearest pixel for the tensor.
+        window: the LK window side (px, odd).
+        floor: smallest eigenvalue kept (relative to the larger one), so that the matrix
+            stays invertible.
+
+    Returns:
+        (N, 2, 2) float64 symmetric matrices (dimensionless, in (u, v)), eigenvalues in
+        [floor, 1].
+    """
+    n = len(uv)
+    if n == 0:
+        return np.zeros((0, 2, 2))
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
+    iu = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, img.shape[1] - 1)
+    iv = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, img.shape[0] - 1)
+    k = (window, window)
+    a, b, c = (cv2.boxFilter(m, -1, k, normalize=False)[iv, iu].astype(np.float64)
+               for m in (gx * gx, gy * gy, gx * gy))
+    S = np.stack([np.stack([a, c], -1), np.stack([c, b], -1)], -2)
+    w, V = np.linalg.eigh(S)
+    w = np.clip(w / np.maximum(w[:, 1:], 1e-12), floor, 1.0)
+    out: np.ndarray = (V * w[:, None, :]) @ np.swapaxes(V, 1, 2)
+    return out
+
+
 def track(
     img_a: np.ndarray,
     img_b: np.ndarray,

@@ -41,6 +41,7 @@ from vo_frontend.bundle import (
 )
 from vo_frontend.features import (
     TrackerConfig,
+    aperture_information,
     detect_bucketed,
     match_binary,
     orb_descriptors,
@@ -84,6 +85,22 @@ class StereoVOConfig:
             matches of the tracks instead and track again from it (`StereoVO._rematch`).
         rematch_ratio: Lowe's ratio bound of those matches (0.8, Lowe's own value; with
             guard-rail posts every 2 m, most look-alike matches fail it).
+        aperture_floor: the windowed adjustment weighs each keyframe observation by how
+            well LK can place it along each direction (`features.aperture_information`), no
+            direction below this fraction of its best one; None weighs every pixel alike.
+            Issue 11: on the fast drive the W-beam rails and lane lines are edges whose
+            tracks slide along themselves, towards the vanishing point; the near right rail
+            outweighs the farther median rail, so the slides do not cancel and leave a yaw
+            bias of the same sign on every seed (mirrored images flip it; with true tracks
+            it goes). Chosen on fast seeds 0 / 1 (end drift 1.46 / 2.7 % without it): 0.01
+            gives 0.30 / 1.43 %, 0.001 0.30 / 1.63 %, 0.05 0.33 / 1.38 % (with
+            `stereo_outlier_px` 2); street towns 2 / 3 ATE 0.091 / 0.124 m -> 0.060 / 0.068 m.
+            Full weighting is needed: giving full weight to directions down to 0.1 / 0.25 of
+            the best (corners untouched) left 0.82 / 0.52 % on seed 0.
+        stereo_outlier_px: after each windowed adjustment, the right-image matches of the
+            window's observations whose disparity the adjusted landmark misses by more than
+            this (px) are forgotten (`_drop_stereo_outliers`); None keeps them. 2 px, the
+            PnP inlier bound: fast seeds 0 / 1 0.34 / 1.66 % -> 0.30 / 1.43 %.
         tracker, keyframes, ba: component settings.
     """
 
@@ -97,6 +114,8 @@ class StereoVOConfig:
     window: int = 6
     rematch: bool = True
     rematch_ratio: float = 0.8
+    aperture_floor: float | None = 0.01
+    stereo_outlier_px: float | None = 2.0
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     keyframes: KeyframePolicy = field(default_factory=KeyframePolicy)
     ba: BAConfig = field(default_factory=BAConfig)
@@ -114,6 +133,12 @@ class StereoVOConfig:
             raise ConfigError(
                 f"StereoVOConfig.rematch_ratio must be in (0, 1], found {self.rematch_ratio}"
             )
+        if self.aperture_floor is not None and not 0 < self.aperture_floor <= 1:
+            raise ConfigError(f"StereoVOConfig.aperture_floor must be in (0, 1] or None, "
+                              f"found {self.aperture_floor}")
+        if self.stereo_outlier_px is not None and not self.stereo_outlier_px > 0:
+            raise ConfigError(f"StereoVOConfig.stereo_outlier_px must be > 0 or None, found "
+                              f"{self.stereo_outlier_px}")
         if self.ransac_px <= 0 or self.max_depth_baselines <= 0:
             raise ConfigError("StereoVOConfig: ransac_px and max_depth_baselines must be > 0")
 
@@ -166,6 +191,8 @@ class StereoVO:
         self._kf_T_w_c: list[np.ndarray] = []
         self._kf_meta: list[tuple[int, float, int]] = []  # frame index, t, segment
         self._kf_obs: list[tuple[np.ndarray, np.ndarray]] = []  # lm ids, (n, 3) u v uR
+        # (n, 3, 3) square roots of the observations' aperture information, or None
+        self._kf_sqrt_info: list[np.ndarray | None] = []
         self._kf_desc: list[Future | tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self._kf_info: list[np.ndarray | None] = []
         self._kf_n_lm: int = 0
@@ -470,6 +497,7 @@ class StereoVO:
         self._kf_T_w_c.append(T_w_c.copy())
         self._kf_meta.append((frame.index, frame.t, self._segment))
         self._kf_obs.append((lm_all, uvr))
+        self._kf_sqrt_info.append(self._sqrt_info(img_l, uv_all))
         self._kf_info.append(None)
         k = len(self._kf_T_w_c) - 1
         if k > 0 and self._kf_meta[k - 1][2] == self._segment:
@@ -507,6 +535,47 @@ class StereoVO:
         z = np.where(valid, self.camera.depth_from_disparity(np.where(valid, disp, 1.0)), np.nan)
         return uv, np.concatenate([des_t, des_o]), self.camera.left.backproject(uv, z)
 
+    def _drop_stereo_outliers(self, ks: list[int], rows: np.ndarray, T_c_w: np.ndarray,
+                              p_w: np.ndarray, obs: Observations) -> None:
+        """Forget the right-image match of every window observation whose disparity the
+        adjusted landmark and pose miss by more than `stereo_outlier_px`: a wrong match (a
+        look-alike post; on the fast drive, far-rail points next to the median rail, matched
+        with the median rail's disparity) would otherwise keep pulling the landmark towards
+        its depth in every later window.
+
+        Args:
+            ks: the window's keyframes; rows: (n,) each observation's row in the window's
+                concatenated keyframe observations; T_c_w (len(ks), 4, 4), p_w (M, 3) and
+                obs: the adjusted poses, landmarks and observations.
+        """
+        assert self.cfg.stereo_outlier_px is not None
+        R = T_c_w[obs.pose_idx, :3, :3]
+        p_c = (R @ p_w[obs.lm_idx][:, :, None])[:, :, 0] + T_c_w[obs.pose_idx, :3, 3]
+        c = self._intr
+        uR_pred = c.fx * (p_c[:, 0] - c.b) / np.maximum(p_c[:, 2], 1e-6) + c.cx
+        with np.errstate(invalid="ignore"):
+            bad = np.abs(uR_pred - obs.uvr[:, 2]) > self.cfg.stereo_outlier_px
+        if not bad.any():
+            return
+        starts = np.cumsum([0] + [len(self._kf_obs[k][0]) for k in ks])
+        for r in rows[bad]:
+            i = int(np.searchsorted(starts, r, side="right")) - 1
+            self._kf_obs[ks[i]][1][r - starts[i], 2] = np.nan
+
+    def _sqrt_info(self, img_l: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
+        """(n, 3, 3) upper-triangular U, U^T U the information of an observation (u, v, uR)
+        at the (n, 2) pixels uv of the keyframe image img_l: the aperture information M of
+        (u, v), and M_uu for the right u (found on the same row, where only the u direction
+        is searched). None when `aperture_floor` is None."""
+        floor = self.cfg.aperture_floor
+        if floor is None:
+            return None
+        M = aperture_information(img_l, uv, self.cfg.tracker.lk_window, floor)
+        U = np.zeros((len(uv), 3, 3))
+        U[:, :2, :2] = np.swapaxes(np.linalg.cholesky(M), 1, 2)
+        U[:, 2, 2] = np.sqrt(M[:, 0, 0])
+        return U
+
     def _local_ba(self) -> None:
         t0 = self._timer.now()
         k_new = len(self._kf_T_w_c) - 1
@@ -516,11 +585,15 @@ class StereoVO:
         lm_ids = np.concatenate([self._kf_obs[k][0] for k in ks])
         uvr = np.concatenate([self._kf_obs[k][1] for k in ks])
         pose_idx = np.concatenate([np.full(len(self._kf_obs[k][0]), i) for i, k in enumerate(ks)])
+        infos = [self._kf_sqrt_info[k] for k in ks]
+        sqrt_info = None if any(U is None for U in infos) else np.concatenate(
+            [U for U in infos if U is not None])
         # Only landmarks with a stereo observation inside the window are well constrained.
         stereo_lm = np.unique(lm_ids[np.isfinite(uvr[:, 2])])
         use = np.isin(lm_ids, stereo_lm)
         uniq, local = np.unique(lm_ids[use], return_inverse=True)
-        obs = Observations(pose_idx[use], local, uvr[use])
+        obs = Observations(pose_idx[use], local, uvr[use],
+                           None if sqrt_info is None else sqrt_info[use])
         T_c_w = inverse(np.stack([self._kf_T_w_c[k] for k in ks]))
         fixed = np.zeros(len(ks), bool)
         fixed[0] = True
@@ -530,6 +603,8 @@ class StereoVO:
         T_w_c = inverse(T_c_w)
         for i, k in enumerate(ks):
             self._kf_T_w_c[k] = T_w_c[i]
+        if self.cfg.stereo_outlier_px is not None:
+            self._drop_stereo_outliers(ks, np.flatnonzero(use), T_c_w, p_w, obs)
         # Drop current tracks whose landmark the adjustment cannot explain.
         err = reprojection_errors(T_c_w, p_w, obs, self._intr)
         bad_lm = uniq[obs.lm_idx[(obs.pose_idx == len(ks) - 1) & (err > 2 * self.cfg.ransac_px)]]
@@ -537,9 +612,9 @@ class StereoVO:
         self._uv, self._lm = self._uv[keep], self._lm[keep]
         # Information of the new edge: the last two keyframes, the older one fixed.
         two = obs.pose_idx >= len(ks) - 2
-        obs2 = Observations(obs.pose_idx[two] - (len(ks) - 2), obs.lm_idx[two], obs.uvr[two])
+        obs2 = obs.take(two)
         u2, l2 = np.unique(obs2.lm_idx, return_inverse=True)
-        obs2 = Observations(obs2.pose_idx, l2, obs2.uvr)
+        obs2 = Observations(obs2.pose_idx - (len(ks) - 2), l2, obs2.uvr, obs2.sqrt_info)
         info = pose_information(T_c_w[-2:], p_w[u2], obs2, self._intr,
                                 np.array([True, False]), self.cfg.ba)
         self._kf_info[k_new] = info + 1e-9 * np.eye(6)
