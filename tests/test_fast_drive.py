@@ -36,7 +36,13 @@ from sequences.synthetic.highway import (
 )
 from sequences.synthetic.render import SKY_ID
 from sequences.synthetic.town import KIND_STREET_FACE, build_street_town
-from vo_frontend.features import TrackerConfig, patch_affine, track, track_warped
+from vo_frontend.features import (
+    TrackerConfig,
+    aperture_information,
+    patch_affine,
+    track,
+    track_warped,
+)
 from vo_frontend.stereo import StereoVO, StereoVOConfig
 
 SMALL = TownConfig(drive="fast", n_sessions=1, n_frames=30, width=320, height=96)
@@ -195,6 +201,39 @@ def test_patch_affine_is_the_derivative_of_the_projection() -> None:
     fwd = make_pose(np.eye(3), [0.0, 0.0, -2.5])
     A = patch_affine(fwd, np.array([[0.0, 0.0, 10.0]]), f, f)
     np.testing.assert_allclose(A[0], np.eye(2) * 10.0 / 7.5, atol=1e-12)
+
+
+def test_aperture_information_keeps_only_the_direction_across_an_edge() -> None:
+    # issue 11: LK slides along an edge (a rail's stripes); the information of a point on a
+    # straight edge is across it only, a corner's is isotropic, a flat patch's is the floor
+    img = np.full((64, 96), 60, np.uint8)
+    img[:, 48:] = 200  # a vertical edge at u = 47.5
+    img[:32, 70:] = 60  # and a corner at (70, 32) in the bright half
+    img = cv2.GaussianBlur(img, (0, 0), 0.8)
+    uv = np.array([[48.0, 50.0], [70.0, 32.0], [20.0, 30.0]], np.float32)
+    M = aperture_information(img, uv, 11, 0.01)
+    np.testing.assert_allclose(M, np.swapaxes(M, 1, 2), atol=1e-12)
+    np.testing.assert_allclose(M[0], np.diag([1.0, 0.01]), atol=1e-6)  # along v: the floor
+    assert np.linalg.eigvalsh(M[1]).min() > 0.3
+    np.testing.assert_allclose(M[2], 0.01 * np.eye(2), atol=1e-9)
+    # a diagonal edge: only the direction across it, (1, -1) / sqrt(2), is kept
+    diag = np.where(np.add.outer(np.arange(64), np.arange(96)) < 80, 60, 200).astype(np.uint8)
+    Md = aperture_information(diag, np.array([[40.0, 40.0]], np.float32), 11, 0.01)[0]
+    n = np.array([1.0, 1.0]) / np.sqrt(2.0)
+    assert n @ Md @ n == pytest.approx(1.0, abs=1e-6)
+    e = np.array([1.0, -1.0]) / np.sqrt(2.0)
+    assert e @ Md @ e == pytest.approx(0.01, abs=1e-6)
+    assert aperture_information(img, np.empty((0, 2), np.float32), 11, 0.01).shape == (0, 2, 2)
+
+
+def test_vo_config_rejects_bad_aperture_and_stereo_outlier_bounds() -> None:
+    with pytest.raises(ConfigError, match="aperture_floor"):
+        StereoVOConfig(aperture_floor=0.0)
+    with pytest.raises(ConfigError, match="aperture_floor"):
+        StereoVOConfig(aperture_floor=1.5)
+    with pytest.raises(ConfigError, match="stereo_outlier_px"):
+        StereoVOConfig(stereo_outlier_px=-1.0)
+    StereoVOConfig(aperture_floor=None, stereo_outlier_px=None)
 
 
 def test_regression_plain_lk_loses_points_that_grow_at_speed() -> None:

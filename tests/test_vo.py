@@ -58,6 +58,36 @@ def test_bundle_adjust_recovers_perturbed_poses_and_points_exactly() -> None:
     np.testing.assert_array_equal(T_out[0], noisy_T[0])
 
 
+def test_bundle_adjust_whitening_removes_a_bias_along_edges() -> None:
+    # issue 11: half the points are edge points whose tracks slide along the edge (here v,
+    # 0.3 px more in every keyframe, as a slide grows along a track); whitened by their
+    # aperture information (v at 1e-4 of u), they no longer pull the poses; the identity
+    # whitening is the plain adjustment
+    rng = np.random.default_rng(6)
+    T_c_w, p_w, obs = _ba_problem(rng)
+    edge = (obs.lm_idx % 2 == 0) & (obs.pose_idx > 0)
+    uvr = obs.uvr.copy()
+    uvr[edge, 1] += 0.3 * obs.pose_idx[edge]
+    fixed = np.array([True, False, False, False])
+    cfg = BAConfig(huber_px=1e6, iterations=20)
+    U = np.tile(np.eye(3), (len(uvr), 1, 1))
+    plain = bundle_adjust(T_c_w, p_w, Observations(obs.pose_idx, obs.lm_idx, uvr), INTR,
+                          fixed, cfg)
+    ident = bundle_adjust(T_c_w, p_w, Observations(obs.pose_idx, obs.lm_idx, uvr, U), INTR,
+                          fixed, cfg)
+    np.testing.assert_allclose(ident[0], plain[0], atol=1e-9)
+    U[obs.lm_idx % 2 == 0, 1, 1] = 1e-2
+    white = bundle_adjust(T_c_w, p_w, Observations(obs.pose_idx, obs.lm_idx, uvr, U), INTR,
+                          fixed, cfg)
+
+    def worst_deg(T: np.ndarray) -> float:
+        return max(np.degrees(rotation_angle(a[:3, :3] @ b[:3, :3].T))
+                   for a, b in zip(T, T_c_w, strict=True))
+
+    assert worst_deg(plain[0]) > 0.02
+    assert worst_deg(white[0]) < 0.1 * worst_deg(plain[0])
+
+
 def test_pose_information_is_symmetric_positive_definite_and_scales_with_sigma() -> None:
     T_c_w, p_w, obs = _ba_problem(np.random.default_rng(4), n_poses=2)
     fixed = np.array([True, False])
