@@ -4,8 +4,10 @@ Per frame: Lucas-Kanade tracking of landmarks from the previous frame (initialis
 constant-velocity prediction), PnP RANSAC on the 2D-3D tracks, Gauss-Newton refinement on
 the inliers. At keyframes: stereo matching of tracked and new (bucketed FAST) features,
 triangulation, ORB descriptors for loop verification, and a windowed stereo bundle adjustment
-over the last keyframes to hold drift down. Each odometry edge carries the information of the
-relative pose with the shared landmarks marginalised (`bundle.pose_information`).
+over the last keyframes to hold drift down, each observation weighted by how well LK can place
+it along each direction (`features.aperture_information`: a point on an edge only across
+it). Each odometry edge carries the information of the relative pose with the shared
+landmarks marginalised (`bundle.pose_information`).
 
 A tracking failure (too few PnP inliers) does not invent motion: the frame starts a new
 segment, which the pose graph leaves unconnected to the previous one until a loop closure (or
