@@ -166,12 +166,18 @@ def _session_from_arrays(a: dict, name: str, source: str, where: Path) -> Sessio
 # session (195 keyframes) in 1.4 instead of 2.5 s of CPU, 3 % larger (38.2 vs 37.3 MB):
 # appearance descriptors, most of the bytes, hardly compress at any level.
 _NPZ_LEVEL = 1
+# Arrays stored without compression: ORB descriptors are 256 random-looking bits, which zlib
+# cannot shrink (a demo session's 7.19 MB became 7.15 MB at level 1, for 0.2 s of CPU).
+_NPZ_STORED = frozenset({"orb"})
 
 
 def _savez(path: Path, arrays: dict[str, Any]) -> None:
-    """`np.savez_compressed` at `_NPZ_LEVEL`: the same .npz layout, read by `np.load`."""
+    """`np.savez_compressed` at `_NPZ_LEVEL` (the `_NPZ_STORED` arrays uncompressed): the
+    same .npz layout, read by `np.load`."""
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=_NPZ_LEVEL) as zf:
         for name, value in arrays.items():
+            # a member opened by name takes the archive's method (and level) of the moment
+            zf.compression = zipfile.ZIP_STORED if name in _NPZ_STORED else zipfile.ZIP_DEFLATED
             with zf.open(f"{name}.npy", "w", force_zip64=True) as fh:
                 np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
 
