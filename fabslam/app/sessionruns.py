@@ -71,8 +71,18 @@ def iter_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
     guard.)
     """
     if workers <= 1 or len(seq_dirs) <= 1:
-        for d in seq_dirs:
-            yield _run_session(d, config, vocab, progress(f"session {d.name}"))
+        # One OpenCV thread for the whole run, as in the parallel case (the frontend sets it
+        # for itself; FAB-MAP's verification, PnP and matching, would otherwise run on the
+        # default pool): a session alone runs because no core is free, where a second thread
+        # only waits for one. The results do not depend on it (the demo's trajectories,
+        # graphs and loops are byte-identical either way, measured).
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        try:
+            for d in seq_dirs:
+                yield _run_session(d, config, vocab, progress(f"session {d.name}"))
+        finally:
+            cv2.setNumThreads(threads)
         return
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers - 1, mp_context=ctx) as pool:
