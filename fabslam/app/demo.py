@@ -210,12 +210,14 @@ def plan_demo(data_dir: Path, town: TownConfig, config: RunConfig,
 # map 9.7 s), divided by the cores each step keeps busy (render and runs 2, vocabulary about
 # 1.5, map 1) and, where it scales so, by the 1200 frames. The render is 5 % cheaper since
 # (render_stereo A/B in one process: 42.5 vs 44.8 ms CPU a frame), and a vocabulary made
-# beside the town (`_town_and_vocabulary`) adds its 17 s of CPU over both cores.
+# beside the town (`_town_and_vocabulary`) adds its 17 s of CPU over both cores. Issue 18
+# took 7 % off the map step's CPU (the join, map write and export: 9.31 -> 8.66 s, base and
+# new code side by side in one run at load 25-35; the session runs unchanged, 1.004x).
 RENDER_S_PER_FRAME = 0.031
 VOCAB_S = 11.0
 VOCAB_BESIDE_TOWN_S = 8.5
 RUN_S_PER_FRAME = 0.028
-MAP_S_PER_FRAME = 0.008
+MAP_S_PER_FRAME = 0.0075
 
 
 def expected_seconds(plan: DemoPlan, town: TownConfig) -> float:
