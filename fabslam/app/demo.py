@@ -12,8 +12,8 @@ folder without one, when their settings match; everything after them runs every 
    in parallel processes when a core is free; session 0's outputs are written while the
    others still run;
 4. all sessions into one multi-session map, exported in the common frame (the first
-   session's part is its run's graph and loops, `map_from_run`: the map's first addition
-   would search the same loops again);
+   session's part is its run's graph, loops and optimum, `map_from_run`: the map's first
+   addition would search the same loops and optimise the same graph again);
 5. evaluation against the town's ground truth and GPS: ATE per session (VO alone, with loops,
    in the joint map frame with one alignment for all sessions, and with the session's GPS
    fused), the trajectory against GPS (clock offset and frame estimated), place recognition
@@ -210,12 +210,14 @@ def plan_demo(data_dir: Path, town: TownConfig, config: RunConfig,
 # map 9.7 s), divided by the cores each step keeps busy (render and runs 2, vocabulary about
 # 1.5, map 1) and, where it scales so, by the 1200 frames. The render is 5 % cheaper since
 # (render_stereo A/B in one process: 42.5 vs 44.8 ms CPU a frame), and a vocabulary made
-# beside the town (`_town_and_vocabulary`) adds its 17 s of CPU over both cores.
+# beside the town (`_town_and_vocabulary`) adds its 17 s of CPU over both cores. Issue 18
+# took 7 % off the map step's CPU (the join, map write and export: 9.31 -> 8.66 s, base and
+# new code side by side in one run at load 25-35; the session runs unchanged, 1.004x).
 RENDER_S_PER_FRAME = 0.031
 VOCAB_S = 11.0
 VOCAB_BESIDE_TOWN_S = 8.5
 RUN_S_PER_FRAME = 0.028
-MAP_S_PER_FRAME = 0.008
+MAP_S_PER_FRAME = 0.0075
 
 
 def expected_seconds(plan: DemoPlan, town: TownConfig) -> float:
@@ -309,10 +311,11 @@ def run_demo(
         if not isinstance(camera, StereoCamera):
             raise MapError(f"{town_dir}: no stereo sequences to build the demo map from")
         # The map's first session is the first run: its loops were searched exactly as the
-        # map's first addition searches them (`map_from_run`), so only the later sessions
-        # go through FAB-MAP and verification again (against the map).
+        # map's first addition searches them, and its graph optimised as that addition
+        # optimises it (`map_from_run`), so only the later sessions go through FAB-MAP,
+        # verification and the optimiser again (against the map).
         smap = map_from_run(sessions[0], camera, vocab, results[0].loops,
-                            results[0].loop_edges, config)
+                            results[0].loop_edges, config, results[0].graph)
         place_trace: list = list(results[0].place_trace)
         if len(sessions) > 1:
             smap, _ = join_sessions(smap, sessions[1:], camera, vocab, config, place_trace)
