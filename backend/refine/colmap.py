@@ -32,6 +32,13 @@ LOSSES: tuple[str, ...] = get_args(RobustLoss)
 #: Where the tracks come from: the VO's landmark ids, or guided matching of place features.
 TrackSource = Literal["landmarks", "guided", "both"]
 TRACK_SOURCES: tuple[str, ...] = get_args(TrackSource)
+#: What `run --refine` outputs when the stereo check fails: the refined run with a warning,
+#: or the VO pass (with the warning and the refined run's figures in the report).
+OnDisagreement = Literal["warn", "keep_vo"]
+ON_DISAGREEMENT: tuple[str, ...] = get_args(OnDisagreement)
+#: The right camera's principal point: held at its calibration, tested, or always estimated.
+RightPrincipalPoint = Literal["fixed", "test", "free"]
+RIGHT_PP_MODES: tuple[str, ...] = get_args(RightPrincipalPoint)
 
 
 @dataclass(frozen=True)
@@ -58,6 +65,11 @@ class RefineConfig:
             Off: on the town (seeds 0-2, landmarks, 50 baselines) the refined ATE over the
             VO's was 1.04x with the frames and 1.03x without, at 1.2x the CPU.
         tracks: guided matching between keyframes (track_source "guided").
+        orb_pixel_centres: move the multi-scale ORB place features to the pixel centres of
+            their pyramid level (`tracks.orb_pixel_centres`: OpenCV reports them up to
+            0.7 px off, a shift and zoom that grow with the level). Town (seeds 0-2, guided
+            tracks): refined ATE over the VO's 0.86 / 0.71 / 0.91x with it, 0.80 / 0.82 /
+            1.05x without (mean 0.83x against 0.89x).
         loss: pycolmap's robust loss of the bundle adjustment. Town, 3 neighbours: Cauchy
             1.05x, no robust loss 1.08x.
         loss_scale_px: its scale (px): residuals beyond it are down-weighted. Town, 16
@@ -77,9 +89,14 @@ class RefineConfig:
         max_stereo_depth_baselines: right-image observations only for points nearer than
             this many baselines: the VO's landmark depth limit (50); town, 3 neighbours: 20
             baselines 1.18x.
-        refine_right_principal_point: also estimate the right camera's principal point
-            (a constant disparity offset). Off: on the town (exact calibration) it made the
-            refined ATE 2.9x the VO's (scale and offset trade off).
+        right_principal_point: the right camera's principal point (a constant disparity
+            offset, and a vertical one) in the adjustment: "fixed" at the calibration;
+            "free": always estimated (on the town, exact calibration, it finds 0.06-0.13 px
+            that trade against the scale and makes the refined ATE 3.6-5.4x the VO's);
+            "test": estimated only when a likelihood-ratio test says the data needs it
+            (`offset_chi2`).
+        offset_chi2: the test's threshold on 2 (cost held - cost free) / sigma^2, about
+            chi-squared with 2 degrees of freedom under an exact calibration.
         max_disparity_bias_px: the stereo check after the adjustment: when the median
             disparity residuals of near (< 20 baselines) and far points differ by more than
             this (px), the stereo matches disagree with any one metric scale (a calibration
@@ -87,6 +104,11 @@ class RefineConfig:
             Town (exact calibration, seeds 0-2, guided and landmark tracks): at most
             0.032 px; 0.05 px is above that with a margin. (The KITTI 06 clip, only
             reported: 0.16 px guided, 0.21 px landmarks.)
+        on_disagreement: when the stereo check fails, "keep_vo": the run's trajectory is the
+            VO pass (status "rejected"; the refined run's metrics in the report), "warn":
+            the refined trajectory with the warning. A reliability choice: the check needs
+            no ground truth, never fails on the towns' exact calibration, and where it
+            fails (the KITTI 06 clip) the refined trajectory was 2.6x the VO's ATE.
         rounds: bundle adjustment rounds, each followed by the reprojection filter.
         max_iterations: Ceres iterations per round.
         threads: Ceres threads (1: the machine is shared, and results repeat exactly).
@@ -96,6 +118,7 @@ class RefineConfig:
     track_source: TrackSource = "guided"
     frames: bool = False
     tracks: TrackConfig = field(default_factory=TrackConfig)
+    orb_pixel_centres: bool = True
     loss: RobustLoss = "cauchy"
     loss_scale_px: float = 1.0
     max_reproj_px: float = 2.0
@@ -103,8 +126,10 @@ class RefineConfig:
     min_points: int = 20
     min_total_points: int = 100
     max_stereo_depth_baselines: float = 50.0
-    refine_right_principal_point: bool = False
+    right_principal_point: RightPrincipalPoint = "fixed"
+    offset_chi2: float = 60.0
     max_disparity_bias_px: float = 0.05
+    on_disagreement: OnDisagreement = "keep_vo"
     rounds: int = 2
     max_iterations: int = 50
     threads: int = 1
@@ -113,6 +138,14 @@ class RefineConfig:
         if self.track_source not in TRACK_SOURCES:
             raise ConfigError(f"RefineConfig.track_source must be one of {TRACK_SOURCES}, "
                               f"found {self.track_source!r}")
+        if self.right_principal_point not in RIGHT_PP_MODES:
+            raise ConfigError(f"RefineConfig.right_principal_point must be one of "
+                              f"{RIGHT_PP_MODES}, found {self.right_principal_point!r}")
+        if not self.offset_chi2 > 0:
+            raise ConfigError(f"RefineConfig.offset_chi2 must be > 0, found {self.offset_chi2}")
+        if self.on_disagreement not in ON_DISAGREEMENT:
+            raise ConfigError(f"RefineConfig.on_disagreement must be one of {ON_DISAGREEMENT}, "
+                              f"found {self.on_disagreement!r}")
         if self.loss not in LOSSES:
             raise ConfigError(f"RefineConfig.loss must be one of {LOSSES}, found {self.loss!r}")
         if self.loss_scale_px <= 0 or self.max_reproj_px <= 0 or self.min_tri_angle_deg < 0:
@@ -364,7 +397,7 @@ def refine_stereo_keyframes(
     parts = _components(k, tracks.track[keep_l], tracks.keyframe[keep_l], registered)
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = False
-    options.refine_principal_point = cfg.refine_right_principal_point
+    options.refine_principal_point = False  # per adjustment (`_adjust`)
     options.refine_extra_params = False
     options.refine_sensor_from_rig = False
     options.print_summary = False
@@ -377,23 +410,15 @@ def refine_stereo_keyframes(
     options.ceres.solver_options.function_tolerance = 1e-6
     obs_mgr = pycolmap.ObservationManager(rec)
     terminations: list[str] = []
+    free_pp = cfg.right_principal_point == "free"
     for _ in range(cfg.rounds):
-        ba_cfg = pycolmap.BundleAdjustmentConfig()
-        for iid in rec.reg_image_ids():
-            ba_cfg.add_image(iid)
-        for first in parts:
-            ba_cfg.set_constant_rig_from_world_pose(int(first) + 1)
-        ba_cfg.set_constant_cam_intrinsics(1)
-        try:
-            summary = pycolmap.create_default_bundle_adjuster(options, ba_cfg, rec).solve()
-        except RuntimeError as e:  # pycolmap's failed checks (a degenerate problem)
-            raise RefineError(f"refine: pycolmap's bundle adjustment failed: {e}") from e
-        if not summary.is_solution_usable():
-            raise RefineError("refine: pycolmap's bundle adjustment found no usable solution "
-                              f"({summary.termination_type})")
+        summary = _adjust(rec, options, parts, free_pp)
         terminations.append(str(summary.termination_type).rsplit(".", 1)[-1])
         obs_mgr.filter_points3D_with_large_reprojection_error(
             cfg.max_reproj_px, set(rec.point3D_ids()))
+    offset_test: dict[str, Any] | None = None
+    if cfg.right_principal_point == "test":
+        rec, offset_test = _offset_test(rec, options, parts, cfg)
     rec.update_point_3d_errors()
     err_after = float(rec.compute_mean_reprojection_error())
     T_new = T_w_c.copy()
@@ -421,10 +446,76 @@ def refine_stereo_keyframes(
         "parts": len(parts),
         "right_principal_point_px": right_pp,
         "ba_terminations": terminations,
+        "right_principal_point_test": offset_test,
         "disparity_residual_px": disparity,
         "cpu_s": time.process_time() - t_cpu,
     }
     return RefineResult(T_new, registered, report)
+
+
+def _adjust(rec: Any, options: Any, parts: Sequence[int], free_pp: bool) -> Any:
+    """One bundle adjustment of `rec` in place: every registered frame, the first of each part
+    held, the left camera's intrinsics held, the right camera's principal point free when
+    `free_pp`; returns pycolmap's summary.
+
+    Raises:
+        RefineError: pycolmap failed or found no usable solution.
+    """
+    import pycolmap
+
+    ba_cfg = pycolmap.BundleAdjustmentConfig()
+    for iid in rec.reg_image_ids():
+        ba_cfg.add_image(iid)
+    for first in parts:
+        ba_cfg.set_constant_rig_from_world_pose(int(first) + 1)
+    ba_cfg.set_constant_cam_intrinsics(1)
+    if not free_pp:
+        ba_cfg.set_constant_cam_intrinsics(2)
+    options.refine_principal_point = free_pp
+    try:
+        summary = pycolmap.create_default_bundle_adjuster(options, ba_cfg, rec).solve()
+    except RuntimeError as e:  # pycolmap's failed checks (a degenerate problem)
+        raise RefineError(f"refine: pycolmap's bundle adjustment failed: {e}") from e
+    finally:
+        options.refine_principal_point = False
+    if not summary.is_solution_usable():
+        raise RefineError("refine: pycolmap's bundle adjustment found no usable solution "
+                          f"({summary.termination_type})")
+    return summary
+
+
+def _offset_test(rec: Any, options: Any, parts: Sequence[int],
+                 cfg: RefineConfig) -> tuple[Any, dict[str, Any]]:
+    """Whether the data supports a right-camera principal-point offset (a disparity offset,
+    and a vertical one): a likelihood-ratio test between the adjustment with the right
+    camera's principal point held at its calibration and with it free, both from the
+    adjusted `rec` on the same observations.
+
+    The statistic is 2 (cost_held - cost_free) / sigma^2 (Ceres' cost is half the sum of
+    the robust squared residuals; sigma^2 the free fit's mean squared residual), about
+    chi-squared with 2 degrees of freedom when the calibration is exact. The offset is taken
+    when it exceeds `cfg.offset_chi2`.
+
+    Returns:
+        The reconstruction to keep (the free one when taken, else `rec` after the held
+        adjustment) and the test's figures (JSON-able).
+    """
+    import pycolmap
+
+    free = pycolmap.Reconstruction(rec)
+    held = _adjust(rec, options, parts, False).ceres_summary
+    fit = _adjust(free, options, parts, True).ceres_summary
+    cost_held, cost_free = float(held.final_cost), float(fit.final_cost)
+    n_res = max(int(fit.num_residuals) - int(fit.num_effective_parameters), 1)
+    sigma2 = 2.0 * cost_free / n_res
+    lr = 2.0 * (cost_held - cost_free) / sigma2 if sigma2 > 0 else 0.0
+    take = bool(lr > cfg.offset_chi2)
+    pp0 = np.asarray(rec.camera(2).params[2:4], np.float64)
+    pp1 = np.asarray(free.camera(2).params[2:4], np.float64)
+    report = {"statistic": lr, "threshold": cfg.offset_chi2, "taken": take,
+              "offset_px": [float(x) for x in pp1 - pp0], "sigma_px": float(np.sqrt(sigma2)),
+              "cost_held": cost_held, "cost_free": cost_free}
+    return (free if take else rec), report
 
 
 def _disparity_residuals(rec: Any, point_id: dict[int, int], tracks: Tracks,
@@ -432,7 +523,8 @@ def _disparity_residuals(rec: Any, point_id: dict[int, int], tracks: Tracks,
                          camera: StereoCamera) -> dict[str, Any]:
     """Median disparity residual (observed u_L - u_R minus f b / z of the adjusted point, px)
     of the stereo matches `stereo` (M,) bool with disparities `disp` (M,) px, near
-    (z < 20 baselines) and far, from the adjusted points and poses T_w_c: with an exact
+    (z < 20 baselines) and far, from the adjusted points, poses T_w_c and right camera
+    (its principal point, when estimated): with an exact
     calibration both are ~0; a bias that differs with depth is a stereo error no rigid
     motion explains (a baseline or rectification error), and the metric scale then depends
     on which depths the adjustment trusts."""
@@ -445,7 +537,9 @@ def _disparity_residuals(rec: Any, point_id: dict[int, int], tracks: Tracks,
     p_w = np.array([rec.point3D(point_id[int(t)]).xyz for t in tracks.track[m]])
     p_c = transform_points_batch(inverse(T_w_c[tracks.keyframe[m]]), p_w)
     z = np.maximum(p_c[:, 2], 1e-6)
-    res = disp[m] - camera.fb / z
+    # The model's disparity: f b / z plus the right camera's principal-point offset, when
+    # the adjustment estimated one (u_R = f (x - b) / z + cx_R).
+    res = disp[m] - camera.fb / z - (camera.left.cx - float(rec.camera(2).params[2]))
     near = z < 20 * camera.baseline_m
     for name, sel in (("near", near), ("far", ~near)):
         if sel.any():

@@ -6,7 +6,8 @@ The keyframes' poses (after loop closing) and the VO's landmark tracks (or, by
 `RefineConfig.track_source`, their place features matched across keyframes and the accepted
 loop pairs) go to `backend.refine.refine_stereo_keyframes`; every frame is then carried by
 its keyframe (or, with `RefineConfig.frames`, adjusted too). A warning says when the stereo
-matches disagree with one metric scale after the adjustment (`max_disparity_bias_px`).
+matches disagree with one metric scale after the adjustment (`max_disparity_bias_px`), and
+by default (`RefineConfig.on_disagreement`) the VO pass is then kept as the trajectory.
 When the refinement cannot be done (too few points, too few keyframes registered) the VO
 pass is kept as the trajectory and the report says why.
 """
@@ -26,6 +27,7 @@ from backend.refine.tracks import (
     keyframe_pairs,
     landmark_features,
     landmark_tracks,
+    orb_pixel_centres,
 )
 from fabslam.app.pipeline import RunResult, evaluate_frames
 from fabslam.core.camera import StereoCamera
@@ -49,6 +51,16 @@ def check_refinable(seq: ImageSequence, mono: bool) -> None:
                           "built yet")
 
 
+def _place_uv(uv: np.ndarray, camera: StereoCamera, config: RefineConfig) -> np.ndarray:
+    """A keyframe's place-feature pixels (N, 2) for the refinement: the multi-scale ORB
+    keypoints moved to their level's pixel centres (`orb_pixel_centres`) when
+    `config.orb_pixel_centres`, the tracked corners as they are."""
+    uv = np.asarray(uv, np.float64)
+    if not config.orb_pixel_centres:
+        return uv
+    return orb_pixel_centres(uv, camera.left.width, camera.left.height)
+
+
 def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> RunResult:
     """The run refined by a pycolmap bundle adjustment of its keyframes.
 
@@ -61,8 +73,9 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
     Returns:
         The refined run: keyframe poses in its graph, per-frame poses, metrics against the
         ground truth; its report has "refine" (status "ok" or "failed" with the reason, and
-        the refinement's figures) and "vo_pass" (the VO pass's metrics). On failure the poses
-        are the VO pass's.
+        the refinement's figures) and "vo_pass" (the VO pass's metrics). On failure, and
+        when the stereo check rejects the refinement (status "rejected", its metrics in
+        "refined_metrics"), the poses are the VO pass's.
 
     Raises:
         ConfigError: a monocular run (`check_refinable`).
@@ -114,8 +127,8 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
                                       "with RunConfig.refine.enabled)")
                 no_places = KeyframeFeatures(np.empty((0, 2)), np.empty((0, 32), np.uint8),
                                              np.empty((0, 3)))
-                places = [KeyframeFeatures(kf.keypoints.astype(np.float64), kf.descriptors,
-                                           np.asarray(kf.points_c, np.float64))
+                places = [KeyframeFeatures(_place_uv(kf.keypoints, seq.camera, config),
+                                           kf.descriptors, np.asarray(kf.points_c, np.float64))
                           for kf in vo.keyframes]
                 places += [no_places] * (len(features) - k)
                 pairs = keyframe_pairs(segments[:k], loops, config.tracks.neighbours)
@@ -130,8 +143,8 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
             if any(kf.points_c is None or len(kf.keypoints) == 0 for kf in vo.keyframes):
                 raise RefineError("refine: keyframes without place features (run the VO "
                                   "with RunConfig.refine.enabled)")
-            features = [KeyframeFeatures(kf.keypoints.astype(np.float64), kf.descriptors,
-                                         np.asarray(kf.points_c, np.float64))
+            features = [KeyframeFeatures(_place_uv(kf.keypoints, seq.camera, config),
+                                         kf.descriptors, np.asarray(kf.points_c, np.float64))
                         for kf in vo.keyframes]
         refined = refine_stereo_keyframes(T_w_view, features, segments, loops, seq.camera,
                                           config, tracks)
@@ -171,13 +184,21 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
             disp["n_near"], disp["n_far"]) >= 50:
         bias = float(disp["far"] - disp["near"])
         if abs(bias) > config.max_disparity_bias_px:
+            keep_vo = config.on_disagreement == "keep_vo"
             warning = (f"refine: far stereo matches disagree with near ones by {bias:+.2f} px "
                        "of disparity after the adjustment (a stereo calibration error no "
-                       "motion explains): the refined metric scale is uncertain; compare "
-                       "with the VO pass in vo/")
+                       "motion explains): the refined metric scale is uncertain; "
+                       + ("the VO pass is kept as the trajectory (refine.on_disagreement: "
+                          "keep_vo)" if keep_vo else "compare with the VO pass in vo/"))
             logger.warning("%s", warning)
             notes.append(warning)
             report["refine"]["warning"] = warning
+            if keep_vo:
+                # The refined trajectory's own figures stay in the report (its metrics when
+                # there is ground truth); the run's output is the VO pass.
+                report["refine"].update(status="rejected", refined_metrics=metrics)
+                report.update(metrics=result.report.get("metrics"), notes=notes)
+                return replace(result, report=report)
     notes.append("trajectory refined with pycolmap (rig bundle adjustment); the VO pass is "
                  "in vo/")
     report["notes"] = notes
