@@ -18,6 +18,9 @@ Each with ATE RMSE, end drift and CPU seconds per frame (this process's CPU time
 threads: independent of how loaded the shared machine is). `refine_cpu_ratio_to_pycolmap`
 is the whole `--refine` run's CPU time over pycolmap's (target <= 1/3).
 
+A refine row measures the refined trajectory also where the stereo check fails (there the
+default `refine.on_disagreement: keep_vo` outputs the VO pass: `default_output_ate_rmse_m`).
+
 `--town 0,1,2` runs the same rows (without pycolmap) on synthetic-town sessions of those
 seeds (150 frames, exact truth): where the refinement's parameters were chosen.
 """
@@ -30,6 +33,7 @@ import os
 import tempfile
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from _common import add_sequences_argument, cpu_timed
@@ -45,10 +49,17 @@ from sequences.synthetic.config import TownConfig
 
 
 def _run_row(path: Path, out: Path, refine: bool, source: str = "guided",
-             setting: tuple[str, float] | None = None) -> dict:
-    rc = RefineConfig(enabled=refine, track_source=source)  # type: ignore[arg-type]
+             setting: tuple[str, float | str] | None = None) -> dict:
+    # The refined trajectory is what a row measures, also where the stereo check fails and
+    # the default (on_disagreement: keep_vo) would output the VO pass instead: that output
+    # is `default_output_ate_rmse_m`.
+    rc = RefineConfig(enabled=refine, track_source=source,  # type: ignore[arg-type]
+                      on_disagreement="warn")
     if setting is not None:
-        rc = replace(rc, **{setting[0]: type(getattr(rc, setting[0]))(setting[1])})
+        value = setting[1]
+        change: dict[str, Any] = {setting[0]: value if isinstance(value, str)
+                                  else type(getattr(rc, setting[0]))(value)}
+        rc = replace(rc, **change)
     config = RunConfig(refine=rc)
     summary, cpu, _ = cpu_timed(lambda: run_sequence(path, out, config, force=True))
     report = json.loads((out / "report.json").read_text())
@@ -62,7 +73,10 @@ def _run_row(path: Path, out: Path, refine: bool, source: str = "guided",
         row["refine"] = {k: r.get(k) for k in (
             "status", "reason", "keyframes_registered", "points", "observations_after",
             "mean_reprojection_px_before", "mean_reprojection_px_after", "cpu_s",
-            "disparity_residual_px", "scale_vs_vo", "warning")}
+            "disparity_residual_px", "scale_vs_vo", "warning", "right_principal_point_test")}
+        row["stereo_check_failed"] = "warning" in r
+        row["default_output_ate_rmse_m"] = (report["vo_pass"]["metrics"] or {}).get(
+            "ate_rmse_m") if "warning" in r else row["ate_rmse_m"]
     seq = open_sequence(path)
     T = read_kitti_poses(out / "trajectory.kitti.txt")
     sim3 = _metrics(seq, T, "sim3", np.ones(n, bool))
@@ -72,7 +86,7 @@ def _run_row(path: Path, out: Path, refine: bool, source: str = "guided",
 
 
 def bench(path: Path, with_pycolmap: bool, work: Path, sources: list[str],
-          settings: list[tuple[str, float] | None]) -> dict:
+          settings: list[tuple[str, float | str] | None]) -> dict:
     seq = open_sequence(path)
     n = len(seq)
     out: dict = {"sequence": str(path), "frames": n,
@@ -81,7 +95,7 @@ def bench(path: Path, with_pycolmap: bool, work: Path, sources: list[str],
     for source in sources:
         for setting in settings:
             key = "refine" if (source, setting) == (sources[0], settings[0]) else (
-                f"refine_{source}" + ("" if setting is None else f"_{setting[0]}={setting[1]:g}"))
+                f"refine_{source}" + ("" if setting is None else f"_{setting[0]}={setting[1]}"))
             out[key] = _run_row(path, work / key, True, source, setting)
             out[key]["track_source"] = source
     if with_pycolmap:
@@ -97,6 +111,14 @@ def bench(path: Path, with_pycolmap: bool, work: Path, sources: list[str],
     return out
 
 
+def _value(text: str) -> float | str:
+    """A --sweep value: a number, or a word (e.g. right_principal_point=fixed,test)."""
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
 def main() -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     add_sequences_argument(ap)
@@ -108,13 +130,14 @@ def main() -> dict:
                          "the first is the 'refine' row")
     ap.add_argument("--sweep", default="",
                     help="FIELD=V1,V2,...: refine rows with each value of that RefineConfig "
-                         "field (e.g. loss_scale_px=0.5,1,2); default: the config's")
+                         "field (e.g. loss_scale_px=0.5,1,2 or right_principal_point=fixed,"
+                         "test,free); default: the config's")
     args = ap.parse_args()
     sources = args.sources.split(",")
-    settings: list[tuple[str, float] | None] = [None]
+    settings: list[tuple[str, float | str] | None] = [None]
     if args.sweep:
         name, values = args.sweep.split("=", 1)
-        settings = [(name, float(v)) for v in values.split(",")]
+        settings = [(name, _value(v)) for v in values.split(",")]
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)

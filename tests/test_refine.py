@@ -388,6 +388,28 @@ def test_failed_refinement_keeps_the_vo_pass(corridor: Path, tmp_path: Path) -> 
     assert report["metrics"] == report["vo_pass"]["metrics"]
 
 
+@pytest.mark.parametrize("keep_vo", [True, False])
+def test_a_failed_stereo_check_keeps_the_vo_pass(corridor: Path, tmp_path: Path,
+                                                  keep_vo: bool) -> None:
+    # A stereo check no adjustment can pass (any disagreement fails it).
+    refine = RefineConfig(enabled=True, max_disparity_bias_px=1e-9,
+                          on_disagreement="keep_vo" if keep_vo else "warn")
+    summary = run_sequence(corridor, tmp_path / "run", replace(RunConfig(), refine=refine))
+    out = tmp_path / "run"
+    report = json.loads((out / "report.json").read_text())
+    r = report["refine"]
+    assert "disagree" in r["warning"]
+    same = (out / "trajectory.kitti.txt").read_bytes() == (
+        out / "vo" / "trajectory.kitti.txt").read_bytes()
+    if keep_vo:
+        assert r["status"] == "rejected" and "VO pass is kept" in r["warning"]
+        assert same and report["metrics"] == report["vo_pass"]["metrics"]
+        assert r["refined_metrics"]["ate_rmse_m"] != report["metrics"]["ate_rmse_m"]
+        assert summary.refine is not None and summary.refine["status"] == "rejected"
+    else:
+        assert r["status"] == "ok" and "refined_metrics" not in r and not same
+
+
 @pytest.mark.parametrize("source", ["landmarks", "both"])
 def test_refine_on_the_vo_landmark_tracks_with_the_frames(corridor: Path, tmp_path: Path,
                                                           source: str) -> None:
