@@ -91,12 +91,21 @@ class RefineConfig:
             baselines 1.18x.
         right_principal_point: the right camera's principal point (a constant disparity
             offset, and a vertical one) in the adjustment: "fixed" at the calibration;
-            "free": always estimated (on the town, exact calibration, it finds 0.06-0.13 px
-            that trade against the scale and makes the refined ATE 3.6-5.4x the VO's);
-            "test": estimated only when a likelihood-ratio test says the data needs it
-            (`offset_chi2`).
-        offset_chi2: the test's threshold on 2 (cost held - cost free) / sigma^2, about
-            chi-squared with 2 degrees of freedom under an exact calibration.
+            "free": always estimated (on the town, exact calibration, it finds 0.05-0.12 px
+            that trade against the scale and makes the refined ATE 3.6-5.4x the VO's: the
+            stereo matches' own error against the rendered depth is +0.13 px at disparities
+            below 10 px and -0.05 px at 40-60 px, an offset and a scale to the adjustment);
+            "test": estimated only when it stands out of that (`offset_sigma_px`,
+            `offset_chi2`). Fixed: the test keeps every town at 0 (statistics 0.4-1.5)
+            but takes KITTI's offset at 4.1 against 3.84, a margin too thin to make it the
+            default.
+        offset_sigma_px: the systematic error of the estimated offset under an exact
+            calibration (px): the stereo matcher's own bias, which an adjustment with a free
+            offset reads as one. Town (exact calibration; seeds 0-5, guided tracks): the
+            free offsets' RMS (`_offset_test`).
+        offset_chi2: the test's threshold on (offset / its standard error)^2, the error
+            both statistical and `offset_sigma_px`: 3.84, chi-squared with 1 degree of
+            freedom at 95 %, not tuned.
         max_disparity_bias_px: the stereo check after the adjustment: when the median
             disparity residuals of near (< 20 baselines) and far points differ by more than
             this (px), the stereo matches disagree with any one metric scale (a calibration
@@ -127,7 +136,8 @@ class RefineConfig:
     min_total_points: int = 100
     max_stereo_depth_baselines: float = 50.0
     right_principal_point: RightPrincipalPoint = "fixed"
-    offset_chi2: float = 60.0
+    offset_sigma_px: float = 0.081
+    offset_chi2: float = 3.84
     max_disparity_bias_px: float = 0.05
     on_disagreement: OnDisagreement = "keep_vo"
     rounds: int = 2
@@ -141,8 +151,9 @@ class RefineConfig:
         if self.right_principal_point not in RIGHT_PP_MODES:
             raise ConfigError(f"RefineConfig.right_principal_point must be one of "
                               f"{RIGHT_PP_MODES}, found {self.right_principal_point!r}")
-        if not self.offset_chi2 > 0:
-            raise ConfigError(f"RefineConfig.offset_chi2 must be > 0, found {self.offset_chi2}")
+        if not (self.offset_chi2 > 0 and self.offset_sigma_px >= 0):
+            raise ConfigError(f"RefineConfig: offset_chi2 must be > 0 and offset_sigma_px "
+                              f">= 0, found {self.offset_chi2}, {self.offset_sigma_px}")
         if self.on_disagreement not in ON_DISAGREEMENT:
             raise ConfigError(f"RefineConfig.on_disagreement must be one of {ON_DISAGREEMENT}, "
                               f"found {self.on_disagreement!r}")
@@ -486,15 +497,17 @@ def _adjust(rec: Any, options: Any, parts: Sequence[int], free_pp: bool) -> Any:
 
 def _offset_test(rec: Any, options: Any, parts: Sequence[int],
                  cfg: RefineConfig) -> tuple[Any, dict[str, Any]]:
-    """Whether the data supports a right-camera principal-point offset (a disparity offset,
-    and a vertical one): a likelihood-ratio test between the adjustment with the right
-    camera's principal point held at its calibration and with it free, both from the
-    adjusted `rec` on the same observations.
+    """Whether the data supports a right-camera principal-point offset (a disparity offset):
+    the adjustment with the right camera's principal point held at its calibration and with
+    it free, both from the adjusted `rec` on the same observations.
 
-    The statistic is 2 (cost_held - cost_free) / sigma^2 (Ceres' cost is half the sum of
-    the robust squared residuals; sigma^2 the free fit's mean squared residual), about
-    chi-squared with 2 degrees of freedom when the calibration is exact. The offset is taken
-    when it exceeds `cfg.offset_chi2`.
+    The free fit's horizontal offset c (px) has a statistical standard error from the
+    likelihood ratio LR = 2 (cost_held - cost_free) / sigma^2 (Ceres' cost is half the sum
+    of the robust squared residuals, sigma^2 the free fit's mean squared residual):
+    se = |c| / sqrt(LR). That error assumes independent residuals; the stereo matcher's own
+    systematic error, which looks like an offset and a scale to the adjustment, is larger,
+    so the test is (c / sqrt(se^2 + offset_sigma_px^2))^2 > `cfg.offset_chi2`: an offset
+    taken only when it stands out of what an exact calibration shows.
 
     Returns:
         The reconstruction to keep (the free one when taken, else `rec` after the held
@@ -508,13 +521,17 @@ def _offset_test(rec: Any, options: Any, parts: Sequence[int],
     cost_held, cost_free = float(held.final_cost), float(fit.final_cost)
     n_res = max(int(fit.num_residuals) - int(fit.num_effective_parameters), 1)
     sigma2 = 2.0 * cost_free / n_res
-    lr = 2.0 * (cost_held - cost_free) / sigma2 if sigma2 > 0 else 0.0
-    take = bool(lr > cfg.offset_chi2)
+    lr = max(2.0 * (cost_held - cost_free) / sigma2, 0.0) if sigma2 > 0 else 0.0
     pp0 = np.asarray(rec.camera(2).params[2:4], np.float64)
     pp1 = np.asarray(free.camera(2).params[2:4], np.float64)
-    report = {"statistic": lr, "threshold": cfg.offset_chi2, "taken": take,
-              "offset_px": [float(x) for x in pp1 - pp0], "sigma_px": float(np.sqrt(sigma2)),
-              "cost_held": cost_held, "cost_free": cost_free}
+    c = float(pp1[0] - pp0[0])
+    se2 = c * c / lr if lr > 0 else np.inf
+    statistic = c * c / (se2 + cfg.offset_sigma_px ** 2)
+    take = bool(statistic > cfg.offset_chi2)
+    report = {"statistic": float(statistic), "threshold": cfg.offset_chi2, "taken": take,
+              "offset_px": [float(x) for x in pp1 - pp0], "likelihood_ratio": float(lr),
+              "residual_sigma_px": float(np.sqrt(sigma2)), "cost_held": cost_held,
+              "cost_free": cost_free}
     return (free if take else rec), report
 
 
