@@ -56,9 +56,12 @@ class RefineConfig:
             matching of the keyframes' place features (`build_tracks`, settings in
             `tracks`); "both": the landmark tracks joined by guided matches of the place
             features (`combined_tracks`). Town (seeds 0-2, 150 frames; refined ATE over
-            the VO's, mean of the seeds): guided 0.89x (0.80 / 0.82 / 1.05), both 0.92x
-            (1.18 / 0.73 / 0.86), landmarks 1.03x (1.12 / 1.01 / 0.96): guided. (The KITTI 06
-            clip, only reported, ranks them the other way: 2.7x / 1.7x / 1.25x the VO's.)
+            the VO's, mean of the seeds), with the ORB place features at their pixel
+            centres (`orb_pixel_centres`): both 0.79x (0.94 / 0.60 / 0.82), guided 0.89x
+            (0.87 / 0.66 / 1.14), landmarks 1.03x (1.12 / 1.01 / 0.96); seeds 3-5 alike:
+            both 0.79x (0.49 / 1.20 / 0.67), guided 0.87x (0.55 / 1.37 / 0.69): both.
+            (Before the pixel centres guided led: 0.89x against both 0.92x. The KITTI 06
+            clip, only reported: both 1.7x, guided 2.6x, landmarks 1.25x the VO's.)
         frames: with track_source "landmarks" or "both", also adjust the tracked frames between
             keyframes (their left observations of the landmarks), each as a view of its
             own: the frames' poses are refined rather than carried by their keyframe.
@@ -124,7 +127,7 @@ class RefineConfig:
     """
 
     enabled: bool = False
-    track_source: TrackSource = "guided"
+    track_source: TrackSource = "both"
     frames: bool = False
     tracks: TrackConfig = field(default_factory=TrackConfig)
     orb_pixel_centres: bool = True
