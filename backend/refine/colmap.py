@@ -15,6 +15,7 @@ from typing import Any, Literal, get_args
 
 import numpy as np
 
+from backend.refine.adjust import adjust, check_right_offset
 from backend.refine.tracks import (
     KeyframeFeatures,
     TrackConfig,
@@ -104,8 +105,11 @@ class RefineConfig:
             default.
         offset_sigma_px: the systematic error of the estimated offset under an exact
             calibration (px): the stereo matcher's own bias, which an adjustment with a free
-            offset reads as one. Town (exact calibration; seeds 0-5, guided tracks): the
-            free offsets' RMS (`_offset_test`).
+            offset reads as one. Town (exact calibration; seeds 0-5, 150 frames, guided
+            tracks): the free fits' offsets are -0.053, -0.076, -0.102, -0.096, -0.078,
+            -0.071 px (statistical errors ~0.02 px), RMS 0.081 px
+            (`adjust.check_right_offset`). (The KITTI 06 clip, only reported: +0.18 px,
+            statistic 4.1.)
         offset_chi2: the test's threshold on (offset / its standard error)^2, the error
             both statistical and `offset_sigma_px`: 3.84, chi-squared with 1 degree of
             freedom at 95 %, not tuned.
@@ -426,13 +430,14 @@ def refine_stereo_keyframes(
     terminations: list[str] = []
     free_pp = cfg.right_principal_point == "free"
     for _ in range(cfg.rounds):
-        summary = _adjust(rec, options, parts, free_pp)
+        summary = adjust(rec, options, parts, free_pp)
         terminations.append(str(summary.termination_type).rsplit(".", 1)[-1])
         obs_mgr.filter_points3D_with_large_reprojection_error(
             cfg.max_reproj_px, set(rec.point3D_ids()))
     offset_test: dict[str, Any] | None = None
     if cfg.right_principal_point == "test":
-        rec, offset_test = _offset_test(rec, options, parts, cfg)
+        rec, offset_test = check_right_offset(rec, options, parts, cfg.offset_sigma_px,
+                                             cfg.offset_chi2)
     rec.update_point_3d_errors()
     err_after = float(rec.compute_mean_reprojection_error())
     T_new = T_w_c.copy()
@@ -465,77 +470,6 @@ def refine_stereo_keyframes(
         "cpu_s": time.process_time() - t_cpu,
     }
     return RefineResult(T_new, registered, report)
-
-
-def _adjust(rec: Any, options: Any, parts: Sequence[int], free_pp: bool) -> Any:
-    """One bundle adjustment of `rec` in place: every registered frame, the first of each part
-    held, the left camera's intrinsics held, the right camera's principal point free when
-    `free_pp`; returns pycolmap's summary.
-
-    Raises:
-        RefineError: pycolmap failed or found no usable solution.
-    """
-    import pycolmap
-
-    ba_cfg = pycolmap.BundleAdjustmentConfig()
-    for iid in rec.reg_image_ids():
-        ba_cfg.add_image(iid)
-    for first in parts:
-        ba_cfg.set_constant_rig_from_world_pose(int(first) + 1)
-    ba_cfg.set_constant_cam_intrinsics(1)
-    if not free_pp:
-        ba_cfg.set_constant_cam_intrinsics(2)
-    options.refine_principal_point = free_pp
-    try:
-        summary = pycolmap.create_default_bundle_adjuster(options, ba_cfg, rec).solve()
-    except RuntimeError as e:  # pycolmap's failed checks (a degenerate problem)
-        raise RefineError(f"refine: pycolmap's bundle adjustment failed: {e}") from e
-    finally:
-        options.refine_principal_point = False
-    if not summary.is_solution_usable():
-        raise RefineError("refine: pycolmap's bundle adjustment found no usable solution "
-                          f"({summary.termination_type})")
-    return summary
-
-
-def _offset_test(rec: Any, options: Any, parts: Sequence[int],
-                 cfg: RefineConfig) -> tuple[Any, dict[str, Any]]:
-    """Whether the data supports a right-camera principal-point offset (a disparity offset):
-    the adjustment with the right camera's principal point held at its calibration and with
-    it free, both from the adjusted `rec` on the same observations.
-
-    The free fit's horizontal offset c (px) has a statistical standard error from the
-    likelihood ratio LR = 2 (cost_held - cost_free) / sigma^2 (Ceres' cost is half the sum
-    of the robust squared residuals, sigma^2 the free fit's mean squared residual):
-    se = |c| / sqrt(LR). That error assumes independent residuals; the stereo matcher's own
-    systematic error, which looks like an offset and a scale to the adjustment, is larger,
-    so the test is (c / sqrt(se^2 + offset_sigma_px^2))^2 > `cfg.offset_chi2`: an offset
-    taken only when it stands out of what an exact calibration shows.
-
-    Returns:
-        The reconstruction to keep (the free one when taken, else `rec` after the held
-        adjustment) and the test's figures (JSON-able).
-    """
-    import pycolmap
-
-    free = pycolmap.Reconstruction(rec)
-    held = _adjust(rec, options, parts, False).ceres_summary
-    fit = _adjust(free, options, parts, True).ceres_summary
-    cost_held, cost_free = float(held.final_cost), float(fit.final_cost)
-    n_res = max(int(fit.num_residuals) - int(fit.num_effective_parameters), 1)
-    sigma2 = 2.0 * cost_free / n_res
-    lr = max(2.0 * (cost_held - cost_free) / sigma2, 0.0) if sigma2 > 0 else 0.0
-    pp0 = np.asarray(rec.camera(2).params[2:4], np.float64)
-    pp1 = np.asarray(free.camera(2).params[2:4], np.float64)
-    c = float(pp1[0] - pp0[0])
-    se2 = c * c / lr if lr > 0 else np.inf
-    statistic = c * c / (se2 + cfg.offset_sigma_px ** 2)
-    take = bool(statistic > cfg.offset_chi2)
-    report = {"statistic": float(statistic), "threshold": cfg.offset_chi2, "taken": take,
-              "offset_px": [float(x) for x in pp1 - pp0], "likelihood_ratio": float(lr),
-              "residual_sigma_px": float(np.sqrt(sigma2)), "cost_held": cost_held,
-              "cost_free": cost_free}
-    return (free if take else rec), report
 
 
 def _disparity_residuals(rec: Any, point_id: dict[int, int], tracks: Tracks,
