@@ -100,9 +100,10 @@ class RefineConfig:
             stereo matches' own error against the rendered depth is +0.13 px at disparities
             below 10 px and -0.05 px at 40-60 px, an offset and a scale to the adjustment);
             "test": estimated only when it stands out of that (`offset_sigma_px`,
-            `offset_chi2`). Fixed: the test keeps every town at 0 (statistics 0.4-1.5)
-            but takes KITTI's offset at 4.1 against 3.84, a margin too thin to make it the
-            default.
+            `offset_chi2`). Test: with the default tracks ("both") it keeps every town at 0
+            (seeds 0-5, statistics 0.18-0.97 against 3.84; refined ATE over the VO's 0.78x,
+            fixed 0.79x). (The KITTI 06 clip, only reported: it takes +0.29 px at 11.2;
+            with guided tracks +0.18 px at 4.1.)
         offset_sigma_px: the systematic error of the estimated offset under an exact
             calibration (px): the stereo matcher's own bias, which an adjustment with a free
             offset reads as one. Town (exact calibration; seeds 0-5, 150 frames, guided
@@ -142,7 +143,7 @@ class RefineConfig:
     min_points: int = 20
     min_total_points: int = 100
     max_stereo_depth_baselines: float = 50.0
-    right_principal_point: RightPrincipalPoint = "fixed"
+    right_principal_point: RightPrincipalPoint = "test"
     offset_sigma_px: float = 0.081
     offset_chi2: float = 3.84
     max_disparity_bias_px: float = 0.05
