@@ -258,7 +258,9 @@ def test_a_right_principal_point_offset_is_estimated_only_when_the_data_needs_it
     # Disparities 0.4 px short at every depth: taken, the offset found, the scale metric.
     T_true, T_vo, feats, ids = _offset_scene(0.4)
     fixed = refine_stereo_keyframes(T_vo, feats, np.zeros(len(T_vo), int), np.empty((0, 2)),
-                                    KITTI_LIKE, tracks=landmark_tracks(ids))
+                                    KITTI_LIKE, RefineConfig(right_principal_point="fixed"),
+                                    tracks=landmark_tracks(ids))
+    assert fixed.report["right_principal_point_test"] is None
     out = refine_stereo_keyframes(T_vo, feats, np.zeros(len(T_vo), int), np.empty((0, 2)),
                                   KITTI_LIKE, cfg, tracks=landmark_tracks(ids))
     test = out.report["right_principal_point_test"]
