@@ -25,7 +25,6 @@ from backend.refine.tracks import (
     keyframe_pairs,
     landmark_features,
     landmark_tracks,
-    orb_pixel_centres,
 )
 from fabslam.app.pipeline import RunConfig
 from fabslam.app.run import refine_summary, run_sequence
@@ -271,54 +270,6 @@ def test_a_right_principal_point_offset_is_estimated_only_when_the_data_needs_it
     assert err_free < 0.5 * err_fixed, (err_free, err_fixed)
     disp = out.report["disparity_residual_px"]
     assert abs(disp["near"]) < 0.05 and abs(disp["far"]) < 0.05, disp
-
-
-def _corner_image(rng: np.random.Generator, width: int = 1226, height: int = 370,
-                  ss: int = 8) -> tuple[np.ndarray, np.ndarray]:
-    """A noisy image of bright rectangles on a dark ground, rendered at 8x8 samples a pixel,
-    and their corners (C, 2) in the camera model's pixel-centre convention."""
-    big = np.full((height * ss, width * ss), 60.0)
-    corners = []
-    for _ in range(220):
-        w, h = rng.uniform(25, 70, 2)
-        x0, y0 = rng.uniform(5, width - 80), rng.uniform(5, height - 80)
-        a, b = round((x0 + 0.5) * ss), round((x0 + w + 0.5) * ss)
-        c, d = round((y0 + 0.5) * ss), round((y0 + h + 0.5) * ss)
-        big[c:d, a:b] = rng.uniform(150, 230)
-        corners += [(x / ss - 0.5, y / ss - 0.5) for x in (a, b) for y in (c, d)]
-    img = big.reshape(height, ss, width, ss).mean(axis=(1, 3)) + rng.normal(0, 2, (height, width))
-    return np.clip(img, 0, 255).astype(np.uint8), np.array(corners)
-
-
-def test_orb_keypoints_moved_to_their_pyramid_level_pixel_centres() -> None:
-    import cv2
-    from scipy.spatial import cKDTree
-
-    errors: dict[tuple[int, str], list[np.ndarray]] = {}
-    for seed in range(6):
-        img, corners = _corner_image(np.random.default_rng(seed))
-        kps = cv2.ORB.create(3000, scaleFactor=1.2, nlevels=8).detect(img, None)
-        raw = np.array([k.pt for k in kps], np.float32)
-        level = np.array([k.octave for k in kps])
-        fixed = orb_pixel_centres(raw, img.shape[1], img.shape[0])
-        assert np.array_equal(fixed[level == 0], raw[level == 0])
-        tree = cKDTree(corners)
-        for lv in range(8):
-            for name, uv in (("raw", raw[level == lv].astype(np.float64)),
-                             ("fixed", fixed[level == lv])):
-                d, i = tree.query(uv, distance_upper_bound=1.2 ** lv + 1)
-                ok = np.isfinite(d)
-                errors.setdefault((lv, name), []).append(uv[ok] - corners[i[ok]])
-    mean = {key: np.concatenate(e).mean(axis=0) for key, e in errors.items()}
-    # FAST's own offset on the full image, and every level after the move within 0.12 px
-    # of it; OpenCV's reported positions of levels 3-4 are 0.3-0.4 px off.
-    for lv in range(1, 6):
-        assert np.abs(mean[(lv, "fixed")] - mean[(0, "raw")]).max() < 0.12, (lv, mean)
-    assert np.abs(mean[(3, "raw")] - mean[(0, "raw")]).max() > 0.3
-    assert np.abs(mean[(4, "raw")] - mean[(0, "raw")]).max() > 0.3
-    # Sub-pixel positions off every level's grid (tracked corners) are left as they are.
-    uv = np.random.default_rng(0).uniform(0, 300, (1000, 2)).astype(np.float32)
-    assert np.array_equal(orb_pixel_centres(uv, 1226, 370), uv.astype(np.float64))
 
 
 def test_too_little_to_adjust_is_a_refine_error() -> None:

@@ -387,6 +387,10 @@ def stereo_match(
     return uv_right[:, 0], ok
 
 
+# ORB-SLAM's pyramid factor.
+ORB_SCALE_FACTOR = 1.2
+
+
 def orb_features(img: np.ndarray, n_features: int) -> tuple[np.ndarray, np.ndarray]:
     """Multi-scale ORB keypoints and descriptors (8 levels, factor 1.2, as ORB-SLAM).
 
@@ -395,14 +399,53 @@ def orb_features(img: np.ndarray, n_features: int) -> tuple[np.ndarray, np.ndarr
         n_features: at most this many features.
 
     Returns:
-        uv: (N, 2) float32 keypoint positions at full resolution (px).
+        uv: (N, 2) float32 keypoint positions at full resolution (px), moved from where
+            OpenCV reports them to their pyramid level's pixel centres (`orb_level_pixels`).
         descriptors: (N, 32) uint8.
     """
-    kps, des = cv2.ORB.create(n_features, scaleFactor=1.2, nlevels=8).detectAndCompute(img, None)
+    kps, des = cv2.ORB.create(n_features, scaleFactor=ORB_SCALE_FACTOR,
+                              nlevels=8).detectAndCompute(img, None)
     if des is None or not kps:
         return np.empty((0, 2), np.float32), np.empty((0, 32), np.uint8)
     # KeyPoint.convert reads the positions in C++ (the same float32 values as k.pt)
-    return np.asarray(cv2.KeyPoint.convert(kps), dtype=np.float32).reshape(-1, 2), des
+    uv = np.asarray(cv2.KeyPoint.convert(kps), dtype=np.float64).reshape(-1, 2)
+    octave = np.fromiter((k.octave for k in kps), np.int64, len(kps))
+    return orb_level_pixels(uv, octave, img.shape[1], img.shape[0]).astype(np.float32), des
+
+
+def orb_level_pixels(uv: np.ndarray, level: np.ndarray, width: int, height: int,
+                     scale_factor: float = ORB_SCALE_FACTOR) -> np.ndarray:
+    """Full-resolution pixel positions of OpenCV ORB keypoints, in the pixel-centre
+    convention of the camera model (`fabslam.core.camera`).
+
+    OpenCV's ORB reports a keypoint found at integer pixel x_L of pyramid level L as
+    x_L * s_L (s_L = scale_factor ** L), but its level image is cvRound(width / s_L) wide
+    and made by `cv2.resize`, which maps pixel centres: level pixel x_L is at
+    (x_L + 0.5) * width / W_L - 0.5 in the full image (the same in y with the height).
+    The difference is a shift and a zoom about the image corner that grow with the level:
+    on seeded synthetic corners (`tests/test_features.py`) the reported positions of
+    levels 3-4 are 0.3-0.4 px off (up to 0.7 px at level 7), the moved ones within 0.12 px
+    of level 0's own FAST offset. Found in the refinement work of issue 11 (the pycolmap
+    adjustment of the guided ORB tracks on the towns: 0.83x the VO's error with the moved
+    positions, 0.89x without).
+
+    Args:
+        uv: (N, 2) keypoint positions as OpenCV reports them (px).
+        level: (N,) their pyramid levels (`cv2.KeyPoint.octave` for ORB).
+        width, height: size of the image they were detected in (px).
+        scale_factor: the ORB pyramid's scale factor.
+
+    Returns:
+        (N, 2) float64 positions; level 0's unchanged.
+    """
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    s = scale_factor ** np.asarray(level, np.float64)
+    x_l = np.round(uv / s[:, None])
+    # The level image's size as OpenCV's ORB computes it (cvRound of the full size over
+    # the level's scale).
+    size_l = np.floor(np.array([width, height], np.float64) / s[:, None] + 0.5)
+    out = (x_l + 0.5) * np.array([width, height], np.float64) / size_l - 0.5
+    return np.where((np.asarray(level) == 0)[:, None], uv, out)
 
 
 def orb_descriptors(

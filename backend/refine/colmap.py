@@ -57,8 +57,8 @@ class RefineConfig:
             matching of the keyframes' place features (`build_tracks`, settings in
             `tracks`); "both": the landmark tracks joined by guided matches of the place
             features (`combined_tracks`). Town (seeds 0-2, 150 frames; refined ATE over
-            the VO's, mean of the seeds), with the ORB place features at their pixel
-            centres (`orb_pixel_centres`): both 0.79x (0.94 / 0.60 / 0.82), guided 0.89x
+            the VO's, mean of the seeds), with the ORB place features at their level's
+            pixel centres (`vo_frontend.features.orb_level_pixels`): both 0.79x (0.94 / 0.60 / 0.82), guided 0.89x
             (0.87 / 0.66 / 1.14), landmarks 1.03x (1.12 / 1.01 / 0.96); seeds 3-5 alike:
             both 0.79x (0.49 / 1.20 / 0.67), guided 0.87x (0.55 / 1.37 / 0.69): both.
             (Before the pixel centres guided led: 0.89x against both 0.92x. The KITTI 06
@@ -69,11 +69,6 @@ class RefineConfig:
             Off: on the town (seeds 0-2, landmarks, 50 baselines) the refined ATE over the
             VO's was 1.04x with the frames and 1.03x without, at 1.2x the CPU.
         tracks: guided matching between keyframes (track_source "guided").
-        orb_pixel_centres: move the multi-scale ORB place features to the pixel centres of
-            their pyramid level (`tracks.orb_pixel_centres`: OpenCV reports them up to
-            0.7 px off, a shift and zoom that grow with the level). Town (seeds 0-2, guided
-            tracks): refined ATE over the VO's 0.86 / 0.71 / 0.91x with it, 0.80 / 0.82 /
-            1.05x without (mean 0.83x against 0.89x).
         loss: pycolmap's robust loss of the bundle adjustment. Town, 3 neighbours: Cauchy
             1.05x, no robust loss 1.08x.
         loss_scale_px: its scale (px): residuals beyond it are down-weighted. Town, 16
@@ -135,7 +130,6 @@ class RefineConfig:
     track_source: TrackSource = "both"
     frames: bool = False
     tracks: TrackConfig = field(default_factory=TrackConfig)
-    orb_pixel_centres: bool = True
     loss: RobustLoss = "cauchy"
     loss_scale_px: float = 1.0
     max_reproj_px: float = 2.0

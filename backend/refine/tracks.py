@@ -223,57 +223,6 @@ def tracks_from_links(offsets: np.ndarray, e: np.ndarray) -> Tracks:
                   int(track.max()) + 1 if keep.any() else 0)
 
 
-def orb_pixel_centres(uv: np.ndarray, width: int, height: int, scale_factor: float = 1.2,
-                      n_levels: int = 8) -> np.ndarray:
-    """Full-resolution pixel positions of OpenCV ORB keypoints, in the pixel-centre
-    convention of the camera model (`fabslam.core.camera`).
-
-    OpenCV's ORB reports a keypoint found at integer pixel x_L of pyramid level L as
-    x_L * s_L (s_L = scale_factor ** L), but its level image is cvRound(width / s_L) wide
-    and made by `cv2.resize`, which maps pixel centres: level pixel x_L is at
-    (x_L + 0.5) * width / W_L - 0.5 in the full image (the same in y with the height).
-    The difference is a shift and a zoom about the image corner that grow with the level:
-    on seeded synthetic corners (`tests/test_refine.py`) the reported positions of levels
-    2-7 are off by 0.15-0.7 px on average, the corrected ones by at most 0.12 px (level 0's
-    own FAST offset). Features that are not on a level's grid (sub-pixel tracked corners)
-    and those on level 0 are returned as they are.
-
-    The level is found from the position itself: the lowest level L >= 1 whose grid
-    reproduces (u, v) to 2e-4 px (OpenCV's float32 product of x_L and its level scale is
-    within 1e-4 px of x_L * 1.2 ** L over a 1226-px image; a sub-pixel tracked corner falls
-    that near a grid point by chance about once in 10^6); integer positions are taken as
-    level 0 (the most populated level; a level-1 keypoint whose level pixel is
-    a multiple of 5 in both axes, 1 in 25, keeps its reported position, off by <= 0.4 px).
-
-    Args:
-        uv: (N, 2) keypoint positions as OpenCV reports them (px).
-        width, height: size of the image they were detected in (px).
-        scale_factor, n_levels: the ORB pyramid's (`vo_frontend.features.orb_features`:
-            1.2, 8).
-
-    Returns:
-        (N, 2) float64 corrected positions.
-    """
-    tol = 2e-4
-    uv64 = np.asarray(uv, np.float32).reshape(-1, 2).astype(np.float64)
-    out = uv64.copy()
-    todo = ~np.all(uv64 == np.round(uv64), axis=1)  # integer: level 0
-    for level in range(1, n_levels):
-        s = scale_factor ** level
-        x_l = np.round(uv64 / s)
-        on = todo & np.all(np.abs(x_l * s - uv64) <= tol, axis=1)
-        if not on.any():
-            continue
-        # The level image's size as OpenCV's ORB computes it (cvRound of the full size over
-        # the level's scale).
-        w_l = np.floor(width / s + 0.5)
-        h_l = np.floor(height / s + 0.5)
-        out[on, 0] = (x_l[on, 0] + 0.5) * width / w_l - 0.5
-        out[on, 1] = (x_l[on, 1] + 0.5) * height / h_l - 0.5
-        todo &= ~on
-    return out
-
-
 def landmark_features(track_uvr: np.ndarray, camera: StereoCamera) -> KeyframeFeatures:
     """A keyframe's VO landmark observations as refinement features.
 

@@ -27,7 +27,6 @@ from backend.refine.tracks import (
     keyframe_pairs,
     landmark_features,
     landmark_tracks,
-    orb_pixel_centres,
 )
 from fabslam.app.pipeline import RunResult, evaluate_frames
 from fabslam.core.camera import StereoCamera
@@ -49,16 +48,6 @@ def check_refinable(seq: ImageSequence, mono: bool) -> None:
         raise ConfigError(f"{seq.root}: --refine needs a stereo run (the fixed stereo baseline "
                           "keeps the refined trajectory metric); monocular refinement is not "
                           "built yet")
-
-
-def _place_uv(uv: np.ndarray, camera: StereoCamera, config: RefineConfig) -> np.ndarray:
-    """A keyframe's place-feature pixels (N, 2) for the refinement: the multi-scale ORB
-    keypoints moved to their level's pixel centres (`orb_pixel_centres`) when
-    `config.orb_pixel_centres`, the tracked corners as they are."""
-    uv = np.asarray(uv, np.float64)
-    if not config.orb_pixel_centres:
-        return uv
-    return orb_pixel_centres(uv, camera.left.width, camera.left.height)
 
 
 def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> RunResult:
@@ -127,7 +116,7 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
                                       "with RunConfig.refine.enabled)")
                 no_places = KeyframeFeatures(np.empty((0, 2)), np.empty((0, 32), np.uint8),
                                              np.empty((0, 3)))
-                places = [KeyframeFeatures(_place_uv(kf.keypoints, seq.camera, config),
+                places = [KeyframeFeatures(np.asarray(kf.keypoints, np.float64),
                                            kf.descriptors, np.asarray(kf.points_c, np.float64))
                           for kf in vo.keyframes]
                 places += [no_places] * (len(features) - k)
@@ -143,7 +132,7 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
             if any(kf.points_c is None or len(kf.keypoints) == 0 for kf in vo.keyframes):
                 raise RefineError("refine: keyframes without place features (run the VO "
                                   "with RunConfig.refine.enabled)")
-            features = [KeyframeFeatures(_place_uv(kf.keypoints, seq.camera, config),
+            features = [KeyframeFeatures(np.asarray(kf.keypoints, np.float64),
                                          kf.descriptors, np.asarray(kf.points_c, np.float64))
                         for kf in vo.keyframes]
         refined = refine_stereo_keyframes(T_w_view, features, segments, loops, seq.camera,
