@@ -324,10 +324,11 @@ def _global_check(
         # different folds); each fold is judged, loop by loop and with the same tests as a
         # loop outside the kept set, against the estimate from everything but that fold.
         # A loop that fails is set aside for the next round, not banned.
+        judged = np.flatnonzero(loops & keep & new_keep & ~banned)
         runs = [
             run
-            for run in loop_runs(graph, np.flatnonzero(loops & keep & new_keep & ~banned), RUN_GAP)
-            if len(run) < CORE_CLUSTER
+            for run in loop_runs(graph, judged, RUN_GAP)
+            if len(run) < CORE_CLUSTER or 2 * len(run) < len(judged)
         ]
         for fold in (runs[0::2], runs[1::2]):
             if not fold:
@@ -352,6 +353,16 @@ def _global_check(
         if calibrated and (done or rounds_left == 0):
             k_loops, calibrated = k_stated, False
             rounds_left, seen = max(config.pcm.rounds, 1), []
+            # Core loops kept only by their protection lose it: one that fails the stated
+            # test even at the calibrated estimate (chi2 in the loop's own stated units, far
+            # beyond the heavy tail the protection is for: KITTI 00's true loops stay below
+            # 2 there) would bend the stated rounds' wider kernel onto itself (manhattan
+            # random 50 % seed 3: a random loop in a PCM cluster of 10, chi2 200 at the
+            # outlier-free optimum, kept at 0.75 m). It is tested as a loop outside the kept
+            # set from here on, against the estimate without it.
+            unfit = core & loops & new_keep & (c2 > thr)
+            new_keep &= ~unfit
+            aside |= unfit
             keep = new_keep
             continue
         if done:
