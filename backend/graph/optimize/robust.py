@@ -115,7 +115,7 @@ def _judge_left_out(
     thr: float,
     p_scale: float,
     config: OptimizeConfig,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, gtsam.Values]:
     """Test the loops `rows` against the estimate from the kept edges without them.
 
     As a loop outside the kept set is tested in `_global_check`: LM (Cauchy kernel on the
@@ -124,7 +124,8 @@ def _judge_left_out(
     uncertainty (scaled by `p_scale`) added, the closest MAX_INNOVATION_TESTS of them.
 
     Returns:
-        (K,) passed, (K,) residual chi2, (K,) chi2 with the uncertainty (inf: not tested).
+        (K,) passed, (K,) residual chi2, (K,) chi2 with the uncertainty (inf: not tested),
+        and the estimate without `rows`.
     """
     without = kept.copy()
     without[rows] = False
@@ -148,7 +149,7 @@ def _judge_left_out(
             graph, plain_fg, result, T_w_x, rows[near], p_scale=p_scale
         )
         ok[near[c2_innov[near] <= thr]] = True
-    return ok, c2, c2_innov
+    return ok, c2, c2_innov, result
 
 
 # Smallest PCM cluster trusted from the start of the residual rounds (the others must pass the
@@ -234,6 +235,7 @@ def _global_check(
     run_fail: dict[int, tuple[float, float]] = {}
     # Loops a left-out run test set aside: tested like the loops outside the core after.
     aside = np.zeros(graph.n_edges, dtype=bool)
+    fold_values: list[gtsam.Values] = []
     # gtsam applies the kernel to the norm of the whitened d-dim residual, whose typical
     # square is d. CAUCHY_K as it stands was measured on the 3-dof loops (manhattan, intel:
     # sqrt(d) wider kept 25 instead of 5 wrong loops of intel at 80 % clustered); 6-dof
@@ -248,6 +250,13 @@ def _global_check(
         fg, index = build_factor_graph(work, robust=kernel("cauchy", k_loops))
         if values is None:
             values = _robust_start(work)
+        elif fold_values:
+            # The lowest-cost start among the last estimate and those without each fold: when
+            # a fold's runs were set aside, the estimate without them is the closer one
+            # (manhattan 80 % clustered seed 0: the second round's LM took 50 iterations,
+            # 2.2 s of CPU, from the estimate that the set-aside runs had bent).
+            values = min([values, *fold_values], key=fg.error)
+        fold_values = []
         try:
             result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
         except RuntimeError as exc:
@@ -334,8 +343,10 @@ def _global_check(
             if not fold:
                 continue
             rows_f = np.concatenate(fold)
-            ok_f, c2_f, c2_fi = _judge_left_out(graph, keep & new_keep & ~banned, rows_f,
-                                                result, k_loops, thr, scale, config)
+            ok_f, c2_f, c2_fi, est_f = _judge_left_out(graph, keep & new_keep & ~banned, rows_f,
+                                                       result, k_loops, thr, scale, config)
+            if not ok_f.all():
+                fold_values.append(est_f)
             new_keep[rows_f[~ok_f]] = False
             aside[rows_f[~ok_f]] = True
             for r, v, w in zip(rows_f[~ok_f].tolist(), c2_f[~ok_f].tolist(),
