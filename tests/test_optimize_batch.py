@@ -448,3 +448,22 @@ def test_pcm_rejects_runs_of_consistent_wrong_loops_under_loose_covariances(seed
     assert set(wrong.tolist()) <= set(r.rejected_edge_ids)
     assert set(r.rejected_edge_ids) == set(wrong.tolist())  # no true loop lost
     assert _rmse(r.graph.T_w_x, ref.graph.T_w_x) < 1e-3
+
+
+
+@pytest.mark.slow
+def test_issue13_a_chance_run_of_ten_wrong_loops_is_left_out(shared_data: Path) -> None:
+    """manhattan cut to 2,500 poses, 80 % clustered, seed 2: two aliased groups of 5 that
+    overlap at both ends form a run of 10, as long as CORE_CLUSTER, which the left-out run
+    test skipped (10 wrong kept, 60 true lost, 35.5 m). Every run holding fewer than half of
+    the kept loops is now left out."""
+    from backend.graph.outliers import add_wrong_loops, first_vertices
+
+    g = first_vertices(read_g2o(need(shared_data / "posegraphs" / "manhattanOlson3500.g2o")), 2500)
+    ref = optimize(g)
+    bad, wrong = add_wrong_loops(
+        g, 0.8, "clustered", np.random.default_rng(2), T_ref=ref.graph.T_w_x
+    )
+    r = optimize(bad, OptimizeConfig(robust="pcm"))
+    assert set(r.rejected_edge_ids) == set(wrong.tolist())
+    assert _rmse(r.graph.T_w_x, ref.graph.T_w_x) < 0.05

@@ -42,9 +42,13 @@ MARGINAL_CHUNK = 20
 # Largest step (vertices, at both ends) between neighbouring loops of one run in the
 # leave-runs-out test (`pcm.loop_runs`): a revisit matched at every keyframe steps by 1, one
 # matched at every other keyframe by 2. Chosen on manhattan and intel, clustered, seed 0 (the
-# training cases); seed 1 and the other families are held out. Runs of CORE_CLUSTER loops or
-# more are not left out: what remains without a long revisit may be the odometry alone
-# (sphere2500's 2,450 loops form one run), and chance runs of wrong loops are shorter.
+# training cases); seed 1 and the other families are held out. A run of CORE_CLUSTER loops
+# or more is left out only while it holds fewer than half of the kept loops: what remains
+# without a majority run may be the odometry alone (sphere2500's 2,450 loops form one run),
+# and the majority is what the others are judged against (the median's breakdown point, as
+# in `_p_scale`). Chance runs of wrong loops are not always shorter than CORE_CLUSTER:
+# manhattan 80 % clustered seed 2 drew two groups of 5 overlapping at both ends, a run of 10
+# that was never left out (10 wrong kept, 60 true lost, 35.5 m).
 RUN_GAP = 2
 
 
@@ -333,6 +337,7 @@ def _global_check(
         # different folds); each fold is judged, loop by loop and with the same tests as a
         # loop outside the kept set, against the estimate from everything but that fold.
         # A loop that fails is set aside for the next round, not banned.
+        # Every run but a majority one (RUN_GAP).
         judged = np.flatnonzero(loops & keep & new_keep & ~banned)
         runs = [
             run
@@ -364,16 +369,6 @@ def _global_check(
         if calibrated and (done or rounds_left == 0):
             k_loops, calibrated = k_stated, False
             rounds_left, seen = max(config.pcm.rounds, 1), []
-            # Core loops kept only by their protection lose it: one that fails the stated
-            # test even at the calibrated estimate (chi2 in the loop's own stated units, far
-            # beyond the heavy tail the protection is for: KITTI 00's true loops stay below
-            # 2 there) would bend the stated rounds' wider kernel onto itself (manhattan
-            # random 50 % seed 3: a random loop in a PCM cluster of 10, chi2 200 at the
-            # outlier-free optimum, kept at 0.75 m). It is tested as a loop outside the kept
-            # set from here on, against the estimate without it.
-            unfit = core & loops & new_keep & (c2 > thr)
-            new_keep &= ~unfit
-            aside |= unfit
             keep = new_keep
             continue
         if done:
