@@ -48,7 +48,10 @@ MARGINAL_CHUNK = 20
 # and the majority is what the others are judged against (the median's breakdown point, as
 # in `_p_scale`). Chance runs of wrong loops are not always shorter than CORE_CLUSTER:
 # manhattan 80 % clustered seed 2 drew two groups of 5 overlapping at both ends, a run of 10
-# that was never left out (10 wrong kept, 60 true lost, 35.5 m).
+# that was never left out (10 wrong kept, 60 true lost, 35.5 m). The cost: on sphere2500 80 %
+# clustered seed 1 the kept set then does not settle (35 LM calls, rounds to the limit,
+# 41 s of CPU against 4 calls, 9 s; same verdicts); leaving out only the runs that are a
+# whole PCM cluster by themselves instead lost 71 true loops there.
 RUN_GAP = 2
 
 
