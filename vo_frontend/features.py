@@ -135,6 +135,55 @@ def detect_bucketed(
     return uv[best]
 
 
+def aperture_information(
+    img: np.ndarray, uv: np.ndarray, window: int, floor: float
+) -> np.ndarray:
+    """How well LK can place each point along each direction: the gradient structure tensor
+    (the Hessian of LK's cost) summed over the point's window, divided by its larger
+    eigenvalue, as an information matrix of the point's pixel position.
+
+    A corner gets about the identity; a point on a straight edge (a guard rail's stripes, a
+    lane line) only its component across the edge, because LK cannot tell where along an
+    edge it is (the aperture problem) and slides along it, in the direction of the flow
+    where the edge points at the vanishing point. Such an error is a bias, not noise: every
+    rail point slides the same way.
+
+    Args:
+        img: (H, W) uint8 image the points were found in.
+        uv: (N, 2) pixels (px), rounded to the nearest pixel for the tensor.
+        window: the LK window side (px, odd).
+        floor: smallest eigenvalue kept (relative to the larger one), so that the matrix
+            stays invertible.
+
+    Returns:
+        (N, 2, 2) float64 symmetric matrices (dimensionless, in (u, v)), eigenvalues in
+        [floor, 1].
+    """
+    n = len(uv)
+    if n == 0:
+        return np.zeros((0, 2, 2))
+    # Only the points' windows are filtered (a whole-image Sobel and box filter cost ~9 ms on
+    # a KITTI keyframe, these ~1 ms): each window plus the Sobel's 1 px rim, cut from the
+    # image padded as cv2.Sobel pads it (reflect 101), so the sums are the same.
+    h = window // 2 + 1
+    pad = cv2.copyMakeBorder(img, h, h, h, h, cv2.BORDER_REFLECT_101).astype(np.float32)
+    iu = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, img.shape[1] - 1)
+    iv = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, img.shape[0] - 1)
+    off = np.arange(2 * h + 1)
+    P = pad[iv[:, None, None] + off[None, :, None], iu[:, None, None] + off[None, None, :]]
+    # 3x3 Sobel: [1, 2, 1] smoothing across, [-1, 0, 1] difference along
+    sm_v = P[:, :-2] + 2.0 * P[:, 1:-1] + P[:, 2:]
+    sm_u = P[:, :, :-2] + 2.0 * P[:, :, 1:-1] + P[:, :, 2:]
+    gx = (sm_v[:, :, 2:] - sm_v[:, :, :-2]).astype(np.float64)
+    gy = (sm_u[:, 2:, :] - sm_u[:, :-2, :]).astype(np.float64)
+    a, b, c = ((g1 * g2).sum(axis=(1, 2)) for g1, g2 in ((gx, gx), (gy, gy), (gx, gy)))
+    S = np.stack([np.stack([a, c], -1), np.stack([c, b], -1)], -2)
+    w, V = np.linalg.eigh(S)
+    w = np.clip(w / np.maximum(w[:, 1:], 1e-12), floor, 1.0)
+    out: np.ndarray = (V * w[:, None, :]) @ np.swapaxes(V, 1, 2)
+    return out
+
+
 def track(
     img_a: np.ndarray,
     img_b: np.ndarray,
@@ -352,7 +401,8 @@ def orb_features(img: np.ndarray, n_features: int) -> tuple[np.ndarray, np.ndarr
     kps, des = cv2.ORB.create(n_features, scaleFactor=1.2, nlevels=8).detectAndCompute(img, None)
     if des is None or not kps:
         return np.empty((0, 2), np.float32), np.empty((0, 32), np.uint8)
-    return np.array([k.pt for k in kps], dtype=np.float32), des
+    # KeyPoint.convert reads the positions in C++ (the same float32 values as k.pt)
+    return np.asarray(cv2.KeyPoint.convert(kps), dtype=np.float32).reshape(-1, 2), des
 
 
 def orb_descriptors(
@@ -395,19 +445,22 @@ def match_binary(
     """
     if len(des_a) < 2 or len(des_b) < 2:
         return np.empty((0, 2), np.int64)
-    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
-    knn = bf.knnMatch(des_a, des_b, k=2)
-    forward = [
-        (m.queryIdx, m.trainIdx)
-        for m, n in (p for p in knn if len(p) == 2)
-        if m.distance < ratio * n.distance and m.distance <= max_hamming
-    ]
-    if not forward:
+    # The two nearest neighbours as arrays: `cv2.batchDistance` is what BFMatcher's knnMatch
+    # computes them with, without a DMatch object per descriptor to read back in Python
+    # (verification matches ~1,600 against ~1,600 per candidate; same pairs, ~7 % less CPU).
+    dist, nn = cv2.batchDistance(des_a, des_b, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
+    d1, d2 = dist[:, 0].astype(np.float64), dist[:, 1].astype(np.float64)
+    query = np.flatnonzero((d1 < ratio * d2) & (d1 <= max_hamming))
+    if len(query) == 0:
         return np.empty((0, 2), np.int64)
+    train = nn[query, 0].astype(np.int64)
     # The mutual check needs the nearest neighbour in a of only those b that some a chose
     # (a few in ten): each b's nearest neighbour does not depend on the other b searched with
     # it, so the pairs are the ones a search of every b gives, at a fraction of the cost.
-    chosen = np.unique(np.array([j for _, j in forward], dtype=np.int64))
-    back = {int(chosen[m.queryIdx]): m.trainIdx for m in bf.match(des_b[chosen], des_a)}
-    pairs = [(i, j) for i, j in forward if back.get(j) == i]
-    return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+    chosen = np.unique(train)
+    _, back_nn = cv2.batchDistance(des_b[chosen], des_a, cv2.CV_32S,
+                                   normType=cv2.NORM_HAMMING, K=1)
+    back = np.full(len(des_b), -1, np.int64)
+    back[chosen] = back_nn[:, 0]
+    mutual = back[train] == query
+    return np.column_stack([query[mutual], train[mutual]]).astype(np.int64).reshape(-1, 2)

@@ -15,6 +15,7 @@ from typing import Any, Literal, get_args
 
 import numpy as np
 
+from backend.refine.adjust import adjust, check_right_offset
 from backend.refine.tracks import (
     KeyframeFeatures,
     TrackConfig,
@@ -32,6 +33,13 @@ LOSSES: tuple[str, ...] = get_args(RobustLoss)
 #: Where the tracks come from: the VO's landmark ids, or guided matching of place features.
 TrackSource = Literal["landmarks", "guided", "both"]
 TRACK_SOURCES: tuple[str, ...] = get_args(TrackSource)
+#: What `run --refine` outputs when the stereo check fails: the refined run with a warning,
+#: or the VO pass (with the warning and the refined run's figures in the report).
+OnDisagreement = Literal["warn", "keep_vo"]
+ON_DISAGREEMENT: tuple[str, ...] = get_args(OnDisagreement)
+#: The right camera's principal point: held at its calibration, tested, or always estimated.
+RightPrincipalPoint = Literal["fixed", "test", "free"]
+RIGHT_PP_MODES: tuple[str, ...] = get_args(RightPrincipalPoint)
 
 
 @dataclass(frozen=True)
@@ -49,15 +57,23 @@ class RefineConfig:
             matching of the keyframes' place features (`build_tracks`, settings in
             `tracks`); "both": the landmark tracks joined by guided matches of the place
             features (`combined_tracks`). Town (seeds 0-2, 150 frames; refined ATE over
-            the VO's, mean of the seeds): guided 0.89x (0.80 / 0.82 / 1.05), both 0.92x
-            (1.18 / 0.73 / 0.86), landmarks 1.03x (1.12 / 1.01 / 0.96): guided. (The KITTI 06
-            clip, only reported, ranks them the other way: 2.7x / 1.7x / 1.25x the VO's.)
+            the VO's, mean of the seeds), with the ORB place features at their pixel
+            centres (`orb_pixel_centres`): both 0.79x (0.94 / 0.60 / 0.82), guided 0.89x
+            (0.87 / 0.66 / 1.14), landmarks 1.03x (1.12 / 1.01 / 0.96); seeds 3-5 alike:
+            both 0.79x (0.49 / 1.20 / 0.67), guided 0.87x (0.55 / 1.37 / 0.69): both.
+            (Before the pixel centres guided led: 0.89x against both 0.92x. The KITTI 06
+            clip, only reported: both 1.7x, guided 2.6x, landmarks 1.25x the VO's.)
         frames: with track_source "landmarks" or "both", also adjust the tracked frames between
             keyframes (their left observations of the landmarks), each as a view of its
             own: the frames' poses are refined rather than carried by their keyframe.
             Off: on the town (seeds 0-2, landmarks, 50 baselines) the refined ATE over the
             VO's was 1.04x with the frames and 1.03x without, at 1.2x the CPU.
         tracks: guided matching between keyframes (track_source "guided").
+        orb_pixel_centres: move the multi-scale ORB place features to the pixel centres of
+            their pyramid level (`tracks.orb_pixel_centres`: OpenCV reports them up to
+            0.7 px off, a shift and zoom that grow with the level). Town (seeds 0-2, guided
+            tracks): refined ATE over the VO's 0.86 / 0.71 / 0.91x with it, 0.80 / 0.82 /
+            1.05x without (mean 0.83x against 0.89x).
         loss: pycolmap's robust loss of the bundle adjustment. Town, 3 neighbours: Cauchy
             1.05x, no robust loss 1.08x.
         loss_scale_px: its scale (px): residuals beyond it are down-weighted. Town, 16
@@ -77,9 +93,27 @@ class RefineConfig:
         max_stereo_depth_baselines: right-image observations only for points nearer than
             this many baselines: the VO's landmark depth limit (50); town, 3 neighbours: 20
             baselines 1.18x.
-        refine_right_principal_point: also estimate the right camera's principal point
-            (a constant disparity offset). Off: on the town (exact calibration) it made the
-            refined ATE 2.9x the VO's (scale and offset trade off).
+        right_principal_point: the right camera's principal point (a constant disparity
+            offset, and a vertical one) in the adjustment: "fixed" at the calibration;
+            "free": always estimated (on the town, exact calibration, it finds 0.05-0.12 px
+            that trade against the scale and makes the refined ATE 3.6-5.4x the VO's: the
+            stereo matches' own error against the rendered depth is +0.13 px at disparities
+            below 10 px and -0.05 px at 40-60 px, an offset and a scale to the adjustment);
+            "test": estimated only when it stands out of that (`offset_sigma_px`,
+            `offset_chi2`). Test: with the default tracks ("both") it keeps every town at 0
+            (seeds 0-5, statistics 0.18-0.97 against 3.84; refined ATE over the VO's 0.78x,
+            fixed 0.79x). (The KITTI 06 clip, only reported: it takes +0.29 px at 11.2;
+            with guided tracks +0.18 px at 4.1.)
+        offset_sigma_px: the systematic error of the estimated offset under an exact
+            calibration (px): the stereo matcher's own bias, which an adjustment with a free
+            offset reads as one. Town (exact calibration; seeds 0-5, 150 frames, guided
+            tracks): the free fits' offsets are -0.053, -0.076, -0.102, -0.096, -0.078,
+            -0.071 px (statistical errors ~0.02 px), RMS 0.081 px
+            (`adjust.check_right_offset`). (The KITTI 06 clip, only reported: +0.18 px,
+            statistic 4.1.)
+        offset_chi2: the test's threshold on (offset / its standard error)^2, the error
+            both statistical and `offset_sigma_px`: 3.84, chi-squared with 1 degree of
+            freedom at 95 %, not tuned.
         max_disparity_bias_px: the stereo check after the adjustment: when the median
             disparity residuals of near (< 20 baselines) and far points differ by more than
             this (px), the stereo matches disagree with any one metric scale (a calibration
@@ -87,15 +121,21 @@ class RefineConfig:
             Town (exact calibration, seeds 0-2, guided and landmark tracks): at most
             0.032 px; 0.05 px is above that with a margin. (The KITTI 06 clip, only
             reported: 0.16 px guided, 0.21 px landmarks.)
+        on_disagreement: when the stereo check fails, "keep_vo": the run's trajectory is the
+            VO pass (status "rejected"; the refined run's metrics in the report), "warn":
+            the refined trajectory with the warning. A reliability choice: the check needs
+            no ground truth, never fails on the towns' exact calibration, and where it
+            fails (the KITTI 06 clip) the refined trajectory was 2.6x the VO's ATE.
         rounds: bundle adjustment rounds, each followed by the reprojection filter.
         max_iterations: Ceres iterations per round.
         threads: Ceres threads (1: the machine is shared, and results repeat exactly).
     """
 
     enabled: bool = False
-    track_source: TrackSource = "guided"
+    track_source: TrackSource = "both"
     frames: bool = False
     tracks: TrackConfig = field(default_factory=TrackConfig)
+    orb_pixel_centres: bool = True
     loss: RobustLoss = "cauchy"
     loss_scale_px: float = 1.0
     max_reproj_px: float = 2.0
@@ -103,8 +143,11 @@ class RefineConfig:
     min_points: int = 20
     min_total_points: int = 100
     max_stereo_depth_baselines: float = 50.0
-    refine_right_principal_point: bool = False
+    right_principal_point: RightPrincipalPoint = "test"
+    offset_sigma_px: float = 0.081
+    offset_chi2: float = 3.84
     max_disparity_bias_px: float = 0.05
+    on_disagreement: OnDisagreement = "keep_vo"
     rounds: int = 2
     max_iterations: int = 50
     threads: int = 1
@@ -113,6 +156,15 @@ class RefineConfig:
         if self.track_source not in TRACK_SOURCES:
             raise ConfigError(f"RefineConfig.track_source must be one of {TRACK_SOURCES}, "
                               f"found {self.track_source!r}")
+        if self.right_principal_point not in RIGHT_PP_MODES:
+            raise ConfigError(f"RefineConfig.right_principal_point must be one of "
+                              f"{RIGHT_PP_MODES}, found {self.right_principal_point!r}")
+        if not (self.offset_chi2 > 0 and self.offset_sigma_px >= 0):
+            raise ConfigError(f"RefineConfig: offset_chi2 must be > 0 and offset_sigma_px "
+                              f">= 0, found {self.offset_chi2}, {self.offset_sigma_px}")
+        if self.on_disagreement not in ON_DISAGREEMENT:
+            raise ConfigError(f"RefineConfig.on_disagreement must be one of {ON_DISAGREEMENT}, "
+                              f"found {self.on_disagreement!r}")
         if self.loss not in LOSSES:
             raise ConfigError(f"RefineConfig.loss must be one of {LOSSES}, found {self.loss!r}")
         if self.loss_scale_px <= 0 or self.max_reproj_px <= 0 or self.min_tri_angle_deg < 0:
@@ -364,7 +416,7 @@ def refine_stereo_keyframes(
     parts = _components(k, tracks.track[keep_l], tracks.keyframe[keep_l], registered)
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = False
-    options.refine_principal_point = cfg.refine_right_principal_point
+    options.refine_principal_point = False  # per adjustment (`_adjust`)
     options.refine_extra_params = False
     options.refine_sensor_from_rig = False
     options.print_summary = False
@@ -377,23 +429,16 @@ def refine_stereo_keyframes(
     options.ceres.solver_options.function_tolerance = 1e-6
     obs_mgr = pycolmap.ObservationManager(rec)
     terminations: list[str] = []
+    free_pp = cfg.right_principal_point == "free"
     for _ in range(cfg.rounds):
-        ba_cfg = pycolmap.BundleAdjustmentConfig()
-        for iid in rec.reg_image_ids():
-            ba_cfg.add_image(iid)
-        for first in parts:
-            ba_cfg.set_constant_rig_from_world_pose(int(first) + 1)
-        ba_cfg.set_constant_cam_intrinsics(1)
-        try:
-            summary = pycolmap.create_default_bundle_adjuster(options, ba_cfg, rec).solve()
-        except RuntimeError as e:  # pycolmap's failed checks (a degenerate problem)
-            raise RefineError(f"refine: pycolmap's bundle adjustment failed: {e}") from e
-        if not summary.is_solution_usable():
-            raise RefineError("refine: pycolmap's bundle adjustment found no usable solution "
-                              f"({summary.termination_type})")
+        summary = adjust(rec, options, parts, free_pp)
         terminations.append(str(summary.termination_type).rsplit(".", 1)[-1])
         obs_mgr.filter_points3D_with_large_reprojection_error(
             cfg.max_reproj_px, set(rec.point3D_ids()))
+    offset_test: dict[str, Any] | None = None
+    if cfg.right_principal_point == "test":
+        rec, offset_test = check_right_offset(rec, options, parts, cfg.offset_sigma_px,
+                                             cfg.offset_chi2)
     rec.update_point_3d_errors()
     err_after = float(rec.compute_mean_reprojection_error())
     T_new = T_w_c.copy()
@@ -421,6 +466,7 @@ def refine_stereo_keyframes(
         "parts": len(parts),
         "right_principal_point_px": right_pp,
         "ba_terminations": terminations,
+        "right_principal_point_test": offset_test,
         "disparity_residual_px": disparity,
         "cpu_s": time.process_time() - t_cpu,
     }
@@ -432,7 +478,8 @@ def _disparity_residuals(rec: Any, point_id: dict[int, int], tracks: Tracks,
                          camera: StereoCamera) -> dict[str, Any]:
     """Median disparity residual (observed u_L - u_R minus f b / z of the adjusted point, px)
     of the stereo matches `stereo` (M,) bool with disparities `disp` (M,) px, near
-    (z < 20 baselines) and far, from the adjusted points and poses T_w_c: with an exact
+    (z < 20 baselines) and far, from the adjusted points, poses T_w_c and right camera
+    (its principal point, when estimated): with an exact
     calibration both are ~0; a bias that differs with depth is a stereo error no rigid
     motion explains (a baseline or rectification error), and the metric scale then depends
     on which depths the adjustment trusts."""
@@ -445,7 +492,9 @@ def _disparity_residuals(rec: Any, point_id: dict[int, int], tracks: Tracks,
     p_w = np.array([rec.point3D(point_id[int(t)]).xyz for t in tracks.track[m]])
     p_c = transform_points_batch(inverse(T_w_c[tracks.keyframe[m]]), p_w)
     z = np.maximum(p_c[:, 2], 1e-6)
-    res = disp[m] - camera.fb / z
+    # The model's disparity: f b / z plus the right camera's principal-point offset, when
+    # the adjustment estimated one (u_R = f (x - b) / z + cx_R).
+    res = disp[m] - camera.fb / z - (camera.left.cx - float(rec.camera(2).params[2]))
     near = z < 20 * camera.baseline_m
     for name, sel in (("near", near), ("far", ~near)):
         if sel.any():
