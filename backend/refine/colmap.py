@@ -58,8 +58,9 @@ class RefineConfig:
             `tracks`); "both": the landmark tracks joined by guided matches of the place
             features (`combined_tracks`). Town (seeds 0-2, 150 frames; refined ATE over
             the VO's, mean of the seeds), with the ORB place features at their level's
-            pixel centres (`vo_frontend.features.orb_level_pixels`): both 0.79x (0.94 / 0.60 / 0.82), guided 0.89x
-            (0.87 / 0.66 / 1.14), landmarks 1.03x (1.12 / 1.01 / 0.96); seeds 3-5 alike:
+            pixel centres (`vo_frontend.features.orb_level_pixels`): both 0.79x
+            (0.94 / 0.60 / 0.82), guided 0.89x (0.87 / 0.66 / 1.14), landmarks 1.03x
+            (1.12 / 1.01 / 0.96); seeds 3-5 alike:
             both 0.79x (0.49 / 1.20 / 0.67), guided 0.87x (0.55 / 1.37 / 0.69): both.
             (Before the pixel centres guided led: 0.89x against both 0.92x. The KITTI 06
             clip, only reported: both 1.7x, guided 2.6x, landmarks 1.25x the VO's.)
