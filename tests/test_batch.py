@@ -120,6 +120,20 @@ def test_batch_on_two_local_workers_writes_the_sequential_map(world, sequential_
 
 
 @pytest.mark.slow
+def test_local_workers_keep_glibcs_malloc_thresholds(monkeypatch) -> None:
+    """Dask's MALLOC_TRIM_THRESHOLD_ (65536) does not reach the local workers: with it,
+    glibc's mmap threshold stays at 128 KiB and every image-sized array of a frontend is a
+    fresh mmap (4.6x the page faults, a fifth more CPU, measured in `fabslam.app.cluster`)."""
+    from fabslam.app.cluster import dask_client
+
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)  # (and none left after)
+    with dask_client(1) as client:
+        env = client.run(lambda: (os.environ.get("MALLOC_TRIM_THRESHOLD_"),
+                                  os.environ.get("OMP_NUM_THREADS")))
+    assert list(env.values()) == [(None, "1")]  # Dask's other settings stay
+
+
+@pytest.mark.slow
 def test_a_failing_sequence_is_reported_the_others_join_exit_1(world, tmp_path, capsys
                                                                ) -> None:
     bad = tmp_path / "bad"
@@ -174,12 +188,21 @@ def test_unreachable_scheduler_is_one_clear_error_before_any_work(tmp_path, caps
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["spawn", "fork"])
 def test_a_worker_killed_mid_task_is_retried_and_the_map_is_the_same(world, sequential_map,
-                                                                      tmp_path, method) -> None:
+                                                                      tmp_path, method,
+                                                                      monkeypatch) -> None:
     """A worker killed mid-task is restarted by its nanny, the task runs again; with worker
     processes spawned (`dask worker`) and forked (`run_batch`'s own local cluster, issue 14)."""
     import dask.config
     from distributed import Client, LocalCluster
 
+    # Dask's own cluster below puts its nanny's settings (MALLOC_TRIM_THRESHOLD_, ...) into
+    # this process's environment: none of them outlives the test.
+    for name in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "MKL_NUM_THREADS",
+                 "OPENBLAS_NUM_THREADS"):
+        if name in os.environ:
+            monkeypatch.setenv(name, os.environ[name])  # restored as it was
+        else:
+            monkeypatch.delenv(name, raising=False)  # removed again
     killed: list[str] = []
 
     def kill_one_busy_worker(address: str, stop: threading.Event) -> None:
@@ -214,3 +237,4 @@ def test_a_worker_killed_mid_task_is_retried_and_the_map_is_the_same(world, sequ
     assert report.ok and not report.local_cluster
     assert len(report.sessions) == 3
     assert map_differences(load_map(tmp_path / "map"), sequential_map, atol=1e-9) == []
+

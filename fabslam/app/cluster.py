@@ -104,6 +104,20 @@ QUIET_CLUSTER = {
     "distributed.admin.system-monitor.interval": "5s",
     "distributed.worker.memory.monitor-interval": "1s",
     "distributed.worker.profile.enabled": False,
+    # glibc's own malloc thresholds in the workers, not Dask's MALLOC_TRIM_THRESHOLD_=65536
+    # (its nanny puts it in the environment the fork server, and so every worker, starts
+    # with). Any explicit trim threshold also fixes glibc's mmap threshold at 128 KiB (it
+    # then no longer grows to the sizes a program frees), so that every image-sized array a
+    # frontend allocates (a 480x144 float32 image is 270 KiB) is a fresh mmap whose pages are
+    # faulted in and zeroed again. Measured on the benchmark's 8 frontends (2026-12-15,
+    # load ~20): 23.5 s user + 6.1 s system CPU and 3.0 M page faults in 2 workers with
+    # Dask's setting, against 23.9 s + 1.7 s and 0.65 M in one process (glibc's defaults).
+    # The frontend's memory is a few hundred MB for seconds, returned when the task ends: the
+    # trimming that setting buys (for long-lived workers holding many small objects) is
+    # not needed here. A MALLOC_TRIM_THRESHOLD_ already in the driver's environment when the
+    # fork server starts (the user's own, or one a Dask cluster with Dask's defaults put
+    # there earlier in the same process: the nanny sets it in its own process) is kept.
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
 }
 
 #: What the fork server imports before it forks the local cluster's workers: the frontend
