@@ -51,21 +51,34 @@ def _cpu_parts() -> tuple[float, float]:
     return own.ru_utime + own.ru_stime, kids.ru_utime + kids.ru_stime
 
 
-def _fork_server_cpu_s() -> float:
-    """CPU seconds of the multiprocessing fork server this process started (the local
-    cluster's workers are its children, reaped by it: counted here, not in our
-    RUSAGE_CHILDREN), 0 if none runs (Linux /proc)."""
+def _fork_server_stat() -> tuple[float, float, int]:
+    """CPU seconds (all, system) and minor page faults of the multiprocessing fork server
+    this process started, its reaped children included (the local cluster's workers are its
+    children, reaped by it: counted here, not in our RUSAGE_CHILDREN); zeros if none runs
+    (Linux /proc)."""
     from multiprocessing import forkserver
 
     pid = getattr(forkserver._forkserver, "_forkserver_pid", None)
     if pid is None:
-        return 0.0
+        return 0.0, 0.0, 0
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     except OSError:
-        return 0.0
-    # utime, stime, cutime, cstime (fields 14-17 of proc(5)), in clock ticks
-    return sum(int(x) for x in fields[11:15]) / os.sysconf("SC_CLK_TCK")
+        return 0.0, 0.0, 0
+    # minflt, cminflt, utime, stime, cutime, cstime (fields 10-17 of proc(5)), clock ticks
+    tick = os.sysconf("SC_CLK_TCK")
+    minflt, cminflt, utime, stime, cutime, cstime = (int(fields[i]) for i in (7, 8, 11, 12,
+                                                                               13, 14))
+    return ((utime + stime + cutime + cstime) / tick, (stime + cstime) / tick,
+            minflt + cminflt)
+
+
+def _sys_and_faults() -> tuple[float, int]:
+    """System CPU seconds and minor page faults of this process and its waited-for children
+    (page faults that map fresh memory are most of a frontend's system time)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_stime + kids.ru_stime, own.ru_minflt + kids.ru_minflt
 
 
 def _cpu_s() -> float:
@@ -128,7 +141,7 @@ def main() -> dict:
     pcm_module.pcm_filter = timed(real_pcm, "pcm_s")
     mapjoin.optimize = timed(real_opt, "optimize_s")
 
-    t0, c0 = time.perf_counter(), _cpu_s()
+    t0, c0, (s0, m0) = time.perf_counter(), _cpu_s(), _sys_and_faults()
     joins = []
     for k, s in enumerate(seqs):
         spent.update(pcm_s=0.0, optimize_s=0.0)
@@ -141,11 +154,15 @@ def main() -> dict:
                       + u.timings_s["optimisation"],
                       "frontend_s": u.timings_s["frontend"], **spent})
     wall_seq, cpu_seq = time.perf_counter() - t0, _cpu_s() - c0
+    s1, m1 = _sys_and_faults()
+    sys_seq, faults_seq = s1 - s0, m1 - m0
     pcm_module.pcm_filter, mapjoin.optimize = real_pcm, real_opt
 
-    t0, (d0, k0), f0 = time.perf_counter(), _cpu_parts(), _fork_server_cpu_s()
+    t0, (d0, k0), (f0, fs0, fm0) = time.perf_counter(), _cpu_parts(), _fork_server_stat()
+    s0, m0 = _sys_and_faults()
     report = run_batch(seqs, maps["batch"], config, vocabulary=vocab, workers=args.workers)
-    (d1, k1), f1 = _cpu_parts(), _fork_server_cpu_s()
+    (d1, k1), (f1, fs1, fm1) = _cpu_parts(), _fork_server_stat()
+    s1, m1 = _sys_and_faults()
     wall_batch = time.perf_counter() - t0
     # the driver, its reaped children (spawned workers, where they are spawned) and the fork
     # server with the workers it forked and reaped
@@ -175,9 +192,12 @@ def main() -> dict:
         "frames_per_session": args.frames,
         "workers": args.workers, "cpu_count": os.cpu_count(),
         "load_average_before": list(load_before), "load_average_after": list(load_after),
-        "sequential": {"wall_s": wall_seq, "cpu_s": cpu_seq},
+        "sequential": {"wall_s": wall_seq, "cpu_s": cpu_seq, "system_cpu_s": sys_seq,
+                       "minor_page_faults": faults_seq},
         "batch": {"wall_s": wall_batch, "cpu_s": cpu_batch, "driver_cpu_s": d1 - d0,
                   "children_cpu_s": k1 - k0, "fork_server_cpu_s": f1 - f0,
+                  "system_cpu_s": (s1 - s0) + (fs1 - fs0),
+                  "minor_page_faults": (m1 - m0) + (fm1 - fm0),
                   "workers_cpu_s_reported": report.workers_cpu_s,
                   "frontend_tasks_cpu_s": sum(b.frontend_cpu_s for b in report.sessions),
                   "report_s": report.seconds,
