@@ -5,10 +5,15 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
+from typing import TYPE_CHECKING
 
 import pytest
+
+if TYPE_CHECKING:
+    from sequences.synthetic.generate import TownConfig
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -24,6 +29,22 @@ def shared_data() -> Path:
     if not root.is_dir():
         pytest.skip(f"real data not found at {root} (set FABSLAM_DATA to its location)")
     return root
+
+
+@pytest.fixture(scope="session")
+def shared_town(tmp_path_factory: pytest.TempPathFactory) -> Callable[[TownConfig], Path]:
+    """`ensure_town` into one folder per town configuration for the whole test session:
+    modules that ask for the same town (e.g. the seed-4 town the batch and multisession
+    tests learn their vocabularies from) render it once. The folder is shared: read it, copy
+    out of it, never write into it."""
+    from sequences.synthetic.generate import config_key, ensure_town
+
+    root = tmp_path_factory.getbasetemp() / "shared-towns"
+
+    def get(config: TownConfig) -> Path:
+        return ensure_town(root / config_key(config), config)
+
+    return get
 
 
 def benchmark_module(name: str) -> ModuleType:

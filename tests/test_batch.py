@@ -42,13 +42,13 @@ UNREACHABLE = "tcp://127.0.0.1:1"  # port 1 (tcpmux): nothing listens there
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
+def world(tmp_path_factory, shared_town):
     """Two 40-frame drives around one block, a revisit of the first one's street, and a
-    vocabulary learned on another town."""
+    vocabulary learned on another town (the one `test_multisession` learns from)."""
     root = tmp_path_factory.mktemp("batch")
     town = ensure_town(root / "town", TownConfig(seed=3, n_sessions=2, n_frames=40, blocks=3,
                                                  **SMALL))
-    other = ensure_town(root / "other", TownConfig(seed=4, n_sessions=1, n_frames=30, **SMALL))
+    other = shared_town(TownConfig(seed=4, n_sessions=1, n_frames=30, **SMALL))
     train_vocabulary_from_images([other / "sequences" / "00" / "image_0"], root / "vocab.npz",
                                  words=1000, features=FEATURES.max_features)
     vocab = load_vocabulary(root / "vocab.npz")
@@ -141,8 +141,10 @@ def test_a_failing_sequence_is_reported_the_others_join_exit_1(world, tmp_path, 
     (bad / "calib.txt").write_text("P0: 240 0 240\n")  # a projection row of 3 numbers, not 12
     seqs = [world["seqs"][0], str(bad), world["seqs"][2]]
     out = tmp_path / "map"
+    # The first 12 frames of each drive: what is checked here is the failure's report and
+    # that the others join, which needs no loops (the full drives' map is checked above).
     code = main(["-q", "batch", *seqs, "--map", str(out), "--vocab", str(world["vocab_file"]),
-                 "--workers", "2"])
+                 "--workers", "2", "--frames", "12"])
     captured = capsys.readouterr()
     assert code == 1
     report = json.loads(captured.out)

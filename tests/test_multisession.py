@@ -33,10 +33,11 @@ SMALL = {"n_sessions": 1, "width": 480, "height": 144, "write_depth": False}
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
+def world(tmp_path_factory, shared_town):
     root = tmp_path_factory.mktemp("towns")
     town = ensure_town(root / "town", TownConfig(seed=3, n_frames=60, **SMALL))
-    other = ensure_town(root / "other", TownConfig(seed=4, n_frames=30, **SMALL))
+    # the town `test_batch` learns its vocabulary from too (rendered once a session)
+    other = shared_town(TownConfig(seed=4, n_frames=30, **SMALL))
     images = sorted((other / "sequences" / "00" / "image_0").glob("*.png"))
     sets = [extract_descriptors(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), FEATURES)
             for f in images]
