@@ -96,10 +96,11 @@ def test_demo_bad_arguments_exit_2() -> None:
 
 
 def _tiny_vocabulary(monkeypatch) -> None:
-    """A vocabulary recipe small enough for a test: 20 training images, 200 words."""
+    """A vocabulary recipe small enough for a test: 10 training images (every third of 30
+    frames), 200 words."""
     import fabslam.app.demo as demo
 
-    monkeypatch.setattr(demo, "TRAIN_FRAMES", 60)
+    monkeypatch.setattr(demo, "TRAIN_FRAMES", 30)
     monkeypatch.setattr(demo, "VOCABULARY_WORDS", 200)
 
 
