@@ -42,13 +42,13 @@ UNREACHABLE = "tcp://127.0.0.1:1"  # port 1 (tcpmux): nothing listens there
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
+def world(tmp_path_factory, shared_town):
     """Two 40-frame drives around one block, a revisit of the first one's street, and a
-    vocabulary learned on another town."""
+    vocabulary learned on another town (the one `test_multisession` learns from)."""
     root = tmp_path_factory.mktemp("batch")
     town = ensure_town(root / "town", TownConfig(seed=3, n_sessions=2, n_frames=40, blocks=3,
                                                  **SMALL))
-    other = ensure_town(root / "other", TownConfig(seed=4, n_sessions=1, n_frames=30, **SMALL))
+    other = shared_town(TownConfig(seed=4, n_sessions=1, n_frames=30, **SMALL))
     train_vocabulary_from_images([other / "sequences" / "00" / "image_0"], root / "vocab.npz",
                                  words=1000, features=FEATURES.max_features)
     vocab = load_vocabulary(root / "vocab.npz")
@@ -120,6 +120,20 @@ def test_batch_on_two_local_workers_writes_the_sequential_map(world, sequential_
 
 
 @pytest.mark.slow
+def test_local_workers_keep_glibcs_malloc_thresholds(monkeypatch) -> None:
+    """Dask's MALLOC_TRIM_THRESHOLD_ (65536) does not reach the local workers: with it,
+    glibc's mmap threshold stays at 128 KiB and every image-sized array of a frontend is a
+    fresh mmap (4.6x the page faults, a fifth more CPU, measured in `fabslam.app.cluster`)."""
+    from fabslam.app.cluster import dask_client
+
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)  # (and none left after)
+    with dask_client(1) as client:
+        env = client.run(lambda: (os.environ.get("MALLOC_TRIM_THRESHOLD_"),
+                                  os.environ.get("OMP_NUM_THREADS")))
+    assert list(env.values()) == [(None, "1")]  # Dask's other settings stay
+
+
+@pytest.mark.slow
 def test_a_failing_sequence_is_reported_the_others_join_exit_1(world, tmp_path, capsys
                                                                ) -> None:
     bad = tmp_path / "bad"
@@ -127,8 +141,10 @@ def test_a_failing_sequence_is_reported_the_others_join_exit_1(world, tmp_path, 
     (bad / "calib.txt").write_text("P0: 240 0 240\n")  # a projection row of 3 numbers, not 12
     seqs = [world["seqs"][0], str(bad), world["seqs"][2]]
     out = tmp_path / "map"
+    # The first 12 frames of each drive: what is checked here is the failure's report and
+    # that the others join, which needs no loops (the full drives' map is checked above).
     code = main(["-q", "batch", *seqs, "--map", str(out), "--vocab", str(world["vocab_file"]),
-                 "--workers", "2"])
+                 "--workers", "2", "--frames", "12"])
     captured = capsys.readouterr()
     assert code == 1
     report = json.loads(captured.out)
@@ -174,12 +190,21 @@ def test_unreachable_scheduler_is_one_clear_error_before_any_work(tmp_path, caps
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["spawn", "fork"])
 def test_a_worker_killed_mid_task_is_retried_and_the_map_is_the_same(world, sequential_map,
-                                                                      tmp_path, method) -> None:
+                                                                      tmp_path, method,
+                                                                      monkeypatch) -> None:
     """A worker killed mid-task is restarted by its nanny, the task runs again; with worker
     processes spawned (`dask worker`) and forked (`run_batch`'s own local cluster, issue 14)."""
     import dask.config
     from distributed import Client, LocalCluster
 
+    # Dask's own cluster below puts its nanny's settings (MALLOC_TRIM_THRESHOLD_, ...) into
+    # this process's environment: none of them outlives the test.
+    for name in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "MKL_NUM_THREADS",
+                 "OPENBLAS_NUM_THREADS"):
+        if name in os.environ:
+            monkeypatch.setenv(name, os.environ[name])  # restored as it was
+        else:
+            monkeypatch.delenv(name, raising=False)  # removed again
     killed: list[str] = []
 
     def kill_one_busy_worker(address: str, stop: threading.Event) -> None:
@@ -214,3 +239,4 @@ def test_a_worker_killed_mid_task_is_retried_and_the_map_is_the_same(world, sequ
     assert report.ok and not report.local_cluster
     assert len(report.sessions) == 3
     assert map_differences(load_map(tmp_path / "map"), sequential_map, atol=1e-9) == []
+
