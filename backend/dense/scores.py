@@ -32,6 +32,7 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -43,6 +44,12 @@ from fabslam.core.errors import ConfigError, DatasetError, FabslamError
 _BITS = 21
 _CHUNK = 20_000
 _OFF = 1 << (_BITS - 1)
+# samples of a vote's depth splat: offsets in units of sigma_z (+-2 sigma in steps of 0.5) and
+# their normalised Gaussian weights
+_SPLAT_T = np.arange(-4, 5) * 0.5
+_SPLAT_W = np.exp(-0.5 * _SPLAT_T**2) / np.exp(-0.5 * _SPLAT_T**2).sum()
+
+VotingFrames = Literal["keyframes", "all"]
 
 
 @dataclass(frozen=True)
@@ -102,12 +109,21 @@ class DetectionConfig:
     threshold: float = 1.0
     min_frames: int = 3
     depth_max_m: float = 15.0
+    frames: VotingFrames = "keyframes"
+    disparity_sigma_px: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.frames not in ("keyframes", "all"):
+            raise ConfigError(f"DetectionConfig.frames must be 'keyframes' or 'all', found "
+                              f"{self.frames!r}")
         for name in ("voxel_m", "threshold", "depth_max_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"DetectionConfig.{name} must be > 0, found {v}")
+        v = self.disparity_sigma_px
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v)
+                                                                          and v >= 0):
+            raise ConfigError(f"DetectionConfig.disparity_sigma_px must be >= 0, found {v!r}")
         if not (math.isfinite(self.min_score) and self.min_score >= 0):
             raise ConfigError(f"DetectionConfig.min_score must be >= 0, found {self.min_score}")
         if isinstance(self.min_frames, bool) or not isinstance(self.min_frames, int) \
@@ -179,7 +195,7 @@ class ScoreVolume:
         self.n_frames = 0
 
     def add(self, scores: np.ndarray, depth: np.ndarray, T_w_c: np.ndarray,
-            frame: int) -> None:
+            frame: int, weight: float = 1.0, baseline_m: float | None = None) -> None:
         """Vote with one frame.
 
         Args:
@@ -187,6 +203,13 @@ class ScoreVolume:
             depth: (H, W) depth z (m) of the same pixels; 0 = none.
             T_w_c: (4, 4) camera pose in the map frame.
             frame: the frame's index (counted per detection).
+            weight: the frame's share of a view: its votes are multiplied by it (1 for
+                keyframes only; keyframes / frames when every frame votes, so that the
+                summed vote stays in units of keyframe views and `threshold` its meaning).
+            baseline_m: the stereo baseline (m) the depth came from; with the config's
+                `disparity_sigma_px` > 0 each vote is spread along its ray as a Gaussian of
+                sigma_z = z^2 sigma_d / (fx b) (9 samples over +-2 sigma) instead of landing
+                in one voxel. None: no spread.
 
         Raises:
             FabslamError: shapes do not match the camera or the classes.
@@ -204,6 +227,7 @@ class ScoreVolume:
         d = np.asarray(depth, np.float64)
         valid = np.isfinite(d) & (d > 0) & (d <= cfg.depth_max_m)
         T = np.asarray(T_w_c, np.float64)
+        spread = baseline_m is not None and cfg.disparity_sigma_px > 0
         for c, cls in enumerate(self.classes):
             ok = valid & (s[:, :, c] > cfg.min_score)
             if not ok.any():
@@ -211,11 +235,18 @@ class ScoreVolume:
             z = d[ok]
             ray = np.stack([self._xn[ok], self._yn[ok], np.ones_like(z)], axis=1)
             norm = np.linalg.norm(ray, axis=1)
+            area = cls.width_m * cls.vertical_m
+            w = weight * s[:, :, c][ok].astype(np.float64) * z**2 / (cam.fx * cam.fy * area)
+            if spread:
+                assert baseline_m is not None
+                sigma_z = z**2 * cfg.disparity_sigma_px / (cam.fx * baseline_m)
+                z = (z[None, :] + _SPLAT_T[:, None] * sigma_z[None, :]).reshape(-1)
+                w = (_SPLAT_W[:, None] * w[None, :]).reshape(-1)
+                ray = np.tile(ray, (len(_SPLAT_T), 1))
+                norm = np.tile(norm, len(_SPLAT_T))
             # push the vote half the object's size behind the visible surface, along the ray
             z_c = z + 0.5 * cls.width_m / norm
             p = (ray * z_c[:, None]) @ T[:3, :3].T + T[:3, 3]
-            area = cls.width_m * cls.vertical_m
-            w = s[:, :, c][ok].astype(np.float64) * z**2 / (cam.fx * cam.fy * area)
             keys = _pack(np.floor(p / cfg.voxel_m))
             uk, inv = np.unique(keys, return_inverse=True)
             self._keys[c].append(uk)

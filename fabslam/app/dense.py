@@ -178,28 +178,47 @@ def _fuse(
                 raise DatasetError(f"{f.root}: classes {[c.name for c in f.classes]} differ "
                                    f"from {folders[0].root}'s {[c.name for c in classes]}")
         volume = ScoreVolume(classes, cam, config.detection, up=up)
-    total = sum(len(p[4]) for p in parts)
+    every_frame = volume is not None and config.detection.frames == "all"
+
+    def voting(seq: Sequence, frames: np.ndarray, scores: ScoreFolder | None) -> np.ndarray:
+        """The frames a session processes: its keyframes, or with `frames: all` (and score
+        images) every frame from its first keyframe on (each carried by its keyframe's
+        optimised pose in T_w_frame)."""
+        if every_frame and scores is not None and len(frames):
+            return np.arange(int(frames[0]), len(seq))
+        return frames
+
+    total = sum(len(voting(p[2], p[4], p[5])) for p in parts)
     done = 0
     progress(0, total, "dense")
     trajectories = []
     for session, label, seq, T, frames, scores in parts:
         depth = _Depth(seq, config)
         trajectories.append((label, T[frames, :3, 3]))
-        for k in frames:
+        keyframes = set(int(k) for k in frames)
+        todo = voting(seq, frames, scores)
+        # every frame's votes weigh keyframes / frames: the summed vote stays in units of
+        # keyframe views, as DetectionConfig.threshold was chosen
+        share = len(frames) / max(len(todo), 1)
+        baseline = seq.camera.baseline_m if isinstance(seq.camera, StereoCamera) else None
+        for k in todo:
             t0 = time.perf_counter()
             d, img = depth(int(k))
             t1 = time.perf_counter()
-            if fusion is not None:
+            is_key = int(k) in keyframes
+            if fusion is not None and is_key:
                 fusion.integrate(d, img, T[k])
             t2 = time.perf_counter()
             if volume is not None and scores is not None:
                 volume.add(scores.read(int(k), cam.height, cam.width), d, T[k],
-                           frame=session * 1_000_000 + int(k))
+                           frame=session * 1_000_000 + int(k), weight=share,
+                           baseline_m=baseline if config.depth == "sgbm" else None)
             t3 = time.perf_counter()
             timing["depth_s"] += t1 - t0
             timing["fusion_s"] += t2 - t1
             timing["scores_s"] += t3 - t2
-            timing["keyframes"] += 1
+            timing["keyframes"] += int(is_key)
+            timing["frames"] += 1
             done += 1
             progress(done, total, "dense")
     cloud = mesh = None
@@ -222,7 +241,7 @@ def _fuse(
 
 
 def _timing() -> dict:
-    return {"keyframes": 0, "depth_s": 0.0, "fusion_s": 0.0, "scores_s": 0.0, "extract_s": 0.0,
+    return {"keyframes": 0, "frames": 0, "depth_s": 0.0, "fusion_s": 0.0, "scores_s": 0.0, "extract_s": 0.0,
             "detect_s": 0.0, "blocks": 0, "volume_bytes": 0}
 
 
@@ -233,11 +252,16 @@ def _report(components: tuple[DenseComponent, ...], config: DenseConfig, timing:
         "voxel_m": config.fusion.voxel_m,
         "depth_max_m": config.fusion.depth_max_m,
         "keyframes_fused": timing["keyframes"],
+        "frames_processed": timing["frames"],
         "seconds": {k: round(timing[k], 3) for k in ("depth_s", "fusion_s", "scores_s",
                                                         "extract_s", "detect_s")},
         "ms_per_keyframe": {"depth": round(1e3 * timing["depth_s"] / n, 1),
                             "fusion": round(1e3 * timing["fusion_s"] / n, 1),
                             "scores": round(1e3 * timing["scores_s"] / n, 1)},
+        # with detection.frames "all" every frame gets depth and votes, keyframes are fused
+        "ms_per_frame_processed": {
+            k: round(1e3 * timing[f"{k}_s"] / max(timing["frames"], 1), 1)
+            for k in ("depth", "scores")},
         "blocks": timing["blocks"],
         "volume_mb": round(timing["volume_bytes"] / 2**20, 1),
         "components": [],
@@ -246,7 +270,8 @@ def _report(components: tuple[DenseComponent, ...], config: DenseConfig, timing:
         d = config.detection
         rep["detection"] = {"voxel_m": d.voxel_m, "min_score": d.min_score,
                             "threshold": d.threshold, "min_frames": d.min_frames,
-                            "depth_max_m": d.depth_max_m}
+                            "depth_max_m": d.depth_max_m, "frames": d.frames,
+                            "disparity_sigma_px": d.disparity_sigma_px}
     for i, c in enumerate(components):
         entry: dict[str, Any] = {"sessions": list(c.sessions), "files": _names(i)}
         if c.cloud is not None:
