@@ -223,6 +223,60 @@ def test_score_volume_finds_objects_at_their_centres() -> None:
     assert (m.true_positives, m.false_positives, m.false_negatives) == (2, 0, 0)
 
 
+def _box_volume(config: DetectionConfig, repeat: int = 1, baseline_m: float | None = None
+                ) -> ScoreVolume:
+    """A 0.5 m box at (0.5, 0.5, 4) seen by every pose at score 0.9, each view added `repeat`
+    times with weight 1 / repeat."""
+    centre, size = np.array([0.5, 0.5, 4.0]), 0.5
+    vol = ScoreVolume((ObjectClass("crate", size, size),), CAM, config,
+                      up=np.array([0.0, -1.0, 0.0]))
+    for k, T in enumerate(POSES):
+        d, mask = _box_scene(T, centre, size)
+        scores = np.where(mask, 0.9, 0.0).astype(np.float32)[:, :, None]
+        for r in range(repeat):
+            vol.add(scores, d, T, repeat * k + r, weight=1.0 / repeat, baseline_m=baseline_m)
+    return vol
+
+
+def test_every_frame_votes_with_its_share_of_a_view() -> None:
+    """Frames weighed keyframes / frames sum to the same vote as the keyframes alone, so the
+    threshold keeps its unit (full views); more frames support the detection."""
+    cfg = DetectionConfig(voxel_m=0.05, threshold=1.0, min_frames=3)
+    (one,), (three,) = _box_volume(cfg).detect(), _box_volume(cfg, repeat=3).detect()
+    assert three.score == pytest.approx(one.score, rel=1e-9)
+    assert np.allclose(three.position, one.position)
+    assert (one.frames, three.frames) == (len(POSES), 3 * len(POSES))
+
+
+def test_votes_spread_along_the_ray_by_the_stereo_depth_uncertainty() -> None:
+    """disparity_sigma_px spreads each vote over +-2 sigma_z along its ray (sigma_z = z^2
+    sigma_d / (f b): 0.088 m at the box's front face 3.75 m away, f 160 px, b 0.5 m, 0.5 px):
+    the vote's total and its mean depth stay, its spread in depth grows by sigma_z."""
+    base = DetectionConfig(voxel_m=0.02, threshold=1.0, min_frames=3)
+    wide = DetectionConfig(voxel_m=0.02, threshold=1.0, min_frames=3, disparity_sigma_px=0.5)
+    p0, v0 = _box_volume(base, baseline_m=0.5).volume(0)
+    p1, v1 = _box_volume(wide, baseline_m=0.5).volume(0)
+    assert v1.sum() == pytest.approx(v0.sum(), rel=1e-9)
+    z0, z1 = np.average(p0[:, 2], weights=v0), np.average(p1[:, 2], weights=v1)
+    assert abs(z1 - z0) < 0.01
+    var0 = np.average((p0[:, 2] - z0) ** 2, weights=v0)
+    var1 = np.average((p1[:, 2] - z1) ** 2, weights=v1)
+    sigma_z = 3.75**2 * 0.5 / (160.0 * 0.5)
+    assert np.sqrt(var1 - var0) == pytest.approx(sigma_z, rel=0.15)
+    # without a baseline (depth not from stereo) nothing is spread
+    p2, v2 = _box_volume(wide).volume(0)
+    assert np.array_equal(p2, p0) and np.allclose(v2, v0)
+    (det,) = _box_volume(wide, baseline_m=0.5).detect()
+    assert np.linalg.norm(det.position - np.array([0.5, 0.5, 4.0])) < 0.1
+
+
+def test_detection_config_rejects_bad_frames_and_sigma() -> None:
+    with pytest.raises(ConfigError, match="frames must be"):
+        DetectionConfig(frames="every")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="disparity_sigma_px"):
+        DetectionConfig(disparity_sigma_px=-0.1)
+
+
 def test_overlapping_detections_of_any_class_keep_only_the_best() -> None:
     from backend.dense.scores import Detection, _one_object_per_place
 
@@ -399,6 +453,26 @@ def test_cli_export_cloud_of_a_map(town: Path, tmp_path: Path) -> None:
     assert dense["keyframes_fused"] >= 3
     points = len(o3d.io.read_point_cloud(str(out / "cloud.ply")).points)
     assert points > 1000 and points == sum(c["points"] for c in dense["components"])
+
+
+def test_every_frame_votes_along_its_pose(town: Path) -> None:
+    """detection.frames 'all': every frame from the first keyframe on gets depth and votes
+    (with its share of a view), only the keyframes are fused."""
+    from fabslam.app.dense import DenseConfig, dense_run
+    from sequences import open_sequence
+
+    seq = open_sequence(town / "sequences" / "00")
+    T = seq.ground_truth
+    assert T is not None
+    keyframes = np.arange(0, len(seq), 4)
+    res = {}
+    for frames in ("keyframes", "all"):
+        cfg = DenseConfig(cloud=False, depth="exact", detection=DetectionConfig(frames=frames))
+        res[frames] = dense_run(seq, T, keyframes, cfg, scores=town / "scores" / "00").report
+    assert res["keyframes"]["frames_processed"] == len(keyframes)
+    assert res["all"]["frames_processed"] == len(seq)
+    assert res["all"]["keyframes_fused"] == len(keyframes)
+    assert res["all"]["detection"]["frames"] == "all"
 
 
 def test_cli_bad_dense_input(town: Path, tmp_path: Path, capsys) -> None:

@@ -44,9 +44,9 @@ from fabslam.core.errors import ConfigError, DatasetError, FabslamError
 _BITS = 21
 _CHUNK = 20_000
 _OFF = 1 << (_BITS - 1)
-# samples of a vote's depth splat: offsets in units of sigma_z (+-2 sigma in steps of 0.5) and
-# their normalised Gaussian weights
-_SPLAT_T = np.arange(-4, 5) * 0.5
+# samples of a vote's depth splat: offsets in units of sigma_z (+-2 sigma in steps of 1: sigma_z
+# is 0.1-0.25 m at 10-15 m, about the 0.1 m voxel) and their normalised Gaussian weights
+_SPLAT_T = np.arange(-2, 3) * 1.0
 _SPLAT_W = np.exp(-0.5 * _SPLAT_T**2) / np.exp(-0.5 * _SPLAT_T**2).sum()
 
 VotingFrames = Literal["keyframes", "all"]
@@ -208,7 +208,7 @@ class ScoreVolume:
                 summed vote stays in units of keyframe views and `threshold` its meaning).
             baseline_m: the stereo baseline (m) the depth came from; with the config's
                 `disparity_sigma_px` > 0 each vote is spread along its ray as a Gaussian of
-                sigma_z = z^2 sigma_d / (fx b) (9 samples over +-2 sigma) instead of landing
+                sigma_z = z^2 sigma_d / (fx b) (5 samples over +-2 sigma) instead of landing
                 in one voxel. None: no spread.
 
         Raises:
