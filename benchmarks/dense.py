@@ -276,11 +276,31 @@ def main() -> None:
     }
     folder = read_score_folder(scores_dir, len(seq))
     score_imgs = [folder.read(int(k), cam.height, cam.width) for k in frames]
+    # the keyframes' votes alone (DetectionConfig(frames="keyframes"), before issue 12's
+    # every-frame votes) on the same depth and poses
+    vol_kf = ScoreVolume(folder.classes, cam, dataclasses.replace(dcfg, frames="keyframes"),
+                         up=comp.up)
+    for s, d, k in zip(score_imgs, depths, frames, strict=True):
+        vol_kf.add(s, d, T_opt[k], int(k))
+    det_kf = vol_kf.detect()
+    out["objects"]["voxel_volume_sgbm_optimised_keyframes_only"] = detections_summary(
+        [o.class_index for o in det_kf], moved(np.array([o.position for o in det_kf]).reshape(
+            -1, 3)), [o.score for o in det_kf], cls_true, pos_w, exp, ign)
     base = per_frame_baseline(score_imgs, depths, [T_opt[k] for k in frames], cam,
                               folder.classes, dcfg)
     out["objects"]["per_frame_baseline_sgbm_optimised"] = detections_summary(
         [b[0] for b in base], moved(np.array([b[1] for b in base]).reshape(-1, 3)),
         [b[2] for b in base], cls_true, pos_w, exp, ign)
+    # ... and on every frame, as the voxel volume votes (DetectionConfig.frames "all")
+    every = np.arange(int(frames[0]), len(seq))
+    kf_depth = dict(zip((int(k) for k in frames), depths, strict=True))
+    base_all = per_frame_baseline(
+        [folder.read(int(k), cam.height, cam.width) for k in every],
+        [kf_depth[int(k)] if int(k) in kf_depth else sgbm(seq[int(k)].left, seq[int(k)].right)
+         for k in every], [T_opt[k] for k in every], cam, folder.classes, dcfg)
+    out["objects"]["per_frame_baseline_every_frame_sgbm_optimised"] = detections_summary(
+        [b[0] for b in base_all], moved(np.array([b[1] for b in base_all]).reshape(-1, 3)),
+        [b[2] for b in base_all], cls_true, pos_w, exp, ign)
     vol = ScoreVolume(folder.classes, cam, dcfg, up=comp.up)
     for s, d, k in zip(score_imgs, exact, frames, strict=True):
         vol.add(s, d, T_true[k], int(k))

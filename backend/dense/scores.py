@@ -101,7 +101,23 @@ class DetectionConfig:
         min_frames: a detection must be supported by at least this many frames (false responses
             of a detector are not consistent across views; true objects are).
         depth_max_m: votes deeper than this are dropped (stereo depth error grows as z^2;
-            the fusion's 15 m, see FusionConfig).
+            the fusion's 15 m, see FusionConfig: chosen there for the cloud's F-score on town
+            seed 1, SGBM median depth error 0.24 m at 10-15 m and 0.30 m at 15-20 m).
+        frames: which frames vote. "all" (the thesis's per-frame sum): every frame from the
+            first keyframe on, along its own optimised pose (non-keyframes are carried by
+            their keyframes in T_w_frame), each weighing keyframes / frames so that the
+            summed vote stays in keyframe views; "keyframes": the keyframes alone (weight 1).
+            "all" on the training towns (SGBM, optimised poses, `benchmarks/dense.py`'s
+            objects): recall seed 3 0.76 -> 0.94, seed 4 0.83 -> 0.94, precision 1.0 on both,
+            median error 0.12 -> 0.11 / 0.13 -> 0.10 m: the simulated detector's misses and
+            low confidences are drawn per frame, so three times the views average them out
+            (a cabinet scored <= 0.27 in its keyframes is scored higher between them). It
+            costs depth (SGBM) for every frame, not only the keyframes.
+        disparity_sigma_px: stereo disparity error (px) that spreads each vote along its ray
+            as a Gaussian of sigma_z = z^2 sigma_d / (fx b) (`ScoreVolume.add`); 0 = every
+            vote in one voxel. SGBM's measured sub-pixel accuracy on the training towns is
+            0.28 px (robust sigma of fx b / z_sgbm - fx b / z_exact within 15 m, town seed 3;
+            0.26-0.28 px at 5-15 m), not its 1/16 px output resolution.
     """
 
     voxel_m: float = 0.1
@@ -109,7 +125,7 @@ class DetectionConfig:
     threshold: float = 1.0
     min_frames: int = 3
     depth_max_m: float = 15.0
-    frames: VotingFrames = "keyframes"
+    frames: VotingFrames = "all"
     disparity_sigma_px: float = 0.0
 
     def __post_init__(self) -> None:

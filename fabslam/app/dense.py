@@ -241,8 +241,8 @@ def _fuse(
 
 
 def _timing() -> dict:
-    return {"keyframes": 0, "frames": 0, "depth_s": 0.0, "fusion_s": 0.0, "scores_s": 0.0, "extract_s": 0.0,
-            "detect_s": 0.0, "blocks": 0, "volume_bytes": 0}
+    return {"keyframes": 0, "frames": 0, "depth_s": 0.0, "fusion_s": 0.0, "scores_s": 0.0,
+            "extract_s": 0.0, "detect_s": 0.0, "blocks": 0, "volume_bytes": 0}
 
 
 def _report(components: tuple[DenseComponent, ...], config: DenseConfig, timing: dict) -> dict:
