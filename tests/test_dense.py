@@ -1,5 +1,9 @@
 """Dense maps: TSDF fusion of exact depth of known geometry, F-scores, voxel score volumes with
-known object positions, score-folder and depth errors, the town's opt-in objects, the CLI."""
+known object positions, score-folder and depth errors, the town's opt-in objects, the CLI.
+
+Cohesion: the tests of one package (backend/dense) and of the app and CLI paths into it, which
+share one analytic scene (wall, ground, boxes seen from POSES) and one small town fixture.
+"""
 
 from __future__ import annotations
 
