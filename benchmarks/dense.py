@@ -22,8 +22,10 @@ left out, within the fusion's depth range, sampled every 3 cm):
   run (target <= 100 ms at 0.2 m), volume memory and the process's peak memory;
 - objects from the per-frame score images (SGBM depth, optimised poses): precision, recall and
   median position error against the objects seen (>= 50 px, within the depth range) in at
-  least `min_frames` keyframes (targets 0.9 / 0.9 / 0.3 m), beside a per-frame baseline
-  (each frame's score blobs back-projected at their median depth, clustered over frames);
+  least `min_frames` keyframes (targets 0.9 / 0.9 / 0.3 m; every frame votes, as
+  `DetectionConfig.frames` "all"), beside the keyframes' votes alone and a per-frame baseline
+  (each frame's score blobs back-projected at their median depth, clustered over frames) on
+  the keyframes and on every frame;
 - two sessions fused into one volume (true town poses, SGBM depth) against each alone: the
   merged cloud's F-score at 0.2 m against both sessions' truth.
 """
