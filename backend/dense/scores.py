@@ -117,7 +117,9 @@ class DetectionConfig:
             as a Gaussian of sigma_z = z^2 sigma_d / (fx b) (`ScoreVolume.add`); 0 = every
             vote in one voxel. SGBM's measured sub-pixel accuracy on the training towns is
             0.28 px (robust sigma of fx b / z_sgbm - fx b / z_exact within 15 m, town seed 3;
-            0.26-0.28 px at 5-15 m), not its 1/16 px output resolution.
+            0.26-0.28 px at 5-15 m), not its 1/16 px output resolution. Off: with every frame
+            voting, 0.28 px found the same objects on town seed 3 (recall 0.94, precision 1.0,
+            median error 0.105 m against 0.109 m) with five times the votes to sum.
     """
 
     voxel_m: float = 0.1
