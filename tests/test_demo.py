@@ -77,14 +77,64 @@ def test_plan_says_what_is_made_and_where(tmp_path: Path) -> None:
 def test_sessions_run_in_parallel_only_with_a_core_to_spare(monkeypatch) -> None:
     import os
 
+    from fabslam.app import sessionruns
     from fabslam.app.demo import session_workers
 
+    monkeypatch.setattr(sessionruns, "idle_cores", lambda: 1.6)
+    assert session_workers(2) == 2
+    monkeypatch.setattr(sessionruns, "idle_cores", lambda: 0.3)
+    assert session_workers(2) == 1
+    assert session_workers(1) == 1
+    # Where idle time cannot be read: the load average.
+    monkeypatch.setattr(sessionruns, "idle_cores", lambda: None)
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
     monkeypatch.setattr(os, "getloadavg", lambda: (0.4, 0.4, 0.4))
     assert session_workers(2) == 2
     monkeypatch.setattr(os, "getloadavg", lambda: (9.5, 9.0, 8.0))
     assert session_workers(2) == 1
-    assert session_workers(1) == 1
+
+
+def _stat(user: int, idle: int, iowait: int = 0) -> str:
+    return (f"cpu  {user} 0 0 {idle} {iowait} 0 0 0 0 0\n"
+            "cpu0 1 0 0 1 0 0 0 0 0 0\ncpu1 1 0 0 1 0 0 0 0 0 0\nintr 5 0\n")
+
+
+def test_idle_cores_between_two_readings() -> None:
+    from fabslam.app.sessionruns import idle_cores_between
+
+    # 2 cores, 200 ticks passed: 150 idle (of which 20 waiting for I/O) -> 1.5 cores idle.
+    assert idle_cores_between(_stat(100, 300, 10), _stat(150, 430, 30)) == pytest.approx(1.5)
+    assert idle_cores_between(_stat(100, 300), _stat(300, 300)) == 0.0
+    assert idle_cores_between(_stat(100, 300), _stat(100, 300)) is None  # no time passed
+    assert idle_cores_between("garbage", _stat(100, 300)) is None
+    assert idle_cores_between("", "") is None
+
+
+def test_issue18_a_demo_right_after_another_runs_its_sessions_in_parallel(tmp_path,
+                                                                         monkeypatch) -> None:
+    """Regression: the 1-minute load average still counted the previous demo (~1.7 on an
+    idle 2-core machine), so a second demo ran its sessions one after the other; the decision
+    now reads the idle time of the moment, and the load average only where it cannot."""
+    import os
+
+    from fabslam.app import sessionruns
+
+    stat = tmp_path / "stat"
+    stat.write_text(_stat(1000, 1000))
+
+    class Clock:  # the kernel's counters advance while idle_cores sleeps
+        @staticmethod
+        def sleep(seconds: float) -> None:
+            stat.write_text(_stat(1010, 1190))  # 190 of 200 ticks idle
+
+    monkeypatch.setattr(sessionruns, "time", Clock)
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.7, 1.2, 0.9))
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    assert sessionruns.idle_cores(0.5, stat) == pytest.approx(1.9)
+    monkeypatch.setattr(sessionruns, "idle_cores", lambda: 1.9)
+    assert sessionruns.session_workers(2) == 2
+    monkeypatch.undo()
+    assert sessionruns.idle_cores(0.0, tmp_path / "absent") is None
 
 
 def test_demo_bad_arguments_exit_2() -> None:

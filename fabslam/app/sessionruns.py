@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import re
+import time
 from collections.abc import Generator
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -21,18 +23,66 @@ from sequences import open_sequence
 
 def session_workers(workers: int) -> int:
     """How many sessions to run at once: `workers` when the machine has a core to spare for
-    the second one (1-minute load average at least one below the core count), else 1.
+    the second one (at least one core idle now, `idle_cores`; where that cannot be read, the
+    1-minute load average at least one below the core count), else 1.
 
     A second session process pays only on an idle core: on a busy 2-core machine (load ~10,
     measured) it made the warm demo 19 % more CPU time (111 vs 94 s) and no quicker, since
     the extra worker's imports and both processes' BLAS threads compete for the same cores.
     The results do not depend on it (`run_sessions`).
+
+    Why idle time now rather than the load average alone: the 1-minute average lags by
+    about a minute, so a demo started right after another one (or after any minute of work)
+    saw a load of ~1.7 on an idle 2-core machine and ran its sessions one after the other
+    (measured: warm demo right after a cold one, 1 worker).
     """
+    idle = idle_cores()
+    if idle is not None:
+        return workers if idle >= 1.0 else 1
     try:
         load = os.getloadavg()[0]
     except OSError:  # not available on this platform
         return workers
     return workers if (os.cpu_count() or 1) - load >= 1.0 else 1
+
+
+def idle_cores(sample_s: float = 0.5, stat: Path = Path("/proc/stat")) -> float | None:
+    """Cores idle over the next `sample_s` seconds, from the kernel's CPU time counters
+    (Linux `/proc/stat`); None where they cannot be read.
+
+    Half a second: long enough to average over the scheduler's time slices (a few ms),
+    short beside the demo's own start-up (~2 s of imports).
+    """
+    try:
+        before = stat.read_text()
+        time.sleep(sample_s)
+        after = stat.read_text()
+    except OSError:
+        return None
+    return idle_cores_between(before, after)
+
+
+def idle_cores_between(before: str, after: str) -> float | None:
+    """Idle cores between two readings of `/proc/stat` (its first, all-CPU line: user nice
+    system idle iowait irq softirq steal ...; idle + iowait is idle) times the core count
+    (its `cpuN` lines); None if the texts are not such readings or no time passed."""
+    def totals(text: str) -> tuple[float, float, int]:
+        lines = text.splitlines()
+        fields = lines[0].split() if lines else []
+        if len(fields) < 6 or fields[0] != "cpu":
+            raise ValueError("no cpu line")
+        ticks = [float(x) for x in fields[1:]]
+        cores = sum(1 for line in lines[1:] if re.match(r"cpu\d+\s", line))
+        return sum(ticks[:8]), ticks[3] + ticks[4], cores
+
+    try:
+        total0, idle0, cores = totals(before)
+        total1, idle1, _ = totals(after)
+    except ValueError:
+        return None
+    if total1 <= total0 or cores == 0:
+        return None
+    return cores * (idle1 - idle0) / (total1 - total0)
 
 
 def _run_session_process(seq_dir: Path, config: RunConfig, vocab: Vocabulary) -> RunResult:
