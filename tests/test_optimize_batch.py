@@ -467,3 +467,40 @@ def test_issue13_a_chance_run_of_ten_wrong_loops_is_left_out(shared_data: Path) 
     r = optimize(bad, OptimizeConfig(robust="pcm"))
     assert set(r.rejected_edge_ids) == set(wrong.tolist())
     assert _rmse(r.graph.T_w_x, ref.graph.T_w_x) < 0.05
+
+
+def _lap_joined_by_loops_only(keep_loops: int) -> PoseGraph:
+    """Three laps of 40 poses: lap 2 follows lap 1 by odometry and revisits it at every pose
+    (40 loops), lap 3 has no odometry from lap 2 and revisits lap 1 by `keep_loops`
+    consecutive loops only (as a session that joins a map by one revisit); vertex 0 fixed."""
+    from dataclasses import replace
+
+    g, _, _ = laps_2d(np.random.default_rng(3), laps=3, per_lap=40)
+    loops = g.kind_mask("loop")
+    cut = (g.kind_mask("odometry") & (g.edge_a == 79)) | (
+        loops & (g.edge_b >= 80 + keep_loops))
+    return replace(g.select_edges(~cut), fixed=np.array([0], dtype=np.int64))
+
+
+def test_pcm_keeps_the_only_run_that_joins_a_part() -> None:
+    """Regression (issue 13/14): once runs of 10 loops or more were left out too, a session
+    joined to the map by one run of 15 loops was left out with it, held by nothing, and
+    gtsam's marginals failed ('Indeterminate linear system'; the 8-session batch benchmark's
+    map join stopped with a GraphError). Such a run has nothing to be judged against and
+    stays kept."""
+    from backend.graph.optimize.robust import _not_bridging
+
+    g = _lap_joined_by_loops_only(15)
+    join = np.flatnonzero(g.kind_mask("loop") & (g.edge_b >= 80))
+    revisit = np.flatnonzero(g.kind_mask("loop") & (g.edge_b < 80))
+    assert len(join) == 15 and len(revisit) == 40
+    kept = np.ones(g.n_edges, dtype=bool)
+    assert _not_bridging(g, kept, [join]) == []
+    out = _not_bridging(g, kept, [revisit[:20], join])
+    assert len(out) == 1 and np.array_equal(out[0], revisit[:20])
+    # Half of the joining run can be left out: the other half still holds lap 3.
+    out = _not_bridging(g, kept, [join[:7]])
+    assert len(out) == 1 and np.array_equal(out[0], join[:7])
+    r = optimize(g, OptimizeConfig(robust="pcm"))
+    assert r.rejected_edge_ids == () or not np.isin(g.edge_id[join], r.rejected_edge_ids).any()
+    assert np.isin(g.edge_id[join], r.graph.edge_id).all()

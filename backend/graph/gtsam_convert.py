@@ -393,6 +393,16 @@ def _add_gauge(
 def component_roots(graph: PoseGraph, rows: np.ndarray | None = None) -> np.ndarray:
     """First vertex row of every connected component of the graph's edges `rows` (all if
     None), increasing; [0] for a connected graph."""
+    n_comp, label = component_labels(graph, rows)
+    if n_comp == 1:
+        return np.zeros(1, dtype=np.int64)
+    _, first = np.unique(label, return_index=True)
+    return np.sort(first).astype(np.int64)
+
+
+def component_labels(graph: PoseGraph, rows: np.ndarray | None = None) -> tuple[int, np.ndarray]:
+    """Connected components of the graph's edges `rows` (all if None): their number and the
+    (N,) component of every vertex row."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -402,10 +412,7 @@ def component_roots(graph: PoseGraph, rows: np.ndarray | None = None) -> np.ndar
         (np.ones(len(rows)), (graph.edge_a[rows], graph.edge_b[rows])), shape=(n, n)
     )
     n_comp, label = connected_components(adj, directed=False)
-    if n_comp == 1:
-        return np.zeros(1, dtype=np.int64)
-    _, first = np.unique(label, return_index=True)
-    return np.sort(first).astype(np.int64)
+    return int(n_comp), label
 
 
 def build_values(

@@ -14,6 +14,7 @@ from backend.graph.gtsam_convert import (
     FactorIndex,
     build_factor_graph,
     build_values,
+    component_labels,
     extract_poses,
     kernel,
     vertex_keys,
@@ -110,6 +111,31 @@ def _innovation_chi2(
             out[n] = np.inf
             continue
         out[n] = float(e @ np.linalg.solve(S, e))
+    return out
+
+
+def _not_bridging(graph: PoseGraph, kept: np.ndarray, fold: list[np.ndarray]) -> list[np.ndarray]:
+    """The runs of `fold` that can be left out together without cutting the kept graph in
+    more parts than it has.
+
+    A run that is the only link between two parts (a session joined to the map by one
+    revisit) has nothing to be judged against: without it one part is held only by its weak
+    prior (`fabslam.app.loopclosing.regauge`), its estimate is that of no link at all, and
+    gtsam's marginals of such a part fail (an 8-session map of the batch benchmark, once
+    runs of 10 loops or more were left out too). Such runs stay kept, as PCM judged them:
+    every run with a loop across two parts of the graph without the fold goes back, until
+    the rest leaves the graph in as many parts as it had.
+    """
+    n_parts, _ = component_labels(graph, np.flatnonzero(kept))
+    out = list(fold)
+    while out:
+        without = kept.copy()
+        without[np.concatenate(out)] = False
+        n, label = component_labels(graph, np.flatnonzero(without))
+        if n <= n_parts:
+            break
+        out = [run for run in out
+               if np.all(label[graph.edge_a[run]] == label[graph.edge_b[run]])]
     return out
 
 
@@ -348,6 +374,7 @@ def _global_check(
             if len(run) < CORE_CLUSTER or 2 * len(run) < len(judged)
         ]
         for fold in (runs[0::2], runs[1::2]):
+            fold = _not_bridging(graph, keep & new_keep & ~banned, fold)
             if not fold:
                 continue
             rows_f = np.concatenate(fold)
