@@ -65,7 +65,7 @@ from backend.maps.sessions import (
 from fabslam.app.cluster import CONNECT_TIMEOUT_S, dask_client, worker_address, workers_cpu_s
 from fabslam.app.multisession import MapUpdate, join_session, same_vocabulary, session_from_sequence
 from fabslam.app.pipeline import RunConfig
-from fabslam.app.run import map_metrics, open_input
+from fabslam.app.run import MapMetrics, map_accuracy, open_input
 from fabslam.core.camera import StereoCamera
 from fabslam.core.config import to_dict
 from fabslam.core.errors import ConfigError, FabslamError, MapError, OutputError
@@ -173,8 +173,8 @@ class BatchReport:
         failures: the sequences that did not, with their messages.
         components: sessions joined by accepted closures, after the last join.
         seconds: wall time of the whole batch, cluster start-up included (s).
-        metrics: `run.map_metrics` of the final map (last joined session and the whole map),
-            when ground truth exists and something joined.
+        metrics: `run.map_accuracy` of the final map (last joined session and the whole
+            map), when ground truth exists and something joined.
         config: the resolved run configuration.
         workers_cpu_s: CPU time of the worker processes since they started, summed over
             the workers, read just before the batch let go of them (s); None when they could
@@ -189,7 +189,7 @@ class BatchReport:
     failures: tuple[BatchFailure, ...]
     components: list[list[int]]
     seconds: float
-    metrics: dict[str, Any] | None
+    metrics: MapMetrics | None
     config: RunConfig = field(default_factory=RunConfig)
     workers_cpu_s: float | None = None
 
@@ -209,7 +209,7 @@ class BatchReport:
             "workers_cpu_s": self.workers_cpu_s,
         }
         if self.metrics is not None:
-            out["metrics"] = self.metrics
+            out["metrics"] = self.metrics.as_dict()
         out["config"] = {"run": to_dict(self.config)}
         return out
 
@@ -382,7 +382,7 @@ def run_batch(
         sessions=tuple(joined), failures=tuple(failures),
         components=final_map.components() if final_map is not None else [],
         seconds=time.perf_counter() - t_start,
-        metrics=map_metrics(*last) if last else None, config=config,
+        metrics=map_accuracy(*last) if last else None, config=config,
         workers_cpu_s=workers_cpu,
     )
 

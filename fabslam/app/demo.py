@@ -64,7 +64,7 @@ from fabslam.app.demofigures import (
     place_recognition_pr,
     vo_only_ate,
 )
-from fabslam.app.export import export_map
+from fabslam.app.export import write_export
 from fabslam.app.multisession import join_sessions, map_from_run, session_from_frontend
 from fabslam.app.pipeline import RunConfig, RunResult, write_run
 from fabslam.app.sessionruns import iter_sessions, run_sessions, session_workers
@@ -323,7 +323,7 @@ def run_demo(
         # and the evaluation (3.5 of the map step's 11 s CPU, profiled)
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="save-map") as side:
             saved = side.submit(save_map, tmp / "map", smap)
-            exported = export_map(smap, tmp / "export")
+            exported = write_export(smap, tmp / "export").as_dict()
             report["map"] = {"components": exported["components"],
                              "closures": exported["closures"],
                              "metrics": exported["metrics"],

@@ -140,13 +140,6 @@ def write_export(smap: SessionMap, out_dir: str | Path, force: bool = False,
     return report
 
 
-def export_map(smap: SessionMap, out_dir: str | Path, force: bool = False,
-               dense: DenseResult | None = None) -> dict[str, Any]:
-    """`write_export`, its report as the JSON dict (`MapReport.as_dict()`), the form
-    `fabslam.app.demo` stores; new code reads `write_export`'s fields."""
-    return write_export(smap, out_dir, force=force, dense=dense).as_dict()
-
-
 def export_map_folder(
     map_dir: str | Path, out_dir: str | Path, force: bool = False,
     dense: DenseConfig | None = None, scores: str | Path | None = None,

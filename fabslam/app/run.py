@@ -297,13 +297,6 @@ def map_accuracy(smap: SessionMap, session: int) -> MapMetrics | None:
     return MapMetrics(alone, evaluate_map(smap))
 
 
-def map_metrics(smap: SessionMap, session: int) -> dict[str, Any] | None:
-    """`map_accuracy` as its JSON dict (`MapMetrics.as_dict()`), the form
-    `fabslam.app.batch.BatchReport` stores."""
-    metrics = map_accuracy(smap, session)
-    return None if metrics is None else metrics.as_dict()
-
-
 def run_into_map(
     sequence: str | Path,
     map_dir: str | Path,
