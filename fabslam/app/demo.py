@@ -12,8 +12,8 @@ folder without one, when their settings match; everything after them runs every 
    in parallel processes when a core is free; session 0's outputs are written while the
    others still run;
 4. all sessions into one multi-session map, exported in the common frame (the first
-   session's part is its run's graph, loops and optimum, `map_from_run`: the map's first
-   addition would search the same loops and optimise the same graph again);
+   session's part is its run's graph and loops, `map_from_run`: the map's first addition
+   would search the same loops again);
 5. evaluation against the town's ground truth and GPS: ATE per session (VO alone, with loops,
    in the joint map frame with one alignment for all sessions, and with the session's GPS
    fused), the trajectory against GPS (clock offset and frame estimated), place recognition
@@ -311,11 +311,10 @@ def run_demo(
         if not isinstance(camera, StereoCamera):
             raise MapError(f"{town_dir}: no stereo sequences to build the demo map from")
         # The map's first session is the first run: its loops were searched exactly as the
-        # map's first addition searches them, and its graph optimised as that addition
-        # optimises it (`map_from_run`), so only the later sessions go through FAB-MAP,
-        # verification and the optimiser again (against the map).
+        # map's first addition searches them (`map_from_run`), so only the later sessions
+        # go through FAB-MAP and verification again (against the map).
         smap = map_from_run(sessions[0], camera, vocab, results[0].loops,
-                            results[0].loop_edges, config, results[0].graph)
+                            results[0].loop_edges, config)
         place_trace: list = list(results[0].place_trace)
         if len(sessions) > 1:
             smap, _ = join_sessions(smap, sessions[1:], camera, vocab, config, place_trace)

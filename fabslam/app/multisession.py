@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from appearance.vocabulary import Vocabulary
-from backend.graph.posegraph import Edge, PoseGraph
+from backend.graph.posegraph import Edge
 from backend.maps.loops import LoopCandidate
 from backend.maps.sessions import (
     MapGpsFrame,
@@ -43,7 +43,7 @@ from backend.maps.sessions import (
     sequence_fingerprint,
 )
 from fabslam.app.frontend import run_frontend
-from fabslam.app.loopclosing import judge_loops, keyframe_words, regauge, vo_pose_graph
+from fabslam.app.loopclosing import keyframe_words, vo_pose_graph
 from fabslam.app.mapjoin import (
     MapUpdate,
     duplicate_message,
@@ -156,7 +156,6 @@ def session_from_frontend(
 def map_from_run(
     session: Session, camera: StereoCamera, vocabulary: Vocabulary, loops: Sequence[LoopCandidate],
     loop_edges: Sequence[Edge], config: RunConfig | None = None,
-    run_graph: PoseGraph | None = None,
 ) -> SessionMap:
     """A one-session map from a finished `process_sequence` run of that session: the map
     `join_sessions(None, [session], ...)` builds, without searching the loops again.
@@ -173,57 +172,11 @@ def map_from_run(
         loops: the run's loop candidates (`RunResult.loops`).
         loop_edges: the run's loop edges, rejected ones included (`RunResult.loop_edges`).
         config: the run's settings.
-        run_graph: the run's optimised graph (`RunResult.graph`), or None. When the run
-            optimised the very graph the map would (same vertices, edges and gauges; a
-            stereo run without GPS), its poses and verdicts are taken instead of optimising
-            again: the same map, once the optimisation's cost.
     """
     config = config or RunConfig()
     graph = vo_pose_graph(session.vo, 0).add_edges(list(loop_edges))
-    rejected = None if run_graph is None else _run_rejections(graph, run_graph)
-    if rejected is None:
-        graph, judged, _ = optimise_and_judge(graph, list(loops), config)
-    else:
-        assert run_graph is not None  # _run_rejections needs it
-        # The run optimised exactly this graph (same gauges, edges, settings): its optimum
-        # and verdicts are the ones `optimise_and_judge` would compute again (profiled on the
-        # demo: PCM and LM of session 0 a second time, ~0.5 s of CPU).
-        graph = regauge(graph.with_poses(run_graph.T_w_x))
-        judged = judge_loops(list(loops), rejected)
+    graph, judged, _ = optimise_and_judge(graph, list(loops), config)
     return SessionMap(camera, vocabulary, (session,), graph, judged)
-
-
-def _run_rejections(graph: PoseGraph, run_graph: PoseGraph) -> tuple[int, ...] | None:
-    """The loop edges a run's optimiser rejected, when the run optimised `graph` itself.
-
-    Args:
-        graph: the map's one-session graph before optimisation (VO graph and loop edges).
-        run_graph: the run's optimised graph (`RunResult.graph`: the rejected loops removed).
-
-    Returns:
-        The ids of `graph`'s edges missing from `run_graph` (all loops), or None when
-        `run_graph` is not `graph` optimised as `optimise_and_judge` would optimise it:
-        other vertices or edges, a gauge `regauge` would change, GPS factors, or no loops
-        (then nothing is optimised anyway).
-    """
-    if not graph.kind_mask("loop").any() or run_graph.gps is not None:
-        return None
-    if not (np.array_equal(graph.sessions, run_graph.sessions)
-            and np.array_equal(graph.indices, run_graph.indices)):
-        return None
-    gauged = regauge(graph)
-    if not (np.array_equal(gauged.information, graph.information)
-            and np.array_equal(gauged.T_a_b, graph.T_a_b)):
-        return None
-    kept = np.isin(graph.edge_id, run_graph.edge_id)
-    sub = graph.select_edges(kept)
-    for name in ("edge_id", "edge_kind", "edge_a", "edge_b", "T_a_b", "information"):
-        if not np.array_equal(getattr(sub, name), getattr(run_graph, name)):
-            return None
-    dropped = graph.edge_id[~kept]
-    if not graph.kind_mask("loop")[~kept].all():
-        return None
-    return tuple(int(i) for i in dropped)
 
 
 def join_sessions(
