@@ -291,6 +291,17 @@ def pose_information(
     return 0.5 * (S + S.T)
 
 
+def pixel_residuals(
+    T_c_w: np.ndarray, p_w: np.ndarray, obs: Observations, cam: StereoIntrinsics
+) -> np.ndarray:
+    """(n, 3) predicted minus observed (u, v, right u) of each observation (px), not
+    whitened by `obs.sqrt_info`; NaN where the observation has no value (a mono one's right
+    u)."""
+    plain = Observations(obs.pose_idx, obs.lm_idx, obs.uvr)
+    r, valid = _project(T_c_w, p_w, plain, cam)[3:]
+    return np.where(valid, r, np.nan)
+
+
 def reprojection_errors(
     T_c_w: np.ndarray, p_w: np.ndarray, obs: Observations, cam: StereoIntrinsics
 ) -> np.ndarray:

@@ -38,6 +38,7 @@ from vo_frontend.bundle import (
     Observations,
     StereoIntrinsics,
     bundle_adjust,
+    pixel_residuals,
     pose_information,
     reprojection_errors,
 )
@@ -551,12 +552,9 @@ class StereoVO:
                 obs: the adjusted poses, landmarks and observations.
         """
         assert self.cfg.stereo_outlier_px is not None
-        R = T_c_w[obs.pose_idx, :3, :3]
-        p_c = (R @ p_w[obs.lm_idx][:, :, None])[:, :, 0] + T_c_w[obs.pose_idx, :3, 3]
-        c = self._intr
-        uR_pred = c.fx * (p_c[:, 0] - c.b) / np.maximum(p_c[:, 2], 1e-6) + c.cx
+        miss_uR = pixel_residuals(T_c_w, p_w, obs, self._intr)[:, 2]
         with np.errstate(invalid="ignore"):
-            bad = np.abs(uR_pred - obs.uvr[:, 2]) > self.cfg.stereo_outlier_px
+            bad = np.abs(miss_uR) > self.cfg.stereo_outlier_px
         if not bad.any():
             return
         starts = np.cumsum([0] + [len(self._kf_obs[k][0]) for k in ks])
