@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -33,6 +34,7 @@ from fabslam.core.camera import StereoCamera
 from fabslam.core.errors import ConfigError, RefineError
 from fabslam.core.poses_io import Trajectory
 from sequences.base import Sequence as ImageSequence
+from vo_frontend.keyframes import Keyframe
 
 logger = logging.getLogger(__name__)
 
@@ -48,6 +50,22 @@ def check_refinable(seq: ImageSequence, mono: bool) -> None:
         raise ConfigError(f"{seq.root}: --refine needs a stereo run (the fixed stereo baseline "
                           "keeps the refined trajectory metric); monocular refinement is not "
                           "built yet")
+
+
+def _place_features(keyframes: Sequence[Keyframe], allow_empty: bool) -> list[KeyframeFeatures]:
+    """The keyframes' place features (their pixels, ORB descriptors and stereo points in the
+    camera frame) as refinement features.
+
+    Raises:
+        RefineError: a keyframe has none (the VO ran without RunConfig.refine.enabled), or,
+            unless `allow_empty`, a keyframe found no feature at all.
+    """
+    if any(kf.points_c is None or (not allow_empty and len(kf.keypoints) == 0)
+           for kf in keyframes):
+        raise RefineError("refine: keyframes without place features (run the VO with "
+                          "RunConfig.refine.enabled)")
+    return [KeyframeFeatures(np.asarray(kf.keypoints, np.float64), kf.descriptors,
+                             np.asarray(kf.points_c, np.float64)) for kf in keyframes]
 
 
 def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> RunResult:
@@ -111,14 +129,9 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
             if config.track_source == "landmarks":
                 tracks = landmark_tracks(ids)
             else:
-                if any(kf.points_c is None for kf in vo.keyframes):
-                    raise RefineError("refine: keyframes without place features (run the VO "
-                                      "with RunConfig.refine.enabled)")
                 no_places = KeyframeFeatures(np.empty((0, 2)), np.empty((0, 32), np.uint8),
                                              np.empty((0, 3)))
-                places = [KeyframeFeatures(np.asarray(kf.keypoints, np.float64),
-                                           kf.descriptors, np.asarray(kf.points_c, np.float64))
-                          for kf in vo.keyframes]
+                places = _place_features(vo.keyframes, allow_empty=True)
                 places += [no_places] * (len(features) - k)
                 pairs = keyframe_pairs(segments[:k], loops, config.tracks.neighbours)
                 n_pairs = len(pairs)
@@ -129,12 +142,7 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
                                              np.concatenate([f.points_c, p.points_c]))
                             for f, p in zip(features, places, strict=True)]
         else:
-            if any(kf.points_c is None or len(kf.keypoints) == 0 for kf in vo.keyframes):
-                raise RefineError("refine: keyframes without place features (run the VO "
-                                  "with RunConfig.refine.enabled)")
-            features = [KeyframeFeatures(np.asarray(kf.keypoints, np.float64),
-                                         kf.descriptors, np.asarray(kf.points_c, np.float64))
-                        for kf in vo.keyframes]
+            features = _place_features(vo.keyframes, allow_empty=False)
         refined = refine_stereo_keyframes(T_w_view, features, segments, loops, seq.camera,
                                           config, tracks)
     except RefineError as e:
