@@ -423,7 +423,7 @@ def orb_level_pixels(uv: np.ndarray, level: np.ndarray, width: int, height: int,
     and made by `cv2.resize`, which maps pixel centres: level pixel x_L is at
     (x_L + 0.5) * width / W_L - 0.5 in the full image (the same in y with the height).
     The difference is a shift and a zoom about the image corner that grow with the level:
-    on seeded synthetic corners (`tests/test_features.py`) the reported positions of
+    on seeded synthetic corners (`tests/test_orb_features.py`) the reported positions of
     levels 3-4 are 0.3-0.4 px off (up to 0.7 px at level 7), the moved ones within 0.12 px
     of level 0's own FAST offset. Found in the refinement work of issue 11 (the pycolmap
     adjustment of the guided ORB tracks on the towns: 0.83x the VO's error with the moved

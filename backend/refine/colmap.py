@@ -411,7 +411,7 @@ def refine_stereo_keyframes(
     parts = _components(k, tracks.track[keep_l], tracks.keyframe[keep_l], registered)
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = False
-    options.refine_principal_point = False  # per adjustment (`_adjust`)
+    options.refine_principal_point = False  # set per adjustment (`adjust.adjust`)
     options.refine_extra_params = False
     options.refine_sensor_from_rig = False
     options.print_summary = False
