@@ -22,6 +22,7 @@ import numpy as np
 
 from fabslam.core.camera import PinholeCamera
 from fabslam.core.errors import ConfigError, FabslamError
+from fabslam.core.geometry import inverse
 
 if TYPE_CHECKING:
     import open3d.core as o3c
@@ -200,7 +201,7 @@ class TsdfFusion:
         color = np.ascontiguousarray(img, dtype=np.float32)
         dimg = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d)))
         cimg = o3d.t.geometry.Image(o3c.Tensor(color))
-        extrinsic = o3c.Tensor(np.linalg.inv(np.asarray(T_w_c, np.float64)), o3c.float64)
+        extrinsic = o3c.Tensor(inverse(np.asarray(T_w_c, np.float64)), o3c.float64)
         c = self.config
         if not np.any((d > 0) & (d <= c.depth_max_m)):
             # open3d aborts on a frame that touches no block; such a frame adds nothing
@@ -247,7 +248,7 @@ class TsdfFusion:
         xyz, flat = self._vbg.voxel_coordinates_and_flattened_indices(idx.to(self._o3c.int32))
         p_w = xyz.numpy()
         flat_np = flat.numpy()
-        T_c_w = np.linalg.inv(T_w_c).astype(np.float32)
+        T_c_w = inverse(np.asarray(T_w_c, np.float64)).astype(np.float32)
         p_c = p_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]
         z = p_c[:, 2]
         front = z > 0
