@@ -187,6 +187,34 @@ def test_unreachable_scheduler_is_one_clear_error_before_any_work(tmp_path, caps
                   connect_timeout_s=1.0)
 
 
+def test_issue14_an_unreachable_scheduler_leaves_no_half_made_client() -> None:
+    """Regression: the Client that failed to connect outlived the error in a reference cycle,
+    and its __del__, run by the garbage collector in the middle of the next LocalCluster's
+    start-up, waited for the loop lock that start-up held: the full suite hung in the
+    killed-worker test that follows the unreachable-scheduler test."""
+    import gc
+
+    from distributed import Client
+
+    from fabslam.app.cluster import dask_client
+
+    def clients() -> int:
+        return sum(1 for o in gc.get_objects() if isinstance(o, Client))
+
+    gc.collect()
+    before = clients()
+    enabled = gc.isenabled()
+    gc.disable()  # only the code under test may collect
+    try:
+        with pytest.raises(ClusterError, match="cannot reach the Dask scheduler"), \
+                dask_client(scheduler=UNREACHABLE, connect_timeout_s=1.0):
+            pass
+        assert clients() == before
+    finally:
+        if enabled:
+            gc.enable()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["spawn", "fork"])
 def test_a_worker_killed_mid_task_is_retried_and_the_map_is_the_same(world, sequential_map,

@@ -5,6 +5,7 @@ scheduler given by address; and the workers' own figures (address, CPU time).
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -52,13 +53,23 @@ def dask_client(
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
+        reason: str | None = None
         try:
             client = Client(scheduler, timeout=connect_timeout_s)
         except (OSError, TimeoutError, ValueError, TypeError) as exc:
+            reason = " ".join(str(exc).split())
+        if reason is not None:
+            # The half-made Client outlives its failed __init__ in a reference cycle; left to
+            # the garbage collector, its __del__ stops its event loop whenever the collector
+            # next runs, and when that is inside another Dask cluster's start-up (which holds
+            # the loop lock the stop waits for) the process hangs: seen in the test suite, a
+            # LocalCluster started after the unreachable-scheduler test. Collected here, at a
+            # point where no loop is starting; the message carries the cause.
+            gc.collect()
             raise ClusterError(f"{scheduler}: cannot reach the Dask scheduler within "
-                               f"{connect_timeout_s:g} s ({' '.join(str(exc).split())}); "
-                               "start one with `dask scheduler` and give its address, or "
-                               "leave out --scheduler for a local cluster") from exc
+                               f"{connect_timeout_s:g} s ({reason}); start one with `dask "
+                               "scheduler` and give its address, or leave out --scheduler "
+                               "for a local cluster") from None
         with client:
             try:
                 client.wait_for_workers(1, timeout=WORKER_WAIT_S)
