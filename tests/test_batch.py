@@ -120,17 +120,25 @@ def test_batch_on_two_local_workers_writes_the_sequential_map(world, sequential_
 
 
 @pytest.mark.slow
-def test_local_workers_keep_glibcs_malloc_thresholds(monkeypatch) -> None:
+def test_local_workers_keep_glibcs_malloc_thresholds_and_the_driver_its_environment(
+        monkeypatch) -> None:
     """Dask's MALLOC_TRIM_THRESHOLD_ (65536) does not reach the local workers: with it,
     glibc's mmap threshold stays at 128 KiB and every image-sized array of a frontend is a
-    fresh mmap (4.6x the page faults, a fifth more CPU, measured in `fabslam.app.cluster`)."""
+    fresh mmap (4.6x the page faults, a fifth more CPU, measured in `fabslam.app.cluster`).
+    Regression (issue 14): the nanny's thread limits for its workers (OMP_NUM_THREADS=1, ...)
+    stayed in the driver's own environment after the batch, so every process it started
+    later had one thread per library."""
     from fabslam.app.cluster import dask_client
 
-    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)  # (and none left after)
+    for key in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "MKL_NUM_THREADS",
+                "OPENBLAS_NUM_THREADS"):
+        monkeypatch.delenv(key, raising=False)
     with dask_client(1) as client:
         env = client.run(lambda: (os.environ.get("MALLOC_TRIM_THRESHOLD_"),
                                   os.environ.get("OMP_NUM_THREADS")))
-    assert list(env.values()) == [(None, "1")]  # Dask's other settings stay
+    assert list(env.values()) == [(None, "1")]  # Dask's other settings stay in the workers
+    assert [os.environ.get(key) for key in ("OMP_NUM_THREADS", "MKL_NUM_THREADS",
+                                            "OPENBLAS_NUM_THREADS")] == [None, None, None]
 
 
 @pytest.mark.slow

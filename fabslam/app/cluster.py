@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import TYPE_CHECKING
@@ -95,10 +96,24 @@ def dask_client(
     with dask.config.set({"distributed.worker.multiprocessing-method": method, **QUIET_CLUSTER}):
         if method == "forkserver":
             _preload_fork_server()
-        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                          dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
-                Client(cluster) as client:
-            yield client
+        # Each nanny puts its pre-spawn environment (OMP_NUM_THREADS=1 and the other thread
+        # limits meant for its worker) into the driver's own os.environ before it starts the
+        # worker, and never takes it back: every process the driver starts after the batch
+        # (a demo's session processes, a user's own pool) would inherit one thread per
+        # library. The driver's values are put back when the cluster is gone.
+        driver_env = {key: os.environ.get(key)
+                      for key in dask.config.get("distributed.nanny.pre-spawn-environ")}
+        try:
+            with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                              dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
+                    Client(cluster) as client:
+                yield client
+        finally:
+            for key, value in driver_env.items():
+                if value is None:
+                    os.environ.pop(key, None)
+                else:
+                    os.environ[key] = value
 
 
 #: Dask settings of the local cluster: its periodic work, which the sequential `run --map`
