@@ -408,6 +408,10 @@ class MapReadCache:
             self.hits += 1
         return sess
 
+    def holds(self, session: Session) -> bool:
+        """Whether `session` is one of the cached session objects (as read or stored)."""
+        return any(cached is session for cached in self._sessions.values())
+
     def put(self, key: tuple[Any, ...] | None, session: Session) -> None:
         """Keep `session` as the one `key` holds (for this read; see `finish`)."""
         if key is not None:
@@ -564,12 +568,11 @@ def _stored_session(session: Session, record: dict[str, Any], file: Path) -> Ses
 def _keep_written(path: Path, new_map: SessionMap, cache: MapReadCache) -> None:
     """Cache the sessions of the map just written at `path` (under its lock): the ones read
     through the cache as they are (their files were linked), the others in stored form."""
-    cached = {id(s) for s in cache._sessions.values()}
+    held = [cache.holds(sess) for sess in new_map.sessions]
     for i, rec in enumerate(read_map_meta(path)["sessions"][:len(new_map.sessions)]):
         f = path / rec["file"]
         sess = new_map.sessions[i]
-        cache.put(cache.key(f, rec),
-                  sess if id(sess) in cached else _stored_session(sess, rec, f))
+        cache.put(cache.key(f, rec), sess if held[i] else _stored_session(sess, rec, f))
     cache.finish()
 
 
