@@ -29,7 +29,12 @@ the training sequences alone:
 - p(seen before) = 1 - p(new) under a uniform location prior with `p_new_place`.
 
 `gap` is the frame distance beyond which two training frames share no more words than
-unrelated frames do (measured: see `repeat_gap`).
+unrelated frames do (measured: see `repeat_gap`). A training route that comes back to where it
+started breaks that rule: indoor_train's office_d435 returns to its first frames (167-175 and
+192-193 show frames 0-20, 60-200 fundamental-matrix inliers; issue 10), and those pairs would
+count as "new places" that the map explains. `same_place` lists such pairs when they are known
+(from geometry, not from the words); they are then neither a new place nor a new-place sample
+of each other.
 """
 
 from __future__ import annotations
@@ -253,6 +258,7 @@ def calibrate(
     occurrence: sp.spmatrix,
     lengths: Sequence[int],
     p_new_place: float = 0.9,
+    same_place: np.ndarray | None = None,
 ) -> Calibration:
     """Learn the detector model and kappa from training sequences (module notes).
 
@@ -262,12 +268,17 @@ def calibrate(
         lengths: lengths of the consecutive sequences the N images form (sum N); single
             images (length 1) add no pairs.
         p_new_place: the new-place prior FAB-MAP will use.
+        same_place: optional (K, 2) int indices of training image pairs known to show the
+            same place although farther apart than the gap (a route's revisit, checked by
+            geometry): never a "new place" for each other (module notes). None: every pair
+            beyond the gap is a different place.
 
     Returns:
         The calibration.
 
     Raises:
-        VocabularyError: lengths do not add up, or no sequence is long enough.
+        VocabularyError: lengths do not add up, no sequence is long enough, or a
+            same_place index lies outside the N images.
     """
     from appearance.fabmap import FabMap, FabMapConfig
 
@@ -277,6 +288,18 @@ def calibrate(
         raise VocabularyError(
             f"calibration: sequence lengths {lengths} do not add up to {z.shape[0]} images"
         )
+    n_img = z.shape[0]
+    # Known same-place pairs as codes a * N + b, both orders (the masks below are Q x M).
+    known = np.zeros(0, dtype=np.int64)
+    if same_place is not None:
+        sp_pairs = np.asarray(same_place, dtype=np.int64).reshape(-1, 2)
+        if sp_pairs.size and (sp_pairs.min() < 0 or sp_pairs.max() >= z.shape[0]):
+            raise VocabularyError(
+                f"calibration: same_place indices must lie in [0, {z.shape[0]}), found "
+                f"{sp_pairs.min()}..{sp_pairs.max()}"
+            )
+        known = np.unique(np.r_[sp_pairs[:, 0] * n_img + sp_pairs[:, 1],
+                                sp_pairs[:, 1] * n_img + sp_pairs[:, 0]])
     pairs = consecutive_pairs(lengths)
     pd, pf = learn_detector_model(z, pairs, tree.p_word)
     gap = repeat_gap(z, lengths)
@@ -298,8 +321,9 @@ def calibrate(
     ll_sample = np.array([samp.log_likelihood(words[i]) for i in q_idx])
 
     def far(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return (seq[a][:, None] != seq[b][None, :]) | (
-            np.abs(pos[a][:, None] - pos[b][None, :]) > gap)
+        return ((seq[a][:, None] != seq[b][None, :]) | (
+            np.abs(pos[a][:, None] - pos[b][None, :]) > gap)) & ~np.isin(
+            a[:, None] * n_img + b[None, :], known)
 
     kappa, loss = calibrate_exponent(ll_place, far(q_idx, map_idx), ll_sample,
                                      far(q_idx, q_idx), p_new_place)

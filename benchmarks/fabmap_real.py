@@ -61,6 +61,8 @@ _TUM_TRUE = {(9, 0), (5, 4)}
 # so the towns do not ask for the filter at all; L = 2 is the best filter they select. (Before:
 # 3, chosen on 2 x 300 of {1, 3, 5} with the place-index filter.) The corridor was not used.
 FILTER_LENGTH = 2
+# The lengths the towns were measured at (and the training revisit, `_indoor_revisit`).
+FILTER_GRID = (2, 3, 5, 7, 10, 15)
 FILTER_PROVENANCE = {
     "selected_on": "synthetic towns seed 0 (2 x 300 and 2 x 600 frames), vocabulary and "
                    "calibration on town seed 1000; never rtabmap_corridor or TUM",
@@ -104,28 +106,52 @@ def _tum_pair_table(values: np.ndarray, larger_is_closer: bool) -> dict:
     }
 
 
+def _sift_pair_evidence(imgs: list[np.ndarray], pairs: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Geometric evidence between image pairs, independent of the visual words.
+
+    Args:
+        imgs: grey images.
+        pairs: (P, 2) int indices into imgs.
+
+    Returns:
+        (P,) int64 SIFT matches passing Lowe's ratio test at 0.8, and (P,) int64 inliers of
+        a fundamental matrix fitted to them by MAGSAC at 1 px (no calibration needed; 0 with
+        fewer than 8 matches or no model).
+    """
+    sift = cv2.SIFT_create(1000)
+    feats = [sift.detectAndCompute(im, None) for im in imgs]
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    cv2.setRNGSeed(0)
+    ratio = np.zeros(len(pairs), dtype=np.int64)
+    inliers = np.zeros(len(pairs), dtype=np.int64)
+    for k, (i, j) in enumerate(np.asarray(pairs, dtype=np.int64).reshape(-1, 2)):
+        (ka, da), (kb, db) = feats[i], feats[j]
+        if da is None or db is None or len(da) < 2 or len(db) < 2:
+            continue
+        good = [m for m, n in matcher.knnMatch(da, db, k=2) if m.distance < 0.8 * n.distance]
+        ratio[k] = len(good)
+        if len(good) >= 8:
+            pa = np.float32([ka[m.queryIdx].pt for m in good])
+            pb = np.float32([kb[m.trainIdx].pt for m in good])
+            try:
+                _, mask = cv2.findFundamentalMat(pa, pb, cv2.USAC_MAGSAC, 1.0, 0.999, 2000)
+            except cv2.error:  # degenerate sample sets (all points on a line): no model
+                mask = None
+            inliers[k] = 0 if mask is None else int(mask.sum())
+    return ratio, inliers
+
+
 def _tum_separation(paths: list[Path], words: list[np.ndarray]) -> dict:
     """Pairwise evidence between the ten frames from four independent cues, each compared
     with the closest false pair: the ceiling any appearance model faces on this scene."""
     imgs = [load_gray(p) for p in paths]
     shared = np.array([[np.intersect1d(a, b).size for b in words] for a in words])
-    sift = cv2.SIFT_create(1000)
-    feats = [sift.detectAndCompute(im, None) for im in imgs]
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    cv2.setRNGSeed(0)
+    pairs = np.array([(i, j) for i in range(10) for j in range(i)])
+    r, f = _sift_pair_evidence(imgs, pairs)
     ratio = np.zeros((10, 10), dtype=np.int64)
     inliers = np.zeros((10, 10), dtype=np.int64)
-    for i in range(10):
-        for j in range(i):
-            (ka, da), (kb, db) = feats[i], feats[j]
-            # Lowe's ratio test at 0.8; fundamental matrix by MAGSAC at 1 px (no calibration).
-            good = [m for m, n in matcher.knnMatch(da, db, k=2) if m.distance < 0.8 * n.distance]
-            ratio[i, j] = ratio[j, i] = len(good)
-            if len(good) >= 8:
-                pa = np.float32([ka[m.queryIdx].pt for m in good])
-                pb = np.float32([kb[m.trainIdx].pt for m in good])
-                _, mask = cv2.findFundamentalMat(pa, pb, cv2.USAC_MAGSAC, 1.0, 0.999, 2000)
-                inliers[i, j] = inliers[j, i] = 0 if mask is None else int(mask.sum())
+    ratio[pairs[:, 0], pairs[:, 1]] = ratio[pairs[:, 1], pairs[:, 0]] = r
+    inliers[pairs[:, 0], pairs[:, 1]] = inliers[pairs[:, 1], pairs[:, 0]] = f
     g = np.array([gist_descriptor(im) for im in imgs])
     g /= np.linalg.norm(g, axis=1, keepdims=True)
     gist = np.linalg.norm(g[:, None] - g[None], axis=2)
@@ -280,12 +306,101 @@ def bench_real_places(data: Path, sizes: tuple[int, ...]) -> dict:
             "filtered_recall_at_threshold": rf, "filtered_target": 1.0,
             "filtered_met": bool(rf >= 1.0),
         }
+        res["indoor_train_revisit"] = _indoor_revisit(
+            vocab, train_paths[0], [len(p) for p in train_paths], [vocab.observed_words(d)
+                                                                   for d in train], words, truth)
         res["tum_fr2_desk"] = _tum_verified(vocab, tum_paths, tum_d, tum / "calib.yaml")
         res["fabmap_config"] = {k: getattr(cal, k) for k in (
             "p_detect", "p_false", "likelihood_exponent", "p_new_place", "motion_model",
             "motion_spread", "motion_weight", "decision", "match_threshold")}
         out[f"words_{n_words}"] = res
     return out
+
+
+# Geometric truth of the training route's revisit (office_d435 comes back to its first frames;
+# issue 10, places13): a pair farther apart than the calibration's repeat gap shows the same
+# place when a fundamental matrix explains >= 60 of its SIFT ratio-test matches. Where 60
+# comes from: pairs 60-70 frames apart, which share no view, have at most 23 inliers at the
+# 99th percentile (fitting F to random matches in an office of repeated lights and monitors
+# finds 15-25); the returns 167-175 -> 0-20 have 60-200. Measured on office_d435 only.
+REVISIT_MIN_INLIERS = 60
+
+
+def _training_revisits(paths: list[Path], occurrence: np.ndarray, gap: int) -> np.ndarray:
+    """(K, 2) pairs (later, earlier) of one training sequence farther apart than `gap` that
+    show the same place by geometry (`REVISIT_MIN_INLIERS`).
+
+    Only pairs sharing more words than the median pair beyond the gap are checked (the
+    words only bound the work, the geometry decides): the median leaves out half the
+    pairs, and every verified revisit shares at least 3 times as many.
+    """
+    z = np.asarray(occurrence, dtype=np.float64)
+    size = np.maximum(z.sum(axis=1), 1.0)
+    cos = (z @ z.T) / np.sqrt(size[:, None] * size[None, :])
+    n = z.shape[0]
+    i, j = np.tril_indices(n, -gap - 1)
+    keep = cos[i, j] > np.median(cos[i, j])
+    pairs = np.column_stack([i[keep], j[keep]])
+    _, inliers = _sift_pair_evidence([load_gray(p) for p in paths], pairs)
+    return pairs[inliers >= REVISIT_MIN_INLIERS]
+
+
+def _indoor_revisit(vocab, paths: list[Path], lengths: list[int], words: list[np.ndarray],
+                    rtab_words: list[np.ndarray], rtab_truth: np.ndarray) -> dict:
+    """The training data's own revisit (indoor_train/office_d435, the first training
+    sequence): what it selects, and the calibration with its revisit known.
+
+    - FAB-MAP over office_d435 in order, with the vocabulary it trained (each query's own
+      frame and those within the exclusion window left out of the new-place samples), the
+      window the calibration's repeat gap (frames closer are one view), truth the geometric
+      revisits above: recall at 100 % precision at the default threshold and swept, for
+      every filter length of the towns' grid.
+    - kappa calibrated with those revisits known (`calibrate(same_place=...)`): before, the
+      calibration took them for new places; and the corridor at that kappa (comparison).
+    """
+    from appearance.calibration import calibrate
+
+    cal = vocab.stats["calibration"]
+    gap, n = int(cal["gap"]), lengths[0]
+    occ = vocab.training_occurrence().toarray()[:n] > 0
+    t0 = time.perf_counter()
+    revisits = _training_revisits(paths, occ, gap)
+    lag = np.abs(np.arange(n)[:, None] - np.arange(n)[None, :])
+    truth = lag <= gap
+    truth[revisits[:, 0], revisits[:, 1]] = truth[revisits[:, 1], revisits[:, 0]] = True
+    frames = np.full(vocab.n_training_images, -1, dtype=np.int64)
+    frames[:n] = np.arange(n)
+    own = replace(vocab, stats={**vocab.stats, "sample_frames": frames.tolist()})
+    by_length = {}
+    for length in (1, *FILTER_GRID):
+        cfg = FabMapConfig(ignore_recent=gap, sequence_length=length)
+        rec = recognise(fabmap_from_vocabulary(own, cfg, np.random.default_rng(0)),
+                        words[:n])
+        rep = evaluate_closures(rec.candidate_image, rec.candidate_probability, truth, gap,
+                                cfg.match_threshold).summary()
+        by_length[str(length)] = {k: rep[k] for k in (
+            "recall_at_threshold", "precision_at_threshold", "swept_recall_at_100_precision",
+            "swept_threshold_at_100_precision")}
+    known = calibrate(vocab.chow_liu, vocab.training_occurrence(), lengths,
+                      same_place=revisits)
+    base = FabMapConfig(ignore_recent=10, calibration="fixed", p_detect=known.p_detect,
+                        p_false=known.p_false, likelihood_exponent=known.likelihood_exponent)
+    return {
+        "sequence": str(paths[0].parent), "frames": n, "exclude_recent": gap,
+        "revisit_pairs": int(revisits.shape[0]),
+        "revisit_queries": sorted({int(i) for i in revisits[:, 0]}),
+        "min_inliers": REVISIT_MIN_INLIERS,
+        "by_filter_length": {k: _round(v) for k, v in by_length.items()},
+        "kappa_with_revisits_known": round(known.likelihood_exponent, 4),
+        "kappa_as_shipped": round(float(cal["likelihood_exponent"]), 4),
+        "rtabmap_at_that_kappa_not_selected": {
+            f"filter_{length}": {k: v for k, v in _closures_fabmap(
+                vocab, rtab_words, rtab_truth, replace(base, sequence_length=length)).items()
+                if k in ("recall_at_threshold", "precision_at_threshold",
+                         "swept_recall_at_100_precision")}
+            for length in (1, FILTER_LENGTH)},
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
 
 
 def _tum_verified(vocab, paths: list[Path], descs: list[np.ndarray], calib: Path) -> dict:
