@@ -148,3 +148,28 @@ def test_new_config_options_are_validated() -> None:
                     ({"decision": "x"}, "decision"), ({"sequence_length": 0}, "sequence")):
         with pytest.raises(ConfigError, match=msg):
             FabMapConfig(**kw)
+
+
+def test_calibration_with_a_known_revisit_does_not_count_it_as_new() -> None:
+    """A route that returns to its start (as indoor_train's office_d435 does): frames 100-119
+    re-observe the scene elements of frames 0-19. Without labels the calibration asks those
+    queries "new place?" while the map holds their revisit, which penalises confidence;
+    with the revisit known (`same_place`) kappa is larger (measured: 0.08 -> 1.0 here, and on
+    office_d435 0.0885 -> 0.106) and the detector model, from consecutive pairs only, stays."""
+    rng = np.random.default_rng(5)
+    z, _ = _route(rng, 100, 400, pd=0.6, pf=0.01, drift=4)
+    # The return sees 90 % of what the start saw, plus the detector's false positives.
+    back = (z[:20] & (rng.random((20, 400)) < 0.9)) | (rng.random((20, 400)) < 0.01)
+    z = np.vstack([z, back])
+    occ = sp.csr_matrix(z)
+    tree = learn_chow_liu(z)
+    plain = calibrate(tree, occ, [120])
+    revisit = np.array([(100 + k, j) for k in range(20) for j in range(max(k - 2, 0), k + 3)])
+    known = calibrate(tree, occ, [120], same_place=revisit)
+    assert known.gap == plain.gap and known.p_detect == plain.p_detect
+    assert known.likelihood_exponent >= 2 * plain.likelihood_exponent
+    assert known.log_loss < 0.8 * plain.log_loss
+    # An empty list is no labels at all.
+    assert calibrate(tree, occ, [120], same_place=np.zeros((0, 2))) == plain
+    with pytest.raises(VocabularyError, match=r"same_place indices must lie in \[0, 120\)"):
+        calibrate(tree, occ, [120], same_place=np.array([[0, 120]]))
