@@ -95,7 +95,8 @@ class FabMapConfig:
             whose keyframes are a sequence, uses 3 (chosen on the town with the earlier
             place-index filter). With the route filter the towns (benchmarks/fabmap.py,
             2 x 300 and 2 x 600) select L = 2 of {2, 3, 5, 7, 10, 15} and prefer L = 1 to
-            all of them (`benchmarks/fabmap_real.FILTER_PROVENANCE`).
+            all of them, and so does the revisit in indoor_train (office_d435: 0.154 at
+            L = 1, 0 at every L > 1; `benchmarks/fabmap_real.FILTER_PROVENANCE`).
     """
 
     p_detect: float = 0.39

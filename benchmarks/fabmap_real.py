@@ -13,6 +13,11 @@ each folder one training sequence, so FAB-MAP's calibration comes from there. Th
   beside it the baseline, single images and with its 10-frame sequence filter.
   "missed_revisits" lists the revisits not accepted correctly (query, candidate, posterior,
   words): the diagnosis of the recall at the threshold.
+- indoor_train_revisit: the training data's own revisit (office_d435 comes back to its first
+  frames; truth from fundamental-matrix inliers, `REVISIT_MIN_INLIERS`): FAB-MAP over it at
+  every filter length of the towns' grid (what real training data select, beside the towns:
+  "provenance"), and kappa calibrated with that revisit known, with the corridor at that
+  kappa (for comparison: not the default).
 - TUM fr2/desk: `fabslam places --verify` (calib.yaml beside the frames): every match FAB-MAP
   accepts is verified, a refuted one founds a new place; the target is exactly 10-1 and 6-5
   accepted and verified (verified: the same place, `Verification.same_place`: 6-5 is a desk
@@ -60,6 +65,20 @@ _TUM_TRUE = {(9, 0), (5, 4)}
 # 10 0.723 / 0.722 (0.722), 15 0.691 / 0.540; no filter (L=1) 0.883 / 0.833 beats all of them,
 # so the towns do not ask for the filter at all; L = 2 is the best filter they select. (Before:
 # 3, chosen on 2 x 300 of {1, 3, 5} with the place-index filter.) The corridor was not used.
+# Real training data too (issue 10, places13): indoor_train's office_d435 comes back to its
+# start (`_indoor_revisit`: 13 revisit queries by geometry, window = the calibration's repeat
+# gap, 42 frames). There every filter length of the grid accepts nothing (recall at the
+# default threshold 0.0, swept 0.0) against 0.154 (2 of 13, at 100 % precision) without the
+# filter: its first pass founds places on its sparsest frames (38-40, ~100 words against a
+# median of 276), which draw 0.5-0.85 of the posterior of the 99 queries after them, and a
+# filter along the route carries that pull on. Joint criterion (the mean of the two towns and
+# office_d435): L = 1 0.623, L = 2 0.518, every longer L lower; the selection stands (L = 2 is
+# the best filter, no filter better still). The threshold: the towns keep 100 % precision
+# only from 0.997 (5k words) / 0.9999 (10k) up, office_d435 above 0.852 (its highest wrong
+# best place, 116 -> 39; its 100 %-precision recall 0.154 is reached at 0.921), the corridor
+# would need 0.821 or less (58 -> 16 at 0.853, 60 -> 21 at 0.821): the training data ask for
+# a higher threshold, not a lower one, so 0.9 stays (office_d435 alone, at just above 0.852,
+# would take 58 by 0.001: chance, and the towns refuse it).
 FILTER_LENGTH = 2
 # The lengths the towns were measured at (and the training revisit, `_indoor_revisit`).
 FILTER_GRID = (2, 3, 5, 7, 10, 15)
@@ -74,6 +93,23 @@ FILTER_PROVENANCE = {
                                 "15": [0.691, 0.540]},
     "selected": 2,
     "note": "the towns prefer no filter (L = 1) to every L > 1",
+    "indoor_train_revisit": {
+        "sequence": "indoor_train/office_d435, frames 167-175, 192-193 (and 150, 164) return "
+                    "to frames 0-20: 166 pairs with >= 60 fundamental-matrix inliers "
+                    "(benchmarks/fabmap_real._indoor_revisit, REVISIT_MIN_INLIERS)",
+        "recall_at_100_precision_by_L": {"1 (off)": 0.154, "2": 0.0, "3": 0.0, "5": 0.0,
+                                         "7": 0.0, "10": 0.0, "15": 0.0},
+        "joint_mean_towns_and_office": {"1 (off)": 0.623, "2": 0.518, "3": 0.379,
+                                        "5": 0.370, "7": 0.443, "10": 0.482, "15": 0.410},
+        "selects": "L = 1 (no filter) like the towns; best filter still 2",
+        "threshold_at_100_precision": {"town_2x300_5k": 0.997, "town_2x300_10k": 0.9999,
+                                       "office_d435": "above 0.852 (0.921 swept)"},
+        "threshold": "0.9 stays: the training data ask for a higher one, not a lower one",
+    },
+    "kappa_with_revisit_known": "0.106 (calibrate(same_place=office_d435's revisit); "
+                                "shipped 0.0885 takes the revisit for new places); not the "
+                                "default: `vocab train` has no geometric labels, and the "
+                                "single-image model is unchanged on the corridor (0.886)",
     "calibration": "p_detect, p_false, kappa: learned on the vocabulary's training "
                    "sequences (indoor_train for the real images), appearance.calibration",
     "decision_neighbourhood": "motion_spread 2 (chosen on the town before issue 10); a wider "
