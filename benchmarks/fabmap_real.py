@@ -74,11 +74,12 @@ _TUM_TRUE = {(9, 0), (5, 4)}
 # filter along the route carries that pull on. Joint criterion (the mean of the two towns and
 # office_d435): L = 1 0.623, L = 2 0.518, every longer L lower; the selection stands (L = 2 is
 # the best filter, no filter better still). The threshold: the towns keep 100 % precision
-# only from 0.997 (5k words) / 0.9999 (10k) up, office_d435 above 0.852 (its highest wrong
-# best place, 116 -> 39; its 100 %-precision recall 0.154 is reached at 0.921), the corridor
-# would need 0.821 or less (58 -> 16 at 0.853, 60 -> 21 at 0.821): the training data ask for
-# a higher threshold, not a lower one, so 0.9 stays (office_d435 alone, at just above 0.852,
-# would take 58 by 0.001: chance, and the towns refuse it).
+# only from 0.997 / 0.9999 up (2 x 300, 5k / 10k words; 2 x 600: 0.9999 / 0.9999999),
+# office_d435 above 0.852 (its highest wrong best place, 116 -> 39; its 100 %-precision
+# recall 0.154 is reached at 0.921), the corridor would need 0.821 or less (58 -> 16 at
+# 0.853, 60 -> 21 at 0.821): the training data ask for a higher threshold, not a lower one,
+# so 0.9 stays (office_d435 alone, at just above 0.852, would take 58 by 0.001: chance, and
+# the towns refuse it).
 FILTER_LENGTH = 2
 # The lengths the towns were measured at (and the training revisit, `_indoor_revisit`).
 FILTER_GRID = (2, 3, 5, 7, 10, 15)
@@ -103,6 +104,7 @@ FILTER_PROVENANCE = {
                                         "5": 0.370, "7": 0.443, "10": 0.482, "15": 0.410},
         "selects": "L = 1 (no filter) like the towns; best filter still 2",
         "threshold_at_100_precision": {"town_2x300_5k": 0.997, "town_2x300_10k": 0.9999,
+                                       "town_2x600_5k": 0.9999, "town_2x600_10k": 0.9999999,
                                        "office_d435": "above 0.852 (0.921 swept)"},
         "threshold": "0.9 stays: the training data ask for a higher one, not a lower one",
     },
