@@ -227,6 +227,10 @@ class Sequence:
         notes: assumptions the reader made (e.g. "times.txt absent: assumed 10 Hz").
         rectify_left, rectify_right: optional per-image transforms applied after loading
             (EuRoC rectification maps); identity when None.
+        left_stack, right_stack: optional (N, H, W) uint8 arrays (memory-mapped
+            `sequences.stacks` files) holding the decoded images of `left_paths` and
+            `right_paths`: a frame is then a copy of its row instead of a decode of its file
+            (the paths stay the recording's identity, e.g. `sequence_fingerprint`).
     """
 
     name: str
@@ -240,6 +244,8 @@ class Sequence:
     notes: tuple[str, ...] = ()
     rectify_left: ImageTransform | None = field(default=None, compare=False)
     rectify_right: ImageTransform | None = field(default=None, compare=False)
+    left_stack: np.ndarray | None = field(default=None, compare=False, repr=False)
+    right_stack: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         n = len(self.left_paths)
@@ -259,6 +265,17 @@ class Sequence:
             raise DatasetError(
                 f"{self.root}: ground truth has {self.ground_truth.shape[0]} poses for {n} frames"
             )
+        cam = self.intrinsics
+        for side, stack in (("left", self.left_stack), ("right", self.right_stack)):
+            if stack is None:
+                continue
+            if side == "right" and self.right_paths is None:
+                raise DatasetError(f"{self.root}: a right image stack but no right images")
+            if stack.dtype != np.uint8 or stack.shape != (n, cam.height, cam.width):
+                raise DatasetError(
+                    f"{self.root}: {side} image stack is {stack.dtype} {stack.shape}, expected "
+                    f"uint8 {(n, cam.height, cam.width)}"
+                )
 
     @property
     def is_stereo(self) -> bool:
@@ -281,10 +298,15 @@ class Sequence:
             left_paths=self.left_paths[:n],
             right_paths=None if self.right_paths is None else self.right_paths[:n],
             ground_truth=None if self.ground_truth is None else self.ground_truth[:n],
+            left_stack=None if self.left_stack is None else self.left_stack[:n],
+            right_stack=None if self.right_stack is None else self.right_stack[:n],
         )
 
-    def _load(self, path: Path, transform: ImageTransform | None) -> np.ndarray:
-        img = load_gray(path)
+    def _load(self, path: Path, transform: ImageTransform | None,
+              stack: np.ndarray | None = None, i: int = 0) -> np.ndarray:
+        # a stack's row is the file's decoded image (checked in `__post_init__`); copied out
+        # of the memory map, so the frame owns its pixels as a decoded one does
+        img = load_gray(path) if stack is None else np.array(stack[i])
         if transform is not None:
             try:
                 img = transform(img)
@@ -302,10 +324,10 @@ class Sequence:
         if not -len(self) <= i < len(self):
             raise IndexError(i)
         i %= len(self)
-        left = self._load(self.left_paths[i], self.rectify_left)
+        left = self._load(self.left_paths[i], self.rectify_left, self.left_stack, i)
         right = None
         if self.right_paths is not None:
-            right = self._load(self.right_paths[i], self.rectify_right)
+            right = self._load(self.right_paths[i], self.rectify_right, self.right_stack, i)
             if right.shape != left.shape:
                 raise DatasetError(
                     f"{self.right_paths[i]}: right image {right.shape[::-1]} differs from left "

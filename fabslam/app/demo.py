@@ -75,6 +75,7 @@ from fabslam.core.jsonutil import dumps
 from fabslam.core.progress import Progress, ProgressFactory
 from sequences import open_sequence
 from sequences.base import Sequence
+from sequences.stacks import open_with_stacks
 from sequences.synthetic.config import FORMAT_VERSION
 from sequences.synthetic.generate import (
     TownConfig,
@@ -96,10 +97,13 @@ VOCABULARY_WORDS = 5000
 def demo_town(seed: int = 0, n_sessions: int = 2, n_frames: int = 600,
               width: int | None = None, height: int | None = None) -> TownConfig:
     """The town `fabslam demo` drives through: the generator's defaults without depth images
-    (nothing in the demo reads them; their PNGs were a tenth of the render time), optionally
-    smaller images (for quick checks; the default size is the one the figures are quoted at).
+    (nothing in the demo reads them; their PNGs were a tenth of the render time), with image
+    stacks (`TownConfig.frame_stacks`: the sessions read raw memory-mapped images instead of
+    decoding PNGs, 3.5 s of a warm session's 31 s CPU), optionally smaller images (for quick
+    checks; the default size is the one the figures are quoted at).
     """
-    base = TownConfig(seed=seed, n_sessions=n_sessions, n_frames=n_frames, write_depth=False)
+    base = TownConfig(seed=seed, n_sessions=n_sessions, n_frames=n_frames, write_depth=False,
+                      frame_stacks=True)
     return replace(base, width=base.width if width is None else width,
                    height=base.height if height is None else height)
 
@@ -295,7 +299,9 @@ def run_demo(
         camera = None
         seq_dirs = sorted((town_dir / "sequences").iterdir())
         report["session_workers"] = session_workers(workers)
-        runs = iter_sessions(seq_dirs, config, vocab, progress, report["session_workers"])
+        # the same images as the PNGs, from the town's image stacks (checked against them)
+        runs = iter_sessions(seq_dirs, config, vocab, progress, report["session_workers"],
+                             open_with_stacks)
         # session 0's outputs are written while the other sessions' workers still run
         with closing(runs):
             for seq_dir, result in zip(seq_dirs, runs, strict=True):

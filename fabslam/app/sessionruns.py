@@ -9,7 +9,7 @@ import multiprocessing
 import os
 import re
 import time
-from collections.abc import Generator
+from collections.abc import Callable, Generator
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -19,6 +19,12 @@ from appearance.vocabulary import Vocabulary
 from fabslam.app.pipeline import RunConfig, RunResult, process_sequence
 from fabslam.core.progress import Progress, ProgressFactory, no_progress
 from sequences import open_sequence
+from sequences.base import Sequence
+
+# How a session's folder becomes a sequence: `open_sequence`, or any module-level function
+# (it is pickled for the worker processes) giving the same images, e.g.
+# `sequences.stacks.open_with_stacks`.
+SequenceOpener = Callable[[Path], Sequence]
 
 
 def session_workers(workers: int) -> int:
@@ -85,30 +91,33 @@ def idle_cores_between(before: str, after: str) -> float | None:
     return cores * (idle1 - idle0) / (total1 - total0)
 
 
-def _run_session_process(seq_dir: Path, config: RunConfig, vocab: Vocabulary) -> RunResult:
+def _run_session_process(seq_dir: Path, config: RunConfig, vocab: Vocabulary,
+                         open_seq: SequenceOpener = open_sequence) -> RunResult:
     """One session's `fabslam run` in a worker process (module level: it is pickled)."""
     cv2.setNumThreads(1)
-    return _run_session(seq_dir, config, vocab, no_progress)
+    return _run_session(seq_dir, config, vocab, no_progress, open_seq)
 
 
 def _run_session(seq_dir: Path, config: RunConfig, vocab: Vocabulary,
-                 progress: Progress) -> RunResult:
+                 progress: Progress, open_seq: SequenceOpener = open_sequence) -> RunResult:
     # OpenCV's RANSAC (the VO's PnP) draws from a per-thread global RNG; reset to its initial
     # state (seed 0 means that), every session's result is the one of `fabslam run` on it
     # alone, whichever process runs it and whatever ran before.
     cv2.setRNGSeed(0)
-    return process_sequence(open_sequence(seq_dir), config, vocab, progress)
+    return process_sequence(open_seq(seq_dir), config, vocab, progress)
 
 
 def run_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
-                 progress: ProgressFactory, workers: int = 2) -> list[RunResult]:
+                 progress: ProgressFactory, workers: int = 2,
+                 open_seq: SequenceOpener = open_sequence) -> list[RunResult]:
     """`process_sequence` of every session, `workers` at a time, results in order
     (`iter_sessions`, collected)."""
-    return list(iter_sessions(seq_dirs, config, vocab, progress, workers))
+    return list(iter_sessions(seq_dirs, config, vocab, progress, workers, open_seq))
 
 
 def iter_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
-                  progress: ProgressFactory, workers: int = 2) -> Generator[RunResult]:
+                  progress: ProgressFactory, workers: int = 2,
+                  open_seq: SequenceOpener = open_sequence) -> Generator[RunResult]:
     """`process_sequence` of every session, `workers` at a time, yielded in order.
 
     Sessions are independent until the map joins them, so they run in parallel: this process
@@ -118,7 +127,7 @@ def iter_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
     workers still run. Each result is the one a sequential run gives: the runs are seeded
     and depend on nothing else. (Spawned workers import the caller's main module again: a
     script calling this with workers > 1 needs the usual ``if __name__ == "__main__":``
-    guard.)
+    guard.) `open_seq` opens each session's folder (`SequenceOpener`).
     """
     if workers <= 1 or len(seq_dirs) <= 1:
         # One OpenCV thread for the whole run, as in the parallel case (the frontend sets it
@@ -130,7 +139,7 @@ def iter_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
         cv2.setNumThreads(1)
         try:
             for d in seq_dirs:
-                yield _run_session(d, config, vocab, progress(f"session {d.name}"))
+                yield _run_session(d, config, vocab, progress(f"session {d.name}"), open_seq)
         finally:
             cv2.setNumThreads(threads)
         return
@@ -138,14 +147,15 @@ def iter_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
     with ProcessPoolExecutor(max_workers=workers - 1, mp_context=ctx) as pool:
         # BLAS keeps its default threads in the workers too: a single-threaded BLAS sums in
         # another order, and the runs would no longer equal sequential ones bit for bit
-        futures = {k: pool.submit(_run_session_process, d, config, vocab)
+        futures = {k: pool.submit(_run_session_process, d, config, vocab, open_seq)
                    for k, d in enumerate(seq_dirs) if k % workers}
         threads = cv2.getNumThreads()
         cv2.setNumThreads(1)  # as in the workers: one session per core
         try:
             for k, d in enumerate(seq_dirs):
                 if k % workers == 0:
-                    yield _run_session(d, config, vocab, progress(f"session {d.name}"))
+                    yield _run_session(d, config, vocab, progress(f"session {d.name}"),
+                                       open_seq)
                 else:
                     bar = progress(f"session {d.name} (in parallel)")
                     bar(0, 1)
@@ -160,4 +170,4 @@ def iter_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
             cv2.setNumThreads(threads)
 
 
-__all__ = ["iter_sessions", "run_sessions", "session_workers"]
+__all__ = ["SequenceOpener", "iter_sessions", "run_sessions", "session_workers"]

@@ -60,6 +60,10 @@ class TownConfig:
             frame at 10 Hz) between guard rails, with open sky and far scenery
             (`sequences.synthetic.highway`); the grid, vehicle and facade settings are then
             unused. "town" leaves synth.json and the cache key exactly as without the option.
+        frame_stacks: also write each camera's images as one raw (N, H, W) uint8 stack
+            beside its PNG folder (``sequences/NN/image_0.npy``, `sequences.stacks`), read
+            memory-mapped instead of decoding PNGs (the demo's cached town); off (the
+            default) leaves the town and its files exactly as without the option.
     """
 
     seed: int = 0
@@ -87,6 +91,7 @@ class TownConfig:
     write_depth: bool = True
     objects_per_class: int = 0
     drive: Literal["town", "fast"] = "town"
+    frame_stacks: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "speed_range_mps", tuple(float(v) for v in self.speed_range_mps))
@@ -176,6 +181,8 @@ class TownConfig:
         if self.drive == "town":
             # likewise: the towns written before the fast drive keep their synth.json and key
             del out["drive"]
+        if not self.frame_stacks:
+            del out["frame_stacks"]  # likewise
         for k, v in out.items():
             if isinstance(v, tuple):
                 out[k] = list(v)

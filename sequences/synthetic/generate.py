@@ -60,6 +60,7 @@ from fabslam.core.geometry import relative
 from fabslam.core.gnss import enu_pipeline
 from fabslam.core.poses_io import write_kitti_poses
 from fabslam.core.progress import Progress, no_progress
+from sequences.stacks import CAMERA_FOLDERS, create_stack, stack_path
 from sequences.synthetic.config import FORMAT_VERSION, TownConfig
 from sequences.synthetic.gps import (
     random_T_enu_town,
@@ -295,7 +296,12 @@ def generate_town(
         done = 0
         for plan in plans:
             _write_session_files(tmp, plan, camera, config)
-            done = _render_session(tmp, town, plan, camera, config, workers, report, done, total)
+            stacks = _session_stacks(tmp, plan, camera, config)
+            done = _render_session(tmp, town, plan, camera, config, workers, report, done, total,
+                                   stacks)
+            for stack in stacks:
+                stack.flush()
+            del stacks
         objects = _write_objects(tmp, town, plans, camera, config) if town.objects else None
         gps_truth = _write_gps(tmp, plans, config)
         places = _write_places(tmp, plans)
@@ -340,8 +346,18 @@ def depth_to_png(depth_m: np.ndarray) -> np.ndarray:
     return np.where((q > 0) & (q <= 65535), q, 0).astype(np.uint16)
 
 
+def _session_stacks(root: Path, plan: SessionPlan, camera: StereoCamera,
+                    config: TownConfig) -> list[np.memmap]:
+    """The session's cam0 and cam1 image stacks to fill (`config.frame_stacks`), else none."""
+    if not config.frame_stacks:
+        return []
+    seq = root / "sequences" / plan.name
+    return [create_stack(stack_path(seq, folder), len(plan.t), camera.left.height,
+                         camera.left.width) for folder in CAMERA_FOLDERS]
+
+
 def _render_frame(root: Path, town: Town, plan: SessionPlan, camera: StereoCamera,
-                  config: TownConfig, k: int) -> None:
+                  config: TownConfig, k: int, stacks: Sequence[np.ndarray] = ()) -> None:
     rng = _rng(config, 0x401E, plan.index, k)
     left, right, depth = render_stereo(town, plan.T_town_cam0[k], camera, plan.conditions,
                                        t=float(plan.t[k]), rng=rng)
@@ -349,6 +365,8 @@ def _render_frame(root: Path, town: Town, plan: SessionPlan, camera: StereoCamer
     _imwrite(seq / "image_0" / f"{k:06d}.png", left)
     assert right is not None  # render_stereo renders both images unless told not to
     _imwrite(seq / "image_1" / f"{k:06d}.png", right)
+    for stack, img in zip(stacks, (left, right), strict=False):
+        stack[k] = img
     if config.write_depth:
         _imwrite(root / "depth" / plan.name / f"{k:06d}.png", depth_to_png(depth),
                  _DEPTH_PNG)
@@ -397,10 +415,10 @@ def _in_order(frames: Sequence[int], fn: Callable[[int], _T], workers: int) -> G
 
 def _render_session(
     root: Path, town: Town, plan: SessionPlan, camera: StereoCamera, config: TownConfig,
-    workers: int, report: Progress, done: int, total: int,
+    workers: int, report: Progress, done: int, total: int, stacks: Sequence[np.ndarray] = (),
 ) -> int:
     def one(k: int) -> None:
-        _render_frame(root, town, plan, camera, config, k)
+        _render_frame(root, town, plan, camera, config, k, stacks)
 
     # closing(): an exception in `report` stops the threads before the caller cleans up
     with closing(_in_order(range(len(plan.t)), one, workers)) as frames:
