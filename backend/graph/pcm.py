@@ -42,6 +42,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from backend.graph.chi2 import chi2_ppf
 from backend.graph.posegraph import (
     PoseGraph,
     odometry_poses,
@@ -180,8 +181,6 @@ def pcm_filter(graph: PoseGraph, config: PcmConfig | None = None) -> PcmResult:
     Returns:
         Which loops form the maximum consistent set, and which could not be verified.
     """
-    from scipy.stats import chi2
-
     config = config or PcmConfig()
     dim = graph.dim
     d = tangent_dim(dim)
@@ -203,9 +202,7 @@ def pcm_filter(graph: PoseGraph, config: PcmConfig | None = None) -> PcmResult:
         d2 = _cycle_mahalanobis(
             dim, P, cum, position, a[u], b[u], a[v], b[v], Z[u], Z[v], Sigma[u], Sigma[v]
         )
-        from scipy.stats import chi2  # here: scipy.stats costs ~0.5 s to import
-
-        consistent = d2 <= chi2.ppf(config.confidence, d)
+        consistent = d2 <= chi2_ppf(config.confidence, d)
     n = len(loops)
     good = pairs[consistent] if n_checked else np.zeros((0, 2), dtype=np.int64)
     conflicts = pairs[~consistent] if n_checked else np.zeros((0, 2), dtype=np.int64)
@@ -462,8 +459,6 @@ def pcm_max_clique(
         (M,) accepted edges (all non-loops and the clique's loops), and the number of pairs
         tested.
     """
-    from scipy.stats import chi2
-
     dim = graph.dim
     d = tangent_dim(dim)
     loops = np.flatnonzero(graph.kind_mask("loop"))
@@ -481,7 +476,7 @@ def pcm_max_clique(
         d2 = _cycle_mahalanobis(
             dim, P, cum, position, a[u], b[u], a[v], b[v], Z[u], Z[v], Sigma[u], Sigma[v]
         )
-        ok.append(d2 <= chi2.ppf(confidence, d))
+        ok.append(d2 <= chi2_ppf(confidence, d))
     consistent = np.concatenate(ok)
     support = np.bincount(pairs[consistent].ravel(), minlength=n) if len(pairs) else np.zeros(n)
     keep = _max_independent_set(np.ones(n, dtype=bool), pairs[~consistent], support, 20)

@@ -34,6 +34,7 @@ from typing import cast
 
 import numpy as np
 
+from backend.graph.chi2 import chi2_ppf
 from backend.graph.posegraph import (
     EDGE_KINDS,
     MAX_SESSIONS,
@@ -363,15 +364,13 @@ def optimize_sim3(graph: SimPoseGraph, config: SimOptimizeConfig | None = None
     Raises:
         GraphError: an empty graph, or LM makes the cost non-finite.
     """
-    from scipy.stats import chi2
-
     from backend.graph.gtsam_convert import sim3_factor_graph, sim3_optimize
 
     cfg = config or SimOptimizeConfig()
     if graph.n_vertices == 0:
         raise GraphError("optimize_sim3: the graph has no vertices")
     t0 = time.perf_counter()
-    limit = float(chi2.ppf(cfg.loop_confidence, SIM3_DIM))
+    limit = chi2_ppf(cfg.loop_confidence, SIM3_DIM)
 
     def solve(g: SimPoseGraph) -> tuple[SimPoseGraph, float, int]:
         S, err, iters = sim3_optimize(g, sim3_factor_graph(g), cfg.max_iters,

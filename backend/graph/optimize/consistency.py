@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from backend.graph.chi2 import chi2_isf, chi2_median
 from backend.graph.optimize.records import OptimizeConfig
 from backend.graph.posegraph import PoseGraph, edge_costs, tangent_dim
 
@@ -43,16 +44,12 @@ def loop_threshold(graph: PoseGraph, confidence: float) -> float:
     on a graph without wrong loops all true loops pass together with probability `confidence`
     whatever the number of loops. The chi2 is that of the loop's own information: no number
     here depends on one graph's noise scale."""
-    from scipy.stats import chi2
-
     n_loops = max(int(graph.kind_mask("loop").sum()), 1)
-    return float(chi2.isf((1.0 - confidence) / n_loops, tangent_dim(graph.dim)))
+    return chi2_isf((1.0 - confidence) / n_loops, tangent_dim(graph.dim))
 
 
 def _gaussian_spread(graph: PoseGraph, config: OptimizeConfig) -> float:
     """How far above the median of L chi2(d) values the largest stays with probability
     `residual_confidence`: the family-wise quantile over the median (13.3 for 785 loops in 2-D)."""
-    from scipy.stats import chi2
-
     d = tangent_dim(graph.dim)
-    return loop_threshold(graph, config.pcm.residual_confidence) / float(chi2.median(d))
+    return loop_threshold(graph, config.pcm.residual_confidence) / chi2_median(d)

@@ -10,6 +10,7 @@ import math
 import gtsam
 import numpy as np
 
+from backend.graph.chi2 import chi2_median
 from backend.graph.gtsam_convert import (
     FactorIndex,
     build_factor_graph,
@@ -206,12 +207,10 @@ def _p_scale(graph: PoseGraph, c2: np.ndarray, verified: np.ndarray) -> float:
     innovation test with it. The median breaks down only when wrong loops are half of the
     verified ones, and the cap makes that harmless (the stated model is used). 1 with fewer
     than MIN_SCALE_LOOPS verified loops (MIT has none)."""
-    from scipy.stats import chi2
-
     c = c2[verified & graph.kind_mask("loop")]
     if len(c) < MIN_SCALE_LOOPS:
         return 1.0
-    return float(min(1.0, np.median(c) / chi2.median(tangent_dim(graph.dim))))
+    return float(min(1.0, np.median(c) / chi2_median(tangent_dim(graph.dim))))
 
 
 def _robust_start(graph: PoseGraph) -> gtsam.Values:
