@@ -37,6 +37,7 @@ from backend.maps.storage import (
     load_map,
     read_map_meta,
     save_map,
+    save_session_file,
     update_map,
 )
 
@@ -58,6 +59,7 @@ __all__ = [
     "same_calibration",
     "same_recording",
     "save_map",
+    "save_session_file",
     "sequence_fingerprint",
     "session_components",
     "update_map",

@@ -182,6 +182,25 @@ def _savez(path: Path, arrays: dict[str, Any]) -> None:
                 np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
 
 
+def save_session_file(path: str | os.PathLike[str], session: Session) -> Path:
+    """One session's file exactly as `save_map` writes it (its sessions/NN.npz), for a later
+    `save_map(..., unchanged={index: path})` to link instead of compressing it again: a caller
+    that has a session well before its map (the demo, while the other sessions still run)
+    pays the compression then (a demo session's 1.0-1.4 s of CPU).
+
+    Returns:
+        `path` (written under a temporary name and renamed when complete).
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    try:
+        _savez(tmp, _session_arrays(session))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
 def save_map(
     path: str | os.PathLike[str], smap: SessionMap, force: bool = False,
     unchanged: dict[int, Path] | None = None,
@@ -592,5 +611,6 @@ __all__ = [
     "load_map",
     "read_map_meta",
     "save_map",
+    "save_session_file",
     "update_map",
 ]

@@ -9,8 +9,9 @@ folder without one, when their settings match; everything after them runs every 
    images are rendered, in memory; made in a thread beside the town's rendering when both
    are to be made;
 3. every session through `fabslam run` (VO, FAB-MAP, verification, PCM-robust optimisation),
-   in parallel processes when a core is free; session 0's outputs are written while the
-   others still run;
+   in parallel processes when a core is free, each reading the town's image stacks
+   (`sequences.stacks`: the PNGs' pixels without decoding them) and writing its own run
+   folder and figures in the process that ran it;
 4. all sessions into one multi-session map, exported in the common frame (the first
    session's part is its run's graph and loops, `map_from_run`: the map's first addition
    would search the same loops again);
@@ -54,7 +55,7 @@ from appearance.vocabulary import (
     train_vocabulary,
 )
 from backend.evaluation.plots import plot_precision_recall
-from backend.maps.sessions import save_map
+from backend.maps.sessions import save_map, save_session_file
 from fabslam.app.demofigures import (
     CLOSURE_TOL_DEG,
     CLOSURE_TOL_M,
@@ -67,7 +68,12 @@ from fabslam.app.demofigures import (
 from fabslam.app.export import write_export
 from fabslam.app.multisession import join_sessions, map_from_run, session_from_frontend
 from fabslam.app.pipeline import RunConfig, RunResult, write_run
-from fabslam.app.sessionruns import iter_sessions, run_sessions, session_workers
+from fabslam.app.sessionruns import (
+    iter_session_outputs,
+    iter_sessions,
+    run_sessions,
+    session_workers,
+)
 from fabslam.core.atomic import atomic_directory, check_output_dir, write_text_atomic
 from fabslam.core.camera import StereoCamera
 from fabslam.core.errors import FabslamError, MapError
@@ -299,17 +305,18 @@ def run_demo(
         camera = None
         seq_dirs = sorted((town_dir / "sequences").iterdir())
         report["session_workers"] = session_workers(workers)
-        # the same images as the PNGs, from the town's image stacks (checked against them)
-        runs = iter_sessions(seq_dirs, config, vocab, progress, report["session_workers"],
-                             open_with_stacks)
-        # session 0's outputs are written while the other sessions' workers still run
+        (tmp / "sessions").mkdir()
+        # The same images as the PNGs, from the town's image stacks (checked against them).
+        # Each session's run folder and figures are made by the process that ran it, in
+        # parallel (after the last runs, the second session's 2.3 s of CPU were serial).
+        outputs = SessionOutputs(tmp / "sessions", town_dir)
+        runs = iter_session_outputs(seq_dirs, config, vocab, progress,
+                                    report["session_workers"], open_with_stacks, outputs)
         with closing(runs):
-            for seq_dir, result in zip(seq_dirs, runs, strict=True):
+            for seq_dir, (result, summary) in zip(seq_dirs, runs, strict=True):
                 seq = open_sequence(seq_dir)
                 camera = seq.camera
-                write_run(tmp / "sessions" / seq_dir.name, seq, result)
-                report["sessions"].append(_session_summary(seq, result, town_dir,
-                                                           seq_dir.name))
+                report["sessions"].append(summary)
                 sessions.append(session_from_frontend(seq, result.vo, result.descriptors,
                                                       result.words))
                 results.append(result)
@@ -324,10 +331,12 @@ def run_demo(
         place_trace: list = list(results[0].place_trace)
         if len(sessions) > 1:
             smap, _ = join_sessions(smap, sessions[1:], camera, vocab, config, place_trace)
-        # the map's zip files (zlib, which releases the GIL) are written beside the export
-        # and the evaluation (3.5 of the map step's 11 s CPU, profiled)
+        # The map's zip files (zlib, which releases the GIL) are written beside the export
+        # and the evaluation (3.5 of the map step's 11 s CPU, profiled); its sessions' files
+        # were compressed where the sessions ran and are linked.
+        files = {k: outputs.map_file(d) for k, d in enumerate(seq_dirs)}
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="save-map") as side:
-            saved = side.submit(save_map, tmp / "map", smap)
+            saved = side.submit(save_map, tmp / "map", smap, unchanged=files)
             exported = write_export(smap, tmp / "export").as_dict()
             report["map"] = {"components": exported["components"],
                              "closures": exported["closures"],
@@ -344,6 +353,8 @@ def run_demo(
                 report["skipped"].append("place recognition PR: no places/truth.npy in the "
                                          "town")
             saved.result()
+        for f in files.values():
+            f.unlink()
         t_map, c_map = time.perf_counter(), _cpu_s()
         report["timings_s"] = {"data": t_data - t0, "vocabulary": t_vocab - t_data,
                                "runs": t_runs - t_vocab, "map": t_map - t_runs,
@@ -406,6 +417,33 @@ def _town_and_vocabulary(
         vocab = future.result()
         bar(1, 1)
     return town_dir, vocab, t_data, c_data
+
+
+@dataclass(frozen=True)
+class SessionOutputs:
+    """What the demo makes of each session's run where it ran (`iter_session_outputs`): its
+    `fabslam run` folder, sessions_dir/NN, its map session file (`map_file`, until the map
+    links it) and its report.json entry (`_session_summary`, returned). Picklable, for the
+    session worker processes.
+
+    Attributes:
+        sessions_dir: the folder of the run folders (the demo's sessions/).
+        town_dir: the town (its GPS logs).
+    """
+
+    sessions_dir: Path
+    town_dir: Path
+
+    def __call__(self, seq_dir: Path, seq: Sequence, result: RunResult) -> dict:
+        write_run(self.sessions_dir / seq_dir.name, seq, result)
+        # the session's map file, compressed here, in parallel (`save_map` links it later)
+        session = session_from_frontend(seq, result.vo, result.descriptors, result.words)
+        save_session_file(self.map_file(seq_dir), session)
+        return _session_summary(seq, result, self.town_dir, seq_dir.name)
+
+    def map_file(self, seq_dir: Path) -> Path:
+        """Where the session of `seq_dir` waits as a map session file."""
+        return self.sessions_dir / f".{seq_dir.name}.map-session.npz"
 
 
 def _session_summary(seq: Sequence, result: RunResult, town_dir: Path, name: str) -> dict:
@@ -481,6 +519,7 @@ __all__ = [
     "MAP_S_PER_FRAME",
     "RENDER_S_PER_FRAME",
     "RUN_S_PER_FRAME",
+    "SessionOutputs",
     "TRAIN_FRAMES",
     "TRAIN_SEED_OFFSET",
     "TRAIN_STRIDE",

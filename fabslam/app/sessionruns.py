@@ -11,7 +11,9 @@ import re
 import time
 from collections.abc import Callable, Generator
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import closing
 from pathlib import Path
+from typing import TypeVar
 
 import cv2
 
@@ -25,6 +27,12 @@ from sequences.base import Sequence
 # (it is pickled for the worker processes) giving the same images, e.g.
 # `sequences.stacks.open_with_stacks`.
 SequenceOpener = Callable[[Path], Sequence]
+
+_T = TypeVar("_T")
+# What is done with a session's result in the process that ran it, before it is handed back
+# (`iter_session_outputs`): finish(session folder, its sequence, its result) -> a picklable
+# value. A module-level function or a picklable object, like the opener.
+SessionFinish = Callable[[Path, Sequence, RunResult], _T]
 
 
 def session_workers(workers: int) -> int:
@@ -92,19 +100,26 @@ def idle_cores_between(before: str, after: str) -> float | None:
 
 
 def _run_session_process(seq_dir: Path, config: RunConfig, vocab: Vocabulary,
-                         open_seq: SequenceOpener = open_sequence) -> RunResult:
+                         open_seq: SequenceOpener, finish: SessionFinish[_T],
+                         ) -> tuple[RunResult, _T]:
     """One session's `fabslam run` in a worker process (module level: it is pickled)."""
     cv2.setNumThreads(1)
-    return _run_session(seq_dir, config, vocab, no_progress, open_seq)
+    return _run_session(seq_dir, config, vocab, no_progress, open_seq, finish)
 
 
-def _run_session(seq_dir: Path, config: RunConfig, vocab: Vocabulary,
-                 progress: Progress, open_seq: SequenceOpener = open_sequence) -> RunResult:
+def _run_session(seq_dir: Path, config: RunConfig, vocab: Vocabulary, progress: Progress,
+                 open_seq: SequenceOpener, finish: SessionFinish[_T]) -> tuple[RunResult, _T]:
     # OpenCV's RANSAC (the VO's PnP) draws from a per-thread global RNG; reset to its initial
     # state (seed 0 means that), every session's result is the one of `fabslam run` on it
     # alone, whichever process runs it and whatever ran before.
     cv2.setRNGSeed(0)
-    return process_sequence(open_seq(seq_dir), config, vocab, progress)
+    seq = open_seq(seq_dir)
+    result = process_sequence(seq, config, vocab, progress)
+    return result, finish(seq_dir, seq, result)
+
+
+def _nothing(seq_dir: Path, seq: Sequence, result: RunResult) -> None:
+    return None
 
 
 def run_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
@@ -118,7 +133,21 @@ def run_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
 def iter_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
                   progress: ProgressFactory, workers: int = 2,
                   open_seq: SequenceOpener = open_sequence) -> Generator[RunResult]:
-    """`process_sequence` of every session, `workers` at a time, yielded in order.
+    """`process_sequence` of every session, `workers` at a time, yielded in order
+    (`iter_session_outputs` with nothing done after each run)."""
+    with closing(iter_session_outputs(seq_dirs, config, vocab, progress, workers, open_seq,
+                                      _nothing)) as runs:
+        for result, _ in runs:
+            yield result
+
+
+def iter_session_outputs(
+    seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary, progress: ProgressFactory,
+    workers: int, open_seq: SequenceOpener, finish: SessionFinish[_T],
+) -> Generator[tuple[RunResult, _T]]:
+    """`process_sequence` of every session, `workers` at a time, each result with what
+    `finish` made of it in the process that ran it (e.g. its run folder written, its figures:
+    in parallel, not after all runs), yielded in order.
 
     Sessions are independent until the map joins them, so they run in parallel: this process
     takes sessions 0, workers, 2 workers, ... (with a progress bar each), fresh worker
@@ -139,7 +168,8 @@ def iter_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
         cv2.setNumThreads(1)
         try:
             for d in seq_dirs:
-                yield _run_session(d, config, vocab, progress(f"session {d.name}"), open_seq)
+                yield _run_session(d, config, vocab, progress(f"session {d.name}"), open_seq,
+                                   finish)
         finally:
             cv2.setNumThreads(threads)
         return
@@ -147,7 +177,7 @@ def iter_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
     with ProcessPoolExecutor(max_workers=workers - 1, mp_context=ctx) as pool:
         # BLAS keeps its default threads in the workers too: a single-threaded BLAS sums in
         # another order, and the runs would no longer equal sequential ones bit for bit
-        futures = {k: pool.submit(_run_session_process, d, config, vocab, open_seq)
+        futures = {k: pool.submit(_run_session_process, d, config, vocab, open_seq, finish)
                    for k, d in enumerate(seq_dirs) if k % workers}
         threads = cv2.getNumThreads()
         cv2.setNumThreads(1)  # as in the workers: one session per core
@@ -155,7 +185,7 @@ def iter_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
             for k, d in enumerate(seq_dirs):
                 if k % workers == 0:
                     yield _run_session(d, config, vocab, progress(f"session {d.name}"),
-                                       open_seq)
+                                       open_seq, finish)
                 else:
                     bar = progress(f"session {d.name} (in parallel)")
                     bar(0, 1)
@@ -170,4 +200,5 @@ def iter_sessions(seq_dirs: list[Path], config: RunConfig, vocab: Vocabulary,
             cv2.setNumThreads(threads)
 
 
-__all__ = ["SequenceOpener", "iter_sessions", "run_sessions", "session_workers"]
+__all__ = ["SequenceOpener", "SessionFinish", "iter_session_outputs", "iter_sessions",
+           "run_sessions", "session_workers"]
