@@ -223,11 +223,16 @@ def plan_demo(data_dir: Path, town: TownConfig, config: RunConfig,
 # beside the town (`_town_and_vocabulary`) adds its 17 s of CPU over both cores. Issue 18
 # took 7 % off the map step's CPU (the join, map write and export: 9.31 -> 8.66 s, base and
 # new code side by side in one run at load 25-35; the session runs unchanged, 1.004x).
+# demo19 scaled the runs and the map step by their CPU against main's in the same period
+# (warm demos side by side, load 28-45, report.json "cpu_s": runs 71.6 vs 80.5 s, 0.889x:
+# image stacks instead of PNG decoding, no scipy.stats import; map 8.3 vs 11.5 s, 0.718x:
+# the sessions' map files are compressed where the sessions ran): 0.028 -> 0.025 and
+# 0.0075 -> 0.0054.
 RENDER_S_PER_FRAME = 0.031
 VOCAB_S = 11.0
 VOCAB_BESIDE_TOWN_S = 8.5
-RUN_S_PER_FRAME = 0.028
-MAP_S_PER_FRAME = 0.0075
+RUN_S_PER_FRAME = 0.025
+MAP_S_PER_FRAME = 0.0054
 
 
 def expected_seconds(plan: DemoPlan, town: TownConfig) -> float:
