@@ -238,6 +238,12 @@ def test_cli_divergence_exits_1_and_writes_nothing(
             self._current = self._values
             return self._values
 
+        def iterate(self) -> None:  # the automatic start watches the first iteration
+            self._current = self._values
+
+        def values(self) -> gtsam.Values:
+            return self._current
+
         def error(self) -> float:
             return self._fg.error(self._current)
 

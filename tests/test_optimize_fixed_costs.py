@@ -17,14 +17,17 @@ from backend.graph.gtsam_convert import (
     component_roots,
     extract_poses,
     g2o_keys,
+    kernel,
     read_factors,
 )
-from backend.graph.optimize import OptimizeConfig, optimize
+from backend.graph.optimize import CAUCHY_K, OptimizeConfig, choose_start, optimize
 from backend.graph.optimize.consistency import inconsistent
+from backend.graph.optimize.lm import _first_iteration, _lm_params, cauchy_loops
 from backend.graph.posegraph import _compose_tree, edge_costs, odometry_poses
 from fabslam.app.optimize import optimize_file
 from fabslam.cli.main import build_parser, command_of
 from fabslam.core.geometry import chain, inverse, make_pose, so3_exp
+from tests.conftest import need
 from tests.test_graph_synthetic import laps_2d, sphere_3d
 
 
@@ -239,3 +242,113 @@ def test_odometry_start_of_a_file_without_vertices_is_the_file_start(tmp_path: P
     assert fast.init_errors["odometry"] == pytest.approx(
         edge_costs(f.graph, odometry_poses(f.graph)).sum(), rel=1e-9)
     assert fast.final_error == pytest.approx(ours.final_error, rel=1e-9)
+
+
+@pytest.mark.parametrize("init", ["chordal", "file"])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_first_iteration_alone_then_the_rest_is_gtsams_run(init: str, dim: int) -> None:
+    """LM's first iteration made on its own (`_first_iteration`, as `optimize` watches it) and
+    then `optimize()`: the same iterations, hook calls, final error and estimate as gtsam's
+    uninterrupted run; a run that stops after one iteration is reported as stopped."""
+    g = (laps_2d(np.random.default_rng(70), noise=0.05)[0] if dim == 2
+         else sphere_3d(np.random.default_rng(71))[0])
+    fg, index = build_factor_graph(g)
+    start = choose_start(g, init, fg, index).values
+    for max_iters in (1, 2, 100):
+        runs = []
+        for split in (False, True):
+            calls: list[tuple[int, float]] = []
+            params = _lm_params(OptimizeConfig(max_iters=max_iters),
+                                lambda i, n, msg, c=calls: c.append((i, msg)))
+            opt = gtsam.LevenbergMarquardtOptimizer(fg, start, params)
+            done = _first_iteration(opt, params) if split else False
+            result = opt.values() if done else opt.optimize()
+            runs.append((opt.iterations(), fg.error(result), calls,
+                         extract_poses(g, result, index.keys)))
+            if split:  # stopped after one iteration: by the limit or by convergence
+                assert done == (opt.iterations() == 1)
+        (it_a, e_a, calls_a, T_a), (it_b, e_b, calls_b, T_b) = runs
+        assert it_a == it_b and e_a == e_b and calls_a == calls_b
+        np.testing.assert_array_equal(T_a, T_b)
+
+
+def test_cauchy_loops_wrap_only_the_loop_factors() -> None:
+    """`cauchy_loops` gives the Cauchy graph `build_factor_graph` builds (the same error at
+    any poses) and leaves the factor graph it copies untouched."""
+    g = laps_2d(np.random.default_rng(72), noise=0.05)[0]
+    fg, index = build_factor_graph(g)
+    ref, _ = build_factor_graph(g, robust=kernel("cauchy", CAUCHY_K))
+    robust = cauchy_loops(g, fg, index)
+    loops = set(np.flatnonzero(g.kind_mask("loop")).tolist())
+    for i in range(fg.size()):
+        wrapped = isinstance(robust.at(i).noiseModel(), gtsam.noiseModel.Robust)
+        assert wrapped == (i in loops)
+        assert not isinstance(fg.at(i).noiseModel(), gtsam.noiseModel.Robust)
+    values = build_values(g, odometry_poses(g))
+    assert robust.error(values) == pytest.approx(ref.error(values), rel=1e-12)
+    assert robust.error(values) < fg.error(values)
+
+
+def _stuck_laps():  # noqa: ANN202 - test helper
+    """A 2-D graph (laps_2d seed 1, noise 0.5, 3 laps of 40) where LM from the chordal start
+    ends in a local minimum that fails the chi2 test (8.4x its threshold after the first
+    iteration) and the Cauchy restart reaches one that passes."""
+    return laps_2d(np.random.default_rng(1), laps=3, per_lap=40, noise=0.5)[0]
+
+
+def test_a_start_far_from_any_consistent_optimum_restarts_after_one_iteration(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """With the factor lowered below this graph's 8.4x the automatic start restarts after one
+    LM iteration, and ends where the full run from the chordal start followed by the
+    restart ends (the default factor, 10, lets the run finish here): the same cost, poses,
+    iterations and start; the note says which way was taken."""
+    import backend.graph.optimize as optimize_module
+
+    g = _stuck_laps()
+    full = optimize(g)
+    assert full.init_used == "chordal, then Cauchy restart"
+    assert "failed the chi2 test" in full.init_notes[-1]
+    assert not inconsistent(g, full.final_error)
+    monkeypatch.setattr(optimize_module, "STUCK_FACTOR", 3.0)
+    early = optimize(g)
+    assert early.init_used == full.init_used and early.iterations == full.iterations
+    assert "after one iteration, over 3x the threshold" in early.init_notes[-1]
+    assert early.final_error == full.final_error and early.init_errors == full.init_errors
+    np.testing.assert_array_equal(early.graph.T_w_x, full.graph.T_w_x)
+
+
+@pytest.mark.parametrize("case", ["restart fails the test", "optimum fails the test"])
+def test_a_restart_that_fails_the_test_lets_the_first_run_finish(
+    monkeypatch: pytest.MonkeyPatch, case: str
+) -> None:
+    """Where the cost after one iteration is over 10x the threshold but the restart does not
+    pass the chi2 test either, the first run is finished and the lower of the two is kept,
+    as without the shortcut: laps_2d seed 1 at noise 0.5 over 4 laps (21x; the restart is
+    lower, 815 against 4830) and a sphere whose information is 10x too tight (62x; nothing
+    passes, the chordal start's optimum is kept)."""
+    import backend.graph.optimize as optimize_module
+
+    g = (laps_2d(np.random.default_rng(1), laps=4, per_lap=40, noise=0.5)[0]
+         if case == "restart fails the test" else sphere_3d(np.random.default_rng(0), noise=0.1)[0])
+    watched = optimize(g)
+    monkeypatch.setattr(optimize_module, "STUCK_FACTOR", float("inf"))
+    plain = optimize(g)
+    assert watched.init_used == plain.init_used == (
+        "chordal, then Cauchy restart" if case == "restart fails the test" else "chordal")
+    assert watched.final_error == plain.final_error and watched.iterations == plain.iterations
+    assert watched.init_notes == plain.init_notes
+    np.testing.assert_array_equal(watched.graph.T_w_x, plain.graph.T_w_x)
+
+
+def test_mit_restarts_after_one_iteration_and_reaches_its_optimum(
+    shared_data: Path, tmp_path: Path
+) -> None:
+    """MIT: LM from the chordal start is 193x the chi2 threshold after one iteration; the
+    automatic start goes to the Cauchy restart then and ends at the optimum (20.6035, which
+    the chordal and file starts miss at 385.12), without the rest of the chordal run."""
+    r = optimize_file(need(shared_data / "posegraphs" / "MIT.g2o"), tmp_path / "mit.g2o")
+    assert r.init_used == "chordal, then Cauchy restart"
+    assert "after one iteration" in r.init_notes[-1]
+    assert r.final_gtsam_error == pytest.approx(20.6034735, rel=1e-8)
+    assert (tmp_path / "mit.g2o").is_file()

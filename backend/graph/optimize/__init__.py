@@ -16,6 +16,10 @@
 Speed (issue 13, within 1.1x of bare gtsam): `fabslam optimize` without a robust stage hands
 `optimize` gtsam.readG2o's factor graph and file poses (`factors`), built in C++; a forced
 start is costed by LM's own initial error, and nothing is matched when no edge was rejected.
+The automatic start watches LM's first iteration: a cost still over `STUCK_FACTOR` times the
+chi2 threshold then goes to the Cauchy restart at once (MIT: the 8 further iterations to the
+local minimum 385.1 are not run); when the restart fails the test too, the first run is
+finished and the lower cost wins, as it would without the shortcut.
 
 The package, by job: `records` (OptimizeConfig, OptimizeResult, the divergence error), `start`
 (the candidate starts and the automatic choice), `lm` (gtsam's LM parameters with the progress
@@ -46,8 +50,19 @@ from backend.graph.gtsam_convert import (
     kernel,
     matrix,
 )
-from backend.graph.optimize.consistency import inconsistent, loop_chi2, loop_threshold
-from backend.graph.optimize.lm import _check_divergence, _escape, _lm_params, _problem_error
+from backend.graph.optimize.consistency import (
+    STUCK_FACTOR,
+    inconsistent,
+    loop_chi2,
+    loop_threshold,
+)
+from backend.graph.optimize.lm import (
+    _check_divergence,
+    _escape,
+    _first_iteration,
+    _lm_params,
+    _problem_error,
+)
 from backend.graph.optimize.records import (
     CAUCHY_K,
     INIT_CHOICES,
@@ -149,11 +164,31 @@ def optimize(
         work = work.select_edges(keep_work)
         fg, index = build_factor_graph(work)
     params = _lm_params(config, progress)
+    # The automatic start watches LM's first iteration: a cost still far above the chi2 test's
+    # threshold then (`STUCK_FACTOR`) means a local minimum that fails the test, and the
+    # Cauchy restart is tried before the rest of the run is paid for (MIT: 9 iterations).
+    watch = config.init == "auto" and not gnc
+    escaped = None
     try:
         opt = gtsam.LevenbergMarquardtOptimizer(fg, values, params)
         # The optimiser has evaluated the graph error at the start and at the end already.
         e0 = _problem_error(fg, index, values, opt.error())
-        result = opt.optimize()
+        done = _first_iteration(opt, params) if watch else False
+        if watch and not done:
+            e_first = _problem_error(fg, index, opt.values(), opt.error())
+            if inconsistent(work, e_first, index.roots, STUCK_FACTOR):
+                escaped = _escape(work, fg, index, config, progress)
+                if escaped is not None and not inconsistent(work, escaped[1], index.roots):
+                    _check_divergence(e0, e_first, "Levenberg-Marquardt")
+                    note = (
+                        f"LM from the {start.used} start was at cost {e_first:.6g} after one "
+                        f"iteration, over {STUCK_FACTOR:g}x the threshold of the chi2 test of "
+                        f"the whole graph; LM with a Cauchy kernel from the odometry, then "
+                        f"without, reached {escaped[1]:.6g}"
+                    )
+                    return _result(graph, work, index.keys, config, start, escaped, e0,
+                                   reasons, t0, restart_note=note)
+        result = opt.values() if done else opt.optimize()
         e1 = _problem_error(fg, index, result, opt.error())
     except RuntimeError as exc:
         raise GraphError(f"Levenberg-Marquardt failed: {exc}") from exc
@@ -161,18 +196,42 @@ def optimize(
     if lazy_cost and not start.errors:
         start = replace(start, errors={start.used: e0})
     _check_divergence(e0, e1, "Levenberg-Marquardt")
-    if config.init == "auto" and not gnc and inconsistent(work, e1, index.roots):
-        escaped = _escape(work, fg, index, config, progress)
+    if watch and inconsistent(work, e1, index.roots):
+        if escaped is None:
+            escaped = _escape(work, fg, index, config, progress)
         if escaped is not None and escaped[1] < e1 * (1.0 - 1e-6):
-            notes = (
-                *start.notes,
+            note = (
                 f"the optimum from the {start.used} start (cost {e1:.6g}) failed the chi2 test "
                 f"of the whole graph; LM with a Cauchy kernel from the odometry, then without, "
-                f"reached {escaped[1]:.6g}",
+                f"reached {escaped[1]:.6g}"
             )
-            logger.warning("%s", notes[-1])
-            result, e1, iterations = escaped
-            start = Start(start.values, f"{start.used}, then Cauchy restart", start.errors, notes)
+            return _result(graph, work, index.keys, config, start, escaped, e0, reasons, t0,
+                           restart_note=note)
+    return _result(graph, work, index.keys, config, start, (result, e1, iterations), e0,
+                   reasons, t0)
+
+
+def _result(
+    graph: PoseGraph,
+    work: PoseGraph,
+    keys: np.ndarray,
+    config: OptimizeConfig,
+    start: Start,
+    run: tuple[gtsam.Values, float, int],
+    e0: float,
+    reasons: dict[int, str],
+    t0: float,
+    restart_note: str | None = None,
+) -> OptimizeResult:
+    """The `OptimizeResult` of the LM run `run` (estimate, cost, iterations) on `work` (the
+    edges of `graph` kept; `keys`: the gtsam key of each vertex row) from `start`, or from
+    the Cauchy restart when `restart_note` (why it was taken) is given; `e0`: the start's
+    cost, `reasons`: why each edge left out was, `t0`: when `optimize` began."""
+    result, e1, iterations = run
+    if restart_note is not None:
+        logger.warning("%s", restart_note)
+        start = Start(start.values, f"{start.used}, then Cauchy restart", start.errors,
+                      (*start.notes, restart_note))
     T_enu_w = None
     if work.gps is not None:
         T_enu_w = matrix(result.atPose3(T_ENU_W_KEY))
@@ -181,7 +240,7 @@ def optimize(
     else:
         kept = np.isin(graph.edge_id, work.edge_id)
         rejected, out = graph.edge_id[~kept], graph.select_edges(kept)
-    T_w_x = extract_poses(graph, result, index.keys)
+    T_w_x = extract_poses(graph, result, keys)
     if not np.isfinite(T_w_x).all():
         raise OptimizationDivergedError("Levenberg-Marquardt returned non-finite poses")
     # gtsam's poses are rigid by construction: `with_poses`'s rotation check is skipped.

@@ -9,12 +9,29 @@ import numpy as np
 from backend.graph.optimize.records import OptimizeConfig
 from backend.graph.posegraph import PoseGraph, edge_costs, tangent_dim
 
+# An LM run whose cost after its first iteration is still this many times the threshold of
+# the chi2 test (`inconsistent`'s `factor`) is taken to end in a local minimum that fails the
+# test, and the Cauchy restart is tried at once instead of after the whole run. Chosen on
+# synthetic graphs, LM from the chordal start (304 graphs: tests.test_graph_synthetic laps_2d
+# seeds 0-7, noise 0.01-0.8, 2-8 laps; sphere_3d seeds 0-5, noise 0.01-0.1; the torus of
+# backend.graph.outliers seeds 0-5): the 283 runs whose optimum passed the test were at most
+# 2.4x the threshold after one iteration (torus seed 4), the 21 that failed it 1.7-64x. 10
+# keeps a 4x margin above every run that passed, so a run that would pass is not cut short;
+# only a start far from any consistent optimum is (shared graphs: MIT 193x, the others
+# <= 0.2x).
+# When the restart then fails the test too, the first run is finished and the lower wins, as
+# without the shortcut.
+STUCK_FACTOR = 10.0
 
-def inconsistent(graph: PoseGraph, error: float, roots: np.ndarray | None = None) -> bool:
+
+def inconsistent(
+    graph: PoseGraph, error: float, roots: np.ndarray | None = None, factor: float = 1.0
+) -> bool:
     """The optimum fails the chi2 test of the whole graph: 2 x error above the 0.999 quantile
     of chi2(r), r = d (M - N + components) the redundancy. Then LM may have stopped in a
     local minimum (MIT: cost 385.1 from the chordal and the file starts; 20.6 exists).
-    `roots`: `component_roots(graph)` when known (`FactorIndex.roots`).
+    `roots`: `component_roots(graph)` when known (`FactorIndex.roots`). `factor`: the
+    threshold times this (`STUCK_FACTOR`: a cost far above any consistent optimum's).
 
     The quantile is scipy.special's chdtri, the function scipy.stats.chi2.isf calls (the same
     value, without the import of scipy.stats and its argument checks)."""
@@ -26,7 +43,7 @@ def inconsistent(graph: PoseGraph, error: float, roots: np.ndarray | None = None
         roots = component_roots(graph)
     d = tangent_dim(graph.dim)
     r = d * (graph.n_edges - graph.n_vertices + len(roots))
-    return r > 0 and 2.0 * error > float(chdtri(r, 1e-3))
+    return r > 0 and 2.0 * error > factor * float(chdtri(r, 1e-3))
 
 
 def loop_chi2(graph: PoseGraph, T_w_x: np.ndarray) -> np.ndarray:

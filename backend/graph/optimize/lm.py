@@ -4,9 +4,10 @@ gauge priors, the divergence check, and the Cauchy restart from the odometry (`_
 from __future__ import annotations
 
 import math
-from typing import SupportsFloat, SupportsIndex, SupportsInt
+from typing import Any, SupportsFloat, SupportsIndex, SupportsInt
 
 import gtsam
+import numpy as np
 
 from backend.graph.gtsam_convert import FactorIndex, build_factor_graph, build_values, kernel
 from backend.graph.optimize.records import CAUCHY_K, OptimizationDivergedError, OptimizeConfig
@@ -61,6 +62,43 @@ def _check_divergence(e0: float, e1: float, what: str) -> None:
         )
 
 
+def _first_iteration(opt: gtsam.LevenbergMarquardtOptimizer,
+                     params: gtsam.LevenbergMarquardtParams) -> bool:
+    """LM's first iteration on its own, as gtsam's own loop (`defaultOptimize`) makes it, hook
+    included. Returns True when that loop would stop there (or before it): then `opt.values()`
+    is the result; otherwise `opt.optimize()` goes on exactly as the uninterrupted run would
+    (the same iterations, errors and estimate: measured on every shared graph and start), so
+    the caller may look at the estimate after one iteration before paying for the rest."""
+    before = opt.error()
+    if before <= params.getErrorTol() or opt.iterations() >= params.getMaxIterations():
+        return True
+    opt.iterate()
+    after = opt.error()
+    if params.iterationHook is not None:
+        params.iterationHook(opt.iterations(), before, after)
+    return (opt.iterations() >= params.getMaxIterations() or not math.isfinite(before)
+            or gtsam.checkConvergence(params, before, after))
+
+
+def cauchy_loops(
+    graph: PoseGraph, fg: gtsam.NonlinearFactorGraph, index: FactorIndex
+) -> gtsam.NonlinearFactorGraph:
+    """A copy of `fg` (built from `graph` with `index`) whose loop-closure factors carry a
+    Cauchy kernel (`CAUCHY_K`) around their own noise model: the factors are shared, only the
+    loops are made again (MIT: 20 factors instead of 827 built from Python)."""
+    cauchy = gtsam.noiseModel.mEstimator.Cauchy.Create(CAUCHY_K)
+    out = gtsam.NonlinearFactorGraph(fg)
+    rows = index.edge_rows
+    loop = np.flatnonzero(rows >= 0)
+    loop = loop[graph.edge_kind[rows[loop]] == "loop"]
+    robust = gtsam.noiseModel.Robust.Create
+    for i in loop.tolist():
+        f: Any = out.at(i)  # a BetweenFactorPose2/3 (loops are never priors)
+        a, b = f.keys()
+        out.replace(i, type(f)(a, b, f.measured(), robust(cauchy, f.noiseModel())))
+    return out
+
+
 def _escape(
     graph: PoseGraph,
     fg: gtsam.NonlinearFactorGraph,
@@ -70,12 +108,16 @@ def _escape(
 ) -> tuple[gtsam.Values, float, int] | None:
     """LM with a Cauchy kernel on the loops from the odometry (the kernel lets the loops that
     disagree with the odometry pull less until the others have removed the drift), then
-    plain LM from there. Returns (estimate, cost, iterations) or None when it fails."""
+    plain LM from there. Returns (estimate, cost, iterations) or None when it fails.
+
+    When `fg` holds the graph's edges as plain Gaussian factors (`index.plain`) the kernel
+    goes on its own loop factors (`cauchy_loops`); otherwise (a kernel on them already) the
+    Cauchy graph is built from the graph's arrays."""
     if graph.gps is not None or not graph.kind_mask("odometry").any():
         return None
     try:
-        cfg, _ = build_factor_graph(graph, robust=kernel("cauchy", CAUCHY_K), keys=index.keys,
-                                    roots=index.roots)
+        cfg = (cauchy_loops(graph, fg, index) if index.plain else build_factor_graph(
+            graph, robust=kernel("cauchy", CAUCHY_K), keys=index.keys, roots=index.roots)[0])
         start = build_values(graph, odometry_poses(graph), keys=index.keys)
         robust = gtsam.LevenbergMarquardtOptimizer(cfg, start, _lm_params(config)).optimize()
         opt = gtsam.LevenbergMarquardtOptimizer(fg, robust, _lm_params(config, progress))
