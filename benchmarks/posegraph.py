@@ -3,7 +3,8 @@ GPS fusion on KITTI 00. Prints ONE JSON object.
 
 1. standard: each file in $FABSLAM_DATA/posegraphs through the whole `fabslam optimize`
    (cli.main in-process: read, initialise, LM, write) against gtsam directly (gtsam.readG2o,
-   the same gauge prior, the same gtsam initialiser, LM with default parameters), alternated
+   the same gauge prior, the same start: gtsam's initialiser, the file poses, or the odometry
+   chained in Python as a gtsam user would; LM with default parameters), alternated
    in one run, in CPU seconds of the process (`--clock wall`: wall seconds); the ratio of
    the medians is reported (where our automatic start takes the
    Cauchy restart, MIT, against gtsam on that path, `_gtsam_restart`). Known optima:
@@ -57,8 +58,9 @@ KNOWN_CHI2 = {"manhattanOlson3500": 146.1, "parking-garage": 1.268}  # published
 
 
 def _gtsam_direct(path: Path, out: Path, is3d: bool, init: str) -> tuple[float, float, int]:
-    """gtsam alone: readG2o, gauge prior on vertex 0, initialiser, LM, writeG2o. Returns time,
-    error, iterations.
+    """gtsam alone: readG2o, gauge prior on vertex 0, the start (`init`: "file", "chordal" =
+    gtsam's initialiser, "odometry" = `_gtsam_odometry`), LM, writeG2o. Returns time, error,
+    iterations.
 
     Written as lean as gtsam allows: lago gets readG2o's own graph when its noise models are
     diagonal (gtsam's "smart" models are, for a diagonal information matrix) and otherwise a
@@ -95,10 +97,33 @@ def _gtsam_direct(path: Path, out: Path, is3d: bool, init: str) -> tuple[float, 
                     else:
                         diag.add(gtsam.PriorFactorPose2(f.keys()[0], f.prior(), sig))
                 values = gtsam.lago.initialize(diag)
+    elif init == "odometry":
+        values = _gtsam_odometry(fg, values, first, is3d)
     opt = gtsam.LevenbergMarquardtOptimizer(fg, values, gtsam.LevenbergMarquardtParams())
     result = opt.optimize()
     gtsam.writeG2o(fg, result, str(out))
     return CLOCK[0]() - t0, fg.error(result), opt.iterations()
+
+
+def _gtsam_odometry(
+    fg: gtsam.NonlinearFactorGraph, values: gtsam.Values, first: int, is3d: bool
+) -> gtsam.Values:
+    """The odometry start as a gtsam user writes it (gtsam has no call for it): from the
+    first pose, each vertex composed from its predecessor by the edge between consecutive
+    ids, in file order; a vertex no such edge reaches keeps its file pose."""
+    at = values.atPose3 if is3d else values.atPose2
+    odo = gtsam.Values()
+    odo.insert(first, at(first))
+    get = odo.atPose3 if is3d else odo.atPose2
+    for i in range(fg.size()):
+        f = fg.at(i)
+        k = f.keys()
+        if len(k) == 2 and k[1] == k[0] + 1 and odo.exists(k[0]) and not odo.exists(k[1]):
+            odo.insert(k[1], get(k[0]).compose(f.measured()))
+    for k in values.keys():  # noqa: SIM118 - gtsam.Values is no mapping
+        if not odo.exists(k):
+            odo.insert(k, at(k))
+    return odo
 
 
 def _gtsam_restart(path: Path, out: Path, is3d: bool) -> tuple[float, float, int]:
@@ -153,13 +178,17 @@ def _fabslam(path: Path, out: Path, init: str) -> tuple[float, dict]:
     return dt, json.loads(buf.getvalue())
 
 
-# Which bare-gtsam run each of our starts is timed against: gtsam has no odometry start and
-# no automatic choice; "auto" is compared with gtsam's chordal start (what a user who knows
-# gtsam would pick), or, on a graph where our automatic start took the Cauchy restart because
-# the chordal optimum failed the chi2 test (MIT), with `_gtsam_restart` (the run that reaches
-# the optimum there; the ratio against the chordal start is reported beside it); "odometry"
-# with the file start (the same work: LM from poses given in Python).
-BASELINE_OF = {"auto": "chordal", "chordal": "chordal", "file": "file", "odometry": "file"}
+# Which bare-gtsam run each of our starts is timed against: gtsam has no automatic choice;
+# "auto" is compared with gtsam's chordal start (what a user who knows gtsam would pick), or,
+# on a graph where our automatic start took the Cauchy restart because the chordal optimum
+# failed the chi2 test (MIT), with `_gtsam_restart` (the run that reaches the optimum there;
+# the ratio against the chordal start is reported beside it); "odometry" with gtsam from the
+# odometry chained in Python (`_gtsam_odometry`: gtsam has no call for it), the same start,
+# so the same LM iterations (from the file start LM needs one iteration fewer on intel: that
+# ratio is reported beside it, `time_ratio_vs_gtsam_file`).
+BASELINE_OF = {"auto": "chordal", "chordal": "chordal", "file": "file", "odometry": "odometry"}
+# The baseline each start was timed against before the same-start odometry run, reported too.
+ALSO_VS = {"odometry": "file"}
 # Final errors within this relative distance count as the same optimum (LM stops at a
 # relative decrease of 1e-5 per iteration, so two runs to one optimum agree to about that).
 SAME_OPTIMUM_RTOL = 1e-4
@@ -185,7 +214,7 @@ def standard(repeats: int, names: list[str] | None = None) -> dict:
                 out[name] = {"skipped": f"{path} not found"}
                 continue
             ours: dict[str, list[float]] = {k: [] for k in BASELINE_OF}
-            base: dict[str, list[float]] = {"file": [], "chordal": []}
+            base: dict[str, list[float]] = {"file": [], "chordal": [], "odometry": []}
             reps: dict[str, dict] = {}
             berr: dict[str, tuple[float, int]] = {}
             # One untimed run first: it says whether the automatic start takes the restart
@@ -196,7 +225,7 @@ def standard(repeats: int, names: list[str] | None = None) -> dict:
                 base["restart"] = []
             # Alternated in one loop so that both see the same load on the shared machine.
             for _ in range(repeats):
-                for init in ("file", "chordal"):
+                for init in ("file", "chordal", "odometry"):
                     bt, e, its = _gtsam_direct(path, tmp / "gtsam.g2o", is3d, init)
                     base[init].append(bt)
                     berr[init] = (e, its)
@@ -237,6 +266,10 @@ def standard(repeats: int, names: list[str] | None = None) -> dict:
                     entry[init]["time_ratio_vs_gtsam_chordal"] = statistics.median(
                         ours[init]
                     ) / statistics.median(base[BASELINE_OF[init]])
+                if init in ALSO_VS:
+                    entry[init][f"time_ratio_vs_gtsam_{ALSO_VS[init]}"] = statistics.median(
+                        ours[init]
+                    ) / statistics.median(base[ALSO_VS[init]])
             best = min(reps[k]["final_gtsam_error"] for k in ("file", "odometry", "chordal"))
             known = KNOWN_CHI2.get(name)
             # The optimum: the lowest cost any run reached (gtsam's or ours, any start) or the
