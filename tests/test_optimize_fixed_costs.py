@@ -14,6 +14,7 @@ from backend.graph.g2o import load_g2o, write_g2o
 from backend.graph.gtsam_convert import (
     build_factor_graph,
     build_values,
+    component_labels,
     component_roots,
     extract_poses,
     g2o_keys,
@@ -352,3 +353,29 @@ def test_mit_restarts_after_one_iteration_and_reaches_its_optimum(
     assert "after one iteration" in r.init_notes[-1]
     assert r.final_gtsam_error == pytest.approx(20.6034735, rel=1e-8)
     assert (tmp_path / "mit.g2o").is_file()
+
+
+def test_components_of_a_chained_graph_without_the_graph_search() -> None:
+    """The shortcut for graphs whose neighbouring vertex rows are all linked gives what the
+    sparse graph search gives, and graphs with a gap in the chain still go to the search:
+    one part bridged by a loop over the gap, two parts without it, a few edges."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    def search(graph, rows):  # noqa: ANN001, ANN202 - the reference
+        n = graph.n_vertices
+        adj = coo_matrix((np.ones(len(rows)), (graph.edge_a[rows], graph.edge_b[rows])),
+                         shape=(n, n))
+        return connected_components(adj, directed=False)
+
+    g = laps_2d(np.random.default_rng(73))[0]
+    gap = int(np.flatnonzero(g.edge_a == 10)[0])  # the odometry edge 10 -> 11
+    cases = [np.arange(g.n_edges), np.delete(np.arange(g.n_edges), gap),
+             np.flatnonzero(g.kind_mask("odometry") & (g.edge_a != 10)), np.arange(3)]
+    for rows in cases:
+        n, label = component_labels(g, rows)
+        n_ref, label_ref = search(g, rows)
+        assert n == n_ref
+        np.testing.assert_array_equal(label, label_ref)
+    assert component_labels(g, cases[2])[0] == 2  # the gap splits the chain without loops
+    assert component_labels(g, cases[1])[0] == 1  # a loop bridges it

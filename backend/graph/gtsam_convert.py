@@ -403,14 +403,21 @@ def component_roots(graph: PoseGraph, rows: np.ndarray | None = None) -> np.ndar
 def component_labels(graph: PoseGraph, rows: np.ndarray | None = None) -> tuple[int, np.ndarray]:
     """Connected components of the graph's edges `rows` (all if None): their number and the
     (N,) component of every vertex row."""
+    n = graph.n_vertices
+    rows = np.arange(graph.n_edges) if rows is None else np.asarray(rows)
+    # Most graphs are joined by an edge between every pair of neighbouring vertex rows (the
+    # odometry chain of one session): one part then, found in numpy without the sparse
+    # matrix and its graph search (1 ms of a 45 ms `fabslam optimize` of CSAIL).
+    a, b = graph.edge_a[rows], graph.edge_b[rows]
+    lo = np.minimum(a, b)
+    linked = np.zeros(max(n - 1, 0), dtype=bool)
+    linked[lo[np.abs(a - b) == 1]] = True
+    if n and linked.all():
+        return 1, np.zeros(n, dtype=np.int32)
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    n = graph.n_vertices
-    rows = np.arange(graph.n_edges) if rows is None else np.asarray(rows)
-    adj = coo_matrix(
-        (np.ones(len(rows)), (graph.edge_a[rows], graph.edge_b[rows])), shape=(n, n)
-    )
+    adj = coo_matrix((np.ones(len(rows)), (a, b)), shape=(n, n))
     n_comp, label = connected_components(adj, directed=False)
     return int(n_comp), label
 
