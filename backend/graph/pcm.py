@@ -39,8 +39,6 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from backend.graph.posegraph import (
     PoseGraph,
@@ -180,6 +178,8 @@ def pcm_filter(graph: PoseGraph, config: PcmConfig | None = None) -> PcmResult:
     Returns:
         Which loops form the maximum consistent set, and which could not be verified.
     """
+    from scipy.sparse import coo_matrix  # here: `optimize` without PCM never needs it
+    from scipy.sparse.csgraph import connected_components
     from scipy.stats import chi2
 
     config = config or PcmConfig()
@@ -250,6 +250,9 @@ def loop_runs(graph: PoseGraph, rows: np.ndarray, gap: int) -> list[np.ndarray]:
     Returns:
         Edge rows per run.
     """
+    from scipy.sparse import coo_matrix  # here: `optimize` without PCM never needs it
+    from scipy.sparse.csgraph import connected_components
+
     if len(rows) < 2:
         return []
     chain, position = graph.odometry_chains()
@@ -368,6 +371,9 @@ def _max_independent_set(
     keep: np.ndarray, conflicts: np.ndarray, support: np.ndarray, exact_max: int
 ) -> np.ndarray:
     """Largest subset of `keep` with no conflict pair: exact per small component, greedy else."""
+    from scipy.sparse import coo_matrix  # here: `optimize` without PCM never needs it
+    from scipy.sparse.csgraph import connected_components
+
     keep = keep.copy()
     if not len(conflicts):
         return keep
