@@ -379,3 +379,20 @@ def test_components_of_a_chained_graph_without_the_graph_search() -> None:
         np.testing.assert_array_equal(label, label_ref)
     assert component_labels(g, cases[2])[0] == 2  # the gap splits the chain without loops
     assert component_labels(g, cases[1])[0] == 1  # a loop bridges it
+
+
+def test_chi2_test_of_the_whole_graph_decides_as_the_quantile_does() -> None:
+    """`inconsistent` passes a chi2 at or below factor x r without the quantile (which lies
+    above the mean r): the same verdict as the 0.999 quantile of chi2(r) on every cost around
+    the mean, the quantile and 10x both, NaN included."""
+    from scipy.stats import chi2
+
+    g = laps_2d(np.random.default_rng(74))[0]
+    r = 3 * (g.n_edges - g.n_vertices + 1)
+    q = float(chi2.isf(1e-3, r))
+    assert q > r
+    for factor in (1.0, 10.0):
+        for c in (0.0, 0.5 * r, r, 0.5 * (r + q), q * (1 - 1e-9), q * (1 + 1e-9), 2 * q, 11 * q):
+            e = factor * c / 2.0
+            assert inconsistent(g, e, factor=factor) == (2.0 * e > factor * q), (factor, c)
+    assert not inconsistent(g, float("nan"))

@@ -34,16 +34,20 @@ def inconsistent(
     threshold times this (`STUCK_FACTOR`: a cost far above any consistent optimum's).
 
     The quantile is scipy.special's chdtri, the function scipy.stats.chi2.isf calls (the same
-    value, without the import of scipy.stats and its argument checks)."""
-    from scipy.special import chdtri
-
+    value, without the import of scipy.stats and its argument checks). It lies above the
+    mean r of chi2(r), so a chi2 at or below factor x r passes without it (and without
+    importing scipy.special: a fifth of a second of a fresh `fabslam optimize`)."""
     from backend.graph.gtsam_convert import component_roots
 
     if roots is None:
         roots = component_roots(graph)
     d = tangent_dim(graph.dim)
     r = d * (graph.n_edges - graph.n_vertices + len(roots))
-    return r > 0 and 2.0 * error > factor * float(chdtri(r, 1e-3))
+    if r <= 0 or 2.0 * error <= factor * r:
+        return False
+    from scipy.special import chdtri
+
+    return 2.0 * error > factor * float(chdtri(r, 1e-3))
 
 
 def loop_chi2(graph: PoseGraph, T_w_x: np.ndarray) -> np.ndarray:
