@@ -210,9 +210,11 @@ def main() -> None:
     out["keyframes"] = len(frames)
     out["timing"] = {
         "vo_ms_per_frame": round(1e3 * vo_s / len(seq), 1),
-        "sgbm_ms_per_keyframe": rep["ms_per_keyframe"]["depth"],
-        "fusion_ms_per_keyframe_0.1m": rep["ms_per_keyframe"]["fusion"],
-        "scores_ms_per_keyframe": rep["ms_per_keyframe"]["scores"],
+        # SGBM and votes run on every frame processed (every frame votes), fusion on keyframes
+        "frames_processed": rep["frames_processed"],
+        "sgbm_ms_per_frame_processed": rep["ms_per_frame_processed"]["depth"],
+        "fusion_ms_per_keyframe_0.1m": rep["ms_per_keyframe_fused"]["fusion"],
+        "scores_ms_per_frame_processed": rep["ms_per_frame_processed"]["scores"],
         "volume_mb_0.1m": rep["volume_mb"],
     }
 

@@ -479,6 +479,31 @@ def test_every_frame_votes_along_its_pose(town: Path) -> None:
     assert res["all"]["detection"]["frames"] == "all"
 
 
+def test_report_times_each_step_per_frame_it_runs_on(town: Path) -> None:
+    """Fusion runs on keyframes, depth and votes on every frame processed: each time in the
+    report is divided by the count of its own frames (issue 12: the depth and score times of
+    every voting frame were reported per keyframe, 4x too high here)."""
+    from fabslam.app.dense import DenseConfig, dense_run
+    from sequences import open_sequence
+
+    seq = open_sequence(town / "sequences" / "00")
+    T = seq.ground_truth
+    assert T is not None
+    keyframes = np.arange(0, len(seq), 4)
+    rep = dense_run(seq, T, keyframes, DenseConfig(depth="exact"),
+                    scores=town / "scores" / "00").report
+    assert (rep["keyframes_fused"], rep["frames_processed"]) == (len(keyframes), len(seq))
+    assert set(rep["ms_per_keyframe_fused"]) == {"fusion"}
+    assert set(rep["ms_per_frame_processed"]) == {"depth", "scores"}
+    assert "ms_per_keyframe" not in rep
+    sec = rep["seconds"]
+    assert rep["ms_per_keyframe_fused"]["fusion"] == pytest.approx(
+        1e3 * sec["fusion_s"] / len(keyframes), abs=0.1)
+    for step in ("depth", "scores"):
+        assert rep["ms_per_frame_processed"][step] == pytest.approx(
+            1e3 * sec[f"{step}_s"] / len(seq), abs=0.1)
+
+
 def test_cli_bad_dense_input(town: Path, tmp_path: Path, capsys) -> None:
     from fabslam.cli.main import main
 

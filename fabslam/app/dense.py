@@ -255,10 +255,10 @@ def _report(components: tuple[DenseComponent, ...], config: DenseConfig, timing:
         "frames_processed": timing["frames"],
         "seconds": {k: round(timing[k], 3) for k in ("depth_s", "fusion_s", "scores_s",
                                                         "extract_s", "detect_s")},
-        "ms_per_keyframe": {"depth": round(1e3 * timing["depth_s"] / n, 1),
-                            "fusion": round(1e3 * timing["fusion_s"] / n, 1),
-                            "scores": round(1e3 * timing["scores_s"] / n, 1)},
-        # with detection.frames "all" every frame gets depth and votes, keyframes are fused
+        # each time over the frames it is spent on: only keyframes are fused, while depth
+        # and votes are computed for every frame processed (with score images and
+        # detection.frames "all" every frame from the first keyframe on, else the keyframes)
+        "ms_per_keyframe_fused": {"fusion": round(1e3 * timing["fusion_s"] / n, 1)},
         "ms_per_frame_processed": {
             k: round(1e3 * timing[f"{k}_s"] / max(timing["frames"], 1), 1)
             for k in ("depth", "scores")},
