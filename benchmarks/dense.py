@@ -27,7 +27,9 @@ left out, within the fusion's depth range, sampled every 3 cm):
   (each frame's score blobs back-projected at their median depth, clustered over frames) on
   the keyframes and on every frame;
 - two sessions fused into one volume (true town poses, SGBM depth) against each alone: the
-  merged cloud's F-score at 0.2 m against both sessions' truth.
+  merged cloud's F-score at 0.2 m against both sessions' truth, and (`fscore_in_region`) the
+  merged and each alone cloud's on the surface both sessions see, where a doubled surface
+  would be.
 """
 
 from __future__ import annotations
@@ -42,8 +44,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
-from backend.dense.evaluate import fscores, match_objects
+from backend.dense.evaluate import fscore_in_region, fscores, match_objects
 from backend.dense.fusion import (
     FusionConfig,
     NaiveCloud,
@@ -336,10 +339,26 @@ def main() -> None:
     c0, c1, c01 = fuse(s0), fuse(s1), fuse(s0 + s1)
     both = np.concatenate([truth, truth1])
     both = voxel_downsample(both, np.zeros((len(both), 3), np.uint8), TRUTH_SPACING_M)[0]
+    # the surface both sessions see (union samples with a sample of each session's truth
+    # within the 3 cm spacing): there a doubled surface would show, on the same samples for
+    # the merged cloud and each alone one (on the whole union the shared surface counts once
+    # in the merged cloud but in both alone clouds, which weighs the merged precision towards
+    # the surface one session sees alone)
+    in0 = cKDTree(truth).query(both, distance_upper_bound=TRUTH_SPACING_M)[0] <= TRUTH_SPACING_M
+    in1 = cKDTree(truth1).query(both, distance_upper_bound=TRUTH_SPACING_M)[0] <= TRUTH_SPACING_M
+    overlap = in0 & in1
+
+    def in_overlap(c: np.ndarray) -> dict:
+        r = fscore_in_region(c, both, overlap, 0.2)
+        return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}
+
     out["two_sessions_true_poses_sgbm"] = {
         "session_00_alone": _f(fscores(c0, truth))["d=0.2"],
         "session_01_alone": _f(fscores(c1, truth1))["d=0.2"],
         "merged_vs_union_truth": _f(fscores(c01, both))["d=0.2"],
+        "overlap_truth_samples": int(overlap.sum()),
+        "overlap_d=0.2": {"session_00_alone": in_overlap(c0), "session_01_alone": in_overlap(c1),
+                          "merged": in_overlap(c01)},
         "points": {"00": len(c0), "01": len(c1), "merged": len(c01)},
         "volume_mb_merged_0.1m": round(mem[2] / 2**20, 1),
         "keyframes_merged": len(s0) + len(s1),

@@ -76,6 +76,23 @@ def test_fscore_counts_points_within_the_distance() -> None:
         fscore(np.zeros((0, 3)), truth, 0.1)
 
 
+def test_fscore_in_region_counts_points_where_their_surface_is() -> None:
+    from backend.dense.evaluate import fscore_in_region
+
+    truth = np.array([[0.0, 0, 0], [1.0, 0, 0], [5.0, 0, 0]])
+    region = np.array([True, True, False])
+    # a point 0.05 m off sample 0, one 0.3 m off sample 1 (wrong, still the region's), one on
+    # sample 2 (outside the region: not counted)
+    pts = np.array([[0.0, 0.05, 0], [1.0, 0.3, 0], [5.0, 0, 0]])
+    r = fscore_in_region(pts, truth, region, 0.1)
+    assert r == {"precision": 0.5, "recall": 0.5, "fscore": 0.5, "points": 2}
+    assert fscore_in_region(pts, truth, ~region, 0.1)["fscore"] == 1.0
+    with pytest.raises(FabslamError, match="region flags"):
+        fscore_in_region(pts, truth, region[:2], 0.1)
+    with pytest.raises(FabslamError, match="empty"):
+        fscore_in_region(pts, truth, np.zeros(3, bool), 0.1)
+
+
 def test_tsdf_fusion_of_exact_depth_recovers_wall_and_ground() -> None:
     cfg = FusionConfig(voxel_m=0.05, depth_max_m=10.0)
     fusion = TsdfFusion(CAM, cfg, block_count_for(np.array(POSES), cfg))
@@ -457,6 +474,55 @@ def test_cli_export_cloud_of_a_map(town: Path, tmp_path: Path) -> None:
     assert dense["keyframes_fused"] >= 3
     points = len(o3d.io.read_point_cloud(str(out / "cloud.ply")).points)
     assert points > 1000 and points == sum(c["points"] for c in dense["components"])
+
+
+@pytest.mark.slow
+def test_cli_export_cloud_of_a_two_session_map_in_the_common_frame(town: Path,
+                                                                   tmp_path: Path) -> None:
+    """Two runs into one map (the drive's first 10 frames, then all 16), joined by their
+    closures: `export --cloud` fuses both sessions' keyframes into one volume along the map's
+    optimised poses, in the first session's frame. The second session drives over the first
+    one's street, so its keyframes add a surface where the first one's is: no doubled one."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    from fabslam.cli.main import main
+
+    mapdir, vocab = tmp_path / "map", tmp_path / "v.npz"
+    seq = str(town / "sequences" / "00")
+    assert main(["-q", "vocab", "train", str(town / "sequences" / "00" / "image_0"), "--out",
+                 str(vocab), "--words", "200", "--features", "300"]) == 0
+    assert main(["-q", "run", seq, "--frames", "10", "--map", str(mapdir), "--vocab",
+                 str(vocab)]) == 0
+    assert main(["-q", "export", str(mapdir), "--out", str(tmp_path / "one"), "--cloud",
+                 "--depth", "exact", "--voxel", "0.1"]) == 0
+    assert main(["-q", "run", seq, "--map", str(mapdir)]) == 0
+    assert main(["-q", "export", str(mapdir), "--out", str(tmp_path / "two"), "--cloud",
+                 "--depth", "exact", "--voxel", "0.1"]) == 0
+    rep = json.loads((tmp_path / "two" / "report.json").read_text())
+    assert rep["components"] == [[0, 1]]
+    dense = rep["dense"]
+    assert [c["sessions"] for c in dense["components"]] == [[0, 1]]
+    assert not (tmp_path / "two" / "cloud_1.ply").exists()
+    one = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "one" / "cloud.ply")).points)
+    two = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "two" / "cloud.ply")).points)
+    # the first session's surface is in the merged cloud where it was (same frame) ...
+    d, _ = cKDTree(two).query(one)
+    assert np.median(d) < 0.05 and np.mean(d < 0.2) > 0.95
+    # ... and the second's lies on the true surface too (the map's frame is the first
+    # session's first keyframe, the ground truth's origin): a session fused off its place
+    # would put a second surface beside the first
+    from backend.dense.evaluate import fscore, truth_samples
+    from fabslam.app.dense import _read_exact_depth, exact_depth_paths
+    from sequences import open_sequence
+
+    s = open_sequence(town / "sequences" / "00")
+    paths = exact_depth_paths(s)
+    assert paths is not None and s.ground_truth is not None
+    truth = truth_samples([_read_exact_depth(p, s) for p in paths], s.intrinsics,
+                          s.ground_truth, 15.0, 0.03)
+    p_one, p_two = (fscore(c, truth, 0.2)["precision"] for c in (one, two))
+    assert p_two > 0.95 and p_two > p_one - 0.02, (p_one, p_two)
 
 
 def test_every_frame_votes_along_its_pose(town: Path) -> None:

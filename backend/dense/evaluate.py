@@ -40,6 +40,44 @@ def fscores(points: np.ndarray, truth: np.ndarray, ds: tuple[float, ...] = (0.1,
     return {f"d={d:g}": fscore(points, truth, d) for d in ds}
 
 
+def fscore_in_region(points: np.ndarray, truth: np.ndarray, in_region: np.ndarray, d: float
+                     ) -> dict[str, float | int]:
+    """`fscore` restricted to a part of the true surface (e.g. where two sessions overlap).
+
+    Each point belongs to the truth sample nearest to it: precision is over the points whose
+    nearest sample lies in the region (a wrong point counts where the surface it misplaces
+    is), recall over the region's samples. A merged cloud and the clouds it was made of are so
+    compared on the same surface, whatever else each holds: on all of it, the surface both
+    sessions see counts once in the merged cloud but in both alone clouds.
+
+    Args:
+        points: (N, 3) reconstructed points (m).
+        truth: (M, 3) truth samples (m), same frame.
+        in_region: (M,) bool, the samples of the region.
+        d: distance (m).
+
+    Returns:
+        precision, recall, fscore and points (how many points belong to the region).
+
+    Raises:
+        FabslamError: no point or no truth sample in the region.
+    """
+    sel = np.asarray(in_region, bool)
+    if np.shape(sel) != (len(truth),):
+        raise FabslamError(f"fscore_in_region: {np.shape(sel)} region flags for {len(truth)} "
+                           "truth samples")
+    if len(points) == 0 or not sel.any():
+        raise FabslamError(f"fscore_in_region: empty ({len(points)} points, {int(sel.sum())} "
+                           "truth samples in the region)")
+    dist, idx = cKDTree(truth).query(points)
+    mine = sel[idx]
+    to_points, _ = cKDTree(points).query(truth[sel], distance_upper_bound=d)
+    p = float(np.mean(dist[mine] <= d)) if mine.any() else 0.0
+    r = float(np.mean(to_points <= d))
+    f = 0.0 if p + r == 0 else 2 * p * r / (p + r)
+    return {"precision": p, "recall": r, "fscore": f, "points": int(mine.sum())}
+
+
 @dataclass(frozen=True)
 class ObjectMatch:
     """Detections matched to true objects of the same class.
