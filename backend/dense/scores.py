@@ -324,12 +324,19 @@ class ScoreVolume:
             # candidates in decreasing summed vote; each accepted one suppresses its neighbours
             order = np.argsort(-smooth, kind="stable")
             order = order[smooth[order] >= cfg.threshold]
+            # the frames that voted in each voxel, voxel by voxel (CSR): a candidate's frames
+            # are then read from its members' slices instead of a pass over every vote
+            by_voxel = np.argsort(inv, kind="stable")
+            frames_by_voxel = frames[by_voxel]
+            start = np.concatenate([[0], np.cumsum(np.bincount(inv, minlength=len(uk)))])
+            del by_voxel
             suppressed = np.zeros(len(uk), bool)
             for i in order:
                 if suppressed[i]:
                     continue
                 members = np.asarray(tree.query_ball_point(q[i], r, p=np.inf), np.int64)
-                n_frames = len(np.unique(frames[np.isin(inv, members)]))
+                n_frames = len(np.unique(np.concatenate(
+                    [frames_by_voxel[start[m] : start[m + 1]] for m in members])))
                 around = tree.query_ball_point(q[i], 2 * r, p=np.inf)
                 suppressed[np.asarray(around, np.int64)] = True
                 if n_frames < cfg.min_frames:

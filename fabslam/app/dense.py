@@ -229,6 +229,9 @@ def _fuse(
         timing["extract_s"] += time.perf_counter() - t0
         timing["blocks"] += fusion.n_blocks
         timing["volume_bytes"] += fusion.memory_bytes
+        # the volume (about 0.5 GB for a 600-frame drive at 0.1 m) is released before the
+        # detection's own arrays are built, so that the two do not add up in the peak
+        fusion = None
         if not config.mesh:
             mesh = None
     objects = None
