@@ -16,6 +16,7 @@ from typing import Any, Literal, get_args
 import numpy as np
 
 from backend.refine.adjust import adjust, check_right_offset
+from backend.refine.sift import SiftConfig
 from backend.refine.tracks import (
     KeyframeFeatures,
     TrackConfig,
@@ -31,7 +32,7 @@ from fabslam.core.geometry import inverse
 RobustLoss = Literal["trivial", "huber", "soft_l1", "cauchy"]
 LOSSES: tuple[str, ...] = get_args(RobustLoss)
 #: Where the tracks come from: the VO's landmark ids, or guided matching of place features.
-TrackSource = Literal["landmarks", "guided", "both"]
+TrackSource = Literal["landmarks", "guided", "both", "sift"]
 TRACK_SOURCES: tuple[str, ...] = get_args(TrackSource)
 #: What `run --refine` outputs when the stereo check fails: the refined run with a warning,
 #: or the VO pass (with the warning and the refined run's figures in the report).
@@ -131,6 +132,7 @@ class RefineConfig:
     track_source: TrackSource = "both"
     frames: bool = False
     tracks: TrackConfig = field(default_factory=TrackConfig)
+    sift: SiftConfig = field(default_factory=SiftConfig)
     loss: RobustLoss = "cauchy"
     loss_scale_px: float = 1.0
     max_reproj_px: float = 2.0

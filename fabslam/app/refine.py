@@ -23,7 +23,9 @@ import numpy as np
 
 from backend.evaluation.metrics import compare
 from backend.refine import KeyframeFeatures, RefineConfig, refine_stereo_keyframes
+from backend.refine.sift import sift_tracks, stereo_features
 from backend.refine.tracks import (
+    Tracks,
     combined_tracks,
     keyframe_pairs,
     landmark_features,
@@ -66,6 +68,38 @@ def _place_features(keyframes: Sequence[Keyframe], allow_empty: bool) -> list[Ke
                           "RunConfig.refine.enabled)")
     return [KeyframeFeatures(np.asarray(kf.keypoints, np.float64), kf.descriptors,
                              np.asarray(kf.points_c, np.float64)) for kf in keyframes]
+
+
+def _sift_tracks(seq: ImageSequence, frame_index: np.ndarray, T_w_view: np.ndarray,
+                 segments: np.ndarray, loops: np.ndarray, config: RefineConfig,
+                 ) -> tuple[list[KeyframeFeatures], Tracks, int]:
+    """SIFT features of the views' stereo images (read again from the sequence) and their
+    tracks by pose-guided matching (`backend.refine.sift`); also the number of pairs matched.
+
+    Args:
+        seq: the stereo sequence.
+        frame_index: (V,) input frame of each view (keyframes first, then, with
+            `RefineConfig.frames`, the other frames).
+        T_w_view: (V, 4, 4) their poses; segments: (V,) their tracking segments.
+        loops: (L, 2) accepted loop pairs (keyframe ids = the first views).
+        config: refinement settings.
+    """
+    assert isinstance(seq.camera, StereoCamera)  # check_refinable
+    features, descriptors = [], []
+    for f in frame_index:
+        frame = seq[int(f)]
+        if frame.right is None:
+            raise RefineError(f"refine: frame {int(f)} has no right image")
+        feats, d = stereo_features(frame.left, frame.right, seq.camera, config.sift)
+        features.append(feats)
+        descriptors.append(d)
+    # Pairs in time order: each view with the next ones of its segment, and the loops.
+    order = np.argsort(frame_index, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    pairs = order[keyframe_pairs(segments[order], rank[loops], config.sift.neighbours)]
+    tracks = sift_tracks(features, descriptors, T_w_view, pairs, seq.camera.left, config.sift)
+    return features, tracks, len(pairs)
 
 
 def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> RunResult:
@@ -141,6 +175,16 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
                                              np.concatenate([f.descriptors, p.descriptors]),
                                              np.concatenate([f.points_c, p.points_c]))
                             for f, p in zip(features, places, strict=True)]
+        elif config.track_source == "sift":
+            views = np.array([kf.frame_index for kf in vo.keyframes], np.int64)
+            if config.frames:
+                # Every other frame a view of its own, its pose the VO's.
+                frame_views = np.setdiff1d(np.arange(len(vo.frame_segment)), views)
+                views = np.concatenate([views, frame_views])
+                T_w_view = np.concatenate([T_w_kf, vo.frame_poses(T_w_kf)[frame_views]])
+                segments = np.concatenate([segments, vo.frame_segment[frame_views]])
+            features, tracks, n_pairs = _sift_tracks(seq, views, T_w_view, segments,
+                                                     loops, config)
         else:
             features = _place_features(vo.keyframes, allow_empty=False)
         refined = refine_stereo_keyframes(T_w_view, features, segments, loops, seq.camera,
