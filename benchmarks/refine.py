@@ -48,7 +48,7 @@ from sequences import open_sequence
 from sequences.synthetic.config import TownConfig
 
 
-def _run_row(path: Path, out: Path, refine: bool, source: str = "both",
+def _run_row(path: Path, out: Path, refine: bool, source: str = "sift",
              setting: tuple[str, float | str] | None = None) -> dict:
     # The refined trajectory is what a row measures, also where the stereo check fails and
     # the default (on_disagreement: keep_vo) would output the VO pass instead: that output
@@ -125,8 +125,9 @@ def main() -> dict:
     ap.add_argument("--no-pycolmap", action="store_true", help="skip the pycolmap anchor")
     ap.add_argument("--town", default=None,
                     help="comma-separated seeds: synthetic-town sessions instead (no pycolmap)")
-    ap.add_argument("--sources", default="both",
-                    help="comma-separated track sources to refine with (landmarks, guided); "
+    ap.add_argument("--sources", default="sift",
+                    help="comma-separated track sources to refine with (sift, both, landmarks, "
+                         "guided, landmarks_sift); "
                          "the first is the 'refine' row")
     ap.add_argument("--sweep", default="",
                     help="FIELD=V1,V2,...: refine rows with each value of that RefineConfig "

@@ -175,6 +175,25 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
                                              np.concatenate([f.descriptors, p.descriptors]),
                                              np.concatenate([f.points_c, p.points_c]))
                             for f, p in zip(features, places, strict=True)]
+        elif config.track_source == "landmarks_sift":
+            # The VO's landmark tracks beside the SIFT tracks of the keyframes (separate
+            # tracks: a SIFT keypoint is not at a tracked corner's pixel).
+            if any(kf.track_ids is None or kf.track_uvr is None for kf in vo.keyframes):
+                raise RefineError("refine: keyframes without the VO's landmark tracks")
+            lm_feats = [landmark_features(np.asarray(kf.track_uvr), seq.camera)
+                        for kf in vo.keyframes]
+            lm = landmark_tracks([np.asarray(kf.track_ids) for kf in vo.keyframes])
+            views = np.array([kf.frame_index for kf in vo.keyframes], np.int64)
+            sift_feats, st, n_pairs = _sift_tracks(seq, views, T_w_kf, segments, loops, config)
+            n_lm = np.array([len(f.uv) for f in lm_feats], np.int64)
+            tracks = Tracks(np.concatenate([lm.track, st.track + lm.n_tracks]),
+                            np.concatenate([lm.keyframe, st.keyframe]),
+                            np.concatenate([lm.feature, st.feature + n_lm[st.keyframe]]),
+                            lm.n_tracks + st.n_tracks)
+            features = [KeyframeFeatures(np.concatenate([a.uv, b.uv]),
+                                         np.concatenate([a.descriptors, b.descriptors]),
+                                         np.concatenate([a.points_c, b.points_c]))
+                        for a, b in zip(lm_feats, sift_feats, strict=True)]
         elif config.track_source == "sift":
             views = np.array([kf.frame_index for kf in vo.keyframes], np.int64)
             if config.frames:
