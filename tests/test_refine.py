@@ -344,8 +344,9 @@ def test_failed_refinement_keeps_the_vo_pass(corridor: Path, tmp_path: Path) -> 
 @pytest.mark.parametrize("keep_vo", [True, False])
 def test_a_failed_stereo_check_keeps_the_vo_pass(corridor: Path, tmp_path: Path,
                                                   keep_vo: bool) -> None:
-    # A stereo check no adjustment can pass (any disagreement fails it).
-    refine = RefineConfig(enabled=True, max_disparity_bias_px=1e-9,
+    # A stereo check no adjustment can pass (any disagreement fails it). The "both" tracks:
+    # the corridor's SIFT tracks have fewer than the check's 50 far stereo matches.
+    refine = RefineConfig(enabled=True, track_source="both", max_disparity_bias_px=1e-9,
                           on_disagreement="keep_vo" if keep_vo else "warn")
     summary = run_sequence(corridor, tmp_path / "run", replace(RunConfig(), refine=refine))
     out = tmp_path / "run"

@@ -30,10 +30,15 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from backend.refine.tracks import KeyframeFeatures, Tracks, tracks_from_links
+from backend.refine.tracks import (
+    KeyframeFeatures,
+    Tracks,
+    projected_candidates,
+    tracks_from_links,
+)
 from fabslam.core.camera import PinholeCamera, StereoCamera
 from fabslam.core.errors import ConfigError
-from fabslam.core.geometry import inverse, transform_points
+from fabslam.core.geometry import inverse
 
 
 @dataclass(frozen=True)
@@ -180,18 +185,7 @@ def guided_sift_matches(a: KeyframeFeatures, da: np.ndarray, b: KeyframeFeatures
     Returns:
         (K, 2) int64 feature indices (in a, in b), mutual and passing the ratio test.
     """
-    ia = np.flatnonzero(np.isfinite(a.points_c[:, 2]))
-    if len(ia) == 0 or len(b.uv) == 0:
-        return np.empty((0, 2), np.int64)
-    p_b = transform_points(T_cb_ca, a.points_c[ia])
-    front = p_b[:, 2] > 0.1
-    ia, p_b = ia[front], p_b[front]
-    if len(ia) == 0:
-        return np.empty((0, 2), np.int64)
-    near = cKDTree(b.uv).query_ball_point(camera.project(p_b), cfg.radius_px)
-    lengths = np.fromiter((len(c) for c in near), np.int64, len(near))
-    qa = np.repeat(ia, lengths)
-    qb = np.fromiter((j for c in near for j in c), np.int64, int(lengths.sum()))
+    qa, qb = projected_candidates(a, b, T_cb_ca, camera, cfg.radius_px)
     return _best_matches(qa, qb, _distances(da, db, qa, qb), cfg)
 
 

@@ -94,6 +94,28 @@ def _bits(descriptors: np.ndarray) -> np.ndarray:
     return np.unpackbits(np.ascontiguousarray(descriptors, dtype=np.uint8), axis=1).astype(bool)
 
 
+def projected_candidates(a: KeyframeFeatures, b: KeyframeFeatures, T_cb_ca: np.ndarray,
+                         camera: PinholeCamera, radius_px: float,
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate pairs for guided matching: each feature of a with stereo depth, projected
+    into b by T_cb_ca (pose of camera a in camera b), against every b feature within
+    `radius_px` of the projection. Returns (C,) int64 indices into a and into b."""
+    none = (np.empty(0, np.int64), np.empty(0, np.int64))
+    ia = np.flatnonzero(np.isfinite(a.points_c[:, 2]))
+    if len(ia) == 0 or len(b.uv) == 0:
+        return none
+    p_b = transform_points(T_cb_ca, a.points_c[ia])
+    front = p_b[:, 2] > 0.1
+    ia, p_b = ia[front], p_b[front]
+    if len(ia) == 0:
+        return none
+    near = cKDTree(b.uv).query_ball_point(camera.project(p_b), radius_px)
+    lengths = np.fromiter((len(c) for c in near), np.int64, len(near))
+    qa = np.repeat(ia, lengths)
+    qb = np.fromiter((j for c in near for j in c), np.int64, int(lengths.sum()))
+    return qa, qb
+
+
 def guided_matches(
     a: KeyframeFeatures, bits_a: np.ndarray, b: KeyframeFeatures, bits_b: np.ndarray,
     T_cb_ca: np.ndarray, camera: PinholeCamera, cfg: TrackConfig,
@@ -109,21 +131,9 @@ def guided_matches(
     Returns:
         (K, 2) int64 feature indices (in a, in b), each b feature at most once.
     """
-    ia = np.flatnonzero(np.isfinite(a.points_c[:, 2]))
-    if len(ia) == 0 or len(b.uv) == 0:
+    qa, qb = projected_candidates(a, b, T_cb_ca, camera, cfg.radius_px)
+    if len(qa) == 0:
         return np.empty((0, 2), np.int64)
-    p_b = transform_points(T_cb_ca, a.points_c[ia])
-    front = p_b[:, 2] > 0.1
-    ia, p_b = ia[front], p_b[front]
-    if len(ia) == 0:
-        return np.empty((0, 2), np.int64)
-    pred = camera.project(p_b)
-    near = cKDTree(b.uv).query_ball_point(pred, cfg.radius_px)
-    lengths = np.fromiter((len(c) for c in near), np.int64, len(near))
-    if lengths.sum() == 0:
-        return np.empty((0, 2), np.int64)
-    qa = np.repeat(ia, lengths)
-    qb = np.fromiter((j for c in near for j in c), np.int64, int(lengths.sum()))
     dist = np.count_nonzero(bits_a[qa] != bits_b[qb], axis=1)
     ok = dist <= cfg.max_hamming
     qa, qb, dist = qa[ok], qb[ok], dist[ok]
