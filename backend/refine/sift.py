@@ -47,19 +47,23 @@ class SiftConfig:
 
     Attributes:
         max_features: strongest keypoints kept per image (0: all; OpenCV's default contrast
-            threshold finds ~3,000 on a KITTI frame, 1,500-2,500 on a town frame).
+            threshold finds ~3,000 on a KITTI frame).
         contrast_threshold: OpenCV's DoG contrast threshold (its default 0.04, not tuned).
         ratio: Lowe's ratio test (nearest over second-nearest descriptor distance, both
             within the search window): 0.8, Lowe's own value (2004), not tuned.
-        max_distance: largest RootSIFT distance of a match (unit vectors: 0 .. sqrt 2).
+        max_distance: largest RootSIFT distance of a match (unit vectors: 0 .. sqrt 2); a
+            loose cap beside the ratio test, which does the selecting; not tuned.
         stereo_max_dv_px: largest row difference of a stereo match (rectified images; the
-            DoG localisation of one feature in two views differs by a few tenths of a px).
+            DoG localisation of one feature in two views differs by a few tenths of a px);
+            not tuned.
         min_disparity_px, max_disparity_px: accepted stereo disparities (px): the VO's stereo
             matcher's range (`vo_frontend.features.TrackerConfig`).
         radius_px: search radius around a feature's projection into another keyframe (px):
-            the VO's pose error between keyframes 16 apart, as `TrackConfig.radius_px`.
+            the VO's pose error between keyframes 16 apart, as `TrackConfig.radius_px`
+            (chosen on the towns for the ORB tracks; not swept again for SIFT).
         neighbours: each view is matched with this many following views of its segment (in
-            time order) and with its loop partners.
+            time order) and with its loop partners: `TrackConfig.neighbours` (chosen on the
+            towns for the ORB tracks; not swept again for SIFT).
     """
 
     max_features: int = 0
