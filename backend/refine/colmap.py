@@ -65,20 +65,16 @@ class RefineConfig:
             both 0.79x (0.49 / 1.20 / 0.67), guided 0.87x (0.55 / 1.37 / 0.69): both.
             (Before the pixel centres guided led: 0.89x against both 0.92x. The KITTI 06
             clip, only reported: both 1.7x, guided 2.6x, landmarks 1.25x the VO's.)
-            "sift": SIFT features of the keyframes' own stereo images, matched on the row
-            and, guided by the poses, across keyframes (`backend.refine.sift`); the
-            default since issue 11 (refine14). Town seeds 0-5 (150 frames, the VO passes of
-            main at 2026-12-15): sift 0.77x (1.00 / 0.40 / 0.48 / 0.83 / 0.68 / 1.22),
-            both 0.88x (0.61 / 0.58 / 0.89 / 1.04 / 0.87 / 1.28): sift better on 5 of 6.
-            "landmarks_sift": the VO's landmark tracks beside the SIFT tracks (keyframes
-            only). (The KITTI 06 clip, only reported: sift 0.025 m, both 0.043 m.)
+            "sift" (default, refine14): SIFT on the keyframes' stereo images, pose-guided
+            matches (`backend.refine.sift`); "landmarks_sift": beside the landmark tracks.
+            Town seeds 0-5 (VO passes of 2026-12-15): sift 0.77x (1.00 / 0.40 / 0.48 /
+            0.83 / 0.68 / 1.22), landmarks_sift 0.84x, both 0.88x (0.61 / 0.58 / 0.89 /
+            1.04 / 0.87 / 1.28). (KITTI 06, only reported: sift 0.025 m, both 0.043 m.)
         frames: with track_source "landmarks" or "both", also adjust the tracked frames between
             keyframes (their left observations of the landmarks), each as a view of its
             own: the frames' poses are refined rather than carried by their keyframe; with
-            "sift", every frame a view with its SIFT features (2.4x the images on KITTI;
-            town seed 0: 0.94x the VO's against 1.00x without; the KITTI 06 clip, only
-            reported: Sim3 0.019 m against 0.020 m, but the principal-point test then
-            takes +0.39 px and the scale is 1.005: SE3 0.084 m).
+            "sift", every frame a view (town seed 0: 0.94x the VO's against 1.00x; KITTI
+            06, only reported: SE3 0.084 m, the offset test taking +0.39 px).
             Off: on the town (seeds 0-2, landmarks, 50 baselines) the refined ATE over the
             VO's was 1.04x with the frames and 1.03x without, at 1.2x the CPU.
         tracks: guided matching between keyframes (track_source "guided").
