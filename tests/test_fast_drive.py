@@ -40,6 +40,7 @@ from vo_frontend.features import (
     TrackerConfig,
     aperture_information,
     patch_affine,
+    stereo_window_check,
     track,
     track_warped,
 )
@@ -226,6 +227,30 @@ def test_aperture_information_keeps_only_the_direction_across_an_edge() -> None:
     assert aperture_information(img, np.empty((0, 2), np.float32), 11, 0.01).shape == (0, 2, 2)
 
 
+def test_stereo_window_check_rejects_the_disparity_of_a_stronger_neighbour() -> None:
+    # issue 11: far-rail points next to the median rail were matched at the median rail's
+    # disparity (LK's window straddles the depth edge and the stronger texture wins); a
+    # 5 px patch at the point is its own surface, and its best disparity on the row is not
+    # the neighbour's. Weak far texture at disparity 4, a strong near strip at 14.
+    rng = np.random.default_rng(0)
+    h, w, x0, d_far, d_near = 96, 200, 110, 4, 14
+    far = _texture(rng, h, w + 40).astype(np.float32) * (80 / 255) + 60
+    near = _texture(rng, h, 40).astype(np.float32)
+    left, right = far[:, 20:20 + w].copy(), far[:, 20 + d_far:20 + d_far + w].copy()
+    left[:, x0:x0 + 12], right[:, x0 - d_near:x0 - d_near + 12] = near[:, :12], near[:, :12]
+    left, right = left.astype(np.uint8), right.astype(np.uint8)
+    # far points just right of the strip (visible in both images), and away from it
+    uv = np.array([[x0 + 14, 48], [x0 + 15, 40], [x0 + 16, 30], [60, 48], [150, 30]],
+                  np.float32)
+    for d, want in ((d_far, True), (d_far + 0.4, True), (d_near, False), (d_far + 3, False)):
+        np.testing.assert_array_equal(
+            stereo_window_check(left, right, uv, uv[:, 0] - d, 5, 12), want)
+    strip = np.array([[x0 + 6, 48], [x0 + 5, 20]], np.float32)
+    assert stereo_window_check(left, right, strip, strip[:, 0] - d_near, 5, 12).all()
+    assert stereo_window_check(left, right, np.empty((0, 2), np.float32), np.empty(0),
+                               5, 12).shape == (0,)
+
+
 def test_vo_config_rejects_bad_aperture_and_stereo_outlier_bounds() -> None:
     with pytest.raises(ConfigError, match="aperture_floor"):
         StereoVOConfig(aperture_floor=0.0)
@@ -234,6 +259,12 @@ def test_vo_config_rejects_bad_aperture_and_stereo_outlier_bounds() -> None:
     with pytest.raises(ConfigError, match="stereo_outlier_px"):
         StereoVOConfig(stereo_outlier_px=-1.0)
     StereoVOConfig(aperture_floor=None, stereo_outlier_px=None)
+    for bad in (4, 1):
+        with pytest.raises(ConfigError, match="stereo_check_window"):
+            StereoVOConfig(stereo_check_window=bad)
+    with pytest.raises(ConfigError, match="stereo_check_reach_px"):
+        StereoVOConfig(stereo_check_reach_px=0)
+    StereoVOConfig(stereo_check_window=None)
 
 
 def test_regression_plain_lk_loses_points_that_grow_at_speed() -> None:

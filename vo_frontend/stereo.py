@@ -51,6 +51,7 @@ from vo_frontend.features import (
     orb_features,
     patch_affine,
     stereo_match,
+    stereo_window_check,
     track,
     track_warped,
     with_cell_for,
@@ -104,6 +105,21 @@ class StereoVOConfig:
             window's observations whose disparity the adjusted landmark misses by more than
             this (px) are forgotten (`_drop_stereo_outliers`); None keeps them. 2 px, the
             PnP inlier bound: fast seeds 0 / 1 0.34 / 1.66 % -> 0.30 / 1.43 %.
+        stereo_check_window: a new landmark's stereo match (LK, 11 px window) must also be
+            the best match of a patch this many px wide at its left pixel, along the row
+            within `stereo_check_reach_px` (zero-mean NCC; `features.stereo_window_check`);
+            None keeps every match. Issue 11: LK's window straddles depth edges, and next to
+            stronger structure at another depth the match takes that structure's disparity
+            (fast drive: far-rail points beside the median rail, 8-20 px too large, which
+            then survive tracking because LK's window moves with the median rail). Chosen on
+            the new matches of fast seed 1 against the true depth: 5 px rejects 89 % of the
+            matches > 3 px wrong and 0.6 % of those within 1 px (at a 24 px reach: 5 px 89 /
+            1.0 %, 7 px 87 / 0.4 %, 3 px 94 / 8 %); end drift of fast seeds 0-3 and ATE of street towns 2-3 in the module's
+            design note (README). Not applied to tracked landmarks (their match starts
+            from the landmark's depth) nor at a segment's first keyframe (no tracks yet: on
+            fast seed 2 the 6 of 80 matches it rejected lost frames 1-2 at speed).
+        stereo_check_reach_px: half-range of that scan (px); 12 on the same seed-1 matches
+            (89 % / 0.6 %; 24 px: 89 % / 1.0 %, more look-alikes of the rails' period).
         tracker, keyframes, ba: component settings.
     """
 
@@ -119,6 +135,8 @@ class StereoVOConfig:
     rematch_ratio: float = 0.8
     aperture_floor: float | None = 0.01
     stereo_outlier_px: float | None = 2.0
+    stereo_check_window: int | None = 5
+    stereo_check_reach_px: int = 12
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     keyframes: KeyframePolicy = field(default_factory=KeyframePolicy)
     ba: BAConfig = field(default_factory=BAConfig)
@@ -142,6 +160,13 @@ class StereoVOConfig:
         if self.stereo_outlier_px is not None and not self.stereo_outlier_px > 0:
             raise ConfigError(f"StereoVOConfig.stereo_outlier_px must be > 0 or None, found "
                               f"{self.stereo_outlier_px}")
+        if self.stereo_check_window is not None and (
+                self.stereo_check_window < 3 or self.stereo_check_window % 2 == 0):
+            raise ConfigError(f"StereoVOConfig.stereo_check_window must be odd and >= 3 or "
+                              f"None, found {self.stereo_check_window}")
+        if self.stereo_check_reach_px < 1:
+            raise ConfigError(f"StereoVOConfig.stereo_check_reach_px must be >= 1, found "
+                              f"{self.stereo_check_reach_px}")
         if self.ransac_px <= 0 or self.max_depth_baselines <= 0:
             raise ConfigError("StereoVOConfig: ransac_px and max_depth_baselines must be > 0")
 
@@ -293,7 +318,10 @@ class StereoVO:
         # constant-velocity prediction is only the next frame's starting point (LK seeds,
         # PnP guess), never claimed as the motion across the gap.
         self._prev_img = img_l
-        candidate = self._stereo_features(frame, self._T_w_prev)
+        # No window check at a segment's start: it has no tracks yet, and at speed the next
+        # frame (a standing-still prediction) needs every landmark it can get (fast seed 2:
+        # 80 landmarks, 74 checked, and frames 1-2 were lost)
+        candidate = self._stereo_features(frame, self._T_w_prev, check=False)
         if len(candidate[0]) < self.cfg.min_inliers and self._kf_T_w_c:
             if not self._lost or self._lost[-1] != frame.index:
                 self._lost.append(frame.index)
@@ -440,9 +468,11 @@ class StereoVO:
         return uv, ok
 
     def _stereo_features(
-        self, frame: Frame, T_w_c: np.ndarray
+        self, frame: Frame, T_w_c: np.ndarray, check: bool = True
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Stereo-match tracked features and new bucketed corners at a keyframe.
+        """Stereo-match tracked features and new bucketed corners at a keyframe; with
+        `check`, the new corners' matches must pass `stereo_window_check` (see
+        `StereoVOConfig.stereo_check_window`).
 
         Returns:
             new_uv (M, 2) and uR_new (M,) of new features with usable depth, and uR_tr (K,),
@@ -465,6 +495,10 @@ class StereoVO:
             frame.left, frame.right, np.concatenate([self._uv, new_uv]), tc,
             np.concatenate([disp_guess, np.zeros(len(new_uv))]),
         )
+        if check and cfg.stereo_check_window is not None and n_tr < len(ok):
+            idx = n_tr + np.flatnonzero(ok[n_tr:])
+            ok[idx] = stereo_window_check(frame.left, frame.right, new_uv[idx - n_tr], uR[idx],
+                                          cfg.stereo_check_window, cfg.stereo_check_reach_px)
         uR_tr, ok_tr, uR_new, ok_new = uR[:n_tr], ok[:n_tr], uR[n_tr:], ok[n_tr:]
         disp = np.where(ok_new, new_uv[:, 0] - uR_new, -np.inf)
         min_disp = self._min_disp_px
