@@ -116,9 +116,10 @@ class StereoVOConfig:
             matches > 3 px wrong and 0.6 % of those within 1 px (at a 24 px reach: 5 px 89 /
             1.0 %, 7 px 87 / 0.4 %, 3 px 94 / 8 %). End drift of fast seeds 0-3 without /
             with it 0.30 / 0.39, 1.44 / 1.41, 1.16 / 1.02, 1.35 / 1.06 % (held-out seeds 4-9
-            do not confirm it: README, the fast drive's note). Not applied to tracked landmarks (their match starts
-            from the landmark's depth) nor at a segment's first keyframe (no tracks yet: on
-            fast seed 2 the 6 of 80 matches it rejected lost frames 1-2 at speed).
+            do not confirm it: README, the fast drive's note). Not applied to tracked
+            landmarks (their match starts from the landmark's depth) nor at a segment's first
+            keyframe (no tracks yet: on fast seed 2 the 6 of 80 matches it rejected lost
+            frames 1-2 at speed).
         stereo_check_reach_px: half-range of that scan (px); 12 on the same seed-1 matches
             (89 % / 0.6 %; 24 px: 89 % / 1.0 %, more look-alikes of the rails' period).
         tracker, keyframes, ba: component settings.
