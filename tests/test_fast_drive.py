@@ -40,11 +40,11 @@ from vo_frontend.features import (
     TrackerConfig,
     aperture_information,
     patch_affine,
-    stereo_window_check,
     track,
     track_warped,
 )
 from vo_frontend.stereo import StereoVO, StereoVOConfig
+from vo_frontend.stereo_check import stereo_window_check
 
 SMALL = TownConfig(drive="fast", n_sessions=1, n_frames=30, width=320, height=96)
 

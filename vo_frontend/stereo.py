@@ -51,7 +51,6 @@ from vo_frontend.features import (
     orb_features,
     patch_affine,
     stereo_match,
-    stereo_window_check,
     track,
     track_warped,
     with_cell_for,
@@ -64,6 +63,7 @@ from vo_frontend.keyframes import (
 )
 from vo_frontend.pnp import pnp_pose
 from vo_frontend.stage_timer import StageTimer
+from vo_frontend.stereo_check import stereo_window_check
 from vo_frontend.threads import frontend_threads
 
 logger = logging.getLogger(__name__)
@@ -107,7 +107,7 @@ class StereoVOConfig:
             PnP inlier bound: fast seeds 0 / 1 0.34 / 1.66 % -> 0.30 / 1.43 %.
         stereo_check_window: a new landmark's stereo match (LK, 11 px window) must also be
             the best match of a patch this many px wide at its left pixel, along the row
-            within `stereo_check_reach_px` (zero-mean NCC; `features.stereo_window_check`);
+            within `stereo_check_reach_px` (zero-mean NCC; `stereo_check.stereo_window_check`);
             None keeps every match. Issue 11: LK's window straddles depth edges, and next to
             stronger structure at another depth the match takes that structure's disparity
             (fast drive: far-rail points beside the median rail, 8-20 px too large, which
