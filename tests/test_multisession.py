@@ -5,6 +5,8 @@ map of two sessions to join, save, load and export."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import shutil
 from dataclasses import replace
@@ -54,6 +56,32 @@ def world(tmp_path_factory, shared_town):
             "a": a, "b": b, "far": far}
 
 
+@pytest.fixture(scope="module")
+def map_ab(world):
+    """`join_sessions(None, [a, b])` (map and report), made once for the tests that read it
+    (a SessionMap is frozen: no test can change it)."""
+    return join_sessions(None, [world["a"], world["b"]], world["camera"], world["vocab"], CONFIG)
+
+
+@pytest.fixture(scope="module")
+def first_map(world) -> tuple[Path, dict]:
+    """`fabslam run SEQ --frames 40 --map M --vocab V`, a new map of the drive's first 40
+    frames, and the JSON it printed: run once for both CLI tests, which add to copies of M."""
+    mapdir = world["root"] / "first-map"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert main(["-q", "run", str(world["town"] / "sequences" / "00"), "--frames", "40",
+                     "--map", str(mapdir), "--vocab", str(world["root"] / "vocab.npz")]) == 0
+    return mapdir, json.loads(printed.getvalue())
+
+
+@pytest.fixture(scope="module")
+def map_a(world):
+    """The map of session a alone (`join_sessions(None, [a])`), made once likewise."""
+    smap, _ = join_sessions(None, [world["a"]], world["camera"], world["vocab"], CONFIG)
+    return smap
+
+
 def _start_offset(smap, s0: int, s1: int) -> float:
     """Distance between the first frames of two sessions that start at the same spot (m)."""
     T = inverse(smap.frame_poses(s0)[0]) @ smap.frame_poses(s1)[0]
@@ -61,9 +89,8 @@ def _start_offset(smap, s0: int, s1: int) -> float:
 
 
 @pytest.mark.slow
-def test_second_session_joins_the_first_through_verified_closures(world) -> None:
-    smap, report = join_sessions(None, [world["a"], world["b"]], world["camera"],
-                                 world["vocab"], CONFIG)
+def test_second_session_joins_the_first_through_verified_closures(map_ab) -> None:
+    smap, report = map_ab
     assert smap.components() == [[0, 1]]
     assert report.last.inter_session_accepted >= 5
     assert _start_offset(smap, 0, 1) < 0.1
@@ -76,10 +103,9 @@ def test_second_session_joins_the_first_through_verified_closures(world) -> None
 
 
 @pytest.mark.slow
-def test_order_of_sessions_and_merge_give_the_same_structure(world) -> None:
-    ab, _ = join_sessions(None, [world["a"], world["b"]], world["camera"], world["vocab"], CONFIG)
+def test_order_of_sessions_and_merge_give_the_same_structure(world, map_ab, map_a) -> None:
+    ab, _ = map_ab
     ba, _ = join_sessions(None, [world["b"], world["a"]], world["camera"], world["vocab"], CONFIG)
-    map_a, _ = join_sessions(None, [world["a"]], world["camera"], world["vocab"], CONFIG)
     map_b, _ = join_sessions(None, [world["b"]], world["camera"], world["vocab"], CONFIG)
     merged, report = merge_maps(map_a, map_b, CONFIG)
     assert report.requantised is False
@@ -100,9 +126,8 @@ def test_a_session_with_no_overlap_stays_its_own_component(world, caplog) -> Non
 
 
 @pytest.mark.slow
-def test_map_save_load_round_trip(world, tmp_path: Path) -> None:
-    smap, _ = join_sessions(None, [world["a"], world["b"]], world["camera"], world["vocab"],
-                            CONFIG)
+def test_map_save_load_round_trip(map_ab, tmp_path: Path) -> None:
+    smap, _ = map_ab
     save_map(tmp_path / "m", smap)
     back = load_map(tmp_path / "m")
     np.testing.assert_array_equal(back.graph.T_w_x, smap.graph.T_w_x)
@@ -119,11 +144,11 @@ def test_map_save_load_round_trip(world, tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_cli_run_into_map_export_and_bad_input(world, tmp_path: Path, capsys) -> None:
+def test_cli_run_into_map_export_and_bad_input(world, first_map, tmp_path: Path,
+                                               capsys) -> None:
     seq = str(world["town"] / "sequences" / "00")
-    vocab = str(world["root"] / "vocab.npz")
     mapdir = tmp_path / "map"
-    assert main(["-q", "run", seq, "--frames", "40", "--map", str(mapdir), "--vocab", vocab]) == 0
+    shutil.copytree(first_map[0], mapdir)  # `run SEQ --frames 40 --map MAPDIR --vocab V`
     assert main(["-q", "run", seq, "--map", str(mapdir)]) == 0
     smap = load_map(mapdir)
     assert len(smap.sessions) == 2 and smap.components() == [[0, 1]]
@@ -162,9 +187,8 @@ def test_cli_run_into_map_export_and_bad_input(world, tmp_path: Path, capsys) ->
 
 
 @pytest.mark.slow
-def test_corrupt_session_file_is_named(world, tmp_path: Path) -> None:
-    smap, _ = join_sessions(None, [world["a"]], world["camera"], world["vocab"], CONFIG)
-    save_map(tmp_path / "m", smap)
+def test_corrupt_session_file_is_named(map_a, tmp_path: Path) -> None:
+    save_map(tmp_path / "m", map_a)
     (tmp_path / "m" / "sessions" / "00.npz").write_bytes(b"garbage")
     with pytest.raises(MapError, match="00.npz"):
         load_map(tmp_path / "m")
@@ -185,15 +209,14 @@ def test_regression_loopless_session_beside_closed_ones_is_gauged_not_fatal(worl
 
 @pytest.mark.slow
 def test_cli_run_into_map_prints_session_and_map_metrics_and_merge_reports(
-    world, tmp_path: Path, capsys
+    world, first_map, tmp_path: Path, capsys
 ) -> None:
     seq = str(world["town"] / "sequences" / "00")
     vocab = str(world["root"] / "vocab.npz")
     first, second = tmp_path / "first", tmp_path / "second"
-    assert main(["-q", "run", seq, "--frames", "40", "--map", str(first), "--vocab",
-                 vocab]) == 0
-    rep = json.loads(capsys.readouterr().out)
-    assert rep["map"] == str(first) and rep["added"] == ["synth-00"]
+    shutil.copytree(first_map[0], first)
+    rep = first_map[1]  # what `run SEQ --frames 40 --map M --vocab V` printed
+    assert rep["map"] == str(first_map[0]) and rep["added"] == ["synth-00"]
     session = rep["metrics"]["session"]
     assert set(session) == {"ate_rmse_m", "end_drift_pct", "kitti_t_err_pct"}
     alone = rep["metrics"]["map"]["sessions"][0]["ate_alone_m"]
@@ -209,9 +232,9 @@ def test_cli_run_into_map_prints_session_and_map_metrics_and_merge_reports(
 
 
 @pytest.mark.slow
-def test_merge_error_names_both_maps_and_the_differing_values(world, tmp_path: Path,
+def test_merge_error_names_both_maps_and_the_differing_values(world, map_a, tmp_path: Path,
                                                                capsys) -> None:
-    smap, _ = join_sessions(None, [world["a"]], world["camera"], world["vocab"], CONFIG)
+    smap = map_a
     cam = world["camera"]
     other_cam = replace(cam, left=replace(cam.left, fx=cam.left.fx + 10), baseline_m=0.6)
     other = replace(smap, camera=other_cam)
