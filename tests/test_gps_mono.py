@@ -211,15 +211,29 @@ def gps_town(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.mark.slow
 def test_town_monocular_run_with_gps_is_metric(gps_town: Path, tmp_path: Path,
-                                               capsys: pytest.CaptureFixture[str]) -> None:
+                                               capsys: pytest.CaptureFixture[str],
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
     """`run --mono --gps` on the town: SE(3) ATE (no scale) within 3x the stereo run's with
     the same log and far below the monocular run's without GPS (which is in VO units); the
     report marks the scale as fixed by GPS and evaluates in SE(3) and Sim(3)."""
+    import fabslam.app.run as run_module
+    from fabslam.app.pipeline import process_sequence
     from fabslam.cli.main import main
 
     seq, log = gps_town / "sequences" / "00", gps_town / "gps" / "00_enu.csv"
+    results = {}
+
+    def keep(*args, **kwargs):  # each run's own result, for the VO of the GPS one below
+        result = process_sequence(*args, **kwargs)
+        results[name] = result
+        return result
+
+    monkeypatch.setattr(run_module, "process_sequence", keep)
     runs = {}
-    for name, extra in (("mono", ["--mono"]), ("mono_gps", ["--mono", "--gps", str(log)]),
+    # The monocular run without GPS gives its report's scale: its first 50 frames are
+    # enough for that (its whole trajectory is the GPS run's VO, below).
+    for name, extra in (("mono", ["--mono", "--frames", "50"]),
+                        ("mono_gps", ["--mono", "--gps", str(log)]),
                         ("stereo_gps", ["--gps", str(log)])):
         assert main(["-q", "run", str(seq), "--out", str(tmp_path / name), "--no-loops",
                      *extra]) == 0
@@ -234,14 +248,15 @@ def test_town_monocular_run_with_gps_is_metric(gps_town: Path, tmp_path: Path,
     assert fused["metrics_sim3"]["ate_rmse_m"] <= se3
     assert se3 <= 3.0 * stereo["metrics"]["ate_rmse_m"]
     assert se3 <= 1.5
-    # the monocular run alone is in VO units: rigidly aligned it is nowhere near
+    # the monocular run alone is in VO units: rigidly aligned it is nowhere near (a run
+    # without loops or GPS is its VO's own trajectory, `VOResult.frame_poses`, and the
+    # monocular VO does not depend on the GPS fused after it: the GPS run's VO is that run)
     from backend.evaluation.metrics import compare
-    from fabslam.core.poses_io import Trajectory, read_kitti_poses
+    from fabslam.core.poses_io import Trajectory
     from sequences import open_sequence
 
     s = open_sequence(seq)
-    mono_se3 = compare(Trajectory(s.timestamps, read_kitti_poses(tmp_path / "mono" /
-                                                                 "trajectory.kitti.txt")),
+    mono_se3 = compare(Trajectory(s.timestamps, results["mono_gps"].vo.frame_poses()),
                        Trajectory(s.timestamps, s.ground_truth), "se3",
                        by_index=True).metrics["ate_rmse_m"]
     assert se3 <= 0.1 * mono_se3
