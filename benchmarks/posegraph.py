@@ -319,11 +319,19 @@ def _score(
     T: np.ndarray,
     T_ref: np.ndarray,
     dt: float,
+    consistent: np.ndarray | None = None,
 ) -> dict:
+    """Scores of one run. `consistent`: the generated loops that are no wrong measurements
+    (`_consistent_wrong`); kept, they count as `consistent_kept`, not as `wrong_kept`, and
+    rejected, not as true loops lost. The RMSE is against the outlier-free optimum all the
+    same (what a consistent loop moves shows there)."""
+    consistent = np.zeros(0, dtype=np.int64) if consistent is None else consistent
     err = T[:, :3, 3] - T_ref[:, :3, 3]
     true_lost = int((~np.isin(rejected, wrong)).sum())
+    really = wrong[~np.isin(wrong, consistent)]
     out = {
-        "wrong_kept": int((~np.isin(wrong, rejected)).sum()),
+        "wrong_kept": int((~np.isin(really, rejected)).sum()),
+        "consistent_kept": int((~np.isin(consistent, rejected)).sum()),
         "true_lost": true_lost,
         "true_lost_frac": true_lost / max(n_true, 1),
         "rmse_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
@@ -337,6 +345,21 @@ def _score(
         and dt <= t["time_s"]
     )
     return out
+
+
+def _consistent_wrong(bad: PoseGraph, wrong: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
+    """The generated "wrong" loops whose measurement agrees with the outlier-free optimum
+    `T_ref` within their own stated noise: residual chi2 there (their information) at most
+    the family-wise threshold of the residual test (`loop_threshold`, 0.999). A random
+    offset within +-5 m and any angle between two poses a few metres apart sometimes lands
+    that close to the true relative pose (intel 50 % random seed 1: chi2 21.2 against 31.6);
+    such a loop is a right measurement by the stated model, and no test at that level can
+    call it wrong. Counted apart (`consistent_kept`), not hidden."""
+    from backend.graph.optimize import loop_chi2, loop_threshold
+
+    rows = np.flatnonzero(np.isin(bad.edge_id, wrong))
+    c2 = loop_chi2(bad, T_ref)[rows]
+    return bad.edge_id[rows[c2 <= loop_threshold(bad, 0.999)]]
 
 
 def outliers(
@@ -370,12 +393,15 @@ def outliers(
         ):
             rng = np.random.default_rng(seed)
             bad, wrong = add_wrong_loops(graph, fraction, kind, rng, T_ref=ref.graph.T_w_x)
-            case: dict[str, object] = {"n_wrong": len(wrong)}
+            consistent = _consistent_wrong(bad, wrong, ref.graph.T_w_x)
+            case: dict[str, object] = {"n_wrong": len(wrong), "n_consistent": len(consistent)}
             t0 = time.process_time()
             res = optimize(bad, OptimizeConfig(robust="pcm"))
             dt = time.process_time() - t0
             rej = np.asarray(res.rejected_edge_ids, dtype=np.int64)
-            case["ours"] = _score(wrong, rej, n_true, res.graph.T_w_x, ref.graph.T_w_x, dt)
+            case["ours"] = _score(
+                wrong, rej, n_true, res.graph.T_w_x, ref.graph.T_w_x, dt, consistent
+            )
             all_met &= case["ours"]["target_met"]
             runs = {
                 "gtsam_gnc": lambda g=bad: _gnc_baseline(g, loop_threshold(g, 0.999)),
@@ -389,7 +415,7 @@ def outliers(
                     case[name] = {"failed": f"{type(exc).__name__}: {exc}"}
                     continue
                 dt = time.process_time() - t0
-                case[name] = _score(wrong, rj, n_true, T, ref.graph.T_w_x, dt)
+                case[name] = _score(wrong, rj, n_true, T, ref.graph.T_w_x, dt, consistent)
             key = f"{kind}_{int(fraction * 100)}pct" + (f"_seed{seed}" if seed != seeds[0] else "")
             fam_out[key] = case
             print(fam, kind, fraction, json.dumps(case, default=float), file=sys.stderr)
