@@ -388,12 +388,16 @@ def _readmit(
     work = graph.select_edges(keep)
     plain_fg, _ = build_factor_graph(work)
     T_w_x = extract_poses(graph, values)
+    c = _innovation_chi2(graph, plain_fg, values, T_w_x, candidates)
+    if not (c <= thr).any():
+        # None passes even as stated (scale 1, the loosest): the sample's marginals are
+        # not needed (2.5 s of CPU on sphere2500 50 % random, 20 % of the case).
+        return keep
     deleted = _innovation_chi2(graph, plain_fg, values, T_w_x, sample, leave_out=True)
     d = tangent_dim(graph.dim)
     q = float(np.quantile(deleted[np.isfinite(deleted)], TAIL_QUANTILE)) if np.isfinite(
         deleted).sum() >= MIN_SCALE_LOOPS else float(chi2.ppf(TAIL_QUANTILE, d))
     scale = min(1.0, q / float(chi2.ppf(TAIL_QUANTILE, d)))
-    c = _innovation_chi2(graph, plain_fg, values, T_w_x, candidates)
     ok = candidates[c <= thr * scale]
     logger.info("PCM readmission: %d of %d rejected loops pass at scale %.3g of stated",
                 len(ok), len(candidates), scale)
@@ -599,7 +603,9 @@ def _global_check(
     assert values is not None  # at least one round ran
     # Loops left out only by the innovation test of the last round (not banned, not set aside
     # by a run test, not verified pairwise): tried again at their own calibrated scale.
-    lone = loops & ~keep & ~pcm.accepted & ~banned & np.isfinite(c2_innov)
+    # With the estimate's covariance scaled by `scale` <= 1 the innovation chi2 is at most
+    # 1 / scale times the stated one: scale x c2_innov above thr fails even as stated.
+    lone = loops & ~keep & ~pcm.accepted & ~banned & (scale * c2_innov <= thr)
     lone[list(run_fail)] = False
     cand = np.flatnonzero(lone)
     cand = cand[np.argsort(c2_innov[cand])][:MAX_LATER_TESTS]
