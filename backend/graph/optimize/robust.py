@@ -223,7 +223,7 @@ def _p_scale(graph: PoseGraph, c2: np.ndarray, verified: np.ndarray) -> float:
 # loops must be 1 % of the verified ones before they loosen it (the cap keeps it stated).
 TAIL_QUANTILE = 0.99
 # Passes of the final check, one rejection each (a wrong loop masks another, or bends the
-# stretch around it): design cases kept at most 1 wrong loop after the residual rounds.
+# stretch around it): the design cases kept at most 3 wrong loops after the residual rounds.
 LEAVE_HALF_OUT_PASSES = 3
 # Verified loops per half whose innovation chi2 sets that statistic's scale (its
 # TAIL_QUANTILE): 5 marginal queries of MARGINAL_CHUNK edges, ~1 s of CPU on sphere2500.
