@@ -214,145 +214,16 @@ def _p_scale(graph: PoseGraph, c2: np.ndarray, verified: np.ndarray) -> float:
     return float(min(1.0, np.median(c) / chi2.median(tangent_dim(graph.dim))))
 
 
-# The upper quantile of the left-out residuals that sets the scale of the final check
-# (`_leave_half_out`): real loop errors are heavier-tailed than one Gaussian scale says
-# (intel's verified loops: largest deleted chi2 36x their median, a Gaussian's 13x), so the
-# median (`_p_scale`) would call intel's largest true loops wrong; the 0.99 quantile matched
-# to chi2(d)'s covers them (largest true residual below thr x scale on manhattan, intel and
-# kitti_00 at their outlier-free optima: 0.36 < 0.59, 1.44 < 1.95, 2.31 < 4.2), and wrong
-# loops must be 1 % of the verified ones before they loosen it (the cap keeps it stated).
+# The upper quantile of the deleted residuals that sets the scale of `_readmit`: real loop
+# errors are heavier-tailed than one Gaussian scale says (intel's verified loops: largest
+# deleted chi2 36x their median, a Gaussian's 13x), so the median (`_p_scale`) is tighter
+# than the true loops' tail; the 0.99 quantile matched to chi2(d)'s covers it (largest true
+# deleted chi2 below thr x scale at the outlier-free optima of manhattan, intel and kitti_00
+# cut to 2,500 poses: 0.36 < 0.59, 1.44 < 1.95, 2.31 < 4.2); the cap keeps it stated.
 TAIL_QUANTILE = 0.99
-# Passes of the final check, one rejection each (a wrong loop masks another, or bends the
-# stretch around it): the design cases kept at most 3 wrong loops after the residual rounds.
-LEAVE_HALF_OUT_PASSES = 3
-# Verified loops per half whose innovation chi2 sets that statistic's scale (its
+# Kept verified loops whose deleted-residual chi2 sets the scale of `_readmit` (its
 # TAIL_QUANTILE): 5 marginal queries of MARGINAL_CHUNK edges, ~1 s of CPU on sphere2500.
 SCALE_SAMPLE = 100
-
-
-def _leave_half_out(
-    graph: PoseGraph,
-    keep: np.ndarray,
-    verified: np.ndarray,
-    values: gtsam.Values,
-    k_loops: float,
-    thr: float,
-    config: OptimizeConfig,
-) -> tuple[np.ndarray, dict[int, tuple[float, float, float, float]], gtsam.Values]:
-    """Final check of the kept loops, each against the estimate without half of them, at the
-    scale of the residuals that the graph's own loops show.
-
-    A wrong loop that is nearly consistent under the stated covariances (a random loop
-    between two poses 4 m apart whose offset is 0.5 m from the true one: chi2 17-21 at the
-    outlier-free optimum of intel, threshold 31.6) passes every test in stated units, bends
-    the estimate onto itself (chi2 0.03 with it) and moves it by 0.2 m RMSE, because intel's
-    real errors are ~60x below its stated ones. The kept loops are split into two halves
-    (alternating along the trajectory, so that a revisit keeps half of its loops in each);
-    LM (Cauchy, from `values`) on the kept edges without each half gives every loop of that
-    half its residual chi2 r against an estimate it did not shape. The scale s is the
-    TAIL_QUANTILE of r over the verified loops against chi2(d)'s quantile (capped at 1: never
-    looser than stated); a loop with r > thr s is tested again with the left-out estimate's
-    uncertainty (stated Sigma + J P J^T, both at scale s: a lone true loop closing a long
-    drift, like kitti_00's 2455-400, has a large r and a small innovation chi2) and rejected
-    if that too exceeds thr s. Fewer than MIN_SCALE_LOOPS verified loops: nothing to scale
-    by, nothing rejected.
-
-    Returns:
-        (M,) edges still kept, per rejected row (r, innovation chi2, thr s), and the estimate
-        of the kept edges with the lowest cost among those computed.
-    """
-    from scipy.stats import chi2
-
-    loops = graph.kind_mask("loop")
-    d = tangent_dim(graph.dim)
-    keep = keep.copy()
-    failed: dict[int, tuple[float, float, float, float]] = {}
-    for _ in range(LEAVE_HALF_OUT_PASSES):
-        kept_loops = np.flatnonzero(loops & keep)
-        if int((verified[kept_loops]).sum()) < MIN_SCALE_LOOPS:
-            break
-        chain, position = graph.odometry_chains()
-        a = graph.edge_a[kept_loops]
-        b = graph.edge_b[kept_loops]
-        first = np.minimum(a, b)
-        order = np.lexsort((position[first], chain[first]))
-        halves = [kept_loops[order][0::2], kept_loops[order][1::2]]
-        r = np.full(graph.n_edges, np.nan)
-        estimates = []
-        for half in halves:
-            out = _not_bridging(graph, keep, [np.array([x]) for x in half.tolist()])
-            if not out:
-                continue
-            rows = np.concatenate(out)
-            without = keep.copy()
-            without[rows] = False
-            fg, _ = build_factor_graph(graph.select_edges(without),
-                                       robust=kernel("cauchy", k_loops))
-            try:
-                est = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
-            except RuntimeError as exc:
-                raise GraphError(
-                    f"Levenberg-Marquardt failed in the PCM residual check: {exc}"
-                ) from exc
-            T_w_x = extract_poses(graph, est)
-            r[rows] = loop_chi2(graph, T_w_x)[rows]
-            estimates.append((rows, est, T_w_x))
-        judged = np.isfinite(r)
-        ref = judged & verified & loops & keep
-        if int(ref.sum()) < MIN_SCALE_LOOPS:
-            break
-        q = float(chi2.ppf(TAIL_QUANTILE, d))
-        scale = min(1.0, float(np.quantile(r[ref], TAIL_QUANTILE)) / q)
-        cut = thr * scale
-        # The innovation chi2 of the flagged loops and of a sample of the verified ones of the
-        # same half (their TAIL_QUANTILE sets the scale of this statistic in turn: stated
-        # covariances too loose by one factor make J P J^T as loose as Sigma).
-        flagged_all, innov, sample_innov = [], [], []
-        for rows, est, T_w_x in estimates:
-            flagged = rows[r[rows] > cut]
-            flagged = flagged[np.argsort(-r[flagged])][:MAX_INNOVATION_TESTS]
-            if not len(flagged):
-                continue
-            pool = rows[verified[rows] & (r[rows] <= cut)]
-            sample = pool[:: max(1, -(-len(pool) // SCALE_SAMPLE))]
-            without = keep.copy()
-            without[rows] = False
-            plain_fg, _ = build_factor_graph(graph.select_edges(without))
-            c = _innovation_chi2(graph, plain_fg, est, T_w_x, np.r_[flagged, sample])
-            flagged_all.append(flagged)
-            innov.append(c[: len(flagged)])
-            sample_innov.append(c[len(flagged):])
-        if not flagged_all:
-            logger.info("PCM leave-half-out check: scale %.3g of stated, no loop above", scale)
-            break
-        pooled = np.concatenate(sample_innov)
-        i_scale = 1.0
-        if len(pooled) >= MIN_SCALE_LOOPS:
-            i_scale = min(1.0, float(np.quantile(pooled, TAIL_QUANTILE)) / q)
-        i_cut = thr * i_scale
-        # Only the worst loop per pass: a wrong loop kept in one half bends the estimate that
-        # the other half is judged against (manhattan 80 % random seed 2: 5 true loops of the
-        # stretch it bent failed beside it, chi2 0.9-1.9 against a cut of 0.76).
-        rows_f, c_f = np.concatenate(flagged_all), np.concatenate(innov)
-        worst = int(np.argmax(c_f))
-        rejected = []
-        if c_f[worst] > i_cut:
-            row = int(rows_f[worst])
-            rejected.append(row)
-            failed[row] = (float(r[row]), float(c_f[worst]), cut, i_cut)
-        logger.info(
-            "PCM leave-half-out check: scales %.3g (residuals) and %.3g (innovations) of "
-            "stated, %d of %d loops above rejected", scale, i_scale, len(rejected),
-            sum(len(f) for f in flagged_all),
-        )
-        if not rejected:
-            break
-        keep[np.asarray(rejected, dtype=np.int64)] = False
-        # The start handed on: the lowest-cost estimate of the edges now kept (the last one
-        # was shaped by the loops just rejected).
-        fg, _ = build_factor_graph(graph.select_edges(keep), robust=kernel("cauchy", k_loops))
-        values = min([values, *(est for _, est, _ in estimates)], key=fg.error)
-    return keep, failed, values
 
 
 def _readmit(
@@ -369,12 +240,11 @@ def _readmit(
 
     The residual rounds scale only the estimate's covariance by `_p_scale` (the median of
     the loop residuals at the estimate, where each loop is fitted): a lone true loop that
-    closes a long drift, kitti_00's 2455-400 (no neighbour, 1,455 odometry steps), fails
+    closes a long drift, kitti_00's 2455-400 (no neighbour, 2,055 odometry steps), fails
     there (chi2 94 against 23.1; 1.27 as stated) and the map is 2.9 m off without it. Here
     both Sigma and J P J^T are scaled by the TAIL_QUANTILE of the deleted-residual chi2 of
     up to SCALE_SAMPLE kept verified loops (the same statistic: the innovation of each
-    against the estimate without it) over chi2(d)'s, capped at 1. Readmitted loops then face
-    `_leave_half_out` like every kept loop.
+    against the estimate without it) over chi2(d)'s, capped at 1.
 
     Returns:
         (M,) edges kept, the readmitted loops added.
@@ -619,18 +489,8 @@ def _global_check(
             raise GraphError(
                 f"Levenberg-Marquardt failed in the PCM residual check: {exc}"
             ) from exc
-    keep, half_fail, values = _leave_half_out(graph, keep, pcm.accepted, values, k_loops, thr,
-                                              config)
     for r in np.flatnonzero(loops & ~keep).tolist():
         where = "verified by PCM" if pcm.accepted[r] else "not verified pairwise"
-        if r in half_fail:
-            v, w, cut, i_cut = half_fail[r]
-            reasons[int(graph.edge_id[r])] = (
-                f"residual chi2 {v:.3g} > {cut:.3g}, {w:.3g} > {i_cut:.3g} with the estimate's "
-                f"uncertainty, against the estimate without half of the kept loops (the "
-                f"threshold at the scale of the graph's verified loops); {where}"
-            )
-            continue
         if banned[r]:
             reasons[int(graph.edge_id[r])] = (
                 f"deleted-residual chi2 {c2_loo_all[r]:.3g} > {thr:.3g}: the estimate bent to "
