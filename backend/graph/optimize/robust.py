@@ -213,6 +213,70 @@ def _p_scale(graph: PoseGraph, c2: np.ndarray, verified: np.ndarray) -> float:
     return float(min(1.0, np.median(c) / chi2_median(tangent_dim(graph.dim))))
 
 
+# The upper quantile of the deleted residuals that sets the scale of `_readmit`: real loop
+# errors are heavier-tailed than one Gaussian scale says (intel's verified loops: largest
+# deleted chi2 36x their median, a Gaussian's 13x), so the median (`_p_scale`) is tighter
+# than the true loops' tail; the 0.99 quantile matched to chi2(d)'s covers it (largest true
+# deleted chi2 below thr x scale at the outlier-free optima of manhattan, intel and kitti_00
+# cut to 2,500 poses: 0.36 < 0.59, 1.44 < 1.95, 2.31 < 4.2); the cap keeps it stated.
+TAIL_QUANTILE = 0.99
+# Kept verified loops whose deleted-residual chi2 sets the scale of `_readmit` (its
+# TAIL_QUANTILE): 5 marginal queries of MARGINAL_CHUNK edges, ~1 s of CPU on sphere2500.
+SCALE_SAMPLE = 100
+
+
+def _readmit(
+    graph: PoseGraph,
+    keep: np.ndarray,
+    candidates: np.ndarray,
+    verified: np.ndarray,
+    values: gtsam.Values,
+    thr: float,
+) -> np.ndarray:
+    """The loops of `candidates` (rejected, edge rows) whose innovation chi2 against the
+    estimate `values` of the kept edges passes at the scale that the kept verified loops'
+    own innovations show.
+
+    The residual rounds scale only the estimate's covariance by `_p_scale` (the median of
+    the loop residuals at the estimate, where each loop is fitted): a lone true loop that
+    closes a long drift, kitti_00's 2455-400 (no neighbour, 2,055 odometry steps), fails
+    there (chi2 94 against 23.1; 1.27 as stated) and the map is 2.9 m off without it. Here
+    both Sigma and J P J^T are scaled by the TAIL_QUANTILE of the deleted-residual chi2 of
+    up to SCALE_SAMPLE kept verified loops (the same statistic: the innovation of each
+    against the estimate without it) over chi2(d)'s, capped at 1.
+
+    Returns:
+        (M,) edges kept, the readmitted loops added.
+    """
+    from scipy.stats import chi2
+
+    pool = np.flatnonzero(graph.kind_mask("loop") & keep & verified)
+    if not len(candidates) or len(pool) < MIN_SCALE_LOOPS:
+        return keep
+    sample = pool[:: max(1, -(-len(pool) // SCALE_SAMPLE))]
+    work = graph.select_edges(keep)
+    plain_fg, _ = build_factor_graph(work)
+    T_w_x = extract_poses(graph, values)
+    c = _innovation_chi2(graph, plain_fg, values, T_w_x, candidates)
+    if not (c <= thr).any():
+        # None passes even as stated (scale 1, the loosest): the sample's marginals are
+        # not needed (2.5 s of CPU on sphere2500 50 % random, 20 % of the case).
+        return keep
+    deleted = _innovation_chi2(graph, plain_fg, values, T_w_x, sample, leave_out=True)
+    d = tangent_dim(graph.dim)
+    q = float(np.quantile(deleted[np.isfinite(deleted)], TAIL_QUANTILE)) if np.isfinite(
+        deleted).sum() >= MIN_SCALE_LOOPS else float(chi2.ppf(TAIL_QUANTILE, d))
+    scale = min(1.0, q / float(chi2.ppf(TAIL_QUANTILE, d)))
+    ok = candidates[c <= thr * scale]
+    logger.info("PCM readmission: %d of %d rejected loops pass at scale %.3g of stated",
+                len(ok), len(candidates), scale)
+    if not len(ok):
+        return keep
+    keep = keep.copy()
+    keep[ok] = True
+    return keep
+
+
 def _robust_start(graph: PoseGraph) -> gtsam.Values:
     """Start of the robust rounds: odometry chaining (the trusted edges alone) when the graph
     has odometry, else the file poses. Not chordal: the relaxation is Gaussian, and wrong
@@ -405,6 +469,25 @@ def _global_check(
             break
         seen.append(keep)
         keep = new_keep
+    assert values is not None  # at least one round ran
+    # Loops left out only by the innovation test of the last round (not banned, not set aside
+    # by a run test, not verified pairwise): tried again at their own calibrated scale.
+    # With the estimate's covariance scaled by `scale` <= 1 the innovation chi2 is at most
+    # 1 / scale times the stated one: scale x c2_innov above thr fails even as stated.
+    lone = loops & ~keep & ~pcm.accepted & ~banned & (scale * c2_innov <= thr)
+    lone[list(run_fail)] = False
+    cand = np.flatnonzero(lone)
+    cand = cand[np.argsort(c2_innov[cand])][:MAX_LATER_TESTS]
+    readmitted = _readmit(graph, keep, cand, pcm.accepted, values, thr)
+    if readmitted is not keep:
+        keep = readmitted
+        fg, _ = build_factor_graph(graph.select_edges(keep), robust=kernel("cauchy", k_loops))
+        try:
+            values = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
+        except RuntimeError as exc:
+            raise GraphError(
+                f"Levenberg-Marquardt failed in the PCM residual check: {exc}"
+            ) from exc
     for r in np.flatnonzero(loops & ~keep).tolist():
         where = "verified by PCM" if pcm.accepted[r] else "not verified pairwise"
         if banned[r]:
