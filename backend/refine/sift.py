@@ -28,11 +28,11 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from backend.refine.tracks import (
     KeyframeFeatures,
     Tracks,
+    ball_pairs,
     projected_candidates,
     tracks_from_links,
 )
@@ -157,12 +157,7 @@ def stereo_features(left: np.ndarray, right: np.ndarray, camera: StereoCamera,
     p_c = np.full((len(uv_l), 3), np.nan)
     if len(uv_l) and len(uv_r):
         # Candidates: right keypoints on the same row band, at an accepted disparity.
-        tree = cKDTree(np.column_stack([np.zeros(len(uv_r)), uv_r[:, 1]]))
-        near = tree.query_ball_point(np.column_stack([np.zeros(len(uv_l)), uv_l[:, 1]]),
-                                     cfg.stereo_max_dv_px)
-        lengths = np.fromiter((len(c) for c in near), np.int64, len(near))
-        qa = np.repeat(np.arange(len(uv_l)), lengths)
-        qb = np.fromiter((j for c in near for j in c), np.int64, int(lengths.sum()))
+        qa, qb = ball_pairs(uv_r[:, 1:2], uv_l[:, 1:2], cfg.stereo_max_dv_px)
         disp = uv_l[qa, 0] - uv_r[qb, 0]
         ok = (disp >= cfg.min_disparity_px) & (disp <= cfg.max_disparity_px)
         qa, qb = qa[ok], qb[ok]

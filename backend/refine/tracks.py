@@ -94,6 +94,18 @@ def _bits(descriptors: np.ndarray) -> np.ndarray:
     return np.unpackbits(np.ascontiguousarray(descriptors, dtype=np.uint8), axis=1).astype(bool)
 
 
+def ball_pairs(points: np.ndarray, queries: np.ndarray, radius: float,
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Every (query, point) pair within `radius` (Euclidean; rows of (Q, D) `queries` and
+    (P, D) `points`). Returns (C,) int64 query rows and (C,) int64 point rows, queries in
+    order."""
+    near = cKDTree(points).query_ball_point(queries, radius)
+    lengths = np.fromiter((len(c) for c in near), np.int64, len(near))
+    qa = np.repeat(np.arange(len(queries)), lengths)
+    qb = np.fromiter((j for c in near for j in c), np.int64, int(lengths.sum()))
+    return qa, qb
+
+
 def projected_candidates(a: KeyframeFeatures, b: KeyframeFeatures, T_cb_ca: np.ndarray,
                          camera: PinholeCamera, radius_px: float,
                          ) -> tuple[np.ndarray, np.ndarray]:
@@ -109,11 +121,8 @@ def projected_candidates(a: KeyframeFeatures, b: KeyframeFeatures, T_cb_ca: np.n
     ia, p_b = ia[front], p_b[front]
     if len(ia) == 0:
         return none
-    near = cKDTree(b.uv).query_ball_point(camera.project(p_b), radius_px)
-    lengths = np.fromiter((len(c) for c in near), np.int64, len(near))
-    qa = np.repeat(ia, lengths)
-    qb = np.fromiter((j for c in near for j in c), np.int64, int(lengths.sum()))
-    return qa, qb
+    qa, qb = ball_pairs(b.uv, camera.project(p_b), radius_px)
+    return ia[qa], qb
 
 
 def guided_matches(
