@@ -40,7 +40,7 @@ import zlib
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import IO, Any, TypeVar
 
 import numpy as np
 from numpy.typing import DTypeLike
@@ -57,7 +57,13 @@ from backend.maps.records import (
     camera_record,
 )
 from fabslam.core import __version__
-from fabslam.core.atomic import atomic_directory, clean_leftovers, path_lock, write_text_atomic
+from fabslam.core.atomic import (
+    atomic_directory,
+    atomic_file,
+    clean_leftovers,
+    path_lock,
+    write_text_atomic,
+)
 from fabslam.core.errors import FabslamError, GraphError, MapError
 from fabslam.core.jsonutil import dumps
 from vo_frontend.keyframes import Keyframe, OdometryEdge
@@ -171,9 +177,9 @@ _NPZ_LEVEL = 1
 _NPZ_STORED = frozenset({"orb"})
 
 
-def _savez(path: Path, arrays: dict[str, Any]) -> None:
-    """`np.savez_compressed` at `_NPZ_LEVEL` (the `_NPZ_STORED` arrays uncompressed): the
-    same .npz layout, read by `np.load`."""
+def _savez(path: Path | IO[bytes], arrays: dict[str, Any]) -> None:
+    """`np.savez_compressed` at `_NPZ_LEVEL` (the `_NPZ_STORED` arrays uncompressed) into a
+    file path or an open binary file: the same .npz layout, read by `np.load`."""
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=_NPZ_LEVEL) as zf:
         for name, value in arrays.items():
             # a member opened by name takes the archive's method (and level) of the moment
@@ -189,15 +195,14 @@ def save_session_file(path: str | os.PathLike[str], session: Session) -> Path:
     pays the compression then (a demo session's 1.0-1.4 s of CPU).
 
     Returns:
-        `path` (written under a temporary name and renamed when complete).
+        `path` (written atomically, `atomic_file`).
+
+    Raises:
+        OutputError: `path` cannot be written (the message names it).
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    try:
-        _savez(tmp, _session_arrays(session))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_file(path, "wb") as fh:
+        _savez(fh, _session_arrays(session))
     return path
 
 
