@@ -18,6 +18,18 @@ import cv2
 
 
 @contextmanager
+def opencv_threads(n: int) -> Iterator[None]:
+    """OpenCV's thread pool limited to `n` threads (`cv2.setNumThreads`, process-wide) while
+    the block runs; the count before is restored on exit."""
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(n)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
+
+
+@contextmanager
 def frontend_threads(opencv: int = 1, blas: int = 1) -> Iterator[None]:
     """Limit OpenCV's and BLAS's thread pools while the frontend runs; restored on exit.
 
@@ -30,10 +42,5 @@ def frontend_threads(opencv: int = 1, blas: int = 1) -> Iterator[None]:
     """
     from threadpoolctl import threadpool_limits
 
-    before = cv2.getNumThreads()
-    cv2.setNumThreads(opencv)
-    try:
-        with threadpool_limits(limits=blas, user_api="blas"):
-            yield
-    finally:
-        cv2.setNumThreads(before)
+    with opencv_threads(opencv), threadpool_limits(limits=blas, user_api="blas"):
+        yield

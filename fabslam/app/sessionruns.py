@@ -22,6 +22,7 @@ from fabslam.app.pipeline import RunConfig, RunResult, process_sequence
 from fabslam.core.progress import Progress, ProgressFactory, no_progress
 from sequences import open_sequence
 from sequences.base import Sequence
+from vo_frontend.threads import opencv_threads
 
 # How a session's folder becomes a sequence: `open_sequence`, or any module-level function
 # (it is pickled for the worker processes) giving the same images, e.g.
@@ -164,14 +165,10 @@ def iter_session_outputs(
         # default pool): a session alone runs because no core is free, where a second thread
         # only waits for one. The results do not depend on it (the demo's trajectories,
         # graphs and loops are byte-identical either way, measured).
-        threads = cv2.getNumThreads()
-        cv2.setNumThreads(1)
-        try:
+        with opencv_threads(1):
             for d in seq_dirs:
                 yield _run_session(d, config, vocab, progress(f"session {d.name}"), open_seq,
                                    finish)
-        finally:
-            cv2.setNumThreads(threads)
         return
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers - 1, mp_context=ctx) as pool:
@@ -179,25 +176,22 @@ def iter_session_outputs(
         # another order, and the runs would no longer equal sequential ones bit for bit
         futures = {k: pool.submit(_run_session_process, d, config, vocab, open_seq, finish)
                    for k, d in enumerate(seq_dirs) if k % workers}
-        threads = cv2.getNumThreads()
-        cv2.setNumThreads(1)  # as in the workers: one session per core
-        try:
-            for k, d in enumerate(seq_dirs):
-                if k % workers == 0:
-                    yield _run_session(d, config, vocab, progress(f"session {d.name}"),
-                                       open_seq, finish)
-                else:
-                    bar = progress(f"session {d.name} (in parallel)")
-                    bar(0, 1)
-                    result = futures[k].result()
-                    bar(1, 1)
-                    yield result
-        except BaseException:
-            for fut in futures.values():
-                fut.cancel()
-            raise
-        finally:
-            cv2.setNumThreads(threads)
+        with opencv_threads(1):  # as in the workers: one session per core
+            try:
+                for k, d in enumerate(seq_dirs):
+                    if k % workers == 0:
+                        yield _run_session(d, config, vocab, progress(f"session {d.name}"),
+                                           open_seq, finish)
+                    else:
+                        bar = progress(f"session {d.name} (in parallel)")
+                        bar(0, 1)
+                        result = futures[k].result()
+                        bar(1, 1)
+                        yield result
+            except BaseException:
+                for fut in futures.values():
+                    fut.cancel()
+                raise
 
 
 __all__ = ["SequenceOpener", "SessionFinish", "iter_session_outputs", "iter_sessions",
