@@ -10,7 +10,7 @@ import math
 import gtsam
 import numpy as np
 
-from backend.graph.chi2 import chi2_median
+from backend.graph.chi2 import chi2_median, chi2_ppf
 from backend.graph.gtsam_convert import (
     FactorIndex,
     build_factor_graph,
@@ -248,8 +248,6 @@ def _readmit(
     Returns:
         (M,) edges kept, the readmitted loops added.
     """
-    from scipy.stats import chi2
-
     pool = np.flatnonzero(graph.kind_mask("loop") & keep & verified)
     if not len(candidates) or len(pool) < MIN_SCALE_LOOPS:
         return keep
@@ -263,10 +261,10 @@ def _readmit(
         # not needed (2.5 s of CPU on sphere2500 50 % random, 20 % of the case).
         return keep
     deleted = _innovation_chi2(graph, plain_fg, values, T_w_x, sample, leave_out=True)
-    d = tangent_dim(graph.dim)
+    q_stated = chi2_ppf(TAIL_QUANTILE, tangent_dim(graph.dim))
     q = float(np.quantile(deleted[np.isfinite(deleted)], TAIL_QUANTILE)) if np.isfinite(
-        deleted).sum() >= MIN_SCALE_LOOPS else float(chi2.ppf(TAIL_QUANTILE, d))
-    scale = min(1.0, q / float(chi2.ppf(TAIL_QUANTILE, d)))
+        deleted).sum() >= MIN_SCALE_LOOPS else q_stated
+    scale = min(1.0, q / q_stated)
     ok = candidates[c <= thr * scale]
     logger.info("PCM readmission: %d of %d rejected loops pass at scale %.3g of stated",
                 len(ok), len(candidates), scale)
