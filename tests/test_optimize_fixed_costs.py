@@ -23,7 +23,7 @@ from backend.graph.gtsam_convert import (
 )
 from backend.graph.optimize import CAUCHY_K, OptimizeConfig, choose_start, optimize
 from backend.graph.optimize.consistency import inconsistent
-from backend.graph.optimize.lm import _first_iteration, _lm_params, cauchy_loops
+from backend.graph.optimize.lm import _first_iteration, _lm_params, cauchy_loops, colamd
 from backend.graph.posegraph import _compose_tree, edge_costs, odometry_poses
 from fabslam.app.optimize import optimize_file
 from fabslam.cli.main import build_parser, command_of
@@ -396,3 +396,96 @@ def test_chi2_test_of_the_whole_graph_decides_as_the_quantile_does() -> None:
             e = factor * c / 2.0
             assert inconsistent(g, e, factor=factor) == (2.0 * e > factor * q), (factor, c)
     assert not inconsistent(g, float("nan"))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_odometry_start_is_costed_by_the_edges_it_does_not_compose(dim: int) -> None:
+    """The steps `odometry_chained` composes hold at its poses (their cost is rounding), so
+    the automatic start's odometry cost, taken over the other edges, is the cost of all the
+    edges; duplicate odometry edges (not composed) are costed, and the poses are
+    `odometry_poses`'."""
+    from backend.graph.posegraph import odometry_chained
+
+    g = (laps_2d(np.random.default_rng(80), noise=0.05)[0] if dim == 2
+         else sphere_3d(np.random.default_rng(81))[0])
+    # A second, disagreeing odometry edge between vertices 3 and 4: not a composed step.
+    k = int(np.flatnonzero((g.edge_a == 3) & (g.edge_b == 4))[0])
+    moved = g.T_a_b[k].copy()
+    moved[:3, 3] += 0.3
+    g = replace(g, edge_kind=np.append(g.edge_kind, "odometry"),
+                edge_a=np.append(g.edge_a, 3), edge_b=np.append(g.edge_b, 4),
+                T_a_b=np.concatenate([g.T_a_b, moved[None]]),
+                information=np.concatenate([g.information, g.information[k][None]]),
+                edge_id=np.append(g.edge_id, g.n_edges))
+    T, steps = odometry_chained(g)
+    np.testing.assert_array_equal(T, odometry_poses(g))
+    assert g.n_edges - 1 not in steps and k in steps
+    costs = edge_costs(g, T)
+    assert costs[steps].max() < 1e-18
+    assert float(costs[g.n_edges - 1]) > 1.0
+    rest = np.setdiff1d(np.arange(g.n_edges), steps)
+    np.testing.assert_array_equal(edge_costs(g, T, rest), costs[rest])
+    fg, index = build_factor_graph(g)
+    start = choose_start(g, "auto", fg, index)
+    assert start.errors["odometry"] == pytest.approx(float(costs.sum()), rel=1e-12)
+    np.testing.assert_array_equal(start.T_w_x_odometry, T)
+
+
+def test_chordal_start_costed_by_lms_own_initial_error() -> None:
+    """With `lm` the automatic start costs the chordal start by the optimizer it builds on it
+    (the same number as the graph error) and hands that optimizer on when the start is
+    used; `optimize` ends where LM built afresh from the chosen values (its own ordering)
+    ends: the same error, iterations and poses."""
+    g = laps_2d(np.random.default_rng(82), noise=0.05)[0]
+    fg, index = build_factor_graph(g)
+    plain = choose_start(g, "auto", fg, index)
+    params = _lm_params(OptimizeConfig(), ordering=colamd(fg))
+    built = choose_start(g, "auto", fg, index,
+                         lm=lambda v: gtsam.LevenbergMarquardtOptimizer(fg, v, params))
+    assert plain.used == built.used == "chordal" and plain.optimizer is None
+    assert built.errors == plain.errors
+    assert built.optimizer is not None
+    ref = gtsam.LevenbergMarquardtOptimizer(fg, plain.values, _lm_params(OptimizeConfig()))
+    result_ref = ref.optimize()
+    result = built.optimizer.optimize()
+    assert built.optimizer.iterations() == ref.iterations()
+    assert fg.error(result) == fg.error(result_ref)
+    np.testing.assert_array_equal(extract_poses(g, result, index.keys),
+                                  extract_poses(g, result_ref, index.keys))
+    res = optimize(g)
+    assert res.init_used == "chordal" and res.iterations == ref.iterations()
+    assert res.init_errors == plain.errors
+
+
+def test_odometry_cost_of_a_file_whose_poses_are_the_odometry_is_the_file_cost(
+    tmp_path: Path,
+) -> None:
+    """A file without vertices (its poses the odometry chained): the automatic start reports
+    the odometry start with the file start's cost, not costed once more."""
+    g = laps_2d(np.random.default_rng(83))[0]
+    path = _file(tmp_path, g)
+    edges_only = tmp_path / "edges.g2o"
+    edges_only.write_text("".join(line + "\n" for line in path.read_text().splitlines()
+                                  if line.startswith("EDGE_SE2 ")))
+    f = load_g2o(edges_only)
+    res = optimize(f.graph, factors=read_factors(f.path, f.graph))
+    assert res.init_errors["odometry"] == res.init_errors["file"]
+    assert res.init_errors["file"] == pytest.approx(
+        float(edge_costs(f.graph, odometry_poses(f.graph)).sum()), rel=1e-9)
+
+
+def test_restart_notes_say_what_the_restart_reached_once(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Both restart notes (stuck after one iteration; optimum failing the chi2 test) say why,
+    then the restart's one sentence, once."""
+    import backend.graph.optimize as optimize_module
+
+    g = _stuck_laps()
+    late = optimize(g).init_notes[-1]
+    monkeypatch.setattr(optimize_module, "STUCK_FACTOR", 3.0)
+    early = optimize(g).init_notes[-1]
+    sentence = "LM with a Cauchy kernel from the odometry, then without, reached"
+    for note, why in ((late, "failed the chi2 test"), (early, "after one iteration")):
+        assert note.count(sentence) == 1 and why in note
+        assert note.index(why) < note.index(sentence)

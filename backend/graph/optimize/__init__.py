@@ -62,6 +62,7 @@ from backend.graph.optimize.lm import (
     _first_iteration,
     _lm_params,
     _problem_error,
+    colamd,
 )
 from backend.graph.optimize.records import (
     CAUCHY_K,
@@ -153,8 +154,18 @@ def optimize(
     # A forced start on a Gaussian graph is costed by LM's own initial error (the same 0.5
     # chi2 without the gauge), not evaluated once more before it.
     lazy_cost = config.init != "auto" and index.plain and not gnc
+    # The automatic start watches LM's first iteration: a cost still far above the chi2 test's
+    # threshold then (`STUCK_FACTOR`) means a local minimum that fails the test, and the
+    # Cauchy restart is tried before the rest of the run is paid for (MIT: 9 iterations).
+    watch = config.init == "auto" and not gnc
+    # With the automatic start up to three optimizers are built on graphs of fg's structure
+    # (the chordal candidate, costed by LM's own initial error, and the restart's two): one
+    # elimination ordering for all, the one each would compute (`colamd`).
+    ordering = colamd(fg) if watch else None
+    params = _lm_params(config, progress, ordering)
+    lm = (lambda v: gtsam.LevenbergMarquardtOptimizer(fg, v, params)) if watch else None
     start = choose_start(work, config.init, fg, index, extra, file_values,
-                         forced_cost=not lazy_cost)
+                         forced_cost=not lazy_cost, lm=lm)
     values = start.values
     if gnc:
         values, gnc_rejected = _gnc(work, fg, index, values, config)
@@ -163,29 +174,25 @@ def optimize(
         keep_work = ~np.isin(work.edge_id, gnc_rejected)
         work = work.select_edges(keep_work)
         fg, index = build_factor_graph(work)
-    params = _lm_params(config, progress)
-    # The automatic start watches LM's first iteration: a cost still far above the chi2 test's
-    # threshold then (`STUCK_FACTOR`) means a local minimum that fails the test, and the
-    # Cauchy restart is tried before the rest of the run is paid for (MIT: 9 iterations).
-    watch = config.init == "auto" and not gnc
+        params = _lm_params(config, progress)
     escaped = None
     try:
-        opt = gtsam.LevenbergMarquardtOptimizer(fg, values, params)
+        opt = (start.optimizer if start.optimizer is not None
+               else gtsam.LevenbergMarquardtOptimizer(fg, values, params))
         # The optimiser has evaluated the graph error at the start and at the end already.
         e0 = _problem_error(fg, index, values, opt.error())
         done = _first_iteration(opt, params) if watch else False
         if watch and not done:
             e_first = _problem_error(fg, index, opt.values(), opt.error())
             if inconsistent(work, e_first, index.roots, STUCK_FACTOR):
-                escaped = _escape(work, fg, index, config, progress)
+                escaped = _escape(work, fg, index, config, progress, ordering,
+                                  start.T_w_x_odometry)
                 if escaped is not None and not inconsistent(work, escaped[1], index.roots):
                     _check_divergence(e0, e_first, "Levenberg-Marquardt")
-                    note = (
+                    note = _restart_note(
                         f"LM from the {start.used} start was at cost {e_first:.6g} after one "
                         f"iteration, over {STUCK_FACTOR:g}x the threshold of the chi2 test of "
-                        f"the whole graph; LM with a Cauchy kernel from the odometry, then "
-                        f"without, reached {escaped[1]:.6g}"
-                    )
+                        f"the whole graph", escaped[1])
                     return _result(graph, work, index.keys, config, start, escaped, e0,
                                    reasons, t0, restart_note=note)
         result = opt.values() if done else opt.optimize()
@@ -198,17 +205,24 @@ def optimize(
     _check_divergence(e0, e1, "Levenberg-Marquardt")
     if watch and inconsistent(work, e1, index.roots):
         if escaped is None:
-            escaped = _escape(work, fg, index, config, progress)
+            escaped = _escape(work, fg, index, config, progress, ordering,
+                                  start.T_w_x_odometry)
         if escaped is not None and escaped[1] < e1 * (1.0 - 1e-6):
-            note = (
+            note = _restart_note(
                 f"the optimum from the {start.used} start (cost {e1:.6g}) failed the chi2 test "
-                f"of the whole graph; LM with a Cauchy kernel from the odometry, then without, "
-                f"reached {escaped[1]:.6g}"
-            )
+                f"of the whole graph", escaped[1])
             return _result(graph, work, index.keys, config, start, escaped, e0, reasons, t0,
                            restart_note=note)
     return _result(graph, work, index.keys, config, start, (result, e1, iterations), e0,
                    reasons, t0)
+
+
+def _restart_note(why: str, reached: float) -> str:
+    """The report's note of a Cauchy restart (`_escape`): `why` it was taken (the first run
+    stuck after one iteration, or its optimum failing the chi2 test), then what it reached;
+    the one wording of both cases."""
+    return (f"{why}; LM with a Cauchy kernel from the odometry, then without, reached "
+            f"{reached:.6g}")
 
 
 def _result(

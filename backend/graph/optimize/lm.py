@@ -20,12 +20,21 @@ DIVERGENCE_RTOL = 1e-9
 
 
 def _lm_params(
-    config: OptimizeConfig, progress: Progress | None = None
+    config: OptimizeConfig,
+    progress: Progress | None = None,
+    ordering: gtsam.Ordering | None = None,
 ) -> gtsam.LevenbergMarquardtParams:
+    """gtsam's LM parameters of `config`, with `progress` called after every iteration.
+
+    `ordering`: the elimination ordering, when the caller has it (`colamd`: the one LM's
+    constructor would compute; given, it is not computed again for every optimizer built on
+    graphs of the same structure)."""
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(config.max_iters)
     params.setRelativeErrorTol(config.relative_error_tol)
     params.setAbsoluteErrorTol(config.absolute_error_tol)
+    if ordering is not None:
+        params.setOrdering(ordering)
     if progress is not None:
         total = config.max_iters
 
@@ -39,6 +48,14 @@ def _lm_params(
 
         params.iterationHook = hook
     return params
+
+
+def colamd(fg: gtsam.NonlinearFactorGraph) -> gtsam.Ordering:
+    """The COLAMD elimination ordering of `fg`: what gtsam's optimizers compute in their
+    constructor when their parameters hold none (`Ordering::Create(COLAMD, graph)`), so the
+    same ordering and the same iterations (manhattan: 3.5 of the 4.5 ms of building an LM
+    optimizer; the candidate start costed by LM's own initial error, the restart's two runs)."""
+    return gtsam.Ordering.ColamdNonlinearFactorGraph(fg)
 
 
 def _problem_error(
@@ -105,6 +122,8 @@ def _escape(
     index: FactorIndex,
     config: OptimizeConfig,
     progress: Progress | None,
+    ordering: gtsam.Ordering | None = None,
+    T_w_x_odometry: np.ndarray | None = None,
 ) -> tuple[gtsam.Values, float, int] | None:
     """LM with a Cauchy kernel on the loops from the odometry (the kernel lets the loops that
     disagree with the odometry pull less until the others have removed the drift), then
@@ -112,15 +131,19 @@ def _escape(
 
     When `fg` holds the graph's edges as plain Gaussian factors (`index.plain`) the kernel
     goes on its own loop factors (`cauchy_loops`); otherwise (a kernel on them already) the
-    Cauchy graph is built from the graph's arrays."""
+    Cauchy graph is built from the graph's arrays. `ordering`: `colamd(fg)` when known (the
+    Cauchy graph of `cauchy_loops` has the same factors' keys, so the same ordering);
+    `T_w_x_odometry`: `odometry_poses(graph)` when known."""
     if graph.gps is not None or not graph.kind_mask("odometry").any():
         return None
     try:
         cfg = (cauchy_loops(graph, fg, index) if index.plain else build_factor_graph(
             graph, robust=kernel("cauchy", CAUCHY_K), keys=index.keys, roots=index.roots)[0])
-        start = build_values(graph, odometry_poses(graph), keys=index.keys)
-        robust = gtsam.LevenbergMarquardtOptimizer(cfg, start, _lm_params(config)).optimize()
-        opt = gtsam.LevenbergMarquardtOptimizer(fg, robust, _lm_params(config, progress))
+        T_odo = odometry_poses(graph) if T_w_x_odometry is None else T_w_x_odometry
+        start = build_values(graph, T_odo, keys=index.keys)
+        cauchy_params = _lm_params(config, ordering=ordering if index.plain else None)
+        robust = gtsam.LevenbergMarquardtOptimizer(cfg, start, cauchy_params).optimize()
+        opt = gtsam.LevenbergMarquardtOptimizer(fg, robust, _lm_params(config, progress, ordering))
         result = opt.optimize()
         return result, _problem_error(fg, index, result, opt.error()), int(opt.iterations())
     except RuntimeError:

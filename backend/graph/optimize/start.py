@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -22,7 +24,7 @@ from backend.graph.gtsam_convert import (
 )
 from backend.graph.optimize.lm import _problem_error
 from backend.graph.optimize.records import INIT_CHOICES, InitKind
-from backend.graph.posegraph import PoseGraph, edge_costs, odometry_poses
+from backend.graph.posegraph import PoseGraph, edge_costs, odometry_chained
 from fabslam.core.errors import ConfigError, GraphError
 
 logger = logging.getLogger(__name__)
@@ -43,12 +45,18 @@ class Start:
         errors: candidate -> Gaussian cost (0.5 chi2 over the graph's edges, no kernels, no
             gauge or GPS) of that start; only the candidates evaluated.
         notes: why a candidate was not available (e.g. chordal failed on a disconnected graph).
+        optimizer: an LM optimizer on `fg` from `values` already built, when the cost of the
+            start used was LM's own initial error (`choose_start`'s `lm`), else None.
+        T_w_x_odometry: (N, 4, 4) the odometry start's poses when they were computed (for
+            the Cauchy restart from the odometry), else None.
     """
 
     values: gtsam.Values
     used: str
     errors: dict[str, float]
     notes: tuple[str, ...] = ()
+    optimizer: Any = None
+    T_w_x_odometry: np.ndarray | None = None
 
 
 def choose_start(
@@ -59,6 +67,7 @@ def choose_start(
     extra: dict[str, gtsam.Values] | None = None,
     file_values: gtsam.Values | None = None,
     forced_cost: bool = True,
+    lm: Callable[[gtsam.Values], Any] | None = None,
 ) -> Start:
     """The initial estimate for `fg` (built from `graph` with `index`).
 
@@ -79,7 +88,11 @@ def choose_start(
     by `index.keys` when gtsam has built them already (`FileFactors.values`): the file start
     is then costed on `fg` and not built again. `forced_cost` False: a forced start is not
     costed (`errors` empty), for a caller that takes its cost from the optimiser's own
-    initial error instead.
+    initial error instead. `lm`: builds the LM optimizer on `fg` from given values; with it
+    the chordal start of "auto" is costed by that optimizer's own initial error (gtsam's
+    ``fg.error`` of the same values, so the same number), and the optimizer is returned in
+    `Start.optimizer` when that start is used, not built again (the chordal start is the
+    one used on every shared benchmark graph; otherwise it was one more graph error).
     """
     if mode not in INIT_CHOICES:
         raise ConfigError(f"init must be one of {INIT_CHOICES}, found {mode!r}")
@@ -87,6 +100,7 @@ def choose_start(
     errors: dict[str, float] = {}
     poses: dict[str, np.ndarray] = {}
     chordal_values = None
+    built: dict[str, Any] = {}  # candidate -> LM optimizer from it (`lm`)
     in_gtsam = _costs_in_gtsam(graph, index)
     # The candidates that are gtsam values already (costed on `fg` when `in_gtsam`).
     ready: dict[str, gtsam.Values] = {} if file_values is None else {"file": file_values}
@@ -110,20 +124,39 @@ def choose_start(
             if not costed:
                 continue
             if in_gtsam:
-                errors[cand] = _problem_error(fg, index, chordal_values)
+                total = None
+                if lm is not None and mode == "auto":
+                    try:
+                        built[cand] = lm(chordal_values)
+                        total = built[cand].error()
+                    except RuntimeError:  # costed below; LM's own run reports the failure
+                        built.pop(cand, None)
+                errors[cand] = _problem_error(fg, index, chordal_values, total)
                 continue
             poses[cand] = extract_poses(graph, chordal_values, index.keys)
         elif cand == "odometry":
             if not graph.kind_mask("odometry").any():
                 notes.append("odometry start: the graph has no odometry edges")
                 continue
-            poses[cand] = odometry_poses(graph)
+            poses[cand], steps = odometry_chained(graph)
             if "file" in ready and np.allclose(poses[cand], graph.T_w_x, rtol=0.0,
                                                atol=SAME_POSE_ATOL):
                 # The file's poses are the odometry chained (a file without vertices whose
                 # walk over the edges places each vertex by its odometry edge: CSAIL,
-                # kitti_00): gtsam's values of them are this start, not built again.
+                # kitti_00): gtsam's values of them are this start, not built again, and
+                # their cost is this start's (CSAIL: the two agreed to 4e-17 relative).
                 ready[cand] = ready["file"]
+                if "file" in errors:
+                    errors[cand] = errors["file"]
+                    continue
+            if costed:
+                # The composed steps hold at these poses (`odometry_chained`: their cost is
+                # rounding, <= 1.2e-20 in all on the shared graphs): only the other edges
+                # are costed (kitti_00: 137 of 4,677; manhattan 2,099 of 5,598).
+                rest = np.ones(graph.n_edges, dtype=bool)
+                rest[steps] = False
+                errors[cand] = float(np.sum(edge_costs(graph, poses[cand], np.flatnonzero(rest))))
+            continue
         else:
             poses[cand] = graph.T_w_x
             if cand in ready and in_gtsam and costed:
@@ -149,15 +182,17 @@ def choose_start(
     finite = {c: e for c, e in errors.items() if math.isfinite(e)}
     used = min(finite, key=lambda c: finite[c]) if finite else next(iter(errors))
     values = ready[used] if used in ready else build_values(graph, poses[used], keys=index.keys)
+    optimizer = built.get(used)
     if graph.gps is not None:
         values.insert(T_ENU_W_KEY, pose3(initial_T_enu_w(graph, poses[used])))
+        optimizer = None  # built without T_enu_w (never: a graph with GPS is not `in_gtsam`)
     if mode == "auto":
         logger.info(
             "start: %s (cost %s)",
             used,
             ", ".join(f"{c} {e:.6g}" for c, e in errors.items()),
         )
-    return Start(values, used, errors, tuple(notes))
+    return Start(values, used, errors, tuple(notes), optimizer, poses.get("odometry"))
 
 
 def _costs_in_gtsam(graph: PoseGraph, index: FactorIndex) -> bool:
