@@ -51,6 +51,13 @@ def test_verbatim_edge_records(tmp_path: Path) -> None:
     kept = f.graph.without_edges([100, 101])
     write_g2o(tmp_path / "b.g2o", kept, f.edge_records)
     _same(kept, read_g2o(tmp_path / "b.g2o"))
+    # Every edge kept (the records written as a whole) and a subset: the file's
+    # lines in the graph's edge order, verbatim, after the vertices.
+    for graph, ids in ((f.graph, np.arange(g.n_edges)), (kept.select_edges(
+            np.arange(kept.n_edges) < 5), kept.edge_id[:5])):
+        write_g2o(tmp_path / "c.g2o", graph, f.edge_records)
+        lines = (tmp_path / "c.g2o").read_text().splitlines()
+        assert lines[graph.n_vertices:] == [f.edge_records[i] for i in ids.tolist()]
 
 
 def test_information_order_survives_and_gives_gtsam_error(tmp_path: Path) -> None:

@@ -502,11 +502,12 @@ def write_g2o(
     else:
         if graph.n_edges and graph.edge_id.max() >= len(edge_records):
             raise GraphError("write_g2o: edge ids beyond the given edge records")
-        text = (
-            format_g2o(graph, edges=False)
-            + "\n".join([edge_records[i] for i in graph.edge_id.tolist()] + [""])
-            + _fix_text(graph)
-        )
+        ids = graph.edge_id
+        # Every edge of the file in its order (nothing rejected): the records as they are,
+        # without picking them one by one (manhattan: 5,598 lookups in Python).
+        whole = len(ids) == len(edge_records) and bool(np.array_equal(ids, np.arange(len(ids))))
+        records = edge_records if whole else [edge_records[i] for i in ids.tolist()]
+        text = format_g2o(graph, edges=False) + "\n".join([*records, ""]) + _fix_text(graph)
     write_text_atomic(path, text)
 
 
