@@ -226,7 +226,8 @@ def test_odometry_chaining_3d_matches_the_sequential_chain() -> None:
 def test_odometry_start_of_a_file_without_vertices_is_the_file_start(tmp_path: Path) -> None:
     """Without vertices the file's poses are the odometry chained (the edges in file order,
     odometry first): the forced odometry start reuses gtsam's values of them and reaches what
-    the start built from our chaining reaches."""
+    the start built from our chaining reaches; the automatic start reports the odometry
+    start with the file start's cost (not costed once more)."""
     g = laps_2d(np.random.default_rng(45))[0]
     path = _file(tmp_path, g)
     edges_only = tmp_path / "edges.g2o"
@@ -243,6 +244,9 @@ def test_odometry_start_of_a_file_without_vertices_is_the_file_start(tmp_path: P
     assert fast.init_errors["odometry"] == pytest.approx(
         edge_costs(f.graph, odometry_poses(f.graph)).sum(), rel=1e-9)
     assert fast.final_error == pytest.approx(ours.final_error, rel=1e-9)
+    auto = optimize(f.graph, factors=read_factors(f.path, f.graph))
+    assert auto.init_errors["odometry"] == auto.init_errors["file"] == pytest.approx(
+        fast.init_errors["odometry"], rel=1e-9)
 
 
 @pytest.mark.parametrize("init", ["chordal", "file"])
@@ -455,23 +459,6 @@ def test_chordal_start_costed_by_lms_own_initial_error() -> None:
     res = optimize(g)
     assert res.init_used == "chordal" and res.iterations == ref.iterations()
     assert res.init_errors == plain.errors
-
-
-def test_odometry_cost_of_a_file_whose_poses_are_the_odometry_is_the_file_cost(
-    tmp_path: Path,
-) -> None:
-    """A file without vertices (its poses the odometry chained): the automatic start reports
-    the odometry start with the file start's cost, not costed once more."""
-    g = laps_2d(np.random.default_rng(83))[0]
-    path = _file(tmp_path, g)
-    edges_only = tmp_path / "edges.g2o"
-    edges_only.write_text("".join(line + "\n" for line in path.read_text().splitlines()
-                                  if line.startswith("EDGE_SE2 ")))
-    f = load_g2o(edges_only)
-    res = optimize(f.graph, factors=read_factors(f.path, f.graph))
-    assert res.init_errors["odometry"] == res.init_errors["file"]
-    assert res.init_errors["file"] == pytest.approx(
-        float(edge_costs(f.graph, odometry_poses(f.graph)).sum()), rel=1e-9)
 
 
 def test_restart_notes_say_what_the_restart_reached_once(

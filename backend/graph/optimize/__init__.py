@@ -16,10 +16,14 @@
 Speed (issue 13, within 1.1x of bare gtsam): `fabslam optimize` without a robust stage hands
 `optimize` gtsam.readG2o's factor graph and file poses (`factors`), built in C++; a forced
 start is costed by LM's own initial error, and nothing is matched when no edge was rejected.
-The automatic start watches LM's first iteration: a cost still over `STUCK_FACTOR` times the
-chi2 threshold then goes to the Cauchy restart at once (MIT: the 8 further iterations to the
-local minimum 385.1 are not run); when the restart fails the test too, the first run is
-finished and the lower cost wins, as it would without the shortcut.
+The automatic start costs the chordal candidate by the LM optimizer built on it (handed on
+when it is used: every shared graph), the odometry candidate over the edges its chaining
+does not compose (or by the file start's cost when the file's poses are the odometry), and
+its optimizers share one COLAMD ordering (`colamd`). It watches LM's first iteration: a
+cost still over `STUCK_FACTOR` times the chi2 threshold then goes to the Cauchy restart at
+once (MIT: the 8 further iterations to the local minimum 385.1 are not run); when the
+restart fails the test too, the first run is finished and the lower cost wins, as it would
+without the shortcut.
 
 The package, by job: `records` (OptimizeConfig, OptimizeResult, the divergence error), `start`
 (the candidate starts and the automatic choice), `lm` (gtsam's LM parameters with the progress
