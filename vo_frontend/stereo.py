@@ -86,7 +86,8 @@ class StereoVOConfig:
             within `max_depth_baselines`, the nearest farther ones are taken too.
         window: keyframes in the bundle-adjustment window.
         rematch: where LK from the constant-velocity prediction fails, find the pose from ORB
-            matches of the tracks instead and track again from it (`StereoVO._rematch`).
+            matches of the previous stereo pair's features instead and track again from it
+            (`StereoVO._rematch`).
         rematch_ratio: Lowe's ratio bound of those matches (0.8, Lowe's own value; with
             guard-rail posts every 2 m, most look-alike matches fail it).
         aperture_floor: the windowed adjustment weighs each keyframe observation by how
@@ -234,6 +235,7 @@ class StereoVO:
         self._lost: list[int] = []
         self._segment = -1
         self._prev_img: np.ndarray | None = None
+        self._prev_right: np.ndarray | None = None  # its right image (`_rematch`)
         self._tracking = False
         self._T_w_prev = np.eye(4)
         self._velocity = np.eye(4)  # T_prev_cur of the last step
@@ -271,6 +273,7 @@ class StereoVO:
         self._velocity = relative(self._T_w_prev, T_w_c)
         self._T_w_prev = T_w_c
         self._prev_img = img_l
+        self._prev_right = frame.right
 
     @property
     def n_keyframes(self) -> int:
@@ -318,7 +321,8 @@ class StereoVO:
         self._lm = np.empty(0, np.int64)
         # The velocity is kept: the vehicle does not stop when tracking does, and the
         # constant-velocity prediction is only the next frame's starting point (LK seeds,
-        # PnP guess), never claimed as the motion across the gap.
+        self._prev_img = img_l
+        self._prev_right = frame.right
         self._prev_img = img_l
         # No window check at a segment's start: it has no tracks yet, and at speed the next
         # frame (a standing-still prediction) needs every landmark it can get (fast seed 2:
@@ -406,24 +410,36 @@ class StereoVO:
         return inverse(T_c_w)
 
     def _rematch(self, img_l: np.ndarray) -> np.ndarray | None:
-        """A pose for the current frame from ORB matches between the tracks in the previous
-        image and multi-scale ORB features of the current one, whatever the motion: mutual
-        nearest neighbours that pass Lowe's ratio test (which drops the look-alikes of
-        repeated structure, e.g. guard-rail posts), then PnP RANSAC. T_w_c or None."""
+        """A pose for the current frame from ORB matches between the previous stereo pair and
+        the current image, whatever the motion: multi-scale ORB features of the previous left
+        image with their stereo depth, matched to multi-scale ORB features of the current one
+        by mutual nearest neighbours that pass Lowe's ratio test (which drops the look-alikes
+        of repeated structure, e.g. guard-rail posts), then PnP RANSAC. T_w_c or None.
+
+        Issue 11 (fast seed 8, whose first 8 frames were lost): describing the previous
+        image's own multi-scale features, not only the tracks at one scale, is what finds the
+        motion of a standing start at 2.5 m a frame on a sparse view: 344 stereo points
+        against 59 tracks, 114 matches against 2-4, the pose 0.016 m from the truth (the
+        tracks' matches found none, and the coarse pose, `_coarse_pose`, was 2.1 m off)."""
         cfg = self.cfg
         t0 = self._timer.now()
-        assert self._prev_img is not None  # set by _start_segment before any tracking
-        des_t, kept = orb_descriptors(self._prev_img, self._uv)
+        # set by _start_segment before any tracking
+        assert self._prev_img is not None and self._prev_right is not None
+        uv_p, des_p = orb_features(self._prev_img, cfg.place_features)
+        uR_p, ok_p = stereo_match(self._prev_img, self._prev_right, uv_p, cfg.tracker)
+        uv_p, des_p, uR_p = uv_p[ok_p], des_p[ok_p], uR_p[ok_p]
         uv_o, des_o = orb_features(img_l, cfg.place_features)
-        pairs = match_binary(des_t, des_o, cfg.rematch_ratio)
+        pairs = match_binary(des_p, des_o, cfg.rematch_ratio)
         T_w_c = None
         if len(pairs) >= cfg.min_inliers:
-            obj = self._lm_p_w[self._lm[kept[pairs[:, 0]]]]
-            T_c_w = pnp_pose(obj, uv_o[pairs[:, 1]].astype(np.float64), self._K,
+            i = pairs[:, 0]
+            z = self.camera.depth_from_disparity(uv_p[i, 0].astype(np.float64) - uR_p[i])
+            p_w = transform_points(self._T_w_prev, self.camera.left.backproject(uv_p[i], z))
+            T_c_w = pnp_pose(p_w, uv_o[pairs[:, 1]].astype(np.float64), self._K,
                              inverse(self._T_w_prev), cfg.ransac_px, cfg.ransac_iterations,
                              cfg.min_inliers)
             T_w_c = None if T_c_w is None else inverse(T_c_w)
-        logger.debug("rematch: %d tracks described, %d matches, pose %s", len(kept),
+        logger.debug("rematch: %d stereo ORB features, %d matches, pose %s", len(uv_p),
                      len(pairs), "found" if T_w_c is not None else "not found")
         self._timer.add("rematch", t0)
         return T_w_c
