@@ -349,3 +349,20 @@ def test_regression_tracking_resumes_at_speed_after_a_blank_frame(fast_frames) -
     rel = relative(T[25], T[39])
     rel_true = relative(seq.ground_truth[25], seq.ground_truth[39])
     assert np.linalg.norm(rel[:3, 3] - rel_true[:3, 3]) < 0.5
+
+
+@pytest.mark.slow
+def test_regression_standing_start_on_a_sparse_view_is_rematched(
+        tmp_path: Path) -> None:
+    # issue 11: fast seed 8 lost its first frames (8 of them on the 300-frame drive; 1-3 of
+    # this 12-frame one): from a standing start at 2.5 m a frame the prediction fails, and the
+    # re-matching of the 60-odd tracks' single-scale descriptors found 2-4 matches. The
+    # previous pair's multi-scale ORB features with their stereo depth find the motion.
+    config = TownConfig(drive="fast", seed=8, n_sessions=1, n_frames=12)
+    seq = open_sequence(generate_town(tmp_path / "drive", config) / "sequences" / "00")
+    r = _run(seq, [seq[i] for i in range(len(seq))])
+    assert r.lost_frames == () and r.n_segments == 1
+    T, truth = r.frame_poses(), seq.ground_truth
+    # 27.5 m driven; the standing start's motion is found to a few centimetres
+    err = relative(T[0], T[-1])[:3, 3] - relative(truth[0], truth[-1])[:3, 3]
+    assert np.linalg.norm(err) < 0.1
