@@ -321,9 +321,9 @@ class StereoVO:
         self._lm = np.empty(0, np.int64)
         # The velocity is kept: the vehicle does not stop when tracking does, and the
         # constant-velocity prediction is only the next frame's starting point (LK seeds,
+        # PnP guess), never claimed as the motion across the gap.
         self._prev_img = img_l
         self._prev_right = frame.right
-        self._prev_img = img_l
         # No window check at a segment's start: it has no tracks yet, and at speed the next
         # frame (a standing-still prediction) needs every landmark it can get (fast seed 2:
         # 80 landmarks, 74 checked, and frames 1-2 were lost)
