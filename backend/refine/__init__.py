@@ -6,7 +6,8 @@ builds tracks from the VO's keyframe features (`tracks`), a pycolmap reconstruct
 fixed-baseline stereo rig, triangulates from the given poses and bundle-adjusts (`colmap`).
 """
 
-from backend.refine.colmap import RefineConfig, RefineResult, refine_stereo_keyframes
+from backend.refine.colmap import RefineResult, refine_stereo_keyframes
+from backend.refine.config import RefineConfig
 from backend.refine.tracks import KeyframeFeatures, TrackConfig, Tracks, build_tracks
 
 __all__ = ["KeyframeFeatures", "RefineConfig", "RefineResult", "TrackConfig", "Tracks",

@@ -10,16 +10,15 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any, Literal, get_args
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from backend.refine.adjust import adjust, check_right_offset
-from backend.refine.sift import SiftConfig
+from backend.refine.config import RefineConfig
 from backend.refine.tracks import (
     KeyframeFeatures,
-    TrackConfig,
     Tracks,
     build_tracks,
     keyframe_pairs,
@@ -27,156 +26,6 @@ from backend.refine.tracks import (
 from fabslam.core.camera import StereoCamera
 from fabslam.core.errors import ConfigError, RefineError
 from fabslam.core.geometry import inverse
-
-#: pycolmap's robust losses by name.
-RobustLoss = Literal["trivial", "huber", "soft_l1", "cauchy"]
-LOSSES: tuple[str, ...] = get_args(RobustLoss)
-#: Where the tracks come from: the VO's landmark ids, or guided matching of place features.
-TrackSource = Literal["landmarks", "guided", "both", "sift", "landmarks_sift"]
-TRACK_SOURCES: tuple[str, ...] = get_args(TrackSource)
-#: What `run --refine` outputs when the stereo check fails: the refined run with a warning,
-#: or the VO pass (with the warning and the refined run's figures in the report).
-OnDisagreement = Literal["warn", "keep_vo"]
-ON_DISAGREEMENT: tuple[str, ...] = get_args(OnDisagreement)
-#: The right camera's principal point: held at its calibration, tested, or always estimated.
-RightPrincipalPoint = Literal["fixed", "test", "free"]
-RIGHT_PP_MODES: tuple[str, ...] = get_args(RightPrincipalPoint)
-
-
-@dataclass(frozen=True)
-class RefineConfig:
-    """Settings of the offline refinement (`fabslam run --refine`).
-
-    Every value was chosen on the synthetic town (`fabslam synth`, exact truth): sessions
-    of seeds 0, 1, 2 (150 frames), the refined ATE over the VO's, averaged (the sweep:
-    `benchmarks/refine.py --town 0,1,2` gives the defaults' row), never on KITTI.
-
-    Attributes:
-        enabled: refine after the VO pass (the `--refine` option).
-        track_source: "landmarks": the stereo VO's own landmark tracks (LK across every
-            frame, with their stereo matches; `landmark_tracks`); "guided": guided ORB
-            matching of the keyframes' place features (`build_tracks`, settings in
-            `tracks`); "both": the landmark tracks joined by guided matches of the place
-            features (`combined_tracks`). Town (seeds 0-2, 150 frames; refined ATE over
-            the VO's, mean of the seeds), with the ORB place features at their level's
-            pixel centres (`vo_frontend.features.orb_level_pixels`): both 0.79x
-            (0.94 / 0.60 / 0.82), guided 0.89x (0.87 / 0.66 / 1.14), landmarks 1.03x
-            (1.12 / 1.01 / 0.96); seeds 3-5 alike:
-            both 0.79x (0.49 / 1.20 / 0.67), guided 0.87x (0.55 / 1.37 / 0.69): both.
-            (Before the pixel centres guided led: 0.89x against both 0.92x. The KITTI 06
-            clip, only reported: both 1.7x, guided 2.6x, landmarks 1.25x the VO's.)
-            "sift" (default, refine14): SIFT on the keyframes' stereo images, pose-guided
-            matches (`backend.refine.sift`); "landmarks_sift": beside the landmark tracks.
-            Town seeds 0-5 (VO passes of 2026-12-15): sift 0.77x (1.00 / 0.40 / 0.48 /
-            0.83 / 0.68 / 1.22), landmarks_sift 0.84x, both 0.88x (0.61 / 0.58 / 0.89 /
-            1.04 / 0.87 / 1.28). (KITTI 06, only reported: sift 0.025 m, both 0.043 m.)
-        frames: with track_source "landmarks" or "both", also adjust the tracked frames between
-            keyframes (their left observations of the landmarks), each as a view of its
-            own: the frames' poses are refined rather than carried by their keyframe; with
-            "sift", every frame a view (town seed 0: 0.94x the VO's against 1.00x; KITTI
-            06, only reported: SE3 0.084 m, the offset test taking +0.39 px).
-            Off: on the town (seeds 0-2, landmarks, 50 baselines) the refined ATE over the
-            VO's was 1.04x with the frames and 1.03x without, at 1.2x the CPU.
-        tracks: guided matching between keyframes (track_source "guided").
-        loss: pycolmap's robust loss of the bundle adjustment. Town, 3 neighbours: Cauchy
-            1.05x, no robust loss 1.08x.
-        loss_scale_px: its scale (px): residuals beyond it are down-weighted. Town, 16
-            neighbours: 0.58x at 1 px, 0.60x at 0.5 px (3 neighbours: 2 px 1.07x).
-        max_reproj_px: observations farther than this from the triangulated point's
-            projection are dropped, before the adjustment and after each round (px); the VO's
-            PnP inlier gate is 2 px. Town, 16 neighbours: 0.58x at 2 px, 0.61x at 1 px
-            (3 neighbours: 4 px 1.07x).
-        min_tri_angle_deg: points whose rays (left and right cameras of all keyframes)
-            spread less than this are dropped: too far to place. Town, 3 neighbours: 2 deg
-            1.08x against 1.05x at 0.5 deg.
-        min_points: a keyframe observing fewer triangulated points is not registered (its
-            pose is carried by a registered neighbour): 20 points hold its 6 degrees of
-            freedom several times over when a few matches are wrong.
-        min_total_points: fewer points in all, or fewer than 2 registered keyframes, is a
-            failure (the VO poses are kept).
-        max_stereo_depth_baselines: right-image observations only for points nearer than
-            this many baselines: the VO's landmark depth limit (50); town, 3 neighbours: 20
-            baselines 1.18x.
-        right_principal_point: the right camera's principal point (a constant disparity
-            offset, and a vertical one) in the adjustment: "fixed" at the calibration;
-            "free": always estimated (on the town, exact calibration, it finds 0.05-0.12 px
-            that trade against the scale and makes the refined ATE 3.6-5.4x the VO's: the
-            stereo matches' own error against the rendered depth is +0.13 px at disparities
-            below 10 px and -0.05 px at 40-60 px, an offset and a scale to the adjustment);
-            "test": estimated only when it stands out of that (`offset_sigma_px`,
-            `offset_chi2`). Test: with the default tracks ("both") it keeps every town at 0
-            (seeds 0-5, statistics 0.18-0.97 against 3.84; refined ATE over the VO's 0.78x,
-            fixed 0.79x). (The KITTI 06 clip, only reported: it takes +0.29 px at 11.2;
-            with guided tracks +0.18 px at 4.1.)
-        offset_sigma_px: the systematic error of the estimated offset under an exact
-            calibration (px): the stereo matcher's own bias, which an adjustment with a free
-            offset reads as one. Town (exact calibration; seeds 0-5, 150 frames, guided
-            tracks): the free fits' offsets are -0.053, -0.076, -0.102, -0.096, -0.078,
-            -0.071 px (statistical errors ~0.02 px), RMS 0.081 px
-            (`adjust.check_right_offset`). (The KITTI 06 clip, only reported: +0.18 px,
-            statistic 4.1.)
-        offset_chi2: the test's threshold on (offset / its standard error)^2, the error
-            both statistical and `offset_sigma_px`: 3.84, chi-squared with 1 degree of
-            freedom at 95 %, not tuned.
-        max_disparity_bias_px: the stereo check after the adjustment: when the median
-            disparity residuals of near (< 20 baselines) and far points differ by more than
-            this (px), the stereo matches disagree with any one metric scale (a calibration
-            error) and `fabslam run --refine` warns that the refined scale is uncertain.
-            Town (exact calibration, seeds 0-2, guided and landmark tracks): at most
-            0.032 px; 0.05 px is above that with a margin. (The KITTI 06 clip, only
-            reported: 0.16 px guided, 0.21 px landmarks.)
-        on_disagreement: when the stereo check fails, "keep_vo": the run's trajectory is the
-            VO pass (status "rejected"; the refined run's metrics in the report), "warn":
-            the refined trajectory with the warning. A reliability choice: the check needs
-            no ground truth, never fails on the towns' exact calibration, and where it
-            fails (the KITTI 06 clip) the refined trajectory was 2.6x the VO's ATE.
-        rounds: bundle adjustment rounds, each followed by the reprojection filter.
-        max_iterations: Ceres iterations per round.
-        threads: Ceres threads (1: the machine is shared, and results repeat exactly).
-    """
-
-    enabled: bool = False
-    track_source: TrackSource = "sift"
-    frames: bool = False
-    tracks: TrackConfig = field(default_factory=TrackConfig)
-    sift: SiftConfig = field(default_factory=SiftConfig)
-    loss: RobustLoss = "cauchy"
-    loss_scale_px: float = 1.0
-    max_reproj_px: float = 2.0
-    min_tri_angle_deg: float = 0.5
-    min_points: int = 20
-    min_total_points: int = 100
-    max_stereo_depth_baselines: float = 50.0
-    right_principal_point: RightPrincipalPoint = "test"
-    offset_sigma_px: float = 0.081
-    offset_chi2: float = 3.84
-    max_disparity_bias_px: float = 0.05
-    on_disagreement: OnDisagreement = "keep_vo"
-    rounds: int = 2
-    max_iterations: int = 50
-    threads: int = 1
-
-    def __post_init__(self) -> None:
-        if self.track_source not in TRACK_SOURCES:
-            raise ConfigError(f"RefineConfig.track_source must be one of {TRACK_SOURCES}, "
-                              f"found {self.track_source!r}")
-        if self.right_principal_point not in RIGHT_PP_MODES:
-            raise ConfigError(f"RefineConfig.right_principal_point must be one of "
-                              f"{RIGHT_PP_MODES}, found {self.right_principal_point!r}")
-        if not (self.offset_chi2 > 0 and self.offset_sigma_px >= 0):
-            raise ConfigError(f"RefineConfig: offset_chi2 must be > 0 and offset_sigma_px "
-                              f">= 0, found {self.offset_chi2}, {self.offset_sigma_px}")
-        if self.on_disagreement not in ON_DISAGREEMENT:
-            raise ConfigError(f"RefineConfig.on_disagreement must be one of {ON_DISAGREEMENT}, "
-                              f"found {self.on_disagreement!r}")
-        if self.loss not in LOSSES:
-            raise ConfigError(f"RefineConfig.loss must be one of {LOSSES}, found {self.loss!r}")
-        if self.loss_scale_px <= 0 or self.max_reproj_px <= 0 or self.min_tri_angle_deg < 0:
-            raise ConfigError("RefineConfig: loss_scale_px and max_reproj_px must be > 0 and "
-                              "min_tri_angle_deg >= 0")
-        if self.min_points < 1 or self.rounds < 1 or self.max_iterations < 1 or self.threads < 1:
-            raise ConfigError("RefineConfig: min_points, rounds, max_iterations and threads "
-                              "must be >= 1")
 
 
 @dataclass(frozen=True)
