@@ -22,7 +22,10 @@ A refine row measures the refined trajectory also where the stereo check fails (
 default `refine.on_disagreement: keep_vo` outputs the VO pass: `default_output_ate_rmse_m`).
 
 `--town 0,1,2` runs the same rows (without pycolmap) on synthetic-town sessions of those
-seeds (150 frames, exact truth): where the refinement's parameters were chosen.
+seeds (150 frames, exact truth): where the refinement's parameters were chosen. `--shift PX`
+moves the towns' right images by PX px (content at u goes to u + PX, bicubic): a right
+camera whose true principal point is PX px off its calibration, which the refinement's
+principal-point test (`right_principal_point: test`) should find.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from _common import add_sequences_argument, cpu_timed
 from vo_mono import _metrics, pycolmap_incremental
@@ -111,6 +115,18 @@ def bench(path: Path, with_pycolmap: bool, work: Path, sources: list[str],
     return out
 
 
+def shift_right_images(sequence: Path, shift_px: float) -> None:
+    """Move every right image of a KITTI-layout sequence by `shift_px` in u, in place
+    (bicubic; the border repeated): the right camera's true principal point becomes
+    cx + shift_px while calib.txt keeps cx."""
+    M = np.array([[1.0, 0.0, shift_px], [0.0, 1.0, 0.0]])
+    for path in sorted((sequence / "image_1").glob("*.png")):
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        moved = cv2.warpAffine(image, M, (image.shape[1], image.shape[0]),
+                               flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+        cv2.imwrite(str(path), moved)
+
+
 def _value(text: str) -> float | str:
     """A --sweep value: a number, or a word (e.g. right_principal_point=fixed,test)."""
     try:
@@ -125,6 +141,9 @@ def main() -> dict:
     ap.add_argument("--no-pycolmap", action="store_true", help="skip the pycolmap anchor")
     ap.add_argument("--town", default=None,
                     help="comma-separated seeds: synthetic-town sessions instead (no pycolmap)")
+    ap.add_argument("--shift", type=float, default=0.0,
+                    help="with --town: move the right images by this many px (a true "
+                         "right principal-point offset)")
     ap.add_argument("--sources", default="sift",
                     help="comma-separated track sources to refine with (sift, both, landmarks, "
                          "guided, landmarks_sift); "
@@ -151,12 +170,15 @@ def main() -> dict:
                 write_town(town, TownConfig(seed=seed, n_sessions=1, n_frames=150,
                                             write_depth=False), workers=1)
                 paths.append(town / "sequences" / "00")
+                if args.shift:
+                    shift_right_images(paths[-1], args.shift)
         for k, p in enumerate(paths):
             (work / str(k)).mkdir()
             results.append(bench(p, with_pycolmap, work / str(k), sources, settings))
     return {
         "benchmark": "offline refinement (--refine)",
         "targets": {"kitti06_refine_ate_se3_m": 0.02, "refine_cpu_ratio_to_pycolmap": 1 / 3},
+        "right_image_shift_px": args.shift if args.town else 0.0,
         "results": results,
     }
 

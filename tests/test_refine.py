@@ -230,17 +230,20 @@ def test_a_disparity_bias_of_far_matches_is_reported() -> None:
     assert disp["far"] - disp["near"] < -0.15, disp
 
 
-def _offset_scene(offset_px: float) -> tuple[np.ndarray, np.ndarray, list[KeyframeFeatures],
-                                             list[np.ndarray]]:
+def _offset_scene(offset_px: float, near_px: float = 0.0,
+                  ) -> tuple[np.ndarray, np.ndarray, list[KeyframeFeatures], list[np.ndarray]]:
     """The landmark scene with every stereo match's disparity `offset_px` off (a right
-    camera whose principal point is off by -offset_px): true poses, drifted poses, features,
+    camera whose principal point is off by -offset_px), and matches nearer than 10 m another
+    `near_px` (a matcher's depth-dependent error): true poses, drifted poses, features,
     ids."""
     rng = np.random.default_rng(4)
     T_true, feats, ids = _scene_ids(rng)
     T_vo = _drift(T_true, rng)
-    lm_feats = [landmark_features(np.column_stack(
-        [f.uv, f.uv[:, 0] - KITTI_LIKE.fb / f.points_c[:, 2] + offset_px]), KITTI_LIKE)
-        for f in feats]
+    lm_feats = []
+    for f in feats:
+        z = f.points_c[:, 2]
+        u_r = f.uv[:, 0] - KITTI_LIKE.fb / z + offset_px + np.where(z < 10.0, near_px, 0.0)
+        lm_feats.append(landmark_features(np.column_stack([f.uv, u_r]), KITTI_LIKE))
     return T_true, T_vo, lm_feats, ids
 
 
@@ -272,6 +275,26 @@ def test_a_right_principal_point_offset_is_estimated_only_when_the_data_needs_it
     assert abs(disp["near"]) < 0.05 and abs(disp["far"]) < 0.05, disp
 
 
+@pytest.mark.slow
+def test_the_offset_is_fitted_over_every_depth_of_the_stereo_matches() -> None:
+    # Disparities 0.4 px short, those nearer than 10 m another 0.1 px: an offset and a
+    # scale are told apart by how the residual varies with the disparity, so fitted on the
+    # near matches alone (50 baselines, the limit with the offset held) the depth-dependent
+    # error moves both; over every depth they come out nearer the truth.
+    T_true, T_vo, feats, ids = _offset_scene(0.4, near_px=0.1)
+    err = {}
+    for limit in (50.0, None):
+        cfg = RefineConfig(right_principal_point="free", offset_max_stereo_depth_baselines=limit)
+        out = refine_stereo_keyframes(T_vo, feats, np.zeros(len(T_vo), int), np.empty((0, 2)),
+                                      KITTI_LIKE, cfg, tracks=landmark_tracks(ids))
+        offset = out.report["right_principal_point_px"][0] - KITTI_LIKE.left.cx
+        err[limit] = (abs(offset - 0.4), abs(_ate(out.T_w_c, T_true, "sim3")["scale"] - 1),
+                      out.report["observations_before"])
+    assert err[None][0] < 0.5 * err[50.0][0], err
+    assert err[None][1] < 0.5 * err[50.0][1], err
+    assert err[None][2] > err[50.0][2], err  # the far matches observed in the right image
+
+
 def test_too_little_to_adjust_is_a_refine_error() -> None:
     rng = np.random.default_rng(3)
     _, feats = _scene(rng, k=3, n_points=30)
@@ -296,6 +319,8 @@ def test_refine_config_is_checked() -> None:
         RefineConfig(right_principal_point=True)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="offset_chi2"):
         RefineConfig(offset_chi2=0.0)
+    with pytest.raises(ConfigError, match="offset_max_stereo_depth_baselines"):
+        RefineConfig(offset_max_stereo_depth_baselines=0.0)
     with pytest.raises(ConfigError, match="on_disagreement"):
         RefineConfig(on_disagreement="ignore")  # type: ignore[arg-type]
 

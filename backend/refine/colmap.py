@@ -133,7 +133,11 @@ def refine_stereo_keyframes(
     node = offsets[tracks.keyframe] + tracks.feature
     uv = uv_l[node]
     z = z_all[node]
-    has_r = np.isfinite(z) & (z > 0) & (z <= cfg.max_stereo_depth_baselines * b)
+    # The depth limit of right-image observations: all of them where the offset is fitted
+    # (`RefineConfig.offset_max_stereo_depth_baselines`).
+    limit = (cfg.max_stereo_depth_baselines if cfg.right_principal_point == "fixed"
+             else cfg.offset_max_stereo_depth_baselines)
+    has_r = np.isfinite(z) & (z > 0) & (z <= (np.inf if limit is None else limit * b))
     uv_r = np.column_stack([uv[:, 0] - camera.fb / np.where(has_r, z, 1.0), uv[:, 1]])
     # Rays in the world frame from both cameras, for the triangulation from our poses.
     T_c_w = inverse(T_w_c)

@@ -79,9 +79,25 @@ class RefineConfig:
             freedom several times over when a few matches are wrong.
         min_total_points: fewer points in all, or fewer than 2 registered keyframes, is a
             failure (the VO poses are kept).
-        max_stereo_depth_baselines: right-image observations only for points nearer than
-            this many baselines: the VO's landmark depth limit (50); town, 3 neighbours: 20
-            baselines 1.18x.
+        max_stereo_depth_baselines: with the right principal point held ("fixed"),
+            right-image observations only for points nearer than this many baselines: the
+            VO's landmark depth limit (50); town, 3 neighbours: 20 baselines 1.18x.
+        offset_max_stereo_depth_baselines: the same limit where the offset is estimated
+            ("test" and "free"); None: every stereo match is a right-image observation. A
+            disparity offset c and a scale error s of the map are told apart only by how
+            the disparity residual varies with the disparity d (c against (s - 1) d), so the
+            offset needs the whole range of d: with d > 14 px alone (KITTI 06, 50
+            baselines) the fit reads the matcher's depth-dependent error as an offset.
+            Towns (150 frames, SIFT tracks; seeds 0-5 exact, seeds 0-4 also with the right
+            images moved by +-0.2 px, a true offset: `benchmarks/refine.py --town S
+            --shift 0.2`): the free fits' offsets at exact calibration -0.011 / -0.004 /
+            +0.009 / -0.012 / -0.030 / +0.011 px, against -0.046 / -0.013 / -0.023 /
+            -0.040 / -0.059 / +0.011 px with 50 baselines; with the test, refined ATE over
+            the 16 sessions 0.029 m (|scale - 1| 0.7e-3 by Sim3) against 0.048 m
+            (1.4e-3) with 50 baselines, where seed 4's +0.2 px was missed (found +0.15 px,
+            statistic 3.4; 0.30 m); 100 baselines (free) as None within 0.001 m.
+            (KITTI 06, only reported: the offset found +0.16 px against +0.25 px, scale
+            0.9995 against 1.0024 by Sim3 to the truth.)
         right_principal_point: the right camera's principal point (a constant disparity
             offset, and a vertical one) in the adjustment: "fixed" at the calibration;
             "free": always estimated (on the town, exact calibration, it finds 0.05-0.12 px
@@ -95,11 +111,15 @@ class RefineConfig:
             with guided tracks +0.18 px at 4.1.)
         offset_sigma_px: the systematic error of the estimated offset under an exact
             calibration (px): the stereo matcher's own bias, which an adjustment with a free
-            offset reads as one. Town (exact calibration; seeds 0-5, 150 frames, guided
-            tracks): the free fits' offsets are -0.053, -0.076, -0.102, -0.096, -0.078,
-            -0.071 px (statistical errors ~0.02 px), RMS 0.081 px
-            (`adjust.check_right_offset`). (The KITTI 06 clip, only reported: +0.18 px,
-            statistic 4.1.)
+            offset reads as one. Towns (exact calibration; seeds 0-5, 150 frames, SIFT
+            tracks, every depth observed: `offset_max_stereo_depth_baselines`): the free
+            fits' offsets -0.011, -0.004, +0.009, -0.012, -0.030, +0.011 px, RMS 0.015 px
+            (`adjust.check_right_offset`); the test keeps all six at 0 (statistics
+            0.03-2.9) and takes the true +-0.2 px of seeds 0-4 (statistics 103-190, found
+            +0.18 to +0.23 and -0.23 to -0.24 px; one moved frame's phase correlation
+            gives 0.22 px, the 8-bit rounding). (Before, guided ORB tracks and 50
+            baselines: RMS 0.081 px, which takes the same decisions on these towns. The
+            KITTI 06 clip, only reported: +0.16 px taken at ~49; at 0.081 px at 3.9.)
         offset_chi2: the test's threshold on (offset / its standard error)^2, the error
             both statistical and `offset_sigma_px`: 3.84, chi-squared with 1 degree of
             freedom at 95 %, not tuned.
@@ -108,8 +128,12 @@ class RefineConfig:
             this (px), the stereo matches disagree with any one metric scale (a calibration
             error) and `fabslam run --refine` warns that the refined scale is uncertain.
             Town (exact calibration, seeds 0-2, guided and landmark tracks): at most
-            0.032 px; 0.05 px is above that with a margin. (The KITTI 06 clip, only
-            reported: 0.16 px guided, 0.21 px landmarks.)
+            0.032 px; 0.05 px is above that with a margin. With SIFT tracks and every
+            depth observed where the offset is fitted: at most 0.016 px on the 16 town
+            sessions above (offset found or none), 0.12-0.16 px with a true +-0.2 px
+            held at 0 (50 baselines). (The KITTI 06 clip, only reported: 0.16 px guided,
+            0.21 px landmarks; SIFT with the offset fitted over every depth 0.09 px, so
+            `run --refine` keeps the VO pass there.)
         on_disagreement: when the stereo check fails, "keep_vo": the run's trajectory is the
             VO pass (status "rejected"; the refined run's metrics in the report), "warn":
             the refined trajectory with the warning. A reliability choice: the check needs
@@ -132,8 +156,9 @@ class RefineConfig:
     min_points: int = 20
     min_total_points: int = 100
     max_stereo_depth_baselines: float = 50.0
+    offset_max_stereo_depth_baselines: float | None = None
     right_principal_point: RightPrincipalPoint = "test"
-    offset_sigma_px: float = 0.081
+    offset_sigma_px: float = 0.015
     offset_chi2: float = 3.84
     max_disparity_bias_px: float = 0.05
     on_disagreement: OnDisagreement = "keep_vo"
@@ -151,6 +176,11 @@ class RefineConfig:
         if not (self.offset_chi2 > 0 and self.offset_sigma_px >= 0):
             raise ConfigError(f"RefineConfig: offset_chi2 must be > 0 and offset_sigma_px "
                               f">= 0, found {self.offset_chi2}, {self.offset_sigma_px}")
+        if not self.max_stereo_depth_baselines > 0 or not (
+                self.offset_max_stereo_depth_baselines is None
+                or self.offset_max_stereo_depth_baselines > 0):
+            raise ConfigError("RefineConfig: max_stereo_depth_baselines and "
+                              "offset_max_stereo_depth_baselines (or null) must be > 0")
         if self.on_disagreement not in ON_DISAGREEMENT:
             raise ConfigError(f"RefineConfig.on_disagreement must be one of {ON_DISAGREEMENT}, "
                               f"found {self.on_disagreement!r}")
