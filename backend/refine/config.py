@@ -119,7 +119,7 @@ class RefineConfig:
             +0.18 to +0.23 and -0.23 to -0.24 px; one moved frame's phase correlation
             gives 0.22 px, the 8-bit rounding). (Before, guided ORB tracks and 50
             baselines: RMS 0.081 px, which takes the same decisions on these towns. The
-            KITTI 06 clip, only reported: +0.16 px taken at ~49; at 0.081 px at 3.9.)
+            KITTI 06 clip, only reported: +0.16 px taken at 66; at 0.081 px at 3.9.)
         offset_chi2: the test's threshold on (offset / its standard error)^2, the error
             both statistical and `offset_sigma_px`: 3.84, chi-squared with 1 degree of
             freedom at 95 %, not tuned.
