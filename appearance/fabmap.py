@@ -25,21 +25,22 @@ logit p(e_q | L) = logit p(e_q) + m log(p_detect / p_false) + (n - m) log((1 - p
 (1 - p_false)).
 
 The location prior comes from a topological motion model: the previous posterior is spread
-evenly over each place's neighbours (places created within `motion_spread` steps of it);
-with the default "frontier" model the neighbour after the newest place is the new place, so
-a camera exploring is expected at a new place and one following an old route at that
-route's next place. It is blended with a stationary share (uniform over places,
-`p_new_place` for an unseen one). Consecutive frames of one physical place share the
-belief, so by default a match is decided on the posterior mass of the best place and its
-topological neighbours ("neighbourhood" decision). Observations without a single word (a
-blurred frame) carry no evidence and found no place. An optional temporal-consistency filter
-averages the evidence of the last few queries along the route (`sequence_length`). The new
-place's likelihood is, by default, the mean likelihood of place models built from sampled
-training images (the "sampling" normaliser); the alternative Cummins & Newman also give is the
-"mean field" one, the likelihood of a single average place whose p(e_q) is the prior of a
-fresh place (so it predicts each word at its training frequency). The posterior is over all
-places plus "new"; the best place is a match when its posterior reaches `match_threshold`,
-and then (optionally) absorbs the observation; otherwise the observation founds a new place.
+evenly over each place's neighbours (places created within `motion_spread` steps of it); with
+the default "frontier" model the neighbour after the newest place is the new place, so a camera
+exploring is expected at a new place and one following an old route at that route's next place.
+It is blended with a stationary share (uniform over places, `p_new_place` for an unseen one).
+Consecutive frames of one physical place share the belief, so by default a match is decided on
+the posterior mass of the best place and its topological neighbours ("neighbourhood" decision).
+Observations without a single word (a blurred frame) carry no evidence and found no place: they
+are dropped observations, whose posterior is the previous one carried forward (no motion step).
+An optional temporal- consistency filter averages the evidence of the last few queries along
+the route (`sequence_length`). The new place's likelihood is, by default, the mean likelihood
+of place models built from sampled training images (the "sampling" normaliser); the alternative
+Cummins & Newman also give is the "mean field" one, the likelihood of a single average place
+whose p(e_q) is the prior of a fresh place (so it predicts each word at its training
+frequency). The posterior is over all places plus "new"; the best place is a match when its
+posterior reaches `match_threshold`, and then (optionally) absorbs the observation; otherwise
+the observation founds a new place.
 
 Calibration. The Chow-Liu model counts every observed word as separate evidence, but one scene
 element (a window, a texture patch) yields many correlated words that the tree does not link,
@@ -468,6 +469,23 @@ class FabMap:
         post = np.exp(joint - logsumexp(joint))
         return Posterior(post[:-1], float(post[-1]), ll, ll_new, raw)
 
+    def _carried(self) -> Posterior:
+        """The posterior of an observation without words: the previous query's, unchanged
+        (places founded since have none of it), or the stationary prior when there is no
+        previous belief (the first query, or right after `add_places`).
+
+        The previous query excluded every place created within `ignore_recent` of it, a
+        superset of those this one excludes, so the carried belief respects the window.
+        """
+        n = self.n_places
+        last = self.last_posterior
+        if self._prev is None or last is None or last.places.shape[0] > n:
+            return self._normalise(np.zeros(n), 0.0)
+        pad = n - last.places.shape[0]
+        return Posterior(np.r_[last.places, np.zeros(pad)], last.new,
+                         np.r_[last.log_likelihood, np.zeros(pad)], last.log_likelihood_new,
+                         np.zeros(n))
+
     def observe(
         self,
         words: np.ndarray,
@@ -495,12 +513,17 @@ class FabMap:
         # strong evidence for every sparse place, and a place founded from it would explain
         # every later sparse view (measured on rtabmap_corridor, whose files 019 and 046 are
         # blurred: their empty places drew up to 0.41 of the posterior of other queries).
-        # So it carries no evidence (log-likelihood ratio 0 everywhere: the posterior is the
-        # prior, with the route's evidence under the sequence filter) and, unless that
-        # matches it, it is left out of the map (place -1). No threshold: exactly 0 words.
+        # So it carries no evidence and, unless it is matched, it is left out of the map
+        # (place -1). It is a dropped observation, not a step of the motion model: its
+        # posterior is the previous query's, carried forward unchanged (`_carried`), and the
+        # belief the next query's motion prior moves on is the one before it. A motion step
+        # without evidence would only blend the belief with the stationary share
+        # (1 - motion_weight of it uniform), so a blank frame inside a revisit could never
+        # reach the threshold whatever the frames around it say (issue 10: corridor file
+        # 046 between two matches at 0.995 and 0.997 had 0.386). No threshold: exactly 0
+        # words.
         blank = w.size == 0 and not cfg.hybrid
-        post = (self._normalise(np.zeros(self.n_places), 0.0) if blank
-                else self._posterior(w, gist))
+        post = self._carried() if blank else self._posterior(w, gist)
         if post.places.size and post.places.max() > 0:
             cand = int(np.argmax(post.places))
             s = cfg.motion_spread if cfg.decision == "neighbourhood" else 0
@@ -511,17 +534,15 @@ class FabMap:
         rejected = bool(accept and verify is not None and not verify(cand))
         if accept and not rejected:
             match, place, prob = cand, cand, p_cand
-            if cfg.update_on_match:
+            if cfg.update_on_match and not blank:
                 self._places.update(cand, w)
                 if cfg.hybrid:
                     assert gist is not None  # _posterior raised ConfigError otherwise
                     self._gist_sum[cand] = self._gist_sum[cand] + _unit(gist)
-            self._prev = post.places / max(post.places.sum(), 1e-300)
+            if not blank:  # a dropped observation leaves the belief as it was
+                self._prev = post.places / max(post.places.sum(), 1e-300)
         elif blank:
-            # No place to hand the new-place mass to: the belief over the places goes on.
             match, place, prob = -1, -1, post.new
-            total = float(post.places.sum())
-            self._prev = post.places / total if total > 0 else None
         else:
             match, place, prob = -1, self.n_places, post.new
             self._places.add(w)

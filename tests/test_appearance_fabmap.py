@@ -368,8 +368,9 @@ def test_founding_observations_name_places_by_their_first_image() -> None:
 
 
 def test_observation_without_words_founds_no_place() -> None:
-    """A frame the detector found nothing in (blur) is no evidence: its posterior is the
-    prior, it founds no place (place -1), and the route goes on from the place before it."""
+    """A frame the detector found nothing in (blur) is no evidence: a dropped observation
+    whose posterior is the previous one carried forward (no motion step), it founds no place
+    (place -1), and the route goes on from the place before it."""
     tree = ChowLiuTree(np.arange(-1, 5, dtype=np.int32), np.full(6, 0.2), np.full((6, 2), 0.2),
                        0.1, 10)
     cfg = FabMapConfig(p_detect=0.8, p_false=0.01, p_new_place=0.5, motion_weight=0.6,
@@ -379,12 +380,42 @@ def test_observation_without_words_founds_no_place() -> None:
     fm = FabMap(tree, samples, cfg, np.random.default_rng(0))
     for w in (np.array([0, 1]), np.array([2, 3])):
         fm.observe(w)
-    prior, prior_new = fm._log_prior()
+    before = fm.last_posterior
+    assert before is not None
+    prior_next = fm._log_prior()
     m = fm.observe(np.zeros(0, dtype=np.int32))
     assert (m.match, m.place, m.founded) == (-1, -1, False)
     assert fm.n_places == 2
     assert fm.last_posterior is not None
-    np.testing.assert_allclose(fm.last_posterior.places, np.exp(prior), rtol=1e-12)
-    assert fm.last_posterior.new == pytest.approx(np.exp(prior_new), rel=1e-12)
-    # The next place is the third, right after the second: the blank frame left no gap.
+    # The second observation founded place 1: it holds none of the carried belief.
+    np.testing.assert_allclose(fm.last_posterior.places, np.r_[before.places, 0.0], rtol=1e-15)
+    assert fm.last_posterior.new == before.new
+    # The motion prior of the next query is the one the blank frame found: no step was made.
+    for a, b in zip(fm._log_prior(), prior_next, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-15)
     assert fm.observe(np.array([4, 5])).place == 2
+
+
+def test_observation_without_words_keeps_the_previous_match() -> None:
+    """Blank frames inside a revisit are matched where the frame before them was, at its
+    posterior (issue 10: a motion step without evidence blended the belief with the
+    stationary share and could never reach the threshold); the map is not updated."""
+    tree = ChowLiuTree(np.arange(-1, 5, dtype=np.int32), np.full(6, 0.2), np.full((6, 2), 0.2),
+                       0.1, 10)
+    cfg = FabMapConfig(p_detect=0.8, p_false=0.01, p_new_place=0.5, motion_weight=0.6,
+                       motion_spread=0, n_samples=3, match_threshold=0.7,
+                       likelihood_exponent=1.0, update_on_match=True)
+    samples = [np.array([0, 2, 4]), np.array([1, 3, 5]), np.array([0, 3])]
+    fm = FabMap(tree, samples, cfg, np.random.default_rng(0))
+    for w in (np.array([0, 1]), np.array([2, 3]), np.array([4, 5])):
+        assert fm.observe(w).founded
+    revisit = fm.observe(np.array([0, 1]))
+    assert revisit.match == 0 and revisit.probability >= 0.7
+    ll = fm.log_likelihood(np.array([0, 1]))
+    for k in (4, 5):
+        m = fm.observe(np.zeros(0, dtype=np.int64))
+        assert (m.query, m.match, m.place) == (k, 0, 0)
+        assert m.probability == revisit.probability and m.p_new == revisit.p_new
+    # No observation was absorbed into place 0 (update_on_match applies to words only).
+    np.testing.assert_array_equal(fm.log_likelihood(np.array([0, 1])), ll)
+    assert fm.n_places == 3
