@@ -117,6 +117,18 @@ FILTER_PROVENANCE = {
     "decision_neighbourhood": "motion_spread 2 (chosen on the town before issue 10); a wider "
                               "one (3, 4, 5) was measured and lowers the 2 x 600 town to "
                               "0.59 / 0.47 / 0.50 overall: not changed",
+    "decision_densest_window": "issue 10 (places16), measured and not adopted: the same "
+                               "+-2 window placed where the posterior holds the most mass "
+                               "(match: the best place inside it) instead of centred on the "
+                               "best place. Towns (criterion above, 10k words trained on seed "
+                               "1000, today's code): 2 x 300 0.968 -> 0.979, 2 x 600 0.919 -> "
+                               "0.899, mean 0.944 -> 0.939 (with filter 2: 0.979 -> 0.989, "
+                               "0.909 -> 0.919); office_d435's revisit 0.154 either way: the "
+                               "towns keep the centred window (the corridor would reach 0.955)",
+    "blank_frames": "issue 10 (places16): a frame without words carries the previous "
+                    "query's posterior forward (a dropped observation, no motion step): a "
+                    "model rule, no value chosen; the towns and indoor_train have no such "
+                    "frame, so their figures are unchanged",
 }
 # The baseline's sequence filter: the 10 frames of the issue's DBoW measurement.
 BASELINE_FILTER = 10

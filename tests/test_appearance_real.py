@@ -79,10 +79,11 @@ def indoor(shared_data: Path):
 
 @pytest.mark.slow
 def test_rtabmap_corridor_fabmap_beside_the_baseline(indoor) -> None:
-    """The issue's protocol (previous 10 frames excluded). Measured: FAB-MAP accepts 39 of
-    the 44 revisits at its default threshold, all correct (0.886; the target 0.95 is not
-    reached: 58 and 60 have the right place at p = 0.82-0.85, 59 and 79 a wrong one, 45 is
-    a blurred frame without features), best earlier place right for 42; the baseline reaches
+    """The issue's protocol (previous 10 frames excluded). Measured: FAB-MAP accepts 40 of
+    the 44 revisits at its default threshold, all correct (0.909; the target 0.95 is not
+    reached: 58 and 60 have the right place at p = 0.82-0.85, 59 and 79 a wrong one; 45, a
+    blurred frame without features, carries 44's match forward at 0.995: before, one motion
+    step without evidence left it at 0.386), best earlier place right for 42; the baseline reaches
     0.89 swept (1.00 with its 10-frame filter). Nothing here was chosen on these frames: the
     calibration comes from indoor_train (p_detect 0.65, p_false 0.0103, exponent 0.0885)."""
     vocab, descs, truth = indoor
@@ -94,7 +95,9 @@ def test_rtabmap_corridor_fabmap_beside_the_baseline(indoor) -> None:
                     [vocab.observed_words(d) for d in descs])
     fab = evaluate_closures(rec.candidate_image, rec.candidate_probability, truth, 10, 0.9)
     assert fab.precision_at_threshold == 1.0
-    assert fab.recall_at_threshold >= 0.85
+    assert fab.recall_at_threshold >= 0.9
+    # File 046 (image 45) has no feature: it keeps image 44's match (a place of images 2-6).
+    assert len(descs[45]) == 0 and 2 <= rec.match_image[45] <= 6
     assert int(fab.correct.sum()) >= 42
     s = bow_scores([vocab.quantise(d) for d in descs], idf_weights(vocab.training_occurrence()))
     base = evaluate_closures(*best_earlier(s, 10), truth, 10)
