@@ -354,10 +354,11 @@ def _score(
     dt: float,
     consistent: np.ndarray | None = None,
 ) -> dict:
-    """Scores of one run. `consistent`: the generated loops that are no wrong measurements
-    (`_consistent_wrong`); kept, they count as `consistent_kept`, not as `wrong_kept`, and
-    rejected, not as true loops lost. The RMSE is against the outlier-free optimum all the
-    same (what a consistent loop moves shows there)."""
+    """Scores of one run. `consistent`: the generated loops consistent by chance with the
+    outlier-free optimum (`_consistent_wrong`); kept, they count as `consistent_kept`, not as
+    `wrong_kept`, and rejected, not as true loops lost. `wrong_kept_raw` is every generated
+    loop kept (the two together). The RMSE is against the outlier-free optimum all the same
+    (what a kept loop moves shows there)."""
     consistent = np.zeros(0, dtype=np.int64) if consistent is None else consistent
     err = T[:, :3, 3] - T_ref[:, :3, 3]
     true_lost = int((~np.isin(rejected, wrong)).sum())
@@ -365,6 +366,7 @@ def _score(
     out = {
         "wrong_kept": int((~np.isin(really, rejected)).sum()),
         "consistent_kept": int((~np.isin(consistent, rejected)).sum()),
+        "wrong_kept_raw": int((~np.isin(wrong, rejected)).sum()),
         "true_lost": true_lost,
         "true_lost_frac": true_lost / max(n_true, 1),
         "rmse_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
@@ -380,19 +382,74 @@ def _score(
     return out
 
 
+# A generated loop is "consistent by chance" when its Mahalanobis distance to the true
+# relative pose (its residual chi2 with its own information at the outlier-free optimum) is
+# within the 0.99 quantile of chi2(d): a measurement that its own stated noise explains, as
+# one true loop in a hundred would be farther. pcm15 used the family-wise level of the
+# residual test (chi2 31.6 for intel's 1,570 loops at 50 %) instead; that called intel 50 %
+# random seed 1's 1596-182 (chi2 21.2, 13 deg off, 0.20 m of RMSE) consistent.
+CONSISTENT_QUANTILE = 0.99
+# Kept generated loops described one by one (`_kept_wrong_detail`; one LM each).
+MAX_DETAILED = 10
+
+
 def _consistent_wrong(bad: PoseGraph, wrong: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
-    """The generated "wrong" loops whose measurement agrees with the outlier-free optimum
-    `T_ref` within their own stated noise: residual chi2 there (their information) at most
-    the family-wise threshold of the residual test (`loop_threshold`, 0.999). A random
-    offset within +-5 m and any angle between two poses a few metres apart sometimes lands
-    that close to the true relative pose (intel 50 % random seed 1: chi2 21.2 against 31.6);
-    such a loop is a right measurement by the stated model, and no test at that level can
-    call it wrong. Counted apart (`consistent_kept`), not hidden."""
-    from backend.graph.optimize import loop_chi2, loop_threshold
+    """The generated "wrong" loops that are consistent by chance with the outlier-free
+    optimum `T_ref` (CONSISTENT_QUANTILE). A random offset within +-5 m and any angle
+    between two poses a few metres apart sometimes lands within the loop's own noise of the
+    true relative pose; no test can call such a loop wrong. Counted apart
+    (`consistent_kept`), beside the raw count (`wrong_kept_raw`), never hidden."""
+    from backend.graph.chi2 import chi2_ppf
+    from backend.graph.optimize import loop_chi2
+    from backend.graph.posegraph import tangent_dim
 
     rows = np.flatnonzero(np.isin(bad.edge_id, wrong))
     c2 = loop_chi2(bad, T_ref)[rows]
-    return bad.edge_id[rows[c2 <= loop_threshold(bad, 0.999)]]
+    return bad.edge_id[rows[c2 <= chi2_ppf(CONSISTENT_QUANTILE, tangent_dim(bad.dim))]]
+
+
+def _kept_wrong_detail(
+    graph: PoseGraph, bad: PoseGraph, kept: np.ndarray, T_ref: np.ndarray
+) -> list[dict]:
+    """What each kept generated loop (ids `kept`, at most MAX_DETAILED) is and does: its
+    residual chi2 at the outlier-free optimum `T_ref` (its Mahalanobis distance to the true
+    relative pose, own information), how far its measurement is from the true relative pose
+    (m, deg), how far apart its poses truly are, and the RMSE (m, positions against
+    `T_ref`) of the outlier-free graph with this loop alone added (LM from `T_ref`)."""
+    from backend.graph.chi2 import chi2_ppf
+    from backend.graph.optimize import loop_chi2
+    from backend.graph.posegraph import tangent_dim
+    from fabslam.core.geometry import inverse
+
+    c2 = loop_chi2(bad, T_ref)
+    q = chi2_ppf(CONSISTENT_QUANTILE, tangent_dim(bad.dim))
+    out = []
+    for e in kept[:MAX_DETAILED].tolist():
+        r = int(np.flatnonzero(bad.edge_id == e)[0])
+        a, b = int(bad.edge_a[r]), int(bad.edge_b[r])
+        T_a_b = inverse(T_ref[a]) @ T_ref[b]
+        D = inverse(bad.T_a_b[r]) @ T_a_b
+        cos = np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        alone = optimize(
+            bad.select_edges(np.isin(bad.edge_id, np.r_[graph.edge_id, e])).with_poses(T_ref),
+            OptimizeConfig(init="file"),
+        )
+        err = alone.graph.T_w_x[:, :3, 3] - T_ref[:, :3, 3]
+        out.append({
+            "id": e, "a": a, "b": b,
+            "chi2_at_optimum": float(c2[r]),
+            "consistent_by_chance": bool(c2[r] <= q),
+            "offset_error_m": float(np.linalg.norm(D[:3, 3])),
+            "offset_error_deg": float(np.degrees(np.arccos(cos))),
+            "true_distance_m": float(np.linalg.norm(T_a_b[:3, 3])),
+            "rmse_alone_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
+        })
+    return out
+
+
+# Seeds the wrong-closure rules were designed on (issue 13, pcm16: 0-3 of every family);
+# the cases of other seeds are marked "held_out".
+DESIGN_SEEDS = (0, 1, 2, 3)
 
 
 def outliers(
@@ -432,9 +489,15 @@ def outliers(
             res = optimize(bad, OptimizeConfig(robust="pcm"))
             dt = time.process_time() - t0
             rej = np.asarray(res.rejected_edge_ids, dtype=np.int64)
+            case["held_out"] = seed not in DESIGN_SEEDS
             case["ours"] = _score(
                 wrong, rej, n_true, res.graph.T_w_x, ref.graph.T_w_x, dt, consistent
             )
+            kept = wrong[~np.isin(wrong, rej)]
+            if len(kept):
+                case["ours"]["kept_wrong_detail"] = _kept_wrong_detail(
+                    graph, bad, kept, ref.graph.T_w_x
+                )
             all_met &= case["ours"]["target_met"]
             runs = {
                 "gtsam_gnc": lambda g=bad: _gnc_baseline(g, loop_threshold(g, 0.999)),
@@ -450,6 +513,7 @@ def outliers(
                 dt = time.process_time() - t0
                 case[name] = _score(wrong, rj, n_true, T, ref.graph.T_w_x, dt, consistent)
             key = f"{kind}_{int(fraction * 100)}pct" + (f"_seed{seed}" if seed != seeds[0] else "")
+            case["seed"] = seed
             fam_out[key] = case
             print(fam, kind, fraction, json.dumps(case, default=float), file=sys.stderr)
         out[fam] = fam_out

@@ -223,6 +223,14 @@ TAIL_QUANTILE = 0.99
 # Kept verified loops whose deleted-residual chi2 sets the scale of `_readmit` (its
 # TAIL_QUANTILE): 5 marginal queries of MARGINAL_CHUNK edges, ~1 s of CPU on sphere2500.
 SCALE_SAMPLE = 100
+# How far beyond that tail scale (x the residual test's threshold) a kept loop's deleted
+# residual must lie for `_gross_check` to reject it. Chosen on the shared graphs (no wrong
+# loops; their largest ratio of deleted chi2 to thr x tail scale among the outstanding kept
+# loops: kitti_00 3.70, its 3370-2425; intel 2.26, parking-garage 0.93, CSAIL 0.66) and the
+# wrong loops kept on the design cases (seeds 0-3): manhattan 50 % random seed 3 15.0
+# (90-186, 0.75 m of RMSE), 80 % seed 2 27.4, 11.0 and 5.6, intel 50 % seed 1 6.5
+# (1596-182, 0.20 m). 5 lies between, 1.35x above the largest true loop's.
+GROSS_FACTOR = 5.0
 
 
 def _readmit(
@@ -273,6 +281,68 @@ def _readmit(
     keep = keep.copy()
     keep[ok] = True
     return keep
+
+
+def _tail_scale(deleted: np.ndarray, dim: int) -> float:
+    """The scale of the true loops' deleted residuals: the TAIL_QUANTILE of `deleted` (the
+    deleted-residual chi2 of kept verified loops) over chi2(d)'s, capped at 1 (the stated
+    model); 1 with fewer than MIN_SCALE_LOOPS finite values."""
+    q_stated = chi2_ppf(TAIL_QUANTILE, tangent_dim(dim))
+    finite = deleted[np.isfinite(deleted)]
+    if len(finite) < MIN_SCALE_LOOPS:
+        return 1.0
+    return min(1.0, float(np.quantile(finite, TAIL_QUANTILE)) / q_stated)
+
+
+def _gross_check(
+    graph: PoseGraph,
+    keep: np.ndarray,
+    verified: np.ndarray,
+    values: gtsam.Values,
+    thr: float,
+    config: OptimizeConfig,
+) -> tuple[np.ndarray, dict[int, tuple[float, float]]]:
+    """Kept loops whose deleted residual is far outside the true loops' own tail.
+
+    At the estimate `values` of the kept edges, the kept loops that stand out (chi2 above
+    the median of the kept ones by more than a Gaussian's family-wise spread, as the
+    deleted-residual bans of the rounds pick them; the MAX_LATER_TESTS largest) get the
+    deleted-residual chi2 (stated model, Sigma - J P J^T) beside up to SCALE_SAMPLE kept
+    verified loops; one whose value exceeds thr x GROSS_FACTOR x the sample's tail scale
+    (`_tail_scale`) is rejected. A wrong loop inside a revisit, between stretches that the
+    true loops there fix to a few centimetres, passes the stated test (the stated
+    covariances let the estimate bend to it) but sits far beyond every true loop's tail.
+
+    Returns:
+        (M,) edges kept, and per rejected row (deleted chi2, cut).
+    """
+    loops = graph.kind_mask("loop")
+    kept = np.flatnonzero(loops & keep)
+    pool = np.flatnonzero(loops & keep & verified)
+    if len(kept) < MIN_SCALE_LOOPS or len(pool) < MIN_SCALE_LOOPS:
+        return keep, {}
+    T_w_x = extract_poses(graph, values)
+    c2 = loop_chi2(graph, T_w_x)
+    med = float(np.median(c2[kept]))
+    odd = kept[c2[kept] > med * _gaussian_spread(graph, config)]
+    odd = odd[np.argsort(-c2[odd])][:MAX_LATER_TESTS]
+    if not len(odd):
+        return keep, {}
+    sample = pool[:: max(1, -(-len(pool) // SCALE_SAMPLE))]
+    plain_fg, _ = build_factor_graph(graph.select_edges(keep))
+    # One set of marginals for the candidates and the sample.
+    rows = np.r_[odd, sample]
+    deleted = _innovation_chi2(graph, plain_fg, values, T_w_x, rows, leave_out=True)
+    d_odd, d_sample = deleted[: len(odd)], deleted[len(odd) :]
+    cut = thr * GROSS_FACTOR * _tail_scale(d_sample[~np.isin(sample, odd)], graph.dim)
+    bad = d_odd > cut
+    if not bad.any():
+        return keep, {}
+    keep = keep.copy()
+    keep[odd[bad]] = False
+    logger.info("PCM gross check: %d of %d outstanding kept loops rejected (cut chi2 %.3g)",
+                int(bad.sum()), len(odd), cut)
+    return keep, {int(r): (float(v), cut) for r, v in zip(odd[bad], d_odd[bad], strict=True)}
 
 
 def _robust_start(graph: PoseGraph) -> gtsam.Values:
@@ -472,12 +542,13 @@ def _global_check(
     # by a run test, not verified pairwise): tried again at their own calibrated scale.
     # With the estimate's covariance scaled by `scale` <= 1 the innovation chi2 is at most
     # 1 / scale times the stated one: scale x c2_innov above thr fails even as stated.
+    keep, gross = _gross_check(graph, keep, pcm.accepted, values, thr, config)
     lone = loops & ~keep & ~pcm.accepted & ~banned & (scale * c2_innov <= thr)
     lone[list(run_fail)] = False
     cand = np.flatnonzero(lone)
     cand = cand[np.argsort(c2_innov[cand])][:MAX_LATER_TESTS]
     readmitted = _readmit(graph, keep, cand, pcm.accepted, values, thr)
-    if readmitted is not keep:
+    if readmitted is not keep or gross:
         keep = readmitted
         fg, _ = build_factor_graph(graph.select_edges(keep), robust=kernel("cauchy", k_loops))
         try:
@@ -488,6 +559,13 @@ def _global_check(
             ) from exc
     for r in np.flatnonzero(loops & ~keep).tolist():
         where = "verified by PCM" if pcm.accepted[r] else "not verified pairwise"
+        if r in gross:
+            v, cut = gross[r]
+            reasons[int(graph.edge_id[r])] = (
+                f"deleted-residual chi2 {v:.3g} > {cut:.3g}: {GROSS_FACTOR:g}x the threshold "
+                f"at the tail scale of the verified loops' own deleted residuals; {where}"
+            )
+            continue
         if banned[r]:
             reasons[int(graph.edge_id[r])] = (
                 f"deleted-residual chi2 {c2_loo_all[r]:.3g} > {thr:.3g}: the estimate bent to "
