@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from backend.graph.g2o import read_g2o
 from backend.graph.optimize import OptimizeConfig, optimize
@@ -43,3 +44,41 @@ def test_full_kitti00_keeps_every_loop(shared_data: Path) -> None:
     r = optimize(g, OptimizeConfig(robust="pcm"))
     assert r.rejected_edge_ids == ()
     assert abs(r.final_error - plain.final_error) <= 1e-4 * plain.final_error
+
+
+def _one_wrong_loop_in_a_revisit(seed: int, dx: float, dth: float) -> tuple:
+    """laps_2d (4 laps of 60 poses, stated covariances 2000x the real noise's, as loose as
+    manhattan's and intel's) with one wrong loop inside the revisit of lap 3 to lap 1:
+    between poses 3 steps apart of the two laps, its measurement the true relative pose off by
+    `dx` m and `dth` rad, information of issue 13's wrong loops (sigma 0.1 m / 0.05 rad)."""
+    from dataclasses import replace
+
+    from backend.graph.outliers import wrong_information
+    from backend.graph.posegraph import Edge, planar_poses
+    from fabslam.core.geometry import inverse
+    from tests.test_graph_synthetic import laps_2d
+
+    g, T, _ = laps_2d(np.random.default_rng(seed), laps=4, per_lap=60, noise=0.01)
+    g = replace(g, information=g.information / 2000.0)
+    a, b = 130, 13
+    Z = inverse(T[a]) @ T[b] @ planar_poses(np.array([dx, 0.0, dth]))
+    e = Edge("loop", g.key(a), g.key(b), Z, wrong_information(2), g.next_edge_id())
+    return g, g.add_edges([e]), e.id
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_wrong_loop_inside_a_revisit_is_rejected_beyond_the_true_tail(seed: int) -> None:
+    """Issue 13 (pcm16): manhattan 50 % random seed 3's 90-186 (1.4 m off, in a PCM cluster of
+    10 with true loops) passed every test under the loose stated covariances (deleted
+    residual 13.4 against 32.9; the map bent 0.75 m): its deleted residual is 15x the cut at
+    the verified loops' tail scale. Here one wrong loop 0.2 m and 0.15 rad off (chi2 13 at the
+    truth, under the threshold 27) inside a revisit: `_gross_check` rejects it and keeps every
+    true loop (all loops above the cut at once took 1-4 true neighbours with it)."""
+    g, bad, wrong_id = _one_wrong_loop_in_a_revisit(seed, 0.2, 0.15)
+    ref = optimize(g)
+    r = optimize(bad, OptimizeConfig(robust="pcm"))
+    assert r.rejected_edge_ids == (wrong_id,)
+    assert "tail scale" in r.rejected_reasons[wrong_id]
+    assert _rmse(r.graph.T_w_x, ref.graph.T_w_x) < 1e-3
+    # Without it nothing is rejected: the true loops' tail stays under the cut.
+    assert optimize(g, OptimizeConfig(robust="pcm")).rejected_edge_ids == ()

@@ -231,6 +231,9 @@ SCALE_SAMPLE = 100
 # (90-186, 0.75 m of RMSE), 80 % seed 2 27.4, 11.0 and 5.6, intel 50 % seed 1 6.5
 # (1596-182, 0.20 m). 5 lies between, 1.35x above the largest true loop's.
 GROSS_FACTOR = 5.0
+# Loops `_gross_check` rejects at most (one LM and one marginal query each; the design cases
+# kept up to 3 wrong loops).
+MAX_GROSS_STEPS = 5
 
 
 def _readmit(
@@ -300,49 +303,69 @@ def _gross_check(
     verified: np.ndarray,
     values: gtsam.Values,
     thr: float,
+    k_loops: float,
     config: OptimizeConfig,
-) -> tuple[np.ndarray, dict[int, tuple[float, float]]]:
-    """Kept loops whose deleted residual is far outside the true loops' own tail.
+) -> tuple[np.ndarray, dict[int, tuple[float, float]], gtsam.Values]:
+    """Kept loops whose deleted residual is far outside the true loops' own tail, rejected
+    one at a time.
 
     At the estimate `values` of the kept edges, the kept loops that stand out (chi2 above
     the median of the kept ones by more than a Gaussian's family-wise spread, as the
     deleted-residual bans of the rounds pick them; the MAX_LATER_TESTS largest) get the
     deleted-residual chi2 (stated model, Sigma - J P J^T) beside up to SCALE_SAMPLE kept
-    verified loops; one whose value exceeds thr x GROSS_FACTOR x the sample's tail scale
-    (`_tail_scale`) is rejected. A wrong loop inside a revisit, between stretches that the
-    true loops there fix to a few centimetres, passes the stated test (the stated
-    covariances let the estimate bend to it) but sits far beyond every true loop's tail.
+    verified loops. A wrong loop inside a revisit, between stretches that the true loops
+    there fix to a few centimetres, passes the stated test (the stated covariances let the
+    estimate bend to it) but sits far beyond every true loop's tail: the loop whose value
+    exceeds the cut thr x GROSS_FACTOR x the sample's tail scale (`_tail_scale`, from the
+    first pass) by the most is rejected, LM (Cauchy kernel `k_loops`) runs without it, and
+    the test is repeated, at most MAX_GROSS_STEPS times. One at a time (Baarda's data
+    snooping): a wrong loop bends its true neighbours' residuals too (all those above the
+    cut at once lost 1-4 true loops of a 4-lap synthetic graph with one wrong loop).
 
     Returns:
-        (M,) edges kept, and per rejected row (deleted chi2, cut).
+        (M,) edges kept, per rejected row (deleted chi2, cut), and the estimate.
     """
     loops = graph.kind_mask("loop")
-    kept = np.flatnonzero(loops & keep)
-    pool = np.flatnonzero(loops & keep & verified)
-    if len(kept) < MIN_SCALE_LOOPS or len(pool) < MIN_SCALE_LOOPS:
-        return keep, {}
-    T_w_x = extract_poses(graph, values)
-    c2 = loop_chi2(graph, T_w_x)
-    med = float(np.median(c2[kept]))
-    odd = kept[c2[kept] > med * _gaussian_spread(graph, config)]
-    odd = odd[np.argsort(-c2[odd])][:MAX_LATER_TESTS]
-    if not len(odd):
-        return keep, {}
-    sample = pool[:: max(1, -(-len(pool) // SCALE_SAMPLE))]
-    plain_fg, _ = build_factor_graph(graph.select_edges(keep))
-    # One set of marginals for the candidates and the sample.
-    rows = np.r_[odd, sample]
-    deleted = _innovation_chi2(graph, plain_fg, values, T_w_x, rows, leave_out=True)
-    d_odd, d_sample = deleted[: len(odd)], deleted[len(odd) :]
-    cut = thr * GROSS_FACTOR * _tail_scale(d_sample[~np.isin(sample, odd)], graph.dim)
-    bad = d_odd > cut
-    if not bad.any():
-        return keep, {}
-    keep = keep.copy()
-    keep[odd[bad]] = False
-    logger.info("PCM gross check: %d of %d outstanding kept loops rejected (cut chi2 %.3g)",
-                int(bad.sum()), len(odd), cut)
-    return keep, {int(r): (float(v), cut) for r, v in zip(odd[bad], d_odd[bad], strict=True)}
+    gross: dict[int, tuple[float, float]] = {}
+    cut = math.inf
+    for _ in range(MAX_GROSS_STEPS):
+        kept = np.flatnonzero(loops & keep)
+        pool = np.flatnonzero(loops & keep & verified)
+        if len(kept) < MIN_SCALE_LOOPS or len(pool) < MIN_SCALE_LOOPS:
+            break
+        T_w_x = extract_poses(graph, values)
+        c2 = loop_chi2(graph, T_w_x)
+        odd = kept[c2[kept] > float(np.median(c2[kept])) * _gaussian_spread(graph, config)]
+        odd = odd[np.argsort(-c2[odd])][:MAX_LATER_TESTS]
+        if not len(odd):
+            break
+        sample = pool[:: max(1, -(-len(pool) // SCALE_SAMPLE))]
+        work = graph.select_edges(keep)
+        plain_fg, _ = build_factor_graph(work)
+        # One set of marginals for the candidates and the sample (the sample only first).
+        rows = np.r_[odd, sample] if math.isinf(cut) else odd
+        deleted = _innovation_chi2(graph, plain_fg, values, T_w_x, rows, leave_out=True)
+        d_odd = deleted[: len(odd)]
+        if math.isinf(cut):
+            d_sample = deleted[len(odd) :]
+            cut = thr * GROSS_FACTOR * _tail_scale(d_sample[~np.isin(sample, odd)], graph.dim)
+        worst = int(np.argmax(d_odd))
+        if not d_odd[worst] > cut:
+            break
+        r = int(odd[worst])
+        gross[r] = (float(d_odd[worst]), cut)
+        keep = keep.copy()
+        keep[r] = False
+        logger.info("PCM gross check: loop %d rejected (deleted chi2 %.3g > cut %.3g)",
+                    int(graph.edge_id[r]), d_odd[worst], cut)
+        fg, _ = build_factor_graph(graph.select_edges(keep), robust=kernel("cauchy", k_loops))
+        try:
+            values = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
+        except RuntimeError as exc:
+            raise GraphError(
+                f"Levenberg-Marquardt failed in the PCM residual check: {exc}"
+            ) from exc
+    return keep, gross, values
 
 
 def _robust_start(graph: PoseGraph) -> gtsam.Values:
@@ -542,13 +565,14 @@ def _global_check(
     # by a run test, not verified pairwise): tried again at their own calibrated scale.
     # With the estimate's covariance scaled by `scale` <= 1 the innovation chi2 is at most
     # 1 / scale times the stated one: scale x c2_innov above thr fails even as stated.
-    keep, gross = _gross_check(graph, keep, pcm.accepted, values, thr, config)
+    keep, gross, values = _gross_check(graph, keep, pcm.accepted, values, thr, k_loops,
+                                       config)
     lone = loops & ~keep & ~pcm.accepted & ~banned & (scale * c2_innov <= thr)
     lone[list(run_fail)] = False
     cand = np.flatnonzero(lone)
     cand = cand[np.argsort(c2_innov[cand])][:MAX_LATER_TESTS]
     readmitted = _readmit(graph, keep, cand, pcm.accepted, values, thr)
-    if readmitted is not keep or gross:
+    if readmitted is not keep:
         keep = readmitted
         fg, _ = build_factor_graph(graph.select_edges(keep), robust=kernel("cauchy", k_loops))
         try:
