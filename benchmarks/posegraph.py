@@ -14,7 +14,12 @@ GPS fusion on KITTI 00. Prints ONE JSON object.
    torus) plus random or clustered (groups of 5 consistent) wrong closures
    (`backend.graph.outliers`) making 50 % and 80 % of all loops wrong, one case per
    `--seeds` seed; `--robust pcm` with default options beside gtsam GNC and max-clique PCM;
-   RMSE of the positions against the outlier-free optimum, CPU seconds.
+   RMSE of the positions against the outlier-free optimum, CPU seconds. A generated loop
+   within the 0.99 quantile of chi2(d) of the true relative pose (own information) is
+   "consistent by chance" and counted apart (`consistent_kept`; `wrong_kept_raw` counts
+   every generated loop kept); each kept one is described (`kept_wrong_detail`: chi2 at the
+   optimum, offset error, the RMSE it causes alone); cases of seeds outside DESIGN_SEEDS
+   are marked `held_out`.
 3. gps, 4. gps_sessions: GPS fusion on KITTI 00, in one session and in two
    (`benchmarks/posegraph_gps.py`, where they are described).
 

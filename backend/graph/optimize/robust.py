@@ -1,6 +1,8 @@
 """Wrong loop closures: GNC with truncated least squares (`_gnc`) and the residual rounds
 after the PCM pre-filter (`_global_check`, with the left-out tests of `_judge_left_out` and
-the innovation tests of `_innovation_chi2`)."""
+the innovation tests of `_innovation_chi2`), then the gross check of the kept loops against
+the verified loops' own tail (`_gross_check`) and the readmission of lone loops
+(`_readmit`)."""
 
 from __future__ import annotations
 
