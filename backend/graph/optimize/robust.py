@@ -228,10 +228,11 @@ SCALE_SAMPLE = 100
 # How far beyond that tail scale (x the residual test's threshold) a kept loop's deleted
 # residual must lie for `_gross_check` to reject it. Chosen on the shared graphs (no wrong
 # loops; their largest ratio of deleted chi2 to thr x tail scale among the outstanding kept
-# loops: kitti_00 3.70, its 3370-2425; intel 2.26, parking-garage 0.93, CSAIL 0.66) and the
-# wrong loops kept on the design cases (seeds 0-3): manhattan 50 % random seed 3 15.0
-# (90-186, 0.75 m of RMSE), 80 % seed 2 27.4, 11.0 and 5.6, intel 50 % seed 1 6.5
-# (1596-182, 0.20 m). 5 lies between, 1.35x above the largest true loop's.
+# loops: parking-garage 3.72, kitti_00 3.70 (its 3370-2425), intel 2.26, sphere2500 0.67,
+# CSAIL 0.66; MIT has too few verified loops) and the wrong loops kept on the design cases
+# (seeds 0-3): manhattan 50 % random seed 3 15.0 (90-186, 0.75 m of RMSE), 80 % seed 2 27.4,
+# 11.0 and 5.6, intel 50 % seed 1 6.5 (1596-182, 0.20 m). 5 lies between, only 1.34x above
+# the largest true loop's.
 GROSS_FACTOR = 5.0
 # Loops `_gross_check` rejects at most (one LM and one marginal query each; the design cases
 # kept up to 3 wrong loops).
