@@ -275,10 +275,7 @@ def _readmit(
         # not needed (2.5 s of CPU on sphere2500 50 % random, 20 % of the case).
         return keep
     deleted = _innovation_chi2(graph, plain_fg, values, T_w_x, sample, leave_out=True)
-    q_stated = chi2_ppf(TAIL_QUANTILE, tangent_dim(graph.dim))
-    q = float(np.quantile(deleted[np.isfinite(deleted)], TAIL_QUANTILE)) if np.isfinite(
-        deleted).sum() >= MIN_SCALE_LOOPS else q_stated
-    scale = min(1.0, q / q_stated)
+    scale = _tail_scale(deleted, graph.dim)
     ok = candidates[c <= thr * scale]
     logger.info("PCM readmission: %d of %d rejected loops pass at scale %.3g of stated",
                 len(ok), len(candidates), scale)
