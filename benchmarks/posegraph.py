@@ -23,6 +23,9 @@ GPS fusion on KITTI 00. Prints ONE JSON object.
 3. gps, 4. gps_sessions: GPS fusion on KITTI 00, in one session and in two
    (`benchmarks/posegraph_gps.py`, where they are described).
 
+Cohesion (over 550 lines, one piece): issue 13's targets side by side, sharing the data
+set-up, the clock and the gtsam baselines; the GPS parts live in `posegraph_gps.py`.
+
 Usage: .venv/bin/python benchmarks/posegraph.py [--repeats N] [--only PART] [--seeds S ...]
        [--graphs NAME ...] [--clock cpu|wall]
 """

@@ -2,7 +2,11 @@
 after the PCM pre-filter (`_global_check`, with the left-out tests of `_judge_left_out` and
 the innovation tests of `_innovation_chi2`), then the gross check of the kept loops against
 the verified loops' own tail (`_gross_check`) and the readmission of lone loops
-(`_readmit`)."""
+(`_readmit`).
+
+Cohesion (over 550 lines, one piece): the stages after PCM share one estimate, its marginal
+queries (`_innovation_chi2`), the threshold and the residual scales (`_p_scale`,
+`_tail_scale`); each stage's reasons are written by `_global_check`."""
 
 from __future__ import annotations
 
