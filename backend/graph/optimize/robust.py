@@ -1,6 +1,12 @@
 """Wrong loop closures: GNC with truncated least squares (`_gnc`) and the residual rounds
 after the PCM pre-filter (`_global_check`, with the left-out tests of `_judge_left_out` and
-the innovation tests of `_innovation_chi2`)."""
+the innovation tests of `_innovation_chi2`), then the gross check of the kept loops against
+the verified loops' own tail (`_gross_check`) and the readmission of lone loops
+(`_readmit`).
+
+Cohesion (over 550 lines, one piece): the stages after PCM share one estimate, its marginal
+queries (`_innovation_chi2`), the threshold and the residual scales (`_p_scale`,
+`_tail_scale`); each stage's reasons are written by `_global_check`."""
 
 from __future__ import annotations
 
@@ -223,6 +229,18 @@ TAIL_QUANTILE = 0.99
 # Kept verified loops whose deleted-residual chi2 sets the scale of `_readmit` (its
 # TAIL_QUANTILE): 5 marginal queries of MARGINAL_CHUNK edges, ~1 s of CPU on sphere2500.
 SCALE_SAMPLE = 100
+# How far beyond that tail scale (x the residual test's threshold) a kept loop's deleted
+# residual must lie for `_gross_check` to reject it. Chosen on the shared graphs (no wrong
+# loops; their largest ratio of deleted chi2 to thr x tail scale among the outstanding kept
+# loops: parking-garage 3.72, kitti_00 3.70 (its 3370-2425), intel 2.26, sphere2500 0.67,
+# CSAIL 0.66; MIT has too few verified loops) and the wrong loops kept on the design cases
+# (seeds 0-3): manhattan 50 % random seed 3 15.0 (90-186, 0.75 m of RMSE), 80 % seed 2 27.4,
+# 11.0 and 5.6, intel 50 % seed 1 6.5 (1596-182, 0.20 m). 5 lies between, only 1.34x above
+# the largest true loop's.
+GROSS_FACTOR = 5.0
+# Loops `_gross_check` rejects at most (one LM and one marginal query each; the design cases
+# kept up to 3 wrong loops).
+MAX_GROSS_STEPS = 5
 
 
 def _readmit(
@@ -261,10 +279,7 @@ def _readmit(
         # not needed (2.5 s of CPU on sphere2500 50 % random, 20 % of the case).
         return keep
     deleted = _innovation_chi2(graph, plain_fg, values, T_w_x, sample, leave_out=True)
-    q_stated = chi2_ppf(TAIL_QUANTILE, tangent_dim(graph.dim))
-    q = float(np.quantile(deleted[np.isfinite(deleted)], TAIL_QUANTILE)) if np.isfinite(
-        deleted).sum() >= MIN_SCALE_LOOPS else q_stated
-    scale = min(1.0, q / q_stated)
+    scale = _tail_scale(deleted, graph.dim)
     ok = candidates[c <= thr * scale]
     logger.info("PCM readmission: %d of %d rejected loops pass at scale %.3g of stated",
                 len(ok), len(candidates), scale)
@@ -273,6 +288,88 @@ def _readmit(
     keep = keep.copy()
     keep[ok] = True
     return keep
+
+
+def _tail_scale(deleted: np.ndarray, dim: int) -> float:
+    """The scale of the true loops' deleted residuals: the TAIL_QUANTILE of `deleted` (the
+    deleted-residual chi2 of kept verified loops) over chi2(d)'s, capped at 1 (the stated
+    model); 1 with fewer than MIN_SCALE_LOOPS finite values."""
+    q_stated = chi2_ppf(TAIL_QUANTILE, tangent_dim(dim))
+    finite = deleted[np.isfinite(deleted)]
+    if len(finite) < MIN_SCALE_LOOPS:
+        return 1.0
+    return min(1.0, float(np.quantile(finite, TAIL_QUANTILE)) / q_stated)
+
+
+def _gross_check(
+    graph: PoseGraph,
+    keep: np.ndarray,
+    verified: np.ndarray,
+    values: gtsam.Values,
+    thr: float,
+    k_loops: float,
+    config: OptimizeConfig,
+) -> tuple[np.ndarray, dict[int, tuple[float, float]], gtsam.Values]:
+    """Kept loops whose deleted residual is far outside the true loops' own tail, rejected
+    one at a time.
+
+    At the estimate `values` of the kept edges, the kept loops that stand out (chi2 above
+    the median of the kept ones by more than a Gaussian's family-wise spread, as the
+    deleted-residual bans of the rounds pick them; the MAX_LATER_TESTS largest) get the
+    deleted-residual chi2 (stated model, Sigma - J P J^T) beside up to SCALE_SAMPLE kept
+    verified loops. A wrong loop inside a revisit, between stretches that the true loops
+    there fix to a few centimetres, passes the stated test (the stated covariances let the
+    estimate bend to it) but sits far beyond every true loop's tail: the loop whose value
+    exceeds the cut thr x GROSS_FACTOR x the sample's tail scale (`_tail_scale`, from the
+    first pass) by the most is rejected, LM (Cauchy kernel `k_loops`) runs without it, and
+    the test is repeated, at most MAX_GROSS_STEPS times. One at a time (Baarda's data
+    snooping): a wrong loop bends its true neighbours' residuals too (all those above the
+    cut at once lost 1-4 true loops of a 4-lap synthetic graph with one wrong loop).
+
+    Returns:
+        (M,) edges kept, per rejected row (deleted chi2, cut), and the estimate.
+    """
+    loops = graph.kind_mask("loop")
+    gross: dict[int, tuple[float, float]] = {}
+    cut = math.inf
+    for _ in range(MAX_GROSS_STEPS):
+        kept = np.flatnonzero(loops & keep)
+        pool = np.flatnonzero(loops & keep & verified)
+        if len(kept) < MIN_SCALE_LOOPS or len(pool) < MIN_SCALE_LOOPS:
+            break
+        T_w_x = extract_poses(graph, values)
+        c2 = loop_chi2(graph, T_w_x)
+        odd = kept[c2[kept] > float(np.median(c2[kept])) * _gaussian_spread(graph, config)]
+        odd = odd[np.argsort(-c2[odd])][:MAX_LATER_TESTS]
+        if not len(odd):
+            break
+        sample = pool[:: max(1, -(-len(pool) // SCALE_SAMPLE))]
+        work = graph.select_edges(keep)
+        plain_fg, _ = build_factor_graph(work)
+        # One set of marginals for the candidates and the sample (the sample only first).
+        rows = np.r_[odd, sample] if math.isinf(cut) else odd
+        deleted = _innovation_chi2(graph, plain_fg, values, T_w_x, rows, leave_out=True)
+        d_odd = deleted[: len(odd)]
+        if math.isinf(cut):
+            d_sample = deleted[len(odd) :]
+            cut = thr * GROSS_FACTOR * _tail_scale(d_sample[~np.isin(sample, odd)], graph.dim)
+        worst = int(np.argmax(d_odd))
+        if not d_odd[worst] > cut:
+            break
+        r = int(odd[worst])
+        gross[r] = (float(d_odd[worst]), cut)
+        keep = keep.copy()
+        keep[r] = False
+        logger.info("PCM gross check: loop %d rejected (deleted chi2 %.3g > cut %.3g)",
+                    int(graph.edge_id[r]), d_odd[worst], cut)
+        fg, _ = build_factor_graph(graph.select_edges(keep), robust=kernel("cauchy", k_loops))
+        try:
+            values = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
+        except RuntimeError as exc:
+            raise GraphError(
+                f"Levenberg-Marquardt failed in the PCM residual check: {exc}"
+            ) from exc
+    return keep, gross, values
 
 
 def _robust_start(graph: PoseGraph) -> gtsam.Values:
@@ -472,6 +569,8 @@ def _global_check(
     # by a run test, not verified pairwise): tried again at their own calibrated scale.
     # With the estimate's covariance scaled by `scale` <= 1 the innovation chi2 is at most
     # 1 / scale times the stated one: scale x c2_innov above thr fails even as stated.
+    keep, gross, values = _gross_check(graph, keep, pcm.accepted, values, thr, k_loops,
+                                       config)
     lone = loops & ~keep & ~pcm.accepted & ~banned & (scale * c2_innov <= thr)
     lone[list(run_fail)] = False
     cand = np.flatnonzero(lone)
@@ -488,6 +587,13 @@ def _global_check(
             ) from exc
     for r in np.flatnonzero(loops & ~keep).tolist():
         where = "verified by PCM" if pcm.accepted[r] else "not verified pairwise"
+        if r in gross:
+            v, cut = gross[r]
+            reasons[int(graph.edge_id[r])] = (
+                f"deleted-residual chi2 {v:.3g} > {cut:.3g}: {GROSS_FACTOR:g}x the threshold "
+                f"at the tail scale of the verified loops' own deleted residuals; {where}"
+            )
+            continue
         if banned[r]:
             reasons[int(graph.edge_id[r])] = (
                 f"deleted-residual chi2 {c2_loo_all[r]:.3g} > {thr:.3g}: the estimate bent to "
