@@ -54,8 +54,7 @@ from appearance.vocabulary import (
     save_vocabulary,
     train_vocabulary,
 )
-from backend.evaluation.plots import plot_precision_recall
-from backend.maps.sessions import save_map, save_session_file
+from backend.maps.sessions import Session, SessionMap, save_map, save_session_file
 from fabslam.app.demofigures import (
     CLOSURE_TOL_DEG,
     CLOSURE_TOL_M,
@@ -89,17 +88,17 @@ from fabslam.app.export import write_export
 from fabslam.app.multisession import join_sessions, map_from_run, session_from_frontend
 from fabslam.app.pipeline import RunConfig, RunResult, write_run
 from fabslam.app.sessionruns import (
+    IdleSample,
     iter_session_outputs,
     iter_sessions,
     run_sessions,
     session_workers,
 )
 from fabslam.core.atomic import atomic_directory, check_output_dir, write_text_atomic
-from fabslam.core.camera import StereoCamera
+from fabslam.core.camera import PinholeCamera, StereoCamera
 from fabslam.core.errors import FabslamError, MapError
 from fabslam.core.jsonutil import dumps
 from fabslam.core.progress import Progress, ProgressFactory
-from sequences import open_sequence
 from sequences.base import Sequence
 from sequences.stacks import open_with_stacks
 from sequences.synthetic.generate import (
@@ -146,6 +145,61 @@ def demo_vocabulary(
 _DEMO_LEGACY = ("report.json", "map", "export")
 
 
+@dataclass(frozen=True)
+class DemoReport:
+    """What `run_demo` measured (out_dir/report.json is `as_dict()`).
+
+    Attributes:
+        town: the town folder.
+        training_town: the training town's config (`TownConfig.to_dict`).
+        vocabulary: the vocabulary file.
+        vocabulary_words: its words.
+        sessions: one report entry per session, in order (`_session_summary`).
+        skipped: what could not be evaluated, and why.
+        reused: {"town": bool, "vocabulary": bool}, whether each came from the cache.
+        session_workers: how many sessions ran at once (`session_workers`).
+        map: the map's components, closures, metrics, closure correctness and (with place
+            truth) inter-session closure recall.
+        place_recognition: FAB-MAP precision-recall against the place truth (overall,
+            within and across sessions), or None without place truth.
+        timings_s: wall seconds of the steps (data, vocabulary, runs, map, total).
+        cpu_s: CPU seconds of the same steps (this process and its finished workers).
+    """
+
+    town: str
+    training_town: dict
+    vocabulary: str
+    vocabulary_words: int
+    sessions: tuple[dict, ...]
+    skipped: tuple[str, ...]
+    reused: dict
+    session_workers: int
+    map: dict
+    place_recognition: dict | None
+    timings_s: dict
+    cpu_s: dict
+
+    def __post_init__(self) -> None:
+        if self.session_workers < 1:
+            raise ValueError(f"session_workers: expected >= 1, found {self.session_workers}")
+        if not self.sessions:
+            raise ValueError("a demo report needs at least one session")
+
+    def as_dict(self) -> dict:
+        """The report.json object (the keys and order of the dict `run_demo` returned
+        before this record; "place_recognition" only with place truth)."""
+        out: dict = {"town": self.town, "training_town": self.training_town,
+                     "vocabulary": self.vocabulary, "vocabulary_words": self.vocabulary_words,
+                     "sessions": list(self.sessions), "skipped": list(self.skipped),
+                     "reused": self.reused, "session_workers": self.session_workers,
+                     "map": self.map}
+        if self.place_recognition is not None:
+            out["place_recognition"] = self.place_recognition
+        out["timings_s"] = self.timings_s
+        out["cpu_s"] = self.cpu_s
+        return out
+
+
 def run_demo(
     data_dir: Path,
     out_dir: Path,
@@ -155,7 +209,8 @@ def run_demo(
     cache_dir: Path | None = None,
     workers: int = 2,
     force: bool = False,
-) -> dict:
+    idle: IdleSample | None = None,
+) -> DemoReport:
     """Run the whole demo; returns the report (also written to out_dir/report.json).
 
     Args:
@@ -169,10 +224,15 @@ def run_demo(
         workers: rendering threads and session processes (`run_sessions`); the results do
             not depend on it.
         force: replace `out_dir` even if it holds files fabslam did not write.
+        idle: the idle-core sample the choice of session processes reads
+            (`session_workers`), started by the caller before its own start-up (the CLI,
+            before its imports: the sample's half second then costs no wall time); None:
+            one started here.
 
     Raises:
         OutputError: `out_dir` holds files fabslam did not write (and not `force`).
     """
+    idle = idle or IdleSample.start()
     # Refused before the town is rendered, not minutes later.
     check_output_dir(out_dir, "demo", _DEMO_LEGACY, force)
     t0, c0 = time.perf_counter(), _cpu_s()
@@ -182,77 +242,83 @@ def run_demo(
     t_vocab, c_vocab = time.perf_counter(), _cpu_s()
     truth_path = town_dir / "places" / "truth.npy"
     truth = np.load(truth_path) if truth_path.is_file() else None
-    report: dict = {"town": str(town_dir), "training_town": training_town(town).to_dict(),
-                    "vocabulary": str(plan.vocab_path),
-                    "vocabulary_words": vocab.n_words, "sessions": [], "skipped": [],
-                    "reused": {"town": not plan.render_town,
-                               "vocabulary": not plan.train_vocabulary}}
+    summaries: list[dict] = []
+    skipped: list[str] = []
     with atomic_directory(out_dir, kind="demo", legacy=_DEMO_LEGACY, force=force) as tmp:
-        sessions = []
-        results: list[RunResult] = []
-        camera = None
         seq_dirs = sorted((town_dir / "sequences").iterdir())
-        report["session_workers"] = session_workers(workers)
+        n_workers = session_workers(workers, idle)
         (tmp / "sessions").mkdir()
         # The same images as the PNGs, from the town's image stacks (checked against them).
-        # Each session's run folder and figures are made by the process that ran it, in
-        # parallel (after the last runs, the second session's 2.3 s of CPU were serial).
+        # Each session's run folder, figures and map session are made by the process that
+        # ran it, in parallel (after the last runs, the second session's 2.3 s of CPU were
+        # serial), and come back with its result: the session is not built here again.
         outputs = SessionOutputs(tmp / "sessions", town_dir)
-        runs = iter_session_outputs(seq_dirs, config, vocab, progress,
-                                    report["session_workers"], open_with_stacks, outputs)
+        runs = iter_session_outputs(seq_dirs, config, vocab, progress, n_workers,
+                                    open_with_stacks, outputs)
+        smap: SessionMap | None = None
+        place_trace: list = []
+        later: list[Session] = []
+        camera: StereoCamera | PinholeCamera | None = None
         with closing(runs):
-            for seq_dir, (result, summary) in zip(seq_dirs, runs, strict=True):
-                seq = open_sequence(seq_dir)
-                camera = seq.camera
-                report["sessions"].append(summary)
-                sessions.append(session_from_frontend(seq, result.vo, result.descriptors,
-                                                      result.words))
-                results.append(result)
+            for k, (result, out) in enumerate(runs):
+                summaries.append(out.summary)
+                camera = out.camera
+                if k == 0 and isinstance(camera, StereoCamera):
+                    # The map's first session is the first run: its loops were searched
+                    # exactly as the map's first addition searches them (`map_from_run`),
+                    # so only the later sessions go through FAB-MAP and verification again
+                    # (against the map). Made here, while the other sessions still run.
+                    smap = map_from_run(out.session, camera, vocab, result.loops,
+                                        result.loop_edges, config)
+                    place_trace = list(result.place_trace)
+                else:
+                    later.append(out.session)
         t_runs, c_runs = time.perf_counter(), _cpu_s()
-        if not isinstance(camera, StereoCamera):
+        if not isinstance(camera, StereoCamera) or smap is None:
             raise MapError(f"{town_dir}: no stereo sequences to build the demo map from")
-        # The map's first session is the first run: its loops were searched exactly as the
-        # map's first addition searches them (`map_from_run`), so only the later sessions
-        # go through FAB-MAP and verification again (against the map).
-        smap = map_from_run(sessions[0], camera, vocab, results[0].loops,
-                            results[0].loop_edges, config)
-        place_trace: list = list(results[0].place_trace)
-        if len(sessions) > 1:
-            smap, _ = join_sessions(smap, sessions[1:], camera, vocab, config, place_trace)
+        if later:
+            smap, _ = join_sessions(smap, later, camera, vocab, config, place_trace)
         # The map's zip files (zlib, which releases the GIL) are written beside the export
         # and the evaluation (3.5 of the map step's 11 s CPU, profiled); its sessions' files
         # were compressed where the sessions ran and are linked.
         files = {k: outputs.map_file(d) for k, d in enumerate(seq_dirs)}
+        pr = None
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="save-map") as side:
             saved = side.submit(save_map, tmp / "map", smap, unchanged=files)
             exported = write_export(smap, tmp / "export").as_dict()
-            report["map"] = {"components": exported["components"],
-                             "closures": exported["closures"],
-                             "metrics": exported["metrics"],
-                             "closure_correctness": closure_correctness(smap)}
+            map_entry = {"components": exported["components"],
+                         "closures": exported["closures"],
+                         "metrics": exported["metrics"],
+                         "closure_correctness": closure_correctness(smap)}
             if truth is not None:
+                from backend.evaluation.plots import plot_precision_recall
+
                 pr = place_recognition_pr(smap, place_trace, truth)
                 (tmp / "plots").mkdir()
                 plot_precision_recall(tmp / "plots" / "precision_recall.png", pr.pop("curves"),
                                       title="FAB-MAP on keyframes vs town place truth")
-                report["place_recognition"] = pr
-                report["map"]["inter_session_recall"] = closure_recall(smap, truth)
+                map_entry["inter_session_recall"] = closure_recall(smap, truth)
             else:
-                report["skipped"].append("place recognition PR: no places/truth.npy in the "
-                                         "town")
+                skipped.append("place recognition PR: no places/truth.npy in the town")
             saved.result()
         for f in files.values():
             f.unlink()
         t_map, c_map = time.perf_counter(), _cpu_s()
-        report["timings_s"] = {"data": t_data - t0, "vocabulary": t_vocab - t_data,
-                               "runs": t_runs - t_vocab, "map": t_map - t_runs,
-                               "total": time.perf_counter() - t0}
-        # CPU time (this process and its finished workers) tells a busy machine's story:
-        # the wall time grows with the load, the CPU time hardly
-        report["cpu_s"] = {"data": c_data - c0, "vocabulary": c_vocab - c_data,
-                           "runs": c_runs - c_vocab, "map": c_map - c_runs,
-                           "total": _cpu_s() - c0}
-        write_text_atomic(tmp / "report.json", dumps(report))
+        report = DemoReport(
+            town=str(town_dir), training_town=training_town(town).to_dict(),
+            vocabulary=str(plan.vocab_path), vocabulary_words=vocab.n_words,
+            sessions=tuple(summaries), skipped=tuple(skipped),
+            reused={"town": not plan.render_town, "vocabulary": not plan.train_vocabulary},
+            session_workers=n_workers, map=map_entry, place_recognition=pr,
+            timings_s={"data": t_data - t0, "vocabulary": t_vocab - t_data,
+                       "runs": t_runs - t_vocab, "map": t_map - t_runs,
+                       "total": time.perf_counter() - t0},
+            # CPU time (this process and its finished workers) tells a busy machine's
+            # story: the wall time grows with the load, the CPU time hardly
+            cpu_s={"data": c_data - c0, "vocabulary": c_vocab - c_data,
+                   "runs": c_runs - c_vocab, "map": c_map - c_runs, "total": _cpu_s() - c0},
+        )
+        write_text_atomic(tmp / "report.json", dumps(report.as_dict()))
     return report
 
 
@@ -308,11 +374,29 @@ def _town_and_vocabulary(
 
 
 @dataclass(frozen=True)
+class SessionOutput:
+    """What `SessionOutputs` hands back of one session (from its worker process, pickled
+    with the run's result: the session shares the result's keyframes and descriptors, so
+    they travel once).
+
+    Attributes:
+        summary: the session's report.json entry (`_session_summary`).
+        session: the session as the map takes it (`session_from_frontend`): the demo's
+            main process joins it as it is, without opening the sequence again.
+        camera: the sequence's calibration (StereoCamera for stereo sessions).
+    """
+
+    summary: dict
+    session: Session
+    camera: StereoCamera | PinholeCamera
+
+
+@dataclass(frozen=True)
 class SessionOutputs:
     """What the demo makes of each session's run where it ran (`iter_session_outputs`): its
     `fabslam run` folder, sessions_dir/NN, its map session file (`map_file`, until the map
-    links it) and its report.json entry (`_session_summary`, returned). Picklable, for the
-    session worker processes.
+    links it) and its report.json entry (`_session_summary`), returned with the map's
+    session (`SessionOutput`). Picklable, for the session worker processes.
 
     Attributes:
         sessions_dir: the folder of the run folders (the demo's sessions/).
@@ -322,12 +406,13 @@ class SessionOutputs:
     sessions_dir: Path
     town_dir: Path
 
-    def __call__(self, seq_dir: Path, seq: Sequence, result: RunResult) -> dict:
+    def __call__(self, seq_dir: Path, seq: Sequence, result: RunResult) -> SessionOutput:
         write_run(self.sessions_dir / seq_dir.name, seq, result)
         # the session's map file, compressed here, in parallel (`save_map` links it later)
         session = session_from_frontend(seq, result.vo, result.descriptors, result.words)
         save_session_file(self.map_file(seq_dir), session)
-        return _session_summary(seq, result, self.town_dir, seq_dir.name)
+        return SessionOutput(_session_summary(seq, result, self.town_dir, seq_dir.name),
+                             session, seq.camera)
 
     def map_file(self, seq_dir: Path) -> Path:
         """Where the session of `seq_dir` waits as a map session file."""
@@ -358,8 +443,10 @@ def _cpu_s() -> float:
     return t.user + t.system + t.children_user + t.children_system
 
 
-def summary_table(report: dict) -> str:
-    """The terminal summary of a demo report."""
+def summary_table(report: DemoReport | dict) -> str:
+    """The terminal summary of a demo report (the record, or its report.json object)."""
+    if isinstance(report, DemoReport):
+        report = report.as_dict()
     lines = ["session  frames  kfs  seg  loops  ATE VO (m)  ATE loops (m)  ATE map (m)  "
              "vs GPS (m)  ATE +GPS (m)  x RT"]
     comps = report["map"]["metrics"]["components"]
@@ -404,9 +491,11 @@ __all__ = [
     "CLOSURE_TOL_DEG",
     "CLOSURE_TOL_M",
     "DemoPlan",
+    "DemoReport",
     "MAP_S_PER_FRAME",
     "RENDER_S_PER_FRAME",
     "RUN_S_PER_FRAME",
+    "SessionOutput",
     "SessionOutputs",
     "TRAIN_FRAMES",
     "TRAIN_SEED_OFFSET",

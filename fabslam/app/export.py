@@ -24,7 +24,6 @@ from typing import Any
 import numpy as np
 
 from backend.evaluation.metrics import align, apply_alignment
-from backend.evaluation.plots import plot_trajectories_top
 from backend.graph.g2o import write_g2o
 from backend.maps.loops import loops_csv
 from backend.maps.sessions import SessionMap, load_map
@@ -107,6 +106,10 @@ def write_export(smap: SessionMap, out_dir: str | Path, force: bool = False,
     Raises:
         OutputError: `out_dir` holds files fabslam did not write (and not `force`).
     """
+    # matplotlib (~0.4 s of CPU to import) only when a plot is drawn: the demo's main process
+    # imports this module before its sessions start, and draws its first plot much later
+    from backend.evaluation.plots import plot_trajectories_top
+
     out_dir = Path(out_dir)
     report = map_report(smap)
     if dense is not None:

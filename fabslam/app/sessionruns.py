@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-import re
 import time
 from collections.abc import Callable, Generator
 from concurrent.futures import ProcessPoolExecutor
@@ -19,6 +18,7 @@ import cv2
 
 from appearance.vocabulary import Vocabulary
 from fabslam.app.pipeline import RunConfig, RunResult, process_sequence
+from fabslam.core.cpuidle import IdleSample, idle_cores_between
 from fabslam.core.progress import Progress, ProgressFactory, no_progress
 from sequences import open_sequence
 from sequences.base import Sequence
@@ -36,10 +36,12 @@ _T = TypeVar("_T")
 SessionFinish = Callable[[Path, Sequence, RunResult], _T]
 
 
-def session_workers(workers: int) -> int:
+def session_workers(workers: int, sample: IdleSample | None = None) -> int:
     """How many sessions to run at once: `workers` when the machine has a core to spare for
-    the second one (at least one core idle now, `idle_cores`; where that cannot be read, the
-    1-minute load average at least one below the core count), else 1.
+    the second one (at least one core idle now: `sample.idle_cores()`, the idle cores since
+    the caller started the sample, its own use counted as idle, or `idle_cores()`, half a
+    second of sleep, without one; where neither can be read, the 1-minute load average at
+    least one below the core count), else 1.
 
     A second session process pays only on an idle core: on a busy 2-core machine (load ~10,
     measured) it made the warm demo 19 % more CPU time (111 vs 94 s) and no quicker, since
@@ -51,7 +53,9 @@ def session_workers(workers: int) -> int:
     saw a load of ~1.7 on an idle 2-core machine and ran its sessions one after the other
     (measured: warm demo right after a cold one, 1 worker).
     """
-    idle = idle_cores()
+    if workers <= 1:
+        return 1
+    idle = sample.idle_cores() if sample is not None else idle_cores()
     if idle is not None:
         return workers if idle >= 1.0 else 1
     try:
@@ -66,7 +70,8 @@ def idle_cores(sample_s: float = 0.5, stat: Path = Path("/proc/stat")) -> float 
     (Linux `/proc/stat`); None where they cannot be read.
 
     Half a second: long enough to average over the scheduler's time slices (a few ms),
-    short beside the demo's own start-up (~2 s of imports).
+    short beside the demo's own start-up (~2 s of imports), which an `IdleSample` started
+    before them overlaps (`session_workers`).
     """
     try:
         before = stat.read_text()
@@ -75,29 +80,6 @@ def idle_cores(sample_s: float = 0.5, stat: Path = Path("/proc/stat")) -> float 
     except OSError:
         return None
     return idle_cores_between(before, after)
-
-
-def idle_cores_between(before: str, after: str) -> float | None:
-    """Idle cores between two readings of `/proc/stat` (its first, all-CPU line: user nice
-    system idle iowait irq softirq steal ...; idle + iowait is idle) times the core count
-    (its `cpuN` lines); None if the texts are not such readings or no time passed."""
-    def totals(text: str) -> tuple[float, float, int]:
-        lines = text.splitlines()
-        fields = lines[0].split() if lines else []
-        if len(fields) < 6 or fields[0] != "cpu":
-            raise ValueError("no cpu line")
-        ticks = [float(x) for x in fields[1:]]
-        cores = sum(1 for line in lines[1:] if re.match(r"cpu\d+\s", line))
-        return sum(ticks[:8]), ticks[3] + ticks[4], cores
-
-    try:
-        total0, idle0, cores = totals(before)
-        total1, idle1, _ = totals(after)
-    except ValueError:
-        return None
-    if total1 <= total0 or cores == 0:
-        return None
-    return cores * (idle1 - idle0) / (total1 - total0)
 
 
 def _run_session_process(seq_dir: Path, config: RunConfig, vocab: Vocabulary,
@@ -194,5 +176,5 @@ def iter_session_outputs(
                 raise
 
 
-__all__ = ["SequenceOpener", "SessionFinish", "iter_session_outputs", "iter_sessions",
-           "run_sessions", "session_workers"]
+__all__ = ["IdleSample", "SequenceOpener", "SessionFinish", "idle_cores", "idle_cores_between",
+           "iter_session_outputs", "iter_sessions", "run_sessions", "session_workers"]

@@ -44,6 +44,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     import sys
 
+    from fabslam.core.cpuidle import IdleSample
+
+    # started before the demo's imports (~1.6 s of CPU), which fill its half second
+    idle = IdleSample.start()
     from fabslam.app.demo import demo_town, describe_plan, plan_demo, run_demo, summary_table
     from fabslam.app.pipeline import RunConfig
     from sequences.synthetic.generate import default_cache_dir
@@ -56,7 +60,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         print(describe_plan(plan_demo(args.data, town, config, cache), town), file=sys.stderr,
               flush=True)
     with ProgressBars(enabled=not args.quiet) as bars:
-        report = run_demo(args.data, out, town, config, bars, cache, force=args.force)
+        report = run_demo(args.data, out, town, config, bars, cache, force=args.force,
+                          idle=idle)
     print(summary_table(report))
     print(f"results: {out} (report.json, sessions/, map/, export/plots/map.png)")
     return 0
