@@ -137,6 +137,74 @@ def test_issue18_a_demo_right_after_another_runs_its_sessions_in_parallel(tmp_pa
     assert sessionruns.idle_cores(0.0, tmp_path / "absent") is None
 
 
+def test_idle_sample_counts_its_own_process_as_idle(tmp_path, monkeypatch) -> None:
+    """The demo's idle-core sample starts before the CLI's imports (which fill its half
+    second): the cores this process kept busy meanwhile are the ones it asks about, so they
+    count as idle, and a sample that waited more than `max_s` is taken afresh."""
+    from fabslam.app import sessionruns
+    from fabslam.core import cpuidle
+
+    stat = tmp_path / "stat"
+    stat.write_text(_stat(1000, 1000))
+    clock = {"wall": 100.0, "cpu": 10.0}
+
+    class Clock:
+        @staticmethod
+        def perf_counter() -> float:
+            return clock["wall"]
+
+        @staticmethod
+        def sleep(seconds: float) -> None:
+            clock["wall"] += seconds
+
+    monkeypatch.setattr(cpuidle, "time", Clock)
+    monkeypatch.setattr(cpuidle, "_own_cpu_s", lambda: clock["cpu"])
+    sample = cpuidle.IdleSample.start(stat)
+    # 0.3 s of imports on one core (this process), the other core busy elsewhere: 200 ticks
+    # of 2 cores, 60 idle, then the sample waits out its half second (idle: 40 more ticks)
+    clock["wall"] += 0.3
+    clock["cpu"] += 0.3
+    stat.write_text(_stat(1160, 1040))
+    assert sample.idle_cores() == pytest.approx(2 * 40 / 200 + 0.3 / 0.5)
+    assert clock["wall"] == pytest.approx(100.5)  # slept only what was left of 0.5 s
+    assert sessionruns.session_workers(2, sample) == 1  # 0.4 + 0.6 = 1.0 ... at the edge
+    stat.write_text(_stat(1150, 1050))  # one core idle besides this process's
+    assert sessionruns.session_workers(2, sample) == 2
+    # started long ago (a cold demo's render in between): half a second sampled afresh
+    clock["wall"] += 10.0
+    stale = sample.idle_cores()
+    assert clock["wall"] == pytest.approx(100.5 + 10.0 + 0.5) and stale == 0.0
+    assert cpuidle.IdleSample.start(tmp_path / "absent").idle_cores(0.0) is None
+    with pytest.raises(ValueError, match="own_cpu_s"):
+        cpuidle.IdleSample(None, 0.0, -1.0)
+
+
+def test_demo_report_is_the_report_json_object() -> None:
+    from fabslam.app.demo import DemoReport, summary_table
+
+    map_entry = {"components": [[0]], "metrics": {"components": [{}]},
+                 "closures": {"accepted": 3, "inter_session_accepted": 0},
+                 "closure_correctness": {"correct": 3, "accepted_checked": 3}}
+    session = {"session": "00", "name": "synth-00", "frames": 10, "keyframes": 4,
+               "segments": 1, "loops_accepted": 3, "ate_vo_only_m": 0.2,
+               "ate_with_loops_m": 0.1, "realtime_factor": 2.0}
+    report = DemoReport("T", {}, "V", 50, (session,), ("no truth",),
+                        {"town": True, "vocabulary": True}, 1, map_entry, None,
+                        {"total": 3.0}, {"total": 5.0})
+    d = report.as_dict()
+    assert list(d) == ["town", "training_town", "vocabulary", "vocabulary_words", "sessions",
+                       "skipped", "reused", "session_workers", "map", "timings_s", "cpu_s"]
+    assert d["sessions"] == [session] and d["skipped"] == ["no truth"]
+    with_pr = DemoReport(**{**report.__dict__, "place_recognition": {"overall": {}}})
+    assert list(with_pr.as_dict())[9] == "place_recognition"
+    assert summary_table(report) == summary_table(d)
+    assert summary_table(report).endswith("total 3 s (5 s CPU)")
+    with pytest.raises(ValueError, match="session_workers"):
+        DemoReport(**{**report.__dict__, "session_workers": 0})
+    with pytest.raises(ValueError, match="at least one session"):
+        DemoReport(**{**report.__dict__, "sessions": ()})
+
+
 def test_demo_bad_arguments_exit_2() -> None:
     for argv in (["demo", "--frames", "-5"], ["demo", "--sessions", "0"], ["demo", "--bogus"],
                  ["demo", "--width", "0"]):

@@ -45,9 +45,10 @@ def test_outputs_are_made_where_the_session_ran(tmp_path: Path, corridor) -> Non
     seq_dir, vocab = corridor
     outputs = SessionOutputs(tmp_path / "sessions", tmp_path)
     (tmp_path / "sessions").mkdir()
-    [(result, summary)] = list(iter_session_outputs([seq_dir], CONFIG, vocab,
-                                                    no_progress_factory, 1, open_sequence,
-                                                    outputs))
+    [(result, made)] = list(iter_session_outputs([seq_dir], CONFIG, vocab,
+                                                 no_progress_factory, 1, open_sequence,
+                                                 outputs))
+    summary = made.summary
     [alone] = list(iter_sessions([seq_dir], CONFIG, vocab, no_progress_factory, 1))
     np.testing.assert_array_equal(result.T_w_frame, alone.T_w_frame)
     run_dir = tmp_path / "sessions" / seq_dir.name
@@ -56,6 +57,12 @@ def test_outputs_are_made_where_the_session_ran(tmp_path: Path, corridor) -> Non
     assert summary["session"] == seq_dir.name and summary["frames"] == 12
     assert summary["gps"] is None  # no gps/ log in this layout
     assert summary["ate_with_loops_m"] < 0.02
+    # the map's session comes back with it, the one the sequence gives (nothing to rebuild)
+    seq = open_sequence(seq_dir)
+    again = session_from_frontend(seq, result.vo, result.descriptors, result.words)
+    assert made.session.fingerprint == again.fingerprint and made.session.name == seq.name
+    assert made.session.vo is result.vo and made.session.words == tuple(result.words)
+    assert made.camera == seq.camera
     # The session file written beside the run is the one `save_map` writes, and is linked.
     seq = open_sequence(seq_dir)
     session = session_from_frontend(seq, result.vo, result.descriptors, result.words)
@@ -104,7 +111,10 @@ def test_outputs_of_a_worker_process_are_the_same(tmp_path: Path, corridor) -> N
         outputs = SessionOutputs(out / "sessions", out)
         runs = list(iter_session_outputs(dirs, CONFIG, vocab, no_progress_factory, workers,
                                          open_sequence, outputs))
-        made[workers] = [(r.T_w_frame, s) for r, s in runs]
+        made[workers] = [(r.T_w_frame, s.summary) for r, s in runs]
+        # the worker's session comes back sharing its result's arrays (one pickle)
+        for r, s in runs:
+            assert s.session.vo is r.vo and s.session.descriptors is r.descriptors
         for d in dirs:
             assert (out / "sessions" / d.name / "report.json").is_file()
             assert outputs.map_file(d).is_file()
