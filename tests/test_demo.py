@@ -167,13 +167,15 @@ def test_idle_sample_counts_its_own_process_as_idle(tmp_path, monkeypatch) -> No
     stat.write_text(_stat(1160, 1040))
     assert sample.idle_cores() == pytest.approx(2 * 40 / 200 + 0.3 / 0.5)
     assert clock["wall"] == pytest.approx(100.5)  # slept only what was left of 0.5 s
-    assert sessionruns.session_workers(2, sample) == 1  # 0.4 + 0.6 = 1.0 ... at the edge
-    stat.write_text(_stat(1150, 1050))  # one core idle besides this process's
+    stat.write_text(_stat(1170, 1030))  # 0.3 cores idle + this process's 0.6: no spare core
+    assert sessionruns.session_workers(2, sample) == 1
+    stat.write_text(_stat(1150, 1050))  # 0.5 + 0.6: a core besides this process's session
     assert sessionruns.session_workers(2, sample) == 2
     # started long ago (a cold demo's render in between): half a second sampled afresh
     clock["wall"] += 10.0
-    stale = sample.idle_cores()
-    assert clock["wall"] == pytest.approx(100.5 + 10.0 + 0.5) and stale == 0.0
+    stat.write_text(_stat(1200, 1200))
+    assert sample.idle_cores() is None  # the counters did not move over the fresh sample
+    assert clock["wall"] == pytest.approx(100.5 + 10.0 + 0.5)
     assert cpuidle.IdleSample.start(tmp_path / "absent").idle_cores(0.0) is None
     with pytest.raises(ValueError, match="own_cpu_s"):
         cpuidle.IdleSample(None, 0.0, -1.0)
