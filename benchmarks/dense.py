@@ -325,18 +325,20 @@ def main() -> None:
     lefts1 = [seq1[int(k)].left for k in frames1]
     T0 = np.einsum("ij,njk->nik", T_w_town, T_town[0])
 
-    def fuse(items_):
-        Ts = np.array([T for _, _, T in items_])
-        f = TsdfFusion(cam, fcfg, block_count_for(Ts, fcfg))
-        for d, img, T in items_:
-            f.integrate(d, img, T)
+    def fuse(items_, cfg=fcfg):
+        Ts = np.array([T for _, _, T, _ in items_])
+        f = TsdfFusion(cam, cfg, block_count_for(Ts, cfg))
+        for d, img, T, s in items_:
+            f.integrate(d, img, T, session=s)
         mem.append(f.memory_bytes)
         return f.cloud().points
 
     mem: list[int] = []
-    s0 = list(zip(depths, lefts, T0[frames], strict=True))
-    s1 = list(zip(depths1, lefts1, T1[frames1], strict=True))
+    s0 = [(d, img, T, 0) for d, img, T in zip(depths, lefts, T0[frames], strict=True)]
+    s1 = [(d, img, T, 1) for d, img, T in zip(depths1, lefts1, T1[frames1], strict=True)]
     c0, c1, c01 = fuse(s0), fuse(s1), fuse(s0 + s1)
+    # the same volume extracted at min_weight alone (before issue 12's shared support)
+    c01_any = fuse(s0 + s1, dataclasses.replace(fcfg, shared_support=False))
     both = np.concatenate([truth, truth1])
     both = voxel_downsample(both, np.zeros((len(both), 3), np.uint8), TRUTH_SPACING_M)[0]
     # the surface both sessions see (union samples with a sample of each session's truth
@@ -356,10 +358,13 @@ def main() -> None:
         "session_00_alone": _f(fscores(c0, truth))["d=0.2"],
         "session_01_alone": _f(fscores(c1, truth1))["d=0.2"],
         "merged_vs_union_truth": _f(fscores(c01, both))["d=0.2"],
+        "merged_without_shared_support": _f(fscores(c01_any, both))["d=0.2"],
         "overlap_truth_samples": int(overlap.sum()),
         "overlap_d=0.2": {"session_00_alone": in_overlap(c0), "session_01_alone": in_overlap(c1),
-                          "merged": in_overlap(c01)},
-        "points": {"00": len(c0), "01": len(c1), "merged": len(c01)},
+                          "merged": in_overlap(c01),
+                          "merged_without_shared_support": in_overlap(c01_any)},
+        "points": {"00": len(c0), "01": len(c1), "merged": len(c01),
+                   "merged_without_shared_support": len(c01_any)},
         "volume_mb_merged_0.1m": round(mem[2] / 2**20, 1),
         "keyframes_merged": len(s0) + len(s1),
     }

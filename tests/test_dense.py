@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from backend.dense.evaluate import fscore, match_objects
+from backend.dense.evaluate import fscore, match_objects, truth_samples
 from backend.dense.fusion import FusionConfig, NaiveCloud, TsdfFusion, backproject, block_count_for
 from backend.dense.io import write_ply_cloud, write_ply_mesh
 from backend.dense.scores import DetectionConfig, ObjectClass, ScoreVolume, read_score_folder
@@ -648,3 +648,64 @@ def test_sgbm_config_rejects_bad_values() -> None:
                {"median": 7}, {"block_size": 6}):
         with pytest.raises(ConfigError):
             SgbmConfig(**kw)  # type: ignore[arg-type]
+
+
+def test_merged_sessions_doubled_surface_is_dropped_by_shared_support() -> None:
+    """Issue 12's merged-precision bug: a session that sees a wall once from 12.3 m, 0.3 m too
+    far (SGBM's far noise), keeps its wrong surface in a merge with a session that sees the
+    wall exactly from 6 m six times: the voxels beyond the near views' truncation band are
+    reached only by the far view (a doubled surface). Where frames of two sessions touched a
+    block, `shared_support` extracts only voxels observed more than 1.5 times: the echo goes,
+    while each session alone (one session: nothing changes) is extracted as before."""
+    img = np.full((CAM.height, CAM.width), 100, np.uint8)
+    rng = np.random.default_rng(12)
+    near = [(_scene_depth(T), T) for T in POSES]
+    T_far = np.eye(4)
+    T_far[2, 3] = -6.0
+    d_far = _scene_depth(T_far) + 0.3 + 0.02 * rng.standard_normal((CAM.height, CAM.width))
+    far = [(np.where(np.isfinite(d_far), d_far, 0).astype(np.float32), T_far)]
+    exact = [_scene_depth(T) for T in POSES] + [_scene_depth(T_far)]
+    poses = np.array(POSES + [T_far])
+    truth_near = truth_samples(exact[:-1], CAM, poses[:-1], 16.0, 0.02)
+    truth_far = truth_samples(exact[-1:], CAM, poses[-1:], 16.0, 0.02)
+    truth_both = truth_samples(exact, CAM, poses, 16.0, 0.02)
+
+    def cloud(sessions: list[list], shared: bool) -> np.ndarray:
+        f = TsdfFusion(CAM, FusionConfig(voxel_m=0.05, depth_max_m=16.0,
+                                         shared_support=shared), 512)
+        for s, frames in enumerate(sessions):
+            for d, T in frames:
+                f.integrate(d, img, T, session=s)
+        return f.cloud().points
+
+    def echo(p: np.ndarray) -> int:
+        """Points of the wall's doubled surface 0.3 m behind it, where the near views see."""
+        return int(np.sum((np.abs(p[:, 2] - WALL_Z - 0.3) < 0.05) & (np.abs(p[:, 0]) < 1.0)
+                          & (p[:, 1] < 0.5)))
+
+    alone = {}
+    for shared in (False, True):
+        alone[shared] = (cloud([near], shared), cloud([far], shared))
+    def rows(p: np.ndarray) -> np.ndarray:  # (the volume's block order is the hash map's)
+        return p[np.lexsort(p.T)]
+
+    for a, b in zip(alone[False], alone[True], strict=True):
+        assert np.array_equal(rows(a), rows(b))  # one session: extracted as before
+    f_near = fscore(alone[True][0], truth_near, 0.1)
+    f_far = fscore(alone[True][1], truth_far, 0.1)
+    before = cloud([near, far], shared=False)
+    after = cloud([near, far], shared=True)
+    f_before, f_after = fscore(before, truth_both, 0.1), fscore(after, truth_both, 0.1)
+    # the far session alone is its echo (6566 points of it here, precision 0.04 at 0.1 m),
+    # the near one exact (precision 1.0)
+    assert f_near["precision"] == 1.0 and f_far["precision"] < 0.05
+    assert echo(alone[True][1]) > 6000
+    # merged as before: the whole echo stays, precision 0.20 (measured 6566 points, 0.197)
+    assert echo(before) == echo(alone[True][1])
+    assert f_before["precision"] < 0.21
+    # shared support: less than half of it is left (2759), precision 0.31, recall 0.68 -> 0.67
+    assert echo(after) < 0.45 * echo(before)
+    assert f_after["precision"] > 0.30 and f_after["recall"] > f_before["recall"] - 0.02
+    assert f_after["fscore"] > f_before["fscore"] + 0.1
+    # the same frames as one session: no block is shared, nothing is dropped
+    assert np.array_equal(rows(cloud([near + far], shared=True)), rows(before))

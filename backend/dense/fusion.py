@@ -67,6 +67,23 @@ class FusionConfig:
             which keeps its noisy zero crossing there whatever the weights (a doubled
             surface); how much of the town's loss that explains is not measured. CPU per
             keyframe at 0.2 m 48-52 ms against open3d's 11-13 ms (same run, load ~12).
+        shared_support: in a block that frames of n > 1 sessions updated (`integrate`'s
+            `session`), extract only voxels of weight above n - 0.5 (observed at least n
+            times), elsewhere above `min_weight`. Issue 12's merged clouds were less precise
+            than either session alone where both saw the surface: of town seed 0's merged
+            points there > 0.2 m from the truth, 64 % lie in voxels that only one of the two
+            sessions reached, most seen once (46 % of the merged points of weight < 1.5 are
+            wrong, 0.5 % of those of weight > 12): each session's single far SGBM
+            observations (8-15 m: 18-24 % wrong, against 4 % at 5-8 m) stay beside the
+            surface that both sessions confirm. A session alone (and every run) is extracted
+            as before. No threshold was fitted: n - 0.5 asks each session's support once;
+            measured on training towns 5 and 3 (SGBM, true poses, `benchmarks/dense.py`'s
+            two-session part, cached depth): on the surface both see, merged F at 0.2 m 0.925
+            -> 0.947 (P 0.878 -> 0.937) against 0.925 / 0.934 alone (seed 5), 0.902 -> 0.914
+            (P 0.844 -> 0.914) against 0.923 / 0.746 (seed 3, whose session 01 is poor
+            alone). Weights are counts with "uniform" weighting (with "depth_variance" they
+            are in units of one view at `depth_max_m`). Extraction CPU 1.5 s for 120
+            keyframes at 0.1 m (load ~30).
     """
 
     voxel_m: float = 0.1
@@ -75,8 +92,12 @@ class FusionConfig:
     block_resolution: int = 8
     min_weight: float = 0.5
     weighting: Weighting = "uniform"
+    shared_support: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.shared_support, bool):
+            raise ConfigError(f"FusionConfig.shared_support must be true or false, found "
+                              f"{self.shared_support!r}")
         if self.weighting not in ("uniform", "depth_variance"):
             raise ConfigError(f"FusionConfig.weighting must be 'uniform' or 'depth_variance', "
                               f"found {self.weighting!r}")
@@ -127,6 +148,12 @@ class DenseMesh:
     colors: np.ndarray
 
 
+def _block_keys(coords: np.ndarray) -> np.ndarray:
+    """(B,) int64 keys of (B, 3) integer block coordinates (|coordinate| < 2^20)."""
+    q = np.asarray(coords, np.int64) + (1 << 20)
+    return (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
+
+
 def block_count_for(T_w_c: np.ndarray, config: FusionConfig) -> int:
     """Blocks to allocate for fusing the frames at poses T_w_c (K, 4, 4).
 
@@ -174,14 +201,18 @@ class TsdfFusion:
         self._K = o3c.Tensor.from_numpy(np.ascontiguousarray(camera.K, dtype=np.float64))
         self.frames = 0
         self.frames_without_depth = 0
+        # per session, the keys (`_block_keys`) of the blocks its frames updated
+        self._session_blocks: dict[int, list[np.ndarray]] = {}
 
-    def integrate(self, depth: np.ndarray, image: np.ndarray, T_w_c: np.ndarray) -> None:
+    def integrate(self, depth: np.ndarray, image: np.ndarray, T_w_c: np.ndarray,
+                  session: int = 0) -> None:
         """Fuse one depth image.
 
         Args:
             depth: (H, W) depth z (m) in the camera; 0 or non-finite = no depth.
             image: (H, W) grey or (H, W, 3) RGB uint8 image registered with the depth.
             T_w_c: (4, 4) camera pose in the map frame.
+            session: the recording the frame belongs to (see `FusionConfig.shared_support`).
 
         Raises:
             FabslamError: depth or image do not match the camera.
@@ -214,6 +245,9 @@ class TsdfFusion:
                                 float(c.depth_max_m), float(c.trunc_voxels))
         else:
             self._integrate_weighted(blocks, d, color, np.asarray(T_w_c, np.float64))
+        if c.shared_support:
+            self._session_blocks.setdefault(int(session), []).append(
+                _block_keys(blocks.numpy()))
         self.frames += 1
 
     def _integrate_weighted(self, blocks: o3c.Tensor, depth: np.ndarray, color: np.ndarray,
@@ -297,7 +331,7 @@ class TsdfFusion:
                                    f"{self.frames_without_depth} frame(s) has depth within "
                                    f"{self.config.depth_max_m:g} m")
             raise FabslamError("fusion: the volume is empty (no frame was integrated)")
-        m = self._vbg.extract_triangle_mesh(float(self.config.min_weight))
+        m = self._extract()
         v = m.vertex.positions.numpy().astype(np.float64)
         if len(v) == 0:
             raise FabslamError(f"fusion: the volume of {self.frames} frame(s) holds no surface "
@@ -305,6 +339,33 @@ class TsdfFusion:
         tri = m.triangle.indices.numpy().astype(np.int32)
         col = m.vertex.colors.numpy() if "colors" in m.vertex else np.zeros_like(v)
         return DenseMesh(v, tri, np.clip(col + 0.5, 0, 255).astype(np.uint8))
+
+    def _extract(self):
+        """open3d's marching cubes over the voxels of weight above `min_weight` and, with
+        `shared_support`, in a block that frames of n > 1 sessions touched, above n - 0.5
+        (the other voxels' weights are zeroed for the extraction and restored)."""
+        c = self.config
+        if not c.shared_support or len(self._session_blocks) < 2:
+            return self._vbg.extract_triangle_mesh(float(c.min_weight))
+        hm = self._vbg.hashmap()
+        act = hm.active_buf_indices().to(self._o3c.int64).numpy()
+        keys = _block_keys(hm.key_tensor().numpy()[act])
+        n = np.zeros(len(act), np.int64)
+        for touched in self._session_blocks.values():
+            n += np.isin(keys, np.unique(np.concatenate(touched)))
+        shared = np.flatnonzero(n > 1)
+        if len(shared) == 0:
+            return self._vbg.extract_triangle_mesh(float(c.min_weight))
+        r3 = c.block_resolution**3
+        weight = self._vbg.attribute("weight").numpy().reshape(-1, r3)
+        rows = act[shared]
+        saved = weight[rows]
+        # open3d keeps weights > min_weight: zeroed voxels of weight <= n - 0.5 drop out
+        weight[rows] = np.where(saved > (n[shared, None] - 0.5), saved, 0.0)
+        try:
+            return self._vbg.extract_triangle_mesh(float(c.min_weight))
+        finally:
+            weight[rows] = saved
 
     def cloud(self) -> DenseCloud:
         """The zero crossings of the TSDF as a point cloud (the mesh's vertices)."""

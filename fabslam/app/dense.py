@@ -207,7 +207,7 @@ def _fuse(
             t1 = time.perf_counter()
             is_key = int(k) in keyframes
             if fusion is not None and is_key:
-                fusion.integrate(d, img, T[k])
+                fusion.integrate(d, img, T[k], session=session)
             t2 = time.perf_counter()
             if volume is not None and scores is not None:
                 volume.add(scores.read(int(k), cam.height, cam.width), d, T[k],
