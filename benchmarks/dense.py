@@ -29,7 +29,8 @@ left out, within the fusion's depth range, sampled every 3 cm):
 - two sessions fused into one volume (true town poses, SGBM depth) against each alone: the
   merged cloud's F-score at 0.2 m against both sessions' truth, and (`fscore_in_region`) the
   merged and each alone cloud's on the surface both sessions see, where a doubled surface
-  would be.
+  would be; the merged volume also extracted without `FusionConfig.shared_support` (the
+  extraction before issue 12's fix: every voxel above `min_weight`), the baseline beside it.
 """
 
 from __future__ import annotations
