@@ -563,11 +563,12 @@ def test_report_times_each_step_per_frame_it_runs_on(town: Path) -> None:
     assert set(rep["ms_per_frame_processed"]) == {"depth", "scores"}
     assert "ms_per_keyframe" not in rep
     sec = rep["seconds"]
+    # the report rounds seconds to 1 ms and per-frame times to 0.1 ms: both roundings allowed
     assert rep["ms_per_keyframe_fused"]["fusion"] == pytest.approx(
-        1e3 * sec["fusion_s"] / len(keyframes), abs=0.1)
+        1e3 * sec["fusion_s"] / len(keyframes), abs=0.05 + 0.5 / len(keyframes))
     for step in ("depth", "scores"):
         assert rep["ms_per_frame_processed"][step] == pytest.approx(
-            1e3 * sec[f"{step}_s"] / len(seq), abs=0.1)
+            1e3 * sec[f"{step}_s"] / len(seq), abs=0.05 + 0.5 / len(seq))
 
 
 def test_cli_bad_dense_input(town: Path, tmp_path: Path, capsys) -> None:
