@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -340,7 +340,7 @@ class TsdfFusion:
         col = m.vertex.colors.numpy() if "colors" in m.vertex else np.zeros_like(v)
         return DenseMesh(v, tri, np.clip(col + 0.5, 0, 255).astype(np.uint8))
 
-    def _extract(self):
+    def _extract(self) -> Any:
         """open3d's marching cubes over the voxels of weight above `min_weight` and, with
         `shared_support`, in a block that frames of n > 1 sessions touched, above n - 0.5
         (the other voxels' weights are zeroed for the extraction and restored)."""
