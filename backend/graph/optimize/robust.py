@@ -63,6 +63,17 @@ MARGINAL_CHUNK = 20
 RUN_GAP = 2
 
 
+def _checked_lm(fg: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                config: OptimizeConfig) -> gtsam.Values:
+    """Levenberg-Marquardt from `values` with the run's parameters; gtsam's failure as the
+    project's GraphError (every re-optimisation of the PCM residual check goes through here).
+    """
+    try:
+        return gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
+    except RuntimeError as exc:
+        raise GraphError(f"Levenberg-Marquardt failed in the PCM residual check: {exc}") from exc
+
+
 def _innovation_chi2(
     graph: PoseGraph,
     fg: gtsam.NonlinearFactorGraph,
@@ -171,10 +182,7 @@ def _judge_left_out(
     without[rows] = False
     work = graph.select_edges(without)
     fg, _ = build_factor_graph(work, robust=kernel("cauchy", k_loops))
-    try:
-        result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
-    except RuntimeError as exc:
-        raise GraphError(f"Levenberg-Marquardt failed in the PCM residual check: {exc}") from exc
+    result = _checked_lm(fg, values, config)
     T_w_x = extract_poses(graph, result)
     c2 = loop_chi2(graph, T_w_x)[rows]
     ok = c2 <= thr
@@ -363,12 +371,7 @@ def _gross_check(
         logger.info("PCM gross check: loop %d rejected (deleted chi2 %.3g > cut %.3g)",
                     int(graph.edge_id[r]), d_odd[worst], cut)
         fg, _ = build_factor_graph(graph.select_edges(keep), robust=kernel("cauchy", k_loops))
-        try:
-            values = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
-        except RuntimeError as exc:
-            raise GraphError(
-                f"Levenberg-Marquardt failed in the PCM residual check: {exc}"
-            ) from exc
+        values = _checked_lm(fg, values, config)
     return keep, gross, values
 
 
@@ -448,12 +451,7 @@ def _global_check(
             # 2.2 s of CPU, from the estimate that the set-aside runs had bent).
             values = min([values, *fold_values], key=fg.error)
         fold_values = []
-        try:
-            result = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
-        except RuntimeError as exc:
-            raise GraphError(
-                f"Levenberg-Marquardt failed in the PCM residual check: {exc}"
-            ) from exc
+        result = _checked_lm(fg, values, config)
         values = result
         T_w_x = extract_poses(graph, result)
         c2 = loop_chi2(graph, T_w_x)
@@ -579,12 +577,7 @@ def _global_check(
     if readmitted is not keep:
         keep = readmitted
         fg, _ = build_factor_graph(graph.select_edges(keep), robust=kernel("cauchy", k_loops))
-        try:
-            values = gtsam.LevenbergMarquardtOptimizer(fg, values, _lm_params(config)).optimize()
-        except RuntimeError as exc:
-            raise GraphError(
-                f"Levenberg-Marquardt failed in the PCM residual check: {exc}"
-            ) from exc
+        values = _checked_lm(fg, values, config)
     for r in np.flatnonzero(loops & ~keep).tolist():
         where = "verified by PCM" if pcm.accepted[r] else "not verified pairwise"
         if r in gross:
