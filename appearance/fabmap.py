@@ -33,7 +33,7 @@ Consecutive frames of one physical place share the belief, so by default a match
 the posterior mass of the best place and its topological neighbours ("neighbourhood" decision).
 Observations without a single word (a blurred frame) carry no evidence and found no place: they
 are dropped observations, whose posterior is the previous one carried forward (no motion step).
-An optional temporal- consistency filter averages the evidence of the last few queries along
+An optional temporal-consistency filter averages the evidence of the last few queries along
 the route (`sequence_length`). The new place's likelihood is, by default, the mean likelihood
 of place models built from sampled training images (the "sampling" normaliser); the alternative
 Cummins & Newman also give is the "mean field" one, the likelihood of a single average place
