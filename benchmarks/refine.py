@@ -25,7 +25,10 @@ default `refine.on_disagreement: keep_vo` outputs the VO pass: `default_output_a
 seeds (150 frames, exact truth): where the refinement's parameters were chosen. `--shift PX`
 moves the towns' right images by PX px (content at u goes to u + PX, bicubic): a right
 camera whose true principal point is PX px off its calibration, which the refinement's
-principal-point test (`right_principal_point: test`) should find.
+principal-point test (`right_principal_point: test`) should find. `--roll MRAD` shears them
+in u by MRAD / 1000 * (v - cy) (`roll_right_images`: the u part of a right-camera roll, an
+error that varies with the row as KITTI 06's leftover stereo error does): what the stereo
+check after the adjustment should detect, and where `on_disagreement`'s default was chosen.
 """
 
 from __future__ import annotations
@@ -127,6 +130,62 @@ def shift_right_images(sequence: Path, shift_px: float) -> None:
         cv2.imwrite(str(path), moved)
 
 
+def shift_rows(image: np.ndarray, du_px: np.ndarray) -> np.ndarray:
+    """Move each row of an image by its own amount in u: content at u goes to u + du_px[v].
+
+    Keys' cubic convolution with a = -0.5 (exact on quadratics, so a ramp moves by exactly
+    du; OpenCV's INTER_CUBIC uses a = -0.75, which moves a ramp asked for 0.2 px by 0.25 px,
+    and quantises the position to 1/32 px), the border repeated, rounded back to the image's
+    integer type.
+
+    Args:
+        image: (H, W) or (H, W, C) image.
+        du_px: (H,) shift of each row (px, + moves content to larger u).
+
+    Returns:
+        The moved image, same shape and dtype.
+    """
+    h, w = image.shape[:2]
+    if du_px.shape != (h,):
+        raise ValueError(f"shift_rows: du_px must have shape ({h},), found {du_px.shape}")
+    src = np.arange(w)[None, :] - du_px[:, None]          # (H, W) source u of each pixel
+    base = np.floor(src).astype(np.int64)
+    t = src - base                                         # (H, W) in [0, 1)
+    img = image.astype(np.float64)
+    rows = np.arange(h)[:, None]
+    out = np.zeros(img.shape, np.float64)
+    for k in (-1, 0, 1, 2):
+        x = np.abs(t - k)
+        wk = np.where(x <= 1, 1.5 * x**3 - 2.5 * x**2 + 1,
+                      np.where(x < 2, -0.5 * x**3 + 2.5 * x**2 - 4 * x + 2, 0.0))
+        cols = np.clip(base + k, 0, w - 1)
+        taps = img[rows, cols]
+        out += (wk[..., None] if img.ndim == 3 else wk) * taps
+    if np.issubdtype(image.dtype, np.integer):
+        info = np.iinfo(image.dtype)
+        return np.clip(np.rint(out), info.min, info.max).astype(image.dtype)
+    return out.astype(image.dtype)
+
+
+def roll_right_images(sequence: Path, roll_mrad: float) -> None:
+    """Shear every right image of a KITTI-layout sequence in u by its row, in place: content
+    at (u, v) goes to (u + theta (v - cy), v), theta = `roll_mrad` / 1000, cy the
+    calibration's principal row (`shift_rows`).
+
+    The u part of a roll of the right camera by theta about its optical axis (a true roll
+    also moves v by -theta (u - cx), which the stereo VO's row gate would see): a disparity
+    error that grows with the row, zero at cy, which no principal-point offset absorbs.
+    Rows below the horizon (the near road) gain disparity, rows above it lose it, as the
+    KITTI 06 clip's leftover stereo error varies with the row (README, refine16).
+    calib.txt keeps the unrolled camera.
+    """
+    cy = open_sequence(sequence).intrinsics.cy
+    for path in sorted((sequence / "image_1").glob("*.png")):
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        du = roll_mrad * 1e-3 * (np.arange(image.shape[0], dtype=np.float64) - cy)
+        cv2.imwrite(str(path), shift_rows(image, du))
+
+
 def _value(text: str) -> float | str:
     """A --sweep value: a number, or a word (e.g. right_principal_point=fixed,test)."""
     try:
@@ -144,6 +203,10 @@ def main() -> dict:
     ap.add_argument("--shift", type=float, default=0.0,
                     help="with --town: move the right images by this many px (a true "
                          "right principal-point offset)")
+    ap.add_argument("--roll", type=float, default=0.0,
+                    help="with --town: shear the right images in u by this many mrad times "
+                         "(v - cy) (the u part of a right-camera roll: a row-dependent "
+                         "stereo error no principal point absorbs)")
     ap.add_argument("--sources", default="sift",
                     help="comma-separated track sources to refine with (sift, both, landmarks, "
                          "guided, landmarks_sift); "
@@ -172,6 +235,8 @@ def main() -> dict:
                 paths.append(town / "sequences" / "00")
                 if args.shift:
                     shift_right_images(paths[-1], args.shift)
+                if args.roll:
+                    roll_right_images(paths[-1], args.roll)
         for k, p in enumerate(paths):
             (work / str(k)).mkdir()
             results.append(bench(p, with_pycolmap, work / str(k), sources, settings))
@@ -179,6 +244,7 @@ def main() -> dict:
         "benchmark": "offline refinement (--refine)",
         "targets": {"kitti06_refine_ate_se3_m": 0.02, "refine_cpu_ratio_to_pycolmap": 1 / 3},
         "right_image_shift_px": args.shift if args.town else 0.0,
+        "right_image_roll_mrad": args.roll if args.town else 0.0,
         "results": results,
     }
 

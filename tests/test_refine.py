@@ -445,3 +445,49 @@ def test_keyframe_track_fields_come_together() -> None:
     with pytest.raises(FabslamError, match="track_ids and track_uvr"):
         Keyframe(0, 0, 0.0, np.eye(4), 0, *empty, track_ids=np.arange(3),
                  track_uvr=np.zeros((2, 3)))
+
+
+def test_benchmark_roll_shears_the_right_images_by_their_row(tmp_path: Path) -> None:
+    """`benchmarks/refine.py --roll`: content at (u, v) goes to u + theta (v - cy) in the
+    right images only; a ramp (exact for Keys' cubic) tells the shift of every row."""
+    import cv2
+
+    from tests.conftest import benchmark_module
+
+    bench = benchmark_module("refine")
+    seq = kitti_layout(tmp_path, n=2)
+    left_before = cv2.imread(str(seq / "image_0" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    h, w = left_before.shape
+    slope = 100.0  # DN per px in 16 bits (480 px wide): the rounding costs <= 0.005 px
+    ramp = np.tile(np.rint(1000.0 + slope * np.arange(w)), (h, 1)).astype(np.uint16)
+    for name in ("000000.png", "000001.png"):
+        cv2.imwrite(str(seq / "image_1" / name), ramp)
+    bench.roll_right_images(seq, 2.0)
+    rolled = cv2.imread(str(seq / "image_1" / "000001.png"), cv2.IMREAD_UNCHANGED)
+    assert rolled.dtype == np.uint16 and rolled.shape == (h, w)
+    # Away from the repeated border, (ramp - rolled) / slope is each row's shift.
+    inner = slice(8, w - 8)
+    du = (ramp[:, inner].astype(float) - rolled[:, inner]).mean(axis=1) / slope
+    cy = 79.5  # tests/scene.py's camera
+    expected = 2e-3 * (np.arange(h) - cy)
+    np.testing.assert_allclose(du, expected, atol=0.5 / slope + 1e-9)
+    assert du[0] == pytest.approx(-0.159, abs=0.005) and du[-1] == pytest.approx(0.159,
+                                                                                  abs=0.005)
+    # Without the rounding (a float image) the shift of a ramp, and of a parabola, is exact.
+    u = np.arange(w, dtype=np.float64)
+    for shape in (lambda x: 3.0 * x, lambda x: 0.01 * (x - 200.0) ** 2):
+        moved_f = bench.shift_rows(np.tile(shape(u), (h, 1)), expected)
+        for v in (0, 40, h - 1):
+            np.testing.assert_allclose(moved_f[v, inner], shape(u - expected[v])[inner],
+                                       atol=1e-9)
+    # The left images are untouched; no roll moves nothing.
+    assert np.array_equal(cv2.imread(str(seq / "image_0" / "000000.png"),
+                                     cv2.IMREAD_UNCHANGED), left_before)
+    texture = np.random.default_rng(0).integers(0, 256, (h, w)).astype(np.uint8)
+    assert np.array_equal(bench.shift_rows(texture, np.zeros(h)), texture)
+    # A whole-pixel shift of a row is a copy of the row moved (border repeated).
+    moved = bench.shift_rows(texture, np.full(h, 3.0))
+    assert np.array_equal(moved[:, 3:], texture[:, :-3])
+    assert np.array_equal(moved[:, :3], np.repeat(texture[:, :1], 3, axis=1))
+    with pytest.raises(ValueError, match="du_px"):
+        bench.shift_rows(texture, np.zeros(h + 1))
