@@ -25,10 +25,12 @@ default `refine.on_disagreement: keep_vo` outputs the VO pass: `default_output_a
 seeds (150 frames, exact truth): where the refinement's parameters were chosen. `--shift PX`
 moves the towns' right images by PX px (content at u goes to u + PX, bicubic): a right
 camera whose true principal point is PX px off its calibration, which the refinement's
-principal-point test (`right_principal_point: test`) should find. `--roll MRAD` shears them
-in u by MRAD / 1000 * (v - cy) (`roll_right_images`: the u part of a right-camera roll, an
-error that varies with the row as KITTI 06's leftover stereo error does): what the stereo
-check after the adjustment should detect, and where `on_disagreement`'s default was chosen.
+principal-point test (`right_principal_point: test`) should find. `--roll MRAD` moves their
+rows in u by MRAD / 1000 * (v - cy) (the u part of a right-camera roll) and `--bow PX` by
+PX * ((v - cy) / (H / 2))^2 (top and bottom rows most, the shape of KITTI 06's leftover
+stereo error; `shift_right_image_rows`): errors that vary with the row, which no principal point
+absorbs and the stereo check after the adjustment is there to detect; where
+`on_disagreement`'s default was chosen.
 """
 
 from __future__ import annotations
@@ -167,22 +169,26 @@ def shift_rows(image: np.ndarray, du_px: np.ndarray) -> np.ndarray:
     return out.astype(image.dtype)
 
 
-def roll_right_images(sequence: Path, roll_mrad: float) -> None:
-    """Shear every right image of a KITTI-layout sequence in u by its row, in place: content
-    at (u, v) goes to (u + theta (v - cy), v), theta = `roll_mrad` / 1000, cy the
-    calibration's principal row (`shift_rows`).
+def shift_right_image_rows(sequence: Path, roll_mrad: float = 0.0, bow_px: float = 0.0) -> None:
+    """Move every right image of a KITTI-layout sequence in u by an amount that depends on
+    the row, in place (`shift_rows`): content at (u, v) goes to u + du(v), with
 
-    The u part of a roll of the right camera by theta about its optical axis (a true roll
-    also moves v by -theta (u - cx), which the stereo VO's row gate would see): a disparity
-    error that grows with the row, zero at cy, which no principal-point offset absorbs.
-    Rows below the horizon (the near road) gain disparity, rows above it lose it, as the
-    KITTI 06 clip's leftover stereo error varies with the row (README, refine16).
-    calib.txt keeps the unrolled camera.
+        du(v) = roll_mrad / 1000 * (v - cy) + bow_px * ((v - cy) / (H / 2))^2
+
+    (cy the calibration's principal row, H the image height; calib.txt keeps cy and cx).
+
+    The roll term is the u part of a roll of the right camera about its optical axis (a
+    true roll also moves v by -theta (u - cx), which the stereo VO's row gate would see).
+    The bow term is bow_px larger at the top and bottom rows than at cy, the shape of the
+    KITTI 06 clip's leftover stereo error (README, refine16: near matches +0.17 px above
+    row 120, -0.28 px at rows 220-270, +0.14 px below 270). Neither is a constant offset,
+    so no principal point absorbs them: the stereo check's errors.
     """
     cy = open_sequence(sequence).intrinsics.cy
     for path in sorted((sequence / "image_1").glob("*.png")):
         image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        du = roll_mrad * 1e-3 * (np.arange(image.shape[0], dtype=np.float64) - cy)
+        dv = np.arange(image.shape[0], dtype=np.float64) - cy
+        du = roll_mrad * 1e-3 * dv + bow_px * (dv / (image.shape[0] / 2)) ** 2
         cv2.imwrite(str(path), shift_rows(image, du))
 
 
@@ -207,6 +213,10 @@ def main() -> dict:
                     help="with --town: shear the right images in u by this many mrad times "
                          "(v - cy) (the u part of a right-camera roll: a row-dependent "
                          "stereo error no principal point absorbs)")
+    ap.add_argument("--bow", type=float, default=0.0,
+                    help="with --town: move the right images' rows by this many px times "
+                         "((v - cy) / (H / 2))^2 (top and bottom rows moved most, as KITTI "
+                         "06's leftover stereo error)")
     ap.add_argument("--sources", default="sift",
                     help="comma-separated track sources to refine with (sift, both, landmarks, "
                          "guided, landmarks_sift); "
@@ -235,8 +245,8 @@ def main() -> dict:
                 paths.append(town / "sequences" / "00")
                 if args.shift:
                     shift_right_images(paths[-1], args.shift)
-                if args.roll:
-                    roll_right_images(paths[-1], args.roll)
+                if args.roll or args.bow:
+                    shift_right_image_rows(paths[-1], args.roll, args.bow)
         for k, p in enumerate(paths):
             (work / str(k)).mkdir()
             results.append(bench(p, with_pycolmap, work / str(k), sources, settings))
@@ -245,6 +255,7 @@ def main() -> dict:
         "targets": {"kitti06_refine_ate_se3_m": 0.02, "refine_cpu_ratio_to_pycolmap": 1 / 3},
         "right_image_shift_px": args.shift if args.town else 0.0,
         "right_image_roll_mrad": args.roll if args.town else 0.0,
+        "right_image_bow_px": args.bow if args.town else 0.0,
         "results": results,
     }
 

@@ -448,7 +448,7 @@ def test_keyframe_track_fields_come_together() -> None:
 
 
 def test_benchmark_roll_shears_the_right_images_by_their_row(tmp_path: Path) -> None:
-    """`benchmarks/refine.py --roll`: content at (u, v) goes to u + theta (v - cy) in the
+    """`benchmarks/refine.py --roll` / `--bow`: content at (u, v) goes to u + du(v) in the
     right images only; a ramp (exact for Keys' cubic) tells the shift of every row."""
     import cv2
 
@@ -462,7 +462,7 @@ def test_benchmark_roll_shears_the_right_images_by_their_row(tmp_path: Path) -> 
     ramp = np.tile(np.rint(1000.0 + slope * np.arange(w)), (h, 1)).astype(np.uint16)
     for name in ("000000.png", "000001.png"):
         cv2.imwrite(str(seq / "image_1" / name), ramp)
-    bench.roll_right_images(seq, 2.0)
+    bench.shift_right_image_rows(seq, 2.0)
     rolled = cv2.imread(str(seq / "image_1" / "000001.png"), cv2.IMREAD_UNCHANGED)
     assert rolled.dtype == np.uint16 and rolled.shape == (h, w)
     # Away from the repeated border, (ramp - rolled) / slope is each row's shift.
@@ -491,3 +491,12 @@ def test_benchmark_roll_shears_the_right_images_by_their_row(tmp_path: Path) -> 
     assert np.array_equal(moved[:, :3], np.repeat(texture[:, :1], 3, axis=1))
     with pytest.raises(ValueError, match="du_px"):
         bench.shift_rows(texture, np.zeros(h + 1))
+    # --bow: bow_px * ((v - cy) / (H / 2))^2, 0 at cy, ~bow_px at the top and bottom rows.
+    for name in ("000000.png", "000001.png"):
+        cv2.imwrite(str(seq / "image_1" / name), ramp)
+    bench.shift_right_image_rows(seq, bow_px=0.3)
+    bowed = cv2.imread(str(seq / "image_1" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    du = (ramp[:, inner].astype(float) - bowed[:, inner]).mean(axis=1) / slope
+    expected = 0.3 * ((np.arange(h) - cy) / (h / 2)) ** 2
+    np.testing.assert_allclose(du, expected, atol=0.5 / slope + 1e-9)
+    assert du[0] == pytest.approx(0.296, abs=0.005) and du[80] == pytest.approx(0.0, abs=0.005)
