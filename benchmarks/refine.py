@@ -18,8 +18,9 @@ Each with ATE RMSE, end drift and CPU seconds per frame (this process's CPU time
 threads: independent of how loaded the shared machine is). `refine_cpu_ratio_to_pycolmap`
 is the whole `--refine` run's CPU time over pycolmap's (target <= 1/3).
 
-A refine row measures the refined trajectory also where the stereo check fails (there the
-default `refine.on_disagreement: keep_vo` outputs the VO pass: `default_output_ate_rmse_m`).
+A refine row measures the refined trajectory also where the stereo check fails (the default
+`refine.on_disagreement: warn` outputs it there too; with `keep_vo` the run would output the
+VO pass: `keep_vo_output_ate_rmse_m`; `default_output_ate_rmse_m` is the default's).
 
 `--town 0,1,2` runs the same rows (without pycolmap) on synthetic-town sessions of those
 seeds (150 frames, exact truth): where the refinement's parameters were chosen. `--shift PX`
@@ -60,8 +61,8 @@ from sequences.synthetic.config import TownConfig
 def _run_row(path: Path, out: Path, refine: bool, source: str = "sift",
              setting: tuple[str, float | str] | None = None) -> dict:
     # The refined trajectory is what a row measures, also where the stereo check fails and
-    # the default (on_disagreement: keep_vo) would output the VO pass instead: that output
-    # is `default_output_ate_rmse_m`.
+    # on_disagreement: keep_vo would output the VO pass instead: that output is
+    # `keep_vo_output_ate_rmse_m`, the default's `default_output_ate_rmse_m`.
     rc = RefineConfig(enabled=refine, track_source=source,  # type: ignore[arg-type]
                       on_disagreement="warn")
     if setting is not None:
@@ -84,8 +85,11 @@ def _run_row(path: Path, out: Path, refine: bool, source: str = "sift",
             "mean_reprojection_px_before", "mean_reprojection_px_after", "cpu_s",
             "disparity_residual_px", "scale_vs_vo", "warning", "right_principal_point_test")}
         row["stereo_check_failed"] = "warning" in r
-        row["default_output_ate_rmse_m"] = (report["vo_pass"]["metrics"] or {}).get(
+        row["keep_vo_output_ate_rmse_m"] = (report["vo_pass"]["metrics"] or {}).get(
             "ate_rmse_m") if "warning" in r else row["ate_rmse_m"]
+        row["default_output_ate_rmse_m"] = row[
+            "keep_vo_output_ate_rmse_m" if RefineConfig().on_disagreement == "keep_vo"
+            else "ate_rmse_m"]
     seq = open_sequence(path)
     T = read_kitti_poses(out / "trajectory.kitti.txt")
     sim3 = _metrics(seq, T, "sim3", np.ones(n, bool))
@@ -175,7 +179,8 @@ def shift_right_image_rows(sequence: Path, roll_mrad: float = 0.0, bow_px: float
 
         du(v) = roll_mrad / 1000 * (v - cy) + bow_px * ((v - cy) / (H / 2))^2
 
-    (cy the calibration's principal row, H the image height; calib.txt keeps cy and cx).
+    (cy the calibration's principal row, H the image height; calib.txt keeps cy and cx; a
+    positive du lowers the disparity u_left - u_right of that row, as `--shift` does).
 
     The roll term is the u part of a roll of the right camera about its optical axis (a
     true roll also moves v by -theta (u - cx), which the stereo VO's row gate would see).

@@ -19,8 +19,8 @@ LOSSES: tuple[str, ...] = get_args(RobustLoss)
 #: Where the tracks come from: the VO's landmark ids, or guided matching of place features.
 TrackSource = Literal["landmarks", "guided", "both", "sift", "landmarks_sift"]
 TRACK_SOURCES: tuple[str, ...] = get_args(TrackSource)
-#: What `run --refine` outputs when the stereo check fails: the refined run with a warning,
-#: or the VO pass (with the warning and the refined run's figures in the report).
+#: What `run --refine` outputs when the stereo check fails: the refined run with a warning
+#: (default), or the VO pass (with the warning and the refined run's figures in the report).
 OnDisagreement = Literal["warn", "keep_vo"]
 ON_DISAGREEMENT: tuple[str, ...] = get_args(OnDisagreement)
 #: The right camera's principal point: held at its calibration, tested, or always estimated.
@@ -133,12 +133,26 @@ class RefineConfig:
             sessions above (offset found or none), 0.12-0.16 px with a true +-0.2 px
             held at 0 (50 baselines). (The KITTI 06 clip, only reported: 0.16 px guided,
             0.21 px landmarks; SIFT with the offset fitted over every depth 0.09 px, so
-            `run --refine` keeps the VO pass there.)
-        on_disagreement: when the stereo check fails, "keep_vo": the run's trajectory is the
-            VO pass (status "rejected"; the refined run's metrics in the report), "warn":
-            the refined trajectory with the warning. A reliability choice: the check needs
-            no ground truth, never fails on the towns' exact calibration, and where it
-            fails (the KITTI 06 clip) the refined trajectory was 2.6x the VO's ATE.
+            the check fails there: `on_disagreement`.)
+        on_disagreement: when the stereo check fails, "warn" (default): the refined
+            trajectory with the warning; "keep_vo": the run's trajectory is the VO pass
+            (status "rejected"; the refined run's metrics in the report). Chosen on the towns
+            (refine17): seeds 0-3, 150 frames, the right images' rows moved in u by a roll
+            (du = theta (v - cy), 1 / 2 / 3 / 5 / 8 mrad) or a bow (du = A ((v - cy) /
+            (H / 2))^2, A = 0.3 / 0.6 / 1.0 px, and 0.15 / 0.45 px on seeds 0-1;
+            `benchmarks/refine.py --roll`, `--bow`), errors no principal point absorbs:
+            the check failed on 6 of the 36 sessions (gaps 0.05-0.13 px: seed 2 roll 3, 5,
+            8 mrad, seed 3 roll 8 mrad, seeds 1 and 2 bow 1.0 px), and on every one of them
+            the refined trajectory was closer to the truth than the VO pass (SE3 ATE,
+            refined / VO: 0.055 / 0.143, 0.117 / 0.214, 0.053 / 0.374, 0.325 / 0.577,
+            0.051 / 0.310, 0.171 / 0.225 m; 0.43x on average), so "warn".
+            Exact calibration: the check passes on all four (gaps <= 0.011 px; nothing
+            changes). The check misses errors that make the refinement worse (seed 1 roll
+            2 / 3 / 5 / 8 mrad: refined 0.20 / 0.25 / 0.34 / 0.60 m against the VO's
+            0.12 / 0.15 / 0.30 / 0.49 m, gaps <= 0.009 px): it is a warning, not a guard.
+            (The KITTI 06 clip, only reported: the check fails at 0.09 px; refined 0.021 m,
+            VO 0.077 m. "keep_vo" was the default from when KITTI's refined trajectory was
+            2.6x the VO's, with older tracks.)
         rounds: bundle adjustment rounds, each followed by the reprojection filter.
         max_iterations: Ceres iterations per round.
         threads: Ceres threads (1: the machine is shared, and results repeat exactly).
@@ -161,7 +175,7 @@ class RefineConfig:
     offset_sigma_px: float = 0.015
     offset_chi2: float = 3.84
     max_disparity_bias_px: float = 0.05
-    on_disagreement: OnDisagreement = "keep_vo"
+    on_disagreement: OnDisagreement = "warn"
     rounds: int = 2
     max_iterations: int = 50
     threads: int = 1

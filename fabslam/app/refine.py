@@ -6,8 +6,9 @@ The keyframes' poses (after loop closing) and the VO's landmark tracks (or, by
 `RefineConfig.track_source`, their place features matched across keyframes and the accepted
 loop pairs) go to `backend.refine.refine_stereo_keyframes`; every frame is then carried by
 its keyframe (or, with `RefineConfig.frames`, adjusted too). A warning says when the stereo
-matches disagree with one metric scale after the adjustment (`max_disparity_bias_px`), and
-by default (`RefineConfig.on_disagreement`) the VO pass is then kept as the trajectory.
+matches disagree with one metric scale after the adjustment (`max_disparity_bias_px`); the
+refined trajectory is still the output by default (on the towns it was the better one
+wherever the check failed), or the VO pass with `RefineConfig.on_disagreement: keep_vo`.
 When the refinement cannot be done (too few points, too few keyframes registered) the VO
 pass is kept as the trajectory and the report says why.
 """
@@ -115,8 +116,8 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
         The refined run: keyframe poses in its graph, per-frame poses, metrics against the
         ground truth; its report has "refine" (status "ok" or "failed" with the reason, and
         the refinement's figures) and "vo_pass" (the VO pass's metrics). On failure, and
-        when the stereo check rejects the refinement (status "rejected", its metrics in
-        "refined_metrics"), the poses are the VO pass's.
+        with on_disagreement "keep_vo" when the stereo check fails (status "rejected", the
+        refined metrics in "refined_metrics"), the poses are the VO pass's.
 
     Raises:
         ConfigError: a monocular run (`check_refinable`).
