@@ -2,6 +2,7 @@
 prints one JSON object.
 
     .venv/bin/python benchmarks/refine.py [SEQUENCE ...] [--no-pycolmap] [--town SEEDS]
+        [--shift PX] [--roll MRAD] [--bow PX]
         (default: $FABSLAM_DATA/kitti/sequences/06)
 
 For each sequence, in the same run and on the same frames:
