@@ -74,6 +74,20 @@ def _checked_lm(fg: gtsam.NonlinearFactorGraph, values: gtsam.Values,
         raise GraphError(f"Levenberg-Marquardt failed in the PCM residual check: {exc}") from exc
 
 
+def _refit(graph: PoseGraph, keep: np.ndarray, values: gtsam.Values, k_loops: float,
+           config: OptimizeConfig) -> gtsam.Values:
+    """The estimate of the edges `keep` (M,) by `_checked_lm` from `values`, with the Cauchy
+    kernel `k_loops` on the loops: the re-optimisation after the kept set changed."""
+    fg, _ = build_factor_graph(graph.select_edges(keep), robust=kernel("cauchy", k_loops))
+    return _checked_lm(fg, values, config)
+
+
+def _scale_sample(pool: np.ndarray) -> np.ndarray:
+    """Up to SCALE_SAMPLE rows of `pool` (kept verified loops), evenly spaced along it: the
+    loops whose deleted residuals set a tail scale (`_tail_scale`)."""
+    return pool[:: max(1, -(-len(pool) // SCALE_SAMPLE))]
+
+
 def _innovation_chi2(
     graph: PoseGraph,
     fg: gtsam.NonlinearFactorGraph,
@@ -277,7 +291,7 @@ def _readmit(
     pool = np.flatnonzero(graph.kind_mask("loop") & keep & verified)
     if not len(candidates) or len(pool) < MIN_SCALE_LOOPS:
         return keep
-    sample = pool[:: max(1, -(-len(pool) // SCALE_SAMPLE))]
+    sample = _scale_sample(pool)
     work = graph.select_edges(keep)
     plain_fg, _ = build_factor_graph(work)
     T_w_x = extract_poses(graph, values)
@@ -351,7 +365,7 @@ def _gross_check(
         odd = odd[np.argsort(-c2[odd])][:MAX_LATER_TESTS]
         if not len(odd):
             break
-        sample = pool[:: max(1, -(-len(pool) // SCALE_SAMPLE))]
+        sample = _scale_sample(pool)
         work = graph.select_edges(keep)
         plain_fg, _ = build_factor_graph(work)
         # One set of marginals for the candidates and the sample (the sample only first).
@@ -370,8 +384,7 @@ def _gross_check(
         keep[r] = False
         logger.info("PCM gross check: loop %d rejected (deleted chi2 %.3g > cut %.3g)",
                     int(graph.edge_id[r]), d_odd[worst], cut)
-        fg, _ = build_factor_graph(graph.select_edges(keep), robust=kernel("cauchy", k_loops))
-        values = _checked_lm(fg, values, config)
+        values = _refit(graph, keep, values, k_loops, config)
     return keep, gross, values
 
 
@@ -576,8 +589,7 @@ def _global_check(
     readmitted = _readmit(graph, keep, cand, pcm.accepted, values, thr)
     if readmitted is not keep:
         keep = readmitted
-        fg, _ = build_factor_graph(graph.select_edges(keep), robust=kernel("cauchy", k_loops))
-        values = _checked_lm(fg, values, config)
+        values = _refit(graph, keep, values, k_loops, config)
     for r in np.flatnonzero(loops & ~keep).tolist():
         where = "verified by PCM" if pcm.accepted[r] else "not verified pairwise"
         if r in gross:
