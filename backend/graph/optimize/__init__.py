@@ -210,7 +210,7 @@ def optimize(
     if watch and inconsistent(work, e1, index.roots):
         if escaped is None:
             escaped = _escape(work, fg, index, config, progress, ordering,
-                                  start.T_w_x_odometry)
+                              start.T_w_x_odometry)
         if escaped is not None and escaped[1] < e1 * (1.0 - 1e-6):
             note = _restart_note(
                 f"the optimum from the {start.used} start (cost {e1:.6g}) failed the chi2 test "

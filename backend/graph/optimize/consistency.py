@@ -35,9 +35,9 @@ def inconsistent(
     threshold times this (`STUCK_FACTOR`: a cost far above any consistent optimum's).
 
     The quantile is `backend.graph.chi2.chi2_isf` (scipy.stats.chi2.isf's value, without the
-    import of scipy.stats). It lies above the
-    mean r of chi2(r), so a chi2 at or below factor x r passes without it (and without
-    importing scipy.special: a fifth of a second of a fresh `fabslam optimize`)."""
+    import of scipy.stats). It lies above the mean r of chi2(r), so a chi2 at or below
+    factor x r passes without it (and without importing scipy.special: a fifth of a second
+    of a fresh `fabslam optimize`)."""
     from backend.graph.gtsam_convert import component_roots
 
     if roots is None:
