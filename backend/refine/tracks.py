@@ -45,6 +45,13 @@ class KeyframeFeatures:
                               f"{self.descriptors.shape}, points_c {self.points_c.shape} "
                               "disagree (expected (N, 2), (N, 32), (N, 3))")
 
+    def then(self, other: KeyframeFeatures) -> KeyframeFeatures:
+        """These features followed by `other`'s (the same keyframe's second source: feature
+        i of `other` becomes feature N + i)."""
+        return KeyframeFeatures(np.concatenate([self.uv, other.uv]),
+                                np.concatenate([self.descriptors, other.descriptors]),
+                                np.concatenate([self.points_c, other.points_c]))
+
 
 @dataclass(frozen=True)
 class TrackConfig:

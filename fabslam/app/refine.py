@@ -172,10 +172,7 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
                 n_pairs = len(pairs)
                 tracks = combined_tracks(ids, features, places, T_w_view, pairs,
                                          seq.camera.left, config.tracks)
-                features = [KeyframeFeatures(np.concatenate([f.uv, p.uv]),
-                                             np.concatenate([f.descriptors, p.descriptors]),
-                                             np.concatenate([f.points_c, p.points_c]))
-                            for f, p in zip(features, places, strict=True)]
+                features = [f.then(p) for f, p in zip(features, places, strict=True)]
         elif config.track_source == "landmarks_sift":
             # The VO's landmark tracks beside the SIFT tracks of the keyframes (separate
             # tracks: a SIFT keypoint is not at a tracked corner's pixel).
@@ -191,10 +188,7 @@ def refine_run(seq: ImageSequence, result: RunResult, config: RefineConfig) -> R
                             np.concatenate([lm.keyframe, st.keyframe]),
                             np.concatenate([lm.feature, st.feature + n_lm[st.keyframe]]),
                             lm.n_tracks + st.n_tracks)
-            features = [KeyframeFeatures(np.concatenate([a.uv, b.uv]),
-                                         np.concatenate([a.descriptors, b.descriptors]),
-                                         np.concatenate([a.points_c, b.points_c]))
-                        for a, b in zip(lm_feats, sift_feats, strict=True)]
+            features = [a.then(b) for a, b in zip(lm_feats, sift_feats, strict=True)]
         elif config.track_source == "sift":
             views = np.array([kf.frame_index for kf in vo.keyframes], np.int64)
             if config.frames:
