@@ -427,7 +427,7 @@ def _kept_wrong_detail(
     from backend.graph.chi2 import chi2_ppf
     from backend.graph.optimize import loop_chi2
     from backend.graph.posegraph import tangent_dim
-    from fabslam.core.geometry import inverse
+    from fabslam.core.geometry import inverse, rotation_angle
 
     c2 = loop_chi2(bad, T_ref)
     q = chi2_ppf(CONSISTENT_QUANTILE, tangent_dim(bad.dim))
@@ -437,7 +437,6 @@ def _kept_wrong_detail(
         a, b = int(bad.edge_a[r]), int(bad.edge_b[r])
         T_a_b = inverse(T_ref[a]) @ T_ref[b]
         D = inverse(bad.T_a_b[r]) @ T_a_b
-        cos = np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
         alone = optimize(
             bad.select_edges(np.isin(bad.edge_id, np.r_[graph.edge_id, e])).with_poses(T_ref),
             OptimizeConfig(init="file"),
@@ -448,7 +447,7 @@ def _kept_wrong_detail(
             "chi2_at_optimum": float(c2[r]),
             "consistent_by_chance": bool(c2[r] <= q),
             "offset_error_m": float(np.linalg.norm(D[:3, 3])),
-            "offset_error_deg": float(np.degrees(np.arccos(cos))),
+            "offset_error_deg": float(np.degrees(rotation_angle(D[:3, :3]))),
             "true_distance_m": float(np.linalg.norm(T_a_b[:3, 3])),
             "rmse_alone_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
         })
